@@ -1,0 +1,98 @@
+"""Configuration errors and small validation helpers shared by every config dataclass.
+
+Every invalid input is reported as a :class:`ConfigError` naming the dotted field path and
+the rule it breaks, before anything runs. The CLI turns it into one line and exit status 2.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+
+class ConfigError(ValueError):
+    """An invalid configuration value: ``field`` is the dotted path, ``rule`` what it breaks."""
+
+    def __init__(self, field: str, rule: str):
+        self.field = field
+        self.rule = rule
+        super().__init__(f"{field}: {rule}")
+
+
+def require(condition: bool, field: str, rule: str) -> None:
+    """Raises ConfigError(field, rule) unless ``condition`` holds."""
+    if not condition:
+        raise ConfigError(field, rule)
+
+
+def _as_finite_array(value, field: str) -> np.ndarray:
+    try:
+        array = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(field, "must be numeric") from None
+    require(bool(np.all(np.isfinite(array))), field, "must be finite (no NaN or inf)")
+    return array
+
+
+def check_finite(value: float, field: str) -> float:
+    """A finite scalar."""
+    array = _as_finite_array(value, field)
+    require(array.ndim == 0, field, "must be a scalar")
+    return float(array)
+
+
+def check_positive(value: float, field: str, *, allow_zero: bool = False) -> float:
+    """A finite scalar > 0 (>= 0 with allow_zero)."""
+    x = check_finite(value, field)
+    if allow_zero:
+        require(x >= 0.0, field, f"must be >= 0 (got {x:g})")
+    else:
+        require(x > 0.0, field, f"must be > 0 (got {x:g})")
+    return x
+
+
+def check_interval(value: float, field: str, low: float, high: float, *,
+                   low_open: bool = False, high_open: bool = False) -> float:
+    """A finite scalar in the interval given; the message states the interval."""
+    x = check_finite(value, field)
+    left = "(" if low_open else "["
+    right = ")" if high_open else "]"
+    ok_low = x > low if low_open else x >= low
+    ok_high = x < high if high_open else x <= high
+    require(ok_low and ok_high, field, f"must be in {left}{low:g}, {high:g}{right} (got {x:g})")
+    return x
+
+
+def check_vector(value: Sequence[float], field: str, size: int) -> np.ndarray:
+    """A finite vector of the given length."""
+    array = _as_finite_array(value, field)
+    require(array.shape == (size,), field,
+            f"must be a list of {size} numbers (got shape {array.shape})")
+    return array
+
+
+def check_diagonal(value: Sequence[float], field: str, size: int, *, sign: str) -> np.ndarray:
+    """Diagonal of a matrix given as a list. ``sign`` is one of
+    'positive' (> 0, positive definite), 'nonnegative' (>= 0, positive semi-definite),
+    'negative_semidefinite' (<= 0), 'nonzero' (non-singular), 'any'."""
+    array = check_vector(value, field, size)
+    rules = {
+        "positive": (lambda a: bool(np.all(a > 0)), "must be positive definite (every entry > 0)"),
+        "nonnegative": (lambda a: bool(np.all(a >= 0)),
+                        "must be positive semi-definite (every entry >= 0)"),
+        "negative_semidefinite": (lambda a: bool(np.all(a <= 0)),
+                                  "must be negative semi-definite (every entry <= 0)"),
+        "nonzero": (lambda a: bool(np.all(a != 0)), "must be non-singular (no zero entry)"),
+        "any": (lambda a: True, ""),
+    }
+    test, rule = rules[sign]
+    require(test(array), field, f"{rule} (got {array.tolist()})")
+    return array
+
+
+def check_bounds(low: float, high: float, field: str) -> None:
+    """A [min, max] pair with min <= max."""
+    require(not (math.isnan(low) or math.isnan(high)), field, "bounds must not be NaN")
+    require(low <= high, field, f"minimum ({low:g}) exceeds maximum ({high:g})")
