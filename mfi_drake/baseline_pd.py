@@ -1,0 +1,127 @@
+"""A simple baseline: gravity-compensated Cartesian PD on the tool point.
+
+    tau = G^(q) + J_v^T (K_p (x_d - x) + D_p (x_d' - x')) + J_w^T (-K_r e_R - D_r w)
+          + N^T (K_null (q_null - q) - D_null q')
+
+with ``e_R`` the axis-angle vector of ``R R_d^T`` (SO(3) error, DIGEST Remark 1), J the
+tool-point Jacobian of the controller's own model and N = I - J^+ J the null-space projector
+(``J^+`` a damped pseudo-inverse). The torque is computed in a 1 ms periodic update, held
+(zero-order hold), clamped to the joint torque limits and rate limited to 1000 Nm/s. It is
+not one of the paper's controllers: it is the foundation's smoke-test baseline and the
+"any controller that holds contact" of the estimator tests.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.math import RotationMatrix
+from pydrake.multibody.tree import JacobianWrtVariable
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+from mfi_drake import panda
+from mfi_drake.errors import check_diagonal, check_positive, check_vector, require
+
+
+@dataclass
+class CartesianPdConfig:
+    """Gains of the baseline Cartesian PD."""
+
+    K_p: list[float] = field(default_factory=lambda: [2000.0, 2000.0, 2000.0])  # N/m
+    D_p: list[float] = field(default_factory=lambda: [90.0, 90.0, 90.0])        # N s/m
+    K_r: list[float] = field(default_factory=lambda: [60.0, 60.0, 60.0])        # Nm/rad
+    D_r: list[float] = field(default_factory=lambda: [4.0, 4.0, 4.0])           # Nm s/rad
+    K_null: float = 5.0        # Nm/rad, posture stiffness in the null space
+    D_null: float = 1.0        # Nm s/rad
+    controller_model: str = "RL"
+    period: float = 0.001      # s
+
+    def validate(self, path: str) -> None:
+        for name in ("K_p", "D_p", "K_r", "D_r"):
+            check_diagonal(getattr(self, name), f"{path}.{name}", 3, sign="nonnegative")
+        check_positive(self.K_null, f"{path}.K_null", allow_zero=True)
+        check_positive(self.D_null, f"{path}.D_null", allow_zero=True)
+        require(self.controller_model in panda.INERTIAL_SETS, f"{path}.controller_model",
+                f"must be one of {list(panda.INERTIAL_SETS)}")
+        check_positive(self.period, f"{path}.period")
+
+
+def rotation_error(R_WT: np.ndarray, R_WD: np.ndarray) -> np.ndarray:
+    """Axis-angle vector (rad, world) of ``R_WT R_WD^T``: the SO(3) orientation error."""
+    angle_axis = RotationMatrix(R_WT @ R_WD.T).ToAngleAxis()
+    return angle_axis.angle() * angle_axis.axis()
+
+
+def damped_pinv(J: np.ndarray, damping: float = 1e-3) -> np.ndarray:
+    """Damped least-squares pseudo-inverse ``J^T (J J^T + damping^2 I)^-1``."""
+    return J.T @ np.linalg.inv(J @ J.T + damping**2 * np.eye(J.shape[0]))
+
+
+def saturate_torque(tau: np.ndarray, tau_previous: np.ndarray, period: float) -> np.ndarray:
+    """Joint torque limits and the 1000 Nm/s rate limit of the real robot."""
+    step = panda.TAU_RATE_MAX * period
+    tau = np.clip(tau, tau_previous - step, tau_previous + step)
+    return np.clip(tau, -panda.TAU_MAX, panda.TAU_MAX)
+
+
+class CartesianPdController(LeafSystem):
+    """Gravity-compensated Cartesian PD (baseline ``pd``).
+
+    .. pydrake_system::
+
+        name: CartesianPdController
+        input_ports:
+        - state
+        - x_d
+        - xd_d
+        output_ports:
+        - tau
+
+    ``tau`` (7) is discrete state: the torque of the last 1 ms update.
+    """
+
+    def __init__(self, config: CartesianPdConfig, R_WD: np.ndarray, q_null: np.ndarray,
+                 tau_initial: np.ndarray):
+        super().__init__()
+        config.validate("pd")
+        self._config = config
+        self._plant = panda.MakeControllerPlant(config.controller_model)
+        self._plant_context = self._plant.CreateDefaultContext()  # scratch space only
+        self._tip = self._plant.GetFrameByName(panda.TOOL_TIP_FRAME)
+        self._world = self._plant.world_frame()
+        self._R_WD = np.asarray(R_WD)
+        self._q_null = check_vector(q_null, "pd.q_null", 7)
+        self._K_p, self._D_p = np.diag(config.K_p), np.diag(config.D_p)
+        self._K_r, self._D_r = np.diag(config.K_r), np.diag(config.D_r)
+        self._state = self.DeclareVectorInputPort("state", 14)
+        self._x_d = self.DeclareVectorInputPort("x_d", 3)
+        self._xd_d = self.DeclareVectorInputPort("xd_d", 3)
+        self._tau_state = self.DeclareDiscreteState(np.asarray(tau_initial, dtype=float))
+        self.DeclarePeriodicDiscreteUpdateEvent(config.period, 0.0, self._update)
+        self.DeclareStateOutputPort("tau", self._tau_state)
+
+    def compute_torque(self, q, v, x_d, xd_d) -> np.ndarray:
+        plant, ctx = self._plant, self._plant_context
+        plant.SetPositions(ctx, q)
+        plant.SetVelocities(ctx, v)
+        X_WT = self._tip.CalcPoseInWorld(ctx)
+        J = plant.CalcJacobianSpatialVelocity(ctx, JacobianWrtVariable.kV, self._tip,
+                                              np.zeros(3), self._world, self._world)
+        J_w, J_v = J[:3], J[3:]
+        twist = J @ v
+        e_R = rotation_error(X_WT.rotation().matrix(), self._R_WD)
+        f = self._K_p @ (x_d - X_WT.translation()) + self._D_p @ (xd_d - twist[3:])
+        m = -self._K_r @ e_R - self._D_r @ twist[:3]
+        N = np.eye(7) - damped_pinv(J) @ J
+        tau_null = N.T @ (self._config.K_null * (self._q_null - q) - self._config.D_null * v)
+        return -plant.CalcGravityGeneralizedForces(ctx) + J_v.T @ f + J_w.T @ m + tau_null
+
+    def _update(self, context, discrete_state) -> None:
+        x = self._state.Eval(context)
+        tau = self.compute_torque(x[:7], x[7:], self._x_d.Eval(context), self._xd_d.Eval(context))
+        previous = context.get_discrete_state(self._tau_state).get_value()
+        if not np.all(np.isfinite(tau)):
+            tau = previous
+        discrete_state.get_mutable_vector(self._tau_state).SetFromVector(
+            saturate_torque(tau, previous, self._config.period))

@@ -1,0 +1,145 @@
+"""The run configuration: one dataclass tree, defaults in code, YAML layered over them.
+
+``load_run_config(scenario, config_file, overrides)`` builds the scenario's defaults, layers
+a YAML file and ``dotted.key=value`` overrides over them with
+``pydrake.common.yaml.yaml_load_typed`` (unknown keys are errors), then validates every field.
+Any problem is a :class:`mfi_drake.errors.ConfigError` naming the field and the rule.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+
+from mfi_drake.baseline_pd import CartesianPdConfig
+from mfi_drake.compensator import CompensatorConfig
+from mfi_drake.errors import ConfigError, require
+from mfi_drake.estimation import RlsConfig
+from mfi_drake.model_reaching import ModelReachingConfig
+from mfi_drake.replanning import ReplannerConfig
+from mfi_drake.scenarios import SCENARIOS, ScenarioConfig, make_scenario
+from mfi_drake.target_model import TargetModelConfig
+
+CONTROLLERS = ("pd", "c1", "c2")
+
+
+@dataclass
+class RunConfig:
+    """Everything one simulation run is made of."""
+
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    controller: str = "c1"
+    seed: int = 0
+    pd: CartesianPdConfig = field(default_factory=CartesianPdConfig)
+    estimator: RlsConfig = field(default_factory=RlsConfig)
+    replanner: ReplannerConfig = field(default_factory=ReplannerConfig)
+    target_model: TargetModelConfig = field(default_factory=TargetModelConfig)
+    compensator: CompensatorConfig = field(default_factory=CompensatorConfig)
+    model_reaching: ModelReachingConfig = field(default_factory=ModelReachingConfig)
+
+    def validate(self) -> None:
+        self.scenario.validate("scenario")
+        require(self.controller in CONTROLLERS, "controller",
+                f"unknown controller {self.controller!r}; choose one of {list(CONTROLLERS)}")
+        require(isinstance(self.seed, int) and self.seed >= 0, "seed",
+                "must be a non-negative integer")
+        self.pd.validate("pd")
+        self.estimator.validate("estimator")
+        self.replanner.validate("replanner")
+        self.target_model.validate("target_model")
+        self.compensator.validate("compensator")
+        self.model_reaching.validate("model_reaching")
+
+
+def _parse_override(text: str) -> dict:
+    """``a.b.c=value`` -> ``{"a": {"b": {"c": value}}}`` with value read as YAML."""
+    if "=" not in text:
+        raise ConfigError("--set", f"expected dotted.key=value, got {text!r}")
+    key, _, raw = text.partition("=")
+    parts = key.strip().split(".")
+    if not all(parts):
+        raise ConfigError("--set", f"malformed key {key!r}")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else None
+    except yaml.YAMLError as error:
+        raise ConfigError(key, f"value is not valid YAML ({error})") from None
+    tree: dict = {parts[-1]: value}
+    for part in reversed(parts[:-1]):
+        tree = {part: tree}
+    return tree
+
+
+def _check_keys(data, schema, path: str) -> None:
+    """Names the first unknown key with its dotted path (yaml_load_typed's message does not)."""
+    if not isinstance(data, dict) or not dataclasses.is_dataclass(schema):
+        return
+    fields = {f.name: f for f in dataclasses.fields(schema)}
+    for key, value in data.items():
+        where = f"{path}.{key}" if path else str(key)
+        if key not in fields:
+            raise ConfigError(where, f"unknown config key; known keys: {sorted(fields)}")
+        sub = getattr(schema, key) if not isinstance(schema, type) else None
+        if sub is not None and dataclasses.is_dataclass(sub):
+            _check_keys(value, sub, where)
+
+
+def _layer(config: RunConfig, text: str, source: str) -> RunConfig:
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as error:
+        first = str(error).splitlines()[0] if str(error) else "parse error"
+        raise ConfigError(source, f"malformed YAML ({first})") from None
+    if data is None:
+        return config
+    if not isinstance(data, dict):
+        raise ConfigError(source, "must be a YAML mapping of config keys")
+    _check_keys(data, config, "")
+    try:
+        return yaml_load_typed(schema=RunConfig, data=text, defaults=config)
+    except Exception as error:  # yaml_load_typed raises RuntimeError/TypeError/ValueError
+        message = " ".join(str(error).split())
+        raise ConfigError(source, f"does not match the config schema ({message})") from None
+
+
+def load_run_config(scenario: str, config_file: str | Path | None = None,
+                    overrides: list[str] | None = None, controller: str | None = None,
+                    seed: int | None = None, duration: float | None = None) -> RunConfig:
+    """The effective, validated configuration of a run."""
+    require(scenario in SCENARIOS, "--scenario",
+            f"unknown scenario {scenario!r}; choose one of {list(SCENARIOS)}")
+    config = RunConfig(scenario=make_scenario(scenario))
+    if config_file is not None:
+        path = Path(config_file)
+        try:
+            text = path.read_text()
+        except OSError as error:
+            raise ConfigError("--config", f"cannot read {path} ({error.strerror})") from None
+        config = _layer(config, text, f"--config {path}")
+    for item in overrides or []:
+        text = yaml.safe_dump(_parse_override(item))
+        config = _layer(config, text, f"--set {item.partition('=')[0]}")
+    if controller is not None:
+        config.controller = controller
+    if seed is not None:
+        config.seed = seed
+    if duration is not None:
+        require(duration > 0, "--duration", f"must be > 0 (got {duration:g})")
+        config.scenario.duration = float(duration)
+    require(config.scenario.name == scenario, "scenario.name",
+            f"must match --scenario ({scenario!r}); got {config.scenario.name!r}")
+    config.validate()
+    return config
+
+
+def dump_run_config(config: RunConfig) -> str:
+    """The configuration as YAML (loadable again with ``--config``)."""
+    return yaml_dump_typed(config)
+
+
+def config_as_dict(config: RunConfig) -> dict:
+    """Plain nested dict (for run.json)."""
+    return dataclasses.asdict(config)

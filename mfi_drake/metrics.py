@@ -1,0 +1,104 @@
+"""Metrics of a logged run: pure functions of the log arrays (numpy only).
+
+Contact is judged on the noise-free normal contact force ``F_n = F_true . n`` (n the surface's
+outward normal: positive when the tool presses), with hysteresis: contact is made when F_n
+exceeds ``CONTACT_ON`` (0.5 N) and lost when it falls below ``CONTACT_OFF`` (0.05 N). A
+*contact loss* (a bounce, the paper's "second contact") is a loss after the first contact.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+CONTACT_ON = 0.5     # N
+CONTACT_OFF = 0.05   # N
+SETTLE_BAND_FRACTION = 0.05   # settling band: 5 % of |F_d| ...
+SETTLE_BAND_MIN = 0.5         # ... but at least 0.5 N
+STEADY_WINDOW = 0.5           # s, the last part of the run used for steady-state error
+
+
+def contact_mask(force_normal: np.ndarray, on: float = CONTACT_ON,
+                 off: float = CONTACT_OFF) -> np.ndarray:
+    """Boolean contact state per sample with hysteresis."""
+    state = False
+    mask = np.zeros(force_normal.shape, dtype=bool)
+    for i, f in enumerate(force_normal):
+        if not state and f > on:
+            state = True
+        elif state and f < off:
+            state = False
+        mask[i] = state
+    return mask
+
+
+def first_contact_index(mask: np.ndarray) -> int | None:
+    hits = np.flatnonzero(mask)
+    return int(hits[0]) if hits.size else None
+
+
+def count_contact_losses(mask: np.ndarray) -> int:
+    """Number of contact -> no-contact transitions after the first contact."""
+    return int(np.count_nonzero(mask[:-1] & ~mask[1:]))
+
+
+def rms(values: np.ndarray) -> float:
+    """Root mean square of the row norms (or of a 1-D signal)."""
+    values = np.asarray(values, dtype=float)
+    if values.size == 0:
+        return float("nan")
+    squares = np.sum(values**2, axis=1) if values.ndim == 2 else values**2
+    return float(np.sqrt(np.mean(squares)))
+
+
+def settling_time(t: np.ndarray, error: np.ndarray, band: float, start_index: int) -> float:
+    """Time from ``t[start_index]`` until |error| stays within ``band`` to the end (NaN if never)."""
+    outside = np.flatnonzero(np.abs(error[start_index:]) > band)
+    if outside.size == 0:
+        return 0.0
+    last = start_index + int(outside[-1])
+    if last >= len(t) - 1:
+        return float("nan")
+    return float(t[last + 1] - t[start_index])
+
+
+def contact_metrics(t: np.ndarray, x: np.ndarray, x_d: np.ndarray, F_true: np.ndarray,
+                    F_d: np.ndarray, normal: np.ndarray) -> dict:
+    """The comparison table's metrics (issue: baselines and experiments)."""
+    n = np.asarray(normal, dtype=float) / np.linalg.norm(normal)
+    force_normal = F_true @ n
+    desired_normal = F_d @ n
+    mask = contact_mask(force_normal)
+    first = first_contact_index(mask)
+    free = slice(0, first if first is not None else len(t))
+    out = {
+        "free_space_rms_error": rms(x[free] - x_d[free]),
+        "first_contact_time": float(t[first]) if first is not None else None,
+        "peak_contact_force": float(np.max(force_normal)) if len(t) else float("nan"),
+        "contact_losses": count_contact_losses(mask) if first is not None else 0,
+    }
+    if first is None:
+        out.update(force_overshoot=None, steady_state_force_error=None, settling_time=None)
+        return out
+    target = float(desired_normal[-1])
+    out["force_overshoot"] = float(np.max(force_normal[first:]) - target)
+    steady = t >= t[-1] - STEADY_WINDOW
+    out["steady_state_force_error"] = float(np.mean(np.abs(force_normal[steady]
+                                                           - desired_normal[steady])))
+    band = max(SETTLE_BAND_FRACTION * abs(target), SETTLE_BAND_MIN)
+    out["settling_time"] = settling_time(t, force_normal - desired_normal, band, first)
+    return out
+
+
+def run_metrics(log: dict, surface, handles=None, context=None) -> dict:
+    """Metrics for run.json: contact metrics, torque extremes and what components report."""
+    metrics = contact_metrics(log["t"], log["x"], log["x_d"], log["F_true"], log["F_d"],
+                              surface.unit_normal())
+    tau = log["tau"]
+    metrics["max_abs_torque"] = np.nanmax(np.abs(tau), axis=0).tolist() if len(tau) else []
+    metrics["nonfinite_torque_samples"] = int(np.count_nonzero(~np.isfinite(tau).all(axis=1)))
+    if handles is not None and context is not None:
+        for name, system in handles.systems.items():
+            report = getattr(system, "run_metrics", None)
+            if callable(report):
+                metrics[name] = report(system.GetMyContextFromRoot(context))
+    return metrics

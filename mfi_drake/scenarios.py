@@ -1,0 +1,125 @@
+"""The paper's experiments as scenarios: case1, case2 (DIGEST section 9, Figs. 4-7) and
+incline (Fig. 8).
+
+A scenario fixes the world (the station: robot, unknown surface, sensor), the initial
+configuration and the desired motion and force. The desired motion ends 7 mm beyond the
+unknown surface along its normal (the paper: ``x_e - x_d`` = 5..10 mm); no controller is told
+where the surface is.
+
+- ``case1``: a soft, plastic-like surface (large deformation): hydroelastic modulus 1e5 Pa over
+  a 10 mm compliant slab.
+- ``case2``: a stiffer surface: 3e6 Pa. Against the 10 mm tip sphere the force grows like the
+  square of the penetration, so the effective stiffness at the operating force grows like the
+  square root of the modulus: 30x the modulus gives about 5.5x the stiffness (measured by the
+  probe, :mod:`mfi_drake.probe`, and reported in run.json).
+- ``incline``: a plane inclined by atan(1/2) about the world x axis (outward normal
+  (0, -1, 2)/sqrt(5)), so that a force along the normal has ``F_y = -F_z / 2``: the paper's
+  Fig. 8 force steps (z 0 -> 5 -> 10 N and y 0 -> -2.5 -> -5 N at 7 s and 15 s; the plotted y
+  force is negative) are then both consistent with a frictionless push along the normal.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mfi_drake import panda
+from mfi_drake.environment import SurfaceConfig
+from mfi_drake.errors import ConfigError, check_positive, check_vector, require
+from mfi_drake.station import StationConfig
+from mfi_drake.trajectories import ForceProfileConfig, ForceStep, PointToPointConfig
+
+SCENARIOS = ("case1", "case2", "incline")
+
+#: How far beyond the surface the desired motion ends (m), DIGEST section 9: 5..10 mm.
+OVERSHOOT_BEYOND_SURFACE = 0.007
+
+
+@dataclass
+class ScenarioConfig:
+    """One experiment: world, start, desired motion and force, duration."""
+
+    name: str = "case1"
+    station: StationConfig = field(default_factory=StationConfig)
+    q0: list[float] = field(default_factory=lambda: panda.Q_HOME.tolist())  # rad
+    rpy_d: list[float] = field(default_factory=lambda: [math.pi, 0.0, 0.0])  # tool orientation
+    motion: PointToPointConfig = field(default_factory=PointToPointConfig)
+    force: ForceProfileConfig = field(default_factory=ForceProfileConfig)
+    duration: float = 4.0            # s, simulated time
+    operating_force: float = 10.0    # N, where the probe measures the effective stiffness
+
+    def validate(self, path: str) -> None:
+        require(self.name in SCENARIOS, f"{path}.name",
+                f"unknown scenario {self.name!r}; choose one of {list(SCENARIOS)}")
+        self.station.validate(f"{path}.station")
+        q0 = check_vector(self.q0, f"{path}.q0", 7)
+        for i in range(7):
+            require(panda.Q_MIN[i] <= q0[i] <= panda.Q_MAX[i], f"{path}.q0[{i}]",
+                    f"must be within the joint limits [{panda.Q_MIN[i]}, {panda.Q_MAX[i]}] rad")
+        check_vector(self.rpy_d, f"{path}.rpy_d", 3)
+        self.motion.validate(f"{path}.motion")
+        self.force.validate(f"{path}.force")
+        check_positive(self.duration, f"{path}.duration")
+        check_positive(self.operating_force, f"{path}.operating_force")
+        start = tool_point_at(q0)
+        first = np.asarray(self.motion.waypoints[0], dtype=float)
+        require(np.linalg.norm(first - start) < 1e-3, f"{path}.motion.waypoints[0]",
+                f"must be the tool point at q0, {np.round(start, 6).tolist()} (within 1 mm)")
+
+
+def tool_point_at(q: np.ndarray) -> np.ndarray:
+    """Tool point (m, world) at configuration q, from the model's kinematics."""
+    plant = panda.MakeControllerPlant("G")
+    context = plant.CreateDefaultContext()
+    plant.SetPositions(context, np.asarray(q, dtype=float))
+    return plant.GetFrameByName(panda.TOOL_TIP_FRAME).CalcPoseInWorld(context).translation()
+
+
+def _contact_case(name: str, modulus: float) -> ScenarioConfig:
+    start = tool_point_at(panda.Q_HOME)
+    surface_z = round(float(start[2]) - 0.06, 4)  # surface 6 cm below the start
+    surface = SurfaceConfig(point=[round(float(start[0]), 6), 0.0, surface_z],
+                            normal=[0.0, 0.0, 1.0], hydroelastic_modulus=modulus,
+                            slab_thickness=0.01)
+    target = [float(start[0]), float(start[1]), surface_z - OVERSHOOT_BEYOND_SURFACE]
+    motion = PointToPointConfig(waypoints=[start.tolist(), target], v_max=[0.1], a_max=[2.0],
+                                dwell=[0.2, 0.0])
+    force = ForceProfileConfig(z=[ForceStep(time=0.0, value=10.0, ramp=0.0)])
+    return ScenarioConfig(name=name, station=StationConfig(surface=surface), motion=motion,
+                          force=force, duration=4.0, operating_force=10.0)
+
+
+def _incline() -> ScenarioConfig:
+    start = tool_point_at(panda.Q_HOME)
+    normal = np.array([0.0, -1.0, 2.0]) / math.sqrt(5.0)
+    point = start - np.array([0.0, 0.0, 0.04])  # the plane passes 4 cm below the start
+    surface = SurfaceConfig(point=np.round(point, 6).tolist(), normal=normal.tolist(),
+                            hydroelastic_modulus=1.0e6, slab_thickness=0.01,
+                            visual_size=[0.4, 0.4, 0.02])
+    # Point-to-point per axis: down in z to 7 mm beyond the plane (along the normal), then
+    # along y (up the slope) and back, while the force steps come at 7 s and 15 s.
+    depth = np.dot(start - point, normal) + OVERSHOOT_BEYOND_SURFACE
+    touch = start - depth * normal
+    along = np.array([0.0, 2.0, 1.0]) / math.sqrt(5.0)  # in the plane, up the slope
+    waypoints = [start.tolist(), touch.tolist(), (touch + 0.03 * along).tolist(),
+                 (touch - 0.03 * along).tolist(), touch.tolist()]
+    motion = PointToPointConfig(waypoints=waypoints, v_max=[0.05], a_max=[1.0],
+                                dwell=[0.2, 2.0, 1.0, 1.0, 0.0])
+    force = ForceProfileConfig(
+        y=[ForceStep(time=7.0, value=-2.5), ForceStep(time=15.0, value=-5.0)],
+        z=[ForceStep(time=7.0, value=5.0), ForceStep(time=15.0, value=10.0)])
+    return ScenarioConfig(name="incline", station=StationConfig(surface=surface), motion=motion,
+                          force=force, duration=20.0, operating_force=10.0)
+
+
+def make_scenario(name: str) -> ScenarioConfig:
+    """The default configuration of a named scenario."""
+    if name == "case1":
+        return _contact_case("case1", 1.0e5)
+    if name == "case2":
+        return _contact_case("case2", 3.0e6)
+    if name == "incline":
+        return _incline()
+    raise ConfigError("scenario", f"unknown scenario {name!r}; choose one of {list(SCENARIOS)}")

@@ -1,0 +1,186 @@
+"""Build, run and log one simulation: station + desired trajectory + controller.
+
+The log is the project's contract (world frame, SI units, one row per 1 ms), written to
+``DIR/run.npz`` with the arrays of :data:`LOG_SIGNALS` (NaN where a controller has no such
+signal) and ``DIR/run.json`` with the scenario, controller, seed, full config, environment
+(surface point and normal, probe-measured effective stiffness), metrics, wall and simulated
+time and the run's status. A run that fails part-way still writes what it has, marked failed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pydrake.common import RandomGenerator
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import Diagram, DiagramBuilder
+from pydrake.systems.primitives import VectorLogSink
+
+from mfi_drake import panda
+from mfi_drake.config import RunConfig, config_as_dict
+from mfi_drake.controllers import controller_builders
+from mfi_drake.probe import effective_stiffness
+from mfi_drake.station import MakeStation, station_plant
+from mfi_drake.trajectories import DesiredTrajectory, DesiredTrajectorySource
+
+LOG_PERIOD = 0.001  # s
+#: name -> width of every logged array (besides t).
+LOG_SIGNALS = {
+    "q": 7, "v": 7, "tau": 7, "x": 3, "x_d": 3, "x_r": 3, "F_ext": 3, "F_true": 3,
+    "F_d": 3, "F_r": 3, "Ke_hat": 3, "De_hat": 3, "xe_hat": 3, "in_contact": 1,
+    "s": 6, "z": 6, "Md": 6, "Dd": 6, "Kd": 6, "Kf": 6,
+}
+
+
+@dataclass
+class RunHandles:
+    """What a built run diagram exposes to the runner and to analysis."""
+
+    diagram: Diagram
+    station: Diagram
+    trajectory: DesiredTrajectory
+    loggers: dict = field(default_factory=dict)   # log name -> VectorLogSink
+    systems: dict = field(default_factory=dict)   # named controller subsystems
+
+
+def build_run_diagram(config: RunConfig, meshcat=None) -> RunHandles:
+    """The whole diagram of a run, named ``mfi_drake_run``, with a logger per signal."""
+    config.validate()
+    builder = DiagramBuilder()
+    station = builder.AddNamedSystem("station", MakeStation(config.scenario.station))
+    trajectory = DesiredTrajectory(config.scenario.motion, config.scenario.force,
+                                   path="scenario")
+    desired = builder.AddNamedSystem("desired_trajectory", DesiredTrajectorySource(trajectory))
+    ports = controller_builders()[config.controller](builder, station, desired, trajectory,
+                                                     config)
+    ports = dict(ports)
+    ports.update({"state": station.GetOutputPort("state"),
+                  "x": station.GetOutputPort("tool_position"),
+                  "x_d": desired.GetOutputPort("x_d"),
+                  "F_ext": station.GetOutputPort("F_ext"),
+                  "F_true": station.GetOutputPort("F_true"),
+                  "F_d": desired.GetOutputPort("F_d")})
+    loggers = {}
+    for name, port in ports.items():
+        if name != "state" and name not in LOG_SIGNALS:
+            continue
+        sink = builder.AddNamedSystem(f"log_{name}", VectorLogSink(port.size(), LOG_PERIOD))
+        builder.Connect(port, sink.get_input_port())
+        loggers[name] = sink
+    if meshcat is not None:
+        from pydrake.geometry import MeshcatVisualizer
+        MeshcatVisualizer.AddToBuilder(builder, station.GetOutputPort("query_object"), meshcat)
+    diagram = builder.Build()
+    diagram.set_name("mfi_drake_run")
+    systems = {name: diagram.GetSubsystemByName(name) for name in
+               ("estimator", "replanner", "target_model", "compensator", "controller")
+               if diagram.HasSubsystemNamed(name)}
+    return RunHandles(diagram, station, trajectory, loggers, systems)
+
+
+def initialize_context(handles: RunHandles, config: RunConfig):
+    """A context seeded from ``config.seed`` with the robot at ``q0`` and at rest."""
+    context = handles.diagram.CreateDefaultContext()
+    # SetRandomContext resets every state to its (random) default: do it before setting q0.
+    handles.diagram.SetRandomContext(context, RandomGenerator(config.seed))
+    plant = station_plant(handles.station)
+    plant_context = plant.GetMyMutableContextFromRoot(context)
+    plant.SetPositions(plant_context, np.asarray(config.scenario.q0))
+    plant.SetVelocities(plant_context, np.zeros(panda.NUM_JOINTS))
+    return context
+
+
+def collect_log(handles: RunHandles, context) -> dict[str, np.ndarray]:
+    """The log arrays of the contract; NaN for signals this controller has not."""
+    data = {name: sink.FindLog(context).data().T for name, sink in handles.loggers.items()}
+    times = handles.loggers["x"].FindLog(context).sample_times()
+    n = len(times)
+    out = {"t": np.asarray(times)}
+    state = data.pop("state")
+    out["q"], out["v"] = state[:, :7], state[:, 7:]
+    for name, width in LOG_SIGNALS.items():
+        if name in ("q", "v"):
+            continue
+        array = data.get(name)
+        if array is None or array.shape[0] != n:
+            array = np.full((n, width), np.nan)
+        out[name] = array.reshape(n, width) if width > 1 else array.reshape(n)
+    return out
+
+
+def run_simulation(config: RunConfig, out_dir: Path | None = None, progress=None,
+                   meshcat=None) -> tuple[dict[str, np.ndarray], dict]:
+    """Builds and runs ``config``; writes run.npz and run.json into ``out_dir`` if given.
+
+    Returns (log arrays, run.json dict). ``progress(t, duration)`` is called as it runs.
+    """
+    wall_start = time.perf_counter()
+    handles = build_run_diagram(config, meshcat)
+    context = initialize_context(handles, config)
+    simulator = Simulator(handles.diagram, context)
+    status, error = "completed", None
+    duration = config.scenario.duration
+    try:
+        simulator.Initialize()
+        chunk = 0.1
+        steps = int(math.ceil(duration / chunk - 1e-9))
+        for k in range(1, steps + 1):
+            simulator.AdvanceTo(min(k * chunk, duration))
+            if progress is not None:
+                progress(context.get_time(), duration)
+    except Exception as exc:  # noqa: BLE001 - a failed run still writes its log
+        status, error = "failed", f"{type(exc).__name__}: {exc}"
+    log = collect_log(handles, context)
+    surface = config.scenario.station.surface
+    probe = effective_stiffness(surface, config.scenario.station.tool_contact,
+                                config.scenario.operating_force,
+                                config.scenario.station.plant.time_step)
+    from mfi_drake.metrics import run_metrics  # late import: metrics uses numpy only
+
+    run = {
+        "scenario": config.scenario.name,
+        "controller": config.controller,
+        "seed": config.seed,
+        "status": status,
+        "error": error,
+        "simulated_time": float(context.get_time()),
+        "wall_time": time.perf_counter() - wall_start,
+        "environment": {
+            "surface_point": list(map(float, surface.point)),
+            "surface_normal": surface.unit_normal().tolist(),
+            "effective_stiffness": probe["stiffness"],
+            "penetration_at_operating_force": probe["penetration_at_operating_force"],
+            "operating_force": probe["operating_force"],
+        },
+        "metrics": run_metrics(log, surface, handles, context),
+        "config": config_as_dict(config),
+    }
+    if out_dir is not None:
+        write_run(Path(out_dir), log, run)
+    return log, run
+
+
+def write_run(out_dir: Path, log: dict[str, np.ndarray], run: dict) -> None:
+    """Writes ``run.npz`` and ``run.json`` (NaN/inf in JSON become null)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out_dir / "run.npz", **log)
+    (out_dir / "run.json").write_text(json.dumps(_json_safe(run), indent=2) + "\n")
+
+
+def _json_safe(value):
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _json_safe(value.tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value

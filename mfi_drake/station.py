@@ -1,0 +1,224 @@
+"""The simulation station: a discrete Panda MultibodyPlant with hydroelastic contact, the
+unknown surface, the F/T sensor, and the tool-point kinematics, as one named Diagram.
+
+Exported ports (``MakeStation(config)``):
+
+- inputs: ``actuation`` (7, joint torques, Nm)
+- outputs: ``state`` (14, q and v of the robot: the robot's own state estimate),
+  ``tool_position`` (3, m), ``tool_velocity`` (3, m/s), ``tool_angular_velocity`` (3, rad/s)
+  of the tool point in world; ``F_ext`` (3, N) and ``M_ext`` (3, Nm) measured external wrench
+  on the tool at the tool point (noise, bias, filter: :mod:`mfi_drake.sensor`); ``F_true``
+  (3, N) the noise-free contact force on the tool from the plant's contact results (ground
+  truth for analysis only: no controller may read it); ``contact_results`` and
+  ``query_object`` (abstract, for analysis and visualisation).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.multibody.math import SpatialVelocity
+from pydrake.multibody.plant import (
+    AddMultibodyPlant,
+    ContactResults,
+    MultibodyPlant,
+    MultibodyPlantConfig,
+)
+from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import RandomSource
+
+from mfi_drake import panda
+from mfi_drake.environment import (
+    AddSurface,
+    AddToolTipContact,
+    SurfaceConfig,
+    ToolContactConfig,
+)
+from mfi_drake.errors import check_positive, require
+from mfi_drake.sensor import ForceTorqueSensor, SensorConfig
+
+CONTACT_APPROXIMATIONS = ("sap", "lagged", "similar", "tamsi")
+
+
+@dataclass
+class PlantConfig:
+    """The simulated robot."""
+
+    time_step: float = 0.001           # s, discrete plant step
+    discrete_contact_approximation: str = "sap"
+    inertials: str = "G"               # the simulated robot's inertial set ("G" or "RL")
+    joint_friction: bool = False       # apply the [G] friction model (PANDA_FACTS section 4)
+
+    def validate(self, path: str) -> None:
+        check_positive(self.time_step, f"{path}.time_step")
+        require(self.discrete_contact_approximation in CONTACT_APPROXIMATIONS,
+                f"{path}.discrete_contact_approximation",
+                f"must be one of {list(CONTACT_APPROXIMATIONS)}")
+        require(self.inertials in panda.INERTIAL_SETS, f"{path}.inertials",
+                f"must be one of {list(panda.INERTIAL_SETS)} (got {self.inertials!r})")
+
+
+@dataclass
+class StationConfig:
+    """Everything the simulated world is made of; nothing here is known to a controller."""
+
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    surface: SurfaceConfig = field(default_factory=SurfaceConfig)
+    tool_contact: ToolContactConfig = field(default_factory=ToolContactConfig)
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+
+    def validate(self, path: str) -> None:
+        self.plant.validate(f"{path}.plant")
+        self.surface.validate(f"{path}.surface")
+        self.tool_contact.validate(f"{path}.tool_contact")
+        self.sensor.validate(f"{path}.sensor")
+
+
+class ToolPointKinematics(LeafSystem):
+    """Position and velocity of the tool point T in world from the plant's body outputs.
+
+    Inputs ``body_poses``, ``body_spatial_velocities`` (abstract, from the plant); outputs
+    ``tool_position``, ``tool_velocity``, ``tool_angular_velocity`` (3 each).
+    """
+
+    def __init__(self, plant: MultibodyPlant):
+        super().__init__()
+        self._tool_index = int(plant.GetBodyByName(panda.TOOL_BODY).index())
+        self._poses = self.DeclareAbstractInputPort(
+            "body_poses", AbstractValue.Make([RigidTransform()]))
+        self._velocities = self.DeclareAbstractInputPort(
+            "body_spatial_velocities", AbstractValue.Make([SpatialVelocity()]))
+        self.DeclareVectorOutputPort("tool_position", 3, self._calc_position)
+        self.DeclareVectorOutputPort("tool_velocity", 3, self._calc_velocity)
+        self.DeclareVectorOutputPort("tool_angular_velocity", 3, self._calc_angular_velocity)
+
+    def _calc_position(self, context, output: BasicVector) -> None:
+        X_WT = self._poses.Eval(context)[self._tool_index]
+        output.SetFromVector(X_WT @ panda.P_TOOL_TIP)
+
+    def _calc_velocity(self, context, output: BasicVector) -> None:
+        X_WT = self._poses.Eval(context)[self._tool_index]
+        V_WT = self._velocities.Eval(context)[self._tool_index]
+        p_TtipW = X_WT.rotation().matrix() @ panda.P_TOOL_TIP
+        output.SetFromVector(V_WT.translational() + np.cross(V_WT.rotational(), p_TtipW))
+
+    def _calc_angular_velocity(self, context, output: BasicVector) -> None:
+        output.SetFromVector(self._velocities.Eval(context)[self._tool_index].rotational())
+
+
+class ContactForceOnTool(LeafSystem):
+    """Noise-free total contact force on the tool (N, world) from the plant's contact results.
+
+    Ground truth for analysis. Sums hydroelastic and (fallback) point contacts on the tool.
+    """
+
+    def __init__(self, plant: MultibodyPlant):
+        super().__init__()
+        self._plant = plant
+        self._tool_body_index = plant.GetBodyByName(panda.TOOL_BODY).index()
+        self._tool_geometries = set(plant.GetCollisionGeometriesForBody(
+            plant.GetBodyByName(panda.TOOL_BODY)))
+        self._results = self.DeclareAbstractInputPort(
+            "contact_results", AbstractValue.Make(ContactResults()))
+        self.DeclareVectorOutputPort("F_true", 3, self._calc)
+
+    def _calc(self, context, output: BasicVector) -> None:
+        results = self._results.Eval(context)
+        total = np.zeros(3)
+        for i in range(results.num_hydroelastic_contacts()):
+            info = results.hydroelastic_contact_info(i)
+            surface = info.contact_surface()
+            force = info.F_Ac_W().translational()  # on the body of geometry M
+            if surface.id_M() in self._tool_geometries:
+                total += force
+            elif surface.id_N() in self._tool_geometries:
+                total -= force
+        for i in range(results.num_point_pair_contacts()):
+            info = results.point_pair_contact_info(i)
+            force = info.contact_force()  # on body B
+            if info.bodyB_index() == self._tool_body_index:
+                total += force
+            elif info.bodyA_index() == self._tool_body_index:
+                total -= force
+        output.SetFromVector(total)
+
+
+def AddStationPlant(builder: DiagramBuilder, config: StationConfig):
+    """Adds the plant, scene graph, Panda, surface and tool contact; returns (plant, scene_graph)."""
+    plant, scene_graph = AddMultibodyPlant(
+        MultibodyPlantConfig(
+            time_step=config.plant.time_step,
+            discrete_contact_approximation=config.plant.discrete_contact_approximation,
+            contact_model="hydroelastic_with_fallback"),
+        builder)
+    panda.AddPanda(plant, config.plant.inertials)
+    AddToolTipContact(plant, config.tool_contact)
+    AddSurface(plant, config.surface)
+    plant.Finalize()
+    return plant, scene_graph
+
+
+class JointFriction(LeafSystem):
+    """Applies the [G] joint friction, ``-tau_f(v)``, as a generalized force on the plant."""
+
+    def __init__(self, num_positions: int):
+        super().__init__()
+        self._n = num_positions
+        self._state = self.DeclareVectorInputPort("state", 2 * num_positions)
+        self.DeclareVectorOutputPort("generalized_force", num_positions, self._calc)
+
+    def _calc(self, context, output: BasicVector) -> None:
+        v = self._state.Eval(context)[self._n:]
+        output.SetFromVector(-panda.joint_friction_torque(v))
+
+
+def MakeStation(config: StationConfig) -> Diagram:
+    """Builds the station Diagram (named ``station``); see the module docstring for ports."""
+    config.validate("station")
+    builder = DiagramBuilder()
+    plant, scene_graph = AddStationPlant(builder, config)
+    plant.set_name("plant")
+    instance = plant.GetModelInstanceByName("panda")
+
+    sensor = builder.AddNamedSystem("ft_sensor", ForceTorqueSensor(plant, config.sensor))
+    noise = builder.AddNamedSystem(
+        "ft_sensor_noise",
+        RandomSource(config.sensor.random_distribution(), 6, config.sensor.period))
+    builder.Connect(plant.get_reaction_forces_output_port(), sensor.GetInputPort("reaction_forces"))
+    builder.Connect(plant.get_body_poses_output_port(), sensor.GetInputPort("body_poses"))
+    builder.Connect(noise.get_output_port(0), sensor.GetInputPort("noise_samples"))
+
+    kinematics = builder.AddNamedSystem("tool_kinematics", ToolPointKinematics(plant))
+    builder.Connect(plant.get_body_poses_output_port(), kinematics.GetInputPort("body_poses"))
+    builder.Connect(plant.get_body_spatial_velocities_output_port(),
+                    kinematics.GetInputPort("body_spatial_velocities"))
+
+    truth = builder.AddNamedSystem("contact_truth", ContactForceOnTool(plant))
+    builder.Connect(plant.get_contact_results_output_port(),
+                    truth.GetInputPort("contact_results"))
+
+    if config.plant.joint_friction:
+        friction = builder.AddNamedSystem("joint_friction", JointFriction(plant.num_positions()))
+        builder.Connect(plant.get_state_output_port(instance), friction.GetInputPort("state"))
+        builder.Connect(friction.get_output_port(0), plant.get_applied_generalized_force_input_port())
+
+    builder.ExportInput(plant.get_actuation_input_port(instance), "actuation")
+    builder.ExportOutput(plant.get_state_output_port(instance), "state")
+    for name in ("tool_position", "tool_velocity", "tool_angular_velocity"):
+        builder.ExportOutput(kinematics.GetOutputPort(name), name)
+    builder.ExportOutput(sensor.GetOutputPort("F_ext"), "F_ext")
+    builder.ExportOutput(sensor.GetOutputPort("M_ext"), "M_ext")
+    builder.ExportOutput(truth.GetOutputPort("F_true"), "F_true")
+    builder.ExportOutput(plant.get_contact_results_output_port(), "contact_results")
+    builder.ExportOutput(scene_graph.get_query_output_port(), "query_object")
+    diagram = builder.Build()
+    diagram.set_name("station")
+    return diagram
+
+
+def station_plant(station: Diagram) -> MultibodyPlant:
+    """The MultibodyPlant inside a station Diagram."""
+    return station.GetSubsystemByName("plant")
