@@ -1,0 +1,544 @@
+"""Online estimation of the unknown Kelvin-Voigt environment, DIGEST section 4 (eqs. 10-14).
+
+Per translational axis i the environment (8) is ``K_e (x - x_e) + D_e x' = F_e`` with
+``F_e = -F_ext`` (CONTRIBUTING sign convention). Written in regressor form (10)-(11),
+``F_e,i = phi_i^T theta_i``, ``phi_i = [x_i - x^_e,i, x'_i]``, ``theta_i = [K_e,i, D_e,i]``, the
+parameters are identified with the recursive least-squares law (13) with the wind-up guard
+``lambda_max(Gamma_i) < rho_M`` and the contact latch of Remark 4.
+
+Discrete reading of the law (13) at the 1 kHz period
+-----------------------------------------------------
+The paper prints (13) in continuous time, ``theta^' = Gamma phi eps``,
+``Gamma' = mu1 Gamma - mu2 Gamma phi phi^T Gamma``, but the values it uses
+(``mu1 = mu2 = 0.9996`` at ``T_s = 1 ms``) and the admissible ranges it states
+(``0 < mu1 <= 1``, ``0 < mu2 <= 2``) are those of the discrete-time "integral adaptation
+algorithm with time-varying gain" (Landau; Ljung & Soderstrom), whose information form is the
+exact discrete analogue of the printed law
+(``d/dt Gamma^-1 = -mu1 Gamma^-1 + mu2 phi phi^T``)::
+
+    Gamma_k^-1 = mu1 Gamma_{k-1}^-1 + mu2 phi_k phi_k^T            (mu1: forgetting factor,
+                                                                       mu2: data weight)
+
+which, by the matrix-inversion lemma, is::
+
+    eps_k   = F_e,k - phi_k^T theta_{k-1}                             (a-priori error, (13))
+    s_k     = mu1 / mu2 + phi_k^T Gamma_{k-1} phi_k
+    theta_k = theta_{k-1} + Gamma_{k-1} phi_k eps_k / s_k             (= theta + mu2 Gamma_k phi eps)
+    Gamma_k = (Gamma_{k-1} - Gamma_{k-1} phi_k phi_k^T Gamma_{k-1} / s_k) / mu1
+
+``theta_k`` is then the exact minimiser of the performance index (12) with the weighting
+``W(t, tau)^2 = mu2 mu1^((t - tau)/T_s)`` plus the prior ``Gamma(0)``: an exponential memory of
+``T_s / (1 - mu1) = 2.5 s``. The continuous reading (mu1 = 0.9996 per second) does not converge
+on this problem: with ``Gamma(0) = 1000`` and mm-scale deflections the adaptation rate
+``Gamma |phi|^2`` is about 0.01 1/s (a time constant of minutes). While
+``lambda_max(Gamma_{k-1}) >= rho_M`` the covariance is frozen (``Gamma' = 0`` of (13)) and the
+parameter update uses the frozen gain in its a-posteriori (implicit) form
+``theta_k = theta + Gamma phi eps / (1/mu2 + phi^T Gamma phi)``, which is contractive for any
+gain. Without excitation (``phi ~ 0``) forgetting inflates ``Gamma`` by ``1/mu1`` per step until
+``rho_M`` and then freezes it, so ``lambda_max(Gamma) < rho_M / mu1`` always (Theorem 1's
+condition, with ``V_theta`` of (14) non-increasing in that phase). Only the upper triangle is
+computed, so ``Gamma`` stays exactly symmetric.
+
+Latching ``x_e`` and the force offset (Remark 4)
+------------------------------------------------
+Contact is declared when the force norm exceeds ``contact_force_on`` for
+``contact_samples_on`` consecutive samples; ``x^_e`` is latched to the tool position at the first
+of them. By then the surface is already penetrated by about ``contact_force_on / K_e``
+(0.33 mm for 1 N on 3000 N/m), and with the paper's two parameters this latch error turns into a
+constant force offset that biases ``K^_e`` (by 15 % on a 2 +- 1 mm deflection, measured on the
+synthetic test signal). The physically consistent fix is to let the RLS identify ``x_e``
+itself: eq. (8) is linear in ``[K_e, D_e, b]`` with ``b = K_e (x_latch - x_e)``, so each axis
+carries a third parameter ``b`` (N) with regressor 1::
+
+    F_e = K_e (x - x_latch) + D_e x' + b,   phi = [x - x_latch, x', 1],   theta = [K_e, D_e, b]
+
+and ``x^_e = x_latch - b^ / K^_e`` is output, so ``K^_e (x - x^_e) + D^_e x' = phi^T theta^``
+exactly (the MPC's constraint (15) sees the fitted model). ``b`` starts at the mean force of the
+latch window (minus the ``D^_e x'`` part) with variance ``Gamma0_offset``.
+``Gamma0_offset = 0`` gives back the paper's two-parameter law exactly (the third row and
+column of ``Gamma`` stay 0, ``b = 0``, ``x^_e = x_latch``). The offset only separates from
+``K_e`` when the deflection varies (Remark 5's excitation argument applies to it as to ``D_e``);
+at constant deflection the split between ``K_e`` and ``b`` is set by the prior, and the small
+``Gamma0_offset`` default attributes the force to ``K_e`` at first contact, so ``K^_e`` rises
+within tens of ms as with the paper's latch.
+
+Contact, release and re-contact
+-------------------------------
+Before the first contact the outputs are the prior (``Ke_prior``, ``De_prior``), ``xe_hat`` is
+the current tool position (``K = 0`` makes it irrelevant to (8)) and the RLS is not run.
+Contact breaks after ``contact_samples_off`` consecutive samples with the force norm below
+``contact_force_off``; samples below ``contact_force_off`` are never fed to the RLS (a tool
+leaving the surface gives ``F = 0`` at negative deflection, which is not Kelvin-Voigt data).
+Out of contact the outputs return to the prior (the scheduler of eq. 17 goes back to the
+free-space model), ``theta`` and ``Gamma`` are kept in the state, and ``xe_hat`` holds the last
+contact's estimate. At re-contact ``x_latch`` is re-latched (the surface may be elsewhere after a
+break: another object, a moved part), ``K^_e`` and ``D^_e`` warm-start from the last contact (same
+material is the likely case, and the switch of the target model fires at once), ``b`` is
+re-initialised from the new latch window and ``Gamma`` is reset to ``Gamma(0)`` so that a
+different surface is re-learned at the initial rate.
+
+Guards: a sample with any non-finite input is skipped (state held, counter
+``nan_events`` incremented). Outputs clamp ``K^_e >= Ke_min`` and ``D^_e >= De_min`` (a passive
+environment); the state is not clamped, so the least-squares estimate itself is not distorted.
+"""
+
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.systems.framework import BasicVector, Context, LeafSystem
+
+from mfi_drake.errors import (
+    check_diagonal,
+    check_finite,
+    check_interval,
+    check_positive,
+    require,
+)
+
+__all__ = [
+    "RlsConfig",
+    "RlsEnvironmentEstimator",
+    "contact_detector_step",
+    "lambda_max_sym3",
+    "lyapunov_v_theta",
+    "rls_step",
+]
+
+
+@dataclass
+class RlsConfig:
+    """Parameters of the RLS environment estimator (DIGEST section 4, paper values, sec. 9)."""
+
+    Gamma0: list[float] = field(default_factory=lambda: [1000.0, 1000.0])
+    """Diagonal of Gamma(0) for [K_e, D_e] on every axis ((N/m)^2, (N s/m)^2 per N^2)."""
+    Gamma0_offset: float = 1e-3
+    """Initial variance of the force offset b = K_e (x_latch - x_e) (N^2 per N^2 of weight;
+    0 = the paper's two-parameter law with x_e fixed at the latch)."""
+    mu1: float = 0.9996
+    """Forgetting factor per sample, 0 < mu1 <= 1 (memory T_s / (1 - mu1) = 2.5 s)."""
+    mu2: float = 0.9996
+    """Data weight per sample, 0 < mu2 <= 2."""
+    rho_M: float = 1.0e4
+    """Wind-up bound on lambda_max(Gamma): 10x Gamma(0), i.e. the adaptation gain may grow one
+    decade under forgetting without excitation (about 5.8 s from Gamma(0)) before it freezes."""
+    period: float = 0.001
+    """Update period T_s (s)."""
+    Ke_prior: float = 0.0
+    """Stiffness output before contact (N/m), the paper's free-space prior."""
+    De_prior: float = 0.001
+    """Damping output before contact and D_e's initial estimate (N s/m)."""
+    contact_force_on: float = 1.0
+    """Force-norm threshold declaring contact (N); above the +-0.2 N noise norm (0.35 N)."""
+    contact_force_off: float = 0.5
+    """Force-norm threshold releasing contact (N); hysteresis, above the 0.35 N noise norm so a
+    free tool is recognised deterministically."""
+    contact_samples_on: int = 10
+    """Consecutive samples above contact_force_on to declare contact (debounce, = latch window)."""
+    contact_samples_off: int = 20
+    """Consecutive samples below contact_force_off to release contact."""
+    Ke_min: float = 0.0
+    """Lower clamp of the K_e output (N/m); the environment is passive."""
+    De_min: float = 0.0
+    """Lower clamp of the D_e output (N s/m)."""
+    xe_correction_max: float = 0.005
+    """Bound on |x^_e - x_latch| = |b^ / K^_e| (m); beyond it the output is clipped (soft or
+    barely identified surfaces)."""
+
+    def validate(self, path: str) -> None:
+        """Raises ConfigError naming ``{path}.<field>`` and the rule broken."""
+        check_interval(self.mu1, f"{path}.mu1", 0.0, 1.0, low_open=True)
+        check_interval(self.mu2, f"{path}.mu2", 0.0, 2.0, low_open=True)
+        rho = check_positive(self.rho_M, f"{path}.rho_M")
+        gamma0 = check_diagonal(self.Gamma0, f"{path}.Gamma0", 2, sign="positive")
+        require(bool(np.all(gamma0 < rho)), f"{path}.Gamma0",
+                f"must be below rho_M = {rho:g} (0 < Gamma(0) < rho_M I; got {gamma0.tolist()})")
+        offset = check_positive(self.Gamma0_offset, f"{path}.Gamma0_offset", allow_zero=True)
+        require(offset < rho, f"{path}.Gamma0_offset",
+                f"must be below rho_M = {rho:g} (got {offset:g})")
+        check_positive(self.period, f"{path}.period")
+        check_positive(self.Ke_prior, f"{path}.Ke_prior", allow_zero=True)
+        check_positive(self.De_prior, f"{path}.De_prior", allow_zero=True)
+        on = check_positive(self.contact_force_on, f"{path}.contact_force_on")
+        off = check_positive(self.contact_force_off, f"{path}.contact_force_off")
+        require(off <= on, f"{path}.contact_force_off",
+                f"must not exceed contact_force_on = {on:g} (hysteresis; got {off:g})")
+        for name in ("contact_samples_on", "contact_samples_off"):
+            value = getattr(self, name)
+            require(isinstance(value, int) and not isinstance(value, bool) and value >= 1,
+                    f"{path}.{name}", f"must be an integer >= 1 (got {value!r})")
+        check_finite(self.Ke_min, f"{path}.Ke_min")
+        check_finite(self.De_min, f"{path}.De_min")
+        check_positive(self.xe_correction_max, f"{path}.xe_correction_max")
+
+
+# ---------------------------------------------------------------------------------------------
+# Pure math.
+
+
+def rls_step(theta: np.ndarray, Gamma: np.ndarray, phi: np.ndarray, F_e: float,
+             mu1: float, mu2: float, rho_M: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """One step of the discrete RLS law (13) for one axis (see the module docstring).
+
+    Args:
+        theta: estimate before the step, shape (p,) (``[K_e, D_e]`` or ``[K_e, D_e, b]``).
+        Gamma: covariance before the step, (p, p), symmetric positive semi-definite.
+        phi: regressor (11), (p,).
+        F_e: measured force on the environment (N), ``-F_ext``.
+        mu1, mu2: forgetting factor and data weight; rho_M: wind-up bound.
+
+    Returns:
+        ``(theta, Gamma, eps)`` after the step, with ``eps = F_e - phi^T theta_before`` the
+        a-priori prediction error. ``Gamma`` is returned unchanged while
+        ``lambda_max(Gamma) >= rho_M``.
+    """
+    theta = np.asarray(theta, dtype=float)
+    Gamma = np.asarray(Gamma, dtype=float)
+    phi = np.asarray(phi, dtype=float)
+    eps = float(F_e - phi @ theta)
+    Gamma_phi = Gamma @ phi
+    frozen = float(np.linalg.eigvalsh(Gamma)[-1]) >= rho_M
+    if frozen:
+        s = 1.0 / mu2 + phi @ Gamma_phi
+        return theta + Gamma_phi * (eps / s), Gamma.copy(), eps
+    s = mu1 / mu2 + phi @ Gamma_phi
+    Gamma_new = (Gamma - np.outer(Gamma_phi, Gamma_phi) / s) / mu1
+    return theta + Gamma_phi * (eps / s), 0.5 * (Gamma_new + Gamma_new.T), eps
+
+
+def lyapunov_v_theta(theta_hat: np.ndarray, Gamma: np.ndarray, theta_true: np.ndarray) -> float:
+    """Eq. (14): ``V_theta = theta~^T Gamma^-1 theta~``, ``theta~ = theta_hat - theta_true``.
+
+    Parameters whose row of ``Gamma`` is zero (the offset with ``Gamma0_offset = 0``) are not
+    estimated and are left out (the inverse is taken on the estimated block).
+    """
+    theta_err = np.asarray(theta_hat, dtype=float) - np.asarray(theta_true, dtype=float)
+    Gamma = np.asarray(Gamma, dtype=float)
+    active = np.diag(Gamma) > 0.0
+    block = Gamma[np.ix_(active, active)]
+    err = theta_err[active]
+    return float(err @ np.linalg.solve(block, err))
+
+
+def lambda_max_sym3(a: float, b: float, c: float, d: float, e: float, f: float) -> float:
+    """Largest eigenvalue of the symmetric ``[[a, d, e], [d, b, f], [e, f, c]]`` in closed form
+    (trigonometric solution of the characteristic cubic; a few floating point operations)."""
+    off = d * d + e * e + f * f
+    if off == 0.0:
+        return max(a, b, c)
+    q = (a + b + c) / 3.0
+    p2 = (a - q) ** 2 + (b - q) ** 2 + (c - q) ** 2 + 2.0 * off
+    p = math.sqrt(p2 / 6.0)
+    ia, ib, ic = (a - q) / p, (b - q) / p, (c - q) / p
+    idd, ie, iff = d / p, e / p, f / p
+    r = 0.5 * (ia * (ib * ic - iff * iff) - idd * (idd * ic - iff * ie)
+               + ie * (idd * iff - ib * ie))
+    r = min(1.0, max(-1.0, r))
+    return q + 2.0 * p * math.cos(math.acos(r) / 3.0)
+
+
+def _rls_step_packed(t0, t1, t2, a, b, c, d, e, f, p0, p1, p2, y, mu1, mu2, rho_M):
+    """``rls_step`` on scalars for p = 3, Gamma packed as (a, b, c, d, e, f) =
+    (G00, G11, G22, G01, G02, G12); the kernel the system runs (no numpy call per step).
+
+    Returns ``(t0, t1, t2, a, b, c, d, e, f, eps, frozen)``.
+    """
+    eps = y - (p0 * t0 + p1 * t1 + p2 * t2)
+    g0 = a * p0 + d * p1 + e * p2
+    g1 = d * p0 + b * p1 + f * p2
+    g2 = e * p0 + f * p1 + c * p2
+    quad = p0 * g0 + p1 * g1 + p2 * g2
+    frozen = lambda_max_sym3(a, b, c, d, e, f) >= rho_M
+    if frozen:
+        k = eps / (1.0 / mu2 + quad)
+        return t0 + g0 * k, t1 + g1 * k, t2 + g2 * k, a, b, c, d, e, f, eps, True
+    s = mu1 / mu2 + quad
+    k = eps / s
+    inv_s = 1.0 / s
+    inv_mu1 = 1.0 / mu1
+    return (t0 + g0 * k, t1 + g1 * k, t2 + g2 * k,
+            (a - g0 * g0 * inv_s) * inv_mu1, (b - g1 * g1 * inv_s) * inv_mu1,
+            (c - g2 * g2 * inv_s) * inv_mu1, (d - g0 * g1 * inv_s) * inv_mu1,
+            (e - g0 * g2 * inv_s) * inv_mu1, (f - g1 * g2 * inv_s) * inv_mu1, eps, False)
+
+
+def contact_detector_step(in_contact: bool, count_on: int, count_off: int, force_norm: float,
+                          force_on: float, force_off: float, samples_on: int,
+                          samples_off: int) -> tuple[bool, int, int]:
+    """Remark 4's contact detector: force-norm threshold with hysteresis and debounce.
+
+    Out of contact, ``count_on`` counts consecutive samples with ``force_norm > force_on`` and
+    contact is declared when it reaches ``samples_on``; in contact, ``count_off`` counts
+    consecutive samples with ``force_norm < force_off`` and contact is released at
+    ``samples_off``. Returns ``(in_contact, count_on, count_off)`` after the sample (both
+    counters are 0 after a transition).
+    """
+    if not in_contact:
+        count_on = count_on + 1 if force_norm > force_on else 0
+        if count_on >= samples_on:
+            return True, 0, 0
+        return False, count_on, 0
+    count_off = count_off + 1 if force_norm < force_off else 0
+    if count_off >= samples_off:
+        return False, 0, 0
+    return True, 0, count_off
+
+
+def xe_from_offset(x_latch: float, Ke: float, b: float, correction_max: float) -> float:
+    """``x^_e = x_latch - b / K^_e`` (the rest position making (8) equal the 3-parameter fit),
+    with ``|b / K^_e|`` clipped to ``correction_max``; ``x_latch`` when ``K^_e <= 0``."""
+    if Ke <= 0.0:
+        return x_latch
+    return x_latch - min(correction_max, max(-correction_max, b / Ke))
+
+
+# ---------------------------------------------------------------------------------------------
+# State layout: one discrete-state vector, field-major (field * num_axes + axis) per-axis
+# fields, then global fields.
+
+_TH_K, _TH_D, _TH_B = 0, 1, 2                       # theta = [K_e, D_e, b]
+_G_KK, _G_DD, _G_BB, _G_KD, _G_KB, _G_DB = 3, 4, 5, 6, 7, 8  # packed symmetric Gamma
+_X_LATCH = 9                                         # x_latch (m)
+_SUM_X, _SUM_V, _SUM_F = 10, 11, 12                  # latch-window sums of x, x', F_e
+_LAST_X = 13                                         # tool position at the last valid sample
+_FREEZE = 14                                         # covariance-freeze steps (count)
+_NUM_AXIS_FIELDS = 15
+_IN_CONTACT, _COUNT_ON, _COUNT_OFF, _NAN_EVENTS, _ONSETS, _RLS_STEPS = range(6)
+_NUM_GLOBAL_FIELDS = 6
+
+
+class RlsEnvironmentEstimator(LeafSystem):
+    """Per-axis RLS estimate of the Kelvin-Voigt environment (8), eqs. (10)-(14), Remarks 4-5.
+
+    .. pydrake_system::
+
+        name: RlsEnvironmentEstimator
+        input_ports:
+        - tool_position
+        - tool_velocity
+        - F_ext
+        output_ports:
+        - Ke_hat
+        - De_hat
+        - xe_hat
+        - in_contact
+
+    Inputs (``num_axes`` each, world frame): ``tool_position`` (m), ``tool_velocity`` (m/s),
+    ``F_ext`` (N, the measured force on the tool by the environment; ``F_e = -F_ext``).
+    Outputs: ``Ke_hat`` (N/m), ``De_hat`` (N s/m), ``xe_hat`` (m), ``num_axes`` each, and
+    ``in_contact`` (1, 0.0 or 1.0). The outputs depend on the discrete state only (no direct
+    feedthrough). One periodic discrete update at ``config.period`` (offset 0) reads the inputs,
+    runs the contact detector and, in contact, one step of (13) per axis; the discrete and
+    continuous readings, the offset parameter, and the contact, release and re-contact rules
+    are in the module docstring.
+    """
+
+    def __init__(self, config: RlsConfig, num_axes: int = 3):
+        super().__init__()
+        config.validate("estimator")
+        require(isinstance(num_axes, int) and num_axes >= 1, "estimator.num_axes",
+                f"must be an integer >= 1 (got {num_axes!r})")
+        self._config = config
+        self._n = num_axes
+        self._num_states = _NUM_AXIS_FIELDS * num_axes + _NUM_GLOBAL_FIELDS
+        self._global = _NUM_AXIS_FIELDS * num_axes
+
+        self._position_port = self.DeclareVectorInputPort("tool_position", num_axes)
+        self._velocity_port = self.DeclareVectorInputPort("tool_velocity", num_axes)
+        self._force_port = self.DeclareVectorInputPort("F_ext", num_axes)
+
+        self._state_index = self.DeclareDiscreteState(self._initial_state())
+        self.DeclarePeriodicDiscreteUpdateEvent(config.period, 0.0, self._update)
+
+        state_only = {self.xd_ticket()}
+        self._Ke_port = self.DeclareVectorOutputPort(
+            "Ke_hat", num_axes, self._calc_Ke, prerequisites_of_calc=state_only)
+        self._De_port = self.DeclareVectorOutputPort(
+            "De_hat", num_axes, self._calc_De, prerequisites_of_calc=state_only)
+        self._xe_port = self.DeclareVectorOutputPort(
+            "xe_hat", num_axes, self._calc_xe, prerequisites_of_calc=state_only)
+        self._contact_port = self.DeclareVectorOutputPort(
+            "in_contact", 1, self._calc_in_contact, prerequisites_of_calc=state_only)
+
+    # -- state ------------------------------------------------------------------------------
+
+    def _idx(self, field_id: int, axis: int) -> int:
+        return field_id * self._n + axis
+
+    def _initial_state(self) -> np.ndarray:
+        cfg, n = self._config, self._n
+        x = np.zeros(self._num_states)
+        x[_TH_K * n:(_TH_K + 1) * n] = cfg.Ke_prior
+        x[_TH_D * n:(_TH_D + 1) * n] = cfg.De_prior
+        x[_G_KK * n:(_G_KK + 1) * n] = cfg.Gamma0[0]
+        x[_G_DD * n:(_G_DD + 1) * n] = cfg.Gamma0[1]
+        x[_G_BB * n:(_G_BB + 1) * n] = cfg.Gamma0_offset
+        return x
+
+    def _state(self, context: Context) -> np.ndarray:
+        return context.get_discrete_state(self._state_index).get_value()
+
+    # -- the periodic update ----------------------------------------------------------------
+
+    def _update(self, context: Context, discrete_state) -> None:
+        position = self._position_port.Eval(context)
+        velocity = self._velocity_port.Eval(context)
+        F_ext = self._force_port.Eval(context)
+        s = self._state(context).tolist()
+        g = self._global
+        if not (np.all(np.isfinite(position)) and np.all(np.isfinite(velocity))
+                and np.all(np.isfinite(F_ext))):
+            s[g + _NAN_EVENTS] += 1.0
+            discrete_state.get_mutable_vector(self._state_index).set_value(s)
+            return
+        cfg, n = self._config, self._n
+        x, v, F_e = position.tolist(), velocity.tolist(), (-F_ext).tolist()
+        force_norm = math.sqrt(sum(f * f for f in F_e))
+        was_in_contact = s[g + _IN_CONTACT] > 0.5
+        in_contact, count_on, count_off = contact_detector_step(
+            was_in_contact, int(s[g + _COUNT_ON]), int(s[g + _COUNT_OFF]), force_norm,
+            cfg.contact_force_on, cfg.contact_force_off, cfg.contact_samples_on,
+            cfg.contact_samples_off)
+        if not was_in_contact:
+            if force_norm > cfg.contact_force_on:
+                self._accumulate_latch_window(s, x, v, F_e, first=s[g + _COUNT_ON] < 0.5)
+            if in_contact:
+                self._latch(s)
+                s[g + _ONSETS] += 1.0
+        elif in_contact and force_norm >= cfg.contact_force_off:
+            self._rls_all_axes(s, x, v, F_e)
+            s[g + _RLS_STEPS] += 1.0
+        s[g + _IN_CONTACT] = 1.0 if in_contact else 0.0
+        s[g + _COUNT_ON] = float(count_on)
+        s[g + _COUNT_OFF] = float(count_off)
+        for i in range(n):
+            s[_LAST_X * n + i] = x[i]
+        discrete_state.get_mutable_vector(self._state_index).set_value(s)
+
+    def _accumulate_latch_window(self, s: list, x: list, v: list, F_e: list, first: bool):
+        """Latch window (Remark 4): x_latch = the position at the first sample above
+        contact_force_on; sums of x, x', F_e over the window initialise the offset b."""
+        n = self._n
+        for i in range(n):
+            if first:
+                s[_X_LATCH * n + i] = x[i]
+                s[_SUM_X * n + i] = s[_SUM_V * n + i] = s[_SUM_F * n + i] = 0.0
+            s[_SUM_X * n + i] += x[i]
+            s[_SUM_V * n + i] += v[i]
+            s[_SUM_F * n + i] += F_e[i]
+
+    def _latch(self, s: list) -> None:
+        """Contact made: b from the window means (``b0 = F_e - D^ x' - K^ (x - x_latch)``,
+        the current, warm-started K^ and D^), Gamma reset to Gamma(0)."""
+        cfg, n = self._config, self._n
+        count = float(cfg.contact_samples_on)
+        for i in range(n):
+            mean_x = s[_SUM_X * n + i] / count
+            mean_v = s[_SUM_V * n + i] / count
+            mean_F = s[_SUM_F * n + i] / count
+            if cfg.Gamma0_offset > 0.0:
+                s[_TH_B * n + i] = (mean_F - s[_TH_D * n + i] * mean_v
+                                    - s[_TH_K * n + i] * (mean_x - s[_X_LATCH * n + i]))
+            else:
+                s[_TH_B * n + i] = 0.0
+            s[_G_KK * n + i] = cfg.Gamma0[0]
+            s[_G_DD * n + i] = cfg.Gamma0[1]
+            s[_G_BB * n + i] = cfg.Gamma0_offset
+            s[_G_KD * n + i] = s[_G_KB * n + i] = s[_G_DB * n + i] = 0.0
+
+    def _rls_all_axes(self, s: list, x: list, v: list, F_e: list) -> None:
+        """One step of (13) per axis with phi = [x - x_latch, x', 1] (module docstring)."""
+        cfg, n = self._config, self._n
+        for i in range(n):
+            out = _rls_step_packed(
+                s[_TH_K * n + i], s[_TH_D * n + i], s[_TH_B * n + i],
+                s[_G_KK * n + i], s[_G_DD * n + i], s[_G_BB * n + i],
+                s[_G_KD * n + i], s[_G_KB * n + i], s[_G_DB * n + i],
+                x[i] - s[_X_LATCH * n + i], v[i], 1.0, F_e[i], cfg.mu1, cfg.mu2, cfg.rho_M)
+            if not (out[3] >= 0.0 and out[4] >= 0.0 and out[5] >= 0.0
+                    and all(map(math.isfinite, out[:9]))):
+                continue  # numerical breakdown (never seen): hold this axis' estimate
+            for k, field_id in enumerate((_TH_K, _TH_D, _TH_B, _G_KK, _G_DD, _G_BB,
+                                          _G_KD, _G_KB, _G_DB)):
+                s[field_id * n + i] = out[k]
+            if out[10]:
+                s[_FREEZE * n + i] += 1.0
+
+    # -- outputs ----------------------------------------------------------------------------
+
+    def _axis_field(self, state: np.ndarray, field_id: int) -> np.ndarray:
+        return state[field_id * self._n:(field_id + 1) * self._n]
+
+    def _in_contact(self, state: np.ndarray) -> bool:
+        return bool(state[self._global + _IN_CONTACT] > 0.5)
+
+    def _calc_Ke(self, context: Context, output: BasicVector) -> None:
+        state = self._state(context)
+        if self._in_contact(state):
+            output.SetFromVector(np.maximum(self._axis_field(state, _TH_K), self._config.Ke_min))
+        else:
+            output.SetFromVector(np.full(self._n, self._config.Ke_prior))
+
+    def _calc_De(self, context: Context, output: BasicVector) -> None:
+        state = self._state(context)
+        if self._in_contact(state):
+            output.SetFromVector(np.maximum(self._axis_field(state, _TH_D), self._config.De_min))
+        else:
+            output.SetFromVector(np.full(self._n, self._config.De_prior))
+
+    def _calc_xe(self, context: Context, output: BasicVector) -> None:
+        state = self._state(context)
+        if not self._in_contact(state) and state[self._global + _ONSETS] < 0.5:
+            output.SetFromVector(self._axis_field(state, _LAST_X))
+            return
+        latch = self._axis_field(state, _X_LATCH)
+        Ke = self._axis_field(state, _TH_K)
+        b = self._axis_field(state, _TH_B)
+        output.SetFromVector([xe_from_offset(latch[i], Ke[i], b[i],
+                                             self._config.xe_correction_max)
+                              for i in range(self._n)])
+
+    def _calc_in_contact(self, context: Context, output: BasicVector) -> None:
+        output.SetAtIndex(0, 1.0 if self._in_contact(self._state(context)) else 0.0)
+
+    # -- accessors for analysis and tests ---------------------------------------------------
+
+    def get_theta(self, context: Context) -> np.ndarray:
+        """Raw estimates (num_axes, 3): ``[K_e, D_e, b]`` per axis (unclamped, in the state)."""
+        state = self._state(context)
+        return np.stack([self._axis_field(state, f) for f in (_TH_K, _TH_D, _TH_B)], axis=1)
+
+    def get_covariances(self, context: Context) -> np.ndarray:
+        """Gamma per axis, (num_axes, 3, 3), order ``[K_e, D_e, b]`` (the last row and column
+        are 0 with ``Gamma0_offset = 0``)."""
+        state = self._state(context)
+        a, b, c, d, e, f = (self._axis_field(state, k)
+                            for k in (_G_KK, _G_DD, _G_BB, _G_KD, _G_KB, _G_DB))
+        return np.stack([np.array([[a[i], d[i], e[i]], [d[i], b[i], f[i]], [e[i], f[i], c[i]]])
+                         for i in range(self._n)])
+
+    def get_latched_position(self, context: Context) -> np.ndarray:
+        """x_latch per axis (m): the tool position at the latest contact onset."""
+        return self._axis_field(self._state(context), _X_LATCH).copy()
+
+    def get_nan_event_count(self, context: Context) -> int:
+        """Samples skipped because an input was NaN or infinite."""
+        return int(self._state(context)[self._global + _NAN_EVENTS])
+
+    def get_freeze_counts(self, context: Context) -> np.ndarray:
+        """Per axis, RLS steps with the covariance frozen (lambda_max(Gamma) >= rho_M)."""
+        return self._axis_field(self._state(context), _FREEZE).astype(int)
+
+    def get_contact_onset_count(self, context: Context) -> int:
+        """Number of times contact was made (latches)."""
+        return int(self._state(context)[self._global + _ONSETS])
+
+    def get_rls_step_count(self, context: Context) -> int:
+        """Number of samples on which the RLS ran."""
+        return int(self._state(context)[self._global + _RLS_STEPS])
+
+    def is_in_contact(self, context: Context) -> bool:
+        """The contact flag in the state."""
+        return self._in_contact(self._state(context))
+
