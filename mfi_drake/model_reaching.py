@@ -1,0 +1,483 @@
+"""Robust model-reaching torque law (DIGEST section 8, eqs. 20, 25-30, Theorem 2).
+
+Task coordinates are 6-D, translation first: ``x = [p_WT; orientation]`` of the tool point T
+(frame ``tool_tip``), ``x' = J q'`` with ``J`` the geometric Jacobian ``[J_v; J_w]`` in W. The
+orientation error is the axis-angle vector of ``R_WT R_d^T`` (on SO(3), Remark 1) and its rate is
+the angular velocity ``w_WT`` (``R_d`` is fixed, the derivative of the log map is taken as the
+identity: exact for small errors).
+
+Per 1 ms step (all in W):
+
+    e_pr  = [p - x_r; log(R R_d^T)],   e_pr' = [v - x_r'; w],   e_fr = [F_ext - F_r; M_ext]
+    s     = e_pr' + F1 e_pr + F2 z                                               (20)
+    x'_eq = [x_r'; 0] - F1 e_pr - F2 z,  x''_eq = [x_r''; 0] - F1 e_pr' - F2 z'  (26)
+    d     = min(d_max, delta_MO |x''_eq| + delta_CO |x'_eq| + delta_GO + delta_F + epsilon)  (27)
+    q'_eq = J+ x'_eq,  q''_eq = J+ (x''_eq - J' q'_eq)                          (30)
+    tau   = M^ q''_eq + C^(q,q') q'_eq + G^ + tau^_f - J^T [F_ext; M_ext]
+            - J^T (K_s s + d W s / max(|s|, phi)) + (I - J^T J+^T) tau_0           (30)
+
+Sign. ``F_ext`` is the force ON the tool (CONTRIBUTING.md), so the plant reads
+``M q'' + C q' + G + tau_f = tau + J^T F_ext`` and the law carries ``-F_ext``, i.e.
+``T = M^_O x''_eq + C^_O x'_eq + G^_O + F^_f - F_ext - K_s s - d sat(s)`` (25); the paper prints
+``+F_ext`` with its opposite convention. With the exact model the closed loop is
+``M_O s' + C_O s = -K_s s - d W sat(s)`` and ``V = 1/2 s^T M_O s`` obeys Theorem 2 (29).
+
+Choices the paper leaves open (physically consistent readings):
+
+* ``C^(q, q') q'_eq``: Drake's bias term ``c(u) = C(q, u) u`` is a quadratic form whose symmetric
+  bilinear form is the Christoffel ``C`` (the one with ``M' - 2C`` skew, Property 2), so by
+  polarisation ``C(q, q') q'_eq = c((q' + q'_eq)/2) - c((q' - q'_eq)/2)`` exactly. We compute
+  ``M^ q''_eq + C^ q'_eq = ID(q, (q'+q'_eq)/2, q''_eq) - c((q'-q'_eq)/2)`` with ``ID`` Drake's
+  inverse dynamics without force elements: two O(n) evaluations, no mass matrix.
+* ``J' q'_eq``: ``J'`` is the time derivative along the actual motion, ``J'(q, q')``. Drake gives
+  ``J' q'`` exactly (``CalcBiasSpatialAcceleration``); we use
+  ``J' q'_eq = J' q' - J'(q, q') (q' - q'_eq)`` with the correction's ``J'(q, q')`` by a forward
+  difference of ``J`` along ``q'`` (``jdot_correction``; without it ``J' q'_eq ~ J' q'``, an error
+  ``J' (q' - q'_eq)`` that vanishes only on ``s = 0`` with no null-space motion).
+* ``J+`` is the damped pseudo-inverse ``J^T (J J^T + lambda^2 I)^-1`` with
+  ``lambda^2 = (1 - (sigma_min/sigma_threshold)^2) lambda_max^2`` below the threshold, else 0.
+* Robust term: ``s/|s|`` is replaced by ``s / max(|s|, phi)`` (boundary layer ``phi``; ``phi = 0``
+  is the pure sign law, with ``sat(0) = 0``); the 6-D ``s`` mixes m/s and rad/s, so the term is
+  weighted per axis by ``W = diag(robust_axis_scale)`` (Theorem 2's ``d`` then reads
+  ``d min(W)``). Inside the layer the term is a linear damping of gain ``d W / phi``.
+* Null space: ``tau_0 = -K_null (q - q_null) - D_null q'`` through ``I - J^T J+^T``.
+* Safety (as libfranka does): a non-finite torque is never commanded (the previous torque is
+  held and counted in the state); then the torque-rate limit ``|tau_k - tau_{k-1}| <=
+  tau_rate_max period`` and the torque limits ``|tau| <= tau_max`` are applied.
+* The commanded torque is discrete state (zero-order hold): the plant sees the torque computed at
+  the previous sample, a one-sample delay as on the real robot. An initialization event sets it
+  to the model's gravity torque ``G^(q_0)`` (the robot starts holding itself) and, with
+  ``orientation_reference = "initial"``, latches ``R_d`` from the initial pose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.math import RollPitchYaw, RotationMatrix
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import JacobianWrtVariable, MultibodyForces
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+from mfi_drake import panda
+from mfi_drake.errors import (
+    check_diagonal,
+    check_finite,
+    check_positive,
+    check_vector,
+    require,
+)
+
+__all__ = [
+    "ModelReachingConfig",
+    "RobustModelReachingController",
+    "apply_torque_limits",
+    "damped_pseudo_inverse",
+    "robust_gain",
+    "rotation_error",
+    "saturated_direction",
+]
+
+_ROWS_V_W = [3, 4, 5, 0, 1, 2]  # Drake's [w; v] rows -> our [v; w]
+
+
+@dataclass
+class ModelReachingConfig:
+    """Gains and limits of the robust model-reaching law (25)-(30); paper values where given."""
+
+    K_s: list[float] = field(default_factory=lambda: [15.0, 15.0, 15.0, 15.0, 15.0, 1.0])
+    """Reaching gain K_s (N s/m; N m s/rad), positive definite. The paper uses 15 I. About world
+    z (the tool axis when it points down) our model's task inertia is only ~0.005 kg m^2 (link 7
+    and tool, no rotor inertia in the URDF), and 15 N m s/rad there gives
+    K_s T_s / M_O ~ 3 > 1 at 1 kHz with the one-sample torque delay: a limit cycle held only by
+    the torque-rate limit. Hence 1 on that axis (K_s T_s / M_O ~ 0.2)."""
+    F1: list[float] = field(default_factory=lambda: [0.1] * 6)
+    """F1 of (20) (1/s); must equal the compensator's."""
+    F2: list[float] = field(default_factory=lambda: [10.0] * 6)
+    """F2 of (20) (1/s), non-singular; must equal the compensator's."""
+    delta_MO: float = 0.5
+    """Bound of the task inertia error |M^_O - M_O| (kg), eq. (27)."""
+    delta_CO: float = 0.5
+    """Bound of the Coriolis error |C^_O - C_O| (kg/s), eq. (27)."""
+    delta_GO: float = 2.0
+    """Bound of the gravity error |G^_O - G_O| (N), eq. (27)."""
+    delta_F: float = 1.0
+    """Bound of friction error plus disturbance |F^_f - F_f| + |F~| (N), eq. (27)."""
+    epsilon: float = 0.5
+    """Margin epsilon of (27) (N)."""
+    d_max: float = 10.0
+    """Cap on the robust gain d (N)."""
+    robust_axis_scale: list[float] = field(
+        default_factory=lambda: [1.0, 1.0, 1.0, 0.01, 0.01, 0.01])
+    """Per-axis weight W of the robust term (1; m for rotation: N -> N m)."""
+    boundary_layer: float = 0.02
+    """Boundary-layer width phi (|s| units, m/s); 0 = pure sign law."""
+    controller_model: str = "RL"
+    """Inertial set of the controller's model: "RL" (estimated) or "G" (the exact one)."""
+    friction_compensation: bool = False
+    """Add the [G] joint friction model tau^_f(q') to the torque. Only with a plant that has
+    friction (station ``joint_friction``): against a frictionless plant the model's slope at
+    q' = 0 (up to ~1.5 N m s/rad on joint 7) acts as negative damping."""
+    jdot_correction: bool = True
+    """Use J'(q,q') q'_eq (forward difference correction) instead of J' q' in q''_eq."""
+    orientation_reference: str = "tool_down"
+    """"tool_down": R_d = RollPitchYaw(pi, 0, tool_down_yaw); "initial": the initial pose."""
+    tool_down_yaw: float = -np.pi / 4
+    """Yaw of the tool-down reference (rad); -pi/4 is the tool orientation at Q_HOME."""
+    K_null: list[float] = field(default_factory=lambda: [10.0] * 7)
+    """Null-space posture stiffness (N m/rad)."""
+    D_null: list[float] = field(default_factory=lambda: [2.0] * 7)
+    """Null-space joint damping (N m s/rad)."""
+    q_null: list[float] = field(default_factory=lambda: panda.Q_HOME.tolist())
+    """Null-space posture (rad)."""
+    sigma_threshold: float = 0.05
+    """Smallest singular value of J below which damping starts (m/rad, mixed units)."""
+    lambda_damping: float = 0.05
+    """Largest damping lambda of the pseudo-inverse (at sigma_min = 0)."""
+    tau_max: list[float] = field(default_factory=lambda: panda.TAU_MAX.tolist())
+    """Joint torque limits (N m), PANDA_FACTS section 2."""
+    tau_rate_max: float = panda.TAU_RATE_MAX
+    """Torque-rate limit (N m/s)."""
+    period: float = 0.001
+    """Control period (s)."""
+
+    def validate(self, path: str = "model_reaching") -> None:
+        """Raises ConfigError naming the dotted field for any invalid value."""
+        check_diagonal(self.K_s, f"{path}.K_s", 6, sign="positive")
+        check_diagonal(self.F1, f"{path}.F1", 6, sign="any")
+        check_diagonal(self.F2, f"{path}.F2", 6, sign="nonzero")
+        for name in ("delta_MO", "delta_CO", "delta_GO", "delta_F", "epsilon", "d_max",
+                     "boundary_layer", "lambda_damping"):
+            check_positive(getattr(self, name), f"{path}.{name}", allow_zero=True)
+        check_diagonal(self.robust_axis_scale, f"{path}.robust_axis_scale", 6,
+                       sign="nonnegative")
+        require(self.controller_model in panda.INERTIAL_SETS, f"{path}.controller_model",
+                f"must be one of {list(panda.INERTIAL_SETS)} (got {self.controller_model!r})")
+        for name in ("friction_compensation", "jdot_correction"):
+            require(isinstance(getattr(self, name), bool), f"{path}.{name}", "must be a bool")
+        require(self.orientation_reference in ("tool_down", "initial"),
+                f"{path}.orientation_reference",
+                f"must be 'tool_down' or 'initial' (got {self.orientation_reference!r})")
+        check_finite(self.tool_down_yaw, f"{path}.tool_down_yaw")
+        check_diagonal(self.K_null, f"{path}.K_null", 7, sign="nonnegative")
+        check_diagonal(self.D_null, f"{path}.D_null", 7, sign="nonnegative")
+        q_null = check_vector(self.q_null, f"{path}.q_null", 7)
+        require(bool(np.all(q_null >= panda.Q_MIN) and np.all(q_null <= panda.Q_MAX)),
+                f"{path}.q_null", "must lie within the joint limits Q_MIN..Q_MAX")
+        check_positive(self.sigma_threshold, f"{path}.sigma_threshold")
+        tau_max = check_diagonal(self.tau_max, f"{path}.tau_max", 7, sign="positive")
+        require(bool(np.all(tau_max <= panda.TAU_MAX)), f"{path}.tau_max",
+                f"must not exceed the Panda's limits {panda.TAU_MAX.tolist()}")
+        check_positive(self.tau_rate_max, f"{path}.tau_rate_max")
+        check_positive(self.period, f"{path}.period")
+
+
+# -- pure math ---------------------------------------------------------------------------------
+def rotation_error(R: np.ndarray, R_d: np.ndarray) -> np.ndarray:
+    """Axis-angle vector (rad, in W) of ``R R_d^T``: the SO(3) orientation error (Remark 1)."""
+    Re = R @ R_d.T
+    cos_angle = min(max(0.5 * (Re[0, 0] + Re[1, 1] + Re[2, 2] - 1.0), -1.0), 1.0)
+    vee = 0.5 * np.array([Re[2, 1] - Re[1, 2], Re[0, 2] - Re[2, 0], Re[1, 0] - Re[0, 1]])
+    angle = float(np.arccos(cos_angle))
+    if angle < 1e-6:
+        return vee
+    if angle > np.pi - 1e-3:  # sin -> 0: take the axis from Drake's robust conversion
+        angle_axis = RotationMatrix(Re).ToAngleAxis()
+        return angle_axis.angle() * angle_axis.axis()
+    return (angle / np.sin(angle)) * vee
+
+
+def damped_pseudo_inverse(J: np.ndarray, sigma_threshold: float,
+                          lambda_max: float) -> tuple[np.ndarray, float]:
+    """Singular-value-damped pseudo-inverse ``J^T (J J^T + lambda^2 I)^-1`` and ``lambda^2``.
+
+    ``lambda^2 = (1 - (sigma_min / sigma_threshold)^2) lambda_max^2`` when the smallest singular
+    value ``sigma_min`` is below ``sigma_threshold``, else 0 (the exact pseudo-inverse).
+    """
+    w, U = np.linalg.eigh(J @ J.T)
+    sigma_min_sq = max(float(w[0]), 0.0)
+    thr_sq = sigma_threshold * sigma_threshold
+    lam_sq = 0.0 if sigma_min_sq >= thr_sq else (1.0 - sigma_min_sq / thr_sq) * lambda_max ** 2
+    return (J.T @ U) @ (U.T / (np.maximum(w, 0.0) + lam_sq)[:, None]), lam_sq
+
+
+def robust_gain(xdd_eq: np.ndarray, xd_eq: np.ndarray, delta_MO: float, delta_CO: float,
+                delta_GO: float, delta_F: float, epsilon: float, d_max: float) -> float:
+    """Eq. (27) at equality, capped: ``min(d_max, dMO |x''_eq| + dCO |x'_eq| + dGO + dF + eps)``."""
+    d = (delta_MO * float(np.linalg.norm(xdd_eq)) + delta_CO * float(np.linalg.norm(xd_eq))
+         + delta_GO + delta_F + epsilon)
+    return min(d, d_max)
+
+
+def saturated_direction(s: np.ndarray, phi: float) -> np.ndarray:
+    """``s / max(|s|, phi)``: the boundary-layer version of ``s/|s|`` (0 at s = 0 when phi = 0)."""
+    norm = float(np.linalg.norm(s))
+    denominator = max(norm, phi)
+    if denominator == 0.0:
+        return np.zeros_like(s)
+    return s / denominator
+
+
+def apply_torque_limits(tau: np.ndarray, tau_previous: np.ndarray, tau_max: np.ndarray,
+                        max_step: float) -> np.ndarray:
+    """Torque-rate limit ``|tau - tau_previous| <= max_step``, then ``|tau| <= tau_max``."""
+    tau = np.clip(tau, tau_previous - max_step, tau_previous + max_step)
+    return np.clip(tau, -tau_max, tau_max)
+
+
+# -- the system --------------------------------------------------------------------------------
+class _Scratch:
+    """Pure-Python scratch space: one plant context (and one for the J' difference) plus the
+    kinematics last computed from it, keyed on the state. Holds nothing that evolves."""
+
+    def __init__(self, plant: MultibodyPlant):
+        self.context = plant.CreateDefaultContext()
+        self.context_fd = plant.CreateDefaultContext()
+        self.forces = MultibodyForces(plant)
+        self.key = None
+        self.position = None
+        self.rotation = None
+        self.J = None
+
+
+class RobustModelReachingController(LeafSystem):
+    """The robust model-reaching controller, eqs. (20), (26), (27), (30), Theorem 2.
+
+    .. pydrake_system::
+
+        name: RobustModelReachingController
+        input_ports:
+        - state
+        - x_r
+        - xd_r
+        - xdd_r
+        - F_r
+        - F_ext
+        - M_ext
+        - z
+        - z_dot
+        output_ports:
+        - tau
+        - e_pr
+        - e_pr_dot
+        - e_fr
+        - s
+
+    Inputs: ``state`` (14, q and v of the robot), ``x_r, xd_r, xdd_r`` (3 each, translational
+    reference of the replanner, m, m/s, m/s^2), ``F_r`` (3, N), ``F_ext`` (3, N, force on the tool
+    at T, W), ``M_ext`` (3, N m, torque on the tool about T, W), ``z`` and ``z_dot`` (6 each, the
+    DynamicCompensator's). Outputs: ``tau`` (7, N m, discrete state: the torque computed at the
+    last 1 ms update), ``e_pr`` (6), ``e_pr_dot`` (6), ``e_fr`` (6), ``s`` (6, eq. 20).
+    ``e_pr, e_pr_dot, e_fr`` depend on neither ``z`` nor ``z_dot`` and ``s`` not on ``z_dot``, so
+    the loop through the compensator is not algebraic. Discrete state: ``tau`` (7), ``status``
+    (1: number of non-finite torques rejected), ``R_d`` (9, the orientation reference, row-major).
+    """
+
+    def __init__(self, config: ModelReachingConfig | None = None,
+                 plant: MultibodyPlant | None = None):
+        super().__init__()
+        self._config = config = config if config is not None else ModelReachingConfig()
+        config.validate("model_reaching")
+        self._plant = plant if plant is not None else panda.MakeControllerPlant(
+            config.controller_model)
+        require(self._plant.is_finalized() and self._plant.num_velocities() == 7,
+                "model_reaching.plant", "must be a finalized plant of the 7-joint arm alone")
+        self._frame_T = self._plant.GetFrameByName(panda.TOOL_TIP_FRAME)
+        self._frame_W = self._plant.world_frame()
+        self._scratch = _Scratch(self._plant)
+        c = config
+        self._F1 = np.asarray(c.F1, float)
+        self._F2 = np.asarray(c.F2, float)
+        self._K_s = np.asarray(c.K_s, float)
+        self._W_robust = np.asarray(c.robust_axis_scale, float)
+        self._K_null = np.asarray(c.K_null, float)
+        self._D_null = np.asarray(c.D_null, float)
+        self._q_null = np.asarray(c.q_null, float)
+        self._tau_max = np.asarray(c.tau_max, float)
+        self._max_step = c.tau_rate_max * c.period
+        R_d0 = RollPitchYaw(np.pi, 0.0, c.tool_down_yaw).ToRotationMatrix().matrix()
+
+        self._state_port = self.DeclareVectorInputPort("state", 14)
+        self._x_r_port = self.DeclareVectorInputPort("x_r", 3)
+        self._xd_r_port = self.DeclareVectorInputPort("xd_r", 3)
+        self._xdd_r_port = self.DeclareVectorInputPort("xdd_r", 3)
+        self._F_r_port = self.DeclareVectorInputPort("F_r", 3)
+        self._F_ext_port = self.DeclareVectorInputPort("F_ext", 3)
+        self._M_ext_port = self.DeclareVectorInputPort("M_ext", 3)
+        self._z_port = self.DeclareVectorInputPort("z", 6)
+        self._z_dot_port = self.DeclareVectorInputPort("z_dot", 6)
+
+        self._tau_index = self.DeclareDiscreteState(7)
+        self._status_index = self.DeclareDiscreteState(1)
+        self._R_d_index = self.DeclareDiscreteState(R_d0.reshape(-1))
+        self.DeclarePeriodicDiscreteUpdateEvent(
+            period_sec=c.period, offset_sec=0.0, update=self._update)
+        self.DeclareInitializationDiscreteUpdateEvent(update=self._initialize)
+
+        def tickets(*ports):
+            return {self.input_port_ticket(p.get_index()) for p in ports}
+
+        R_d_ticket = {self.discrete_state_ticket(self._R_d_index)}
+        self._tau_port = self.DeclareStateOutputPort("tau", self._tau_index)
+        self._e_pr_port = self.DeclareVectorOutputPort(
+            "e_pr", 6, self._calc_e_pr,
+            prerequisites_of_calc=tickets(self._state_port, self._x_r_port) | R_d_ticket)
+        self._e_pr_dot_port = self.DeclareVectorOutputPort(
+            "e_pr_dot", 6, self._calc_e_pr_dot,
+            prerequisites_of_calc=tickets(self._state_port, self._xd_r_port))
+        self._e_fr_port = self.DeclareVectorOutputPort(
+            "e_fr", 6, self._calc_e_fr,
+            prerequisites_of_calc=tickets(self._F_ext_port, self._M_ext_port, self._F_r_port))
+        self._s_port = self.DeclareVectorOutputPort(
+            "s", 6, self._calc_s,
+            prerequisites_of_calc=tickets(self._state_port, self._x_r_port, self._xd_r_port,
+                                          self._z_port) | R_d_ticket)
+
+    # -- accessors -----------------------------------------------------------------------------
+    @property
+    def plant(self) -> MultibodyPlant:
+        """The controller's model plant (continuous, arm alone)."""
+        return self._plant
+
+    def nonfinite_count(self, context) -> int:
+        """How many updates produced a non-finite torque (and held the previous one)."""
+        return int(context.get_discrete_state(self._status_index).GetAtIndex(0))
+
+    # -- kinematics (scratch) ------------------------------------------------------------------
+    def _kinematics(self, x: np.ndarray):
+        """(p_WT, R_WT, J = [J_v; J_w]) at the state x, memoised on x."""
+        sc = self._scratch
+        key = x.tobytes()
+        if key != sc.key:
+            sc.key = None
+            self._plant.SetPositionsAndVelocities(sc.context, x)
+            X_WT = self._frame_T.CalcPoseInWorld(sc.context)
+            J = self._plant.CalcJacobianSpatialVelocity(
+                sc.context, JacobianWrtVariable.kV, self._frame_T, np.zeros(3),
+                self._frame_W, self._frame_W)
+            sc.position = X_WT.translation()
+            sc.rotation = X_WT.rotation().matrix()
+            sc.J = J[_ROWS_V_W]
+            sc.key = key
+        return sc.position, sc.rotation, sc.J
+
+    def _errors(self, context):
+        """(e_pr, e_pr_dot) of the current inputs."""
+        x = self._state_port.Eval(context)
+        p, R, J = self._kinematics(x)
+        R_d = context.get_discrete_state(self._R_d_index).get_value().reshape(3, 3)
+        e_pr = np.concatenate([p - self._x_r_port.Eval(context), rotation_error(R, R_d)])
+        e_pr_dot = J @ x[7:]
+        e_pr_dot[:3] -= self._xd_r_port.Eval(context)
+        return e_pr, e_pr_dot
+
+    # -- output callbacks ----------------------------------------------------------------------
+    def _calc_e_pr(self, context, output: BasicVector):
+        x = self._state_port.Eval(context)
+        p, R, _ = self._kinematics(x)
+        R_d = context.get_discrete_state(self._R_d_index).get_value().reshape(3, 3)
+        output.SetFromVector(np.concatenate([p - self._x_r_port.Eval(context),
+                                             rotation_error(R, R_d)]))
+
+    def _calc_e_pr_dot(self, context, output: BasicVector):
+        x = self._state_port.Eval(context)
+        e_pr_dot = self._kinematics(x)[2] @ x[7:]
+        e_pr_dot[:3] -= self._xd_r_port.Eval(context)
+        output.SetFromVector(e_pr_dot)
+
+    def _calc_e_fr(self, context, output: BasicVector):
+        output.SetFromVector(np.concatenate([
+            self._F_ext_port.Eval(context) - self._F_r_port.Eval(context),
+            self._M_ext_port.Eval(context)]))
+
+    def _calc_s(self, context, output: BasicVector):
+        e_pr, e_pr_dot = self._errors(context)
+        output.SetFromVector(e_pr_dot + self._F1 * e_pr + self._F2 * self._z_port.Eval(context))
+
+    # -- the torque law ------------------------------------------------------------------------
+    def compute_torque(self, context) -> np.ndarray:
+        """Eq. (30) at the current inputs, before the safety stage (may be non-finite)."""
+        c = self._config
+        plant, sc = self._plant, self._scratch
+        x = self._state_port.Eval(context)
+        q, v = x[:7], x[7:]
+        e_pr = self._e_pr_port.Eval(context)
+        e_pr_dot = self._e_pr_dot_port.Eval(context)
+        z = self._z_port.Eval(context)
+        z_dot = self._z_dot_port.Eval(context)
+        J = self._kinematics(x)[2]  # also leaves (q, v) in sc.context
+        F1, F2 = self._F1, self._F2
+
+        s = e_pr_dot + F1 * e_pr + F2 * z                                          # (20)
+        xd_eq = -F1 * e_pr - F2 * z                                                # (26)
+        xd_eq[:3] += self._xd_r_port.Eval(context)
+        xdd_eq = -F1 * e_pr_dot - F2 * z_dot
+        xdd_eq[:3] += self._xdd_r_port.Eval(context)
+
+        J_pinv, _ = damped_pseudo_inverse(J, c.sigma_threshold, c.lambda_damping)
+        qd_eq = J_pinv @ xd_eq
+        bias = plant.CalcBiasSpatialAcceleration(
+            sc.context, JacobianWrtVariable.kV, self._frame_T, np.zeros(3),
+            self._frame_W, self._frame_W)
+        Jdot_qd_eq = np.concatenate([bias.translational(), bias.rotational()])  # J' q'
+        if c.jdot_correction:
+            Jdot_qd_eq -= self._jacobian_derivative(q, v, J) @ (v - qd_eq)
+        qdd_eq = J_pinv @ (xdd_eq - Jdot_qd_eq)                                    # (30)
+
+        # G^ (Drake returns the gravity force on the right-hand side: G = -tau_g).
+        tau = -plant.CalcGravityGeneralizedForces(sc.context)
+        # M^ q''_eq + C^(q, q') q'_eq by polarisation of the bias term (module docstring).
+        plant.SetVelocities(sc.context, 0.5 * (v + qd_eq))
+        tau += plant.CalcInverseDynamics(sc.context, qdd_eq, sc.forces)
+        plant.SetVelocities(sc.context, 0.5 * (v - qd_eq))
+        tau -= plant.CalcBiasTerm(sc.context)
+        plant.SetVelocities(sc.context, v)
+        if c.friction_compensation:
+            tau += panda.joint_friction_torque(v)
+
+        d = robust_gain(xdd_eq, xd_eq, c.delta_MO, c.delta_CO, c.delta_GO, c.delta_F,
+                        c.epsilon, c.d_max)                                         # (27)
+        F_ext6 = np.concatenate([self._F_ext_port.Eval(context),
+                                 self._M_ext_port.Eval(context)])
+        task_force = (F_ext6 + self._K_s * s
+                      + d * self._W_robust * saturated_direction(s, c.boundary_layer))
+        tau -= J.T @ task_force
+        tau_0 = -self._K_null * (q - self._q_null) - self._D_null * v
+        tau += tau_0 - J.T @ (J_pinv.T @ tau_0)                       # (I - J^T J+^T) tau_0
+        return tau
+
+    def _jacobian_derivative(self, q: np.ndarray, v: np.ndarray, J: np.ndarray) -> np.ndarray:
+        """J'(q, q') by a forward difference of J along q' (step 1e-6 rad at most)."""
+        speed = float(np.linalg.norm(v))
+        if speed < 1e-12:
+            return np.zeros_like(J)
+        h = 1e-6 / max(speed, 1.0)
+        sc = self._scratch
+        self._plant.SetPositions(sc.context_fd, q + h * v)
+        J_h = self._plant.CalcJacobianSpatialVelocity(
+            sc.context_fd, JacobianWrtVariable.kV, self._frame_T, np.zeros(3),
+            self._frame_W, self._frame_W)[_ROWS_V_W]
+        return (J_h - J) / h
+
+    # -- events --------------------------------------------------------------------------------
+    def _update(self, context, discrete_state):
+        tau_previous = context.get_discrete_state(self._tau_index).get_value()
+        tau = self.compute_torque(context)
+        if not np.all(np.isfinite(tau)):
+            count = context.get_discrete_state(self._status_index).GetAtIndex(0)
+            discrete_state.get_mutable_vector(self._status_index).SetAtIndex(0, count + 1.0)
+            return  # hold the previous torque
+        discrete_state.get_mutable_vector(self._tau_index).SetFromVector(
+            apply_torque_limits(tau, tau_previous, self._tau_max, self._max_step))
+
+    def _initialize(self, context, discrete_state):
+        x = self._state_port.Eval(context)
+        if not np.all(np.isfinite(x)):
+            return
+        R = self._kinematics(x)[1]
+        if self._config.orientation_reference == "initial":
+            discrete_state.get_mutable_vector(self._R_d_index).SetFromVector(R.reshape(-1))
+        tau_g = -self._plant.CalcGravityGeneralizedForces(self._scratch.context)
+        discrete_state.get_mutable_vector(self._tau_index).SetFromVector(
+            np.clip(tau_g, -self._tau_max, self._tau_max))
