@@ -1,0 +1,481 @@
+"""Tests of the RLS environment estimator (DIGEST section 4, eqs. 10-14, Remarks 4-5)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from pydrake.common.yaml import yaml_load_typed
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
+
+from mfi_drake.errors import ConfigError
+from mfi_drake.estimation import (
+    RlsConfig,
+    RlsEnvironmentEstimator,
+    _rls_step_packed,
+    contact_detector_step,
+    lambda_max_sym3,
+    lyapunov_v_theta,
+    rls_step,
+)
+
+DT = 0.001
+NOISE = 0.2  # N, uniform per axis, as measured in the paper (Sec. IV)
+
+
+# ---------------------------------------------------------------------------------------------
+# Helpers.
+
+
+def _step(est, ctx, position, velocity, F_ext):
+    """One periodic update with fixed inputs, written back into the context."""
+    est.GetInputPort("tool_position").FixValue(ctx, np.asarray(position, dtype=float))
+    est.GetInputPort("tool_velocity").FixValue(ctx, np.asarray(velocity, dtype=float))
+    est.GetInputPort("F_ext").FixValue(ctx, np.asarray(F_ext, dtype=float))
+    values = est.EvalUniquePeriodicDiscreteUpdate(ctx)
+    ctx.SetDiscreteState(values.get_vector(0).get_value().copy())
+    ctx.SetTime(ctx.get_time() + DT)
+
+
+def _outputs(est, ctx):
+    return {name: est.GetOutputPort(name).Eval(ctx).copy()
+            for name in ("Ke_hat", "De_hat", "xe_hat", "in_contact")}
+
+
+class _SampledSignal(LeafSystem):
+    """Plays back sampled tool position, velocity and F_ext (row k at t = k DT)."""
+
+    def __init__(self, position, velocity, F_ext):
+        super().__init__()
+        self._rows = {"tool_position": position, "tool_velocity": velocity, "F_ext": F_ext}
+        for name, rows in self._rows.items():
+            self.DeclareVectorOutputPort(name, rows.shape[1], self._calc(rows),
+                                         prerequisites_of_calc={self.time_ticket()})
+
+    @staticmethod
+    def _calc(rows):
+        def calc(context, output: BasicVector):
+            k = min(round(context.get_time() / DT), rows.shape[0] - 1)
+            output.SetFromVector(rows[k])
+        return calc
+
+
+def _simulate(config, position, velocity, F_ext, probe_every=None):
+    """Runs the estimator in a Diagram on a sampled signal; returns (estimator, context,
+    probes) where probes are (t, theta, Gamma, x_latch) every ``probe_every`` samples."""
+    builder = DiagramBuilder()
+    source = builder.AddNamedSystem("signal", _SampledSignal(position, velocity, F_ext))
+    est = builder.AddNamedSystem("estimator", RlsEnvironmentEstimator(config))
+    for name in ("tool_position", "tool_velocity", "F_ext"):
+        builder.Connect(source.GetOutputPort(name), est.GetInputPort(name))
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    root = simulator.get_mutable_context()
+    ctx = est.GetMyContextFromRoot(root)
+    probes = []
+    num = position.shape[0]
+    step = probe_every or num
+    # Updates fire at t = 0, DT, ...; stopping just after (k - 1) DT has consumed rows 0..k-1.
+    for end in range(step, num + 1, step):
+        simulator.AdvanceTo((end - 1) * DT + 0.5 * DT)
+        probes.append((root.get_time(), est.get_theta(ctx), est.get_covariances(ctx),
+                       est.get_latched_position(ctx)))
+    return est, ctx, probes
+
+
+def _kelvin_voigt_signal(duration, K, D, x_e, seed, t_ramp=0.3):
+    """Approach from 1 mm outside the surface to a 2 mm deflection in ``t_ramp`` (cosine
+    profile, peak 16 mm/s), then ``2 mm + 1 mm sin(2 pi 1.5 t)``; per axis, the same deflection
+    profile and its own K_e, D_e, x_e. Unilateral Kelvin-Voigt force (8) on the tool,
+    ``F_ext = K d + D d'`` for ``d > 0`` (d = x_e - x), plus +-0.2 N uniform noise."""
+    t = np.arange(round(duration / DT)) * DT
+    ramp = t < t_ramp
+    w = 2.0 * np.pi * 1.5
+    d = np.where(ramp, -1e-3 + 1.5e-3 * (1.0 - np.cos(np.pi * t / t_ramp)),
+                 2e-3 + 1e-3 * np.sin(w * (t - t_ramp)))
+    d_dot = np.where(ramp, 1.5e-3 * np.pi / t_ramp * np.sin(np.pi * t / t_ramp),
+                     1e-3 * w * np.cos(w * (t - t_ramp)))
+    K, D, x_e = (np.asarray(a, dtype=float)[None, :] for a in (K, D, x_e))
+    position = x_e - d[:, None]
+    velocity = -d_dot[:, None] * np.ones_like(x_e)
+    force = np.where(d[:, None] > 0.0, K * d[:, None] + D * d_dot[:, None], 0.0)
+    force = np.maximum(force, 0.0)  # a surface only pushes
+    rng = np.random.default_rng(seed)
+    force = force + rng.uniform(-NOISE, NOISE, size=force.shape)
+    return position, velocity, force
+
+
+# ---------------------------------------------------------------------------------------------
+# Tier 1: structure.
+
+
+def test_ports_event_and_state():
+    est = RlsEnvironmentEstimator(RlsConfig())
+    inputs = {est.get_input_port(i).get_name(): est.get_input_port(i).size()
+              for i in range(est.num_input_ports())}
+    outputs = {est.get_output_port(i).get_name(): est.get_output_port(i).size()
+               for i in range(est.num_output_ports())}
+    assert inputs == {"tool_position": 3, "tool_velocity": 3, "F_ext": 3}
+    assert outputs == {"Ke_hat": 3, "De_hat": 3, "xe_hat": 3, "in_contact": 1}
+    event = est.GetUniquePeriodicDiscreteUpdateAttribute()
+    assert event.period_sec() == pytest.approx(1e-3)
+    assert event.offset_sec() == 0.0
+    ctx = est.CreateDefaultContext()
+    assert ctx.num_discrete_state_groups() == 1
+    assert ctx.num_continuous_states() == 0
+    assert ctx.num_abstract_states() == 0
+    for i in range(est.num_input_ports()):
+        for o in range(est.num_output_ports()):
+            assert not est.HasDirectFeedthrough(i, o)
+
+
+def test_initial_outputs_are_the_prior_and_covariance_is_gamma0():
+    est = RlsEnvironmentEstimator(RlsConfig())
+    ctx = est.CreateDefaultContext()
+    out = _outputs(est, ctx)
+    np.testing.assert_array_equal(out["Ke_hat"], 0.0)
+    np.testing.assert_array_equal(out["De_hat"], 0.001)
+    assert out["in_contact"][0] == 0.0
+    np.testing.assert_array_equal(est.get_covariances(ctx)[1], np.diag([1000.0, 1000.0, 1e-3]))
+    # Free-space sample: no RLS, prior held, xe_hat follows the tool.
+    _step(est, ctx, [0.4, 0.1, 0.3], [0.0, 0.0, -0.05], [0.1, -0.1, 0.2])
+    out = _outputs(est, ctx)
+    np.testing.assert_array_equal(out["Ke_hat"], 0.0)
+    np.testing.assert_allclose(out["xe_hat"], [0.4, 0.1, 0.3])
+    assert est.get_rls_step_count(ctx) == 0
+
+
+def test_yaml_overrides_defaults():
+    config = yaml_load_typed(schema=RlsConfig, data="mu1: 0.999\nGamma0: [10.0, 20.0]\n")
+    assert config.mu1 == 0.999 and config.Gamma0 == [10.0, 20.0]
+    assert config.mu2 == 0.9996 and config.rho_M == 1e4
+    config.validate("estimator")
+
+
+# ---------------------------------------------------------------------------------------------
+# Tier 2: one step against the equations.
+
+
+def _information_form(theta, Gamma, phi, F_e, mu1, mu2):
+    """Eq. (13) in information form: Gamma_k^-1 = mu1 Gamma^-1 + mu2 phi phi^T,
+    theta_k = theta + mu2 Gamma_k phi eps (weighted least squares (12))."""
+    Gamma_new = np.linalg.inv(mu1 * np.linalg.inv(Gamma) + mu2 * np.outer(phi, phi))
+    eps = F_e - phi @ theta
+    return theta + mu2 * Gamma_new @ phi * eps, Gamma_new, eps
+
+
+def test_rls_step_matches_information_form():
+    theta = np.array([1200.0, 15.0])
+    Gamma = np.array([[900.0, 30.0], [30.0, 400.0]])
+    phi = np.array([-2.3e-3, -8e-3])
+    F_e = -7.1
+    theta_new, Gamma_new, eps = rls_step(theta, Gamma, phi, F_e, 0.9996, 0.9996, 1e4)
+    theta_ref, Gamma_ref, eps_ref = _information_form(theta, Gamma, phi, F_e, 0.9996, 0.9996)
+    assert eps == pytest.approx(eps_ref)
+    np.testing.assert_allclose(theta_new, theta_ref, rtol=1e-10)
+    np.testing.assert_allclose(Gamma_new, Gamma_ref, rtol=1e-9)
+    np.testing.assert_array_equal(Gamma_new, Gamma_new.T)
+
+
+def test_rls_step_freezes_covariance_at_rho_M():
+    theta = np.array([100.0, 1.0])
+    Gamma = np.diag([1e4, 50.0])  # lambda_max == rho_M: frozen
+    phi = np.array([1e-3, 2e-2])
+    theta_new, Gamma_new, eps = rls_step(theta, Gamma, phi, 3.0, 0.9996, 0.9996, 1e4)
+    np.testing.assert_array_equal(Gamma_new, Gamma)
+    # a-posteriori form with the frozen gain: theta + Gamma phi eps / (1/mu2 + phi^T Gamma phi)
+    expected = theta + Gamma @ phi * eps / (1.0 / 0.9996 + phi @ Gamma @ phi)
+    np.testing.assert_allclose(theta_new, expected, rtol=1e-12)
+    # The a-posteriori error shrinks (contractive for any gain).
+    assert abs(3.0 - phi @ theta_new) < abs(eps)
+
+
+def test_packed_kernel_and_lambda_max_match_numpy():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        A = rng.normal(size=(3, 3)) * rng.uniform(0.01, 100.0, size=3)
+        Gamma = A @ A.T
+        a, b, c, d, e, f = (Gamma[0, 0], Gamma[1, 1], Gamma[2, 2], Gamma[0, 1], Gamma[0, 2],
+                            Gamma[1, 2])
+        lam = np.linalg.eigvalsh(Gamma)[-1]
+        assert lambda_max_sym3(a, b, c, d, e, f) == pytest.approx(lam, rel=1e-9)
+        theta, phi = rng.normal(size=3) * 100.0, rng.normal(size=3) * 1e-2
+        rho = lam * rng.choice([0.5, 2.0])  # both branches
+        out = _rls_step_packed(*theta, a, b, c, d, e, f, *phi, 1.5, 0.9996, 0.9996, rho)
+        theta_ref, Gamma_ref, eps_ref = rls_step(theta, Gamma, phi, 1.5, 0.9996, 0.9996, rho)
+        np.testing.assert_allclose(out[:3], theta_ref, rtol=1e-9, atol=1e-9)
+        packed_ref = [Gamma_ref[0, 0], Gamma_ref[1, 1], Gamma_ref[2, 2], Gamma_ref[0, 1],
+                      Gamma_ref[0, 2], Gamma_ref[1, 2]]
+        np.testing.assert_allclose(out[3:9], packed_ref, rtol=1e-9, atol=1e-9 * lam)
+        assert out[9] == pytest.approx(eps_ref)
+        assert out[10] == (lam >= rho)
+
+
+def test_contact_detector_hysteresis_and_debounce():
+    args = {"force_on": 1.0, "force_off": 0.5, "samples_on": 3, "samples_off": 2}
+    state = (False, 0, 0)
+    trace = []
+    for norm in [1.5, 1.5, 0.2, 1.5, 1.5, 1.5, 0.7, 0.4, 0.7, 0.4, 0.4, 0.9]:
+        state = contact_detector_step(*state, norm, **args)
+        trace.append(state[0])
+    # An interrupted run does not count; 0.7 N (between thresholds) keeps contact; two
+    # consecutive samples below 0.5 N release it; 0.9 N does not re-make it.
+    assert trace == [False, False, False, False, False, True,
+                     True, True, True, True, False, False]
+
+
+def test_one_update_latches_then_one_rls_step_matches_by_hand():
+    config = RlsConfig(contact_samples_on=1)
+    est = RlsEnvironmentEstimator(config)
+    ctx = est.CreateDefaultContext()
+    p1, v1, F1 = np.array([0.45, -0.02, 0.30]), np.array([0.0, 0.001, -0.01]), np.array(
+        [0.3, -0.2, 4.0])
+    _step(est, ctx, p1, v1, F1)
+    assert est.is_in_contact(ctx) and est.get_contact_onset_count(ctx) == 1
+    np.testing.assert_array_equal(est.get_latched_position(ctx), p1)
+    # Latch: b = F_e - D^ x' - K^ (x - x_latch) with the prior K^ = 0, D^ = 0.001.
+    theta = est.get_theta(ctx)
+    np.testing.assert_allclose(theta[:, 0], 0.0)
+    np.testing.assert_allclose(theta[:, 1], 0.001)
+    np.testing.assert_allclose(theta[:, 2], -F1 - 0.001 * v1)
+    np.testing.assert_array_equal(est.get_covariances(ctx),
+                                  np.tile(np.diag([1000.0, 1000.0, 1e-3]), (3, 1, 1)))
+    assert est.get_rls_step_count(ctx) == 0
+    out = _outputs(est, ctx)
+    assert out["in_contact"][0] == 1.0
+    np.testing.assert_allclose(out["xe_hat"], p1)  # K^ = 0: no offset correction yet
+
+    # Second sample: one RLS step per axis with phi = [x - x_latch, x', 1], F_e = -F_ext.
+    p2, v2, F2 = p1 + [1e-4, -2e-4, -5e-4], np.array([0.002, -0.001, -0.02]), np.array(
+        [0.25, -0.1, 5.5])
+    Gamma0 = np.diag([1000.0, 1000.0, 1e-3])
+    expected = [_information_form(theta[i], Gamma0, np.array([p2[i] - p1[i], v2[i], 1.0]),
+                                  -F2[i], 0.9996, 0.9996) for i in range(3)]
+    _step(est, ctx, p2, v2, F2)
+    assert est.get_rls_step_count(ctx) == 1
+    np.testing.assert_allclose(est.get_theta(ctx), [e[0] for e in expected], rtol=1e-8)
+    np.testing.assert_allclose(est.get_covariances(ctx), [e[1] for e in expected], rtol=1e-8)
+    out = _outputs(est, ctx)
+    th = np.array([e[0] for e in expected])
+    np.testing.assert_allclose(out["Ke_hat"], np.maximum(th[:, 0], 0.0), rtol=1e-8)
+    np.testing.assert_allclose(out["De_hat"], np.maximum(th[:, 1], 0.0), rtol=1e-8)
+    # x^_e = x_latch - b/K^ (clipped to 5 mm): K^ (x - x^_e) + D^ x' = phi^T theta.
+    for i in range(3):
+        if th[i, 0] > 0.0 and abs(th[i, 2] / th[i, 0]) < 0.005:
+            assert out["xe_hat"][i] == pytest.approx(p1[i] - th[i, 2] / th[i, 0])
+
+
+def test_latch_uses_first_sample_of_the_debounce_window():
+    est = RlsEnvironmentEstimator(RlsConfig(contact_samples_on=3))
+    ctx = est.CreateDefaultContext()
+    positions = [[0.0, 0.0, 0.300], [0.0, 0.0, 0.2999], [0.0, 0.0, 0.2998], [0.0, 0.0, 0.2997]]
+    forces = [[0, 0, 0.5], [0, 0, 1.2], [0, 0, 1.5], [0, 0, 1.8]]
+    for k, (p, f) in enumerate(zip(positions, forces)):
+        _step(est, ctx, p, [0, 0, -0.1], f)
+        assert est.is_in_contact(ctx) == (k == 3)
+    np.testing.assert_allclose(est.get_latched_position(ctx), positions[1])
+    # b from the window means: F_e = -1.5, x' = -0.1, D^ = 0.001, K^ = 0.
+    assert est.get_theta(ctx)[2, 2] == pytest.approx(-1.5 + 0.001 * 0.1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Tier 3: physical outcomes on synthetic signals.
+
+K_TRUE = np.array([3000.0, 1500.0, 3000.0])
+D_TRUE = np.array([20.0, 10.0, 25.0])
+XE_TRUE = np.array([0.45, -0.05, 0.02])
+
+
+@pytest.mark.slow
+def test_converges_on_kelvin_voigt_signal():
+    """12 s of a 2 +- 1 mm, 1.5 Hz deflection after a 16 mm/s approach: K_e within 2 %,
+    D_e within 10 %, x_e within 0.05 mm (the latch alone is 0.1 mm inside the surface)."""
+    signal = _kelvin_voigt_signal(12.0, K_TRUE, D_TRUE, XE_TRUE, seed=7)
+    est, ctx, _ = _simulate(RlsConfig(), *signal)
+    out = _outputs(est, ctx)
+    assert out["in_contact"][0] == 1.0 and est.get_contact_onset_count(ctx) == 1
+    np.testing.assert_allclose(out["Ke_hat"], K_TRUE, rtol=0.02)
+    np.testing.assert_allclose(out["De_hat"], D_TRUE, rtol=0.10)
+    np.testing.assert_allclose(out["xe_hat"], XE_TRUE, atol=5e-5)
+    latch_error = XE_TRUE - est.get_latched_position(ctx)
+    assert np.all(latch_error > 5e-5)  # 0.1 mm here: why x_e must be refined
+    assert est.get_nan_event_count(ctx) == 0
+    assert np.all(est.get_freeze_counts(ctx) == 0)
+
+
+@pytest.mark.slow
+def test_paper_two_parameter_law_is_biased_by_the_latch():
+    """Gamma0_offset = 0 is the paper's law exactly (b = 0, x^_e = x_latch); on the same
+    signal the latch error biases K^_e high by several percent (the reason for the offset)."""
+    signal = _kelvin_voigt_signal(6.0, K_TRUE[:1].repeat(3), D_TRUE[:1].repeat(3),
+                                  XE_TRUE, seed=7)
+    est, ctx, _ = _simulate(RlsConfig(Gamma0_offset=0.0), *signal)
+    out = _outputs(est, ctx)
+    np.testing.assert_array_equal(est.get_theta(ctx)[:, 2], 0.0)
+    np.testing.assert_array_equal(est.get_covariances(ctx)[:, 2, :], 0.0)
+    np.testing.assert_array_equal(out["xe_hat"], est.get_latched_position(ctx))
+    assert np.all(out["Ke_hat"] > 1.03 * K_TRUE[0])
+
+
+def test_noise_alone_never_makes_contact():
+    """Free-space motion with +-0.2 N uniform noise on every axis (norm <= 0.35 N)."""
+    rng = np.random.default_rng(11)
+    num = 5000
+    t = np.arange(num) * DT
+    position = np.stack([0.4 + 0.05 * t, 0.02 * np.sin(t), 0.3 - 0.01 * t], axis=1)
+    velocity = np.gradient(position, DT, axis=0)
+    force = rng.uniform(-NOISE, NOISE, size=(num, 3))
+    est, ctx, _ = _simulate(RlsConfig(), position, velocity, force)
+    assert est.get_contact_onset_count(ctx) == 0 and not est.is_in_contact(ctx)
+    assert est.get_rls_step_count(ctx) == 0
+    np.testing.assert_array_equal(_outputs(est, ctx)["Ke_hat"], 0.0)
+
+
+@pytest.mark.slow
+def test_sixty_seconds_at_constant_deflection_stay_bounded():
+    """Contact, then 60 s at a constant 2 mm deflection (no excitation of K-vs-offset or D):
+    forgetting inflates Gamma until rho_M, then it freezes; estimates and V_theta (14)
+    stay bounded and V_theta does not grow."""
+    config = RlsConfig()
+    num, t_ramp = 60_500, 0.2
+    t = np.arange(num) * DT
+    ramp = t < t_ramp
+    d = np.where(ramp, -0.5e-3 + 1.25e-3 * (1.0 - np.cos(np.pi * t / t_ramp)), 2e-3)
+    d_dot = np.where(ramp, 1.25e-3 * np.pi / t_ramp * np.sin(np.pi * t / t_ramp), 0.0)
+    position = np.stack([np.full(num, 0.4), np.full(num, 0.0), XE_TRUE[2] - d], axis=1)
+    velocity = np.stack([np.zeros(num), np.zeros(num), -d_dot], axis=1)
+    force_z = np.where(d > 0.0, np.maximum(3000.0 * d + 20.0 * d_dot, 0.0), 0.0)
+    rng = np.random.default_rng(5)
+    force = np.stack([np.zeros(num), np.zeros(num), force_z], axis=1)
+    force += rng.uniform(-NOISE, NOISE, size=force.shape)
+    est, ctx, probes = _simulate(config, position, velocity, force, probe_every=500)
+
+    bound = config.rho_M / config.mu1  # at most one step of growth past rho_M
+    v_theta = []
+    for _, theta, Gamma, x_latch in probes:
+        for axis in range(3):
+            lam = np.linalg.eigvalsh(Gamma[axis])
+            assert lam[-1] <= bound and lam[0] >= -1e-9 * lam[-1]
+            assert np.all(np.isfinite(theta[axis]))
+        b_true = 3000.0 * (x_latch[2] - XE_TRUE[2])
+        v_theta.append(lyapunov_v_theta(theta[2], Gamma[2], [3000.0, 20.0, b_true]))
+    assert np.all(est.get_freeze_counts(ctx) > 40_000)  # frozen most of the minute
+    v_theta = np.array(v_theta)
+    late = v_theta[len(v_theta) // 6:]  # after the first 10 s
+    assert np.all(np.isfinite(v_theta))
+    assert late.max() <= 1.05 * late[0]
+    assert late[-1] <= v_theta[4]  # no growth over the minute
+    theta_end = est.get_theta(ctx)[2]
+    # The force is still predicted: K^ (x - x_latch) + b^ matches 6 N within the noise.
+    predicted = theta_end[0] * (position[-1, 2] - est.get_latched_position(ctx)[2]) + theta_end[2]
+    assert predicted == pytest.approx(-force_z[-1], abs=0.1)
+
+
+@pytest.mark.slow
+def test_phi_zero_inflates_gamma_to_rho_M_then_freezes():
+    """No excitation at all (phi = 0, 60 s): Gamma grows by 1/mu1 per step until rho_M, then
+    freezes; theta does not move and V_theta (14) only decreases."""
+    theta = np.array([2500.0, 18.0])
+    Gamma = np.diag([1000.0, 1000.0])
+    theta_true = np.array([3000.0, 20.0])
+    v_prev = lyapunov_v_theta(theta, Gamma, theta_true)
+    frozen_steps = 0
+    for _ in range(60_000):
+        lam_before = np.linalg.eigvalsh(Gamma)[-1]
+        theta, Gamma, _ = rls_step(theta, Gamma, np.zeros(2), 0.0, 0.9996, 0.9996, 1e4)
+        frozen_steps += lam_before >= 1e4
+        v = lyapunov_v_theta(theta, Gamma, theta_true)
+        assert v <= v_prev * (1 + 1e-12)
+        v_prev = v
+    assert np.linalg.eigvalsh(Gamma)[-1] <= 1e4 / 0.9996
+    np.testing.assert_array_equal(theta, [2500.0, 18.0])
+    # ceil(ln(10) / -ln(0.9996)) = 5756 steps of growth from 1000 to rho_M, then frozen.
+    growth_steps = int(np.ceil(np.log(10.0) / -np.log(0.9996)))
+    assert growth_steps == 5756 and frozen_steps == 60_000 - growth_steps
+
+
+def test_nan_input_holds_estimate_and_counts():
+    est = RlsEnvironmentEstimator(RlsConfig(contact_samples_on=1))
+    ctx = est.CreateDefaultContext()
+    _step(est, ctx, [0.4, 0.0, 0.300], [0, 0, -0.01], [0, 0, 2.0])
+    for k in range(50):
+        _step(est, ctx, [0.4, 0.0, 0.300 - 1e-5 * k], [0, 0, -0.01], [0, 0, 2.0 + 0.03 * k])
+    state_before = ctx.get_discrete_state(0).get_value().copy()
+    out_before = _outputs(est, ctx)
+    for bad in ([[np.nan, 0, 0.3], [0, 0, 0], [0, 0, 3.0]],
+                [[0.4, 0, 0.3], [0, np.inf, 0], [0, 0, 3.0]],
+                [[0.4, 0, 0.3], [0, 0, 0], [0, 0, -np.inf]]):
+        _step(est, ctx, *bad)
+    assert est.get_nan_event_count(ctx) == 3
+    state_after = ctx.get_discrete_state(0).get_value()
+    changed = np.flatnonzero(state_after != state_before)
+    assert len(changed) == 1  # only the counter
+    for name, value in _outputs(est, ctx).items():
+        np.testing.assert_array_equal(value, out_before[name])
+        assert np.all(np.isfinite(value))
+    _step(est, ctx, [0.4, 0.0, 0.2994], [0, 0, -0.01], [0, 0, 3.6])
+    assert est.get_rls_step_count(ctx) == 51
+
+
+def test_release_outputs_prior_and_recontact_relatches():
+    config = RlsConfig()
+    est = RlsEnvironmentEstimator(config)
+    ctx = est.CreateDefaultContext()
+    rng = np.random.default_rng(2)
+    K, D = 3000.0, 20.0
+
+    def press(x_e, duration, phase=0.0):
+        for k in range(int(duration / DT)):
+            t = k * DT
+            d = 2e-3 + 1e-3 * np.sin(2 * np.pi * 1.5 * t + phase)
+            d_dot = 1e-3 * 2 * np.pi * 1.5 * np.cos(2 * np.pi * 1.5 * t + phase)
+            _step(est, ctx, [0.4, 0.0, x_e - d], [0, 0, -d_dot],
+                  [0, 0, K * d + D * d_dot] + rng.uniform(-NOISE, NOISE, 3))
+
+    press(0.30, 2.0)
+    Ke_in_contact = _outputs(est, ctx)["Ke_hat"][2]
+    assert Ke_in_contact > 1000.0
+    xe_first = _outputs(est, ctx)["xe_hat"].copy()
+    theta_first = est.get_theta(ctx).copy()
+    for _ in range(config.contact_samples_off + 5):  # lift off
+        _step(est, ctx, [0.4, 0.0, 0.305], [0, 0, 0], rng.uniform(-NOISE, NOISE, 3))
+    out = _outputs(est, ctx)
+    assert out["in_contact"][0] == 0.0
+    np.testing.assert_array_equal(out["Ke_hat"], config.Ke_prior)
+    np.testing.assert_array_equal(out["De_hat"], config.De_prior)
+    np.testing.assert_array_equal(out["xe_hat"], xe_first)  # last contact's estimate held
+    np.testing.assert_array_equal(est.get_theta(ctx)[:, :2], theta_first[:, :2])
+
+    press(0.29, 0.02)  # the surface is now 10 mm lower: a fresh latch there
+    assert est.get_contact_onset_count(ctx) == 2
+    assert abs(est.get_latched_position(ctx)[2] - 0.29) < 3e-3
+    assert _outputs(est, ctx)["Ke_hat"][2] >= 0.5 * Ke_in_contact  # warm start
+    press(0.29, 2.0, phase=0.1)
+    assert _outputs(est, ctx)["xe_hat"][2] == pytest.approx(0.29, abs=1e-3)
+
+
+# ---------------------------------------------------------------------------------------------
+# Bad input.
+
+BAD_FIELDS = [
+    ("mu1", 0.0), ("mu1", 1.01), ("mu2", 0.0), ("mu2", 2.5), ("rho_M", -1.0),
+    ("Gamma0", [0.0, 1000.0]), ("Gamma0", [1000.0, -1.0]), ("Gamma0", [2e4, 1000.0]),
+    ("Gamma0", [1000.0]), ("Gamma0_offset", -1e-3), ("Gamma0_offset", 2e4), ("period", 0.0),
+    ("contact_force_on", 0.0), ("contact_force_off", -0.1), ("contact_force_off", 1.5),
+    ("contact_samples_on", 0), ("contact_samples_off", 2.5), ("De_prior", -1.0),
+    ("xe_correction_max", 0.0), ("mu1", float("nan")),
+]
+
+
+@pytest.mark.parametrize("name, value", BAD_FIELDS)
+def test_validate_names_the_field(name, value):
+    config = dataclasses.replace(RlsConfig(), **{name: value})
+    with pytest.raises(ConfigError, match=rf"^estimator\.{name}: ") as info:
+        config.validate("estimator")
+    assert info.value.field == f"estimator.{name}"
+    with pytest.raises(ConfigError, match=rf"estimator\.{name}"):
+        RlsEnvironmentEstimator(config)
+
+
+def test_default_config_is_valid():
+    RlsConfig().validate("estimator")
