@@ -11,7 +11,6 @@ not one of the paper's controllers: it is the foundation's smoke-test baseline a
 "any controller that holds contact" of the estimator tests.
 """
 
-from __future__ import annotations
 
 from dataclasses import dataclass, field
 

@@ -6,7 +6,6 @@ a YAML file and ``dotted.key=value`` overrides over them with
 Any problem is a :class:`mfi_drake.errors.ConfigError` naming the field and the rule.
 """
 
-from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field

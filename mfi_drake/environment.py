@@ -1,27 +1,22 @@
 """Contact environments: a compliant hydroelastic surface and the rigid hydroelastic tool tip.
 
-The surface is a compliant hydroelastic half space (Drake treats compliant half spaces as an
-infinite slab of thickness ``slab_thickness`` over a rigid core: pressure = E * depth / slab
-thickness), rotated so that its outward normal is ``normal``; a box of the same pose is its
-visual. The tool tip is a rigid hydroelastic sphere whose tessellation is set by
+The surface is a compliant hydroelastic box whose top face is the surface, rotated so that
+its outward normal is ``normal`` (pressure = E * depth / slab thickness near the top face). The tool tip is a rigid hydroelastic sphere whose tessellation is set by
 ``tip_resolution_hint``. Against a sphere of radius r the normal force grows like
 ``F = pi r E delta^2 / h`` (delta the penetration, h the slab thickness), so the effective
 stiffness around an operating force is measured by a quasi-static probe
 (:mod:`mfi_drake.probe`) rather than stated.
 """
 
-from __future__ import annotations
 
-import logging
 from dataclasses import dataclass, field
 
 import numpy as np
 from pydrake.geometry import (
-    AddCompliantHydroelasticPropertiesForHalfSpace,
+    AddCompliantHydroelasticProperties,
     AddContactMaterial,
     AddRigidHydroelasticProperties,
     Box,
-    HalfSpace,
     ProximityProperties,
     Sphere,
 )
@@ -42,7 +37,7 @@ class SurfaceConfig:
     slab_thickness: float = 0.01          # m, compliant layer over the rigid core
     hunt_crossley_dissipation: float = 5.0  # s/m
     friction: float = 0.3                 # Coulomb coefficient (static = dynamic)
-    visual_size: list[float] = field(default_factory=lambda: [0.4, 0.4, 0.02])  # m
+    visual_size: list[float] = field(default_factory=lambda: [0.4, 0.4, 0.02])  # m (x, y used)
 
     def validate(self, path: str) -> None:
         check_vector(self.point, f"{path}.point", 3)
@@ -94,25 +89,23 @@ def AddToolTipContact(plant: MultibodyPlant, config: ToolContactConfig) -> None:
 
 
 def AddSurface(plant: MultibodyPlant, config: SurfaceConfig) -> None:
-    """Welds a compliant hydroelastic half space (and a box visual) to the world."""
+    """Welds the compliant hydroelastic surface (a box, visual and collision) to the world.
+
+    The box's top face passes through ``point`` with outward normal ``normal``; it is
+    ``2 * slab_thickness`` thick, so that Drake's box pressure field (zero on the boundary,
+    ``hydroelastic_modulus`` at the deepest interior point, linear in between) rises by
+    ``E / slab_thickness`` per metre of penetration below the top face, like a compliant
+    slab of that thickness over a rigid core.
+    """
     X_WS = config.pose()
+    size = [config.visual_size[0], config.visual_size[1], 2.0 * config.slab_thickness]
+    X_SBox = RigidTransform([0.0, 0.0, -config.slab_thickness])
     props = ProximityProperties()
-    AddCompliantHydroelasticPropertiesForHalfSpace(config.slab_thickness,
-                                                   config.hydroelastic_modulus, props)
+    AddCompliantHydroelasticProperties(config.slab_thickness, config.hydroelastic_modulus, props)
     AddContactMaterial(dissipation=config.hunt_crossley_dissipation,
                        friction=CoulombFriction(config.friction, config.friction),
                        properties=props)
     world = plant.world_body()
-    # Drake warns that rigid half spaces take no part in *deformable* contact; this project
-    # has no deformable bodies, so that one warning is silenced while registering.
-    drake_logger = logging.getLogger("drake")
-    level = drake_logger.level
-    drake_logger.setLevel(logging.ERROR)
-    try:
-        plant.RegisterCollisionGeometry(world, X_WS, HalfSpace(), "surface_collision", props)
-    finally:
-        drake_logger.setLevel(level)
-    size = config.visual_size
-    X_SBox = RigidTransform([0.0, 0.0, -size[2] / 2])
+    plant.RegisterCollisionGeometry(world, X_WS @ X_SBox, Box(*size), "surface_collision", props)
     plant.RegisterVisualGeometry(world, X_WS @ X_SBox, Box(*size), "surface_visual",
                                  np.array([0.3, 0.6, 0.9, 0.6]))

@@ -18,7 +18,6 @@ where the surface is.
   force is negative) are then both consistent with a frictionless push along the normal.
 """
 
-from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field

@@ -18,7 +18,6 @@ external wrench on the tool, at the tool point, in the world frame, in the sign 
 CONTRIBUTING.md (force ON the tool).
 """
 
-from __future__ import annotations
 
 from dataclasses import dataclass, field
 

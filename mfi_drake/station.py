@@ -13,7 +13,6 @@ Exported ports (``MakeStation(config)``):
   ``query_object`` (abstract, for analysis and visualisation).
 """
 
-from __future__ import annotations
 
 from dataclasses import dataclass, field
 

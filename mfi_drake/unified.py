@@ -1,0 +1,89 @@
+"""The paper's unified controller, wired: c1 (with trajectory adaptation) and c2 (without).
+
+c1 (DIGEST sections 4-8): RLS environment estimator (10-14) -> MPC replanner (15-16) ->
+time-varying target model (17) -> dynamic compensator z (19, 23) -> robust model-reaching
+torque law (20, 25-27, 30). c2 is the same without replanning: ``x_r = x_d``, ``F_r = F_d``
+(the estimator still drives the target-model switch, as in the paper).
+
+Subsystems are named ``estimator``, ``replanner`` (c1 only), ``target_model``,
+``compensator`` and ``controller``.
+"""
+
+from __future__ import annotations
+
+from pydrake.systems.framework import Diagram, DiagramBuilder, OutputPort
+
+from mfi_drake.compensator import DynamicCompensator
+from mfi_drake.estimation import RlsEnvironmentEstimator
+from mfi_drake.model_reaching import RobustModelReachingController
+from mfi_drake.replanning import TrajectoryReplanner
+from mfi_drake.target_model import TargetModelScheduler
+
+TARGET_MODEL_PORTS = ("Md", "Dd", "Kd", "Kf")
+
+
+def AddUnifiedController(builder: DiagramBuilder, station: Diagram, desired, trajectory,
+                         config, replan: bool = True) -> dict[str, OutputPort]:
+    """Adds c1 (``replan=True``) or c2 between ``station`` and ``desired``; returns log ports."""
+    estimator = builder.AddNamedSystem("estimator", RlsEnvironmentEstimator(config.estimator))
+    for name in ("tool_position", "tool_velocity", "F_ext"):
+        builder.Connect(station.GetOutputPort(name), estimator.GetInputPort(name))
+
+    if replan:
+        replanner = builder.AddNamedSystem(
+            "replanner", TrajectoryReplanner(config.replanner, trajectory))
+        for name in ("tool_position", "tool_velocity"):
+            builder.Connect(station.GetOutputPort(name), replanner.GetInputPort(name))
+        for name in ("Ke_hat", "De_hat", "xe_hat"):
+            builder.Connect(estimator.GetOutputPort(name), replanner.GetInputPort(name))
+        reference = {name: replanner.GetOutputPort(name)
+                     for name in ("x_r", "xd_r", "xdd_r", "F_r")}
+    else:
+        reference = {"x_r": desired.GetOutputPort("x_d"), "xd_r": desired.GetOutputPort("xd_d"),
+                     "xdd_r": desired.GetOutputPort("xdd_d"), "F_r": desired.GetOutputPort("F_d")}
+
+    target_model = builder.AddNamedSystem("target_model",
+                                          TargetModelScheduler(config.target_model))
+    builder.Connect(estimator.GetOutputPort("Ke_hat"), target_model.GetInputPort("Ke_hat"))
+    builder.Connect(estimator.GetOutputPort("in_contact"), target_model.GetInputPort("in_contact"))
+
+    controller = builder.AddNamedSystem(
+        "controller", RobustModelReachingController(config.model_reaching,
+                                                    q0=config.scenario.q0,
+                                                    rpy_d=config.scenario.rpy_d))
+    builder.Connect(station.GetOutputPort("state"), controller.GetInputPort("state"))
+    for name in ("F_ext", "M_ext"):
+        builder.Connect(station.GetOutputPort(name), controller.GetInputPort(name))
+    for name, port in reference.items():
+        builder.Connect(port, controller.GetInputPort(name))
+
+    compensator = builder.AddNamedSystem("compensator", DynamicCompensator(config.compensator))
+    for name in ("e_pr", "e_pr_dot", "e_fr"):
+        builder.Connect(controller.GetOutputPort(name), compensator.GetInputPort(name))
+    for name in TARGET_MODEL_PORTS:
+        builder.Connect(target_model.GetOutputPort(name), compensator.GetInputPort(name))
+    for name in ("z", "z_dot"):
+        builder.Connect(compensator.GetOutputPort(name), controller.GetInputPort(name))
+    builder.Connect(controller.GetOutputPort("tau"), station.GetInputPort("actuation"))
+
+    ports = {"tau": controller.GetOutputPort("tau"), "s": controller.GetOutputPort("s"),
+             "z": compensator.GetOutputPort("z"), "x_r": reference["x_r"],
+             "F_r": reference["F_r"]}
+    for name in ("Ke_hat", "De_hat", "xe_hat", "in_contact"):
+        ports[name] = estimator.GetOutputPort(name)
+    for name in TARGET_MODEL_PORTS:
+        ports[name] = target_model.GetOutputPort(name)
+    return ports
+
+
+def AddC1(builder, station, desired, trajectory, config) -> dict[str, OutputPort]:
+    """c1: the proposed method."""
+    return AddUnifiedController(builder, station, desired, trajectory, config, replan=True)
+
+
+def AddC2(builder, station, desired, trajectory, config) -> dict[str, OutputPort]:
+    """c2: c1 without trajectory adaptation (x_r = x_d, F_r = F_d)."""
+    return AddUnifiedController(builder, station, desired, trajectory, config, replan=False)
+
+
+BUILDERS = {"c1": AddC1, "c2": AddC2}

@@ -1,0 +1,149 @@
+"""Station: structure, gravity hold, the F/T sensor, contact truth and the probe."""
+
+import numpy as np
+import pytest
+from pydrake.common import RandomGenerator
+from pydrake.multibody.math import SpatialForce
+from pydrake.multibody.plant import ExternallyAppliedSpatialForce
+from pydrake.multibody.tree import JacobianWrtVariable
+from pydrake.systems.analysis import Simulator
+
+from mfi_drake import panda
+from mfi_drake.environment import SurfaceConfig
+from mfi_drake.errors import ConfigError
+from mfi_drake.probe import effective_stiffness
+from mfi_drake.scenarios import make_scenario
+from mfi_drake.sensor import SensorConfig
+from mfi_drake.station import MakeStation, StationConfig, station_plant
+
+FAR_SURFACE = SurfaceConfig(point=[0.3, 0.0, 0.0])  # well below the tool
+
+
+def make_station(**sensor):
+    config = StationConfig(surface=FAR_SURFACE, sensor=SensorConfig(**sensor))
+    station = MakeStation(config)
+    plant = station_plant(station)
+    context = station.CreateDefaultContext()
+    plant_context = plant.GetMyMutableContextFromRoot(context)
+    plant.SetPositions(plant_context, panda.Q_HOME)
+    return station, plant, context, plant_context
+
+
+def test_ports():
+    station, _, _, _ = make_station()
+    assert station.GetInputPort("actuation").size() == 7
+    sizes = {"state": 14, "tool_position": 3, "tool_velocity": 3, "tool_angular_velocity": 3,
+             "F_ext": 3, "M_ext": 3, "F_true": 3}
+    for name, size in sizes.items():
+        assert station.GetOutputPort(name).size() == size
+    station.GetOutputPort("contact_results")
+    station.GetOutputPort("query_object")
+    assert station.GetSubsystemByName("plant").time_step() == pytest.approx(0.001)
+
+
+def hold_torque(plant, plant_context, force_W=np.zeros(3)):
+    tip = plant.GetFrameByName(panda.TOOL_TIP_FRAME)
+    J = plant.CalcJacobianTranslationalVelocity(plant_context, JacobianWrtVariable.kV, tip,
+                                                np.zeros(3), plant.world_frame(),
+                                                plant.world_frame())
+    return -plant.CalcGravityGeneralizedForces(plant_context) - J.T @ force_W
+
+
+def test_gravity_compensated_hold_keeps_the_arm_still():
+    station, plant, context, plant_context = make_station()
+    station.GetInputPort("actuation").FixValue(context, hold_torque(plant, plant_context))
+    Simulator(station, context).AdvanceTo(1.0)
+    np.testing.assert_allclose(plant.GetPositions(plant_context), panda.Q_HOME, atol=1e-8)
+    np.testing.assert_allclose(plant.GetVelocities(plant_context), 0.0, atol=1e-8)
+
+
+def test_sensor_reads_zero_on_a_free_tool_after_gravity_compensation():
+    station, plant, context, plant_context = make_station(noise_force=0.0, noise_torque=0.0)
+    station.GetInputPort("actuation").FixValue(context, hold_torque(plant, plant_context))
+    Simulator(station, context).AdvanceTo(0.05)
+    np.testing.assert_allclose(station.GetOutputPort("F_ext").Eval(context), 0.0, atol=1e-9)
+    np.testing.assert_allclose(station.GetOutputPort("M_ext").Eval(context), 0.0, atol=1e-9)
+
+
+def test_sensor_without_gravity_compensation_reads_the_tool_weight():
+    station, plant, context, plant_context = make_station(noise_force=0.0, noise_torque=0.0,
+                                                         gravity_compensation=False)
+    station.GetInputPort("actuation").FixValue(context, hold_torque(plant, plant_context))
+    Simulator(station, context).AdvanceTo(0.05)
+    mass, _ = panda.tool_mass_properties(plant)
+    np.testing.assert_allclose(station.GetOutputPort("F_ext").Eval(context),
+                               [0.0, 0.0, -9.81 * mass], atol=1e-9)
+
+
+def test_sensor_reads_a_known_applied_force():
+    station, plant, context, plant_context = make_station(noise_force=0.0, noise_torque=0.0)
+    force = np.array([1.5, -2.0, 7.0])
+    applied = ExternallyAppliedSpatialForce()
+    applied.body_index = plant.GetBodyByName(panda.TOOL_BODY).index()
+    applied.p_BoBq_B = panda.P_TOOL_TIP
+    applied.F_Bq_W = SpatialForce(np.zeros(3), force)
+    plant.get_applied_spatial_force_input_port().FixValue(plant_context, [applied])
+    station.GetInputPort("actuation").FixValue(context, hold_torque(plant, plant_context, force))
+    Simulator(station, context).AdvanceTo(0.1)
+    np.testing.assert_allclose(station.GetOutputPort("F_ext").Eval(context), force, atol=1e-8)
+    # Applied at the tool point: no moment about it.
+    np.testing.assert_allclose(station.GetOutputPort("M_ext").Eval(context), 0.0, atol=1e-8)
+
+
+def test_sensor_noise_is_bounded_seeded_and_reproducible():
+    def samples(seed):
+        station, plant, context, plant_context = make_station(noise_force=0.2)
+        station.SetRandomContext(context, RandomGenerator(seed))
+        plant.SetPositions(plant_context, panda.Q_HOME)
+        station.GetInputPort("actuation").FixValue(context, hold_torque(plant, plant_context))
+        simulator = Simulator(station, context)
+        out = []
+        for k in range(1, 200):
+            simulator.AdvanceTo(k * 0.001)
+            out.append(station.GetOutputPort("F_ext").Eval(context).copy())
+        return np.array(out)
+    a, b, c = samples(1), samples(1), samples(2)
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, c)
+    assert np.max(np.abs(a)) <= 0.2 + 1e-9
+    assert np.std(a) > 0.05  # noise is really there (uniform on +-0.2: std 0.115)
+
+
+def test_sensor_bias_and_filter_validation():
+    with pytest.raises(ConfigError, match="sensor.noise_distribution"):
+        SensorConfig(noise_distribution="pink").validate("sensor")
+    with pytest.raises(ConfigError, match="sensor.cutoff_frequency"):
+        SensorConfig(cutoff_frequency=900.0).validate("sensor")
+    with pytest.raises(ConfigError, match="station.surface.normal"):
+        StationConfig(surface=SurfaceConfig(normal=[0, 0, 0])).validate("station")
+
+
+@pytest.mark.slow
+def test_contact_truth_and_sensor_agree_in_contact():
+    config = make_scenario("case1").station
+    config.sensor = SensorConfig(noise_force=0.0, noise_torque=0.0)
+    station = MakeStation(config)
+    plant = station_plant(station)
+    context = station.CreateDefaultContext()
+    plant_context = plant.GetMyMutableContextFromRoot(context)
+    plant.SetPositions(plant_context, panda.Q_HOME)
+    # Press the tool with 8 N onto the surface, 6 cm below: let it fall onto it under a
+    # constant downward push and damping-free hold torques.
+    push = np.array([0.0, 0.0, -8.0])
+    station.GetInputPort("actuation").FixValue(context, hold_torque(plant, plant_context, -push))
+    simulator = Simulator(station, context)
+    simulator.AdvanceTo(0.6)
+    F_true = station.GetOutputPort("F_true").Eval(context)
+    F_ext = station.GetOutputPort("F_ext").Eval(context)
+    assert F_true[2] > 1.0
+    np.testing.assert_allclose(F_ext, F_true, atol=0.5)
+
+
+def test_probe_case2_is_at_least_five_times_stiffer_than_case1():
+    k = {}
+    for name in ("case1", "case2"):
+        s = make_scenario(name)
+        k[name] = effective_stiffness(s.station.surface, s.station.tool_contact,
+                                      s.operating_force, use_cache=False)["stiffness"]
+    assert k["case1"] > 500.0
+    assert k["case2"] > 5.0 * k["case1"]
