@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydrake.math import RotationMatrix
 from pydrake.multibody.tree import JacobianWrtVariable
-from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.systems.framework import LeafSystem
 
 from mfi_drake import panda
 from mfi_drake.errors import check_diagonal, check_positive, check_vector, require

@@ -73,7 +73,8 @@ def _cmd_simulate(args) -> int:
     if args.meshcat_html:
         from pydrake.geometry import Meshcat
         meshcat = Meshcat()
-    _, run = run_simulation(config, out, progress=_progress_bar(f"{args.scenario}/{args.controller}"),
+    progress = _progress_bar(f"{args.scenario}/{args.controller}")
+    _, run = run_simulation(config, out, progress=progress,
                             meshcat=meshcat)
     print(f"{run['status']}: {run['simulated_time']:.3f} s simulated in "
           f"{run['wall_time']:.1f} s wall; wrote {out}/run.npz and {out}/run.json")

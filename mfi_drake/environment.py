@@ -1,7 +1,8 @@
 """Contact environments: a compliant hydroelastic surface and the rigid hydroelastic tool tip.
 
 The surface is a compliant hydroelastic box whose top face is the surface, rotated so that
-its outward normal is ``normal`` (pressure = E * depth / slab thickness near the top face). The tool tip is a rigid hydroelastic sphere whose tessellation is set by
+its outward normal is ``normal`` (pressure = E * depth / slab thickness near the top face).
+The tool tip is a rigid hydroelastic sphere whose tessellation is set by
 ``tip_resolution_hint``. Against a sphere of radius r the normal force grows like
 ``F = pi r E delta^2 / h`` (delta the penetration, h the slab thickness), so the effective
 stiffness around an operating force is measured by a quasi-static probe

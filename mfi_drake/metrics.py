@@ -51,7 +51,7 @@ def rms(values: np.ndarray) -> float:
 
 
 def settling_time(t: np.ndarray, error: np.ndarray, band: float, start_index: int) -> float:
-    """Time from ``t[start_index]`` until |error| stays within ``band`` to the end (NaN if never)."""
+    """Time from ``t[start_index]`` until |error| stays within ``band`` (NaN if never)."""
     outside = np.flatnonzero(np.abs(error[start_index:]) > band)
     if outside.size == 0:
         return 0.0

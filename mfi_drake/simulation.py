@@ -133,7 +133,7 @@ def run_simulation(config: RunConfig, out_dir: Path | None = None, progress=None
             simulator.AdvanceTo(min(k * chunk, duration))
             if progress is not None:
                 progress(context.get_time(), duration)
-    except Exception as exc:  # noqa: BLE001 - a failed run still writes its log
+    except Exception as exc:
         status, error = "failed", f"{type(exc).__name__}: {exc}"
     log = collect_log(handles, context)
     surface = config.scenario.station.surface

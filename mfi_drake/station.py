@@ -146,7 +146,7 @@ class ContactForceOnTool(LeafSystem):
 
 
 def AddStationPlant(builder: DiagramBuilder, config: StationConfig):
-    """Adds the plant, scene graph, Panda, surface and tool contact; returns (plant, scene_graph)."""
+    """Adds plant, scene graph, Panda, surface and tool contact; returns (plant, scene_graph)."""
     plant, scene_graph = AddMultibodyPlant(
         MultibodyPlantConfig(
             time_step=config.plant.time_step,
@@ -202,7 +202,8 @@ def MakeStation(config: StationConfig) -> Diagram:
     if config.plant.joint_friction:
         friction = builder.AddNamedSystem("joint_friction", JointFriction(plant.num_positions()))
         builder.Connect(plant.get_state_output_port(instance), friction.GetInputPort("state"))
-        builder.Connect(friction.get_output_port(0), plant.get_applied_generalized_force_input_port())
+        builder.Connect(friction.get_output_port(0),
+                        plant.get_applied_generalized_force_input_port())
 
     builder.ExportInput(plant.get_actuation_input_port(instance), "actuation")
     builder.ExportOutput(plant.get_state_output_port(instance), "state")

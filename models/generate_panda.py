@@ -105,7 +105,8 @@ def make_urdf(inertials: str) -> str:
     sensor_inertia = (ixx, 0, 0, ixx, 0, m * r**2 / 2)
     out.append(_link("ft_sensor", _inertial(m, (0, 0, h / 2), sensor_inertia),
                      [_cylinder_visual((0, 0, h / 2), (0, 0, 0), r, h, "black")]))
-    out.append('  <joint name="ft_sensor_mount" type="fixed">\n    <origin xyz="0 0 0" rpy="0 0 0"/>\n'
+    out.append('  <joint name="ft_sensor_mount" type="fixed">\n'
+               '    <origin xyz="0 0 0" rpy="0 0 0"/>\n'
                '    <parent link="panda_link8"/>\n    <child link="ft_sensor"/>\n  </joint>\n')
     # Tool: rod + spherical tip; frame at the sensor's measuring face, z along the rod.
     L, rr, rt = D.ROD_LENGTH, D.ROD_RADIUS, D.TIP_RADIUS

@@ -41,11 +41,12 @@ def test_ports():
     assert station.GetSubsystemByName("plant").time_step() == pytest.approx(0.001)
 
 
-def hold_torque(plant, plant_context, force_W=np.zeros(3)):
+def hold_torque(plant, plant_context, force_W=None):
     tip = plant.GetFrameByName(panda.TOOL_TIP_FRAME)
     J = plant.CalcJacobianTranslationalVelocity(plant_context, JacobianWrtVariable.kV, tip,
                                                 np.zeros(3), plant.world_frame(),
                                                 plant.world_frame())
+    force_W = np.zeros(3) if force_W is None else force_W
     return -plant.CalcGravityGeneralizedForces(plant_context) - J.T @ force_W
 
 
