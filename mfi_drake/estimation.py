@@ -23,7 +23,7 @@ which, by the matrix-inversion lemma, is::
 
     eps_k   = F_e,k - phi_k^T theta_{k-1}                             (a-priori error, (13))
     s_k     = mu1 / mu2 + phi_k^T Gamma_{k-1} phi_k
-    theta_k = theta_{k-1} + Gamma_{k-1} phi_k eps_k / s_k             (= theta + mu2 Gamma_k phi eps)
+    theta_k = theta_{k-1} + Gamma_{k-1} phi_k eps_k / s_k      (= theta + mu2 Gamma_k phi eps)
     Gamma_k = (Gamma_{k-1} - Gamma_{k-1} phi_k phi_k^T Gamma_{k-1} / s_k) / mu1
 
 ``theta_k`` is then the exact minimiser of the performance index (12) with the weighting
@@ -249,7 +249,13 @@ def _rls_step_packed(t0, t1, t2, a, b, c, d, e, f, p0, p1, p2, y, mu1, mu2, rho_
     g1 = d * p0 + b * p1 + f * p2
     g2 = e * p0 + f * p1 + c * p2
     quad = p0 * g0 + p1 * g1 + p2 * g2
-    frozen = lambda_max_sym3(a, b, c, d, e, f) >= rho_M
+    # max(diag) <= lambda_max <= trace for a PSD matrix: the closed form only near the bound.
+    if a + b + c < rho_M:
+        frozen = False
+    elif a >= rho_M or b >= rho_M or c >= rho_M:
+        frozen = True
+    else:
+        frozen = lambda_max_sym3(a, b, c, d, e, f) >= rho_M
     if frozen:
         k = eps / (1.0 / mu2 + quad)
         return t0 + g0 * k, t1 + g1 * k, t2 + g2 * k, a, b, c, d, e, f, eps, True
@@ -294,8 +300,8 @@ def xe_from_offset(x_latch: float, Ke: float, b: float, correction_max: float) -
 
 
 # ---------------------------------------------------------------------------------------------
-# State layout: one discrete-state vector, field-major (field * num_axes + axis) per-axis
-# fields, then global fields.
+# State layout: one discrete-state vector; axis-major per-axis blocks of _NUM_AXIS_FIELDS
+# (axis * _NUM_AXIS_FIELDS + field), then the global fields.
 
 _TH_K, _TH_D, _TH_B = 0, 1, 2                       # theta = [K_e, D_e, b]
 _G_KK, _G_DD, _G_BB, _G_KD, _G_KB, _G_DB = 3, 4, 5, 6, 7, 8  # packed symmetric Gamma
@@ -343,6 +349,7 @@ class RlsEnvironmentEstimator(LeafSystem):
         self._n = num_axes
         self._num_states = _NUM_AXIS_FIELDS * num_axes + _NUM_GLOBAL_FIELDS
         self._global = _NUM_AXIS_FIELDS * num_axes
+        self._offsets = tuple(_NUM_AXIS_FIELDS * i for i in range(num_axes))
 
         self._position_port = self.DeclareVectorInputPort("tool_position", num_axes)
         self._velocity_port = self.DeclareVectorInputPort("tool_velocity", num_axes)
@@ -363,18 +370,12 @@ class RlsEnvironmentEstimator(LeafSystem):
 
     # -- state ------------------------------------------------------------------------------
 
-    def _idx(self, field_id: int, axis: int) -> int:
-        return field_id * self._n + axis
-
     def _initial_state(self) -> np.ndarray:
-        cfg, n = self._config, self._n
-        x = np.zeros(self._num_states)
-        x[_TH_K * n:(_TH_K + 1) * n] = cfg.Ke_prior
-        x[_TH_D * n:(_TH_D + 1) * n] = cfg.De_prior
-        x[_G_KK * n:(_G_KK + 1) * n] = cfg.Gamma0[0]
-        x[_G_DD * n:(_G_DD + 1) * n] = cfg.Gamma0[1]
-        x[_G_BB * n:(_G_BB + 1) * n] = cfg.Gamma0_offset
-        return x
+        cfg = self._config
+        block = np.zeros(_NUM_AXIS_FIELDS)
+        block[[_TH_K, _TH_D, _TH_B]] = [cfg.Ke_prior, cfg.De_prior, 0.0]
+        block[[_G_KK, _G_DD, _G_BB]] = [cfg.Gamma0[0], cfg.Gamma0[1], cfg.Gamma0_offset]
+        return np.concatenate([np.tile(block, self._n), np.zeros(_NUM_GLOBAL_FIELDS)])
 
     def _state(self, context: Context) -> np.ndarray:
         return context.get_discrete_state(self._state_index).get_value()
@@ -382,19 +383,18 @@ class RlsEnvironmentEstimator(LeafSystem):
     # -- the periodic update ----------------------------------------------------------------
 
     def _update(self, context: Context, discrete_state) -> None:
-        position = self._position_port.Eval(context)
-        velocity = self._velocity_port.Eval(context)
-        F_ext = self._force_port.Eval(context)
+        x = self._position_port.Eval(context).tolist()
+        v = self._velocity_port.Eval(context).tolist()
+        F_e = [-f for f in self._force_port.Eval(context).tolist()]
         s = self._state(context).tolist()
         g = self._global
-        if not (np.all(np.isfinite(position)) and np.all(np.isfinite(velocity))
-                and np.all(np.isfinite(F_ext))):
+        # One sum catches any NaN or inf (and absurd values overflowing to inf).
+        if not math.isfinite(sum(x) + sum(v) + sum(F_e)):
             s[g + _NAN_EVENTS] += 1.0
-            discrete_state.get_mutable_vector(self._state_index).set_value(s)
+            discrete_state.get_mutable_vector(self._state_index).set_value(np.array(s, dtype=float))
             return
-        cfg, n = self._config, self._n
-        x, v, F_e = position.tolist(), velocity.tolist(), (-F_ext).tolist()
-        force_norm = math.sqrt(sum(f * f for f in F_e))
+        cfg = self._config
+        force_norm = math.hypot(*F_e)
         was_in_contact = s[g + _IN_CONTACT] > 0.5
         in_contact, count_on, count_off = contact_detector_step(
             was_in_contact, int(s[g + _COUNT_ON]), int(s[g + _COUNT_OFF]), force_norm,
@@ -412,63 +412,53 @@ class RlsEnvironmentEstimator(LeafSystem):
         s[g + _IN_CONTACT] = 1.0 if in_contact else 0.0
         s[g + _COUNT_ON] = float(count_on)
         s[g + _COUNT_OFF] = float(count_off)
-        for i in range(n):
-            s[_LAST_X * n + i] = x[i]
-        discrete_state.get_mutable_vector(self._state_index).set_value(s)
+        for i, o in enumerate(self._offsets):
+            s[o + _LAST_X] = x[i]
+        discrete_state.get_mutable_vector(self._state_index).set_value(np.array(s, dtype=float))
 
     def _accumulate_latch_window(self, s: list, x: list, v: list, F_e: list, first: bool):
         """Latch window (Remark 4): x_latch = the position at the first sample above
         contact_force_on; sums of x, x', F_e over the window initialise the offset b."""
-        n = self._n
-        for i in range(n):
+        for i, o in enumerate(self._offsets):
             if first:
-                s[_X_LATCH * n + i] = x[i]
-                s[_SUM_X * n + i] = s[_SUM_V * n + i] = s[_SUM_F * n + i] = 0.0
-            s[_SUM_X * n + i] += x[i]
-            s[_SUM_V * n + i] += v[i]
-            s[_SUM_F * n + i] += F_e[i]
+                s[o + _X_LATCH] = x[i]
+                s[o + _SUM_X] = s[o + _SUM_V] = s[o + _SUM_F] = 0.0
+            s[o + _SUM_X] += x[i]
+            s[o + _SUM_V] += v[i]
+            s[o + _SUM_F] += F_e[i]
 
     def _latch(self, s: list) -> None:
         """Contact made: b from the window means (``b0 = F_e - D^ x' - K^ (x - x_latch)``,
         the current, warm-started K^ and D^), Gamma reset to Gamma(0)."""
-        cfg, n = self._config, self._n
+        cfg = self._config
         count = float(cfg.contact_samples_on)
-        for i in range(n):
-            mean_x = s[_SUM_X * n + i] / count
-            mean_v = s[_SUM_V * n + i] / count
-            mean_F = s[_SUM_F * n + i] / count
+        for o in self._offsets:
+            mean_x, mean_v, mean_F = (s[o + k] / count for k in (_SUM_X, _SUM_V, _SUM_F))
             if cfg.Gamma0_offset > 0.0:
-                s[_TH_B * n + i] = (mean_F - s[_TH_D * n + i] * mean_v
-                                    - s[_TH_K * n + i] * (mean_x - s[_X_LATCH * n + i]))
+                s[o + _TH_B] = (mean_F - s[o + _TH_D] * mean_v
+                                - s[o + _TH_K] * (mean_x - s[o + _X_LATCH]))
             else:
-                s[_TH_B * n + i] = 0.0
-            s[_G_KK * n + i] = cfg.Gamma0[0]
-            s[_G_DD * n + i] = cfg.Gamma0[1]
-            s[_G_BB * n + i] = cfg.Gamma0_offset
-            s[_G_KD * n + i] = s[_G_KB * n + i] = s[_G_DB * n + i] = 0.0
+                s[o + _TH_B] = 0.0
+            s[o + _G_KK:o + _G_DB + 1] = [cfg.Gamma0[0], cfg.Gamma0[1], cfg.Gamma0_offset,
+                                          0.0, 0.0, 0.0]
 
     def _rls_all_axes(self, s: list, x: list, v: list, F_e: list) -> None:
         """One step of (13) per axis with phi = [x - x_latch, x', 1] (module docstring)."""
-        cfg, n = self._config, self._n
-        for i in range(n):
-            out = _rls_step_packed(
-                s[_TH_K * n + i], s[_TH_D * n + i], s[_TH_B * n + i],
-                s[_G_KK * n + i], s[_G_DD * n + i], s[_G_BB * n + i],
-                s[_G_KD * n + i], s[_G_KB * n + i], s[_G_DB * n + i],
-                x[i] - s[_X_LATCH * n + i], v[i], 1.0, F_e[i], cfg.mu1, cfg.mu2, cfg.rho_M)
+        mu1, mu2, rho_M = self._config.mu1, self._config.mu2, self._config.rho_M
+        for i, o in enumerate(self._offsets):
+            out = _rls_step_packed(*s[o:o + 9], x[i] - s[o + _X_LATCH], v[i], 1.0, F_e[i],
+                                   mu1, mu2, rho_M)
             if not (out[3] >= 0.0 and out[4] >= 0.0 and out[5] >= 0.0
-                    and all(map(math.isfinite, out[:9]))):
+                    and math.isfinite(sum(out[:9]))):
                 continue  # numerical breakdown (never seen): hold this axis' estimate
-            for k, field_id in enumerate((_TH_K, _TH_D, _TH_B, _G_KK, _G_DD, _G_BB,
-                                          _G_KD, _G_KB, _G_DB)):
-                s[field_id * n + i] = out[k]
+            s[o:o + 9] = out[:9]
             if out[10]:
-                s[_FREEZE * n + i] += 1.0
+                s[o + _FREEZE] += 1.0
 
     # -- outputs ----------------------------------------------------------------------------
 
     def _axis_field(self, state: np.ndarray, field_id: int) -> np.ndarray:
-        return state[field_id * self._n:(field_id + 1) * self._n]
+        return state[field_id:self._global:_NUM_AXIS_FIELDS]
 
     def _in_contact(self, state: np.ndarray) -> bool:
         return bool(state[self._global + _IN_CONTACT] > 0.5)
