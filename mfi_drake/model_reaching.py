@@ -50,7 +50,6 @@ Choices the paper leaves open (physically consistent readings):
   ``orientation_reference = "initial"``, latches ``R_d`` from the initial pose.
 """
 
-from __future__ import annotations
 
 from dataclasses import dataclass, field
 
@@ -401,6 +400,8 @@ class RobustModelReachingController(LeafSystem):
         c = self._config
         plant, sc = self._plant, self._scratch
         x = self._state_port.Eval(context)
+        if not np.all(np.isfinite(x)):
+            return np.full(7, np.nan)
         q, v = x[:7], x[7:]
         e_pr = self._e_pr_port.Eval(context)
         e_pr_dot = self._e_pr_dot_port.Eval(context)
@@ -463,7 +464,10 @@ class RobustModelReachingController(LeafSystem):
     # -- events --------------------------------------------------------------------------------
     def _update(self, context, discrete_state):
         tau_previous = context.get_discrete_state(self._tau_index).get_value()
-        tau = self.compute_torque(context)
+        try:
+            tau = self.compute_torque(context)
+        except (np.linalg.LinAlgError, RuntimeError, ValueError):
+            tau = np.full(7, np.nan)
         if not np.all(np.isfinite(tau)):
             count = context.get_discrete_state(self._status_index).GetAtIndex(0)
             discrete_state.get_mutable_vector(self._status_index).SetAtIndex(0, count + 1.0)

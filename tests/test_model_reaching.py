@@ -1,0 +1,341 @@
+"""RobustModelReachingController (eqs. 20, 26, 27, 30, Theorem 2): structure, one step against a
+hand computation, safety limits, free-space closed loop on the exact model."""
+
+import numpy as np
+import pytest
+from pydrake.math import RollPitchYaw, RotationMatrix
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import JacobianWrtVariable
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
+
+from mfi_drake import panda
+from mfi_drake.compensator import DynamicCompensator
+from mfi_drake.errors import ConfigError
+from mfi_drake.model_reaching import (
+    ModelReachingConfig,
+    RobustModelReachingController,
+    apply_torque_limits,
+    damped_pseudo_inverse,
+    rotation_error,
+)
+from mfi_drake.target_model import TargetModelScheduler
+
+INPUTS = [("state", 14), ("x_r", 3), ("xd_r", 3), ("xdd_r", 3), ("F_r", 3), ("F_ext", 3),
+          ("M_ext", 3), ("z", 6), ("z_dot", 6)]
+OUTPUTS = [("tau", 7), ("e_pr", 6), ("e_pr_dot", 6), ("e_fr", 6), ("s", 6)]
+Q_TEST = panda.Q_HOME + np.array([0.05, -0.1, 0.08, 0.1, -0.05, 0.1, 0.2])
+V_TEST = np.array([0.1, -0.2, 0.15, 0.1, -0.3, 0.2, 0.25])
+
+
+@pytest.fixture(scope="module")
+def exact_controller():
+    config = ModelReachingConfig(controller_model="G", friction_compensation=True)
+    return RobustModelReachingController(config)
+
+
+def _jacobian(plant, context, frame):
+    J = plant.CalcJacobianSpatialVelocity(context, JacobianWrtVariable.kV, frame, np.zeros(3),
+                                          plant.world_frame(), plant.world_frame())
+    return np.vstack([J[3:], J[:3]])
+
+
+def _inputs(p_WT):
+    rng = np.random.default_rng(7)
+    return dict(state=np.concatenate([Q_TEST, V_TEST]), x_r=p_WT + [0.01, -0.02, 0.015],
+                xd_r=[0.05, 0.0, -0.02], xdd_r=[0.3, 0.1, -0.2], F_r=[0.0, 0.0, 5.0],
+                F_ext=[1.0, -2.0, 8.0], M_ext=[0.1, -0.05, 0.02], z=0.01 * rng.normal(size=6),
+                z_dot=0.1 * rng.normal(size=6))
+
+
+def _fix_all(controller, context, values):
+    for name, value in values.items():
+        controller.GetInputPort(name).FixValue(context, np.asarray(value, float))
+
+
+def _expected_torque(config, inputs):
+    """Eq. (30) by hand on a fresh "G" plant: Christoffel C from finite differences of M, J'
+    from central differences of J, the plain pseudo-inverse (non-singular pose)."""
+    plant = panda.MakeControllerPlant("G")
+    context = plant.CreateDefaultContext()
+    frame = plant.GetFrameByName(panda.TOOL_TIP_FRAME)
+    q, v = Q_TEST, V_TEST
+    plant.SetPositionsAndVelocities(context, np.concatenate([q, v]))
+    X_WT = frame.CalcPoseInWorld(context)
+    J = _jacobian(plant, context, frame)
+    R_d = RollPitchYaw(np.pi, 0.0, config.tool_down_yaw).ToRotationMatrix()
+    angle_axis = RotationMatrix(X_WT.rotation().matrix() @ R_d.matrix().T).ToAngleAxis()
+    e_pr = np.concatenate([X_WT.translation() - inputs["x_r"],
+                           angle_axis.angle() * angle_axis.axis()])
+    e_pr_dot = J @ v - np.concatenate([inputs["xd_r"], np.zeros(3)])
+    F1, F2, z = np.asarray(config.F1), np.asarray(config.F2), inputs["z"]
+    s = e_pr_dot + F1 * e_pr + F2 * z
+    xd_eq = np.concatenate([inputs["xd_r"], np.zeros(3)]) - F1 * e_pr - F2 * z
+    xdd_eq = np.concatenate([inputs["xdd_r"], np.zeros(3)]) - F1 * e_pr_dot - F2 * inputs["z_dot"]
+    assert np.linalg.svd(J, compute_uv=False).min() > config.sigma_threshold
+    J_pinv = np.linalg.pinv(J)
+    qd_eq = J_pinv @ xd_eq
+
+    h = 1e-6
+    J_plus, J_minus = [], []
+    for sign, store in ((1, J_plus), (-1, J_minus)):
+        plant.SetPositions(context, q + sign * h * v)
+        store.append(_jacobian(plant, context, frame))
+    Jdot = (J_plus[0] - J_minus[0]) / (2 * h)
+    qdd_eq = J_pinv @ (xdd_eq - Jdot @ qd_eq)
+
+    dM = np.zeros((7, 7, 7))  # dM[:, :, k] = dM/dq_k
+    for k in range(7):
+        dq = np.zeros(7)
+        dq[k] = 1e-6
+        plant.SetPositions(context, q + dq)
+        M_plus = plant.CalcMassMatrix(context)
+        plant.SetPositions(context, q - dq)
+        dM[:, :, k] = (M_plus - plant.CalcMassMatrix(context)) / 2e-6
+    Gamma = 0.5 * (dM + dM.transpose(0, 2, 1) - dM.transpose(2, 1, 0))  # Gamma[i, j, k]
+    C = np.einsum("ijk,k->ij", Gamma, v)
+    plant.SetPositionsAndVelocities(context, np.concatenate([q, v]))
+    np.testing.assert_allclose(C @ v, plant.CalcBiasTerm(context), atol=1e-7)  # Christoffel
+    M = plant.CalcMassMatrix(context)
+    G = -plant.CalcGravityGeneralizedForces(context)
+
+    d = min(config.d_max, config.delta_MO * np.linalg.norm(xdd_eq)
+            + config.delta_CO * np.linalg.norm(xd_eq) + config.delta_GO + config.delta_F
+            + config.epsilon)
+    sat = s / max(np.linalg.norm(s), config.boundary_layer)
+    F6 = np.concatenate([inputs["F_ext"], inputs["M_ext"]])
+    tau = (M @ qdd_eq + C @ qd_eq + G + panda.joint_friction_torque(v)
+           - J.T @ (F6 + np.asarray(config.K_s) * s
+                    + d * np.asarray(config.robust_axis_scale) * sat))
+    tau_0 = -np.asarray(config.K_null) * (q - np.asarray(config.q_null)) \
+        - np.asarray(config.D_null) * v
+    tau += (np.eye(7) - J.T @ J_pinv.T) @ tau_0
+    return tau, e_pr, e_pr_dot, s
+
+
+def test_structure(exact_controller):
+    c = exact_controller
+    assert [(c.get_input_port(i).get_name(), c.get_input_port(i).size())
+            for i in range(c.num_input_ports())] == INPUTS
+    assert [(c.get_output_port(i).get_name(), c.get_output_port(i).size())
+            for i in range(c.num_output_ports())] == OUTPUTS
+    context = c.CreateDefaultContext()
+    assert [context.get_discrete_state(i).size()
+            for i in range(context.num_discrete_state_groups())] == [7, 1, 9]
+    assert c.GetUniquePeriodicDiscreteUpdateAttribute().period_sec() == 0.001
+
+    def feeds(inp, out):
+        return c.HasDirectFeedthrough(c.GetInputPort(inp).get_index(),
+                                      c.GetOutputPort(out).get_index())
+
+    for out in ("e_pr", "e_pr_dot", "e_fr", "s"):
+        assert not feeds("z_dot", out)  # no algebraic loop through the compensator
+    for out in ("e_pr", "e_pr_dot", "e_fr"):
+        assert not feeds("z", out)
+    assert feeds("state", "e_pr") and feeds("x_r", "e_pr") and not feeds("F_ext", "e_pr")
+    assert feeds("xd_r", "e_pr_dot") and not feeds("x_r", "e_pr_dot")
+    assert feeds("F_ext", "e_fr") and not feeds("state", "e_fr")
+    assert feeds("z", "s")
+    for name, _ in INPUTS:
+        assert not feeds(name, "tau")
+
+
+def test_one_step_matches_eq30_by_hand(exact_controller):
+    c = exact_controller
+    context = c.CreateDefaultContext()
+    plant = c.plant
+    scratch = plant.CreateDefaultContext()
+    plant.SetPositions(scratch, Q_TEST)
+    p_WT = plant.GetFrameByName(panda.TOOL_TIP_FRAME).CalcPoseInWorld(scratch).translation()
+    inputs = _inputs(p_WT)
+    _fix_all(c, context, inputs)
+    tau, e_pr, e_pr_dot, s = _expected_torque(c._config, inputs)
+    np.testing.assert_allclose(c.GetOutputPort("e_pr").Eval(context), e_pr, atol=1e-12)
+    np.testing.assert_allclose(c.GetOutputPort("e_pr_dot").Eval(context), e_pr_dot, atol=1e-12)
+    np.testing.assert_allclose(c.GetOutputPort("s").Eval(context), s, atol=1e-12)
+    np.testing.assert_allclose(c.GetOutputPort("e_fr").Eval(context),
+                               [1.0, -2.0, 3.0, 0.1, -0.05, 0.02], atol=1e-15)
+    np.testing.assert_allclose(c.compute_torque(context), tau, atol=1e-5)
+    # Through the discrete update, from a previous torque within one rate step.
+    context.SetDiscreteState(0, tau + 0.4)
+    updated = c.EvalUniquePeriodicDiscreteUpdate(context).get_vector(0).get_value()
+    np.testing.assert_allclose(updated, tau, atol=1e-5)
+    assert np.abs(tau).max() > 1.0  # a non-trivial torque
+
+
+def test_torque_rate_and_magnitude_limits(exact_controller):
+    c = exact_controller
+    context = c.CreateDefaultContext()
+    inputs = _inputs(np.zeros(3))
+    inputs["F_ext"] = [3e4, -2e4, 5e4]  # demands torques far beyond the limits
+    inputs["M_ext"] = [2e3, -1e3, 3e3]
+    _fix_all(c, context, inputs)
+    raw = c.compute_torque(context)
+    assert np.all(np.abs(raw) > panda.TAU_MAX)
+    context.SetDiscreteState(0, np.zeros(7))
+    updated = c.EvalUniquePeriodicDiscreteUpdate(context).get_vector(0).get_value()
+    np.testing.assert_allclose(np.abs(updated), 1000.0 * 0.001)  # 1 N m per 1 ms step
+    near_limit = np.sign(raw) * (panda.TAU_MAX - 0.3)
+    context.SetDiscreteState(0, near_limit)
+    updated = c.EvalUniquePeriodicDiscreteUpdate(context).get_vector(0).get_value()
+    np.testing.assert_allclose(updated, np.sign(raw) * panda.TAU_MAX)
+    clipped = apply_torque_limits(np.array([5.0, -5.0, 0.2]), np.zeros(3), np.array([3, 3, 3]),
+                                  1.0)
+    np.testing.assert_array_equal(clipped, [1.0, -1.0, 0.2])
+
+
+@pytest.mark.parametrize("port", ["F_ext", "state", "z_dot"])
+def test_nan_input_holds_previous_torque(exact_controller, port):
+    c = exact_controller
+    context = c.CreateDefaultContext()
+    inputs = _inputs(np.zeros(3))
+    inputs[port] = np.full(len(inputs[port]), np.nan)
+    _fix_all(c, context, inputs)
+    previous = np.linspace(-3.0, 3.0, 7)
+    context.SetDiscreteState(0, previous)
+    update = c.EvalUniquePeriodicDiscreteUpdate(context)
+    np.testing.assert_array_equal(update.get_vector(0).get_value(), previous)
+    assert update.get_vector(1).GetAtIndex(0) == 1.0  # counted
+
+
+def test_rotation_error_and_damped_pseudo_inverse():
+    R_d = RollPitchYaw(np.pi, 0.0, -np.pi / 4).ToRotationMatrix()
+    delta = np.array([0.02, -0.3, 0.1])
+    R = RotationMatrix.MakeXRotation(0.0)  # identity
+    from pydrake.common.eigen_geometry import AngleAxis
+    R = RotationMatrix(AngleAxis(np.linalg.norm(delta), delta / np.linalg.norm(delta))) @ R_d
+    np.testing.assert_allclose(rotation_error(R.matrix(), R_d.matrix()), delta, atol=1e-12)
+    J = np.array([[1.0, 0.0, 0.0], [0.0, 1e-4, 0.0]])
+    J_pinv, lam_sq = damped_pseudo_inverse(J, 0.05, 0.05)
+    assert 0.0 < lam_sq <= 0.05 ** 2
+    assert np.abs(J_pinv).max() < 1.0 / 0.05  # bounded near the singularity (plain: 1e4)
+    J_pinv, lam_sq = damped_pseudo_inverse(np.eye(3)[:2], 0.05, 0.05)
+    assert lam_sq == 0.0
+    np.testing.assert_allclose(J_pinv, np.eye(3)[:, :2])
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("K_s", [15, 15, 15, 15, 15, 0], "positive definite"),
+    ("F2", [10, 10, 0, 10, 10, 10], "non-singular"),
+    ("controller_model", "X", "one of"),
+    ("boundary_layer", -0.1, ">= 0"),
+    ("tau_max", [100, 87, 87, 87, 12, 12, 12], "must not exceed"),
+    ("q_null", [0.0] * 7, "joint limits"),
+    ("orientation_reference", "up", "tool_down"),
+    ("tau_rate_max", 0.0, "> 0"),
+])
+def test_bad_config(field, value, match):
+    with pytest.raises(ConfigError, match=match) as info:
+        ModelReachingConfig(**{field: value}).validate("model_reaching")
+    assert info.value.field == f"model_reaching.{field}"
+
+
+# -- closed loop: free space, the exact model ---------------------------------------------------
+def _simulate(config, x_offset, v0, duration=1.0):
+    builder = DiagramBuilder()
+    plant = builder.AddSystem(MultibodyPlant(time_step=0.001))
+    panda.AddPanda(plant, "G")
+    plant.Finalize()
+    controller = builder.AddSystem(RobustModelReachingController(config))
+    compensator = builder.AddSystem(DynamicCompensator())
+    scheduler = builder.AddSystem(TargetModelScheduler())
+    scratch = plant.CreateDefaultContext()
+    plant.SetPositions(scratch, panda.Q_HOME)
+    x0 = plant.GetFrameByName(panda.TOOL_TIP_FRAME).CalcPoseInWorld(scratch).translation()
+
+    def constant(value, port):
+        source = builder.AddSystem(ConstantVectorSource(np.asarray(value, float)))
+        builder.Connect(source.get_output_port(), port)
+
+    builder.Connect(plant.get_state_output_port(), controller.GetInputPort("state"))
+    builder.Connect(controller.GetOutputPort("tau"), plant.get_actuation_input_port())
+    constant(x0 + x_offset, controller.GetInputPort("x_r"))
+    for name in ("xd_r", "xdd_r", "F_r", "F_ext", "M_ext"):
+        constant(np.zeros(3), controller.GetInputPort(name))
+    for name in ("e_pr", "e_pr_dot", "e_fr"):
+        builder.Connect(controller.GetOutputPort(name), compensator.GetInputPort(name))
+    for name in ("Md", "Dd", "Kd", "Kf"):
+        builder.Connect(scheduler.GetOutputPort(name), compensator.GetInputPort(name))
+    builder.Connect(compensator.GetOutputPort("z"), controller.GetInputPort("z"))
+    builder.Connect(compensator.GetOutputPort("z_dot"), controller.GetInputPort("z_dot"))
+    constant(np.zeros(3), scheduler.GetInputPort("Ke_hat"))
+    constant([0.0], scheduler.GetInputPort("in_contact"))
+    loggers = {}
+    for name, port in (("x", plant.get_state_output_port()), ("s", controller.GetOutputPort("s")),
+                       ("e_pr", controller.GetOutputPort("e_pr")),
+                       ("tau", controller.GetOutputPort("tau"))):
+        loggers[name] = builder.AddSystem(VectorLogSink(port.size(), 0.001))
+        builder.Connect(port, loggers[name].get_input_port())
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    context = simulator.get_mutable_context()
+    plant_context = plant.GetMyMutableContextFromRoot(context)
+    plant.SetPositions(plant_context, panda.Q_HOME)
+    plant.SetVelocities(plant_context, v0)
+    simulator.AdvanceTo(duration)
+    logs = {name: logger.FindLog(context) for name, logger in loggers.items()}
+    assert controller.nonfinite_count(controller.GetMyContextFromRoot(context)) == 0
+    return {name: log.data() for name, log in logs.items()}, logs["x"].sample_times()
+
+
+@pytest.mark.slow
+def test_free_space_step_follows_target_model():
+    """A 2 cm + 2 cm step of x_r from rest: the tool follows the critically damped target model
+    (M_d = 1 kg, K_d = 300 N/m, D_d = 2 sqrt(300) N s/m) and ends within 1 mm."""
+    config = ModelReachingConfig(controller_model="G")
+    offset = np.array([0.02, 0.0, -0.02])
+    data, t = _simulate(config, offset, np.zeros(7))
+    error = np.linalg.norm(data["e_pr"][:3], axis=0)
+    omega = np.sqrt(300.0)
+    model = np.linalg.norm(offset) * (1.0 + omega * t) * np.exp(-omega * t)
+    assert np.max(np.abs(error - model)) < 0.1 * np.linalg.norm(offset)  # 2.8 mm
+    assert error[-1] < 1e-3
+    assert np.max(np.abs(data["e_pr"][3:, -1])) < 2e-3  # orientation held (rad)
+    assert np.linalg.norm(data["s"][:, -1]) < 2e-3
+    assert np.max(np.abs(data["tau"])) < panda.TAU_MAX.max()
+
+
+@pytest.mark.slow
+def test_free_space_reaching_obeys_theorem_2():
+    """From a moving start (|s| ~ 1) V = 1/2 s^T M_O s decays within eq. (29) wherever the law
+    acts unclipped (the torque-rate limit binds for the first ~20 ms) outside the boundary layer,
+    and s reaches ~0."""
+    config = ModelReachingConfig(controller_model="G")
+    v0 = np.array([0.3, -0.2, 0.3, 0.3, -0.3, 0.3, 0.4])
+    data, t = _simulate(config, np.zeros(3), v0)
+    plant = panda.MakeControllerPlant("G")
+    context = plant.CreateDefaultContext()
+    frame = plant.GetFrameByName(panda.TOOL_TIP_FRAME)
+    s = data["s"]
+    V = np.empty(s.shape[1])
+    k_r2 = 0.0
+    for k in range(s.shape[1]):
+        plant.SetPositions(context, data["x"][:7, k])
+        J = _jacobian(plant, context, frame)
+        M_O = np.linalg.inv(J @ np.linalg.solve(plant.CalcMassMatrix(context), J.T))
+        k_r2 = max(k_r2, float(np.linalg.eigvalsh(M_O).max()))
+        V[k] = 0.5 * s[:, k] @ M_O @ s[:, k]
+    assert np.linalg.norm(s[:, 0]) > 0.5
+    assert np.linalg.norm(s[:, -1]) < 2e-3
+
+    rate_limited = np.max(np.abs(np.diff(data["tau"], axis=1)), axis=0) >= 1.0 - 1e-9
+    k0 = int(np.nonzero(rate_limited)[0].max()) + 2  # first sample the law acts unclipped
+    assert t[k0] < 0.05
+    lam = min(config.K_s)
+    eps = config.epsilon * min(config.robust_axis_scale)
+    a, b = 2.0 * lam / k_r2, eps * np.sqrt(2.0 / k_r2)
+    outside = np.linalg.norm(s, axis=0) > config.boundary_layer
+    window = 10
+    checked = 0
+    for k in range(k0, s.shape[1] - window):
+        if not np.all(outside[k:k + window + 1]):
+            continue
+        # Comparison solution of (29): sqrt(V)' <= -a/2 sqrt(V) - b / 2.
+        W0, dt = np.sqrt(V[k]), t[k + window] - t[k]
+        W_bound = (W0 + b / a) * np.exp(-a * dt / 2.0) - b / a
+        assert np.sqrt(V[k + window]) <= W_bound * (1.0 + 1e-6)
+        assert np.all(np.diff(V[k:k + window + 1]) <= 0.0)
+        checked += 1
+    assert checked > 200
+    assert V[-1] < 1e-6 * V[k0]
