@@ -12,7 +12,7 @@ The paper prints (13) in continuous time, ``theta^' = Gamma phi eps``,
 ``Gamma' = mu1 Gamma - mu2 Gamma phi phi^T Gamma``, but the values it uses
 (``mu1 = mu2 = 0.9996`` at ``T_s = 1 ms``) and the admissible ranges it states
 (``0 < mu1 <= 1``, ``0 < mu2 <= 2``) are those of the discrete-time "integral adaptation
-algorithm with time-varying gain" (Landau; Ljung & Soderstrom), whose information form is the
+algorithm with time-varying gain" (Landau et al., Adaptive Control), whose information form is the
 exact discrete analogue of the printed law
 (``d/dt Gamma^-1 = -mu1 Gamma^-1 + mu2 phi phi^T``)::
 
@@ -30,7 +30,7 @@ which, by the matrix-inversion lemma, is::
 ``W(t, tau)^2 = mu2 mu1^((t - tau)/T_s)`` plus the prior ``Gamma(0)``: an exponential memory of
 ``T_s / (1 - mu1) = 2.5 s``. The continuous reading (mu1 = 0.9996 per second) does not converge
 on this problem: with ``Gamma(0) = 1000`` and mm-scale deflections the adaptation rate
-``Gamma |phi|^2`` is about 0.01 1/s (a time constant of minutes). While
+``Gamma |phi|^2`` is about 0.004 1/s (a time constant of minutes). While
 ``lambda_max(Gamma_{k-1}) >= rho_M`` the covariance is frozen (``Gamma' = 0`` of (13)) and the
 parameter update uses the frozen gain in its a-posteriori (implicit) form
 ``theta_k = theta + Gamma phi eps / (1/mu2 + phi^T Gamma phi)``, which is contractive for any
@@ -43,24 +43,31 @@ Latching ``x_e`` and the force offset (Remark 4)
 ------------------------------------------------
 Contact is declared when the force norm exceeds ``contact_force_on`` for
 ``contact_samples_on`` consecutive samples; ``x^_e`` is latched to the tool position at the first
-of them. By then the surface is already penetrated by about ``contact_force_on / K_e``
-(0.33 mm for 1 N on 3000 N/m), and with the paper's two parameters this latch error turns into a
-constant force offset that biases ``K^_e`` (by 15 % on a 2 +- 1 mm deflection, measured on the
-synthetic test signal). The physically consistent fix is to let the RLS identify ``x_e``
-itself: eq. (8) is linear in ``[K_e, D_e, b]`` with ``b = K_e (x_latch - x_e)``, so each axis
-carries a third parameter ``b`` (N) with regressor 1::
+of them. By then the surface is already penetrated (up to ``contact_force_on / K_e``, 0.33 mm
+for 1 N on 3000 N/m, less when the approach is fast), and with the paper's two parameters this
+latch error is a constant force offset that the least-squares fit folds into ``K^_e``: on the
+synthetic test signal (latch 0.1 mm inside, 2 +- 1 mm deflection) ``K^_e`` settles 4.4 % high;
+held at a constant force ``F`` the bias is about ``contact_force_on / F``. The physically
+consistent fix is to let the RLS identify ``x_e`` itself: eq. (8) is linear in
+``[K_e, D_e, b]`` with ``b = K_e (x_latch - x_e)``, so each axis carries a third parameter ``b``
+(N) with regressor 1::
 
     F_e = K_e (x - x_latch) + D_e x' + b,   phi = [x - x_latch, x', 1],   theta = [K_e, D_e, b]
 
 and ``x^_e = x_latch - b^ / K^_e`` is output, so ``K^_e (x - x^_e) + D^_e x' = phi^T theta^``
-exactly (the MPC's constraint (15) sees the fitted model). ``b`` starts at the mean force of the
-latch window (minus the ``D^_e x'`` part) with variance ``Gamma0_offset``.
-``Gamma0_offset = 0`` gives back the paper's two-parameter law exactly (the third row and
-column of ``Gamma`` stay 0, ``b = 0``, ``x^_e = x_latch``). The offset only separates from
-``K_e`` when the deflection varies (Remark 5's excitation argument applies to it as to ``D_e``);
-at constant deflection the split between ``K_e`` and ``b`` is set by the prior, and the small
-``Gamma0_offset`` default attributes the force to ``K_e`` at first contact, so ``K^_e`` rises
-within tens of ms as with the paper's latch.
+exactly (the MPC's constraint (15) sees the fitted model). At the latch ``b`` starts from the
+latch-window means, ``b0 = F_e - D^_e x' - K^_e (x - x_latch)``, with variance
+``Gamma0_offset``. ``Gamma0_offset = 0`` gives back the paper's two-parameter law exactly (the
+third row and column of ``Gamma`` stay 0, ``b = 0``, ``x^_e = x_latch``).
+
+The price is excitation: ``b`` separates from ``K_e`` only through *variations* of the
+deflection (Remark 5's argument, which the paper makes for ``D_e``, applies to ``x_e`` too). At
+constant deflection the split between ``K_e`` and ``b`` is set by the priors (``K^_e`` settles
+at about two thirds of the true stiffness when a 2 mm deflection is held, and rises within tens
+of ms of contact, as with the paper's latch); with a 1 mm, 1.5 Hz variation the prior ``K_e = 0`` of
+``Gamma(0)`` is forgotten at ``mu1^k`` and ``K^_e`` approaches the true value from below
+(test signal: -20 % at 3 s, -6 % at 7 s, -1.3 % at 11 s, while the two-parameter law is within
+5 % from 3 s on but stays 4.4 % high). ``D^_e`` converges within 10 % in about 5 s either way.
 
 Contact, release and re-contact
 -------------------------------
