@@ -111,6 +111,8 @@ __all__ = [
     "lambda_max_sym3",
     "lyapunov_v_theta",
     "rls_step",
+    "xe_from_offset",
+    "AddRlsEnvironmentEstimator",
 ]
 
 
@@ -121,8 +123,8 @@ class RlsConfig:
     Gamma0: list[float] = field(default_factory=lambda: [1000.0, 1000.0])
     """Diagonal of Gamma(0) for [K_e, D_e] on every axis ((N/m)^2, (N s/m)^2 per N^2)."""
     Gamma0_offset: float = 1e-3
-    """Initial variance of the force offset b = K_e (x_latch - x_e) (N^2 per N^2 of weight;
-    0 = the paper's two-parameter law with x_e fixed at the latch)."""
+    """Initial variance of the force offset b = K_e (x_latch - x_e) (dimensionless, N^2 per
+    N^2; 0 = the paper's two-parameter law with x_e fixed at the latch)."""
     mu1: float = 0.9996
     """Forgetting factor per sample, 0 < mu1 <= 1 (memory T_s / (1 - mu1) = 2.5 s)."""
     mu2: float = 0.9996
@@ -539,3 +541,9 @@ class RlsEnvironmentEstimator(LeafSystem):
         """The contact flag in the state."""
         return self._in_contact(self._state(context))
 
+
+
+def AddRlsEnvironmentEstimator(builder, config: RlsConfig, name: str = "estimator",
+                               num_axes: int = 3) -> RlsEnvironmentEstimator:
+    """Adds a named :class:`RlsEnvironmentEstimator` to ``builder`` (a ``DiagramBuilder``)."""
+    return builder.AddNamedSystem(name, RlsEnvironmentEstimator(config, num_axes))

@@ -10,6 +10,7 @@ from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
 
 from mfi_drake.errors import ConfigError
 from mfi_drake.estimation import (
+    AddRlsEnvironmentEstimator,
     RlsConfig,
     RlsEnvironmentEstimator,
     _rls_step_packed,
@@ -65,10 +66,11 @@ def _simulate(config, position, velocity, F_ext, probe_every=None):
     probes) where probes are (t, theta, Gamma, x_latch) every ``probe_every`` samples."""
     builder = DiagramBuilder()
     source = builder.AddNamedSystem("signal", _SampledSignal(position, velocity, F_ext))
-    est = builder.AddNamedSystem("estimator", RlsEnvironmentEstimator(config))
+    est = AddRlsEnvironmentEstimator(builder, config)
     for name in ("tool_position", "tool_velocity", "F_ext"):
         builder.Connect(source.GetOutputPort(name), est.GetInputPort(name))
     diagram = builder.Build()
+    assert est.get_name() == "estimator"
     simulator = Simulator(diagram)
     root = simulator.get_mutable_context()
     ctx = est.GetMyContextFromRoot(root)
@@ -270,7 +272,7 @@ def test_latch_uses_first_sample_of_the_debounce_window():
     ctx = est.CreateDefaultContext()
     positions = [[0.0, 0.0, 0.300], [0.0, 0.0, 0.2999], [0.0, 0.0, 0.2998], [0.0, 0.0, 0.2997]]
     forces = [[0, 0, 0.5], [0, 0, 1.2], [0, 0, 1.5], [0, 0, 1.8]]
-    for k, (p, f) in enumerate(zip(positions, forces)):
+    for k, (p, f) in enumerate(zip(positions, forces, strict=True)):
         _step(est, ctx, p, [0, 0, -0.1], f)
         assert est.is_in_contact(ctx) == (k == 3)
     np.testing.assert_allclose(est.get_latched_position(ctx), positions[1])
