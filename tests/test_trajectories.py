@@ -1,0 +1,183 @@
+"""Tests of mfi_drake.trajectories: point-to-point motion, force profiles, the source system."""
+
+import math
+
+import numpy as np
+import pytest
+
+from mfi_drake.errors import ConfigError
+from mfi_drake.trajectories import (
+    DesiredTrajectory,
+    DesiredTrajectorySource,
+    ForceProfileConfig,
+    ForceStep,
+    PointToPointConfig,
+    trapezoid_phases,
+)
+
+PAPER = dict(v_max=[0.1], a_max=[2.0])  # Sec. IV
+FIG8 = dict(v_max=[0.05], a_max=[1.0])  # Fig. 8
+
+
+def _dense(trajectory, t_end, n=20001):
+    times = np.linspace(0.0, t_end, n)
+    x, v, a = trajectory.motion_samples(times)
+    return times, x, v, a
+
+
+@pytest.mark.parametrize("limits", [PAPER, FIG8])
+def test_trapezoid_respects_limits_and_reaches_waypoints(limits):
+    waypoints = [[0.4, 0.0, 0.30], [0.4, 0.0, 0.20], [0.45, 0.05, 0.20], [0.45, 0.05, 0.199]]
+    trajectory = DesiredTrajectory(PointToPointConfig(waypoints=waypoints, **limits))
+    times, x, v, a = _dense(trajectory, trajectory.duration + 0.5)
+    speed = np.linalg.norm(v, axis=1)
+    assert speed.max() <= limits["v_max"][0] * (1 + 1e-12)
+    assert np.linalg.norm(a, axis=1).max() <= limits["a_max"][0] * (1 + 1e-12)
+    # Long segments reach the cruise speed; the final pose is the last waypoint at rest.
+    assert speed.max() == pytest.approx(limits["v_max"][0], rel=1e-9)
+    np.testing.assert_allclose(x[-1], waypoints[-1], atol=1e-12)
+    np.testing.assert_allclose(v[-1], 0.0, atol=1e-12)
+    # Every waypoint is passed (at rest: segments are rest to rest).
+    for p in waypoints:
+        assert np.min(np.linalg.norm(x - p, axis=1)) < 1e-6
+    # Segment 1: 0.1 m at v, a -> duration L / v + v / a.
+    v_max, a_max = limits["v_max"][0], limits["a_max"][0]
+    first = 0.1 / v_max + v_max / a_max
+    np.testing.assert_allclose(trajectory.motion(first)[0], waypoints[1], atol=1e-12)
+
+
+def test_motion_is_continuous_and_consistent():
+    trajectory = DesiredTrajectory(PointToPointConfig(
+        waypoints=[[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.1, 0.0, -0.003]], **PAPER))
+    times, x, v, a = _dense(trajectory, trajectory.duration + 0.1, n=40001)
+    dt = times[1] - times[0]
+    # Position and velocity continuous: no jumps larger than the limits allow over one step.
+    assert np.abs(np.diff(x, axis=0)).max() <= 0.1 * dt * (1 + 1e-9)
+    assert np.abs(np.diff(v, axis=0)).max() <= 2.0 * dt * (1 + 1e-9)
+    # Derivatives agree with finite differences (central, away from acceleration switches).
+    v_fd = (x[2:] - x[:-2]) / (2 * dt)
+    assert np.abs(v_fd - v[1:-1]).max() < 2.0 * dt
+    # Scalar and vectorised evaluations agree.
+    for t in [0.0, 0.01, 0.3, 1.049, 1.05, 1.06, 5.0]:
+        xs, vs, as_ = trajectory.motion_samples([t])
+        x1, v1, a1 = trajectory.motion(t)
+        np.testing.assert_allclose(x1, xs[0], atol=1e-15)
+        np.testing.assert_allclose(v1, vs[0], atol=1e-15)
+        np.testing.assert_allclose(a1, as_[0], atol=1e-15)
+        np.testing.assert_allclose(trajectory.position_samples([t])[0], xs[0], atol=1e-15)
+
+
+def test_short_segment_is_triangular():
+    length = 0.002  # < v^2 / a = 0.005 m
+    phases = trapezoid_phases(length, 0.1, 2.0)
+    assert len(phases) == 2
+    peak = math.sqrt(length * 2.0)
+    trajectory = DesiredTrajectory(PointToPointConfig(
+        waypoints=[[0, 0, 0], [0, 0, -length]], **PAPER))
+    _, _, v, _ = _dense(trajectory, trajectory.duration)
+    assert np.abs(v[:, 2]).max() == pytest.approx(peak, rel=1e-3)
+    assert trajectory.duration == pytest.approx(2 * math.sqrt(length / 2.0), rel=1e-12)
+
+
+def test_per_segment_limits_and_dwell():
+    config = PointToPointConfig(waypoints=[[0, 0, 0], [0, 0.1, 0], [0, 0.1, 0.1]],
+                                v_max=[0.1, 0.05], a_max=[2.0, 1.0], dwell=[0.5, 1.0, 0.0])
+    trajectory = DesiredTrajectory(config)
+    np.testing.assert_allclose(trajectory.motion(0.4)[0], [0, 0, 0], atol=1e-15)  # start dwell
+    end_first = 0.5 + 0.1 / 0.1 + 0.1 / 2.0
+    np.testing.assert_allclose(trajectory.motion(end_first + 0.5)[0], [0, 0.1, 0], atol=1e-12)
+    _, _, v, _ = _dense(trajectory, trajectory.duration)
+    assert np.abs(v[:, 2]).max() == pytest.approx(0.05, rel=1e-9)  # second segment's v_max
+    assert trajectory.duration == pytest.approx(end_first + 1.0 + 0.1 / 0.05 + 0.05 / 1.0)
+
+
+def test_force_steps_and_ramps():
+    # Fig. 8: z 0 -> 5 N at 7 s, 5 -> 10 N at 15 s; y ramps to -2.5 N over 1 s.
+    force = ForceProfileConfig(z=[ForceStep(7.0, 5.0), ForceStep(15.0, 10.0)],
+                               y=[ForceStep(7.0, -2.5, 1.0), ForceStep(15.0, -5.0, 0.5)])
+    trajectory = DesiredTrajectory(PointToPointConfig(waypoints=[[0, 0, 0]]), force)
+    expect = {0.0: [0, 0, 0], 6.999: [0, 0, 0], 7.0: [0, 0, 5], 7.5: [0, -1.25, 5],
+              8.0: [0, -2.5, 5], 14.99: [0, -2.5, 5], 15.0: [0, -2.5, 10],
+              15.25: [0, -3.75, 10], 20.0: [0, -5.0, 10], -1.0: [0, 0, 0]}
+    for t, value in expect.items():
+        np.testing.assert_allclose(trajectory.force(t), value, atol=1e-12, err_msg=f"t={t}")
+    times = np.array(sorted(expect))
+    np.testing.assert_allclose(trajectory.force_samples(times),
+                               [expect[t] for t in times], atol=1e-12)
+    assert trajectory.duration == pytest.approx(15.5)
+
+
+def test_source_system_ports_and_values():
+    trajectory = DesiredTrajectory(
+        PointToPointConfig(waypoints=[[0.5, 0, 0.3], [0.5, 0, 0.2]], **PAPER),
+        ForceProfileConfig(z=[ForceStep(0.5, 5.0)]))
+    source = DesiredTrajectorySource(trajectory)
+    assert source.num_input_ports() == 0
+    names = [source.get_output_port(i).get_name() for i in range(source.num_output_ports())]
+    assert names == ["x_d", "xd_d", "xdd_d", "F_d"]
+    assert all(source.get_output_port(i).size() == 3 for i in range(4))
+    context = source.CreateDefaultContext()
+    assert context.num_total_states() == 0
+    context.SetTime(0.6)
+    x, v, a = trajectory.motion(0.6)
+    np.testing.assert_allclose(source.GetOutputPort("x_d").Eval(context), x)
+    np.testing.assert_allclose(source.GetOutputPort("xd_d").Eval(context), v)
+    np.testing.assert_allclose(source.GetOutputPort("xdd_d").Eval(context), a)
+    np.testing.assert_allclose(source.GetOutputPort("F_d").Eval(context), [0, 0, 5.0])
+    assert source.GetOutputPort("xd_d").Eval(context)[2] == pytest.approx(-0.1)
+
+
+@pytest.mark.parametrize("config, field", [
+    (PointToPointConfig(v_max=[0.0]), "trajectory.motion.v_max[0]"),
+    (PointToPointConfig(a_max=[-1.0]), "trajectory.motion.a_max[0]"),
+    (PointToPointConfig(a_max=[1.0, 2.0, 3.0]), "trajectory.motion.a_max"),
+    (PointToPointConfig(waypoints=[[0, 0]]), "trajectory.motion.waypoints[0]"),
+    (PointToPointConfig(waypoints=[]), "trajectory.motion.waypoints"),
+    (PointToPointConfig(dwell=[1.0]), "trajectory.motion.dwell"),
+    (PointToPointConfig(dwell=[0.0, -1.0]), "trajectory.motion.dwell[1]"),
+    (PointToPointConfig(waypoints=[[0, 0, float("nan")]]), "trajectory.motion.waypoints[0]"),
+])
+def test_bad_motion_config(config, field):
+    with pytest.raises(ConfigError) as info:
+        DesiredTrajectory(config)
+    assert info.value.field == field
+
+
+@pytest.mark.parametrize("force, field", [
+    (ForceProfileConfig(z=[ForceStep(2.0, 5.0), ForceStep(2.0, 1.0)]),
+     "trajectory.force.z[1].time"),
+    (ForceProfileConfig(z=[ForceStep(3.0, 5.0), ForceStep(1.0, 1.0)]),
+     "trajectory.force.z[1].time"),
+    (ForceProfileConfig(y=[ForceStep(1.0, 5.0, 2.0), ForceStep(2.0, 1.0)]),
+     "trajectory.force.y[1].time"),
+    (ForceProfileConfig(x=[ForceStep(1.0, 5.0, -0.1)]), "trajectory.force.x[0].ramp"),
+    (ForceProfileConfig(x=[ForceStep(-1.0, 5.0)]), "trajectory.force.x[0].time"),
+    (ForceProfileConfig(x=[ForceStep(1.0, float("inf"))]), "trajectory.force.x[0].value"),
+])
+def test_bad_force_config(force, field):
+    with pytest.raises(ConfigError) as info:
+        DesiredTrajectory(PointToPointConfig(), force)
+    assert info.value.field == field
+
+
+def test_source_rejects_non_trajectory():
+    with pytest.raises(ConfigError, match="trajectory"):
+        DesiredTrajectorySource("not a trajectory")
+
+
+def test_configs_load_from_yaml():
+    from pydrake.common.yaml import yaml_load_typed
+
+    motion = yaml_load_typed(schema=PointToPointConfig, data="""
+waypoints: [[0.5, 0.0, 0.3], [0.5, 0.0, 0.2]]
+v_max: [0.05]
+a_max: [1.0]
+""")
+    force = yaml_load_typed(schema=ForceProfileConfig, data="""
+z:
+  - {time: 7.0, value: 5.0}
+  - {time: 15.0, value: 10.0, ramp: 0.5}
+""")
+    trajectory = DesiredTrajectory(motion, force)
+    assert trajectory.force(16.0)[2] == pytest.approx(10.0)
+    assert trajectory.motion(100.0)[0][2] == pytest.approx(0.2)
