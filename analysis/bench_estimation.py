@@ -4,7 +4,9 @@ Prints median and p99 (microseconds) over N calls of
 
 - ``callback``: the estimator's update callback alone (ports evaluated from fixed values),
 - ``eval``: ``EvalUniquePeriodicDiscreteUpdate`` on a context whose state was just changed
-  (framework overhead included, what a Simulator pays per 1 ms step),
+  (framework overhead included),
+- ``simulator``: wall time per 1 ms step of a Simulator advancing a Diagram of constant
+  sources and the estimator (everything a simulation pays for the estimator),
 
 in contact (the RLS runs on 3 axes, inputs vary every call) and out of contact (detector
 only). Usage: ``python analysis/bench_estimation.py [N]`` (default 20000).
@@ -14,8 +16,11 @@ import sys
 import time
 
 import numpy as np
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import ConstantVectorSource
 
-from mfi_drake.estimation import RlsConfig, RlsEnvironmentEstimator
+from mfi_drake.estimation import AddRlsEnvironmentEstimator, RlsConfig, RlsEnvironmentEstimator
 
 
 def _inputs(num, in_contact, seed=0):
@@ -51,6 +56,26 @@ def bench(num, in_contact):
     return callback_ns * 1e-3, eval_ns * 1e-3
 
 
+def bench_simulator(num, in_contact, repeats=5):
+    """Per-step wall time (us) of Simulator.AdvanceTo over ``num`` steps, ``repeats`` times."""
+    builder = DiagramBuilder()
+    est = AddRlsEnvironmentEstimator(builder, RlsConfig())
+    values = {"tool_position": [0.4, 0.0, 0.298], "tool_velocity": [0.0, 0.0, -0.001],
+              "F_ext": [0.1, -0.1, 6.0] if in_contact else [0.1, -0.1, 0.1]}
+    for name, value in values.items():
+        source = builder.AddSystem(ConstantVectorSource(np.array(value)))
+        builder.Connect(source.get_output_port(), est.GetInputPort(name))
+    simulator = Simulator(builder.Build())
+    simulator.AdvanceTo(0.1)  # past the latch window
+    per_step = []
+    for _ in range(repeats):
+        t_start = simulator.get_context().get_time()
+        t0 = time.perf_counter_ns()
+        simulator.AdvanceTo(t_start + num * 1e-3)
+        per_step.append((time.perf_counter_ns() - t0) * 1e-3 / num)
+    return np.array(per_step)
+
+
 def main():
     num = int(sys.argv[1]) if len(sys.argv) > 1 else 20000
     for in_contact in (True, False):
@@ -59,6 +84,9 @@ def main():
         for name, us in (("callback", callback_us), ("eval    ", eval_us)):
             print(f"{label}  {name}: median {np.median(us):6.2f} us, "
                   f"p99 {np.percentile(us, 99):6.2f} us over {num} calls")
+        sim_us = bench_simulator(num // 5, in_contact)
+        print(f"{label}  simulator: median {np.median(sim_us):6.2f} us per step "
+              f"(5 runs of {num // 5} steps)")
 
 
 if __name__ == "__main__":

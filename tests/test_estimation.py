@@ -465,7 +465,9 @@ BAD_FIELDS = [
     ("Gamma0", [1000.0]), ("Gamma0_offset", -1e-3), ("Gamma0_offset", 2e4), ("period", 0.0),
     ("contact_force_on", 0.0), ("contact_force_off", -0.1), ("contact_force_off", 1.5),
     ("contact_samples_on", 0), ("contact_samples_off", 2.5), ("De_prior", -1.0),
-    ("xe_correction_max", 0.0), ("mu1", float("nan")),
+    ("xe_correction_max", 0.0), ("mu1", float("nan")), ("Ke_prior", -1.0),
+    ("Ke_min", float("inf")), ("De_min", float("nan")), ("contact_samples_on", True),
+    ("period", -0.001),
 ]
 
 
