@@ -251,7 +251,8 @@ def _rls_step_packed(t0, t1, t2, a, b, c, d, e, f, p0, p1, p2, y, mu1, mu2, rho_
     """``rls_step`` on scalars for p = 3, Gamma packed as (a, b, c, d, e, f) =
     (G00, G11, G22, G01, G02, G12); the kernel the system runs (no numpy call per step).
 
-    Returns ``(t0, t1, t2, a, b, c, d, e, f, eps, frozen)``.
+    Returns ``(t0, t1, t2, a, b, c, d, e, f, eps, frozen)``, or None on a numerical breakdown
+    (a non-finite value or a negative variance; never seen, the caller then holds the axis).
     """
     eps = y - (p0 * t0 + p1 * t1 + p2 * t2)
     g0 = a * p0 + d * p1 + e * p2
@@ -267,15 +268,20 @@ def _rls_step_packed(t0, t1, t2, a, b, c, d, e, f, p0, p1, p2, y, mu1, mu2, rho_
         frozen = lambda_max_sym3(a, b, c, d, e, f) >= rho_M
     if frozen:
         k = eps / (1.0 / mu2 + quad)
-        return t0 + g0 * k, t1 + g1 * k, t2 + g2 * k, a, b, c, d, e, f, eps, True
-    s = mu1 / mu2 + quad
-    k = eps / s
-    inv_s = 1.0 / s
-    inv_mu1 = 1.0 / mu1
-    return (t0 + g0 * k, t1 + g1 * k, t2 + g2 * k,
-            (a - g0 * g0 * inv_s) * inv_mu1, (b - g1 * g1 * inv_s) * inv_mu1,
-            (c - g2 * g2 * inv_s) * inv_mu1, (d - g0 * g1 * inv_s) * inv_mu1,
-            (e - g0 * g2 * inv_s) * inv_mu1, (f - g1 * g2 * inv_s) * inv_mu1, eps, False)
+        t0, t1, t2 = t0 + g0 * k, t1 + g1 * k, t2 + g2 * k
+    else:
+        inv_s = 1.0 / (mu1 / mu2 + quad)
+        k = eps * inv_s
+        t0, t1, t2 = t0 + g0 * k, t1 + g1 * k, t2 + g2 * k
+        inv_mu1 = 1.0 / mu1
+        a, b, c = ((a - g0 * g0 * inv_s) * inv_mu1, (b - g1 * g1 * inv_s) * inv_mu1,
+                   (c - g2 * g2 * inv_s) * inv_mu1)
+        d, e, f = ((d - g0 * g1 * inv_s) * inv_mu1, (e - g0 * g2 * inv_s) * inv_mu1,
+                   (f - g1 * g2 * inv_s) * inv_mu1)
+    if not (a >= 0.0 and b >= 0.0 and c >= 0.0
+            and math.isfinite(t0 + t1 + t2 + a + b + c + d + e + f)):
+        return None
+    return t0, t1, t2, a, b, c, d, e, f, eps, frozen
 
 
 def contact_detector_step(in_contact: bool, count_on: int, count_off: int, force_norm: float,
@@ -457,8 +463,7 @@ class RlsEnvironmentEstimator(LeafSystem):
         for i, o in enumerate(self._offsets):
             out = _rls_step_packed(*s[o:o + 9], x[i] - s[o + _X_LATCH], v[i], 1.0, F_e[i],
                                    mu1, mu2, rho_M)
-            if not (out[3] >= 0.0 and out[4] >= 0.0 and out[5] >= 0.0
-                    and math.isfinite(sum(out[:9]))):
+            if out is None:
                 continue  # numerical breakdown (never seen): hold this axis' estimate
             s[o:o + 9] = out[:9]
             if out[10]:
