@@ -17,7 +17,6 @@ input ``u = K_pz e_pr + K_dz e_pr' + K_fz e_fr`` held over one period ``h``:
 ``A = 0``).
 """
 
-from __future__ import annotations
 
 from dataclasses import dataclass, field
 
@@ -101,7 +100,8 @@ class DynamicCompensator(LeafSystem):
     Inputs (6 each): ``e_pr = x - x_r`` (m; rad, axis-angle), ``e_pr_dot`` (m/s; rad/s),
     ``e_fr = F_ext - F_r`` (N; N m), and the target-model diagonals ``Md, Dd, Kd, Kf``.
     Discrete state ``z`` (6), updated every ``period`` by the exact ZOH of (19) (module
-    docstring); a non-finite input holds ``z`` for that step. Outputs: ``z`` (6, the state only, no feedthrough) and ``z_dot`` (6, eq. (19)
+    docstring); a non-finite input holds ``z`` for that step. Outputs: ``z`` (6, the state
+    only, no feedthrough) and ``z_dot`` (6, eq. (19)
     evaluated at the current state and inputs, which the torque law's ``x''_eq`` (26) needs).
     """
 
@@ -143,7 +143,8 @@ class DynamicCompensator(LeafSystem):
         u = self._input(context)
         if not np.all(np.isfinite(u)):
             return  # hold z: one invalid sample must not poison the state forever
-        discrete_state.get_mutable_vector(self._z_index).SetFromVector(self._a * z + self._b * u)
+        discrete_state.get_mutable_vector(self._z_index).SetFromVector(
+            self._a * z + self._b * u)
 
     def _calc_z_dot(self, context, output: BasicVector):
         z = context.get_discrete_state(self._z_index).get_value()

@@ -29,11 +29,13 @@ Choices the paper leaves open (physically consistent readings):
   polarisation ``C(q, q') q'_eq = c((q' + q'_eq)/2) - c((q' - q'_eq)/2)`` exactly. We compute
   ``M^ q''_eq + C^ q'_eq = ID(q, (q'+q'_eq)/2, q''_eq) - c((q'-q'_eq)/2)`` with ``ID`` Drake's
   inverse dynamics without force elements: two O(n) evaluations, no mass matrix.
-* ``J' q'_eq``: ``J'`` is the time derivative along the actual motion, ``J'(q, q')``. Drake gives
-  ``J' q'`` exactly (``CalcBiasSpatialAcceleration``); we use
-  ``J' q'_eq = J' q' - J'(q, q') (q' - q'_eq)`` with the correction's ``J'(q, q')`` by a forward
-  difference of ``J`` along ``q'`` (``jdot_correction``; without it ``J' q'_eq ~ J' q'``, an error
-  ``J' (q' - q'_eq)`` that vanishes only on ``s = 0`` with no null-space motion).
+* ``J' q'_eq``: ``J'`` is the time derivative along the actual motion, ``J'(q, q')``, applied to
+  ``q'_eq`` (the exact inverse of ``x'_eq = J q'_eq`` differentiated in time). Drake gives only
+  ``J' q'`` (``CalcBiasSpatialAcceleration``), so with ``jdot_correction`` (default) ``J'(q, q')``
+  comes from a forward difference of ``J`` along ``q'`` (step ``1e-6 / max(|q'|, 1)`` s, relative
+  error ~1e-6, one extra Jacobian); without it ``J' q'_eq ~ J' q'`` from Drake's bias
+  acceleration, an error ``J' (q' - q'_eq)`` that vanishes only on ``s = 0`` with no null-space
+  motion.
 * ``J+`` is the damped pseudo-inverse ``J^T (J J^T + lambda^2 I)^-1`` with
   ``lambda^2 = (1 - (sigma_min/sigma_threshold)^2) lambda_max^2`` below the threshold, else 0.
 * Robust term: ``s/|s|`` is replaced by ``s / max(|s|, phi)`` (boundary layer ``phi``; ``phi = 0``
@@ -51,6 +53,7 @@ Choices the paper leaves open (physically consistent readings):
 """
 
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -59,7 +62,7 @@ from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import JacobianWrtVariable, MultibodyForces
 from pydrake.systems.framework import BasicVector, LeafSystem
 
-from mfi_drake import panda
+from mfi_drake import panda, panda_data
 from mfi_drake.errors import (
     check_diagonal,
     check_finite,
@@ -177,14 +180,14 @@ def rotation_error(R: np.ndarray, R_d: np.ndarray) -> np.ndarray:
     """Axis-angle vector (rad, in W) of ``R R_d^T``: the SO(3) orientation error (Remark 1)."""
     Re = R @ R_d.T
     cos_angle = min(max(0.5 * (Re[0, 0] + Re[1, 1] + Re[2, 2] - 1.0), -1.0), 1.0)
-    vee = 0.5 * np.array([Re[2, 1] - Re[1, 2], Re[0, 2] - Re[2, 0], Re[1, 0] - Re[0, 1]])
-    angle = float(np.arccos(cos_angle))
+    vee = np.array([Re[2, 1] - Re[1, 2], Re[0, 2] - Re[2, 0], Re[1, 0] - Re[0, 1]])
+    angle = math.acos(cos_angle) if math.isfinite(cos_angle) else math.nan
     if angle < 1e-6:
-        return vee
-    if angle > np.pi - 1e-3:  # sin -> 0: take the axis from Drake's robust conversion
+        return 0.5 * vee
+    if angle > math.pi - 1e-3:  # sin -> 0: take the axis from Drake's robust conversion
         angle_axis = RotationMatrix(Re).ToAngleAxis()
         return angle_axis.angle() * angle_axis.axis()
-    return (angle / np.sin(angle)) * vee
+    return (0.5 * angle / math.sin(angle)) * vee
 
 
 def damped_pseudo_inverse(J: np.ndarray, sigma_threshold: float,
@@ -192,27 +195,38 @@ def damped_pseudo_inverse(J: np.ndarray, sigma_threshold: float,
     """Singular-value-damped pseudo-inverse ``J^T (J J^T + lambda^2 I)^-1`` and ``lambda^2``.
 
     ``lambda^2 = (1 - (sigma_min / sigma_threshold)^2) lambda_max^2`` when the smallest singular
-    value ``sigma_min`` is below ``sigma_threshold``, else 0 (the exact pseudo-inverse).
+    value ``sigma_min`` is below ``sigma_threshold``, else 0 (the exact pseudo-inverse). Fast
+    path: ``sigma_min^2 = lambda_min(J J^T) >= 1 / |(J J^T)^-1|_F``, so when that bound clears the
+    threshold no eigen-decomposition is needed.
     """
-    w, U = np.linalg.eigh(J @ J.T)
-    sigma_min_sq = max(float(w[0]), 0.0)
+    A = J @ J.T
     thr_sq = sigma_threshold * sigma_threshold
+    try:
+        A_inv = np.linalg.inv(A)
+        if 1.0 / math.sqrt(float(np.vdot(A_inv, A_inv))) >= thr_sq:
+            return J.T @ A_inv, 0.0
+    except np.linalg.LinAlgError:
+        pass
+    w, U = np.linalg.eigh(A)
+    sigma_min_sq = max(float(w[0]), 0.0)
     lam_sq = 0.0 if sigma_min_sq >= thr_sq else (1.0 - sigma_min_sq / thr_sq) * lambda_max ** 2
     return (J.T @ U) @ (U.T / (np.maximum(w, 0.0) + lam_sq)[:, None]), lam_sq
+
+
+def _norm(x: np.ndarray) -> float:
+    return math.sqrt(float(x @ x))
 
 
 def robust_gain(xdd_eq: np.ndarray, xd_eq: np.ndarray, delta_MO: float, delta_CO: float,
                 delta_GO: float, delta_F: float, epsilon: float, d_max: float) -> float:
     """Eq. (27) at equality, capped: ``min(d_max, dMO |x''_eq| + dCO |x'_eq| + dGO + dF + eps)``."""
-    d = (delta_MO * float(np.linalg.norm(xdd_eq)) + delta_CO * float(np.linalg.norm(xd_eq))
-         + delta_GO + delta_F + epsilon)
+    d = delta_MO * _norm(xdd_eq) + delta_CO * _norm(xd_eq) + delta_GO + delta_F + epsilon
     return min(d, d_max)
 
 
 def saturated_direction(s: np.ndarray, phi: float) -> np.ndarray:
     """``s / max(|s|, phi)``: the boundary-layer version of ``s/|s|`` (0 at s = 0 when phi = 0)."""
-    norm = float(np.linalg.norm(s))
-    denominator = max(norm, phi)
+    denominator = max(_norm(s), phi)
     if denominator == 0.0:
         return np.zeros_like(s)
     return s / denominator
@@ -221,8 +235,22 @@ def saturated_direction(s: np.ndarray, phi: float) -> np.ndarray:
 def apply_torque_limits(tau: np.ndarray, tau_previous: np.ndarray, tau_max: np.ndarray,
                         max_step: float) -> np.ndarray:
     """Torque-rate limit ``|tau - tau_previous| <= max_step``, then ``|tau| <= tau_max``."""
-    tau = np.clip(tau, tau_previous - max_step, tau_previous + max_step)
-    return np.clip(tau, -tau_max, tau_max)
+    tau = np.minimum(np.maximum(tau, tau_previous - max_step), tau_previous + max_step)
+    return np.minimum(np.maximum(tau, -tau_max), tau_max)
+
+
+class _Friction:
+    """[G] joint friction, same formula as :func:`panda.joint_friction_torque`, with its
+    coefficients converted to arrays once (the per-step cost matters at 1 kHz)."""
+
+    def __init__(self):
+        self.phi1 = np.asarray(panda_data.FRICTION_PHI1, float)
+        self.phi2 = np.asarray(panda_data.FRICTION_PHI2, float)
+        self.phi3 = np.asarray(panda_data.FRICTION_PHI3, float)
+        self.offset = self.phi1 / (1.0 + np.exp(-self.phi2 * self.phi3))
+
+    def __call__(self, v: np.ndarray) -> np.ndarray:
+        return self.phi1 / (1.0 + np.exp(-self.phi2 * (v + self.phi3))) - self.offset
 
 
 # -- the system --------------------------------------------------------------------------------
@@ -295,6 +323,8 @@ class RobustModelReachingController(LeafSystem):
         self._q_null = np.asarray(c.q_null, float)
         self._tau_max = np.asarray(c.tau_max, float)
         self._max_step = c.tau_rate_max * c.period
+        self._friction = _Friction()
+        self._zero3 = np.zeros(3)
         R_d0 = RollPitchYaw(np.pi, 0.0, c.tool_down_yaw).ToRotationMatrix().matrix()
 
         self._state_port = self.DeclareVectorInputPort("state", 14)
@@ -353,23 +383,13 @@ class RobustModelReachingController(LeafSystem):
             self._plant.SetPositionsAndVelocities(sc.context, x)
             X_WT = self._frame_T.CalcPoseInWorld(sc.context)
             J = self._plant.CalcJacobianSpatialVelocity(
-                sc.context, JacobianWrtVariable.kV, self._frame_T, np.zeros(3),
+                sc.context, JacobianWrtVariable.kV, self._frame_T, self._zero3,
                 self._frame_W, self._frame_W)
             sc.position = X_WT.translation()
             sc.rotation = X_WT.rotation().matrix()
             sc.J = J[_ROWS_V_W]
             sc.key = key
         return sc.position, sc.rotation, sc.J
-
-    def _errors(self, context):
-        """(e_pr, e_pr_dot) of the current inputs."""
-        x = self._state_port.Eval(context)
-        p, R, J = self._kinematics(x)
-        R_d = context.get_discrete_state(self._R_d_index).get_value().reshape(3, 3)
-        e_pr = np.concatenate([p - self._x_r_port.Eval(context), rotation_error(R, R_d)])
-        e_pr_dot = J @ x[7:]
-        e_pr_dot[:3] -= self._xd_r_port.Eval(context)
-        return e_pr, e_pr_dot
 
     # -- output callbacks ----------------------------------------------------------------------
     def _calc_e_pr(self, context, output: BasicVector):
@@ -391,8 +411,9 @@ class RobustModelReachingController(LeafSystem):
             self._M_ext_port.Eval(context)]))
 
     def _calc_s(self, context, output: BasicVector):
-        e_pr, e_pr_dot = self._errors(context)
-        output.SetFromVector(e_pr_dot + self._F1 * e_pr + self._F2 * self._z_port.Eval(context))
+        output.SetFromVector(self._e_pr_dot_port.Eval(context)
+                             + self._F1 * self._e_pr_port.Eval(context)
+                             + self._F2 * self._z_port.Eval(context))
 
     # -- the torque law ------------------------------------------------------------------------
     def compute_torque(self, context) -> np.ndarray:
@@ -400,30 +421,32 @@ class RobustModelReachingController(LeafSystem):
         c = self._config
         plant, sc = self._plant, self._scratch
         x = self._state_port.Eval(context)
-        if not np.all(np.isfinite(x)):
+        if not math.isfinite(float(x.sum())):
             return np.full(7, np.nan)
         q, v = x[:7], x[7:]
         e_pr = self._e_pr_port.Eval(context)
         e_pr_dot = self._e_pr_dot_port.Eval(context)
-        z = self._z_port.Eval(context)
-        z_dot = self._z_dot_port.Eval(context)
+        F2z = self._F2 * self._z_port.Eval(context)
         J = self._kinematics(x)[2]  # also leaves (q, v) in sc.context
-        F1, F2 = self._F1, self._F2
+        F1 = self._F1
 
-        s = e_pr_dot + F1 * e_pr + F2 * z                                          # (20)
-        xd_eq = -F1 * e_pr - F2 * z                                                # (26)
+        s = e_pr_dot + F1 * e_pr + F2z                                             # (20)
+        xd_eq = -F1 * e_pr - F2z                                                   # (26)
         xd_eq[:3] += self._xd_r_port.Eval(context)
-        xdd_eq = -F1 * e_pr_dot - F2 * z_dot
+        xdd_eq = -F1 * e_pr_dot - self._F2 * self._z_dot_port.Eval(context)
         xdd_eq[:3] += self._xdd_r_port.Eval(context)
 
         J_pinv, _ = damped_pseudo_inverse(J, c.sigma_threshold, c.lambda_damping)
         qd_eq = J_pinv @ xd_eq
-        bias = plant.CalcBiasSpatialAcceleration(
-            sc.context, JacobianWrtVariable.kV, self._frame_T, np.zeros(3),
-            self._frame_W, self._frame_W)
-        Jdot_qd_eq = np.concatenate([bias.translational(), bias.rotational()])  # J' q'
-        if c.jdot_correction:
-            Jdot_qd_eq -= self._jacobian_derivative(q, v, J) @ (v - qd_eq)
+        if c.jdot_correction:                                     # J'(q, q') q'_eq
+            Jdot_qd_eq = self._jacobian_derivative_times(q, v, J, qd_eq)
+        else:                                                     # J'(q, q') q' (Drake bias)
+            bias = plant.CalcBiasSpatialAcceleration(
+                sc.context, JacobianWrtVariable.kV, self._frame_T, self._zero3,
+                self._frame_W, self._frame_W)
+            Jdot_qd_eq = np.empty(6)
+            Jdot_qd_eq[:3] = bias.translational()
+            Jdot_qd_eq[3:] = bias.rotational()
         qdd_eq = J_pinv @ (xdd_eq - Jdot_qd_eq)                                    # (30)
 
         # G^ (Drake returns the gravity force on the right-hand side: G = -tau_g).
@@ -435,31 +458,32 @@ class RobustModelReachingController(LeafSystem):
         tau -= plant.CalcBiasTerm(sc.context)
         plant.SetVelocities(sc.context, v)
         if c.friction_compensation:
-            tau += panda.joint_friction_torque(v)
+            tau += self._friction(v)
 
         d = robust_gain(xdd_eq, xd_eq, c.delta_MO, c.delta_CO, c.delta_GO, c.delta_F,
                         c.epsilon, c.d_max)                                         # (27)
-        F_ext6 = np.concatenate([self._F_ext_port.Eval(context),
-                                 self._M_ext_port.Eval(context)])
-        task_force = (F_ext6 + self._K_s * s
-                      + d * self._W_robust * saturated_direction(s, c.boundary_layer))
-        tau -= J.T @ task_force
+        task_force = self._K_s * s + (d * self._W_robust) * saturated_direction(
+            s, c.boundary_layer)
+        task_force[:3] += self._F_ext_port.Eval(context)
+        task_force[3:] += self._M_ext_port.Eval(context)
         tau_0 = -self._K_null * (q - self._q_null) - self._D_null * v
-        tau += tau_0 - J.T @ (J_pinv.T @ tau_0)                       # (I - J^T J+^T) tau_0
+        # - J^T (F_ext + K_s s + d W sat(s)) + (I - J^T J+^T) tau_0
+        tau += tau_0 - J.T @ (task_force + J_pinv.T @ tau_0)
         return tau
 
-    def _jacobian_derivative(self, q: np.ndarray, v: np.ndarray, J: np.ndarray) -> np.ndarray:
-        """J'(q, q') by a forward difference of J along q' (step 1e-6 rad at most)."""
-        speed = float(np.linalg.norm(v))
+    def _jacobian_derivative_times(self, q: np.ndarray, v: np.ndarray, J: np.ndarray,
+                                   w: np.ndarray) -> np.ndarray:
+        """``J'(q, q') w`` with ``J'`` by a forward difference of J along q' (step <= 1e-6 rad)."""
+        speed = _norm(v)
         if speed < 1e-12:
-            return np.zeros_like(J)
+            return np.zeros(6)
         h = 1e-6 / max(speed, 1.0)
         sc = self._scratch
         self._plant.SetPositions(sc.context_fd, q + h * v)
         J_h = self._plant.CalcJacobianSpatialVelocity(
-            sc.context_fd, JacobianWrtVariable.kV, self._frame_T, np.zeros(3),
+            sc.context_fd, JacobianWrtVariable.kV, self._frame_T, self._zero3,
             self._frame_W, self._frame_W)[_ROWS_V_W]
-        return (J_h - J) / h
+        return ((J_h - J) @ w) / h
 
     # -- events --------------------------------------------------------------------------------
     def _update(self, context, discrete_state):
@@ -468,7 +492,7 @@ class RobustModelReachingController(LeafSystem):
             tau = self.compute_torque(context)
         except (np.linalg.LinAlgError, RuntimeError, ValueError):
             tau = np.full(7, np.nan)
-        if not np.all(np.isfinite(tau)):
+        if not math.isfinite(float(tau.sum())):
             count = context.get_discrete_state(self._status_index).GetAtIndex(0)
             discrete_state.get_mutable_vector(self._status_index).SetAtIndex(0, count + 1.0)
             return  # hold the previous torque

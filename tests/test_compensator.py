@@ -37,8 +37,8 @@ def test_structure():
     z_out = compensator.GetOutputPort("z").get_index()
     for i in range(compensator.num_input_ports()):
         assert not compensator.HasDirectFeedthrough(i, z_out)
-    assert compensator.HasDirectFeedthrough(
-        compensator.GetInputPort("e_pr").get_index(), compensator.GetOutputPort("z_dot").get_index())
+    assert compensator.HasDirectFeedthrough(compensator.GetInputPort("e_pr").get_index(),
+                                            compensator.GetOutputPort("z_dot").get_index())
 
 
 def test_gains_by_hand():

@@ -1,0 +1,210 @@
+"""Per-call cost of the unified controller's three systems (median over many calls).
+
+Run: ``python analysis/bench_controller.py [--calls N]``. Each system's 1 ms discrete update is
+timed on its own context with fixed inputs; one input is changed in place by a tiny amount
+before every call so no cached result is reused (the cost of that change is measured separately
+and subtracted). Times are the median CPU time of the calling thread, which other processes on
+the machine inflate less than wall time (on a shared VM they still vary by tens of percent from
+run to run). The controller's update includes evaluating its own e_pr/e_pr_dot outputs and the
+kinematics, as in a simulation step; "torque law alone" is eq. (30) with those outputs cached
+(as in a diagram, where the compensator has evaluated them first). Last, a full closed-loop
+step (plant + controller + compensator + scheduler, free space) is timed through the Simulator.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import ConstantVectorSource
+
+from mfi_drake import panda
+from mfi_drake.compensator import DynamicCompensator
+from mfi_drake.model_reaching import ModelReachingConfig, RobustModelReachingController
+from mfi_drake.target_model import TargetModelScheduler
+
+
+def _median_us(function, calls: int, batch: int = 10) -> float:
+    """Median per-call CPU time of this thread (us), in batches of ``batch`` calls: thread CPU
+    time is not inflated when other processes share the cores (wall time would be)."""
+    samples = []
+    for start_k in range(0, calls, batch):
+        start = time.thread_time_ns()
+        for k in range(start_k, start_k + batch):
+            function(k)
+        samples.append((time.thread_time_ns() - start) / batch)
+    return statistics.median(samples) / 1e3
+
+
+class _Perturber:
+    """Changes a fixed input in place (which invalidates everything that depends on it)."""
+
+    def __init__(self, port, context, value):
+        self._fixed = port.FixValue(context, np.asarray(value, float))
+        self._base = float(value[0])
+
+    def __call__(self, k):
+        vector = self._fixed.GetMutableData().get_mutable_value()
+        vector.SetAtIndex(0, self._base + 1e-9 * (k % 7))
+
+
+def _fix_cost(perturb, calls):
+    return _median_us(perturb, calls)
+
+
+def bench_scheduler(calls: int) -> dict[str, float]:
+    system = TargetModelScheduler()
+    context = system.CreateDefaultContext()
+    ke_port = system.GetInputPort("Ke_hat")
+    system.GetInputPort("in_contact").FixValue(context, [1.0])
+    perturb = _Perturber(ke_port, context, np.array([20.0, 0.0, 20.0]))
+    outputs = [system.GetOutputPort(n) for n in ("Md", "Dd", "Kd", "Kf")]
+
+    def update(k):
+        perturb(k)
+        system.EvalUniquePeriodicDiscreteUpdate(context)
+
+    def outs(k):
+        perturb(k)
+        context.SetDiscreteState(0, [0.5 + 1e-9 * (k % 7), 1.0])
+        for port in outputs:
+            port.Eval(context)
+
+    fix = _fix_cost(perturb, calls)
+    set_state = _median_us(lambda k: context.SetDiscreteState(0, [0.5 + 1e-9 * (k % 7), 1.0]),
+                           calls)
+    return {"scheduler update": _median_us(update, calls) - fix,
+            "scheduler outputs Md,Dd,Kd,Kf": _median_us(outs, calls) - fix - set_state}
+
+
+def bench_compensator(calls: int) -> dict[str, float]:
+    system = DynamicCompensator()
+    context = system.CreateDefaultContext()
+    rng = np.random.default_rng(0)
+    for name in ("e_pr", "e_pr_dot", "e_fr"):
+        system.GetInputPort(name).FixValue(context, 0.01 * rng.normal(size=6))
+    for name, value in (("Md", [1, 1, 1, .01, .01, .01]), ("Dd", [34.6] * 3 + [.14] * 3),
+                        ("Kd", [300, 300, 50, .5, .5, .5]), ("Kf", [0, 0, -.5, 0, 0, 0])):
+        system.GetInputPort(name).FixValue(context, np.asarray(value, float))
+    perturb = _Perturber(system.GetInputPort("e_pr"), context, 0.01 * rng.normal(size=6))
+    z_dot = system.GetOutputPort("z_dot")
+
+    def update(k):
+        perturb(k)
+        system.EvalUniquePeriodicDiscreteUpdate(context)
+
+    def rate(k):
+        perturb(k)
+        z_dot.Eval(context)
+
+    fix = _fix_cost(perturb, calls)
+    return {"compensator update": _median_us(update, calls) - fix,
+            "compensator z_dot output": _median_us(rate, calls) - fix}
+
+
+def bench_controller(calls: int, **overrides) -> dict[str, float]:
+    config = ModelReachingConfig(**overrides)
+    system = RobustModelReachingController(config)
+    context = system.CreateDefaultContext()
+    rng = np.random.default_rng(1)
+    x = np.concatenate([panda.Q_HOME + 0.05 * rng.normal(size=7), 0.2 * rng.normal(size=7)])
+    for name, size in (("x_r", 3), ("xd_r", 3), ("xdd_r", 3), ("F_r", 3), ("F_ext", 3),
+                       ("M_ext", 3), ("z", 6), ("z_dot", 6)):
+        system.GetInputPort(name).FixValue(context, 0.01 * rng.normal(size=size))
+    system.GetInputPort("x_r").FixValue(context, [0.3, 0.0, 0.45])
+    perturb = _Perturber(system.GetInputPort("state"), context, x)
+    outputs = [system.GetOutputPort(n) for n in ("e_pr", "e_pr_dot", "s")]
+
+    def update(k):
+        perturb(k)
+        system.EvalUniquePeriodicDiscreteUpdate(context)
+
+    def torque_law(k):
+        perturb(k)
+        for port in outputs[:2]:
+            port.Eval(context)
+        start = time.thread_time_ns()
+        system.compute_torque(context)
+        law_samples.append(time.thread_time_ns() - start)
+
+    def errors(k):
+        perturb(k)
+        for port in outputs:
+            port.Eval(context)
+
+    law_samples = []
+    _median_us(torque_law, calls, batch=1)
+    fix = _fix_cost(perturb, calls)
+    tag = ", ".join(f"{k}={v}" for k, v in overrides.items())
+    return {f"controller update [{tag}]": _median_us(update, calls) - fix,
+            f"controller torque law alone (outputs cached) [{tag}]":
+                statistics.median(law_samples) / 1e3,
+            f"controller outputs e_pr,e_pr_dot,s [{tag}]": _median_us(errors, calls) - fix}
+
+
+def bench_closed_loop(steps: int) -> dict[str, float]:
+    builder = DiagramBuilder()
+    plant = builder.AddSystem(MultibodyPlant(time_step=0.001))
+    panda.AddPanda(plant, "G")
+    plant.Finalize()
+    controller = builder.AddSystem(RobustModelReachingController(
+        ModelReachingConfig(controller_model="G")))
+    compensator = builder.AddSystem(DynamicCompensator())
+    scheduler = builder.AddSystem(TargetModelScheduler())
+
+    def constant(value, port):
+        source = builder.AddSystem(ConstantVectorSource(np.asarray(value, float)))
+        builder.Connect(source.get_output_port(), port)
+
+    builder.Connect(plant.get_state_output_port(), controller.GetInputPort("state"))
+    builder.Connect(controller.GetOutputPort("tau"), plant.get_actuation_input_port())
+    constant([0.32, 0.0, 0.45], controller.GetInputPort("x_r"))
+    for name in ("xd_r", "xdd_r", "F_r", "F_ext", "M_ext"):
+        constant(np.zeros(3), controller.GetInputPort(name))
+    for name in ("e_pr", "e_pr_dot", "e_fr"):
+        builder.Connect(controller.GetOutputPort(name), compensator.GetInputPort(name))
+    for name in ("Md", "Dd", "Kd", "Kf"):
+        builder.Connect(scheduler.GetOutputPort(name), compensator.GetInputPort(name))
+    builder.Connect(compensator.GetOutputPort("z"), controller.GetInputPort("z"))
+    builder.Connect(compensator.GetOutputPort("z_dot"), controller.GetInputPort("z_dot"))
+    constant(np.zeros(3), scheduler.GetInputPort("Ke_hat"))
+    constant([0.0], scheduler.GetInputPort("in_contact"))
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    plant.SetPositions(plant.GetMyMutableContextFromRoot(simulator.get_mutable_context()),
+                       panda.Q_HOME)
+    simulator.Initialize()
+
+    def step(k):
+        simulator.AdvanceTo((k + 1) * 0.001)
+
+    return {"closed-loop step (plant + 3 systems)": _median_us(step, steps)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--calls", type=int, default=3000)
+    args = parser.parse_args()
+    results = {}
+    results.update(bench_scheduler(args.calls))
+    results.update(bench_compensator(args.calls))
+    results.update(bench_controller(args.calls))
+    results.update(bench_controller(args.calls, jdot_correction=False))
+    results.update(bench_controller(args.calls, friction_compensation=True))
+    results.update(bench_closed_loop(min(args.calls, 2000)))
+    width = max(len(k) for k in results)
+    print(f"median per call over {args.calls} calls (microseconds):")
+    for name, value in results.items():
+        print(f"  {name:<{width}}  {value:8.1f}")
+    comp = results["compensator update"] + results["compensator z_dot output"]
+    law = results["controller update []"]
+    print(f"  compensator (update + z_dot) + torque law: {comp + law:.1f} us (target <= 50)")
+
+
+if __name__ == "__main__":
+    main()
