@@ -339,3 +339,34 @@ def test_free_space_reaching_obeys_theorem_2():
         checked += 1
     assert checked > 200
     assert V[-1] < 1e-6 * V[k0]
+
+
+@pytest.mark.slow
+def test_estimated_model_still_reaches_the_target():
+    """The default controller model ("RL" inertials, tens of percent off the simulated "G"
+    robot): the bounded model error (7) is absorbed by K_s, the robust term and the
+    compensator state, and the tool still ends within 1 mm of x_r."""
+    config = ModelReachingConfig()
+    assert config.controller_model == "RL"
+    data, _ = _simulate(config, np.array([0.02, 0.0, -0.02]), np.zeros(7))
+    assert np.linalg.norm(data["e_pr"][:3, -1]) < 1e-3
+    assert np.max(np.abs(data["e_pr"][3:, -1])) < 5e-3
+    assert np.max(np.abs(np.diff(data["tau"][:, -100:], axis=1))) < 0.05  # no chattering
+
+
+def test_initialization_latches_initial_orientation_and_gravity_torque():
+    config = ModelReachingConfig(controller_model="G", orientation_reference="initial")
+    controller = RobustModelReachingController(config)
+    context = controller.CreateDefaultContext()
+    inputs = _inputs(np.zeros(3))
+    _fix_all(controller, context, inputs)
+    controller.ExecuteInitializationEvents(context)
+    plant = controller.plant
+    scratch = plant.CreateDefaultContext()
+    plant.SetPositions(scratch, Q_TEST)
+    R = plant.GetFrameByName(panda.TOOL_TIP_FRAME).CalcPoseInWorld(scratch).rotation().matrix()
+    np.testing.assert_allclose(context.get_discrete_state(2).get_value(), R.reshape(-1))
+    np.testing.assert_allclose(context.get_discrete_state(0).get_value(),
+                               -plant.CalcGravityGeneralizedForces(scratch), atol=1e-12)
+    np.testing.assert_allclose(controller.GetOutputPort("e_pr").Eval(context)[3:], 0.0,
+                               atol=1e-7)
