@@ -52,6 +52,7 @@ Choices the paper leaves open (physically consistent readings):
   ``orientation_reference = "initial"``, latches ``R_d`` from the initial pose.
 """
 
+from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
