@@ -18,6 +18,7 @@ from pydrake.systems.framework import Diagram, DiagramBuilder, OutputPort
 
 from mfi_drake import panda
 from mfi_drake.baseline_pd import CartesianPdController
+from mfi_drake.estimation import AddRlsEnvironmentEstimator
 
 ControllerBuilder = Callable[..., dict[str, OutputPort]]
 
@@ -46,7 +47,19 @@ def AddPdController(builder: DiagramBuilder, station: Diagram, desired, trajecto
     builder.Connect(desired.GetOutputPort("x_d"), pd.GetInputPort("x_d"))
     builder.Connect(desired.GetOutputPort("xd_d"), pd.GetInputPort("xd_d"))
     builder.Connect(pd.GetOutputPort("tau"), station.GetInputPort("actuation"))
-    return {"tau": pd.GetOutputPort("tau")}
+    ports = {"tau": pd.GetOutputPort("tau")}
+    ports.update(AddEstimatorObserver(builder, station, config))
+    return ports
+
+
+def AddEstimatorObserver(builder: DiagramBuilder, station: Diagram,
+                         config) -> dict[str, OutputPort]:
+    """The RLS estimator as an observer (logged, not used): baselines log Ke_hat etc. too."""
+    estimator = AddRlsEnvironmentEstimator(builder, config.estimator)
+    for name in ("tool_position", "tool_velocity", "F_ext"):
+        builder.Connect(station.GetOutputPort(name), estimator.GetInputPort(name))
+    return {name: estimator.GetOutputPort(name)
+            for name in ("Ke_hat", "De_hat", "xe_hat", "in_contact")}
 
 
 def controller_builders() -> dict[str, ControllerBuilder]:

@@ -25,6 +25,7 @@ def test_short_simulate_run_writes_every_schema_key(tmp_path):
         assert log[name].shape == ((n, width) if width > 1 else (n,)), name
     assert np.all(np.isfinite(log["q"])) and np.all(np.isfinite(log["tau"]))
     assert np.all(np.isnan(log["s"]))  # the pd baseline has no sliding variable
+    assert np.all(np.isfinite(log["Ke_hat"]))  # ... but logs the estimator as an observer
     run = json.loads((out / "run.json").read_text())
     for key in ("scenario", "controller", "seed", "config", "environment", "metrics",
                 "wall_time", "simulated_time", "status"):
