@@ -546,6 +546,13 @@ class RlsEnvironmentEstimator(LeafSystem):
         """The contact flag in the state."""
         return self._in_contact(self._state(context))
 
+    def run_metrics(self, context: Context) -> dict:
+        """Counters for run.json: rejected samples, covariance freezes, contacts, RLS steps."""
+        return {"nan_events": self.get_nan_event_count(context),
+                "covariance_freeze_steps": self.get_freeze_counts(context).tolist(),
+                "contact_onsets": self.get_contact_onset_count(context),
+                "rls_steps": self.get_rls_step_count(context)}
+
 
 
 def AddRlsEnvironmentEstimator(builder, config: RlsConfig, name: str = "estimator",
