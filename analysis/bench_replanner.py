@@ -1,0 +1,139 @@
+"""Benchmark of the MPC replanner (DIGEST section 5): replan wall time and OSQP's own times.
+
+A realistic contact case, closed loop at 1 kHz without Drake's plant: a tool obeying the
+time-varying target model (17) exactly (an ideal inner controller) tracks the replanned
+``(x_r, F_r)``; a Kelvin-Voigt floor (8) at ``z = 0`` gives the contact force; the estimate
+``K^_e, D^_e`` is the free-space prior until first contact, then converges to the truth over
+0.1 s with ``x^_e`` latched at contact (Remark 4). The desired motion goes down 7.5 mm beyond
+the surface (Sec. IV), then moves 5 cm in y in contact while ``F_d,z`` steps 0 -> 5 -> 10 N
+(Fig. 8 style). The replanner runs every 5 ms: ``--replans`` solves in all.
+
+Usage: python analysis/bench_replanner.py [--replans 2000] [--horizon 0.1] [--eps 1e-4]
+       [--no-polish] [--stiffness 5000]
+Prints median / p99 of the replan wall time (coefficient update + Solve) and of OSQP's
+solve_time and run_time, the iteration counts and the number of fallbacks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from mfi_drake.replanning import (
+    ReplannerConfig,
+    TrajectoryReplanner,
+    accelerations_from_velocities,
+    evaluate_plan,
+    plan_from_accelerations,
+)
+from mfi_drake.trajectories import (
+    DesiredTrajectory,
+    ForceProfileConfig,
+    ForceStep,
+    PointToPointConfig,
+)
+
+
+def make_trajectory() -> DesiredTrajectory:
+    motion = PointToPointConfig(
+        waypoints=[[0.0, 0.0, 0.02], [0.0, 0.0, -0.0075], [0.0, 0.05, -0.0075]],
+        v_max=[0.1], a_max=[2.0], dwell=[0.1, 1.0, 1.0])
+    force = ForceProfileConfig(z=[ForceStep(2.0, 5.0, 0.0), ForceStep(5.0, 10.0, 0.0)])
+    return DesiredTrajectory(motion, force)
+
+
+def run(replans: int, horizon: float, eps: float, polish: bool, stiffness: float,
+        **osqp) -> dict:
+    trajectory = make_trajectory()
+    config = ReplannerConfig(horizon=horizon, eps_abs=eps, eps_rel=eps, polish=polish, **osqp)
+    replanner = TrajectoryReplanner(config, trajectory)
+    h, dt = config.period, 0.001
+    steps_per_replan = int(round(h / dt))
+    K_true, D_true = stiffness, 20.0  # N/m, N s/m: the floor
+    # Target model (17) per axis: C1 free-space gains, then K_d,z = 50, K_f,z = -0.5.
+    M_d, K_d = 1.0, np.array([300.0, 300.0, 300.0])
+    K_f = np.zeros(3)
+    x, v = np.array(trajectory.motion(0.0)[0]), np.zeros(3)
+    t_contact = None
+    plan = None
+    fallbacks = 0
+    for j in range(replans):
+        t0 = j * h
+        if t_contact is None:
+            Ke, De, xe = np.zeros(3), np.full(3, 0.001), np.zeros(3)
+        else:
+            ramp = min((t0 - t_contact) / 0.1, 1.0)
+            Ke = np.array([0.0, 0.0, ramp * K_true])
+            De = np.array([0.001, 0.001, 0.001 + ramp * (D_true - 0.001)])
+            xe = np.zeros(3)
+        guess = None if plan is None else np.vstack([plan.v[2:], plan.v[-1:]])
+        ok, vel = replanner.solve(t0, x, v, Ke, De, xe, guess)
+        if ok:
+            a = accelerations_from_velocities(h, v, vel)
+            plan = plan_from_accelerations(t0, h, x, v, a, Ke, De, xe)
+        else:
+            fallbacks += 1
+        for s in range(steps_per_replan):
+            t = t0 + s * dt
+            if plan is None:
+                x_r, xd_r, xdd_r = trajectory.motion(t)
+                F_r = trajectory.force(t)
+            else:
+                x_r, xd_r, xdd_r, F_r = evaluate_plan(plan, t)
+            F_ext = np.zeros(3)
+            if x[2] < 0.0:
+                F_ext[2] = max(-(K_true * x[2] + D_true * v[2]), 0.0)  # floor pushes up
+                if t_contact is None:
+                    t_contact = t
+                    K_d = np.array([300.0, 300.0, 50.0])
+                    K_f = np.array([0.0, 0.0, -0.5])
+            D_d = 2.0 * np.sqrt(K_d * M_d)
+            e, ed = x - x_r, v - xd_r
+            acc = xdd_r + (-D_d * ed - K_d * e - K_f * (F_ext - F_r)) / M_d
+            v = v + dt * acc
+            x = x + dt * v
+    stats = replanner.solve_time_stats()
+    stats["fallbacks"] = fallbacks
+    stats["final_force_z_N"] = float(F_ext[2])
+    stats["final_position_m"] = x.tolist()
+    return stats
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--replans", type=int, default=2000)
+    parser.add_argument("--horizon", type=float, default=ReplannerConfig.horizon)
+    parser.add_argument("--eps", type=float, default=ReplannerConfig.eps_abs)
+    parser.add_argument("--no-polish", action="store_true")
+    parser.add_argument("--stiffness", type=float, default=5000.0)
+    parser.add_argument("--scaling", type=int, default=ReplannerConfig.scaling)
+    parser.add_argument("--rho", type=float, default=ReplannerConfig.rho)
+    parser.add_argument("--check-termination", type=int,
+                        default=ReplannerConfig.check_termination)
+    parser.add_argument("--json", action="store_true", help="print the raw stats as JSON")
+    args = parser.parse_args()
+    start = time.perf_counter()
+    stats = run(args.replans, args.horizon, args.eps, not args.no_polish, args.stiffness,
+                scaling=args.scaling, rho=args.rho, check_termination=args.check_termination)
+    elapsed = time.perf_counter() - start
+    if args.json:
+        print(json.dumps(stats, indent=2))
+        return
+    us = 1e6
+    print(f"replans {stats['wall_s']['count']}, horizon {args.horizon:g} s, eps {args.eps:g}, "
+          f"polish {not args.no_polish}, K_e {args.stiffness:g} N/m, total {elapsed:.2f} s")
+    for key, label in (("wall_s", "replan wall (update + Solve)"),
+                       ("osqp_solve_s", "OSQP solve_time"), ("osqp_run_s", "OSQP run_time")):
+        s = stats[key]
+        print(f"  {label:30s} median {s['median'] * us:8.1f} us   p99 {s['p99'] * us:8.1f} us")
+    it = stats["iterations"]
+    print(f"  {'OSQP iterations':30s} median {it['median']:8.0f}      p99 {it['p99']:8.0f}")
+    print(f"  fallbacks {stats['fallbacks']}, final F_ext,z {stats['final_force_z_N']:.2f} N, "
+          f"final x {np.round(stats['final_position_m'], 4).tolist()}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,711 @@
+"""MPC replanning of the reference pair (x_r, F_r) every T_sr (DIGEST section 5, eqs. 15-16).
+
+At each replanning instant ``t0`` the replanner solves, per translational axis (all matrices of
+(15-16) are diagonal, so the axes decouple),
+
+    min  integral_t0^(t0+tp) 1/2 Q (x_r - x_d)^2 + 1/2 R (F_r - F_d)^2 dt                  (15)
+    s.t. K^_e (x_r - x^_e) + D^_e x_r' = -F_r,   x_r(t0) = x(t0)                         (16)
+         x'_min <= x_r' <= x'_max,  x''_min <= x_r'' <= x''_max,  F_min <= F_r <= F_max
+
+Discretisation chosen here (the digest gives only the continuous problem):
+
+- Knots ``t_k = t0 + k h``, ``h`` = the period, ``k = 0..N``, ``N = t_p / h``. The plan is a
+  double integrator with piecewise-constant acceleration ``a_k`` on ``[t_k, t_k+1)``: ``x_r`` is
+  C1 and piecewise quadratic, ``x_r'`` continuous piecewise linear, ``x_r''`` piecewise
+  constant (consistent derivatives for the controller). Decision variables per axis: the knot
+  positions and velocities ``x_1..x_N, v_1..v_N`` tied by the exact kinematics of a constant
+  acceleration, ``x_k+1 = x_k + h (v_k + v_k+1) / 2`` (equality rows), with
+  ``a_k = (v_k+1 - v_k) / h``. This sparse form converges in a handful of OSQP iterations; the
+  condensed form (accelerations only, dense) needed hundreds to thousands when the
+  acceleration bounds were active. The returned plan is re-integrated from the solved knot
+  velocities, so its kinematics are exact whatever the solver's equality residual.
+- Re-anchoring: ``x_r(t0) = x(t0)`` AND ``x_r'(t0) = x'(t0)`` (the measured velocity). The
+  digest only writes the position condition; anchoring the velocity too is what removes the
+  velocity mismatch at contact, and the acceleration bound limits how fast the plan can leave
+  the measured state.
+- ``F_r`` is not a decision variable: it is substituted from the environment equality (16),
+  ``F_r(t) = -(K^_e (x_r(t) - x^_e) + D^_e x_r'(t))``. The equality then holds exactly (to
+  rounding, at every t, not only at the knots) instead of to OSQP's primal tolerance, and the
+  program stays small (2N variables per axis, 6N in all: one program for the three axes).
+- The integral (15) is evaluated by 3-point Gauss-Legendre quadrature on each interval, exact
+  for the quartic integrand when ``x_d`` is at most quadratic on the interval. (A sum over the
+  knots only would leave the inter-knot motion free and the optimum rings with alternating
+  accelerations.) Costs are normalised per axis by a positive constant before solving (the
+  argmin is unchanged), velocities enter the solver as ``h v`` and force rows are normalised,
+  so OSQP's absolute tolerances are meaningful without its own (costly) equilibration.
+- Bounds on ``x_r'`` and ``F_r`` are imposed at the knots ``k = 1..N`` (``x_r'`` is piecewise
+  linear, so the velocity bound then holds on the whole horizon; ``F_r`` is quadratic between
+  knots, so its bound holds at the knots); bounds on ``x_r''`` hold on every interval.
+- Physically an environment is passive: negative stiffness or damping estimates (transients of
+  the RLS estimator) are clamped at 0 before planning.
+
+Beyond the program's horizon the held plan continues with zero acceleration from its end state.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.solvers import MathematicalProgram, OsqpSolver, SolverOptions
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+from mfi_drake.errors import (
+    ConfigError,
+    check_bounds,
+    check_diagonal,
+    check_positive,
+    check_vector,
+    require,
+)
+from mfi_drake.trajectories import DesiredTrajectory
+
+_AXES = ("x", "y", "z")
+LENGTH_SCALE = 1e-3  # m: solver variables are in mm (OSQP tolerances then read in mm)
+# 3-point Gauss-Legendre nodes and weights on [0, 1].
+_GAUSS_NODES = 0.5 + 0.5 * np.array([-np.sqrt(0.6), 0.0, np.sqrt(0.6)])
+_GAUSS_WEIGHTS = 0.5 * np.array([5.0, 8.0, 5.0]) / 9.0
+
+
+@dataclass
+class ReplannerConfig:
+    """Configuration of the MPC replanner (DIGEST section 5 and section 9's values)."""
+
+    period: float = 0.005  # s, T_sr, also the knot spacing
+    # s, t_p, a positive multiple of the period. 0.05 s (10 knots) keeps the replan near
+    # 0.3 ms on this machine (analysis/bench_replanner.py); 0.1 s costs about twice as much.
+    horizon: float = 0.05
+    # Weights of (15), diagonal: Q >= 0 on position errors (per m^2), R > 0 on force errors
+    # (per N^2); paper Q = I, R = I / 2000^2.
+    Q: list[float] = field(default_factory=lambda: [1.0, 1.0, 1.0])
+    R: list[float] = field(default_factory=lambda: [1.0 / 2000.0**2] * 3)
+    xd_min: list[float] = field(default_factory=lambda: [-0.2] * 3)  # m/s
+    xd_max: list[float] = field(default_factory=lambda: [0.2] * 3)  # m/s
+    xdd_min: list[float] = field(default_factory=lambda: [-3.0] * 3)  # m/s^2
+    xdd_max: list[float] = field(default_factory=lambda: [3.0] * 3)  # m/s^2
+    F_min: list[float] = field(default_factory=lambda: [-50.0] * 3)  # N, force on the tool
+    F_max: list[float] = field(default_factory=lambda: [50.0] * 3)  # N, force on the tool
+    # OSQP settings (https://osqp.org/docs/interfaces/solver_settings.html).
+    # Tolerances on the normalised program (variables in mm): 1e-3 = 1 um; polishing then
+    # refines the solution on the detected active set.
+    eps_abs: float = 1e-3
+    eps_rel: float = 1e-3
+    max_iter: int = 1000  # caps a replan at a few ms; reaching it takes the fallback
+    polish: bool = True
+    check_termination: int = 5  # iterations between convergence checks
+    adaptive_rho_interval: int = 25  # iterations between rho updates (multiple of the above)
+    scaling: int = 0  # Ruiz equilibration iterations (0 = off: the program is pre-normalised)
+    rho: float = 1.0  # ADMM step size (initial; adapted); 1 suits the normalised program
+
+    def validate(self, path: str) -> None:
+        period = check_positive(self.period, f"{path}.period")
+        horizon = check_positive(self.horizon, f"{path}.horizon")
+        ratio = horizon / period
+        require(ratio >= 1.0 - 1e-9 and abs(ratio - round(ratio)) < 1e-6, f"{path}.horizon",
+                f"must be a positive multiple of the period {period:g} s (got {horizon:g} s)")
+        check_diagonal(self.Q, f"{path}.Q", 3, sign="nonnegative")
+        check_diagonal(self.R, f"{path}.R", 3, sign="positive")
+        for low_name, high_name in (("xd_min", "xd_max"), ("xdd_min", "xdd_max"),
+                                    ("F_min", "F_max")):
+            low = check_vector(getattr(self, low_name), f"{path}.{low_name}", 3)
+            high = check_vector(getattr(self, high_name), f"{path}.{high_name}", 3)
+            for i in range(3):
+                check_bounds(low[i], high[i], f"{path}.{low_name}")
+        check_positive(self.eps_abs, f"{path}.eps_abs", allow_zero=True)
+        check_positive(self.eps_rel, f"{path}.eps_rel", allow_zero=True)
+        require(isinstance(self.max_iter, int) and self.max_iter >= 1, f"{path}.max_iter",
+                f"must be an integer >= 1 (got {self.max_iter!r})")
+        require(isinstance(self.polish, bool), f"{path}.polish", "must be true or false")
+        for name in ("check_termination", "adaptive_rho_interval"):
+            value = getattr(self, name)
+            require(isinstance(value, int) and value >= 1, f"{path}.{name}",
+                    f"must be an integer >= 1 (got {value!r})")
+        require(isinstance(self.scaling, int) and self.scaling >= 0, f"{path}.scaling",
+                f"must be an integer >= 0 (got {self.scaling!r})")
+        check_positive(self.rho, f"{path}.rho")
+
+    @property
+    def num_intervals(self) -> int:
+        """N = t_p / T_sr."""
+        return int(round(self.horizon / self.period))
+
+
+# ---------------------------------------------------------------------------------------------
+# Pure math.
+
+
+@dataclass(frozen=True)
+class HorizonMatrices:
+    """Constant maps of the piecewise-constant-acceleration plan of one axis over N intervals.
+
+    Decision variables of one axis: ``X = [x_1..x_N, v_1..v_N]`` (knot positions and
+    velocities; ``x_0 = x(t0)``, ``v_0 = x'(t0)`` are the anchored measurement). At the
+    quadrature points ``t0 + t_quad`` (weights ``w_quad``, s, summing to the horizon):
+    ``x = Ex X + ex0 x0 + ev0 v0`` and ``x' = Vx X + vv0 v0``. Constraint rows:
+    ``Dyn X + dx0 x0 + dv0 v0 = 0`` (exact kinematics of a constant acceleration,
+    ``x_k+1 = x_k + h (v_k + v_k+1) / 2``) and ``Acc X + av0 v0 = h a`` (``v_k+1 - v_k = h a_k``).
+
+    The condensed maps (``Mx_quad``, ``Mv_quad``, ``mx_quad``, ``mv_quad``; knots ``Mx_knot``,
+    ``mx_knot``: ``x = x0 + mx v0 + Mx v`` over the knot velocities ``v`` = ``X[N:]``) serve
+    the closed-form solution and the plan reconstruction.
+    """
+
+    period: float
+    num_intervals: int
+    t_knot: np.ndarray
+    t_quad: np.ndarray
+    w_quad: np.ndarray
+    Ex: np.ndarray
+    ex0: np.ndarray
+    ev0: np.ndarray
+    Vx: np.ndarray
+    vv0: np.ndarray
+    Dyn: np.ndarray
+    dx0: np.ndarray
+    dv0: np.ndarray
+    Acc: np.ndarray
+    av0: np.ndarray
+    Mx_quad: np.ndarray
+    mx_quad: np.ndarray
+    Mv_quad: np.ndarray
+    mv_quad: np.ndarray
+    Mx_knot: np.ndarray
+    mx_knot: np.ndarray
+
+
+def horizon_matrices(period: float, num_intervals: int) -> HorizonMatrices:
+    """Builds the maps of the module docstring's discretisation.
+
+    Inside interval i (``0 <= tau < h``) the plan is ``x = x_i + v_i tau + (v_i+1 - v_i)
+    tau^2 / (2 h)``, ``x' = v_i + (v_i+1 - v_i) tau / h``, ``x'' = (v_i+1 - v_i) / h``.
+    """
+    h, n = float(period), int(num_intervals)
+    nodes = _GAUSS_NODES
+    nq = n * nodes.size
+    Ex, Vx = np.zeros((nq, 2 * n)), np.zeros((nq, 2 * n))
+    ex0, ev0, vv0 = np.zeros(nq), np.zeros(nq), np.zeros(nq)
+    for i in range(n):
+        for g, node in enumerate(nodes):
+            q, tau = i * nodes.size + g, node * h
+            c_now, c_next = tau - tau * tau / (2.0 * h), tau * tau / (2.0 * h)
+            if i == 0:
+                ex0[q], ev0[q], vv0[q] = 1.0, c_now, 1.0 - tau / h
+            else:
+                Ex[q, i - 1], Ex[q, n + i - 1], Vx[q, n + i - 1] = 1.0, c_now, 1.0 - tau / h
+            Ex[q, n + i], Vx[q, n + i] = c_next, tau / h
+    Dyn, Acc = np.zeros((n, 2 * n)), np.zeros((n, 2 * n))
+    dx0, dv0, av0 = np.zeros(n), np.zeros(n), np.zeros(n)
+    for k in range(n):  # row k: interval k, from knot k to knot k+1
+        Dyn[k, k], Dyn[k, n + k], Acc[k, n + k] = 1.0, -0.5 * h, 1.0
+        if k == 0:
+            dx0[k], dv0[k], av0[k] = -1.0, -0.5 * h, -1.0
+        else:
+            Dyn[k, k - 1], Dyn[k, n + k - 1], Acc[k, n + k - 1] = -1.0, -0.5 * h, -1.0
+    # Condensed: x = x0 + mx v0 + Mx v from the kinematics rows (Dyn is invertible in x).
+    Dx_inv = np.linalg.inv(Dyn[:, :n])
+    Mx_knot = -Dx_inv @ Dyn[:, n:]
+    mx_knot = -Dx_inv @ dv0
+    # Knot positions from x0 are -Dx_inv @ dx0 = 1; substitute into the quadrature maps.
+    Mx_quad = Ex[:, :n] @ Mx_knot + Ex[:, n:]
+    mx_quad = Ex[:, :n] @ mx_knot + ev0
+    t_quad = np.concatenate([(i + nodes) * h for i in range(n)])
+    return HorizonMatrices(
+        period=h, num_intervals=n, t_knot=h * np.arange(1, n + 1), t_quad=t_quad,
+        w_quad=np.tile(_GAUSS_WEIGHTS * h, n), Ex=Ex, ex0=ex0, ev0=ev0, Vx=Vx, vv0=vv0,
+        Dyn=Dyn, dx0=dx0, dv0=dv0, Acc=Acc, av0=av0, Mx_quad=Mx_quad, mx_quad=mx_quad,
+        Mv_quad=Vx[:, n:], mv_quad=vv0, Mx_knot=Mx_knot, mx_knot=mx_knot)
+
+
+@dataclass
+class AxisQP:
+    """One axis' program over ``X = [x_1..x_N, v_1..v_N]``:
+    ``min 1/2 X^T H X + g^T X`` s.t. ``Dyn X = b_dyn`` (kinematics), ``lb_v <= v <= ub_v``,
+    ``lb_a <= Acc X <= ub_a`` (velocity increments = h times the acceleration bounds) and
+    ``lb_F <= A_F X <= ub_F`` (knot forces from eq. 16)."""
+
+    H: np.ndarray
+    g: np.ndarray
+    b_dyn: np.ndarray
+    lb_v: np.ndarray
+    ub_v: np.ndarray
+    lb_a: np.ndarray
+    ub_a: np.ndarray
+    A_F: np.ndarray
+    lb_F: np.ndarray
+    ub_F: np.ndarray
+
+
+def environment_force(x, xd, K_e, D_e, x_e):
+    """Eq. (8)/(16): the force on the tool of the Kelvin-Voigt estimate, ``-(K (x-x_e) + D x')``."""
+    return -(K_e * (np.asarray(x) - x_e) + D_e * np.asarray(xd))
+
+
+def axis_qp(m: HorizonMatrices, x0: float, v0: float, x_d_quad: np.ndarray,
+            F_d_quad: np.ndarray, K_e: float, D_e: float, x_e: float, Q: float, R: float,
+            xd_bounds: tuple[float, float], xdd_bounds: tuple[float, float],
+            F_bounds: tuple[float, float]) -> AxisQP:
+    """The QP of one axis for eqs. (15-16), unnormalised (cost in the units of (15)).
+
+    ``x_d_quad``, ``F_d_quad``: desired position and force at ``t0 + m.t_quad``. Negative
+    ``K_e``, ``D_e`` are clamped at 0 (passive environment).
+    """
+    K_e, D_e = max(K_e, 0.0), max(D_e, 0.0)
+    n, h, w = m.num_intervals, m.period, m.w_quad
+    c_x = m.ex0 * x0 + m.ev0 * v0  # position at the quadrature points = c_x + Ex X
+    c_F = -(K_e * (c_x - x_e) + D_e * m.vv0 * v0)  # F_r = c_F + S_F X
+    S_F = -(K_e * m.Ex + D_e * m.Vx)
+    H = Q * m.Ex.T @ (w[:, None] * m.Ex) + R * S_F.T @ (w[:, None] * S_F)
+    g = Q * m.Ex.T @ (w * (c_x - x_d_quad)) + R * S_F.T @ (w * (c_F - F_d_quad))
+    ones = np.ones(n)
+    A_F = np.hstack([-K_e * np.eye(n), -D_e * np.eye(n)])
+    return AxisQP(H=H, g=g, b_dyn=-(m.dx0 * x0 + m.dv0 * v0),
+                  lb_v=xd_bounds[0] * ones, ub_v=xd_bounds[1] * ones,
+                  lb_a=h * xdd_bounds[0] * ones - m.av0 * v0,
+                  ub_a=h * xdd_bounds[1] * ones - m.av0 * v0,
+                  A_F=A_F, lb_F=(F_bounds[0] - K_e * x_e) * ones,
+                  ub_F=(F_bounds[1] - K_e * x_e) * ones)
+
+
+@dataclass(frozen=True)
+class ScaledGrams:
+    """Precomputed products for :func:`scaled_qp_coefficients`, in the solver variables
+    ``Y = (X - X_free) / col``: the deviation from the constant-velocity motion
+    ``X_free = [x0 + v0 t_k, v0]``, with ``col = L`` for positions and ``L / h`` for velocities
+    (``L`` = 1 mm), so every variable is O(1) and moves the cost on a comparable scale."""
+
+    col: np.ndarray
+    Gxx: np.ndarray  # col Ex^T W Ex col
+    Gxv: np.ndarray  # col (Ex^T W Vx + Vx^T W Ex) col
+    Gvv: np.ndarray  # col Vx^T W Vx col
+    ExTW: np.ndarray  # col Ex^T W
+    VxTW: np.ndarray  # col Vx^T W
+    dGxx: np.ndarray  # diagonals of the three Grams
+    dGxv: np.ndarray
+    dGvv: np.ndarray
+
+
+def scaled_grams(m: HorizonMatrices) -> ScaledGrams:
+    """The constant parts of H and g of :func:`axis_qp`, column-scaled."""
+    n, h = m.num_intervals, m.period
+    col = LENGTH_SCALE * np.concatenate([np.ones(n), np.full(n, 1.0 / h)])
+    Ex, Vx, w = m.Ex * col, m.Vx * col, m.w_quad[:, None]
+    cross = Ex.T @ (w * Vx)
+    Gxx, Gxv, Gvv = Ex.T @ (w * Ex), cross + cross.T, Vx.T @ (w * Vx)
+    return ScaledGrams(col=col, Gxx=Gxx, Gxv=Gxv, Gvv=Gvv, ExTW=Ex.T * m.w_quad,
+                       VxTW=Vx.T * m.w_quad, dGxx=np.diag(Gxx).copy(), dGxv=np.diag(Gxv).copy(),
+                       dGvv=np.diag(Gvv).copy())
+
+
+def scaled_qp_coefficients(m: HorizonMatrices, grams: ScaledGrams, x0, v0, x_d_quad, F_d_quad,
+                           K_e, D_e, x_e, Q, R, normalise: bool = False):
+    """Vectorised over the three axes: the cost of :func:`axis_qp` in the solver variables
+    ``Y = (X - X_free) / col`` (:class:`ScaledGrams`): ``H_Y = col H col`` and
+    ``g_Y = col (g + H X_free)``, arrays (3, 2N, 2N) and (3, 2N). ``x0``... are 3-vectors,
+    ``x_d_quad``, ``F_d_quad`` (NQ, 3). With ``normalise`` each axis' cost is divided by the
+    largest diagonal entry of its H (argmin unchanged)."""
+    K_e, D_e = np.maximum(K_e, 0.0), np.maximum(D_e, 0.0)
+    x_free = x0 + m.t_quad[:, None] * v0  # constant-velocity motion at the quadrature points
+    r_x = x_free - x_d_quad
+    r_F = -(K_e * (x_free - x_e) + D_e * v0) - F_d_quad
+    alpha, beta, gamma = Q + R * K_e**2, R * K_e * D_e, R * D_e**2
+    scale = np.ones(3)
+    if normalise:
+        peak = np.max(np.outer(grams.dGxx, alpha) + np.outer(grams.dGxv, beta)
+                      + np.outer(grams.dGvv, gamma), axis=0)
+        scale = 1.0 / np.maximum(peak, 1e-300)
+    g = grams.ExTW @ (Q * scale * r_x - (R * scale * K_e) * r_F) \
+        - grams.VxTW @ ((R * scale * D_e) * r_F)
+    alpha, beta, gamma = alpha * scale, beta * scale, gamma * scale
+    H = (alpha[:, None, None] * grams.Gxx + beta[:, None, None] * grams.Gxv
+         + gamma[:, None, None] * grams.Gvv)
+    return H, g.T
+
+
+def unconstrained_solution(m: HorizonMatrices, x0: float, v0: float, x_d_quad: np.ndarray,
+                           F_d_quad: np.ndarray, K_e: float, D_e: float, x_e: float, Q: float,
+                           R: float) -> np.ndarray:
+    """Closed-form minimiser (knot velocities v_1..v_N) of (15) with the kinematics and (16)
+    substituted and without the inequality bounds: the weighted least-squares problem
+    ``min sum_q w_q (Q (x_q - x_d,q)^2 + R (F_q - F_d,q)^2) / 2`` by ``numpy.linalg.lstsq``."""
+    K_e, D_e = max(K_e, 0.0), max(D_e, 0.0)
+    c_x = x0 + v0 * m.mx_quad
+    c_F = -(K_e * (c_x - x_e) + D_e * v0 * m.mv_quad)
+    S_F = -(K_e * m.Mx_quad + D_e * m.Mv_quad)
+    sq = np.sqrt(m.w_quad)
+    A = np.vstack([np.sqrt(Q) * sq[:, None] * m.Mx_quad, np.sqrt(R) * sq[:, None] * S_F])
+    b = np.concatenate([np.sqrt(Q) * sq * (x_d_quad - c_x), np.sqrt(R) * sq * (F_d_quad - c_F)])
+    return np.linalg.lstsq(A, b, rcond=None)[0]
+
+
+def accelerations_from_velocities(h: float, v0, v) -> np.ndarray:
+    """Interval accelerations ``a_k = (v_k+1 - v_k) / h`` from the knot velocities ``v`` (N, ...)
+    and the anchored ``v0``."""
+    v = np.asarray(v, dtype=float)
+    return np.diff(np.concatenate([np.asarray(v0, dtype=float)[None], v]), axis=0) / h
+
+
+@dataclass(frozen=True)
+class HeldPlan:
+    """A plan held between replans (the replanner's abstract state). Never mutated.
+
+    ``kind == "qp"``: knots ``t0 + k h`` with positions ``x`` (N+1, 3), velocities ``v``
+    (N+1, 3), interval accelerations ``a`` (N, 3) and the environment estimate used
+    (``K_e``, ``D_e``, ``x_e``, 3 each); ``F_r`` follows from (16).
+    ``kind == "desired"``: no adaptation, ``x_r = x_d`` and ``F_r = F_d`` (the paper's C2);
+    used before the first successful solve and when a held plan has run out.
+    """
+
+    kind: str
+    t0: float = 0.0
+    h: float = 0.0
+    x: np.ndarray | None = None
+    v: np.ndarray | None = None
+    a: np.ndarray | None = None
+    K_e: np.ndarray | None = None
+    D_e: np.ndarray | None = None
+    x_e: np.ndarray | None = None
+
+    @property
+    def t_end(self) -> float:
+        """End of the planned horizon (s); +inf for the desired-trajectory plan."""
+        if self.kind != "qp":
+            return np.inf
+        return self.t0 + self.h * self.a.shape[0]
+
+
+def plan_from_accelerations(t0: float, h: float, x0, v0, a, K_e, D_e, x_e) -> HeldPlan:
+    """Integrates the piecewise-constant accelerations ``a`` (N, 3) from ``(x0, v0)``."""
+    a = np.asarray(a, dtype=float)
+    v = np.vstack([v0, np.asarray(v0, dtype=float) + h * np.cumsum(a, axis=0)])
+    dx = h * v[:-1] + 0.5 * h * h * a
+    x = np.vstack([x0, np.asarray(x0, dtype=float) + np.cumsum(dx, axis=0)])
+    return HeldPlan("qp", float(t0), float(h), x, v, a, np.maximum(K_e, 0.0),
+                    np.maximum(D_e, 0.0), np.asarray(x_e, dtype=float).copy())
+
+
+def evaluate_plan(plan: HeldPlan, t: float, trajectory: DesiredTrajectory | None = None):
+    """``(x_r, x_r', x_r'', F_r)`` of a held plan at time ``t`` (each a 3-vector).
+
+    Within the horizon: the exact piecewise quadratic; before ``t0`` the first interval is
+    extrapolated; after the horizon: zero acceleration from the end state. ``F_r`` from (16).
+    """
+    if plan.kind != "qp":
+        x, v, a = trajectory.motion(t)
+        return x, v, a, trajectory.force(t)
+    n = plan.a.shape[0]
+    s = (t - plan.t0) / plan.h
+    k = min(max(int(np.floor(s)), 0), n - 1)
+    if s >= n:
+        tau = t - plan.t_end
+        acc = np.zeros(3)
+        vel = plan.v[n].copy()
+        pos = plan.x[n] + vel * tau
+    else:
+        tau = t - (plan.t0 + k * plan.h)
+        acc = plan.a[k].copy()
+        vel = plan.v[k] + acc * tau
+        pos = plan.x[k] + plan.v[k] * tau + 0.5 * acc * tau * tau
+    force = environment_force(pos, vel, plan.K_e, plan.D_e, plan.x_e)
+    return pos, vel, acc, force
+
+
+# ---------------------------------------------------------------------------------------------
+# Instrumentation.
+
+
+class SolveTimeStats:
+    """Wall and OSQP times of every solve. Instrumentation only: kept on the system, NOT part of
+    the simulation state (it does not influence any output and is not restored with a Context).
+    """
+
+    def __init__(self):
+        self.wall = []  # s, perf_counter around coefficient update + Solve
+        self.osqp_solve = []  # s, OsqpSolverDetails.solve_time (iterations)
+        self.osqp_run = []  # s, OsqpSolverDetails.run_time (setup + solve + polish)
+        self.iterations = []
+
+    def record(self, wall: float, details) -> None:
+        self.wall.append(wall)
+        self.osqp_solve.append(details.solve_time)
+        self.osqp_run.append(details.run_time)
+        self.iterations.append(details.iter)
+
+    def clear(self) -> None:
+        self.__init__()
+
+    def summary(self) -> dict:
+        """Median / p99 / count in seconds (None when nothing was recorded)."""
+        def stats(values):
+            if not values:
+                return {"median": None, "p99": None, "count": 0}
+            arr = np.asarray(values, dtype=float)
+            return {"median": float(np.median(arr)), "p99": float(np.percentile(arr, 99)),
+                    "count": int(arr.size)}
+        return {"wall_s": stats(self.wall), "osqp_solve_s": stats(self.osqp_solve),
+                "osqp_run_s": stats(self.osqp_run), "iterations": stats(self.iterations)}
+
+
+# ---------------------------------------------------------------------------------------------
+# The system.
+
+
+class TrajectoryReplanner(LeafSystem):
+    """MPC replanner of eqs. (15-16): holds a plan, re-solved every ``period``.
+
+    .. pydrake_system::
+
+        name: TrajectoryReplanner
+        input_ports:
+        - tool_position
+        - tool_velocity
+        - Ke_hat
+        - De_hat
+        - xe_hat
+        output_ports:
+        - x_r
+        - xd_r
+        - xdd_r
+        - F_r
+
+    Inputs (3 each, world): measured tool position (m) and velocity (m/s); the RLS estimate of
+    the environment per axis: stiffness ``Ke_hat`` (N/m), damping ``De_hat`` (N s/m), rest
+    position ``xe_hat`` (m). Outputs (3 each): ``x_r`` (m), ``xd_r`` (m/s), ``xdd_r`` (m/s^2),
+    ``F_r`` (N, force on the tool), evaluated from the held plan at the context time; they
+    depend on time and state only (no direct feedthrough).
+
+    State: abstract state 0 holds the ``HeldPlan``; discrete state 0 holds
+    ``[fallback_count, solve_count]``. A periodic unrestricted update (offset 0), an
+    initialization event and a forced event (``CalcForcedUnrestrictedUpdate``) run the
+    replanning.
+
+    One MathematicalProgram (6N variables: knot positions and velocities of the three axes) is
+    built once in the constructor; each period only the coefficients and bounds of its four
+    bindings are updated, and OSQP gets the previous plan shifted by the elapsed intervals as
+    its initial guess (Drake passes it to OSQP as a primal warm start). With the Simulator, the
+    initialization event and the periodic event at t = 0 both solve (two solves at t = 0).
+
+    Inputs read by the event: the measured state anchors the plan; ``Ke_hat``, ``De_hat`` below
+    0 are clamped to 0. ``solve_time_stats()`` reports the instrumentation (``self.stats``,
+    not simulation state).
+
+    Fallback: when OSQP does not report success (infeasible bounds, iteration limit), the
+    previous plan is kept (it is indexed by absolute time, so it continues shifted in time) if
+    its horizon covers the next period; otherwise the plan becomes the desired trajectory
+    (``x_r = x_d``, ``F_r = F_d``). Every fallback increments ``fallback_count``; the simulation
+    never stops for it.
+    """
+
+    def __init__(self, config: ReplannerConfig, trajectory: DesiredTrajectory,
+                 path: str = "replanner"):
+        super().__init__()
+        config.validate(path)
+        if not isinstance(trajectory, DesiredTrajectory):
+            raise ConfigError("trajectory", "must be a DesiredTrajectory")
+        self._config = config
+        self._trajectory = trajectory
+        self._n = config.num_intervals
+        self._period = float(config.period)
+        self._mats = horizon_matrices(self._period, self._n)
+        self._grams = scaled_grams(self._mats)
+        self._Q = np.asarray(config.Q, dtype=float)
+        self._R = np.asarray(config.R, dtype=float)
+        self._xd_bounds = np.array([config.xd_min, config.xd_max], dtype=float)
+        self._xdd_bounds = np.array([config.xdd_min, config.xdd_max], dtype=float)
+        self._F_bounds = np.array([config.F_min, config.F_max], dtype=float)
+        self._build_program()
+        self.stats = SolveTimeStats()
+
+        self._position_port = self.DeclareVectorInputPort("tool_position", 3)
+        self._velocity_port = self.DeclareVectorInputPort("tool_velocity", 3)
+        self._Ke_port = self.DeclareVectorInputPort("Ke_hat", 3)
+        self._De_port = self.DeclareVectorInputPort("De_hat", 3)
+        self._xe_port = self.DeclareVectorInputPort("xe_hat", 3)
+
+        self._plan_index = self.DeclareAbstractState(AbstractValue.Make(HeldPlan("desired")))
+        self._counts_index = self.DeclareDiscreteState(2)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self._period, 0.0, self._replan)
+        self.DeclareInitializationUnrestrictedUpdateEvent(self._replan)
+        self.DeclareForcedUnrestrictedUpdateEvent(self._replan)  # for one-step tests
+
+        depends = {self.time_ticket(), self.abstract_state_ticket(self._plan_index)}
+        self._output_ports = [
+            self.DeclareVectorOutputPort(name, 3, self._make_output_calc(i),
+                                         prerequisites_of_calc=depends)
+            for i, name in enumerate(("x_r", "xd_r", "xdd_r", "F_r"))]
+
+    # --- program ------------------------------------------------------------------------------
+
+    def _build_program(self) -> None:
+        """One program for the three axes, built once. Variables ``Y`` (6N), axis after axis,
+        ``Y_i = [x_1..x_N, v_1..v_N] - X_free`` divided by ``col`` (:class:`ScaledGrams`): the
+        deviation from the constant-velocity motion in mm and h mm/s... so O(1). One quadratic
+        cost (block diagonal), one bounding box (velocity bounds), one equality (kinematics,
+        homogeneous in Y: constant), one linear constraint (acceleration rows, constant, and
+        force rows): each period needs three coefficient/bound updates."""
+        n, m, h = self._n, self._mats, self._period
+        col, L = self._grams.col, LENGTH_SCALE
+        prog = MathematicalProgram()
+        Y = prog.NewContinuousVariables(6 * n, "Y")
+        self._cost = prog.AddQuadraticCost(np.eye(6 * n), np.zeros(6 * n), Y,
+                                           is_convex=True).evaluator()
+        self._velocity_index = np.concatenate([np.arange(2 * n * i + n, 2 * n * (i + 1))
+                                               for i in range(3)])
+        self._box = prog.AddBoundingBoxConstraint(
+            -np.ones(3 * n), np.ones(3 * n), Y[self._velocity_index]).evaluator()
+        dyn = np.zeros((3 * n, 6 * n))
+        self._A = np.zeros((6 * n, 6 * n))  # rows: [acc_x, acc_y, acc_z, F_x, F_y, F_z]
+        for i in range(3):
+            cols = slice(2 * n * i, 2 * n * (i + 1))
+            dyn[n * i:n * (i + 1), cols] = m.Dyn * col / L
+            self._A[n * i:n * (i + 1), cols] = h * m.Acc * col / L  # h dv = h^2 a, in mm
+        prog.AddLinearEqualityConstraint(dyn, np.zeros(3 * n), Y)
+        self._acc_lb = np.repeat(h * h * self._xdd_bounds[0] / L, n)
+        self._acc_ub = np.repeat(h * h * self._xdd_bounds[1] / L, n)
+        self._rows = prog.AddLinearConstraint(self._A, -np.ones(6 * n), np.ones(6 * n),
+                                              Y).evaluator()
+        # Index arrays of the force-row diagonals in self._A (position and velocity columns).
+        k = np.arange(n)
+        self._force_rows = np.concatenate([3 * n + n * i + k for i in range(3)])
+        self._force_x_cols = np.concatenate([2 * n * i + k for i in range(3)])
+        self._force_v_cols = self._force_x_cols + n
+        self._H = np.zeros((6 * n, 6 * n))
+        block = np.arange(2 * n)
+        self._block_rows = (2 * n * np.arange(3))[:, None, None] + block[None, :, None]
+        self._block_cols = (2 * n * np.arange(3))[:, None, None] + block[None, None, :]
+        self._prog = prog
+        self._solver = OsqpSolver()
+        self._options = SolverOptions()
+        sid = OsqpSolver.id()
+        for name, value in (("eps_abs", float(self._config.eps_abs)),
+                            ("eps_rel", float(self._config.eps_rel)),
+                            ("max_iter", int(self._config.max_iter)),
+                            ("polishing", int(bool(self._config.polish))),
+                            ("check_termination", int(self._config.check_termination)),
+                            ("adaptive_rho_interval", int(self._config.adaptive_rho_interval)),
+                            ("scaling", int(self._config.scaling)),
+                            ("rho", float(self._config.rho)),
+                            ("verbose", 0)):
+            self._options.SetOption(sid, name, value)
+
+    def _update_program(self, t0, x0, v0, Ke, De, xe) -> None:
+        """Writes the coefficients and bounds of the program at ``t0`` (:func:`axis_qp` per
+        axis, in the solver variables, vectorised)."""
+        m, h, n, L = self._mats, self._period, self._n, LENGTH_SCALE
+        times = t0 + m.t_quad
+        x_d = self._trajectory.position_samples(times)
+        F_d = self._trajectory.force_samples(times)
+        Ke, De = np.maximum(Ke, 0.0), np.maximum(De, 0.0)
+        H, g = scaled_qp_coefficients(m, self._grams, x0, v0, x_d, F_d, Ke, De, xe,
+                                      self._Q, self._R, normalise=True)
+        self._H[self._block_rows, self._block_cols] = H
+        self._cost.UpdateCoefficients(self._H, g.ravel(), 0.0, is_convex=True)
+        # Velocity bounds on Y_v = h (v - v0) / L.
+        self._box.set_bounds(np.repeat(h * (self._xd_bounds[0] - v0) / L, n),
+                             np.repeat(h * (self._xd_bounds[1] - v0) / L, n))
+        # Knot forces F_k = F_free,k - K dx_k - D dv_k in [F_min, F_max], with
+        # F_free,k = -(K (x0 + v0 t_k - x_e) + D v0); dx = L Y_x, dv = (L / h) Y_v; each
+        # axis' rows normalised by their largest entry.
+        k_col, d_col = Ke * L, De * L / h
+        peak = np.maximum(k_col, d_col)
+        row_scale = 1.0 / np.where(peak > 0.0, peak, 1.0)
+        self._A[self._force_rows, self._force_x_cols] = np.repeat(-row_scale * k_col, n)
+        self._A[self._force_rows, self._force_v_cols] = np.repeat(-row_scale * d_col, n)
+        F_free = -(Ke * (x0 + m.t_knot[:, None] * v0 - xe) + De * v0)  # (N, 3)
+        lb_F = (row_scale * (self._F_bounds[0] - F_free)).T.ravel()
+        ub_F = (row_scale * (self._F_bounds[1] - F_free)).T.ravel()
+        self._rows.UpdateCoefficients(self._A, np.concatenate([self._acc_lb, lb_F]),
+                                      np.concatenate([self._acc_ub, ub_F]))
+
+    def solve(self, t0: float, x0, v0, Ke, De, xe, initial_guess=None):
+        """Updates and solves the program at ``t0``; returns ``(success, v)`` with the knot
+        velocities ``v`` = v_1..v_N (N, 3) (None on failure).
+
+        ``initial_guess``: (N, 3) knot velocities (positions follow from the kinematics).
+        Records the wall time and OSQP's times in ``self.stats``. Does not touch any Context
+        (used by the update event, the tests and the benchmark)."""
+        start = time.perf_counter()
+        n = self._n
+        x0, v0 = np.asarray(x0, float), np.asarray(v0, float)
+        self._update_program(t0, x0, v0, np.asarray(Ke, float), np.asarray(De, float),
+                             np.asarray(xe, float))
+        guess = None
+        if initial_guess is not None:
+            dv = np.asarray(initial_guess, dtype=float) - v0  # (N, 3)
+            dx = self._mats.Mx_knot @ dv  # the free motion carries the rest
+            guess = self._to_solver(dx, dv)
+        result = self._solver.Solve(self._prog, guess, self._options)
+        wall = time.perf_counter() - start
+        self.stats.record(wall, result.get_solver_details())
+        if not result.is_success():
+            return False, None
+        Y = result.get_x_val().reshape(3, 2, n)  # [dx_x, dv_x, dx_y, dv_y, dx_z, dv_z] scaled
+        return True, v0 + Y[:, 1, :].T * self._grams.col[n]
+
+    def _to_solver(self, dx, dv) -> np.ndarray:
+        """Solver variables Y from deviations (N, 3) of knot positions and velocities."""
+        col = self._grams.col
+        return np.stack([dx.T / col[0], dv.T / col[self._n]], axis=1).ravel()
+
+    # --- events and outputs -------------------------------------------------------------------
+
+    def _replan(self, context, state) -> None:
+        t0 = context.get_time()
+        x0 = self._position_port.Eval(context)
+        v0 = self._velocity_port.Eval(context)
+        Ke, De, xe = (p.Eval(context) for p in (self._Ke_port, self._De_port, self._xe_port))
+        previous = context.get_abstract_state(self._plan_index).get_value()
+        ok, v = self.solve(t0, x0, v0, Ke, De, xe, self._warm_start(previous, t0))
+        counts = context.get_discrete_state(self._counts_index).get_value().copy()
+        if ok:
+            a = accelerations_from_velocities(self._period, v0, v)
+            plan = plan_from_accelerations(t0, self._period, x0, v0, a, Ke, De, xe)
+            counts[1] += 1
+        else:
+            counts[0] += 1
+            keep = previous.kind == "qp" and previous.t_end >= t0 + self._period - 1e-12
+            plan = previous if keep else HeldPlan("desired")
+        state.get_mutable_abstract_state(self._plan_index).set_value(plan)
+        state.get_mutable_discrete_state(self._counts_index).SetFromVector(counts)
+
+    def _warm_start(self, previous: HeldPlan, t0: float):
+        """Previous knot velocities shifted by the intervals elapsed (last one repeated)."""
+        if previous.kind != "qp":
+            return None
+        shift = max(int(round((t0 - previous.t0) / self._period)), 0)
+        v = previous.v[1:]
+        n = v.shape[0]
+        return np.vstack([v[min(shift, n):], np.repeat(v[-1:], min(shift, n), axis=0)])
+
+    def _make_output_calc(self, which: int):
+        def calc(context, output: BasicVector) -> None:
+            plan = context.get_abstract_state(self._plan_index).get_value()
+            output.SetFromVector(evaluate_plan(plan, context.get_time(), self._trajectory)[which])
+        return calc
+
+    # --- accessors ----------------------------------------------------------------------------
+
+    def get_plan(self, context) -> HeldPlan:
+        """The plan held in ``context`` (this system's context)."""
+        return context.get_abstract_state(self._plan_index).get_value()
+
+    def get_fallback_count(self, context) -> int:
+        """Number of replans that took the fallback path."""
+        return int(context.get_discrete_state(self._counts_index).get_value()[0])
+
+    def get_solve_count(self, context) -> int:
+        """Number of successful replans."""
+        return int(context.get_discrete_state(self._counts_index).get_value()[1])
+
+    def solve_time_stats(self) -> dict:
+        """Median / p99 / count of wall and OSQP times (s) of every solve so far (run.json)."""
+        return self.stats.summary()
+
+    @property
+    def horizon(self) -> HorizonMatrices:
+        return self._mats
+
+    @property
+    def config(self) -> ReplannerConfig:
+        return self._config

@@ -1,0 +1,326 @@
+"""Tests of mfi_drake.replanning: the MPC replanner of DIGEST eqs. (15-16)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import ConstantVectorSource
+
+from mfi_drake.errors import ConfigError
+from mfi_drake.replanning import (
+    ReplannerConfig,
+    TrajectoryReplanner,
+    accelerations_from_velocities,
+    axis_qp,
+    evaluate_plan,
+    horizon_matrices,
+    plan_from_accelerations,
+    scaled_grams,
+    scaled_qp_coefficients,
+    unconstrained_solution,
+)
+from mfi_drake.trajectories import (
+    DesiredTrajectory,
+    ForceProfileConfig,
+    ForceStep,
+    PointToPointConfig,
+)
+
+WIDE = dict(xd_min=[-10.0] * 3, xd_max=[10.0] * 3, xdd_min=[-1e4] * 3, xdd_max=[1e4] * 3,
+            F_min=[-1e5] * 3, F_max=[1e5] * 3)
+FREE = dict(Ke=np.zeros(3), De=np.full(3, 0.001), xe=np.zeros(3))  # the paper's prior
+# z in contact with a floor at 0.275 m (5 mm deep), x and y free.
+CONTACT = dict(Ke=np.array([0.0, 0.0, 5000.0]), De=np.array([0.001, 0.001, 20.0]),
+               xe=np.array([0.0, 0.0, 0.275]))
+
+
+@pytest.fixture(scope="module")
+def trajectory():
+    """Down 0.1 m in z at 0.1 m/s, 2 m/s^2; F_d,z = 5 N from t = 0."""
+    return DesiredTrajectory(
+        PointToPointConfig(waypoints=[[0.5, 0.0, 0.3], [0.5, 0.0, 0.2]], v_max=[0.1],
+                           a_max=[2.0]),
+        ForceProfileConfig(z=[ForceStep(0.0, 5.0)]))
+
+
+def _fix_inputs(system, context, x, v, Ke, De, xe):
+    for name, value in (("tool_position", x), ("tool_velocity", v), ("Ke_hat", Ke),
+                        ("De_hat", De), ("xe_hat", xe)):
+        system.GetInputPort(name).FixValue(context, np.asarray(value, dtype=float))
+
+
+def _replan_once(system, t, x, v, env, context=None):
+    context = context if context is not None else system.CreateDefaultContext()
+    context.SetTime(t)
+    _fix_inputs(system, context, x, v, env["Ke"], env["De"], env["xe"])
+    system.ExecuteForcedEvents(context, publish=False)
+    return context
+
+
+def _reference(system, context, t):
+    context.SetTime(t)
+    return [system.GetOutputPort(name).Eval(context).copy()
+            for name in ("x_r", "xd_r", "xdd_r", "F_r")]
+
+
+# --- structure --------------------------------------------------------------------------------
+
+
+def test_structure(trajectory):
+    system = TrajectoryReplanner(ReplannerConfig(), trajectory)
+    inputs = [system.get_input_port(i) for i in range(system.num_input_ports())]
+    outputs = [system.get_output_port(i) for i in range(system.num_output_ports())]
+    assert [p.get_name() for p in inputs] == [
+        "tool_position", "tool_velocity", "Ke_hat", "De_hat", "xe_hat"]
+    assert [p.get_name() for p in outputs] == ["x_r", "xd_r", "xdd_r", "F_r"]
+    assert all(p.size() == 3 for p in inputs + outputs)
+    context = system.CreateDefaultContext()
+    assert context.num_abstract_states() == 1
+    assert context.num_discrete_state_groups() == 1
+    assert system.get_plan(context).kind == "desired"
+    assert system.get_fallback_count(context) == 0
+    assert not system.HasAnyDirectFeedthrough()  # outputs depend on time and the plan only
+    assert system.config.period == 0.005 and system.config.num_intervals == 10
+
+
+def test_periodic_updates_every_5ms_in_a_diagram(trajectory):
+    """Closed loop in a Diagram: fixed inputs from sources, simulated for 0.1 s. The plan is
+    re-solved at every multiple of 5 ms and re-anchored each time to the measured position."""
+    builder = DiagramBuilder()
+    system = builder.AddSystem(TrajectoryReplanner(ReplannerConfig(), trajectory))
+    measured = np.array([0.5, 0.0, 0.301])  # 1 mm above x_d(0), at rest
+    for name, value in (("tool_position", measured), ("tool_velocity", np.zeros(3)),
+                        ("Ke_hat", FREE["Ke"]), ("De_hat", FREE["De"]), ("xe_hat", FREE["xe"])):
+        source = builder.AddSystem(ConstantVectorSource(np.asarray(value, dtype=float)))
+        builder.Connect(source.get_output_port(), system.GetInputPort(name))
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    root = simulator.get_mutable_context()
+    context = system.GetMyContextFromRoot(root)
+    simulator.Initialize()
+    assert system.get_plan(context).t0 == 0.0
+    for k in range(1, 20):
+        simulator.AdvanceTo(k * 0.005 + 0.002)
+        plan = system.get_plan(context)
+        assert plan.t0 == pytest.approx(k * 0.005, abs=1e-12)
+        # Re-anchored: at the replanning instant the reference equals the measurement...
+        x_r, xd_r, _, _ = evaluate_plan(plan, plan.t0)
+        np.testing.assert_allclose(x_r, measured, atol=1e-12)
+        np.testing.assert_allclose(xd_r, 0.0, atol=1e-12)
+        # ...and the output port (at the context time, 2 ms later) is the plan's value there.
+        np.testing.assert_allclose(system.GetOutputPort("x_r").Eval(context),
+                                   evaluate_plan(plan, root.get_time())[0], atol=1e-15)
+    simulator.AdvanceTo(0.1)
+    # Initialization + the periodic event at t = 0, then one per 5 ms up to 0.095 s.
+    assert system.get_solve_count(context) == 21
+    assert system.get_fallback_count(context) == 0
+    # x_d(t) moves down: the plan moves the reference down from the measurement.
+    assert system.GetOutputPort("xd_r").Eval(context)[2] < 0.0
+
+
+# --- pure math --------------------------------------------------------------------------------
+
+
+def test_horizon_matrices_are_consistent():
+    h, n = 0.005, 6
+    m = horizon_matrices(h, n)
+    rng = np.random.default_rng(0)
+    x0, v0, v = 0.1, -0.05, rng.normal(scale=0.1, size=n)
+    a = accelerations_from_velocities(h, np.array([v0]), v[:, None])
+    plan = plan_from_accelerations(0.0, h, [x0] * 3, [v0] * 3, np.repeat(a, 3, axis=1),
+                                   np.zeros(3), np.zeros(3), np.zeros(3))
+    x_knots = x0 + v0 * m.mx_knot + m.Mx_knot @ v
+    np.testing.assert_allclose(plan.x[1:, 0], x_knots, atol=1e-15)
+    X = np.concatenate([x_knots, v])
+    np.testing.assert_allclose(m.Dyn @ X + m.dx0 * x0 + m.dv0 * v0, 0.0, atol=1e-15)
+    positions = np.array([evaluate_plan(plan, t)[0][0] for t in m.t_quad])
+    velocities = np.array([evaluate_plan(plan, t)[1][0] for t in m.t_quad])
+    np.testing.assert_allclose(m.Ex @ X + m.ex0 * x0 + m.ev0 * v0, positions, atol=1e-15)
+    np.testing.assert_allclose(m.Vx @ X + m.vv0 * v0, velocities, atol=1e-15)
+    assert m.w_quad.sum() == pytest.approx(n * h)
+    # The quadrature integrates a quartic in time exactly (here t^4 over the horizon).
+    assert np.sum(m.w_quad * m.t_quad**4) == pytest.approx((n * h)**5 / 5, rel=1e-12)
+
+
+def test_vectorised_coefficients_match_axis_qp(trajectory):
+    m = horizon_matrices(0.005, 8)
+    grams = scaled_grams(m)
+    x0, v0 = np.array([0.5, 0.001, 0.27]), np.array([0.0, 0.01, -0.1])
+    x_d = trajectory.position_samples(0.3 + m.t_quad)
+    F_d = trajectory.force_samples(0.3 + m.t_quad)
+    Q, R = np.ones(3), np.full(3, 1 / 2000**2)
+    H, g = scaled_qp_coefficients(m, grams, x0, v0, x_d, F_d, CONTACT["Ke"], CONTACT["De"],
+                                  CONTACT["xe"], Q, R)
+    for i in range(3):
+        qp = axis_qp(m, x0[i], v0[i], x_d[:, i], F_d[:, i], CONTACT["Ke"][i], CONTACT["De"][i],
+                     CONTACT["xe"][i], Q[i], R[i], (-1, 1), (-1, 1), (-1, 1))
+        col = grams.col
+        X_free = np.concatenate([x0[i] + v0[i] * m.t_knot, np.full(m.num_intervals, v0[i])])
+        H_expected = col[:, None] * qp.H * col[None, :]
+        g_expected = col * (qp.g + qp.H @ X_free)
+        np.testing.assert_allclose(H[i], H_expected, rtol=1e-12,
+                                   atol=1e-12 * np.abs(H_expected).max())
+        np.testing.assert_allclose(g[i], g_expected, rtol=1e-9,
+                                   atol=1e-9 * max(np.abs(g_expected).max(), 1e-9))
+
+
+# --- one solve against closed forms -----------------------------------------------------------
+
+
+@pytest.mark.parametrize("env", [FREE, CONTACT], ids=["free", "contact"])
+def test_inactive_bounds_give_the_least_squares_solution(trajectory, env):
+    system = TrajectoryReplanner(ReplannerConfig(**WIDE), trajectory)
+    m = system.horizon
+    t0, x0, v0 = 0.3, np.array([0.5, 0.001, 0.27]), np.array([0.0, 0.01, -0.1])
+    ok, v = system.solve(t0, x0, v0, env["Ke"], env["De"], env["xe"])
+    assert ok
+    x_d = trajectory.position_samples(t0 + m.t_quad)
+    F_d = trajectory.force_samples(t0 + m.t_quad)
+    for i in range(3):
+        expected = unconstrained_solution(m, x0[i], v0[i], x_d[:, i], F_d[:, i], env["Ke"][i],
+                                          env["De"][i], env["xe"][i], 1.0, 1 / 2000**2)
+        scale = max(np.abs(expected).max(), 1e-3)
+        np.testing.assert_allclose(v[:, i], expected, atol=1e-6 * scale, err_msg=f"axis {i}")
+
+
+def test_bounds_hold_and_the_plan_is_anchored(trajectory):
+    config = ReplannerConfig(F_min=[-50.0, -50.0, -20.0], F_max=[50.0, 50.0, 20.0])
+    system = TrajectoryReplanner(config, trajectory)
+    t0, x0, v0 = 0.3, np.array([0.5, 0.002, 0.2735]), np.array([0.0, 0.15, -0.1])
+    context = _replan_once(system, t0, x0, v0, CONTACT)
+    assert system.get_fallback_count(context) == 0
+    plan = system.get_plan(context)
+    assert plan.kind == "qp" and plan.t0 == t0
+    x_r, xd_r, _, F_r = _reference(system, context, t0)
+    np.testing.assert_allclose(x_r, x0, atol=1e-12)  # x_r(t0) = x(t0)
+    np.testing.assert_allclose(xd_r, v0, atol=1e-12)  # and x_r'(t0) = x'(t0)
+    # 1.5 mm deep at 0.1 m/s gives 9.5 N; the plan may not exceed 20 N anywhere on the knots.
+    tol_v, tol_a, tol_F = 1e-4, 1e-4 / 0.005, 1e-3
+    assert np.all(plan.v[1:] <= 0.2 + tol_v) and np.all(plan.v[1:] >= -0.2 - tol_v)
+    assert np.all(np.abs(plan.a) <= 3.0 + tol_a)
+    times = t0 + system.horizon.t_knot
+    forces = np.array([_reference(system, context, t)[3] for t in times])
+    assert np.all(forces <= 20.0 + tol_F) and np.all(forces >= -20.0 - tol_F)
+    # The acceleration bound is active (the plan turns y round as hard as allowed).
+    assert np.abs(plan.a[:, 1]).max() == pytest.approx(3.0, abs=tol_a)
+
+
+def test_contact_plan_conforms_to_the_environment(trajectory):
+    """Eq. (16): K (x_r - x_e) + D x_r' = -F_r, everywhere on the horizon, not only at knots."""
+    system = TrajectoryReplanner(ReplannerConfig(), trajectory)
+    context = _replan_once(system, 0.3, np.array([0.5, 0.0, 0.272]),
+                           np.array([0.0, 0.0, -0.05]), CONTACT)
+    assert system.get_plan(context).kind == "qp"
+    K, D, xe = CONTACT["Ke"], CONTACT["De"], CONTACT["xe"]
+    for t in np.linspace(0.3, 0.3 + system.config.horizon, 37):
+        x_r, xd_r, _, F_r = _reference(system, context, t)
+        np.testing.assert_allclose(K * (x_r - xe) + D * xd_r, -F_r, atol=1e-9)
+    # The floor pushes up (F_r,z > 0) and the plan trades position for force with the
+    # paper's weights: it retracts from 3 mm deep (15 N) towards F_d = 5 N.
+    x_end, _, _, F_end = _reference(system, context, 0.3 + system.config.horizon)
+    assert F_end[2] > 0.0
+    assert x_end[2] > 0.272
+
+
+def test_free_space_plan_follows_the_desired_motion(trajectory):
+    system = TrajectoryReplanner(ReplannerConfig(), trajectory)
+    t0 = 0.3
+    x_d0, xd_d0, _ = trajectory.motion(t0)
+    context = _replan_once(system, t0, x_d0, xd_d0, FREE)
+    for t in t0 + system.horizon.t_knot:
+        x_r, xd_r, _, F_r = _reference(system, context, t)
+        x_d, xd_d, _ = trajectory.motion(t)
+        np.testing.assert_allclose(x_r, x_d, atol=2e-6)
+        np.testing.assert_allclose(xd_r, xd_d, atol=2e-3)
+        assert np.abs(F_r).max() < 1e-3  # F_r = -D_e x_r' with D_e = 0.001: about 0
+    # From a 2 mm offset the plan closes the gap within the bounds.
+    context = _replan_once(system, t0, x_d0 + [0.0, 0.002, 0.0], xd_d0, FREE)
+    t_end = t0 + system.config.horizon
+    gap_end = _reference(system, context, t_end)[0][1] - trajectory.motion(t_end)[0][1]
+    assert abs(gap_end) < 0.5 * 0.002
+
+
+@pytest.mark.parametrize("case", ["velocity", "force"])
+def test_infeasible_bounds_take_the_fallback(trajectory, case):
+    config = ReplannerConfig()
+    x_ok, v_ok = np.array([0.5, 0.0, 0.29]), np.array([0.0, 0.0, -0.1])
+    if case == "velocity":
+        # Anchored at 1 m/s: 0.005 s at 3 m/s^2 cannot bring it inside +-0.2 m/s.
+        bad = dict(x=x_ok, v=np.array([0.0, 0.0, -1.0]), env=FREE)
+    else:
+        # 2 cm deep in a 1e5 N/m floor: 2000 N, far above F_max = 50 N within the horizon.
+        config = dataclasses.replace(config, horizon=0.02)
+        bad = dict(x=np.array([0.5, 0.0, 0.255]), v=v_ok,
+                   env=dict(Ke=np.array([0, 0, 1e5]), De=np.array([0.001, 0.001, 50.0]),
+                            xe=np.array([0, 0, 0.275])))
+    system = TrajectoryReplanner(config, trajectory)
+    # No plan yet: the fallback is the desired trajectory (x_r = x_d, F_r = F_d).
+    context = _replan_once(system, 0.3, bad["x"], bad["v"], bad["env"])
+    assert system.get_fallback_count(context) == 1
+    assert system.get_plan(context).kind == "desired"
+    x_r, _, _, F_r = _reference(system, context, 0.301)
+    np.testing.assert_allclose(x_r, trajectory.motion(0.301)[0])
+    np.testing.assert_allclose(F_r, trajectory.force(0.301))
+    # With a plan: it is kept (shifted in time) while its horizon lasts, then dropped.
+    context = _replan_once(system, 0.3, x_ok, v_ok, FREE)
+    good = system.get_plan(context)
+    assert good.kind == "qp"
+    n = system.config.num_intervals
+    for k in range(1, n + 2):
+        _replan_once(system, 0.3 + 0.005 * k, bad["x"], bad["v"], bad["env"], context)
+        expected = good if 0.3 + 0.005 * (k + 1) <= good.t_end + 1e-12 else None
+        if expected is not None:
+            assert system.get_plan(context) is good or system.get_plan(context).t0 == good.t0
+        else:
+            assert system.get_plan(context).kind == "desired"
+    assert system.get_fallback_count(context) == n + 1  # this context: the n + 1 bad ones
+    assert system.get_solve_count(context) == 1
+    stats = system.solve_time_stats()
+    assert stats["wall_s"]["count"] == n + 3
+    assert stats["wall_s"]["median"] > 0.0 and stats["osqp_run_s"]["p99"] > 0.0
+
+
+def test_negative_estimates_are_clamped(trajectory):
+    system = TrajectoryReplanner(ReplannerConfig(), trajectory)
+    x0, v0 = np.array([0.5, 0.0, 0.29]), np.array([0.0, 0.0, -0.1])
+    negative = dict(Ke=np.array([-100.0, 0.0, 0.0]), De=np.array([-1.0, 0.001, 0.001]),
+                    xe=np.zeros(3))
+    zero = dict(Ke=np.zeros(3), De=np.array([0.0, 0.001, 0.001]), xe=np.zeros(3))
+    ok1, v1 = system.solve(0.3, x0, v0, **negative)
+    ok2, v2 = system.solve(0.3, x0, v0, **zero)
+    assert ok1 and ok2
+    np.testing.assert_allclose(v1, v2, atol=1e-9)
+
+
+# --- configuration ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("changes, field", [
+    (dict(horizon=0.0123), "replanner.horizon"),
+    (dict(horizon=-0.01), "replanner.horizon"),
+    (dict(horizon=0.002), "replanner.horizon"),
+    (dict(period=0.0), "replanner.period"),
+    (dict(Q=[1.0, -1.0, 1.0]), "replanner.Q"),
+    (dict(R=[1.0, 0.0, 1.0]), "replanner.R"),
+    (dict(R=[1.0, 1.0]), "replanner.R"),
+    (dict(xd_min=[0.3, -0.2, -0.2]), "replanner.xd_min"),
+    (dict(xdd_min=[-3.0, 4.0, -3.0]), "replanner.xdd_min"),
+    (dict(F_min=[-50.0, -50.0, 60.0]), "replanner.F_min"),
+    (dict(F_max=[50.0, 50.0]), "replanner.F_max"),
+    (dict(max_iter=0), "replanner.max_iter"),
+    (dict(eps_abs=-1.0), "replanner.eps_abs"),
+])
+def test_bad_config_is_rejected_with_the_field(trajectory, changes, field):
+    config = dataclasses.replace(ReplannerConfig(), **changes)
+    with pytest.raises(ConfigError) as info:
+        TrajectoryReplanner(config, trajectory)
+    assert info.value.field == field
+
+
+def test_zero_Q_is_allowed_and_bad_trajectory_rejected(trajectory):
+    TrajectoryReplanner(ReplannerConfig(Q=[0.0, 1.0, 1.0]), trajectory)
+    TrajectoryReplanner(ReplannerConfig(horizon=0.1), trajectory)
+    with pytest.raises(ConfigError, match="trajectory"):
+        TrajectoryReplanner(ReplannerConfig(), trajectory=None)
