@@ -17,8 +17,6 @@ input ``u = K_pz e_pr + K_dz e_pr' + K_fz e_fr`` held over one period ``h``:
 ``A = 0``).
 """
 
-from __future__ import annotations
-
 from dataclasses import dataclass, field
 
 import numpy as np

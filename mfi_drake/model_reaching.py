@@ -52,8 +52,6 @@ Choices the paper leaves open (physically consistent readings):
   ``orientation_reference = "initial"``, latches ``R_d`` from the initial pose.
 """
 
-from __future__ import annotations
-
 import math
 from dataclasses import dataclass, field
 
@@ -303,7 +301,13 @@ class RobustModelReachingController(LeafSystem):
     """
 
     def __init__(self, config: ModelReachingConfig | None = None,
-                 plant: MultibodyPlant | None = None):
+                 plant: MultibodyPlant | None = None, *, q0=None, rpy_d=None):
+        """``config`` (validated here), ``plant`` (the controller's model; default
+        ``panda.MakeControllerPlant(config.controller_model)``), ``q0`` (7, rad: the expected
+        initial configuration; sets the default torque state to ``G^(q0)`` and, with
+        ``orientation_reference = "initial"``, the default ``R_d``), ``rpy_d`` (3, rad: a fixed
+        tool orientation reference ``R_d = RollPitchYaw(rpy_d)``, replacing the config's
+        ``tool_down`` one; ``"initial"`` still latches the initial pose at initialization)."""
         super().__init__()
         self._config = config = config if config is not None else ModelReachingConfig()
         config.validate("model_reaching")
@@ -326,7 +330,20 @@ class RobustModelReachingController(LeafSystem):
         self._max_step = c.tau_rate_max * c.period
         self._friction = _Friction()
         self._zero3 = np.zeros(3)
-        R_d0 = RollPitchYaw(np.pi, 0.0, c.tool_down_yaw).ToRotationMatrix().matrix()
+        if rpy_d is not None:
+            rpy = check_vector(rpy_d, "model_reaching.rpy_d", 3)
+            R_d0 = RollPitchYaw(rpy).ToRotationMatrix().matrix()
+        else:
+            R_d0 = RollPitchYaw(np.pi, 0.0, c.tool_down_yaw).ToRotationMatrix().matrix()
+        tau0 = np.zeros(7)
+        if q0 is not None:
+            q0 = check_vector(q0, "model_reaching.q0", 7)
+            plant_context = self._scratch.context
+            self._plant.SetPositions(plant_context, q0)
+            tau0 = np.clip(-self._plant.CalcGravityGeneralizedForces(plant_context),
+                           -self._tau_max, self._tau_max)
+            if c.orientation_reference == "initial":
+                R_d0 = self._frame_T.CalcPoseInWorld(plant_context).rotation().matrix()
 
         self._state_port = self.DeclareVectorInputPort("state", 14)
         self._x_r_port = self.DeclareVectorInputPort("x_r", 3)
@@ -338,7 +355,7 @@ class RobustModelReachingController(LeafSystem):
         self._z_port = self.DeclareVectorInputPort("z", 6)
         self._z_dot_port = self.DeclareVectorInputPort("z_dot", 6)
 
-        self._tau_index = self.DeclareDiscreteState(7)
+        self._tau_index = self.DeclareDiscreteState(tau0)
         self._status_index = self.DeclareDiscreteState(1)
         self._R_d_index = self.DeclareDiscreteState(R_d0.reshape(-1))
         self.DeclarePeriodicDiscreteUpdateEvent(

@@ -41,8 +41,6 @@ reported: the ``passivity_margin`` output goes negative and ``passive`` drops to
 :attr:`TargetModelScheduler.engage_is_passive` / ``release_is_passive`` say so before any run.
 """
 
-from __future__ import annotations
-
 from dataclasses import dataclass, field
 
 import numpy as np

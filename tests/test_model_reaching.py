@@ -370,3 +370,21 @@ def test_initialization_latches_initial_orientation_and_gravity_torque():
                                -plant.CalcGravityGeneralizedForces(scratch), atol=1e-12)
     np.testing.assert_allclose(controller.GetOutputPort("e_pr").Eval(context)[3:], 0.0,
                                atol=1e-7)
+
+
+def test_constructor_q0_and_rpy_d():
+    rpy_d = [np.pi, 0.0, 0.3]
+    controller = RobustModelReachingController(ModelReachingConfig(controller_model="G"),
+                                               q0=panda.Q_HOME, rpy_d=rpy_d)
+    context = controller.CreateDefaultContext()
+    np.testing.assert_allclose(
+        context.get_discrete_state(2).get_value(),
+        RollPitchYaw(rpy_d).ToRotationMatrix().matrix().reshape(-1))
+    plant = controller.plant
+    scratch = plant.CreateDefaultContext()
+    plant.SetPositions(scratch, panda.Q_HOME)
+    np.testing.assert_allclose(context.get_discrete_state(0).get_value(),
+                               -plant.CalcGravityGeneralizedForces(scratch), atol=1e-12)
+    with pytest.raises(ConfigError) as info:
+        RobustModelReachingController(ModelReachingConfig(), rpy_d=[0.0, 0.0])
+    assert info.value.field == "model_reaching.rpy_d"
