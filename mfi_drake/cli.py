@@ -84,6 +84,28 @@ def _cmd_simulate(args) -> int:
     return EXIT_OK
 
 
+def _cmd_diagram(args) -> int:
+    from mfi_drake.config import load_run_config
+
+    if args.depth is not None and args.depth < 1:
+        raise ConfigError("--depth", f"must be >= 1 (got {args.depth})")
+    out = Path(args.out)
+    if out.suffix.lower() != ".svg":
+        raise ConfigError("--out", f"must name an .svg file (got {out})")
+    config = load_run_config(args.scenario, args.config, args.set, controller=args.controller)
+    from mfi_drake.simulation import build_run_diagram
+    from mfi_drake.visualize import RenderError, diagram_dot, render_svg
+
+    handles = build_run_diagram(config)
+    try:
+        render_svg(diagram_dot(handles.diagram, args.depth), out)
+    except RenderError as error:
+        sys.stderr.write(f"mfi-drake: cannot render the diagram: {error}\n")
+        return EXIT_FAIL
+    print(f"wrote {out}")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="mfi-drake", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -97,6 +119,14 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--meshcat-html", action="store_true",
                           help="also save a self-contained Meshcat HTML replay in --out")
     simulate.set_defaults(func=_cmd_simulate)
+
+    diagram = sub.add_parser("diagram", help="render the whole control diagram as SVG")
+    _add_run_arguments(diagram)
+    diagram.add_argument("--controller", required=True)
+    diagram.add_argument("--out", required=True, help="the .svg file to write")
+    diagram.add_argument("--depth", type=int, default=None,
+                         help="how many levels of subdiagrams to expand (default: all)")
+    diagram.set_defaults(func=_cmd_diagram)
 
     config = sub.add_parser("config", help="print the full effective config as YAML")
     _add_run_arguments(config)

@@ -46,6 +46,7 @@ class RunHandles:
     trajectory: DesiredTrajectory
     loggers: dict = field(default_factory=dict)   # log name -> VectorLogSink
     systems: dict = field(default_factory=dict)   # named controller subsystems
+    visualizer: object = None                     # MeshcatVisualizer when recording
 
 
 def build_run_diagram(config: RunConfig, meshcat=None) -> RunHandles:
@@ -72,15 +73,19 @@ def build_run_diagram(config: RunConfig, meshcat=None) -> RunHandles:
         sink = builder.AddNamedSystem(f"log_{name}", VectorLogSink(port.size(), LOG_PERIOD))
         builder.Connect(port, sink.get_input_port())
         loggers[name] = sink
+    visualizer = None
     if meshcat is not None:
-        from pydrake.geometry import MeshcatVisualizer
-        MeshcatVisualizer.AddToBuilder(builder, station.GetOutputPort("query_object"), meshcat)
+        from pydrake.geometry import MeshcatVisualizer, MeshcatVisualizerParams
+
+        visualizer = MeshcatVisualizer.AddToBuilder(
+            builder, station.GetOutputPort("query_object"), meshcat,
+            MeshcatVisualizerParams(publish_period=1.0 / 30.0))
     diagram = builder.Build()
     diagram.set_name("mfi_drake_run")
     systems = {name: diagram.GetSubsystemByName(name) for name in
                ("estimator", "replanner", "target_model", "compensator", "controller")
                if diagram.HasSubsystemNamed(name)}
-    return RunHandles(diagram, station, trajectory, loggers, systems)
+    return RunHandles(diagram, station, trajectory, loggers, systems, visualizer)
 
 
 def initialize_context(handles: RunHandles, config: RunConfig):
@@ -125,6 +130,8 @@ def run_simulation(config: RunConfig, out_dir: Path | None = None, progress=None
     simulator = Simulator(handles.diagram, context)
     status, error = "completed", None
     duration = config.scenario.duration
+    if handles.visualizer is not None:
+        handles.visualizer.StartRecording(set_transforms_while_recording=False)
     try:
         simulator.Initialize()
         chunk = 0.1
@@ -136,6 +143,11 @@ def run_simulation(config: RunConfig, out_dir: Path | None = None, progress=None
     except Exception as exc:
         status, error = "failed", f"{type(exc).__name__}: {exc}"
     log = collect_log(handles, context)
+    replay_html = None
+    if handles.visualizer is not None:
+        handles.visualizer.StopRecording()
+        handles.visualizer.PublishRecording()
+        replay_html = meshcat.StaticHtml()
     surface = config.scenario.station.surface
     probe = effective_stiffness(surface, config.scenario.station.tool_contact,
                                 config.scenario.operating_force,
@@ -162,6 +174,9 @@ def run_simulation(config: RunConfig, out_dir: Path | None = None, progress=None
     }
     if out_dir is not None:
         write_run(Path(out_dir), log, run)
+        if replay_html is not None:
+            (Path(out_dir) / "replay.html").write_text(replay_html)
+            run["replay"] = "replay.html"
     return log, run
 
 

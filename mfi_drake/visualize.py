@@ -1,0 +1,52 @@
+"""Pictures of a run: the whole control diagram as SVG, and a Meshcat HTML replay.
+
+The SVG comes from ``Diagram.GetGraphvizString`` rendered by a ``dot`` program: the
+``graphviz-pure`` package (a dependency, so it works after the README's install with no system
+step) or, failing that, a Graphviz ``dot`` on the PATH.
+"""
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from pydrake.systems.framework import Diagram
+
+
+class RenderError(RuntimeError):
+    """The diagram could not be rendered (no dot program, or dot failed)."""
+
+
+def find_dot() -> str:
+    """Path of a dot renderer: graphviz-pure next to this Python, on PATH, or Graphviz's dot."""
+    beside = Path(sys.executable).parent / "graphviz-pure"
+    for candidate in (str(beside) if beside.exists() else None,
+                      shutil.which("graphviz-pure"), shutil.which("dot")):
+        if candidate:
+            return candidate
+    raise RenderError("no dot renderer found: install the 'graphviz-pure' package "
+                      "(pip install graphviz-pure) or Graphviz's 'dot'")
+
+
+def diagram_dot(diagram: Diagram, max_depth: int | None = None) -> str:
+    """DOT text of ``diagram`` (subdiagrams expanded to ``max_depth`` levels)."""
+    if max_depth is None:
+        return diagram.GetGraphvizString()
+    return diagram.GetGraphvizString(max_depth=max_depth)
+
+
+def render_svg(dot_text: str, out: Path, timeout: float = 120.0) -> Path:
+    """Renders DOT text to an SVG file."""
+    dot = find_dot()
+    try:
+        result = subprocess.run([dot, "-Tsvg"], input=dot_text, capture_output=True, text=True,
+                                timeout=timeout, check=False)
+    except (OSError, subprocess.TimeoutExpired) as error:
+        raise RenderError(f"{dot} failed: {error}") from None
+    if result.returncode != 0 or "<svg" not in result.stdout:
+        message = result.stderr.strip().splitlines()[:1]
+        raise RenderError(f"{dot} could not render the diagram: {' '.join(message)}")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(result.stdout)
+    return out
