@@ -46,7 +46,7 @@ def make_trajectory() -> DesiredTrajectory:
 
 
 def run(replans: int, horizon: float, eps: float, polish: bool, stiffness: float,
-        **osqp) -> dict:
+        warm_start: bool = True, **osqp) -> dict:
     trajectory = make_trajectory()
     config = ReplannerConfig(horizon=horizon, eps_abs=eps, eps_rel=eps, polish=polish, **osqp)
     replanner = TrajectoryReplanner(config, trajectory)
@@ -69,7 +69,9 @@ def run(replans: int, horizon: float, eps: float, polish: bool, stiffness: float
             Ke = np.array([0.0, 0.0, ramp * K_true])
             De = np.array([0.001, 0.001, 0.001 + ramp * (D_true - 0.001)])
             xe = np.zeros(3)
-        guess = None if plan is None else np.vstack([plan.v[2:], plan.v[-1:]])
+        guess = None
+        if warm_start and plan is not None:  # previous knot velocities, shifted one interval
+            guess = np.vstack([plan.v[2:], plan.v[-1:]])
         ok, vel = replanner.solve(t0, x, v, Ke, De, xe, guess)
         if ok:
             a = accelerations_from_velocities(h, v, vel)
@@ -113,18 +115,21 @@ def main() -> None:
     parser.add_argument("--rho", type=float, default=ReplannerConfig.rho)
     parser.add_argument("--check-termination", type=int,
                         default=ReplannerConfig.check_termination)
+    parser.add_argument("--no-warm-start", action="store_true")
     parser.add_argument("--json", action="store_true", help="print the raw stats as JSON")
     args = parser.parse_args()
     start = time.perf_counter()
     stats = run(args.replans, args.horizon, args.eps, not args.no_polish, args.stiffness,
-                scaling=args.scaling, rho=args.rho, check_termination=args.check_termination)
+                warm_start=not args.no_warm_start, scaling=args.scaling, rho=args.rho,
+                check_termination=args.check_termination)
     elapsed = time.perf_counter() - start
     if args.json:
         print(json.dumps(stats, indent=2))
         return
     us = 1e6
     print(f"replans {stats['wall_s']['count']}, horizon {args.horizon:g} s, eps {args.eps:g}, "
-          f"polish {not args.no_polish}, K_e {args.stiffness:g} N/m, total {elapsed:.2f} s")
+          f"polish {not args.no_polish}, rho {args.rho:g}, scaling {args.scaling}, warm start "
+          f"{not args.no_warm_start}, K_e {args.stiffness:g} N/m, total {elapsed:.2f} s")
     for key, label in (("wall_s", "replan wall (update + Solve)"),
                        ("osqp_solve_s", "OSQP solve_time"), ("osqp_run_s", "OSQP run_time")):
         s = stats[key]

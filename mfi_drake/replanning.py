@@ -281,9 +281,7 @@ class ScaledGrams:
     Gvv: np.ndarray  # col Vx^T W Vx col
     ExTW: np.ndarray  # col Ex^T W
     VxTW: np.ndarray  # col Vx^T W
-    dGxx: np.ndarray  # diagonals of the three Grams
-    dGxv: np.ndarray
-    dGvv: np.ndarray
+    diagonals: np.ndarray  # (3, 2N): the diagonals of Gxx, Gxv, Gvv
 
 
 def scaled_grams(m: HorizonMatrices) -> ScaledGrams:
@@ -294,8 +292,8 @@ def scaled_grams(m: HorizonMatrices) -> ScaledGrams:
     cross = Ex.T @ (w * Vx)
     Gxx, Gxv, Gvv = Ex.T @ (w * Ex), cross + cross.T, Vx.T @ (w * Vx)
     return ScaledGrams(col=col, Gxx=Gxx, Gxv=Gxv, Gvv=Gvv, ExTW=Ex.T * m.w_quad,
-                       VxTW=Vx.T * m.w_quad, dGxx=np.diag(Gxx).copy(), dGxv=np.diag(Gxv).copy(),
-                       dGvv=np.diag(Gvv).copy())
+                       VxTW=Vx.T * m.w_quad,
+                       diagonals=np.array([np.diag(Gxx), np.diag(Gxv), np.diag(Gvv)]))
 
 
 def scaled_qp_coefficients(m: HorizonMatrices, grams: ScaledGrams, x0, v0, x_d_quad, F_d_quad,
@@ -312,8 +310,7 @@ def scaled_qp_coefficients(m: HorizonMatrices, grams: ScaledGrams, x0, v0, x_d_q
     alpha, beta, gamma = Q + R * K_e**2, R * K_e * D_e, R * D_e**2
     scale = np.ones(3)
     if normalise:
-        peak = np.max(np.outer(grams.dGxx, alpha) + np.outer(grams.dGxv, beta)
-                      + np.outer(grams.dGvv, gamma), axis=0)
+        peak = np.max(np.stack([alpha, beta, gamma], axis=1) @ grams.diagonals, axis=1)
         scale = 1.0 / np.maximum(peak, 1e-300)
     g = grams.ExTW @ (Q * scale * r_x - (R * scale * K_e) * r_F) \
         - grams.VxTW @ ((R * scale * D_e) * r_F)
@@ -571,9 +568,7 @@ class TrajectoryReplanner(LeafSystem):
         self._force_x_cols = np.concatenate([2 * n * i + k for i in range(3)])
         self._force_v_cols = self._force_x_cols + n
         self._H = np.zeros((6 * n, 6 * n))
-        block = np.arange(2 * n)
-        self._block_rows = (2 * n * np.arange(3))[:, None, None] + block[None, :, None]
-        self._block_cols = (2 * n * np.arange(3))[:, None, None] + block[None, None, :]
+        self._blocks = [slice(2 * n * i, 2 * n * (i + 1)) for i in range(3)]
         self._prog = prog
         self._solver = OsqpSolver()
         self._options = SolverOptions()
@@ -599,7 +594,8 @@ class TrajectoryReplanner(LeafSystem):
         Ke, De = np.maximum(Ke, 0.0), np.maximum(De, 0.0)
         H, g = scaled_qp_coefficients(m, self._grams, x0, v0, x_d, F_d, Ke, De, xe,
                                       self._Q, self._R, normalise=True)
-        self._H[self._block_rows, self._block_cols] = H
+        for i, block in enumerate(self._blocks):
+            self._H[block, block] = H[i]
         self._cost.UpdateCoefficients(self._H, g.ravel(), 0.0, is_convex=True)
         # Velocity bounds on Y_v = h (v - v0) / L.
         self._box.set_bounds(np.repeat(h * (self._xd_bounds[0] - v0) / L, n),
