@@ -324,3 +324,17 @@ def test_zero_Q_is_allowed_and_bad_trajectory_rejected(trajectory):
     TrajectoryReplanner(ReplannerConfig(horizon=0.1), trajectory)
     with pytest.raises(ConfigError, match="trajectory"):
         TrajectoryReplanner(ReplannerConfig(), trajectory=None)
+
+
+def test_config_loads_from_yaml(trajectory):
+    from pydrake.common.yaml import yaml_load_typed
+
+    config = yaml_load_typed(schema=ReplannerConfig, data="""
+period: 0.005
+horizon: 0.1
+R: [2.5e-7, 2.5e-7, 2.5e-7]
+F_max: [40.0, 40.0, 40.0]
+polish: false
+""")
+    assert config.num_intervals == 20 and config.F_max == [40.0] * 3 and not config.polish
+    TrajectoryReplanner(config, trajectory)
