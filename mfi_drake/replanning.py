@@ -42,7 +42,6 @@ Discretisation chosen here (the digest gives only the continuous problem):
 Beyond the program's horizon the held plan continues with zero acceleration from its end state.
 """
 
-from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
