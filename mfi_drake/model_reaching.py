@@ -19,8 +19,12 @@ Per 1 ms step (all in W):
 Sign. ``F_ext`` is the force ON the tool (CONTRIBUTING.md), so the plant reads
 ``M q'' + C q' + G + tau_f = tau + J^T F_ext`` and the law carries ``-F_ext``, i.e.
 ``T = M^_O x''_eq + C^_O x'_eq + G^_O + F^_f - F_ext - K_s s - d sat(s)`` (25); the paper prints
-``+F_ext`` with its opposite convention. With the exact model the closed loop is
-``M_O s' + C_O s = -K_s s - d W sat(s)`` and ``V = 1/2 s^T M_O s`` obeys Theorem 2 (29).
+``+F_ext`` with its opposite convention. With the exact model and a non-redundant arm the
+closed loop is ``M_O s' + C_O s = -K_s s - d W sat(s)`` and ``V = 1/2 s^T M_O s`` obeys
+Theorem 2 (29). On the 7-DOF Panda the null-space velocity and the projected posture torque
+(``(I - J^T J+^T)`` is not dynamically consistent) couple into ``s`` through ``J M^-1``; with
+small null-space gains the effect is small (tests/test_model_reaching.py checks (29) on the
+simulated arm, with ``M_O = (J M^-1 J^T)^-1``).
 
 Choices the paper leaves open (physically consistent readings):
 
@@ -470,11 +474,13 @@ class RobustModelReachingController(LeafSystem):
         # G^ (Drake returns the gravity force on the right-hand side: G = -tau_g).
         tau = -plant.CalcGravityGeneralizedForces(sc.context)
         # M^ q''_eq + C^(q, q') q'_eq by polarisation of the bias term (module docstring).
+        sc.key = None  # the scratch context leaves (q, v) for a moment
         plant.SetVelocities(sc.context, 0.5 * (v + qd_eq))
         tau += plant.CalcInverseDynamics(sc.context, qdd_eq, sc.forces)
         plant.SetVelocities(sc.context, 0.5 * (v - qd_eq))
         tau -= plant.CalcBiasTerm(sc.context)
         plant.SetVelocities(sc.context, v)
+        sc.key = x.tobytes()
         if c.friction_compensation:
             tau += self._friction(v)
 
