@@ -535,39 +535,43 @@ class TrajectoryReplanner(LeafSystem):
 
     def _build_program(self) -> None:
         """One program for the three axes, built once. Variables ``Y`` (6N), axis after axis,
-        ``Y_i = [x_1..x_N, v_1..v_N] - X_free`` divided by ``col`` (:class:`ScaledGrams`): the
-        deviation from the constant-velocity motion in mm and h mm/s... so O(1). One quadratic
-        cost (block diagonal), one bounding box (velocity bounds), one equality (kinematics,
-        homogeneous in Y: constant), one linear constraint (acceleration rows, constant, and
-        force rows): each period needs three coefficient/bound updates."""
+        ``Y_i = ([x_1..x_N, v_1..v_N] - X_free) / col`` (:class:`ScaledGrams`): the deviation
+        from the constant-velocity motion, in mm (positions) and mm per h (velocities), O(1).
+        Per axis: a quadratic cost (H_i), the kinematics (homogeneous in Y: constant), the
+        acceleration rows (constant) and the force rows; one linear cost holds all g_i and one
+        bounding box the velocity bounds. H_i and the force-row matrix of an axis depend only on
+        that axis' (K^_e, D^_e): they are rewritten only when those change (a coefficient
+        update costs far more in the next Solve than a bound update: Drake rebuilds its sparse
+        copies). Every period: the linear cost, the velocity bounds and the force-row bounds.
+        The program is a solver workspace on the system, not simulation state: what it holds
+        is a function of the current inputs alone, whether or not an update was skipped."""
         n, m, h = self._n, self._mats, self._period
         col, L = self._grams.col, LENGTH_SCALE
         prog = MathematicalProgram()
         Y = prog.NewContinuousVariables(6 * n, "Y")
-        self._cost = prog.AddQuadraticCost(np.eye(6 * n), np.zeros(6 * n), Y,
-                                           is_convex=True).evaluator()
+        self._blocks = [slice(2 * n * i, 2 * n * (i + 1)) for i in range(3)]
         self._velocity_index = np.concatenate([np.arange(2 * n * i + n, 2 * n * (i + 1))
                                                for i in range(3)])
         self._box = prog.AddBoundingBoxConstraint(
             -np.ones(3 * n), np.ones(3 * n), Y[self._velocity_index]).evaluator()
-        dyn = np.zeros((3 * n, 6 * n))
-        self._A = np.zeros((6 * n, 6 * n))  # rows: [acc_x, acc_y, acc_z, F_x, F_y, F_z]
-        for i in range(3):
-            cols = slice(2 * n * i, 2 * n * (i + 1))
-            dyn[n * i:n * (i + 1), cols] = m.Dyn * col / L
-            self._A[n * i:n * (i + 1), cols] = h * m.Acc * col / L  # h dv = h^2 a, in mm
-        prog.AddLinearEqualityConstraint(dyn, np.zeros(3 * n), Y)
-        self._acc_lb = np.repeat(h * h * self._xdd_bounds[0] / L, n)
-        self._acc_ub = np.repeat(h * h * self._xdd_bounds[1] / L, n)
-        self._rows = prog.AddLinearConstraint(self._A, -np.ones(6 * n), np.ones(6 * n),
-                                              Y).evaluator()
-        # Index arrays of the force-row diagonals in self._A (position and velocity columns).
-        k = np.arange(n)
-        self._force_rows = np.concatenate([3 * n + n * i + k for i in range(3)])
-        self._force_x_cols = np.concatenate([2 * n * i + k for i in range(3)])
-        self._force_v_cols = self._force_x_cols + n
-        self._H = np.zeros((6 * n, 6 * n))
-        self._blocks = [slice(2 * n * i, 2 * n * (i + 1)) for i in range(3)]
+        acc_lb = h * h * self._xdd_bounds[0] / L
+        acc_ub = h * h * self._xdd_bounds[1] / L
+        self._linear_cost = prog.AddLinearCost(np.zeros(6 * n), 0.0, Y).evaluator()
+        self._costs, self._force_rows = [], []
+        self._written_KD = [None, None, None]  # (K, D) whose H_i, A_F,i are in the program
+        self._A_F = np.zeros((n, 2 * n))  # scratch for the force rows of one axis
+        self._diag = np.arange(n)
+        self._zeros = np.zeros(2 * n)
+        for i, block in enumerate(self._blocks):
+            Y_i = Y[block]
+            self._costs.append(prog.AddQuadraticCost(np.eye(2 * n), np.zeros(2 * n), Y_i,
+                                                     is_convex=True).evaluator())
+            prog.AddLinearEqualityConstraint(m.Dyn * col / L, np.zeros(n), Y_i)  # kinematics
+            # h (dv_k+1 - dv_k) = h^2 a_k, in mm: constant rows and bounds.
+            prog.AddLinearConstraint(h * m.Acc * col / L, np.full(n, acc_lb[i]),
+                                     np.full(n, acc_ub[i]), Y_i)
+            self._force_rows.append(prog.AddLinearConstraint(
+                np.hstack([np.eye(n), np.eye(n)]), -np.ones(n), np.ones(n), Y_i).evaluator())
         self._prog = prog
         self._solver = OsqpSolver()
         self._options = SolverOptions()
@@ -593,9 +597,6 @@ class TrajectoryReplanner(LeafSystem):
         Ke, De = np.maximum(Ke, 0.0), np.maximum(De, 0.0)
         H, g = scaled_qp_coefficients(m, self._grams, x0, v0, x_d, F_d, Ke, De, xe,
                                       self._Q, self._R, normalise=True)
-        for i, block in enumerate(self._blocks):
-            self._H[block, block] = H[i]
-        self._cost.UpdateCoefficients(self._H, g.ravel(), 0.0, is_convex=True)
         # Velocity bounds on Y_v = h (v - v0) / L.
         self._box.set_bounds(np.repeat(h * (self._xd_bounds[0] - v0) / L, n),
                              np.repeat(h * (self._xd_bounds[1] - v0) / L, n))
@@ -605,13 +606,20 @@ class TrajectoryReplanner(LeafSystem):
         k_col, d_col = Ke * L, De * L / h
         peak = np.maximum(k_col, d_col)
         row_scale = 1.0 / np.where(peak > 0.0, peak, 1.0)
-        self._A[self._force_rows, self._force_x_cols] = np.repeat(-row_scale * k_col, n)
-        self._A[self._force_rows, self._force_v_cols] = np.repeat(-row_scale * d_col, n)
         F_free = -(Ke * (x0 + m.t_knot[:, None] * v0 - xe) + De * v0)  # (N, 3)
-        lb_F = (row_scale * (self._F_bounds[0] - F_free)).T.ravel()
-        ub_F = (row_scale * (self._F_bounds[1] - F_free)).T.ravel()
-        self._rows.UpdateCoefficients(self._A, np.concatenate([self._acc_lb, lb_F]),
-                                      np.concatenate([self._acc_ub, ub_F]))
+        lb_F = row_scale * (self._F_bounds[0] - F_free)
+        ub_F = row_scale * (self._F_bounds[1] - F_free)
+        self._linear_cost.UpdateCoefficients(g.ravel(), 0.0)
+        A_F, k = self._A_F, self._diag
+        for i in range(3):
+            if self._written_KD[i] != (Ke[i], De[i]):
+                self._costs[i].UpdateCoefficients(H[i], self._zeros, 0.0, is_convex=True)
+                A_F[k, k] = -row_scale[i] * k_col[i]
+                A_F[k, n + k] = -row_scale[i] * d_col[i]
+                self._force_rows[i].UpdateCoefficients(A_F, lb_F[:, i], ub_F[:, i])
+                self._written_KD[i] = (Ke[i], De[i])
+            else:
+                self._force_rows[i].set_bounds(lb_F[:, i], ub_F[:, i])
 
     def solve(self, t0: float, x0, v0, Ke, De, xe, initial_guess=None):
         """Updates and solves the program at ``t0``; returns ``(success, v)`` with the knot

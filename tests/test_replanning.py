@@ -338,3 +338,18 @@ polish: false
 """)
     assert config.num_intervals == 20 and config.F_max == [40.0] * 3 and not config.polish
     TrajectoryReplanner(config, trajectory)
+
+
+def test_reused_program_matches_a_fresh_one(trajectory):
+    """The program is built once and only partly rewritten (H and force rows only when an
+    axis' K^_e, D^_e change): every solve must equal a solve on a freshly built program."""
+    reused = TrajectoryReplanner(ReplannerConfig(**WIDE), trajectory)
+    x0, v0 = np.array([0.5, 0.001, 0.272]), np.array([0.0, 0.01, -0.05])
+    sequence = [FREE, CONTACT, CONTACT, dict(CONTACT, Ke=np.array([0.0, 0.0, 8000.0])), FREE]
+    for k, env in enumerate(sequence):
+        t0 = 0.3 + 0.005 * k
+        ok, v = reused.solve(t0, x0, v0, env["Ke"], env["De"], env["xe"])
+        fresh = TrajectoryReplanner(ReplannerConfig(**WIDE), trajectory)
+        ok_fresh, v_fresh = fresh.solve(t0, x0, v0, env["Ke"], env["De"], env["xe"])
+        assert ok and ok_fresh
+        np.testing.assert_allclose(v, v_fresh, atol=1e-9, err_msg=f"step {k}")
