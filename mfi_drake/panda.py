@@ -39,6 +39,11 @@ P_TOOL_TIP = np.array([0.0, 0.0, _data.TOOL_LENGTH])
 #: Centre of the tip sphere in the tool body frame.
 P_TOOL_SPHERE = np.array([0.0, 0.0, _data.ROD_LENGTH + _data.TIP_RADIUS])
 
+_PHI1 = np.asarray(_data.FRICTION_PHI1)
+_PHI2 = np.asarray(_data.FRICTION_PHI2)
+_PHI3 = np.asarray(_data.FRICTION_PHI3)
+_FRICTION_AT_REST = _PHI1 / (1.0 + np.exp(-_PHI2 * _PHI3))
+
 #: Nominal configuration: Franka's "ready" pose, tool pointing straight down.
 Q_HOME = np.array([0.0, -np.pi / 4, 0.0, -3 * np.pi / 4, 0.0, np.pi / 2, np.pi / 4])
 
@@ -114,8 +119,5 @@ def joint_friction_torque(v: np.ndarray) -> np.ndarray:
     ``tau_f = phi1 / (1 + exp(-phi2 (v + phi3))) - phi1 / (1 + exp(-phi2 phi3))``: it opposes
     motion, appears on the left of eq. (1) and is zero at rest.
     """
-    phi1 = np.asarray(_data.FRICTION_PHI1)
-    phi2 = np.asarray(_data.FRICTION_PHI2)
-    phi3 = np.asarray(_data.FRICTION_PHI3)
     v = np.asarray(v, dtype=float)
-    return phi1 / (1.0 + np.exp(-phi2 * (v + phi3))) - phi1 / (1.0 + np.exp(-phi2 * phi3))
+    return _PHI1 / (1.0 + np.exp(-_PHI2 * (v + _PHI3))) - _FRICTION_AT_REST

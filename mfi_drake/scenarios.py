@@ -43,7 +43,9 @@ class ScenarioConfig:
     name: str = "case1"
     station: StationConfig = field(default_factory=StationConfig)
     q0: list[float] = field(default_factory=lambda: panda.Q_HOME.tolist())  # rad
-    rpy_d: list[float] = field(default_factory=lambda: [math.pi, 0.0, 0.0])  # tool orientation
+    # Desired tool orientation (roll, pitch, yaw; rad, world): pointing down, with the yaw the
+    # tool has at Q_HOME (-pi/4, the flange's mounting), so no run starts with a twist.
+    rpy_d: list[float] = field(default_factory=lambda: [math.pi, 0.0, -math.pi / 4])
     motion: PointToPointConfig = field(default_factory=PointToPointConfig)
     force: ForceProfileConfig = field(default_factory=ForceProfileConfig)
     duration: float = 4.0            # s, simulated time
