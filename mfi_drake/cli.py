@@ -8,12 +8,17 @@ untouched.
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from pathlib import Path
 
 from mfi_drake.errors import ConfigError
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+
+#: Modules that each add one subcommand: ``add_subcommand(subparsers)`` registers a parser
+#: whose ``func(args) -> int`` raises ConfigError on bad input (turned into exit status 2).
+SUBCOMMAND_MODULES: list[str] = []
 
 
 class _Parser(argparse.ArgumentParser):
@@ -132,6 +137,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_arguments(config)
     config.add_argument("--controller", default=None)
     config.set_defaults(func=_cmd_config)
+    for module_name in SUBCOMMAND_MODULES:
+        importlib.import_module(module_name).add_subcommand(sub)
     return parser
 
 
