@@ -281,6 +281,7 @@ class ScaledGrams:
     ExTW: np.ndarray  # col Ex^T W
     VxTW: np.ndarray  # col Vx^T W
     diagonals: np.ndarray  # (3, 2N): the diagonals of Gxx, Gxv, Gvv
+    stacked: np.ndarray  # (3, 2N, 2N): Gxx, Gxv, Gvv
 
 
 def scaled_grams(m: HorizonMatrices) -> ScaledGrams:
@@ -292,7 +293,32 @@ def scaled_grams(m: HorizonMatrices) -> ScaledGrams:
     Gxx, Gxv, Gvv = Ex.T @ (w * Ex), cross + cross.T, Vx.T @ (w * Vx)
     return ScaledGrams(col=col, Gxx=Gxx, Gxv=Gxv, Gvv=Gvv, ExTW=Ex.T * m.w_quad,
                        VxTW=Vx.T * m.w_quad,
-                       diagonals=np.array([np.diag(Gxx), np.diag(Gxv), np.diag(Gvv)]))
+                       diagonals=np.array([np.diag(Gxx), np.diag(Gxv), np.diag(Gvv)]),
+                       stacked=np.array([Gxx, Gxv, Gvv]))
+
+
+def cost_scale(grams: ScaledGrams, K_e, D_e, Q, R) -> np.ndarray:
+    """Per axis, 1 / (largest diagonal entry of H_Y): the normalisation of the cost (3,)."""
+    alpha, beta, gamma = Q + R * K_e**2, R * K_e * D_e, R * D_e**2
+    peak = np.max(np.stack([alpha, beta, gamma], axis=1) @ grams.diagonals, axis=1)
+    return 1.0 / np.maximum(peak, 1e-300)
+
+
+def scaled_hessians(grams: ScaledGrams, K_e, D_e, Q, R, scale) -> np.ndarray:
+    """``scale_i col H_i col`` for the three axes, (3, 2N, 2N); H of :func:`axis_qp`."""
+    coefficients = np.stack([Q + R * K_e**2, R * K_e * D_e, R * D_e**2], axis=1) * scale[:, None]
+    return np.tensordot(coefficients, grams.stacked, axes=1)
+
+
+def scaled_gradients(m: HorizonMatrices, grams: ScaledGrams, x0, v0, x_d_quad, F_d_quad, K_e,
+                     D_e, x_e, Q, R, scale) -> np.ndarray:
+    """``scale_i col (g_i + H_i X_free)`` for the three axes, (3, 2N); see
+    :func:`scaled_qp_coefficients`."""
+    x_free = x0 + m.t_quad[:, None] * v0  # constant-velocity motion at the quadrature points
+    r_F = -(K_e * (x_free - x_e) + D_e * v0) - F_d_quad
+    g = grams.ExTW @ ((Q * scale) * (x_free - x_d_quad) - (R * scale * K_e) * r_F) \
+        - grams.VxTW @ ((R * scale * D_e) * r_F)
+    return g.T
 
 
 def scaled_qp_coefficients(m: HorizonMatrices, grams: ScaledGrams, x0, v0, x_d_quad, F_d_quad,
@@ -303,20 +329,9 @@ def scaled_qp_coefficients(m: HorizonMatrices, grams: ScaledGrams, x0, v0, x_d_q
     ``x_d_quad``, ``F_d_quad`` (NQ, 3). With ``normalise`` each axis' cost is divided by the
     largest diagonal entry of its H (argmin unchanged)."""
     K_e, D_e = np.maximum(K_e, 0.0), np.maximum(D_e, 0.0)
-    x_free = x0 + m.t_quad[:, None] * v0  # constant-velocity motion at the quadrature points
-    r_x = x_free - x_d_quad
-    r_F = -(K_e * (x_free - x_e) + D_e * v0) - F_d_quad
-    alpha, beta, gamma = Q + R * K_e**2, R * K_e * D_e, R * D_e**2
-    scale = np.ones(3)
-    if normalise:
-        peak = np.max(np.stack([alpha, beta, gamma], axis=1) @ grams.diagonals, axis=1)
-        scale = 1.0 / np.maximum(peak, 1e-300)
-    g = grams.ExTW @ (Q * scale * r_x - (R * scale * K_e) * r_F) \
-        - grams.VxTW @ ((R * scale * D_e) * r_F)
-    alpha, beta, gamma = alpha * scale, beta * scale, gamma * scale
-    H = (alpha[:, None, None] * grams.Gxx + beta[:, None, None] * grams.Gxv
-         + gamma[:, None, None] * grams.Gvv)
-    return H, g.T
+    scale = cost_scale(grams, K_e, D_e, Q, R) if normalise else np.ones(3)
+    return (scaled_hessians(grams, K_e, D_e, Q, R, scale),
+            scaled_gradients(m, grams, x0, v0, x_d_quad, F_d_quad, K_e, D_e, x_e, Q, R, scale))
 
 
 def unconstrained_solution(m: HorizonMatrices, x0: float, v0: float, x_d_quad: np.ndarray,
@@ -558,20 +573,25 @@ class TrajectoryReplanner(LeafSystem):
         acc_ub = h * h * self._xdd_bounds[1] / L
         self._linear_cost = prog.AddLinearCost(np.zeros(6 * n), 0.0, Y).evaluator()
         self._costs, self._force_rows = [], []
-        self._written_KD = [None, None, None]  # (K, D) whose H_i, A_F,i are in the program
+        self._written_KD = None  # (K, D) whose H_i and force rows are in the program
         self._A_F = np.zeros((n, 2 * n))  # scratch for the force rows of one axis
         self._diag = np.arange(n)
         self._zeros = np.zeros(2 * n)
+        # Constant rows, one binding: per axis the kinematics (equalities, homogeneous in Y)
+        # and h (dv_k+1 - dv_k) = h^2 a_k in mm (the acceleration bounds).
+        constant = np.zeros((6 * n, 6 * n))
+        constant_lb, constant_ub = np.zeros(6 * n), np.zeros(6 * n)
         for i, block in enumerate(self._blocks):
             Y_i = Y[block]
             self._costs.append(prog.AddQuadraticCost(np.eye(2 * n), np.zeros(2 * n), Y_i,
                                                      is_convex=True).evaluator())
-            prog.AddLinearEqualityConstraint(m.Dyn * col / L, np.zeros(n), Y_i)  # kinematics
-            # h (dv_k+1 - dv_k) = h^2 a_k, in mm: constant rows and bounds.
-            prog.AddLinearConstraint(h * m.Acc * col / L, np.full(n, acc_lb[i]),
-                                     np.full(n, acc_ub[i]), Y_i)
+            constant[2 * n * i:2 * n * i + n, block] = m.Dyn * col / L
+            constant[2 * n * i + n:2 * n * (i + 1), block] = h * m.Acc * col / L
+            constant_lb[2 * n * i + n:2 * n * (i + 1)] = acc_lb[i]
+            constant_ub[2 * n * i + n:2 * n * (i + 1)] = acc_ub[i]
             self._force_rows.append(prog.AddLinearConstraint(
                 np.hstack([np.eye(n), np.eye(n)]), -np.ones(n), np.ones(n), Y_i).evaluator())
+        prog.AddLinearConstraint(constant, constant_lb, constant_ub, Y)
         self._prog = prog
         self._solver = OsqpSolver()
         self._options = SolverOptions()
@@ -595,8 +615,12 @@ class TrajectoryReplanner(LeafSystem):
         x_d = self._trajectory.position_samples(times)
         F_d = self._trajectory.force_samples(times)
         Ke, De = np.maximum(Ke, 0.0), np.maximum(De, 0.0)
-        H, g = scaled_qp_coefficients(m, self._grams, x0, v0, x_d, F_d, Ke, De, xe,
-                                      self._Q, self._R, normalise=True)
+        KD = (tuple(Ke), tuple(De))
+        if KD != self._written_KD:  # the parts that depend on K^_e, D^_e only
+            self._scale = cost_scale(self._grams, Ke, De, self._Q, self._R)
+            self._hessians = scaled_hessians(self._grams, Ke, De, self._Q, self._R, self._scale)
+        g = scaled_gradients(m, self._grams, x0, v0, x_d, F_d, Ke, De, xe, self._Q, self._R,
+                             self._scale)
         # Velocity bounds on Y_v = h (v - v0) / L.
         self._box.set_bounds(np.repeat(h * (self._xd_bounds[0] - v0) / L, n),
                              np.repeat(h * (self._xd_bounds[1] - v0) / L, n))
@@ -612,14 +636,16 @@ class TrajectoryReplanner(LeafSystem):
         self._linear_cost.UpdateCoefficients(g.ravel(), 0.0)
         A_F, k = self._A_F, self._diag
         for i in range(3):
-            if self._written_KD[i] != (Ke[i], De[i]):
-                self._costs[i].UpdateCoefficients(H[i], self._zeros, 0.0, is_convex=True)
+            if self._written_KD is None or (KD[0][i], KD[1][i]) != (self._written_KD[0][i],
+                                                                      self._written_KD[1][i]):
+                self._costs[i].UpdateCoefficients(self._hessians[i], self._zeros, 0.0,
+                                                  is_convex=True)
                 A_F[k, k] = -row_scale[i] * k_col[i]
                 A_F[k, n + k] = -row_scale[i] * d_col[i]
                 self._force_rows[i].UpdateCoefficients(A_F, lb_F[:, i], ub_F[:, i])
-                self._written_KD[i] = (Ke[i], De[i])
             else:
                 self._force_rows[i].set_bounds(lb_F[:, i], ub_F[:, i])
+        self._written_KD = KD
 
     def solve(self, t0: float, x0, v0, Ke, De, xe, initial_guess=None):
         """Updates and solves the program at ``t0``; returns ``(success, v)`` with the knot
