@@ -572,10 +572,14 @@ class TrajectoryReplanner(LeafSystem):
         acc_lb = h * h * self._xdd_bounds[0] / L
         acc_ub = h * h * self._xdd_bounds[1] / L
         self._linear_cost = prog.AddLinearCost(np.zeros(6 * n), 0.0, Y).evaluator()
-        self._costs, self._force_rows = [], []
+        self._costs = []
         self._written_KD = None  # (K, D) whose H_i and force rows are in the program
-        self._A_F = np.zeros((n, 2 * n))  # scratch for the force rows of one axis
-        self._diag = np.arange(n)
+        self._A_F = np.zeros((3 * n, 6 * n))  # the force rows, rewritten on K/D changes
+        self._force_row_index = np.arange(3 * n)
+        self._force_x_cols = np.concatenate([2 * n * i + np.arange(n) for i in range(3)])
+        for i in range(3):
+            self._A_F[n * i:n * (i + 1), 2 * n * i:2 * n * (i + 1)] = np.hstack(
+                [np.eye(n), np.eye(n)])
         self._zeros = np.zeros(2 * n)
         # Constant rows, one binding: per axis the kinematics (equalities, homogeneous in Y)
         # and h (dv_k+1 - dv_k) = h^2 a_k in mm (the acceleration bounds).
@@ -589,9 +593,10 @@ class TrajectoryReplanner(LeafSystem):
             constant[2 * n * i + n:2 * n * (i + 1), block] = h * m.Acc * col / L
             constant_lb[2 * n * i + n:2 * n * (i + 1)] = acc_lb[i]
             constant_ub[2 * n * i + n:2 * n * (i + 1)] = acc_ub[i]
-            self._force_rows.append(prog.AddLinearConstraint(
-                np.hstack([np.eye(n), np.eye(n)]), -np.ones(n), np.ones(n), Y_i).evaluator())
         prog.AddLinearConstraint(constant, constant_lb, constant_ub, Y)
+        # Force rows of the three axes, one binding (block diagonal, 2 entries per row).
+        self._force_rows = prog.AddLinearConstraint(self._A_F, -np.ones(3 * n), np.ones(3 * n),
+                                                    Y).evaluator()
         self._prog = prog
         self._solver = OsqpSolver()
         self._options = SolverOptions()
@@ -634,18 +639,20 @@ class TrajectoryReplanner(LeafSystem):
         lb_F = row_scale * (self._F_bounds[0] - F_free)
         ub_F = row_scale * (self._F_bounds[1] - F_free)
         self._linear_cost.UpdateCoefficients(g.ravel(), 0.0)
-        A_F, k = self._A_F, self._diag
-        for i in range(3):
-            if self._written_KD is None or (KD[0][i], KD[1][i]) != (self._written_KD[0][i],
-                                                                      self._written_KD[1][i]):
-                self._costs[i].UpdateCoefficients(self._hessians[i], self._zeros, 0.0,
-                                                  is_convex=True)
-                A_F[k, k] = -row_scale[i] * k_col[i]
-                A_F[k, n + k] = -row_scale[i] * d_col[i]
-                self._force_rows[i].UpdateCoefficients(A_F, lb_F[:, i], ub_F[:, i])
-            else:
-                self._force_rows[i].set_bounds(lb_F[:, i], ub_F[:, i])
-        self._written_KD = KD
+        lb_F, ub_F = lb_F.T.ravel(), ub_F.T.ravel()
+        if KD != self._written_KD:
+            for i in range(3):
+                if self._written_KD is None or KD[0][i] != self._written_KD[0][i] \
+                        or KD[1][i] != self._written_KD[1][i]:
+                    self._costs[i].UpdateCoefficients(self._hessians[i], self._zeros, 0.0,
+                                                      is_convex=True)
+            rows, cols = self._force_row_index, self._force_x_cols
+            self._A_F[rows, cols] = np.repeat(-row_scale * k_col, n)
+            self._A_F[rows, cols + n] = np.repeat(-row_scale * d_col, n)
+            self._force_rows.UpdateCoefficients(self._A_F, lb_F, ub_F)
+            self._written_KD = KD
+        else:
+            self._force_rows.set_bounds(lb_F, ub_F)
 
     def solve(self, t0: float, x0, v0, Ke, De, xe, initial_guess=None):
         """Updates and solves the program at ``t0``; returns ``(success, v)`` with the knot
