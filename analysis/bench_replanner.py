@@ -46,7 +46,7 @@ def make_trajectory() -> DesiredTrajectory:
 
 
 def run(replans: int, horizon: float, eps: float, polish: bool, stiffness: float,
-        warm_start: bool = True, **osqp) -> dict:
+        warm_start: bool = True, estimate_jitter: float = 0.0, **osqp) -> dict:
     trajectory = make_trajectory()
     config = ReplannerConfig(horizon=horizon, eps_abs=eps, eps_rel=eps, polish=polish, **osqp)
     replanner = TrajectoryReplanner(config, trajectory)
@@ -59,6 +59,7 @@ def run(replans: int, horizon: float, eps: float, polish: bool, stiffness: float
     x, v = np.array(trajectory.motion(0.0)[0]), np.zeros(3)
     t_contact = None
     plan = None
+    rng = np.random.default_rng(0)
     fallbacks = 0
     for j in range(replans):
         t0 = j * h
@@ -69,6 +70,9 @@ def run(replans: int, horizon: float, eps: float, polish: bool, stiffness: float
             Ke = np.array([0.0, 0.0, ramp * K_true])
             De = np.array([0.001, 0.001, 0.001 + ramp * (D_true - 0.001)])
             xe = np.zeros(3)
+            # An RLS estimate moves a little every sample: relative jitter on K^_e, D^_e.
+            Ke = Ke * (1.0 + estimate_jitter * rng.standard_normal(3))
+            De = De * (1.0 + estimate_jitter * rng.standard_normal(3))
         guess = None
         if warm_start and plan is not None:  # previous knot velocities, shifted one interval
             guess = np.vstack([plan.v[2:], plan.v[-1:]])
@@ -116,11 +120,15 @@ def main() -> None:
     parser.add_argument("--check-termination", type=int,
                         default=ReplannerConfig.check_termination)
     parser.add_argument("--no-warm-start", action="store_true")
+    parser.add_argument("--estimate-jitter", type=float, default=0.0,
+                        help="relative noise on K^_e, D^_e in contact (e.g. 1e-3): the"
+                             " estimate then changes every period, as an RLS estimate does")
     parser.add_argument("--json", action="store_true", help="print the raw stats as JSON")
     args = parser.parse_args()
     start = time.perf_counter()
     stats = run(args.replans, args.horizon, args.eps, not args.no_polish, args.stiffness,
-                warm_start=not args.no_warm_start, scaling=args.scaling, rho=args.rho,
+                warm_start=not args.no_warm_start, estimate_jitter=args.estimate_jitter,
+                scaling=args.scaling, rho=args.rho,
                 check_termination=args.check_termination)
     elapsed = time.perf_counter() - start
     if args.json:
@@ -129,7 +137,8 @@ def main() -> None:
     us = 1e6
     print(f"replans {stats['wall_s']['count']}, horizon {args.horizon:g} s, eps {args.eps:g}, "
           f"polish {not args.no_polish}, rho {args.rho:g}, scaling {args.scaling}, warm start "
-          f"{not args.no_warm_start}, K_e {args.stiffness:g} N/m, total {elapsed:.2f} s")
+          f"{not args.no_warm_start}, K_e {args.stiffness:g} N/m, jitter {args.estimate_jitter:g}, "
+          f"total {elapsed:.2f} s")
     for key, label in (("wall_s", "replan wall (update + Solve)"),
                        ("osqp_solve_s", "OSQP solve_time"), ("osqp_run_s", "OSQP run_time")):
         s = stats[key]

@@ -31,8 +31,10 @@ Discretisation chosen here (the digest gives only the continuous problem):
   for the quartic integrand when ``x_d`` is at most quadratic on the interval. (A sum over the
   knots only would leave the inter-knot motion free and the optimum rings with alternating
   accelerations.) Costs are normalised per axis by a positive constant before solving (the
-  argmin is unchanged), velocities enter the solver as ``h v`` and force rows are normalised,
-  so OSQP's absolute tolerances are meaningful without its own (costly) equilibration.
+  argmin is unchanged); the solver's variables are the deviations from the constant-velocity
+  motion ``x0 + v0 (t - t0)``, in mm for positions and in mm per period for velocities, and
+  the force rows are normalised, so OSQP's absolute tolerances (1e-3: about 1 um) are
+  meaningful without its own (costly) equilibration.
 - Bounds on ``x_r'`` and ``F_r`` are imposed at the knots ``k = 1..N`` (``x_r'`` is piecewise
   linear, so the velocity bound then holds on the whole horizon; ``F_r`` is quadratic between
   knots, so its bound holds at the knots); bounds on ``x_r''`` hold on every interval.
