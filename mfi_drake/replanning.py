@@ -736,6 +736,12 @@ class TrajectoryReplanner(LeafSystem):
         """Number of successful replans."""
         return int(context.get_discrete_state(self._counts_index).get_value()[1])
 
+    def run_metrics(self, context) -> dict:
+        """Counters and solve times for run.json (``metrics.run_metrics`` looks for this)."""
+        return {"solve_count": self.get_solve_count(context),
+                "fallback_count": self.get_fallback_count(context),
+                "solve_time": self.solve_time_stats()}
+
     def solve_time_stats(self) -> dict:
         """Median / p99 / count of wall and OSQP times (s) of every solve so far (run.json)."""
         return self.stats.summary()

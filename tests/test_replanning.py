@@ -116,6 +116,8 @@ def test_periodic_updates_every_5ms_in_a_diagram(trajectory):
     # Initialization + the periodic event at t = 0, then one per 5 ms up to 0.095 s.
     assert system.get_solve_count(context) == 21
     assert system.get_fallback_count(context) == 0
+    metrics = system.run_metrics(context)
+    assert metrics["solve_count"] == 21 and metrics["solve_time"]["wall_s"]["count"] == 21
     # x_d(t) moves down: the plan moves the reference down from the measurement.
     assert system.GetOutputPort("xd_r").Eval(context)[2] < 0.0
 
