@@ -529,6 +529,7 @@ class TrajectoryReplanner(LeafSystem):
         self._F_bounds = np.array([config.F_min, config.F_max], dtype=float)
         self._build_program()
         self.stats = SolveTimeStats()
+        self._memo = None
 
         self._position_port = self.DeclareVectorInputPort("tool_position", 3)
         self._velocity_port = self.DeclareVectorInputPort("tool_velocity", 3)
@@ -716,10 +717,22 @@ class TrajectoryReplanner(LeafSystem):
         n = v.shape[0]
         return np.vstack([v[min(shift, n):], np.repeat(v[-1:], min(shift, n), axis=0)])
 
+    def _evaluate(self, context):
+        """``evaluate_plan`` at the context time, memoised on (plan object, time) so the four
+        outputs of one step cost one evaluation. The memo is a pure function of its key (the
+        plan is immutable and held by the memo, so its identity cannot be reused): not state."""
+        plan = context.get_abstract_state(self._plan_index).get_value()
+        t = context.get_time()
+        memo = self._memo
+        if memo is not None and memo[0] is plan and memo[1] == t:
+            return memo[2]
+        value = evaluate_plan(plan, t, self._trajectory)
+        self._memo = (plan, t, value)
+        return value
+
     def _make_output_calc(self, which: int):
         def calc(context, output: BasicVector) -> None:
-            plan = context.get_abstract_state(self._plan_index).get_value()
-            output.SetFromVector(evaluate_plan(plan, context.get_time(), self._trajectory)[which])
+            output.SetFromVector(self._evaluate(context)[which])
         return calc
 
     # --- accessors ----------------------------------------------------------------------------
