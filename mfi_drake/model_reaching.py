@@ -120,6 +120,8 @@ class ModelReachingConfig:
     """Boundary-layer width phi (|s| units, m/s); 0 = pure sign law."""
     controller_model: str = "RL"
     """Inertial set of the controller's model: "RL" (estimated) or "G" (the exact one)."""
+    mass_scale: float = 1.0
+    """Factor on every link's mass and inertia of the controller's model (model error, eq. 7)."""
     friction_compensation: bool = False
     """Add the [G] joint friction model tau^_f(q') to the torque. Only with a plant that has
     friction (station ``joint_friction``): against a frictionless plant the model's slope at
@@ -159,6 +161,8 @@ class ModelReachingConfig:
                        sign="nonnegative")
         require(self.controller_model in panda.INERTIAL_SETS, f"{path}.controller_model",
                 f"must be one of {list(panda.INERTIAL_SETS)} (got {self.controller_model!r})")
+        require(0.1 <= check_positive(self.mass_scale, f"{path}.mass_scale") <= 10.0,
+                f"{path}.mass_scale", f"must be in [0.1, 10] (got {self.mass_scale:g})")
         for name in ("friction_compensation", "jdot_correction"):
             require(isinstance(getattr(self, name), bool), f"{path}.{name}", "must be a bool")
         require(self.orientation_reference in ("tool_down", "initial"),
@@ -316,7 +320,7 @@ class RobustModelReachingController(LeafSystem):
         self._config = config = config if config is not None else ModelReachingConfig()
         config.validate("model_reaching")
         self._plant = plant if plant is not None else panda.MakeControllerPlant(
-            config.controller_model)
+            config.controller_model, config.mass_scale)
         require(self._plant.is_finalized() and self._plant.num_velocities() == 7,
                 "model_reaching.plant", "must be a finalized plant of the 7-joint arm alone")
         self._frame_T = self._plant.GetFrameByName(panda.TOOL_TIP_FRAME)

@@ -9,7 +9,9 @@ No file refers to ``package://``; nothing is downloaded.
 
 from __future__ import annotations
 
+import math
 import os
+import xml.etree.ElementTree as ElementTree
 from pathlib import Path
 
 import numpy as np
@@ -70,13 +72,38 @@ def panda_urdf_path(inertials: str = "G") -> Path:
     return models_dir() / f"panda_{inertials}.urdf"
 
 
+def scaled_urdf_text(inertials: str = "G", mass_scale: float = 1.0) -> str:
+    """The arm URDF of the given inertial set with every link's mass and inertia times
+    ``mass_scale`` (centres of mass unchanged): a uniform model error in M, C and G (eq. 7)."""
+    if not (isinstance(mass_scale, int | float) and math.isfinite(mass_scale)
+            and mass_scale > 0):
+        raise ValueError(f"mass_scale must be a finite number > 0 (got {mass_scale!r})")
+    tree = ElementTree.parse(panda_urdf_path(inertials))
+    for inertial in tree.getroot().iter("inertial"):
+        mass = inertial.find("mass")
+        if mass is not None:
+            mass.set("value", repr(float(mass.get("value")) * mass_scale))
+        inertia = inertial.find("inertia")
+        if inertia is not None:
+            for key in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz"):
+                if inertia.get(key) is not None:
+                    inertia.set(key, repr(float(inertia.get(key)) * mass_scale))
+    return ElementTree.tostring(tree.getroot(), encoding="unicode")
+
+
 def AddPanda(plant: MultibodyPlant, inertials: str = "G",
-             X_WBase: RigidTransform | None = None) -> ModelInstanceIndex:
+             X_WBase: RigidTransform | None = None,
+             mass_scale: float = 1.0) -> ModelInstanceIndex:
     """Adds the Panda (with sensor and tool) to ``plant`` before Finalize, base welded to world.
 
-    Also adds the frame ``tool_tip`` on the tool body at the tool point T.
+    Also adds the frame ``tool_tip`` on the tool body at the tool point T. ``mass_scale``
+    multiplies every body's mass and rotational inertia (1: the file as it is).
     """
-    (instance,) = Parser(plant).AddModels(str(panda_urdf_path(inertials)))
+    if mass_scale == 1.0:
+        (instance,) = Parser(plant).AddModels(str(panda_urdf_path(inertials)))
+    else:
+        (instance,) = Parser(plant).AddModelsFromString(
+            scaled_urdf_text(inertials, mass_scale), "urdf")
     plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("panda_link0", instance),
                      X_WBase if X_WBase is not None else RigidTransform())
     tool = plant.GetBodyByName(TOOL_BODY, instance)
@@ -85,10 +112,14 @@ def AddPanda(plant: MultibodyPlant, inertials: str = "G",
     return instance
 
 
-def MakeControllerPlant(inertials: str = "RL") -> MultibodyPlant:
-    """A finalized continuous-time plant of the arm alone, for a controller's model."""
+def MakeControllerPlant(inertials: str = "RL", mass_scale: float = 1.0) -> MultibodyPlant:
+    """A finalized continuous-time plant of the arm alone, for a controller's model.
+
+    ``mass_scale`` multiplies every link's mass and inertia (model error of eq. 7 on top of
+    the inertial set's own; 1 = unscaled).
+    """
     plant = MultibodyPlant(time_step=0.0)
-    AddPanda(plant, inertials)
+    AddPanda(plant, inertials, mass_scale=mass_scale)
     plant.Finalize()
     return plant
 
