@@ -15,6 +15,7 @@ import yaml
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
 from mfi_drake.baseline_pd import CartesianPdConfig
+from mfi_drake.baselines import AdmittanceConfig, ImpedanceClassicConfig, ImpedanceConfig
 from mfi_drake.compensator import CompensatorConfig
 from mfi_drake.errors import ConfigError, require
 from mfi_drake.estimation import RlsConfig
@@ -23,7 +24,7 @@ from mfi_drake.replanning import ReplannerConfig
 from mfi_drake.scenarios import SCENARIOS, ScenarioConfig, make_scenario
 from mfi_drake.target_model import TargetModelConfig
 
-CONTROLLERS = ("pd", "c1", "c2")
+CONTROLLERS = ("pd", "c1", "c2", "c3", "c4", "impedance_classic")
 
 
 @dataclass
@@ -39,6 +40,9 @@ class RunConfig:
     target_model: TargetModelConfig = field(default_factory=TargetModelConfig)
     compensator: CompensatorConfig = field(default_factory=CompensatorConfig)
     model_reaching: ModelReachingConfig = field(default_factory=ModelReachingConfig)
+    impedance: ImpedanceConfig = field(default_factory=ImpedanceConfig)          # c3, c4
+    admittance: AdmittanceConfig = field(default_factory=AdmittanceConfig)       # c4
+    impedance_classic: ImpedanceClassicConfig = field(default_factory=ImpedanceClassicConfig)
 
     def validate(self) -> None:
         self.scenario.validate("scenario")
@@ -52,6 +56,9 @@ class RunConfig:
         self.target_model.validate("target_model")
         self.compensator.validate("compensator")
         self.model_reaching.validate("model_reaching")
+        self.impedance.validate("impedance")
+        self.admittance.validate("admittance")
+        self.impedance_classic.validate("impedance_classic")
 
 
 def _parse_override(text: str) -> dict:

@@ -68,4 +68,7 @@ def controller_builders() -> dict[str, ControllerBuilder]:
     from mfi_drake import unified  # the paper's controllers c1, c2
 
     builders.update(unified.BUILDERS)
+    from mfi_drake import baselines  # c3, c4, impedance_classic
+
+    builders.update(baselines.BUILDERS)
     return builders

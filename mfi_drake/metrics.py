@@ -61,24 +61,67 @@ def settling_time(t: np.ndarray, error: np.ndarray, band: float, start_index: in
     return float(t[last + 1] - t[start_index])
 
 
+def contact_intervals(t: np.ndarray, mask: np.ndarray) -> list[tuple[float, float]]:
+    """(start, end) times (s) of each contact interval of ``mask`` (end = last sample in
+    contact; an interval still open at the end of the log ends at ``t[-1]``)."""
+    mask = np.asarray(mask, dtype=bool)
+    if mask.size == 0:
+        return []
+    edges = np.diff(mask.astype(np.int8))
+    starts = list(np.flatnonzero(edges == 1) + 1)
+    ends = list(np.flatnonzero(edges == -1))
+    if mask[0]:
+        starts.insert(0, 0)
+    if mask[-1]:
+        ends.append(mask.size - 1)
+    return [(float(t[a]), float(t[b])) for a, b in zip(starts, ends, strict=True)]
+
+
 def contact_metrics(t: np.ndarray, x: np.ndarray, x_d: np.ndarray, F_true: np.ndarray,
-                    F_d: np.ndarray, normal: np.ndarray) -> dict:
-    """The comparison table's metrics (issue: baselines and experiments)."""
+                    F_d: np.ndarray, normal: np.ndarray, x_r: np.ndarray | None = None) -> dict:
+    """The comparison table's metrics (issue: baselines and experiments).
+
+    On the noise-free normal force ``F_n = F_true . n`` and the desired ``F_d . n``:
+
+    - ``free_space_rms_error`` (m): RMS of ``|x - x_d|`` before the first contact;
+      ``free_space_rms_reference_error`` (m): the same for ``|x - x_r|`` (the reference the
+      controller was given: replanned, compliant or filtered), when ``x_r`` is logged;
+    - ``first_contact_time`` (s), ``peak_contact_force`` (N, max of F_n),
+      ``force_overshoot`` (N, max of F_n after first contact minus the final ``F_d . n``);
+    - ``contact_losses``: contact -> no contact transitions after the first contact (bounces;
+      each later touch-down is a "second contact"), ``time_out_of_contact`` (s, after the first
+      contact), ``second_contact_peak_force`` (N, max of F_n after the first loss, None without
+      a loss);
+    - ``steady_state_force_error`` (N, mean |F_n - F_d . n| over the last ``STEADY_WINDOW``),
+      ``settling_time`` (s from the first contact until |F_n - F_d . n| stays within
+      ``max(5 % |F_d|, 0.5 N)``; NaN if it never does).
+    """
     n = np.asarray(normal, dtype=float) / np.linalg.norm(normal)
     force_normal = F_true @ n
     desired_normal = F_d @ n
     mask = contact_mask(force_normal)
     first = first_contact_index(mask)
     free = slice(0, first if first is not None else len(t))
+    reference_error = float("nan")
+    if x_r is not None and np.all(np.isfinite(x_r[free])):
+        reference_error = rms(x[free] - x_r[free])
     out = {
         "free_space_rms_error": rms(x[free] - x_d[free]),
+        "free_space_rms_reference_error": reference_error,
         "first_contact_time": float(t[first]) if first is not None else None,
         "peak_contact_force": float(np.max(force_normal)) if len(t) else float("nan"),
         "contact_losses": count_contact_losses(mask) if first is not None else 0,
     }
     if first is None:
-        out.update(force_overshoot=None, steady_state_force_error=None, settling_time=None)
+        out.update(force_overshoot=None, steady_state_force_error=None, settling_time=None,
+                   time_out_of_contact=None, second_contact_peak_force=None)
         return out
+    after = mask[first:]
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+    out["time_out_of_contact"] = float(np.count_nonzero(~after) * dt)
+    lost = np.flatnonzero(~after)
+    out["second_contact_peak_force"] = (float(np.max(force_normal[first + lost[0]:]))
+                                        if lost.size else None)
     target = float(desired_normal[-1])
     out["force_overshoot"] = float(np.max(force_normal[first:]) - target)
     steady = t >= t[-1] - STEADY_WINDOW
@@ -92,7 +135,7 @@ def contact_metrics(t: np.ndarray, x: np.ndarray, x_d: np.ndarray, F_true: np.nd
 def run_metrics(log: dict, surface, handles=None, context=None) -> dict:
     """Metrics for run.json: contact metrics, torque extremes and what components report."""
     metrics = contact_metrics(log["t"], log["x"], log["x_d"], log["F_true"], log["F_d"],
-                              surface.unit_normal())
+                              surface.unit_normal(), x_r=log.get("x_r"))
     tau = log["tau"]
     metrics["max_abs_torque"] = np.nanmax(np.abs(tau), axis=0).tolist() if len(tau) else []
     metrics["nonfinite_torque_samples"] = int(np.count_nonzero(~np.isfinite(tau).all(axis=1)))

@@ -23,8 +23,13 @@ TARGET_MODEL_PORTS = ("Md", "Dd", "Kd", "Kf")
 
 
 def AddUnifiedController(builder: DiagramBuilder, station: Diagram, desired, trajectory,
-                         config, replan: bool = True) -> dict[str, OutputPort]:
-    """Adds c1 (``replan=True``) or c2 between ``station`` and ``desired``; returns log ports."""
+                         config, replan: bool = True,
+                         reference: dict[str, OutputPort] | None = None) -> dict[str, OutputPort]:
+    """Adds c1 (``replan=True``) or c2 between ``station`` and ``desired``; returns log ports.
+
+    ``reference`` (only with ``replan=False``) replaces the desired ``x_d, xd_d, xdd_d, F_d`` as
+    the controller's ``x_r, xd_r, xdd_r, F_r`` (keys of those names), e.g. the compliant
+    reference of an admittance filter (baseline c4, :mod:`mfi_drake.baselines`)."""
     estimator = builder.AddNamedSystem("estimator", RlsEnvironmentEstimator(config.estimator))
     for name in ("tool_position", "tool_velocity", "F_ext"):
         builder.Connect(station.GetOutputPort(name), estimator.GetInputPort(name))
@@ -38,7 +43,7 @@ def AddUnifiedController(builder: DiagramBuilder, station: Diagram, desired, tra
             builder.Connect(estimator.GetOutputPort(name), replanner.GetInputPort(name))
         reference = {name: replanner.GetOutputPort(name)
                      for name in ("x_r", "xd_r", "xdd_r", "F_r")}
-    else:
+    elif reference is None:
         reference = {"x_r": desired.GetOutputPort("x_d"), "xd_r": desired.GetOutputPort("xd_d"),
                      "xdd_r": desired.GetOutputPort("xdd_d"), "F_r": desired.GetOutputPort("F_d")}
 
