@@ -19,10 +19,15 @@ Discretisation chosen here (the digest gives only the continuous problem):
   condensed form (accelerations only, dense) needed hundreds to thousands when the
   acceleration bounds were active. The returned plan is re-integrated from the solved knot
   velocities, so its kinematics are exact whatever the solver's equality residual.
-- Re-anchoring: ``x_r(t0) = x(t0)`` AND ``x_r'(t0) = x'(t0)`` (the measured velocity). The
-  digest only writes the position condition; anchoring the velocity too is what removes the
-  velocity mismatch at contact, and the acceleration bound limits how fast the plan can leave
-  the measured state.
+- Re-anchoring: ``x_r(t0) = x(t0)`` (the paper's condition, every period). The velocity
+  anchor is a choice (``anchor_velocity``): ``"plan"`` (default) continues the held plan's
+  velocity, ``x_r'(t0) = x_r,prev'(t0)``, so the reference stays C1 across replans;
+  ``"measured"`` sets ``x_r'(t0) = x'(t0)``. Measured: anchoring the velocity to the
+  measurement as well feeds the robot's velocity back into its own reference every 5 ms;
+  on the Panda in free space (case1, c1) that gave a ~20 Hz limit cycle of +-10 Nm in the
+  joint torques and 1.1 mm RMS tracking error, against 0.014 mm and smooth torques with
+  ``"plan"``; at contact the peak force was about the same (22 vs 26 N). The position anchor
+  alone already removes the position mismatch at contact, which is what makes C1 beat C2.
 - ``F_r`` is not a decision variable: it is substituted from the environment equality (16),
   ``F_r(t) = -(K^_e (x_r(t) - x^_e) + D^_e x_r'(t))``. The equality then holds exactly (to
   rounding, at every t, not only at the knots) instead of to OSQP's primal tolerance, and the
@@ -70,6 +75,9 @@ _GAUSS_NODES = 0.5 + 0.5 * np.array([-np.sqrt(0.6), 0.0, np.sqrt(0.6)])
 _GAUSS_WEIGHTS = 0.5 * np.array([5.0, 8.0, 5.0]) / 9.0
 
 
+ANCHOR_VELOCITY_CHOICES = ("plan", "measured")
+
+
 @dataclass
 class ReplannerConfig:
     """Configuration of the MPC replanner (DIGEST section 5 and section 9's values)."""
@@ -99,6 +107,10 @@ class ReplannerConfig:
     adaptive_rho_interval: int = 25  # iterations between rho updates (multiple of the above)
     scaling: int = 0  # Ruiz equilibration iterations (0 = off: the program is pre-normalised)
     rho: float = 1.0  # ADMM step size (initial; adapted); 1 suits the normalised program
+    # Re-anchoring (16): x_r(t0) = x(t0) always (the paper). The velocity anchor is
+    # "measured" (x_r'(t0) = x'(t0)) or "plan" (x_r'(t0) = the held plan's velocity at t0;
+    # the desired velocity before the first plan). See the module docstring.
+    anchor_velocity: str = "plan"
 
     def validate(self, path: str) -> None:
         period = check_positive(self.period, f"{path}.period")
@@ -114,6 +126,8 @@ class ReplannerConfig:
             high = check_vector(getattr(self, high_name), f"{path}.{high_name}", 3)
             for i in range(3):
                 check_bounds(low[i], high[i], f"{path}.{low_name}")
+        require(self.anchor_velocity in ANCHOR_VELOCITY_CHOICES, f"{path}.anchor_velocity",
+                f"must be one of {list(ANCHOR_VELOCITY_CHOICES)} (got {self.anchor_velocity!r})")
         check_positive(self.eps_abs, f"{path}.eps_abs", allow_zero=True)
         check_positive(self.eps_rel, f"{path}.eps_rel", allow_zero=True)
         require(isinstance(self.max_iter, int) and self.max_iter >= 1, f"{path}.max_iter",
@@ -520,6 +534,7 @@ class TrajectoryReplanner(LeafSystem):
         self._trajectory = trajectory
         self._n = config.num_intervals
         self._period = float(config.period)
+        self._anchor_measured_velocity = config.anchor_velocity == "measured"
         self._mats = horizon_matrices(self._period, self._n)
         self._grams = scaled_grams(self._mats)
         self._Q = np.asarray(config.Q, dtype=float)
@@ -692,9 +707,12 @@ class TrajectoryReplanner(LeafSystem):
     def _replan(self, context, state) -> None:
         t0 = context.get_time()
         x0 = self._position_port.Eval(context)
-        v0 = self._velocity_port.Eval(context)
         Ke, De, xe = (p.Eval(context) for p in (self._Ke_port, self._De_port, self._xe_port))
         previous = context.get_abstract_state(self._plan_index).get_value()
+        if self._anchor_measured_velocity:
+            v0 = self._velocity_port.Eval(context)
+        else:
+            v0 = evaluate_plan(previous, t0, self._trajectory)[1]
         ok, v = self.solve(t0, x0, v0, Ke, De, xe, self._warm_start(previous, t0))
         counts = context.get_discrete_state(self._counts_index).get_value().copy()
         if ok:

@@ -85,11 +85,44 @@ def test_structure(trajectory):
     assert system.config.period == 0.005 and system.config.num_intervals == 10
 
 
+def _replanner_in_diagram(trajectory, config, measured):
+    builder = DiagramBuilder()
+    system = builder.AddSystem(TrajectoryReplanner(config, trajectory))
+    for name, value in (("tool_position", measured), ("tool_velocity", np.zeros(3)),
+                        ("Ke_hat", FREE["Ke"]), ("De_hat", FREE["De"]), ("xe_hat", FREE["xe"])):
+        source = builder.AddSystem(ConstantVectorSource(np.asarray(value, dtype=float)))
+        builder.Connect(source.get_output_port(), system.GetInputPort(name))
+    simulator = Simulator(builder.Build())
+    return system, simulator
+
+
+def test_plan_velocity_anchor_keeps_the_reference_velocity_continuous(trajectory):
+    """Default anchor: x_r(t0) = x(t0) and x_r'(t0) = the held plan's velocity at t0, so the
+    measured velocity is not fed back into the reference (no limit cycle in free space)."""
+    measured = np.array([0.5, 0.0, 0.301])
+    system, simulator = _replanner_in_diagram(trajectory, ReplannerConfig(), measured)
+    context = system.GetMyContextFromRoot(simulator.get_mutable_context())
+    simulator.Initialize()
+    previous = system.get_plan(context)
+    for k in range(1, 10):
+        simulator.AdvanceTo(k * 0.005 + 0.002)
+        plan = system.get_plan(context)
+        x_r, xd_r, _, _ = evaluate_plan(plan, plan.t0)
+        np.testing.assert_allclose(x_r, measured, atol=1e-12)
+        np.testing.assert_allclose(xd_r, evaluate_plan(previous, plan.t0, trajectory)[1],
+                                   atol=1e-12)
+        previous = plan
+    # The measured velocity (0) is not the anchor: the plan moves toward x_d 1 mm below.
+    assert evaluate_plan(previous, previous.t0)[1][2] < -1e-4
+
+
 def test_periodic_updates_every_5ms_in_a_diagram(trajectory):
     """Closed loop in a Diagram: fixed inputs from sources, simulated for 0.1 s. The plan is
-    re-solved at every multiple of 5 ms and re-anchored each time to the measured position."""
+    re-solved at every multiple of 5 ms and re-anchored each time to the measured position
+    and (with anchor_velocity = "measured") velocity."""
     builder = DiagramBuilder()
-    system = builder.AddSystem(TrajectoryReplanner(ReplannerConfig(), trajectory))
+    system = builder.AddSystem(TrajectoryReplanner(ReplannerConfig(anchor_velocity="measured"),
+                                                   trajectory))
     measured = np.array([0.5, 0.0, 0.301])  # 1 mm above x_d(0), at rest
     for name, value in (("tool_position", measured), ("tool_velocity", np.zeros(3)),
                         ("Ke_hat", FREE["Ke"]), ("De_hat", FREE["De"]), ("xe_hat", FREE["xe"])):
@@ -188,7 +221,8 @@ def test_inactive_bounds_give_the_least_squares_solution(trajectory, env):
 
 
 def test_bounds_hold_and_the_plan_is_anchored(trajectory):
-    config = ReplannerConfig(F_min=[-50.0, -50.0, -20.0], F_max=[50.0, 50.0, 20.0])
+    config = ReplannerConfig(anchor_velocity="measured", F_min=[-50.0, -50.0, -20.0],
+                             F_max=[50.0, 50.0, 20.0])
     system = TrajectoryReplanner(config, trajectory)
     t0, x0, v0 = 0.3, np.array([0.5, 0.002, 0.2735]), np.array([0.0, 0.15, -0.1])
     context = _replan_once(system, t0, x0, v0, CONTACT)
@@ -211,7 +245,7 @@ def test_bounds_hold_and_the_plan_is_anchored(trajectory):
 
 def test_contact_plan_conforms_to_the_environment(trajectory):
     """Eq. (16): K (x_r - x_e) + D x_r' = -F_r, everywhere on the horizon, not only at knots."""
-    system = TrajectoryReplanner(ReplannerConfig(), trajectory)
+    system = TrajectoryReplanner(ReplannerConfig(anchor_velocity="measured"), trajectory)
     context = _replan_once(system, 0.3, np.array([0.5, 0.0, 0.272]),
                            np.array([0.0, 0.0, -0.05]), CONTACT)
     assert system.get_plan(context).kind == "qp"
@@ -246,7 +280,7 @@ def test_free_space_plan_follows_the_desired_motion(trajectory):
 
 @pytest.mark.parametrize("case", ["velocity", "force"])
 def test_infeasible_bounds_take_the_fallback(trajectory, case):
-    config = ReplannerConfig()
+    config = ReplannerConfig(anchor_velocity="measured")
     x_ok, v_ok = np.array([0.5, 0.0, 0.29]), np.array([0.0, 0.0, -0.1])
     if case == "velocity":
         # Anchored at 1 m/s: 0.005 s at 3 m/s^2 cannot bring it inside +-0.2 m/s.
