@@ -7,6 +7,13 @@ The tool tip is a rigid hydroelastic sphere whose tessellation is set by
 ``F = pi r E delta^2 / h`` (delta the penetration, h the slab thickness), so the effective
 stiffness around an operating force is measured by a quasi-static probe
 (:mod:`mfi_drake.probe`) rather than stated.
+
+A contact fault "contact lost and made again": with ``motion_times``/``motion_offsets`` set,
+the station mounts the surface box on a prismatic slide along its normal, driven by the
+plant's own implicit PD actuator (stiff, with gravity feed-forward) to a prescribed
+piecewise-linear offset ``o(t)`` along the outward normal (``o < 0``: the surface steps away
+from a tool above it). The robot then has one more degree of freedom in the plant (the
+slide), never seen by a controller. The probe measures the material on a welded surface.
 """
 
 
@@ -23,9 +30,27 @@ from pydrake.geometry import (
 )
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.plant import CoulombFriction, MultibodyPlant
+from pydrake.multibody.tree import (
+    FixedOffsetFrame,
+    ModelInstanceIndex,
+    PdControllerGains,
+    PrismaticJoint,
+    SpatialInertia,
+    UnitInertia,
+)
+from pydrake.systems.framework import BasicVector, LeafSystem
 
 from mfi_drake import panda
-from mfi_drake.errors import check_positive, check_vector, require
+from mfi_drake.errors import ConfigError, check_positive, check_vector, require
+
+#: The moving surface: mass of the slab (kg), slide PD stiffness (N/m) and damping (N s/m):
+#: 10 N of contact moves it by 10 um; critically damped (~110 Hz), implicit in SAP.
+MOVING_SURFACE_MASS = 2.0
+MOVING_SURFACE_KP = 1.0e6
+MOVING_SURFACE_KD = 2.0 * np.sqrt(MOVING_SURFACE_KP * MOVING_SURFACE_MASS)
+#: Largest offset (m) and speed (m/s) a prescribed surface motion may have.
+MOVING_SURFACE_MAX_OFFSET = 0.2
+MOVING_SURFACE_MAX_SPEED = 1.0
 
 
 @dataclass
@@ -39,6 +64,10 @@ class SurfaceConfig:
     hunt_crossley_dissipation: float = 5.0  # s/m
     friction: float = 0.3                 # Coulomb coefficient (static = dynamic)
     visual_size: list[float] = field(default_factory=lambda: [0.4, 0.4, 0.02])  # m (x, y used)
+    # Prescribed motion along the outward normal (contact fault): knot times (s) and offsets
+    # (m, + outward), piecewise linear, held outside the knots; both empty = a welded surface.
+    motion_times: list[float] = field(default_factory=list)
+    motion_offsets: list[float] = field(default_factory=list)
 
     def validate(self, path: str) -> None:
         check_vector(self.point, f"{path}.point", 3)
@@ -51,6 +80,11 @@ class SurfaceConfig:
         check_positive(self.friction, f"{path}.friction", allow_zero=True)
         size = check_vector(self.visual_size, f"{path}.visual_size", 3)
         require(bool(np.all(size > 0)), f"{path}.visual_size", "every entry must be > 0")
+        check_surface_motion(self.motion_times, self.motion_offsets, path)
+
+    def is_moving(self) -> bool:
+        """Whether the surface follows a prescribed motion (else it is welded to the world)."""
+        return len(self.motion_times) > 0
 
     def unit_normal(self) -> np.ndarray:
         n = np.asarray(self.normal, dtype=float)
@@ -60,6 +94,57 @@ class SurfaceConfig:
         """X_WS: surface frame with z along the outward normal, origin at ``point``."""
         n = self.unit_normal()
         return RigidTransform(RotationMatrix.MakeFromOneVector(n, 2), np.asarray(self.point))
+
+
+def check_surface_motion(times, offsets, path: str) -> None:
+    """Rules of a prescribed surface motion; raises ConfigError naming the field."""
+    require(isinstance(times, list | tuple), f"{path}.motion_times", "must be a list of times")
+    require(isinstance(offsets, list | tuple), f"{path}.motion_offsets",
+            "must be a list of offsets")
+    require(len(times) == len(offsets), f"{path}.motion_offsets",
+            f"must have as many entries as motion_times ({len(times)}); got {len(offsets)}")
+    if not times:
+        return
+    require(len(times) >= 2, f"{path}.motion_times", "needs at least two knots (or none)")
+    t = check_vector(times, f"{path}.motion_times", len(times))
+    o = check_vector(offsets, f"{path}.motion_offsets", len(offsets))
+    require(bool(t[0] >= 0.0), f"{path}.motion_times", f"must be >= 0 (got {t[0]:g})")
+    require(bool(np.all(np.diff(t) > 0)), f"{path}.motion_times", "must be strictly increasing")
+    require(bool(np.all(np.abs(o) <= MOVING_SURFACE_MAX_OFFSET)), f"{path}.motion_offsets",
+            f"every entry must be within +-{MOVING_SURFACE_MAX_OFFSET:g} m")
+    speed = np.abs(np.diff(o) / np.diff(t))
+    require(bool(np.all(speed <= MOVING_SURFACE_MAX_SPEED)), f"{path}.motion_offsets",
+            f"the surface's speed must be <= {MOVING_SURFACE_MAX_SPEED:g} m/s "
+            f"(got {float(np.max(speed)):g} m/s)")
+
+
+def surface_offset(t: float, times, offsets) -> tuple[float, float]:
+    """(offset m, rate m/s) of a piecewise-linear surface motion at time t (held outside)."""
+    times = np.asarray(times, dtype=float)
+    offsets = np.asarray(offsets, dtype=float)
+    if times.size == 0:
+        return 0.0, 0.0
+    if t <= times[0]:
+        return float(offsets[0]), 0.0
+    if t >= times[-1]:
+        return float(offsets[-1]), 0.0
+    k = int(np.searchsorted(times, t, side="right")) - 1
+    rate = (offsets[k + 1] - offsets[k]) / (times[k + 1] - times[k])
+    return float(offsets[k] + rate * (t - times[k])), float(rate)
+
+
+class SurfaceMotionSource(LeafSystem):
+    """Desired state ``[o(t), o'(t)]`` (2) of the surface slide from a prescribed motion."""
+
+    def __init__(self, config: "SurfaceConfig"):
+        super().__init__()
+        config.validate("surface")
+        self._times = list(config.motion_times)
+        self._offsets = list(config.motion_offsets)
+        self.DeclareVectorOutputPort("desired_state", 2, self._calc)
+
+    def _calc(self, context, output: BasicVector) -> None:
+        output.SetFromVector(surface_offset(context.get_time(), self._times, self._offsets))
 
 
 @dataclass
@@ -89,14 +174,20 @@ def AddToolTipContact(plant: MultibodyPlant, config: ToolContactConfig) -> None:
                                     Sphere(panda.TOOL_TIP_RADIUS), "tool_tip_collision", props)
 
 
-def AddSurface(plant: MultibodyPlant, config: SurfaceConfig) -> None:
-    """Welds the compliant hydroelastic surface (a box, visual and collision) to the world.
+def AddSurface(plant: MultibodyPlant, config: SurfaceConfig,
+               movable: bool = False) -> ModelInstanceIndex | None:
+    """Adds the compliant hydroelastic surface (a box, visual and collision) to ``plant``.
 
     The box's top face passes through ``point`` with outward normal ``normal``; it is
     ``2 * slab_thickness`` thick, so that Drake's box pressure field (zero on the boundary,
     ``hydroelastic_modulus`` at the deepest interior point, linear in between) rises by
     ``E / slab_thickness`` per metre of penetration below the top face, like a compliant
     slab of that thickness over a rigid core.
+
+    Welded to the world unless ``movable`` and the config prescribes a motion: then the box
+    is a body of model instance ``surface`` on the prismatic joint ``surface_slide`` along the
+    normal, with a PD-controlled actuator; returns that instance (the caller connects the
+    plant's desired-state input of it, e.g. to :class:`SurfaceMotionSource`), else None.
     """
     X_WS = config.pose()
     size = [config.visual_size[0], config.visual_size[1], 2.0 * config.slab_thickness]
@@ -106,7 +197,31 @@ def AddSurface(plant: MultibodyPlant, config: SurfaceConfig) -> None:
     AddContactMaterial(dissipation=config.hunt_crossley_dissipation,
                        friction=CoulombFriction(config.friction, config.friction),
                        properties=props)
-    world = plant.world_body()
-    plant.RegisterCollisionGeometry(world, X_WS @ X_SBox, Box(*size), "surface_collision", props)
-    plant.RegisterVisualGeometry(world, X_WS @ X_SBox, Box(*size), "surface_visual",
-                                 np.array([0.3, 0.6, 0.9, 0.6]))
+    color = np.array([0.3, 0.6, 0.9, 0.6])
+    if not (movable and config.is_moving()):
+        world = plant.world_body()
+        plant.RegisterCollisionGeometry(world, X_WS @ X_SBox, Box(*size), "surface_collision",
+                                        props)
+        plant.RegisterVisualGeometry(world, X_WS @ X_SBox, Box(*size), "surface_visual", color)
+        return None
+    if plant.HasModelInstanceNamed("surface"):
+        raise ConfigError("surface", "a moving surface is already in this plant")
+    instance = plant.AddModelInstance("surface")
+    body = plant.AddRigidBody("surface_body", instance, SpatialInertia(
+        MOVING_SURFACE_MASS, np.zeros(3), UnitInertia.SolidBox(*size)))
+    origin = plant.AddFrame(FixedOffsetFrame("surface_origin", plant.world_frame(), X_WS))
+    slide = plant.AddJoint(PrismaticJoint("surface_slide", origin, body.body_frame(),
+                                          [0.0, 0.0, 1.0]))
+    slide.set_default_translation(surface_offset(0.0, config.motion_times,
+                                                 config.motion_offsets)[0])
+    actuator = plant.AddJointActuator("surface_drive", slide)
+    actuator.set_controller_gains(PdControllerGains(p=MOVING_SURFACE_KP, d=MOVING_SURFACE_KD))
+    plant.RegisterCollisionGeometry(body, X_SBox, Box(*size), "surface_collision", props)
+    plant.RegisterVisualGeometry(body, X_SBox, Box(*size), "surface_visual", color)
+    return instance
+
+
+def surface_weight_feedforward(plant: MultibodyPlant, config: SurfaceConfig) -> float:
+    """Slide force (N) that holds the moving surface's weight: ``-m g . n``."""
+    return float(-MOVING_SURFACE_MASS * plant.gravity_field().gravity_vector()
+                 @ config.unit_normal())

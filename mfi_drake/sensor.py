@@ -13,7 +13,14 @@ with O the tool-frame origin, C the tool's centre of mass and T the tool point. 
 tool-gravity compensation a real sensor needs; like a real sensor it does not remove the
 tool's inertial forces (57 g at up to 2 m/s^2: under 0.12 N). On top come a constant bias,
 seeded noise (uniform within +-``noise_force`` by default: the paper's +-0.2 N) and an
-optional first-order low-pass filter, sampled at ``period``. The result is the measured
+optional first-order low-pass filter, sampled at ``period``. Sensor faults, all set by config
+and all seeded (a second ``RandomSource``, ``fault_samples``, uniform on [0, 1)): dropped
+samples (the whole wrench reads NaN, at ``dropout_rate`` per sample), spikes (a one-sample
+force of ``spike_force`` N in a random direction, at ``spike_rate`` per sample) and a tare at
+start (the mean of the samples of the first ``tare_duration`` seconds is subtracted from every
+sample, as practitioners zero a sensor at rest before a task; during the tare the running
+mean is subtracted). Counts of samples, dropouts, spikes and tare samples live in the Context
+and are reported by :meth:`ForceTorqueSensor.run_metrics`. The result is the measured
 external wrench on the tool, at the tool point, in the world frame, in the sign convention of
 CONTRIBUTING.md (force ON the tool).
 """
@@ -30,7 +37,7 @@ from pydrake.multibody.plant import MultibodyPlant
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 from mfi_drake import panda
-from mfi_drake.errors import check_positive, check_vector, require
+from mfi_drake.errors import check_interval, check_positive, check_vector, require
 
 SENSOR_NOISE_DISTRIBUTIONS = ("uniform", "gaussian")
 
@@ -47,9 +54,22 @@ class SensorConfig:
     bias_torque: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # Nm, world
     cutoff_frequency: float = 0.0  # Hz, first-order low-pass; 0 = no filter
     gravity_compensation: bool = True
+    tare_duration: float = 0.0     # s, average the first samples and subtract; 0 = no tare
+    dropout_rate: float = 0.0      # per sample, probability that the wrench reads NaN
+    spike_rate: float = 0.0        # per sample, probability of a one-sample force spike
+    spike_force: float = 0.0       # N, magnitude of a spike (random direction)
 
     def validate(self, path: str) -> None:
         check_positive(self.period, f"{path}.period")
+        require(isinstance(self.gravity_compensation, bool), f"{path}.gravity_compensation",
+                "must be a bool")
+        check_interval(self.tare_duration, f"{path}.tare_duration", 0.0, 10.0)
+        if self.tare_duration > 0:
+            require(self.tare_duration >= self.period, f"{path}.tare_duration",
+                    f"must be 0 (no tare) or at least one period ({self.period:g} s)")
+        check_interval(self.dropout_rate, f"{path}.dropout_rate", 0.0, 1.0, high_open=True)
+        check_interval(self.spike_rate, f"{path}.spike_rate", 0.0, 1.0)
+        check_interval(self.spike_force, f"{path}.spike_force", 0.0, 1.0e4)
         require(self.noise_distribution in SENSOR_NOISE_DISTRIBUTIONS,
                 f"{path}.noise_distribution",
                 f"must be one of {list(SENSOR_NOISE_DISTRIBUTIONS)} "
@@ -76,6 +96,31 @@ def noise_from_samples(samples: np.ndarray, config: SensorConfig) -> np.ndarray:
         unit = np.asarray(samples)
     scale = np.array([config.noise_force] * 3 + [config.noise_torque] * 3)
     return scale * unit
+
+
+#: Uniform samples per sensor period the fault model draws: dropout, spike, two direction.
+NUM_FAULT_SAMPLES = 4
+
+
+def spike_direction(u_z: float, u_phi: float) -> np.ndarray:
+    """Unit vector uniform on the sphere from two uniform [0, 1) samples (inverse CDF)."""
+    z = 2.0 * u_z - 1.0
+    r = np.sqrt(max(0.0, 1.0 - z * z))
+    phi = 2.0 * np.pi * u_phi
+    return np.array([r * np.cos(phi), r * np.sin(phi), z])
+
+
+def fault_events(samples: np.ndarray, config: SensorConfig) -> tuple[bool, np.ndarray | None]:
+    """(dropped, spike force or None) of one sample from its four uniform fault samples.
+
+    A dropped sample has no spike (nothing is read); otherwise a spike comes with probability
+    ``spike_rate`` as a force of ``spike_force`` N along a direction uniform on the sphere.
+    """
+    u = np.asarray(samples, dtype=float)
+    dropped = bool(u[0] < config.dropout_rate)
+    if dropped or not (u[1] < config.spike_rate) or config.spike_force == 0.0:
+        return dropped, None
+    return False, config.spike_force * spike_direction(u[2], u[3])
 
 
 def external_wrench_from_weld_reaction(R_WT: np.ndarray, p_WO: np.ndarray,
@@ -111,12 +156,16 @@ class ForceTorqueSensor(LeafSystem):
         - reaction_forces
         - body_poses
         - noise_samples
+        - fault_samples
         output_ports:
         - F_ext
         - M_ext
 
     ``F_ext`` (3, N) and ``M_ext`` (3, Nm, about the tool point) are in the world frame and
-    come from the discrete state (the last sample), so they have no direct feedthrough.
+    come from the discrete state (the last sample), so they have no direct feedthrough. Both
+    read NaN for a dropped sample (the low-pass state holds through it). Discrete state:
+    the filtered wrench (6), sampled flag, dropped flag; the fault counters (samples,
+    dropouts, spikes, tare samples) and the tare sum (6).
     """
 
     def __init__(self, plant: MultibodyPlant, config: SensorConfig):
@@ -140,8 +189,13 @@ class ForceTorqueSensor(LeafSystem):
         self._poses_port = self.DeclareAbstractInputPort(
             "body_poses", AbstractValue.Make([RigidTransform()]))
         self._noise_port = self.DeclareVectorInputPort("noise_samples", 6)
-        # State: the filtered measured wrench [F; M] (6) and whether a sample was taken (1).
-        self._wrench_state = self.DeclareDiscreteState(7)
+        self._fault_port = self.DeclareVectorInputPort("fault_samples", NUM_FAULT_SAMPLES)
+        # State: the filtered measured wrench [F; M] (6), whether a sample was taken (1) and
+        # whether the last one was dropped (1).
+        self._wrench_state = self.DeclareDiscreteState(8)
+        # Counters: samples, dropouts, spikes, tare samples (4); the tare sum [F; M] (6).
+        self._fault_state = self.DeclareDiscreteState(10)
+        self._tare_end = config.tare_duration - 0.5 * config.period
         self.DeclarePeriodicDiscreteUpdateEvent(config.period, 0.0, self._update)
         self.DeclareVectorOutputPort("F_ext", 3, self._calc_force,
                                      prerequisites_of_calc={self.xd_ticket()})
@@ -157,18 +211,60 @@ class ForceTorqueSensor(LeafSystem):
             self._p_OC_T, panda.P_TOOL_TIP, self._gravity_W, self._config.gravity_compensation)
 
     def _update(self, context, discrete_state) -> None:
-        measured = (self.true_external_wrench(context) + self._bias
-                    + noise_from_samples(self._noise_port.Eval(context), self._config))
+        config = self._config
+        counters = context.get_discrete_state(self._fault_state).get_value().copy()
         previous = context.get_discrete_state(self._wrench_state).get_value()
+        counters[0] += 1.0
+        dropped, spike = fault_events(self._fault_port.Eval(context), config)
+        if dropped:
+            counters[1] += 1.0
+            discrete_state.get_mutable_vector(self._fault_state).SetFromVector(counters)
+            held = previous.copy()
+            held[7] = 1.0
+            discrete_state.get_mutable_vector(self._wrench_state).SetFromVector(held)
+            return
+        measured = (self.true_external_wrench(context) + self._bias
+                    + noise_from_samples(self._noise_port.Eval(context), config))
+        if spike is not None:
+            counters[2] += 1.0
+            measured[:3] += spike
+        if context.get_time() < self._tare_end and np.all(np.isfinite(measured)):
+            counters[3] += 1.0
+            counters[4:] += measured
+        if counters[3] > 0:
+            measured = measured - counters[4:] / counters[3]
         if previous[6] > 0.5:
             filtered = previous[:6] + self._alpha * (measured - previous[:6])
         else:
             filtered = measured
+        discrete_state.get_mutable_vector(self._fault_state).SetFromVector(counters)
         discrete_state.get_mutable_vector(self._wrench_state).SetFromVector(
-            np.concatenate([filtered, [1.0]]))
+            np.concatenate([filtered, [1.0, 0.0]]))
+
+    def _output(self, context) -> np.ndarray:
+        state = context.get_discrete_state(self._wrench_state).get_value()
+        return np.full(6, np.nan) if state[7] > 0.5 else state[:6]
 
     def _calc_force(self, context, output: BasicVector) -> None:
-        output.SetFromVector(context.get_discrete_state(self._wrench_state).get_value()[:3])
+        output.SetFromVector(self._output(context)[:3])
 
     def _calc_moment(self, context, output: BasicVector) -> None:
-        output.SetFromVector(context.get_discrete_state(self._wrench_state).get_value()[3:6])
+        output.SetFromVector(self._output(context)[3:])
+
+    # -- fault counts ----------------------------------------------------------------------------
+    def fault_counts(self, context) -> dict:
+        """Samples taken, dropped (NaN) samples, spikes and tare samples so far."""
+        counters = context.get_discrete_state(self._fault_state).get_value()
+        return {"samples": int(counters[0]), "dropouts": int(counters[1]),
+                "spikes": int(counters[2]), "tare_samples": int(counters[3])}
+
+    def tare_offset(self, context) -> np.ndarray:
+        """The wrench [F; M] the tare subtracts (zeros before the first tare sample)."""
+        counters = context.get_discrete_state(self._fault_state).get_value()
+        return counters[4:] / counters[3] if counters[3] > 0 else np.zeros(6)
+
+    def run_metrics(self, context) -> dict:
+        """Fault counts and the tare offset, for run.json."""
+        report = self.fault_counts(context)
+        report["tare_offset_force"] = self.tare_offset(context)[:3].tolist()
+        return report

@@ -85,6 +85,7 @@ def build_run_diagram(config: RunConfig, meshcat=None) -> RunHandles:
     systems = {name: diagram.GetSubsystemByName(name) for name in
                ("estimator", "replanner", "target_model", "compensator", "controller")
                if diagram.HasSubsystemNamed(name)}
+    systems["sensor"] = station.GetSubsystemByName("ft_sensor")  # fault counts in run.json
     return RunHandles(diagram, station, trajectory, loggers, systems, visualizer)
 
 
@@ -95,8 +96,9 @@ def initialize_context(handles: RunHandles, config: RunConfig):
     handles.diagram.SetRandomContext(context, RandomGenerator(config.seed))
     plant = station_plant(handles.station)
     plant_context = plant.GetMyMutableContextFromRoot(context)
-    plant.SetPositions(plant_context, np.asarray(config.scenario.q0))
-    plant.SetVelocities(plant_context, np.zeros(panda.NUM_JOINTS))
+    arm = plant.GetModelInstanceByName("panda")  # the plant may hold a moving surface too
+    plant.SetPositions(plant_context, arm, np.asarray(config.scenario.q0))
+    plant.SetVelocities(plant_context, arm, np.zeros(panda.NUM_JOINTS))
     return context
 
 

@@ -11,12 +11,18 @@ Exported ports (``MakeStation(config)``):
   (3, N) the noise-free contact force on the tool from the plant's contact results (ground
   truth for analysis only: no controller may read it); ``contact_results`` and
   ``query_object`` (abstract, for analysis and visualisation).
+
+Sensor faults (dropouts, spikes) draw from a second seeded ``RandomSource``
+(``ft_sensor_faults``); a surface with a prescribed motion (``surface.motion_times``) is a
+PD-driven slide fed by a ``SurfaceMotionSource`` (``surface_motion``), and then the plant has
+one more degree of freedom than the arm: address the arm by its model instance ``panda``.
 """
 
 
 from dataclasses import dataclass, field
 
 import numpy as np
+from pydrake.common import RandomDistribution
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.multibody.math import SpatialVelocity
@@ -27,17 +33,19 @@ from pydrake.multibody.plant import (
     MultibodyPlantConfig,
 )
 from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, LeafSystem
-from pydrake.systems.primitives import RandomSource
+from pydrake.systems.primitives import ConstantVectorSource, RandomSource
 
 from mfi_drake import panda
 from mfi_drake.environment import (
     AddSurface,
     AddToolTipContact,
     SurfaceConfig,
+    SurfaceMotionSource,
     ToolContactConfig,
+    surface_weight_feedforward,
 )
 from mfi_drake.errors import check_positive, require
-from mfi_drake.sensor import ForceTorqueSensor, SensorConfig
+from mfi_drake.sensor import NUM_FAULT_SAMPLES, ForceTorqueSensor, SensorConfig
 
 CONTACT_APPROXIMATIONS = ("sap", "lagged", "similar", "tamsi")
 
@@ -58,6 +66,7 @@ class PlantConfig:
                 f"must be one of {list(CONTACT_APPROXIMATIONS)}")
         require(self.inertials in panda.INERTIAL_SETS, f"{path}.inertials",
                 f"must be one of {list(panda.INERTIAL_SETS)} (got {self.inertials!r})")
+        require(isinstance(self.joint_friction, bool), f"{path}.joint_friction", "must be a bool")
 
 
 @dataclass
@@ -155,23 +164,30 @@ def AddStationPlant(builder: DiagramBuilder, config: StationConfig):
         builder)
     panda.AddPanda(plant, config.plant.inertials)
     AddToolTipContact(plant, config.tool_contact)
-    AddSurface(plant, config.surface)
+    AddSurface(plant, config.surface, movable=True)
     plant.Finalize()
     return plant, scene_graph
 
 
 class JointFriction(LeafSystem):
-    """Applies the [G] joint friction, ``-tau_f(v)``, as a generalized force on the plant."""
+    """Applies the [G] joint friction, ``-tau_f(v)``, as a generalized force on the plant.
 
-    def __init__(self, num_positions: int):
+    Input ``state`` (the arm's q and v, ``2 * num_positions``); output ``generalized_force``
+    of the whole plant (``num_plant_velocities``, the arm's first: zero for other bodies).
+    """
+
+    def __init__(self, num_positions: int, num_plant_velocities: int | None = None):
         super().__init__()
         self._n = num_positions
+        self._size = num_plant_velocities if num_plant_velocities is not None else num_positions
         self._state = self.DeclareVectorInputPort("state", 2 * num_positions)
-        self.DeclareVectorOutputPort("generalized_force", num_positions, self._calc)
+        self.DeclareVectorOutputPort("generalized_force", self._size, self._calc)
 
     def _calc(self, context, output: BasicVector) -> None:
         v = self._state.Eval(context)[self._n:]
-        output.SetFromVector(-panda.joint_friction_torque(v))
+        force = np.zeros(self._size)
+        force[:self._n] = -panda.joint_friction_torque(v)
+        output.SetFromVector(force)
 
 
 def MakeStation(config: StationConfig) -> Diagram:
@@ -189,6 +205,10 @@ def MakeStation(config: StationConfig) -> Diagram:
     builder.Connect(plant.get_reaction_forces_output_port(), sensor.GetInputPort("reaction_forces"))
     builder.Connect(plant.get_body_poses_output_port(), sensor.GetInputPort("body_poses"))
     builder.Connect(noise.get_output_port(0), sensor.GetInputPort("noise_samples"))
+    faults = builder.AddNamedSystem(
+        "ft_sensor_faults",
+        RandomSource(RandomDistribution.kUniform, NUM_FAULT_SAMPLES, config.sensor.period))
+    builder.Connect(faults.get_output_port(0), sensor.GetInputPort("fault_samples"))
 
     kinematics = builder.AddNamedSystem("tool_kinematics", ToolPointKinematics(plant))
     builder.Connect(plant.get_body_poses_output_port(), kinematics.GetInputPort("body_poses"))
@@ -200,10 +220,19 @@ def MakeStation(config: StationConfig) -> Diagram:
                     truth.GetInputPort("contact_results"))
 
     if config.plant.joint_friction:
-        friction = builder.AddNamedSystem("joint_friction", JointFriction(plant.num_positions()))
+        friction = builder.AddNamedSystem(
+            "joint_friction", JointFriction(plant.num_positions(instance), plant.num_velocities()))
         builder.Connect(plant.get_state_output_port(instance), friction.GetInputPort("state"))
         builder.Connect(friction.get_output_port(0),
                         plant.get_applied_generalized_force_input_port())
+
+    if config.surface.is_moving():
+        surface = plant.GetModelInstanceByName("surface")
+        motion = builder.AddNamedSystem("surface_motion", SurfaceMotionSource(config.surface))
+        builder.Connect(motion.get_output_port(0), plant.get_desired_state_input_port(surface))
+        hold = builder.AddNamedSystem("surface_weight", ConstantVectorSource(
+            [surface_weight_feedforward(plant, config.surface)]))
+        builder.Connect(hold.get_output_port(0), plant.get_actuation_input_port(surface))
 
     builder.ExportInput(plant.get_actuation_input_port(instance), "actuation")
     builder.ExportOutput(plant.get_state_output_port(instance), "state")
