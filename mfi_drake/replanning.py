@@ -20,14 +20,18 @@ Discretisation chosen here (the digest gives only the continuous problem):
   acceleration bounds were active. The returned plan is re-integrated from the solved knot
   velocities, so its kinematics are exact whatever the solver's equality residual.
 - Re-anchoring: ``x_r(t0) = x(t0)`` (the paper's condition, every period). The velocity
-  anchor is a choice (``anchor_velocity``): ``"plan"`` (default) continues the held plan's
-  velocity, ``x_r'(t0) = x_r,prev'(t0)``, so the reference stays C1 across replans;
-  ``"measured"`` sets ``x_r'(t0) = x'(t0)``. Measured: anchoring the velocity to the
-  measurement as well feeds the robot's velocity back into its own reference every 5 ms;
-  on the Panda in free space (case1, c1) that gave a ~20 Hz limit cycle of +-10 Nm in the
-  joint torques and 1.1 mm RMS tracking error, against 0.014 mm and smooth torques with
-  ``"plan"``; at contact the peak force was about the same (22 vs 26 N). The position anchor
-  alone already removes the position mismatch at contact, which is what makes C1 beat C2.
+  anchor is a choice (``anchor_velocity``): ``"plan"`` continues the held plan's velocity,
+  ``x_r'(t0) = x_r,prev'(t0)``, so the reference stays C1 across replans; ``"measured"``
+  sets ``x_r'(t0) = x'(t0)``; ``"contact"`` (default) is measured while the estimator reports
+  an environment (``K^_e > 0`` on some axis) and plan otherwise. Measured: anchoring the
+  velocity to the measurement in free space feeds the robot's velocity back into its own
+  reference every 5 ms; on the Panda (case1, c1) that gave a ~20 Hz limit cycle of +-10 Nm
+  in the joint torques and 1.1 mm RMS tracking error, against 0.014 mm and smooth torques
+  with the plan's velocity. At contact, though, the plan's velocity is the approach speed
+  while the tool has stopped: continuing it drove the tool on into case2's stiff surface
+  (peak 225 N and a bounce), whereas anchoring to the measured velocity once contact is
+  seen gave 55 N and no bounce. Hence "contact": the digest's "re-anchoring removes the
+  position/velocity mismatch at the moment of contact", without the free-space loop.
 - ``F_r`` is not a decision variable: it is substituted from the environment equality (16),
   ``F_r(t) = -(K^_e (x_r(t) - x^_e) + D^_e x_r'(t))``. The equality then holds exactly (to
   rounding, at every t, not only at the knots) instead of to OSQP's primal tolerance, and the
@@ -75,7 +79,7 @@ _GAUSS_NODES = 0.5 + 0.5 * np.array([-np.sqrt(0.6), 0.0, np.sqrt(0.6)])
 _GAUSS_WEIGHTS = 0.5 * np.array([5.0, 8.0, 5.0]) / 9.0
 
 
-ANCHOR_VELOCITY_CHOICES = ("plan", "measured")
+ANCHOR_VELOCITY_CHOICES = ("contact", "plan", "measured")
 
 
 @dataclass
@@ -108,9 +112,10 @@ class ReplannerConfig:
     scaling: int = 0  # Ruiz equilibration iterations (0 = off: the program is pre-normalised)
     rho: float = 1.0  # ADMM step size (initial; adapted); 1 suits the normalised program
     # Re-anchoring (16): x_r(t0) = x(t0) always (the paper). The velocity anchor is
-    # "measured" (x_r'(t0) = x'(t0)) or "plan" (x_r'(t0) = the held plan's velocity at t0;
-    # the desired velocity before the first plan). See the module docstring.
-    anchor_velocity: str = "plan"
+    # "measured" (x_r'(t0) = x'(t0)), "plan" (x_r'(t0) = the held plan's velocity at t0; the
+    # desired velocity before the first plan) or "contact" (measured while the estimator
+    # reports an environment, K^_e > 0 on some axis; plan otherwise). See the module docstring.
+    anchor_velocity: str = "contact"
 
     def validate(self, path: str) -> None:
         period = check_positive(self.period, f"{path}.period")
@@ -534,7 +539,6 @@ class TrajectoryReplanner(LeafSystem):
         self._trajectory = trajectory
         self._n = config.num_intervals
         self._period = float(config.period)
-        self._anchor_measured_velocity = config.anchor_velocity == "measured"
         self._mats = horizon_matrices(self._period, self._n)
         self._grams = scaled_grams(self._mats)
         self._Q = np.asarray(config.Q, dtype=float)
@@ -709,7 +713,8 @@ class TrajectoryReplanner(LeafSystem):
         x0 = self._position_port.Eval(context)
         Ke, De, xe = (p.Eval(context) for p in (self._Ke_port, self._De_port, self._xe_port))
         previous = context.get_abstract_state(self._plan_index).get_value()
-        if self._anchor_measured_velocity:
+        mode = self._config.anchor_velocity
+        if mode == "measured" or (mode == "contact" and np.any(Ke > 0.0)):
             v0 = self._velocity_port.Eval(context)
         else:
             v0 = evaluate_plan(previous, t0, self._trajectory)[1]

@@ -97,8 +97,9 @@ def _replanner_in_diagram(trajectory, config, measured):
 
 
 def test_plan_velocity_anchor_keeps_the_reference_velocity_continuous(trajectory):
-    """Default anchor: x_r(t0) = x(t0) and x_r'(t0) = the held plan's velocity at t0, so the
-    measured velocity is not fed back into the reference (no limit cycle in free space)."""
+    """Free space (K^_e = 0) with the default "contact" anchor: x_r(t0) = x(t0) and
+    x_r'(t0) = the held plan's velocity at t0, so the measured velocity is not fed back into
+    the reference (no limit cycle in free space)."""
     measured = np.array([0.5, 0.0, 0.301])
     system, simulator = _replanner_in_diagram(trajectory, ReplannerConfig(), measured)
     context = system.GetMyContextFromRoot(simulator.get_mutable_context())
@@ -114,6 +115,16 @@ def test_plan_velocity_anchor_keeps_the_reference_velocity_continuous(trajectory
         previous = plan
     # The measured velocity (0) is not the anchor: the plan moves toward x_d 1 mm below.
     assert evaluate_plan(previous, previous.t0)[1][2] < -1e-4
+
+
+def test_contact_anchor_uses_the_measured_velocity_once_an_environment_is_estimated(trajectory):
+    system = TrajectoryReplanner(ReplannerConfig(), trajectory)
+    v_measured = np.array([0.0, 0.0, -0.02])
+    contact = {"Ke": np.array([0.0, 0.0, 5000.0]), "De": np.full(3, 0.001),
+               "xe": np.array([0.5, 0.0, 0.3])}
+    context = _replan_once(system, 0.3, np.array([0.5, 0.0, 0.299]), v_measured, contact)
+    plan = system.get_plan(context)
+    np.testing.assert_allclose(evaluate_plan(plan, plan.t0)[1], v_measured, atol=1e-12)
 
 
 def test_periodic_updates_every_5ms_in_a_diagram(trajectory):

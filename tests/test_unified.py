@@ -1,0 +1,57 @@
+"""The paper's whole method in closed loop on the station (c1), and c2 (DIGEST sections 4-9)."""
+
+import numpy as np
+import pytest
+
+from mfi_drake.config import load_run_config
+from mfi_drake.metrics import CONTACT_ON, contact_mask
+from mfi_drake.simulation import run_simulation
+
+
+def test_c1_diagram_has_every_component_by_name():
+    from mfi_drake.simulation import build_run_diagram
+
+    handles = build_run_diagram(load_run_config("case1", controller="c1"))
+    for name in ("estimator", "replanner", "target_model", "compensator", "controller"):
+        assert handles.diagram.HasSubsystemNamed(name), name
+    handles = build_run_diagram(load_run_config("case1", controller="c2"))
+    assert not handles.diagram.HasSubsystemNamed("replanner")
+
+
+@pytest.fixture(scope="module", params=["case1", "case2"])
+def c1_run(request):
+    config = load_run_config(request.param, controller="c1", duration=3.0)
+    return request.param, config, *run_simulation(config)
+
+
+@pytest.mark.slow
+def test_c1_tracks_the_approach_within_1_mm_rms(c1_run):
+    _, _, log, run = c1_run
+    first = run["metrics"]["first_contact_time"]
+    assert first is not None
+    assert run["metrics"]["free_space_rms_error"] < 1e-3
+
+
+@pytest.mark.slow
+def test_c1_settles_to_a_steady_contact_force_without_losing_contact(c1_run):
+    _, _, log, run = c1_run
+    force = log["F_true"][:, 2]
+    mask = contact_mask(force)
+    first = int(np.flatnonzero(force > CONTACT_ON)[0])
+    assert mask[first:].all(), "contact lost after the first contact"
+    last = log["t"] >= log["t"][-1] - 0.5
+    # Steady: the last half second varies little and sits near the desired 10 N.
+    assert np.std(force[last]) < 0.5
+    assert abs(np.mean(force[last]) - 10.0) < 1.5
+
+
+@pytest.mark.slow
+def test_c1_target_model_moves_smoothly(c1_run):
+    _, _, log, _ = c1_run
+    Kd, Kf = log["Kd"][:, 2], log["Kf"][:, 2]
+    assert Kd[0] == pytest.approx(300.0) and Kd[-1] == pytest.approx(50.0)
+    assert Kf[-1] == pytest.approx(-0.5)
+    # Never a step: at most a small change per 1 ms sample (the 250 N/m change over ~1 s).
+    assert np.max(np.abs(np.diff(Kd))) < 1.0
+    assert np.max(np.abs(np.diff(Kf))) < 0.01
+    assert np.all(np.diff(Kd) <= 1e-12)  # stiffness only decreases: passive (Remark 6)
