@@ -86,6 +86,8 @@ def contact_metrics(t: np.ndarray, x: np.ndarray, x_d: np.ndarray, F_true: np.nd
     - ``free_space_rms_error`` (m): RMS of ``|x - x_d|`` before the first contact;
       ``free_space_rms_reference_error`` (m): the same for ``|x - x_r|`` (the reference the
       controller was given: replanned, compliant or filtered), when ``x_r`` is logged;
+    - ``impact_speed`` (m/s): the tool's speed into the surface (``-x' . n``, by a backward
+      difference of ``x``) at the first contact sample;
     - ``first_contact_time`` (s), ``peak_contact_force`` (N, max of F_n),
       ``force_overshoot`` (N, max of F_n after first contact minus the final ``F_d . n``);
     - ``contact_losses``: contact -> no contact transitions after the first contact (bounces;
@@ -105,7 +107,12 @@ def contact_metrics(t: np.ndarray, x: np.ndarray, x_d: np.ndarray, F_true: np.nd
     reference_error = float("nan")
     if x_r is not None and np.all(np.isfinite(x_r[free])):
         reference_error = rms(x[free] - x_r[free])
+    impact_speed = None
+    if first is not None and first > 0:
+        dt_first = float(t[first] - t[first - 1])
+        impact_speed = float(-(x[first] - x[first - 1]) @ n / dt_first) if dt_first > 0 else None
     out = {
+        "impact_speed": impact_speed,
         "free_space_rms_error": rms(x[free] - x_d[free]),
         "free_space_rms_reference_error": reference_error,
         "first_contact_time": float(t[first]) if first is not None else None,

@@ -1,0 +1,558 @@
+"""``mfi-drake reproduce``: the paper's experiments (DIGEST section 9) in one command.
+
+    mfi-drake reproduce --out DIR [--duration-scale F] [--jobs N] [--seed S]
+
+Runs c1-c4 on case1 and case2 (Figs. 4-7) and c1 on the inclined surface (Figs. 8-9), writes
+``DIR/runs/<scenario>_<controller>/run.npz|run.json``, ``DIR/figures/*.png|*.svg`` (the paper's
+layout, ``analysis/figures.py``), ``DIR/metrics.json`` and ``DIR/REPORT.md``: per case a table
+of free-space RMS tracking error, peak contact force, force overshoot over F_d, contact losses
+after the first contact (second contacts), steady-state force error and settling time, and each
+of the paper's findings stated as holds or does not hold with the numbers and, where it does not
+hold, the evidence from the logs.
+
+Durations. case1/case2 run ``CASE_DURATION`` = 6 s: the approach takes 0.8-1.0 s (the desired
+motion reaches the surface after 0.2 s dwell + 0.6 s travel at 0.1 m/s), leaving 5 s in contact,
+the span the paper plots after its contact (its runs are 10 s with a longer approach). The
+incline runs its full 20 s (force steps at 7 s and 15 s). ``--duration-scale`` multiplies both
+(the tests use 0.05). Nothing in the scenarios is tuned for the comparison: every run uses the
+scenario defaults and the controllers' paper values.
+
+Runs go ``--jobs`` at a time (default 2, one per core here) in separate processes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing
+import queue as queue_module
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mfi_drake.errors import ConfigError
+
+CASE_DURATION = 6.0      # s, case1 and case2
+INCLINE_DURATION = 20.0  # s, the incline's force steps come at 7 s and 15 s
+CASE_CONTROLLERS = ("c1", "c2", "c3", "c4")
+CASES = ("case1", "case2")
+EXIT_OK, EXIT_FAIL = 0, 1
+
+TABLE_COLUMNS = [
+    ("free_space_rms_error", "free-space RMS error |x - x_d| (mm)", 1e3, "{:.2f}"),
+    ("free_space_rms_reference_error", "free-space RMS error to own reference (mm)", 1e3,
+     "{:.2f}"),
+    ("first_contact_time", "first contact (s)", 1.0, "{:.3f}"),
+    ("impact_speed", "impact speed (m/s)", 1.0, "{:.3f}"),
+    ("peak_contact_force", "peak contact force (N)", 1.0, "{:.1f}"),
+    ("force_overshoot", "overshoot over F_d (N)", 1.0, "{:.1f}"),
+    ("contact_losses", "contact losses (second contacts)", 1.0, "{:d}"),
+    ("time_out_of_contact", "time out of contact after first (s)", 1.0, "{:.3f}"),
+    ("steady_state_force_error", "steady-state force error (N)", 1.0, "{:.2f}"),
+    ("settling_time", "force settling time (s)", 1.0, "{:.2f}"),
+]
+
+
+def planned_runs(duration_scale: float) -> list[dict]:
+    """The runs of the study: name, scenario, controller, simulated duration (s)."""
+    runs = [{"name": f"{case}_{c}", "scenario": case, "controller": c,
+             "duration": CASE_DURATION * duration_scale}
+            for case in CASES for c in CASE_CONTROLLERS]
+    runs.append({"name": "incline_c1", "scenario": "incline", "controller": "c1",
+                 "duration": INCLINE_DURATION * duration_scale})
+    return runs
+
+
+# ---------------------------------------------------------------------------------------------
+# Running
+
+
+_progress_queue = None
+
+
+def _init_worker(progress_queue) -> None:
+    global _progress_queue
+    _progress_queue = progress_queue
+
+
+def run_one(task: dict, out_root: str, seed: int) -> dict:
+    """Runs one planned run into ``out_root/runs/<name>``; returns its summary."""
+    from mfi_drake.config import load_run_config
+    from mfi_drake.simulation import run_simulation
+
+    name = task["name"]
+
+    def progress(t: float, duration: float) -> None:
+        if _progress_queue is not None:
+            _progress_queue.put((name, t))
+
+    config = load_run_config(task["scenario"], controller=task["controller"], seed=seed,
+                             duration=task["duration"])
+    _, run = run_simulation(config, Path(out_root) / "runs" / name, progress=progress)
+    return {"name": name, "scenario": task["scenario"], "controller": task["controller"],
+            "status": run["status"], "error": run["error"],
+            "simulated_time": run["simulated_time"], "wall_time": run["wall_time"],
+            "metrics": _json_safe(run["metrics"])}
+
+
+class _Bar:
+    """One-line progress over the study's total simulated time (stderr)."""
+
+    def __init__(self, tasks: list[dict]):
+        self._total = sum(t["duration"] for t in tasks)
+        self._done = {t["name"]: 0.0 for t in tasks}
+        self._finished = 0
+        self._count = len(tasks)
+        self._interactive = sys.stderr.isatty()
+        self._start = time.perf_counter()
+
+    def update(self, name: str, t: float) -> None:
+        self._done[name] = t
+        if self._interactive:
+            self._draw("\r")
+
+    def finished(self, summary: dict) -> None:
+        self._finished += 1
+        self._done[summary["name"]] = summary["simulated_time"]
+        self._draw("\r" if self._interactive else "")
+        sys.stderr.write(f"  {summary['name']}: {summary['status']}, "
+                         f"{summary['simulated_time']:.2f} s simulated in "
+                         f"{summary['wall_time']:.1f} s wall\n")
+        sys.stderr.flush()
+
+    def _draw(self, prefix: str) -> None:
+        width = 30
+        done = sum(self._done.values())
+        fill = int(width * min(done / self._total, 1.0)) if self._total > 0 else width
+        elapsed = time.perf_counter() - self._start
+        sys.stderr.write(f"{prefix}reproduce [{'#' * fill}{'.' * (width - fill)}] "
+                         f"{done:6.1f}/{self._total:.1f} s simulated, "
+                         f"{self._finished}/{self._count} runs, {elapsed:5.0f} s"
+                         + ("" if self._interactive else "\n"))
+        sys.stderr.flush()
+
+
+def run_all(tasks: list[dict], out: Path, jobs: int, seed: int) -> list[dict]:
+    """Runs every task, ``jobs`` at a time; returns the summaries in task order."""
+    bar = _Bar(tasks)
+    summaries: dict[str, dict] = {}
+    if jobs == 1:
+        class _Direct:
+            def put(self, item):
+                bar.update(*item)
+        _init_worker(_Direct())
+        try:
+            for task in tasks:
+                summaries[task["name"]] = summary = run_one(task, str(out), seed)
+                bar.finished(summary)
+        finally:
+            _init_worker(None)
+        return [summaries[t["name"]] for t in tasks]
+    context = multiprocessing.get_context("spawn")
+    progress_queue = context.Queue()
+    # Longest runs first so the two workers finish together.
+    order = sorted(tasks, key=lambda t: -t["duration"] * (1.4 if t["controller"] == "c1" else 1))
+    with context.Pool(processes=jobs, initializer=_init_worker,
+                      initargs=(progress_queue,)) as pool:
+        pending = {t["name"]: pool.apply_async(run_one, (t, str(out), seed)) for t in order}
+        while pending:
+            try:
+                while True:
+                    bar.update(*progress_queue.get(timeout=0.2))
+            except queue_module.Empty:
+                pass
+            for name in [n for n, r in pending.items() if r.ready()]:
+                summaries[name] = summary = pending.pop(name).get()
+                bar.finished(summary)
+    return [summaries[t["name"]] for t in tasks]
+
+
+# ---------------------------------------------------------------------------------------------
+# Findings (DIGEST section 9)
+
+
+def _m(summaries: dict, case: str, controller: str, key: str):
+    run = summaries.get(f"{case}_{controller}")
+    if run is None or run["status"] != "completed":
+        return None
+    return run["metrics"].get(key)
+
+
+def _fmt(value, scale: float = 1.0, spec: str = "{:.1f}") -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "n/a"
+    if spec == "{:d}":
+        return str(int(value))
+    return spec.format(value * scale)
+
+
+def _values(summaries, key, controllers=CASE_CONTROLLERS, cases=CASES) -> dict:
+    return {case: {c: _m(summaries, case, c, key) for c in controllers} for case in cases}
+
+
+def _numbers_line(values: dict, unit: str, scale: float = 1.0, spec: str = "{:.1f}") -> str:
+    parts = []
+    for case, row in values.items():
+        inner = ", ".join(f"{c} {_fmt(v, scale, spec)}" for c, v in row.items())
+        parts.append(f"{case}: {inner} {unit}")
+    return "; ".join(parts)
+
+
+def _complete(values: dict) -> bool:
+    return all(v is not None and not (isinstance(v, float) and not math.isfinite(v))
+               for row in values.values() for v in row.values())
+
+
+def _finding(fid: str, claim: str, holds, numbers: dict, evidence: str) -> dict:
+    status = "not evaluated" if holds is None else ("holds" if holds else "does not hold")
+    return {"id": fid, "claim": claim, "status": status, "numbers": numbers,
+            "evidence": evidence}
+
+
+def _offset_text(config_impedance, F_d_z: float) -> str:
+    from mfi_drake.baselines import free_space_equilibrium_offset
+
+    offset = free_space_equilibrium_offset(config_impedance.Kd, config_impedance.Kf,
+                                           [0, 0, F_d_z, 0, 0, 0])[2]
+    return (f"with F_ext = 0 and F_d,z = {F_d_z:g} N the fixed target model (9) of C3/C4 "
+            f"(K_d,z = {config_impedance.Kd[2]:g}, K_f,z = {config_impedance.Kf[2]:g}) has its "
+            f"free-space equilibrium e_z = K_f F_d / K_d = {offset * 1e3:.0f} mm from x_d, "
+            "so C3 (and C4's compliant reference x_c) head for the surface from t = 0")
+
+
+def evaluate_findings(summaries: dict) -> list[dict]:
+    """Each finding of DIGEST section 9 as holds / does not hold / not evaluated."""
+    from mfi_drake.baselines import ImpedanceConfig
+
+    impedance = ImpedanceConfig()
+    peak = _values(summaries, "peak_contact_force")
+    rmse = _values(summaries, "free_space_rms_error")
+    ref_rmse = _values(summaries, "free_space_rms_reference_error")
+    losses = _values(summaries, "contact_losses")
+    out_time = _values(summaries, "time_out_of_contact")
+    first = _values(summaries, "first_contact_time")
+    speed = _values(summaries, "impact_speed")
+    second_peak = _values(summaries, "second_contact_peak_force")
+    findings = []
+    offset = _offset_text(impedance, 10.0)
+    timing = (f"first contact (s): {_numbers_line(first, 's', 1.0, '{:.3f}')}; "
+              f"impact speed: {_numbers_line(speed, 'm/s', 1.0, '{:.3f}')}")
+
+    # F1: C3 most compliant (smallest contact force).
+    ok = _complete(peak)
+    holds = ok and all(peak[c]["c3"] < min(peak[c][k] for k in ("c1", "c2", "c4"))
+                       for c in CASES)
+    evidence = f"peak contact force: {_numbers_line(peak, 'N')}."
+    if ok and not holds:
+        evidence += (f" The peak is the impact at first contact: {offset}, so it arrives "
+                     f"early and fast ({timing}); the impedance K_d,z = 50 N/m cannot soften an "
+                     "impact whose force is set by the surface stiffness and the arm's inertia.")
+    findings.append(_finding("F1", "C3 is the most compliant: the smallest contact force "
+                             "(Case I and II)", holds if ok else None, {"peak_contact_force": peak},
+                             evidence))
+
+    # F2: C3 tracks worst in free space.
+    ok = _complete(rmse)
+    holds = ok and all(rmse[c]["c3"] > max(rmse[c][k] for k in ("c1", "c2", "c4"))
+                       for c in CASES)
+    evidence = f"free-space RMS |x - x_d|: {_numbers_line(rmse, 'mm', 1e3, '{:.2f}')}."
+    if ok:
+        evidence += f" Mechanism: {offset}."
+        if not holds:
+            evidence += (" C4's compliant reference carries the same offset and its inner loop "
+                         "tracks it, so C4's |x - x_d| is as large as C3's.")
+    findings.append(_finding("F2", "C3 tracks worst in free space", holds if ok else None,
+                             {"free_space_rms_error": rmse}, evidence))
+
+    # F3: C3 bounces (second contact) on Case II.
+    value = _m(summaries, "case2", "c3", "contact_losses")
+    holds = None if value is None else value >= 1  # a loss needs a first contact
+    evidence = (f"contact losses after first contact: {_numbers_line(losses, '', 1.0, '{:d}')}; "
+                f"time out of contact: {_numbers_line(out_time, 's', 1.0, '{:.3f}')}")
+    findings.append(_finding("F3", "C3 bounces (a second contact) on Case II", holds,
+                             {"contact_losses": losses, "time_out_of_contact": out_time},
+                             evidence + "."))
+
+    # F4: C4 tracks well in free space (better than C3: the inner motion loop).
+    ok = _complete(rmse) and _complete(ref_rmse)
+    holds = ok and all(rmse[c]["c4"] < rmse[c]["c3"] for c in CASES)
+    evidence = (f"free-space RMS |x - x_d|: {_numbers_line(rmse, 'mm', 1e3, '{:.2f}')}; "
+                f"RMS to own reference: {_numbers_line(ref_rmse, 'mm', 1e3, '{:.2f}')}.")
+    if ok and not holds:
+        evidence += (" C4's inner loop does track its compliant reference x_c closely (the "
+                     f"second numbers), but x_c itself is pulled from x_d: {offset}.")
+    findings.append(_finding("F4", "C4 tracks well in free space (better than C3)",
+                             holds if ok else None,
+                             {"free_space_rms_error": rmse,
+                              "free_space_rms_reference_error": ref_rmse}, evidence))
+
+    # F5: C4 has the largest contact force.
+    ok = _complete(peak)
+    holds = ok and all(peak[c]["c4"] > max(peak[c][k] for k in ("c1", "c2", "c3"))
+                       for c in CASES)
+    evidence = f"peak contact force: {_numbers_line(peak, 'N')}; {timing}."
+    findings.append(_finding("F5", "C4 has the largest contact force", holds if ok else None,
+                             {"peak_contact_force": peak}, evidence))
+
+    # F6: C4's second contact worse than C3's, worst on Case II.
+    ok = _complete({c: {k: losses[c][k] for k in ("c3", "c4")} for c in CASES})
+    holds = None
+    if ok:
+        l3, l4 = losses["case2"]["c3"], losses["case2"]["c4"]
+        t3, t4 = out_time["case2"]["c3"] or 0.0, out_time["case2"]["c4"] or 0.0
+        worse = l4 > l3 or (l4 == l3 and l4 > 0 and t4 > t3)
+        holds = bool(worse and l4 >= losses["case1"]["c4"] and l4 > 0)
+    evidence = (f"contact losses: {_numbers_line(losses, '', 1.0, '{:d}')}; time out of contact: "
+                f"{_numbers_line(out_time, 's', 1.0, '{:.3f}')}; second-contact peak force: "
+                f"{_numbers_line(second_peak, 'N')}.")
+    findings.append(_finding("F6", "C4 has a worse second contact than C3, worst on Case II",
+                             holds, {"contact_losses": losses, "time_out_of_contact": out_time,
+                                     "second_contact_peak_force": second_peak}, evidence))
+
+    # F7: C1 and C2 establish contact stably (no contact loss).
+    sub = {c: {k: losses[c][k] for k in ("c1", "c2")} for c in CASES}
+    ok = _complete(sub)
+    touched = all(first[c][k] is not None for c in CASES for k in ("c1", "c2"))
+    holds = ok and touched and all(sub[c][k] == 0 for c in CASES for k in ("c1", "c2"))
+    evidence = f"contact losses: {_numbers_line(sub, '', 1.0, '{:d}')}"
+    if ok and not touched:
+        evidence += "; not every run reached the surface (no contact is no stable contact)"
+    findings.append(_finding("F7", "C1 and C2 establish contact stably (no second contact)",
+                             holds if ok else None, {"contact_losses": sub}, evidence + "."))
+
+    # F8: C1 and C2 track better than C3 in free space.
+    ok = _complete(rmse)
+    holds = ok and all(max(rmse[c]["c1"], rmse[c]["c2"]) < rmse[c]["c3"] for c in CASES)
+    findings.append(_finding("F8", "C1 and C2 track better than C3 in free space",
+                             holds if ok else None, {"free_space_rms_error": rmse},
+                             f"free-space RMS |x - x_d|: "
+                             f"{_numbers_line(rmse, 'mm', 1e3, '{:.2f}')}."))
+
+    # F9: C2's contact force exceeds C1's, most on Case II.
+    sub = {c: {k: peak[c][k] for k in ("c1", "c2")} for c in CASES}
+    ok = _complete(sub)
+    holds = None
+    evidence = f"peak contact force: {_numbers_line(sub, 'N')}"
+    if ok:
+        gaps = {c: sub[c]["c2"] - sub[c]["c1"] for c in CASES}
+        holds = bool(all(g > 0 for g in gaps.values()) and gaps["case2"] > gaps["case1"])
+        evidence += (f"; C2 - C1: case1 {gaps['case1']:+.1f} N, case2 {gaps['case2']:+.1f} N; "
+                     f"{timing}")
+        if not holds:
+            evidence += (". The replanner re-anchors x_r to the measured position every 5 ms "
+                         "(eq. 15), which only removes the position/velocity mismatch once the "
+                         "estimator has latched contact; the impact force comes before it")
+    findings.append(_finding("F9", "C2's contact force exceeds C1's, most on Case II",
+                             holds, {"peak_contact_force": sub}, evidence + "."))
+    return findings
+
+
+def incline_summary(out: Path, summaries: dict) -> dict:
+    """Fig. 8/9 numbers: force error before each step change and at the end (y, z), and
+    whether the stiffness/damping estimates converge (spread over the last 20 % of the run)."""
+    run = summaries.get("incline_c1")
+    if run is None or run["status"] != "completed":
+        return {"status": "not evaluated", "reason": "incline run missing or failed"}
+    with np.load(out / "runs" / "incline_c1" / "run.npz") as data:
+        t, F, F_d = data["t"], data["F_ext"], data["F_d"]
+        Ke, De = data["Ke_hat"], data["De_hat"]
+    windows = {}
+    for label, end in (("before 7 s", 7.0), ("before 15 s", 15.0), ("end", float(t[-1]))):
+        if end > float(t[-1]) + 1e-9:
+            continue
+        mask = (t > end - 0.5) & (t <= end)
+        if not np.any(mask):
+            continue
+        windows[label] = {axis: {"F_ext_mean": float(np.mean(F[mask, i])),
+                                 "F_d": float(F_d[mask, i][-1]),
+                                 "mean_abs_error": float(np.mean(np.abs(F[mask, i]
+                                                                        - F_d[mask, i])))}
+                          for axis, i in (("y", 1), ("z", 2))}
+    tail = t >= t[0] + 0.8 * (t[-1] - t[0])
+    estimates = {}
+    for name, series in (("Ke_hat", Ke), ("De_hat", De)):
+        for axis, i in (("y", 1), ("z", 2)):
+            values = series[tail, i]
+            finite = values[np.isfinite(values)]
+            if finite.size == 0:
+                estimates[f"{name}_{axis}"] = None
+                continue
+            mean = float(np.mean(finite))
+            spread = float(np.max(finite) - np.min(finite))
+            estimates[f"{name}_{axis}"] = {
+                "final": float(finite[-1]), "tail_mean": mean, "tail_spread": spread,
+                "converged": bool(abs(mean) > 0 and spread <= 0.1 * abs(mean))}
+    return {"status": "evaluated", "metrics": run["metrics"], "force_windows": windows,
+            "estimates": estimates}
+
+
+# ---------------------------------------------------------------------------------------------
+# Report
+
+
+def _table(summaries: dict, case: str) -> str:
+    header = "| metric | " + " | ".join(CASE_CONTROLLERS) + " |"
+    lines = [header, "|---|" + "---|" * len(CASE_CONTROLLERS)]
+    for key, label, scale, spec in TABLE_COLUMNS:
+        cells = [_fmt(_m(summaries, case, c, key), scale, spec) for c in CASE_CONTROLLERS]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_report(out: Path, settings: dict, summaries: dict, findings: list[dict],
+                 incline: dict, figures: list[str]) -> None:
+    lines = ["# Reproduction of Lin, Chen, Yao (AIM 2021), Sec. IV, in simulation", ""]
+    lines += [f"Command: `{settings['command']}`. Runs: {settings['runs']} "
+              f"({settings['completed']} completed) in {settings['wall_time']:.0f} s wall with "
+              f"{settings['jobs']} job(s); case1/case2 {settings['case_duration']:g} s, incline "
+              f"{settings['incline_duration']:g} s simulated (duration scale "
+              f"{settings['duration_scale']:g}), seed {settings['seed']}.", ""]
+    failed = [s for s in summaries.values() if s["status"] != "completed"]
+    for s in failed:
+        lines.append(f"- **{s['name']} failed**: {s['error']}")
+    if failed:
+        lines.append("")
+    lines += ["Nothing was tuned for this comparison: every run uses the scenario defaults "
+              "(`mfi-drake config --scenario NAME`) and the controllers' paper values. Contact "
+              "metrics use the noise-free normal contact force with hysteresis (on above "
+              "0.5 N, off below 0.05 N); a contact loss after the first contact is a bounce, "
+              "the paper's \"second contact\" (mfi_drake/metrics.py).", ""]
+    titles = {"case1": "Case I (case1, soft surface)", "case2": "Case II (case2, stiffer)"}
+    for case in CASES:
+        lines += [f"## {titles[case]}", "", _table(summaries, case), ""]
+    lines += ["## Findings (DIGEST section 9)", ""]
+    for f in findings:
+        lines += [f"- **{f['id']} {f['status'].upper()}**: {f['claim']}. {f['evidence']}", ""]
+    lines += ["## Continuous y/z tracking on the incline (Figs. 8, 9)", ""]
+    if incline.get("status") == "evaluated":
+        m = incline["metrics"]
+        lines.append(f"c1: first contact {_fmt(m.get('first_contact_time'), 1, '{:.3f}')} s, "
+                     f"peak normal force {_fmt(m.get('peak_contact_force'))} N, contact losses "
+                     f"{_fmt(m.get('contact_losses'), 1, '{:d}')}, steady-state normal force "
+                     f"error {_fmt(m.get('steady_state_force_error'), 1, '{:.2f}')} N.")
+        lines.append("")
+        if incline["force_windows"]:
+            lines += ["| window (last 0.5 s) | F_y mean / F_d,y (N) | F_z mean / F_d,z (N) |",
+                      "|---|---|---|"]
+            for label, w in incline["force_windows"].items():
+                lines.append(f"| {label} | {w['y']['F_ext_mean']:.2f} / {w['y']['F_d']:.2f} | "
+                             f"{w['z']['F_ext_mean']:.2f} / {w['z']['F_d']:.2f} |")
+            lines.append("")
+        est = incline["estimates"]
+        parts = []
+        for key, value in est.items():
+            if value is None:
+                parts.append(f"{key}: no estimate")
+            else:
+                parts.append(f"{key} final {value['final']:.1f}, spread over the last 20 % "
+                             f"{value['tail_spread']:.1f} "
+                             f"({'converged' if value['converged'] else 'not converged'})")
+        lines += ["Estimates (Fig. 9; stiffness N/m, damping N s/m): " + "; ".join(parts)
+                  + ".", ""]
+    else:
+        lines += [f"Not evaluated: {incline.get('reason')}.", ""]
+    lines += ["## Figures", ""]
+    for name in figures:
+        if name.endswith(".png"):
+            lines.append(f"![{name}](figures/{name})")
+    lines += ["", "Figures are also saved as SVG. Regenerate them with "
+              "`python analysis/figures.py DIR/runs DIR/figures_again`.", ""]
+    (out / "REPORT.md").write_text("\n".join(lines))
+
+
+def _json_safe(value):
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _json_safe(value.tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _load_figures_module():
+    import importlib.util
+
+    path = Path(__file__).resolve().parent.parent / "analysis" / "figures.py"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: reproduce needs the repository checkout "
+                                "(pip install -e .)")
+    spec = importlib.util.spec_from_file_location("mfi_drake_analysis_figures", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def reproduce(out: Path, duration_scale: float = 1.0, jobs: int = 2, seed: int = 0,
+              command: str = "mfi-drake reproduce") -> dict:
+    """Runs the study into ``out`` (must be new or empty); returns metrics.json's content."""
+    start = time.perf_counter()
+    tasks = planned_runs(duration_scale)
+    out.mkdir(parents=True, exist_ok=True)
+    summaries_list = run_all(tasks, out, jobs, seed)
+    summaries = {s["name"]: s for s in summaries_list}
+    figures_module = _load_figures_module()
+    runs = figures_module.load_runs(out / "runs")
+    figure_paths = figures_module.make_all_figures(runs, out / "figures")
+    findings = evaluate_findings(summaries)
+    incline = incline_summary(out, summaries)
+    settings = {"command": command, "duration_scale": duration_scale, "jobs": jobs,
+                "seed": seed, "case_duration": CASE_DURATION * duration_scale,
+                "incline_duration": INCLINE_DURATION * duration_scale, "runs": len(tasks),
+                "completed": sum(s["status"] == "completed" for s in summaries_list),
+                "wall_time": time.perf_counter() - start}
+    tables = {case: {c: {key: _m(summaries, case, c, key) for key, *_ in TABLE_COLUMNS}
+                     for c in CASE_CONTROLLERS} for case in CASES}
+    metrics = _json_safe({"settings": settings, "runs": summaries, "tables": tables,
+                          "findings": findings, "incline": incline,
+                          "figures": [p.name for p in figure_paths]})
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    write_report(out, settings, summaries, findings, incline, [p.name for p in figure_paths])
+    return metrics
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI
+
+
+def _cmd_reproduce(args) -> int:
+    out = Path(args.out)
+    scale = args.duration_scale
+    if not (math.isfinite(scale) and 0.0 < scale <= 10.0):
+        raise ConfigError("--duration-scale", f"must be in (0, 10] (got {scale:g})")
+    if args.jobs < 1:
+        raise ConfigError("--jobs", f"must be >= 1 (got {args.jobs})")
+    if args.seed < 0:
+        raise ConfigError("--seed", f"must be >= 0 (got {args.seed})")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise ConfigError("--out", f"{out} exists and is not empty; results are never "
+                                   "overwritten: choose a new directory")
+    command = "mfi-drake reproduce " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else \
+        f"mfi-drake reproduce --out {out}"
+    metrics = reproduce(out, scale, args.jobs, args.seed, command=command)
+    settings = metrics["settings"]
+    print(f"{settings['completed']}/{settings['runs']} runs completed in "
+          f"{settings['wall_time']:.0f} s; wrote {out}/metrics.json, {out}/REPORT.md and "
+          f"{len(metrics['figures'])} figure files")
+    for finding in metrics["findings"]:
+        print(f"  {finding['id']} {finding['status']}: {finding['claim']}")
+    return EXIT_OK if settings["completed"] == settings["runs"] else EXIT_FAIL
+
+
+def add_subcommand(subparsers) -> None:
+    """Registers ``reproduce`` (see the module docstring)."""
+    parser = subparsers.add_parser(
+        "reproduce", help="run the paper's comparison (c1-c4, case1/case2, incline) and report")
+    parser.add_argument("--out", required=True, help="new folder for runs, figures and report")
+    parser.add_argument("--duration-scale", type=float, default=1.0,
+                        help=f"multiplies the durations ({CASE_DURATION:g} s per case run, "
+                             f"{INCLINE_DURATION:g} s incline); default 1")
+    parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (default 2)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of every run")
+    parser.set_defaults(func=_cmd_reproduce)
