@@ -1,0 +1,470 @@
+"""The ``bench`` subcommand: what each part of the c1 closed loop costs, next to the physics.
+
+``mfi-drake bench [--duration S] [--json FILE] [--set KEY=VALUE ...]`` measures, in one process,
+on scenario ``case1`` with controller ``c1`` (the paper's method, DIGEST sections 4-8):
+
+1. **closed loop** (uninstrumented): the wall time of ``Simulator.AdvanceTo(duration)`` on the
+   same diagram ``mfi-drake simulate`` builds (station, desired trajectory, c1, loggers) and its
+   real-time factor (simulated / wall); the replanner's solve times (median, p99) as its own
+   instrumentation records them: wall around coefficient update + ``Solve``, and OSQP's own
+   ``solve_time`` / ``run_time``;
+2. **per-system cost** (a second run of the same diagram, instrumented): every callback that a
+   Python ``LeafSystem`` of the run declares (output calcs and update events) is wrapped, while
+   the diagram is built, by a timer that records its *exclusive* time (time spent in callbacks
+   of other systems that it triggers through ``Eval`` is charged to those systems). Per 1 ms
+   step (callbacks grouped by context time) and per system: median and p99; per callback: median
+   and p99 per call. The wrappers cost about a microsecond per call; the instrumented run's wall
+   time is reported next to the plain one;
+3. **physics floor**: the same station plant (same MultibodyPlant, SAP, same tool-tip and surface
+   geometry and resolution hints, same time step, same duration) with no Python system at all,
+   driven by Drake's C++ ``JointStiffnessController`` holding the tool pressed on the surface
+   with the scenario's operating force along the normal for the whole run (so it is in contact
+   throughout, where c1 spends the first ~0.8 s in free space: the floor is the conservative
+   one). ``ratio = closed-loop wall / floor wall``.
+
+Targets (issue 9, this 2-core machine): controller step (compensator + torque law) median
+<= 50 us; RLS step <= 15 us; replan median <= 250 us and p99 <= 1000 us; closed loop <= 2x the
+floor's wall time; real-time factor >= 3. The command prints the figures against them; nothing
+asserts a time (tests check that every figure is there, finite and positive).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections import defaultdict
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RollPitchYaw
+from pydrake.multibody.tree import JacobianWrtVariable
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.controllers import JointStiffnessController
+from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import ConstantVectorSource
+
+from mfi_drake import panda
+from mfi_drake.errors import ConfigError
+
+BENCH_SCENARIO = "case1"
+BENCH_CONTROLLER = "c1"
+
+#: Joint stiffness (N m/rad) and damping (N m s/rad) of the floor's JointStiffnessController:
+#: libfranka's joint-impedance example stiffnesses; damping kept low on the light wrist joints
+#: (explicit at 1 ms: h d / I well below 2).
+FLOOR_KP = np.array([600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0])
+FLOOR_KD = np.array([30.0, 30.0, 30.0, 20.0, 10.0, 5.0, 2.0])
+
+#: Systems of the report, in loop order; "controller step" and the targets refer to them.
+CONTROLLER_STEP_SYSTEMS = ("compensator", "controller")
+TARGETS_US = {"controller_step_median": 50.0, "rls_step_median": 15.0,
+              "replan_median": 250.0, "replan_p99": 1000.0}
+TARGET_FLOOR_RATIO = 2.0
+TARGET_REAL_TIME_FACTOR = 3.0
+
+_DECLARE_METHODS = (
+    "DeclareVectorOutputPort", "DeclareAbstractOutputPort",
+    "DeclarePeriodicDiscreteUpdateEvent", "DeclarePeriodicUnrestrictedUpdateEvent",
+    "DeclarePeriodicPublishEvent", "DeclareInitializationDiscreteUpdateEvent",
+    "DeclareInitializationUnrestrictedUpdateEvent", "DeclareInitializationPublishEvent",
+    "DeclarePerStepDiscreteUpdateEvent", "DeclarePerStepUnrestrictedUpdateEvent",
+    "DeclarePerStepPublishEvent", "DeclareForcedDiscreteUpdateEvent",
+    "DeclareForcedUnrestrictedUpdateEvent", "DeclareForcedPublishEvent",
+)
+
+
+# -- statistics -------------------------------------------------------------------------------
+def summary_us(samples_ns) -> dict:
+    """``{"median", "p99", "mean", "count"}`` in microseconds of samples given in nanoseconds."""
+    values = np.asarray(samples_ns, dtype=float) / 1e3
+    if values.size == 0:
+        return {"median": math.nan, "p99": math.nan, "mean": math.nan, "count": 0}
+    return {"median": float(np.median(values)), "p99": float(np.percentile(values, 99)),
+            "mean": float(values.mean()), "count": int(values.size)}
+
+
+# -- callback instrumentation -----------------------------------------------------------------
+class CallbackTimer:
+    """Exclusive time of every callback of the Python LeafSystems built under :meth:`patch`.
+
+    ``records[system][callback]`` is a list of ``(step, ns)``: ``step`` the 1 ms step of the
+    context time, ``ns`` the callback's wall time minus that of the instrumented callbacks it
+    triggered (a stack of child totals). Instrumentation only: nothing here is simulation state.
+    """
+
+    def __init__(self, period: float = 0.001):
+        self._period = period
+        self._stack: list[int] = []
+        self.records: dict = defaultdict(lambda: defaultdict(list))
+        self._systems: list[LeafSystem] = []
+
+    def _wrap(self, system: LeafSystem, label: str, function):
+        stack, records, period = self._stack, self.records, self._period
+        clock = time.perf_counter_ns
+
+        def timed(context, *args):
+            stack.append(0)
+            start = clock()
+            try:
+                return function(context, *args)
+            finally:
+                elapsed = clock() - start
+                children = stack.pop()
+                if stack:
+                    stack[-1] += elapsed
+                step = int(round(context.get_time() / period))
+                records[system][label].append((step, elapsed - children))
+        return timed
+
+    def _patched_declare(self, name: str):
+        original = getattr(LeafSystem, name)
+        timer = self
+
+        def declare(system, *args, **kwargs):
+            if system not in timer._systems:
+                timer._systems.append(system)
+
+            def wrap(value, key):
+                if callable(value) and not isinstance(value, BasicVector | AbstractValue):
+                    label = getattr(value, "__name__", key)
+                    if isinstance(args[0] if args else None, str):
+                        label = f"{label}[{args[0]}]" if "Output" in name else label
+                    return timer._wrap(system, label, value)
+                return value
+            new_args = [wrap(a, str(i)) for i, a in enumerate(args)]
+            new_kwargs = {k: wrap(v, k) if k in ("calc", "update", "publish") else v
+                          for k, v in kwargs.items()}
+            return original(system, *new_args, **new_kwargs)
+        return declare
+
+    @contextmanager
+    def patch(self, classes):
+        """While active, systems of ``classes`` built get their callbacks wrapped."""
+        saved = []
+        try:
+            for cls in classes:
+                for name in _DECLARE_METHODS:
+                    saved.append((cls, name, cls.__dict__.get(name)))
+                    setattr(cls, name, self._patched_declare(name))
+            yield self
+        finally:
+            for cls, name, previous in reversed(saved):
+                if previous is None:
+                    delattr(cls, name)
+                else:
+                    setattr(cls, name, previous)
+
+    def per_system(self) -> dict:
+        """system name -> {"per_step": summary over steps, "callbacks": {label: summary}}."""
+        out = {}
+        for system, callbacks in self.records.items():
+            per_step = defaultdict(int)
+            details = {}
+            for label, samples in callbacks.items():
+                for step, ns in samples:
+                    per_step[step] += ns
+                details[label] = summary_us([ns for _, ns in samples])
+            out[system.get_name()] = {"per_step": summary_us(list(per_step.values())),
+                                      "per_step_ns": per_step, "callbacks": details}
+        return out
+
+
+def _python_leaf_classes():
+    """The LeafSystem classes of this package that a run may build."""
+    from mfi_drake.compensator import DynamicCompensator
+    from mfi_drake.estimation import RlsEnvironmentEstimator
+    from mfi_drake.model_reaching import RobustModelReachingController
+    from mfi_drake.replanning import TrajectoryReplanner
+    from mfi_drake.sensor import ForceTorqueSensor
+    from mfi_drake.station import ContactForceOnTool, JointFriction, ToolPointKinematics
+    from mfi_drake.target_model import TargetModelScheduler
+    from mfi_drake.trajectories import DesiredTrajectorySource
+    return (DynamicCompensator, RlsEnvironmentEstimator, RobustModelReachingController,
+            TrajectoryReplanner, ForceTorqueSensor, ContactForceOnTool, JointFriction,
+            ToolPointKinematics, TargetModelScheduler, DesiredTrajectorySource)
+
+
+# -- the closed loop --------------------------------------------------------------------------
+def run_closed_loop(config, timer: CallbackTimer | None = None) -> dict:
+    """One c1 run of ``config`` (as ``simulate`` builds it); wall time of AdvanceTo only."""
+    from mfi_drake.simulation import build_run_diagram, initialize_context
+
+    if timer is not None:
+        with timer.patch(_python_leaf_classes()):
+            handles = build_run_diagram(config)
+    else:
+        handles = build_run_diagram(config)
+    context = initialize_context(handles, config)
+    simulator = Simulator(handles.diagram, context)
+    simulator.Initialize()
+    replanner = handles.systems.get("replanner")
+    if replanner is not None:
+        replanner.stats.clear()  # the initialization solve is not a 1 ms-loop solve
+    duration = config.scenario.duration
+    start = time.perf_counter()
+    simulator.AdvanceTo(duration)
+    wall = time.perf_counter() - start
+    steps = int(round(duration / config.scenario.station.plant.time_step))
+    result = {"wall_s": wall, "simulated_s": float(context.get_time()),
+              "real_time_factor": float(context.get_time()) / wall,
+              "per_step_us": 1e6 * wall / steps, "steps": steps}
+    truth = handles.station.GetOutputPort("F_true").Eval(
+        handles.station.GetMyContextFromRoot(context))
+    result["final_contact_force_N"] = float(np.linalg.norm(truth))
+    if replanner is not None:
+        result["replanner"] = replanner.solve_time_stats()
+    return result
+
+
+# -- the physics floor ------------------------------------------------------------------------
+def pressing_configuration(plant, target: np.ndarray, R_WT: np.ndarray, q_start: np.ndarray,
+                           iterations: int = 50) -> np.ndarray:
+    """Joint angles putting the tool point at ``target`` with orientation ``R_WT`` (Gauss-Newton
+    on the 6-D pose error, minimum-norm steps from ``q_start``)."""
+    context = plant.CreateDefaultContext()
+    frame_T = plant.GetFrameByName(panda.TOOL_TIP_FRAME)
+    world = plant.world_frame()
+    q = np.array(q_start, dtype=float)
+    for _ in range(iterations):
+        plant.SetPositions(context, q)
+        X = frame_T.CalcPoseInWorld(context)
+        from mfi_drake.model_reaching import rotation_error
+        error = np.concatenate([target - X.translation(),
+                                -rotation_error(X.rotation().matrix(), R_WT)])
+        if np.linalg.norm(error) < 1e-10:
+            break
+        J = plant.CalcJacobianSpatialVelocity(context, JacobianWrtVariable.kV, frame_T,
+                                              np.zeros(3), world, world)[[3, 4, 5, 0, 1, 2]]
+        q = q + np.linalg.lstsq(J, error, rcond=None)[0]
+    return q
+
+
+def floor_setpoint(plant, q_eq: np.ndarray, F_on_tool: np.ndarray, kp: np.ndarray) -> np.ndarray:
+    """Desired joint angles of a joint stiffness law that balances ``F_on_tool`` (N, world, at
+    the tool point) at ``q_eq``: ``K_p (q_d - q_eq) + J_v^T F = 0`` (gravity is compensated)."""
+    context = plant.CreateDefaultContext()
+    plant.SetPositions(context, q_eq)
+    frame_T = plant.GetFrameByName(panda.TOOL_TIP_FRAME)
+    J_v = plant.CalcJacobianTranslationalVelocity(context, JacobianWrtVariable.kV, frame_T,
+                                                  np.zeros(3), plant.world_frame(),
+                                                  plant.world_frame())
+    return q_eq - (J_v.T @ F_on_tool) / kp
+
+
+def run_physics_floor(config, chunks: int = 10) -> dict:
+    """The station's plant alone under Drake's C++ JointStiffnessController, pressing the
+    tool on the surface with the operating force for ``config.scenario.duration``."""
+    from mfi_drake.probe import effective_stiffness
+    from mfi_drake.station import AddStationPlant
+
+    station = config.scenario.station
+    surface = station.surface
+    n = surface.unit_normal()
+    probe = effective_stiffness(surface, station.tool_contact, config.scenario.operating_force,
+                                station.plant.time_step)
+    target = np.asarray(surface.point) - n * probe["penetration_at_operating_force"]
+    builder = DiagramBuilder()
+    plant, _ = AddStationPlant(builder, station)
+    instance = plant.GetModelInstanceByName("panda")
+    R_WT = RollPitchYaw(config.scenario.rpy_d).ToRotationMatrix().matrix()
+    q_eq = pressing_configuration(plant, target, R_WT, np.asarray(config.scenario.q0))
+    q_d = floor_setpoint(plant, q_eq, config.scenario.operating_force * n, FLOOR_KP)
+    controller = builder.AddNamedSystem("joint_stiffness",
+                                        JointStiffnessController(plant, FLOOR_KP, FLOOR_KD))
+    desired = builder.AddNamedSystem("desired_state", ConstantVectorSource(
+        np.concatenate([q_d, np.zeros(7)])))
+    builder.Connect(plant.get_state_output_port(instance),
+                    controller.get_input_port_estimated_state())
+    builder.Connect(desired.get_output_port(), controller.get_input_port_desired_state())
+    builder.Connect(controller.get_output_port_actuation(),
+                    plant.get_actuation_input_port(instance))
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    context = simulator.get_mutable_context()
+    plant_context = plant.GetMyMutableContextFromRoot(context)
+    plant.SetPositions(plant_context, q_eq)
+    simulator.Initialize()
+    duration = config.scenario.duration
+    tool = plant.GetBodyByName(panda.TOOL_BODY).index()
+    wall, forces = 0.0, []
+    for k in range(1, chunks + 1):
+        start = time.perf_counter()
+        simulator.AdvanceTo(duration * k / chunks)
+        wall += time.perf_counter() - start
+        forces.append(_normal_contact_force(plant, plant_context, tool, n))
+    steps = int(round(duration / station.plant.time_step))
+    return {"wall_s": wall, "simulated_s": float(context.get_time()),
+            "real_time_factor": float(context.get_time()) / wall,
+            "per_step_us": 1e6 * wall / steps, "steps": steps,
+            "contact_force_N": {"min": float(min(forces)), "max": float(max(forces)),
+                                "final": float(forces[-1])},
+            "kp": FLOOR_KP.tolist(), "kd": FLOOR_KD.tolist()}
+
+
+def _normal_contact_force(plant, plant_context, tool_index, n) -> float:
+    """Contact force on the tool along the surface normal (N) from the plant's results."""
+    results = plant.get_contact_results_output_port().Eval(plant_context)
+    tool_geometries = set(plant.GetCollisionGeometriesForBody(plant.get_body(tool_index)))
+    total = np.zeros(3)
+    for i in range(results.num_hydroelastic_contacts()):
+        info = results.hydroelastic_contact_info(i)
+        force = info.F_Ac_W().translational()
+        if info.contact_surface().id_M() in tool_geometries:
+            total += force
+        elif info.contact_surface().id_N() in tool_geometries:
+            total -= force
+    for i in range(results.num_point_pair_contacts()):
+        info = results.point_pair_contact_info(i)
+        sign = 1.0 if info.bodyB_index() == tool_index else (
+            -1.0 if info.bodyA_index() == tool_index else 0.0)
+        total += sign * info.contact_force()
+    return float(total @ n)
+
+
+# -- the benchmark ----------------------------------------------------------------------------
+def run_bench(duration: float | None = None, overrides: list[str] | None = None) -> dict:
+    """Every figure of the benchmark (times in microseconds unless named ``_s``)."""
+    from mfi_drake.config import load_run_config
+
+    config = load_run_config(BENCH_SCENARIO, overrides=overrides, controller=BENCH_CONTROLLER,
+                             duration=duration)
+    plain = run_closed_loop(config)
+    timer = CallbackTimer(config.scenario.station.plant.time_step)
+    instrumented = run_closed_loop(load_run_config(
+        BENCH_SCENARIO, overrides=overrides, controller=BENCH_CONTROLLER, duration=duration),
+        timer)
+    floor = run_physics_floor(config)
+    systems = timer.per_system()
+
+    def combined(names):
+        steps = defaultdict(int)
+        for name in names:
+            for step, ns in systems.get(name, {}).get("per_step_ns", {}).items():
+                steps[step] += ns
+        return summary_us(list(steps.values()))
+
+    replan = plain.get("replanner", {})
+    replan_us = {key: {k: (v * 1e6 if k in ("median", "p99") and v is not None else v)
+                       for k, v in value.items()}
+                 for key, value in replan.items() if key.endswith("_s")}
+    replan_event = systems.get("replanner", {}).get("callbacks", {}).get("_replan", summary_us([]))
+    rls = systems.get("estimator", {}).get("callbacks", {}).get("_update", summary_us([]))
+    python_total = combined(list(systems))
+    results = {
+        "scenario": BENCH_SCENARIO, "controller": BENCH_CONTROLLER,
+        "duration_s": config.scenario.duration,
+        "tip_resolution_hint_m": config.scenario.station.tool_contact.tip_resolution_hint,
+        "closed_loop": {k: v for k, v in plain.items() if k != "replanner"},
+        "instrumented_closed_loop_wall_s": instrumented["wall_s"],
+        "physics_floor": floor,
+        "floor_ratio": plain["wall_s"] / floor["wall_s"],
+        "systems_per_step_us": {name: data["per_step"] for name, data in systems.items()},
+        "callbacks_per_call_us": {name: data["callbacks"] for name, data in systems.items()},
+        "python_systems_per_step_us": python_total,
+        "controller_step_us": combined(CONTROLLER_STEP_SYSTEMS),
+        "rls_step_us": rls,
+        "replan_us": {**replan_us, "event": replan_event},
+        "replan_iterations": replan.get("iterations"),
+    }
+    results["targets"] = {
+        "controller_step_median_us": [results["controller_step_us"]["median"],
+                                      TARGETS_US["controller_step_median"]],
+        "rls_step_median_us": [rls["median"], TARGETS_US["rls_step_median"]],
+        "replan_median_us": [replan_us.get("wall_s", {}).get("median", math.nan),
+                             TARGETS_US["replan_median"]],
+        "replan_p99_us": [replan_us.get("wall_s", {}).get("p99", math.nan),
+                          TARGETS_US["replan_p99"]],
+        "floor_ratio": [results["floor_ratio"], TARGET_FLOOR_RATIO],
+    }
+    results["targets_met"] = {key: bool(value <= limit) for key, (value, limit)
+                              in results["targets"].items()}
+    results["targets"]["real_time_factor"] = [plain["real_time_factor"], TARGET_REAL_TIME_FACTOR]
+    results["targets_met"]["real_time_factor"] = bool(
+        plain["real_time_factor"] >= TARGET_REAL_TIME_FACTOR)
+    return results
+
+
+def format_report(results: dict) -> str:
+    """The human-readable table ``mfi-drake bench`` prints."""
+    loop, floor = results["closed_loop"], results["physics_floor"]
+    lines = [f"bench: {results['scenario']}/{results['controller']}, "
+             f"{results['duration_s']:g} s simulated, tip resolution hint "
+             f"{1e3 * results['tip_resolution_hint_m']:g} mm",
+             "",
+             "per 1 ms step, exclusive time of each Python LeafSystem (us):",
+             f"  {'system':<22}{'median':>9}{'p99':>9}{'mean':>9}"]
+    rows = sorted(results["systems_per_step_us"].items(), key=lambda kv: -kv[1]["mean"])
+    for name, stat in rows:
+        lines.append(f"  {name:<22}{stat['median']:9.1f}{stat['p99']:9.1f}{stat['mean']:9.1f}")
+    total = results["python_systems_per_step_us"]
+    lines.append(f"  {'all Python systems':<22}{total['median']:9.1f}{total['p99']:9.1f}"
+                 f"{total['mean']:9.1f}")
+    replan = results["replan_us"]
+    lines += ["", "replanner solve (us):"]
+    for key, label in (("wall_s", "update + Solve (wall)"), ("osqp_solve_s", "OSQP solve_time"),
+                       ("osqp_run_s", "OSQP run_time"), ("event", "whole replan event")):
+        stat = replan.get(key)
+        if stat:
+            lines.append(f"  {label:<26} median {stat['median']:8.1f}  p99 {stat['p99']:8.1f}")
+    lines += ["",
+              f"closed loop : {loop['wall_s']:7.2f} s wall, {loop['per_step_us']:7.1f} us/step, "
+              f"real-time factor {loop['real_time_factor']:.2f} "
+              f"(instrumented: {results['instrumented_closed_loop_wall_s']:.2f} s)",
+              f"physics floor: {floor['wall_s']:7.2f} s wall, {floor['per_step_us']:7.1f} us/step, "
+              f"real-time factor {floor['real_time_factor']:.2f} (JointStiffnessController, "
+              f"contact force {floor['contact_force_N']['min']:.1f}.."
+              f"{floor['contact_force_N']['max']:.1f} N)",
+              f"ratio closed loop / floor: {results['floor_ratio']:.2f}",
+              "", "targets:"]
+    for key, (value, limit) in results["targets"].items():
+        relation = ">=" if key == "real_time_factor" else "<="
+        verdict = "met" if results["targets_met"][key] else "NOT met"
+        lines.append(f"  {key:<28}{value:10.2f}  (target {relation} {limit:g}): {verdict}")
+    return "\n".join(lines)
+
+
+def _json_safe(value):
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items() if k != "per_step_ns"}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _cmd_bench(args) -> int:
+    if args.duration is not None and args.duration <= 0:
+        raise ConfigError("--duration", f"must be > 0 (got {args.duration:g})")
+    if args.json is not None:
+        path = Path(args.json)
+        if path.exists() and path.is_dir():
+            raise ConfigError("--json", f"{path} is a directory; name a file")
+        if path.exists():
+            raise ConfigError("--json", f"{path} exists; results are never overwritten")
+    results = run_bench(args.duration, args.set)
+    print(format_report(results))
+    if args.json is not None:
+        Path(args.json).write_text(json.dumps(_json_safe(results), indent=2) + "\n")
+        print(f"wrote {args.json}", file=sys.stderr)
+    return 0
+
+
+def add_subcommand(subparsers) -> argparse.ArgumentParser:
+    """Registers ``bench`` (see the module docstring)."""
+    parser = subparsers.add_parser(
+        "bench", help="time each system of case1/c1 against the physics floor")
+    parser.add_argument("--duration", type=float, default=None,
+                        help="simulated time, s (default: the scenario's)")
+    parser.add_argument("--json", default=None, help="also write every figure to this file")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override one config field (repeatable)")
+    parser.set_defaults(func=_cmd_bench)
+    return parser

@@ -1,0 +1,86 @@
+"""The ``bench`` command: every figure present, finite and positive (no timed assertions)."""
+
+import json
+import math
+
+import pytest
+
+from mfi_drake import bench, cli
+
+DURATION = 0.05  # s: ten replans, fifty control steps; the floor is in contact throughout
+
+
+@pytest.fixture(scope="module")
+def results():
+    return bench.run_bench(DURATION)
+
+
+def _positive(value, name):
+    assert value is not None and math.isfinite(value) and value > 0, f"{name} = {value}"
+
+
+def test_every_figure_is_finite_and_positive(results):
+    for section in ("closed_loop", "physics_floor"):
+        for key in ("wall_s", "real_time_factor", "per_step_us"):
+            _positive(results[section][key], f"{section}.{key}")
+        assert results[section]["simulated_s"] == pytest.approx(DURATION)
+    _positive(results["floor_ratio"], "floor_ratio")
+    _positive(results["instrumented_closed_loop_wall_s"], "instrumented wall")
+    for name in ("controller_step_us", "rls_step_us", "python_systems_per_step_us"):
+        for stat in ("median", "p99", "mean"):
+            _positive(results[name][stat], f"{name}.{stat}")
+    for key in ("wall_s", "osqp_solve_s", "osqp_run_s", "event"):
+        for stat in ("median", "p99"):
+            _positive(results["replan_us"][key][stat], f"replan {key}.{stat}")
+    for key, (value, limit) in results["targets"].items():
+        _positive(value, key)
+        _positive(limit, key)
+        assert isinstance(results["targets_met"][key], bool)
+
+
+def test_every_python_system_of_the_loop_is_timed(results):
+    expected = {"controller", "compensator", "target_model", "estimator", "replanner",
+                "ft_sensor", "tool_kinematics", "contact_truth", "desired_trajectory"}
+    assert expected <= set(results["systems_per_step_us"])
+    steps = round(DURATION / 0.001)
+    for name in expected:
+        stat = results["systems_per_step_us"][name]
+        _positive(stat["median"], name)
+        assert stat["median"] <= stat["p99"]
+        # Each system runs (or is evaluated) in every 1 ms step.
+        assert stat["count"] >= steps - 1, name
+    # The replanner solves every 5 ms (and the count is its own record of them).
+    assert results["replan_us"]["wall_s"]["count"] == pytest.approx(steps / 5, abs=1)
+
+
+def test_exclusive_times_do_not_double_count(results):
+    # Nested Evals are charged once: the per-system totals add up to less than the wall time
+    # of the instrumented run (which also holds the plant's physics and the loggers).
+    total_s = sum(stat["mean"] * stat["count"] for stat in
+                  results["systems_per_step_us"].values()) / 1e6
+    assert 0 < total_s < results["instrumented_closed_loop_wall_s"]
+
+
+def test_the_floor_presses_with_the_operating_force(results):
+    force = results["physics_floor"]["contact_force_N"]
+    # Started at the probe's equilibrium penetration with the balancing joint set-point.
+    assert 8.0 < force["min"] <= force["max"] < 12.0
+
+
+def test_cli_prints_and_writes_json(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert cli.main(["bench", "--duration", "0.02", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "physics floor" in printed and "targets:" in printed
+    data = json.loads(out.read_text())
+    assert data["scenario"] == "case1" and data["controller"] == "c1"
+    assert set(data["targets"]) == set(data["targets_met"])
+
+
+def test_cli_rejects_bad_input(tmp_path, capsys):
+    assert cli.main(["bench", "--duration", "-1"]) == cli.EXIT_USAGE
+    existing = tmp_path / "taken.json"
+    existing.write_text("{}")
+    assert cli.main(["bench", "--json", str(existing)]) == cli.EXIT_USAGE
+    err = capsys.readouterr().err
+    assert "--duration" in err and "--json" in err
