@@ -62,6 +62,8 @@ FLOOR_KD = np.array([30.0, 30.0, 30.0, 20.0, 10.0, 5.0, 2.0])
 
 #: Systems of the report, in loop order; "controller step" and the targets refer to them.
 CONTROLLER_STEP_SYSTEMS = ("compensator", "controller")
+#: Pseudo-system of the per-system table: the plant's outputs read by Python systems (C++).
+PLANT_OUTPUTS = "plant outputs (C++)"
 TARGETS_US = {"controller_step_median": 50.0, "rls_step_median": 15.0,
               "replan_median": 250.0, "replan_p99": 1000.0}
 TARGET_FLOOR_RATIO = 2.0
@@ -93,32 +95,72 @@ class CallbackTimer:
     """Exclusive time of every callback of the Python LeafSystems built under :meth:`patch`.
 
     ``records[system][callback]`` is a list of ``(step, ns)``: ``step`` the 1 ms step of the
-    context time, ``ns`` the callback's wall time minus that of the instrumented callbacks it
-    triggered (a stack of child totals). Instrumentation only: nothing here is simulation state.
+    context time, ``ns`` the callback's time minus that of the instrumented callbacks it
+    triggered (a stack of child totals) and minus the clock's own cost (calibrated). The clock
+    is the thread's CPU time (``time.thread_time_ns``): on a shared machine wall time also
+    counts the time other processes hold the core. Instrumentation only: nothing here is
+    simulation state.
     """
 
-    def __init__(self, period: float = 0.001):
+    def __init__(self, period: float = 0.001, clock=time.thread_time_ns):
         self._period = period
+        self._clock = clock
         self._stack: list[int] = []
         self.records: dict = defaultdict(lambda: defaultdict(list))
-        self._systems: list[LeafSystem] = []
+        self.clock_overhead_ns = self._calibrate()
+        self._prefetch = None
+        self._last_step = None
+
+    def attach_plant(self, plant, plant_context) -> None:
+        """Evaluates the plant's outputs that the Python systems read (reaction forces, contact
+        results, body poses and velocities: computed in C++, the SAP solve included) at the
+        start of every step, before the first Python callback, and charges them to
+        ``PLANT_OUTPUTS``; the values and the cache the plant's own step uses are unchanged,
+        but the physics no longer shows up in whichever Python system asked first."""
+        ports = [("reaction_forces", plant.get_reaction_forces_output_port()),
+                 ("contact_results", plant.get_contact_results_output_port()),
+                 ("body_poses", plant.get_body_poses_output_port()),
+                 ("body_spatial_velocities", plant.get_body_spatial_velocities_output_port())]
+        self._prefetch = (plant_context, ports)
+
+    def _prefetch_plant_outputs(self, step: int) -> None:
+        self._last_step = step
+        plant_context, ports = self._prefetch
+        clock, records = self._clock, self.records[PLANT_OUTPUTS]
+        for name, port in ports:
+            start = clock()
+            port.Eval(plant_context)
+            records[name].append((step, max(clock() - start - self.clock_overhead_ns, 0)))
+
+    def _calibrate(self, samples: int = 2001) -> int:
+        """Median time between two consecutive clock reads (ns): charged to every sample."""
+        clock = self._clock
+        deltas = []
+        for _ in range(samples):
+            start = clock()
+            deltas.append(clock() - start)
+        return int(np.median(deltas))
 
     def _wrap(self, system: LeafSystem, label: str, function):
-        stack, records, period = self._stack, self.records, self._period
-        clock = time.perf_counter_ns
+        stack, records, period, clock = self._stack, self.records, self._period, self._clock
+        overhead = self.clock_overhead_ns
 
         def timed(context, *args):
+            if not stack and self._prefetch is not None:
+                step = int(round(context.get_time() / period))
+                if step != self._last_step:
+                    self._prefetch_plant_outputs(step)
             stack.append(0)
             start = clock()
             try:
                 return function(context, *args)
             finally:
-                elapsed = clock() - start
+                elapsed = clock() - start - overhead
                 children = stack.pop()
                 if stack:
                     stack[-1] += elapsed
                 step = int(round(context.get_time() / period))
-                records[system][label].append((step, elapsed - children))
+                records[system][label].append((step, max(elapsed - children, 0)))
         return timed
 
     def _patched_declare(self, name: str):
@@ -126,9 +168,6 @@ class CallbackTimer:
         timer = self
 
         def declare(system, *args, **kwargs):
-            if system not in timer._systems:
-                timer._systems.append(system)
-
             def wrap(value, key):
                 if callable(value) and not isinstance(value, BasicVector | AbstractValue):
                     label = getattr(value, "__name__", key)
@@ -169,7 +208,8 @@ class CallbackTimer:
                 for step, ns in samples:
                     per_step[step] += ns
                 details[label] = summary_us([ns for _, ns in samples])
-            out[system.get_name()] = {"per_step": summary_us(list(per_step.values())),
+            name = system if isinstance(system, str) else system.get_name()
+            out[name] = {"per_step": summary_us(list(per_step.values())),
                                       "per_step_ns": per_step, "callbacks": details}
         return out
 
@@ -201,24 +241,35 @@ def run_closed_loop(config, timer: CallbackTimer | None = None) -> dict:
         handles = build_run_diagram(config)
     context = initialize_context(handles, config)
     simulator = Simulator(handles.diagram, context)
+    if timer is not None:
+        from mfi_drake.station import station_plant
+
+        plant = station_plant(handles.station)
+        timer.attach_plant(plant, plant.GetMyContextFromRoot(context))
     simulator.Initialize()
     replanner = handles.systems.get("replanner")
     if replanner is not None:
         replanner.stats.clear()  # the initialization solve is not a 1 ms-loop solve
     duration = config.scenario.duration
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.thread_time()
     simulator.AdvanceTo(duration)
-    wall = time.perf_counter() - start
+    wall, cpu = time.perf_counter() - start, time.thread_time() - start_cpu
     steps = int(round(duration / config.scenario.station.plant.time_step))
-    result = {"wall_s": wall, "simulated_s": float(context.get_time()),
-              "real_time_factor": float(context.get_time()) / wall,
-              "per_step_us": 1e6 * wall / steps, "steps": steps}
+    result = _loop_figures(wall, cpu, float(context.get_time()), steps)
     truth = handles.station.GetOutputPort("F_true").Eval(
         handles.station.GetMyContextFromRoot(context))
     result["final_contact_force_N"] = float(np.linalg.norm(truth))
     if replanner is not None:
         result["replanner"] = replanner.solve_time_stats()
     return result
+
+
+def _loop_figures(wall: float, cpu: float, simulated: float, steps: int) -> dict:
+    """Wall and CPU (this thread) time of a loop, per step, and its real-time factors."""
+    return {"wall_s": wall, "cpu_s": cpu, "simulated_s": simulated,
+            "real_time_factor": simulated / wall, "real_time_factor_cpu": simulated / cpu,
+            "per_step_us": 1e6 * wall / steps, "per_step_cpu_us": 1e6 * cpu / steps,
+            "steps": steps}
 
 
 # -- the physics floor ------------------------------------------------------------------------
@@ -291,16 +342,15 @@ def run_physics_floor(config, chunks: int = 10) -> dict:
     simulator.Initialize()
     duration = config.scenario.duration
     tool = plant.GetBodyByName(panda.TOOL_BODY).index()
-    wall, forces = 0.0, []
+    wall, cpu, forces = 0.0, 0.0, []
     for k in range(1, chunks + 1):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.thread_time()
         simulator.AdvanceTo(duration * k / chunks)
         wall += time.perf_counter() - start
+        cpu += time.thread_time() - start_cpu
         forces.append(_normal_contact_force(plant, plant_context, tool, n))
     steps = int(round(duration / station.plant.time_step))
-    return {"wall_s": wall, "simulated_s": float(context.get_time()),
-            "real_time_factor": float(context.get_time()) / wall,
-            "per_step_us": 1e6 * wall / steps, "steps": steps,
+    return {**_loop_figures(wall, cpu, float(context.get_time()), steps),
             "contact_force_N": {"min": float(min(forces)), "max": float(max(forces)),
                                 "final": float(forces[-1])},
             "kp": FLOOR_KP.tolist(), "kd": FLOOR_KD.tolist()}
@@ -354,7 +404,7 @@ def run_bench(duration: float | None = None, overrides: list[str] | None = None)
                  for key, value in replan.items() if key.endswith("_s")}
     replan_event = systems.get("replanner", {}).get("callbacks", {}).get("_replan", summary_us([]))
     rls = systems.get("estimator", {}).get("callbacks", {}).get("_update", summary_us([]))
-    python_total = combined(list(systems))
+    python_total = combined([name for name in systems if name != PLANT_OUTPUTS])
     results = {
         "scenario": BENCH_SCENARIO, "controller": BENCH_CONTROLLER,
         "duration_s": config.scenario.duration,
@@ -362,7 +412,8 @@ def run_bench(duration: float | None = None, overrides: list[str] | None = None)
         "closed_loop": {k: v for k, v in plain.items() if k != "replanner"},
         "instrumented_closed_loop_wall_s": instrumented["wall_s"],
         "physics_floor": floor,
-        "floor_ratio": plain["wall_s"] / floor["wall_s"],
+        "floor_ratio": plain["cpu_s"] / floor["cpu_s"],
+        "floor_ratio_wall": plain["wall_s"] / floor["wall_s"],
         "systems_per_step_us": {name: data["per_step"] for name, data in systems.items()},
         "callbacks_per_call_us": {name: data["callbacks"] for name, data in systems.items()},
         "python_systems_per_step_us": python_total,
@@ -383,9 +434,10 @@ def run_bench(duration: float | None = None, overrides: list[str] | None = None)
     }
     results["targets_met"] = {key: bool(value <= limit) for key, (value, limit)
                               in results["targets"].items()}
-    results["targets"]["real_time_factor"] = [plain["real_time_factor"], TARGET_REAL_TIME_FACTOR]
+    results["targets"]["real_time_factor"] = [plain["real_time_factor_cpu"],
+                                              TARGET_REAL_TIME_FACTOR]
     results["targets_met"]["real_time_factor"] = bool(
-        plain["real_time_factor"] >= TARGET_REAL_TIME_FACTOR)
+        plain["real_time_factor_cpu"] >= TARGET_REAL_TIME_FACTOR)
     return results
 
 
@@ -411,16 +463,18 @@ def format_report(results: dict) -> str:
         stat = replan.get(key)
         if stat:
             lines.append(f"  {label:<26} median {stat['median']:8.1f}  p99 {stat['p99']:8.1f}")
-    lines += ["",
-              f"closed loop : {loop['wall_s']:7.2f} s wall, {loop['per_step_us']:7.1f} us/step, "
-              f"real-time factor {loop['real_time_factor']:.2f} "
-              f"(instrumented: {results['instrumented_closed_loop_wall_s']:.2f} s)",
-              f"physics floor: {floor['wall_s']:7.2f} s wall, {floor['per_step_us']:7.1f} us/step, "
-              f"real-time factor {floor['real_time_factor']:.2f} (JointStiffnessController, "
-              f"contact force {floor['contact_force_N']['min']:.1f}.."
-              f"{floor['contact_force_N']['max']:.1f} N)",
-              f"ratio closed loop / floor: {results['floor_ratio']:.2f}",
-              "", "targets:"]
+    lines += ["", "loops (CPU time of the simulating thread; wall time in brackets):"]
+    for label, data in (("closed loop", loop), ("physics floor", floor)):
+        lines.append(f"  {label:<14}{data['cpu_s']:7.2f} s ({data['wall_s']:.2f} s), "
+                     f"{data['per_step_cpu_us']:7.1f} us/step ({data['per_step_us']:.1f}), "
+                     f"real-time factor {data['real_time_factor_cpu']:.2f} "
+                     f"({data['real_time_factor']:.2f})")
+    lines += [f"  floor: JointStiffnessController pressing with "
+              f"{floor['contact_force_N']['min']:.1f}..{floor['contact_force_N']['max']:.1f} N; "
+              f"instrumented closed loop {results['instrumented_closed_loop_wall_s']:.2f} s wall",
+              f"  ratio closed loop / floor: {results['floor_ratio']:.2f} "
+              f"({results['floor_ratio_wall']:.2f} wall)",
+              "", "targets (CPU time; the replan figures are the replanner's own wall times):"]
     for key, (value, limit) in results["targets"].items():
         relation = ">=" if key == "real_time_factor" else "<="
         verdict = "met" if results["targets_met"][key] else "NOT met"

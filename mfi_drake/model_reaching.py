@@ -62,7 +62,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydrake.math import RollPitchYaw, RotationMatrix
 from pydrake.multibody.plant import MultibodyPlant
-from pydrake.multibody.tree import JacobianWrtVariable, MultibodyForces
+from pydrake.multibody.tree import ForceElementIndex, JacobianWrtVariable, MultibodyForces
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 from mfi_drake import panda, panda_data
@@ -84,7 +84,18 @@ __all__ = [
     "saturated_direction",
 ]
 
-_ROWS_V_W = [3, 4, 5, 0, 1, 2]  # Drake's [w; v] rows -> our [v; w]
+try:  # numpy's LAPACK inverse without np.linalg.inv's errstate context: half the cost at 6x6
+    from numpy.linalg import _umath_linalg
+
+    def _inverse(A: np.ndarray) -> np.ndarray:
+        """Inverse of a square float matrix; non-finite entries where A is singular."""
+        return _umath_linalg.inv(A, signature="d->d")
+except ImportError:  # pragma: no cover - another numpy layout
+    def _inverse(A: np.ndarray) -> np.ndarray:
+        try:
+            return np.linalg.inv(A)
+        except np.linalg.LinAlgError:
+            return np.full_like(A, np.nan)
 
 
 @dataclass
@@ -206,14 +217,12 @@ def damped_pseudo_inverse(J: np.ndarray, sigma_threshold: float,
     path: ``sigma_min^2 = lambda_min(J J^T) >= 1 / |(J J^T)^-1|_F``, so when that bound clears the
     threshold no eigen-decomposition is needed.
     """
-    A = J @ J.T
+    A = np.dot(J, J.T)
     thr_sq = sigma_threshold * sigma_threshold
-    try:
-        A_inv = np.linalg.inv(A)
-        if 1.0 / math.sqrt(float(np.vdot(A_inv, A_inv))) >= thr_sq:
-            return J.T @ A_inv, 0.0
-    except np.linalg.LinAlgError:
-        pass
+    A_inv = _inverse(A)
+    norm_sq = float(np.vdot(A_inv, A_inv))  # NaN or inf when A is singular: eigh below
+    if math.isfinite(norm_sq) and 1.0 / math.sqrt(norm_sq) >= thr_sq:
+        return np.dot(J.T, A_inv), 0.0
     w, U = np.linalg.eigh(A)
     sigma_min_sq = max(float(w[0]), 0.0)
     lam_sq = 0.0 if sigma_min_sq >= thr_sq else (1.0 - sigma_min_sq / thr_sq) * lambda_max ** 2
@@ -263,13 +272,26 @@ class _Friction:
 # -- the system --------------------------------------------------------------------------------
 class _Scratch:
     """Pure-Python scratch space: one plant context (and one for the J' difference) plus the
-    kinematics last computed from it, keyed on the state. Holds nothing that evolves."""
+    kinematics last computed from it, keyed on the state. Holds nothing that evolves.
+
+    ``key``: the state (bytes) whose kinematics ``position, rotation, J`` hold; ``context_key``:
+    the state ``context`` is at (None while the torque law has moved its velocities).
+    ``gravity_forces``: when the model's only force element is gravity and no joint has damping,
+    ``CalcForceElementsContribution`` fills it with gravity and one inverse dynamics call gives
+    ``M q'' + c + G`` (cheaper than a separate ``CalcGravityGeneralizedForces``); else None."""
 
     def __init__(self, plant: MultibodyPlant):
         self.context = plant.CreateDefaultContext()
         self.context_fd = plant.CreateDefaultContext()
         self.forces = MultibodyForces(plant)
+        gravity_only = plant.num_force_elements() == 1 and isinstance(
+            plant.get_force_element(ForceElementIndex(0)),
+            type(plant.gravity_field())) and all(
+            not np.any(plant.get_joint(i).default_damping_vector())
+            for i in plant.GetJointIndices())
+        self.gravity_forces = MultibodyForces(plant) if gravity_only else None
         self.key = None
+        self.context_key = None
         self.position = None
         self.rotation = None
         self.J = None
@@ -406,16 +428,24 @@ class RobustModelReachingController(LeafSystem):
         key = x.tobytes()
         if key != sc.key:
             sc.key = None
-            self._plant.SetPositionsAndVelocities(sc.context, x)
+            self._context_at(x, key)
             X_WT = self._frame_T.CalcPoseInWorld(sc.context)
             J = self._plant.CalcJacobianSpatialVelocity(
                 sc.context, JacobianWrtVariable.kV, self._frame_T, self._zero3,
                 self._frame_W, self._frame_W)
             sc.position = X_WT.translation()
             sc.rotation = X_WT.rotation().matrix()
-            sc.J = J[_ROWS_V_W]
+            sc.J = np.concatenate((J[3:], J[:3]))  # Drake's [w; v] -> our [v; w]
             sc.key = key
         return sc.position, sc.rotation, sc.J
+
+    def _context_at(self, x: np.ndarray, key: bytes) -> None:
+        """Puts the scratch context at the state x (a no-op when it is there already)."""
+        sc = self._scratch
+        if sc.context_key != key:
+            sc.context_key = None
+            self._plant.SetPositionsAndVelocities(sc.context, x)
+            sc.context_key = key
 
     # -- output callbacks ----------------------------------------------------------------------
     def _calc_e_pr(self, context, output: BasicVector):
@@ -453,7 +483,9 @@ class RobustModelReachingController(LeafSystem):
         e_pr = self._e_pr_port.Eval(context)
         e_pr_dot = self._e_pr_dot_port.Eval(context)
         F2z = self._F2 * self._z_port.Eval(context)
-        J = self._kinematics(x)[2]  # also leaves (q, v) in sc.context
+        key = x.tobytes()
+        J = self._kinematics(x)[2]
+        self._context_at(x, key)
         F1 = self._F1
 
         s = e_pr_dot + F1 * e_pr + F2z                                             # (20)
@@ -475,16 +507,19 @@ class RobustModelReachingController(LeafSystem):
             Jdot_qd_eq[3:] = bias.rotational()
         qdd_eq = J_pinv @ (xdd_eq - Jdot_qd_eq)                                    # (30)
 
-        # G^ (Drake returns the gravity force on the right-hand side: G = -tau_g).
-        tau = -plant.CalcGravityGeneralizedForces(sc.context)
-        # M^ q''_eq + C^(q, q') q'_eq by polarisation of the bias term (module docstring).
-        sc.key = None  # the scratch context leaves (q, v) for a moment
+        # M^ q''_eq + C^(q, q') q'_eq by polarisation of the bias term (module docstring), plus
+        # G^ (Drake's gravity force is on the right-hand side: G = -tau_g). The scratch context
+        # leaves (q, q') here; the kinematics memo (position, rotation, J) stays valid.
+        sc.context_key = None
         plant.SetVelocities(sc.context, 0.5 * (v + qd_eq))
-        tau += plant.CalcInverseDynamics(sc.context, qdd_eq, sc.forces)
+        if sc.gravity_forces is not None:  # ID = M q'' + c - tau_g in one call
+            plant.CalcForceElementsContribution(sc.context, sc.gravity_forces)
+            tau = plant.CalcInverseDynamics(sc.context, qdd_eq, sc.gravity_forces)
+        else:
+            tau = (plant.CalcInverseDynamics(sc.context, qdd_eq, sc.forces)
+                   - plant.CalcGravityGeneralizedForces(sc.context))
         plant.SetVelocities(sc.context, 0.5 * (v - qd_eq))
         tau -= plant.CalcBiasTerm(sc.context)
-        plant.SetVelocities(sc.context, v)
-        sc.key = x.tobytes()
         if c.friction_compensation:
             tau += self._friction(v)
 
@@ -510,8 +545,10 @@ class RobustModelReachingController(LeafSystem):
         self._plant.SetPositions(sc.context_fd, q + h * v)
         J_h = self._plant.CalcJacobianSpatialVelocity(
             sc.context_fd, JacobianWrtVariable.kV, self._frame_T, self._zero3,
-            self._frame_W, self._frame_W)[_ROWS_V_W]
-        return ((J_h - J) @ w) / h
+            self._frame_W, self._frame_W)
+        dJ_w = np.dot(J_h, w)
+        dJ_w = np.concatenate((dJ_w[3:], dJ_w[:3])) - np.dot(J, w)  # [w; v] rows -> [v; w]
+        return dJ_w / h
 
     # -- events --------------------------------------------------------------------------------
     def _update(self, context, discrete_state):
@@ -532,6 +569,7 @@ class RobustModelReachingController(LeafSystem):
         if not np.all(np.isfinite(x)):
             return
         R = self._kinematics(x)[1]
+        self._context_at(x, x.tobytes())
         if self._config.orientation_reference == "initial":
             discrete_state.get_mutable_vector(self._R_d_index).SetFromVector(R.reshape(-1))
         tau_g = -self._plant.CalcGravityGeneralizedForces(self._scratch.context)
