@@ -22,16 +22,21 @@ Discretisation chosen here (the digest gives only the continuous problem):
 - Re-anchoring: ``x_r(t0) = x(t0)`` (the paper's condition, every period). The velocity
   anchor is a choice (``anchor_velocity``): ``"plan"`` continues the held plan's velocity,
   ``x_r'(t0) = x_r,prev'(t0)``, so the reference stays C1 across replans; ``"measured"``
-  sets ``x_r'(t0) = x'(t0)``; ``"contact"`` (default) is measured while the estimator reports
-  an environment (``K^_e > 0`` on some axis) and plan otherwise. Measured: anchoring the
+  sets ``x_r'(t0) = x'(t0)``; ``"mismatch"`` (default) is measured on an axis whose measured
+  velocity differs from the plan's by more than ``anchor_velocity_mismatch`` (0.02 m/s) and
+  plan otherwise. Measured: anchoring the
   velocity to the measurement in free space feeds the robot's velocity back into its own
   reference every 5 ms; on the Panda (case1, c1) that gave a ~20 Hz limit cycle of +-10 Nm
   in the joint torques and 1.1 mm RMS tracking error, against 0.014 mm and smooth torques
   with the plan's velocity. At contact, though, the plan's velocity is the approach speed
   while the tool has stopped: continuing it drove the tool on into case2's stiff surface
   (peak 225 N and a bounce), whereas anchoring to the measured velocity once contact is
-  seen gave 55 N and no bounce. Hence "contact": the digest's "re-anchoring removes the
-  position/velocity mismatch at the moment of contact", without the free-space loop.
+  seen gave 55 N and no bounce. Anchoring to the measured velocity for as long as contact
+  lasts, on the other hand, closed the same loop in contact once the target model had become
+  compliant (a growing +-1 N force oscillation on case1 after 1.5 s). Hence "mismatch": the
+  measurement re-anchors the velocity only where it disagrees with the plan, which is what
+  happens at the moment of contact (the digest: "re-anchoring removes the position/velocity
+  mismatch at the moment of contact"), and never closes a loop on small tracking errors.
 - ``F_r`` is not a decision variable: it is substituted from the environment equality (16),
   ``F_r(t) = -(K^_e (x_r(t) - x^_e) + D^_e x_r'(t))``. The equality then holds exactly (to
   rounding, at every t, not only at the knots) instead of to OSQP's primal tolerance, and the
@@ -79,7 +84,7 @@ _GAUSS_NODES = 0.5 + 0.5 * np.array([-np.sqrt(0.6), 0.0, np.sqrt(0.6)])
 _GAUSS_WEIGHTS = 0.5 * np.array([5.0, 8.0, 5.0]) / 9.0
 
 
-ANCHOR_VELOCITY_CHOICES = ("contact", "plan", "measured")
+ANCHOR_VELOCITY_CHOICES = ("mismatch", "plan", "measured")
 
 
 @dataclass
@@ -113,9 +118,11 @@ class ReplannerConfig:
     rho: float = 1.0  # ADMM step size (initial; adapted); 1 suits the normalised program
     # Re-anchoring (16): x_r(t0) = x(t0) always (the paper). The velocity anchor is
     # "measured" (x_r'(t0) = x'(t0)), "plan" (x_r'(t0) = the held plan's velocity at t0; the
-    # desired velocity before the first plan) or "contact" (measured while the estimator
-    # reports an environment, K^_e > 0 on some axis; plan otherwise). See the module docstring.
-    anchor_velocity: str = "contact"
+    # desired velocity before the first plan) or "mismatch" (measured where an axis's
+    # measured velocity differs from the plan's by more than anchor_velocity_mismatch, as at
+    # the moment of contact; plan otherwise). See the module docstring.
+    anchor_velocity: str = "mismatch"
+    anchor_velocity_mismatch: float = 0.02  # m/s
 
     def validate(self, path: str) -> None:
         period = check_positive(self.period, f"{path}.period")
@@ -133,6 +140,7 @@ class ReplannerConfig:
                 check_bounds(low[i], high[i], f"{path}.{low_name}")
         require(self.anchor_velocity in ANCHOR_VELOCITY_CHOICES, f"{path}.anchor_velocity",
                 f"must be one of {list(ANCHOR_VELOCITY_CHOICES)} (got {self.anchor_velocity!r})")
+        check_positive(self.anchor_velocity_mismatch, f"{path}.anchor_velocity_mismatch")
         check_positive(self.eps_abs, f"{path}.eps_abs", allow_zero=True)
         check_positive(self.eps_rel, f"{path}.eps_rel", allow_zero=True)
         require(isinstance(self.max_iter, int) and self.max_iter >= 1, f"{path}.max_iter",
@@ -415,6 +423,17 @@ def plan_from_accelerations(t0: float, h: float, x0, v0, a, K_e, D_e, x_e) -> He
     x = np.vstack([x0, np.asarray(x0, dtype=float) + np.cumsum(dx, axis=0)])
     return HeldPlan("qp", float(t0), float(h), x, v, a, np.maximum(K_e, 0.0),
                     np.maximum(D_e, 0.0), np.asarray(x_e, dtype=float).copy())
+
+
+def anchor_velocity(config: "ReplannerConfig", planned: np.ndarray,
+                    measured: np.ndarray) -> np.ndarray:
+    """The velocity anchor ``x_r'(t0)`` (per axis) for ``config.anchor_velocity``."""
+    if config.anchor_velocity == "measured":
+        return np.asarray(measured, dtype=float)
+    if config.anchor_velocity == "plan":
+        return np.asarray(planned, dtype=float)
+    mismatch = np.abs(np.asarray(measured) - planned) > config.anchor_velocity_mismatch
+    return np.where(mismatch, measured, planned)
 
 
 def evaluate_plan(plan: HeldPlan, t: float, trajectory: DesiredTrajectory | None = None):
@@ -713,11 +732,8 @@ class TrajectoryReplanner(LeafSystem):
         x0 = self._position_port.Eval(context)
         Ke, De, xe = (p.Eval(context) for p in (self._Ke_port, self._De_port, self._xe_port))
         previous = context.get_abstract_state(self._plan_index).get_value()
-        mode = self._config.anchor_velocity
-        if mode == "measured" or (mode == "contact" and np.any(Ke > 0.0)):
-            v0 = self._velocity_port.Eval(context)
-        else:
-            v0 = evaluate_plan(previous, t0, self._trajectory)[1]
+        v0 = anchor_velocity(self._config, evaluate_plan(previous, t0, self._trajectory)[1],
+                             self._velocity_port.Eval(context))
         ok, v = self.solve(t0, x0, v0, Ke, De, xe, self._warm_start(previous, t0))
         counts = context.get_discrete_state(self._counts_index).get_value().copy()
         if ok:

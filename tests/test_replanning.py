@@ -13,6 +13,7 @@ from mfi_drake.replanning import (
     ReplannerConfig,
     TrajectoryReplanner,
     accelerations_from_velocities,
+    anchor_velocity,
     axis_qp,
     evaluate_plan,
     horizon_matrices,
@@ -97,11 +98,11 @@ def _replanner_in_diagram(trajectory, config, measured):
 
 
 def test_plan_velocity_anchor_keeps_the_reference_velocity_continuous(trajectory):
-    """Free space (K^_e = 0) with the default "contact" anchor: x_r(t0) = x(t0) and
-    x_r'(t0) = the held plan's velocity at t0, so the measured velocity is not fed back into
-    the reference (no limit cycle in free space)."""
+    """With the "plan" anchor: x_r(t0) = x(t0) and x_r'(t0) = the held plan's velocity at t0,
+    so the measured velocity is not fed back into the reference (no limit cycle)."""
     measured = np.array([0.5, 0.0, 0.301])
-    system, simulator = _replanner_in_diagram(trajectory, ReplannerConfig(), measured)
+    system, simulator = _replanner_in_diagram(
+        trajectory, ReplannerConfig(anchor_velocity="plan"), measured)
     context = system.GetMyContextFromRoot(simulator.get_mutable_context())
     simulator.Initialize()
     previous = system.get_plan(context)
@@ -117,14 +118,19 @@ def test_plan_velocity_anchor_keeps_the_reference_velocity_continuous(trajectory
     assert evaluate_plan(previous, previous.t0)[1][2] < -1e-4
 
 
-def test_contact_anchor_uses_the_measured_velocity_once_an_environment_is_estimated(trajectory):
-    system = TrajectoryReplanner(ReplannerConfig(), trajectory)
-    v_measured = np.array([0.0, 0.0, -0.02])
-    contact = {"Ke": np.array([0.0, 0.0, 5000.0]), "De": np.full(3, 0.001),
-               "xe": np.array([0.5, 0.0, 0.3])}
-    context = _replan_once(system, 0.3, np.array([0.5, 0.0, 0.299]), v_measured, contact)
-    plan = system.get_plan(context)
-    np.testing.assert_allclose(evaluate_plan(plan, plan.t0)[1], v_measured, atol=1e-12)
+def test_mismatch_anchor_uses_the_measured_velocity_where_it_disagrees(trajectory):
+    """At rest against a surface while the desired motion still moves at 0.1 m/s (the moment
+    of contact): the z velocity is re-anchored to the measurement, x and y are not."""
+    del trajectory
+    v_measured = np.array([0.001, 0.0, -0.002])
+    planned = np.array([0.0, 0.0, -0.1])
+    np.testing.assert_allclose(anchor_velocity(ReplannerConfig(), planned, v_measured),
+                               [0.0, 0.0, -0.002])
+    np.testing.assert_allclose(
+        anchor_velocity(ReplannerConfig(anchor_velocity="plan"), planned, v_measured), planned)
+    np.testing.assert_allclose(
+        anchor_velocity(ReplannerConfig(anchor_velocity="measured"), planned, v_measured),
+        v_measured)
 
 
 def test_periodic_updates_every_5ms_in_a_diagram(trajectory):
