@@ -14,9 +14,13 @@ model's matrices vary (the gains are recomputed every step from the scheduler's 
 Discretisation: exact zero-order hold of (19) for diagonal ``A`` with the right-hand side's
 input ``u = K_pz e_pr + K_dz e_pr' + K_fz e_fr`` held over one period ``h``:
 ``z_{k+1} = exp(A h) z_k + phi(A, h) u_k`` with ``phi = (exp(A h) - 1) / A`` (``= h`` where
-``A = 0``).
+``A = 0``). Since ``a - b A = 1`` exactly, the update is ``z_{k+1} = z_k + b z'_k`` with
+``z'_k = A z_k + u_k`` the ``z_dot`` output (19) at the step: the update reuses that output,
+which the torque law has evaluated already in the same step (one evaluation of the inputs per
+step instead of two).
 """
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -112,6 +116,10 @@ class DynamicCompensator(LeafSystem):
         self._F1 = np.asarray(config.F1, float)
         self._F2 = np.asarray(config.F2, float)
         self._a, self._b = zoh_coefficients(self._A, config.period)
+        # Eq. (23) rearranged for the per-step products (same values up to rounding).
+        self._inv_F2 = 1.0 / self._F2
+        self._A_F1 = self._A * self._F1
+        self._A_minus_F1 = self._A - self._F1
 
         self._e_pr = self.DeclareVectorInputPort("e_pr", 6)
         self._e_pr_dot = self.DeclareVectorInputPort("e_pr_dot", 6)
@@ -133,17 +141,20 @@ class DynamicCompensator(LeafSystem):
                                  self._A, self._F1, self._F2)
 
     def _input(self, context) -> np.ndarray:
-        K_pz, K_dz, K_fz = self.gains(context)
-        return (K_pz * self._e_pr.Eval(context) + K_dz * self._e_pr_dot.Eval(context)
-                + K_fz * self._e_fr.Eval(context))
+        """``u = K_pz e_pr + K_dz e_pr' + K_fz e_fr`` with the gains (23) of the inputs'
+        target model, as ``F2^-1 ((K_d/M_d + A F1) e + (D_d/M_d - F1 + A) e' + K_f/M_d e_f)``."""
+        inv_Md = 1.0 / self._Md.Eval(context)
+        return self._inv_F2 * (
+            (self._Kd.Eval(context) * inv_Md + self._A_F1) * self._e_pr.Eval(context)
+            + (self._Dd.Eval(context) * inv_Md + self._A_minus_F1) * self._e_pr_dot.Eval(context)
+            + (self._Kf.Eval(context) * inv_Md) * self._e_fr.Eval(context))
 
     def _update(self, context, discrete_state):
-        z = context.get_discrete_state(self._z_index).get_value()
-        u = self._input(context)
-        if not np.all(np.isfinite(u)):
+        z_dot = self._z_dot_port.Eval(context)  # A z + u, eq. (19)
+        if not math.isfinite(float(z_dot.sum())):
             return  # hold z: one invalid sample must not poison the state forever
-        discrete_state.get_mutable_vector(self._z_index).SetFromVector(
-            self._a * z + self._b * u)
+        z = context.get_discrete_state(self._z_index).get_value()
+        discrete_state.get_mutable_vector(self._z_index).SetFromVector(z + self._b * z_dot)
 
     def _calc_z_dot(self, context, output: BasicVector):
         z = context.get_discrete_state(self._z_index).get_value()
