@@ -14,6 +14,7 @@ CONTACT_ON = 0.5     # N
 CONTACT_OFF = 0.05   # N
 SETTLE_BAND_FRACTION = 0.05   # settling band: 5 % of |F_d| ...
 SETTLE_BAND_MIN = 0.5         # ... but at least 0.5 N
+SETTLE_HOLD = 0.2             # s, the final stay inside the band must last this long
 STEADY_WINDOW = 0.5           # s, the last part of the run used for steady-state error
 
 
@@ -50,13 +51,17 @@ def rms(values: np.ndarray) -> float:
     return float(np.sqrt(np.mean(squares)))
 
 
-def settling_time(t: np.ndarray, error: np.ndarray, band: float, start_index: int) -> float:
-    """Time from ``t[start_index]`` until |error| stays within ``band`` (NaN if never)."""
+def settling_time(t: np.ndarray, error: np.ndarray, band: float, start_index: int,
+                  min_hold: float = SETTLE_HOLD) -> float:
+    """Time from ``t[start_index]`` until |error| stays within ``band`` to the end of the log.
+
+    NaN if it never does, or if the final stay inside the band is shorter than ``min_hold``
+    (s): a signal that merely crosses into the band at the end of the log has not settled."""
     outside = np.flatnonzero(np.abs(error[start_index:]) > band)
     if outside.size == 0:
         return 0.0
     last = start_index + int(outside[-1])
-    if last >= len(t) - 1:
+    if last >= len(t) - 1 or t[-1] - t[last + 1] < min_hold:
         return float("nan")
     return float(t[last + 1] - t[start_index])
 

@@ -88,12 +88,14 @@ def run_one(task: dict, out_root: str, seed: int) -> dict:
         if _progress_queue is not None:
             _progress_queue.put((name, t))
 
+    cpu_start = time.process_time()
     config = load_run_config(task["scenario"], controller=task["controller"], seed=seed,
                              duration=task["duration"])
     _, run = run_simulation(config, Path(out_root) / "runs" / name, progress=progress)
     return {"name": name, "scenario": task["scenario"], "controller": task["controller"],
             "status": run["status"], "error": run["error"],
             "simulated_time": run["simulated_time"], "wall_time": run["wall_time"],
+            "cpu_time": time.process_time() - cpu_start,
             "metrics": _json_safe(run["metrics"])}
 
 
@@ -408,7 +410,10 @@ def write_report(out: Path, settings: dict, summaries: dict, findings: list[dict
               f"({settings['completed']} completed) in {settings['wall_time']:.0f} s wall with "
               f"{settings['jobs']} job(s); case1/case2 {settings['case_duration']:g} s, incline "
               f"{settings['incline_duration']:g} s simulated (duration scale "
-              f"{settings['duration_scale']:g}), seed {settings['seed']}.", ""]
+              f"{settings['duration_scale']:g}), seed {settings['seed']}. The runs took "
+              f"{settings['cpu_time']:.0f} s of CPU time in all (wall time grows when other "
+              "processes share the cores; on an idle machine with N jobs expect about "
+              "CPU time / N plus start-up).", ""]
     failed = [s for s in summaries.values() if s["status"] != "completed"]
     for s in failed:
         lines.append(f"- **{s['name']} failed**: {s['error']}")
@@ -506,6 +511,7 @@ def reproduce(out: Path, duration_scale: float = 1.0, jobs: int = 2, seed: int =
                 "seed": seed, "case_duration": CASE_DURATION * duration_scale,
                 "incline_duration": INCLINE_DURATION * duration_scale, "runs": len(tasks),
                 "completed": sum(s["status"] == "completed" for s in summaries_list),
+                "cpu_time": sum(s["cpu_time"] for s in summaries_list),
                 "wall_time": time.perf_counter() - start}
     tables = {case: {c: {key: _m(summaries, case, c, key) for key, *_ in TABLE_COLUMNS}
                      for c in CASE_CONTROLLERS} for case in CASES}
