@@ -312,19 +312,26 @@ class TargetModelScheduler(LeafSystem):
 
     # -- event ---------------------------------------------------------------------------------
     def _update(self, context, discrete_state):
-        sigma, latched = context.get_discrete_state(self._state_index).get_value()
-        latched = latched > 0.5
-        contact = float(self._contact_port.Eval(context)[0]) > 0.5
+        """Latch rule and sigma step. ``in_contact`` is read only where the rule needs it, and
+        nothing is written when the state does not change (``discrete_state`` starts as a copy
+        of the current state), e.g. once the transition has completed."""
+        state = context.get_discrete_state(self._state_index).get_value()
+        sigma, was_latched = float(state[0]), bool(state[1] > 0.5)
+        config = self._config
+        latched = was_latched
         if not latched:
             Ke = float(self._Ke_port.Eval(context)[self._axis])
             # NaN compares False: an invalid estimate never latches.
-            latched = Ke >= self._config.Ke_switch and (contact or
-                                                         not self._config.require_in_contact)
-        elif self._config.release_on_contact_loss and not contact:
+            latched = Ke >= config.Ke_switch and (
+                not config.require_in_contact
+                or float(self._contact_port.Eval(context)[0]) > 0.5)
+        elif config.release_on_contact_loss and not (
+                float(self._contact_port.Eval(context)[0]) > 0.5):
             latched = False
-        sigma = min(max(sigma + self._sigma_rate(sigma, latched) * self._period, 0.0), 1.0)
-        discrete_state.get_mutable_vector(self._state_index).SetFromVector(
-            [sigma, 1.0 if latched else 0.0])
+        new_sigma = min(max(sigma + self._sigma_rate(sigma, latched) * self._period, 0.0), 1.0)
+        if new_sigma != sigma or latched != was_latched:
+            discrete_state.get_mutable_vector(self._state_index).SetFromVector(
+                np.array([new_sigma, 1.0 if latched else 0.0]))
 
     # -- outputs -------------------------------------------------------------------------------
     def _sigma(self, context) -> float:
