@@ -188,6 +188,10 @@ def theorem2_certificate(t: np.ndarray, V: np.ndarray, lambda_min_Ks: float, k_r
 
     ``not_applicable`` maps a reason to a boolean mask per sample; a step k -> k+1 is tested
     only if neither end is masked. Margin (W): ``min (bound - V')`` over tested steps.
+    For information (not part of the verdict) the steps excluded only by ``boundary_layer``
+    are counted, and how many of them still satisfy the exponential part
+    ``V' <= -(2 lambda_min(K_s)/k_r'') V`` (inside the layer the robust term is a linear
+    damping ``d W s / phi`` instead of the ``eps`` term).
     """
     t = np.asarray(t, float)
     V = np.asarray(V, float)
@@ -210,6 +214,17 @@ def theorem2_certificate(t: np.ndarray, V: np.ndarray, lambda_min_Ks: float, k_r
         bound = theorem2_bound_rate(0.5 * (V[:-1] + V[1:]), lambda_min_Ks, k_r2, epsilon)
         excess = V_dot - bound
     tested = np.flatnonzero(step_ok)
+    if "boundary_layer" in masks:  # informative only: inside the layer (eps term dropped)
+        others = np.zeros(n, bool)
+        for reason, mask in masks.items():
+            if reason != "boundary_layer":
+                others |= mask
+        inside = np.flatnonzero(~(others[:-1] | others[1:]) & ~step_ok)
+        exponential = V_dot[inside] + (2.0 * lambda_min_Ks / k_r2) * 0.5 * (
+            V[:-1] + V[1:])[inside]
+        counts["boundary_layer_steps"] = int(inside.size)
+        counts["boundary_layer_steps_decaying"] = int(np.count_nonzero(
+            exponential <= tolerance))
     counts.update({"steps_tested": int(tested.size),
                    "steps_violating": int(np.count_nonzero(excess[tested] > tolerance))})
     details = {"k_r2": k_r2, "lambda_min_Ks": lambda_min_Ks, "epsilon": epsilon,
@@ -610,9 +625,9 @@ def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = 
         transient = np.zeros(len(t), bool)
         for k in change:
             transient |= (t >= t[k]) & (t < t[k] + tol.contact_transient)
-        reasons = {"boundary_layer": s_norm < float(mr["boundary_layer"]),
-                   "torque_saturation": tau_sat, "rate_saturation": rate_sat,
-                   "contact_transient": transient}
+        reasons = {"torque_saturation": tau_sat, "rate_saturation": rate_sat,
+                   "contact_transient": transient,
+                   "boundary_layer": s_norm < float(mr["boundary_layer"])}
         eps = float(mr["epsilon"]) * float(np.min(mr["robust_axis_scale"]))
         results["theorem2"] = theorem2_certificate(
             t, V, float(np.min(mr["K_s"])), k_r2, eps, reasons, tol.theorem2)
@@ -708,6 +723,9 @@ def _plot(path: Path, t, log, run, kinematics, certificate) -> None:
     axes[2].set_title(f"Remark 6 passivity: {results['passivity']['status']}, "
                       f"energy balance: {results['energy_balance']['status']}")
     axes[3].plot(t, np.asarray(log["Ke_hat"], float), label=["Ke x", "Ke y", "Ke z"])
+    K_true = results["theorem1"].get("K_true")
+    if K_true is not None:
+        axes[3].axhline(K_true, color="k", ls="--", label="K_e (probe)")
     axes[3].set_title(f"Theorem 1 (estimator): {results['theorem1']['status']}")
     axes[3].set_xlabel("t (s)")
     for name, ax in zip(("theorem2", "reaching", "passivity", "theorem1"), axes, strict=True):
