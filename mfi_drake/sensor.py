@@ -142,8 +142,15 @@ def external_wrench_from_weld_reaction(R_WT: np.ndarray, p_WO: np.ndarray,
     p_OC = R_WT @ p_OC_T
     p_OT = R_WT @ p_OT_T
     force = -R_f - weight
-    moment_T = -R_m - np.cross(p_OC, weight) - np.cross(p_OT, force)
+    moment_T = -R_m - _cross(p_OC, weight) - _cross(p_OT, force)
     return np.concatenate([force, moment_T])
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a x b`` of two 3-vectors (np.cross's general machinery costs ~10 us a call)."""
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 class ForceTorqueSensor(LeafSystem):
@@ -154,7 +161,7 @@ class ForceTorqueSensor(LeafSystem):
         name: ForceTorqueSensor
         input_ports:
         - reaction_forces
-        - body_poses
+        - plant_state
         - noise_samples
         - fault_samples
         output_ports:
@@ -166,6 +173,10 @@ class ForceTorqueSensor(LeafSystem):
     read NaN for a dropped sample (the low-pass state holds through it). Discrete state:
     the filtered wrench (6), sampled flag, dropped flag; the fault counters (samples,
     dropouts, spikes, tare samples) and the tare sum (6).
+
+    ``plant_state`` is the plant's full state (positions then velocities); the tool pose
+    comes from it through one scratch plant context (a cache, not state: converting the
+    plant's ``body_poses`` vector to Python for one entry cost more than the kinematics).
     """
 
     def __init__(self, plant: MultibodyPlant, config: SensorConfig):
@@ -186,8 +197,12 @@ class ForceTorqueSensor(LeafSystem):
             self._alpha = 1.0
         self._reaction_port = self.DeclareAbstractInputPort(
             "reaction_forces", AbstractValue.Make([SpatialForce()]))
-        self._poses_port = self.DeclareAbstractInputPort(
-            "body_poses", AbstractValue.Make([RigidTransform()]))
+        self._plant = plant
+        self._tool_body = tool
+        self._num_positions = plant.num_positions()
+        self._scratch_context = plant.CreateDefaultContext()
+        self._plant_state_port = self.DeclareVectorInputPort(
+            "plant_state", plant.num_multibody_states())
         self._noise_port = self.DeclareVectorInputPort("noise_samples", 6)
         self._fault_port = self.DeclareVectorInputPort("fault_samples", NUM_FAULT_SAMPLES)
         # State: the filtered measured wrench [F; M] (6), whether a sample was taken (1) and
@@ -205,10 +220,16 @@ class ForceTorqueSensor(LeafSystem):
     def true_external_wrench(self, context) -> np.ndarray:
         """The noise-free, bias-free compensated wrench [F; M_T] at the current inputs."""
         reaction = self._reaction_port.Eval(context)[self._joint_index]
-        X_WT = self._poses_port.Eval(context)[self._tool_index]
+        X_WT = self._tool_pose(context)
         return external_wrench_from_weld_reaction(
             X_WT.rotation().matrix(), X_WT.translation(), reaction, self._tool_mass,
             self._p_OC_T, panda.P_TOOL_TIP, self._gravity_W, self._config.gravity_compensation)
+
+    def _tool_pose(self, context) -> RigidTransform:
+        """X_WT from the plant state input (scratch context; positions only)."""
+        q = self._plant_state_port.Eval(context)[:self._num_positions]
+        self._plant.SetPositions(self._scratch_context, q)
+        return self._plant.EvalBodyPoseInWorld(self._scratch_context, self._tool_body)
 
     def _update(self, context, discrete_state) -> None:
         config = self._config

@@ -24,8 +24,6 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydrake.common import RandomDistribution
 from pydrake.common.value import AbstractValue
-from pydrake.math import RigidTransform
-from pydrake.multibody.math import SpatialVelocity
 from pydrake.multibody.plant import (
     AddMultibodyPlant,
     ContactResults,
@@ -86,35 +84,59 @@ class StationConfig:
 
 
 class ToolPointKinematics(LeafSystem):
-    """Position and velocity of the tool point T in world from the plant's body outputs.
+    """Position and velocity of the tool point T in world from the plant's state.
 
-    Inputs ``body_poses``, ``body_spatial_velocities`` (abstract, from the plant); outputs
-    ``tool_position``, ``tool_velocity``, ``tool_angular_velocity`` (3 each).
+    Input ``plant_state`` (the plant's full state, positions then velocities); outputs
+    ``tool_position``, ``tool_velocity``, ``tool_angular_velocity`` (3 each). The tool body's
+    pose and spatial velocity come from one scratch plant context set from the input (a
+    cache keyed on the state, not simulation state): Drake's own kinematics, cheaper than
+    converting the plant's ``body_poses``/``body_spatial_velocities`` vectors to Python lists
+    each step for one entry.
     """
 
     def __init__(self, plant: MultibodyPlant):
         super().__init__()
-        self._tool_index = int(plant.GetBodyByName(panda.TOOL_BODY).index())
-        self._poses = self.DeclareAbstractInputPort(
-            "body_poses", AbstractValue.Make([RigidTransform()]))
-        self._velocities = self.DeclareAbstractInputPort(
-            "body_spatial_velocities", AbstractValue.Make([SpatialVelocity()]))
+        self._plant = plant
+        self._tool = plant.GetBodyByName(panda.TOOL_BODY)
+        self._scratch_context = plant.CreateDefaultContext()
+        self._memo_key, self._memo = None, None
+        self._state = self.DeclareVectorInputPort("plant_state", plant.num_multibody_states())
         self.DeclareVectorOutputPort("tool_position", 3, self._calc_position)
         self.DeclareVectorOutputPort("tool_velocity", 3, self._calc_velocity)
         self.DeclareVectorOutputPort("tool_angular_velocity", 3, self._calc_angular_velocity)
 
+    def _kinematics(self, context) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(p_WT, v_WT, w_WT) of the tool point at the input state, memoised on it."""
+        x = self._state.Eval(context)
+        key = x.tobytes()
+        if key != self._memo_key:
+            self._memo_key = None
+            plant, scratch = self._plant, self._scratch_context
+            plant.SetPositionsAndVelocities(scratch, x)
+            X_WT = plant.EvalBodyPoseInWorld(scratch, self._tool)
+            V_WT = plant.EvalBodySpatialVelocityInWorld(scratch, self._tool)
+            p_TtipW = X_WT.rotation().matrix() @ panda.P_TOOL_TIP
+            w = V_WT.rotational()
+            self._memo = (X_WT.translation() + p_TtipW,
+                          V_WT.translational() + _cross(w, p_TtipW), w)
+            self._memo_key = key
+        return self._memo
+
     def _calc_position(self, context, output: BasicVector) -> None:
-        X_WT = self._poses.Eval(context)[self._tool_index]
-        output.SetFromVector(X_WT @ panda.P_TOOL_TIP)
+        output.SetFromVector(self._kinematics(context)[0])
 
     def _calc_velocity(self, context, output: BasicVector) -> None:
-        X_WT = self._poses.Eval(context)[self._tool_index]
-        V_WT = self._velocities.Eval(context)[self._tool_index]
-        p_TtipW = X_WT.rotation().matrix() @ panda.P_TOOL_TIP
-        output.SetFromVector(V_WT.translational() + np.cross(V_WT.rotational(), p_TtipW))
+        output.SetFromVector(self._kinematics(context)[1])
 
     def _calc_angular_velocity(self, context, output: BasicVector) -> None:
-        output.SetFromVector(self._velocities.Eval(context)[self._tool_index].rotational())
+        output.SetFromVector(self._kinematics(context)[2])
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a x b`` of two 3-vectors (np.cross's general machinery costs ~10 us a call)."""
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 class ContactForceOnTool(LeafSystem):
@@ -203,7 +225,7 @@ def MakeStation(config: StationConfig) -> Diagram:
         "ft_sensor_noise",
         RandomSource(config.sensor.random_distribution(), 6, config.sensor.period))
     builder.Connect(plant.get_reaction_forces_output_port(), sensor.GetInputPort("reaction_forces"))
-    builder.Connect(plant.get_body_poses_output_port(), sensor.GetInputPort("body_poses"))
+    builder.Connect(plant.get_state_output_port(), sensor.GetInputPort("plant_state"))
     builder.Connect(noise.get_output_port(0), sensor.GetInputPort("noise_samples"))
     faults = builder.AddNamedSystem(
         "ft_sensor_faults",
@@ -211,9 +233,7 @@ def MakeStation(config: StationConfig) -> Diagram:
     builder.Connect(faults.get_output_port(0), sensor.GetInputPort("fault_samples"))
 
     kinematics = builder.AddNamedSystem("tool_kinematics", ToolPointKinematics(plant))
-    builder.Connect(plant.get_body_poses_output_port(), kinematics.GetInputPort("body_poses"))
-    builder.Connect(plant.get_body_spatial_velocities_output_port(),
-                    kinematics.GetInputPort("body_spatial_velocities"))
+    builder.Connect(plant.get_state_output_port(), kinematics.GetInputPort("plant_state"))
 
     truth = builder.AddNamedSystem("contact_truth", ContactForceOnTool(plant))
     builder.Connect(plant.get_contact_results_output_port(),
