@@ -1,0 +1,392 @@
+"""Certificates (mfi_drake/certify.py): each against synthetic signals with known answers,
+then ``mfi-drake certify`` on real short c1 runs (DIGEST sections 4, 6, 8)."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from mfi_drake import certify as C
+from mfi_drake import panda
+from mfi_drake.cli import main
+from mfi_drake.estimation import lyapunov_v_theta, rls_step
+from mfi_drake.target_model import TargetModelConfig, TargetModelScheduler, smoothstep
+
+DT = 0.001
+T = np.arange(0.0, 1.0 + DT / 2, DT)
+LAMBDA_KS, K_R2, EPS = 1.0, 10.0, 0.05
+A = 2.0 * LAMBDA_KS / K_R2                     # exponential rate of (29)
+B = EPS * math.sqrt(2.0 / K_R2)                # sqrt(V) coefficient of (29)
+
+
+def comparison_solution(t, V0, slowdown=1.0):
+    """V(t) of V' = -(A V + B sqrt(V)) / slowdown (the equality case of (29) for slowdown 1):
+    with W = sqrt(V), W' = -(A W + B) / (2 slowdown)."""
+    a, b = A / (2 * slowdown), B / (2 * slowdown)
+    W = (math.sqrt(V0) + b / a) * np.exp(-a * t) - b / a
+    return np.maximum(W, 0.0) ** 2
+
+
+# -- Theorem 2 ---------------------------------------------------------------------------------
+def test_theorem2_decreasing_V_at_the_bound_passes():
+    V = comparison_solution(T, 1.0)
+    result = C.theorem2_certificate(T, V, LAMBDA_KS, K_R2, EPS, tolerance=1e-6)
+    assert result["status"] == "pass"
+    assert result["counts"]["steps_tested"] == len(T) - 1
+    assert result["margin"] > -1e-6          # the equality case: margin ~ 0 (O(dt^2))
+    assert abs(result["margin"]) < 1e-5
+
+
+def test_theorem2_too_slow_decay_fails_from_the_start():
+    V = comparison_solution(T, 1.0, slowdown=2.0)   # decays at half the guaranteed rate
+    result = C.theorem2_certificate(T, V, LAMBDA_KS, K_R2, EPS)
+    assert result["status"] == "fail"
+    assert result["counts"]["steps_violating"] == len(T) - 1
+    # the worst excess is where V (hence the bound) is largest: the first step
+    assert result["worst_time"] == pytest.approx(0.0)
+    # excess at t = 0: V' - bound = (A + B)/2 (V0 = 1, slowdown 2)
+    assert result["margin"] == pytest.approx(-(A + B) / 2, rel=1e-2)
+
+
+def _decay_with_bump(start=0.6, width=0.02, height=0.05):
+    V = np.exp(-5.0 * A * T)        # well inside the bound
+    bump = np.array([smoothstep((t - start) / width) for t in T])
+    return V + height * bump
+
+
+def test_theorem2_growth_fails_at_the_right_time():
+    V = _decay_with_bump()
+    result = C.theorem2_certificate(T, V, LAMBDA_KS, K_R2, EPS)
+    assert result["status"] == "fail"
+    assert 0.6 <= result["worst_time"] <= 0.62
+    assert result["worst_time"] == pytest.approx(0.61, abs=0.002)   # steepest rise
+    assert result["counts"]["steps_violating"] <= 21
+
+
+def test_theorem2_masks_report_not_applicable_samples():
+    V = _decay_with_bump()
+    V[100] = np.nan
+    saturated = (T >= 0.595) & (T <= 0.625)
+    result = C.theorem2_certificate(T, V, LAMBDA_KS, K_R2, EPS,
+                                    {"torque_saturation": saturated})
+    assert result["status"] == "pass"
+    assert result["counts"]["not_applicable"]["torque_saturation"] == int(saturated.sum())
+    assert result["counts"]["not_applicable"]["non_finite"] == 1
+    # every step touching a masked sample is out: 2 around the NaN, 31 + 1 around the window
+    assert result["counts"]["steps_tested"] == len(T) - 1 - 2 - (int(saturated.sum()) + 1)
+
+
+def test_theorem2_all_masked_is_a_vacuous_pass():
+    V = _decay_with_bump()
+    result = C.theorem2_certificate(T, V, LAMBDA_KS, K_R2, EPS,
+                                    {"boundary_layer": np.ones(len(T), bool)})
+    assert result["status"] == "pass" and result["vacuous"]
+    assert result["counts"]["steps_tested"] == 0
+    assert result["counts"]["boundary_layer_steps"] == len(T) - 1
+
+
+def test_operational_space_kinematics_order_and_inertia():
+    """x' = J_v q' matches the tool point's finite-difference velocity (rows [v; w] as s), and
+    M_O is symmetric positive definite with the translational block of a few kg."""
+    from pydrake.multibody.tree import JacobianWrtVariable  # noqa: F401 (pydrake loaded)
+
+    plant = panda.MakeControllerPlant("G")
+    context = plant.CreateDefaultContext()
+    frame = plant.GetFrameByName(panda.TOOL_TIP_FRAME)
+    v = np.array([0.1, -0.2, 0.15, 0.1, -0.3, 0.2, 0.4])
+    q = np.array([panda.Q_HOME + v * t for t in (0.0, 1e-6)])
+    M_O, x_dot = C.operational_space_kinematics(q, np.array([v, v]), plant)
+    positions = []
+    for qi in q:
+        plant.SetPositions(context, qi)
+        positions.append(frame.CalcPoseInWorld(context).translation())
+    np.testing.assert_allclose(x_dot[0], (positions[1] - positions[0]) / 1e-6, rtol=1e-4,
+                               atol=1e-8)
+    np.testing.assert_allclose(M_O[0], M_O[0].T, atol=1e-9)
+    eig = np.linalg.eigvalsh(M_O[0])
+    assert eig[0] > 0
+    trans = np.linalg.eigvalsh(M_O[0][:3, :3])
+    assert 0.5 < trans[0] and trans[-1] < 50.0   # kg
+
+
+def test_lyapunov_v():
+    s = np.array([[1.0, 0, 0, 0, 0, 2.0]])
+    M = np.diag([2.0, 1, 1, 1, 1, 3.0])[None]
+    assert C.lyapunov_v(s, M)[0] == pytest.approx(0.5 * (2.0 + 12.0))
+
+
+# -- Theorem 1 ---------------------------------------------------------------------------------
+def _rls_run(noise=0.05, seed=0, n=2000):
+    """The discrete RLS (13) on exact Kelvin-Voigt data plus noise; returns the logged-style
+    estimate (before each update), Gamma, data and residual of the true model."""
+    rng = np.random.default_rng(seed)
+    theta_true = np.array([3.0, 0.05, 0.5])             # [K L, D L, b] with L = 1 mm
+    t = np.arange(n) * DT
+    deflection = -(2.0 + 1.0 * np.sin(2 * np.pi * 1.5 * t))            # mm
+    velocity = -(2 * np.pi * 1.5) * np.cos(2 * np.pi * 1.5 * t)        # mm/s
+    phi = np.column_stack([deflection, velocity, np.ones(n)])
+    F_e = phi @ theta_true + noise * rng.standard_normal(n)
+    theta, Gamma = np.array([0.0, 0.001, 0.0]), np.diag([1000.0, 1000.0, 1000.0])
+    V, thetas = np.zeros(n), np.zeros((n, 3))
+    for k in range(n):
+        thetas[k] = theta
+        V[k] = lyapunov_v_theta(theta, Gamma, theta_true)
+        theta, Gamma, _ = rls_step(theta, Gamma, phi[k], F_e[k], 0.9996, 0.9996, 1e4)
+    w = F_e - phi @ theta_true
+    return t, V, thetas, w
+
+
+def test_theorem1_rls_stays_within_its_least_squares_bound():
+    t, V, thetas, w = _rls_run()
+    onset = np.zeros(len(t), bool)
+    onset[0] = True
+    updated = np.ones(len(t), bool)
+    bound = C.rls_residual_bound(V, w, onset, updated, np.zeros(len(t), bool), 0.9996, 0.9996)
+    result = C.theorem1_certificate(t, V, bound, np.ones(len(t)), tolerance=1e-9)
+    assert result["status"] == "pass"
+    assert result["margin"] >= 0.0
+    assert abs(thetas[-1, 0] / 3.0 - 1.0) < 0.05       # and the estimate converges
+    # without noise the bound is V_theta(0) mu1^k: V_theta decays at least that fast
+    t, V, _, w = _rls_run(noise=0.0)
+    bound = C.rls_residual_bound(V, w, onset, updated, np.zeros(len(t), bool), 0.9996, 0.9996)
+    np.testing.assert_allclose(bound, V[0] * 0.9996 ** np.arange(len(t)), rtol=1e-9)
+    assert np.all(V <= bound * (1 + 1e-9))
+
+
+def test_theorem1_growing_V_theta_fails_at_the_right_time():
+    t, V, _, w = _rls_run()
+    onset = np.zeros(len(t), bool)
+    onset[0] = True
+    bound = C.rls_residual_bound(V, w, onset, np.ones(len(t), bool),
+                                 np.zeros(len(t), bool), 0.9996, 0.9996)
+    # an estimate driven away from the truth around t = 1.2 s (what no RLS fit can do)
+    k = int(round(1.2 / DT))
+    grown = V + 3.0 * bound[k] * np.exp(-((t - 1.2) / 0.02) ** 2)
+    result = C.theorem1_certificate(t, grown, bound, np.ones(len(t)))
+    assert result["status"] == "fail"
+    assert result["worst_time"] == pytest.approx(1.2, abs=0.01)
+    assert result["counts"]["samples_above_bound"] > 0
+
+
+def test_theorem1_non_finite_fails_and_no_contact_is_not_applicable():
+    t = T
+    V = np.ones(len(t))
+    B = 2 * np.ones(len(t))
+    V[500] = np.nan
+    assert C.theorem1_certificate(t, V, B, np.ones(len(t)))["worst_time"] == pytest.approx(0.5)
+    assert C.theorem1_certificate(t, V, B, np.ones(len(t)))["status"] == "fail"
+    assert C.theorem1_certificate(t, V, B, np.zeros(len(t)))["status"] == "not_applicable"
+
+
+# -- Remark 6 ----------------------------------------------------------------------------------
+def _schedule(config: TargetModelConfig, start=0.3):
+    """The scheduler's matrices along its own engage transition starting at ``start``."""
+    scheduler = TargetModelScheduler(config)
+    sigma = np.clip((T - start) / scheduler.engage_duration, 0.0, 1.0)
+    Md, Dd, Kd, _ = (np.array(m) for m in zip(*(scheduler.matrices(s) for s in sigma),
+                                              strict=True))
+    return scheduler, Md, Dd, Kd
+
+
+def test_passivity_of_the_paper_schedule():
+    scheduler, Md, Dd, Kd = _schedule(TargetModelConfig())
+    result = C.passivity_certificate(T, Md, Dd, Kd)
+    assert scheduler.engage_is_passive
+    assert result["status"] == "pass"
+    assert result["stiffness_increase_time"] is None
+    assert result["counts"]["steps_violating_stiffness"] == 0
+
+
+def test_passivity_catches_a_stiffness_increase_at_its_time():
+    config = TargetModelConfig(Kd_contact=[300.0, 300.0, 600.0, 0.5, 0.5, 0.5], T_switch=0.2,
+                               Kd_rate_max=[1e6] * 6)
+    scheduler, Md, Dd, Kd = _schedule(config, start=0.5)
+    result = C.passivity_certificate(T, Md, Dd, Kd)
+    assert not scheduler.engage_is_passive
+    assert result["status"] == "fail"
+    assert result["worst_axis"] == 2
+    # steepest rise of the smoothstep: the middle of the transition, 1.5 * 300 / 0.2 N/m/s
+    assert result["stiffness_increase_time"] == pytest.approx(0.6, abs=0.002)
+    assert result["stiffness_margin"] == pytest.approx(-1.5 * 300 / 0.2, rel=1e-3)
+
+
+def test_passivity_catches_an_inertia_increase_faster_than_2_Dd():
+    Md = np.ones((len(T), 6))
+    Md[:, 0] = 1.0 + 50.0 * np.clip(T - 0.4, 0.0, 0.1)       # M_d' = 50 kg/s for 0.1 s
+    Dd = 10.0 * np.ones((len(T), 6))
+    Kd = 300.0 * np.ones((len(T), 6))
+    result = C.passivity_certificate(T, Md, Dd, Kd)
+    assert result["status"] == "fail"
+    assert result["damping_margin"] == pytest.approx(2 * 10.0 - 50.0, rel=1e-6)
+    assert 0.4 <= result["worst_time"] < 0.5
+
+
+def test_passivity_without_a_target_model_is_not_applicable():
+    nan = np.full((len(T), 6), np.nan)
+    assert C.passivity_certificate(T, nan, nan, nan)["status"] == "not_applicable"
+
+
+def _target_model_response(Kd_of_t, Dd=8.0, Md=1.0, Kf=-0.5, substeps=20):
+    """Integrates M e'' + D e' + K(t) e = -K_f e_f on three axes (e_f a sine), sampled at 1 ms."""
+    h = DT / substeps
+    e, ed = np.array([0.01, -0.005, 0.002]), np.zeros(3)
+    E, ED, EF, KD = [], [], [], []
+    for t in T:
+        ef = np.array([1.0, 0.5, -1.0]) * math.sin(2 * math.pi * 2 * t)
+        E.append(e.copy())
+        ED.append(ed.copy())
+        EF.append(ef)
+        KD.append(Kd_of_t(t))
+        for j in range(substeps):
+            tj = t + j * h
+            ef_j = np.array([1.0, 0.5, -1.0]) * math.sin(2 * math.pi * 2 * tj)
+            acc = (-Kf * ef_j - Dd * ed - Kd_of_t(tj) * e) / Md
+            ed = ed + h * acc
+            e = e + h * ed
+    n = len(T)
+    ones = np.ones((n, 3))
+    return (np.array(E), np.array(ED), Md * ones, np.array(KD)[:, None] * ones, Kf * ones,
+            np.array(EF))
+
+
+def test_energy_balance_of_a_passive_target_model():
+    e, ed, Md, Kd, Kf, ef = _target_model_response(lambda t: 300.0)
+    result = C.energy_balance_certificate(T, e, ed, Md, Kd, Kf, ef, tolerance=1e-4)
+    assert result["status"] == "pass"
+    # the storage lost to damping: E(1 s) = -int 2 D_d e'^2 / 2 dt < 0
+    dissipated = -np.sum(8.0 * np.sum(ed**2, 1)) * DT
+    assert result["excess_final"] == pytest.approx(dissipated, rel=0.05)
+
+
+def test_energy_balance_catches_a_stiffness_increase():
+    def Kd(t):
+        return 300.0 + 3000.0 * smoothstep((t - 0.5) / 0.05)
+
+    e, ed, Md, Kd_arr, Kf, ef = _target_model_response(Kd, Dd=0.5)
+    result = C.energy_balance_certificate(T, e, ed, Md, Kd_arr, Kf, ef, tolerance=1e-5)
+    assert result["status"] == "fail"
+    assert 0.5 <= result["worst_time"] <= 0.6
+
+
+def test_energy_balance_skips_storage_resets():
+    e, ed, Md, Kd, Kf, ef = _target_model_response(lambda t: 300.0)
+    e = e.copy()
+    e[600:] += 0.05                             # a re-anchoring jump between 599 and 600
+    jumps = np.zeros(len(T) - 1, bool)
+    jumps[599] = True
+    assert C.energy_balance_certificate(T, e, ed, Md, Kd, Kf, ef)["status"] == "fail"
+    result = C.energy_balance_certificate(T, e, ed, Md, Kd, Kf, ef, jumps=jumps,
+                                          tolerance=1e-3)
+    assert result["counts"]["not_applicable"]["storage_reset"] == 1
+
+
+def test_reference_resets_and_piecewise_derivative():
+    resets = C.reference_resets(T, 0.005)
+    assert np.count_nonzero(resets) == 200 and resets[0] and resets[5] and not resets[4]
+    jumps = np.concatenate([[0.0], np.cumsum(0.01 * resets)])      # across each reset step
+    y = (0.2 * T + jumps)[:, None]
+    dy = C.piecewise_derivative(T, y, resets)
+    assert np.isnan(dy[0, 0])         # a reset at the first step: no one-sided difference
+    np.testing.assert_allclose(dy[1:], 0.2, rtol=1e-6)
+    assert np.max(np.abs(np.gradient(y[:, 0], T) - 0.2)) > 1.0     # a plain difference fails
+
+
+# -- reaching ----------------------------------------------------------------------------------
+def test_reaching_time_of_an_exponential():
+    s_norm = np.exp(-T / 0.1)
+    result = C.reaching_certificate(T, s_norm, 0.05)
+    assert result["status"] == "pass"
+    assert result["reach_time"] == pytest.approx(0.1 * math.log(20.0), abs=DT)
+    assert result["margin"] > 0
+
+
+def test_reaching_fails_when_s_never_settles():
+    s_norm = 0.2 + 0.1 * np.sin(20 * T)
+    result = C.reaching_certificate(T, s_norm, 0.05)
+    assert result["status"] == "fail" and result["margin"] < 0
+    late = np.where(T > 0.95, 0.01, 1.0)       # settles, but only 50 ms before the end
+    assert C.reaching_certificate(T, late, 0.05, dwell=0.1)["status"] == "fail"
+    assert C.reaching_certificate(T, late, 0.05, dwell=0.02)["status"] == "pass"
+
+
+# -- real runs through the CLI -----------------------------------------------------------------
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """Two 1.5 s case1 c1 runs (contact at ~0.84 s): with the exact model, and with a fast
+    stiffness increase at the switch (K_d,z 300 -> 600 N/m in 0.1 s, rate limits off)."""
+    root = tmp_path_factory.mktemp("certify")
+    exact, fast = root / "c1_exact", root / "c1_stiffening"
+    assert main(["simulate", "--scenario", "case1", "--controller", "c1", "--duration", "1.5",
+                 "--out", str(exact), "--set", "model_reaching.controller_model=G"]) == 0
+    assert main(["simulate", "--scenario", "case1", "--controller", "c1", "--duration", "1.5",
+                 "--out", str(fast),
+                 "--set", "target_model.Kd_contact=[300, 300, 600, 0.5, 0.5, 0.5]",
+                 "--set", "target_model.T_switch=0.1",
+                 "--set", "target_model.Kd_rate_max=[1e6, 1e6, 1e6, 1e6, 1e6, 1e6]"]) == 0
+    return exact, fast
+
+
+def test_certify_passes_on_a_c1_run(runs, capsys):
+    exact, _ = runs
+    assert main(["certify", str(exact)]) == 0
+    certificate = json.loads((exact / "certificate.json").read_text())
+    assert (exact / "certificate.png").stat().st_size > 10_000
+    assert certificate["holds"] and certificate["failed"] == []
+    results = certificate["certificates"]
+    assert set(results) == set(C.CERTIFICATES)
+    # Theorem 1 from the replayed estimator, which reproduces the logged K^_e
+    assert results["theorem1"]["status"] == "pass"
+    assert results["theorem1"]["max_Ke_mismatch"] < 1e-3
+    assert results["theorem1"]["counts"]["rls_steps"] > 500
+    # Theorem 2: every sample accounted for, tested or not applicable with a reason
+    t2 = results["theorem2"]
+    assert sum(t2["counts"]["not_applicable"].values()) <= t2["counts"]["samples"]
+    assert t2["controller_model"] == "G"
+    assert results["passivity"]["status"] == "pass"
+    assert results["energy_balance"]["status"] == "pass"
+    assert results["energy_balance"]["excess_final"] < 0.0     # the target model dissipates
+    assert "holds" in capsys.readouterr().out
+
+
+def test_certify_catches_the_non_passive_schedule(runs, tmp_path):
+    _, fast = runs
+    out = tmp_path / "cert.json"
+    assert main(["certify", str(fast), "--out", str(out)]) == 1
+    certificate = json.loads(out.read_text())
+    assert out.with_suffix(".png").exists()
+    assert "passivity" in certificate["failed"]
+    passivity = certificate["certificates"]["passivity"]
+    assert passivity["worst_axis"] == 2
+    # the steepest stiffening is mid-transition (0.1 s), after the switch latched in contact
+    run = json.loads((fast / "run.json").read_text())
+    first_contact = run["metrics"]["first_contact_time"]
+    assert first_contact < passivity["stiffness_increase_time"] < first_contact + 0.3
+    assert passivity["stiffness_margin"] == pytest.approx(-1.5 * 300 / 0.1, rel=0.02)
+
+
+def test_certify_tolerance_option_changes_the_verdict(runs, tmp_path):
+    exact, _ = runs
+    out = tmp_path / "strict.json"
+    assert main(["certify", str(exact), "--out", str(out), "--tolerance", "s_reach=1e-6"]) == 1
+    certificate = json.loads(out.read_text())
+    assert certificate["failed"] == ["reaching"]
+    assert certificate["tolerances"]["s_reach"] == 1e-6
+
+
+def test_certify_bad_input_exits_2(tmp_path, capsys):
+    assert main(["certify", str(tmp_path / "missing")]) == 2
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "run.npz").write_bytes(b"not a zip file")
+    (broken / "run.json").write_text("{}")
+    assert main(["certify", str(broken)]) == 2
+    partial = tmp_path / "partial"
+    partial.mkdir()
+    np.savez(partial / "run.npz", t=np.arange(3.0))
+    (partial / "run.json").write_text(json.dumps({"config": {}, "environment": {}}))
+    assert main(["certify", str(partial)]) == 2
+    err = capsys.readouterr().err
+    assert "RUN_DIR" in err and "no array" in err
+    assert main(["certify", str(partial), "--tolerance", "energy=-1"]) == 2
+    assert main(["certify", str(partial), "--tolerance", "bogus=1"]) == 2
