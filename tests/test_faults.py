@@ -255,8 +255,10 @@ def test_c1_on_a_surface_ten_times_stiffer_than_case2(tmp_path):
 @pytest.mark.slow
 def test_c1_when_the_surface_steps_away_and_comes_back():
     leave, back, ramp = 1.2, 1.6, 0.1
+    # The returning surface (0.2 m/s) knocks the tool off (a bounce of ~30 mm); the arm
+    # comes back and re-contacts ~0.45 s later: give it until 2.6 s to settle.
     config = faults.stepping_surface(leave=leave, back=back, depth=0.02, ramp=ramp,
-                                     duration=2.2)
+                                     duration=2.6)
     log, report = run(config)
     assert_safe(log, report)
     mask = contact_mask(normal_force(log, config))
@@ -264,7 +266,8 @@ def test_c1_when_the_surface_steps_away_and_comes_back():
     assert mask[(t > 1.0) & (t < leave)].all()                  # in contact before
     assert not mask[(t > leave + ramp + 0.1) & (t < back)].any()  # lost while away
     assert report["metrics"]["contact_losses"] >= 1
-    assert_settled_in_contact(log, config, force_tolerance=2.0)  # made again and settled
+    assert mask[t > back + ramp].any()                          # made again
+    assert_settled_in_contact(log, config, force_tolerance=2.0)  # and settled
 
 
 @pytest.mark.slow
