@@ -46,13 +46,18 @@ Contact is declared when the force norm exceeds ``contact_force_on`` for
 of them. By then the surface is already penetrated (up to ``contact_force_on / K_e``, 0.33 mm
 for 1 N on 3000 N/m, less when the approach is fast), and with the paper's two parameters this
 latch error is a constant force offset that the least-squares fit folds into ``K^_e``: on the
-synthetic test signal (latch 0.1 mm inside, 2 +- 1 mm deflection) ``K^_e`` settles 4.4 % high;
-held at a constant force ``F`` the bias is about ``contact_force_on / F``. The physically
-consistent fix is to let the RLS identify ``x_e`` itself: eq. (8) is linear in
+synthetic test signal (latch 0.1 mm inside, 2 +- 1 mm deflection) ``K^_e`` settles 4.5 % high;
+held at a constant force ``F`` the bias is about ``contact_force_on / F``. On a nonlinear
+contact the offset is larger still: the Kelvin-Voigt line (8) that fits the force over a range
+is the *tangent* of the force law there, whose rest position is not the surface (the station's
+hydroelastic tip, ``F ~ delta^2``, has its tangent at ``delta_0`` crossing zero at
+``delta_0 / 2``: 2 mm inside the surface on case1 at 1-9 N, 0.75 mm on case2 at 5-17 N). The
+physically consistent fix is to let the RLS identify ``x_e`` itself: eq. (8) is linear in
 ``[K_e, D_e, b]`` with ``b = K_e (x_latch - x_e)``, so each axis carries a third parameter ``b``
 (N) with regressor 1::
 
-    F_e = K_e (x - x_latch) + D_e x' + b,   phi = [x - x_latch, x', 1],   theta = [K_e, D_e, b]
+    F_e = K_e (x - x_latch) + D_e x' + b,   phi = [(x - x_latch) / L, x' / L, 1],
+    theta = [K_e L, D_e L, b]                                            (10)-(11), normalised
 
 and ``x^_e = x_latch - b^ / K^_e`` is output, so ``K^_e (x - x^_e) + D^_e x' = phi^T theta^``
 exactly (the MPC's constraint (15) sees the fitted model). At the latch ``b`` starts from the
@@ -60,14 +65,52 @@ latch-window means, ``b0 = F_e - D^_e x' - K^_e (x - x_latch)``, with variance
 ``Gamma0_offset``. ``Gamma0_offset = 0`` gives back the paper's two-parameter law exactly (the
 third row and column of ``Gamma`` stay 0, ``b = 0``, ``x^_e = x_latch``).
 
-The price is excitation: ``b`` separates from ``K_e`` only through *variations* of the
-deflection (Remark 5's argument, which the paper makes for ``D_e``, applies to ``x_e`` too). At
-constant deflection the split between ``K_e`` and ``b`` is set by the priors (``K^_e`` settles
-at about two thirds of the true stiffness when a 2 mm deflection is held, and rises within tens
-of ms of contact, as with the paper's latch); with a 1 mm, 1.5 Hz variation the prior ``K_e = 0`` of
-``Gamma(0)`` is forgotten at ``mu1^k`` and ``K^_e`` approaches the true value from below
-(test signal: -20 % at 3 s, -6 % at 7 s, -1.3 % at 11 s, while the two-parameter law is within
-5 % from 3 s on but stays 4.4 % high). ``D^_e`` converges within 10 % in about 5 s either way.
+Scaling of the regressor and the priors (eqs. 11-13)
+----------------------------------------------------
+The minimiser of (12) weighs the data ``sum mu1^j phi phi^T`` against the prior information
+``Gamma(0)^-1``; in units of the force noise variance, ``Gamma`` is the covariance of ``theta``.
+Read in SI (regressor in m and m/s, ``length_scale = 1``) the paper's ``Gamma(0) = 1000`` is a prior
+information of 1e-3 m^2 on ``K_e`` around ``Ke_prior = 0``: the information of 1000 samples at a 1
+mm deflection, i.e. a prior standard deviation of ``sqrt(1000) * 0.115 N / m = 3.6 N/m`` on a
+stiffness of thousands of N/m. Once ``b`` is estimated, only the *variation* of the deflection
+informs ``K_e`` (the mean deflection is shared with ``b``): on case2 (18 kN/m) the deflection has a
+standard deviation of 0.11 mm, a data information of about 3e-5 m^2 over the 2.5 s memory against
+the 2.4e-4 m^2 left of the prior after 3.6 s, so ``K^_e`` is pulled to 0 (replayed on the
+closed-loop log: 1.9 kN/m with ``b`` free). The regressor is therefore normalised by a length ``L``
+(``length_scale``, default 1 mm, the order of a contact deflection), so that the three parameters of
+``theta`` are forces (N, N s, N), each with regressor O(1), and ``Gamma(0) = 1000`` is the same weak
+prior for all of them (1e-3 against about 1 per sample of data; standard deviation 3.6 kN/m on
+``K_e``). ``rho_M`` bounds ``lambda_max`` in these coordinates
+(:meth:`RlsEnvironmentEstimator.get_normalised_theta`,
+:meth:`~RlsEnvironmentEstimator.get_covariances`). The law itself is unchanged: (13) is equivariant
+under the reparametrisation (``Gamma -> S Gamma S``, ``phi -> S^-1 phi``) except for the wind-up
+bound, so ``length_scale = 1`` with ``Gamma0_offset = 0`` is the paper's law read in SI.
+``Gamma0_offset`` defaults to the same 1000: the former 1e-3 (prior information 1000, against 2500
+for the whole memory's data) pinned ``b`` at its latch-window start value, which at first contact
+(``K^_e = Ke_prior = 0``) is the whole window force, impact included (-36 N on case2, where the
+fitted tangent's offset is +12 N), and ``K^_e`` absorbed the error (negative on case2, clamped to 0
+at the output; 0.45 kN/m on case1 with ``x^_e`` clipped 5 mm outside).
+
+Closed loop with the ``pd`` baseline (``analysis/estimator_closed_loop.py``, desired depth
+between 3 and 9 mm, 4.5 s), mean ``K^_e,z`` over the last 0.5 s against the probe
+(:mod:`mfi_drake.probe`): case1 2.09 kN/m (forces 1.1-9.4 N; probe slope over that range
+1.91 kN/m, +9 %; the 10 N slope 3.03 kN/m is not the stiffness of that range, ``dF/ddelta``
+growing like ``sqrt(F)``), case2 20.3 kN/m (forces 4.6-17.6 N; probe 18.3 kN/m at 10 N, +11 %;
+over that range 18.6 kN/m, +9 %). With the former defaults: 0.3-0.4 kN/m and 0; with the paper's
+SI law: 1.28 and 9.66 kN/m. The contact's damping is real: SAP models the
+hydroelastic dissipation with a relaxation time (none is set, Drake's default is 0.1 s;
+``hunt_crossley_dissipation`` is ignored by SAP), ``D^_e,z`` = 0.31 kN s/m on case1 and
+3.8 kN s/m on case2, about 0.15-0.2 s times ``K^_e``; with it the force-deflection loop is wide
+(5 N at one depth on case2), which is Kelvin-Voigt behaviour, not an estimator fault.
+
+The price of ``b`` is excitation: ``b`` separates from ``K_e`` only through *variations* of the
+deflection (Remark 5's argument, which the paper makes for ``D_e``, applies to ``x_e`` too), or
+through the approach itself. On the synthetic test signal (16 mm/s approach, then a 1 mm,
+1.5 Hz variation) ``K^_e`` is within 1.5 % from 0.5 s on and ``x^_e`` within 0.01 mm from 1 s;
+``D^_e`` within 10 % from 2-3 s (the paper's SI law: ``K^_e`` -18 % at 1 s, then 4.4 % high).
+Held at a constant 2 mm deflection after a 0.2 s approach ``K^_e`` stays 1.4 % low (formerly two
+thirds of the true stiffness): the approach's deflection ramp already separates ``K_e`` from
+``b``.
 
 Contact, release and re-contact
 -------------------------------
@@ -121,10 +164,15 @@ class RlsConfig:
     """Parameters of the RLS environment estimator (DIGEST section 4, paper values, sec. 9)."""
 
     Gamma0: list[float] = field(default_factory=lambda: [1000.0, 1000.0])
-    """Diagonal of Gamma(0) for [K_e, D_e] on every axis ((N/m)^2, (N s/m)^2 per N^2)."""
-    Gamma0_offset: float = 1e-3
-    """Initial variance of the force offset b = K_e (x_latch - x_e) (dimensionless, N^2 per
-    N^2; 0 = the paper's two-parameter law with x_e fixed at the latch)."""
+    """Diagonal of Gamma(0) for [K_e L, D_e L] on every axis (N^2, (N s)^2 per N^2: the
+    parameters of the regressor normalised by ``length_scale``; module docstring)."""
+    Gamma0_offset: float = 1000.0
+    """Initial variance of the force offset b = K_e (x_latch - x_e) (N^2 per N^2, the same
+    weak prior as Gamma0; 0 = the paper's two-parameter law with x_e fixed at the latch)."""
+    length_scale: float = 1.0e-3
+    """L (m) normalising the regressor, phi = [(x - x_latch) / L, x' / L, 1]: the order of a
+    contact deflection, so that Gamma0 is a weak prior for every parameter (module docstring).
+    1.0 = the paper's law read in SI units (regressor in m and m/s)."""
     mu1: float = 0.9996
     """Forgetting factor per sample, 0 < mu1 <= 1 (memory T_s / (1 - mu1) = 2.5 s)."""
     mu2: float = 0.9996
@@ -166,6 +214,7 @@ class RlsConfig:
         offset = check_positive(self.Gamma0_offset, f"{path}.Gamma0_offset", allow_zero=True)
         require(offset < rho, f"{path}.Gamma0_offset",
                 f"must be below rho_M = {rho:g} (got {offset:g})")
+        check_positive(self.length_scale, f"{path}.length_scale")
         check_positive(self.period, f"{path}.period")
         check_positive(self.Ke_prior, f"{path}.Ke_prior", allow_zero=True)
         check_positive(self.De_prior, f"{path}.De_prior", allow_zero=True)
@@ -318,7 +367,7 @@ def xe_from_offset(x_latch: float, Ke: float, b: float, correction_max: float) -
 # State layout: one discrete-state vector; axis-major per-axis blocks of _NUM_AXIS_FIELDS
 # (axis * _NUM_AXIS_FIELDS + field), then the global fields.
 
-_TH_K, _TH_D, _TH_B = 0, 1, 2                       # theta = [K_e, D_e, b]
+_TH_K, _TH_D, _TH_B = 0, 1, 2                       # theta = [K_e L, D_e L, b]
 _G_KK, _G_DD, _G_BB, _G_KD, _G_KB, _G_DB = 3, 4, 5, 6, 7, 8  # packed symmetric Gamma
 _X_LATCH = 9                                         # x_latch (m)
 _SUM_X, _SUM_V, _SUM_F = 10, 11, 12                  # latch-window sums of x, x', F_e
@@ -351,8 +400,8 @@ class RlsEnvironmentEstimator(LeafSystem):
     ``in_contact`` (1, 0.0 or 1.0). The outputs depend on the discrete state only (no direct
     feedthrough). One periodic discrete update at ``config.period`` (offset 0) reads the inputs,
     runs the contact detector and, in contact, one step of (13) per axis; the discrete and
-    continuous readings, the offset parameter, and the contact, release and re-contact rules
-    are in the module docstring.
+    continuous readings, the offset parameter, the regressor's normalisation by
+    ``length_scale`` and the contact, release and re-contact rules are in the module docstring.
     """
 
     def __init__(self, config: RlsConfig, num_axes: int = 3):
@@ -388,7 +437,8 @@ class RlsEnvironmentEstimator(LeafSystem):
     def _initial_state(self) -> np.ndarray:
         cfg = self._config
         block = np.zeros(_NUM_AXIS_FIELDS)
-        block[[_TH_K, _TH_D, _TH_B]] = [cfg.Ke_prior, cfg.De_prior, 0.0]
+        L = cfg.length_scale
+        block[[_TH_K, _TH_D, _TH_B]] = [cfg.Ke_prior * L, cfg.De_prior * L, 0.0]
         block[[_G_KK, _G_DD, _G_BB]] = [cfg.Gamma0[0], cfg.Gamma0[1], cfg.Gamma0_offset]
         return np.concatenate([np.tile(block, self._n), np.zeros(_NUM_GLOBAL_FIELDS)])
 
@@ -447,22 +497,25 @@ class RlsEnvironmentEstimator(LeafSystem):
         the current, warm-started K^ and D^), Gamma reset to Gamma(0)."""
         cfg = self._config
         count = float(cfg.contact_samples_on)
+        inv_L = 1.0 / cfg.length_scale
         for o in self._offsets:
             mean_x, mean_v, mean_F = (s[o + k] / count for k in (_SUM_X, _SUM_V, _SUM_F))
             if cfg.Gamma0_offset > 0.0:
-                s[o + _TH_B] = (mean_F - s[o + _TH_D] * mean_v
-                                - s[o + _TH_K] * (mean_x - s[o + _X_LATCH]))
+                s[o + _TH_B] = (mean_F - s[o + _TH_D] * (mean_v * inv_L)
+                                - s[o + _TH_K] * ((mean_x - s[o + _X_LATCH]) * inv_L))
             else:
                 s[o + _TH_B] = 0.0
             s[o + _G_KK:o + _G_DB + 1] = [cfg.Gamma0[0], cfg.Gamma0[1], cfg.Gamma0_offset,
                                           0.0, 0.0, 0.0]
 
     def _rls_all_axes(self, s: list, x: list, v: list, F_e: list) -> None:
-        """One step of (13) per axis with phi = [x - x_latch, x', 1] (module docstring)."""
+        """One step of (13) per axis with phi = [(x - x_latch) / L, x' / L, 1] (module
+        docstring)."""
         mu1, mu2, rho_M = self._config.mu1, self._config.mu2, self._config.rho_M
+        inv_L = 1.0 / self._config.length_scale
         for i, o in enumerate(self._offsets):
-            out = _rls_step_packed(*s[o:o + 9], x[i] - s[o + _X_LATCH], v[i], 1.0, F_e[i],
-                                   mu1, mu2, rho_M)
+            out = _rls_step_packed(*s[o:o + 9], (x[i] - s[o + _X_LATCH]) * inv_L, v[i] * inv_L,
+                                   1.0, F_e[i], mu1, mu2, rho_M)
             if out is None:
                 continue  # numerical breakdown (never seen): hold this axis' estimate
             s[o:o + 9] = out[:9]
@@ -480,14 +533,16 @@ class RlsEnvironmentEstimator(LeafSystem):
     def _calc_Ke(self, context: Context, output: BasicVector) -> None:
         state = self._state(context)
         if self._in_contact(state):
-            output.SetFromVector(np.maximum(self._axis_field(state, _TH_K), self._config.Ke_min))
+            value = self._axis_field(state, _TH_K) / self._config.length_scale
+            output.SetFromVector(np.maximum(value, self._config.Ke_min))
         else:
             output.SetFromVector(np.full(self._n, self._config.Ke_prior))
 
     def _calc_De(self, context: Context, output: BasicVector) -> None:
         state = self._state(context)
         if self._in_contact(state):
-            output.SetFromVector(np.maximum(self._axis_field(state, _TH_D), self._config.De_min))
+            value = self._axis_field(state, _TH_D) / self._config.length_scale
+            output.SetFromVector(np.maximum(value, self._config.De_min))
         else:
             output.SetFromVector(np.full(self._n, self._config.De_prior))
 
@@ -497,7 +552,7 @@ class RlsEnvironmentEstimator(LeafSystem):
             output.SetFromVector(self._axis_field(state, _LAST_X))
             return
         latch = self._axis_field(state, _X_LATCH)
-        Ke = self._axis_field(state, _TH_K)
+        Ke = self._axis_field(state, _TH_K) / self._config.length_scale
         b = self._axis_field(state, _TH_B)
         output.SetFromVector([xe_from_offset(latch[i], Ke[i], b[i],
                                              self._config.xe_correction_max)
@@ -509,13 +564,21 @@ class RlsEnvironmentEstimator(LeafSystem):
     # -- accessors for analysis and tests ---------------------------------------------------
 
     def get_theta(self, context: Context) -> np.ndarray:
-        """Raw estimates (num_axes, 3): ``[K_e, D_e, b]`` per axis (unclamped, in the state)."""
+        """Raw estimates (num_axes, 3): ``[K_e, D_e, b]`` per axis in SI units (N/m, N s/m,
+        N; unclamped)."""
+        return self.get_normalised_theta(context) / np.array(
+            [self._config.length_scale, self._config.length_scale, 1.0])
+
+    def get_normalised_theta(self, context: Context) -> np.ndarray:
+        """The state (num_axes, 3): ``theta = [K_e L, D_e L, b]`` per axis (N, N s, N), the
+        coordinates of ``Gamma``, ``rho_M`` and ``V_theta`` (14)."""
         state = self._state(context)
         return np.stack([self._axis_field(state, f) for f in (_TH_K, _TH_D, _TH_B)], axis=1)
 
     def get_covariances(self, context: Context) -> np.ndarray:
-        """Gamma per axis, (num_axes, 3, 3), order ``[K_e, D_e, b]`` (the last row and column
-        are 0 with ``Gamma0_offset = 0``)."""
+        """Gamma per axis, (num_axes, 3, 3), order ``[K_e L, D_e L, b]`` (normalised
+        coordinates, :meth:`get_normalised_theta`; the last row and column are 0 with
+        ``Gamma0_offset = 0``)."""
         state = self._state(context)
         a, b, c, d, e, f = (self._axis_field(state, k)
                             for k in (_G_KK, _G_DD, _G_BB, _G_KD, _G_KB, _G_DB))

@@ -138,7 +138,7 @@ def test_initial_outputs_are_the_prior_and_covariance_is_gamma0():
     np.testing.assert_array_equal(out["Ke_hat"], 0.0)
     np.testing.assert_array_equal(out["De_hat"], 0.001)
     assert out["in_contact"][0] == 0.0
-    np.testing.assert_array_equal(est.get_covariances(ctx)[1], np.diag([1000.0, 1000.0, 1e-3]))
+    np.testing.assert_array_equal(est.get_covariances(ctx)[1], np.diag([1000.0, 1000.0, 1000.0]))
     # Free-space sample: no RLS, prior held, xe_hat follows the tool.
     _step(est, ctx, [0.4, 0.1, 0.3], [0.0, 0.0, -0.05], [0.1, -0.1, 0.2])
     out = _outputs(est, ctx)
@@ -228,6 +228,7 @@ def test_contact_detector_hysteresis_and_debounce():
 
 def test_one_update_latches_then_one_rls_step_matches_by_hand():
     config = RlsConfig(contact_samples_on=1)
+    L = config.length_scale  # phi = [(x - x_latch) / L, x' / L, 1], theta = [K L, D L, b]
     est = RlsEnvironmentEstimator(config)
     ctx = est.CreateDefaultContext()
     p1, v1, F1 = np.array([0.45, -0.02, 0.30]), np.array([0.0, 0.001, -0.01]), np.array(
@@ -240,8 +241,9 @@ def test_one_update_latches_then_one_rls_step_matches_by_hand():
     np.testing.assert_allclose(theta[:, 0], 0.0)
     np.testing.assert_allclose(theta[:, 1], 0.001)
     np.testing.assert_allclose(theta[:, 2], -F1 - 0.001 * v1)
+    np.testing.assert_allclose(est.get_normalised_theta(ctx), theta * [L, L, 1.0])
     np.testing.assert_array_equal(est.get_covariances(ctx),
-                                  np.tile(np.diag([1000.0, 1000.0, 1e-3]), (3, 1, 1)))
+                                  np.tile(np.diag([1000.0, 1000.0, 1000.0]), (3, 1, 1)))
     assert est.get_rls_step_count(ctx) == 0
     out = _outputs(est, ctx)
     assert out["in_contact"][0] == 1.0
@@ -250,15 +252,19 @@ def test_one_update_latches_then_one_rls_step_matches_by_hand():
     # Second sample: one RLS step per axis with phi = [x - x_latch, x', 1], F_e = -F_ext.
     p2, v2, F2 = p1 + [1e-4, -2e-4, -5e-4], np.array([0.002, -0.001, -0.02]), np.array(
         [0.25, -0.1, 5.5])
-    Gamma0 = np.diag([1000.0, 1000.0, 1e-3])
-    expected = [_information_form(theta[i], Gamma0, np.array([p2[i] - p1[i], v2[i], 1.0]),
+    Gamma0 = np.diag([1000.0, 1000.0, 1000.0])
+    theta_n = theta * [L, L, 1.0]
+    expected = [_information_form(theta_n[i], Gamma0,
+                                  np.array([(p2[i] - p1[i]) / L, v2[i] / L, 1.0]),
                                   -F2[i], 0.9996, 0.9996) for i in range(3)]
     _step(est, ctx, p2, v2, F2)
     assert est.get_rls_step_count(ctx) == 1
-    np.testing.assert_allclose(est.get_theta(ctx), [e[0] for e in expected], rtol=1e-8)
+    np.testing.assert_allclose(est.get_normalised_theta(ctx), [e[0] for e in expected],
+                               rtol=1e-8)
     np.testing.assert_allclose(est.get_covariances(ctx), [e[1] for e in expected], rtol=1e-8)
     out = _outputs(est, ctx)
-    th = np.array([e[0] for e in expected])
+    th = np.array([e[0] for e in expected]) / [L, L, 1.0]  # SI [K_e, D_e, b]
+    np.testing.assert_allclose(est.get_theta(ctx), th, rtol=1e-8)
     np.testing.assert_allclose(out["Ke_hat"], np.maximum(th[:, 0], 0.0), rtol=1e-8)
     np.testing.assert_allclose(out["De_hat"], np.maximum(th[:, 1], 0.0), rtol=1e-8)
     # x^_e = x_latch - b/K^ (clipped to 5 mm): K^ (x - x^_e) + D^ x' = phi^T theta.
@@ -337,7 +343,8 @@ def test_noise_alone_never_makes_contact():
 def test_sixty_seconds_at_constant_deflection_stay_bounded():
     """Contact, then 60 s at a constant 2 mm deflection (no excitation of K-vs-offset or D):
     forgetting inflates Gamma until rho_M, then it freezes; estimates and V_theta (14)
-    stay bounded and V_theta does not grow."""
+    stay bounded and V_theta does not grow beyond the noise floor (the approach alone
+    identifies K_e within 3 % with the normalised regressor, so V_theta starts there)."""
     config = RlsConfig()
     num, t_ramp = 60_500, 0.2
     t = np.arange(num) * DT
@@ -353,6 +360,7 @@ def test_sixty_seconds_at_constant_deflection_stay_bounded():
     est, ctx, probes = _simulate(config, position, velocity, force, probe_every=500)
 
     bound = config.rho_M / config.mu1  # at most one step of growth past rho_M
+    scale = np.array([config.length_scale, config.length_scale, 1.0])  # theta -> Gamma's coords
     v_theta = []
     for _, theta, Gamma, x_latch in probes:
         for axis in range(3):
@@ -360,13 +368,21 @@ def test_sixty_seconds_at_constant_deflection_stay_bounded():
             assert lam[-1] <= bound and lam[0] >= -1e-9 * lam[-1]
             assert np.all(np.isfinite(theta[axis]))
         b_true = 3000.0 * (x_latch[2] - XE_TRUE[2])
-        v_theta.append(lyapunov_v_theta(theta[2], Gamma[2], [3000.0, 20.0, b_true]))
-    assert np.all(est.get_freeze_counts(ctx) > 40_000)  # frozen most of the minute
+        v_theta.append(lyapunov_v_theta(theta[2] * scale, Gamma[2],
+                                        np.array([3000.0, 20.0, b_true]) * scale))
+    # z: the approach leaves lambda_max(Gamma) ~ 0.6 (normalised regressor), which grows by
+    # 1/mu1 per step to rho_M in ln(1e4 / 0.6) / -ln(mu1) ~ 24 000 steps, then stays frozen;
+    # x, y (phi ~ [0, 0, 1]) from Gamma(0) in about 5 700 steps.
+    freezes = est.get_freeze_counts(ctx)
+    assert np.all(freezes[:2] > 50_000) and freezes[2] > 30_000
     v_theta = np.array(v_theta)
-    late = v_theta[len(v_theta) // 6:]  # after the first 10 s
     assert np.all(np.isfinite(v_theta))
-    assert late.max() <= 1.05 * late[0]
-    assert late[-1] <= v_theta[4]  # no growth over the minute
+    # theta~ ~ N(0, sigma^2 Gamma) gives V_theta ~ sigma^2 chi^2(3), sigma^2 = NOISE^2 / 3 (N^2):
+    # at most ten times its mean over the whole minute (no drift while frozen).
+    sigma2 = NOISE**2 / 3.0
+    assert v_theta[4:].max() <= 10 * 3 * sigma2
+    K_hat = np.array([theta[2, 0] for _, theta, _, _ in probes])
+    np.testing.assert_allclose(K_hat[2:], 3000.0, rtol=0.03)  # from 1 s on, through the minute
     theta_end = est.get_theta(ctx)[2]
     # The force is still predicted: K^ (x - x_latch) + b^ matches 6 N within the noise.
     predicted = theta_end[0] * (position[-1, 2] - est.get_latched_position(ctx)[2]) + theta_end[2]

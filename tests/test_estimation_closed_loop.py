@@ -1,0 +1,84 @@
+"""Closed loop on the real station: the RLS estimator (DIGEST section 4, eqs. 10-14) as an
+observer of the ``pd`` baseline, with a contact force that varies (Remark 5's excitation).
+
+The ``pd`` controller presses the tool into the surface with a desired depth moving between 3
+and 9 mm beyond it (10 mm/s), for 4.5 s: about 1-9 N on case1 and 5-17 N on case2. The
+estimated stiffness along the normal (``Ke_hat`` z, mean over the last 0.5 s) is compared with
+the probe (:mod:`mfi_drake.probe`), 20 %:
+
+- case2 against the probe's effective stiffness at the 10 N operating force (run.json
+  ``environment.effective_stiffness``, 18.3 kN/m; the estimate is about 20.3 kN/m), and against
+  the probe's slope over the run's force range (4.6-17.6 N, 18.6 kN/m);
+- case1 against the probe's slope over the run's force range only (1.1-9.4 N: 1.91 kN/m;
+  the estimate is about 2.09 kN/m). The contact is hydroelastic, ``F ~ delta^2`` against the tip
+  sphere, so its local stiffness grows like ``sqrt(F)``: over 1.1-9.4 N it is 37 % below the
+  10 N slope (3.03 kN/m; the estimate is 31 % below it), and no Kelvin-Voigt estimate of this
+  run can (or should) reach that one.
+
+Before the fix in :mod:`mfi_drake.estimation` (regressor normalised by ``length_scale``, weak
+offset prior) the same runs gave 0.3-0.4 kN/m (case1) and 0 (case2, negative internally).
+"""
+
+import numpy as np
+import pytest
+
+from mfi_drake.config import load_run_config
+from mfi_drake.probe import simulate_probe
+from mfi_drake.simulation import run_simulation
+
+DEPTHS = [0.007, 0.003, 0.009, 0.004, 0.008, 0.003, 0.008]  # m beyond the surface
+DURATION = 4.5   # s
+LAST = 0.5       # s, averaging window of the estimate
+MEMORY = 3.0     # s, the window whose forces the estimate reflects (RLS memory 2.5 s)
+TOLERANCE = 0.20
+
+
+def _varying_force_config(case):
+    """``pd`` on ``case``: approach at 0.1 m/s, then depths between 3 and 9 mm at 10 mm/s
+    (as in ``analysis/estimator_closed_loop.py``)."""
+    cfg = load_run_config(case, controller="pd")
+    motion = cfg.scenario.motion
+    start = motion.waypoints[0]
+    z_surface = cfg.scenario.station.surface.point[2]
+    motion.waypoints = [start] + [[start[0], start[1], z_surface - d] for d in DEPTHS]
+    motion.v_max = [0.1] + [0.01] * (len(DEPTHS) - 1)
+    motion.dwell = [0.2] * (len(DEPTHS) + 1)
+    cfg.scenario.duration = DURATION
+    return cfg
+
+
+def _probe_slope_over(cfg, force_low, force_high):
+    """The probe's loading-curve slope dF/d(delta) (N/m) over [force_low, force_high]."""
+    station = cfg.scenario.station
+    penetration, force = simulate_probe(station.surface, station.tool_contact,
+                                        cfg.scenario.operating_force, station.plant.time_step)
+    band = (force >= force_low) & (force <= force_high)
+    assert np.count_nonzero(band) > 100
+    return float(np.polyfit(penetration[band], force[band], 1)[0])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case, against_operating_point", [("case1", False), ("case2", True)])
+def test_normal_stiffness_matches_probe_under_varying_force(case, against_operating_point):
+    cfg = _varying_force_config(case)
+    log, run = run_simulation(cfg)
+    assert run["status"] == "completed", run["error"]
+    estimator = run["metrics"]["estimator"]
+    assert estimator["contact_onsets"] == 1 and estimator["nan_events"] == 0
+
+    # The force must really vary over the estimator's memory (else K_e is not identifiable).
+    memory = (log["t"] >= DURATION - MEMORY) & (log["in_contact"] > 0.5)
+    assert np.all(log["in_contact"][log["t"] >= 1.0] > 0.5)  # contact held throughout
+    force = log["F_true"][memory, 2]
+    f_low, f_high = float(force.min()), float(force.max())
+    assert f_high - f_low > 6.0
+
+    K_hat = float(log["Ke_hat"][-round(LAST / 1e-3):, 2].mean())
+    K_range = _probe_slope_over(cfg, f_low, f_high)
+    assert K_hat == pytest.approx(K_range, rel=TOLERANCE), (K_hat, K_range, f_low, f_high)
+    if against_operating_point:
+        K_probe = run["environment"]["effective_stiffness"]
+        assert f_low < run["environment"]["operating_force"] < f_high
+        assert K_hat == pytest.approx(K_probe, rel=TOLERANCE), (K_hat, K_probe)
+    # A passive, dissipative contact (SAP's relaxation-time damping).
+    assert log["De_hat"][-1, 2] > 0.0
