@@ -49,6 +49,8 @@ def test_every_python_system_of_the_loop_is_timed(results):
         assert stat["median"] <= stat["p99"]
         # Each system runs (or is evaluated) in every 1 ms step.
         assert stat["count"] >= steps - 1, name
+    # The plant's outputs that Python systems read are evaluated (in C++) once per step.
+    assert results["systems_per_step_us"][bench.PLANT_OUTPUTS]["count"] >= steps - 1
     # The replanner solves every 5 ms (and the count is its own record of them).
     assert results["replan_us"]["wall_s"]["count"] == pytest.approx(steps / 5, abs=1)
 
@@ -59,6 +61,8 @@ def test_exclusive_times_do_not_double_count(results):
     total_s = sum(stat["mean"] * stat["count"] for stat in
                   results["systems_per_step_us"].values()) / 1e6
     assert 0 < total_s < results["instrumented_closed_loop_wall_s"]
+    python = results["python_systems_per_step_us"]
+    assert python["mean"] * python["count"] / 1e6 <= total_s
 
 
 def test_the_floor_presses_with_the_operating_force(results):
@@ -71,7 +75,7 @@ def test_cli_prints_and_writes_json(tmp_path, capsys):
     out = tmp_path / "bench.json"
     assert cli.main(["bench", "--duration", "0.02", "--json", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "physics floor" in printed and "targets:" in printed
+    assert "physics floor" in printed and "targets (" in printed
     data = json.loads(out.read_text())
     assert data["scenario"] == "case1" and data["controller"] == "c1"
     assert set(data["targets"]) == set(data["targets_met"])
