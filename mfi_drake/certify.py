@@ -16,7 +16,9 @@ conditions of the paper's results held during the run, and where they could not 
   *not applicable*, with a count per reason, never dropped silently: ``boundary_layer``
   (``||s|| < phi``: the robust term is a linear damping there and the theorem only gives
   ultimate boundedness), ``torque_saturation`` (``|tau_i|`` at its limit), ``rate_saturation``
-  (``|tau_k - tau_{k-1}|`` at ``tau_rate_max T``), ``contact_transient`` (within
+  (``|tau_k - tau_{k-1}|`` at ``tau_rate_max T``), ``reference_reset`` (c1: the steps across
+  which the replanner re-anchors ``x_r, x_r'`` to the measurement, a jump of ``s`` outside the
+  theorem's continuous reference; counted per step), ``contact_transient`` (within
   ``contact_transient`` s of a change of the estimator's contact flag: the measured ``F_ext``
   the law cancels lags the true contact force) and ``non_finite``. Model error is *not* a reason:
   with the default estimated model (``controller_model = "RL"``) eq. (27)'s bounds must cover the
@@ -183,11 +185,14 @@ def theorem2_bound_rate(V: np.ndarray, lambda_min_Ks: float, k_r2: float,
 
 def theorem2_certificate(t: np.ndarray, V: np.ndarray, lambda_min_Ks: float, k_r2: float,
                          epsilon: float, not_applicable: dict[str, np.ndarray] | None = None,
-                         tolerance: float = 1e-4) -> dict:
+                         tolerance: float = 1e-4,
+                         steps_not_applicable: dict[str, np.ndarray] | None = None) -> dict:
     """Eq. (29) per step on the samples where it applies (Theorem 2).
 
     ``not_applicable`` maps a reason to a boolean mask per sample; a step k -> k+1 is tested
-    only if neither end is masked. Margin (W): ``min (bound - V')`` over tested steps.
+    only if neither end is masked; ``steps_not_applicable`` maps a reason to a mask over the
+    N-1 steps (e.g. a re-anchored reference between two samples). Margin (W):
+    ``min (bound - V')`` over tested steps.
     For information (not part of the verdict) the steps excluded only by ``boundary_layer``
     are counted, and how many of them still satisfy the exponential part
     ``V' <= -(2 lambda_min(K_s)/k_r'') V`` (inside the layer the robust term is a linear
@@ -208,6 +213,15 @@ def theorem2_certificate(t: np.ndarray, V: np.ndarray, lambda_min_Ks: float, k_r
         return _result("theorem2", None, math.nan, math.nan, "W", counts,
                        reason="fewer than two samples")
     step_ok = ~(excluded[:-1] | excluded[1:])
+    sample_ok = step_ok.copy()
+    step_counts, step_masked = {}, np.zeros(n - 1, bool)
+    for reason, mask in (steps_not_applicable or {}).items():
+        mask = np.asarray(mask, bool)
+        step_counts[reason] = int(np.count_nonzero(mask & step_ok))
+        step_ok &= ~mask
+        step_masked |= mask
+    if step_counts:
+        counts["steps_not_applicable"] = step_counts
     dt = np.diff(t)
     with np.errstate(invalid="ignore"):
         V_dot = np.diff(V) / dt
@@ -219,7 +233,7 @@ def theorem2_certificate(t: np.ndarray, V: np.ndarray, lambda_min_Ks: float, k_r
         for reason, mask in masks.items():
             if reason != "boundary_layer":
                 others |= mask
-        inside = np.flatnonzero(~(others[:-1] | others[1:]) & ~step_ok)
+        inside = np.flatnonzero(~(others[:-1] | others[1:]) & ~sample_ok & ~step_masked)
         exponential = V_dot[inside] + (2.0 * lambda_min_Ks / k_r2) * 0.5 * (
             V[:-1] + V[1:])[inside]
         counts["boundary_layer_steps"] = int(inside.size)
@@ -629,8 +643,11 @@ def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = 
                    "contact_transient": transient,
                    "boundary_layer": s_norm < float(mr["boundary_layer"])}
         eps = float(mr["epsilon"]) * float(np.min(mr["robust_axis_scale"]))
+        resets = reference_resets(t, float(_get(cfg, "replanner.period"))
+                                  if controller == "c1" else None)
         results["theorem2"] = theorem2_certificate(
-            t, V, float(np.min(mr["K_s"])), k_r2, eps, reasons, tol.theorem2)
+            t, V, float(np.min(mr["K_s"])), k_r2, eps, reasons, tol.theorem2,
+            {"reference_reset": resets})
         results["theorem2"]["controller_model"] = mr["controller_model"]
         results["theorem2"]["V_max"] = float(np.nanmax(V))
     else:

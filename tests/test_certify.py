@@ -77,6 +77,20 @@ def test_theorem2_masks_report_not_applicable_samples():
     assert result["counts"]["steps_tested"] == len(T) - 1 - 2 - (int(saturated.sum()) + 1)
 
 
+def test_theorem2_step_masks_drop_reset_steps_only():
+    V = np.exp(-5.0 * A * T)
+    V[600:] += 0.05                 # a jump between samples 599 and 600 (a re-anchored s)
+    assert C.theorem2_certificate(T, V, LAMBDA_KS, K_R2, EPS)["worst_time"] == \
+        pytest.approx(0.599)
+    reset = np.zeros(len(T) - 1, bool)
+    reset[599] = True
+    result = C.theorem2_certificate(T, V, LAMBDA_KS, K_R2, EPS,
+                                    steps_not_applicable={"reference_reset": reset})
+    assert result["status"] == "pass"
+    assert result["counts"]["steps_not_applicable"] == {"reference_reset": 1}
+    assert result["counts"]["steps_tested"] == len(T) - 2
+
+
 def test_theorem2_all_masked_is_a_vacuous_pass():
     V = _decay_with_bump()
     result = C.theorem2_certificate(T, V, LAMBDA_KS, K_R2, EPS,
