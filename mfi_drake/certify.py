@@ -24,23 +24,29 @@ conditions of the paper's results held during the run, and where they could not 
   with the default estimated model (``controller_model = "RL"``) eq. (27)'s bounds must cover the
   error, and a failure then is a finding, reported with its margin and worst time.
 * ``theorem1``: ``V_theta = theta~^T Gamma^-1 theta~`` (14) of the estimator stays bounded.
-  The log holds ``Ke_hat, De_hat, xe_hat`` but not ``Gamma``, so ``Gamma^-1`` is replayed in the
-  information form of the discrete law (13) (``Gamma_k^-1 = mu1 Gamma_{k-1}^-1 + mu2 phi phi^T``,
-  frozen while ``lambda_max(Gamma) >= rho_M``, reset to ``Gamma(0)`` at every contact onset) with
-  the paper's two-parameter regressor ``phi = [x - x^_e, x']`` along the surface normal, ``x'``
-  from ``J_v q'``. The "true" parameters are approximations, stated in the output: ``K_e`` the
-  probe-measured effective normal stiffness at the operating force (run.json
-  ``environment.effective_stiffness``; the hydroelastic contact is not linear) and ``D_e`` the
-  Hunt-Crossley dissipation times the operating force (``F = K delta (1 + d delta')`` gives
-  ``D ~ d F``). The estimator's third parameter (force offset) and internal scaling are not
-  reproduced. The bound is Theorem 1's least-squares argument made computable: the estimate
-  minimises the exponentially weighted cost ``J_k``, whose value at the true parameters is
+  The log holds ``Ke_hat, De_hat, xe_hat`` but not ``Gamma``, so the run's estimator
+  (mfi_drake/estimation.py, its config from run.json) is replayed on the logged ``x``,
+  ``x' = J_v q'`` and ``F_ext``; the replay must reproduce the logged ``K^_e`` (to 1e-6 relative,
+  reported as ``max_Ke_mismatch``), else the certificate is not applicable. ``V_theta`` is
+  taken along the dominant axis of the surface normal in the estimator's own (normalised)
+  coordinates ``theta = [K_e L, D_e L, b]``. The "true" parameters are approximations, stated
+  in the output: ``K_e`` the probe-measured effective normal stiffness at the operating force
+  (run.json ``environment.effective_stiffness``, times ``n_i^2``; the hydroelastic contact is
+  not linear), ``D_e`` the Hunt-Crossley dissipation times the operating force
+  (``F = K delta (1 + d delta')`` gives ``D ~ d F``) and ``x_e`` the undeformed surface, so
+  ``b = K_e (x_latch - x_e)``. The bound is Theorem 1's least-squares argument made
+  computable: from each contact onset ``k0`` the RLS estimate minimises the exponentially
+  weighted cost ``J_k``, whose value at the true parameters is
   ``B_k = mu1^(k-k0) V_theta(k0) + sum_j mu2 mu1^(k-j) w_j^2`` (``w`` the residual of the true
-  Kelvin-Voigt model on the measured force), and ``V_theta = J_k(theta) - J_k(theta^) <= B_k``.
-  The certificate holds while ``V_theta <= (1 + theorem1) B`` on every contact sample and every
-  value is finite. A violation means the estimate is further from the true parameters than any
-  least-squares fit of that data could be (an estimator not doing RLS on ``phi``, or the
-  approximations above failing).
+  Kelvin-Voigt model on the measured force: noise plus the contact's nonlinearity), and
+  ``V_theta = J_k(theta_true) - J_k(theta^) <= B_k``. The certificate holds while
+  ``V_theta <= (1 + theorem1) B`` on every contact sample and every value is finite. ``B``
+  itself is bounded while the data are (bounded force and deflection, forgetting
+  ``mu1 < 1``), which is the theorem's statement; right after an onset ``J_k(theta^) ~ 0`` (a
+  few samples are fitted exactly), so ``V_theta ~ B`` there and the margin is about
+  ``1 - 1/(1 + theorem1)``. A violation means an estimate further from the true parameters
+  than the least-squares fit of the data allows (a covariance freeze, counted, is the one
+  place where the law is not exact least squares).
 * ``passivity`` (Remark 6): ``M_d' - 2 D_d <= 0`` and ``K_d' <= 0`` elementwise, from forward
   differences of the logged diagonals, within ``passivity`` tolerance (units of ``K_d'``, N/m/s).
 * ``energy_balance`` (Remark 6): ``V_e(t) - V_e(0) <= int_0^t P dt + tol`` with
