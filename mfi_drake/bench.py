@@ -411,6 +411,8 @@ def run_bench(duration: float | None = None, overrides: list[str] | None = None)
         "tip_resolution_hint_m": config.scenario.station.tool_contact.tip_resolution_hint,
         "closed_loop": {k: v for k, v in plain.items() if k != "replanner"},
         "instrumented_closed_loop_wall_s": instrumented["wall_s"],
+        "instrumented_closed_loop": {k: v for k, v in instrumented.items() if k != "replanner"},
+        "clock_overhead_ns": timer.clock_overhead_ns,
         "physics_floor": floor,
         "floor_ratio": plain["cpu_s"] / floor["cpu_s"],
         "floor_ratio_wall": plain["wall_s"] / floor["wall_s"],
@@ -422,6 +424,15 @@ def run_bench(duration: float | None = None, overrides: list[str] | None = None)
         "replan_us": {**replan_us, "event": replan_event},
         "replan_iterations": replan.get("iterations"),
     }
+    # Split of the instrumented run's CPU time per step (means): the Python systems, the
+    # plant outputs they read, and the rest (the plant's step with SAP and geometry, the
+    # loggers, the Simulator and the instrumentation's own bookkeeping).
+    timed_mean = sum(data["per_step"]["mean"] for data in systems.values())
+    results["instrumented_split_us"] = {
+        "python_systems": python_total["mean"],
+        "plant_outputs": systems.get(PLANT_OUTPUTS, {}).get("per_step", {}).get("mean", 0.0),
+        "rest": instrumented["per_step_cpu_us"] - timed_mean,
+        "total": instrumented["per_step_cpu_us"]}
     results["targets"] = {
         "controller_step_median_us": [results["controller_step_us"]["median"],
                                       TARGETS_US["controller_step_median"]],
@@ -444,6 +455,7 @@ def run_bench(duration: float | None = None, overrides: list[str] | None = None)
 def format_report(results: dict) -> str:
     """The human-readable table ``mfi-drake bench`` prints."""
     loop, floor = results["closed_loop"], results["physics_floor"]
+    split = results["instrumented_split_us"]
     lines = [f"bench: {results['scenario']}/{results['controller']}, "
              f"{results['duration_s']:g} s simulated, tip resolution hint "
              f"{1e3 * results['tip_resolution_hint_m']:g} mm",
@@ -474,6 +486,10 @@ def format_report(results: dict) -> str:
               f"instrumented closed loop {results['instrumented_closed_loop_wall_s']:.2f} s wall",
               f"  ratio closed loop / floor: {results['floor_ratio']:.2f} "
               f"({results['floor_ratio_wall']:.2f} wall)",
+              "  instrumented run, mean CPU per step: Python systems "
+              f"{split['python_systems']:.0f} us, plant outputs they read "
+              f"{split['plant_outputs']:.0f} us, rest (plant step, loggers, Simulator) "
+              f"{split['rest']:.0f} us of {split['total']:.0f} us",
               "", "targets (CPU time; the replan figures are the replanner's own wall times):"]
     for key, (value, limit) in results["targets"].items():
         relation = ">=" if key == "real_time_factor" else "<="
