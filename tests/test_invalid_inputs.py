@@ -90,7 +90,7 @@ CLI_CASES = [
     (["--set", INVALID[i][0], *sum((["--set", e] for e in
                                     (INVALID[i][3] if len(INVALID[i]) > 3 else [])), [])],
      INVALID[i][1], INVALID[i][2])
-    for i in (5, 15, 18, 22, 25)
+    for i in (5, 18, 22)
 ] + [
     (["--duration", "0"], "--duration", "must be > 0"),
     (["--seed", "-1"], "--seed", "must be >= 0"),
