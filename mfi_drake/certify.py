@@ -665,7 +665,12 @@ def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = 
     axis = int(np.argmax(np.abs(normal)))
     logged_Ke = np.asarray(log["Ke_hat"], float)
     if np.any(np.isfinite(logged_Ke)) and np.any(contact):
-        results["theorem1"] = _theorem1_on_run(log, run, x_dot, axis, normal, tol.theorem1)
+        try:
+            results["theorem1"] = _theorem1_on_run(log, run, x_dot, axis, normal,
+                                                   tol.theorem1)
+        except ConfigError as error:  # e.g. a run of an older estimator: Gamma is unknown
+            results["theorem1"] = _not_applicable("theorem1", f"cannot replay the estimator "
+                                                              f"({error})")
     else:
         results["theorem1"] = _not_applicable("theorem1", "no estimator or no contact in the log")
 
@@ -712,11 +717,12 @@ def certify_run(run_dir, out: Path | None = None, tolerances: CertifyTolerances 
     certificate = certify_arrays(log, run, tolerances, kinematics)
     out = Path(out) if out is not None else run_dir / "certificate.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(certificate, indent=2, default=_json_default) + "\n")
     if plot:
         png = out.with_suffix(".png")
         _plot(png, t, log, run, kinematics, certificate)
-        certificate["plot"] = str(png)
+        certificate["plot"] = png.name
+    certificate["run_dir"] = str(run_dir)
+    out.write_text(json.dumps(certificate, indent=2, default=_json_default) + "\n")
     return certificate
 
 
@@ -788,7 +794,8 @@ def _cmd_certify(args) -> int:
         margin_text = "n/a" if margin is None else f"{margin:.4g} {result['margin_unit']}"
         worst = result["worst_time"]
         worst_text = "" if worst is None else f", worst at t = {worst:.3f} s"
-        print(f"{name:15s} {result['status']:15s} margin {margin_text}{worst_text}")
+        reason = f" ({result['reason']})" if result.get("reason") else ""
+        print(f"{name:15s} {result['status']:15s} margin {margin_text}{worst_text}{reason}")
     out = args.out or str(Path(args.run_dir) / "certificate.json")
     print(f"{'holds' if certificate['holds'] else 'FAILS'}; wrote {out}")
     return EXIT_OK if certificate["holds"] else EXIT_FAIL
