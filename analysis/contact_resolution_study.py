@@ -17,7 +17,7 @@ For each hint and each contact scenario (case1 soft, case2 stiff):
   compared with the finest hint of the list (the reference) as a relative error;
 - **cost**: the physics floor of ``mfi-drake bench`` (:func:`mfi_drake.bench.run_physics_floor`:
   the full station plant, SAP, 1 ms, Drake's C++ JointStiffnessController pressing the tool on
-  the surface with 10 N for ``--floor-duration`` s) gives the wall time per step in contact.
+  the surface with 10 N for ``--floor-duration`` s) gives the CPU time per step in contact.
 
 Choice rule: the coarsest (cheapest) hint whose effective stiffness is within ``--tolerance``
 (default 5 %) of the reference and whose penetration at 10 N is within ``--offset-tolerance``
@@ -65,11 +65,12 @@ def study(hints, floor_duration: float) -> dict:
                          "stiffness_N_per_m": probe["stiffness"],
                          "penetration_at_10N_m": probe["penetration_at_operating_force"],
                          "probe_wall_s": probe_wall,
-                         "floor_us_per_step": floor["per_step_us"],
+                         "floor_us_per_step": floor["per_step_cpu_us"],
+                         "floor_wall_us_per_step": floor["per_step_us"],
                          "floor_force_N": floor["contact_force_N"]["final"]})
             print(f"{scenario} hint {1e3 * hint:5.2f} mm: K {probe['stiffness']:8.1f} N/m, "
                   f"delta {1e3 * probe['penetration_at_operating_force']:.3f} mm, "
-                  f"floor {floor['per_step_us']:7.1f} us/step, "
+                  f"floor {floor['per_step_cpu_us']:7.1f} us/step (CPU), "
                   f"F {floor['contact_force_N']['final']:.2f} N", flush=True)
     return {"rows": rows}
 

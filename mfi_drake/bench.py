@@ -3,9 +3,9 @@
 ``mfi-drake bench [--duration S] [--json FILE] [--set KEY=VALUE ...]`` measures, in one process,
 on scenario ``case1`` with controller ``c1`` (the paper's method, DIGEST sections 4-8):
 
-1. **closed loop** (uninstrumented): the wall time of ``Simulator.AdvanceTo(duration)`` on the
+1. **closed loop** (uninstrumented): the time of ``Simulator.AdvanceTo(duration)`` on the
    same diagram ``mfi-drake simulate`` builds (station, desired trajectory, c1, loggers) and its
-   real-time factor (simulated / wall); the replanner's solve times (median, p99) as its own
+   real-time factor (simulated / elapsed); the replanner's solve times (median, p99) as its own
    instrumentation records them: wall around coefficient update + ``Solve``, and OSQP's own
    ``solve_time`` / ``run_time``;
 2. **per-system cost** (a second run of the same diagram, instrumented): every callback that a
@@ -13,14 +13,22 @@ on scenario ``case1`` with controller ``c1`` (the paper's method, DIGEST section
    the diagram is built, by a timer that records its *exclusive* time (time spent in callbacks
    of other systems that it triggers through ``Eval`` is charged to those systems). Per 1 ms
    step (callbacks grouped by context time) and per system: median and p99; per callback: median
-   and p99 per call. The wrappers cost about a microsecond per call; the instrumented run's wall
-   time is reported next to the plain one;
+   and p99 per call. The plant outputs the Python systems read (reaction forces, contact
+   results, body poses and velocities; C++) are evaluated once at the start of each step and
+   charged to their own row, so the physics is not charged to whichever system asked first.
+   The wrappers cost about a microsecond per call (the clock's own cost is subtracted); the
+   instrumented run's time is reported next to the plain one, with the split of its CPU time
+   into Python systems, plant outputs and the rest (the plant's step, loggers, Simulator);
 3. **physics floor**: the same station plant (same MultibodyPlant, SAP, same tool-tip and surface
    geometry and resolution hints, same time step, same duration) with no Python system at all,
    driven by Drake's C++ ``JointStiffnessController`` holding the tool pressed on the surface
    with the scenario's operating force along the normal for the whole run (so it is in contact
    throughout, where c1 spends the first ~0.8 s in free space: the floor is the conservative
    one). ``ratio = closed-loop wall / floor wall``.
+
+Clock: all loop and callback times are CPU time of the simulating thread
+(``time.thread_time``), with wall time next to the loops: on a shared machine wall time also
+counts the time other processes hold the core (the replanner's own figures are wall times).
 
 Targets (issue 9, this 2-core machine): controller step (compensator + torque law) median
 <= 50 us; RLS step <= 15 us; replan median <= 250 us and p99 <= 1000 us; closed loop <= 2x the
