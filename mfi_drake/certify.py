@@ -406,9 +406,9 @@ def passivity_certificate(t: np.ndarray, Md: np.ndarray, Dd: np.ndarray, Kd: np.
     counts["steps_violating_damping"] = int(np.count_nonzero(np.any(damping < -tolerance, 1)))
     counts["steps_violating_stiffness"] = int(np.count_nonzero(
         np.any(stiffness < -tolerance, 1)))
-    m_d, m_k = float(damping[worst_damping]), float(stiffness[worst_stiffness])
+    m_d, m_k = float(damping[worst_damping]) + 0.0, float(stiffness[worst_stiffness]) + 0.0
     worst = worst_damping if m_d < m_k else worst_stiffness
-    margin = min(m_d, m_k)
+    margin = min(m_d, m_k) + 0.0  # + 0.0: no "-0" for a constant schedule
     return _result("passivity", margin >= -tolerance, margin, float(t[worst[0]]),
                    "kg/s | N/m/s", counts, damping_margin=m_d, stiffness_margin=m_k,
                    worst_axis=int(worst[1]), tolerance=tolerance,
