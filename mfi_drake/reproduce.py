@@ -207,10 +207,30 @@ def _complete(values: dict) -> bool:
                for row in values.values() for v in row.values())
 
 
+#: How each finding is judged from the metrics (stated in the report next to the verdict).
+CRITERIA = {
+    "F1": "C3's peak contact force is below C1's, C2's and C4's on both cases",
+    "F2": "C3's free-space RMS |x - x_d| is above C1's, C2's and C4's on both cases",
+    "F3": "C3 loses contact at least once after its first contact on Case II",
+    "F4": "C4's free-space RMS |x - x_d| is at most half of C3's on both cases (a clear "
+          "improvement by the inner motion loop, not a tie)",
+    "F5": "C4's peak contact force is above C1's, C2's and C3's on both cases",
+    "F6": "on Case II C4 loses contact more often than C3 (or as often and for longer), and "
+          "at least as often as on Case I",
+    "F7": "C1 and C2 reach the surface and never lose contact on either case",
+    "F8": "C1's and C2's free-space RMS |x - x_d| are below C3's on both cases",
+    "F9": "C2's peak contact force exceeds C1's on both cases, by more on Case II",
+    "F10": "on the incline C1 keeps contact after the first touch and the measured force is "
+           "within 1 N of F_d on y and z over the last 0.5 s before 15 s and at the end",
+    "F11": "on the incline the estimates K^_e and D^_e (y, z) vary by at most 10 % of their "
+           "mean over the last 20 % of the run",
+}
+
+
 def _finding(fid: str, claim: str, holds, numbers: dict, evidence: str) -> dict:
     status = "not evaluated" if holds is None else ("holds" if holds else "does not hold")
-    return {"id": fid, "claim": claim, "status": status, "numbers": numbers,
-            "evidence": evidence}
+    return {"id": fid, "claim": claim, "criterion": CRITERIA[fid], "status": status,
+            "numbers": numbers, "evidence": evidence}
 
 
 def _offset_text(config_impedance, F_d_z: float) -> str:
@@ -224,8 +244,9 @@ def _offset_text(config_impedance, F_d_z: float) -> str:
             "so C3 (and C4's compliant reference x_c) head for the surface from t = 0")
 
 
-def evaluate_findings(summaries: dict) -> list[dict]:
-    """Each finding of DIGEST section 9 as holds / does not hold / not evaluated."""
+def evaluate_findings(summaries: dict, incline: dict | None = None) -> list[dict]:
+    """Each finding of DIGEST section 9 as holds / does not hold / not evaluated
+    (F10, F11 from :func:`incline_summary`'s result; not evaluated without it)."""
     from mfi_drake.baselines import ImpedanceConfig
 
     impedance = ImpedanceConfig()
@@ -262,6 +283,10 @@ def evaluate_findings(summaries: dict) -> list[dict]:
     evidence = f"free-space RMS |x - x_d|: {_numbers_line(rmse, 'mm', 1e3, '{:.2f}')}."
     if ok:
         evidence += f" Mechanism: {offset}."
+        ties = [c for c in CASES if abs(rmse[c]["c4"] - rmse[c]["c3"]) <= 0.05 * rmse[c]["c3"]]
+        if ties:
+            evidence += (f" C4 is within 5 % of C3 on {', '.join(ties)}: its compliant "
+                         "reference carries the same offset, so the two are nearly tied.")
         if not holds:
             evidence += (" C4's compliant reference carries the same offset and its inner loop "
                          "tracks it, so C4's |x - x_d| is as large as C3's.")
@@ -279,7 +304,7 @@ def evaluate_findings(summaries: dict) -> list[dict]:
 
     # F4: C4 tracks well in free space (better than C3: the inner motion loop).
     ok = _complete(rmse) and _complete(ref_rmse)
-    holds = ok and all(rmse[c]["c4"] < rmse[c]["c3"] for c in CASES)
+    holds = ok and all(rmse[c]["c4"] <= 0.5 * rmse[c]["c3"] for c in CASES)
     evidence = (f"free-space RMS |x - x_d|: {_numbers_line(rmse, 'mm', 1e3, '{:.2f}')}; "
                 f"RMS to own reference: {_numbers_line(ref_rmse, 'mm', 1e3, '{:.2f}')}.")
     if ok and not holds:
@@ -348,7 +373,54 @@ def evaluate_findings(summaries: dict) -> list[dict]:
                          "estimator has latched contact; the impact force comes before it")
     findings.append(_finding("F9", "C2's contact force exceeds C1's, most on Case II",
                              holds, {"peak_contact_force": sub}, evidence + "."))
+    findings += _incline_findings(incline)
     return findings
+
+
+def _incline_findings(incline: dict | None) -> list[dict]:
+    """F10 (Fig. 8) and F11 (Fig. 9) from the incline summary."""
+    claim10 = "C1 tracks the y/z force steps on the inclined surface (Fig. 8)"
+    claim11 = "The estimated stiffness and damping converge (Fig. 9)"
+    if not incline or incline.get("status") != "evaluated":
+        reason = (incline or {}).get("reason", "no incline run")
+        return [_finding("F10", claim10, None, {}, f"Not evaluated: {reason}."),
+                _finding("F11", claim11, None, {}, f"Not evaluated: {reason}.")]
+    m, windows = incline["metrics"], incline["force_windows"]
+    judged = [w for label, w in windows.items() if label in ("before 15 s", "end")]
+    holds = None
+    if len(judged) == 2 and m.get("first_contact_time") is not None:
+        close = all(w[axis]["mean_abs_error"] <= 1.0 for w in judged for axis in ("y", "z"))
+        holds = bool(close and m.get("contact_losses") == 0)
+    parts = [f"{label}: F_y {w['y']['F_ext_mean']:.2f} (F_d {w['y']['F_d']:.2f}), F_z "
+             f"{w['z']['F_ext_mean']:.2f} (F_d {w['z']['F_d']:.2f}) N"
+             for label, w in windows.items()]
+    evidence = (f"contact losses after the first contact {m.get('contact_losses')}, time out "
+                f"of contact {_fmt(m.get('time_out_of_contact'), 1, '{:.2f}')} s, peak normal "
+                f"force {_fmt(m.get('peak_contact_force'))} N; mean force over the last 0.5 s "
+                + "; ".join(parts) + ".")
+    motion = incline.get("motion", {})
+    if holds is False and motion:
+        evidence += (f" The tool rose up to {motion['max_rise_above_surface'] * 1e3:.0f} mm "
+                     "above the plane after the first contact and the replanned reference "
+                     f"x_r left x_d by up to {motion['max_reference_deviation'] * 1e3:.0f} mm: "
+                     "the replanner's reference lifts the tool off the surface (see Fig. 8), a "
+                     "problem of the c1 chain (replanner/estimator), not of the scenario.")
+    if len(judged) < 2:
+        evidence += " The run is shorter than 15 s: the force steps were not all reached."
+    estimates = incline["estimates"]
+    values = [estimates.get(k) for k in ("Ke_hat_y", "Ke_hat_z", "De_hat_y", "De_hat_z")]
+    holds11 = None if any(v is None for v in values) else all(v["converged"] for v in values)
+    evidence11 = "; ".join(
+        f"{k}: " + ("no estimate" if v is None else
+                    f"final {v['final']:.1f}, mean {v['tail_mean']:.1f}, spread "
+                    f"{v['tail_spread']:.1f}")
+        for k, v in estimates.items()) + " (N/m, N s/m; last 20 % of the run)."
+    if holds11 is False and m.get("contact_losses"):
+        evidence11 += (f" With {m['contact_losses']} contact losses the estimator restarts "
+                       "at every new contact (Remark 4's latch), so the estimates cannot "
+                       "settle.")
+    return [_finding("F10", claim10, holds, {"force_windows": windows}, evidence),
+            _finding("F11", claim11, holds11, {"estimates": estimates}, evidence11)]
 
 
 def incline_summary(out: Path, summaries: dict) -> dict:
@@ -360,6 +432,7 @@ def incline_summary(out: Path, summaries: dict) -> dict:
     with np.load(out / "runs" / "incline_c1" / "run.npz") as data:
         t, F, F_d = data["t"], data["F_ext"], data["F_d"]
         Ke, De = data["Ke_hat"], data["De_hat"]
+        x, x_d, x_r = data["x"], data["x_d"], data["x_r"]
     windows = {}
     for label, end in (("before 7 s", 7.0), ("before 15 s", 15.0), ("end", float(t[-1]))):
         if end > float(t[-1]) + 1e-9:
@@ -386,8 +459,18 @@ def incline_summary(out: Path, summaries: dict) -> dict:
             estimates[f"{name}_{axis}"] = {
                 "final": float(finite[-1]), "tail_mean": mean, "tail_spread": spread,
                 "converged": bool(abs(mean) > 0 and spread <= 0.1 * abs(mean))}
+    meta = json.loads((out / "runs" / "incline_c1" / "run.json").read_text())
+    point = np.asarray(meta["environment"]["surface_point"], float)
+    normal = np.asarray(meta["environment"]["surface_normal"], float)
+    first = run["metrics"].get("first_contact_time")
+    after = t >= first if first is not None else np.zeros(t.size, dtype=bool)
+    motion = {}
+    if np.any(after):
+        motion = {"max_rise_above_surface": float(np.max((x[after] - point) @ normal)),
+                  "max_reference_deviation": float(np.max(np.linalg.norm(
+                      x_r[after] - x_d[after], axis=1)))}
     return {"status": "evaluated", "metrics": run["metrics"], "force_windows": windows,
-            "estimates": estimates}
+            "estimates": estimates, "motion": motion}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -429,7 +512,8 @@ def write_report(out: Path, settings: dict, summaries: dict, findings: list[dict
         lines += [f"## {titles[case]}", "", _table(summaries, case), ""]
     lines += ["## Findings (DIGEST section 9)", ""]
     for f in findings:
-        lines += [f"- **{f['id']} {f['status'].upper()}**: {f['claim']}. {f['evidence']}", ""]
+        lines += [f"- **{f['id']} {f['status'].upper()}**: {f['claim']}. *Criterion*: "
+                  f"{f['criterion']}. {f['evidence']}", ""]
     lines += ["## Continuous y/z tracking on the incline (Figs. 8, 9)", ""]
     if incline.get("status") == "evaluated":
         m = incline["metrics"]
@@ -458,6 +542,20 @@ def write_report(out: Path, settings: dict, summaries: dict, findings: list[dict
                   + ".", ""]
     else:
         lines += [f"Not evaluated: {incline.get('reason')}.", ""]
+    lines += ["## Notes", "",
+              "- Reading of C3/C4: `F_d` is the desired force of the whole run (10 N from "
+              "t = 0, the flat F_d line of Figs. 4-7), and the target model (9) is applied as "
+              "printed, also in free space. With K_f,z = -0.5 and K_d,z = 50 N/m its "
+              "free-space equilibrium lies 100 mm beyond x_d, which drives C3 and C4's "
+              "reference towards the surface from the start (faster and earlier than x_d). "
+              "The paper does not say whether its C3/C4 gated F_d until contact; we did not.",
+              "- C4's inner loop is the model-reaching controller with c1's free-space target "
+              "model (K_d 300, K_f 0) tracking the admittance filter's x_c (logged as x_r).",
+              "- Known open problems of the c1 chain at the time of writing (being fixed "
+              "elsewhere, not worked around here): the replanner's reference in contact makes "
+              "c1's force drift, and the RLS stiffness estimate does not converge in closed "
+              "loop; both show in c1's settling time and steady-state error and on the "
+              "incline (F10, F11).", ""]
     lines += ["## Figures", ""]
     for name in figures:
         if name.endswith(".png"):
@@ -505,8 +603,8 @@ def reproduce(out: Path, duration_scale: float = 1.0, jobs: int = 2, seed: int =
     figures_module = _load_figures_module()
     runs = figures_module.load_runs(out / "runs")
     figure_paths = figures_module.make_all_figures(runs, out / "figures")
-    findings = evaluate_findings(summaries)
     incline = incline_summary(out, summaries)
+    findings = evaluate_findings(summaries, incline)
     settings = {"command": command, "duration_scale": duration_scale, "jobs": jobs,
                 "seed": seed, "case_duration": CASE_DURATION * duration_scale,
                 "incline_duration": INCLINE_DURATION * duration_scale, "runs": len(tasks),

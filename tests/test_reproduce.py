@@ -48,10 +48,11 @@ def test_reproduce_metrics_and_report_cover_every_case_and_finding(tiny_study):
             assert run["simulated_time"] == pytest.approx(0.3)
     report = (out / "REPORT.md").read_text()
     ids = [f["id"] for f in metrics["findings"]]
-    assert ids == [f"F{i}" for i in range(1, 10)]
+    assert ids == [f"F{i}" for i in range(1, 12)]
     for finding in metrics["findings"]:
         assert finding["status"] in ("holds", "does not hold", "not evaluated")
         assert f"**{finding['id']} {finding['status'].upper()}**: {finding['claim']}" in report
+        assert finding["criterion"] in report
     for heading in ("## Case I", "## Case II", "## Findings", "## Continuous y/z tracking",
                     "## Figures"):
         assert heading in report
@@ -121,7 +122,7 @@ def _paper_like():
 
 def test_findings_hold_on_numbers_shaped_like_the_paper():
     findings = evaluate_findings(_summaries(_paper_like()))
-    assert [f["status"] for f in findings] == ["holds"] * 9
+    assert [f["status"] for f in findings] == ["holds"] * 9 + ["not evaluated"] * 2
 
 
 def test_a_finding_that_fails_says_so_with_the_numbers():
@@ -143,3 +144,25 @@ def test_a_failed_run_leaves_its_findings_not_evaluated():
     for fid in ("F1", "F2", "F3"):
         assert findings[fid]["status"] == "not evaluated"
     assert findings["F7"]["status"] == "holds"
+
+
+def _incline(losses: int, error: float) -> dict:
+    window = {axis: {"F_ext_mean": 5.0 + error, "F_d": 5.0, "mean_abs_error": error}
+              for axis in ("y", "z")}
+    estimate = {"final": 1000.0, "tail_mean": 1000.0, "tail_spread": 20.0, "converged": True}
+    return {"status": "evaluated",
+            "metrics": {"first_contact_time": 1.0, "contact_losses": losses,
+                        "time_out_of_contact": 0.5 * losses, "peak_contact_force": 20.0},
+            "force_windows": {"before 7 s": window, "before 15 s": window, "end": window},
+            "estimates": {k: dict(estimate) for k in ("Ke_hat_y", "Ke_hat_z", "De_hat_y",
+                                                      "De_hat_z")},
+            "motion": {"max_rise_above_surface": 0.1, "max_reference_deviation": 0.12}}
+
+
+def test_incline_findings():
+    summaries = _summaries(_paper_like())
+    good = {f["id"]: f for f in evaluate_findings(summaries, _incline(0, 0.3))}
+    assert good["F10"]["status"] == "holds" and good["F11"]["status"] == "holds"
+    bad = {f["id"]: f for f in evaluate_findings(summaries, _incline(12, 4.0))}
+    assert bad["F10"]["status"] == "does not hold"
+    assert "100 mm above the plane" in bad["F10"]["evidence"]
