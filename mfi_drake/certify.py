@@ -60,7 +60,8 @@ conditions of the paper's results held during the run, and where they could not 
   steps where it jumps (re-anchoring) are left out of both sides and counted as not
   applicable. The plain balance without ``R`` is reported too (``plain_excess_max``).
 * ``reaching``: the time after which ``||s||`` (6-D, as the boundary layer uses) stays below
-  ``s_reach``; holds when that happens at least ``reach_dwell`` s before the end.
+  ``s_reach`` (default: the run's boundary layer ``phi``); holds when that happens at least
+  ``reach_dwell`` s before the end.
 
 Each certificate reports ``status`` (``pass``, ``fail`` or ``not_applicable`` when the
 controller has no such signal, e.g. ``pd``), ``holds``, ``margin`` (>= 0 when it holds; the unit
@@ -113,8 +114,10 @@ class CertifyTolerances:
     """Allowed positive part of M_d' - 2 D_d (kg/s) and of K_d' (N/m/s, N m/rad/s)."""
     energy: float = 1e-3
     """Allowed accumulated excess of the energy balance (J)."""
-    s_reach: float = 0.1
-    """Reaching tolerance on ||s|| (6-D norm, m/s and rad/s mixed as in the boundary layer)."""
+    s_reach: float = 0.0
+    """Reaching tolerance on ||s|| (6-D norm, m/s and rad/s mixed as in the boundary layer);
+    0 = the run's boundary layer ``model_reaching.boundary_layer`` (0.02 if that is 0): the
+    sliding manifold counts as reached once ``s`` stays inside the layer."""
     reach_dwell: float = 0.1
     """||s|| must stay below s_reach for at least this long before the end (s)."""
     contact_transient: float = 0.05
@@ -695,7 +698,11 @@ def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = 
     else:
         results["energy_balance"] = _not_applicable("energy_balance", "no target model")
 
-    results["reaching"] = reaching_certificate(t, np.linalg.norm(s, axis=1), tol.s_reach,
+    s_reach = tol.s_reach
+    if s_reach == 0.0:
+        phi = float(cfg.get("model_reaching", {}).get("boundary_layer", 0.0) or 0.0)
+        s_reach = phi if phi > 0.0 else 0.02
+    results["reaching"] = reaching_certificate(t, np.linalg.norm(s, axis=1), s_reach,
                                                tol.reach_dwell)
     failed = [name for name in CERTIFICATES if results[name]["status"] == "fail"]
     return {"run": {"scenario": run.get("scenario"), "controller": controller,
@@ -745,7 +752,9 @@ def _plot(path: Path, t, log, run, kinematics, certificate) -> None:
     axes[0].semilogy(t, np.maximum(V, 1e-16), label="V = 1/2 s^T M_O s")
     axes[0].set_title(f"Theorem 2: {results['theorem2']['status']}")
     axes[1].plot(t, np.linalg.norm(s, axis=1), label="||s||")
-    axes[1].axhline(certificate["tolerances"]["s_reach"], color="k", ls="--", label="s_reach")
+    s_reach = results["reaching"].get("tolerance")
+    if s_reach is not None:
+        axes[1].axhline(s_reach, color="k", ls="--", label="s_reach")
     axes[1].set_title(f"reaching: {results['reaching']['status']}")
     Kd = np.asarray(log["Kd"], float)
     axes[2].plot(t, Kd[:, :3], label=["Kd x", "Kd y", "Kd z"])

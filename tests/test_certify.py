@@ -360,6 +360,9 @@ def test_certify_passes_on_a_c1_run(runs, capsys):
     assert results["passivity"]["status"] == "pass"
     assert results["energy_balance"]["status"] == "pass"
     assert results["energy_balance"]["excess_final"] < 0.0     # the target model dissipates
+    # reaching: s inside the boundary layer (0.02) from shortly after the contact on
+    assert results["reaching"]["tolerance"] == pytest.approx(0.02)
+    assert results["reaching"]["reach_time"] < 1.4
     assert "holds" in capsys.readouterr().out
 
 
