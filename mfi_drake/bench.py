@@ -14,7 +14,7 @@ on scenario ``case1`` with controller ``c1`` (the paper's method, DIGEST section
    of other systems that it triggers through ``Eval`` is charged to those systems). Per 1 ms
    step (callbacks grouped by context time) and per system: median and p99; per callback: median
    and p99 per call. The plant outputs the Python systems read (reaction forces, contact
-   results, body poses and velocities; C++) are evaluated once at the start of each step and
+   results; C++) are evaluated once at the start of each step and
    charged to their own row, so the physics is not charged to whichever system asked first.
    The wrappers cost about a microsecond per call (the clock's own cost is subtracted); the
    instrumented run's time is reported next to the plain one, with the split of its CPU time
@@ -120,15 +120,13 @@ class CallbackTimer:
         self._last_step = None
 
     def attach_plant(self, plant, plant_context) -> None:
-        """Evaluates the plant's outputs that the Python systems read (reaction forces, contact
-        results, body poses and velocities: computed in C++, the SAP solve included) at the
-        start of every step, before the first Python callback, and charges them to
-        ``PLANT_OUTPUTS``; the values and the cache the plant's own step uses are unchanged,
-        but the physics no longer shows up in whichever Python system asked first."""
+        """Evaluates the plant's outputs that the Python systems read besides the state (the
+        reaction forces for the F/T sensor, the contact results for the ground truth; C++) at
+        the start of every step, before the first Python callback, and charges them to
+        ``PLANT_OUTPUTS``: the values and the cache the plant's own step uses are unchanged,
+        but their C++ cost no longer shows up in whichever Python system asked first."""
         ports = [("reaction_forces", plant.get_reaction_forces_output_port()),
-                 ("contact_results", plant.get_contact_results_output_port()),
-                 ("body_poses", plant.get_body_poses_output_port()),
-                 ("body_spatial_velocities", plant.get_body_spatial_velocities_output_port())]
+                 ("contact_results", plant.get_contact_results_output_port())]
         self._prefetch = (plant_context, ports)
 
     def _prefetch_plant_outputs(self, step: int) -> None:
