@@ -400,11 +400,14 @@ def _incline_findings(incline: dict | None) -> list[dict]:
                 + "; ".join(parts) + ".")
     motion = incline.get("motion", {})
     if holds is False and motion:
-        evidence += (f" The tool rose up to {motion['max_rise_above_surface'] * 1e3:.0f} mm "
-                     "above the plane after the first contact and the replanned reference "
-                     f"x_r left x_d by up to {motion['max_reference_deviation'] * 1e3:.0f} mm: "
-                     "the replanner's reference lifts the tool off the surface (see Fig. 8), a "
-                     "problem of the c1 chain (replanner/estimator), not of the scenario.")
+        evidence += (f" After the first contact the tool left the plane again and again, "
+                     f"rising up to {motion['max_rise_above_surface'] * 1e3:.0f} mm above it; "
+                     "the replanned reference x_r (re-anchored to x every 5 ms) went with it, "
+                     f"up to {motion['max_reference_deviation'] * 1e3:.0f} mm from x_d, and "
+                     f"the replanned force |F_r| reached "
+                     f"{motion.get('max_replanned_force', float('nan')):.0f} N (Fig. 8). The "
+                     "fault lies in the c1 chain (replanner, estimator, target-model switch; "
+                     "see Notes), not in the desired trajectory, which stays on the plane.")
     if len(judged) < 2:
         evidence += " The run is shorter than 15 s: the force steps were not all reached."
     estimates = incline["estimates"]
@@ -432,12 +435,13 @@ def incline_summary(out: Path, summaries: dict) -> dict:
     with np.load(out / "runs" / "incline_c1" / "run.npz") as data:
         t, F, F_d = data["t"], data["F_ext"], data["F_d"]
         Ke, De = data["Ke_hat"], data["De_hat"]
-        x, x_d, x_r = data["x"], data["x_d"], data["x_r"]
+        x, x_d, x_r, F_r = data["x"], data["x_d"], data["x_r"], data["F_r"]
     windows = {}
     for label, end in (("before 7 s", 7.0), ("before 15 s", 15.0), ("end", float(t[-1]))):
         if end > float(t[-1]) + 1e-9:
             continue
-        mask = (t > end - 0.5) & (t <= end)
+        # Up to (not including) the step time: F_d of the window is the value before the step.
+        mask = (t > end - 0.5) & ((t < end) if label != "end" else (t <= end))
         if not np.any(mask):
             continue
         windows[label] = {axis: {"F_ext_mean": float(np.mean(F[mask, i])),
@@ -468,7 +472,8 @@ def incline_summary(out: Path, summaries: dict) -> dict:
     if np.any(after):
         motion = {"max_rise_above_surface": float(np.max((x[after] - point) @ normal)),
                   "max_reference_deviation": float(np.max(np.linalg.norm(
-                      x_r[after] - x_d[after], axis=1)))}
+                      x_r[after] - x_d[after], axis=1))),
+                  "max_replanned_force": float(np.nanmax(np.linalg.norm(F_r[after], axis=1)))}
     return {"status": "evaluated", "metrics": run["metrics"], "force_windows": windows,
             "estimates": estimates, "motion": motion}
 

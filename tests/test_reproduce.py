@@ -165,4 +165,4 @@ def test_incline_findings():
     assert good["F10"]["status"] == "holds" and good["F11"]["status"] == "holds"
     bad = {f["id"]: f for f in evaluate_findings(summaries, _incline(12, 4.0))}
     assert bad["F10"]["status"] == "does not hold"
-    assert "100 mm above the plane" in bad["F10"]["evidence"]
+    assert "up to 100 mm above it" in bad["F10"]["evidence"]
