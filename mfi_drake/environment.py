@@ -61,7 +61,12 @@ class SurfaceConfig:
     normal: list[float] = field(default_factory=lambda: [0.0, 0.0, 1.0])    # outward, W
     hydroelastic_modulus: float = 1.0e5   # Pa
     slab_thickness: float = 0.01          # m, compliant layer over the rigid core
-    hunt_crossley_dissipation: float = 5.0  # s/m
+    # Contact dissipation. The SAP solver (the default discrete_contact_approximation) uses a
+    # linear Kelvin-Voigt model with this relaxation time (s; Drake's default 0.1 s, made
+    # explicit here) and ignores hunt_crossley_dissipation (s/m), which TAMSI, "similar"
+    # and "lagged" use.
+    relaxation_time: float = 0.1
+    hunt_crossley_dissipation: float = 5.0
     friction: float = 0.3                 # Coulomb coefficient (static = dynamic)
     visual_size: list[float] = field(default_factory=lambda: [0.4, 0.4, 0.02])  # m (x, y used)
     # Prescribed motion along the outward normal (contact fault): knot times (s) and offsets
@@ -77,6 +82,7 @@ class SurfaceConfig:
         check_positive(self.slab_thickness, f"{path}.slab_thickness")
         check_positive(self.hunt_crossley_dissipation, f"{path}.hunt_crossley_dissipation",
                        allow_zero=True)
+        check_positive(self.relaxation_time, f"{path}.relaxation_time", allow_zero=True)
         check_positive(self.friction, f"{path}.friction", allow_zero=True)
         size = check_vector(self.visual_size, f"{path}.visual_size", 3)
         require(bool(np.all(size > 0)), f"{path}.visual_size", "every entry must be > 0")
@@ -153,22 +159,30 @@ class ToolContactConfig:
 
     tip_resolution_hint: float = 0.005  # m, tessellation of the rigid sphere
     friction: float = 0.3
-    hunt_crossley_dissipation: float = 5.0  # s/m
+    relaxation_time: float = 0.1  # s, SAP's dissipation (see SurfaceConfig)
+    hunt_crossley_dissipation: float = 5.0  # s/m, TAMSI/similar/lagged
 
     def validate(self, path: str) -> None:
         check_positive(self.tip_resolution_hint, f"{path}.tip_resolution_hint")
         check_positive(self.friction, f"{path}.friction", allow_zero=True)
         check_positive(self.hunt_crossley_dissipation, f"{path}.hunt_crossley_dissipation",
                        allow_zero=True)
+        check_positive(self.relaxation_time, f"{path}.relaxation_time", allow_zero=True)
+
+
+def AddDissipativeContactMaterial(props: ProximityProperties, config) -> None:
+    """Friction and both dissipation models (Hunt-Crossley and SAP's relaxation time)."""
+    AddContactMaterial(dissipation=config.hunt_crossley_dissipation,
+                       friction=CoulombFriction(config.friction, config.friction),
+                       properties=props)
+    props.AddProperty("material", "relaxation_time", config.relaxation_time)
 
 
 def AddToolTipContact(plant: MultibodyPlant, config: ToolContactConfig) -> None:
     """Registers the tip sphere of the tool as rigid hydroelastic collision geometry."""
     props = ProximityProperties()
     AddRigidHydroelasticProperties(config.tip_resolution_hint, props)
-    AddContactMaterial(dissipation=config.hunt_crossley_dissipation,
-                       friction=CoulombFriction(config.friction, config.friction),
-                       properties=props)
+    AddDissipativeContactMaterial(props, config)
     tool = plant.GetBodyByName(panda.TOOL_BODY)
     plant.RegisterCollisionGeometry(tool, RigidTransform(panda.P_TOOL_SPHERE),
                                     Sphere(panda.TOOL_TIP_RADIUS), "tool_tip_collision", props)
@@ -194,9 +208,7 @@ def AddSurface(plant: MultibodyPlant, config: SurfaceConfig,
     X_SBox = RigidTransform([0.0, 0.0, -config.slab_thickness])
     props = ProximityProperties()
     AddCompliantHydroelasticProperties(config.slab_thickness, config.hydroelastic_modulus, props)
-    AddContactMaterial(dissipation=config.hunt_crossley_dissipation,
-                       friction=CoulombFriction(config.friction, config.friction),
-                       properties=props)
+    AddDissipativeContactMaterial(props, config)
     color = np.array([0.3, 0.6, 0.9, 0.6])
     if not (movable and config.is_moving()):
         world = plant.world_body()

@@ -12,6 +12,7 @@ so runs stay fast; a cache that cannot be read or written is ignored.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -20,13 +21,12 @@ from pathlib import Path
 
 import numpy as np
 from pydrake.geometry import (
-    AddContactMaterial,
     AddRigidHydroelasticProperties,
     ProximityProperties,
     Sphere,
 )
 from pydrake.math import RigidTransform, RotationMatrix
-from pydrake.multibody.plant import AddMultibodyPlant, CoulombFriction, MultibodyPlantConfig
+from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.multibody.tree import FixedOffsetFrame, PrismaticJoint, SpatialInertia, UnitInertia
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
@@ -34,13 +34,18 @@ from pydrake.systems.primitives import TrajectorySource, VectorLogSink
 from pydrake.trajectories import PiecewisePolynomial
 
 from mfi_drake import panda
-from mfi_drake.environment import AddSurface, SurfaceConfig, ToolContactConfig
+from mfi_drake.environment import (
+    AddDissipativeContactMaterial,
+    AddSurface,
+    SurfaceConfig,
+    ToolContactConfig,
+)
 from mfi_drake.station import ContactForceOnTool
 
 PROBE_RAMP_TIME = 3.0   # s, 0 -> 2 x operating force
 PROBE_GAP = 0.001       # m, initial clearance
 PROBE_BAND = 0.2        # fit window: operating force +- 20 %
-_CACHE_VERSION = 1
+_CACHE_VERSION = 2
 
 
 def _cache_path() -> Path:
@@ -67,7 +72,15 @@ def fit_effective_stiffness(penetration: np.ndarray, force: np.ndarray,
 
 def simulate_probe(surface: SurfaceConfig, tool: ToolContactConfig, operating_force: float,
                    time_step: float = 0.001) -> tuple[np.ndarray, np.ndarray]:
-    """Runs the probe; returns (penetration m, normal contact force N) samples."""
+    """Runs the probe; returns (penetration m, normal contact force N) samples.
+
+    The contact's dissipation (SAP's relaxation time, Hunt-Crossley) is switched off in the
+    probe so that the contact force is the elastic one at any ramp speed (with SAP's default
+    0.1 s relaxation time the damping force adds tau F / t, about 7 % at 10 N on this ramp);
+    the prismatic joint's own damping keeps the probe quasi-static.
+    """
+    surface = dataclasses.replace(surface, relaxation_time=0.0, hunt_crossley_dissipation=0.0)
+    tool = dataclasses.replace(tool, relaxation_time=0.0, hunt_crossley_dissipation=0.0)
     builder = DiagramBuilder()
     plant, _ = AddMultibodyPlant(MultibodyPlantConfig(
         time_step=time_step, discrete_contact_approximation="sap",
@@ -77,8 +90,7 @@ def simulate_probe(surface: SurfaceConfig, tool: ToolContactConfig, operating_fo
         0.1, np.zeros(3), UnitInertia.SolidSphere(panda.TOOL_TIP_RADIUS)))
     props = ProximityProperties()
     AddRigidHydroelasticProperties(tool.tip_resolution_hint, props)
-    AddContactMaterial(dissipation=tool.hunt_crossley_dissipation,
-                       friction=CoulombFriction(tool.friction, tool.friction), properties=props)
+    AddDissipativeContactMaterial(props, tool)
     plant.RegisterCollisionGeometry(body, RigidTransform(), Sphere(panda.TOOL_TIP_RADIUS),
                                     "probe_tip", props)
     AddSurface(plant, surface)
