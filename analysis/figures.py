@@ -71,6 +71,21 @@ def _free_space_error(log: dict, axis: int) -> np.ndarray:
     return error
 
 
+def _contact_inset(ax, t: np.ndarray, force: np.ndarray, F_d: np.ndarray) -> None:
+    """A magnified view of the first contact (the paper's insets in Figs. 5, 7): the
+    noise-free contact force from 50 ms before to 400 ms after the first touch."""
+    touched = np.flatnonzero(force > 0.5)
+    if touched.size == 0:
+        return
+    window = (t >= t[touched[0]] - 0.05) & (t <= t[touched[0]] + 0.4)
+    inset = ax.inset_axes([0.42, 0.38, 0.36, 0.45])
+    inset.plot(t[window], force[window], lw=0.8, color="tab:orange")
+    inset.plot(t[window], F_d[window], "k--", lw=0.8)
+    inset.set_title("first contact (F_true)", fontsize=6)
+    inset.tick_params(labelsize=6)
+    inset.grid(True, alpha=0.3)
+
+
 def fig3_target_model(runs: dict, out_dir: Path) -> list[Path]:
     """Fig. 3: variation of the target model, (a) c1/c2 on both cases, (b) the incline run."""
     left = [(name, runs[name]) for name in ("case1_c1", "case1_c2", "case2_c1", "case2_c2")
@@ -120,6 +135,7 @@ def fig_case(runs: dict, number: int, out_dir: Path) -> list[Path]:
         ax.plot(t, log["F_ext"][:, z], label="F_ext", lw=0.8)
         ax.set_ylabel("Force Z / N")
         ax.set_title(f"{controller.upper()}: contact with environment uncertainties")
+        _contact_inset(ax, t, log["F_true"][:, z], log["F_d"][:, z])
         ax = axes[1, column]
         ax.plot(t, log["x_d"][:, z], "k--", label="x_d")
         if controller in ("c1", "c4"):
