@@ -2,7 +2,9 @@
 
     mfi-drake reproduce --out DIR [--duration-scale F] [--jobs N] [--seed S]
 
-Runs c1-c4 on case1 and case2 (Figs. 4-7) and c1 on the inclined surface (Figs. 8-9), writes
+Runs c1-c4 on case1 and case2 (Figs. 4-7) and c1 on the inclined surface (Figs. 8-9), plus
+c2 on the incline as a control run (not in the paper: it tells a fault of the replanning chain
+from one of the scenario), writes
 ``DIR/runs/<scenario>_<controller>/run.npz|run.json``, ``DIR/figures/*.png|*.svg`` (the paper's
 layout, ``analysis/figures.py``), ``DIR/metrics.json`` and ``DIR/REPORT.md``: per case a table
 of free-space RMS tracking error, peak contact force, force overshoot over F_d, contact losses
@@ -61,6 +63,10 @@ def planned_runs(duration_scale: float) -> list[dict]:
              "duration": CASE_DURATION * duration_scale}
             for case in CASES for c in CASE_CONTROLLERS]
     runs.append({"name": "incline_c1", "scenario": "incline", "controller": "c1",
+                 "duration": INCLINE_DURATION * duration_scale})
+    # A control run, not in the paper: c2 (the same chain without the replanner) on the same
+    # incline, so the report can tell a fault of the replanning chain from one of the scenario.
+    runs.append({"name": "incline_c2", "scenario": "incline", "controller": "c2",
                  "duration": INCLINE_DURATION * duration_scale})
     return runs
 
@@ -408,6 +414,16 @@ def _incline_findings(incline: dict | None) -> list[dict]:
                      f"{motion.get('max_replanned_force', float('nan')):.0f} N (Fig. 8). The "
                      "fault lies in the c1 chain (replanner, estimator, target-model switch; "
                      "see Notes), not in the desired trajectory, which stays on the plane.")
+    control = incline.get("control_c2")
+    if control and control.get("status") == "evaluated":
+        cm = control["metrics"]
+        cparts = [f"{label}: F_y {w['y']['F_ext_mean']:.2f} (F_d {w['y']['F_d']:.2f}), F_z "
+                  f"{w['z']['F_ext_mean']:.2f} (F_d {w['z']['F_d']:.2f}) N"
+                  for label, w in control["force_windows"].items()]
+        evidence += (" Control run (not in the paper): c2, the same chain without the "
+                     f"replanner, on the same incline: contact losses {cm.get('contact_losses')}"
+                     f", peak normal force {_fmt(cm.get('peak_contact_force'))} N; "
+                     + "; ".join(cparts) + ".")
     if len(judged) < 2:
         evidence += " The run is shorter than 15 s: the force steps were not all reached."
     estimates = incline["estimates"]
@@ -426,13 +442,14 @@ def _incline_findings(incline: dict | None) -> list[dict]:
             _finding("F11", claim11, holds11, {"estimates": estimates}, evidence11)]
 
 
-def incline_summary(out: Path, summaries: dict) -> dict:
-    """Fig. 8/9 numbers: force error before each step change and at the end (y, z), and
-    whether the stiffness/damping estimates converge (spread over the last 20 % of the run)."""
-    run = summaries.get("incline_c1")
+def incline_summary(out: Path, summaries: dict, name: str = "incline_c1") -> dict:
+    """Fig. 8/9 numbers of run ``name``: force error before each step change and at the end
+    (y, z), whether the stiffness/damping estimates converge (spread over the last 20 % of the
+    run), and how far the tool and reference left the plane after the first contact."""
+    run = summaries.get(name)
     if run is None or run["status"] != "completed":
-        return {"status": "not evaluated", "reason": "incline run missing or failed"}
-    with np.load(out / "runs" / "incline_c1" / "run.npz") as data:
+        return {"status": "not evaluated", "reason": f"{name} missing or failed"}
+    with np.load(out / "runs" / name / "run.npz") as data:
         t, F, F_d = data["t"], data["F_ext"], data["F_d"]
         Ke, De = data["Ke_hat"], data["De_hat"]
         x, x_d, x_r, F_r = data["x"], data["x_d"], data["x_r"], data["F_r"]
@@ -451,19 +468,19 @@ def incline_summary(out: Path, summaries: dict) -> dict:
                           for axis, i in (("y", 1), ("z", 2))}
     tail = t >= t[0] + 0.8 * (t[-1] - t[0])
     estimates = {}
-    for name, series in (("Ke_hat", Ke), ("De_hat", De)):
+    for signal, series in (("Ke_hat", Ke), ("De_hat", De)):
         for axis, i in (("y", 1), ("z", 2)):
             values = series[tail, i]
             finite = values[np.isfinite(values)]
             if finite.size == 0:
-                estimates[f"{name}_{axis}"] = None
+                estimates[f"{signal}_{axis}"] = None
                 continue
             mean = float(np.mean(finite))
             spread = float(np.max(finite) - np.min(finite))
-            estimates[f"{name}_{axis}"] = {
+            estimates[f"{signal}_{axis}"] = {
                 "final": float(finite[-1]), "tail_mean": mean, "tail_spread": spread,
                 "converged": bool(abs(mean) > 0 and spread <= 0.1 * abs(mean))}
-    meta = json.loads((out / "runs" / "incline_c1" / "run.json").read_text())
+    meta = json.loads((out / "runs" / name / "run.json").read_text())
     point = np.asarray(meta["environment"]["surface_point"], float)
     normal = np.asarray(meta["environment"]["surface_normal"], float)
     first = run["metrics"].get("first_contact_time")
@@ -609,6 +626,7 @@ def reproduce(out: Path, duration_scale: float = 1.0, jobs: int = 2, seed: int =
     runs = figures_module.load_runs(out / "runs")
     figure_paths = figures_module.make_all_figures(runs, out / "figures")
     incline = incline_summary(out, summaries)
+    incline["control_c2"] = incline_summary(out, summaries, "incline_c2")
     findings = evaluate_findings(summaries, incline)
     settings = {"command": command, "duration_scale": duration_scale, "jobs": jobs,
                 "seed": seed, "case_duration": CASE_DURATION * duration_scale,

@@ -37,7 +37,7 @@ def test_reproduce_writes_every_file(tiny_study):
 def test_reproduce_metrics_and_report_cover_every_case_and_finding(tiny_study):
     _, out = tiny_study
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["settings"]["completed"] == metrics["settings"]["runs"] == 9
+    assert metrics["settings"]["completed"] == metrics["settings"]["runs"] == 10
     for case in CASES:
         for controller in CASE_CONTROLLERS:
             row = metrics["tables"][case][controller]
@@ -57,6 +57,7 @@ def test_reproduce_metrics_and_report_cover_every_case_and_finding(tiny_study):
                     "## Figures"):
         assert heading in report
     assert "fig5_case1_c3_c4.png" in report
+    assert "Control run (not in the paper): c2" in report
 
 
 def test_reproduce_refuses_an_existing_non_empty_dir(tmp_path, capsys):
