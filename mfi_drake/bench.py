@@ -54,7 +54,8 @@ from pydrake.multibody.tree import JacobianWrtVariable
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.controllers import JointStiffnessController
 from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
-from pydrake.systems.primitives import ConstantVectorSource
+from pydrake.systems.primitives import Adder, ConstantVectorSource, TrajectorySource
+from pydrake.trajectories import PiecewisePolynomial
 
 from mfi_drake import panda
 from mfi_drake.errors import ConfigError
@@ -267,6 +268,9 @@ def run_closed_loop(config, timer: CallbackTimer | None = None) -> dict:
     result["final_contact_force_N"] = float(np.linalg.norm(truth))
     if replanner is not None:
         result["replanner"] = replanner.solve_time_stats()
+    log = handles.loggers["state"].FindLog(context)
+    tau = handles.loggers["tau"].FindLog(context).data().T
+    result["state_log"] = (np.array(log.sample_times()), np.array(log.data()).T, np.array(tau))
     return result
 
 
@@ -313,9 +317,14 @@ def floor_setpoint(plant, q_eq: np.ndarray, F_on_tool: np.ndarray, kp: np.ndarra
     return q_eq - (J_v.T @ F_on_tool) / kp
 
 
-def run_physics_floor(config, chunks: int = 10) -> dict:
-    """The station's plant alone under Drake's C++ JointStiffnessController, pressing the
-    tool on the surface with the operating force for ``config.scenario.duration``."""
+def run_physics_floor(config, chunks: int = 10, replay=None) -> dict:
+    """The station's plant alone under Drake's C++ JointStiffnessController for
+    ``config.scenario.duration``: pressing the tool on the surface with the operating force
+    (``replay=None``), or replaying a logged run ``replay = (times (N,), states (N, 14),
+    torques (N, 7))``, e.g. the c1 run's own: the logged torque as feedforward (zero-order
+    hold, less the gravity torque at the logged state, which the controller adds itself) and
+    the logged state as the tracked reference (first-order hold), so the arm follows the
+    logged motion and contact force with C++ systems only (TrajectorySource, Adder)."""
     from mfi_drake.probe import effective_stiffness
     from mfi_drake.station import AddStationPlant
 
@@ -333,18 +342,32 @@ def run_physics_floor(config, chunks: int = 10) -> dict:
     q_d = floor_setpoint(plant, q_eq, config.scenario.operating_force * n, FLOOR_KP)
     controller = builder.AddNamedSystem("joint_stiffness",
                                         JointStiffnessController(plant, FLOOR_KP, FLOOR_KD))
-    desired = builder.AddNamedSystem("desired_state", ConstantVectorSource(
-        np.concatenate([q_d, np.zeros(7)])))
+    actuation = controller.get_output_port_actuation()
+    if replay is None:
+        desired = builder.AddNamedSystem("desired_state", ConstantVectorSource(
+            np.concatenate([q_d, np.zeros(7)])))
+        x_start = np.concatenate([q_eq, np.zeros(7)])
+    else:
+        times, states, torques = (np.asarray(a, dtype=float) for a in replay)
+        desired = builder.AddNamedSystem("desired_state", TrajectorySource(
+            PiecewisePolynomial.FirstOrderHold(times, states.T)))
+        x_start = states[0]
+        feedforward = torques - _gravity_torques(config, states[:, :7])
+        source = builder.AddNamedSystem("feedforward", TrajectorySource(
+            PiecewisePolynomial.ZeroOrderHold(times, feedforward.T)))
+        adder = builder.AddNamedSystem("sum", Adder(2, 7))
+        builder.Connect(actuation, adder.get_input_port(0))
+        builder.Connect(source.get_output_port(), adder.get_input_port(1))
+        actuation = adder.get_output_port()
     builder.Connect(plant.get_state_output_port(instance),
                     controller.get_input_port_estimated_state())
     builder.Connect(desired.get_output_port(), controller.get_input_port_desired_state())
-    builder.Connect(controller.get_output_port_actuation(),
-                    plant.get_actuation_input_port(instance))
+    builder.Connect(actuation, plant.get_actuation_input_port(instance))
     diagram = builder.Build()
     simulator = Simulator(diagram)
     context = simulator.get_mutable_context()
     plant_context = plant.GetMyMutableContextFromRoot(context)
-    plant.SetPositions(plant_context, q_eq)
+    plant.SetPositionsAndVelocities(plant_context, instance, x_start)
     simulator.Initialize()
     duration = config.scenario.duration
     tool = plant.GetBodyByName(panda.TOOL_BODY).index()
@@ -360,6 +383,17 @@ def run_physics_floor(config, chunks: int = 10) -> dict:
             "contact_force_N": {"min": float(min(forces)), "max": float(max(forces)),
                                 "final": float(forces[-1])},
             "kp": FLOOR_KP.tolist(), "kd": FLOOR_KD.tolist()}
+
+
+def _gravity_torques(config, q: np.ndarray) -> np.ndarray:
+    """``G(q)`` (N m, the torque that holds the arm) of the simulated robot at each row of q."""
+    plant = panda.MakeControllerPlant(config.scenario.station.plant.inertials)
+    context = plant.CreateDefaultContext()
+    out = np.empty_like(q)
+    for k, q_k in enumerate(q):
+        plant.SetPositions(context, q_k)
+        out[k] = -plant.CalcGravityGeneralizedForces(context)
+    return out
 
 
 def _normal_contact_force(plant, plant_context, tool_index, n) -> float:
@@ -395,6 +429,7 @@ def run_bench(duration: float | None = None, overrides: list[str] | None = None)
         BENCH_SCENARIO, overrides=overrides, controller=BENCH_CONTROLLER, duration=duration),
         timer)
     floor = run_physics_floor(config)
+    floor_replay = run_physics_floor(config, replay=plain["state_log"])
     systems = timer.per_system()
 
     def combined(names):
@@ -415,13 +450,16 @@ def run_bench(duration: float | None = None, overrides: list[str] | None = None)
         "scenario": BENCH_SCENARIO, "controller": BENCH_CONTROLLER,
         "duration_s": config.scenario.duration,
         "tip_resolution_hint_m": config.scenario.station.tool_contact.tip_resolution_hint,
-        "closed_loop": {k: v for k, v in plain.items() if k != "replanner"},
+        "closed_loop": {k: v for k, v in plain.items() if k not in ("replanner", "state_log")},
         "instrumented_closed_loop_wall_s": instrumented["wall_s"],
-        "instrumented_closed_loop": {k: v for k, v in instrumented.items() if k != "replanner"},
+        "instrumented_closed_loop": {k: v for k, v in instrumented.items()
+                                     if k not in ("replanner", "state_log")},
         "clock_overhead_ns": timer.clock_overhead_ns,
         "physics_floor": floor,
         "floor_ratio": plain["cpu_s"] / floor["cpu_s"],
         "floor_ratio_wall": plain["wall_s"] / floor["wall_s"],
+        "physics_floor_replay": floor_replay,
+        "floor_replay_ratio": plain["cpu_s"] / floor_replay["cpu_s"],
         "systems_per_step_us": {name: data["per_step"] for name, data in systems.items()},
         "callbacks_per_call_us": {name: data["callbacks"] for name, data in systems.items()},
         "python_systems_per_step_us": python_total,
@@ -482,7 +520,8 @@ def format_report(results: dict) -> str:
         if stat:
             lines.append(f"  {label:<26} median {stat['median']:8.1f}  p99 {stat['p99']:8.1f}")
     lines += ["", "loops (CPU time of the simulating thread; wall time in brackets):"]
-    for label, data in (("closed loop", loop), ("physics floor", floor)):
+    replay = results["physics_floor_replay"]
+    for label, data in (("closed loop", loop), ("physics floor", floor), ("floor, replay", replay)):
         lines.append(f"  {label:<14}{data['cpu_s']:7.2f} s ({data['wall_s']:.2f} s), "
                      f"{data['per_step_cpu_us']:7.1f} us/step ({data['per_step_us']:.1f}), "
                      f"real-time factor {data['real_time_factor_cpu']:.2f} "
@@ -490,8 +529,14 @@ def format_report(results: dict) -> str:
     lines += [f"  floor: JointStiffnessController pressing with "
               f"{floor['contact_force_N']['min']:.1f}..{floor['contact_force_N']['max']:.1f} N; "
               f"instrumented closed loop {results['instrumented_closed_loop_wall_s']:.2f} s wall",
+              f"  floor, replay: the same controller replaying the c1 run (its torques as "
+              f"feedforward, its motion tracked: "
+              f"contact force {replay['contact_force_N']['min']:.1f}.."
+              f"{replay['contact_force_N']['max']:.1f} N at the tenths of the run)",
+              f"  c1's own contact force at the end: {loop['final_contact_force_N']:.1f} N",
               f"  ratio closed loop / floor: {results['floor_ratio']:.2f} "
-              f"({results['floor_ratio_wall']:.2f} wall)",
+              f"({results['floor_ratio_wall']:.2f} wall); / replay floor: "
+              f"{results['floor_replay_ratio']:.2f}",
               "  instrumented run, mean CPU per step: Python systems "
               f"{split['python_systems']:.0f} us, plant outputs they read "
               f"{split['plant_outputs']:.0f} us, rest (plant step, loggers, Simulator) "

@@ -20,11 +20,15 @@ def _positive(value, name):
 
 
 def test_every_figure_is_finite_and_positive(results):
-    for section in ("closed_loop", "physics_floor"):
-        for key in ("wall_s", "real_time_factor", "per_step_us"):
+    for section in ("closed_loop", "physics_floor", "physics_floor_replay"):
+        for key in ("wall_s", "cpu_s", "real_time_factor", "real_time_factor_cpu",
+                    "per_step_us", "per_step_cpu_us"):
             _positive(results[section][key], f"{section}.{key}")
         assert results[section]["simulated_s"] == pytest.approx(DURATION)
-    _positive(results["floor_ratio"], "floor_ratio")
+    for key in ("floor_ratio", "floor_ratio_wall", "floor_replay_ratio"):
+        _positive(results[key], key)
+    for key in ("python_systems", "plant_outputs", "total"):
+        _positive(results["instrumented_split_us"][key], key)
     _positive(results["instrumented_closed_loop_wall_s"], "instrumented wall")
     for name in ("controller_step_us", "rls_step_us", "python_systems_per_step_us"):
         for stat in ("median", "p99", "mean"):
@@ -71,6 +75,13 @@ def test_the_floor_presses_with_the_operating_force(results):
     assert 8.0 < force["min"] <= force["max"] < 12.0
 
 
+def test_the_replay_floor_follows_the_closed_loop(results):
+    # Replaying c1's torques and motion reproduces its state: the tool ends where c1's did,
+    # so the replay floor simulates the same contact (free space here: no force either way).
+    replay = results["physics_floor_replay"]["contact_force_N"]
+    assert abs(replay["final"] - results["closed_loop"]["final_contact_force_N"]) < 1.0
+
+
 def test_cli_prints_and_writes_json(tmp_path, capsys):
     out = tmp_path / "bench.json"
     assert cli.main(["bench", "--duration", "0.02", "--json", str(out)]) == 0
@@ -88,3 +99,14 @@ def test_cli_rejects_bad_input(tmp_path, capsys):
     assert cli.main(["bench", "--json", str(existing)]) == cli.EXIT_USAGE
     err = capsys.readouterr().err
     assert "--duration" in err and "--json" in err
+
+
+def test_in_contact_the_replay_floor_reproduces_the_c1_contact_force():
+    # 1.2 s: c1 touches the surface at about 0.8 s and presses; the replay of its torques and
+    # motion through Drake's C++ systems alone must press on the same surface as hard.
+    results = bench.run_bench(1.2)
+    c1_force = results["closed_loop"]["final_contact_force_N"]
+    replay = results["physics_floor_replay"]["contact_force_N"]["final"]
+    assert c1_force > 3.0
+    assert abs(replay - c1_force) < 0.2 * c1_force
+    assert 8.0 < results["physics_floor"]["contact_force_N"]["final"] < 12.0
