@@ -1,6 +1,6 @@
 """``mfi-drake reproduce``: the paper's experiments (DIGEST section 9) in one command.
 
-    mfi-drake reproduce --out DIR [--duration-scale F] [--jobs N] [--seed S]
+    mfi-drake reproduce --out DIR [--duration-scale F] [--jobs N] [--seed S] [--with-classic]
 
 Runs c1-c4 on case1 and case2 (Figs. 4-7) and c1 on the inclined surface (Figs. 8-9), plus
 c2 on the incline as a control run (not in the paper: it tells a fault of the replanning chain
@@ -39,6 +39,7 @@ from mfi_drake.errors import ConfigError
 CASE_DURATION = 6.0      # s, case1 and case2
 INCLINE_DURATION = 20.0  # s, the incline's force steps come at 7 s and 15 s
 CASE_CONTROLLERS = ("c1", "c2", "c3", "c4")
+CLASSIC = "impedance_classic"
 CASES = ("case1", "case2")
 EXIT_OK, EXIT_FAIL = 0, 1
 
@@ -57,11 +58,13 @@ TABLE_COLUMNS = [
 ]
 
 
-def planned_runs(duration_scale: float) -> list[dict]:
-    """The runs of the study: name, scenario, controller, simulated duration (s)."""
+def planned_runs(duration_scale: float, classic: bool = False) -> list[dict]:
+    """The runs of the study: name, scenario, controller, simulated duration (s).
+    ``classic`` adds Franka's example impedance law on case1 and case2 (table only)."""
+    controllers = CASE_CONTROLLERS + (CLASSIC,) if classic else CASE_CONTROLLERS
     runs = [{"name": f"{case}_{c}", "scenario": case, "controller": c,
              "duration": CASE_DURATION * duration_scale}
-            for case in CASES for c in CASE_CONTROLLERS]
+            for case in CASES for c in controllers]
     runs.append({"name": "incline_c1", "scenario": "incline", "controller": "c1",
                  "duration": INCLINE_DURATION * duration_scale})
     # A control run, not in the paper: c2 (the same chain without the replanner) on the same
@@ -500,10 +503,11 @@ def incline_summary(out: Path, summaries: dict, name: str = "incline_c1") -> dic
 
 
 def _table(summaries: dict, case: str) -> str:
-    header = "| metric | " + " | ".join(CASE_CONTROLLERS) + " |"
-    lines = [header, "|---|" + "---|" * len(CASE_CONTROLLERS)]
+    controllers = CASE_CONTROLLERS + ((CLASSIC,) if f"{case}_{CLASSIC}" in summaries else ())
+    header = "| metric | " + " | ".join(controllers) + " |"
+    lines = [header, "|---|" + "---|" * len(controllers)]
     for key, label, scale, spec in TABLE_COLUMNS:
-        cells = [_fmt(_m(summaries, case, c, key), scale, spec) for c in CASE_CONTROLLERS]
+        cells = [_fmt(_m(summaries, case, c, key), scale, spec) for c in controllers]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -573,6 +577,10 @@ def write_report(out: Path, settings: dict, summaries: dict, findings: list[dict
               "The paper does not say whether its C3/C4 gated F_d until contact; we did not.",
               "- C4's inner loop is the model-reaching controller with c1's free-space target "
               "model (K_d 300, K_f 0) tracking the admittance filter's x_c (logged as x_r).",
+              "- `impedance_classic` (with `--with-classic`) is Franka's "
+              "cartesian_impedance_example_controller law (200 N/m, no force loop): its "
+              "contact force is its spring's, K (x_e - x_d) plus the model's gravity error, "
+              "so it does not track F_d; it is in the tables for comparison only.",
               "- Known open problems of the c1 chain at the time of writing (being fixed "
               "elsewhere, not worked around here): the replanner's reference in contact makes "
               "c1's force drift, and the RLS stiffness estimate does not converge in closed "
@@ -615,10 +623,10 @@ def _load_figures_module():
 
 
 def reproduce(out: Path, duration_scale: float = 1.0, jobs: int = 2, seed: int = 0,
-              command: str = "mfi-drake reproduce") -> dict:
+              command: str = "mfi-drake reproduce", classic: bool = False) -> dict:
     """Runs the study into ``out`` (must be new or empty); returns metrics.json's content."""
     start = time.perf_counter()
-    tasks = planned_runs(duration_scale)
+    tasks = planned_runs(duration_scale, classic)
     out.mkdir(parents=True, exist_ok=True)
     summaries_list = run_all(tasks, out, jobs, seed)
     summaries = {s["name"]: s for s in summaries_list}
@@ -635,7 +643,8 @@ def reproduce(out: Path, duration_scale: float = 1.0, jobs: int = 2, seed: int =
                 "cpu_time": sum(s["cpu_time"] for s in summaries_list),
                 "wall_time": time.perf_counter() - start}
     tables = {case: {c: {key: _m(summaries, case, c, key) for key, *_ in TABLE_COLUMNS}
-                     for c in CASE_CONTROLLERS} for case in CASES}
+                     for c in CASE_CONTROLLERS + (CLASSIC,)
+                     if f"{case}_{c}" in summaries} for case in CASES}
     metrics = _json_safe({"settings": settings, "runs": summaries, "tables": tables,
                           "findings": findings, "incline": incline,
                           "figures": [p.name for p in figure_paths]})
@@ -662,7 +671,8 @@ def _cmd_reproduce(args) -> int:
                                    "overwritten: choose a new directory")
     command = "mfi-drake reproduce " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else \
         f"mfi-drake reproduce --out {out}"
-    metrics = reproduce(out, scale, args.jobs, args.seed, command=command)
+    metrics = reproduce(out, scale, args.jobs, args.seed, command=command,
+                        classic=args.with_classic)
     settings = metrics["settings"]
     print(f"{settings['completed']}/{settings['runs']} runs completed in "
           f"{settings['wall_time']:.0f} s; wrote {out}/metrics.json, {out}/REPORT.md and "
@@ -682,4 +692,7 @@ def add_subcommand(subparsers) -> None:
                              f"{INCLINE_DURATION:g} s incline); default 1")
     parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (default 2)")
     parser.add_argument("--seed", type=int, default=0, help="seed of every run")
+    parser.add_argument("--with-classic", action="store_true",
+                        help="also run Franka's example impedance law (impedance_classic) on "
+                             "case1 and case2 and add it to the tables")
     parser.set_defaults(func=_cmd_reproduce)

@@ -15,7 +15,8 @@ FIGURES = ["fig3_target_model", "fig4_case1_c1_c2", "fig5_case1_c3_c4", "fig6_ca
 @pytest.fixture(scope="module")
 def tiny_study(tmp_path_factory):
     out = tmp_path_factory.mktemp("study") / "reproduce"
-    code = main(["reproduce", "--out", str(out), "--duration-scale", "0.05", "--jobs", "2"])
+    code = main(["reproduce", "--out", str(out), "--duration-scale", "0.05", "--jobs", "2",
+                 "--with-classic"])
     return code, out
 
 
@@ -23,7 +24,7 @@ def tiny_study(tmp_path_factory):
 def test_reproduce_writes_every_file(tiny_study):
     code, out = tiny_study
     assert code == 0
-    for task in planned_runs(0.05):
+    for task in planned_runs(0.05, classic=True):
         for name in ("run.npz", "run.json"):
             assert (out / "runs" / task["name"] / name).is_file(), (task["name"], name)
     for figure in FIGURES:
@@ -37,7 +38,7 @@ def test_reproduce_writes_every_file(tiny_study):
 def test_reproduce_metrics_and_report_cover_every_case_and_finding(tiny_study):
     _, out = tiny_study
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["settings"]["completed"] == metrics["settings"]["runs"] == 10
+    assert metrics["settings"]["completed"] == metrics["settings"]["runs"] == 12
     for case in CASES:
         for controller in CASE_CONTROLLERS:
             row = metrics["tables"][case][controller]
@@ -57,6 +58,8 @@ def test_reproduce_metrics_and_report_cover_every_case_and_finding(tiny_study):
                     "## Figures"):
         assert heading in report
     assert "fig5_case1_c3_c4.png" in report
+    assert "| metric | c1 | c2 | c3 | c4 | impedance_classic |" in report
+    assert "impedance_classic" in metrics["tables"]["case2"]
     assert "Control run (not in the paper): c2" in report
 
 
