@@ -277,10 +277,16 @@ def evaluate_findings(summaries: dict, incline: dict | None = None) -> list[dict
     holds = ok and all(peak[c]["c3"] < min(peak[c][k] for k in ("c1", "c2", "c4"))
                        for c in CASES)
     evidence = f"peak contact force: {_numbers_line(peak, 'N')}."
-    if ok and not holds:
+    early = all(first[c]["c3"] is not None and first[c]["c1"] is not None
+                and first[c]["c3"] < first[c]["c1"] and (speed[c]["c3"] or 0.0)
+                > (speed[c]["c1"] or 0.0) for c in CASES)
+    if ok and not holds and early:
         evidence += (f" The peak is the impact at first contact: {offset}, so it arrives "
-                     f"early and fast ({timing}); the impedance K_d,z = 50 N/m cannot soften an "
-                     "impact whose force is set by the surface stiffness and the arm's inertia.")
+                     f"earlier and faster than C1 ({timing}); the impedance K_d,z = 50 N/m "
+                     "cannot soften an impact whose force is set by the surface stiffness and "
+                     "the arm's inertia.")
+    elif ok and not holds:
+        evidence += f" {timing}."
     findings.append(_finding("F1", "C3 is the most compliant: the smallest contact force "
                              "(Case I and II)", holds if ok else None, {"peak_contact_force": peak},
                              evidence))
@@ -566,6 +572,14 @@ def write_report(out: Path, settings: dict, summaries: dict, findings: list[dict
                              f"({'converged' if value['converged'] else 'not converged'})")
         lines += ["Estimates (Fig. 9; stiffness N/m, damping N s/m): " + "; ".join(parts)
                   + ".", ""]
+        control = incline.get("control_c2") or {}
+        if control.get("status") == "evaluated":
+            cm = control["metrics"]
+            lines += [f"Control run c2 (not in the paper) on the same incline: first contact "
+                      f"{_fmt(cm.get('first_contact_time'), 1, '{:.3f}')} s, peak normal force "
+                      f"{_fmt(cm.get('peak_contact_force'))} N, contact losses "
+                      f"{_fmt(cm.get('contact_losses'), 1, '{:d}')}, steady-state normal force "
+                      f"error {_fmt(cm.get('steady_state_force_error'), 1, '{:.2f}')} N.", ""]
     else:
         lines += [f"Not evaluated: {incline.get('reason')}.", ""]
     lines += ["## Notes", "",
