@@ -543,6 +543,10 @@ def write_report(out: Path, settings: dict, summaries: dict, findings: list[dict
     for case in CASES:
         lines += [f"## {titles[case]}", "", _table(summaries, case), ""]
     lines += ["## Findings (DIGEST section 9)", ""]
+    by_status = {status: [f["id"] for f in findings if f["status"] == status]
+                 for status in ("holds", "does not hold", "not evaluated")}
+    lines += ["Summary: " + "; ".join(f"{status}: {len(ids)} ({', '.join(ids)})"
+                                      for status, ids in by_status.items() if ids) + ".", ""]
     for f in findings:
         lines += [f"- **{f['id']} {f['status'].upper()}**: {f['claim']}. *Criterion*: "
                   f"{f['criterion']}. {f['evidence']}", ""]
