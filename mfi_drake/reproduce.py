@@ -98,9 +98,15 @@ def run_one(task: dict, out_root: str, seed: int) -> dict:
             _progress_queue.put((name, t))
 
     cpu_start = time.process_time()
-    config = load_run_config(task["scenario"], controller=task["controller"], seed=seed,
-                             duration=task["duration"])
-    _, run = run_simulation(config, Path(out_root) / "runs" / name, progress=progress)
+    try:
+        config = load_run_config(task["scenario"], controller=task["controller"], seed=seed,
+                                 duration=task["duration"])
+        _, run = run_simulation(config, Path(out_root) / "runs" / name, progress=progress)
+    except Exception as error:  # a run that cannot even be built is reported, not fatal
+        return {"name": name, "scenario": task["scenario"], "controller": task["controller"],
+                "status": "failed", "error": f"{type(error).__name__}: {error}",
+                "simulated_time": 0.0, "wall_time": 0.0,
+                "cpu_time": time.process_time() - cpu_start, "metrics": {}}
     return {"name": name, "scenario": task["scenario"], "controller": task["controller"],
             "status": run["status"], "error": run["error"],
             "simulated_time": run["simulated_time"], "wall_time": run["wall_time"],
