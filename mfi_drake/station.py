@@ -101,9 +101,16 @@ class ToolPointKinematics(LeafSystem):
         self._scratch_context = plant.CreateDefaultContext()
         self._memo_key, self._memo = None, None
         self._state = self.DeclareVectorInputPort("plant_state", plant.num_multibody_states())
-        self.DeclareVectorOutputPort("tool_position", 3, self._calc_position)
-        self.DeclareVectorOutputPort("tool_velocity", 3, self._calc_velocity)
-        self.DeclareVectorOutputPort("tool_angular_velocity", 3, self._calc_angular_velocity)
+        # The outputs depend on the state input alone (not on time: the Simulator's time
+        # update between the end-of-step publish and the next step's updates would
+        # otherwise recompute them).
+        state_only = {self.input_port_ticket(self._state.get_index())}
+        self.DeclareVectorOutputPort("tool_position", 3, self._calc_position,
+                                     prerequisites_of_calc=state_only)
+        self.DeclareVectorOutputPort("tool_velocity", 3, self._calc_velocity,
+                                     prerequisites_of_calc=state_only)
+        self.DeclareVectorOutputPort("tool_angular_velocity", 3, self._calc_angular_velocity,
+                                     prerequisites_of_calc=state_only)
 
     def _kinematics(self, context) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(p_WT, v_WT, w_WT) of the tool point at the input state, memoised on it."""
@@ -153,7 +160,9 @@ class ContactForceOnTool(LeafSystem):
             plant.GetBodyByName(panda.TOOL_BODY)))
         self._results = self.DeclareAbstractInputPort(
             "contact_results", AbstractValue.Make(ContactResults()))
-        self.DeclareVectorOutputPort("F_true", 3, self._calc)
+        self.DeclareVectorOutputPort(
+            "F_true", 3, self._calc,
+            prerequisites_of_calc={self.input_port_ticket(self._results.get_index())})
 
     def _calc(self, context, output: BasicVector) -> None:
         results = self._results.Eval(context)
