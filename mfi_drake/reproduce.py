@@ -439,6 +439,10 @@ def _incline_findings(incline: dict | None) -> list[dict]:
                      f"replanner, on the same incline: contact losses {cm.get('contact_losses')}"
                      f", peak normal force {_fmt(cm.get('peak_contact_force'))} N; "
                      + "; ".join(cparts) + ".")
+        if holds is False and cm.get("contact_losses") == 0 and m.get("contact_losses"):
+            evidence += (" c2 has the same estimator, target-model switch and torque law and "
+                         "keeps contact, so the component that lifts C1 off the plane is the "
+                         "replanner (eqs. 15-16).")
     if len(judged) < 2:
         evidence += " The run is shorter than 15 s: the force steps were not all reached."
     estimates = incline["estimates"]
