@@ -40,6 +40,13 @@ CASE_DURATION = 6.0      # s, case1 and case2
 INCLINE_DURATION = 20.0  # s, the incline's force steps come at 7 s and 15 s
 CASE_CONTROLLERS = ("c1", "c2", "c3", "c4")
 CLASSIC = "impedance_classic"
+#: Fig. 8's target model change (DIGEST section 9): from K_d = diag(300, 300, 300, .5, .5, .5),
+#: K_f = 0 to K_d = diag(300, 0, 0, .5, .5, .5), K_f = diag(0, -0.5, -0.5, 0, 0, 0). The run
+#: config's default target model is Figs. 4-7's (z only), so the incline runs set it.
+INCLINE_TARGET_MODEL = (
+    "target_model.Kd_contact=[300.0, 0.0, 0.0, 0.5, 0.5, 0.5]",
+    "target_model.Kf_contact=[0.0, -0.5, -0.5, 0.0, 0.0, 0.0]",
+)
 CASES = ("case1", "case2")
 EXIT_OK, EXIT_FAIL = 0, 1
 
@@ -66,11 +73,13 @@ def planned_runs(duration_scale: float, classic: bool = False) -> list[dict]:
              "duration": CASE_DURATION * duration_scale}
             for case in CASES for c in controllers]
     runs.append({"name": "incline_c1", "scenario": "incline", "controller": "c1",
-                 "duration": INCLINE_DURATION * duration_scale})
+                 "duration": INCLINE_DURATION * duration_scale,
+                 "overrides": list(INCLINE_TARGET_MODEL)})
     # A control run, not in the paper: c2 (the same chain without the replanner) on the same
     # incline, so the report can tell a fault of the replanning chain from one of the scenario.
     runs.append({"name": "incline_c2", "scenario": "incline", "controller": "c2",
-                 "duration": INCLINE_DURATION * duration_scale})
+                 "duration": INCLINE_DURATION * duration_scale,
+                 "overrides": list(INCLINE_TARGET_MODEL)})
     return runs
 
 
@@ -99,7 +108,8 @@ def run_one(task: dict, out_root: str, seed: int) -> dict:
 
     cpu_start = time.process_time()
     try:
-        config = load_run_config(task["scenario"], controller=task["controller"], seed=seed,
+        config = load_run_config(task["scenario"], overrides=task.get("overrides"),
+                                 controller=task["controller"], seed=seed,
                                  duration=task["duration"])
         _, run = run_simulation(config, Path(out_root) / "runs" / name, progress=progress)
     except Exception as error:  # a run that cannot even be built is reported, not fatal
@@ -235,8 +245,9 @@ CRITERIA = {
     "F7": "C1 and C2 reach the surface and never lose contact on either case",
     "F8": "C1's and C2's free-space RMS |x - x_d| are below C3's on both cases",
     "F9": "C2's peak contact force exceeds C1's on both cases, by more on Case II",
-    "F10": "on the incline C1 keeps contact after the first touch and the measured force is "
-           "within 1 N of F_d on y and z over the last 0.5 s before 15 s and at the end",
+    "F10": "on the incline C1's mean measured force is within 1 N of F_d on y and z over the "
+           "last 0.5 s before 15 s and before the end (F_d = (-2.5, 5) and (-5, 10) N); "
+           "losing contact while F_d = 0 (before 7 s, K_d,y = K_d,z = 0) is not held against it",
     "F11": "on the incline the estimates K^_e and D^_e (y, z) vary by at most 10 % of their "
            "mean over the last 20 % of the run",
 }
@@ -398,6 +409,15 @@ def evaluate_findings(summaries: dict, incline: dict | None = None) -> list[dict
     return findings
 
 
+def _tracks_steps(summary: dict) -> bool | None:
+    """F10's test on one incline summary (None when the windows were not reached)."""
+    judged = [w for label, w in summary["force_windows"].items()
+              if label in ("before 15 s", "end")]
+    if len(judged) < 2 or summary["metrics"].get("first_contact_time") is None:
+        return None
+    return all(w[axis]["mean_abs_error"] <= 1.0 for w in judged for axis in ("y", "z"))
+
+
 def _incline_findings(incline: dict | None) -> list[dict]:
     """F10 (Fig. 8) and F11 (Fig. 9) from the incline summary."""
     claim10 = "C1 tracks the y/z force steps on the inclined surface (Fig. 8)"
@@ -408,10 +428,7 @@ def _incline_findings(incline: dict | None) -> list[dict]:
                 _finding("F11", claim11, None, {}, f"Not evaluated: {reason}.")]
     m, windows = incline["metrics"], incline["force_windows"]
     judged = [w for label, w in windows.items() if label in ("before 15 s", "end")]
-    holds = None
-    if len(judged) == 2 and m.get("first_contact_time") is not None:
-        close = all(w[axis]["mean_abs_error"] <= 1.0 for w in judged for axis in ("y", "z"))
-        holds = bool(close and m.get("contact_losses") == 0)
+    holds = _tracks_steps(incline)
     parts = [f"{label}: F_y {w['y']['F_ext_mean']:.2f} (F_d {w['y']['F_d']:.2f}), F_z "
              f"{w['z']['F_ext_mean']:.2f} (F_d {w['z']['F_d']:.2f}) N"
              for label, w in windows.items()]
@@ -439,9 +456,9 @@ def _incline_findings(incline: dict | None) -> list[dict]:
                      f"replanner, on the same incline: contact losses {cm.get('contact_losses')}"
                      f", peak normal force {_fmt(cm.get('peak_contact_force'))} N; "
                      + "; ".join(cparts) + ".")
-        if holds is False and cm.get("contact_losses") == 0 and m.get("contact_losses"):
+        if holds is False and _tracks_steps(control):
             evidence += (" c2 has the same estimator, target-model switch and torque law and "
-                         "keeps contact, so the component that lifts C1 off the plane is the "
+                         "tracks the steps, so the component that makes C1 fail here is the "
                          "replanner (eqs. 15-16).")
     if len(judged) < 2:
         evidence += " The run is shorter than 15 s: the force steps were not all reached."
@@ -545,7 +562,9 @@ def write_report(out: Path, settings: dict, summaries: dict, findings: list[dict
     if failed:
         lines.append("")
     lines += ["Nothing was tuned for this comparison: every run uses the scenario defaults "
-              "(`mfi-drake config --scenario NAME`) and the controllers' paper values. Contact "
+              "(`mfi-drake config --scenario NAME`) and the controllers' paper values; the "
+              "incline runs set the paper's Fig. 8 target model (`--set "
+              + "`, `--set ".join(INCLINE_TARGET_MODEL) + "`). Contact "
               "metrics use the noise-free normal contact force with hysteresis (on above "
               "0.5 N, off below 0.05 N); a contact loss after the first contact is a bounce, "
               "the paper's \"second contact\" (mfi_drake/metrics.py).", ""]

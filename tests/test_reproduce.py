@@ -167,6 +167,12 @@ def test_incline_findings():
     summaries = _summaries(_paper_like())
     good = {f["id"]: f for f in evaluate_findings(summaries, _incline(0, 0.3))}
     assert good["F10"]["status"] == "holds" and good["F11"]["status"] == "holds"
-    bad = {f["id"]: f for f in evaluate_findings(summaries, _incline(12, 4.0))}
+    # Losing contact alone (e.g. while F_d = 0) does not fail F10; missing the force does.
+    lost = {f["id"]: f for f in evaluate_findings(summaries, _incline(3, 0.3))}
+    assert lost["F10"]["status"] == "holds"
+    incline = _incline(12, 4.0)
+    incline["control_c2"] = _incline(1, 0.2)
+    bad = {f["id"]: f for f in evaluate_findings(summaries, incline)}
     assert bad["F10"]["status"] == "does not hold"
     assert "up to 100 mm above it" in bad["F10"]["evidence"]
+    assert "is the replanner" in bad["F10"]["evidence"]
