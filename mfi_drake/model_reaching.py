@@ -69,6 +69,7 @@ from mfi_drake import panda, panda_data
 from mfi_drake.errors import (
     check_diagonal,
     check_finite,
+    check_interval,
     check_positive,
     check_vector,
     require,
@@ -157,6 +158,13 @@ class ModelReachingConfig:
     """Joint torque limits (N m), PANDA_FACTS section 2."""
     tau_rate_max: float = panda.TAU_RATE_MAX
     """Torque-rate limit (N m/s)."""
+    joint_speed_limit: float = 0.6
+    """Joint-speed guard: above this fraction of the Panda's V_MAX a joint gets extra damping
+    (a safety layer the paper leaves out: near a singularity eq. 30 asks for more joint speed
+    than the arm has, and nothing else bounds it). 0 disables the guard."""
+    joint_speed_damping: list[float] = field(
+        default_factory=lambda: [40.0, 40.0, 40.0, 40.0, 10.0, 10.0, 10.0])
+    """Damping of the guard (N m s/rad) on the speed in excess of the limit."""
     period: float = 0.001
     """Control period (s)."""
 
@@ -190,10 +198,23 @@ class ModelReachingConfig:
         require(bool(np.all(tau_max <= panda.TAU_MAX)), f"{path}.tau_max",
                 f"must not exceed the Panda's limits {panda.TAU_MAX.tolist()}")
         check_positive(self.tau_rate_max, f"{path}.tau_rate_max")
+        check_interval(self.joint_speed_limit, f"{path}.joint_speed_limit", 0.0, 1.0)
+        check_diagonal(self.joint_speed_damping, f"{path}.joint_speed_damping", 7,
+                       sign="nonnegative")
         check_positive(self.period, f"{path}.period")
 
 
 # -- pure math ---------------------------------------------------------------------------------
+def joint_speed_guard(v: np.ndarray, v_limit: np.ndarray, damping: np.ndarray) -> np.ndarray:
+    """Damping torque on the joint speed in excess of ``v_limit``: ``-D (v - clip(v))``.
+
+    Zero while every ``|v_i| <= v_limit_i``; it opposes only the excess, so it never acts in
+    normal operation and bounds the energy that a singular task direction can pump in.
+    """
+    excess = v - np.clip(v, -v_limit, v_limit)
+    return -damping * excess
+
+
 def rotation_error(R: np.ndarray, R_d: np.ndarray) -> np.ndarray:
     """Axis-angle vector (rad, in W) of ``R R_d^T``: the SO(3) orientation error (Remark 1)."""
     Re = R @ R_d.T
@@ -358,6 +379,9 @@ class RobustModelReachingController(LeafSystem):
         self._q_null = np.asarray(c.q_null, float)
         self._tau_max = np.asarray(c.tau_max, float)
         self._max_step = c.tau_rate_max * c.period
+        self._speed_limit = (c.joint_speed_limit * panda.V_MAX if c.joint_speed_limit > 0
+                             else None)
+        self._speed_damping = np.asarray(c.joint_speed_damping, float)
         self._friction = _Friction()
         self._zero3 = np.zeros(3)
         if rpy_d is not None:
@@ -420,6 +444,10 @@ class RobustModelReachingController(LeafSystem):
     def nonfinite_count(self, context) -> int:
         """How many updates produced a non-finite torque (and held the previous one)."""
         return int(context.get_discrete_state(self._status_index).GetAtIndex(0))
+
+    def run_metrics(self, context) -> dict:
+        """Counters for run.json: torques rejected as non-finite (the previous one was held)."""
+        return {"rejected_torques": self.nonfinite_count(context)}
 
     # -- kinematics (scratch) ------------------------------------------------------------------
     def _kinematics(self, x: np.ndarray):
@@ -532,6 +560,8 @@ class RobustModelReachingController(LeafSystem):
         tau_0 = -self._K_null * (q - self._q_null) - self._D_null * v
         # - J^T (F_ext + K_s s + d W sat(s)) + (I - J^T J+^T) tau_0
         tau += tau_0 - J.T @ (task_force + J_pinv.T @ tau_0)
+        if self._speed_limit is not None:
+            tau += joint_speed_guard(v, self._speed_limit, self._speed_damping)
         return tau
 
     def _jacobian_derivative_times(self, q: np.ndarray, v: np.ndarray, J: np.ndarray,

@@ -282,11 +282,13 @@ def test_c1_from_a_start_near_the_stretched_elbow_singularity():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "known failure (issue 8 report): from the upper-arm-vertical near-singular start "
-    "(q2 = 0, q4 = -0.3, sigma_min = 0.024) c1 moving the tool straight down at 0.1 m/s "
-    "diverges: |v| > 3 rad/s at 0.77 s, ~47 rad/s at 1 s (torques stay clipped to the limits)"))
 def test_c1_from_a_start_near_singular_with_motion_along_the_arm():
+    """From the upper-arm-vertical near-singular start (q2 = 0, q4 = -0.3, sigma_min = 0.024)
+    the tool is asked to move straight down at 0.1 m/s, which needs more joint speed than the
+    arm has. Without the controller's joint-speed guard c1 diverged (|v| > 3 rad/s at 0.77 s,
+    ~47 rad/s at 1 s, torques clipped at their limits). With it the joint speeds stay below
+    V_MAX: safety wins over the task, which lags (the tool is still above the surface)."""
     config = faults.near_singular_start(duration=1.0)
     log, report = run(config)
     assert_safe(log, report)
+    assert np.abs(log["v"]).max() < 0.8 * panda.V_MAX.min()

@@ -388,3 +388,14 @@ def test_constructor_q0_and_rpy_d():
     with pytest.raises(ConfigError) as info:
         RobustModelReachingController(ModelReachingConfig(), rpy_d=[0.0, 0.0])
     assert info.value.field == "model_reaching.rpy_d"
+
+
+def test_joint_speed_guard_acts_only_on_the_excess():
+    from mfi_drake.model_reaching import joint_speed_guard
+
+    limit = np.full(7, 1.0)
+    damping = np.full(7, 10.0)
+    np.testing.assert_array_equal(joint_speed_guard(np.full(7, 0.9), limit, damping), 0.0)
+    v = np.array([1.5, -2.0, 0.0, 1.0, -1.0, 0.2, 3.0])
+    np.testing.assert_allclose(joint_speed_guard(v, limit, damping),
+                               [-5.0, 10.0, 0.0, 0.0, 0.0, 0.0, -20.0])
