@@ -444,8 +444,8 @@ def _incline_findings(incline: dict | None) -> list[dict]:
                      f"up to {motion['max_reference_deviation'] * 1e3:.0f} mm from x_d, and "
                      f"the replanned force |F_r| reached "
                      f"{motion.get('max_replanned_force', float('nan')):.0f} N (Fig. 8). The "
-                     "fault lies in the c1 chain (replanner, estimator, target-model switch; "
-                     "see Notes), not in the desired trajectory, which stays on the plane.")
+                     "desired trajectory stays on the plane, so the fault is in the "
+                     "controller (see Notes).")
     control = incline.get("control_c2")
     if control and control.get("status") == "evaluated":
         cm = control["metrics"]
@@ -474,6 +474,16 @@ def _incline_findings(incline: dict | None) -> list[dict]:
         evidence11 += (f" With {m['contact_losses']} contact losses the estimator restarts "
                        "at every new contact (Remark 4's latch), so the estimates cannot "
                        "settle.")
+    control = incline.get("control_c2")
+    if control and control.get("status") == "evaluated":
+        parts = []
+        for key in ("Ke_hat_y", "Ke_hat_z", "De_hat_y", "De_hat_z"):
+            v = control["estimates"].get(key)
+            parts.append(f"{key} " + ("none" if v is None else
+                                      f"final {v['final']:.1f}, spread {v['tail_spread']:.1f}"
+                                      f" ({'converged' if v['converged'] else 'not converged'})"))
+        evidence11 += (" Control run c2 (keeps contact after 7 s): " + "; ".join(parts)
+                       + ".")
     return [_finding("F10", claim10, holds, {"force_windows": windows}, evidence),
             _finding("F11", claim11, holds11, {"estimates": estimates}, evidence11)]
 
