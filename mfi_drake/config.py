@@ -111,13 +111,30 @@ def _layer(config: RunConfig, text: str, source: str) -> RunConfig:
         raise ConfigError(source, f"does not match the config schema ({message})") from None
 
 
+#: The paper's Fig. 8 target model for the incline (DIGEST section 9): from K_d = diag(300,
+#: 300, 300, .5, .5, .5), K_f = 0 to K_d = diag(300, 0, 0, .5, .5, .5), K_f = diag(0, -0.5,
+#: -0.5, 0, 0, 0). Figs. 4-7 (case1, case2) switch z only: the TargetModelConfig defaults.
+INCLINE_KD_CONTACT = [300.0, 0.0, 0.0, 0.5, 0.5, 0.5]
+INCLINE_KF_CONTACT = [0.0, -0.5, -0.5, 0.0, 0.0, 0.0]
+
+
+def default_run_config(scenario: str) -> RunConfig:
+    """The defaults of a run on ``scenario``: the scenario's world and the paper's controller
+    values for that experiment."""
+    config = RunConfig(scenario=make_scenario(scenario))
+    if scenario == "incline":
+        config.target_model.Kd_contact = list(INCLINE_KD_CONTACT)
+        config.target_model.Kf_contact = list(INCLINE_KF_CONTACT)
+    return config
+
+
 def load_run_config(scenario: str, config_file: str | Path | None = None,
                     overrides: list[str] | None = None, controller: str | None = None,
                     seed: int | None = None, duration: float | None = None) -> RunConfig:
     """The effective, validated configuration of a run."""
     require(scenario in SCENARIOS, "--scenario",
             f"unknown scenario {scenario!r}; choose one of {list(SCENARIOS)}")
-    config = RunConfig(scenario=make_scenario(scenario))
+    config = default_run_config(scenario)
     if config_file is not None:
         path = Path(config_file)
         try:

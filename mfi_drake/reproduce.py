@@ -653,17 +653,9 @@ def write_report(out: Path, settings: dict, summaries: dict, findings: list[dict
 
 
 def _json_safe(value):
-    if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _json_safe(value.tolist())
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
+    from mfi_drake.simulation import json_safe
+
+    return json_safe(value)
 
 
 def _load_figures_module():

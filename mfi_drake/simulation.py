@@ -186,16 +186,17 @@ def write_run(out_dir: Path, log: dict[str, np.ndarray], run: dict) -> None:
     """Writes ``run.npz`` and ``run.json`` (NaN/inf in JSON become null)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out_dir / "run.npz", **log)
-    (out_dir / "run.json").write_text(json.dumps(_json_safe(run), indent=2) + "\n")
+    (out_dir / "run.json").write_text(json.dumps(json_safe(run), indent=2) + "\n")
 
 
-def _json_safe(value):
+def json_safe(value):
+    """``value`` with numpy types as Python ones and NaN/inf as None (strict JSON)."""
     if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
+        return {str(k): json_safe(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
+        return [json_safe(v) for v in value]
     if isinstance(value, np.ndarray):
-        return _json_safe(value.tolist())
+        return json_safe(value.tolist())
     if isinstance(value, np.generic):
         value = value.item()
     if isinstance(value, float) and not math.isfinite(value):
