@@ -127,6 +127,26 @@ material is the likely case, and the switch of the target model fires at once), 
 re-initialised from the new latch window and ``Gamma`` is reset to ``Gamma(0)`` so that a
 different surface is re-learned at the initial rate.
 
+Unilateral contact: what the replanner needs after a release
+-------------------------------------------------------------
+The outputs ``Ke_hat``, ``De_hat`` (above) drive the target-model switch (17) and return to the
+prior on release. The MPC (15-16), though, must not read a release as "the environment has
+vanished": a contact lost while the task still asks for contact (the paper's Fig. 8 keeps it
+throughout) is exactly when the plan has to bring the tool back, and with ``K^_e = 0`` the
+environment equality (16) gives ``F_r = 0`` and no reason to return. The estimator keeps its
+estimates in the state (above), so it also outputs ``Ke_last``, ``De_last``: the same values as
+``Ke_hat``, ``De_hat`` in contact and, after a release, the last contact's estimate (with
+``xe_hat``, which holds the last contact's ``x^_e``: the surface is taken to be where it was);
+the prior before the first contact. The held estimate is a prediction that can be checked:
+while the tool is where it predicts a push (norm over the axes of ``push_sign``, above
+``contact_force_on``) and no force is measured, the surface is not where it was (it moved
+away, or it was another object) and ``Ke_last``, ``De_last`` return to the prior, as after the
+release of a vanished environment. And a Kelvin-Voigt line (8) is bilateral, a contact is
+not: the environment can only push. ``push_sign`` (per axis, -1, 0 or +1) is the sign of the
+latch-window mean force on the tool at the latest contact onset, where its magnitude exceeds
+``push_sign_threshold`` (0 otherwise, and before the first contact): the direction in which
+this environment pushes, learned from the measurement, not told.
+
 Guards: a sample with any non-finite input is skipped (state held, counter
 ``nan_events`` incremented). Outputs clamp ``K^_e >= Ke_min`` and ``D^_e >= De_min`` (a passive
 environment); the state is not clamped, so the least-squares estimate itself is not distorted.
@@ -202,6 +222,9 @@ class RlsConfig:
     xe_correction_max: float = 0.005
     """Bound on |x^_e - x_latch| = |b^ / K^_e| (m); beyond it the output is clipped (soft or
     barely identified surfaces)."""
+    push_sign_threshold: float = 0.25
+    """|latch-window mean force on the tool| (N) above which an axis gets a push sign
+    (``push_sign`` output, unilateral contact; module docstring); below it the sign is 0."""
 
     def validate(self, path: str) -> None:
         """Raises ConfigError naming ``{path}.<field>`` and the rule broken."""
@@ -229,6 +252,7 @@ class RlsConfig:
         check_finite(self.Ke_min, f"{path}.Ke_min")
         check_finite(self.De_min, f"{path}.De_min")
         check_positive(self.xe_correction_max, f"{path}.xe_correction_max")
+        check_positive(self.push_sign_threshold, f"{path}.push_sign_threshold")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -373,7 +397,8 @@ _X_LATCH = 9                                         # x_latch (m)
 _SUM_X, _SUM_V, _SUM_F = 10, 11, 12                  # latch-window sums of x, x', F_e
 _LAST_X = 13                                         # tool position at the last valid sample
 _FREEZE = 14                                         # covariance-freeze steps (count)
-_NUM_AXIS_FIELDS = 15
+_PUSH = 15                                           # push sign at the latest latch (-1, 0, 1)
+_NUM_AXIS_FIELDS = 16
 _IN_CONTACT, _COUNT_ON, _COUNT_OFF, _NAN_EVENTS, _ONSETS, _RLS_STEPS = range(6)
 _NUM_GLOBAL_FIELDS = 6
 
@@ -393,15 +418,22 @@ class RlsEnvironmentEstimator(LeafSystem):
         - De_hat
         - xe_hat
         - in_contact
+        - Ke_last
+        - De_last
+        - push_sign
 
     Inputs (``num_axes`` each, world frame): ``tool_position`` (m), ``tool_velocity`` (m/s),
     ``F_ext`` (N, the measured force on the tool by the environment; ``F_e = -F_ext``).
     Outputs: ``Ke_hat`` (N/m), ``De_hat`` (N s/m), ``xe_hat`` (m), ``num_axes`` each, and
-    ``in_contact`` (1, 0.0 or 1.0). The outputs depend on the discrete state only (no direct
-    feedthrough). One periodic discrete update at ``config.period`` (offset 0) reads the inputs,
-    runs the contact detector and, in contact, one step of (13) per axis; the discrete and
-    continuous readings, the offset parameter, the regressor's normalisation by
-    ``length_scale`` and the contact, release and re-contact rules are in the module docstring.
+    ``in_contact`` (1, 0.0 or 1.0); ``Ke_last``, ``De_last`` (the last contact's estimate, kept
+    after a release; the prior before the first contact) and ``push_sign`` (-1, 0 or +1 per
+    axis: the direction in which the environment pushed the tool at the latest contact onset),
+    see "Unilateral contact" in the module docstring. The outputs depend on the discrete state
+    only (no direct feedthrough). One periodic discrete update at ``config.period`` (offset 0)
+    reads the inputs, runs the contact detector and, in contact, one step of (13) per axis;
+    the discrete and continuous readings, the offset parameter, the regressor's normalisation
+    by ``length_scale`` and the contact, release and re-contact rules are in the module
+    docstring.
     """
 
     def __init__(self, config: RlsConfig, num_axes: int = 3):
@@ -431,6 +463,12 @@ class RlsEnvironmentEstimator(LeafSystem):
             "xe_hat", num_axes, self._calc_xe, prerequisites_of_calc=state_only)
         self._contact_port = self.DeclareVectorOutputPort(
             "in_contact", 1, self._calc_in_contact, prerequisites_of_calc=state_only)
+        self.DeclareVectorOutputPort("Ke_last", num_axes, self._calc_Ke_last,
+                                     prerequisites_of_calc=state_only)
+        self.DeclareVectorOutputPort("De_last", num_axes, self._calc_De_last,
+                                     prerequisites_of_calc=state_only)
+        self.DeclareVectorOutputPort("push_sign", num_axes, self._calc_push_sign,
+                                     prerequisites_of_calc=state_only)
 
     # -- state ------------------------------------------------------------------------------
 
@@ -500,6 +538,9 @@ class RlsEnvironmentEstimator(LeafSystem):
         inv_L = 1.0 / cfg.length_scale
         for o in self._offsets:
             mean_x, mean_v, mean_F = (s[o + k] / count for k in (_SUM_X, _SUM_V, _SUM_F))
+            push = -mean_F  # the force on the tool (F_ext = -F_e)
+            s[o + _PUSH] = (math.copysign(1.0, push) if abs(push) > cfg.push_sign_threshold
+                            else 0.0)
             if cfg.Gamma0_offset > 0.0:
                 s[o + _TH_B] = (mean_F - s[o + _TH_D] * (mean_v * inv_L)
                                 - s[o + _TH_K] * ((mean_x - s[o + _X_LATCH]) * inv_L))
@@ -557,6 +598,41 @@ class RlsEnvironmentEstimator(LeafSystem):
         output.SetFromVector([xe_from_offset(latch[i], Ke[i], b[i],
                                              self._config.xe_correction_max)
                               for i in range(self._n)])
+
+    def _last_estimate_holds(self, state: np.ndarray) -> bool:
+        """Whether the last contact's estimate still describes the world (module docstring):
+        in contact, or after a release while the tool is not where that estimate predicts a
+        push above ``contact_force_on`` (a surface that has moved away contradicts it)."""
+        if state[self._global + _ONSETS] < 0.5:
+            return False
+        if self._in_contact(state):
+            return True
+        L = self._config.length_scale
+        Ke = np.maximum(self._axis_field(state, _TH_K) / L, 0.0)
+        latch, b = self._axis_field(state, _X_LATCH), self._axis_field(state, _TH_B)
+        xe = np.array([xe_from_offset(latch[i], Ke[i], b[i], self._config.xe_correction_max)
+                       for i in range(self._n)])
+        push = -Ke * (self._axis_field(state, _LAST_X) - xe) * self._axis_field(state, _PUSH)
+        return float(np.linalg.norm(np.maximum(push, 0.0))) <= self._config.contact_force_on
+
+    def _calc_Ke_last(self, context: Context, output: BasicVector) -> None:
+        state = self._state(context)
+        if not self._last_estimate_holds(state):
+            output.SetFromVector(np.full(self._n, self._config.Ke_prior))
+            return
+        value = self._axis_field(state, _TH_K) / self._config.length_scale
+        output.SetFromVector(np.maximum(value, self._config.Ke_min))
+
+    def _calc_De_last(self, context: Context, output: BasicVector) -> None:
+        state = self._state(context)
+        if not self._last_estimate_holds(state):
+            output.SetFromVector(np.full(self._n, self._config.De_prior))
+            return
+        value = self._axis_field(state, _TH_D) / self._config.length_scale
+        output.SetFromVector(np.maximum(value, self._config.De_min))
+
+    def _calc_push_sign(self, context: Context, output: BasicVector) -> None:
+        output.SetFromVector(self._axis_field(self._state(context), _PUSH))
 
     def _calc_in_contact(self, context: Context, output: BasicVector) -> None:
         output.SetAtIndex(0, 1.0 if self._in_contact(self._state(context)) else 0.0)

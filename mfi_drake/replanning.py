@@ -123,6 +123,16 @@ class ReplannerConfig:
     # the moment of contact; plan otherwise). See the module docstring.
     anchor_velocity: str = "mismatch"
     anchor_velocity_mismatch: float = 0.02  # m/s
+    # Unilateral contact (module docstring): F_r never pulls against the environment's push
+    # direction (push_sign input, else the sign of F_d); unilateral_reach (0..1] is the
+    # fraction of the acceleration bound the plan must use to regain that sign when the
+    # anchored state starts on the wrong side.
+    unilateral: bool = True
+    unilateral_reach: float = 0.5
+    # N/m: with the optional Kd input (the target model's K_d), Q_i is scaled by
+    # K_d,i / (K_d,i + Q_stiffness): a pure force axis (K_d,i = 0) has no position cost
+    # (position_weights; 0.3 % less Q at K_d = 300, 2 % at 50).
+    Q_stiffness: float = 1.0
 
     def validate(self, path: str) -> None:
         period = check_positive(self.period, f"{path}.period")
@@ -141,6 +151,10 @@ class ReplannerConfig:
         require(self.anchor_velocity in ANCHOR_VELOCITY_CHOICES, f"{path}.anchor_velocity",
                 f"must be one of {list(ANCHOR_VELOCITY_CHOICES)} (got {self.anchor_velocity!r})")
         check_positive(self.anchor_velocity_mismatch, f"{path}.anchor_velocity_mismatch")
+        require(isinstance(self.unilateral, bool), f"{path}.unilateral", "must be true or false")
+        check_positive(self.Q_stiffness, f"{path}.Q_stiffness")
+        reach = check_positive(self.unilateral_reach, f"{path}.unilateral_reach")
+        require(reach <= 1.0, f"{path}.unilateral_reach", f"must be in (0, 1] (got {reach:g})")
         check_positive(self.eps_abs, f"{path}.eps_abs", allow_zero=True)
         check_positive(self.eps_rel, f"{path}.eps_rel", allow_zero=True)
         require(isinstance(self.max_iter, int) and self.max_iter >= 1, f"{path}.max_iter",
@@ -406,6 +420,7 @@ class HeldPlan:
     K_e: np.ndarray | None = None
     D_e: np.ndarray | None = None
     x_e: np.ndarray | None = None
+    push_sign: np.ndarray | None = None  # unilateral contact: F_r clipped (evaluate_plan)
 
     @property
     def t_end(self) -> float:
@@ -415,14 +430,93 @@ class HeldPlan:
         return self.t0 + self.h * self.a.shape[0]
 
 
-def plan_from_accelerations(t0: float, h: float, x0, v0, a, K_e, D_e, x_e) -> HeldPlan:
+def plan_from_accelerations(t0: float, h: float, x0, v0, a, K_e, D_e, x_e,
+                            push_sign=None) -> HeldPlan:
     """Integrates the piecewise-constant accelerations ``a`` (N, 3) from ``(x0, v0)``."""
     a = np.asarray(a, dtype=float)
     v = np.vstack([v0, np.asarray(v0, dtype=float) + h * np.cumsum(a, axis=0)])
     dx = h * v[:-1] + 0.5 * h * h * a
     x = np.vstack([x0, np.asarray(x0, dtype=float) + np.cumsum(dx, axis=0)])
     return HeldPlan("qp", float(t0), float(h), x, v, a, np.maximum(K_e, 0.0),
-                    np.maximum(D_e, 0.0), np.asarray(x_e, dtype=float).copy())
+                    np.maximum(D_e, 0.0), np.asarray(x_e, dtype=float).copy(),
+                    None if push_sign is None else np.asarray(push_sign, dtype=float).copy())
+
+
+def position_weights(Q, Kd, Q_stiffness: float) -> np.ndarray:
+    """The position weights of (15) on the target model's axes:
+    ``Q_i K_d,i / (K_d,i + Q_stiffness)``.
+
+    (15) trades the position error ``x_r - x_d`` against the force error ``F_r - F_d`` through
+    the environment (16). Where the target model (17) has ``K_d,i = 0`` (a pure force axis, the
+    paper's Fig. 8 y and z in contact) the controller gives the position on that axis no
+    stiffness at all: (17) itself says the position there is free and only the force is
+    specified. Keeping ``Q_i`` there makes (16) turn the desired *motion* into a force
+    reference: on the incline, sliding along the slope moves ``x_d,y`` and ``x_d,z`` and the
+    per-axis model (8) reads that as a deeper push in y and a pull in z (``F_r,z`` to -8 N),
+    force references no frictionless plane can give, so the tool slid off. With the weight
+    scheduled like ``K_d`` the program on a pure force axis reduces to ``F_r -> F_d``
+    (``x_r`` the position at which the estimated environment gives ``F_d``), and on the
+    other axes (``K_d`` of tens to hundreds of N/m, ``Q_stiffness`` = 1 N/m) ``Q`` is
+    practically unchanged."""
+    Kd = np.maximum(np.asarray(Kd, dtype=float), 0.0)
+    return np.asarray(Q, dtype=float) * Kd / (Kd + Q_stiffness)
+
+
+def unilateral_push_sign(estimated, F_d) -> np.ndarray:
+    """Per axis, the direction (-1, 0, +1) in which the environment may push the tool: the
+    estimator's ``push_sign`` where it is non-zero (the sign of the force measured at contact
+    onset), else the sign of the desired force ``F_d(t0)`` (a desired contact force is a push),
+    else 0 (no unilateral bound on that axis). ``estimated`` may be None (port unconnected)."""
+    sign = np.sign(np.asarray(F_d, dtype=float))
+    if estimated is not None:
+        est = np.sign(np.asarray(estimated, dtype=float))
+        sign = np.where(est != 0.0, est, sign)
+    return sign
+
+
+def unilateral_force(force, push_sign) -> np.ndarray:
+    """Eq. (16) for a unilateral contact: the Kelvin-Voigt force where it pushes along
+    ``push_sign`` (``s F >= 0``), 0 where the plan is off the estimated surface (``s F < 0``, a
+    pull no contact can exert); unchanged on axes with ``push_sign = 0``. The program bounds
+    ``s F_r`` at the knots (:func:`unilateral_force_bounds`); this clip is the output when a
+    plan that starts off the surface (relaxed bound) or between knots would pull: the force
+    loop of (17) tracking a pull had lifted the tool further off (a runaway, 50 cm on the
+    incline)."""
+    force = np.asarray(force, dtype=float)
+    s = np.asarray(push_sign, dtype=float)
+    return np.where(s * force < 0.0, 0.0, force)
+
+
+def unilateral_force_bounds(F_bounds, F_free, t_knot, K_e, D_e, xdd_bounds, push_sign,
+                            reach: float):
+    """Knot bounds (N, 3) on F_r of (16) with the unilateral contact condition.
+
+    Eq. (16) is a Kelvin-Voigt line, bilateral: a plan leaving the estimated surface gets a
+    *pulling* F_r (``K^_e (x_r - x^_e) > 0`` in the push direction), which the force loop of
+    (17) then tracks by lifting the tool off. A contact can only push, so where
+    ``push_sign = s != 0`` the plan must satisfy ``s F_r >= 0``. When the anchored state
+    (16: ``x_r(t0) = x(t0)``) starts on the wrong side, ``s F_r >= 0`` is not reachable at once;
+    the bound is then relaxed to what accelerating towards the surface at ``reach`` times the
+    acceleration bound achieves over the constant-velocity motion ``F_free``:
+    ``s F_r,k >= min(0, s F_free,k + reach (K^_e t_k^2 / 2 + D^_e t_k) a_max)`` (a plan that
+    heads back to the surface, feasible within the acceleration bound). On a signed axis this
+    bound replaces the pull side of ``[F_min, F_max]`` (``F_min`` for ``s > 0``), which would
+    otherwise make a tool far off the surface (a large planned pull) infeasible. ``F_bounds``:
+    (2, 3) [F_min; F_max]; returns ``(low, high)``."""
+    F_free = np.asarray(F_free, dtype=float)
+    low = np.broadcast_to(np.asarray(F_bounds[0], float), F_free.shape).copy()
+    high = np.broadcast_to(np.asarray(F_bounds[1], float), F_free.shape).copy()
+    s = np.asarray(push_sign, dtype=float)
+    t = np.asarray(t_knot, dtype=float)[:, None]
+    # To raise s F = -s (K x + D x') the plan accelerates by -s: |xdd_min| for s > 0.
+    a_max = np.where(s > 0.0, -np.asarray(xdd_bounds[0], float), np.asarray(xdd_bounds[1], float))
+    gain = reach * (np.maximum(K_e, 0.0) * 0.5 * t * t + np.maximum(D_e, 0.0) * t) * a_max
+    level = np.minimum(0.0, s * F_free + gain)  # required s F_r,k
+    pos, neg = s > 0.0, s < 0.0
+    # On a signed axis the unilateral bound replaces the pull bound (F_min for s > 0).
+    low[:, pos] = np.minimum(level[:, pos], high[:, pos])
+    high[:, neg] = np.maximum(-level[:, neg], low[:, neg])
+    return low, high
 
 
 def anchor_velocity(config: "ReplannerConfig", planned: np.ndarray,
@@ -459,6 +553,8 @@ def evaluate_plan(plan: HeldPlan, t: float, trajectory: DesiredTrajectory | None
         vel = plan.v[k] + acc * tau
         pos = plan.x[k] + plan.v[k] * tau + 0.5 * acc * tau * tau
     force = environment_force(pos, vel, plan.K_e, plan.D_e, plan.x_e)
+    if plan.push_sign is not None:  # a contact only pushes: no pull where off the surface
+        force = unilateral_force(force, plan.push_sign)
     return pos, vel, acc, force
 
 
@@ -574,6 +670,10 @@ class TrajectoryReplanner(LeafSystem):
         self._Ke_port = self.DeclareVectorInputPort("Ke_hat", 3)
         self._De_port = self.DeclareVectorInputPort("De_hat", 3)
         self._xe_port = self.DeclareVectorInputPort("xe_hat", 3)
+        # Optional (may stay unconnected): the estimator's push_sign (unilateral contact).
+        self._push_port = self.DeclareVectorInputPort("push_sign", 3)
+        # Optional: the target model's K_d diagonal (6), scheduling Q (position_weights).
+        self._Kd_port = self.DeclareVectorInputPort("Kd", 6)
 
         self._plan_index = self.DeclareAbstractState(AbstractValue.Make(HeldPlan("desired")))
         self._counts_index = self.DeclareDiscreteState(2)
@@ -614,7 +714,8 @@ class TrajectoryReplanner(LeafSystem):
         acc_ub = h * h * self._xdd_bounds[1] / L
         self._linear_cost = prog.AddLinearCost(np.zeros(6 * n), 0.0, Y).evaluator()
         self._costs = []
-        self._written_KD = None  # (K, D) whose H_i and force rows are in the program
+        self._written_KD = None  # (K, D) whose force rows are in the program
+        self._written_KDQ = None  # (K, D, Q) whose H_i are in the program
         self._A_F = np.zeros((3 * n, 6 * n))  # the force rows, rewritten on K/D changes
         self._force_row_index = np.arange(3 * n)
         self._force_x_cols = np.concatenate([2 * n * i + np.arange(n) for i in range(3)])
@@ -653,19 +754,23 @@ class TrajectoryReplanner(LeafSystem):
                             ("verbose", 0)):
             self._options.SetOption(sid, name, value)
 
-    def _update_program(self, t0, x0, v0, Ke, De, xe) -> None:
+    def _update_program(self, t0, x0, v0, Ke, De, xe, push_sign=None, Q=None) -> None:
         """Writes the coefficients and bounds of the program at ``t0`` (:func:`axis_qp` per
-        axis, in the solver variables, vectorised)."""
+        axis, in the solver variables, vectorised); ``push_sign`` (3, or None): the unilateral
+        force bounds of :func:`unilateral_force_bounds`; ``Q`` (3, or None = the configured
+        Q): the position weights of (15), :func:`position_weights`."""
         m, h, n, L = self._mats, self._period, self._n, LENGTH_SCALE
+        Q = self._Q if Q is None else np.asarray(Q, dtype=float)
         times = t0 + m.t_quad
         x_d = self._trajectory.position_samples(times)
         F_d = self._trajectory.force_samples(times)
         Ke, De = np.maximum(Ke, 0.0), np.maximum(De, 0.0)
         KD = (tuple(Ke), tuple(De))
-        if KD != self._written_KD:  # the parts that depend on K^_e, D^_e only
-            self._scale = cost_scale(self._grams, Ke, De, self._Q, self._R)
-            self._hessians = scaled_hessians(self._grams, Ke, De, self._Q, self._R, self._scale)
-        g = scaled_gradients(m, self._grams, x0, v0, x_d, F_d, Ke, De, xe, self._Q, self._R,
+        KDQ = (tuple(Ke), tuple(De), tuple(Q))
+        if KDQ != self._written_KDQ:  # the parts that depend on K^_e, D^_e, Q only
+            self._scale = cost_scale(self._grams, Ke, De, Q, self._R)
+            self._hessians = scaled_hessians(self._grams, Ke, De, Q, self._R, self._scale)
+        g = scaled_gradients(m, self._grams, x0, v0, x_d, F_d, Ke, De, xe, Q, self._R,
                              self._scale)
         # Velocity bounds on Y_v = h (v - v0) / L.
         self._box.set_bounds(np.repeat(h * (self._xd_bounds[0] - v0) / L, n),
@@ -677,16 +782,22 @@ class TrajectoryReplanner(LeafSystem):
         peak = np.maximum(k_col, d_col)
         row_scale = 1.0 / np.where(peak > 0.0, peak, 1.0)
         F_free = -(Ke * (x0 + m.t_knot[:, None] * v0 - xe) + De * v0)  # (N, 3)
-        lb_F = row_scale * (self._F_bounds[0] - F_free)
-        ub_F = row_scale * (self._F_bounds[1] - F_free)
+        F_low, F_high = unilateral_force_bounds(
+            self._F_bounds, F_free, m.t_knot, Ke, De, self._xdd_bounds,
+            np.zeros(3) if push_sign is None else np.asarray(push_sign, float),
+            self._config.unilateral_reach)
+        lb_F = row_scale * (F_low - F_free)
+        ub_F = row_scale * (F_high - F_free)
         self._linear_cost.UpdateCoefficients(g.ravel(), 0.0)
         lb_F, ub_F = lb_F.T.ravel(), ub_F.T.ravel()
-        if KD != self._written_KD:
+        if KDQ != self._written_KDQ:
             for i in range(3):
-                if self._written_KD is None or KD[0][i] != self._written_KD[0][i] \
-                        or KD[1][i] != self._written_KD[1][i]:
+                if self._written_KDQ is None or any(
+                        KDQ[j][i] != self._written_KDQ[j][i] for j in range(3)):
                     self._costs[i].UpdateCoefficients(self._hessians[i], self._zeros, 0.0,
                                                       is_convex=True)
+            self._written_KDQ = KDQ
+        if KD != self._written_KD:
             rows, cols = self._force_row_index, self._force_x_cols
             self._A_F[rows, cols] = np.repeat(-row_scale * k_col, n)
             self._A_F[rows, cols + n] = np.repeat(-row_scale * d_col, n)
@@ -695,7 +806,8 @@ class TrajectoryReplanner(LeafSystem):
         else:
             self._force_rows.set_bounds(lb_F, ub_F)
 
-    def solve(self, t0: float, x0, v0, Ke, De, xe, initial_guess=None):
+    def solve(self, t0: float, x0, v0, Ke, De, xe, initial_guess=None, push_sign=None,
+              Q=None):
         """Updates and solves the program at ``t0``; returns ``(success, v)`` with the knot
         velocities ``v`` = v_1..v_N (N, 3) (None on failure).
 
@@ -706,7 +818,7 @@ class TrajectoryReplanner(LeafSystem):
         n = self._n
         x0, v0 = np.asarray(x0, float), np.asarray(v0, float)
         self._update_program(t0, x0, v0, np.asarray(Ke, float), np.asarray(De, float),
-                             np.asarray(xe, float))
+                             np.asarray(xe, float), push_sign, Q)
         guess = None
         if initial_guess is not None:
             dv = np.asarray(initial_guess, dtype=float) - v0  # (N, 3)
@@ -734,11 +846,20 @@ class TrajectoryReplanner(LeafSystem):
         previous = context.get_abstract_state(self._plan_index).get_value()
         v0 = anchor_velocity(self._config, evaluate_plan(previous, t0, self._trajectory)[1],
                              self._velocity_port.Eval(context))
-        ok, v = self.solve(t0, x0, v0, Ke, De, xe, self._warm_start(previous, t0))
+        push = None
+        if self._config.unilateral:
+            push = unilateral_push_sign(
+                self._push_port.Eval(context) if self._push_port.HasValue(context) else None,
+                self._trajectory.force(t0))
+        Q = None
+        if self._Kd_port.HasValue(context):
+            Q = position_weights(self._Q, self._Kd_port.Eval(context)[:3],
+                                 self._config.Q_stiffness)
+        ok, v = self.solve(t0, x0, v0, Ke, De, xe, self._warm_start(previous, t0), push, Q)
         counts = context.get_discrete_state(self._counts_index).get_value().copy()
         if ok:
             a = accelerations_from_velocities(self._period, v0, v)
-            plan = plan_from_accelerations(t0, self._period, x0, v0, a, Ke, De, xe)
+            plan = plan_from_accelerations(t0, self._period, x0, v0, a, Ke, De, xe, push)
             counts[1] += 1
         else:
             counts[0] += 1

@@ -39,8 +39,12 @@ def AddUnifiedController(builder: DiagramBuilder, station: Diagram, desired, tra
             "replanner", TrajectoryReplanner(config.replanner, trajectory))
         for name in ("tool_position", "tool_velocity"):
             builder.Connect(station.GetOutputPort(name), replanner.GetInputPort(name))
-        for name in ("Ke_hat", "De_hat", "xe_hat"):
-            builder.Connect(estimator.GetOutputPort(name), replanner.GetInputPort(name))
+        # The MPC (15-16) plans with the last contact's estimate, kept after a release, and
+        # with the unilateral bound from the push direction seen at contact onset (estimation
+        # module docstring, "Unilateral contact"); the target model (17) switches on Ke_hat.
+        for source, name in (("Ke_last", "Ke_hat"), ("De_last", "De_hat"), ("xe_hat", "xe_hat"),
+                             ("push_sign", "push_sign")):
+            builder.Connect(estimator.GetOutputPort(source), replanner.GetInputPort(name))
         reference = {name: replanner.GetOutputPort(name)
                      for name in ("x_r", "xd_r", "xdd_r", "F_r")}
     elif reference is None:
@@ -51,6 +55,8 @@ def AddUnifiedController(builder: DiagramBuilder, station: Diagram, desired, tra
                                           TargetModelScheduler(config.target_model))
     builder.Connect(estimator.GetOutputPort("Ke_hat"), target_model.GetInputPort("Ke_hat"))
     builder.Connect(estimator.GetOutputPort("in_contact"), target_model.GetInputPort("in_contact"))
+    if replan:  # (15)'s position weights follow the target model's K_d (position_weights)
+        builder.Connect(target_model.GetOutputPort("Kd"), replanner.GetInputPort("Kd"))
 
     controller = builder.AddNamedSystem(
         "controller", RobustModelReachingController(config.model_reaching,

@@ -118,7 +118,8 @@ def test_ports_event_and_state():
     outputs = {est.get_output_port(i).get_name(): est.get_output_port(i).size()
                for i in range(est.num_output_ports())}
     assert inputs == {"tool_position": 3, "tool_velocity": 3, "F_ext": 3}
-    assert outputs == {"Ke_hat": 3, "De_hat": 3, "xe_hat": 3, "in_contact": 1}
+    assert outputs == {"Ke_hat": 3, "De_hat": 3, "xe_hat": 3, "in_contact": 1, "Ke_last": 3,
+                       "De_last": 3, "push_sign": 3}
     event = est.GetUniquePeriodicDiscreteUpdateAttribute()
     assert event.period_sec() == pytest.approx(1e-3)
     assert event.offset_sec() == 0.0

@@ -74,9 +74,10 @@ def test_structure(trajectory):
     inputs = [system.get_input_port(i) for i in range(system.num_input_ports())]
     outputs = [system.get_output_port(i) for i in range(system.num_output_ports())]
     assert [p.get_name() for p in inputs] == [
-        "tool_position", "tool_velocity", "Ke_hat", "De_hat", "xe_hat"]
+        "tool_position", "tool_velocity", "Ke_hat", "De_hat", "xe_hat", "push_sign",
+        "Kd"]
     assert [p.get_name() for p in outputs] == ["x_r", "xd_r", "xdd_r", "F_r"]
-    assert all(p.size() == 3 for p in inputs + outputs)
+    assert all(p.size() == (6 if p.get_name() == "Kd" else 3) for p in inputs + outputs)
     context = system.CreateDefaultContext()
     assert context.num_abstract_states() == 1
     assert context.num_discrete_state_groups() == 1

@@ -55,3 +55,34 @@ def test_c1_target_model_moves_smoothly(c1_run):
     assert np.max(np.abs(np.diff(Kd))) < 1.0
     assert np.max(np.abs(np.diff(Kf))) < 0.01
     assert np.all(np.diff(Kd) <= 1e-12)  # stiffness only decreases: passive (Remark 6)
+
+
+@pytest.mark.slow
+def test_c1_on_the_incline_keeps_contact_and_tracks_the_force_steps():
+    """Fig. 8 with the later dwells shortened: approach, contact at F_d = 0 with the paper's
+    2 s dwell (the target model completes its switch to K_d,y = K_d,z = 0 in it), the desired
+    slide along the slope and back, the first force step (y -2.5 N, z 5 N) at the bottom of
+    the slope and the desired return under force, the second (-5 N, 10 N) at rest: the
+    paper's order of events, steps at 5.6 s and 8 s instead of 7 s and 15 s. Once the first
+    step has brought the tool into contact (within 0.5 s) contact is never lost, and the
+    force tracks F_d within 1 N on y and z in the last 0.5 s before the second step and at
+    the end."""
+    from mfi_drake.trajectories import ForceStep
+
+    config = load_run_config("incline", controller="c1", duration=10.0)
+    config.scenario.motion.dwell = [0.2, 2.0, 0.2, 0.2, 0.0]
+    step1, step2 = 5.6, 8.0
+    config.scenario.force.y = [ForceStep(time=step1, value=-2.5), ForceStep(time=step2, value=-5.0)]
+    config.scenario.force.z = [ForceStep(time=step1, value=5.0), ForceStep(time=step2, value=10.0)]
+    config.validate()
+    log, run = run_simulation(config)
+    t, force, F_d = log["t"], log["F_true"], log["F_d"]
+    mask = contact_mask(force[:, 2])
+    after = t >= step1 + 0.5
+    assert mask[after].all(), "contact lost after the first force step"
+    for start, stop in ((step2 - 0.5, step2), (t[-1] - 0.5, t[-1] + 1.0)):
+        window = (t >= start) & (t < stop)
+        error = np.mean(force[window, 1:3], axis=0) - np.mean(F_d[window, 1:3], axis=0)
+        assert np.all(np.abs(error) < 1.0), (start, error)
+    # F_r never pulls: z pushes up, y pushes towards -y (the plane's normal (0, -1, 2)).
+    assert np.all(log["F_r"][after, 2] >= -1e-6) and np.all(log["F_r"][after, 1] <= 1e-6)
