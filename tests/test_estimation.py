@@ -500,3 +500,34 @@ def test_validate_names_the_field(name, value):
 
 def test_default_config_is_valid():
     RlsConfig().validate("estimator")
+
+
+def test_last_estimate_is_held_for_the_planner_until_the_world_contradicts_it():
+    """Ke_last / De_last keep the last contact's estimate after a release (the MPC plans with
+    it), push_sign is the direction the floor pushed (+z only), and a tool standing where that
+    estimate predicts a push while no force is measured drops it back to the prior."""
+    config = RlsConfig()
+    est = RlsEnvironmentEstimator(config)
+    ctx = est.CreateDefaultContext()
+    rng = np.random.default_rng(3)
+    K, D = 3000.0, 20.0
+    np.testing.assert_array_equal(est.GetOutputPort("push_sign").Eval(ctx), 0.0)
+    np.testing.assert_array_equal(est.GetOutputPort("Ke_last").Eval(ctx), config.Ke_prior)
+    for k in range(2000):
+        t = k * DT
+        d = 2e-3 + 1e-3 * np.sin(2 * np.pi * 1.5 * t)
+        d_dot = 1e-3 * 2 * np.pi * 1.5 * np.cos(2 * np.pi * 1.5 * t)
+        _step(est, ctx, [0.4, 0.0, 0.30 - d], [0, 0, -d_dot],
+              [0, 0, K * d + D * d_dot] + rng.uniform(-NOISE, NOISE, 3))
+    Ke_in_contact = _outputs(est, ctx)["Ke_hat"].copy()
+    np.testing.assert_array_equal(est.GetOutputPort("push_sign").Eval(ctx), [0.0, 0.0, 1.0])
+    for _ in range(config.contact_samples_off + 5):  # lift off, 5 mm above the surface
+        _step(est, ctx, [0.4, 0.0, 0.305], [0, 0, 0], rng.uniform(-NOISE, NOISE, 3))
+    assert _outputs(est, ctx)["in_contact"][0] == 0.0
+    np.testing.assert_array_equal(_outputs(est, ctx)["Ke_hat"], config.Ke_prior)
+    np.testing.assert_allclose(est.GetOutputPort("Ke_last").Eval(ctx), Ke_in_contact)
+    assert est.GetOutputPort("Ke_last").Eval(ctx)[2] > 1000.0
+    # 5 mm inside the held surface (a 15 N push predicted) and no force: the surface moved.
+    _step(est, ctx, [0.4, 0.0, 0.295], [0, 0, 0], rng.uniform(-NOISE, NOISE, 3))
+    np.testing.assert_array_equal(est.GetOutputPort("Ke_last").Eval(ctx), config.Ke_prior)
+    np.testing.assert_array_equal(est.GetOutputPort("De_last").Eval(ctx), config.De_prior)

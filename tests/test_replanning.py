@@ -407,3 +407,57 @@ def test_reused_program_matches_a_fresh_one(trajectory):
         ok_fresh, v_fresh = fresh.solve(t0, x0, v0, env["Ke"], env["De"], env["xe"])
         assert ok and ok_fresh
         np.testing.assert_allclose(v, v_fresh, atol=1e-9, err_msg=f"step {k}")
+
+
+# --- unilateral contact and scheduled position weights ----------------------------------------
+
+def test_position_weights_vanish_on_a_pure_force_axis():
+    from mfi_drake.replanning import position_weights
+
+    Q = position_weights([1.0, 1.0, 1.0], [300.0, 50.0, 0.0, 0.5, 0.5, 0.5][:3], 1.0)
+    np.testing.assert_allclose(Q, [300.0 / 301.0, 50.0 / 51.0, 0.0])
+
+
+def test_unilateral_bounds_forbid_a_pull_and_stay_reachable():
+    from mfi_drake.replanning import unilateral_force_bounds
+
+    t_knot = 0.005 * np.arange(1, 11)
+    F_bounds = np.array([[-50.0] * 3, [50.0] * 3])
+    xdd = np.array([[-3.0] * 3, [3.0] * 3])
+    K, D = np.array([5000.0] * 3), np.array([20.0] * 3)
+    # Pushing already (F_free > 0 on z, < 0 on y): the pull side becomes 0, the rest is kept.
+    F_free = np.tile([1.0, -1.0, 1.0], (10, 1))
+    low, high = unilateral_force_bounds(F_bounds, F_free, t_knot, K, D, xdd,
+                                        np.array([0.0, -1.0, 1.0]), 0.5)
+    np.testing.assert_allclose(low[:, 0], -50.0)
+    np.testing.assert_allclose(high[:, 1], 0.0)
+    np.testing.assert_allclose(low[:, 2], 0.0)
+    np.testing.assert_allclose(high[:, 2], 50.0)
+    # 1 cm off the surface (a 50 N pull planned): the bound asks for half the acceleration
+    # bound towards the surface, which the plan can give, and never for a pull beyond that.
+    F_free = np.tile([0.0, 0.0, -50.0], (10, 1))
+    low, _ = unilateral_force_bounds(F_bounds, F_free, t_knot, K, D, xdd,
+                                     np.array([0.0, 0.0, 1.0]), 0.5)
+    reach = 0.5 * (K[2] * 0.5 * t_knot**2 + D[2] * t_knot) * 3.0
+    np.testing.assert_allclose(low[:, 2], np.minimum(0.0, -50.0 + reach))
+
+
+def test_a_plan_off_the_surface_never_pulls_and_heads_back(trajectory):
+    """Anchored 2 mm above a floor the tool was pushed up by (push_sign z = +1): the plan's
+    F_r is never a pull (clipped to 0 off the surface) and it accelerates towards the floor."""
+    system = TrajectoryReplanner(ReplannerConfig(anchor_velocity="measured"), trajectory)
+    context = system.CreateDefaultContext()
+    system.GetInputPort("push_sign").FixValue(context, np.array([0.0, 0.0, 1.0]))
+    t0, x0 = 0.3, np.array([0.5, 0.0, 0.277])
+    _replan_once(system, t0, x0, np.zeros(3), CONTACT, context)
+    assert system.get_fallback_count(context) == 0
+    for t in np.linspace(t0, t0 + system.config.horizon, 21):
+        assert _reference(system, context, t)[3][2] >= 0.0
+    x_end = _reference(system, context, t0 + system.config.horizon)[0]
+    assert x_end[2] < x0[2]
+    # Without the push sign (and F_d,z = 5 N > 0 gives the same sign) the bound is also there;
+    # with unilateral off the same plan pulls.
+    free = TrajectoryReplanner(ReplannerConfig(anchor_velocity="measured", unilateral=False),
+                               trajectory)
+    context = _replan_once(free, t0, x0, np.zeros(3), CONTACT)
+    assert _reference(free, context, t0 + 0.005)[3][2] < 0.0
