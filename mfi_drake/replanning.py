@@ -131,8 +131,9 @@ class ReplannerConfig:
     unilateral_reach: float = 0.5
     # N/m: with the optional Kd input (the target model's K_d), Q_i is scaled by
     # K_d,i / (K_d,i + Q_stiffness): a pure force axis (K_d,i = 0) has no position cost
-    # (position_weights; 0.3 % less Q at K_d = 300, 2 % at 50).
-    Q_stiffness: float = 1.0
+    # (position_weights). 300 = the paper's free-space K_d: 1/2 in free space, 1/7 at the
+    # contact K_d,z = 50 of case1/case2.
+    Q_stiffness: float = 300.0
 
     def validate(self, path: str) -> None:
         period = check_positive(self.period, f"{path}.period")
@@ -455,9 +456,15 @@ def position_weights(Q, Kd, Q_stiffness: float) -> np.ndarray:
     per-axis model (8) reads that as a deeper push in y and a pull in z (``F_r,z`` to -8 N),
     force references no frictionless plane can give, so the tool slid off. With the weight
     scheduled like ``K_d`` the program on a pure force axis reduces to ``F_r -> F_d``
-    (``x_r`` the position at which the estimated environment gives ``F_d``), and on the
-    other axes (``K_d`` of tens to hundreds of N/m, ``Q_stiffness`` = 1 N/m) ``Q`` is
-    practically unchanged."""
+    (``x_r`` the position at which the estimated environment gives ``F_d``).
+
+    ``Q_stiffness`` = 300 N/m (the paper's free-space K_d) halves ``Q`` in free space, where
+    with ``K^_e = 0`` the force term of (15) vanishes and the argmin does not depend on the
+    scale of ``Q``; at the contact ``K_d,z = 50`` of case1/case2 it gives ``Q / 7``: same
+    peaks (25.7 N, 54.7 N), steady force 10.06 N instead of 10.4-10.3 N over the last 0.5 s
+    of 3 s. A small ``Q_stiffness`` (1 N/m, ``Q`` unchanged but on the force axes) kept the
+    full position weight during the 1 s switch of the target model, and the incline's tool
+    slid off the slope when the desired slide began within that switch (dwell 0.5 s)."""
     Kd = np.maximum(np.asarray(Kd, dtype=float), 0.0)
     return np.asarray(Q, dtype=float) * Kd / (Kd + Q_stiffness)
 

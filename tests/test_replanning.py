@@ -414,8 +414,9 @@ def test_reused_program_matches_a_fresh_one(trajectory):
 def test_position_weights_vanish_on_a_pure_force_axis():
     from mfi_drake.replanning import position_weights
 
-    Q = position_weights([1.0, 1.0, 1.0], [300.0, 50.0, 0.0, 0.5, 0.5, 0.5][:3], 1.0)
-    np.testing.assert_allclose(Q, [300.0 / 301.0, 50.0 / 51.0, 0.0])
+    Q = position_weights([1.0, 1.0, 2.0], [300.0, 50.0, 0.0], 300.0)
+    np.testing.assert_allclose(Q, [0.5, 50.0 / 350.0, 0.0])
+    assert ReplannerConfig().Q_stiffness == 300.0
 
 
 def test_unilateral_bounds_forbid_a_pull_and_stay_reachable():
