@@ -858,6 +858,11 @@ class TrajectoryReplanner(LeafSystem):
             push = unilateral_push_sign(
                 self._push_port.Eval(context) if self._push_port.HasValue(context) else None,
                 self._trajectory.force(t0))
+            # Only where an environment is estimated: in free space (K^_e = 0) the "force" of
+            # (16) is the prior damping's -D^_e x_r' (1e-3 N s/m), and a sign bound on it would
+            # forbid the reference from moving against the push direction (0.22 mm RMS
+            # free-space error instead of 0.01 mm on case1).
+            push = np.where(np.asarray(Ke) > 0.0, push, 0.0)
         Q = None
         if self._Kd_port.HasValue(context):
             Q = position_weights(self._Q, self._Kd_port.Eval(context)[:3],
