@@ -148,9 +148,11 @@ def effective_stiffness(surface: SurfaceConfig, tool: ToolContactConfig,
     }
     if use_cache:
         cache[key] = result
-        try:
+        try:  # atomic: parallel runs (reproduce --jobs) may write at the same time
             path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(json.dumps(cache, indent=1))
+            partial = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+            partial.write_text(json.dumps(cache, indent=1))
+            os.replace(partial, path)
         except OSError:
             pass
     return {**result, "cached": False}
