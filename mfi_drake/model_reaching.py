@@ -211,7 +211,7 @@ def joint_speed_guard(v: np.ndarray, v_limit: np.ndarray, damping: np.ndarray) -
     Zero while every ``|v_i| <= v_limit_i``; it opposes only the excess, so it never acts in
     normal operation and bounds the energy that a singular task direction can pump in.
     """
-    excess = v - np.clip(v, -v_limit, v_limit)
+    excess = v - np.minimum(np.maximum(v, -v_limit), v_limit)  # np.clip, without its wrappers
     return -damping * excess
 
 
@@ -316,6 +316,8 @@ class _Scratch:
         self.position = None
         self.rotation = None
         self.J = None
+        self.rotation_error_key = None  # (state bytes, R_d bytes) of rotation_error
+        self.rotation_error = None
 
 
 class RobustModelReachingController(LeafSystem):
@@ -477,11 +479,20 @@ class RobustModelReachingController(LeafSystem):
 
     # -- output callbacks ----------------------------------------------------------------------
     def _calc_e_pr(self, context, output: BasicVector):
+        # Evaluated twice per step with the same state: by the loggers at the end of a step
+        # (time t_k) and by the update at t_(k+1), where x_r (a function of time) has moved.
+        # The orientation error depends on the state and R_d only: memoised on both.
         x = self._state_port.Eval(context)
         p, R, _ = self._kinematics(x)
-        R_d = context.get_discrete_state(self._R_d_index).get_value().reshape(3, 3)
-        output.SetFromVector(np.concatenate([p - self._x_r_port.Eval(context),
-                                             rotation_error(R, R_d)]))
+        sc = self._scratch
+        R_d_flat = context.get_discrete_state(self._R_d_index).get_value()
+        key = (sc.key, R_d_flat.tobytes())
+        if key != sc.rotation_error_key:
+            sc.rotation_error = rotation_error(R, R_d_flat.reshape(3, 3))
+            sc.rotation_error_key = key
+        value = output.get_mutable_value()
+        value[:3] = p - self._x_r_port.Eval(context)
+        value[3:] = sc.rotation_error
 
     def _calc_e_pr_dot(self, context, output: BasicVector):
         x = self._state_port.Eval(context)
