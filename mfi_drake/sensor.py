@@ -136,21 +136,29 @@ def external_wrench_from_weld_reaction(R_WT: np.ndarray, p_WO: np.ndarray,
         p_OC_T, p_OT_T: tool CoM and tool point in the tool frame.
     """
     del p_WO
-    R_f = R_WT @ reaction.translational()
-    R_m = R_WT @ reaction.rotational()
-    weight = tool_mass * gravity_W if compensate_gravity else np.zeros(3)
-    p_OC = R_WT @ p_OC_T
-    p_OT = R_WT @ p_OT_T
-    force = -R_f - weight
-    moment_T = -R_m - _cross(p_OC, weight) - _cross(p_OT, force)
-    return np.concatenate([force, moment_T])
+    R = R_WT.tolist()  # plain floats: numpy's per-call cost dominates at 3-vectors
+    fx, fy, fz = _rotate(R, reaction.translational())
+    mx, my, mz = _rotate(R, reaction.rotational())
+    if compensate_gravity:
+        wx, wy, wz = (tool_mass * gravity_W).tolist()
+    else:
+        wx = wy = wz = 0.0
+    cx, cy, cz = _rotate(R, p_OC_T)
+    tx, ty, tz = _rotate(R, p_OT_T)
+    Fx, Fy, Fz = -fx - wx, -fy - wy, -fz - wz
+    return np.array([
+        Fx, Fy, Fz,
+        -mx - (cy * wz - cz * wy) - (ty * Fz - tz * Fy),
+        -my - (cz * wx - cx * wz) - (tz * Fx - tx * Fz),
+        -mz - (cx * wy - cy * wx) - (tx * Fy - ty * Fx)])
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a x b`` of two 3-vectors (np.cross's general machinery costs ~10 us a call)."""
-    a0, a1, a2 = a.tolist()
-    b0, b1, b2 = b.tolist()
-    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+def _rotate(R: list, v: np.ndarray) -> tuple[float, float, float]:
+    """``R v`` of a 3x3 rotation (nested lists) and a 3-vector, in plain floats."""
+    x, y, z = v.tolist()
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+    return (r00 * x + r01 * y + r02 * z, r10 * x + r11 * y + r12 * z,
+            r20 * x + r21 * y + r22 * z)
 
 
 class ForceTorqueSensor(LeafSystem):
