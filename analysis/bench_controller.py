@@ -27,6 +27,7 @@ from mfi_drake import panda
 from mfi_drake.compensator import DynamicCompensator
 from mfi_drake.model_reaching import ModelReachingConfig, RobustModelReachingController
 from mfi_drake.target_model import TargetModelScheduler
+from mfi_drake.unified import ConnectCompensatorLoop
 
 
 def _median_us(function, calls: int, batch: int = 10) -> float:
@@ -166,12 +167,7 @@ def bench_closed_loop(steps: int) -> dict[str, float]:
     constant([0.32, 0.0, 0.45], controller.GetInputPort("x_r"))
     for name in ("xd_r", "xdd_r", "F_r", "F_ext", "M_ext"):
         constant(np.zeros(3), controller.GetInputPort(name))
-    for name in ("e_pr", "e_pr_dot", "e_fr"):
-        builder.Connect(controller.GetOutputPort(name), compensator.GetInputPort(name))
-    for name in ("Md", "Dd", "Kd", "Kf"):
-        builder.Connect(scheduler.GetOutputPort(name), compensator.GetInputPort(name))
-    builder.Connect(compensator.GetOutputPort("z"), controller.GetInputPort("z"))
-    builder.Connect(compensator.GetOutputPort("z_dot"), controller.GetInputPort("z_dot"))
+    ConnectCompensatorLoop(builder, controller, compensator, scheduler)
     constant(np.zeros(3), scheduler.GetInputPort("Ke_hat"))
     constant([0.0], scheduler.GetInputPort("in_contact"))
     diagram = builder.Build()

@@ -28,6 +28,7 @@ import numpy as np
 from mfi_drake.config import load_run_config
 from mfi_drake.estimation import RlsConfig
 from mfi_drake.probe import simulate_probe
+from mfi_drake.scenarios import oscillate_beyond_surface
 from mfi_drake.simulation import run_simulation
 
 #: Desired depths beyond the surface (m) after the approach, each reached at 10 mm/s.
@@ -46,12 +47,7 @@ VARIANTS = {
 def varying_force_config(case: str, estimator: RlsConfig | None = None):
     """The run config: ``pd`` on ``case``, approach then depths oscillating in 3-9 mm."""
     cfg = load_run_config(case, controller="pd")
-    motion = cfg.scenario.motion
-    start = motion.waypoints[0]
-    z_surface = cfg.scenario.station.surface.point[2]
-    motion.waypoints = [start] + [[start[0], start[1], z_surface - d] for d in DEPTHS]
-    motion.v_max = [0.1] + [0.01] * (len(DEPTHS) - 1)
-    motion.dwell = [0.2] * (len(DEPTHS) + 1)
+    oscillate_beyond_surface(cfg.scenario, DEPTHS)
     cfg.scenario.duration = DURATION
     if estimator is not None:
         cfg.estimator = dataclasses.replace(estimator)

@@ -78,6 +78,20 @@ def tool_point_at(q: np.ndarray) -> np.ndarray:
     return plant.GetFrameByName(panda.TOOL_TIP_FRAME).CalcPoseInWorld(context).translation()
 
 
+def oscillate_beyond_surface(scenario: ScenarioConfig, depths: list[float],
+                             v_contact: float = 0.01, dwell: float = 0.2) -> None:
+    """Replaces a flat-surface scenario's motion (in place) by the approach followed by moves
+    between ``depths`` (m beyond the surface along z) at ``v_contact`` (m/s), each held
+    ``dwell`` s: a contact force that keeps varying, the excitation the estimator needs
+    (Remark 5). Used by the estimator's closed-loop test and study."""
+    motion = scenario.motion
+    start = motion.waypoints[0]
+    z_surface = scenario.station.surface.point[2]
+    motion.waypoints = [start] + [[start[0], start[1], z_surface - d] for d in depths]
+    motion.v_max = [motion.v_max[0]] + [v_contact] * (len(depths) - 1)
+    motion.dwell = [dwell] * (len(depths) + 1)
+
+
 def _contact_case(name: str, modulus: float) -> ScenarioConfig:
     start = tool_point_at(panda.Q_HOME)
     surface_z = round(float(start[2]) - 0.06, 4)  # surface 6 cm below the start

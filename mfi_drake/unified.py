@@ -22,6 +22,18 @@ from mfi_drake.target_model import TargetModelScheduler
 TARGET_MODEL_PORTS = ("Md", "Dd", "Kd", "Kf")
 
 
+def ConnectCompensatorLoop(builder: DiagramBuilder, controller, compensator,
+                           target_model) -> None:
+    """Wires the loop of eqs. 19-20: the controller's errors and the target model's matrices
+    into the compensator, its ``z`` and ``z_dot`` back into the controller."""
+    for name in ("e_pr", "e_pr_dot", "e_fr"):
+        builder.Connect(controller.GetOutputPort(name), compensator.GetInputPort(name))
+    for name in TARGET_MODEL_PORTS:
+        builder.Connect(target_model.GetOutputPort(name), compensator.GetInputPort(name))
+    for name in ("z", "z_dot"):
+        builder.Connect(compensator.GetOutputPort(name), controller.GetInputPort(name))
+
+
 def AddUnifiedController(builder: DiagramBuilder, station: Diagram, desired, trajectory,
                          config, replan: bool = True,
                          reference: dict[str, OutputPort] | None = None) -> dict[str, OutputPort]:
@@ -69,12 +81,7 @@ def AddUnifiedController(builder: DiagramBuilder, station: Diagram, desired, tra
         builder.Connect(port, controller.GetInputPort(name))
 
     compensator = builder.AddNamedSystem("compensator", DynamicCompensator(config.compensator))
-    for name in ("e_pr", "e_pr_dot", "e_fr"):
-        builder.Connect(controller.GetOutputPort(name), compensator.GetInputPort(name))
-    for name in TARGET_MODEL_PORTS:
-        builder.Connect(target_model.GetOutputPort(name), compensator.GetInputPort(name))
-    for name in ("z", "z_dot"):
-        builder.Connect(compensator.GetOutputPort(name), controller.GetInputPort(name))
+    ConnectCompensatorLoop(builder, controller, compensator, target_model)
     builder.Connect(controller.GetOutputPort("tau"), station.GetInputPort("actuation"))
 
     ports = {"tau": controller.GetOutputPort("tau"), "s": controller.GetOutputPort("s"),

@@ -24,6 +24,7 @@ import pytest
 
 from mfi_drake.config import load_run_config
 from mfi_drake.probe import simulate_probe
+from mfi_drake.scenarios import oscillate_beyond_surface
 from mfi_drake.simulation import run_simulation
 
 DEPTHS = [0.007, 0.003, 0.009, 0.004, 0.008, 0.003, 0.008]  # m beyond the surface
@@ -37,12 +38,7 @@ def _varying_force_config(case):
     """``pd`` on ``case``: approach at 0.1 m/s, then depths between 3 and 9 mm at 10 mm/s
     (as in ``analysis/estimator_closed_loop.py``)."""
     cfg = load_run_config(case, controller="pd")
-    motion = cfg.scenario.motion
-    start = motion.waypoints[0]
-    z_surface = cfg.scenario.station.surface.point[2]
-    motion.waypoints = [start] + [[start[0], start[1], z_surface - d] for d in DEPTHS]
-    motion.v_max = [0.1] + [0.01] * (len(DEPTHS) - 1)
-    motion.dwell = [0.2] * (len(DEPTHS) + 1)
+    oscillate_beyond_surface(cfg.scenario, DEPTHS)
     cfg.scenario.duration = DURATION
     return cfg
 

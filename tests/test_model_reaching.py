@@ -21,6 +21,7 @@ from mfi_drake.model_reaching import (
     rotation_error,
 )
 from mfi_drake.target_model import TargetModelScheduler
+from mfi_drake.unified import ConnectCompensatorLoop
 
 INPUTS = [("state", 14), ("x_r", 3), ("xd_r", 3), ("xdd_r", 3), ("F_r", 3), ("F_ext", 3),
           ("M_ext", 3), ("z", 6), ("z_dot", 6)]
@@ -253,12 +254,7 @@ def _simulate(config, x_offset, v0, duration=1.0):
     constant(x0 + x_offset, controller.GetInputPort("x_r"))
     for name in ("xd_r", "xdd_r", "F_r", "F_ext", "M_ext"):
         constant(np.zeros(3), controller.GetInputPort(name))
-    for name in ("e_pr", "e_pr_dot", "e_fr"):
-        builder.Connect(controller.GetOutputPort(name), compensator.GetInputPort(name))
-    for name in ("Md", "Dd", "Kd", "Kf"):
-        builder.Connect(scheduler.GetOutputPort(name), compensator.GetInputPort(name))
-    builder.Connect(compensator.GetOutputPort("z"), controller.GetInputPort("z"))
-    builder.Connect(compensator.GetOutputPort("z_dot"), controller.GetInputPort("z_dot"))
+    ConnectCompensatorLoop(builder, controller, compensator, scheduler)
     constant(np.zeros(3), scheduler.GetInputPort("Ke_hat"))
     constant([0.0], scheduler.GetInputPort("in_contact"))
     loggers = {}
