@@ -31,12 +31,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydrake.common import RandomDistribution
 from pydrake.common.value import AbstractValue
-from pydrake.math import RigidTransform
 from pydrake.multibody.math import SpatialForce
 from pydrake.multibody.plant import MultibodyPlant
-from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.systems.framework import LeafSystem
 
 from mfi_drake import panda
+from mfi_drake._jit import njit
 from mfi_drake.errors import check_interval, check_positive, check_vector, require
 
 SENSOR_NOISE_DISTRIBUTIONS = ("uniform", "gaussian")
@@ -161,6 +161,173 @@ def _rotate(R: list, v: np.ndarray) -> tuple[float, float, float]:
             r20 * x + r21 * y + r22 * z)
 
 
+# -- one sample: the numpy reference and the compiled kernel ---------------------------------
+#: Layout of the sensor's internal discrete state (one group of 18): the filtered wrench
+#: [F; M] (6), sampled flag, dropped flag, the counters (samples, dropouts, spikes, tare
+#: samples) and the tare sum [F; M] (6).
+STATE_SIZE = 18
+_SAMPLED, _DROPPED, _COUNTERS, _TARE_SUM = 6, 7, 8, 12
+
+#: Layout of the kernel's constant parameters (:func:`sensor_parameters`): tool weight m g
+#: (3, world; zeros without gravity compensation), tool CoM and tool point in the tool frame
+#: (3 + 3), bias (6), noise scale (6), uniform-noise flag, dropout rate, spike rate, spike
+#: force, filter coefficient alpha, tare end time.
+_P_WEIGHT, _P_COM, _P_TIP, _P_BIAS, _P_SCALE = 0, 3, 6, 9, 15
+_P_UNIFORM, _P_DROPOUT, _P_SPIKE_RATE, _P_SPIKE_FORCE, _P_ALPHA, _P_TARE_END = range(21, 27)
+NUM_PARAMETERS = 27
+
+
+def filter_coefficient(config: SensorConfig) -> float:
+    """alpha of the first-order low-pass ``y += alpha (u - y)`` (1 without a filter)."""
+    if config.cutoff_frequency > 0:
+        tau = 1.0 / (2 * np.pi * config.cutoff_frequency)
+        return config.period / (tau + config.period)
+    return 1.0
+
+
+def tare_end_time(config: SensorConfig) -> float:
+    """Samples taken before this time (s) enter the tare (half a period before its end)."""
+    return config.tare_duration - 0.5 * config.period
+
+
+def sensor_parameters(config: SensorConfig, tool_mass: float, p_OC_T: np.ndarray,
+                      p_OT_T: np.ndarray, gravity_W: np.ndarray) -> np.ndarray:
+    """The constant parameter vector of :func:`sensor_sample` (layout above)."""
+    params = np.zeros(NUM_PARAMETERS)
+    if config.gravity_compensation:
+        params[_P_WEIGHT:_P_WEIGHT + 3] = tool_mass * np.asarray(gravity_W, dtype=float)
+    params[_P_COM:_P_COM + 3] = p_OC_T
+    params[_P_TIP:_P_TIP + 3] = p_OT_T
+    params[_P_BIAS:_P_BIAS + 6] = np.concatenate([config.bias_force, config.bias_torque])
+    params[_P_SCALE:_P_SCALE + 6] = [config.noise_force] * 3 + [config.noise_torque] * 3
+    params[_P_UNIFORM] = 1.0 if config.noise_distribution == "uniform" else 0.0
+    params[_P_DROPOUT] = config.dropout_rate
+    params[_P_SPIKE_RATE] = config.spike_rate
+    params[_P_SPIKE_FORCE] = config.spike_force
+    params[_P_ALPHA] = filter_coefficient(config)
+    params[_P_TARE_END] = tare_end_time(config)
+    return params
+
+
+def sensor_sample_reference(true_wrench: np.ndarray, noise_samples: np.ndarray,
+                            fault_samples: np.ndarray, time: float, state: np.ndarray,
+                            config: SensorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """One sensor sample (numpy reference): (next internal state (18), output wrench (6)).
+
+    ``true_wrench`` is :func:`external_wrench_from_weld_reaction`'s; the measured sample is
+    ``true + bias + noise`` (+ a spike), less the tare mean, then low-passed; a dropped sample
+    reads NaN and holds the filter. ``state`` is the internal state at the sample (layout of
+    ``STATE_SIZE``).
+    """
+    state = np.asarray(state, dtype=float)
+    previous = state[:_COUNTERS]
+    counters = state[_COUNTERS:].copy()
+    counters[0] += 1.0
+    dropped, spike = fault_events(fault_samples, config)
+    if dropped:
+        counters[1] += 1.0
+        held = previous.copy()
+        held[_DROPPED] = 1.0
+        return np.concatenate([held, counters]), np.full(6, np.nan)
+    bias = np.concatenate([config.bias_force, config.bias_torque])
+    measured = true_wrench + bias + noise_from_samples(noise_samples, config)
+    if spike is not None:
+        counters[2] += 1.0
+        measured[:3] += spike
+    if time < tare_end_time(config) and np.all(np.isfinite(measured)):
+        counters[3] += 1.0
+        counters[4:] += measured
+    if counters[3] > 0:
+        measured = measured - counters[4:] / counters[3]
+    if previous[_SAMPLED] > 0.5:
+        filtered = previous[:6] + filter_coefficient(config) * (measured - previous[:6])
+    else:
+        filtered = measured
+    return np.concatenate([filtered, [1.0, 0.0], counters]), filtered.copy()
+
+
+@njit
+def sensor_sample(R_WT, reaction, noise_samples, fault_samples, time, params, state,
+                  F_out, M_out):
+    """One sensor sample in place (the compiled :func:`sensor_sample_reference`).
+
+    ``R_WT`` (3x3, C order) the tool frame's rotation; ``reaction`` the weld reaction's
+    coefficients [moment; force] in the tool frame (``SpatialForce.get_coeffs()``);
+    ``noise_samples`` (6), ``fault_samples`` (4) the RandomSource samples; ``params`` of
+    :func:`sensor_parameters`. Updates ``state`` (18) and writes the output wrench to
+    ``F_out``, ``M_out`` (3 each; they also hold the measured sample while it is formed).
+    Same operations in the same order as the reference (equal to round-off).
+    """
+    state[_COUNTERS] += 1.0
+    if fault_samples[0] < params[_P_DROPOUT]:
+        state[_COUNTERS + 1] += 1.0
+        state[_DROPPED] = 1.0
+        for i in range(3):
+            F_out[i] = np.nan
+            M_out[i] = np.nan
+        return
+    # External wrench from the weld reaction, gravity compensated (see the reference).
+    mx = R_WT[0, 0] * reaction[0] + R_WT[0, 1] * reaction[1] + R_WT[0, 2] * reaction[2]
+    my = R_WT[1, 0] * reaction[0] + R_WT[1, 1] * reaction[1] + R_WT[1, 2] * reaction[2]
+    mz = R_WT[2, 0] * reaction[0] + R_WT[2, 1] * reaction[1] + R_WT[2, 2] * reaction[2]
+    fx = R_WT[0, 0] * reaction[3] + R_WT[0, 1] * reaction[4] + R_WT[0, 2] * reaction[5]
+    fy = R_WT[1, 0] * reaction[3] + R_WT[1, 1] * reaction[4] + R_WT[1, 2] * reaction[5]
+    fz = R_WT[2, 0] * reaction[3] + R_WT[2, 1] * reaction[4] + R_WT[2, 2] * reaction[5]
+    c, t = _P_COM, _P_TIP
+    cx = R_WT[0, 0] * params[c] + R_WT[0, 1] * params[c + 1] + R_WT[0, 2] * params[c + 2]
+    cy = R_WT[1, 0] * params[c] + R_WT[1, 1] * params[c + 1] + R_WT[1, 2] * params[c + 2]
+    cz = R_WT[2, 0] * params[c] + R_WT[2, 1] * params[c + 1] + R_WT[2, 2] * params[c + 2]
+    tx = R_WT[0, 0] * params[t] + R_WT[0, 1] * params[t + 1] + R_WT[0, 2] * params[t + 2]
+    ty = R_WT[1, 0] * params[t] + R_WT[1, 1] * params[t + 1] + R_WT[1, 2] * params[t + 2]
+    tz = R_WT[2, 0] * params[t] + R_WT[2, 1] * params[t + 1] + R_WT[2, 2] * params[t + 2]
+    wx, wy, wz = params[_P_WEIGHT], params[_P_WEIGHT + 1], params[_P_WEIGHT + 2]
+    Fx, Fy, Fz = -fx - wx, -fy - wy, -fz - wz
+    F_out[0], F_out[1], F_out[2] = Fx, Fy, Fz
+    M_out[0] = -mx - (cy * wz - cz * wy) - (ty * Fz - tz * Fy)
+    M_out[1] = -my - (cz * wx - cx * wz) - (tz * Fx - tx * Fz)
+    M_out[2] = -mz - (cx * wy - cy * wx) - (tx * Fy - ty * Fx)
+    # + bias + noise: F_out, M_out now hold the measured sample.
+    uniform = params[_P_UNIFORM] > 0.5
+    finite = True
+    for i in range(6):
+        u = 2.0 * noise_samples[i] - 1.0 if uniform else noise_samples[i]
+        out = F_out if i < 3 else M_out
+        j = i if i < 3 else i - 3
+        out[j] = out[j] + params[_P_BIAS + i] + params[_P_SCALE + i] * u
+    spike_force = params[_P_SPIKE_FORCE]
+    if fault_samples[1] < params[_P_SPIKE_RATE] and spike_force != 0.0:
+        state[_COUNTERS + 2] += 1.0
+        z = 2.0 * fault_samples[2] - 1.0
+        r = np.sqrt(max(0.0, 1.0 - z * z))
+        phi = 2.0 * np.pi * fault_samples[3]
+        F_out[0] += spike_force * (r * np.cos(phi))
+        F_out[1] += spike_force * (r * np.sin(phi))
+        F_out[2] += spike_force * z
+    for i in range(3):
+        finite = finite and np.isfinite(F_out[i]) and np.isfinite(M_out[i])
+    tare = _COUNTERS + 3
+    if time < params[_P_TARE_END] and finite:
+        state[tare] += 1.0
+        for i in range(3):
+            state[_TARE_SUM + i] += F_out[i]
+            state[_TARE_SUM + 3 + i] += M_out[i]
+    if state[tare] > 0:
+        for i in range(3):
+            F_out[i] = F_out[i] - state[_TARE_SUM + i] / state[tare]
+            M_out[i] = M_out[i] - state[_TARE_SUM + 3 + i] / state[tare]
+    # Low-pass (from the first sample on), then the state and the outputs.
+    alpha = params[_P_ALPHA]
+    if state[_SAMPLED] > 0.5:
+        for i in range(3):
+            F_out[i] = state[i] + alpha * (F_out[i] - state[i])
+            M_out[i] = state[3 + i] + alpha * (M_out[i] - state[3 + i])
+    for i in range(3):
+        state[i] = F_out[i]
+        state[3 + i] = M_out[i]
+    state[_SAMPLED] = 1.0
+    state[_DROPPED] = 0.0
+
+
 class ForceTorqueSensor(LeafSystem):
     """Measured external wrench on the tool from the weld reaction, sampled at 1 kHz.
 
@@ -177,14 +344,16 @@ class ForceTorqueSensor(LeafSystem):
         - M_ext
 
     ``F_ext`` (3, N) and ``M_ext`` (3, Nm, about the tool point) are in the world frame and
-    come from the discrete state (the last sample), so they have no direct feedthrough. Both
-    read NaN for a dropped sample (the low-pass state holds through it). Discrete state:
-    the filtered wrench (6), sampled flag, dropped flag; the fault counters (samples,
-    dropouts, spikes, tare samples) and the tare sum (6).
+    are discrete state (the last sample, ``DeclareStateOutputPort``: no callback, no direct
+    feedthrough). Both read NaN for a dropped sample (the low-pass state holds through it).
+    Discrete state: the outputs F_ext (3) and M_ext (3), and the internal state (18: the
+    filtered wrench, sampled and dropped flags, the fault counters (samples, dropouts, spikes,
+    tare samples) and the tare sum).
 
-    ``plant_state`` is the plant's full state (positions then velocities); the tool pose
-    comes from it through one scratch plant context (a cache, not state: converting the
-    plant's ``body_poses`` vector to Python for one entry cost more than the kinematics).
+    One periodic update per sample: the four inputs are evaluated once, the tool rotation comes
+    from the plant state (:class:`ToolRotation`), and the whole sample is one compiled call
+    (:func:`sensor_sample`, equal to :func:`sensor_sample_reference`) writing in place into
+    the discrete state the update receives (pre-initialised to the current state).
     """
 
     def __init__(self, plant: MultibodyPlant, config: SensorConfig):
@@ -192,104 +361,57 @@ class ForceTorqueSensor(LeafSystem):
         config.validate("sensor")
         self._config = config
         joint = plant.GetJointByName(panda.SENSOR_TOOL_JOINT)
-        tool = plant.GetBodyByName(panda.TOOL_BODY)
         self._joint_index = int(joint.index())
-        self._tool_index = int(tool.index())
         self._tool_mass, self._p_OC_T = panda.tool_mass_properties(plant)
         self._gravity_W = np.asarray(plant.gravity_field().gravity_vector())
-        self._bias = np.concatenate([config.bias_force, config.bias_torque])
-        if config.cutoff_frequency > 0:
-            tau = 1.0 / (2 * np.pi * config.cutoff_frequency)
-            self._alpha = config.period / (tau + config.period)
-        else:
-            self._alpha = 1.0
+        self._params = sensor_parameters(config, self._tool_mass, self._p_OC_T,
+                                         panda.P_TOOL_TIP, self._gravity_W)
+        self._rotation = ToolRotation(plant)
         self._reaction_port = self.DeclareAbstractInputPort(
             "reaction_forces", AbstractValue.Make([SpatialForce()]))
-        self._plant = plant
-        self._tool_body = tool
-        self._num_positions = plant.num_positions()
-        self._scratch_context = plant.CreateDefaultContext()
         self._plant_state_port = self.DeclareVectorInputPort(
             "plant_state", plant.num_multibody_states())
         self._noise_port = self.DeclareVectorInputPort("noise_samples", 6)
         self._fault_port = self.DeclareVectorInputPort("fault_samples", NUM_FAULT_SAMPLES)
-        # State: the filtered measured wrench [F; M] (6), whether a sample was taken (1) and
-        # whether the last one was dropped (1).
-        self._wrench_state = self.DeclareDiscreteState(8)
-        # Counters: samples, dropouts, spikes, tare samples (4); the tare sum [F; M] (6).
-        self._fault_state = self.DeclareDiscreteState(10)
-        self._tare_end = config.tare_duration - 0.5 * config.period
+        force = self.DeclareDiscreteState(3)
+        moment = self.DeclareDiscreteState(3)
+        self._internal_state = self.DeclareDiscreteState(STATE_SIZE)
+        self._groups = (int(force), int(moment), int(self._internal_state))
         self.DeclarePeriodicDiscreteUpdateEvent(config.period, 0.0, self._update)
-        self.DeclareVectorOutputPort("F_ext", 3, self._calc_force,
-                                     prerequisites_of_calc={self.xd_ticket()})
-        self.DeclareVectorOutputPort("M_ext", 3, self._calc_moment,
-                                     prerequisites_of_calc={self.xd_ticket()})
+        self.DeclareStateOutputPort("F_ext", force)
+        self.DeclareStateOutputPort("M_ext", moment)
 
     def true_external_wrench(self, context) -> np.ndarray:
         """The noise-free, bias-free compensated wrench [F; M_T] at the current inputs."""
         reaction = self._reaction_port.Eval(context)[self._joint_index]
-        X_WT = self._tool_pose(context)
+        R_WT = self._rotation(self._plant_state_port.Eval(context))
         return external_wrench_from_weld_reaction(
-            X_WT.rotation().matrix(), X_WT.translation(), reaction, self._tool_mass,
-            self._p_OC_T, panda.P_TOOL_TIP, self._gravity_W, self._config.gravity_compensation)
-
-    def _tool_pose(self, context) -> RigidTransform:
-        """X_WT from the plant state input (scratch context; positions only)."""
-        q = self._plant_state_port.Eval(context)[:self._num_positions]
-        self._plant.SetPositions(self._scratch_context, q)
-        return self._plant.EvalBodyPoseInWorld(self._scratch_context, self._tool_body)
+            R_WT, None, reaction, self._tool_mass, self._p_OC_T, panda.P_TOOL_TIP,
+            self._gravity_W, self._config.gravity_compensation)
 
     def _update(self, context, discrete_state) -> None:
-        config = self._config
-        counters = context.get_discrete_state(self._fault_state).get_value().copy()
-        previous = context.get_discrete_state(self._wrench_state).get_value()
-        counters[0] += 1.0
-        dropped, spike = fault_events(self._fault_port.Eval(context), config)
-        if dropped:
-            counters[1] += 1.0
-            discrete_state.get_mutable_vector(self._fault_state).SetFromVector(counters)
-            held = previous.copy()
-            held[7] = 1.0
-            discrete_state.get_mutable_vector(self._wrench_state).SetFromVector(held)
-            return
-        measured = (self.true_external_wrench(context) + self._bias
-                    + noise_from_samples(self._noise_port.Eval(context), config))
-        if spike is not None:
-            counters[2] += 1.0
-            measured[:3] += spike
-        if context.get_time() < self._tare_end and np.all(np.isfinite(measured)):
-            counters[3] += 1.0
-            counters[4:] += measured
-        if counters[3] > 0:
-            measured = measured - counters[4:] / counters[3]
-        if previous[6] > 0.5:
-            filtered = previous[:6] + self._alpha * (measured - previous[:6])
-        else:
-            filtered = measured
-        discrete_state.get_mutable_vector(self._fault_state).SetFromVector(counters)
-        discrete_state.get_mutable_vector(self._wrench_state).SetFromVector(
-            np.concatenate([filtered, [1.0, 0.0]]))
-
-    def _output(self, context) -> np.ndarray:
-        state = context.get_discrete_state(self._wrench_state).get_value()
-        return np.full(6, np.nan) if state[7] > 0.5 else state[:6]
-
-    def _calc_force(self, context, output: BasicVector) -> None:
-        output.SetFromVector(self._output(context)[:3])
-
-    def _calc_moment(self, context, output: BasicVector) -> None:
-        output.SetFromVector(self._output(context)[3:])
+        reaction = self._reaction_port.Eval(context)[self._joint_index].get_coeffs()
+        R_WT = self._rotation(self._plant_state_port.Eval(context))
+        force, moment, internal = self._groups
+        sensor_sample(R_WT, reaction, self._noise_port.Eval(context),
+                      self._fault_port.Eval(context), context.get_time(), self._params,
+                      discrete_state.get_mutable_value(internal),
+                      discrete_state.get_mutable_value(force),
+                      discrete_state.get_mutable_value(moment))
 
     # -- fault counts ----------------------------------------------------------------------------
+    def _counters(self, context) -> np.ndarray:
+        return context.get_discrete_state(self._internal_state).get_value()[_COUNTERS:]
+
     def fault_counts(self, context) -> dict:
         """Samples taken, dropped (NaN) samples, spikes and tare samples so far."""
-        counters = context.get_discrete_state(self._fault_state).get_value()
+        counters = self._counters(context)
         return {"samples": int(counters[0]), "dropouts": int(counters[1]),
                 "spikes": int(counters[2]), "tare_samples": int(counters[3])}
 
     def tare_offset(self, context) -> np.ndarray:
         """The wrench [F; M] the tare subtracts (zeros before the first tare sample)."""
-        counters = context.get_discrete_state(self._fault_state).get_value()
+        counters = self._counters(context)
         return counters[4:] / counters[3] if counters[3] > 0 else np.zeros(6)
 
     def run_metrics(self, context) -> dict:
@@ -297,3 +419,24 @@ class ForceTorqueSensor(LeafSystem):
         report = self.fault_counts(context)
         report["tare_offset_force"] = self.tare_offset(context)[:3].tolist()
         return report
+
+
+class ToolRotation:
+    """R_WT (3x3, C order, a reused buffer) of the tool frame from the plant's full state.
+
+    The plant's own kinematics through one scratch plant context (a cache, not state:
+    converting the plant's ``body_poses`` vector to Python for one entry costs more).
+    """
+
+    def __init__(self, plant: MultibodyPlant):
+        self._plant = plant
+        self._tool_body = plant.GetBodyByName(panda.TOOL_BODY)
+        self._num_positions = plant.num_positions()
+        self._scratch_context = plant.CreateDefaultContext()
+        self._R_WT = np.zeros((3, 3))
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        self._plant.SetPositions(self._scratch_context, x[:self._num_positions])
+        X_WT = self._plant.EvalBodyPoseInWorld(self._scratch_context, self._tool_body)
+        self._R_WT[:] = X_WT.rotation().matrix()
+        return self._R_WT
