@@ -1,0 +1,164 @@
+"""Per-call cost of the compiled serial-chain kernels against the MultibodyPlant calls they replace.
+
+Run: ``python analysis/bench_chain_dynamics.py [--calls N] [--inertials RL]``. Every call gets a
+different state (a ring of precomputed random states within the joint limits), so no Drake
+cache is reused. Times are the median CPU time of the calling thread (``time.thread_time_ns``)
+per call, over batches of 20 calls: other processes on the shared machine inflate it less than
+wall time, but figures still vary by 10-30 % from run to run.
+
+Drake rows: ``SetPositionsAndVelocities`` alone, then each query *after* setting the state (its
+own cost = the row minus the set), and the controller's per-step set of pybind calls
+(model_reaching: set state, tool pose, J, bias acceleration, inverse dynamics + gravity, bias
+term). Kernel rows include numba's dispatch of the Python call (argument unboxing: about a
+third of the cheaper kernels' time), and a probe of the one ``np.empty`` that
+``inverse_dynamics`` / ``mass_matrix`` make inside the kernel.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numba
+import numpy as np
+from pydrake.multibody.tree import JacobianWrtVariable, MultibodyForces
+
+from mfi_drake import panda
+from mfi_drake.chain_dynamics import (
+    SerialChain,
+    forward_kinematics,
+    inverse_dynamics,
+    kinematics,
+    mass_matrix,
+)
+
+NUM_STATES = 64
+
+
+def _median_us(function, calls: int, batch: int = 20) -> float:
+    samples = []
+    for start_k in range(0, calls, batch):
+        start = time.thread_time_ns()
+        for k in range(start_k, start_k + batch):
+            function(k)
+        samples.append((time.thread_time_ns() - start) / batch)
+    return statistics.median(samples) / 1e3
+
+
+@numba.njit(cache=False)
+def _noop(q, v, vd, with_gravity, joint_R, joint_p, axis, mass, com, inertia, tool_R,
+          tool_p, gravity, tau):
+    tau[0] = q[0]
+
+
+@numba.njit(cache=False)
+def _alloc(q, v, vd, with_gravity, joint_R, joint_p, axis, mass, com, inertia, tool_R,
+           tool_p, gravity, tau):
+    work = np.empty((q.shape[0], 5, 3))
+    work[0, 0, 0] = q[0]
+    tau[0] = work[0, 0, 0]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--calls", type=int, default=20000)
+    parser.add_argument("--inertials", default="RL", choices=panda.INERTIAL_SETS)
+    args = parser.parse_args()
+    calls = args.calls
+
+    plant = panda.MakeControllerPlant(args.inertials)
+    chain = SerialChain.from_plant(plant)
+    arrays = chain.arrays
+    n = chain.n
+    rng = np.random.default_rng(0)
+    qs = rng.uniform(panda.Q_MIN, panda.Q_MAX, (NUM_STATES, n))
+    vs = rng.uniform(-1.0, 1.0, (NUM_STATES, n))
+    vds = rng.uniform(-3.0, 3.0, (NUM_STATES, n))
+    xs = np.concatenate([qs, vs], axis=1)
+    R_WT, p_WT = np.empty((3, 3)), np.empty(3)
+    J, Jdot, V = np.empty((6, n)), np.empty((6, n)), np.empty(6)
+    tau, tau_g, M = np.empty(n), np.empty(n), np.empty((n, n))
+
+    def state(k):
+        return k % NUM_STATES
+
+    # compile / load from cache outside the timing
+    start = time.perf_counter()
+    forward_kinematics(qs[0], *arrays, R_WT, p_WT)
+    kinematics(qs[0], vs[0], *arrays, R_WT, p_WT, J, Jdot, V)
+    inverse_dynamics(qs[0], vs[0], vds[0], True, *arrays, tau)
+    mass_matrix(qs[0], *arrays, M)
+    _noop(qs[0], vs[0], vds[0], True, *arrays, tau)
+    _alloc(qs[0], vs[0], vds[0], True, *arrays, tau)
+    first_calls = time.perf_counter() - start
+
+    def controller_terms(k):
+        i = state(k)
+        kinematics(qs[i], vs[i], *arrays, R_WT, p_WT, J, Jdot, V)
+        inverse_dynamics(qs[i], vs[i], vds[i], True, *arrays, tau)
+        inverse_dynamics(qs[i], vs[i], vds[i], False, *arrays, tau_g)
+
+    kernels = {
+        "forward_kinematics": lambda k: forward_kinematics(qs[state(k)], *arrays, R_WT, p_WT),
+        "kinematics (pose, J, Jdot, V)": lambda k: kinematics(
+            qs[state(k)], vs[state(k)], *arrays, R_WT, p_WT, J, Jdot, V),
+        "inverse_dynamics, with gravity": lambda k: inverse_dynamics(
+            qs[state(k)], vs[state(k)], vds[state(k)], True, *arrays, tau),
+        "inverse_dynamics, no gravity": lambda k: inverse_dynamics(
+            qs[state(k)], vs[state(k)], vds[state(k)], False, *arrays, tau),
+        "mass_matrix": lambda k: mass_matrix(qs[state(k)], *arrays, M),
+        "kinematics + 2 inverse_dynamics": controller_terms,
+        "probe: no-op kernel, same 14 args": lambda k: _noop(
+            qs[state(k)], vs[state(k)], vds[state(k)], True, *arrays, tau),
+        "probe: that + one np.empty((7,5,3))": lambda k: _alloc(
+            qs[state(k)], vs[state(k)], vds[state(k)], True, *arrays, tau),
+    }
+
+    context = plant.CreateDefaultContext()
+    frame_T = plant.GetFrameByName(panda.TOOL_TIP_FRAME)
+    frame_W = plant.world_frame()
+    forces = MultibodyForces(plant)
+    kV = JacobianWrtVariable.kV
+    origin = np.zeros(3)
+
+    def drake_set(k):
+        plant.SetPositionsAndVelocities(context, xs[state(k)])
+
+    def drake_controller(k):
+        drake_set(k)
+        frame_T.CalcPoseInWorld(context)
+        plant.CalcJacobianSpatialVelocity(context, kV, frame_T, origin, frame_W, frame_W)
+        plant.CalcBiasSpatialAcceleration(context, kV, frame_T, origin, frame_W, frame_W)
+        plant.CalcInverseDynamics(context, vds[state(k)], forces)
+        plant.CalcGravityGeneralizedForces(context)
+        plant.CalcBiasTerm(context)
+
+    drake = {
+        "SetPositionsAndVelocities": drake_set,
+        "+ frame CalcPoseInWorld": lambda k: (drake_set(k), frame_T.CalcPoseInWorld(context)),
+        "+ CalcJacobianSpatialVelocity": lambda k: (drake_set(k), plant.CalcJacobianSpatialVelocity(
+            context, kV, frame_T, origin, frame_W, frame_W)),
+        "+ CalcBiasSpatialAcceleration": lambda k: (drake_set(k), plant.CalcBiasSpatialAcceleration(
+            context, kV, frame_T, origin, frame_W, frame_W)),
+        "+ CalcInverseDynamics": lambda k: (drake_set(k), plant.CalcInverseDynamics(
+            context, vds[state(k)], forces)),
+        "+ CalcGravityGeneralizedForces": lambda k: (
+            drake_set(k), plant.CalcGravityGeneralizedForces(context)),
+        "+ CalcBiasTerm": lambda k: (drake_set(k), plant.CalcBiasTerm(context)),
+        "+ CalcMassMatrix": lambda k: (drake_set(k), plant.CalcMassMatrix(context)),
+        "controller's set (state, X, J, bias, ID, g, Cv)": drake_controller,
+    }
+
+    print(f"{args.inertials} model, n = {n}, {calls} calls per row, median thread CPU us per call")
+    print(f"first calls of the 4 kernels + 2 probes (compile or cache load): {first_calls:.2f} s")
+    print("\ncompiled kernels (mfi_drake.chain_dynamics)")
+    for name, function in kernels.items():
+        print(f"  {name:<48s} {_median_us(function, calls):8.2f}")
+    print("\nDrake pybind (each '+' row includes the set; the call alone = row - set)")
+    for name, function in drake.items():
+        print(f"  {name:<48s} {_median_us(function, calls):8.2f}")
+
+
+if __name__ == "__main__":
+    main()
