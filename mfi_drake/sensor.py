@@ -37,6 +37,7 @@ from pydrake.systems.framework import LeafSystem
 
 from mfi_drake import panda
 from mfi_drake._jit import njit
+from mfi_drake.chain_dynamics import SerialChain, forward_kinematics
 from mfi_drake.errors import check_interval, check_positive, check_vector, require
 
 SENSOR_NOISE_DISTRIBUTIONS = ("uniform", "gaussian")
@@ -351,9 +352,10 @@ class ForceTorqueSensor(LeafSystem):
     tare samples) and the tare sum).
 
     One periodic update per sample: the four inputs are evaluated once, the tool rotation comes
-    from the plant state (:class:`ToolRotation`), and the whole sample is one compiled call
-    (:func:`sensor_sample`, equal to :func:`sensor_sample_reference`) writing in place into
-    the discrete state the update receives (pre-initialised to the current state).
+    from the plant state (:class:`ToolRotation`: compiled serial-chain kinematics), and the
+    whole sample is one compiled call (:func:`sensor_sample`, equal to
+    :func:`sensor_sample_reference`) writing in place into the discrete state the update
+    receives (pre-initialised to the current state).
     """
 
     def __init__(self, plant: MultibodyPlant, config: SensorConfig):
@@ -424,18 +426,33 @@ class ForceTorqueSensor(LeafSystem):
 class ToolRotation:
     """R_WT (3x3, C order, a reused buffer) of the tool frame from the plant's full state.
 
-    The plant's own kinematics through one scratch plant context (a cache, not state:
-    converting the plant's ``body_poses`` vector to Python for one entry costs more).
+    When the arm is a serial chain of revolute joints, one compiled call
+    (:func:`mfi_drake.chain_dynamics.forward_kinematics`; the tool-point frame has the tool
+    frame's rotation); otherwise the plant's own kinematics through one scratch plant context
+    (a cache, not state). The two agree to round-off (tested).
     """
 
-    def __init__(self, plant: MultibodyPlant):
+    def __init__(self, plant: MultibodyPlant, use_chain: bool = True):
         self._plant = plant
         self._tool_body = plant.GetBodyByName(panda.TOOL_BODY)
         self._num_positions = plant.num_positions()
         self._scratch_context = plant.CreateDefaultContext()
-        self._R_WT = np.zeros((3, 3))
+        self._R_WT, self._p_WT = np.zeros((3, 3)), np.zeros(3)
+        self.chain = None
+        if use_chain:
+            try:
+                self.chain = SerialChain.from_plant(plant, tool_frame=panda.TOOL_TIP_FRAME)
+            except ValueError:
+                pass
+        if self.chain is not None:
+            self._q = slice(self.chain.position_start,
+                            self.chain.position_start + self.chain.n)
+            self._arrays = self.chain.arrays
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
+        if self.chain is not None:
+            forward_kinematics(x[self._q], *self._arrays, self._R_WT, self._p_WT)
+            return self._R_WT
         self._plant.SetPositions(self._scratch_context, x[:self._num_positions])
         X_WT = self._plant.EvalBodyPoseInWorld(self._scratch_context, self._tool_body)
         self._R_WT[:] = X_WT.rotation().matrix()

@@ -31,9 +31,11 @@ from pydrake.multibody.plant import (
     MultibodyPlantConfig,
 )
 from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, LeafSystem
-from pydrake.systems.primitives import ConstantVectorSource, RandomSource
+from pydrake.systems.primitives import ConstantVectorSource, Demultiplexer, RandomSource
 
 from mfi_drake import panda
+from mfi_drake._jit import njit
+from mfi_drake.chain_dynamics import SerialChain, kinematics
 from mfi_drake.environment import (
     AddSurface,
     AddToolTipContact,
@@ -46,6 +48,8 @@ from mfi_drake.errors import check_positive, require
 from mfi_drake.sensor import NUM_FAULT_SAMPLES, ForceTorqueSensor, SensorConfig
 
 CONTACT_APPROXIMATIONS = ("sap", "lagged", "similar", "tamsi")
+#: The station's tool-point outputs, in the order of ToolPointKinematics' ``tool_kinematics``.
+TOOL_KINEMATICS_OUTPUTS = ("tool_position", "tool_velocity", "tool_angular_velocity")
 
 
 @dataclass
@@ -86,57 +90,82 @@ class StationConfig:
 class ToolPointKinematics(LeafSystem):
     """Position and velocity of the tool point T in world from the plant's state.
 
-    Input ``plant_state`` (the plant's full state, positions then velocities); outputs
-    ``tool_position``, ``tool_velocity``, ``tool_angular_velocity`` (3 each). The tool body's
-    pose and spatial velocity come from one scratch plant context set from the input (a
-    cache keyed on the state, not simulation state): Drake's own kinematics, cheaper than
-    converting the plant's ``body_poses``/``body_spatial_velocities`` vectors to Python lists
-    each step for one entry.
+    Input ``plant_state`` (the plant's full state, positions then velocities); one output
+    ``tool_kinematics`` (9) ``= [p_WT; v_WT; w_WT]`` (tool point position, its velocity, the
+    tool's angular velocity, world), computed once per state by one callback (the station
+    splits it with a C++ ``Demultiplexer`` into ``tool_position``, ``tool_velocity``,
+    ``tool_angular_velocity``). The output depends on the state input alone (not on time: the
+    Simulator's time update between the end-of-step publish and the next step's updates would
+    otherwise recompute it).
+
+    When the arm is a serial chain of revolute joints (:class:`SerialChain`), the kinematics
+    are one compiled call (:func:`mfi_drake.chain_dynamics.kinematics`, ``V = J v``); otherwise
+    (``SerialChain.from_plant`` refuses the plant) they come from the plant's own kinematics
+    on one scratch context (:func:`tool_point_kinematics_reference`; a cache, not state). The
+    two agree to round-off (tested).
     """
 
-    def __init__(self, plant: MultibodyPlant):
+    def __init__(self, plant: MultibodyPlant, use_chain: bool = True):
         super().__init__()
         self._plant = plant
         self._tool = plant.GetBodyByName(panda.TOOL_BODY)
         self._scratch_context = plant.CreateDefaultContext()
-        self._memo_key, self._memo = None, None
+        self._chain = _serial_chain(plant) if use_chain else None
+        if self._chain is not None:
+            chain, nq = self._chain, plant.num_positions()
+            self._q = slice(chain.position_start, chain.position_start + chain.n)
+            self._v = slice(nq + chain.velocity_start, nq + chain.velocity_start + chain.n)
+            self._arrays = chain.arrays
+            self._R_WT, self._p_WT, self._V = np.zeros((3, 3)), np.zeros(3), np.zeros(6)
+            self._J, self._Jdot = np.zeros((6, chain.n)), np.zeros((6, chain.n))
         self._state = self.DeclareVectorInputPort("plant_state", plant.num_multibody_states())
-        # The outputs depend on the state input alone (not on time: the Simulator's time
-        # update between the end-of-step publish and the next step's updates would
-        # otherwise recompute them).
-        state_only = {self.input_port_ticket(self._state.get_index())}
-        self.DeclareVectorOutputPort("tool_position", 3, self._calc_position,
-                                     prerequisites_of_calc=state_only)
-        self.DeclareVectorOutputPort("tool_velocity", 3, self._calc_velocity,
-                                     prerequisites_of_calc=state_only)
-        self.DeclareVectorOutputPort("tool_angular_velocity", 3, self._calc_angular_velocity,
-                                     prerequisites_of_calc=state_only)
+        self.DeclareVectorOutputPort(
+            "tool_kinematics", 9, self._calc,
+            prerequisites_of_calc={self.input_port_ticket(self._state.get_index())})
 
-    def _kinematics(self, context) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(p_WT, v_WT, w_WT) of the tool point at the input state, memoised on it."""
+    @property
+    def uses_chain(self) -> bool:
+        """Whether the compiled serial-chain path is used (else the plant's kinematics)."""
+        return self._chain is not None
+
+    def _calc(self, context, output: BasicVector) -> None:
         x = self._state.Eval(context)
-        key = x.tobytes()
-        if key != self._memo_key:
-            self._memo_key = None
-            plant, scratch = self._plant, self._scratch_context
-            plant.SetPositionsAndVelocities(scratch, x)
-            X_WT = plant.EvalBodyPoseInWorld(scratch, self._tool)
-            V_WT = plant.EvalBodySpatialVelocityInWorld(scratch, self._tool)
-            p_TtipW = X_WT.rotation().matrix() @ panda.P_TOOL_TIP
-            w = V_WT.rotational()
-            self._memo = (X_WT.translation() + p_TtipW,
-                          V_WT.translational() + _cross(w, p_TtipW), w)
-            self._memo_key = key
-        return self._memo
+        if self._chain is not None:
+            kinematics(x[self._q], x[self._v], *self._arrays, self._R_WT, self._p_WT,
+                       self._J, self._Jdot, self._V)
+            _pack_tool_kinematics(self._p_WT, self._V, output.get_mutable_value())
+            return
+        self._plant.SetPositionsAndVelocities(self._scratch_context, x)
+        p, v, w = tool_point_kinematics_reference(self._plant, self._scratch_context,
+                                                  self._tool)
+        output.SetFromVector(np.concatenate([p, v, w]))
 
-    def _calc_position(self, context, output: BasicVector) -> None:
-        output.SetFromVector(self._kinematics(context)[0])
 
-    def _calc_velocity(self, context, output: BasicVector) -> None:
-        output.SetFromVector(self._kinematics(context)[1])
+def _serial_chain(plant: MultibodyPlant) -> SerialChain | None:
+    """The arm as a :class:`SerialChain` (tool point frame), or None if it is not one."""
+    try:
+        return SerialChain.from_plant(plant, tool_frame=panda.TOOL_TIP_FRAME)
+    except ValueError:
+        return None
 
-    def _calc_angular_velocity(self, context, output: BasicVector) -> None:
-        output.SetFromVector(self._kinematics(context)[2])
+
+@njit
+def _pack_tool_kinematics(p_WT, V, out):
+    """``out[:] = [p_WT; V]`` (9) without temporaries."""
+    for i in range(3):
+        out[i] = p_WT[i]
+    for i in range(6):
+        out[3 + i] = V[i]
+
+
+def tool_point_kinematics_reference(plant: MultibodyPlant, plant_context,
+                                    tool_body) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(p_WT, v_WT, w_WT) of the tool point from the plant's own body pose and velocity."""
+    X_WT = plant.EvalBodyPoseInWorld(plant_context, tool_body)
+    V_WT = plant.EvalBodySpatialVelocityInWorld(plant_context, tool_body)
+    p_TtipW = X_WT.rotation().matrix() @ panda.P_TOOL_TIP
+    w = V_WT.rotational()
+    return X_WT.translation() + p_TtipW, V_WT.translational() + _cross(w, p_TtipW), w
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -150,14 +179,18 @@ class ContactForceOnTool(LeafSystem):
     """Noise-free total contact force on the tool (N, world) from the plant's contact results.
 
     Ground truth for analysis. Sums hydroelastic and (fallback) point contacts on the tool.
+    One output callback per contact-results value: the fewest pybind reads that identify
+    each contact's sides (the geometry ids of a hydroelastic surface, compared as integers;
+    the body indices of a point pair) and its force.
     """
 
     def __init__(self, plant: MultibodyPlant):
         super().__init__()
         self._plant = plant
-        self._tool_body_index = plant.GetBodyByName(panda.TOOL_BODY).index()
-        self._tool_geometries = set(plant.GetCollisionGeometriesForBody(
-            plant.GetBodyByName(panda.TOOL_BODY)))
+        tool = plant.GetBodyByName(panda.TOOL_BODY)
+        self._tool_body_index = tool.index()
+        self._tool_geometries = frozenset(
+            g.get_value() for g in plant.GetCollisionGeometriesForBody(tool))
         self._results = self.DeclareAbstractInputPort(
             "contact_results", AbstractValue.Make(ContactResults()))
         self.DeclareVectorOutputPort(
@@ -167,14 +200,14 @@ class ContactForceOnTool(LeafSystem):
     def _calc(self, context, output: BasicVector) -> None:
         results = self._results.Eval(context)
         total = np.zeros(3)
+        tool_geometries = self._tool_geometries
         for i in range(results.num_hydroelastic_contacts()):
             info = results.hydroelastic_contact_info(i)
             surface = info.contact_surface()
-            force = info.F_Ac_W().translational()  # on the body of geometry M
-            if surface.id_M() in self._tool_geometries:
-                total += force
-            elif surface.id_N() in self._tool_geometries:
-                total -= force
+            if surface.id_M().get_value() in tool_geometries:
+                total += info.F_Ac_W().translational()  # on the body of geometry M
+            elif surface.id_N().get_value() in tool_geometries:
+                total -= info.F_Ac_W().translational()
         for i in range(results.num_point_pair_contacts()):
             info = results.point_pair_contact_info(i)
             force = info.contact_force()  # on body B
@@ -243,6 +276,8 @@ def MakeStation(config: StationConfig) -> Diagram:
 
     kinematics = builder.AddNamedSystem("tool_kinematics", ToolPointKinematics(plant))
     builder.Connect(plant.get_state_output_port(), kinematics.GetInputPort("plant_state"))
+    split = builder.AddNamedSystem("tool_kinematics_split", Demultiplexer([3, 3, 3]))
+    builder.Connect(kinematics.GetOutputPort("tool_kinematics"), split.get_input_port(0))
 
     truth = builder.AddNamedSystem("contact_truth", ContactForceOnTool(plant))
     builder.Connect(plant.get_contact_results_output_port(),
@@ -265,8 +300,8 @@ def MakeStation(config: StationConfig) -> Diagram:
 
     builder.ExportInput(plant.get_actuation_input_port(instance), "actuation")
     builder.ExportOutput(plant.get_state_output_port(instance), "state")
-    for name in ("tool_position", "tool_velocity", "tool_angular_velocity"):
-        builder.ExportOutput(kinematics.GetOutputPort(name), name)
+    for i, name in enumerate(TOOL_KINEMATICS_OUTPUTS):
+        builder.ExportOutput(split.get_output_port(i), name)
     builder.ExportOutput(sensor.GetOutputPort("F_ext"), "F_ext")
     builder.ExportOutput(sensor.GetOutputPort("M_ext"), "M_ext")
     builder.ExportOutput(truth.GetOutputPort("F_true"), "F_true")

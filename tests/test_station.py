@@ -148,3 +148,64 @@ def test_probe_case2_is_at_least_five_times_stiffer_than_case1():
                                       s.operating_force, use_cache=False)["stiffness"]
     assert k["case1"] > 500.0
     assert k["case2"] > 5.0 * k["case1"]
+
+
+# -- compiled paths against the plant's own kinematics (tier 2) -------------------------------
+def _random_states(plant, count, seed=0):
+    rng = np.random.default_rng(seed)
+    arm = plant.GetModelInstanceByName("panda")
+    context = plant.CreateDefaultContext()
+    for _ in range(count):
+        plant.SetPositions(context, arm, panda.Q_HOME + rng.uniform(-1.0, 1.0, 7))
+        plant.SetVelocities(context, arm, rng.uniform(-2.0, 2.0, 7))
+        yield plant.GetPositionsAndVelocities(context)
+
+
+@pytest.mark.parametrize("moving_surface", [False, True])
+def test_tool_kinematics_chain_equals_the_plant(moving_surface):
+    from mfi_drake.sensor import ToolRotation
+    from mfi_drake.station import ToolPointKinematics, tool_point_kinematics_reference
+
+    surface = (SurfaceConfig(point=[0.3, 0.0, 0.0], motion_times=[0.0, 1.0],
+                             motion_offsets=[0.0, 0.01]) if moving_surface else FAR_SURFACE)
+    station = MakeStation(StationConfig(surface=surface))
+    plant = station_plant(station)
+    kinematics = station.GetSubsystemByName("tool_kinematics")
+    assert kinematics.uses_chain
+    fallback = ToolPointKinematics(plant, use_chain=False)
+    assert not fallback.uses_chain
+    rotation, rotation_plant = ToolRotation(plant), ToolRotation(plant, use_chain=False)
+    assert rotation.chain is not None and rotation_plant.chain is None
+    scratch = plant.CreateDefaultContext()
+    tool = plant.GetBodyByName(panda.TOOL_BODY)
+    tip = plant.GetFrameByName(panda.TOOL_TIP_FRAME)
+    for x in _random_states(plant, 20):
+        outputs = []
+        for system in (kinematics, fallback):
+            context = system.CreateDefaultContext()
+            system.get_input_port(0).FixValue(context, x)
+            outputs.append(system.get_output_port(0).Eval(context).copy())
+        plant.SetPositionsAndVelocities(scratch, x)
+        reference = np.concatenate(tool_point_kinematics_reference(plant, scratch, tool))
+        np.testing.assert_allclose(outputs[0], reference, rtol=0.0, atol=1e-10)
+        np.testing.assert_allclose(outputs[1], reference, rtol=0.0, atol=1e-10)
+        np.testing.assert_allclose(outputs[0][:3], tip.CalcPoseInWorld(scratch).translation(),
+                                   rtol=0.0, atol=1e-10)
+        R_WT = plant.EvalBodyPoseInWorld(scratch, tool).rotation().matrix()
+        np.testing.assert_allclose(rotation(x), R_WT, rtol=0.0, atol=1e-10)
+        np.testing.assert_allclose(rotation_plant(x), R_WT, rtol=0.0, atol=1e-12)
+
+
+def test_station_tool_outputs_split_the_one_kinematics_output():
+    station, plant, context, plant_context = make_station()
+    plant.SetVelocities(plant_context, plant.GetModelInstanceByName("panda"),
+                        np.linspace(-0.5, 0.5, 7))
+    tip = plant.GetFrameByName(panda.TOOL_TIP_FRAME)
+    world = plant.world_frame()
+    V = tip.CalcSpatialVelocity(plant_context, world, world)
+    np.testing.assert_allclose(station.GetOutputPort("tool_position").Eval(context),
+                               tip.CalcPoseInWorld(plant_context).translation(), atol=1e-10)
+    np.testing.assert_allclose(station.GetOutputPort("tool_velocity").Eval(context),
+                               V.translational(), atol=1e-10)
+    np.testing.assert_allclose(station.GetOutputPort("tool_angular_velocity").Eval(context),
+                               V.rotational(), atol=1e-10)
