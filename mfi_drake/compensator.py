@@ -18,6 +18,12 @@ input ``u = K_pz e_pr + K_dz e_pr' + K_fz e_fr`` held over one period ``h``:
 ``z'_k = A z_k + u_k`` the ``z_dot`` output (19) at the step: the update reuses that output,
 which the torque law has evaluated already in the same step (one evaluation of the inputs per
 step instead of two).
+
+Cost (1 kHz): ``z_dot`` is one compiled call (:func:`_rate_kernel`, the same products as
+:func:`compensator_rate` with the gains of :func:`compensator_gains`, recomputed inside the
+call from the target model on the inputs: 18 divisions, cheaper in compiled code than testing
+whether M_d, D_d, K_d, K_f changed), written straight into the output; the update is one more
+(:func:`_zoh_kernel`) on the discrete state in place.
 """
 
 import math
@@ -26,6 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
 
+from mfi_drake._jit import njit
 from mfi_drake.errors import check_diagonal, check_positive
 
 __all__ = [
@@ -82,6 +89,31 @@ def zoh_coefficients(A, h: float) -> tuple[np.ndarray, np.ndarray]:
     return a, b
 
 
+@njit
+def _rate_kernel(z, e_pr, e_pr_dot, e_fr, Md, Dd, Kd, Kf, A, F1, F2, z_dot):
+    """:func:`compensator_rate` with :func:`compensator_gains` (eq. 23), same operations and
+    order, into ``z_dot``."""
+    for i in range(6):
+        K_pz = (Kd[i] / Md[i] + A[i] * F1[i]) / F2[i]
+        K_dz = (Dd[i] / Md[i] - F1[i] + A[i]) / F2[i]
+        K_fz = (Kf[i] / Md[i]) / F2[i]
+        z_dot[i] = A[i] * z[i] + K_pz * e_pr[i] + K_dz * e_pr_dot[i] + K_fz * e_fr[i]
+
+
+@njit
+def _zoh_kernel(z, b, z_dot):
+    """``z <- z + b z'`` in place (the exact ZOH, module docstring) when ``z'`` is finite;
+    returns False (``z`` untouched) otherwise."""
+    total = 0.0
+    for i in range(z_dot.shape[0]):
+        total += z_dot[i]
+    if not math.isfinite(total):
+        return False
+    for i in range(z.shape[0]):
+        z[i] = z[i] + b[i] * z_dot[i]
+    return True
+
+
 class DynamicCompensator(LeafSystem):
     """The dynamic compensator of eq. (19), gains by eq. (23) from the current target model.
 
@@ -116,10 +148,6 @@ class DynamicCompensator(LeafSystem):
         self._F1 = np.asarray(config.F1, float)
         self._F2 = np.asarray(config.F2, float)
         self._a, self._b = zoh_coefficients(self._A, config.period)
-        # Eq. (23) rearranged for the per-step products (same values up to rounding).
-        self._inv_F2 = 1.0 / self._F2
-        self._A_F1 = self._A * self._F1
-        self._A_minus_F1 = self._A - self._F1
 
         self._e_pr = self.DeclareVectorInputPort("e_pr", 6)
         self._e_pr_dot = self.DeclareVectorInputPort("e_pr_dot", 6)
@@ -140,22 +168,15 @@ class DynamicCompensator(LeafSystem):
                                  self._Kd.Eval(context), self._Kf.Eval(context),
                                  self._A, self._F1, self._F2)
 
-    def _input(self, context) -> np.ndarray:
-        """``u = K_pz e_pr + K_dz e_pr' + K_fz e_fr`` with the gains (23) of the inputs'
-        target model, as ``F2^-1 ((K_d/M_d + A F1) e + (D_d/M_d - F1 + A) e' + K_f/M_d e_f)``."""
-        inv_Md = 1.0 / self._Md.Eval(context)
-        return self._inv_F2 * (
-            (self._Kd.Eval(context) * inv_Md + self._A_F1) * self._e_pr.Eval(context)
-            + (self._Dd.Eval(context) * inv_Md + self._A_minus_F1) * self._e_pr_dot.Eval(context)
-            + (self._Kf.Eval(context) * inv_Md) * self._e_fr.Eval(context))
-
     def _update(self, context, discrete_state):
-        z_dot = self._z_dot_port.Eval(context)  # A z + u, eq. (19)
-        if not math.isfinite(float(z_dot.sum())):
-            return  # hold z: one invalid sample must not poison the state forever
-        z = context.get_discrete_state(self._z_index).get_value()
-        discrete_state.get_mutable_vector(self._z_index).SetFromVector(z + self._b * z_dot)
+        # z_dot = A z + u, eq. (19); a non-finite one holds z (one invalid sample must not
+        # poison the state forever). discrete_state holds the current z on entry.
+        _zoh_kernel(discrete_state.get_mutable_vector(self._z_index).get_mutable_value(),
+                    self._b, self._z_dot_port.Eval(context))
 
     def _calc_z_dot(self, context, output: BasicVector):
-        z = context.get_discrete_state(self._z_index).get_value()
-        output.SetFromVector(self._A * z + self._input(context))
+        _rate_kernel(context.get_discrete_state(self._z_index).get_value(),
+                     self._e_pr.Eval(context), self._e_pr_dot.Eval(context),
+                     self._e_fr.Eval(context), self._Md.Eval(context), self._Dd.Eval(context),
+                     self._Kd.Eval(context), self._Kf.Eval(context), self._A, self._F1,
+                     self._F2, output.get_mutable_value())

@@ -60,12 +60,14 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from pydrake.common.value import AbstractValue
 from pydrake.math import RollPitchYaw, RotationMatrix
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import ForceElementIndex, JacobianWrtVariable, MultibodyForces
-from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.systems.framework import BasicVector, LeafSystem, ValueProducer
 
 from mfi_drake import panda, panda_data
+from mfi_drake._jit import njit
 from mfi_drake.errors import (
     check_diagonal,
     check_finite,
@@ -97,6 +99,11 @@ except ImportError:  # pragma: no cover - another numpy layout
             return np.linalg.inv(A)
         except np.linalg.LinAlgError:
             return np.full_like(A, np.nan)
+
+try:  # the compiled chain kinematics and dynamics (the plant path is the fallback)
+    from mfi_drake import chain_dynamics as _chain
+except ImportError:  # pragma: no cover - a checkout without it
+    _chain = None
 
 
 @dataclass
@@ -290,7 +297,294 @@ class _Friction:
         return self.phi1 / (1.0 + np.exp(-self.phi2 * (v + self.phi3))) - self.offset
 
 
+
+# -- compiled kernels (the 1 kHz path) ---------------------------------------------------------
+# The same equations as the pure functions above and as the plant-based reference
+# ``RobustModelReachingController.compute_torque_reference``, in two compiled calls per step:
+# ``_motion_errors`` (kinematics, e_pr, e_pr') and ``_torque_law`` (eqs. 20, 26, 27, 30, the null
+# space, the speed guard and the limits). They take preallocated float64 C-contiguous arrays
+# and the chain's arrays (:mod:`mfi_drake.chain_dynamics`); the gains travel in one vector P
+# laid out by the offsets below (see ``_gain_vector``). Cases the kernels hand back to the
+# reference functions (return codes): the orientation error near pi (``rotation_error`` takes
+# the axis from Drake's robust conversion) and a pseudo-inverse whose fast bound does not clear
+# the threshold (``damped_pseudo_inverse``'s eigen-decomposition): both rare, both exact.
+_P_F1, _P_F2, _P_KS, _P_W = 0, 6, 12, 18
+_P_KNULL, _P_DNULL, _P_QNULL, _P_TAUMAX, _P_VLIM, _P_VDAMP = 24, 31, 38, 45, 52, 59
+_P_PHI1, _P_PHI2, _P_PHI3, _P_FOFF = 66, 73, 80, 87
+(_P_DMO, _P_DCO, _P_DGO, _P_DF, _P_EPS, _P_DMAX, _P_PHI, _P_THRSQ, _P_MAXSTEP, _P_JDOT,
+ _P_FRICTION, _P_GUARD) = range(94, 106)
+_P_SIZE = 106
+_OK, _NEEDS_REFERENCE, _NONFINITE = 0, 1, 2
+
+if _chain is not None:
+    _chain_kinematics = _chain.kinematics
+    _chain_inverse_dynamics = _chain.inverse_dynamics
+
+
+@njit
+def _motion_errors(x, x_r, xd_r, R_d, joint_R, joint_p, axis, mass, com, inertia, tool_R,
+                   tool_p, gravity, q, v, R_WT, p_WT, J, Jdot, V, e_pr, e_pr_dot):
+    """Kinematics at the state ``x`` (q, v copied out), ``e_pr`` and ``e_pr'`` (module
+    docstring). Returns _NEEDS_REFERENCE when the orientation error is within 1e-3 rad of pi
+    (``e_pr[3:]`` is then left to :func:`rotation_error`), else _OK."""
+    for i in range(7):
+        q[i] = x[i]
+        v[i] = x[7 + i]
+    _chain_kinematics(q, v, joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p,
+                      gravity, R_WT, p_WT, J, Jdot, V)
+    for i in range(3):
+        e_pr[i] = p_WT[i] - x_r[i]
+        e_pr_dot[i] = V[i] - xd_r[i]
+        e_pr_dot[3 + i] = V[3 + i]
+    # rotation_error(R_WT, R_d): Re = R_WT R_d^T, R_d row-major (9,)
+    Re = np.empty((3, 3))
+    for r in range(3):
+        for c in range(3):
+            Re[r, c] = (R_WT[r, 0] * R_d[3 * c] + R_WT[r, 1] * R_d[3 * c + 1]
+                        + R_WT[r, 2] * R_d[3 * c + 2])
+    cos_angle = 0.5 * (Re[0, 0] + Re[1, 1] + Re[2, 2] - 1.0)
+    if cos_angle > 1.0:
+        cos_angle = 1.0
+    elif cos_angle < -1.0:
+        cos_angle = -1.0
+    wx, wy, wz = Re[2, 1] - Re[1, 2], Re[0, 2] - Re[2, 0], Re[1, 0] - Re[0, 1]
+    angle = math.acos(cos_angle) if math.isfinite(cos_angle) else math.nan
+    if angle < 1e-6:
+        k = 0.5
+    elif angle > math.pi - 1e-3:
+        return _NEEDS_REFERENCE
+    else:
+        k = 0.5 * angle / math.sin(angle)
+    e_pr[3] = k * wx
+    e_pr[4] = k * wy
+    e_pr[5] = k * wz
+    return _OK
+
+
+@njit
+def _fast_pseudo_inverse(J, thr_sq, J_pinv):
+    """``damped_pseudo_inverse``'s fast path: ``J^T (J J^T)^-1`` by a Cholesky factorisation
+    of ``A = J J^T`` when ``1 / |A^-1|_F >= thr_sq`` (then lambda = 0). Returns False (J_pinv
+    unspecified) when A is not numerically positive definite or the bound does not clear."""
+    A = np.empty((6, 6))
+    for i in range(6):
+        for j in range(i + 1):
+            acc = 0.0
+            for k in range(7):
+                acc += J[i, k] * J[j, k]
+            A[i, j] = acc
+            A[j, i] = acc
+    L = np.zeros((6, 6))                       # A = L L^T
+    for j in range(6):
+        acc = A[j, j]
+        for k in range(j):
+            acc -= L[j, k] * L[j, k]
+        if not acc > 0.0:                      # also catches NaN
+            return False
+        L[j, j] = math.sqrt(acc)
+        for i in range(j + 1, 6):
+            acc = A[i, j]
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            L[i, j] = acc / L[j, j]
+    Li = np.zeros((6, 6))                      # L^-1 (lower triangular)
+    for j in range(6):
+        Li[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, 6):
+            acc = 0.0
+            for k in range(j, i):
+                acc -= L[i, k] * Li[k, j]
+            Li[i, j] = acc / L[i, i]
+    A_inv = np.empty((6, 6))                   # A^-1 = L^-T L^-1
+    norm_sq = 0.0
+    for i in range(6):
+        for j in range(i + 1):
+            acc = 0.0
+            for k in range(i, 6):
+                acc += Li[k, i] * Li[k, j]
+            A_inv[i, j] = acc
+            A_inv[j, i] = acc
+            norm_sq += acc * acc if i == j else 2.0 * acc * acc
+    if not (math.isfinite(norm_sq) and 1.0 / math.sqrt(norm_sq) >= thr_sq):
+        return False
+    for r in range(7):
+        for c in range(6):
+            acc = 0.0
+            for k in range(6):
+                acc += J[k, r] * A_inv[k, c]
+            J_pinv[r, c] = acc
+    return True
+
+
+@njit
+def _torque_law(q, v, xd_r, xdd_r, F_ext, M_ext, z, z_dot, e_pr, e_pr_dot, J, Jdot, P,
+                joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p, gravity,
+                J_pinv, pinv_given, tau_previous, limit, tau_raw, tau_out):
+    """Eq. (30) with the robust term (27), null space and speed guard into ``tau_raw``; with
+    ``limit``, and when ``tau_raw`` is finite, the rate and torque limits into ``tau_out``.
+
+    ``J_pinv`` is computed here (fast path) unless ``pinv_given``. Returns _OK,
+    _NEEDS_REFERENCE (the pseudo-inverse needs the reference's eigen-decomposition: nothing
+    else done) or _NONFINITE (``tau_raw`` or the state not finite: ``tau_out`` untouched)."""
+    state_sum = 0.0
+    for i in range(7):
+        state_sum += q[i] + v[i]
+    if not math.isfinite(state_sum):
+        for i in range(7):
+            tau_raw[i] = math.nan
+        return _NONFINITE
+    if not pinv_given and not _fast_pseudo_inverse(J, P[_P_THRSQ], J_pinv):
+        return _NEEDS_REFERENCE
+    s = np.empty(6)
+    xd_eq = np.empty(6)
+    xdd_eq = np.empty(6)
+    for i in range(6):                                                      # (20), (26)
+        F1, F2 = P[_P_F1 + i], P[_P_F2 + i]
+        F2z = F2 * z[i]
+        s[i] = e_pr_dot[i] + F1 * e_pr[i] + F2z
+        xd_eq[i] = -F1 * e_pr[i] - F2z
+        xdd_eq[i] = -F1 * e_pr_dot[i] - F2 * z_dot[i]
+    for i in range(3):
+        xd_eq[i] += xd_r[i]
+        xdd_eq[i] += xdd_r[i]
+    qd_eq = np.empty(7)
+    for r in range(7):
+        acc = 0.0
+        for c in range(6):
+            acc += J_pinv[r, c] * xd_eq[c]
+        qd_eq[r] = acc
+    w = qd_eq if P[_P_JDOT] != 0.0 else v            # J'(q, q') q'_eq exactly, or J' q'
+    rhs = np.empty(6)
+    for r in range(6):
+        acc = 0.0
+        for c in range(7):
+            acc += Jdot[r, c] * w[c]
+        rhs[r] = xdd_eq[r] - acc
+    qdd_eq = np.empty(7)
+    for r in range(7):                                                      # (30)
+        acc = 0.0
+        for c in range(6):
+            acc += J_pinv[r, c] * rhs[c]
+        qdd_eq[r] = acc
+    # M^ q''_eq + C^(q, q') q'_eq + G^ by polarisation (module docstring): two RNEA calls.
+    u = np.empty(7)
+    for i in range(7):
+        u[i] = 0.5 * (v[i] + qd_eq[i])
+    _chain_inverse_dynamics(q, u, qdd_eq, True, joint_R, joint_p, axis, mass, com, inertia,
+                            tool_R, tool_p, gravity, tau_raw)
+    bias = np.empty(7)
+    zero = np.zeros(7)
+    for i in range(7):
+        u[i] = 0.5 * (v[i] - qd_eq[i])
+    _chain_inverse_dynamics(q, u, zero, False, joint_R, joint_p, axis, mass, com, inertia,
+                            tool_R, tool_p, gravity, bias)
+    for i in range(7):
+        tau_raw[i] -= bias[i]
+    if P[_P_FRICTION] != 0.0:                                   # tau^_f(q'), [G] friction
+        for i in range(7):
+            tau_raw[i] += (P[_P_PHI1 + i] / (1.0 + math.exp(-P[_P_PHI2 + i]
+                                                           * (v[i] + P[_P_PHI3 + i])))
+                           - P[_P_FOFF + i])
+    n_xdd = 0.0
+    n_xd = 0.0
+    n_s = 0.0
+    for i in range(6):
+        n_xdd += xdd_eq[i] * xdd_eq[i]
+        n_xd += xd_eq[i] * xd_eq[i]
+        n_s += s[i] * s[i]
+    d = (P[_P_DMO] * math.sqrt(n_xdd) + P[_P_DCO] * math.sqrt(n_xd) + P[_P_DGO] + P[_P_DF]
+         + P[_P_EPS])                                                       # (27)
+    if P[_P_DMAX] < d:
+        d = P[_P_DMAX]
+    n_s = math.sqrt(n_s)
+    denominator = P[_P_PHI] if P[_P_PHI] > n_s else n_s   # max(|s|, phi), NaN kept
+    task = np.empty(6)
+    for i in range(6):
+        sat = 0.0 if denominator == 0.0 else s[i] / denominator
+        task[i] = P[_P_KS + i] * s[i] + (d * P[_P_W + i]) * sat
+    for i in range(3):
+        task[i] += F_ext[i]
+        task[3 + i] += M_ext[i]
+    tau_0 = np.empty(7)
+    for i in range(7):
+        tau_0[i] = -P[_P_KNULL + i] * (q[i] - P[_P_QNULL + i]) - P[_P_DNULL + i] * v[i]
+    for c in range(6):                         # task + J+^T tau_0
+        acc = 0.0
+        for r in range(7):
+            acc += J_pinv[r, c] * tau_0[r]
+        task[c] += acc
+    total = 0.0
+    for r in range(7):                         # tau_0 - J^T (task + J+^T tau_0), the guard
+        acc = 0.0
+        for c in range(6):
+            acc += J[c, r] * task[c]
+        tau_raw[r] += tau_0[r] - acc
+        if P[_P_GUARD] != 0.0:
+            lim = P[_P_VLIM + r]
+            clipped = min(max(v[r], -lim), lim)
+            tau_raw[r] += -P[_P_VDAMP + r] * (v[r] - clipped)
+        total += tau_raw[r]
+    if not math.isfinite(total):
+        return _NONFINITE
+    if limit:                                  # apply_torque_limits
+        step = P[_P_MAXSTEP]
+        for i in range(7):
+            t = min(max(tau_raw[i], tau_previous[i] - step), tau_previous[i] + step)
+            tau_out[i] = min(max(t, -P[_P_TAUMAX + i]), P[_P_TAUMAX + i])
+    return _OK
+
+
+@njit
+def _sliding_variable(e_pr_dot, e_pr, z, F1, F2, s):
+    """Eq. (20): ``s = e_pr' + F1 e_pr + F2 z`` into ``s``."""
+    for i in range(6):
+        s[i] = e_pr_dot[i] + F1[i] * e_pr[i] + F2[i] * z[i]
+
+
+@njit
+def _force_error(F_ext, F_r, M_ext, e_fr):
+    """``e_fr = [F_ext - F_r; M_ext]`` into ``e_fr``."""
+    for i in range(3):
+        e_fr[i] = F_ext[i] - F_r[i]
+        e_fr[3 + i] = M_ext[i]
+
+
 # -- the system --------------------------------------------------------------------------------
+def _serial_chain(plant: MultibodyPlant):
+    """The plant's :class:`chain_dynamics.SerialChain` when the compiled path applies: a serial
+    chain of 7 revolute joints carrying the tool frame, whose only force element is gravity
+    (joint damping is left out by both paths: the reference's inverse dynamics applies no
+    force element but gravity); else None (the plant path)."""
+    if _chain is None or plant.num_positions() != 7 or plant.num_velocities() != 7:
+        return None
+    if not (plant.num_force_elements() == 1 and isinstance(
+            plant.get_force_element(ForceElementIndex(0)), type(plant.gravity_field()))):
+        return None
+    try:
+        chain = _chain.SerialChain.from_plant(plant, tool_frame=panda.TOOL_TIP_FRAME)
+    except (ValueError, RuntimeError):
+        return None
+    return chain if chain.n == 7 else None
+
+
+class _Motion:
+    """Value of the controller's ``motion`` cache entry (one per context): the kinematics at
+    the state and the errors ``e_pr, e_pr'`` at the state and the references, filled in place
+    by one evaluation that the outputs e_pr, e_pr_dot, s and the update share."""
+
+    def __init__(self):
+        self.q = np.zeros(7)
+        self.v = np.zeros(7)
+        self.R_WT = np.zeros((3, 3))
+        self.p_WT = np.zeros(3)
+        self.J = np.zeros((6, 7))
+        self.Jdot = np.zeros((6, 7))
+        self.V = np.zeros(6)
+        self.xd_r = np.zeros(3)
+        self.e_pr = np.zeros(6)
+        self.e_pr_dot = np.zeros(6)
+
+
 class _Scratch:
     """Pure-Python scratch space: one plant context (and one for the J' difference) plus the
     kinematics last computed from it, keyed on the state. Holds nothing that evolves.
@@ -386,6 +680,12 @@ class RobustModelReachingController(LeafSystem):
         self._speed_damping = np.asarray(c.joint_speed_damping, float)
         self._friction = _Friction()
         self._zero3 = np.zeros(3)
+        self._zero7 = np.zeros(7)
+        self._chain = _serial_chain(self._plant)
+        self._chain_arrays = self._chain.arrays if self._chain is not None else ()
+        self._gains = self._gain_vector()
+        self._J_pinv = np.zeros((7, 6))  # scratch of the torque kernel
+        self._tau_raw = np.zeros(7)
         if rpy_d is not None:
             rpy = check_vector(rpy_d, "model_reaching.rpy_d", 3)
             R_d0 = RollPitchYaw(rpy).ToRotationMatrix().matrix()
@@ -422,6 +722,10 @@ class RobustModelReachingController(LeafSystem):
             return {self.input_port_ticket(p.get_index()) for p in ports}
 
         R_d_ticket = {self.discrete_state_ticket(self._R_d_index)}
+        self._motion_entry = self.DeclareCacheEntry(
+            "motion", ValueProducer(allocate=lambda: AbstractValue.Make(_Motion()),
+                                    calc=self._calc_motion),
+            tickets(self._state_port, self._x_r_port, self._xd_r_port) | R_d_ticket)
         self._tau_port = self.DeclareStateOutputPort("tau", self._tau_index)
         self._e_pr_port = self.DeclareVectorOutputPort(
             "e_pr", 6, self._calc_e_pr,
@@ -437,11 +741,36 @@ class RobustModelReachingController(LeafSystem):
             prerequisites_of_calc=tickets(self._state_port, self._x_r_port, self._xd_r_port,
                                           self._z_port) | R_d_ticket)
 
+    def _gain_vector(self) -> np.ndarray:
+        """The gains and limits as the kernels' parameter vector P (offsets ``_P_*``)."""
+        c, P = self._config, np.zeros(_P_SIZE)
+        for offset, value in ((_P_F1, self._F1), (_P_F2, self._F2), (_P_KS, self._K_s),
+                              (_P_W, self._W_robust), (_P_KNULL, self._K_null),
+                              (_P_DNULL, self._D_null), (_P_QNULL, self._q_null),
+                              (_P_TAUMAX, self._tau_max), (_P_VDAMP, self._speed_damping),
+                              (_P_PHI1, self._friction.phi1), (_P_PHI2, self._friction.phi2),
+                              (_P_PHI3, self._friction.phi3), (_P_FOFF, self._friction.offset)):
+            P[offset:offset + len(value)] = value
+        if self._speed_limit is not None:
+            P[_P_VLIM:_P_VLIM + 7] = self._speed_limit
+        P[_P_DMO:_P_SIZE] = (c.delta_MO, c.delta_CO, c.delta_GO, c.delta_F, c.epsilon, c.d_max,
+                             c.boundary_layer, c.sigma_threshold ** 2, self._max_step,
+                             float(c.jdot_correction), float(c.friction_compensation),
+                             float(self._speed_limit is not None))
+        return P
+
     # -- accessors -----------------------------------------------------------------------------
     @property
     def plant(self) -> MultibodyPlant:
         """The controller's model plant (continuous, arm alone)."""
         return self._plant
+
+    @property
+    def uses_compiled_kernels(self) -> bool:
+        """True when the model is a serial revolute chain with gravity as its only force
+        element: the 1 kHz path is then the compiled kernels on :mod:`chain_dynamics`;
+        otherwise it is the plant-based reference (:meth:`compute_torque_reference`)."""
+        return self._chain is not None
 
     def nonfinite_count(self, context) -> int:
         """How many updates produced a non-finite torque (and held the previous one)."""
@@ -451,9 +780,9 @@ class RobustModelReachingController(LeafSystem):
         """Counters for run.json: torques rejected as non-finite (the previous one was held)."""
         return {"rejected_torques": self.nonfinite_count(context)}
 
-    # -- kinematics (scratch) ------------------------------------------------------------------
+    # -- kinematics (scratch, plant path) ------------------------------------------------------
     def _kinematics(self, x: np.ndarray):
-        """(p_WT, R_WT, J = [J_v; J_w]) at the state x, memoised on x."""
+        """(p_WT, R_WT, J = [J_v; J_w]) at the state x from the plant, memoised on x."""
         sc = self._scratch
         key = x.tobytes()
         if key != sc.key:
@@ -477,42 +806,84 @@ class RobustModelReachingController(LeafSystem):
             self._plant.SetPositionsAndVelocities(sc.context, x)
             sc.context_key = key
 
-    # -- output callbacks ----------------------------------------------------------------------
-    def _calc_e_pr(self, context, output: BasicVector):
-        # Evaluated twice per step with the same state: by the loggers at the end of a step
-        # (time t_k) and by the update at t_(k+1), where x_r (a function of time) has moved.
-        # The orientation error depends on the state and R_d only: memoised on both.
+    # -- the shared motion evaluation and the output callbacks ---------------------------------
+    def _calc_motion(self, context, value):
+        """The ``motion`` cache entry: kinematics and ``e_pr, e_pr'`` once per context."""
+        m = value.get_value()
         x = self._state_port.Eval(context)
-        p, R, _ = self._kinematics(x)
-        sc = self._scratch
-        R_d_flat = context.get_discrete_state(self._R_d_index).get_value()
-        key = (sc.key, R_d_flat.tobytes())
-        if key != sc.rotation_error_key:
-            sc.rotation_error = rotation_error(R, R_d_flat.reshape(3, 3))
-            sc.rotation_error_key = key
-        value = output.get_mutable_value()
-        value[:3] = p - self._x_r_port.Eval(context)
-        value[3:] = sc.rotation_error
+        x_r = self._x_r_port.Eval(context)
+        xd_r = self._xd_r_port.Eval(context)
+        R_d = context.get_discrete_state(self._R_d_index).get_value()
+        if self._chain is not None:
+            if _motion_errors(x, x_r, xd_r, R_d, *self._chain_arrays, m.q, m.v, m.R_WT,
+                              m.p_WT, m.J, m.Jdot, m.V, m.e_pr, m.e_pr_dot) != _OK:
+                m.e_pr[3:] = rotation_error(m.R_WT, R_d.reshape(3, 3))
+        else:
+            p, R, J = self._kinematics(x)
+            m.q[:] = x[:7]
+            m.v[:] = x[7:]
+            m.p_WT[:] = p
+            m.R_WT[:] = R
+            m.J[:] = J
+            m.e_pr[:3] = p - x_r
+            m.e_pr[3:] = rotation_error(R, R_d.reshape(3, 3))
+            m.e_pr_dot[:] = J @ x[7:]
+            m.e_pr_dot[:3] -= xd_r
+        m.xd_r[:] = xd_r
+
+    def _calc_e_pr(self, context, output: BasicVector):
+        output.SetFromVector(self._motion_entry.Eval(context).e_pr)
 
     def _calc_e_pr_dot(self, context, output: BasicVector):
-        x = self._state_port.Eval(context)
-        e_pr_dot = self._kinematics(x)[2] @ x[7:]
-        e_pr_dot[:3] -= self._xd_r_port.Eval(context)
-        output.SetFromVector(e_pr_dot)
+        output.SetFromVector(self._motion_entry.Eval(context).e_pr_dot)
 
     def _calc_e_fr(self, context, output: BasicVector):
-        output.SetFromVector(np.concatenate([
-            self._F_ext_port.Eval(context) - self._F_r_port.Eval(context),
-            self._M_ext_port.Eval(context)]))
+        _force_error(self._F_ext_port.Eval(context), self._F_r_port.Eval(context),
+                     self._M_ext_port.Eval(context), output.get_mutable_value())
 
     def _calc_s(self, context, output: BasicVector):
-        output.SetFromVector(self._e_pr_dot_port.Eval(context)
-                             + self._F1 * self._e_pr_port.Eval(context)
-                             + self._F2 * self._z_port.Eval(context))
+        m = self._motion_entry.Eval(context)
+        _sliding_variable(m.e_pr_dot, m.e_pr, self._z_port.Eval(context), self._F1, self._F2,
+                          output.get_mutable_value())
 
     # -- the torque law ------------------------------------------------------------------------
     def compute_torque(self, context) -> np.ndarray:
         """Eq. (30) at the current inputs, before the safety stage (may be non-finite)."""
+        if self._chain is None:
+            return self.compute_torque_reference(context)
+        tau = np.empty(7)
+        self._torque(context, self._motion_entry.Eval(context), None, tau, None)
+        return tau
+
+    def _torque(self, context, m: _Motion, tau_previous, tau_raw, tau_out) -> int:
+        """The compiled torque law (eq. 30 and, with ``tau_out``, the limits); returns the
+        kernel's status. The reference pseudo-inverse is used where the fast bound fails."""
+        args = (m.q, m.v, m.xd_r, self._xdd_r_port.Eval(context),
+                self._F_ext_port.Eval(context), self._M_ext_port.Eval(context),
+                self._z_port.Eval(context), self._z_dot_port.Eval(context), m.e_pr,
+                m.e_pr_dot, m.J, m.Jdot, self._gains, *self._chain_arrays, self._J_pinv)
+        limit = tau_out is not None
+        if tau_previous is None:
+            tau_previous = self._zero7
+        if tau_out is None:
+            tau_out = tau_raw
+        status = _torque_law(*args, False, tau_previous, limit, tau_raw, tau_out)
+        if status == _NEEDS_REFERENCE:
+            c = self._config
+            try:
+                self._J_pinv[:] = damped_pseudo_inverse(m.J, c.sigma_threshold,
+                                                        c.lambda_damping)[0]
+            except np.linalg.LinAlgError:
+                tau_raw[:] = np.nan
+                return _NONFINITE
+            status = _torque_law(*args, True, tau_previous, limit, tau_raw, tau_out)
+        return status
+
+    def compute_torque_reference(self, context, jdot: np.ndarray | None = None) -> np.ndarray:
+        """Eq. (30) through the plant (Drake's kinematics and inverse dynamics) and numpy: the
+        reference implementation, and the path for a model that is not a serial revolute
+        chain. ``jdot`` (6, 7): an exact ``J'(q, q')`` to use for ``J' q'_eq`` instead of the
+        forward difference (tests compare the compiled kernels with it)."""
         c = self._config
         plant, sc = self._plant, self._scratch
         x = self._state_port.Eval(context)
@@ -535,7 +906,9 @@ class RobustModelReachingController(LeafSystem):
 
         J_pinv, _ = damped_pseudo_inverse(J, c.sigma_threshold, c.lambda_damping)
         qd_eq = J_pinv @ xd_eq
-        if c.jdot_correction:                                     # J'(q, q') q'_eq
+        if c.jdot_correction and jdot is not None:                # J'(q, q') q'_eq, exact
+            Jdot_qd_eq = jdot @ qd_eq
+        elif c.jdot_correction:                                   # J'(q, q') q'_eq
             Jdot_qd_eq = self._jacobian_derivative_times(q, v, J, qd_eq)
         else:                                                     # J'(q, q') q' (Drake bias)
             bias = plant.CalcBiasSpatialAcceleration(
@@ -594,8 +967,16 @@ class RobustModelReachingController(LeafSystem):
     # -- events --------------------------------------------------------------------------------
     def _update(self, context, discrete_state):
         tau_previous = context.get_discrete_state(self._tau_index).get_value()
+        if self._chain is not None:
+            status = self._torque(
+                context, self._motion_entry.Eval(context), tau_previous, self._tau_raw,
+                discrete_state.get_mutable_vector(self._tau_index).get_mutable_value())
+            if status != _OK:
+                count = context.get_discrete_state(self._status_index).GetAtIndex(0)
+                discrete_state.get_mutable_vector(self._status_index).SetAtIndex(0, count + 1.0)
+            return  # on _OK the kernel wrote the limited torque; else the previous one holds
         try:
-            tau = self.compute_torque(context)
+            tau = self.compute_torque_reference(context)
         except (np.linalg.LinAlgError, RuntimeError, ValueError):
             tau = np.full(7, np.nan)
         if not math.isfinite(float(tau.sum())):
