@@ -140,7 +140,9 @@ def main() -> None:
           f"{not args.no_warm_start}, K_e {args.stiffness:g} N/m, jitter {args.estimate_jitter:g}, "
           f"total {elapsed:.2f} s")
     for key, label in (("wall_s", "replan wall (update + Solve)"),
-                       ("osqp_solve_s", "OSQP solve_time"), ("osqp_run_s", "OSQP run_time")):
+                       ("cpu_s", "replan CPU (update + Solve)"),
+                       ("osqp_setup_s", "OSQP setup_time"), ("osqp_solve_s", "OSQP solve_time"),
+                       ("osqp_polish_s", "OSQP polish_time"), ("osqp_run_s", "OSQP run_time")):
         s = stats[key]
         print(f"  {label:30s} median {s['median'] * us:8.1f} us   p99 {s['p99'] * us:8.1f} us")
     it = stats["iterations"]

@@ -67,6 +67,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.solvers import MathematicalProgram, OsqpSolver, SolverOptions
 from pydrake.systems.framework import BasicVector, LeafSystem
 
+from mfi_drake._jit import njit
 from mfi_drake.errors import (
     ConfigError,
     check_bounds,
@@ -526,6 +527,113 @@ def unilateral_force_bounds(F_bounds, F_free, t_knot, K_e, D_e, xdd_bounds, push
     return low, high
 
 
+def program_coefficients(m: HorizonMatrices, grams: ScaledGrams, x0, v0, x_d_quad, F_d_quad,
+                         K_e, D_e, x_e, Q, R, xd_bounds, xdd_bounds, F_bounds, push_sign,
+                         reach: float) -> dict:
+    """Reference (plain numpy) of every coefficient the replanner writes into its program at one
+    replan, in the solver variables ``Y`` (:meth:`TrajectoryReplanner._build_program`):
+
+    - ``scale`` (3): :func:`cost_scale`; ``hessians`` (3, 2N, 2N): :func:`scaled_hessians`;
+    - ``g`` (6N): :func:`scaled_gradients`, axis after axis;
+    - ``box_lb``, ``box_ub`` (3N): velocity bounds on ``Y_v = h (v - v0) / L``;
+    - ``force_k``, ``force_d`` (3): the entries of the force rows (``-K^_e dx - D^_e dv`` with
+      ``dx = L Y_x``, ``dv = (L / h) Y_v``, each axis' rows divided by their largest entry);
+    - ``lb_F``, ``ub_F`` (3N): the knot-force bounds (:func:`unilateral_force_bounds`) less the
+      constant-velocity motion's force ``F_free,k = -(K^_e (x0 + v0 t_k - x^_e) + D^_e v0)``.
+
+    ``K_e``, ``D_e`` are clamped at 0; ``push_sign`` (3) is 0 on axes without a unilateral
+    bound. :func:`_program_coefficients_kernel` is the compiled equal (tests: 1e-12)."""
+    n, h, L = m.num_intervals, m.period, LENGTH_SCALE
+    K_e, D_e = np.maximum(K_e, 0.0), np.maximum(D_e, 0.0)
+    scale = cost_scale(grams, K_e, D_e, Q, R)
+    hessians = scaled_hessians(grams, K_e, D_e, Q, R, scale)
+    g = scaled_gradients(m, grams, x0, v0, x_d_quad, F_d_quad, K_e, D_e, x_e, Q, R, scale)
+    k_col, d_col = K_e * L, D_e * L / h
+    peak = np.maximum(k_col, d_col)
+    row_scale = 1.0 / np.where(peak > 0.0, peak, 1.0)
+    F_free = -(K_e * (x0 + m.t_knot[:, None] * v0 - x_e) + D_e * v0)  # (N, 3)
+    F_low, F_high = unilateral_force_bounds(F_bounds, F_free, m.t_knot, K_e, D_e, xdd_bounds,
+                                            push_sign, reach)
+    return {"scale": scale, "hessians": hessians, "g": g.ravel(),
+            "box_lb": np.repeat(h * (xd_bounds[0] - v0) / L, n),
+            "box_ub": np.repeat(h * (xd_bounds[1] - v0) / L, n),
+            "force_k": -row_scale * k_col, "force_d": -row_scale * d_col,
+            "lb_F": (row_scale * (F_low - F_free)).T.ravel(),
+            "ub_F": (row_scale * (F_high - F_free)).T.ravel()}
+
+
+@njit
+def _program_coefficients_kernel(t_quad, t_knot, h, L, ExTW, VxTW, stacked, diagonals, x0, v0,
+                                 x_d, F_d, K_in, D_in, x_e, Q, R, xd_bounds, xdd_bounds,
+                                 F_bounds, push, reach, with_hessians, scale, hessians, g,
+                                 box_lb, box_ub, force_k, force_d, lb_F, ub_F):
+    """:func:`program_coefficients` compiled, filling the given arrays (no allocation but two
+    (NQ,) work vectors). ``scale`` and ``hessians`` are written only when ``with_hessians``
+    (they depend on K^_e, D^_e, Q, R only); ``scale`` is read either way."""
+    nq = t_quad.shape[0]
+    n = t_knot.shape[0]
+    n2 = 2 * n
+    u = np.empty(nq)
+    w = np.empty(nq)
+    for i in range(3):
+        K = max(K_in[i], 0.0)
+        D = max(D_in[i], 0.0)
+        alpha = Q[i] + R[i] * (K * K)
+        beta = R[i] * K * D
+        gamma = R[i] * (D * D)
+        if with_hessians:
+            peak = -np.inf
+            for j in range(n2):
+                value = alpha * diagonals[0, j] + beta * diagonals[1, j] + gamma * diagonals[2, j]
+                if value > peak:
+                    peak = value
+            scale[i] = 1.0 / max(peak, 1e-300)
+            c0, c1, c2 = alpha * scale[i], beta * scale[i], gamma * scale[i]
+            for r in range(n2):
+                for c in range(n2):
+                    hessians[i, r, c] = (c0 * stacked[0, r, c] + c1 * stacked[1, r, c]
+                                         + c2 * stacked[2, r, c])
+        s = scale[i]
+        qs, rk, rd = Q[i] * s, R[i] * s * K, R[i] * s * D
+        for q in range(nq):
+            x_free = x0[i] + t_quad[q] * v0[i]
+            r_F = -(K * (x_free - x_e[i]) + D * v0[i]) - F_d[q, i]
+            u[q] = qs * (x_free - x_d[q, i]) - rk * r_F
+            w[q] = rd * r_F
+        for j in range(n2):
+            acc_u = 0.0
+            acc_w = 0.0
+            for q in range(nq):
+                acc_u += ExTW[j, q] * u[q]
+                acc_w += VxTW[j, q] * w[q]
+            g[n2 * i + j] = acc_u - acc_w
+        low_v = h * (xd_bounds[0, i] - v0[i]) / L
+        high_v = h * (xd_bounds[1, i] - v0[i]) / L
+        k_col = K * L
+        d_col = D * L / h
+        peak_F = max(k_col, d_col)
+        row_scale = 1.0 / (peak_F if peak_F > 0.0 else 1.0)
+        force_k[i] = -row_scale * k_col
+        force_d[i] = -row_scale * d_col
+        sign = push[i]
+        a_max = -xdd_bounds[0, i] if sign > 0.0 else xdd_bounds[1, i]
+        for k in range(n):
+            box_lb[n * i + k] = low_v
+            box_ub[n * i + k] = high_v
+            t = t_knot[k]
+            F_free = -(K * (x0[i] + t * v0[i] - x_e[i]) + D * v0[i])
+            low, high = F_bounds[0, i], F_bounds[1, i]
+            if sign != 0.0:
+                gain = reach * (K * 0.5 * t * t + D * t) * a_max
+                level = min(0.0, sign * F_free + gain)
+                if sign > 0.0:
+                    low = min(level, high)
+                else:
+                    high = max(-level, low)
+            lb_F[n * i + k] = row_scale * (low - F_free)
+            ub_F[n * i + k] = row_scale * (high - F_free)
+
+
 def anchor_velocity(config: "ReplannerConfig", planned: np.ndarray,
                     measured: np.ndarray) -> np.ndarray:
     """The velocity anchor ``x_r'(t0)`` (per axis) for ``config.anchor_velocity``."""
@@ -576,13 +684,19 @@ class SolveTimeStats:
 
     def __init__(self):
         self.wall = []  # s, perf_counter around coefficient update + Solve
+        self.cpu = []  # s, thread_time around the same (the thread's CPU time)
+        self.osqp_setup = []  # s, OsqpSolverDetails.setup_time (workspace, factorisation)
         self.osqp_solve = []  # s, OsqpSolverDetails.solve_time (iterations)
+        self.osqp_polish = []  # s, OsqpSolverDetails.polish_time
         self.osqp_run = []  # s, OsqpSolverDetails.run_time (setup + solve + polish)
         self.iterations = []
 
-    def record(self, wall: float, details) -> None:
+    def record(self, wall: float, details, cpu: float = float("nan")) -> None:
         self.wall.append(wall)
+        self.cpu.append(cpu)
+        self.osqp_setup.append(details.setup_time)
         self.osqp_solve.append(details.solve_time)
+        self.osqp_polish.append(details.polish_time)
         self.osqp_run.append(details.run_time)
         self.iterations.append(details.iter)
 
@@ -597,8 +711,10 @@ class SolveTimeStats:
             arr = np.asarray(values, dtype=float)
             return {"median": float(np.median(arr)), "p99": float(np.percentile(arr, 99)),
                     "count": int(arr.size)}
-        return {"wall_s": stats(self.wall), "osqp_solve_s": stats(self.osqp_solve),
-                "osqp_run_s": stats(self.osqp_run), "iterations": stats(self.iterations)}
+        return {"wall_s": stats(self.wall), "cpu_s": stats(self.cpu),
+                "osqp_setup_s": stats(self.osqp_setup), "osqp_solve_s": stats(self.osqp_solve),
+                "osqp_polish_s": stats(self.osqp_polish), "osqp_run_s": stats(self.osqp_run),
+                "iterations": stats(self.iterations)}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -730,6 +846,12 @@ class TrajectoryReplanner(LeafSystem):
             self._A_F[n * i:n * (i + 1), 2 * n * i:2 * n * (i + 1)] = np.hstack(
                 [np.eye(n), np.eye(n)])
         self._zeros = np.zeros(2 * n)
+        self._no_push = np.zeros(3)
+        self._buffers = {"scale": np.ones(3), "hessians": np.zeros((3, 2 * n, 2 * n)),
+                         "g": np.zeros(6 * n), "box_lb": np.zeros(3 * n),
+                         "box_ub": np.zeros(3 * n), "force_k": np.zeros(3),
+                         "force_d": np.zeros(3), "lb_F": np.zeros(3 * n),
+                         "ub_F": np.zeros(3 * n)}
         # Constant rows, one binding: per axis the kinematics (equalities, homogeneous in Y)
         # and h (dv_k+1 - dv_k) = h^2 a_k in mm (the acceleration bounds).
         constant = np.zeros((6 * n, 6 * n))
@@ -761,57 +883,59 @@ class TrajectoryReplanner(LeafSystem):
                             ("verbose", 0)):
             self._options.SetOption(sid, name, value)
 
-    def _update_program(self, t0, x0, v0, Ke, De, xe, push_sign=None, Q=None) -> None:
+    def _update_program(self, t0, x0, v0, Ke, De, xe, push_sign=None, Q=None,
+                        reference: bool = False) -> None:
         """Writes the coefficients and bounds of the program at ``t0`` (:func:`axis_qp` per
         axis, in the solver variables, vectorised); ``push_sign`` (3, or None): the unilateral
         force bounds of :func:`unilateral_force_bounds`; ``Q`` (3, or None = the configured
-        Q): the position weights of (15), :func:`position_weights`."""
-        m, h, n, L = self._mats, self._period, self._n, LENGTH_SCALE
+        Q): the position weights of (15), :func:`position_weights`. The coefficients come from
+        the compiled :func:`_program_coefficients_kernel`, or with ``reference`` from the numpy
+        :func:`program_coefficients` (the tests compare the two)."""
+        m, n = self._mats, self._n
         Q = self._Q if Q is None else np.asarray(Q, dtype=float)
         times = t0 + m.t_quad
         x_d = self._trajectory.position_samples(times)
         F_d = self._trajectory.force_samples(times)
+        push = self._no_push if push_sign is None else np.asarray(push_sign, dtype=float)
         Ke, De = np.maximum(Ke, 0.0), np.maximum(De, 0.0)
-        KD = (tuple(Ke), tuple(De))
-        KDQ = (tuple(Ke), tuple(De), tuple(Q))
-        if KDQ != self._written_KDQ:  # the parts that depend on K^_e, D^_e, Q only
-            self._scale = cost_scale(self._grams, Ke, De, Q, self._R)
-            self._hessians = scaled_hessians(self._grams, Ke, De, Q, self._R, self._scale)
-        g = scaled_gradients(m, self._grams, x0, v0, x_d, F_d, Ke, De, xe, Q, self._R,
-                             self._scale)
-        # Velocity bounds on Y_v = h (v - v0) / L.
-        self._box.set_bounds(np.repeat(h * (self._xd_bounds[0] - v0) / L, n),
-                             np.repeat(h * (self._xd_bounds[1] - v0) / L, n))
-        # Knot forces F_k = F_free,k - K dx_k - D dv_k in [F_min, F_max], with
-        # F_free,k = -(K (x0 + v0 t_k - x_e) + D v0); dx = L Y_x, dv = (L / h) Y_v; each
-        # axis' rows normalised by their largest entry.
-        k_col, d_col = Ke * L, De * L / h
-        peak = np.maximum(k_col, d_col)
-        row_scale = 1.0 / np.where(peak > 0.0, peak, 1.0)
-        F_free = -(Ke * (x0 + m.t_knot[:, None] * v0 - xe) + De * v0)  # (N, 3)
-        F_low, F_high = unilateral_force_bounds(
-            self._F_bounds, F_free, m.t_knot, Ke, De, self._xdd_bounds,
-            np.zeros(3) if push_sign is None else np.asarray(push_sign, float),
-            self._config.unilateral_reach)
-        lb_F = row_scale * (F_low - F_free)
-        ub_F = row_scale * (F_high - F_free)
-        self._linear_cost.UpdateCoefficients(g.ravel(), 0.0)
-        lb_F, ub_F = lb_F.T.ravel(), ub_F.T.ravel()
-        if KDQ != self._written_KDQ:
+        KD = (Ke[0], Ke[1], Ke[2], De[0], De[1], De[2])
+        KDQ = KD + (Q[0], Q[1], Q[2])
+        new_cost = KDQ != self._written_KDQ
+        buffers = self._buffers
+        if reference:
+            coefficients = program_coefficients(
+                m, self._grams, x0, v0, x_d, F_d, Ke, De, xe, Q, self._R, self._xd_bounds,
+                self._xdd_bounds, self._F_bounds, push, self._config.unilateral_reach)
+            for name, value in coefficients.items():
+                if new_cost or name not in ("scale", "hessians"):
+                    buffers[name][...] = value
+        else:
+            grams = self._grams
+            _program_coefficients_kernel(
+                m.t_quad, m.t_knot, self._period, LENGTH_SCALE, grams.ExTW, grams.VxTW,
+                grams.stacked, grams.diagonals, x0, v0, x_d, F_d, Ke, De, xe, Q, self._R,
+                self._xd_bounds, self._xdd_bounds, self._F_bounds, push,
+                float(self._config.unilateral_reach), new_cost, buffers["scale"],
+                buffers["hessians"], buffers["g"], buffers["box_lb"], buffers["box_ub"],
+                buffers["force_k"], buffers["force_d"], buffers["lb_F"], buffers["ub_F"])
+        self._box.set_bounds(buffers["box_lb"], buffers["box_ub"])
+        self._linear_cost.UpdateCoefficients(buffers["g"], 0.0)
+        if new_cost:
+            hessians, old = buffers["hessians"], self._written_KDQ
             for i in range(3):
-                if self._written_KDQ is None or any(
-                        KDQ[j][i] != self._written_KDQ[j][i] for j in range(3)):
-                    self._costs[i].UpdateCoefficients(self._hessians[i], self._zeros, 0.0,
+                if old is None or KDQ[i] != old[i] or KDQ[3 + i] != old[3 + i] \
+                        or KDQ[6 + i] != old[6 + i]:
+                    self._costs[i].UpdateCoefficients(hessians[i], self._zeros, 0.0,
                                                       is_convex=True)
             self._written_KDQ = KDQ
         if KD != self._written_KD:
             rows, cols = self._force_row_index, self._force_x_cols
-            self._A_F[rows, cols] = np.repeat(-row_scale * k_col, n)
-            self._A_F[rows, cols + n] = np.repeat(-row_scale * d_col, n)
-            self._force_rows.UpdateCoefficients(self._A_F, lb_F, ub_F)
+            self._A_F[rows, cols] = np.repeat(buffers["force_k"], n)
+            self._A_F[rows, cols + n] = np.repeat(buffers["force_d"], n)
+            self._force_rows.UpdateCoefficients(self._A_F, buffers["lb_F"], buffers["ub_F"])
             self._written_KD = KD
         else:
-            self._force_rows.set_bounds(lb_F, ub_F)
+            self._force_rows.set_bounds(buffers["lb_F"], buffers["ub_F"])
 
     def solve(self, t0: float, x0, v0, Ke, De, xe, initial_guess=None, push_sign=None,
               Q=None):
@@ -821,7 +945,7 @@ class TrajectoryReplanner(LeafSystem):
         ``initial_guess``: (N, 3) knot velocities (positions follow from the kinematics).
         Records the wall time and OSQP's times in ``self.stats``. Does not touch any Context
         (used by the update event, the tests and the benchmark)."""
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.thread_time()
         n = self._n
         x0, v0 = np.asarray(x0, float), np.asarray(v0, float)
         self._update_program(t0, x0, v0, np.asarray(Ke, float), np.asarray(De, float),
@@ -832,8 +956,8 @@ class TrajectoryReplanner(LeafSystem):
             dx = self._mats.Mx_knot @ dv  # the free motion carries the rest
             guess = self._to_solver(dx, dv)
         result = self._solver.Solve(self._prog, guess, self._options)
-        wall = time.perf_counter() - start
-        self.stats.record(wall, result.get_solver_details())
+        wall, cpu = time.perf_counter() - start, time.thread_time() - start_cpu
+        self.stats.record(wall, result.get_solver_details(), cpu)
         if not result.is_success():
             return False, None
         Y = result.get_x_val().reshape(3, 2, n)  # [dx_x, dv_x, dx_y, dv_y, dx_z, dv_z] scaled

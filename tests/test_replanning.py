@@ -18,6 +18,7 @@ from mfi_drake.replanning import (
     evaluate_plan,
     horizon_matrices,
     plan_from_accelerations,
+    program_coefficients,
     scaled_grams,
     scaled_qp_coefficients,
     unconstrained_solution,
@@ -217,6 +218,76 @@ def test_vectorised_coefficients_match_axis_qp(trajectory):
                                    atol=1e-12 * np.abs(H_expected).max())
         np.testing.assert_allclose(g[i], g_expected, rtol=1e-9,
                                    atol=1e-9 * max(np.abs(g_expected).max(), 1e-9))
+
+
+def _random_problem(rng):
+    """A seeded replanning problem (tier 2: fast path against the numpy reference)."""
+    contact = rng.random() < 0.7
+    Ke = np.where(rng.random(3) < 0.5, rng.uniform(-100.0, 20000.0, 3), 0.0) if contact \
+        else np.zeros(3)
+    De = rng.uniform(-1.0, 40.0, 3) if contact else np.full(3, 0.001)
+    return dict(t0=float(rng.uniform(0.0, 2.0)), x0=np.array([0.5, 0.0, 0.27]) + rng.normal(
+        0.0, 0.005, 3), v0=rng.normal(0.0, 0.05, 3), Ke=Ke, De=De,
+        xe=np.array([0.0, 0.0, 0.275]) + rng.normal(0.0, 0.002, 3),
+        push=rng.choice([-1.0, 0.0, 1.0], 3) if rng.random() < 0.7 else None,
+        Q=rng.uniform(0.0, 1.0, 3) if rng.random() < 0.5 else None)
+
+
+def test_compiled_coefficients_equal_the_numpy_reference(trajectory):
+    """_program_coefficients_kernel (the update path) against program_coefficients, the
+    numpy composition of cost_scale, scaled_hessians, scaled_gradients and
+    unilateral_force_bounds: arithmetic, so to round-off (1e-12 of each array's size)."""
+    from mfi_drake.replanning import _program_coefficients_kernel
+    system = TrajectoryReplanner(ReplannerConfig(), trajectory)
+    m, grams, config = system.horizon, scaled_grams(system.horizon), system.config
+    bounds = [np.array([getattr(config, low), getattr(config, high)], dtype=float)
+              for low, high in (("xd_min", "xd_max"), ("xdd_min", "xdd_max"),
+                                ("F_min", "F_max"))]
+    rng = np.random.default_rng(7)
+    n = m.num_intervals
+    for case in range(50):
+        p = _random_problem(rng)
+        Q = p["Q"] if p["Q"] is not None else np.asarray(config.Q, dtype=float)
+        R = np.asarray(config.R, dtype=float)
+        push = p["push"] if p["push"] is not None else np.zeros(3)
+        x_d = trajectory.position_samples(p["t0"] + m.t_quad)
+        F_d = trajectory.force_samples(p["t0"] + m.t_quad)
+        expected = program_coefficients(m, grams, p["x0"], p["v0"], x_d, F_d, p["Ke"], p["De"],
+                                        p["xe"], Q, R, *bounds, push, config.unilateral_reach)
+        got = {"scale": np.zeros(3), "hessians": np.zeros((3, 2 * n, 2 * n)),
+               "g": np.zeros(6 * n), "box_lb": np.zeros(3 * n), "box_ub": np.zeros(3 * n),
+               "force_k": np.zeros(3), "force_d": np.zeros(3), "lb_F": np.zeros(3 * n),
+               "ub_F": np.zeros(3 * n)}
+        _program_coefficients_kernel(
+            m.t_quad, m.t_knot, m.period, 1e-3, grams.ExTW, grams.VxTW, grams.stacked,
+            grams.diagonals, p["x0"], p["v0"], x_d, F_d, p["Ke"], p["De"], p["xe"], Q, R,
+            *bounds, push, float(config.unilateral_reach), True, *got.values())
+        for name, value in expected.items():
+            np.testing.assert_allclose(got[name], value, rtol=1e-12,
+                                       atol=1e-12 * max(np.abs(value).max(), 1e-300),
+                                       err_msg=f"case {case}: {name}")
+
+
+def test_fast_update_solves_like_the_reference_update(trajectory):
+    """Seeded problems solved with the compiled update and with the numpy reference update
+    (the pre-kernel path, kept reachable): the same plans to round-off."""
+    fast = TrajectoryReplanner(ReplannerConfig(), trajectory)
+    slow = TrajectoryReplanner(ReplannerConfig(), trajectory)
+    slow._update_program = lambda *args, **kw: TrajectoryReplanner._update_program(
+        slow, *args, reference=True, **kw)
+    rng = np.random.default_rng(11)
+    solved = 0
+    for case in range(30):
+        p = _random_problem(rng)
+        args = (p["t0"], p["x0"], p["v0"], p["Ke"], p["De"], p["xe"], None, p["push"], p["Q"])
+        ok_fast, v_fast = fast.solve(*args)
+        ok_slow, v_slow = slow.solve(*args)
+        assert ok_fast == ok_slow, f"case {case}"
+        if ok_fast:
+            solved += 1
+            np.testing.assert_allclose(v_fast, v_slow, rtol=0.0, atol=1e-10,
+                                       err_msg=f"case {case}")
+    assert solved >= 10
 
 
 # --- one solve against closed forms -----------------------------------------------------------
