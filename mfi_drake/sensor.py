@@ -37,7 +37,6 @@ from pydrake.systems.framework import LeafSystem
 
 from mfi_drake import panda
 from mfi_drake._jit import njit
-from mfi_drake.chain_dynamics import SerialChain, forward_kinematics
 from mfi_drake.errors import check_interval, check_positive, check_vector, require
 
 SENSOR_NOISE_DISTRIBUTIONS = ("uniform", "gaussian")
@@ -248,17 +247,17 @@ def sensor_sample_reference(true_wrench: np.ndarray, noise_samples: np.ndarray,
 
 
 @njit
-def sensor_sample(R_WT, reaction, noise_samples, fault_samples, time, params, state,
-                  F_out, M_out):
+def sensor_sample(R_WT, reaction, samples, time, params, state, F_out, M_out):
     """One sensor sample in place (the compiled :func:`sensor_sample_reference`).
 
-    ``R_WT`` (3x3, C order) the tool frame's rotation; ``reaction`` the weld reaction's
+    ``R_WT`` (9) the tool frame's rotation, row-major; ``reaction`` the weld reaction's
     coefficients [moment; force] in the tool frame (``SpatialForce.get_coeffs()``);
-    ``noise_samples`` (6), ``fault_samples`` (4) the RandomSource samples; ``params`` of
+    ``samples`` (10) the RandomSource samples, noise (6) then faults (4); ``params`` of
     :func:`sensor_parameters`. Updates ``state`` (18) and writes the output wrench to
     ``F_out``, ``M_out`` (3 each; they also hold the measured sample while it is formed).
     Same operations in the same order as the reference (equal to round-off).
     """
+    noise_samples, fault_samples = samples[:6], samples[6:]
     state[_COUNTERS] += 1.0
     if fault_samples[0] < params[_P_DROPOUT]:
         state[_COUNTERS + 1] += 1.0
@@ -268,19 +267,20 @@ def sensor_sample(R_WT, reaction, noise_samples, fault_samples, time, params, st
             M_out[i] = np.nan
         return
     # External wrench from the weld reaction, gravity compensated (see the reference).
-    mx = R_WT[0, 0] * reaction[0] + R_WT[0, 1] * reaction[1] + R_WT[0, 2] * reaction[2]
-    my = R_WT[1, 0] * reaction[0] + R_WT[1, 1] * reaction[1] + R_WT[1, 2] * reaction[2]
-    mz = R_WT[2, 0] * reaction[0] + R_WT[2, 1] * reaction[1] + R_WT[2, 2] * reaction[2]
-    fx = R_WT[0, 0] * reaction[3] + R_WT[0, 1] * reaction[4] + R_WT[0, 2] * reaction[5]
-    fy = R_WT[1, 0] * reaction[3] + R_WT[1, 1] * reaction[4] + R_WT[1, 2] * reaction[5]
-    fz = R_WT[2, 0] * reaction[3] + R_WT[2, 1] * reaction[4] + R_WT[2, 2] * reaction[5]
+    r = R_WT
+    mx = r[0] * reaction[0] + r[1] * reaction[1] + r[2] * reaction[2]
+    my = r[3] * reaction[0] + r[4] * reaction[1] + r[5] * reaction[2]
+    mz = r[6] * reaction[0] + r[7] * reaction[1] + r[8] * reaction[2]
+    fx = r[0] * reaction[3] + r[1] * reaction[4] + r[2] * reaction[5]
+    fy = r[3] * reaction[3] + r[4] * reaction[4] + r[5] * reaction[5]
+    fz = r[6] * reaction[3] + r[7] * reaction[4] + r[8] * reaction[5]
     c, t = _P_COM, _P_TIP
-    cx = R_WT[0, 0] * params[c] + R_WT[0, 1] * params[c + 1] + R_WT[0, 2] * params[c + 2]
-    cy = R_WT[1, 0] * params[c] + R_WT[1, 1] * params[c + 1] + R_WT[1, 2] * params[c + 2]
-    cz = R_WT[2, 0] * params[c] + R_WT[2, 1] * params[c + 1] + R_WT[2, 2] * params[c + 2]
-    tx = R_WT[0, 0] * params[t] + R_WT[0, 1] * params[t + 1] + R_WT[0, 2] * params[t + 2]
-    ty = R_WT[1, 0] * params[t] + R_WT[1, 1] * params[t + 1] + R_WT[1, 2] * params[t + 2]
-    tz = R_WT[2, 0] * params[t] + R_WT[2, 1] * params[t + 1] + R_WT[2, 2] * params[t + 2]
+    cx = r[0] * params[c] + r[1] * params[c + 1] + r[2] * params[c + 2]
+    cy = r[3] * params[c] + r[4] * params[c + 1] + r[5] * params[c + 2]
+    cz = r[6] * params[c] + r[7] * params[c + 1] + r[8] * params[c + 2]
+    tx = r[0] * params[t] + r[1] * params[t + 1] + r[2] * params[t + 2]
+    ty = r[3] * params[t] + r[4] * params[t + 1] + r[5] * params[t + 2]
+    tz = r[6] * params[t] + r[7] * params[t + 1] + r[8] * params[t + 2]
     wx, wy, wz = params[_P_WEIGHT], params[_P_WEIGHT + 1], params[_P_WEIGHT + 2]
     Fx, Fy, Fz = -fx - wx, -fy - wy, -fz - wz
     F_out[0], F_out[1], F_out[2] = Fx, Fy, Fz
@@ -337,12 +337,17 @@ class ForceTorqueSensor(LeafSystem):
         name: ForceTorqueSensor
         input_ports:
         - reaction_forces
-        - plant_state
-        - noise_samples
-        - fault_samples
+        - tool_rotation
+        - random_samples
         output_ports:
         - F_ext
         - M_ext
+
+    ``reaction_forces`` is the plant's; ``tool_rotation`` (9) the tool frame's rotation R_WT,
+    row-major, from the robot's kinematics (as a real sensor's gravity compensation gets it;
+    the station feeds the tool kinematics', :class:`mfi_drake.station.ToolPointKinematics`,
+    computed once per step for all its readers); ``random_samples`` (10) the two seeded
+    RandomSources' samples, noise (6) then faults (:data:`NUM_FAULT_SAMPLES`).
 
     ``F_ext`` (3, N) and ``M_ext`` (3, Nm, about the tool point) are in the world frame and
     are discrete state (the last sample, ``DeclareStateOutputPort``: no callback, no direct
@@ -351,11 +356,10 @@ class ForceTorqueSensor(LeafSystem):
     filtered wrench, sampled and dropped flags, the fault counters (samples, dropouts, spikes,
     tare samples) and the tare sum).
 
-    One periodic update per sample: the four inputs are evaluated once, the tool rotation comes
-    from the plant state (:class:`ToolRotation`: compiled serial-chain kinematics), and the
-    whole sample is one compiled call (:func:`sensor_sample`, equal to
-    :func:`sensor_sample_reference`) writing in place into the discrete state the update
-    receives (pre-initialised to the current state).
+    One periodic update per sample: the three inputs are evaluated once, and the whole sample
+    is one compiled call (:func:`sensor_sample`, equal to :func:`sensor_sample_reference`)
+    writing in place into the discrete state the update receives (pre-initialised to the
+    current state).
     """
 
     def __init__(self, plant: MultibodyPlant, config: SensorConfig):
@@ -368,13 +372,12 @@ class ForceTorqueSensor(LeafSystem):
         self._gravity_W = np.asarray(plant.gravity_field().gravity_vector())
         self._params = sensor_parameters(config, self._tool_mass, self._p_OC_T,
                                          panda.P_TOOL_TIP, self._gravity_W)
-        self._rotation = ToolRotation(plant)
+        self._tare = config.tare_duration > 0  # else the time is not read (never in a tare)
         self._reaction_port = self.DeclareAbstractInputPort(
             "reaction_forces", AbstractValue.Make([SpatialForce()]))
-        self._plant_state_port = self.DeclareVectorInputPort(
-            "plant_state", plant.num_multibody_states())
-        self._noise_port = self.DeclareVectorInputPort("noise_samples", 6)
-        self._fault_port = self.DeclareVectorInputPort("fault_samples", NUM_FAULT_SAMPLES)
+        self._rotation_port = self.DeclareVectorInputPort("tool_rotation", 9)
+        self._samples_port = self.DeclareVectorInputPort("random_samples",
+                                                         6 + NUM_FAULT_SAMPLES)
         force = self.DeclareDiscreteState(3)
         moment = self.DeclareDiscreteState(3)
         self._internal_state = self.DeclareDiscreteState(STATE_SIZE)
@@ -386,17 +389,17 @@ class ForceTorqueSensor(LeafSystem):
     def true_external_wrench(self, context) -> np.ndarray:
         """The noise-free, bias-free compensated wrench [F; M_T] at the current inputs."""
         reaction = self._reaction_port.Eval(context)[self._joint_index]
-        R_WT = self._rotation(self._plant_state_port.Eval(context))
+        R_WT = self._rotation_port.Eval(context).reshape(3, 3)
         return external_wrench_from_weld_reaction(
             R_WT, None, reaction, self._tool_mass, self._p_OC_T, panda.P_TOOL_TIP,
             self._gravity_W, self._config.gravity_compensation)
 
     def _update(self, context, discrete_state) -> None:
         reaction = self._reaction_port.Eval(context)[self._joint_index].get_coeffs()
-        R_WT = self._rotation(self._plant_state_port.Eval(context))
         force, moment, internal = self._groups
-        sensor_sample(R_WT, reaction, self._noise_port.Eval(context),
-                      self._fault_port.Eval(context), context.get_time(), self._params,
+        sensor_sample(self._rotation_port.Eval(context), reaction,
+                      self._samples_port.Eval(context),
+                      context.get_time() if self._tare else 0.0, self._params,
                       discrete_state.get_mutable_value(internal),
                       discrete_state.get_mutable_value(force),
                       discrete_state.get_mutable_value(moment))
@@ -421,39 +424,3 @@ class ForceTorqueSensor(LeafSystem):
         report = self.fault_counts(context)
         report["tare_offset_force"] = self.tare_offset(context)[:3].tolist()
         return report
-
-
-class ToolRotation:
-    """R_WT (3x3, C order, a reused buffer) of the tool frame from the plant's full state.
-
-    When the arm is a serial chain of revolute joints, one compiled call
-    (:func:`mfi_drake.chain_dynamics.forward_kinematics`; the tool-point frame has the tool
-    frame's rotation); otherwise the plant's own kinematics through one scratch plant context
-    (a cache, not state). The two agree to round-off (tested).
-    """
-
-    def __init__(self, plant: MultibodyPlant, use_chain: bool = True):
-        self._plant = plant
-        self._tool_body = plant.GetBodyByName(panda.TOOL_BODY)
-        self._num_positions = plant.num_positions()
-        self._scratch_context = plant.CreateDefaultContext()
-        self._R_WT, self._p_WT = np.zeros((3, 3)), np.zeros(3)
-        self.chain = None
-        if use_chain:
-            try:
-                self.chain = SerialChain.from_plant(plant, tool_frame=panda.TOOL_TIP_FRAME)
-            except ValueError:
-                pass
-        if self.chain is not None:
-            self._q = slice(self.chain.position_start,
-                            self.chain.position_start + self.chain.n)
-            self._arrays = self.chain.arrays
-
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        if self.chain is not None:
-            forward_kinematics(x[self._q], *self._arrays, self._R_WT, self._p_WT)
-            return self._R_WT
-        self._plant.SetPositions(self._scratch_context, x[:self._num_positions])
-        X_WT = self._plant.EvalBodyPoseInWorld(self._scratch_context, self._tool_body)
-        self._R_WT[:] = X_WT.rotation().matrix()
-        return self._R_WT

@@ -31,7 +31,12 @@ from pydrake.multibody.plant import (
     MultibodyPlantConfig,
 )
 from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, LeafSystem
-from pydrake.systems.primitives import ConstantVectorSource, Demultiplexer, RandomSource
+from pydrake.systems.primitives import (
+    ConstantVectorSource,
+    Demultiplexer,
+    Multiplexer,
+    RandomSource,
+)
 
 from mfi_drake import panda
 from mfi_drake._jit import njit
@@ -48,8 +53,10 @@ from mfi_drake.errors import check_positive, require
 from mfi_drake.sensor import NUM_FAULT_SAMPLES, ForceTorqueSensor, SensorConfig
 
 CONTACT_APPROXIMATIONS = ("sap", "lagged", "similar", "tamsi")
-#: The station's tool-point outputs, in the order of ToolPointKinematics' ``tool_kinematics``.
+#: The station's tool-point outputs, in the order of ToolPointKinematics' ``tool_kinematics``
+#: (which ends with the tool rotation, 9, for the F/T sensor).
 TOOL_KINEMATICS_OUTPUTS = ("tool_position", "tool_velocity", "tool_angular_velocity")
+TOOL_KINEMATICS_SIZE = 18
 
 
 @dataclass
@@ -91,12 +98,13 @@ class ToolPointKinematics(LeafSystem):
     """Position and velocity of the tool point T in world from the plant's state.
 
     Input ``plant_state`` (the plant's full state, positions then velocities); one output
-    ``tool_kinematics`` (9) ``= [p_WT; v_WT; w_WT]`` (tool point position, its velocity, the
-    tool's angular velocity, world), computed once per state by one callback (the station
-    splits it with a C++ ``Demultiplexer`` into ``tool_position``, ``tool_velocity``,
-    ``tool_angular_velocity``). The output depends on the state input alone (not on time: the
-    Simulator's time update between the end-of-step publish and the next step's updates would
-    otherwise recompute it).
+    ``tool_kinematics`` (18) ``= [p_WT; v_WT; w_WT; R_WT]`` (tool point position, its
+    velocity, the tool's angular velocity, world, and the tool frame's rotation, row-major),
+    computed once per state by one callback (the station splits it with a C++
+    ``Demultiplexer`` into ``tool_position``, ``tool_velocity``, ``tool_angular_velocity`` and
+    the F/T sensor's ``tool_rotation``, so the forward kinematics runs once per step). The
+    output depends on the state input alone (not on time: the Simulator's time update between
+    the end-of-step publish and the next step's updates would otherwise recompute it).
 
     When the arm is a serial chain of revolute joints (:class:`SerialChain`), the kinematics
     are one compiled call (:func:`mfi_drake.chain_dynamics.kinematics`, ``V = J v``); otherwise
@@ -120,7 +128,7 @@ class ToolPointKinematics(LeafSystem):
             self._J, self._Jdot = np.zeros((6, chain.n)), np.zeros((6, chain.n))
         self._state = self.DeclareVectorInputPort("plant_state", plant.num_multibody_states())
         self.DeclareVectorOutputPort(
-            "tool_kinematics", 9, self._calc,
+            "tool_kinematics", TOOL_KINEMATICS_SIZE, self._calc,
             prerequisites_of_calc={self.input_port_ticket(self._state.get_index())})
 
     @property
@@ -133,12 +141,11 @@ class ToolPointKinematics(LeafSystem):
         if self._chain is not None:
             kinematics(x[self._q], x[self._v], *self._arrays, self._R_WT, self._p_WT,
                        self._J, self._Jdot, self._V)
-            _pack_tool_kinematics(self._p_WT, self._V, output.get_mutable_value())
+            _pack_tool_kinematics(self._p_WT, self._V, self._R_WT, output.get_mutable_value())
             return
         self._plant.SetPositionsAndVelocities(self._scratch_context, x)
-        p, v, w = tool_point_kinematics_reference(self._plant, self._scratch_context,
-                                                  self._tool)
-        output.SetFromVector(np.concatenate([p, v, w]))
+        output.SetFromVector(np.concatenate(tool_point_kinematics_reference(
+            self._plant, self._scratch_context, self._tool)))
 
 
 def _serial_chain(plant: MultibodyPlant) -> SerialChain | None:
@@ -150,22 +157,27 @@ def _serial_chain(plant: MultibodyPlant) -> SerialChain | None:
 
 
 @njit
-def _pack_tool_kinematics(p_WT, V, out):
-    """``out[:] = [p_WT; V]`` (9) without temporaries."""
+def _pack_tool_kinematics(p_WT, V, R_WT, out):
+    """``out[:] = [p_WT; V; R_WT row-major]`` (18) without temporaries."""
     for i in range(3):
         out[i] = p_WT[i]
+        for j in range(3):
+            out[9 + 3 * i + j] = R_WT[i, j]
     for i in range(6):
         out[3 + i] = V[i]
 
 
-def tool_point_kinematics_reference(plant: MultibodyPlant, plant_context,
-                                    tool_body) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(p_WT, v_WT, w_WT) of the tool point from the plant's own body pose and velocity."""
+def tool_point_kinematics_reference(plant: MultibodyPlant, plant_context, tool_body
+                                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(p_WT, v_WT, w_WT, R_WT row-major (9)) of the tool point from the plant's own body
+    pose and velocity (the tool-point frame has the tool body's rotation)."""
     X_WT = plant.EvalBodyPoseInWorld(plant_context, tool_body)
     V_WT = plant.EvalBodySpatialVelocityInWorld(plant_context, tool_body)
-    p_TtipW = X_WT.rotation().matrix() @ panda.P_TOOL_TIP
+    R_WT = X_WT.rotation().matrix()
+    p_TtipW = R_WT @ panda.P_TOOL_TIP
     w = V_WT.rotational()
-    return X_WT.translation() + p_TtipW, V_WT.translational() + _cross(w, p_TtipW), w
+    return (X_WT.translation() + p_TtipW, V_WT.translational() + _cross(w, p_TtipW), w,
+            R_WT.ravel())
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -262,22 +274,25 @@ def MakeStation(config: StationConfig) -> Diagram:
     plant.set_name("plant")
     instance = plant.GetModelInstanceByName("panda")
 
+    kinematics = builder.AddNamedSystem("tool_kinematics", ToolPointKinematics(plant))
+    builder.Connect(plant.get_state_output_port(), kinematics.GetInputPort("plant_state"))
+    split = builder.AddNamedSystem("tool_kinematics_split", Demultiplexer([3, 3, 3, 9]))
+    builder.Connect(kinematics.GetOutputPort("tool_kinematics"), split.get_input_port(0))
+
     sensor = builder.AddNamedSystem("ft_sensor", ForceTorqueSensor(plant, config.sensor))
     noise = builder.AddNamedSystem(
         "ft_sensor_noise",
         RandomSource(config.sensor.random_distribution(), 6, config.sensor.period))
-    builder.Connect(plant.get_reaction_forces_output_port(), sensor.GetInputPort("reaction_forces"))
-    builder.Connect(plant.get_state_output_port(), sensor.GetInputPort("plant_state"))
-    builder.Connect(noise.get_output_port(0), sensor.GetInputPort("noise_samples"))
     faults = builder.AddNamedSystem(
         "ft_sensor_faults",
         RandomSource(RandomDistribution.kUniform, NUM_FAULT_SAMPLES, config.sensor.period))
-    builder.Connect(faults.get_output_port(0), sensor.GetInputPort("fault_samples"))
-
-    kinematics = builder.AddNamedSystem("tool_kinematics", ToolPointKinematics(plant))
-    builder.Connect(plant.get_state_output_port(), kinematics.GetInputPort("plant_state"))
-    split = builder.AddNamedSystem("tool_kinematics_split", Demultiplexer([3, 3, 3]))
-    builder.Connect(kinematics.GetOutputPort("tool_kinematics"), split.get_input_port(0))
+    samples = builder.AddNamedSystem("ft_sensor_samples",
+                                     Multiplexer([6, NUM_FAULT_SAMPLES]))
+    builder.Connect(noise.get_output_port(0), samples.get_input_port(0))
+    builder.Connect(faults.get_output_port(0), samples.get_input_port(1))
+    builder.Connect(plant.get_reaction_forces_output_port(), sensor.GetInputPort("reaction_forces"))
+    builder.Connect(split.get_output_port(3), sensor.GetInputPort("tool_rotation"))
+    builder.Connect(samples.get_output_port(0), sensor.GetInputPort("random_samples"))
 
     truth = builder.AddNamedSystem("contact_truth", ContactForceOnTool(plant))
     builder.Connect(plant.get_contact_results_output_port(),

@@ -51,7 +51,8 @@ def test_kernel_equals_the_numpy_reference_over_a_run(name):
             config.gravity_compensation)
         state_ref, out_ref = sensor_sample_reference(true, noise, faults, time, state_ref,
                                                      config)
-        sensor_sample(R, reaction.get_coeffs(), noise, faults, time, params, state, F, M)
+        sensor_sample(R.ravel(), reaction.get_coeffs(), np.concatenate([noise, faults]), time,
+                      params, state, F, M)
         np.testing.assert_allclose(state, state_ref, rtol=0.0, atol=1e-10)
         np.testing.assert_allclose(np.concatenate([F, M]), out_ref, rtol=0.0, atol=1e-10)
     counters = state[8:12]

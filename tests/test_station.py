@@ -163,7 +163,6 @@ def _random_states(plant, count, seed=0):
 
 @pytest.mark.parametrize("moving_surface", [False, True])
 def test_tool_kinematics_chain_equals_the_plant(moving_surface):
-    from mfi_drake.sensor import ToolRotation
     from mfi_drake.station import ToolPointKinematics, tool_point_kinematics_reference
 
     surface = (SurfaceConfig(point=[0.3, 0.0, 0.0], motion_times=[0.0, 1.0],
@@ -174,8 +173,6 @@ def test_tool_kinematics_chain_equals_the_plant(moving_surface):
     assert kinematics.uses_chain
     fallback = ToolPointKinematics(plant, use_chain=False)
     assert not fallback.uses_chain
-    rotation, rotation_plant = ToolRotation(plant), ToolRotation(plant, use_chain=False)
-    assert rotation.chain is not None and rotation_plant.chain is None
     scratch = plant.CreateDefaultContext()
     tool = plant.GetBodyByName(panda.TOOL_BODY)
     tip = plant.GetFrameByName(panda.TOOL_TIP_FRAME)
@@ -191,9 +188,8 @@ def test_tool_kinematics_chain_equals_the_plant(moving_surface):
         np.testing.assert_allclose(outputs[1], reference, rtol=0.0, atol=1e-10)
         np.testing.assert_allclose(outputs[0][:3], tip.CalcPoseInWorld(scratch).translation(),
                                    rtol=0.0, atol=1e-10)
-        R_WT = plant.EvalBodyPoseInWorld(scratch, tool).rotation().matrix()
-        np.testing.assert_allclose(rotation(x), R_WT, rtol=0.0, atol=1e-10)
-        np.testing.assert_allclose(rotation_plant(x), R_WT, rtol=0.0, atol=1e-12)
+        R_WT = tip.CalcPoseInWorld(scratch).rotation().matrix()
+        np.testing.assert_allclose(outputs[0][9:].reshape(3, 3), R_WT, rtol=0.0, atol=1e-10)
 
 
 def test_station_tool_outputs_split_the_one_kinematics_output():
