@@ -157,8 +157,9 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydrake.systems.framework import BasicVector, Context, LeafSystem
+from pydrake.systems.framework import Context, LeafSystem
 
+from mfi_drake._jit import njit
 from mfi_drake.errors import (
     check_diagonal,
     check_finite,
@@ -171,6 +172,8 @@ __all__ = [
     "RlsConfig",
     "RlsEnvironmentEstimator",
     "contact_detector_step",
+    "estimator_outputs_reference",
+    "estimator_update_reference",
     "lambda_max_sym3",
     "lyapunov_v_theta",
     "rls_step",
@@ -402,6 +405,348 @@ _NUM_AXIS_FIELDS = 16
 _IN_CONTACT, _COUNT_ON, _COUNT_OFF, _NAN_EVENTS, _ONSETS, _RLS_STEPS = range(6)
 _NUM_GLOBAL_FIELDS = 6
 
+#: The outputs, in port order: discrete-state groups 1-7 (after the main state, group 0);
+#: ``num_axes`` values each, ``in_contact`` 1.
+_OUTPUT_NAMES = ("Ke_hat", "De_hat", "xe_hat", "in_contact", "Ke_last", "De_last", "push_sign")
+
+
+# ---------------------------------------------------------------------------------------------
+# Reference implementation of one update and of the outputs (plain Python and numpy): the
+# documented behaviour, which the compiled step below reproduces (tests compare them).
+
+
+def _axis_field(state: np.ndarray, field_id: int, num_axes: int) -> np.ndarray:
+    return np.asarray(state)[field_id:_NUM_AXIS_FIELDS * num_axes:_NUM_AXIS_FIELDS]
+
+
+def estimator_update_reference(state, position, velocity, F_ext, config: RlsConfig,
+                               num_axes: int = 3) -> np.ndarray:
+    """One periodic update of :class:`RlsEnvironmentEstimator` (the main state, group 0):
+    the reference implementation of the NaN guard, the contact detector (Remark 4), the latch
+    window and latch, and one step of (13) per axis in contact (module docstring).
+
+    Args:
+        state: the main state before the update (layout of the module's ``_`` constants).
+        position, velocity, F_ext: the inputs (``num_axes`` each).
+
+    Returns:
+        the main state after the update (a new array).
+    """
+    s = np.asarray(state, dtype=float).tolist()
+    x = np.asarray(position, dtype=float).tolist()
+    v = np.asarray(velocity, dtype=float).tolist()
+    F_e = [-f for f in np.asarray(F_ext, dtype=float).tolist()]
+    offsets = [_NUM_AXIS_FIELDS * i for i in range(num_axes)]
+    g = _NUM_AXIS_FIELDS * num_axes
+    # One sum catches any NaN or inf (and absurd values overflowing to inf).
+    if not math.isfinite(sum(x) + sum(v) + sum(F_e)):
+        s[g + _NAN_EVENTS] += 1.0
+        return np.array(s, dtype=float)
+    cfg = config
+    force_norm = math.hypot(*F_e)
+    was_in_contact = s[g + _IN_CONTACT] > 0.5
+    in_contact, count_on, count_off = contact_detector_step(
+        was_in_contact, int(s[g + _COUNT_ON]), int(s[g + _COUNT_OFF]), force_norm,
+        cfg.contact_force_on, cfg.contact_force_off, cfg.contact_samples_on,
+        cfg.contact_samples_off)
+    if not was_in_contact:
+        if force_norm > cfg.contact_force_on:
+            _accumulate_latch_window(s, offsets, x, v, F_e, first=s[g + _COUNT_ON] < 0.5)
+        if in_contact:
+            _latch(s, offsets, cfg)
+            s[g + _ONSETS] += 1.0
+    elif in_contact and force_norm >= cfg.contact_force_off:
+        _rls_all_axes(s, offsets, x, v, F_e, cfg)
+        s[g + _RLS_STEPS] += 1.0
+    s[g + _IN_CONTACT] = 1.0 if in_contact else 0.0
+    s[g + _COUNT_ON] = float(count_on)
+    s[g + _COUNT_OFF] = float(count_off)
+    for i, o in enumerate(offsets):
+        s[o + _LAST_X] = x[i]
+    return np.array(s, dtype=float)
+
+
+def _accumulate_latch_window(s: list, offsets, x: list, v: list, F_e: list, first: bool):
+    """Latch window (Remark 4): x_latch = the position at the first sample above
+    contact_force_on; sums of x, x', F_e over the window initialise the offset b."""
+    for i, o in enumerate(offsets):
+        if first:
+            s[o + _X_LATCH] = x[i]
+            s[o + _SUM_X] = s[o + _SUM_V] = s[o + _SUM_F] = 0.0
+        s[o + _SUM_X] += x[i]
+        s[o + _SUM_V] += v[i]
+        s[o + _SUM_F] += F_e[i]
+
+
+def _latch(s: list, offsets, cfg: RlsConfig) -> None:
+    """Contact made: b from the window means (``b0 = F_e - D^ x' - K^ (x - x_latch)``,
+    the current, warm-started K^ and D^), Gamma reset to Gamma(0)."""
+    count = float(cfg.contact_samples_on)
+    inv_L = 1.0 / cfg.length_scale
+    for o in offsets:
+        mean_x, mean_v, mean_F = (s[o + k] / count for k in (_SUM_X, _SUM_V, _SUM_F))
+        push = -mean_F  # the force on the tool (F_ext = -F_e)
+        s[o + _PUSH] = (math.copysign(1.0, push) if abs(push) > cfg.push_sign_threshold
+                        else 0.0)
+        if cfg.Gamma0_offset > 0.0:
+            s[o + _TH_B] = (mean_F - s[o + _TH_D] * (mean_v * inv_L)
+                            - s[o + _TH_K] * ((mean_x - s[o + _X_LATCH]) * inv_L))
+        else:
+            s[o + _TH_B] = 0.0
+        s[o + _G_KK:o + _G_DB + 1] = [cfg.Gamma0[0], cfg.Gamma0[1], cfg.Gamma0_offset,
+                                      0.0, 0.0, 0.0]
+
+
+def _rls_all_axes(s: list, offsets, x: list, v: list, F_e: list, cfg: RlsConfig) -> None:
+    """One step of (13) per axis with phi = [(x - x_latch) / L, x' / L, 1] (module
+    docstring)."""
+    mu1, mu2, rho_M = cfg.mu1, cfg.mu2, cfg.rho_M
+    inv_L = 1.0 / cfg.length_scale
+    for i, o in enumerate(offsets):
+        out = _rls_step_packed(*s[o:o + 9], (x[i] - s[o + _X_LATCH]) * inv_L, v[i] * inv_L,
+                               1.0, F_e[i], mu1, mu2, rho_M)
+        if out is None:
+            continue  # numerical breakdown (never seen): hold this axis' estimate
+        s[o:o + 9] = out[:9]
+        if out[10]:
+            s[o + _FREEZE] += 1.0
+
+
+def _last_estimate_holds(state: np.ndarray, cfg: RlsConfig, num_axes: int) -> bool:
+    """Whether the last contact's estimate still describes the world (module docstring):
+    in contact, or after a release while the tool is not where that estimate predicts a
+    push above ``contact_force_on`` (a surface that has moved away contradicts it)."""
+    g = _NUM_AXIS_FIELDS * num_axes
+    if state[g + _ONSETS] < 0.5:
+        return False
+    if state[g + _IN_CONTACT] > 0.5:
+        return True
+    L = cfg.length_scale
+    Ke = np.maximum(_axis_field(state, _TH_K, num_axes) / L, 0.0)
+    latch, b = _axis_field(state, _X_LATCH, num_axes), _axis_field(state, _TH_B, num_axes)
+    xe = np.array([xe_from_offset(latch[i], Ke[i], b[i], cfg.xe_correction_max)
+                   for i in range(num_axes)])
+    push = -Ke * (_axis_field(state, _LAST_X, num_axes) - xe) * _axis_field(state, _PUSH,
+                                                                            num_axes)
+    return float(np.linalg.norm(np.maximum(push, 0.0))) <= cfg.contact_force_on
+
+
+def estimator_outputs_reference(state, config: RlsConfig, num_axes: int = 3) -> dict:
+    """The outputs of :class:`RlsEnvironmentEstimator` as functions of its main state (the
+    reference implementation; module docstring): ``{name: array}`` for every output port."""
+    cfg, n = config, num_axes
+    state = np.asarray(state, dtype=float)
+    g = _NUM_AXIS_FIELDS * n
+    in_contact = bool(state[g + _IN_CONTACT] > 0.5)
+    L = cfg.length_scale
+    Ke = _axis_field(state, _TH_K, n) / L
+    De = _axis_field(state, _TH_D, n) / L
+    out = {}
+    out["Ke_hat"] = np.maximum(Ke, cfg.Ke_min) if in_contact else np.full(n, cfg.Ke_prior)
+    out["De_hat"] = np.maximum(De, cfg.De_min) if in_contact else np.full(n, cfg.De_prior)
+    if not in_contact and state[g + _ONSETS] < 0.5:
+        out["xe_hat"] = _axis_field(state, _LAST_X, n).copy()
+    else:
+        latch, b = _axis_field(state, _X_LATCH, n), _axis_field(state, _TH_B, n)
+        out["xe_hat"] = np.array([xe_from_offset(latch[i], Ke[i], b[i], cfg.xe_correction_max)
+                                  for i in range(n)])
+    out["in_contact"] = np.array([1.0 if in_contact else 0.0])
+    holds = _last_estimate_holds(state, cfg, n)
+    out["Ke_last"] = np.maximum(Ke, cfg.Ke_min) if holds else np.full(n, cfg.Ke_prior)
+    out["De_last"] = np.maximum(De, cfg.De_min) if holds else np.full(n, cfg.De_prior)
+    out["push_sign"] = _axis_field(state, _PUSH, n).copy()
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# The compiled step the system runs: the reference above in one call, in place on the state
+# (same operations in the same order, so the same numbers; tests compare them to 1e-12).
+
+_P_MU1, _P_MU2, _P_RHO_M, _P_INV_L, _P_L = 0, 1, 2, 3, 4
+_P_FORCE_ON, _P_FORCE_OFF, _P_SAMPLES_ON, _P_SAMPLES_OFF = 5, 6, 7, 8
+_P_GAMMA0_K, _P_GAMMA0_D, _P_GAMMA0_B, _P_PUSH_THRESHOLD = 9, 10, 11, 12
+_P_KE_PRIOR, _P_DE_PRIOR, _P_KE_MIN, _P_DE_MIN, _P_XE_MAX = 13, 14, 15, 16, 17
+_NUM_PARAMS = 18
+
+
+def _kernel_parameters(cfg: RlsConfig) -> np.ndarray:
+    """The config as the float64 vector the compiled step reads (``_P_*`` indices)."""
+    p = np.zeros(_NUM_PARAMS)
+    p[[_P_MU1, _P_MU2, _P_RHO_M, _P_INV_L, _P_L]] = [cfg.mu1, cfg.mu2, cfg.rho_M,
+                                                      1.0 / cfg.length_scale, cfg.length_scale]
+    p[[_P_FORCE_ON, _P_FORCE_OFF, _P_SAMPLES_ON, _P_SAMPLES_OFF]] = [
+        cfg.contact_force_on, cfg.contact_force_off, cfg.contact_samples_on,
+        cfg.contact_samples_off]
+    p[[_P_GAMMA0_K, _P_GAMMA0_D, _P_GAMMA0_B, _P_PUSH_THRESHOLD]] = [
+        cfg.Gamma0[0], cfg.Gamma0[1], cfg.Gamma0_offset, cfg.push_sign_threshold]
+    p[[_P_KE_PRIOR, _P_DE_PRIOR, _P_KE_MIN, _P_DE_MIN, _P_XE_MAX]] = [
+        cfg.Ke_prior, cfg.De_prior, cfg.Ke_min, cfg.De_min, cfg.xe_correction_max]
+    return p
+
+
+_lambda_max_sym3_nb = njit(lambda_max_sym3)
+_contact_detector_step_nb = njit(contact_detector_step)
+_xe_from_offset_nb = njit(xe_from_offset)
+
+
+@njit
+def _maximum_nb(value, floor):
+    """``np.maximum(value, floor)`` on scalars (NaN propagates)."""
+    return value if (value >= floor or value != value) else floor
+
+
+@njit
+def _rls_axis_nb(s, o, p0, p1, p2, y, mu1, mu2, rho_M):
+    """:func:`_rls_step_packed` on the axis block at ``s[o:]``, in place (held on a
+    numerical breakdown; the freeze counter incremented when frozen)."""
+    t0, t1, t2 = s[o + _TH_K], s[o + _TH_D], s[o + _TH_B]
+    a, b, c = s[o + _G_KK], s[o + _G_DD], s[o + _G_BB]
+    d, e, f = s[o + _G_KD], s[o + _G_KB], s[o + _G_DB]
+    eps = y - (p0 * t0 + p1 * t1 + p2 * t2)
+    g0 = a * p0 + d * p1 + e * p2
+    g1 = d * p0 + b * p1 + f * p2
+    g2 = e * p0 + f * p1 + c * p2
+    quad = p0 * g0 + p1 * g1 + p2 * g2
+    if a + b + c < rho_M:
+        frozen = False
+    elif a >= rho_M or b >= rho_M or c >= rho_M:
+        frozen = True
+    else:
+        frozen = _lambda_max_sym3_nb(a, b, c, d, e, f) >= rho_M
+    if frozen:
+        k = eps / (1.0 / mu2 + quad)
+        t0, t1, t2 = t0 + g0 * k, t1 + g1 * k, t2 + g2 * k
+    else:
+        inv_s = 1.0 / (mu1 / mu2 + quad)
+        k = eps * inv_s
+        t0, t1, t2 = t0 + g0 * k, t1 + g1 * k, t2 + g2 * k
+        inv_mu1 = 1.0 / mu1
+        a, b, c = ((a - g0 * g0 * inv_s) * inv_mu1, (b - g1 * g1 * inv_s) * inv_mu1,
+                   (c - g2 * g2 * inv_s) * inv_mu1)
+        d, e, f = ((d - g0 * g1 * inv_s) * inv_mu1, (e - g0 * g2 * inv_s) * inv_mu1,
+                   (f - g1 * g2 * inv_s) * inv_mu1)
+    if not (a >= 0.0 and b >= 0.0 and c >= 0.0
+            and math.isfinite(t0 + t1 + t2 + a + b + c + d + e + f)):
+        return
+    s[o + _TH_K], s[o + _TH_D], s[o + _TH_B] = t0, t1, t2
+    s[o + _G_KK], s[o + _G_DD], s[o + _G_BB] = a, b, c
+    s[o + _G_KD], s[o + _G_KB], s[o + _G_DB] = d, e, f
+    if frozen:
+        s[o + _FREEZE] += 1.0
+
+
+@njit
+def _outputs_nb(s, p, n, out):
+    """:func:`estimator_outputs_reference` of the main state ``s`` into ``out[1:8]`` (the
+    output groups, ``_OUTPUT_NAMES`` order)."""
+    g = _NUM_AXIS_FIELDS * n
+    in_contact = s[g + _IN_CONTACT] > 0.5
+    no_onset = s[g + _ONSETS] < 0.5
+    L, xe_max = p[_P_L], p[_P_XE_MAX]
+    holds = not no_onset
+    if holds and not in_contact:
+        push_sq = 0.0
+        for i in range(n):
+            o = _NUM_AXIS_FIELDS * i
+            Ke = _maximum_nb(s[o + _TH_K] / L, 0.0)
+            xe = _xe_from_offset_nb(s[o + _X_LATCH], Ke, s[o + _TH_B], xe_max)
+            push = _maximum_nb(-Ke * (s[o + _LAST_X] - xe) * s[o + _PUSH], 0.0)
+            push_sq += push * push
+        holds = math.sqrt(push_sq) <= p[_P_FORCE_ON]
+    Ke_hat, De_hat, xe_hat, contact, Ke_last, De_last, push_sign = (
+        out[1], out[2], out[3], out[4], out[5], out[6], out[7])
+    for i in range(n):
+        o = _NUM_AXIS_FIELDS * i
+        Ke = s[o + _TH_K] / L
+        De = s[o + _TH_D] / L
+        Ke_out = _maximum_nb(Ke, p[_P_KE_MIN])
+        De_out = _maximum_nb(De, p[_P_DE_MIN])
+        Ke_hat[i] = Ke_out if in_contact else p[_P_KE_PRIOR]
+        De_hat[i] = De_out if in_contact else p[_P_DE_PRIOR]
+        if not in_contact and no_onset:
+            xe_hat[i] = s[o + _LAST_X]
+        else:
+            xe_hat[i] = _xe_from_offset_nb(s[o + _X_LATCH], Ke, s[o + _TH_B], xe_max)
+        Ke_last[i] = Ke_out if holds else p[_P_KE_PRIOR]
+        De_last[i] = De_out if holds else p[_P_DE_PRIOR]
+        push_sign[i] = s[o + _PUSH]
+    contact[0] = 1.0 if in_contact else 0.0
+
+
+@njit
+def _estimator_step_nb(state, x, v, f, force_norm, p, out):
+    """:func:`estimator_update_reference` of the main state ``state`` into ``out[0]``, and the
+    outputs of the new state (:func:`estimator_outputs_reference`) into ``out[1:8]``: ``out``
+    holds one array per discrete-state group. ``force_norm = hypot(*F_ext)``; ``p`` is
+    :func:`_kernel_parameters`."""
+    n = x.shape[0]
+    g = _NUM_AXIS_FIELDS * n
+    s = out[0]
+    s[:] = state
+    sum_x, sum_v, sum_F = 0.0, 0.0, 0.0
+    for i in range(n):
+        sum_x += x[i]
+        sum_v += v[i]
+        sum_F += -f[i]
+    if not math.isfinite(sum_x + sum_v + sum_F):
+        s[g + _NAN_EVENTS] += 1.0
+        _outputs_nb(s, p, n, out)
+        return
+    force_on, force_off = p[_P_FORCE_ON], p[_P_FORCE_OFF]
+    inv_L = p[_P_INV_L]
+    was_in_contact = s[g + _IN_CONTACT] > 0.5
+    in_contact, count_on, count_off = _contact_detector_step_nb(
+        was_in_contact, int(s[g + _COUNT_ON]), int(s[g + _COUNT_OFF]), force_norm, force_on,
+        force_off, int(p[_P_SAMPLES_ON]), int(p[_P_SAMPLES_OFF]))
+    if not was_in_contact:
+        if force_norm > force_on:
+            first = s[g + _COUNT_ON] < 0.5
+            for i in range(n):
+                o = _NUM_AXIS_FIELDS * i
+                if first:
+                    s[o + _X_LATCH] = x[i]
+                    s[o + _SUM_X] = 0.0
+                    s[o + _SUM_V] = 0.0
+                    s[o + _SUM_F] = 0.0
+                s[o + _SUM_X] += x[i]
+                s[o + _SUM_V] += v[i]
+                s[o + _SUM_F] += -f[i]
+        if in_contact:
+            count = p[_P_SAMPLES_ON]
+            for i in range(n):
+                o = _NUM_AXIS_FIELDS * i
+                mean_x = s[o + _SUM_X] / count
+                mean_v = s[o + _SUM_V] / count
+                mean_F = s[o + _SUM_F] / count
+                push = -mean_F
+                s[o + _PUSH] = (math.copysign(1.0, push) if abs(push) > p[_P_PUSH_THRESHOLD]
+                                else 0.0)
+                if p[_P_GAMMA0_B] > 0.0:
+                    s[o + _TH_B] = (mean_F - s[o + _TH_D] * (mean_v * inv_L)
+                                    - s[o + _TH_K] * ((mean_x - s[o + _X_LATCH]) * inv_L))
+                else:
+                    s[o + _TH_B] = 0.0
+                s[o + _G_KK] = p[_P_GAMMA0_K]
+                s[o + _G_DD] = p[_P_GAMMA0_D]
+                s[o + _G_BB] = p[_P_GAMMA0_B]
+                s[o + _G_KD] = 0.0
+                s[o + _G_KB] = 0.0
+                s[o + _G_DB] = 0.0
+            s[g + _ONSETS] += 1.0
+    elif in_contact and force_norm >= force_off:
+        mu1, mu2, rho_M = p[_P_MU1], p[_P_MU2], p[_P_RHO_M]
+        for i in range(n):
+            o = _NUM_AXIS_FIELDS * i
+            _rls_axis_nb(s, o, (x[i] - s[o + _X_LATCH]) * inv_L, v[i] * inv_L, 1.0, -f[i],
+                         mu1, mu2, rho_M)
+        s[g + _RLS_STEPS] += 1.0
+    s[g + _IN_CONTACT] = 1.0 if in_contact else 0.0
+    s[g + _COUNT_ON] = float(count_on)
+    s[g + _COUNT_OFF] = float(count_off)
+    for i in range(n):
+        s[_NUM_AXIS_FIELDS * i + _LAST_X] = x[i]
+    _outputs_nb(s, p, n, out)
+
 
 class RlsEnvironmentEstimator(LeafSystem):
     """Per-axis RLS estimate of the Kelvin-Voigt environment (8), eqs. (10)-(14), Remarks 4-5.
@@ -428,12 +773,19 @@ class RlsEnvironmentEstimator(LeafSystem):
     ``in_contact`` (1, 0.0 or 1.0); ``Ke_last``, ``De_last`` (the last contact's estimate, kept
     after a release; the prior before the first contact) and ``push_sign`` (-1, 0 or +1 per
     axis: the direction in which the environment pushed the tool at the latest contact onset),
-    see "Unilateral contact" in the module docstring. The outputs depend on the discrete state
-    only (no direct feedthrough). One periodic discrete update at ``config.period`` (offset 0)
-    reads the inputs, runs the contact detector and, in contact, one step of (13) per axis;
-    the discrete and continuous readings, the offset parameter, the regressor's normalisation
-    by ``length_scale`` and the contact, release and re-contact rules are in the module
-    docstring.
+    see "Unilateral contact" in the module docstring. One periodic discrete update at
+    ``config.period`` (offset 0) reads the inputs, runs the contact detector and, in contact,
+    one step of (13) per axis; the discrete and continuous readings, the offset parameter, the
+    regressor's normalisation by ``length_scale`` and the contact, release and re-contact rules
+    are in the module docstring.
+
+    State: discrete group 0 holds the estimator's state (theta, Gamma, latch, counters); the
+    outputs are functions of it only (:func:`estimator_outputs_reference`), computed in the
+    update and held as one discrete group each (groups 1-7, in port order), so every output is
+    a state output port (no callback, no direct feedthrough). A context whose state is set
+    from outside must set all groups (``get_mutable_discrete_state().SetFrom(...)``, as the
+    Simulator does). The update is one compiled call (:func:`_estimator_step_nb`, equal to
+    :func:`estimator_update_reference`) and one copy of all groups into the result.
     """
 
     def __init__(self, config: RlsConfig, num_axes: int = 3):
@@ -445,30 +797,26 @@ class RlsEnvironmentEstimator(LeafSystem):
         self._n = num_axes
         self._num_states = _NUM_AXIS_FIELDS * num_axes + _NUM_GLOBAL_FIELDS
         self._global = _NUM_AXIS_FIELDS * num_axes
-        self._offsets = tuple(_NUM_AXIS_FIELDS * i for i in range(num_axes))
+        self._params = _kernel_parameters(config)
 
         self._position_port = self.DeclareVectorInputPort("tool_position", num_axes)
         self._velocity_port = self.DeclareVectorInputPort("tool_velocity", num_axes)
         self._force_port = self.DeclareVectorInputPort("F_ext", num_axes)
 
-        self._state_index = self.DeclareDiscreteState(self._initial_state())
+        initial = self._initial_state()
+        self._state_index = self.DeclareDiscreteState(initial)
         self.DeclarePeriodicDiscreteUpdateEvent(config.period, 0.0, self._update)
 
-        state_only = {self.xd_ticket()}
-        self._Ke_port = self.DeclareVectorOutputPort(
-            "Ke_hat", num_axes, self._calc_Ke, prerequisites_of_calc=state_only)
-        self._De_port = self.DeclareVectorOutputPort(
-            "De_hat", num_axes, self._calc_De, prerequisites_of_calc=state_only)
-        self._xe_port = self.DeclareVectorOutputPort(
-            "xe_hat", num_axes, self._calc_xe, prerequisites_of_calc=state_only)
-        self._contact_port = self.DeclareVectorOutputPort(
-            "in_contact", 1, self._calc_in_contact, prerequisites_of_calc=state_only)
-        self.DeclareVectorOutputPort("Ke_last", num_axes, self._calc_Ke_last,
-                                     prerequisites_of_calc=state_only)
-        self.DeclareVectorOutputPort("De_last", num_axes, self._calc_De_last,
-                                     prerequisites_of_calc=state_only)
-        self.DeclareVectorOutputPort("push_sign", num_axes, self._calc_push_sign,
-                                     prerequisites_of_calc=state_only)
+        initial_outputs = estimator_outputs_reference(initial, config, num_axes)
+        ports = {name: self.DeclareStateOutputPort(
+            name, self.DeclareDiscreteState(initial_outputs[name])) for name in _OUTPUT_NAMES}
+        # Workspace of the update (not state: fully rewritten by every update before it is
+        # copied into the update's result): all groups, as arrays the compiled step fills.
+        self._scratch = self.AllocateDiscreteVariables()
+        self._scratch_groups = tuple(self._scratch.get_mutable_value(i)
+                                     for i in range(self._scratch.num_groups()))
+        self._Ke_port, self._De_port = ports["Ke_hat"], ports["De_hat"]
+        self._xe_port, self._contact_port = ports["xe_hat"], ports["in_contact"]
 
     # -- state ------------------------------------------------------------------------------
 
@@ -486,158 +834,23 @@ class RlsEnvironmentEstimator(LeafSystem):
     # -- the periodic update ----------------------------------------------------------------
 
     def _update(self, context: Context, discrete_state) -> None:
-        x = self._position_port.Eval(context).tolist()
-        v = self._velocity_port.Eval(context).tolist()
-        F_e = [-f for f in self._force_port.Eval(context).tolist()]
-        s = self._state(context).tolist()
-        g = self._global
-        # One sum catches any NaN or inf (and absurd values overflowing to inf).
-        if not math.isfinite(sum(x) + sum(v) + sum(F_e)):
-            s[g + _NAN_EVENTS] += 1.0
-            discrete_state.get_mutable_vector(self._state_index).set_value(np.array(s, dtype=float))
-            return
-        cfg = self._config
-        force_norm = math.hypot(*F_e)
-        was_in_contact = s[g + _IN_CONTACT] > 0.5
-        in_contact, count_on, count_off = contact_detector_step(
-            was_in_contact, int(s[g + _COUNT_ON]), int(s[g + _COUNT_OFF]), force_norm,
-            cfg.contact_force_on, cfg.contact_force_off, cfg.contact_samples_on,
-            cfg.contact_samples_off)
-        if not was_in_contact:
-            if force_norm > cfg.contact_force_on:
-                self._accumulate_latch_window(s, x, v, F_e, first=s[g + _COUNT_ON] < 0.5)
-            if in_contact:
-                self._latch(s)
-                s[g + _ONSETS] += 1.0
-        elif in_contact and force_norm >= cfg.contact_force_off:
-            self._rls_all_axes(s, x, v, F_e)
-            s[g + _RLS_STEPS] += 1.0
-        s[g + _IN_CONTACT] = 1.0 if in_contact else 0.0
-        s[g + _COUNT_ON] = float(count_on)
-        s[g + _COUNT_OFF] = float(count_off)
-        for i, o in enumerate(self._offsets):
-            s[o + _LAST_X] = x[i]
-        discrete_state.get_mutable_vector(self._state_index).set_value(np.array(s, dtype=float))
+        """One compiled call computes the new state and outputs (all groups) from the inputs
+        and the current state (``discrete_state`` holds a copy of it on entry, Drake's
+        contract); one C++ copy writes them."""
+        f = self._force_port.Eval(context)
+        _estimator_step_nb(
+            discrete_state.value(self._state_index), self._position_port.Eval(context),
+            self._velocity_port.Eval(context), f, math.hypot(*f.tolist()), self._params,
+            self._scratch_groups)
+        discrete_state.SetFrom(self._scratch)
 
-    def _accumulate_latch_window(self, s: list, x: list, v: list, F_e: list, first: bool):
-        """Latch window (Remark 4): x_latch = the position at the first sample above
-        contact_force_on; sums of x, x', F_e over the window initialise the offset b."""
-        for i, o in enumerate(self._offsets):
-            if first:
-                s[o + _X_LATCH] = x[i]
-                s[o + _SUM_X] = s[o + _SUM_V] = s[o + _SUM_F] = 0.0
-            s[o + _SUM_X] += x[i]
-            s[o + _SUM_V] += v[i]
-            s[o + _SUM_F] += F_e[i]
-
-    def _latch(self, s: list) -> None:
-        """Contact made: b from the window means (``b0 = F_e - D^ x' - K^ (x - x_latch)``,
-        the current, warm-started K^ and D^), Gamma reset to Gamma(0)."""
-        cfg = self._config
-        count = float(cfg.contact_samples_on)
-        inv_L = 1.0 / cfg.length_scale
-        for o in self._offsets:
-            mean_x, mean_v, mean_F = (s[o + k] / count for k in (_SUM_X, _SUM_V, _SUM_F))
-            push = -mean_F  # the force on the tool (F_ext = -F_e)
-            s[o + _PUSH] = (math.copysign(1.0, push) if abs(push) > cfg.push_sign_threshold
-                            else 0.0)
-            if cfg.Gamma0_offset > 0.0:
-                s[o + _TH_B] = (mean_F - s[o + _TH_D] * (mean_v * inv_L)
-                                - s[o + _TH_K] * ((mean_x - s[o + _X_LATCH]) * inv_L))
-            else:
-                s[o + _TH_B] = 0.0
-            s[o + _G_KK:o + _G_DB + 1] = [cfg.Gamma0[0], cfg.Gamma0[1], cfg.Gamma0_offset,
-                                          0.0, 0.0, 0.0]
-
-    def _rls_all_axes(self, s: list, x: list, v: list, F_e: list) -> None:
-        """One step of (13) per axis with phi = [(x - x_latch) / L, x' / L, 1] (module
-        docstring)."""
-        mu1, mu2, rho_M = self._config.mu1, self._config.mu2, self._config.rho_M
-        inv_L = 1.0 / self._config.length_scale
-        for i, o in enumerate(self._offsets):
-            out = _rls_step_packed(*s[o:o + 9], (x[i] - s[o + _X_LATCH]) * inv_L, v[i] * inv_L,
-                                   1.0, F_e[i], mu1, mu2, rho_M)
-            if out is None:
-                continue  # numerical breakdown (never seen): hold this axis' estimate
-            s[o:o + 9] = out[:9]
-            if out[10]:
-                s[o + _FREEZE] += 1.0
-
-    # -- outputs ----------------------------------------------------------------------------
+    # -- accessors for analysis and tests ---------------------------------------------------
 
     def _axis_field(self, state: np.ndarray, field_id: int) -> np.ndarray:
-        return state[field_id:self._global:_NUM_AXIS_FIELDS]
+        return _axis_field(state, field_id, self._n)
 
     def _in_contact(self, state: np.ndarray) -> bool:
         return bool(state[self._global + _IN_CONTACT] > 0.5)
-
-    def _calc_Ke(self, context: Context, output: BasicVector) -> None:
-        state = self._state(context)
-        if self._in_contact(state):
-            value = self._axis_field(state, _TH_K) / self._config.length_scale
-            output.SetFromVector(np.maximum(value, self._config.Ke_min))
-        else:
-            output.SetFromVector(np.full(self._n, self._config.Ke_prior))
-
-    def _calc_De(self, context: Context, output: BasicVector) -> None:
-        state = self._state(context)
-        if self._in_contact(state):
-            value = self._axis_field(state, _TH_D) / self._config.length_scale
-            output.SetFromVector(np.maximum(value, self._config.De_min))
-        else:
-            output.SetFromVector(np.full(self._n, self._config.De_prior))
-
-    def _calc_xe(self, context: Context, output: BasicVector) -> None:
-        state = self._state(context)
-        if not self._in_contact(state) and state[self._global + _ONSETS] < 0.5:
-            output.SetFromVector(self._axis_field(state, _LAST_X))
-            return
-        latch = self._axis_field(state, _X_LATCH)
-        Ke = self._axis_field(state, _TH_K) / self._config.length_scale
-        b = self._axis_field(state, _TH_B)
-        output.SetFromVector([xe_from_offset(latch[i], Ke[i], b[i],
-                                             self._config.xe_correction_max)
-                              for i in range(self._n)])
-
-    def _last_estimate_holds(self, state: np.ndarray) -> bool:
-        """Whether the last contact's estimate still describes the world (module docstring):
-        in contact, or after a release while the tool is not where that estimate predicts a
-        push above ``contact_force_on`` (a surface that has moved away contradicts it)."""
-        if state[self._global + _ONSETS] < 0.5:
-            return False
-        if self._in_contact(state):
-            return True
-        L = self._config.length_scale
-        Ke = np.maximum(self._axis_field(state, _TH_K) / L, 0.0)
-        latch, b = self._axis_field(state, _X_LATCH), self._axis_field(state, _TH_B)
-        xe = np.array([xe_from_offset(latch[i], Ke[i], b[i], self._config.xe_correction_max)
-                       for i in range(self._n)])
-        push = -Ke * (self._axis_field(state, _LAST_X) - xe) * self._axis_field(state, _PUSH)
-        return float(np.linalg.norm(np.maximum(push, 0.0))) <= self._config.contact_force_on
-
-    def _calc_Ke_last(self, context: Context, output: BasicVector) -> None:
-        state = self._state(context)
-        if not self._last_estimate_holds(state):
-            output.SetFromVector(np.full(self._n, self._config.Ke_prior))
-            return
-        value = self._axis_field(state, _TH_K) / self._config.length_scale
-        output.SetFromVector(np.maximum(value, self._config.Ke_min))
-
-    def _calc_De_last(self, context: Context, output: BasicVector) -> None:
-        state = self._state(context)
-        if not self._last_estimate_holds(state):
-            output.SetFromVector(np.full(self._n, self._config.De_prior))
-            return
-        value = self._axis_field(state, _TH_D) / self._config.length_scale
-        output.SetFromVector(np.maximum(value, self._config.De_min))
-
-    def _calc_push_sign(self, context: Context, output: BasicVector) -> None:
-        output.SetFromVector(self._axis_field(self._state(context), _PUSH))
-
-    def _calc_in_contact(self, context: Context, output: BasicVector) -> None:
-        output.SetAtIndex(0, 1.0 if self._in_contact(self._state(context)) else 0.0)
-
-    # -- accessors for analysis and tests ---------------------------------------------------
 
     def get_theta(self, context: Context) -> np.ndarray:
         """Raw estimates (num_axes, 3): ``[K_e, D_e, b]`` per axis in SI units (N/m, N s/m,
@@ -691,7 +904,6 @@ class RlsEnvironmentEstimator(LeafSystem):
                 "covariance_freeze_steps": self.get_freeze_counts(context).tolist(),
                 "contact_onsets": self.get_contact_onset_count(context),
                 "rls_steps": self.get_rls_step_count(context)}
-
 
 
 def AddRlsEnvironmentEstimator(builder, config: RlsConfig, name: str = "estimator",

@@ -15,6 +15,8 @@ from mfi_drake.estimation import (
     RlsEnvironmentEstimator,
     _rls_step_packed,
     contact_detector_step,
+    estimator_outputs_reference,
+    estimator_update_reference,
     lambda_max_sym3,
     lyapunov_v_theta,
     rls_step,
@@ -34,7 +36,7 @@ def _step(est, ctx, position, velocity, F_ext):
     est.GetInputPort("tool_velocity").FixValue(ctx, np.asarray(velocity, dtype=float))
     est.GetInputPort("F_ext").FixValue(ctx, np.asarray(F_ext, dtype=float))
     values = est.EvalUniquePeriodicDiscreteUpdate(ctx)
-    ctx.SetDiscreteState(values.get_vector(0).get_value().copy())
+    ctx.get_mutable_discrete_state().SetFrom(values)
     ctx.SetTime(ctx.get_time() + DT)
 
 
@@ -124,7 +126,7 @@ def test_ports_event_and_state():
     assert event.period_sec() == pytest.approx(1e-3)
     assert event.offset_sec() == 0.0
     ctx = est.CreateDefaultContext()
-    assert ctx.num_discrete_state_groups() == 1
+    assert ctx.num_discrete_state_groups() == 8  # the state, then one group per output
     assert ctx.num_continuous_states() == 0
     assert ctx.num_abstract_states() == 0
     for i in range(est.num_input_ports()):
@@ -212,6 +214,66 @@ def test_packed_kernel_and_lambda_max_match_numpy():
         np.testing.assert_allclose(out[3:9], packed_ref, rtol=1e-9, atol=1e-9 * lam)
         assert out[9] == pytest.approx(eps_ref)
         assert out[10] == (lam >= rho)
+
+
+def _contact_story(num_axes, seed):
+    """Inputs through every branch of the update: free space with noise, an approach, contact
+    with a varying deflection, NaN and inf samples, a lift-off, a tool pushed into the held
+    surface with no force, and a re-contact 10 mm lower."""
+    rng = np.random.default_rng(seed)
+    rows = []
+
+    def add(x_e, depth, d_dot, force_scale, count):
+        for _ in range(count):
+            d = depth + 1e-4 * rng.normal()
+            position = x_e - d
+            force = np.where(d > 0.0, 3000.0 * d + 20.0 * d_dot, 0.0) * force_scale
+            rows.append((position, np.full(num_axes, -d_dot) + 1e-3 * rng.normal(size=num_axes),
+                         force + rng.uniform(-NOISE, NOISE, num_axes)))
+
+    x_e = 0.3 + 0.1 * rng.normal(size=num_axes)
+    add(x_e, -3e-3, 0.0, 1.0, 40)  # free space
+    for k in range(300):  # approach, then a varying deflection
+        add(x_e, -1e-3 + 3e-3 * min(k / 100.0, 1.0) + 1e-3 * np.sin(0.05 * k), 0.01, 1.0, 1)
+    rows.append((np.full(num_axes, np.nan), np.zeros(num_axes), np.zeros(num_axes)))
+    rows.append((x_e, np.full(num_axes, np.inf), np.zeros(num_axes)))
+    add(x_e, 2e-3, 0.0, 1.0, 100)
+    add(x_e, -5e-3, 0.0, 1.0, 40)  # lift off: release
+    add(x_e, 5e-3, 0.0, 0.0, 5)  # inside the held surface, no force: it moved
+    add(x_e - 0.01, 2e-3, -0.005, 1.0, 200)  # re-contact 10 mm lower
+    return rows
+
+
+@pytest.mark.parametrize("config, num_axes", [
+    (RlsConfig(), 3),
+    (RlsConfig(Gamma0_offset=0.0, contact_samples_on=3, Ke_min=-1e9), 3),
+    (RlsConfig(rho_M=1001.0, mu1=0.9), 3),  # closed-form lambda_max, then frozen
+    (RlsConfig(contact_samples_on=4, contact_samples_off=3), 2),
+])
+def test_compiled_update_equals_reference(config, num_axes):
+    """The system's compiled update (one call for state and outputs) gives the numbers of the
+    plain reference functions, step by step, through every branch."""
+    est = RlsEnvironmentEstimator(config, num_axes)
+    ctx = est.CreateDefaultContext()
+    state = ctx.get_discrete_state(0).get_value().copy()
+    ports = [est.GetOutputPort(name) for name in
+             ("Ke_hat", "De_hat", "xe_hat", "in_contact", "Ke_last", "De_last", "push_sign")]
+    for port in est.GetInputPort("tool_position"), est.GetInputPort("tool_velocity"):
+        assert port.size() == num_axes
+    for k, (x, v, F_ext) in enumerate(_contact_story(num_axes, seed=num_axes)):
+        for name, value in (("tool_position", x), ("tool_velocity", v), ("F_ext", F_ext)):
+            est.GetInputPort(name).FixValue(ctx, value)
+        ctx.get_mutable_discrete_state().SetFrom(est.EvalUniquePeriodicDiscreteUpdate(ctx))
+        state = estimator_update_reference(state, x, v, F_ext, config, num_axes)
+        np.testing.assert_allclose(ctx.get_discrete_state(0).get_value(), state,
+                                   rtol=1e-12, atol=1e-12, err_msg=f"step {k}")
+        expected = estimator_outputs_reference(state, config, num_axes)
+        for port in ports:
+            np.testing.assert_allclose(port.Eval(ctx), expected[port.get_name()], rtol=1e-12,
+                                       atol=1e-12, err_msg=f"{port.get_name()}, step {k}")
+    assert est.get_nan_event_count(ctx) == 2 and est.get_contact_onset_count(ctx) == 2
+    assert est.get_rls_step_count(ctx) > 100
+    assert np.all(est.get_freeze_counts(ctx) > 0) == (config.rho_M < 2000.0)
 
 
 def test_contact_detector_hysteresis_and_debounce():
