@@ -323,15 +323,23 @@ if _chain is not None:
 
 @njit
 def _motion_errors(x, x_r, xd_r, R_d, joint_R, joint_p, axis, mass, com, inertia, tool_R,
-                   tool_p, gravity, q, v, R_WT, p_WT, J, Jdot, V, e_pr, e_pr_dot):
+                   tool_p, gravity, key, q, v, R_WT, p_WT, J, Jdot, V, e_pr, e_pr_dot):
     """Kinematics at the state ``x`` (q, v copied out), ``e_pr`` and ``e_pr'`` (module
-    docstring). Returns _NEEDS_REFERENCE when the orientation error is within 1e-3 rad of pi
-    (``e_pr[3:]`` is then left to :func:`rotation_error`), else _OK."""
-    for i in range(7):
-        q[i] = x[i]
-        v[i] = x[7 + i]
-    _chain_kinematics(q, v, joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p,
-                      gravity, R_WT, p_WT, J, Jdot, V)
+    docstring). The kinematics are kept when ``x`` equals ``key`` (the state they were computed
+    at; NaN: none), as at the loggers' evaluation, which sees the state of the last update.
+    Returns _NEEDS_REFERENCE when the orientation error is within 1e-3 rad of pi (``e_pr[3:]``
+    is then left to :func:`rotation_error`), else _OK."""
+    same = True
+    for i in range(14):
+        if not x[i] == key[i]:
+            same = False
+            key[i] = x[i]
+    if not same:
+        for i in range(7):
+            q[i] = x[i]
+            v[i] = x[7 + i]
+        _chain_kinematics(q, v, joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p,
+                          gravity, R_WT, p_WT, J, Jdot, V)
     for i in range(3):
         e_pr[i] = p_WT[i] - x_r[i]
         e_pr_dot[i] = V[i] - xd_r[i]
@@ -467,17 +475,18 @@ def _torque_law(q, v, xd_r, xdd_r, F_ext, M_ext, z, z_dot, e_pr, e_pr_dot, J, Jd
             acc += J_pinv[r, c] * rhs[c]
         qdd_eq[r] = acc
     # M^ q''_eq + C^(q, q') q'_eq + G^ by polarisation (module docstring): two RNEA calls.
+    # One call site for both (half the compile time): pass 0 is ID(q, (q'+q'_eq)/2, q''_eq)
+    # with gravity into tau_raw, pass 1 the bias c((q'-q'_eq)/2) into ``bias``.
     u = np.empty(7)
-    for i in range(7):
-        u[i] = 0.5 * (v[i] + qd_eq[i])
-    _chain_inverse_dynamics(q, u, qdd_eq, True, joint_R, joint_p, axis, mass, com, inertia,
-                            tool_R, tool_p, gravity, tau_raw)
     bias = np.empty(7)
     zero = np.zeros(7)
-    for i in range(7):
-        u[i] = 0.5 * (v[i] - qd_eq[i])
-    _chain_inverse_dynamics(q, u, zero, False, joint_R, joint_p, axis, mass, com, inertia,
-                            tool_R, tool_p, gravity, bias)
+    for k in range(2):
+        sign = 1.0 if k == 0 else -1.0
+        for i in range(7):
+            u[i] = 0.5 * (v[i] + sign * qd_eq[i])
+        _chain_inverse_dynamics(q, u, qdd_eq if k == 0 else zero, k == 0, joint_R, joint_p,
+                                axis, mass, com, inertia, tool_R, tool_p, gravity,
+                                tau_raw if k == 0 else bias)
     for i in range(7):
         tau_raw[i] -= bias[i]
     if P[_P_FRICTION] != 0.0:                                   # tau^_f(q'), [G] friction
@@ -573,6 +582,7 @@ class _Motion:
     by one evaluation that the outputs e_pr, e_pr_dot, s and the update share."""
 
     def __init__(self):
+        self.key = np.full(14, np.nan)  # the state of the kinematics below (NaN: none yet)
         self.q = np.zeros(7)
         self.v = np.zeros(7)
         self.R_WT = np.zeros((3, 3))
@@ -815,8 +825,8 @@ class RobustModelReachingController(LeafSystem):
         xd_r = self._xd_r_port.Eval(context)
         R_d = context.get_discrete_state(self._R_d_index).get_value()
         if self._chain is not None:
-            if _motion_errors(x, x_r, xd_r, R_d, *self._chain_arrays, m.q, m.v, m.R_WT,
-                              m.p_WT, m.J, m.Jdot, m.V, m.e_pr, m.e_pr_dot) != _OK:
+            if _motion_errors(x, x_r, xd_r, R_d, *self._chain_arrays, m.key, m.q, m.v,
+                              m.R_WT, m.p_WT, m.J, m.Jdot, m.V, m.e_pr, m.e_pr_dot) != _OK:
                 m.e_pr[3:] = rotation_error(m.R_WT, R_d.reshape(3, 3))
         else:
             p, R, J = self._kinematics(x)
@@ -966,15 +976,17 @@ class RobustModelReachingController(LeafSystem):
 
     # -- events --------------------------------------------------------------------------------
     def _update(self, context, discrete_state):
-        tau_previous = context.get_discrete_state(self._tau_index).get_value()
         if self._chain is not None:
-            status = self._torque(
-                context, self._motion_entry.Eval(context), tau_previous, self._tau_raw,
-                discrete_state.get_mutable_vector(self._tau_index).get_mutable_value())
+            # discrete_state holds the current (previous) torque on entry: the kernel reads it
+            # and, on _OK, overwrites it with the limited new one, element by element.
+            tau = discrete_state.get_mutable_vector(self._tau_index).get_mutable_value()
+            status = self._torque(context, self._motion_entry.Eval(context), tau,
+                                  self._tau_raw, tau)
             if status != _OK:
                 count = context.get_discrete_state(self._status_index).GetAtIndex(0)
                 discrete_state.get_mutable_vector(self._status_index).SetAtIndex(0, count + 1.0)
             return  # on _OK the kernel wrote the limited torque; else the previous one holds
+        tau_previous = context.get_discrete_state(self._tau_index).get_value()
         try:
             tau = self.compute_torque_reference(context)
         except (np.linalg.LinAlgError, RuntimeError, ValueError):
