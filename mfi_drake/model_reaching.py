@@ -323,8 +323,9 @@ if _chain is not None:
 
 @njit
 def _motion_errors(x, x_r, xd_r, R_d, joint_R, joint_p, axis, mass, com, inertia, tool_R,
-                   tool_p, gravity, key, q, v, R_WT, p_WT, J, Jdot, V, e_pr, e_pr_dot):
-    """Kinematics at the state ``x`` (q, v copied out), ``e_pr`` and ``e_pr'`` (module
+                   tool_p, gravity, key, q, v, R_WT, p_WT, J, Jdot, V, e_pr, e_pr_dot,
+                   xd_r_copy):
+    """Kinematics at the state ``x`` (q, v and xd_r copied out), ``e_pr`` and ``e_pr'`` (module
     docstring). The kinematics are kept when ``x`` equals ``key`` (the state they were computed
     at; NaN: none), as at the loggers' evaluation, which sees the state of the last update.
     Returns _NEEDS_REFERENCE when the orientation error is within 1e-3 rad of pi (``e_pr[3:]``
@@ -344,6 +345,7 @@ def _motion_errors(x, x_r, xd_r, R_d, joint_R, joint_p, axis, mass, com, inertia
         e_pr[i] = p_WT[i] - x_r[i]
         e_pr_dot[i] = V[i] - xd_r[i]
         e_pr_dot[3 + i] = V[3 + i]
+        xd_r_copy[i] = xd_r[i]
     # rotation_error(R_WT, R_d): Re = R_WT R_d^T, R_d row-major (9,)
     Re = np.empty((3, 3))
     for r in range(3):
@@ -732,6 +734,9 @@ class RobustModelReachingController(LeafSystem):
             return {self.input_port_ticket(p.get_index()) for p in ports}
 
         R_d_ticket = {self.discrete_state_ticket(self._R_d_index)}
+        self._R_d_entry = self.DeclareCacheEntry(
+            "R_d", ValueProducer(allocate=lambda: AbstractValue.Make(np.zeros(9)),
+                                 calc=self._calc_R_d), R_d_ticket)
         self._motion_entry = self.DeclareCacheEntry(
             "motion", ValueProducer(allocate=lambda: AbstractValue.Make(_Motion()),
                                     calc=self._calc_motion),
@@ -823,23 +828,29 @@ class RobustModelReachingController(LeafSystem):
         x = self._state_port.Eval(context)
         x_r = self._x_r_port.Eval(context)
         xd_r = self._xd_r_port.Eval(context)
-        R_d = context.get_discrete_state(self._R_d_index).get_value()
+        R_d = self._R_d_entry.Eval(context)
         if self._chain is not None:
             if _motion_errors(x, x_r, xd_r, R_d, *self._chain_arrays, m.key, m.q, m.v,
-                              m.R_WT, m.p_WT, m.J, m.Jdot, m.V, m.e_pr, m.e_pr_dot) != _OK:
+                              m.R_WT, m.p_WT, m.J, m.Jdot, m.V, m.e_pr, m.e_pr_dot,
+                              m.xd_r) != _OK:
                 m.e_pr[3:] = rotation_error(m.R_WT, R_d.reshape(3, 3))
-        else:
-            p, R, J = self._kinematics(x)
-            m.q[:] = x[:7]
-            m.v[:] = x[7:]
-            m.p_WT[:] = p
-            m.R_WT[:] = R
-            m.J[:] = J
-            m.e_pr[:3] = p - x_r
-            m.e_pr[3:] = rotation_error(R, R_d.reshape(3, 3))
-            m.e_pr_dot[:] = J @ x[7:]
-            m.e_pr_dot[:3] -= xd_r
+            return
+        p, R, J = self._kinematics(x)
+        m.q[:] = x[:7]
+        m.v[:] = x[7:]
+        m.p_WT[:] = p
+        m.R_WT[:] = R
+        m.J[:] = J
+        m.e_pr[:3] = p - x_r
+        m.e_pr[3:] = rotation_error(R, R_d.reshape(3, 3))
+        m.e_pr_dot[:] = J @ x[7:]
+        m.e_pr_dot[:3] -= xd_r
         m.xd_r[:] = xd_r
+
+    def _calc_R_d(self, context, value):
+        """The ``R_d`` cache entry: a copy of the R_d state (9, row-major), recomputed only
+        when that state changes (one Eval per motion evaluation instead of two reads)."""
+        value.get_value()[:] = context.get_discrete_state(self._R_d_index).get_value()
 
     def _calc_e_pr(self, context, output: BasicVector):
         output.SetFromVector(self._motion_entry.Eval(context).e_pr)
