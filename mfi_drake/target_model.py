@@ -41,11 +41,13 @@ reported: the ``passivity_margin`` output goes negative and ``passive`` drops to
 :attr:`TargetModelScheduler.engage_is_passive` / ``release_is_passive`` say so before any run.
 """
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.systems.framework import LeafSystem
 
+from mfi_drake._jit import njit
 from mfi_drake.errors import (
     check_diagonal,
     check_positive,
@@ -182,6 +184,52 @@ def transition_duration(X_from_K: np.ndarray, X_to_K: np.ndarray, X_from_M: np.n
                      _SMOOTHSTEP_PEAK_SLOPE * float(np.max(up_M / Md_rate_max))))
 
 
+#: The outputs in port order (discrete-state groups 1-9, after ``[sigma, latched]``) and sizes.
+_OUTPUTS = (("Md", 6), ("Dd", 6), ("Kd", 6), ("Kf", 6), ("Md_dot", 6), ("Kd_dot", 6),
+            ("passivity_margin", 12), ("passive", 1), ("blend", 1))
+#: Rows of the table the compiled schedule reads (6 axes each).
+_MD0, _DMD, _KD0, _DKD, _KF0, _DKF, _ZETA, _DD_MIN = range(8)
+
+
+@njit
+def _schedule_nb(sigma, latched, table, rate_engage, rate_release, out):
+    """:meth:`TargetModelScheduler.outputs_at` (``matrices``, ``derivatives`` and the
+    margins, same operations) into ``out``: one array per discrete-state group,
+    ``[sigma, latched]`` then the outputs of :data:`_OUTPUTS`. ``rate_engage = 1 / T_engage``,
+    ``rate_release = 1 / T_release``."""
+    out[0][0] = sigma
+    out[0][1] = 1.0 if latched else 0.0
+    s = min(max(sigma, 0.0), 1.0)
+    h = s * s * (3.0 - 2.0 * s)
+    slope = 0.0 if (sigma <= 0.0 or sigma >= 1.0) else 6.0 * sigma * (1.0 - sigma)
+    if latched and sigma < 1.0:
+        sigma_rate = rate_engage
+    elif not latched and sigma > 0.0:
+        sigma_rate = -rate_release
+    else:
+        sigma_rate = 0.0
+    rate = slope * sigma_rate
+    Md_out, Dd_out, Kd_out, Kf_out, Md_dot_out, Kd_dot_out, margin = (
+        out[1], out[2], out[3], out[4], out[5], out[6], out[7])
+    passive = True
+    for i in range(6):
+        Md = table[_MD0, i] + h * table[_DMD, i]
+        Kd = table[_KD0, i] + h * table[_DKD, i]
+        Dd = 2.0 * table[_ZETA, i] * math.sqrt(max(Kd, 0.0) * Md)
+        if Dd < table[_DD_MIN, i]:  # np.maximum(Dd, Dd_min)
+            Dd = table[_DD_MIN, i]
+        Md_dot = rate * table[_DMD, i]
+        Kd_dot = rate * table[_DKD, i]
+        Md_out[i], Dd_out[i], Kd_out[i] = Md, Dd, Kd
+        Kf_out[i] = table[_KF0, i] + h * table[_DKF, i]
+        Md_dot_out[i], Kd_dot_out[i] = Md_dot, Kd_dot
+        margin[i] = 2.0 * Dd - Md_dot
+        margin[6 + i] = -Kd_dot
+        passive = passive and margin[i] >= 0.0 and margin[6 + i] >= 0.0
+    out[8][0] = 1.0 if passive else 0.0
+    out[9][0] = h
+
+
 class TargetModelScheduler(LeafSystem):
     """Switches the target model (17) from free-space to contact values (Remark 6, Fig. 3).
 
@@ -203,8 +251,12 @@ class TargetModelScheduler(LeafSystem):
         - blend
 
     Inputs: ``Ke_hat`` (3, estimated environment stiffness, N/m), ``in_contact`` (1, > 0.5 =
-    contact). Discrete state (one group, updated every ``period``): ``[sigma, latched]``.
-    Outputs (diagonals, 6 each, functions of the state only, so no direct feedthrough):
+    contact). Discrete state, updated every ``period``: group 0 ``[sigma, latched]``, then one
+    group per output (1-9, port order), which are functions of group 0 only
+    (:meth:`outputs_at`), computed in the update when it changes and declared as state output
+    ports (no callback, no direct feedthrough; a context whose state is set from outside must
+    set all groups, ``get_mutable_discrete_state().SetFrom(...)``, as the Simulator does).
+    Outputs (diagonals, 6 each):
     ``Md, Dd, Kd, Kf`` and the schedule's derivatives ``Md_dot, Kd_dot``;
     ``passivity_margin`` (12) = ``[2 D_d - M_d'; -K_d']``; ``passive`` (1) = 1.0 while every
     margin is >= 0; ``blend`` (1) = h(sigma).
@@ -238,21 +290,25 @@ class TargetModelScheduler(LeafSystem):
         self._axis = config.switch_axis
         self._period = config.period
 
+        self._table = np.array([self._Md0, self._dMd, self._Kd0, self._dKd, self._Kf0,
+                                self._dKf, self._zeta, self._Dd_min])
+        self._rates = (1.0 / self._T_engage, 1.0 / self._T_release)
+
         self._Ke_port = self.DeclareVectorInputPort("Ke_hat", 3)
         self._contact_port = self.DeclareVectorInputPort("in_contact", 1)
         self._state_index = self.DeclareDiscreteState(2)  # [sigma, latched]
         self.DeclarePeriodicDiscreteUpdateEvent(
             period_sec=config.period, offset_sec=0.0, update=self._update)
-        ticket = {self.discrete_state_ticket(self._state_index)}
-        outputs = [("Md", 6, self._calc_Md), ("Dd", 6, self._calc_Dd), ("Kd", 6, self._calc_Kd),
-                   ("Kf", 6, self._calc_Kf), ("Md_dot", 6, self._calc_Md_dot),
-                   ("Kd_dot", 6, self._calc_Kd_dot),
-                   ("passivity_margin", 12, self._calc_margin), ("passive", 1, self._calc_passive),
-                   ("blend", 1, self._calc_blend)]
+        initial = self.outputs_at(0.0, False)
         self._outputs = {}
-        for name, size, calc in outputs:
-            self._outputs[name] = self.DeclareVectorOutputPort(
-                name, size, calc, prerequisites_of_calc=ticket)
+        for name, _ in _OUTPUTS:
+            self._outputs[name] = self.DeclareStateOutputPort(
+                name, self.DeclareDiscreteState(initial[name]))
+        # Workspace of the update (not state: fully rewritten before each copy into the
+        # update's result): all groups, as arrays the compiled schedule fills.
+        self._scratch = self.AllocateDiscreteVariables()
+        self._scratch_groups = tuple(self._scratch.get_mutable_value(i)
+                                     for i in range(self._scratch.num_groups()))
 
     # -- schedule (pure functions of sigma, latched) -------------------------------------------
     @property
@@ -305,18 +361,33 @@ class TargetModelScheduler(LeafSystem):
             return -1.0 / self._T_release
         return 0.0
 
-    def _derivatives(self, context) -> tuple[np.ndarray, np.ndarray]:
-        sigma, latched = context.get_discrete_state(self._state_index).get_value()
-        rate = smoothstep_slope(sigma) * self._sigma_rate(sigma, latched > 0.5)
+    def derivatives(self, sigma: float, latched: bool) -> tuple[np.ndarray, np.ndarray]:
+        """(M_d', K_d') diagonals at state ``(sigma, latched)``: ``h'(sigma) sigma' dX``."""
+        rate = smoothstep_slope(sigma) * self._sigma_rate(sigma, latched)
         return rate * self._dMd, rate * self._dKd
+
+    def outputs_at(self, sigma: float, latched: bool) -> dict:
+        """Every output at state ``(sigma, latched)`` (the reference implementation, numpy):
+        ``{name: array}``. The system holds them as state, computed by the compiled
+        :func:`_schedule_nb` in the update whenever the state changes."""
+        Md, Dd, Kd, Kf = self.matrices(sigma)
+        Md_dot, Kd_dot = self.derivatives(sigma, latched)
+        dm, ks = passivity_margins(Md_dot, Dd, Kd_dot)
+        passive = bool(np.all(dm >= 0.0) and np.all(ks >= 0.0))
+        return {"Md": Md, "Dd": Dd, "Kd": Kd, "Kf": Kf, "Md_dot": Md_dot, "Kd_dot": Kd_dot,
+                "passivity_margin": np.concatenate((dm, ks)),
+                "passive": np.array([1.0 if passive else 0.0]),
+                "blend": np.array([smoothstep(sigma)])}
 
     # -- event ---------------------------------------------------------------------------------
     def _update(self, context, discrete_state):
         """Latch rule and sigma step. ``in_contact`` is read only where the rule needs it, and
         nothing is written when the state does not change (``discrete_state`` starts as a copy
-        of the current state), e.g. once the transition has completed."""
-        state = context.get_discrete_state(self._state_index).get_value()
-        sigma, was_latched = float(state[0]), bool(state[1] > 0.5)
+        of the current state), e.g. before the switch and once the transition has completed;
+        otherwise one compiled call computes the new state and every output and one copy
+        writes them."""
+        sigma, latched_value = discrete_state.value(self._state_index).tolist()
+        was_latched = latched_value > 0.5
         config = self._config
         latched = was_latched
         if not latched:
@@ -330,42 +401,6 @@ class TargetModelScheduler(LeafSystem):
             latched = False
         new_sigma = min(max(sigma + self._sigma_rate(sigma, latched) * self._period, 0.0), 1.0)
         if new_sigma != sigma or latched != was_latched:
-            discrete_state.get_mutable_vector(self._state_index).SetFromVector(
-                np.array([new_sigma, 1.0 if latched else 0.0]))
-
-    # -- outputs -------------------------------------------------------------------------------
-    def _sigma(self, context) -> float:
-        return float(context.get_discrete_state(self._state_index).GetAtIndex(0))
-
-    def _calc_Md(self, context, output: BasicVector):
-        output.SetFromVector(self.matrices(self._sigma(context))[0])
-
-    def _calc_Dd(self, context, output: BasicVector):
-        output.SetFromVector(self.matrices(self._sigma(context))[1])
-
-    def _calc_Kd(self, context, output: BasicVector):
-        output.SetFromVector(self.matrices(self._sigma(context))[2])
-
-    def _calc_Kf(self, context, output: BasicVector):
-        output.SetFromVector(self.matrices(self._sigma(context))[3])
-
-    def _calc_Md_dot(self, context, output: BasicVector):
-        output.SetFromVector(self._derivatives(context)[0])
-
-    def _calc_Kd_dot(self, context, output: BasicVector):
-        output.SetFromVector(self._derivatives(context)[1])
-
-    def _calc_margin(self, context, output: BasicVector):
-        Md_dot, Kd_dot = self._derivatives(context)
-        Dd = self.matrices(self._sigma(context))[1]
-        output.SetFromVector(np.concatenate(passivity_margins(Md_dot, Dd, Kd_dot)))
-
-    def _calc_passive(self, context, output: BasicVector):
-        Md_dot, Kd_dot = self._derivatives(context)
-        Dd = self.matrices(self._sigma(context))[1]
-        dm, ks = passivity_margins(Md_dot, Dd, Kd_dot)
-        output.SetAtIndex(0, 1.0 if (np.all(dm >= 0.0) and np.all(ks >= 0.0)) else 0.0)
-
-    def _calc_blend(self, context, output: BasicVector):
-        output.SetAtIndex(0, smoothstep(self._sigma(context)))
-
+            _schedule_nb(new_sigma, latched, self._table, self._rates[0], self._rates[1],
+                         self._scratch_groups)
+            discrete_state.SetFrom(self._scratch)

@@ -29,7 +29,7 @@ def _run(scheduler, Ke_z, in_contact, steps):
         scheduler.GetInputPort("Ke_hat").FixValue(context, [0.0, 0.0, Ke_z(k)])
         scheduler.GetInputPort("in_contact").FixValue(context, [in_contact(k)])
         update = scheduler.EvalUniquePeriodicDiscreteUpdate(context)
-        context.SetDiscreteState(0, update.get_vector(0).get_value().copy())
+        context.get_mutable_discrete_state().SetFrom(update)
         record()
     return {name: np.array(values) for name, values in log.items()}
 
@@ -140,6 +140,33 @@ def test_require_in_contact_and_release():
 def test_nan_estimate_does_not_latch():
     out = _run(TargetModelScheduler(), lambda k: float("nan"), lambda k: 1.0, 20)
     assert np.all(out["blend"] == 0.0)
+
+
+@pytest.mark.parametrize("config", [
+    TargetModelConfig(require_in_contact=True, release_on_contact_loss=True),
+    TargetModelConfig(Md_contact=[2, 1, 0.5, 0.01, 0.02, 0.01],
+                      Kd_contact=[300, 300, 2000, 0.5, 0.5, 0.0], T_switch=0.1,
+                      Kd_rate_max=[1e6] * 6, require_in_contact=True,
+                      release_on_contact_loss=True),
+])
+def test_compiled_schedule_equals_reference(config):
+    """The outputs the update computes (compiled, held as state) equal the numpy reference
+    ``outputs_at(sigma, latched)`` at every step of an engage and a release."""
+    scheduler = TargetModelScheduler(config)
+    out = _run(scheduler, lambda k: 20.0, lambda k: 1.0 if k < 1200 else 0.0, 2600)
+    context = scheduler.CreateDefaultContext()
+    sigma, latched = 0.0, False
+    for k in range(2601):
+        expected = scheduler.outputs_at(sigma, latched)
+        for name in OUTPUTS:
+            np.testing.assert_allclose(out[name][k], expected[name], rtol=1e-12, atol=1e-12,
+                                       err_msg=f"{name}, step {k}")
+        latched = k < 1200
+        rate = (1.0 / scheduler.engage_duration if latched and sigma < 1.0 else
+                -1.0 / scheduler.release_duration if not latched and sigma > 0.0 else 0.0)
+        sigma = min(max(sigma + rate * 0.001, 0.0), 1.0)
+    assert out["blend"][1150][0] == 1.0 and out["blend"][-1][0] == 0.0
+    assert context.num_discrete_state_groups() == 10  # [sigma, latched], then the outputs
 
 
 def test_smoothstep():
