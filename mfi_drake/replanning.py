@@ -634,6 +634,95 @@ def _program_coefficients_kernel(t_quad, t_knot, h, L, ExTW, VxTW, stacked, diag
             ub_F[n * i + k] = row_scale * (high - F_free)
 
 
+@njit
+def _desired_samples_kernel(times, t_motion, x_table, v_table, a_table, t_force, f_origin,
+                            f_slope, x_out, F_out):
+    """``DesiredTrajectory.position_samples`` and ``force_samples`` at ``times`` compiled, from
+    the trajectory's piecewise tables (the phase containing t: the last start <= t, else
+    phase 0), into ``x_out``, ``F_out`` (NQ, 3). Tests: equal to the trajectory's own."""
+    for q in range(times.shape[0]):
+        t = times[q]
+        k = np.searchsorted(t_motion, t, side="right") - 1
+        k = max(k, 0)
+        tau = max(t - t_motion[k], 0.0)
+        j = np.searchsorted(t_force, t, side="right") - 1
+        j = max(j, 0)
+        for i in range(3):
+            x_out[q, i] = x_table[k, i] + tau * (v_table[k, i] + (0.5 * tau) * a_table[k, i])
+            F_out[q, i] = f_origin[j, i] + f_slope[j, i] * t
+
+
+@njit
+def _guess_kernel(velocities, first, v0, Mx_knot, col_x, col_v, out):
+    """The initial guess in solver variables ``Y`` (6N) from knot velocities: guess row ``k``
+    is ``velocities[min(first + k, M - 1)]`` (``velocities`` (M, 3)); positions follow from
+    the kinematics, ``dx = Mx_knot dv`` (:meth:`TrajectoryReplanner._to_solver`). With a held
+    plan's ``v`` (N+1, 3) and ``first = shift + 1`` this is :meth:`~TrajectoryReplanner.
+    _warm_start`: the previous knot velocities shifted by the elapsed intervals."""
+    n = Mx_knot.shape[0]
+    last = velocities.shape[0] - 1
+    dv = np.empty(n)
+    for i in range(3):
+        base = 2 * n * i
+        for k in range(n):
+            dv[k] = velocities[min(first + k, last), i] - v0[i]
+            out[base + n + k] = dv[k] / col_v
+        for r in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += Mx_knot[r, k] * dv[k]
+            out[base + r] = acc / col_x
+
+
+@njit
+def _plan_kernel(h, x0, v0, v, x_out, v_out, a_out):
+    """:func:`accelerations_from_velocities` and :func:`plan_from_accelerations`' integration:
+    from the anchor ``(x0, v0)`` and the solved knot velocities ``v`` (N, 3), the interval
+    accelerations ``a_out`` (N, 3) and the re-integrated knots ``x_out``, ``v_out`` (N+1, 3)."""
+    n = v.shape[0]
+    for i in range(3):
+        previous = v0[i]
+        x_out[0, i] = x0[i]
+        v_out[0, i] = v0[i]
+        velocity_sum = 0.0
+        position_sum = 0.0
+        for k in range(n):
+            a = (v[k, i] - previous) / h
+            previous = v[k, i]
+            a_out[k, i] = a
+            velocity_sum += a
+            v_out[k + 1, i] = v0[i] + h * velocity_sum
+            position_sum += h * v_out[k, i] + 0.5 * h * h * a
+            x_out[k + 1, i] = x0[i] + position_sum
+
+
+@njit
+def _evaluate_plan_kernel(t, t0, h, x, v, a, K_e, D_e, x_e, push_sign, has_push, out):
+    """:func:`evaluate_plan` of a ``"qp"`` plan compiled: ``out`` (4, 3) = x_r, x_r', x_r'',
+    F_r at ``t``."""
+    n = a.shape[0]
+    s = (t - t0) / h
+    k = min(max(int(np.floor(s)), 0), n - 1)
+    for i in range(3):
+        if s >= n:
+            tau = t - (t0 + h * n)
+            acc = 0.0
+            vel = v[n, i]
+            pos = x[n, i] + vel * tau
+        else:
+            tau = t - (t0 + k * h)
+            acc = a[k, i]
+            vel = v[k, i] + acc * tau
+            pos = x[k, i] + v[k, i] * tau + 0.5 * acc * tau * tau
+        force = -(K_e[i] * (pos - x_e[i]) + D_e[i] * vel)
+        if has_push and push_sign[i] * force < 0.0:
+            force = 0.0
+        out[0, i] = pos
+        out[1, i] = vel
+        out[2, i] = acc
+        out[3, i] = force
+
+
 def anchor_velocity(config: "ReplannerConfig", planned: np.ndarray,
                     measured: np.ndarray) -> np.ndarray:
     """The velocity anchor ``x_r'(t0)`` (per axis) for ``config.anchor_velocity``."""
@@ -784,9 +873,16 @@ class TrajectoryReplanner(LeafSystem):
         self._xd_bounds = np.array([config.xd_min, config.xd_max], dtype=float)
         self._xdd_bounds = np.array([config.xdd_min, config.xdd_max], dtype=float)
         self._F_bounds = np.array([config.F_min, config.F_max], dtype=float)
+        # The desired trajectory's piecewise tables, read by the compiled sampler
+        # (_desired_samples_kernel; a test checks it equals position_samples/force_samples).
+        self._motion_tables = tuple(np.ascontiguousarray(table, dtype=float) for table in (
+            trajectory._t, trajectory._x, trajectory._v, trajectory._a))
+        self._force_tables = tuple(np.ascontiguousarray(table, dtype=float)
+                                   for table in trajectory._merged_force)
         self._build_program()
         self.stats = SolveTimeStats()
         self._memo = None
+        self._sample = np.zeros((4, 3))  # the memoised plan sample (_evaluate)
 
         self._position_port = self.DeclareVectorInputPort("tool_position", 3)
         self._velocity_port = self.DeclareVectorInputPort("tool_velocity", 3)
@@ -851,7 +947,8 @@ class TrajectoryReplanner(LeafSystem):
                          "g": np.zeros(6 * n), "box_lb": np.zeros(3 * n),
                          "box_ub": np.zeros(3 * n), "force_k": np.zeros(3),
                          "force_d": np.zeros(3), "lb_F": np.zeros(3 * n),
-                         "ub_F": np.zeros(3 * n)}
+                         "ub_F": np.zeros(3 * n), "guess": np.zeros(6 * n),
+                         "x_d": np.zeros((3 * n, 3)), "F_d": np.zeros((3 * n, 3))}
         # Constant rows, one binding: per axis the kinematics (equalities, homogeneous in Y)
         # and h (dv_k+1 - dv_k) = h^2 a_k in mm (the acceleration bounds).
         constant = np.zeros((6 * n, 6 * n))
@@ -894,14 +991,18 @@ class TrajectoryReplanner(LeafSystem):
         m, n = self._mats, self._n
         Q = self._Q if Q is None else np.asarray(Q, dtype=float)
         times = t0 + m.t_quad
-        x_d = self._trajectory.position_samples(times)
-        F_d = self._trajectory.force_samples(times)
+        buffers = self._buffers
+        if reference:
+            x_d = self._trajectory.position_samples(times)
+            F_d = self._trajectory.force_samples(times)
+        else:
+            x_d, F_d = buffers["x_d"], buffers["F_d"]
+            _desired_samples_kernel(times, *self._motion_tables, *self._force_tables, x_d, F_d)
         push = self._no_push if push_sign is None else np.asarray(push_sign, dtype=float)
         Ke, De = np.maximum(Ke, 0.0), np.maximum(De, 0.0)
         KD = (Ke[0], Ke[1], Ke[2], De[0], De[1], De[2])
         KDQ = KD + (Q[0], Q[1], Q[2])
         new_cost = KDQ != self._written_KDQ
-        buffers = self._buffers
         if reference:
             coefficients = program_coefficients(
                 m, self._grams, x0, v0, x_d, F_d, Ke, De, xe, Q, self._R, self._xd_bounds,
@@ -945,17 +1046,24 @@ class TrajectoryReplanner(LeafSystem):
         ``initial_guess``: (N, 3) knot velocities (positions follow from the kinematics).
         Records the wall time and OSQP's times in ``self.stats``. Does not touch any Context
         (used by the update event, the tests and the benchmark)."""
+        guess = None if initial_guess is None else (np.asarray(initial_guess, dtype=float), 0)
+        return self._solve(t0, x0, v0, Ke, De, xe, guess, push_sign, Q)
+
+    def _solve(self, t0, x0, v0, Ke, De, xe, guess, push_sign, Q):
+        """:meth:`solve` with ``guess`` = None or ``(velocities, first)`` of
+        :func:`_guess_kernel`."""
         start, start_cpu = time.perf_counter(), time.thread_time()
         n = self._n
-        x0, v0 = np.asarray(x0, float), np.asarray(v0, float)
-        self._update_program(t0, x0, v0, np.asarray(Ke, float), np.asarray(De, float),
-                             np.asarray(xe, float), push_sign, Q)
-        guess = None
-        if initial_guess is not None:
-            dv = np.asarray(initial_guess, dtype=float) - v0  # (N, 3)
-            dx = self._mats.Mx_knot @ dv  # the free motion carries the rest
-            guess = self._to_solver(dx, dv)
-        result = self._solver.Solve(self._prog, guess, self._options)
+        x0, v0 = np.asarray(x0, dtype=float), np.asarray(v0, dtype=float)
+        self._update_program(t0, x0, v0, np.asarray(Ke, dtype=float),
+                             np.asarray(De, dtype=float), np.asarray(xe, dtype=float),
+                             push_sign, Q)
+        Y0 = None
+        if guess is not None:
+            Y0 = self._buffers["guess"]
+            col = self._grams.col
+            _guess_kernel(guess[0], guess[1], v0, self._mats.Mx_knot, col[0], col[n], Y0)
+        result = self._solver.Solve(self._prog, Y0, self._options)
         wall, cpu = time.perf_counter() - start, time.thread_time() - start_cpu
         self.stats.record(wall, result.get_solver_details(), cpu)
         if not result.is_success():
@@ -975,7 +1083,7 @@ class TrajectoryReplanner(LeafSystem):
         x0 = self._position_port.Eval(context)
         Ke, De, xe = (p.Eval(context) for p in (self._Ke_port, self._De_port, self._xe_port))
         previous = context.get_abstract_state(self._plan_index).get_value()
-        v0 = anchor_velocity(self._config, evaluate_plan(previous, t0, self._trajectory)[1],
+        v0 = anchor_velocity(self._config, self._evaluate_plan(previous, t0)[1].copy(),
                              self._velocity_port.Eval(context))
         push = None
         if self._config.unilateral:
@@ -991,11 +1099,13 @@ class TrajectoryReplanner(LeafSystem):
         if self._Kd_port.HasValue(context):
             Q = position_weights(self._Q, self._Kd_port.Eval(context)[:3],
                                  self._config.Q_stiffness)
-        ok, v = self.solve(t0, x0, v0, Ke, De, xe, self._warm_start(previous, t0), push, Q)
+        guess = None
+        if previous.kind == "qp":  # _warm_start, compiled: the previous plan, shifted
+            guess = (previous.v, max(int(round((t0 - previous.t0) / self._period)), 0) + 1)
+        ok, v = self._solve(t0, x0, v0, Ke, De, xe, guess, push, Q)
         counts = context.get_discrete_state(self._counts_index).get_value().copy()
         if ok:
-            a = accelerations_from_velocities(self._period, v0, v)
-            plan = plan_from_accelerations(t0, self._period, x0, v0, a, Ke, De, xe, push)
+            plan = self._plan(t0, x0, v0, v, Ke, De, xe, push)
             counts[1] += 1
         else:
             counts[0] += 1
@@ -1013,17 +1123,44 @@ class TrajectoryReplanner(LeafSystem):
         n = v.shape[0]
         return np.vstack([v[min(shift, n):], np.repeat(v[-1:], min(shift, n), axis=0)])
 
+    def _plan(self, t0, x0, v0, v, Ke, De, xe, push) -> HeldPlan:
+        """:func:`plan_from_accelerations` of :func:`accelerations_from_velocities`, the
+        integration compiled (:func:`_plan_kernel`; tests: equal to the numpy pair)."""
+        n = self._n
+        x, vel, a = np.empty((n + 1, 3)), np.empty((n + 1, 3)), np.empty((n, 3))
+        _plan_kernel(self._period, np.asarray(x0, dtype=float), v0, v, x, vel, a)
+        return HeldPlan("qp", float(t0), self._period, x, vel, a, np.maximum(Ke, 0.0),
+                        np.maximum(De, 0.0), np.array(xe, dtype=float),
+                        None if push is None else np.array(push, dtype=float))
+
+    def _evaluate_plan(self, plan: HeldPlan, t: float) -> np.ndarray:
+        """:func:`evaluate_plan` as one (4, 3) array (rows x_r, x_r', x_r'', F_r), compiled for
+        a ``"qp"`` plan (:func:`_evaluate_plan_kernel`). The array is this system's scratch
+        buffer: read it (or copy it) before the next evaluation."""
+        out = self._sample
+        self._memo = None  # the buffer is about to change
+        if plan.kind == "qp":
+            push = plan.push_sign
+            _evaluate_plan_kernel(t, plan.t0, plan.h, plan.x, plan.v, plan.a, plan.K_e, plan.D_e,
+                                  plan.x_e, self._no_push if push is None else push,
+                                  push is not None, out)
+        else:
+            for row, value in enumerate(evaluate_plan(plan, t, self._trajectory)):
+                out[row] = value
+        return out
+
     def _evaluate(self, context):
-        """``evaluate_plan`` at the context time, memoised on (plan object, time) so the four
-        outputs of one step cost one evaluation. The memo is a pure function of its key (the
-        plan is immutable and held by the memo, so its identity cannot be reused): not state."""
+        """The plan sample at the context time (:meth:`_evaluate_plan`), memoised on (plan
+        object, time) so the four outputs of one step cost one evaluation. The memo is a pure
+        function of its key (the plan is immutable and held by the memo, so its identity cannot
+        be reused): not state."""
         plan = context.get_abstract_state(self._plan_index).get_value()
         t = context.get_time()
         memo = self._memo
         if memo is not None and memo[0] is plan and memo[1] == t:
-            return memo[2]
-        value = evaluate_plan(plan, t, self._trajectory)
-        self._memo = (plan, t, value)
+            return self._sample
+        value = self._evaluate_plan(plan, t)
+        self._memo = (plan, t)
         return value
 
     def _make_output_calc(self, which: int):

@@ -290,6 +290,50 @@ def test_fast_update_solves_like_the_reference_update(trajectory):
     assert solved >= 10
 
 
+def test_compiled_plan_helpers_equal_their_numpy_references(trajectory):
+    """The event's compiled helpers against the numpy functions they replace (arithmetic, so
+    1e-12): desired samples (position_samples / force_samples), the warm start (_warm_start
+    then _to_solver), the plan integration (accelerations_from_velocities then
+    plan_from_accelerations) and the plan sample (evaluate_plan, within, before and after the
+    horizon, with and without the unilateral clip)."""
+    from mfi_drake import replanning as rp
+    system = TrajectoryReplanner(ReplannerConfig(), trajectory)
+    m, n, h = system.horizon, system.horizon.num_intervals, system.horizon.period
+    rng = np.random.default_rng(3)
+    x_d, F_d = np.zeros((3 * n, 3)), np.zeros((3 * n, 3))
+    for t0 in [-0.1, 0.0, 0.3, 0.999, 1.0, 2.5, 10.0]:
+        times = t0 + m.t_quad
+        rp._desired_samples_kernel(times, *system._motion_tables, *system._force_tables, x_d, F_d)
+        np.testing.assert_allclose(x_d, trajectory.position_samples(times), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(F_d, trajectory.force_samples(times), rtol=0, atol=1e-12)
+    for case in range(20):
+        t0 = float(rng.uniform(0.0, 1.0))
+        x0, v0 = rng.normal(0.0, 0.1, 3), rng.normal(0.0, 0.1, 3)
+        v = v0 + rng.normal(0.0, 0.01, (n, 3))
+        Ke, De = rng.uniform(0.0, 5000.0, 3), rng.uniform(0.0, 20.0, 3)
+        xe = rng.normal(0.0, 0.01, 3)
+        push = rng.choice([-1.0, 0.0, 1.0], 3) if case % 2 else None
+        plan = system._plan(t0, x0, v0, v, Ke, De, xe, push)
+        expected = plan_from_accelerations(t0, h, x0, v0,
+                                           accelerations_from_velocities(h, v0, v), Ke, De,
+                                           xe, push)
+        for name in ("x", "v", "a", "K_e", "D_e", "x_e"):
+            np.testing.assert_allclose(getattr(plan, name), getattr(expected, name), rtol=1e-12,
+                                       atol=1e-15, err_msg=name)
+        for t in [t0 - 0.002, t0, t0 + 0.0013, t0 + 0.0171, plan.t_end, plan.t_end + 0.02]:
+            got = system._evaluate_plan(plan, t).copy()
+            np.testing.assert_allclose(got, np.array(evaluate_plan(expected, t)), rtol=1e-12,
+                                       atol=1e-15, err_msg=f"t - t0 = {t - t0}")
+        now = t0 + h * int(rng.integers(0, n + 3))
+        guess = np.zeros(6 * n)
+        shift = max(int(round((now - plan.t0) / h)), 0)
+        col = scaled_grams(m).col
+        rp._guess_kernel(plan.v, shift + 1, v0, m.Mx_knot, col[0], col[n], guess)
+        dv = system._warm_start(plan, now) - v0
+        np.testing.assert_allclose(guess, system._to_solver(m.Mx_knot @ dv, dv), rtol=1e-12,
+                                   atol=1e-12)
+
+
 # --- one solve against closed forms -----------------------------------------------------------
 
 
