@@ -231,6 +231,8 @@ class DesiredTrajectory:
         self._t_list = self._t.tolist()  # for scalar look-ups with bisect
         self._merged_force = merge_force_tables(self._force_tables)
         self._force_lists = [tuple(a.tolist() for a in table) for table in self._force_tables]
+        self._phase_lists = [(x, v, a, not any(v) and not any(a)) for x, v, a in zip(
+            self._x.tolist(), self._v.tolist(), self._a.tolist(), strict=True)]
         force_end = max([0.0] + [s.time + s.ramp for axis in _AXES for s in getattr(force, axis)])
         self._duration = max(float(self._t[-1]), force_end)
 
@@ -255,6 +257,26 @@ class DesiredTrajectory:
             k = bisect.bisect_right(t_start, t) - 1  # phase 0 starts at -inf: k >= 0
             out[i] = f_start[k] + (slope[k] * (t - t_start[k]) if slope[k] != 0.0 else 0.0)
         return out
+
+    def sample_into(self, t: float, out: np.ndarray) -> None:
+        """Writes ``x_d, x_d', x_d'', F_d`` at time ``t`` into the rows of ``out`` (4, 3): the
+        numbers of :meth:`motion` and :meth:`force` (same operations, in plain floats), for
+        the source system's one evaluation per context time."""
+        t_list = self._t_list
+        k = max(bisect.bisect_right(t_list, t) - 1, 0)
+        x, v, a, at_rest = self._phase_lists[k]
+        if at_rest:
+            out[0] = x
+            out[1] = v
+        else:
+            tau = max(t - t_list[k], 0.0)
+            out[0] = [x[i] + v[i] * tau + 0.5 * a[i] * tau * tau for i in range(3)]
+            out[1] = [v[i] + a[i] * tau for i in range(3)]
+        out[2] = a
+        force = out[3]
+        for i, (t_start, f_start, slope) in enumerate(self._force_lists):
+            k = bisect.bisect_right(t_start, t) - 1  # phase 0 starts at -inf: k >= 0
+            force[i] = f_start[k] + (slope[k] * (t - t_start[k]) if slope[k] != 0.0 else 0.0)
 
     def motion_samples(self, times) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(x_d, x_d', x_d'')`` at each time: three (N, 3) arrays."""
@@ -300,18 +322,22 @@ class DesiredTrajectorySource(LeafSystem):
         if not isinstance(trajectory, DesiredTrajectory):
             raise ConfigError("trajectory", "must be a DesiredTrajectory")
         self._trajectory = trajectory
+        # The sample at the last context time asked for (a pure function of time, so shared
+        # by every context): x_d, x_d', x_d'', F_d as rows, evaluated once for all outputs.
+        self._sample_time = None
+        self._sample = np.zeros((4, 3))
+        rows = [self._sample[i] for i in range(4)]
         time_only = {self.time_ticket()}
-        self._x_d_port = self.DeclareVectorOutputPort(
-            "x_d", 3, lambda c, o: self._calc_motion(c, o, 0), prerequisites_of_calc=time_only)
-        self._xd_d_port = self.DeclareVectorOutputPort(
-            "xd_d", 3, lambda c, o: self._calc_motion(c, o, 1), prerequisites_of_calc=time_only)
-        self._xdd_d_port = self.DeclareVectorOutputPort(
-            "xdd_d", 3, lambda c, o: self._calc_motion(c, o, 2), prerequisites_of_calc=time_only)
-        self._F_d_port = self.DeclareVectorOutputPort(
-            "F_d", 3, self._calc_force, prerequisites_of_calc=time_only)
+        self._x_d_port, self._xd_d_port, self._xdd_d_port, self._F_d_port = (
+            self.DeclareVectorOutputPort(name, 3, self._calc(row), prerequisites_of_calc=time_only)
+            for name, row in zip(("x_d", "xd_d", "xdd_d", "F_d"), rows, strict=True))
 
-    def _calc_motion(self, context, output: BasicVector, which: int) -> None:
-        output.SetFromVector(self._trajectory.motion(context.get_time())[which])
-
-    def _calc_force(self, context, output: BasicVector) -> None:
-        output.SetFromVector(self._trajectory.force(context.get_time()))
+    def _calc(self, row: np.ndarray):
+        """The calc of one output: the row of the sample at the context time."""
+        def calc(context, output: BasicVector) -> None:
+            t = context.get_time()
+            if t != self._sample_time:
+                self._trajectory.sample_into(t, self._sample)
+                self._sample_time = t
+            output.SetFromVector(row)
+        return calc

@@ -127,6 +127,35 @@ def test_source_system_ports_and_values():
     assert source.GetOutputPort("xd_d").Eval(context)[2] == pytest.approx(-0.1)
 
 
+def test_source_samples_once_per_time_and_equals_motion_and_force():
+    """The source evaluates the trajectory once per context time for its four outputs
+    (``sample_into``), with the numbers of ``motion`` and ``force``, on every kind of phase:
+    before t = 0, dwell, acceleration, cruise, at breakpoints, ramps and after the end."""
+    config = PointToPointConfig(waypoints=[[0.5, 0, 0.3], [0.5, 0.05, 0.2], [0.45, 0.05, 0.2]],
+                                dwell=[0.1, 0.2, 0.0], **PAPER)
+    force = ForceProfileConfig(z=[ForceStep(0.5, 5.0, 0.25), ForceStep(1.5, 8.0)],
+                               x=[ForceStep(0.3, -1.0, 1.0)])
+    trajectory = DesiredTrajectory(config, force)
+    source = DesiredTrajectorySource(trajectory)
+    context = source.CreateDefaultContext()
+    ports = [source.GetOutputPort(name) for name in ("x_d", "xd_d", "xdd_d", "F_d")]
+    breakpoints = trajectory._t.tolist()
+    times = np.concatenate([[-0.5, 0.0], np.linspace(0.0, trajectory.duration + 0.5, 3001),
+                            breakpoints, [0.3, 0.5, 0.75, 1.3, 1.5]])
+    for t in times:
+        context.SetTime(float(t))
+        expected = (*trajectory.motion(float(t)), trajectory.force(float(t)))
+        for port, value in zip(ports, expected, strict=True):
+            np.testing.assert_allclose(port.Eval(context), value, rtol=1e-14, atol=1e-15,
+                                       err_msg=f"{port.get_name()} at t = {t}")
+    # Two contexts at different times share the system: each gets its own time's sample.
+    other = source.CreateDefaultContext()
+    other.SetTime(0.2)
+    context.SetTime(0.7)
+    np.testing.assert_allclose(ports[0].Eval(other), trajectory.motion(0.2)[0], atol=1e-15)
+    np.testing.assert_allclose(ports[0].Eval(context), trajectory.motion(0.7)[0], atol=1e-15)
+
+
 @pytest.mark.parametrize("config, field", [
     (PointToPointConfig(v_max=[0.0]), "trajectory.motion.v_max[0]"),
     (PointToPointConfig(a_max=[-1.0]), "trajectory.motion.a_max[0]"),
