@@ -30,6 +30,7 @@ from pydrake.multibody.plant import (
     MultibodyPlant,
     MultibodyPlantConfig,
 )
+from pydrake.multibody.tree import BodyIndex
 from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import (
     ConstantVectorSource,
@@ -191,9 +192,16 @@ class ContactForceOnTool(LeafSystem):
     """Noise-free total contact force on the tool (N, world) from the plant's contact results.
 
     Ground truth for analysis. Sums hydroelastic and (fallback) point contacts on the tool.
-    One output callback per contact-results value: the fewest pybind reads that identify
-    each contact's sides (the geometry ids of a hydroelastic surface, compared as integers;
-    the body indices of a point pair) and its force.
+    One output callback per contact-results value, with the fewest pybind reads: pydrake
+    copies a ``HydroelasticContactInfo`` on access and its ``ContactSurface`` (the mesh) again
+    on ``contact_surface()``, so the sides of a contact are read from the surface only where
+    the plant's geometry does not already tell them. Drake orders a contact surface's
+    geometries so that ``id_M < id_N``; when every collision geometry that is not the tool's
+    is on one other body (geometries of one body never collide with each other), every
+    hydroelastic contact is the tool's, with the tool as M if its geometry ids are the smaller
+    ones and as N if they are the larger ones (:func:`tool_side_of_hydroelastic_contacts`).
+    Then only the forces are read; otherwise (:meth:`_hydroelastic_general`) each surface's
+    ids. The two agree exactly (tested).
     """
 
     def __init__(self, plant: MultibodyPlant):
@@ -203,6 +211,7 @@ class ContactForceOnTool(LeafSystem):
         self._tool_body_index = tool.index()
         self._tool_geometries = frozenset(
             g.get_value() for g in plant.GetCollisionGeometriesForBody(tool))
+        self._tool_side = tool_side_of_hydroelastic_contacts(plant, tool)
         self._results = self.DeclareAbstractInputPort(
             "contact_results", AbstractValue.Make(ContactResults()))
         self.DeclareVectorOutputPort(
@@ -211,6 +220,28 @@ class ContactForceOnTool(LeafSystem):
 
     def _calc(self, context, output: BasicVector) -> None:
         results = self._results.Eval(context)
+        if self._tool_side is None:
+            total = self._hydroelastic_general(results)
+        else:
+            total = np.zeros(3)
+            tool_is_M = self._tool_side == "M"
+            for i in range(results.num_hydroelastic_contacts()):
+                force = results.hydroelastic_contact_info(i).F_Ac_W().translational()
+                if tool_is_M:
+                    total += force  # on the body of geometry M
+                else:
+                    total -= force
+        for i in range(results.num_point_pair_contacts()):
+            info = results.point_pair_contact_info(i)
+            force = info.contact_force()  # on body B
+            if info.bodyB_index() == self._tool_body_index:
+                total += force
+            elif info.bodyA_index() == self._tool_body_index:
+                total -= force
+        output.SetFromVector(total)
+
+    def _hydroelastic_general(self, results) -> np.ndarray:
+        """Hydroelastic force on the tool, each contact's sides read from its surface."""
         total = np.zeros(3)
         tool_geometries = self._tool_geometries
         for i in range(results.num_hydroelastic_contacts()):
@@ -220,14 +251,33 @@ class ContactForceOnTool(LeafSystem):
                 total += info.F_Ac_W().translational()  # on the body of geometry M
             elif surface.id_N().get_value() in tool_geometries:
                 total -= info.F_Ac_W().translational()
-        for i in range(results.num_point_pair_contacts()):
-            info = results.point_pair_contact_info(i)
-            force = info.contact_force()  # on body B
-            if info.bodyB_index() == self._tool_body_index:
-                total += force
-            elif info.bodyA_index() == self._tool_body_index:
-                total -= force
-        output.SetFromVector(total)
+        return total
+
+
+def tool_side_of_hydroelastic_contacts(plant: MultibodyPlant, tool) -> str | None:
+    """``"M"`` or ``"N"``: the tool's side in every hydroelastic contact of ``plant``, when
+    the plant's collision geometries fix it; None when they do not.
+
+    Every contact is the tool's when all collision geometries that are not the tool's are on
+    one body (a body's own geometries are never tested against each other); Drake's
+    ``ContactSurface`` puts the smaller geometry id as M. So the tool is M when all its ids
+    are below the other body's, N when all are above.
+    """
+    tool_ids = [g.get_value() for g in plant.GetCollisionGeometriesForBody(tool)]
+    others = {}
+    for index in range(plant.num_bodies()):
+        body = plant.get_body(BodyIndex(index))
+        ids = [g.get_value() for g in plant.GetCollisionGeometriesForBody(body)]
+        if ids and body.index() != tool.index():
+            others[index] = ids
+    if not tool_ids or len(others) > 1:
+        return None
+    other_ids = next(iter(others.values()), [])
+    if not other_ids or max(tool_ids) < min(other_ids):
+        return "M"
+    if min(tool_ids) > max(other_ids):
+        return "N"
+    return None
 
 
 def AddStationPlant(builder: DiagramBuilder, config: StationConfig):
