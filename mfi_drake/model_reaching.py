@@ -560,6 +560,17 @@ def _force_error(F_ext, F_r, M_ext, e_fr):
         e_fr[3 + i] = M_ext[i]
 
 
+@njit
+def _error_vector(e_pr, e_pr_dot, F_ext, F_r, M_ext, errors):
+    """``errors = [e_pr; e_pr'; F_ext - F_r; M_ext]`` (18) into ``errors``."""
+    for i in range(6):
+        errors[i] = e_pr[i]
+        errors[6 + i] = e_pr_dot[i]
+    for i in range(3):
+        errors[12 + i] = F_ext[i] - F_r[i]
+        errors[15 + i] = M_ext[i]
+
+
 # -- the system --------------------------------------------------------------------------------
 def _serial_chain(plant: MultibodyPlant):
     """The plant's :class:`chain_dynamics.SerialChain` when the compiled path applies: a serial
@@ -755,6 +766,11 @@ class RobustModelReachingController(LeafSystem):
             "s", 6, self._calc_s,
             prerequisites_of_calc=tickets(self._state_port, self._x_r_port, self._xd_r_port,
                                           self._z_port) | R_d_ticket)
+        self._errors_port = self.DeclareVectorOutputPort(
+            "errors", 18, self._calc_errors,
+            prerequisites_of_calc=tickets(self._state_port, self._x_r_port, self._xd_r_port,
+                                          self._F_ext_port, self._F_r_port, self._M_ext_port)
+            | R_d_ticket)
 
     def _gain_vector(self) -> np.ndarray:
         """The gains and limits as the kernels' parameter vector P (offsets ``_P_*``)."""
@@ -861,6 +877,12 @@ class RobustModelReachingController(LeafSystem):
     def _calc_e_fr(self, context, output: BasicVector):
         _force_error(self._F_ext_port.Eval(context), self._F_r_port.Eval(context),
                      self._M_ext_port.Eval(context), output.get_mutable_value())
+
+    def _calc_errors(self, context, output: BasicVector):
+        m = self._motion_entry.Eval(context)
+        _error_vector(m.e_pr, m.e_pr_dot, self._F_ext_port.Eval(context),
+                      self._F_r_port.Eval(context), self._M_ext_port.Eval(context),
+                      output.get_mutable_value())
 
     def _calc_s(self, context, output: BasicVector):
         m = self._motion_entry.Eval(context)

@@ -25,7 +25,7 @@ from mfi_drake.unified import ConnectCompensatorLoop
 
 INPUTS = [("state", 14), ("x_r", 3), ("xd_r", 3), ("xdd_r", 3), ("F_r", 3), ("F_ext", 3),
           ("M_ext", 3), ("z", 6), ("z_dot", 6)]
-OUTPUTS = [("tau", 7), ("e_pr", 6), ("e_pr_dot", 6), ("e_fr", 6), ("s", 6)]
+OUTPUTS = [("tau", 7), ("e_pr", 6), ("e_pr_dot", 6), ("e_fr", 6), ("s", 6), ("errors", 18)]
 Q_TEST = panda.Q_HOME + np.array([0.05, -0.1, 0.08, 0.1, -0.05, 0.1, 0.2])
 V_TEST = np.array([0.1, -0.2, 0.15, 0.1, -0.3, 0.2, 0.25])
 
@@ -138,6 +138,9 @@ def test_structure(exact_controller):
     assert feeds("xd_r", "e_pr_dot") and not feeds("x_r", "e_pr_dot")
     assert feeds("F_ext", "e_fr") and not feeds("state", "e_fr")
     assert feeds("z", "s")
+    for inp in ("state", "x_r", "xd_r", "F_ext", "F_r", "M_ext"):
+        assert feeds(inp, "errors")
+    assert not feeds("z", "errors") and not feeds("z_dot", "errors")
     for name, _ in INPUTS:
         assert not feeds(name, "tau")
 
@@ -157,6 +160,10 @@ def test_one_step_matches_eq30_by_hand(exact_controller):
     np.testing.assert_allclose(c.GetOutputPort("s").Eval(context), s, atol=1e-12)
     np.testing.assert_allclose(c.GetOutputPort("e_fr").Eval(context),
                                [1.0, -2.0, 3.0, 0.1, -0.05, 0.02], atol=1e-15)
+    np.testing.assert_array_equal(  # the compensator's feed: the three in one vector
+        c.GetOutputPort("errors").Eval(context),
+        np.concatenate([c.GetOutputPort(name).Eval(context)
+                        for name in ("e_pr", "e_pr_dot", "e_fr")]))
     np.testing.assert_allclose(c.compute_torque(context), tau, atol=1e-5)
     # Through the discrete update, from a previous torque within one rate step.
     context.SetDiscreteState(0, tau + 0.4)
