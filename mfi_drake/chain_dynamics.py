@@ -213,7 +213,7 @@ class SerialChain:
             n=n, joint_R=joint_R, joint_p=joint_p, axis=axis, mass=mass, com=com,
             inertia=inertia, tool_R=_matrix(X_MT.rotation()),
             tool_p=np.ascontiguousarray(X_MT.translation(), dtype=float),
-            gravity=np.ascontiguousarray(plant.gravity_field().gravity_vector(), dtype=float),
+            gravity=np.array(plant.gravity_field().gravity_vector(), dtype=float),
             position_start=int(position_start), velocity_start=int(velocity_start),
             joint_names=tuple(j.name() for j in chain))
 
@@ -239,30 +239,10 @@ def _resolve_instance(plant, model_instance):
 
 
 # ----------------------------------------------------------------------------- kernels
-# Scalar code throughout: no temporaries. R below is always a rotation "child in parent".
-
-@njit
-def _joint_rotation(joint_R, axis, i, angle, R):
-    """R (3,3) <- joint_R[i] @ Rot(axis[i], angle) (Rodrigues; X_{M_{i-1} M_i}'s rotation)."""
-    ax, ay, az = axis[i, 0], axis[i, 1], axis[i, 2]
-    c = np.cos(angle)
-    s = np.sin(angle)
-    t = 1.0 - c
-    r00 = t * ax * ax + c
-    r01 = t * ax * ay - s * az
-    r02 = t * ax * az + s * ay
-    r10 = t * ax * ay + s * az
-    r11 = t * ay * ay + c
-    r12 = t * ay * az - s * ax
-    r20 = t * ax * az - s * ay
-    r21 = t * ay * az + s * ax
-    r22 = t * az * az + c
-    for k in range(3):
-        a0, a1, a2 = joint_R[i, k, 0], joint_R[i, k, 1], joint_R[i, k, 2]
-        R[k, 0] = a0 * r00 + a1 * r10 + a2 * r20
-        R[k, 1] = a0 * r01 + a1 * r11 + a2 * r21
-        R[k, 2] = a0 * r02 + a1 * r12 + a2 * r22
-
+# Straight-line scalar code. The helpers take and return scalars only, so LLVM inlines them
+# into registers: a helper taking an array costs a reference-count increment / decrement pair
+# per call (measured 10-15 ns each here), one writing into an array argument more.
+# A rotation "R" is always body i's frame in its parent's, R = joint_R[i] Rot(axis[i], q_i).
 
 @njit
 def _cross(ax, ay, az, bx, by, bz):
@@ -270,57 +250,51 @@ def _cross(ax, ay, az, bx, by, bz):
 
 
 @njit
-def _forward_pose(q, joint_R, joint_p, axis, tool_R, tool_p, R_WT, p_WT):
-    """R_WT, p_WT <- tool pose; the running body pose lives in the outputs."""
-    n = q.shape[0]
+def _is_z(ax, ay, az):
+    """Whether a joint turns about its frame's z axis (every URDF joint with axis "0 0 1"):
+    then Rot is a plane rotation and the products skip its zeros."""
+    return ax == 0.0 and ay == 0.0 and az == 1.0
+
+
+@njit
+def _rot(b0, b1, b2, ax, ay, az, c, s):
+    """The row vector (b0 b1 b2) @ Rot(a, angle), c, s = cos, sin(angle) (Rodrigues:
+    Rot = c 1 + (1 - c) a a^T + s [a]x), or its plane-rotation form when a is z."""
+    if _is_z(ax, ay, az):
+        return b0 * c + b1 * s, b1 * c - b0 * s, b2
+    t = 1.0 - c
+    return (b0 * (t * ax * ax + c) + b1 * (t * ax * ay + s * az) + b2 * (t * ax * az - s * ay),
+            b0 * (t * ax * ay - s * az) + b1 * (t * ay * ay + c) + b2 * (t * ay * az + s * ax),
+            b0 * (t * ax * az + s * ay) + b1 * (t * ay * az - s * ax) + b2 * (t * az * az + c))
+
+
+@njit
+def forward_kinematics(q, joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p,
+                       gravity, R_WT, p_WT):
+    """Tool frame pose in world: fills ``R_WT`` (3,3) and ``p_WT`` (3,) (the running pose of
+    body i lives in them along the chain)."""
     for r in range(3):
         p_WT[r] = 0.0
         for c in range(3):
             R_WT[r, c] = 1.0 if r == c else 0.0
-    for i in range(n):
-        # origin: p += R joint_p[i]; rotation: R <- R joint_R[i] Rot_i (rows in place)
+    for i in range(q.shape[0]):
         px, py, pz = joint_p[i, 0], joint_p[i, 1], joint_p[i, 2]
         ax, ay, az = axis[i, 0], axis[i, 1], axis[i, 2]
-        cq = np.cos(q[i])
-        sq = np.sin(q[i])
-        t = 1.0 - cq
-        r00 = t * ax * ax + cq
-        r01 = t * ax * ay - sq * az
-        r02 = t * ax * az + sq * ay
-        r10 = t * ax * ay + sq * az
-        r11 = t * ay * ay + cq
-        r12 = t * ay * az - sq * ax
-        r20 = t * ax * az - sq * ay
-        r21 = t * ay * az + sq * ax
-        r22 = t * az * az + cq
+        c = np.cos(q[i])
+        s = np.sin(q[i])
         for k in range(3):
             w0, w1, w2 = R_WT[k, 0], R_WT[k, 1], R_WT[k, 2]
             p_WT[k] += w0 * px + w1 * py + w2 * pz
             b0 = w0 * joint_R[i, 0, 0] + w1 * joint_R[i, 1, 0] + w2 * joint_R[i, 2, 0]
             b1 = w0 * joint_R[i, 0, 1] + w1 * joint_R[i, 1, 1] + w2 * joint_R[i, 2, 1]
             b2 = w0 * joint_R[i, 0, 2] + w1 * joint_R[i, 1, 2] + w2 * joint_R[i, 2, 2]
-            R_WT[k, 0] = b0 * r00 + b1 * r10 + b2 * r20
-            R_WT[k, 1] = b0 * r01 + b1 * r11 + b2 * r21
-            R_WT[k, 2] = b0 * r02 + b1 * r12 + b2 * r22
-    _apply_tool(tool_R, tool_p, R_WT, p_WT)
-
-
-@njit
-def _apply_tool(tool_R, tool_p, R_WT, p_WT):
-    """(R_WT, p_WT) holds the last body's pose; compose the tool frame onto it in place."""
+            R_WT[k, 0], R_WT[k, 1], R_WT[k, 2] = _rot(b0, b1, b2, ax, ay, az, c, s)
     for k in range(3):
         w0, w1, w2 = R_WT[k, 0], R_WT[k, 1], R_WT[k, 2]
         p_WT[k] += w0 * tool_p[0] + w1 * tool_p[1] + w2 * tool_p[2]
         R_WT[k, 0] = w0 * tool_R[0, 0] + w1 * tool_R[1, 0] + w2 * tool_R[2, 0]
         R_WT[k, 1] = w0 * tool_R[0, 1] + w1 * tool_R[1, 1] + w2 * tool_R[2, 1]
         R_WT[k, 2] = w0 * tool_R[0, 2] + w1 * tool_R[1, 2] + w2 * tool_R[2, 2]
-
-
-@njit
-def forward_kinematics(q, joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p,
-                       gravity, R_WT, p_WT):
-    """Tool frame pose in world: fills ``R_WT`` (3,3) and ``p_WT`` (3,)."""
-    _forward_pose(q, joint_R, joint_p, axis, tool_R, tool_p, R_WT, p_WT)
 
 
 @njit
@@ -332,8 +306,12 @@ def kinematics(q, v, joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p,
     ``J_w[:, i] = z_i``, ``J_v[:, i] = z_i x (p_WT - o_i)`` (z_i: joint i's axis in world,
     o_i: its origin), ``Jdot`` (6,n) its exact derivative along ``v``
     (``Jdot_w[:, i] = w_i x z_i``, ``Jdot_v[:, i] = Jdot_w[:, i] x (p_WT - o_i) + z_i x
-    (v_WT - v_{o_i})``, w_i the angular velocity of body i), and ``V`` (6,) ``= J v =
-    [v_WT; w_WT]``. ``Jdot v`` is the bias acceleration of DIGEST eq. 2's derivative.
+    (v_WT - v_{o_i})``, w_i the angular velocity of body i, v_{o_i} the velocity of o_i), and
+    ``V`` (6,) ``= J v = [v_WT; w_WT]`` (accumulated along the chain). ``Jdot v`` is the
+    bias acceleration in the derivative of DIGEST eq. 2's task-space map.
+
+    No scratch memory: the outward pass keeps o_i in J's top rows and v_{o_i} in Jdot's until
+    the tool point is known; the running pose of body i lives in R_WT, p_WT.
     """
     n = q.shape[0]
     for r in range(3):
@@ -355,60 +333,56 @@ def kinematics(q, v, joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p,
         ux += cx
         uy += cy
         uz += cz
+        c = np.cos(q[i])
+        s = np.sin(q[i])
         ax, ay, az = axis[i, 0], axis[i, 1], axis[i, 2]
-        cq = np.cos(q[i])
-        sq = np.sin(q[i])
-        t = 1.0 - cq
-        r00 = t * ax * ax + cq
-        r01 = t * ax * ay - sq * az
-        r02 = t * ax * az + sq * ay
-        r10 = t * ax * ay + sq * az
-        r11 = t * ay * ay + cq
-        r12 = t * ay * az - sq * ax
-        r20 = t * ax * az - sq * ay
-        r21 = t * ay * az + sq * ax
-        r22 = t * az * az + cq
         for k in range(3):
             w0, w1, w2 = R_WT[k, 0], R_WT[k, 1], R_WT[k, 2]
             b0 = w0 * joint_R[i, 0, 0] + w1 * joint_R[i, 1, 0] + w2 * joint_R[i, 2, 0]
             b1 = w0 * joint_R[i, 0, 1] + w1 * joint_R[i, 1, 1] + w2 * joint_R[i, 2, 1]
             b2 = w0 * joint_R[i, 0, 2] + w1 * joint_R[i, 1, 2] + w2 * joint_R[i, 2, 2]
-            J[3 + k, i] = b0 * ax + b1 * ay + b2 * az          # z_i (axis in world)
-            R_WT[k, 0] = b0 * r00 + b1 * r10 + b2 * r20
-            R_WT[k, 1] = b0 * r01 + b1 * r11 + b2 * r21
-            R_WT[k, 2] = b0 * r02 + b1 * r12 + b2 * r22
-        zx, zy, zz = J[3, i], J[4, i], J[5, i]
+            R_WT[k, 0], R_WT[k, 1], R_WT[k, 2] = _rot(b0, b1, b2, ax, ay, az, c, s)
+        if _is_z(ax, ay, az):   # z_i = R_W(i) axis[i]: Rot(axis, q) leaves the axis fixed
+            zx, zy, zz = R_WT[0, 2], R_WT[1, 2], R_WT[2, 2]
+        else:
+            zx = R_WT[0, 0] * ax + R_WT[0, 1] * ay + R_WT[0, 2] * az
+            zy = R_WT[1, 0] * ax + R_WT[1, 1] * ay + R_WT[1, 2] * az
+            zz = R_WT[2, 0] * ax + R_WT[2, 1] * ay + R_WT[2, 2] * az
+        J[3, i] = zx
+        J[4, i] = zy
+        J[5, i] = zz
         wx += zx * v[i]
         wy += zy * v[i]
         wz += zz * v[i]
-        ex, ey, ez = _cross(wx, wy, wz, zx, zy, zz)   # dz_i/dt
-        Jdot[3, i] = ex
-        Jdot[4, i] = ey
-        Jdot[5, i] = ez
+        Jdot[3, i], Jdot[4, i], Jdot[5, i] = _cross(wx, wy, wz, zx, zy, zz)   # dz_i/dt
         J[0, i] = p_WT[0]      # o_i, until the second pass
         J[1, i] = p_WT[1]
         J[2, i] = p_WT[2]
         Jdot[0, i] = ux        # v_{o_i}, until the second pass
         Jdot[1, i] = uy
         Jdot[2, i] = uz
-    # tool point: d = R_W(n-1) tool_p, v_T = u + w x d
+    # tool point: d = R_W(n-1) tool_p, v_T = u + w x d; then the tool frame's rotation
     tx, ty, tz = tool_p[0], tool_p[1], tool_p[2]
     dx = R_WT[0, 0] * tx + R_WT[0, 1] * ty + R_WT[0, 2] * tz
     dy = R_WT[1, 0] * tx + R_WT[1, 1] * ty + R_WT[1, 2] * tz
     dz = R_WT[2, 0] * tx + R_WT[2, 1] * ty + R_WT[2, 2] * tz
     cx, cy, cz = _cross(wx, wy, wz, dx, dy, dz)
     vtx, vty, vtz = ux + cx, uy + cy, uz + cz
-    _apply_tool(tool_R, tool_p, R_WT, p_WT)
+    p_WT[0] += dx
+    p_WT[1] += dy
+    p_WT[2] += dz
+    for k in range(3):
+        w0, w1, w2 = R_WT[k, 0], R_WT[k, 1], R_WT[k, 2]
+        R_WT[k, 0] = w0 * tool_R[0, 0] + w1 * tool_R[1, 0] + w2 * tool_R[2, 0]
+        R_WT[k, 1] = w0 * tool_R[0, 1] + w1 * tool_R[1, 1] + w2 * tool_R[2, 1]
+        R_WT[k, 2] = w0 * tool_R[0, 2] + w1 * tool_R[1, 2] + w2 * tool_R[2, 2]
     for i in range(n):
         rx, ry, rz = p_WT[0] - J[0, i], p_WT[1] - J[1, i], p_WT[2] - J[2, i]
         sx, sy, sz = vtx - Jdot[0, i], vty - Jdot[1, i], vtz - Jdot[2, i]
         zx, zy, zz = J[3, i], J[4, i], J[5, i]
-        jx, jy, jz = _cross(zx, zy, zz, rx, ry, rz)
+        J[0, i], J[1, i], J[2, i] = _cross(zx, zy, zz, rx, ry, rz)
         e1x, e1y, e1z = _cross(Jdot[3, i], Jdot[4, i], Jdot[5, i], rx, ry, rz)
         e2x, e2y, e2z = _cross(zx, zy, zz, sx, sy, sz)
-        J[0, i] = jx
-        J[1, i] = jy
-        J[2, i] = jz
         Jdot[0, i] = e1x + e2x
         Jdot[1, i] = e1y + e2y
         Jdot[2, i] = e1z + e2z
@@ -430,11 +404,11 @@ def inverse_dynamics(q, v, vd, with_gravity, joint_R, joint_p, axis, mass, com, 
     outward pass carries each body's angular velocity and acceleration and its origin's
     acceleration (gravity enters as the base accelerating at ``-gravity``), the inward pass
     the force and moment (about the joint origin) each joint transmits; ``tau_i`` is the
-    moment's component along the axis. One (n, 5, 3) work array holds, per body, its rotation
-    in the parent and its own inertial force and moment.
+    moment's component along the axis. One (n, 15) work array (``np.empty`` in the kernel)
+    holds, per body, its rotation in the parent and its own inertial force and moment.
     """
     n = q.shape[0]
-    work = np.empty((n, 5, 3))   # per body: rotation in the parent (rows 0-2), F, n_o
+    work = np.empty((n, 15))
     wx = wy = wz = 0.0     # angular velocity of the parent body, parent frame
     bx = by = bz = 0.0     # angular acceleration of the parent body
     if with_gravity:
@@ -442,31 +416,40 @@ def inverse_dynamics(q, v, vd, with_gravity, joint_R, joint_p, axis, mass, com, 
     else:
         gx = gy = gz = 0.0
     for i in range(n):
-        R = work[i]
-        _joint_rotation(joint_R, axis, i, q[i], R)
+        c = np.cos(q[i])
+        s = np.sin(q[i])
+        ax, ay, az = axis[i, 0], axis[i, 1], axis[i, 2]
+        r00, r01, r02 = _rot(joint_R[i, 0, 0], joint_R[i, 0, 1], joint_R[i, 0, 2],
+                             ax, ay, az, c, s)
+        r10, r11, r12 = _rot(joint_R[i, 1, 0], joint_R[i, 1, 1], joint_R[i, 1, 2],
+                             ax, ay, az, c, s)
+        r20, r21, r22 = _rot(joint_R[i, 2, 0], joint_R[i, 2, 1], joint_R[i, 2, 2],
+                             ax, ay, az, c, s)
+        work[i, 0], work[i, 1], work[i, 2] = r00, r01, r02
+        work[i, 3], work[i, 4], work[i, 5] = r10, r11, r12
+        work[i, 6], work[i, 7], work[i, 8] = r20, r21, r22
         px, py, pz = joint_p[i, 0], joint_p[i, 1], joint_p[i, 2]
-        # parent-frame origin acceleration of body i: a_P + b x p + w x (w x p)
+        # parent-frame acceleration of body i's origin: a_P + b x p + w x (w x p)
         t1x, t1y, t1z = _cross(wx, wy, wz, px, py, pz)
         t2x, t2y, t2z = _cross(wx, wy, wz, t1x, t1y, t1z)
         t3x, t3y, t3z = _cross(bx, by, bz, px, py, pz)
         hx, hy, hz = gx + t3x + t2x, gy + t3y + t2y, gz + t3z + t2z
-        # to body i's frame (R^T)
-        gx = R[0, 0] * hx + R[1, 0] * hy + R[2, 0] * hz
-        gy = R[0, 1] * hx + R[1, 1] * hy + R[2, 1] * hz
-        gz = R[0, 2] * hx + R[1, 2] * hy + R[2, 2] * hz
-        wpx = R[0, 0] * wx + R[1, 0] * wy + R[2, 0] * wz
-        wpy = R[0, 1] * wx + R[1, 1] * wy + R[2, 1] * wz
-        wpz = R[0, 2] * wx + R[1, 2] * wy + R[2, 2] * wz
-        bpx = R[0, 0] * bx + R[1, 0] * by + R[2, 0] * bz
-        bpy = R[0, 1] * bx + R[1, 1] * by + R[2, 1] * bz
-        bpz = R[0, 2] * bx + R[1, 2] * by + R[2, 2] * bz
-        ax, ay, az = axis[i, 0], axis[i, 1], axis[i, 2]
+        # into body i's frame (R^T)
+        gx = r00 * hx + r10 * hy + r20 * hz
+        gy = r01 * hx + r11 * hy + r21 * hz
+        gz = r02 * hx + r12 * hy + r22 * hz
+        wpx = r00 * wx + r10 * wy + r20 * wz
+        wpy = r01 * wx + r11 * wy + r21 * wz
+        wpz = r02 * wx + r12 * wy + r22 * wz
+        bpx = r00 * bx + r10 * by + r20 * bz
+        bpy = r01 * bx + r11 * by + r21 * bz
+        bpz = r02 * bx + r12 * by + r22 * bz
         qd = v[i]
         qdd = vd[i]
         wx, wy, wz = wpx + ax * qd, wpy + ay * qd, wpz + az * qd
         cx, cy, cz = _cross(wpx, wpy, wpz, ax * qd, ay * qd, az * qd)
         bx, by, bz = bpx + ax * qdd + cx, bpy + ay * qdd + cy, bpz + az * qdd + cz
-        # centre-of-mass acceleration and the body's inertial force / moment about its com
+        # centre-of-mass acceleration; the body's inertial force and moment about its origin
         sx, sy, sz = com[i, 0], com[i, 1], com[i, 2]
         t1x, t1y, t1z = _cross(wx, wy, wz, sx, sy, sz)
         t2x, t2y, t2z = _cross(wx, wy, wz, t1x, t1y, t1z)
@@ -475,43 +458,40 @@ def inverse_dynamics(q, v, vd, with_gravity, joint_R, joint_p, axis, mass, com, 
         fx = m * (gx + t3x + t2x)
         fy = m * (gy + t3y + t2y)
         fz = m * (gz + t3z + t2z)
-        Ic = inertia[i]
-        iwx = Ic[0, 0] * wx + Ic[0, 1] * wy + Ic[0, 2] * wz
-        iwy = Ic[1, 0] * wx + Ic[1, 1] * wy + Ic[1, 2] * wz
-        iwz = Ic[2, 0] * wx + Ic[2, 1] * wy + Ic[2, 2] * wz
-        ibx = Ic[0, 0] * bx + Ic[0, 1] * by + Ic[0, 2] * bz
-        iby = Ic[1, 0] * bx + Ic[1, 1] * by + Ic[1, 2] * bz
-        ibz = Ic[2, 0] * bx + Ic[2, 1] * by + Ic[2, 2] * bz
+        iwx = inertia[i, 0, 0] * wx + inertia[i, 0, 1] * wy + inertia[i, 0, 2] * wz
+        iwy = inertia[i, 1, 0] * wx + inertia[i, 1, 1] * wy + inertia[i, 1, 2] * wz
+        iwz = inertia[i, 2, 0] * wx + inertia[i, 2, 1] * wy + inertia[i, 2, 2] * wz
+        ibx = inertia[i, 0, 0] * bx + inertia[i, 0, 1] * by + inertia[i, 0, 2] * bz
+        iby = inertia[i, 1, 0] * bx + inertia[i, 1, 1] * by + inertia[i, 1, 2] * bz
+        ibz = inertia[i, 2, 0] * bx + inertia[i, 2, 1] * by + inertia[i, 2, 2] * bz
         gwx, gwy, gwz = _cross(wx, wy, wz, iwx, iwy, iwz)
         mcx, mcy, mcz = _cross(sx, sy, sz, fx, fy, fz)
-        work[i, 3, 0] = fx
-        work[i, 3, 1] = fy
-        work[i, 3, 2] = fz
-        work[i, 4, 0] = ibx + gwx + mcx     # moment about body i's origin
-        work[i, 4, 1] = iby + gwy + mcy
-        work[i, 4, 2] = ibz + gwz + mcz
-    fx = fy = fz = 0.0   # force / moment body i+1 receives through joint i+1, frame i+1
+        work[i, 9] = fx
+        work[i, 10] = fy
+        work[i, 11] = fz
+        work[i, 12] = ibx + gwx + mcx
+        work[i, 13] = iby + gwy + mcy
+        work[i, 14] = ibz + gwz + mcz
+    fx = fy = fz = 0.0   # force / moment that joint i+1 transmits to body i+1, frame i+1
     nx = ny = nz = 0.0
     for i in range(n - 1, -1, -1):
-        F = work[i]
         if i < n - 1:
-            # to body i's frame: R_{i,i+1} (work[i+1]), moment shifted by p_{i+1}
-            R = work[i + 1]
-            rf0 = R[0, 0] * fx + R[0, 1] * fy + R[0, 2] * fz
-            rf1 = R[1, 0] * fx + R[1, 1] * fy + R[1, 2] * fz
-            rf2 = R[2, 0] * fx + R[2, 1] * fy + R[2, 2] * fz
-            rn0 = R[0, 0] * nx + R[0, 1] * ny + R[0, 2] * nz
-            rn1 = R[1, 0] * nx + R[1, 1] * ny + R[1, 2] * nz
-            rn2 = R[2, 0] * nx + R[2, 1] * ny + R[2, 2] * nz
-            mx, my, mz = _cross(joint_p[i + 1, 0], joint_p[i + 1, 1], joint_p[i + 1, 2],
-                                rf0, rf1, rf2)
-            fx, fy, fz = F[3, 0] + rf0, F[3, 1] + rf1, F[3, 2] + rf2
-            nx = F[4, 0] + rn0 + mx
-            ny = F[4, 1] + rn1 + my
-            nz = F[4, 2] + rn2 + mz
+            # into body i's frame with R_{i,i+1} (work[i+1]); the moment shifted by p_{i+1}
+            j = i + 1
+            rf0 = work[j, 0] * fx + work[j, 1] * fy + work[j, 2] * fz
+            rf1 = work[j, 3] * fx + work[j, 4] * fy + work[j, 5] * fz
+            rf2 = work[j, 6] * fx + work[j, 7] * fy + work[j, 8] * fz
+            rn0 = work[j, 0] * nx + work[j, 1] * ny + work[j, 2] * nz
+            rn1 = work[j, 3] * nx + work[j, 4] * ny + work[j, 5] * nz
+            rn2 = work[j, 6] * nx + work[j, 7] * ny + work[j, 8] * nz
+            mx, my, mz = _cross(joint_p[j, 0], joint_p[j, 1], joint_p[j, 2], rf0, rf1, rf2)
+            fx, fy, fz = work[i, 9] + rf0, work[i, 10] + rf1, work[i, 11] + rf2
+            nx = work[i, 12] + rn0 + mx
+            ny = work[i, 13] + rn1 + my
+            nz = work[i, 14] + rn2 + mz
         else:
-            fx, fy, fz = F[3, 0], F[3, 1], F[3, 2]
-            nx, ny, nz = F[4, 0], F[4, 1], F[4, 2]
+            fx, fy, fz = work[i, 9], work[i, 10], work[i, 11]
+            nx, ny, nz = work[i, 12], work[i, 13], work[i, 14]
         tau[i] = axis[i, 0] * nx + axis[i, 1] * ny + axis[i, 2] * nz
 
 
@@ -523,40 +503,48 @@ def mass_matrix(q, joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p, g
     ``h = m c`` and rotational inertia ``I_o`` about body i's origin (no division, so
     massless tails are fine). Column i is the momentum of that composite for a unit rate of
     joint i (``f = a_i x h``, ``n = I_o a_i`` about the joint origin), carried inward joint by
-    joint; ``M[j, i]`` is the moment's component along joint j's axis.
+    joint; ``M[j, i]`` is the moment's component along joint j's axis. One (n, 9) work array
+    (``np.empty`` in the kernel) holds the rotations.
     """
     n = q.shape[0]
-    Rs = np.empty((n, 3, 3))
+    Rs = np.empty((n, 9))
     for i in range(n):
-        _joint_rotation(joint_R, axis, i, q[i], Rs[i])
+        c = np.cos(q[i])
+        s = np.sin(q[i])
+        ax, ay, az = axis[i, 0], axis[i, 1], axis[i, 2]
+        for k in range(3):
+            Rs[i, 3 * k], Rs[i, 3 * k + 1], Rs[i, 3 * k + 2] = _rot(
+                joint_R[i, k, 0], joint_R[i, k, 1], joint_R[i, k, 2], ax, ay, az, c, s)
     m = 0.0
     hx = hy = hz = 0.0
     I00 = I01 = I02 = I11 = I12 = I22 = 0.0
     for i in range(n - 1, -1, -1):
         if i < n - 1:
-            # composite i+1 into body i's frame: h' = R h + m p;
-            # I' = R I R^T + m (|p|^2 1 - p p^T) + 2 (Rh . p) 1 - (Rh p^T + p Rh^T)
-            R = Rs[i + 1]
-            px, py, pz = joint_p[i + 1, 0], joint_p[i + 1, 1], joint_p[i + 1, 2]
-            rhx = R[0, 0] * hx + R[0, 1] * hy + R[0, 2] * hz
-            rhy = R[1, 0] * hx + R[1, 1] * hy + R[1, 2] * hz
-            rhz = R[2, 0] * hx + R[2, 1] * hy + R[2, 2] * hz
-            # A = R I (rows), then (A R^T)
-            a00 = R[0, 0] * I00 + R[0, 1] * I01 + R[0, 2] * I02
-            a01 = R[0, 0] * I01 + R[0, 1] * I11 + R[0, 2] * I12
-            a02 = R[0, 0] * I02 + R[0, 1] * I12 + R[0, 2] * I22
-            a10 = R[1, 0] * I00 + R[1, 1] * I01 + R[1, 2] * I02
-            a11 = R[1, 0] * I01 + R[1, 1] * I11 + R[1, 2] * I12
-            a12 = R[1, 0] * I02 + R[1, 1] * I12 + R[1, 2] * I22
-            a20 = R[2, 0] * I00 + R[2, 1] * I01 + R[2, 2] * I02
-            a21 = R[2, 0] * I01 + R[2, 1] * I11 + R[2, 2] * I12
-            a22 = R[2, 0] * I02 + R[2, 1] * I12 + R[2, 2] * I22
-            J00 = a00 * R[0, 0] + a01 * R[0, 1] + a02 * R[0, 2]
-            J01 = a00 * R[1, 0] + a01 * R[1, 1] + a02 * R[1, 2]
-            J02 = a00 * R[2, 0] + a01 * R[2, 1] + a02 * R[2, 2]
-            J11 = a10 * R[1, 0] + a11 * R[1, 1] + a12 * R[1, 2]
-            J12 = a10 * R[2, 0] + a11 * R[2, 1] + a12 * R[2, 2]
-            J22 = a20 * R[2, 0] + a21 * R[2, 1] + a22 * R[2, 2]
+            # composite i+1 into body i's frame (R = R_{i,i+1}, p = joint_p[i+1]):
+            # h' = R h + m p; I' = R I R^T + m (|p|^2 1 - p p^T) + 2 (Rh . p) 1 - (Rh p^T + p Rh^T)
+            j = i + 1
+            R00, R01, R02 = Rs[j, 0], Rs[j, 1], Rs[j, 2]
+            R10, R11, R12 = Rs[j, 3], Rs[j, 4], Rs[j, 5]
+            R20, R21, R22 = Rs[j, 6], Rs[j, 7], Rs[j, 8]
+            px, py, pz = joint_p[j, 0], joint_p[j, 1], joint_p[j, 2]
+            rhx = R00 * hx + R01 * hy + R02 * hz
+            rhy = R10 * hx + R11 * hy + R12 * hz
+            rhz = R20 * hx + R21 * hy + R22 * hz
+            a00 = R00 * I00 + R01 * I01 + R02 * I02      # A = R I
+            a01 = R00 * I01 + R01 * I11 + R02 * I12
+            a02 = R00 * I02 + R01 * I12 + R02 * I22
+            a10 = R10 * I00 + R11 * I01 + R12 * I02
+            a11 = R10 * I01 + R11 * I11 + R12 * I12
+            a12 = R10 * I02 + R11 * I12 + R12 * I22
+            a20 = R20 * I00 + R21 * I01 + R22 * I02
+            a21 = R20 * I01 + R21 * I11 + R22 * I12
+            a22 = R20 * I02 + R21 * I12 + R22 * I22
+            J00 = a00 * R00 + a01 * R01 + a02 * R02      # A R^T (upper triangle)
+            J01 = a00 * R10 + a01 * R11 + a02 * R12
+            J02 = a00 * R20 + a01 * R21 + a02 * R22
+            J11 = a10 * R10 + a11 * R11 + a12 * R12
+            J12 = a10 * R20 + a11 * R21 + a12 * R22
+            J22 = a20 * R20 + a21 * R21 + a22 * R22
             pp = px * px + py * py + pz * pz
             hp = 2.0 * (rhx * px + rhy * py + rhz * pz)
             I00 = J00 + m * (pp - px * px) + hp - 2.0 * rhx * px
@@ -570,18 +558,17 @@ def mass_matrix(q, joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p, g
         mi = mass[i]
         cx, cy, cz = com[i, 0], com[i, 1], com[i, 2]
         cc = cx * cx + cy * cy + cz * cz
-        Ib = inertia[i]
-        I00 += Ib[0, 0] + mi * (cc - cx * cx)
-        I11 += Ib[1, 1] + mi * (cc - cy * cy)
-        I22 += Ib[2, 2] + mi * (cc - cz * cz)
-        I01 += Ib[0, 1] - mi * cx * cy
-        I02 += Ib[0, 2] - mi * cx * cz
-        I12 += Ib[1, 2] - mi * cy * cz
+        I00 += inertia[i, 0, 0] + mi * (cc - cx * cx)
+        I11 += inertia[i, 1, 1] + mi * (cc - cy * cy)
+        I22 += inertia[i, 2, 2] + mi * (cc - cz * cz)
+        I01 += inertia[i, 0, 1] - mi * cx * cy
+        I02 += inertia[i, 0, 2] - mi * cx * cz
+        I12 += inertia[i, 1, 2] - mi * cy * cz
         m += mi
         hx += mi * cx
         hy += mi * cy
         hz += mi * cz
-        # column i
+        # column i: the composite's momentum for a unit rate of joint i, carried inward
         ax, ay, az = axis[i, 0], axis[i, 1], axis[i, 2]
         fx, fy, fz = _cross(ax, ay, az, hx, hy, hz)
         nx = I00 * ax + I01 * ay + I02 * az
@@ -589,15 +576,14 @@ def mass_matrix(q, joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p, g
         nz = I02 * ax + I12 * ay + I22 * az
         M[i, i] = ax * nx + ay * ny + az * nz
         for j in range(i - 1, -1, -1):
-            R = Rs[j + 1]
-            f0 = R[0, 0] * fx + R[0, 1] * fy + R[0, 2] * fz
-            f1 = R[1, 0] * fx + R[1, 1] * fy + R[1, 2] * fz
-            f2 = R[2, 0] * fx + R[2, 1] * fy + R[2, 2] * fz
-            n0 = R[0, 0] * nx + R[0, 1] * ny + R[0, 2] * nz
-            n1 = R[1, 0] * nx + R[1, 1] * ny + R[1, 2] * nz
-            n2 = R[2, 0] * nx + R[2, 1] * ny + R[2, 2] * nz
-            mx, my, mz = _cross(joint_p[j + 1, 0], joint_p[j + 1, 1], joint_p[j + 1, 2],
-                                f0, f1, f2)
+            k = j + 1
+            f0 = Rs[k, 0] * fx + Rs[k, 1] * fy + Rs[k, 2] * fz
+            f1 = Rs[k, 3] * fx + Rs[k, 4] * fy + Rs[k, 5] * fz
+            f2 = Rs[k, 6] * fx + Rs[k, 7] * fy + Rs[k, 8] * fz
+            n0 = Rs[k, 0] * nx + Rs[k, 1] * ny + Rs[k, 2] * nz
+            n1 = Rs[k, 3] * nx + Rs[k, 4] * ny + Rs[k, 5] * nz
+            n2 = Rs[k, 6] * nx + Rs[k, 7] * ny + Rs[k, 8] * nz
+            mx, my, mz = _cross(joint_p[k, 0], joint_p[k, 1], joint_p[k, 2], f0, f1, f2)
             fx, fy, fz = f0, f1, f2
             nx, ny, nz = n0 + mx, n1 + my, n2 + mz
             value = axis[j, 0] * nx + axis[j, 1] * ny + axis[j, 2] * nz
