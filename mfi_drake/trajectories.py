@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
 
+from mfi_drake._jit import njit
 from mfi_drake.errors import (
     ConfigError,
     check_finite,
@@ -213,6 +214,24 @@ def _phase_index(t_start: np.ndarray, times: np.ndarray) -> np.ndarray:
     return np.maximum(k, 0, out=k)
 
 
+@njit
+def _sample_nb(t, t_motion, motion, force, out):
+    """:meth:`DesiredTrajectory.motion` and :meth:`~DesiredTrajectory.force` at ``t`` into
+    ``out`` (4, 3); ``motion`` (P, 3, 3) holds ``[x, v, a]`` of each phase starting at
+    ``t_motion``, ``force`` (3, 3, Q) per axis ``[t_start, F_start, slope]`` (inf-padded)."""
+    k = max(np.searchsorted(t_motion, t, side="right") - 1, 0)
+    tau = max(t - t_motion[k], 0.0)
+    for i in range(3):
+        x, v, a = motion[k, 0, i], motion[k, 1, i], motion[k, 2, i]
+        out[0, i] = x + v * tau + 0.5 * a * tau * tau
+        out[1, i] = v + a * tau
+        out[2, i] = a
+    for i in range(3):
+        j = np.searchsorted(force[i, 0], t, side="right") - 1  # phase 0 starts at -inf
+        slope = force[i, 2, j]
+        out[3, i] = force[i, 1, j] + (slope * (t - force[i, 0, j]) if slope != 0.0 else 0.0)
+
+
 class DesiredTrajectory:
     """The desired motion ``x_d(t)`` and force ``F_d(t)``, both 3-D in the world frame.
 
@@ -231,8 +250,15 @@ class DesiredTrajectory:
         self._t_list = self._t.tolist()  # for scalar look-ups with bisect
         self._merged_force = merge_force_tables(self._force_tables)
         self._force_lists = [tuple(a.tolist() for a in table) for table in self._force_tables]
-        self._phase_lists = [(x, v, a, not any(v) and not any(a)) for x, v, a in zip(
-            self._x.tolist(), self._v.tolist(), self._a.tolist(), strict=True)]
+        # The tables of the compiled sample_into: motion phases (P, 3, 3) = [x, v, a] per
+        # phase; force (3 axes, 3, Q) = [t_start, F_start, slope], padded with t_start = inf.
+        self._motion_table = np.ascontiguousarray(np.stack([self._x, self._v, self._a], axis=1))
+        size = max(len(table[0]) for table in self._force_tables)
+        self._force_table = np.zeros((3, 3, size))
+        self._force_table[:, 0, :] = math.inf
+        for i, table in enumerate(self._force_tables):
+            for row in range(3):
+                self._force_table[i, row, :len(table[row])] = table[row]
         force_end = max([0.0] + [s.time + s.ramp for axis in _AXES for s in getattr(force, axis)])
         self._duration = max(float(self._t[-1]), force_end)
 
@@ -259,24 +285,10 @@ class DesiredTrajectory:
         return out
 
     def sample_into(self, t: float, out: np.ndarray) -> None:
-        """Writes ``x_d, x_d', x_d'', F_d`` at time ``t`` into the rows of ``out`` (4, 3): the
-        numbers of :meth:`motion` and :meth:`force` (same operations, in plain floats), for
-        the source system's one evaluation per context time."""
-        t_list = self._t_list
-        k = max(bisect.bisect_right(t_list, t) - 1, 0)
-        x, v, a, at_rest = self._phase_lists[k]
-        if at_rest:
-            out[0] = x
-            out[1] = v
-        else:
-            tau = max(t - t_list[k], 0.0)
-            out[0] = [x[i] + v[i] * tau + 0.5 * a[i] * tau * tau for i in range(3)]
-            out[1] = [v[i] + a[i] * tau for i in range(3)]
-        out[2] = a
-        force = out[3]
-        for i, (t_start, f_start, slope) in enumerate(self._force_lists):
-            k = bisect.bisect_right(t_start, t) - 1  # phase 0 starts at -inf: k >= 0
-            force[i] = f_start[k] + (slope[k] * (t - t_start[k]) if slope[k] != 0.0 else 0.0)
+        """Writes ``x_d, x_d', x_d'', F_d`` at time ``t`` into the rows of ``out`` (4, 3,
+        float64): the numbers of :meth:`motion` and :meth:`force` (same operations, one
+        compiled call), for the source system's one evaluation per context time."""
+        _sample_nb(t, self._t, self._motion_table, self._force_table, out)
 
     def motion_samples(self, times) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(x_d, x_d', x_d'')`` at each time: three (N, 3) arrays."""
