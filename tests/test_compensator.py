@@ -7,6 +7,7 @@ from mfi_drake.compensator import (
     CompensatorConfig,
     DynamicCompensator,
     compensator_gains,
+    compensator_rate,
     zoh_coefficients,
 )
 from mfi_drake.errors import ConfigError
@@ -162,3 +163,28 @@ def test_bad_config(field, value, match):
     with pytest.raises(ConfigError, match=match) as info:
         DynamicCompensator(config)
     assert info.value.field == f"compensator.{field}"
+
+
+def test_compiled_rate_and_update_equal_the_pure_functions():
+    """Tier 2: the z_dot output and the update (compiled) against compensator_gains (23),
+    compensator_rate (19) and the ZOH step z + b z', on random inputs and target models."""
+    config = CompensatorConfig(A=[-0.1, -0.2, 0.0, -0.05, -0.1, -0.3],
+                               F1=[0.1, 0.2, 0.1, 0.3, 0.1, 0.1], F2=[10, 5, 10, 8, 10, -4])
+    compensator = DynamicCompensator(config)
+    context = compensator.CreateDefaultContext()
+    rng = np.random.default_rng(11)
+    _, b = zoh_coefficients(config.A, config.period)
+    for _ in range(5):
+        z, e, e_dot, e_f = rng.normal(size=(4, 6))
+        Md, Dd, Kd = rng.uniform(0.01, 2.0, size=(3, 6))
+        Kf = rng.normal(size=6)
+        context.SetDiscreteState(0, z)
+        _fix(compensator, context, e_pr=e, e_pr_dot=e_dot, e_fr=e_f, Md=Md, Dd=Dd, Kd=Kd,
+             Kf=Kf)
+        gains = compensator_gains(Md, Dd, Kd, Kf, config.A, config.F1, config.F2)
+        expected = compensator_rate(z, e, e_dot, e_f, *gains, np.asarray(config.A))
+        z_dot = compensator.GetOutputPort("z_dot").Eval(context)
+        np.testing.assert_allclose(z_dot, expected, rtol=1e-14, atol=1e-14)
+        updated = compensator.EvalUniquePeriodicDiscreteUpdate(context).get_vector(0)
+        np.testing.assert_allclose(updated.get_value(), z + b * expected, rtol=1e-14,
+                                   atol=1e-14)

@@ -402,3 +402,120 @@ def test_joint_speed_guard_acts_only_on_the_excess():
     v = np.array([1.5, -2.0, 0.0, 1.0, -1.0, 0.2, 3.0])
     np.testing.assert_allclose(joint_speed_guard(v, limit, damping),
                                [-5.0, 10.0, 0.0, 0.0, 0.0, 0.0, -20.0])
+
+
+# -- tier 2: the compiled path equals the plant-based reference -------------------------------
+def _plant_path_model(inertials="G"):
+    """The arm with a zero spring between two links: not gravity-only, so the controller
+    takes the plant path (the reference), on the same dynamics (the spring does nothing and
+    the law's model applies no force element but gravity either way)."""
+    from pydrake.multibody.tree import LinearSpringDamper
+
+    plant = MultibodyPlant(time_step=0.0)
+    panda.AddPanda(plant, inertials)
+    plant.AddForceElement(LinearSpringDamper(
+        plant.GetBodyByName("panda_link2"), np.zeros(3), plant.GetBodyByName("panda_link5"),
+        np.zeros(3), 0.3, 0.0, 0.0))
+    plant.Finalize()
+    return plant
+
+
+def _exact_jdot(plant, x):
+    from mfi_drake.chain_dynamics import SerialChain, kinematics
+
+    chain = SerialChain.from_plant(plant)
+    R, p, J, Jdot, V = np.zeros((3, 3)), np.zeros(3), np.zeros((6, 7)), np.zeros((6, 7)), \
+        np.zeros(6)
+    kinematics(np.ascontiguousarray(x[:7]), np.ascontiguousarray(x[7:]), *chain.arrays, R, p, J,
+               Jdot, V)
+    return Jdot
+
+
+CASES = {  # name: (config overrides, q, v)
+    "default": ({}, Q_TEST, V_TEST),
+    "exact model, friction": ({"controller_model": "G", "friction_compensation": True},
+                              Q_TEST, V_TEST),
+    "J' q' (no correction)": ({"jdot_correction": False}, Q_TEST, V_TEST),
+    "speed guard active": ({"joint_speed_limit": 0.05}, Q_TEST, 3.0 * V_TEST),
+    "pure sign law": ({"boundary_layer": 0.0}, Q_TEST, V_TEST),
+    "near-singular (damped J+)": ({}, np.array([0.226, -0.202, 2.498, -0.07, 1.344, 2.299,
+                                                -2.733]), V_TEST),  # sigma_min 0.029
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_compiled_torque_law_equals_the_plant_reference(case):
+    """The kernels (chain kinematics, exact J', RNEA, own 6x6 Cholesky) against the plant path
+    with the same exact J' (the reference's default forward difference of J differs by
+    ~1e-6 relative in J' q'_eq): arithmetic only, to 1e-10 of the torque's scale."""
+    overrides, q, v = CASES[case]
+    c = RobustModelReachingController(ModelReachingConfig(**overrides))
+    assert c.uses_compiled_kernels
+    context = c.CreateDefaultContext()
+    scratch = c.plant.CreateDefaultContext()
+    c.plant.SetPositions(scratch, q)
+    p_WT = c.plant.GetFrameByName(panda.TOOL_TIP_FRAME).CalcPoseInWorld(scratch).translation()
+    inputs = _inputs(p_WT)
+    inputs["state"] = np.concatenate([q, v])
+    _fix_all(c, context, inputs)
+    x = inputs["state"]
+    tau = c.compute_torque(context)
+    reference = c.compute_torque_reference(context, jdot=_exact_jdot(c.plant, x))
+    scale = max(1.0, float(np.abs(reference).max()))
+    np.testing.assert_allclose(tau, reference, rtol=0.0, atol=1e-10 * scale)
+    if case == "near-singular (damped J+)":
+        J = _jacobian(c.plant, scratch, c.plant.GetFrameByName(panda.TOOL_TIP_FRAME))
+        assert damped_pseudo_inverse(J, 0.05, 0.05)[1] > 0.0  # the damped branch ran
+    if case == "speed guard active":
+        assert np.any(np.abs(v) > 0.05 * panda.V_MAX)
+    # The forward-difference reference differs by the J' approximation only.
+    fd = c.compute_torque_reference(context)
+    np.testing.assert_allclose(tau, fd, rtol=0.0, atol=1e-5 * scale)
+
+
+@pytest.mark.parametrize("jdot_correction", [False, True])
+def test_plant_path_model_gives_the_same_outputs_and_update(jdot_correction):
+    """A model with a force element besides gravity takes the plant path; its outputs and
+    update equal the compiled path's on the same arm (J' by forward difference on the plant
+    path: 1e-10 without the correction, 1e-5 N m with it)."""
+    config = ModelReachingConfig(controller_model="G", jdot_correction=jdot_correction)
+    fast = RobustModelReachingController(config)
+    slow = RobustModelReachingController(config, plant=_plant_path_model("G"))
+    assert fast.uses_compiled_kernels and not slow.uses_compiled_kernels
+    scratch = fast.plant.CreateDefaultContext()
+    fast.plant.SetPositions(scratch, Q_TEST)
+    inputs = _inputs(
+        fast.plant.GetFrameByName(panda.TOOL_TIP_FRAME).CalcPoseInWorld(scratch).translation())
+    values = {}
+    for c in (fast, slow):
+        context = c.CreateDefaultContext()
+        _fix_all(c, context, inputs)
+        context.SetDiscreteState(0, np.linspace(-2.0, 2.0, 7))
+        values[c] = {name: c.GetOutputPort(name).Eval(context).copy()
+                     for name in ("e_pr", "e_pr_dot", "e_fr", "s", "errors")}
+        values[c]["tau"] = c.EvalUniquePeriodicDiscreteUpdate(context).get_vector(0) \
+            .get_value().copy()
+    for name in ("e_pr", "e_pr_dot", "e_fr", "s", "errors"):
+        np.testing.assert_allclose(values[fast][name], values[slow][name], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(values[fast]["tau"], values[slow]["tau"], rtol=0,
+                               atol=1e-5 if jdot_correction else 1e-10)
+
+
+def test_orientation_error_near_pi_uses_the_robust_conversion():
+    """Within 1e-3 rad of a half turn the kernel hands the axis to rotation_error (Drake's
+    conversion): e_pr equals the reference there, with |e_pr[3:]| ~ pi."""
+    plant = panda.MakeControllerPlant("RL")
+    scratch = plant.CreateDefaultContext()
+    plant.SetPositions(scratch, Q_TEST)
+    X_WT = plant.GetFrameByName(panda.TOOL_TIP_FRAME).CalcPoseInWorld(scratch)
+    R = X_WT.rotation().matrix()
+    flip = RotationMatrix.MakeXRotation(np.pi - 2e-4).matrix()
+    R_d = flip.T @ R  # R R_d^T = R R^T flip = flip: a rotation of pi - 2e-4 about x
+    c = RobustModelReachingController(rpy_d=RollPitchYaw(RotationMatrix(R_d)).vector())
+    context = c.CreateDefaultContext()
+    inputs = _inputs(X_WT.translation())
+    _fix_all(c, context, inputs)
+    e_pr = c.GetOutputPort("e_pr").Eval(context)
+    R_d_state = context.get_discrete_state(2).get_value().reshape(3, 3)
+    np.testing.assert_allclose(e_pr[3:], rotation_error(R, R_d_state), atol=1e-12)
+    assert abs(np.linalg.norm(e_pr[3:]) - (np.pi - 2e-4)) < 1e-9
