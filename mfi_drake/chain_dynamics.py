@@ -79,7 +79,7 @@ __all__ = [
 
 
 def _matrix(rotation) -> np.ndarray:
-    return np.ascontiguousarray(rotation.matrix(), dtype=float)
+    return np.array(rotation.matrix(), dtype=float, order="C")
 
 
 @dataclass(frozen=True, eq=False)
@@ -212,7 +212,7 @@ class SerialChain:
         return cls(
             n=n, joint_R=joint_R, joint_p=joint_p, axis=axis, mass=mass, com=com,
             inertia=inertia, tool_R=_matrix(X_MT.rotation()),
-            tool_p=np.ascontiguousarray(X_MT.translation(), dtype=float),
+            tool_p=np.array(X_MT.translation(), dtype=float),
             gravity=np.array(plant.gravity_field().gravity_vector(), dtype=float),
             position_start=int(position_start), velocity_start=int(velocity_start),
             joint_names=tuple(j.name() for j in chain))

@@ -178,7 +178,8 @@ def test_panda_chain_structure():
     for array, shape in zip(chain.arrays, [(7, 3, 3), (7, 3), (7, 3), (7,), (7, 3),
                                            (7, 3, 3), (3, 3), (3,), (3,)], strict=True):
         assert array.shape == shape and array.dtype == np.float64
-        assert array.flags.c_contiguous
+        # one compiled specialization: numba types read-only arrays apart from writable ones
+        assert array.flags.c_contiguous and array.flags.writeable
     np.testing.assert_allclose(np.linalg.norm(chain.axis, axis=1), 1.0)
     np.testing.assert_allclose(chain.gravity, [0.0, 0.0, -9.81])
     np.testing.assert_allclose(chain.inertia, np.swapaxes(chain.inertia, 1, 2))
