@@ -14,7 +14,7 @@ tool-gravity compensation a real sensor needs; like a real sensor it does not re
 tool's inertial forces (57 g at up to 2 m/s^2: under 0.12 N). On top come a constant bias,
 seeded noise (uniform within +-``noise_force`` by default: the paper's +-0.2 N) and an
 optional first-order low-pass filter, sampled at ``period``. Sensor faults, all set by config
-and all seeded (a second ``RandomSource``, ``fault_samples``, uniform on [0, 1)): dropped
+and all seeded (a second ``RandomSource``, uniform on [0, 1)): dropped
 samples (the whole wrench reads NaN, at ``dropout_rate`` per sample), spikes (a one-sample
 force of ``spike_force`` N in a random direction, at ``spike_rate`` per sample) and a tare at
 start (the mean of the samples of the first ``tare_duration`` seconds is subtracted from every

@@ -13,9 +13,14 @@ Exported ports (``MakeStation(config)``):
   ``query_object`` (abstract, for analysis and visualisation).
 
 Sensor faults (dropouts, spikes) draw from a second seeded ``RandomSource``
-(``ft_sensor_faults``); a surface with a prescribed motion (``surface.motion_times``) is a
-PD-driven slide fed by a ``SurfaceMotionSource`` (``surface_motion``), and then the plant has
-one more degree of freedom than the arm: address the arm by its model instance ``panda``.
+(``ft_sensor_faults``; a C++ ``Multiplexer``, ``ft_sensor_samples``, joins it to the noise
+source ``ft_sensor_noise`` for the sensor's one samples input). The tool kinematics are one
+Python output split by a C++ ``Demultiplexer`` (``tool_kinematics_split``) into the three
+tool outputs and the tool rotation the sensor's gravity compensation reads.
+
+A surface with a prescribed motion (``surface.motion_times``) is a PD-driven slide fed by a
+``SurfaceMotionSource`` (``surface_motion``), and then the plant has one more degree of
+freedom than the arm: address the arm by its model instance ``panda``.
 """
 
 
