@@ -34,12 +34,15 @@ Choices the paper leaves open (physically consistent readings):
   ``M^ q''_eq + C^ q'_eq = ID(q, (q'+q'_eq)/2, q''_eq) - c((q'-q'_eq)/2)`` with ``ID`` Drake's
   inverse dynamics without force elements: two O(n) evaluations, no mass matrix.
 * ``J' q'_eq``: ``J'`` is the time derivative along the actual motion, ``J'(q, q')``, applied to
-  ``q'_eq`` (the exact inverse of ``x'_eq = J q'_eq`` differentiated in time). Drake gives only
-  ``J' q'`` (``CalcBiasSpatialAcceleration``), so with ``jdot_correction`` (default) ``J'(q, q')``
-  comes from a forward difference of ``J`` along ``q'`` (step ``1e-6 / max(|q'|, 1)`` s, relative
-  error ~1e-6, one extra Jacobian); without it ``J' q'_eq ~ J' q'`` from Drake's bias
-  acceleration, an error ``J' (q' - q'_eq)`` that vanishes only on ``s = 0`` with no null-space
-  motion.
+  ``q'_eq`` (the exact inverse of ``x'_eq = J q'_eq`` differentiated in time). With
+  ``jdot_correction`` (default) the compiled path takes ``J'(q, q')`` exactly, analytically,
+  from :func:`chain_dynamics.kinematics`. Drake gives only ``J' q'``
+  (``CalcBiasSpatialAcceleration``), so the plant path (reference and fallback) takes it from
+  a forward difference of ``J`` along ``q'`` (step ``1e-6 / max(|q'|, 1)`` s, relative error
+  ~1e-6 of that term, one extra Jacobian): the same quantity, which the compiled path computes
+  exactly (its torques differ from the difference's by ~1e-8 N m). Without the correction
+  ``J' q'_eq ~ J' q'`` (Drake's bias acceleration, or ``J' q'`` exactly), an error
+  ``J' (q' - q'_eq)`` that vanishes only on ``s = 0`` with no null-space motion.
 * ``J+`` is the damped pseudo-inverse ``J^T (J J^T + lambda^2 I)^-1`` with
   ``lambda^2 = (1 - (sigma_min/sigma_threshold)^2) lambda_max^2`` below the threshold, else 0.
 * Robust term: ``s/|s|`` is replaced by ``s / max(|s|, phi)`` (boundary layer ``phi``; ``phi = 0``
@@ -54,6 +57,21 @@ Choices the paper leaves open (physically consistent readings):
   the previous sample, a one-sample delay as on the real robot. An initialization event sets it
   to the model's gravity torque ``G^(q_0)`` (the robot starts holding itself) and, with
   ``orientation_reference = "initial"``, latches ``R_d`` from the initial pose.
+
+Implementation (issue 9: the step must cost tens of microseconds). When the model is a serial
+chain of 7 revolute joints whose only force element is gravity (any Panda model here), the
+1 kHz path is compiled (numba, :mod:`mfi_drake.chain_dynamics` for the kinematics and the
+RNEA): ``_motion_errors`` (pose, J, J', e_pr, e_pr') and ``_torque_law`` (everything from
+(20) to the limits, with its own 6x6 Cholesky for ``J+``). The plain implementation stays as
+the reference: the pure functions above and :meth:`compute_torque_reference` (Drake's
+kinematics and inverse dynamics), which is also the path for any other 7-DOF model; tests
+check the two agree to 1e-10 of the torque. The kernels hand two rare cases back to the
+reference functions: an orientation error within 1e-3 rad of pi and a damped pseudo-inverse
+(both exact). Per context, one ``motion`` cache entry (kinematics and e_pr, e_pr' at the state
+and references) serves the outputs e_pr, e_pr_dot, s, errors and the update; the
+kinematics are kept when the state has not changed (the loggers' evaluation at the end of a
+step sees the state of that step's update). The ``errors`` output ``[e_pr; e_pr'; e_fr]``
+feeds the compensator through a C++ demultiplexer (:func:`unified.ConnectCompensatorLoop`).
 """
 
 import math
@@ -146,7 +164,8 @@ class ModelReachingConfig:
     friction (station ``joint_friction``): against a frictionless plant the model's slope at
     q' = 0 (up to ~1.5 N m s/rad on joint 7) acts as negative damping."""
     jdot_correction: bool = True
-    """Use J'(q,q') q'_eq (forward difference correction) instead of J' q' in q''_eq."""
+    """Use J'(q,q') q'_eq instead of J' q' in q''_eq (exact on the compiled path, a forward
+    difference of J on the plant path: module docstring)."""
     orientation_reference: str = "tool_down"
     """"tool_down": R_d = RollPitchYaw(pi, 0, tool_down_yaw); "initial": the initial pose."""
     tool_down_yaw: float = -np.pi / 4
@@ -633,8 +652,6 @@ class _Scratch:
         self.position = None
         self.rotation = None
         self.J = None
-        self.rotation_error_key = None  # (state bytes, R_d bytes) of rotation_error
-        self.rotation_error = None
 
 
 class RobustModelReachingController(LeafSystem):
@@ -659,15 +676,18 @@ class RobustModelReachingController(LeafSystem):
         - e_pr_dot
         - e_fr
         - s
+        - errors
 
     Inputs: ``state`` (14, q and v of the robot), ``x_r, xd_r, xdd_r`` (3 each, translational
     reference of the replanner, m, m/s, m/s^2), ``F_r`` (3, N), ``F_ext`` (3, N, force on the tool
     at T, W), ``M_ext`` (3, N m, torque on the tool about T, W), ``z`` and ``z_dot`` (6 each, the
     DynamicCompensator's). Outputs: ``tau`` (7, N m, discrete state: the torque computed at the
-    last 1 ms update), ``e_pr`` (6), ``e_pr_dot`` (6), ``e_fr`` (6), ``s`` (6, eq. 20).
-    ``e_pr, e_pr_dot, e_fr`` depend on neither ``z`` nor ``z_dot`` and ``s`` not on ``z_dot``, so
-    the loop through the compensator is not algebraic. Discrete state: ``tau`` (7), ``status``
-    (1: number of non-finite torques rejected), ``R_d`` (9, the orientation reference, row-major).
+    last 1 ms update), ``e_pr`` (6), ``e_pr_dot`` (6), ``e_fr`` (6), ``s`` (6, eq. 20), ``errors``
+    (18, ``[e_pr; e_pr_dot; e_fr]`` in one vector: the compensator's feed).
+    ``e_pr, e_pr_dot, e_fr, errors`` depend on neither ``z`` nor ``z_dot`` and ``s`` not on
+    ``z_dot``, so the loop through the compensator is not algebraic. Discrete state: ``tau``
+    (7), ``status`` (1: number of non-finite torques rejected), ``R_d`` (9, the orientation
+    reference, row-major).
     """
 
     def __init__(self, config: ModelReachingConfig | None = None,
