@@ -1,14 +1,22 @@
-"""Per-call cost of the unified controller's three systems (median over many calls).
+"""Per-call and per-step cost of the unified controller's systems (medians over many calls).
 
-Run: ``python analysis/bench_controller.py [--calls N]``. Each system's 1 ms discrete update is
-timed on its own context with fixed inputs; one input is changed in place by a tiny amount
-before every call so no cached result is reused (the cost of that change is measured separately
-and subtracted). Times are the median CPU time of the calling thread, which other processes on
-the machine inflate less than wall time (on a shared VM they still vary by tens of percent from
-run to run). The controller's update includes evaluating its own e_pr/e_pr_dot outputs and the
-kinematics, as in a simulation step; "torque law alone" is eq. (30) with those outputs cached
-(as in a diagram, where the compensator has evaluated them first). Last, a full closed-loop
-step (plant + controller + compensator + scheduler, free space) is timed through the Simulator.
+Run: ``python analysis/bench_controller.py [--calls N] [--steps N]``.
+
+1. Per call, on the system's own context with fixed inputs: one input is changed in place by a
+   tiny amount before every call so no cached result is reused (the cost of that change is
+   measured separately and subtracted). The controller is timed on both of its paths: the
+   compiled one (the default for the Panda models) and the plant-based reference (forced with
+   a model carrying a zero spring, which is not gravity-only). "torque law alone" is eq. (30)
+   with the shared motion evaluation cached (as in a diagram, where the compensator has asked
+   for the errors first).
+2. Per 1 ms step in a closed loop (plant + controller + compensator + scheduler + loggers on
+   s and z, free space, on each path): the exclusive time of the controller's and the
+   compensator's callbacks per step, charged as ``mfi-drake bench`` charges them
+   (:class:`mfi_drake.bench.CallbackTimer`), and the whole step.
+
+Times are CPU time of the calling thread, which other processes on the machine inflate less
+than wall time (on a shared VM they still vary by tens of percent from run to run; compare
+figures of one run).
 """
 
 from __future__ import annotations
@@ -16,12 +24,14 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from collections import defaultdict
 
 import numpy as np
 from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import LinearSpringDamper
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import ConstantVectorSource
+from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
 
 from mfi_drake import panda
 from mfi_drake.compensator import DynamicCompensator
@@ -108,9 +118,22 @@ def bench_compensator(calls: int) -> dict[str, float]:
             "compensator z_dot output": _median_us(rate, calls) - fix}
 
 
-def bench_controller(calls: int, **overrides) -> dict[str, float]:
+def _plant_path_model(inertials: str = "RL") -> MultibodyPlant:
+    """The arm with a zero spring: not gravity-only, so the controller takes its plant path."""
+    plant = MultibodyPlant(time_step=0.0)
+    panda.AddPanda(plant, inertials)
+    plant.AddForceElement(LinearSpringDamper(
+        plant.GetBodyByName("panda_link2"), np.zeros(3), plant.GetBodyByName("panda_link5"),
+        np.zeros(3), 0.3, 0.0, 0.0))
+    plant.Finalize()
+    return plant
+
+
+def bench_controller(calls: int, plant_path: bool = False, **overrides) -> dict[str, float]:
     config = ModelReachingConfig(**overrides)
-    system = RobustModelReachingController(config)
+    plant = _plant_path_model(config.controller_model) if plant_path else None
+    system = RobustModelReachingController(config, plant=plant)
+    assert system.uses_compiled_kernels is not plant_path
     context = system.CreateDefaultContext()
     rng = np.random.default_rng(1)
     x = np.concatenate([panda.Q_HOME + 0.05 * rng.normal(size=7), 0.2 * rng.normal(size=7)])
@@ -119,7 +142,7 @@ def bench_controller(calls: int, **overrides) -> dict[str, float]:
         system.GetInputPort(name).FixValue(context, 0.01 * rng.normal(size=size))
     system.GetInputPort("x_r").FixValue(context, [0.3, 0.0, 0.45])
     perturb = _Perturber(system.GetInputPort("state"), context, x)
-    outputs = [system.GetOutputPort(n) for n in ("e_pr", "e_pr_dot", "s")]
+    outputs = [system.GetOutputPort(n) for n in ("errors", "s")]
 
     def update(k):
         perturb(k)
@@ -127,8 +150,7 @@ def bench_controller(calls: int, **overrides) -> dict[str, float]:
 
     def torque_law(k):
         perturb(k)
-        for port in outputs[:2]:
-            port.Eval(context)
+        outputs[0].Eval(context)
         start = time.thread_time_ns()
         system.compute_torque(context)
         law_samples.append(time.thread_time_ns() - start)
@@ -141,21 +163,28 @@ def bench_controller(calls: int, **overrides) -> dict[str, float]:
     law_samples = []
     _median_us(torque_law, calls, batch=1)
     fix = _fix_cost(perturb, calls)
-    tag = ", ".join(f"{k}={v}" for k, v in overrides.items())
+    tag = ", ".join(["plant path" if plant_path else "compiled"]
+                    + [f"{k}={v}" for k, v in overrides.items()])
     return {f"controller update [{tag}]": _median_us(update, calls) - fix,
-            f"controller torque law alone (outputs cached) [{tag}]":
+            f"controller torque law alone (motion cached) [{tag}]":
                 statistics.median(law_samples) / 1e3,
-            f"controller outputs e_pr,e_pr_dot,s [{tag}]": _median_us(errors, calls) - fix}
+            f"controller outputs errors,s [{tag}]": _median_us(errors, calls) - fix}
 
 
-def bench_closed_loop(steps: int) -> dict[str, float]:
+def bench_closed_loop(steps: int, plant_path: bool = False) -> dict[str, float]:
+    """Per-step exclusive time of the controller and compensator callbacks, and the step."""
+    from mfi_drake.bench import CallbackTimer
+
     builder = DiagramBuilder()
     plant = builder.AddSystem(MultibodyPlant(time_step=0.001))
     panda.AddPanda(plant, "G")
     plant.Finalize()
-    controller = builder.AddSystem(RobustModelReachingController(
-        ModelReachingConfig(controller_model="G")))
-    compensator = builder.AddSystem(DynamicCompensator())
+    timer = CallbackTimer(0.001)
+    with timer.patch([RobustModelReachingController, DynamicCompensator]):
+        controller = builder.AddNamedSystem("controller", RobustModelReachingController(
+            ModelReachingConfig(controller_model="G"),
+            plant=_plant_path_model("G") if plant_path else None))
+        compensator = builder.AddNamedSystem("compensator", DynamicCompensator())
     scheduler = builder.AddSystem(TargetModelScheduler())
 
     def constant(value, port):
@@ -170,36 +199,53 @@ def bench_closed_loop(steps: int) -> dict[str, float]:
     ConnectCompensatorLoop(builder, controller, compensator, scheduler)
     constant(np.zeros(3), scheduler.GetInputPort("Ke_hat"))
     constant([0.0], scheduler.GetInputPort("in_contact"))
+    for port in (controller.GetOutputPort("s"), compensator.GetOutputPort("z")):
+        builder.Connect(port, builder.AddSystem(VectorLogSink(6, 0.001)).get_input_port())
     diagram = builder.Build()
     simulator = Simulator(diagram)
     plant.SetPositions(plant.GetMyMutableContextFromRoot(simulator.get_mutable_context()),
                        panda.Q_HOME)
     simulator.Initialize()
+    simulator.AdvanceTo(0.05)  # warm up (first calls, compiled code loaded)
+    timer.records.clear()
 
     def step(k):
-        simulator.AdvanceTo((k + 1) * 0.001)
+        simulator.AdvanceTo(0.05 + (k + 1) * 0.001)
 
-    return {"closed-loop step (plant + 3 systems)": _median_us(step, steps)}
+    whole = _median_us(step, steps, batch=1)
+    per_step = defaultdict(int)
+    for system in (controller, compensator):
+        for samples in timer.records[system].values():
+            for step_index, ns in samples:
+                per_step[step_index] += ns
+    tag = "plant path" if plant_path else "compiled"
+    return {f"closed loop: controller + compensator callbacks per step [{tag}]":
+                statistics.median(per_step.values()) / 1e3,
+            f"closed loop: whole step, timed callbacks included [{tag}]": whole}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--calls", type=int, default=3000)
+    parser.add_argument("--steps", type=int, default=2000)
     args = parser.parse_args()
     results = {}
     results.update(bench_scheduler(args.calls))
     results.update(bench_compensator(args.calls))
-    results.update(bench_controller(args.calls))
+    for plant_path in (False, True):
+        results.update(bench_controller(args.calls, plant_path))
     results.update(bench_controller(args.calls, jdot_correction=False))
     results.update(bench_controller(args.calls, friction_compensation=True))
-    results.update(bench_closed_loop(min(args.calls, 2000)))
+    for plant_path in (False, True):
+        results.update(bench_closed_loop(args.steps, plant_path))
     width = max(len(k) for k in results)
-    print(f"median per call over {args.calls} calls (microseconds):")
+    print(f"median per call over {args.calls} calls, per step over {args.steps} steps "
+          "(microseconds, thread CPU):")
     for name, value in results.items():
         print(f"  {name:<{width}}  {value:8.1f}")
-    comp = results["compensator update"] + results["compensator z_dot output"]
-    law = results["controller update []"]
-    print(f"  compensator (update + z_dot) + torque law: {comp + law:.1f} us (target <= 50)")
+    key = "closed loop: controller + compensator callbacks per step [compiled]"
+    print(f"  controller step in the loop (compensator + torque law): {results[key]:.1f} us "
+          "(target <= 50)")
 
 
 if __name__ == "__main__":
