@@ -9,8 +9,10 @@ wall time, but figures still vary by 10-30 % from run to run.
 Drake rows: ``SetPositionsAndVelocities`` alone, then each query *after* setting the state (its
 own cost = the row minus the set), and the controller's per-step set of pybind calls
 (model_reaching: set state, tool pose, J, bias acceleration, inverse dynamics + gravity, bias
-term). Kernel rows include numba's dispatch of the Python call (argument unboxing: about a
-third of the cheaper kernels' time), and a probe of the one ``np.empty`` that
+term). Kernel rows called from Python include numba's dispatch (typing and unboxing each
+argument, ~0.15 us per array: most of the time of a 14-16 argument kernel), shown by a no-op
+kernel with the same arguments and by the same kernels called from a compiled loop (as the
+controller's own kernels call them: no dispatch), with a probe of the one ``np.empty`` that
 ``inverse_dynamics`` / ``mass_matrix`` make inside the kernel.
 """
 
@@ -50,6 +52,62 @@ def _median_us(function, calls: int, batch: int = 20) -> float:
 def _noop(q, v, vd, with_gravity, joint_R, joint_p, axis, mass, com, inertia, tool_R,
           tool_p, gravity, tau):
     tau[0] = q[0]
+
+
+@numba.njit(cache=False)
+def _loop_kinematics(qs, vs, joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p,
+                     gravity, R_WT, p_WT, J, Jdot, V, calls):
+    for k in range(calls):
+        i = k % qs.shape[0]
+        kinematics(qs[i], vs[i], joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p,
+                   gravity, R_WT, p_WT, J, Jdot, V)
+
+
+@numba.njit(cache=False)
+def _loop_forward_kinematics(qs, joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p,
+                             gravity, R_WT, p_WT, calls):
+    for k in range(calls):
+        forward_kinematics(qs[k % qs.shape[0]], joint_R, joint_p, axis, mass, com, inertia,
+                           tool_R, tool_p, gravity, R_WT, p_WT)
+
+
+@numba.njit(cache=False)
+def _loop_inverse_dynamics(qs, vs, vds, with_gravity, joint_R, joint_p, axis, mass, com,
+                           inertia, tool_R, tool_p, gravity, tau, calls):
+    for k in range(calls):
+        i = k % qs.shape[0]
+        inverse_dynamics(qs[i], vs[i], vds[i], with_gravity, joint_R, joint_p, axis, mass, com,
+                         inertia, tool_R, tool_p, gravity, tau)
+
+
+@numba.njit(cache=False)
+def _loop_mass_matrix(qs, joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p, gravity,
+                      M, calls):
+    for k in range(calls):
+        mass_matrix(qs[k % qs.shape[0]], joint_R, joint_p, axis, mass, com, inertia, tool_R,
+                    tool_p, gravity, M)
+
+
+@numba.njit(cache=False)
+def _loop_alloc(n, calls):
+    total = 0.0
+    for k in range(calls):
+        work = np.empty((n, 15))
+        work[0, 0] = k
+        total += work[0, 0]
+    return total
+
+
+def _in_loop_ns(function, calls: int, repeats: int = 15) -> float:
+    """Per-call thread CPU (ns) of ``function(calls)`` (a compiled loop): best of ``repeats``
+    (the minimum is the least disturbed by the other processes on the cores)."""
+    function(10)
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.thread_time_ns()
+        function(calls)
+        best = min(best, (time.thread_time_ns() - start) / calls)
+    return best
 
 
 @numba.njit(cache=False)
@@ -155,6 +213,18 @@ def main() -> None:
     print("\ncompiled kernels (mfi_drake.chain_dynamics)")
     for name, function in kernels.items():
         print(f"  {name:<48s} {_median_us(function, calls):8.2f}")
+    loop_calls = 20 * calls
+    in_loop = {
+        "forward_kinematics": lambda c: _loop_forward_kinematics(qs, *arrays, R_WT, p_WT, c),
+        "kinematics": lambda c: _loop_kinematics(qs, vs, *arrays, R_WT, p_WT, J, Jdot, V, c),
+        "inverse_dynamics, with gravity": lambda c: _loop_inverse_dynamics(
+            qs, vs, vds, True, *arrays, tau, c),
+        "mass_matrix": lambda c: _loop_mass_matrix(qs, *arrays, M, c),
+        "probe: np.empty((7, 15)) alone": lambda c: _loop_alloc(n, c),
+    }
+    print("\nthe same kernels called from a compiled loop (no dispatch), best-of-15 ns per call")
+    for name, function in in_loop.items():
+        print(f"  {name:<48s} {_in_loop_ns(function, loop_calls):8.0f}")
     print("\nDrake pybind (each '+' row includes the set; the call alone = row - set)")
     for name, function in drake.items():
         print(f"  {name:<48s} {_median_us(function, calls):8.2f}")

@@ -54,9 +54,19 @@ Conventions (all vectors in world unless stated):
 - ``mass_matrix``: ``M(q)``, equal to Drake's ``CalcMassMatrix``.
 
 Allocation: ``forward_kinematics`` and ``kinematics`` allocate nothing (their outputs are
-their scratch); ``inverse_dynamics`` and ``mass_matrix`` allocate one small work array
-(``np.empty`` inside the kernel, (n, 5, 3) or (n, 3, 3) floats), whose cost the benchmark
-``analysis/bench_chain_dynamics.py`` shows to be small against the call itself.
+their scratch); ``inverse_dynamics`` and ``mass_matrix`` allocate one small work array each
+(``np.empty((n, 15))`` / ``np.empty((n, 9))`` inside the kernel: about 30 ns, 5 % of the
+call, per ``analysis/bench_chain_dynamics.py``). Outputs are overwritten entirely.
+
+Cost (this 2-core machine, n = 7, thread CPU per call; the benchmark prints current figures):
+called from another compiled kernel, as the controller does, forward_kinematics ~0.2 us,
+kinematics ~0.3 us, inverse_dynamics ~0.6 us, mass_matrix ~0.6 us. Called from Python, add
+numba's dispatch, ~0.15 us per array argument (~1.8 us for these 12-16 arguments), so
+kinematics + two inverse_dynamics cost ~6-7 us from Python against ~1.5 us from compiled
+code: a Python caller of several kernels per step gains most by wrapping them in one
+``@njit`` function of its own. Pass float64 C-contiguous writable arrays (slices such as
+``x[:7]`` are fine): another layout or a read-only array compiles another specialization.
+First compile of the four kernels: ~5 s on an idle core (cached on disk after that).
 """
 
 from __future__ import annotations

@@ -4,12 +4,12 @@ Tier 1: what ``SerialChain.from_plant`` reads (RL / G inertials, mass_scale, the
 plant with a moving surface, a hand-built chain with joint-frame offsets on both sides and
 welded bodies) and the errors it raises. Tier 2: every kernel against the plant at 20 seeded
 random states within the joint limits: the reference for these equations is Drake itself.
-Tolerances are relative to the size of the compared quantity: 1e-10 for what is arithmetic
-(both sides compute the same rigid-body quantities in different orders: round-off, observed
-~1e-15); the finite-difference check of ``Jdot`` is looser (1e-6): a central difference with
-step h has truncation error ~h^2 |d3J/dt3| and round-off ~eps |J| / h, about 1e-10 .. 1e-9
-relative at the best h ~ 1e-5, so 1e-6 leaves room without hiding an error (a wrong term is
-O(1) relative).
+Tolerances are relative to the size of the compared quantity (max(1, max |expected|)):
+1e-12 for what is arithmetic (both sides compute the same rigid-body quantities in different
+orders; observed at most 8e-15 over these plants and states). The finite-difference check of
+``Jdot`` is looser, 1e-8: a central difference with step h = 1e-5 has truncation error
+~h^2 |d3J/dt3| / 6 and round-off ~eps |J| / h, observed up to 6e-10 relative; a wrong term
+would be O(1) relative.
 """
 
 import numpy as np
@@ -36,11 +36,11 @@ from mfi_drake.chain_dynamics import (
     mass_matrix,
 )
 from mfi_drake.environment import SurfaceConfig
-from mfi_drake.station import AddStationPlant, StationConfig
+from mfi_drake.station import AddStationPlant, MakeStation, StationConfig, station_plant
 
 NUM_STATES = 20
-REL = 1e-10
-REL_FD = 1e-6
+REL = 1e-12
+REL_FD = 1e-8
 REORDER = [3, 4, 5, 0, 1, 2]   # Drake's [w; v] rows -> our [v; w]
 _CUBE = SpatialInertia.SolidBoxWithMass(1.0, 0.1, 0.1, 0.1)
 
@@ -221,6 +221,12 @@ def test_station_plant_with_moving_surface():
         np.testing.assert_allclose(a, b, rtol=1e-14, atol=1e-16)
 
 
+def test_make_station_plant():
+    chain = SerialChain.from_plant(station_plant(MakeStation(StationConfig())))
+    assert chain.n == 7 and chain.position_start == 0
+    assert chain.joint_names == tuple(panda.JOINT_NAMES)
+
+
 def test_other_instance_first_shifts_position_start():
     plant = _offset_chain_plant()
     with pytest.raises(ValueError, match="pass model_instance"):
@@ -367,3 +373,28 @@ def test_inverse_dynamics_and_gravity(case):
         bias = plant.CalcBiasTerm(context)[s:s + chain.n]
         inverse_dynamics(q, v, vd, False, *chain.arrays, tau)
         _close(tau, M @ vd + bias)
+
+
+def test_outputs_are_overwritten_entirely():
+    """Nothing is read from the output arrays: NaN-filled outputs give the same numbers."""
+    chain = SerialChain.from_plant(panda.MakeControllerPlant("RL"))
+    rng = np.random.default_rng(11)
+    q, v, vd = rng.uniform(panda.Q_MIN, panda.Q_MAX), rng.normal(size=7), rng.normal(size=7)
+    clean = _outputs(7)
+    for out in clean:
+        out[...] = 0.0
+    dirty = _outputs(7)
+    for out in dirty:
+        out[...] = np.nan
+    kinematics(q, v, *chain.arrays, *clean)
+    kinematics(q, v, *chain.arrays, *dirty)
+    for a, b in zip(clean, dirty, strict=True):
+        np.testing.assert_array_equal(a, b)
+    for fill in (0.0, np.nan):
+        tau, M, R_WT, p_WT = np.full(7, fill), np.full((7, 7), fill), np.full((3, 3), fill), \
+            np.full(3, fill)
+        inverse_dynamics(q, v, vd, True, *chain.arrays, tau)
+        mass_matrix(q, *chain.arrays, M)
+        forward_kinematics(q, *chain.arrays, R_WT, p_WT)
+        assert np.all(np.isfinite(tau)) and np.all(np.isfinite(M))
+        assert np.all(np.isfinite(R_WT)) and np.all(np.isfinite(p_WT))
