@@ -636,9 +636,8 @@ def _rls_axis_nb(s, o, p0, p1, p2, y, mu1, mu2, rho_M):
 
 
 @njit
-def _outputs_nb(s, p, n, out):
-    """:func:`estimator_outputs_reference` of the main state ``s`` into ``out[1:8]`` (the
-    output groups, ``_OUTPUT_NAMES`` order)."""
+def _outputs_nb(s, p, n, Ke_hat, De_hat, xe_hat, contact, Ke_last, De_last, push_sign):
+    """:func:`estimator_outputs_reference` of the main state ``s`` into the output arrays."""
     g = _NUM_AXIS_FIELDS * n
     in_contact = s[g + _IN_CONTACT] > 0.5
     no_onset = s[g + _ONSETS] < 0.5
@@ -653,8 +652,6 @@ def _outputs_nb(s, p, n, out):
             push = _maximum_nb(-Ke * (s[o + _LAST_X] - xe) * s[o + _PUSH], 0.0)
             push_sq += push * push
         holds = math.sqrt(push_sq) <= p[_P_FORCE_ON]
-    Ke_hat, De_hat, xe_hat, contact, Ke_last, De_last, push_sign = (
-        out[1], out[2], out[3], out[4], out[5], out[6], out[7])
     for i in range(n):
         o = _NUM_AXIS_FIELDS * i
         Ke = s[o + _TH_K] / L
@@ -674,25 +671,39 @@ def _outputs_nb(s, p, n, out):
 
 
 @njit
-def _estimator_step_nb(state, x, v, f, force_norm, p, out):
-    """:func:`estimator_update_reference` of the main state ``state`` into ``out[0]``, and the
-    outputs of the new state (:func:`estimator_outputs_reference`) into ``out[1:8]``: ``out``
-    holds one array per discrete-state group. ``force_norm = hypot(*F_ext)``; ``p`` is
-    :func:`_kernel_parameters`."""
+def _estimator_step_nb(state, x, v, f, force_norm, p, s, Ke_hat, De_hat, xe_hat, contact,
+                       Ke_last, De_last, push_sign):
+    """:func:`estimator_update_reference` of the main state ``state`` into ``s``, and the
+    outputs of the new state (:func:`estimator_outputs_reference`) into the output arrays;
+    ``p`` is :func:`_kernel_parameters`.
+
+    ``force_norm`` is ``math.hypot(*F_ext)``, or negative: then the kernel computes it as
+    ``sqrt(sum F_ext^2)`` (within a few ulps of hypot), which decides the contact detector's
+    comparisons as hypot does unless it lies within a relative 1e-9 of a threshold; there it
+    returns False having done nothing, for the caller to pass the exact hypot. Returns True
+    when the update is done."""
     n = x.shape[0]
     g = _NUM_AXIS_FIELDS * n
-    s = out[0]
-    s[:] = state
+    force_on, force_off = p[_P_FORCE_ON], p[_P_FORCE_OFF]
     sum_x, sum_v, sum_F = 0.0, 0.0, 0.0
     for i in range(n):
         sum_x += x[i]
         sum_v += v[i]
         sum_F += -f[i]
-    if not math.isfinite(sum_x + sum_v + sum_F):
+    finite = math.isfinite(sum_x + sum_v + sum_F)
+    if finite and force_norm < 0.0:
+        squares = 0.0
+        for i in range(n):
+            squares += f[i] * f[i]
+        force_norm = math.sqrt(squares)
+        if (abs(force_norm - force_on) <= 1e-9 * force_on
+                or abs(force_norm - force_off) <= 1e-9 * force_off):
+            return False
+    s[:] = state
+    if not finite:
         s[g + _NAN_EVENTS] += 1.0
-        _outputs_nb(s, p, n, out)
-        return
-    force_on, force_off = p[_P_FORCE_ON], p[_P_FORCE_OFF]
+        _outputs_nb(s, p, n, Ke_hat, De_hat, xe_hat, contact, Ke_last, De_last, push_sign)
+        return True
     inv_L = p[_P_INV_L]
     was_in_contact = s[g + _IN_CONTACT] > 0.5
     in_contact, count_on, count_off = _contact_detector_step_nb(
@@ -745,7 +756,8 @@ def _estimator_step_nb(state, x, v, f, force_norm, p, out):
     s[g + _COUNT_OFF] = float(count_off)
     for i in range(n):
         s[_NUM_AXIS_FIELDS * i + _LAST_X] = x[i]
-    _outputs_nb(s, p, n, out)
+    _outputs_nb(s, p, n, Ke_hat, De_hat, xe_hat, contact, Ke_last, De_last, push_sign)
+    return True
 
 
 class RlsEnvironmentEstimator(LeafSystem):
@@ -838,10 +850,11 @@ class RlsEnvironmentEstimator(LeafSystem):
         and the current state (``discrete_state`` holds a copy of it on entry, Drake's
         contract); one C++ copy writes them."""
         f = self._force_port.Eval(context)
-        _estimator_step_nb(
-            discrete_state.value(self._state_index), self._position_port.Eval(context),
-            self._velocity_port.Eval(context), f, math.hypot(*f.tolist()), self._params,
-            self._scratch_groups)
+        x, v = self._position_port.Eval(context), self._velocity_port.Eval(context)
+        state = discrete_state.get_mutable_value(self._state_index)  # read only
+        if not _estimator_step_nb(state, x, v, f, -1.0, self._params, *self._scratch_groups):
+            _estimator_step_nb(state, x, v, f, math.hypot(*f.tolist()), self._params,
+                               *self._scratch_groups)  # |F_ext| at a threshold: exact norm
         discrete_state.SetFrom(self._scratch)
 
     # -- accessors for analysis and tests ---------------------------------------------------

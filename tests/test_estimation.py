@@ -218,8 +218,9 @@ def test_packed_kernel_and_lambda_max_match_numpy():
 
 def _contact_story(num_axes, seed):
     """Inputs through every branch of the update: free space with noise, an approach, contact
-    with a varying deflection, NaN and inf samples, a lift-off, a tool pushed into the held
-    surface with no force, and a re-contact 10 mm lower."""
+    with a varying deflection, NaN and inf samples, force norms exactly at the thresholds, a
+    lift-off, a tool pushed into the held surface with no force, and a re-contact 10 mm
+    lower."""
     rng = np.random.default_rng(seed)
     rows = []
 
@@ -231,13 +232,19 @@ def _contact_story(num_axes, seed):
             rows.append((position, np.full(num_axes, -d_dot) + 1e-3 * rng.normal(size=num_axes),
                          force + rng.uniform(-NOISE, NOISE, num_axes)))
 
+    def at_threshold(x_e, norm, count):  # |F_ext| exactly at a detector threshold
+        for _ in range(count):
+            rows.append((x_e - 1e-3, np.zeros(num_axes), np.eye(num_axes)[-1] * norm))
+
     x_e = 0.3 + 0.1 * rng.normal(size=num_axes)
     add(x_e, -3e-3, 0.0, 1.0, 40)  # free space
+    at_threshold(x_e, 1.0, 3)
     for k in range(300):  # approach, then a varying deflection
         add(x_e, -1e-3 + 3e-3 * min(k / 100.0, 1.0) + 1e-3 * np.sin(0.05 * k), 0.01, 1.0, 1)
     rows.append((np.full(num_axes, np.nan), np.zeros(num_axes), np.zeros(num_axes)))
     rows.append((x_e, np.full(num_axes, np.inf), np.zeros(num_axes)))
     add(x_e, 2e-3, 0.0, 1.0, 100)
+    at_threshold(x_e, 0.5, 3)
     add(x_e, -5e-3, 0.0, 1.0, 40)  # lift off: release
     add(x_e, 5e-3, 0.0, 0.0, 5)  # inside the held surface, no force: it moved
     add(x_e - 0.01, 2e-3, -0.005, 1.0, 200)  # re-contact 10 mm lower
