@@ -171,11 +171,11 @@ class DynamicCompensator(LeafSystem):
     def _update(self, context, discrete_state):
         # z_dot = A z + u, eq. (19); a non-finite one holds z (one invalid sample must not
         # poison the state forever). discrete_state holds the current z on entry.
-        _zoh_kernel(discrete_state.get_mutable_vector(self._z_index).get_mutable_value(),
-                    self._b, self._z_dot_port.Eval(context))
+        _zoh_kernel(discrete_state.get_mutable_value(self._z_index), self._b,
+                    self._z_dot_port.Eval(context))
 
     def _calc_z_dot(self, context, output: BasicVector):
-        _rate_kernel(context.get_discrete_state(self._z_index).get_value(),
+        _rate_kernel(self._z_port.Eval(context),
                      self._e_pr.Eval(context), self._e_pr_dot.Eval(context),
                      self._e_fr.Eval(context), self._Md.Eval(context), self._Dd.Eval(context),
                      self._Kd.Eval(context), self._Kf.Eval(context), self._A, self._F1,

@@ -67,8 +67,8 @@ the reference: the pure functions above and :meth:`compute_torque_reference` (Dr
 kinematics and inverse dynamics), which is also the path for any other 7-DOF model; tests
 check the two agree to 1e-10 of the torque. The kernels hand two rare cases back to the
 reference functions: an orientation error within 1e-3 rad of pi and a damped pseudo-inverse
-(both exact). Per context, one ``motion`` cache entry (kinematics and e_pr, e_pr' at the state
-and references) serves the outputs e_pr, e_pr_dot, s, errors and the update; the
+(both exact). Per context, one ``motion`` cache entry (kinematics and e_pr, e_pr', s at the
+state, references and z) serves the outputs e_pr, e_pr_dot, s, errors and the update; the
 kinematics are kept when the state has not changed (the loggers' evaluation at the end of a
 step sees the state of that step's update). The ``errors`` output ``[e_pr; e_pr'; e_fr]``
 feeds the compensator through a C++ demultiplexer (:func:`unified.ConnectCompensatorLoop`).
@@ -341,14 +341,15 @@ if _chain is not None:
 
 
 @njit
-def _motion_errors(x, x_r, xd_r, R_d, joint_R, joint_p, axis, mass, com, inertia, tool_R,
-                   tool_p, gravity, key, q, v, R_WT, p_WT, J, Jdot, V, e_pr, e_pr_dot,
-                   xd_r_copy):
-    """Kinematics at the state ``x`` (q, v and xd_r copied out), ``e_pr`` and ``e_pr'`` (module
-    docstring). The kinematics are kept when ``x`` equals ``key`` (the state they were computed
-    at; NaN: none), as at the loggers' evaluation, which sees the state of the last update.
-    Returns _NEEDS_REFERENCE when the orientation error is within 1e-3 rad of pi (``e_pr[3:]``
-    is then left to :func:`rotation_error`), else _OK."""
+def _motion_errors(x, x_r, xd_r, z, R_d, P, joint_R, joint_p, axis, mass, com, inertia,
+                   tool_R, tool_p, gravity, key, q, v, R_WT, p_WT, J, Jdot, V, e_pr, e_pr_dot,
+                   s, xd_r_copy, z_copy):
+    """Kinematics at the state ``x`` (q, v, xd_r and z copied out), ``e_pr``, ``e_pr'`` (module
+    docstring) and ``s`` (20). The kinematics are kept when ``x`` equals ``key`` (the state
+    they were computed at; NaN: none), as at the loggers' evaluation, which sees the state of
+    the last update. Returns _NEEDS_REFERENCE when the orientation error is within 1e-3 rad of
+    pi (``e_pr[3:]`` and ``s`` are then left to :func:`rotation_error` and the caller), else
+    _OK."""
     same = True
     for i in range(14):
         if not x[i] == key[i]:
@@ -381,12 +382,17 @@ def _motion_errors(x, x_r, xd_r, R_d, joint_R, joint_p, axis, mass, com, inertia
     if angle < 1e-6:
         k = 0.5
     elif angle > math.pi - 1e-3:
-        return _NEEDS_REFERENCE
+        for i in range(6):
+            z_copy[i] = z[i]
+        return _NEEDS_REFERENCE  # the caller completes e_pr[3:] and s
     else:
         k = 0.5 * angle / math.sin(angle)
     e_pr[3] = k * wx
     e_pr[4] = k * wy
     e_pr[5] = k * wz
+    for i in range(6):
+        s[i] = e_pr_dot[i] + P[_P_F1 + i] * e_pr[i] + P[_P_F2 + i] * z[i]
+        z_copy[i] = z[i]
     return _OK
 
 
@@ -625,6 +631,8 @@ class _Motion:
         self.xd_r = np.zeros(3)
         self.e_pr = np.zeros(6)
         self.e_pr_dot = np.zeros(6)
+        self.s = np.zeros(6)
+        self.z = np.zeros(6)
 
 
 class _Scratch:
@@ -771,7 +779,8 @@ class RobustModelReachingController(LeafSystem):
         self._motion_entry = self.DeclareCacheEntry(
             "motion", ValueProducer(allocate=lambda: AbstractValue.Make(_Motion()),
                                     calc=self._calc_motion),
-            tickets(self._state_port, self._x_r_port, self._xd_r_port) | R_d_ticket)
+            tickets(self._state_port, self._x_r_port, self._xd_r_port, self._z_port)
+            | R_d_ticket)
         self._tau_port = self.DeclareStateOutputPort("tau", self._tau_index)
         self._e_pr_port = self.DeclareVectorOutputPort(
             "e_pr", 6, self._calc_e_pr,
@@ -864,12 +873,14 @@ class RobustModelReachingController(LeafSystem):
         x = self._state_port.Eval(context)
         x_r = self._x_r_port.Eval(context)
         xd_r = self._xd_r_port.Eval(context)
+        z = self._z_port.Eval(context)
         R_d = self._R_d_entry.Eval(context)
         if self._chain is not None:
-            if _motion_errors(x, x_r, xd_r, R_d, *self._chain_arrays, m.key, m.q, m.v,
-                              m.R_WT, m.p_WT, m.J, m.Jdot, m.V, m.e_pr, m.e_pr_dot,
-                              m.xd_r) != _OK:
+            if _motion_errors(x, x_r, xd_r, z, R_d, self._gains, *self._chain_arrays, m.key,
+                              m.q, m.v, m.R_WT, m.p_WT, m.J, m.Jdot, m.V, m.e_pr, m.e_pr_dot,
+                              m.s, m.xd_r, m.z) != _OK:
                 m.e_pr[3:] = rotation_error(m.R_WT, R_d.reshape(3, 3))
+                _sliding_variable(m.e_pr_dot, m.e_pr, z, self._F1, self._F2, m.s)
             return
         p, R, J = self._kinematics(x)
         m.q[:] = x[:7]
@@ -882,6 +893,8 @@ class RobustModelReachingController(LeafSystem):
         m.e_pr_dot[:] = J @ x[7:]
         m.e_pr_dot[:3] -= xd_r
         m.xd_r[:] = xd_r
+        m.z[:] = z
+        m.s[:] = m.e_pr_dot + self._F1 * m.e_pr + self._F2 * z                  # (20)
 
     def _calc_R_d(self, context, value):
         """The ``R_d`` cache entry: a copy of the R_d state (9, row-major), recomputed only
@@ -905,9 +918,7 @@ class RobustModelReachingController(LeafSystem):
                       output.get_mutable_value())
 
     def _calc_s(self, context, output: BasicVector):
-        m = self._motion_entry.Eval(context)
-        _sliding_variable(m.e_pr_dot, m.e_pr, self._z_port.Eval(context), self._F1, self._F2,
-                          output.get_mutable_value())
+        output.SetFromVector(self._motion_entry.Eval(context).s)
 
     # -- the torque law ------------------------------------------------------------------------
     def compute_torque(self, context) -> np.ndarray:
@@ -923,7 +934,7 @@ class RobustModelReachingController(LeafSystem):
         kernel's status. The reference pseudo-inverse is used where the fast bound fails."""
         args = (m.q, m.v, m.xd_r, self._xdd_r_port.Eval(context),
                 self._F_ext_port.Eval(context), self._M_ext_port.Eval(context),
-                self._z_port.Eval(context), self._z_dot_port.Eval(context), m.e_pr,
+                m.z, self._z_dot_port.Eval(context), m.e_pr,
                 m.e_pr_dot, m.J, m.Jdot, self._gains, *self._chain_arrays, self._J_pinv)
         limit = tau_out is not None
         if tau_previous is None:
@@ -1032,7 +1043,7 @@ class RobustModelReachingController(LeafSystem):
         if self._chain is not None:
             # discrete_state holds the current (previous) torque on entry: the kernel reads it
             # and, on _OK, overwrites it with the limited new one, element by element.
-            tau = discrete_state.get_mutable_vector(self._tau_index).get_mutable_value()
+            tau = discrete_state.get_mutable_value(self._tau_index)
             status = self._torque(context, self._motion_entry.Eval(context), tau,
                                   self._tau_raw, tau)
             if status != _OK:
