@@ -277,6 +277,18 @@ def test_errors_name_the_joint():
     with pytest.raises(ValueError, match="floating|quaternion"):
         SerialChain.from_plant(_plant_with(floating)[0])
 
+    def off_chain(plant, instance):
+        other = plant.AddModelInstance("cart")
+        cart = plant.AddRigidBody("cart", other, _CUBE)
+        plant.AddJoint(PrismaticJoint("cart_slide", plant.world_frame(), cart.body_frame(),
+                                      [1.0, 0.0, 0.0]))
+        arm = plant.AddRigidBody("second_arm", instance, _CUBE)
+        plant.AddJoint(RevoluteJoint("second_arm_joint", cart.body_frame(), arm.body_frame(),
+                                     [0.0, 0.0, 1.0]))
+
+    with pytest.raises(ValueError, match="'second_arm_joint'.*not on the serial chain"):
+        SerialChain.from_plant(_plant_with(off_chain)[0])
+
     plant = panda.MakeControllerPlant("RL")
     with pytest.raises(ValueError, match="panda_link3.*not on the last"):
         SerialChain.from_plant(plant, "panda_link3")
