@@ -45,7 +45,6 @@ from pydrake.systems.primitives import (
 )
 
 from mfi_drake import panda
-from mfi_drake._jit import njit
 from mfi_drake.chain_dynamics import SerialChain, kinematics
 from mfi_drake.environment import (
     AddSurface,
@@ -130,7 +129,11 @@ class ToolPointKinematics(LeafSystem):
             self._q = slice(chain.position_start, chain.position_start + chain.n)
             self._v = slice(nq + chain.velocity_start, nq + chain.velocity_start + chain.n)
             self._arrays = chain.arrays
-            self._R_WT, self._p_WT, self._V = np.zeros((3, 3)), np.zeros(3), np.zeros(6)
+            # The kernel writes p_WT, V = [v_WT; w_WT] and R_WT straight into views of the
+            # output layout (C-contiguous: the kernel's float64 C arrays).
+            self._out = np.zeros(TOOL_KINEMATICS_SIZE)
+            self._p_WT, self._V = self._out[0:3], self._out[3:9]
+            self._R_WT = self._out[9:18].reshape(3, 3)
             self._J, self._Jdot = np.zeros((6, chain.n)), np.zeros((6, chain.n))
         self._state = self.DeclareVectorInputPort("plant_state", plant.num_multibody_states())
         self.DeclareVectorOutputPort(
@@ -147,7 +150,7 @@ class ToolPointKinematics(LeafSystem):
         if self._chain is not None:
             kinematics(x[self._q], x[self._v], *self._arrays, self._R_WT, self._p_WT,
                        self._J, self._Jdot, self._V)
-            _pack_tool_kinematics(self._p_WT, self._V, self._R_WT, output.get_mutable_value())
+            output.SetFromVector(self._out)
             return
         self._plant.SetPositionsAndVelocities(self._scratch_context, x)
         output.SetFromVector(np.concatenate(tool_point_kinematics_reference(
@@ -160,17 +163,6 @@ def _serial_chain(plant: MultibodyPlant) -> SerialChain | None:
         return SerialChain.from_plant(plant, tool_frame=panda.TOOL_TIP_FRAME)
     except ValueError:
         return None
-
-
-@njit
-def _pack_tool_kinematics(p_WT, V, R_WT, out):
-    """``out[:] = [p_WT; V; R_WT row-major]`` (18) without temporaries."""
-    for i in range(3):
-        out[i] = p_WT[i]
-        for j in range(3):
-            out[9 + 3 * i + j] = R_WT[i, j]
-    for i in range(6):
-        out[3 + i] = V[i]
 
 
 def tool_point_kinematics_reference(plant: MultibodyPlant, plant_context, tool_body
