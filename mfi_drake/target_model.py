@@ -192,13 +192,14 @@ _MD0, _DMD, _KD0, _DKD, _KF0, _DKF, _ZETA, _DD_MIN = range(8)
 
 
 @njit
-def _schedule_nb(sigma, latched, table, rate_engage, rate_release, out):
+def _schedule_nb(sigma, latched, table, rate_engage, rate_release, state, Md_out, Dd_out,
+                 Kd_out, Kf_out, Md_dot_out, Kd_dot_out, margin, passive_out, blend_out):
     """:meth:`TargetModelScheduler.outputs_at` (``matrices``, ``derivatives`` and the
-    margins, same operations) into ``out``: one array per discrete-state group,
-    ``[sigma, latched]`` then the outputs of :data:`_OUTPUTS`. ``rate_engage = 1 / T_engage``,
+    margins, same operations) into the arrays of the discrete-state groups: ``state =
+    [sigma, latched]``, then the outputs of :data:`_OUTPUTS`. ``rate_engage = 1 / T_engage``,
     ``rate_release = 1 / T_release``."""
-    out[0][0] = sigma
-    out[0][1] = 1.0 if latched else 0.0
+    state[0] = sigma
+    state[1] = 1.0 if latched else 0.0
     s = min(max(sigma, 0.0), 1.0)
     h = s * s * (3.0 - 2.0 * s)
     slope = 0.0 if (sigma <= 0.0 or sigma >= 1.0) else 6.0 * sigma * (1.0 - sigma)
@@ -209,8 +210,6 @@ def _schedule_nb(sigma, latched, table, rate_engage, rate_release, out):
     else:
         sigma_rate = 0.0
     rate = slope * sigma_rate
-    Md_out, Dd_out, Kd_out, Kf_out, Md_dot_out, Kd_dot_out, margin = (
-        out[1], out[2], out[3], out[4], out[5], out[6], out[7])
     passive = True
     for i in range(6):
         Md = table[_MD0, i] + h * table[_DMD, i]
@@ -226,8 +225,8 @@ def _schedule_nb(sigma, latched, table, rate_engage, rate_release, out):
         margin[i] = 2.0 * Dd - Md_dot
         margin[6 + i] = -Kd_dot
         passive = passive and margin[i] >= 0.0 and margin[6 + i] >= 0.0
-    out[8][0] = 1.0 if passive else 0.0
-    out[9][0] = h
+    passive_out[0] = 1.0 if passive else 0.0
+    blend_out[0] = h
 
 
 class TargetModelScheduler(LeafSystem):
@@ -396,11 +395,15 @@ class TargetModelScheduler(LeafSystem):
             latched = Ke >= config.Ke_switch and (
                 not config.require_in_contact
                 or float(self._contact_port.Eval(context)[0]) > 0.5)
-        elif config.release_on_contact_loss and not (
-                float(self._contact_port.Eval(context)[0]) > 0.5):
+            if not latched and sigma == 0.0:
+                return  # free space, settled: the state does not change
+        elif not config.release_on_contact_loss:
+            if sigma == 1.0:
+                return  # contact, settled: the state does not change
+        elif not float(self._contact_port.Eval(context)[0]) > 0.5:
             latched = False
         new_sigma = min(max(sigma + self._sigma_rate(sigma, latched) * self._period, 0.0), 1.0)
         if new_sigma != sigma or latched != was_latched:
             _schedule_nb(new_sigma, latched, self._table, self._rates[0], self._rates[1],
-                         self._scratch_groups)
+                         *self._scratch_groups)
             discrete_state.SetFrom(self._scratch)
