@@ -46,7 +46,8 @@ def make_trajectory() -> DesiredTrajectory:
 
 
 def run(replans: int, horizon: float, eps: float, polish: bool, stiffness: float,
-        warm_start: bool = True, estimate_jitter: float = 0.0, **osqp) -> dict:
+        warm_start: bool = True, estimate_jitter: float = 0.0, record: list | None = None,
+        **osqp) -> dict:
     trajectory = make_trajectory()
     config = ReplannerConfig(horizon=horizon, eps_abs=eps, eps_rel=eps, polish=polish, **osqp)
     replanner = TrajectoryReplanner(config, trajectory)
@@ -76,6 +77,8 @@ def run(replans: int, horizon: float, eps: float, polish: bool, stiffness: float
         guess = None
         if warm_start and plan is not None:  # previous knot velocities, shifted one interval
             guess = np.vstack([plan.v[2:], plan.v[-1:]])
+        if record is not None:  # the replan's inputs, for run_event
+            record.append((t0, x.copy(), v.copy(), Ke.copy(), De.copy(), xe.copy()))
         ok, vel = replanner.solve(t0, x, v, Ke, De, xe, guess)
         if ok:
             a = accelerations_from_velocities(h, v, vel)
@@ -108,6 +111,41 @@ def run(replans: int, horizon: float, eps: float, polish: bool, stiffness: float
     return stats
 
 
+def run_event(inputs: list, horizon: float) -> dict:
+    """The replanner as a Drake system, replaying the inputs ``run`` recorded: per replan, the
+    unrestricted update event as the Simulator runs it (``CalcForcedUnrestrictedUpdate`` into
+    a copy of the state, then the copy written back: Drake's two state copies included) and,
+    for each of the five 1 ms steps of the period, one evaluation of the four outputs (what the
+    controller and the loggers read). Thread CPU times (s) per event and per step."""
+    trajectory = make_trajectory()
+    system = TrajectoryReplanner(ReplannerConfig(horizon=horizon), trajectory)
+    context = system.CreateDefaultContext()
+    scratch = system.CreateDefaultContext().get_mutable_state()  # the Simulator's update copy
+    ports = [system.GetInputPort(name) for name in
+             ("tool_position", "tool_velocity", "Ke_hat", "De_hat", "xe_hat")]
+    outputs = [system.GetOutputPort(name) for name in ("x_r", "xd_r", "xdd_r", "F_r")]
+    h, dt = system.config.period, 0.001
+    event, step = [], []
+    for t0, *values in inputs:
+        context.SetTime(t0)
+        for port, value in zip(ports, values, strict=True):
+            port.FixValue(context, value)
+        start = time.thread_time()
+        system.CalcForcedUnrestrictedUpdate(context, scratch)  # copies the state in first
+        context.SetAbstractState(0, scratch.get_abstract_state(0).get_value())  # write back
+        context.SetDiscreteState(0, scratch.get_discrete_state().get_vector(0).value())
+        event.append(time.thread_time() - start)
+        for k in range(int(round(h / dt))):
+            context.SetTime(t0 + k * dt)
+            start = time.thread_time()
+            for port in outputs:
+                port.Eval(context)
+            step.append(time.thread_time() - start)
+    solve = system.stats.cpu
+    return {"event_cpu_s": event, "event_solve_cpu_s": solve,
+            "event_rest_cpu_s": list(np.subtract(event, solve)), "outputs_per_step_cpu_s": step}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--replans", type=int, default=2000)
@@ -126,11 +164,16 @@ def main() -> None:
     parser.add_argument("--json", action="store_true", help="print the raw stats as JSON")
     args = parser.parse_args()
     start = time.perf_counter()
+    inputs = []
     stats = run(args.replans, args.horizon, args.eps, not args.no_polish, args.stiffness,
                 warm_start=not args.no_warm_start, estimate_jitter=args.estimate_jitter,
+                record=inputs,
                 scaling=args.scaling, rho=args.rho,
                 check_termination=args.check_termination)
     elapsed = time.perf_counter() - start
+    for key, values in run_event(inputs, args.horizon).items():
+        stats[key] = {"median": float(np.median(values)),
+                      "p99": float(np.percentile(values, 99)), "count": len(values)}
     if args.json:
         print(json.dumps(stats, indent=2))
         return
@@ -142,7 +185,11 @@ def main() -> None:
     for key, label in (("wall_s", "replan wall (update + Solve)"),
                        ("cpu_s", "replan CPU (update + Solve)"),
                        ("osqp_setup_s", "OSQP setup_time"), ("osqp_solve_s", "OSQP solve_time"),
-                       ("osqp_polish_s", "OSQP polish_time"), ("osqp_run_s", "OSQP run_time")):
+                       ("osqp_polish_s", "OSQP polish_time"), ("osqp_run_s", "OSQP run_time"),
+                       ("event_cpu_s", "whole event CPU (in Drake)"),
+                       ("event_solve_cpu_s", "  its update + Solve CPU"),
+                       ("event_rest_cpu_s", "  the rest of the event CPU"),
+                       ("outputs_per_step_cpu_s", "4 outputs per 1 ms step CPU")):
         s = stats[key]
         print(f"  {label:30s} median {s['median'] * us:8.1f} us   p99 {s['p99'] * us:8.1f} us")
     it = stats["iterations"]

@@ -64,7 +64,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.solvers import MathematicalProgram, OsqpSolver, SolverOptions
+from pydrake.solvers import (
+    MathematicalProgram,
+    MathematicalProgramResult,
+    OsqpSolver,
+    SolverOptions,
+)
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 from mfi_drake._jit import njit
@@ -423,6 +428,16 @@ class HeldPlan:
     D_e: np.ndarray | None = None
     x_e: np.ndarray | None = None
     push_sign: np.ndarray | None = None  # unilateral contact: F_r clipped (evaluate_plan)
+
+    def __copy__(self) -> "HeldPlan":
+        return self
+
+    def __deepcopy__(self, memo) -> "HeldPlan":
+        """The plan itself: it is never mutated (the replanner's plans hold read-only arrays),
+        so a copy would be equal in every use. Drake copies abstract state with deepcopy at
+        every unrestricted update (the event's state argument and its write-back); sharing
+        the object saves about 16 us per copy."""
+        return self
 
     @property
     def t_end(self) -> float:
@@ -967,6 +982,7 @@ class TrajectoryReplanner(LeafSystem):
                                                     Y).evaluator()
         self._prog = prog
         self._solver = OsqpSolver()
+        self._result = MathematicalProgramResult()  # reused by every Solve (cheaper: 20 us)
         self._options = SolverOptions()
         sid = OsqpSolver.id()
         for name, value in (("eps_abs", float(self._config.eps_abs)),
@@ -1063,7 +1079,8 @@ class TrajectoryReplanner(LeafSystem):
             Y0 = self._buffers["guess"]
             col = self._grams.col
             _guess_kernel(guess[0], guess[1], v0, self._mats.Mx_knot, col[0], col[n], Y0)
-        result = self._solver.Solve(self._prog, Y0, self._options)
+        result = self._result
+        self._solver.Solve(self._prog, Y0, self._options, result)
         wall, cpu = time.perf_counter() - start, time.thread_time() - start_cpu
         self.stats.record(wall, result.get_solver_details(), cpu)
         if not result.is_success():
@@ -1129,9 +1146,12 @@ class TrajectoryReplanner(LeafSystem):
         n = self._n
         x, vel, a = np.empty((n + 1, 3)), np.empty((n + 1, 3)), np.empty((n, 3))
         _plan_kernel(self._period, np.asarray(x0, dtype=float), v0, v, x, vel, a)
-        return HeldPlan("qp", float(t0), self._period, x, vel, a, np.maximum(Ke, 0.0),
-                        np.maximum(De, 0.0), np.array(xe, dtype=float),
-                        None if push is None else np.array(push, dtype=float))
+        arrays = [x, vel, a, np.maximum(Ke, 0.0), np.maximum(De, 0.0), np.array(xe, dtype=float),
+                  None if push is None else np.array(push, dtype=float)]
+        for array in arrays:  # a held plan is shared, never copied (HeldPlan.__deepcopy__)
+            if array is not None:
+                array.flags.writeable = False
+        return HeldPlan("qp", float(t0), self._period, *arrays)
 
     def _evaluate_plan(self, plan: HeldPlan, t: float) -> np.ndarray:
         """:func:`evaluate_plan` as one (4, 3) array (rows x_r, x_r', x_r'', F_r), compiled for
