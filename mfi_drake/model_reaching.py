@@ -334,6 +334,42 @@ _P_PHI1, _P_PHI2, _P_PHI3, _P_FOFF = 66, 73, 80, 87
  _P_FRICTION, _P_GUARD) = range(94, 106)
 _P_SIZE = 106
 _OK, _NEEDS_REFERENCE, _NONFINITE = 0, 1, 2
+# The kernels take the chain's arrays packed in one vector (``_pack_chain``) and the motion
+# entry's buffers as one vector (``_Motion.buf``): fewer arguments, less call overhead.
+_M_Q, _M_V, _M_KEY, _M_R, _M_P, _M_J, _M_JDOT, _M_VEL = 0, 7, 14, 28, 37, 40, 82, 124
+_M_XDR, _M_EPR, _M_EPRD, _M_S, _M_Z, _M_SIZE = 130, 133, 139, 145, 151, 157
+_CHAIN_SHAPES = ((7, 3, 3), (7, 3), (7, 3), (7,), (7, 3), (7, 3, 3), (3, 3), (3,), (3,))
+_CHAIN_SIZE = 211
+
+
+def _pack_chain(arrays) -> np.ndarray:
+    """``SerialChain.arrays`` (7 joints) as one float64 vector, in the order of
+    :func:`_chain_views`."""
+    assert tuple(a.shape for a in arrays) == _CHAIN_SHAPES
+    return np.ascontiguousarray(np.concatenate([np.ravel(a) for a in arrays]), dtype=float)
+
+
+@njit
+def _chain_views(CH):
+    """The chain's arrays (joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p,
+    gravity) as views of the packed vector."""
+    return (CH[0:63].reshape((7, 3, 3)), CH[63:84].reshape((7, 3)),
+            CH[84:105].reshape((7, 3)), CH[105:112].reshape((7,)),
+            CH[112:133].reshape((7, 3)), CH[133:196].reshape((7, 3, 3)),
+            CH[196:205].reshape((3, 3)), CH[205:208].reshape((3,)),
+            CH[208:211].reshape((3,)))
+
+
+@njit
+def _motion_views(M):
+    """(key, q, v, R_WT, p_WT, J, Jdot, V, xd_r, e_pr, e_pr_dot, s, z) as views of M."""
+    return (M[_M_KEY:_M_KEY + 14].reshape((14,)), M[_M_Q:_M_Q + 7].reshape((7,)),
+            M[_M_V:_M_V + 7].reshape((7,)), M[_M_R:_M_R + 9].reshape((3, 3)),
+            M[_M_P:_M_P + 3].reshape((3,)), M[_M_J:_M_J + 42].reshape((6, 7)),
+            M[_M_JDOT:_M_JDOT + 42].reshape((6, 7)), M[_M_VEL:_M_VEL + 6].reshape((6,)),
+            M[_M_XDR:_M_XDR + 3].reshape((3,)), M[_M_EPR:_M_EPR + 6].reshape((6,)),
+            M[_M_EPRD:_M_EPRD + 6].reshape((6,)), M[_M_S:_M_S + 6].reshape((6,)),
+            M[_M_Z:_M_Z + 6].reshape((6,)))
 
 if _chain is not None:
     _chain_kinematics = _chain.kinematics
@@ -341,15 +377,15 @@ if _chain is not None:
 
 
 @njit
-def _motion_errors(x, x_r, xd_r, z, R_d, P, joint_R, joint_p, axis, mass, com, inertia,
-                   tool_R, tool_p, gravity, key, q, v, R_WT, p_WT, J, Jdot, V, e_pr, e_pr_dot,
-                   s, xd_r_copy, z_copy):
+def _motion_errors(x, x_r, xd_r, z, R_d, P, CH, M):
     """Kinematics at the state ``x`` (q, v, xd_r and z copied out), ``e_pr``, ``e_pr'`` (module
     docstring) and ``s`` (20). The kinematics are kept when ``x`` equals ``key`` (the state
     they were computed at; NaN: none), as at the loggers' evaluation, which sees the state of
     the last update. Returns _NEEDS_REFERENCE when the orientation error is within 1e-3 rad of
     pi (``e_pr[3:]`` and ``s`` are then left to :func:`rotation_error` and the caller), else
-    _OK."""
+    _OK. ``CH``: the packed chain; ``M``: the motion buffers (``_Motion``), filled here."""
+    joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p, gravity = _chain_views(CH)
+    key, q, v, R_WT, p_WT, J, Jdot, V, xd_r_copy, e_pr, e_pr_dot, s, z_copy = _motion_views(M)
     same = True
     for i in range(14):
         if not x[i] == key[i]:
@@ -452,15 +488,18 @@ def _fast_pseudo_inverse(J, thr_sq, J_pinv):
 
 
 @njit
-def _torque_law(q, v, xd_r, xdd_r, F_ext, M_ext, z, z_dot, e_pr, e_pr_dot, J, Jdot, P,
-                joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p, gravity,
-                J_pinv, pinv_given, tau_previous, limit, tau_raw, tau_out):
+def _torque_law(M, xdd_r, F_ext, M_ext, z_dot, P, CH, J_pinv, pinv_given, tau_previous,
+                limit, tau_raw, tau_out):
     """Eq. (30) with the robust term (27), null space and speed guard into ``tau_raw``; with
     ``limit``, and when ``tau_raw`` is finite, the rate and torque limits into ``tau_out``.
 
     ``J_pinv`` is computed here (fast path) unless ``pinv_given``. Returns _OK,
     _NEEDS_REFERENCE (the pseudo-inverse needs the reference's eigen-decomposition: nothing
-    else done) or _NONFINITE (``tau_raw`` or the state not finite: ``tau_out`` untouched)."""
+    else done) or _NONFINITE (``tau_raw`` or the state not finite: ``tau_out`` untouched).
+    ``M``: the motion buffers (state, kinematics, errors, z: ``_Motion``); ``CH``: the chain."""
+    joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p, gravity = _chain_views(CH)
+    (_key, q, v, _R_WT, _p_WT, J, Jdot, _V, xd_r, e_pr, e_pr_dot, _s,
+     z) = _motion_views(M)
     state_sum = 0.0
     for i in range(7):
         state_sum += q[i] + v[i]
@@ -616,23 +655,34 @@ def _serial_chain(plant: MultibodyPlant):
 
 class _Motion:
     """Value of the controller's ``motion`` cache entry (one per context): the kinematics at
-    the state and the errors ``e_pr, e_pr'`` at the state and the references, filled in place
-    by one evaluation that the outputs e_pr, e_pr_dot, s and the update share."""
+    the state and the errors ``e_pr, e_pr'`` and ``s`` at the state, the references and z,
+    filled in place by one evaluation that the outputs e_pr, e_pr_dot, s, errors and the
+    update share. All in one vector ``buf`` (offsets ``_M_*``), the attributes are its views."""
 
     def __init__(self):
-        self.key = np.full(14, np.nan)  # the state of the kinematics below (NaN: none yet)
-        self.q = np.zeros(7)
-        self.v = np.zeros(7)
-        self.R_WT = np.zeros((3, 3))
-        self.p_WT = np.zeros(3)
-        self.J = np.zeros((6, 7))
-        self.Jdot = np.zeros((6, 7))
-        self.V = np.zeros(6)
-        self.xd_r = np.zeros(3)
-        self.e_pr = np.zeros(6)
-        self.e_pr_dot = np.zeros(6)
-        self.s = np.zeros(6)
-        self.z = np.zeros(6)
+        self.buf = np.zeros(_M_SIZE)
+        self.buf[_M_KEY:_M_KEY + 14] = np.nan  # the state of the kinematics (NaN: none yet)
+        b = self.buf
+        self.key = b[_M_KEY:_M_KEY + 14]
+        self.q = b[_M_Q:_M_Q + 7]
+        self.v = b[_M_V:_M_V + 7]
+        self.R_WT = b[_M_R:_M_R + 9].reshape(3, 3)
+        self.p_WT = b[_M_P:_M_P + 3]
+        self.J = b[_M_J:_M_J + 42].reshape(6, 7)
+        self.Jdot = b[_M_JDOT:_M_JDOT + 42].reshape(6, 7)
+        self.V = b[_M_VEL:_M_VEL + 6]
+        self.xd_r = b[_M_XDR:_M_XDR + 3]
+        self.e_pr = b[_M_EPR:_M_EPR + 6]
+        self.e_pr_dot = b[_M_EPRD:_M_EPRD + 6]
+        self.s = b[_M_S:_M_S + 6]
+        self.z = b[_M_Z:_M_Z + 6]
+
+    def __deepcopy__(self, memo):  # a context clone: a new buffer (the views follow it)
+        copy = _Motion()
+        copy.buf[:] = self.buf
+        return copy
+
+    __copy__ = __deepcopy__
 
 
 class _Scratch:
@@ -733,7 +783,8 @@ class RobustModelReachingController(LeafSystem):
         self._zero3 = np.zeros(3)
         self._zero7 = np.zeros(7)
         self._chain = _serial_chain(self._plant)
-        self._chain_arrays = self._chain.arrays if self._chain is not None else ()
+        self._chain_packed = (_pack_chain(self._chain.arrays) if self._chain is not None
+                              else None)
         self._gains = self._gain_vector()
         self._J_pinv = np.zeros((7, 6))  # scratch of the torque kernel
         self._tau_raw = np.zeros(7)
@@ -876,9 +927,8 @@ class RobustModelReachingController(LeafSystem):
         z = self._z_port.Eval(context)
         R_d = self._R_d_entry.Eval(context)
         if self._chain is not None:
-            if _motion_errors(x, x_r, xd_r, z, R_d, self._gains, *self._chain_arrays, m.key,
-                              m.q, m.v, m.R_WT, m.p_WT, m.J, m.Jdot, m.V, m.e_pr, m.e_pr_dot,
-                              m.s, m.xd_r, m.z) != _OK:
+            if _motion_errors(x, x_r, xd_r, z, R_d, self._gains, self._chain_packed,
+                              m.buf) != _OK:
                 m.e_pr[3:] = rotation_error(m.R_WT, R_d.reshape(3, 3))
                 _sliding_variable(m.e_pr_dot, m.e_pr, z, self._F1, self._F2, m.s)
             return
@@ -932,10 +982,9 @@ class RobustModelReachingController(LeafSystem):
     def _torque(self, context, m: _Motion, tau_previous, tau_raw, tau_out) -> int:
         """The compiled torque law (eq. 30 and, with ``tau_out``, the limits); returns the
         kernel's status. The reference pseudo-inverse is used where the fast bound fails."""
-        args = (m.q, m.v, m.xd_r, self._xdd_r_port.Eval(context),
-                self._F_ext_port.Eval(context), self._M_ext_port.Eval(context),
-                m.z, self._z_dot_port.Eval(context), m.e_pr,
-                m.e_pr_dot, m.J, m.Jdot, self._gains, *self._chain_arrays, self._J_pinv)
+        args = (m.buf, self._xdd_r_port.Eval(context), self._F_ext_port.Eval(context),
+                self._M_ext_port.Eval(context), self._z_dot_port.Eval(context), self._gains,
+                self._chain_packed, self._J_pinv)
         limit = tau_out is not None
         if tau_previous is None:
             tau_previous = self._zero7
