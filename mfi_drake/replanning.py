@@ -655,13 +655,16 @@ def _desired_samples_kernel(times, t_motion, x_table, v_table, a_table, t_force,
     """``DesiredTrajectory.position_samples`` and ``force_samples`` at ``times`` compiled, from
     the trajectory's piecewise tables (the phase containing t: the last start <= t, else
     phase 0), into ``x_out``, ``F_out`` (NQ, 3). Tests: equal to the trajectory's own."""
+    k, j = 0, 0  # times are increasing: the phases only move forward
     for q in range(times.shape[0]):
         t = times[q]
-        k = np.searchsorted(t_motion, t, side="right") - 1
-        k = max(k, 0)
+        if q == 0 or t < times[q - 1]:
+            k, j = 0, 0
+        while k + 1 < t_motion.shape[0] and t_motion[k + 1] <= t:
+            k += 1
+        while j + 1 < t_force.shape[0] and t_force[j + 1] <= t:
+            j += 1
         tau = max(t - t_motion[k], 0.0)
-        j = np.searchsorted(t_force, t, side="right") - 1
-        j = max(j, 0)
         for i in range(3):
             x_out[q, i] = x_table[k, i] + tau * (v_table[k, i] + (0.5 * tau) * a_table[k, i])
             F_out[q, i] = f_origin[j, i] + f_slope[j, i] * t
@@ -958,6 +961,8 @@ class TrajectoryReplanner(LeafSystem):
                 [np.eye(n), np.eye(n)])
         self._zeros = np.zeros(2 * n)
         self._no_push = np.zeros(3)
+        self._no_push_held = np.zeros(3)  # read-only like a held plan's push_sign
+        self._no_push_held.flags.writeable = False
         self._buffers = {"scale": np.ones(3), "hessians": np.zeros((3, 2 * n, 2 * n)),
                          "g": np.zeros(6 * n), "box_lb": np.zeros(3 * n),
                          "box_ub": np.zeros(3 * n), "force_k": np.zeros(3),
@@ -1062,7 +1067,11 @@ class TrajectoryReplanner(LeafSystem):
         ``initial_guess``: (N, 3) knot velocities (positions follow from the kinematics).
         Records the wall time and OSQP's times in ``self.stats``. Does not touch any Context
         (used by the update event, the tests and the benchmark)."""
-        guess = None if initial_guess is None else (np.asarray(initial_guess, dtype=float), 0)
+        guess = None
+        if initial_guess is not None:  # read-only, as a held plan's (one compiled variant)
+            velocities = np.array(initial_guess, dtype=float)
+            velocities.flags.writeable = False
+            guess = (velocities, 0)
         return self._solve(t0, x0, v0, Ke, De, xe, guess, push_sign, Q)
 
     def _solve(self, t0, x0, v0, Ke, De, xe, guess, push_sign, Q):
@@ -1162,7 +1171,7 @@ class TrajectoryReplanner(LeafSystem):
         if plan.kind == "qp":
             push = plan.push_sign
             _evaluate_plan_kernel(t, plan.t0, plan.h, plan.x, plan.v, plan.a, plan.K_e, plan.D_e,
-                                  plan.x_e, self._no_push if push is None else push,
+                                  plan.x_e, self._no_push_held if push is None else push,
                                   push is not None, out)
         else:
             for row, value in enumerate(evaluate_plan(plan, t, self._trajectory)):
