@@ -242,3 +242,29 @@ def test_contact_truth_fast_path_equals_reading_each_surface(moving_surface):
     general = truth._hydroelastic_general(results)
     np.testing.assert_array_equal(F_true, general)
     assert F_true @ normal > 0.1  # the surface pushes the tool out
+
+
+def test_tool_kinematics_falls_back_to_the_plant_on_a_non_serial_chain():
+    from pydrake.math import RigidTransform
+    from pydrake.multibody.plant import MultibodyPlant
+    from pydrake.multibody.tree import FixedOffsetFrame, PrismaticJoint, SpatialInertia
+
+    from mfi_drake.station import ToolPointKinematics
+
+    plant = MultibodyPlant(0.001)
+    tool = plant.AddRigidBody(panda.TOOL_BODY, SpatialInertia.SolidSphereWithMass(0.1, 0.01))
+    plant.AddJoint(PrismaticJoint("slide", plant.world_frame(), tool.body_frame(),
+                                  [0.3, 0.0, 1.0]))
+    plant.AddFrame(FixedOffsetFrame(panda.TOOL_TIP_FRAME, tool.body_frame(),
+                                    RigidTransform(panda.P_TOOL_TIP)))
+    plant.Finalize()
+    system = ToolPointKinematics(plant)
+    assert not system.uses_chain
+    context = system.CreateDefaultContext()
+    system.get_input_port(0).FixValue(context, [0.02, -0.5])
+    out = system.get_output_port(0).Eval(context)
+    axis = np.array([0.3, 0.0, 1.0]) / np.linalg.norm([0.3, 0.0, 1.0])
+    np.testing.assert_allclose(out[:3], 0.02 * axis + panda.P_TOOL_TIP, atol=1e-12)
+    np.testing.assert_allclose(out[3:6], -0.5 * axis, atol=1e-12)
+    np.testing.assert_allclose(out[6:9], 0.0, atol=1e-12)
+    np.testing.assert_allclose(out[9:], np.eye(3).ravel(), atol=1e-12)
