@@ -8,10 +8,17 @@ time-varying target model (17) exactly (an ideal inner controller) tracks the re
 the surface (Sec. IV), then moves 5 cm in y in contact while ``F_d,z`` steps 0 -> 5 -> 10 N
 (Fig. 8 style). The replanner runs every 5 ms: ``--replans`` solves in all.
 
+Then the same replans again through the replanner as a Drake system (``run_event``): the
+whole unrestricted update event (its update + Solve, and the rest: port reads, anchoring,
+warm start, the plan, Drake's state copies) and the four outputs read once per 1 ms step.
+
 Usage: python analysis/bench_replanner.py [--replans 2000] [--horizon 0.1] [--eps 1e-4]
-       [--no-polish] [--stiffness 5000]
-Prints median / p99 of the replan wall time (coefficient update + Solve) and of OSQP's
-solve_time and run_time, the iteration counts and the number of fallbacks.
+       [--no-polish] [--stiffness 5000] [--estimate-jitter 1e-3]
+Prints median / p99 of the replan wall and CPU (thread) time (coefficient update + Solve), of
+OSQP's setup_time, solve_time, polish_time and run_time, of the event and of the per-step
+outputs (CPU), the iteration counts and the number of fallbacks. ``--estimate-jitter 1e-3``
+changes K^_e, D^_e every period as the RLS estimate does in the loop (every coefficient is
+then rewritten each period).
 """
 
 from __future__ import annotations

@@ -858,10 +858,23 @@ class TrajectoryReplanner(LeafSystem):
     replanning.
 
     One MathematicalProgram (6N variables: knot positions and velocities of the three axes) is
-    built once in the constructor; each period only the coefficients and bounds of its four
-    bindings are updated, and OSQP gets the previous plan shifted by the elapsed intervals as
-    its initial guess (Drake passes it to OSQP as a primal warm start). With the Simulator, the
+    built once in the constructor; each period only the coefficients and bounds of its bindings
+    are updated, and OSQP gets the previous plan shifted by the elapsed intervals as its
+    initial guess (Drake passes it to OSQP as a primal warm start). With the Simulator, the
     initialization event and the periodic event at t = 0 both solve (two solves at t = 0).
+
+    Cost (issue 9; ``analysis/bench_replanner.py``): the coefficients, the desired samples,
+    the warm start, the plan integration and the plan sample are compiled kernels, each the
+    equal of a numpy reference kept here (:func:`program_coefficients`, ``evaluate_plan``...;
+    tier-2 tests); ``Solve`` fills one reused ``MathematicalProgramResult``; held plans are
+    read-only and shared, not deep-copied, by Drake's state copies. What remains of a replan is
+    Drake's ``Solve``: its parse and OSQP setup every call (Drake 1.51 keeps no workspace) and
+    OSQP's iterations and polish. Measured and not taken: one QuadraticCost for the three axes,
+    or the velocity bounds merged into the force rows (both slower to parse and set up); the
+    velocity-only program (knot positions eliminated: OSQP 30 % faster, but with no active
+    inequality OSQP skips the polish and the plan is then only within tolerance, up to 9 mm/s
+    from the polished one); ``polishing`` off, another ``rho`` or ``check_termination``
+    (plans up to 1.2e-2 m/s apart on seeded problems where the active set differs).
 
     Inputs read by the event: the measured state anchors the plan; ``Ke_hat``, ``De_hat`` below
     0 are clamped to 0. ``solve_time_stats()`` reports the instrumentation (``self.stats``,
