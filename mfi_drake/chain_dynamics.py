@@ -127,7 +127,9 @@ class SerialChain:
         whose parent is not welded to the previous moving body (or to the world for the
         first), a joint of another instance attached outboard of the chain, or q / v of the
         chain not contiguous in the plant's. Bodies welded to a moving body are merged into
-        it; bodies welded to the world are ignored.
+        it (``plant.CalcSpatialInertia`` about the child-side joint frame); bodies welded to
+        the world are ignored. Everything is read on a default context: the plant's default
+        parameters (masses, inertias, gravity changed later in some Context are not seen).
         """
         if not plant.is_finalized():
             raise ValueError("SerialChain.from_plant needs a finalized MultibodyPlant")
