@@ -824,9 +824,6 @@ class RobustModelReachingController(LeafSystem):
             return {self.input_port_ticket(p.get_index()) for p in ports}
 
         R_d_ticket = {self.discrete_state_ticket(self._R_d_index)}
-        self._R_d_entry = self.DeclareCacheEntry(
-            "R_d", ValueProducer(allocate=lambda: AbstractValue.Make(np.zeros(9)),
-                                 calc=self._calc_R_d), R_d_ticket)
         self._motion_entry = self.DeclareCacheEntry(
             "motion", ValueProducer(allocate=lambda: AbstractValue.Make(_Motion()),
                                     calc=self._calc_motion),
@@ -925,7 +922,9 @@ class RobustModelReachingController(LeafSystem):
         x_r = self._x_r_port.Eval(context)
         xd_r = self._xd_r_port.Eval(context)
         z = self._z_port.Eval(context)
-        R_d = self._R_d_entry.Eval(context)
+        # Read directly: a cache entry on R_d would be recomputed every step anyway (each
+        # discrete update rewrites, so invalidates, every discrete state group).
+        R_d = context.get_discrete_state(self._R_d_index).get_value()
         if self._chain is not None:
             if _motion_errors(x, x_r, xd_r, z, R_d, self._gains, self._chain_packed,
                               m.buf) != _OK:
@@ -945,11 +944,6 @@ class RobustModelReachingController(LeafSystem):
         m.xd_r[:] = xd_r
         m.z[:] = z
         m.s[:] = m.e_pr_dot + self._F1 * m.e_pr + self._F2 * z                  # (20)
-
-    def _calc_R_d(self, context, value):
-        """The ``R_d`` cache entry: a copy of the R_d state (9, row-major), recomputed only
-        when that state changes (one Eval per motion evaluation instead of two reads)."""
-        value.get_value()[:] = context.get_discrete_state(self._R_d_index).get_value()
 
     def _calc_e_pr(self, context, output: BasicVector):
         output.SetFromVector(self._motion_entry.Eval(context).e_pr)
