@@ -3,14 +3,63 @@
 ``numba.njit(cache=True)``: compiled on first call and cached next to the source (or in
 numba's user cache when the package directory is read-only), so a later process loads the
 machine code instead of compiling. ``fastmath`` stays off: the kernels must give the same
-numbers as the numpy reference implementations they replace (tests compare them to 1e-12).
+numbers as the numpy reference implementations they replace (tests compare them).
 Kernels take and fill preallocated float64 arrays; they never allocate in the 1 kHz path
 where that can be avoided.
+
+Stale caches. Numba keys a cached function on its own source file's time stamp only, so a
+kernel that inlines a kernel of *another* file (the controller's torque law calls
+:mod:`mfi_drake.chain_dynamics`) would keep the old callee after that file changes. So on
+import this module fingerprints every ``.py`` file of the package and, when the fingerprint
+differs from the one stored beside the in-tree cache (``mfi_drake/__pycache__``), deletes
+the package's cached kernels there: any edit of the package recompiles all kernels once
+(a few seconds). A reinstall rewrites every file, which invalidates numba's own stamps.
 """
+
+import hashlib
+from pathlib import Path
 
 import numba
 
 __all__ = ["njit"]
+
+_PACKAGE = Path(__file__).resolve().parent
+_STAMP = "mfi_drake_kernel_sources.sha256"
+
+
+def sources_fingerprint(package: Path = _PACKAGE) -> str:
+    """SHA-256 over the names and bytes of the package's ``.py`` files (sorted)."""
+    digest = hashlib.sha256()
+    for path in sorted(package.glob("*.py")):
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def invalidate_stale_kernels(package: Path = _PACKAGE) -> bool:
+    """Delete the in-tree numba cache of ``package`` if its sources changed since it was
+    written; returns whether it deleted. A read-only or missing cache folder is left alone."""
+    cache = package / "__pycache__"
+    fingerprint = sources_fingerprint(package)
+    stamp = cache / _STAMP
+    try:
+        if stamp.read_text() == fingerprint:
+            return False
+    except OSError:
+        pass
+    deleted = False
+    try:
+        for path in list(cache.glob("*.nbi")) + list(cache.glob("*.nbc")):
+            path.unlink(missing_ok=True)
+            deleted = True
+        cache.mkdir(exist_ok=True)
+        stamp.write_text(fingerprint)
+    except OSError:
+        pass
+    return deleted
+
+
+invalidate_stale_kernels()
 
 
 def njit(function=None, **options):

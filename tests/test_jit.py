@@ -1,0 +1,43 @@
+"""mfi_drake._jit: the package-wide kernel-cache invalidation (a numba cache keys a function on
+its own file only, so an edit of a callee's file must drop the caller's cached machine code)."""
+
+from mfi_drake._jit import invalidate_stale_kernels, njit, sources_fingerprint
+
+
+def _package(tmp_path):
+    (tmp_path / "a.py").write_text("x = 1\n")
+    (tmp_path / "b.py").write_text("y = 2\n")
+    cache = tmp_path / "__pycache__"
+    cache.mkdir()
+    return cache
+
+
+def test_an_edit_of_any_source_drops_the_cached_kernels(tmp_path):
+    cache = _package(tmp_path)
+    assert invalidate_stale_kernels(tmp_path) is False       # nothing cached yet: stamp only
+    for name in ("a.caller-1.py311.nbi", "a.caller-1.py311.1.nbc"):
+        (cache / name).write_bytes(b"compiled")
+    assert invalidate_stale_kernels(tmp_path) is False       # sources unchanged: kept
+    assert (cache / "a.caller-1.py311.nbi").exists()
+    (tmp_path / "b.py").write_text("y = 3\n")                # the callee's file changes
+    assert invalidate_stale_kernels(tmp_path) is True
+    assert not list(cache.glob("*.nb*"))
+    assert (cache / "mfi_drake_kernel_sources.sha256").read_text() == \
+        sources_fingerprint(tmp_path)
+
+
+def test_fingerprint_sees_names_and_bytes(tmp_path):
+    _package(tmp_path)
+    before = sources_fingerprint(tmp_path)
+    (tmp_path / "a.py").rename(tmp_path / "c.py")
+    assert sources_fingerprint(tmp_path) != before
+
+
+def test_njit_defaults_compile_and_run():
+    import numpy as np
+
+    @njit(cache=False)
+    def total(values):
+        return values.sum()
+
+    assert total(np.arange(4.0)) == 6.0
