@@ -288,7 +288,7 @@ class DesiredTrajectory:
         """Writes ``x_d, x_d', x_d'', F_d`` at time ``t`` into the rows of ``out`` (4, 3,
         float64): the numbers of :meth:`motion` and :meth:`force` (same operations, one
         compiled call), for the source system's one evaluation per context time."""
-        _sample_nb(t, self._t, self._motion_table, self._force_table, out)
+        _sample_nb(float(t), self._t, self._motion_table, self._force_table, out)
 
     def motion_samples(self, times) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(x_d, x_d', x_d'')`` at each time: three (N, 3) arrays."""
