@@ -741,6 +741,55 @@ def _evaluate_plan_kernel(t, t0, h, x, v, a, K_e, D_e, x_e, push_sign, has_push,
         out[3, i] = force
 
 
+@njit
+def _sign(value):
+    """``np.sign`` of a float (nan stays nan)."""
+    if value > 0.0:
+        return 1.0
+    if value < 0.0:
+        return -1.0
+    return 0.0 if value == 0.0 else value
+
+
+@njit
+def _event_inputs_kernel(planned, measured, mode, threshold, has_estimate, estimated, F_d, K_e,
+                         has_Kd, Kd, Q, Q_stiffness, v0_out, push_out, Q_out):
+    """The replan's inputs compiled: ``v0_out`` = :func:`anchor_velocity` (``mode`` 0
+    "mismatch", 1 "plan", 2 "measured"); ``push_out`` = :func:`unilateral_push_sign` of the
+    estimate (if ``has_estimate``) and ``F_d(t0)``, zeroed where ``K_e <= 0`` (free space, see
+    ``_replan``); ``Q_out`` = :func:`position_weights` of ``Kd[:3]`` (if ``has_Kd``)."""
+    for i in range(3):
+        if mode == 2:
+            v0_out[i] = measured[i]
+        elif mode == 1:
+            v0_out[i] = planned[i]
+        else:
+            mismatch = abs(measured[i] - planned[i]) > threshold
+            v0_out[i] = measured[i] if mismatch else planned[i]
+        sign = _sign(F_d[i])
+        if has_estimate:
+            estimate = _sign(estimated[i])
+            if estimate != 0.0:
+                sign = estimate
+        push_out[i] = sign if K_e[i] > 0.0 else 0.0
+        if has_Kd:
+            kd = Kd[i] if not Kd[i] <= 0.0 else 0.0  # np.maximum(Kd, 0): nan stays nan
+            Q_out[i] = Q[i] * kd / (kd + Q_stiffness)
+
+
+@njit
+def _held_plan_kernel(h, x0, v0, v, K_e, D_e, x_e, push, out):
+    """:func:`_plan_kernel` into one block ``out`` (3N + 6, 3): rows ``0..N`` x, ``N+1..2N+1``
+    v, ``2N+2..3N+1`` a, then K_e and D_e clamped at 0, x_e and push_sign."""
+    n = v.shape[0]
+    _plan_kernel(h, x0, v0, v, out[0:n + 1], out[n + 1:2 * n + 2], out[2 * n + 2:3 * n + 2])
+    for i in range(3):
+        out[3 * n + 2, i] = K_e[i] if not K_e[i] <= 0.0 else 0.0
+        out[3 * n + 3, i] = D_e[i] if not D_e[i] <= 0.0 else 0.0
+        out[3 * n + 4, i] = x_e[i]
+        out[3 * n + 5, i] = push[i]
+
+
 def anchor_velocity(config: "ReplannerConfig", planned: np.ndarray,
                     measured: np.ndarray) -> np.ndarray:
     """The velocity anchor ``x_r'(t0)`` (per axis) for ``config.anchor_velocity``."""
@@ -1122,22 +1171,11 @@ class TrajectoryReplanner(LeafSystem):
         x0 = self._position_port.Eval(context)
         Ke, De, xe = (p.Eval(context) for p in (self._Ke_port, self._De_port, self._xe_port))
         previous = context.get_abstract_state(self._plan_index).get_value()
-        v0 = anchor_velocity(self._config, self._evaluate_plan(previous, t0)[1].copy(),
-                             self._velocity_port.Eval(context))
-        push = None
-        if self._config.unilateral:
-            push = unilateral_push_sign(
-                self._push_port.Eval(context) if self._push_port.HasValue(context) else None,
-                self._trajectory.force(t0))
-            # Only where an environment is estimated: in free space (K^_e = 0) the "force" of
-            # (16) is the prior damping's -D^_e x_r' (1e-3 N s/m), and a sign bound on it would
-            # forbid the reference from moving against the push direction (0.22 mm RMS
-            # free-space error instead of 0.01 mm on case1).
-            push = np.where(np.asarray(Ke) > 0.0, push, 0.0)
-        Q = None
-        if self._Kd_port.HasValue(context):
-            Q = position_weights(self._Q, self._Kd_port.Eval(context)[:3],
-                                 self._config.Q_stiffness)
+        v0, push, Q = self._event_inputs(
+            self._evaluate_plan(previous, t0)[1], self._velocity_port.Eval(context),
+            self._push_port.Eval(context) if self._push_port.HasValue(context) else None,
+            self._trajectory.force(t0), Ke,
+            self._Kd_port.Eval(context) if self._Kd_port.HasValue(context) else None)
         guess = None
         if previous.kind == "qp":  # _warm_start, compiled: the previous plan, shifted
             guess = (previous.v, max(int(round((t0 - previous.t0) / self._period)), 0) + 1)
@@ -1153,6 +1191,35 @@ class TrajectoryReplanner(LeafSystem):
         state.get_mutable_abstract_state(self._plan_index).set_value(plan)
         state.get_mutable_discrete_state(self._counts_index).SetFromVector(counts)
 
+    def _event_inputs(self, planned, measured, estimated_push, F_d, Ke, Kd, reference=False):
+        """``(v0, push, Q)`` of a replan: the velocity anchor (:func:`anchor_velocity`), the
+        unilateral push signs (:func:`unilateral_push_sign`; None when ``unilateral`` is off)
+        and the position weights (:func:`position_weights`; None without the Kd input).
+        Push signs only where an environment is estimated: in free space (K^_e = 0) the
+        "force" of (16) is the prior damping's -D^_e x_r' (1e-3 N s/m), and a sign bound on it
+        would forbid the reference from moving against the push direction (0.22 mm RMS
+        free-space error instead of 0.01 mm on case1). Compiled
+        (:func:`_event_inputs_kernel`), or with ``reference`` the numpy functions (tests)."""
+        config = self._config
+        if reference:
+            v0 = anchor_velocity(config, np.array(planned, dtype=float), measured)
+            push = None
+            if config.unilateral:
+                push = np.where(np.asarray(Ke) > 0.0,
+                                unilateral_push_sign(estimated_push, F_d), 0.0)
+            Q = None if Kd is None else position_weights(self._Q, Kd[:3], config.Q_stiffness)
+            return v0, push, Q
+        v0, push, Q = np.empty(3), np.empty(3), np.empty(3)
+        _event_inputs_kernel(
+            np.asarray(planned, dtype=float), np.asarray(measured, dtype=float),
+            ANCHOR_VELOCITY_CHOICES.index(config.anchor_velocity),
+            float(config.anchor_velocity_mismatch), estimated_push is not None,
+            self._no_push if estimated_push is None else np.asarray(estimated_push, float),
+            np.asarray(F_d, dtype=float), np.asarray(Ke, dtype=float), Kd is not None,
+            self._no_push if Kd is None else np.asarray(Kd, dtype=float), self._Q,
+            float(config.Q_stiffness), v0, push, Q)
+        return v0, push if config.unilateral else None, None if Kd is None else Q
+
     def _warm_start(self, previous: HeldPlan, t0: float):
         """Previous knot velocities shifted by the intervals elapsed (last one repeated)."""
         if previous.kind != "qp":
@@ -1166,14 +1233,16 @@ class TrajectoryReplanner(LeafSystem):
         """:func:`plan_from_accelerations` of :func:`accelerations_from_velocities`, the
         integration compiled (:func:`_plan_kernel`; tests: equal to the numpy pair)."""
         n = self._n
-        x, vel, a = np.empty((n + 1, 3)), np.empty((n + 1, 3)), np.empty((n, 3))
-        _plan_kernel(self._period, np.asarray(x0, dtype=float), v0, v, x, vel, a)
-        arrays = [x, vel, a, np.maximum(Ke, 0.0), np.maximum(De, 0.0), np.array(xe, dtype=float),
-                  None if push is None else np.array(push, dtype=float)]
-        for array in arrays:  # a held plan is shared, never copied (HeldPlan.__deepcopy__)
-            if array is not None:
-                array.flags.writeable = False
-        return HeldPlan("qp", float(t0), self._period, *arrays)
+        block = np.empty((3 * n + 6, 3))
+        _held_plan_kernel(self._period, np.asarray(x0, dtype=float), v0, v,
+                          np.asarray(Ke, dtype=float), np.asarray(De, dtype=float),
+                          np.asarray(xe, dtype=float),
+                          self._no_push if push is None else np.asarray(push, dtype=float),
+                          block)
+        block.flags.writeable = False  # shared, never copied (HeldPlan.__deepcopy__): views
+        return HeldPlan("qp", float(t0), self._period, block[0:n + 1], block[n + 1:2 * n + 2],
+                        block[2 * n + 2:3 * n + 2], block[3 * n + 2], block[3 * n + 3],
+                        block[3 * n + 4], None if push is None else block[3 * n + 5])
 
     def _evaluate_plan(self, plan: HeldPlan, t: float) -> np.ndarray:
         """:func:`evaluate_plan` as one (4, 3) array (rows x_r, x_r', x_r'', F_r), compiled for

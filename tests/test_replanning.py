@@ -334,6 +334,31 @@ def test_compiled_plan_helpers_equal_their_numpy_references(trajectory):
                                    atol=1e-12)
 
 
+@pytest.mark.parametrize("mode", ["mismatch", "plan", "measured"])
+@pytest.mark.parametrize("unilateral", [True, False])
+def test_compiled_event_inputs_equal_the_numpy_reference(trajectory, mode, unilateral):
+    """The replan's anchor, push signs and position weights, compiled, against
+    anchor_velocity, unilateral_push_sign and position_weights (exact: comparisons and one
+    division)."""
+    system = TrajectoryReplanner(ReplannerConfig(anchor_velocity=mode, unilateral=unilateral),
+                                 trajectory)
+    rng = np.random.default_rng(5)
+    for case in range(40):
+        planned, measured = rng.normal(0.0, 0.03, 3), rng.normal(0.0, 0.03, 3)
+        estimated = rng.choice([-2.0, 0.0, 3.0], 3) if case % 3 else None
+        F_d = rng.choice([-5.0, 0.0, 10.0], 3)
+        Ke = rng.choice([-10.0, 0.0, 5000.0], 3)
+        Kd = rng.choice([-1.0, 0.0, 50.0, 300.0], 6) if case % 2 else None
+        got = system._event_inputs(planned, measured, estimated, F_d, Ke, Kd)
+        expected = system._event_inputs(planned, measured, estimated, F_d, Ke, Kd,
+                                        reference=True)
+        for name, a, b in zip(("v0", "push", "Q"), got, expected, strict=True):
+            if b is None:
+                assert a is None, name
+            else:
+                np.testing.assert_array_equal(a, b, err_msg=f"case {case}: {name}")
+
+
 # --- one solve against closed forms -----------------------------------------------------------
 
 
