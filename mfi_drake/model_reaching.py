@@ -788,6 +788,7 @@ class RobustModelReachingController(LeafSystem):
         self._gains = self._gain_vector()
         self._J_pinv = np.zeros((7, 6))  # scratch of the torque kernel
         self._tau_raw = np.zeros(7)
+        self._s_scratch = _Motion()  # the s output's evaluation (compiled path)
         if rpy_d is not None:
             rpy = check_vector(rpy_d, "model_reaching.rpy_d", 3)
             R_d0 = RollPitchYaw(rpy).ToRotationMatrix().matrix()
@@ -916,8 +917,10 @@ class RobustModelReachingController(LeafSystem):
 
     # -- the shared motion evaluation and the output callbacks ---------------------------------
     def _calc_motion(self, context, value):
-        """The ``motion`` cache entry: kinematics and ``e_pr, e_pr'`` once per context."""
-        m = value.get_value()
+        """The ``motion`` cache entry: kinematics and ``e_pr, e_pr'``, s once per context."""
+        self._fill_motion(context, value.get_value())
+
+    def _fill_motion(self, context, m: _Motion) -> None:
         x = self._state_port.Eval(context)
         x_r = self._x_r_port.Eval(context)
         xd_r = self._xd_r_port.Eval(context)
@@ -962,7 +965,16 @@ class RobustModelReachingController(LeafSystem):
                       output.get_mutable_value())
 
     def _calc_s(self, context, output: BasicVector):
-        output.SetFromVector(self._motion_entry.Eval(context).s)
+        if self._chain is None:
+            output.SetFromVector(self._motion_entry.Eval(context).s)
+            return
+        # Compiled path: its own evaluation in a scratch buffer, not the shared entry. In the
+        # loop s is asked for only by the loggers, at the end of a step, where nothing else
+        # needs the motion entry (the update and the errors ask at the next step's state);
+        # this skips the entry's evaluation overhead. The scratch holds nothing between calls
+        # but kinematics keyed on the whole state.
+        self._fill_motion(context, self._s_scratch)
+        output.SetFromVector(self._s_scratch.s)
 
     # -- the torque law ------------------------------------------------------------------------
     def compute_torque(self, context) -> np.ndarray:
