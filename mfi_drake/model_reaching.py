@@ -354,22 +354,22 @@ def _chain_views(CH):
     """The chain's arrays (joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p,
     gravity) as views of the packed vector."""
     return (CH[0:63].reshape((7, 3, 3)), CH[63:84].reshape((7, 3)),
-            CH[84:105].reshape((7, 3)), CH[105:112].reshape((7,)),
+            CH[84:105].reshape((7, 3)), CH[105:112],
             CH[112:133].reshape((7, 3)), CH[133:196].reshape((7, 3, 3)),
-            CH[196:205].reshape((3, 3)), CH[205:208].reshape((3,)),
-            CH[208:211].reshape((3,)))
+            CH[196:205].reshape((3, 3)), CH[205:208],
+            CH[208:211])
 
 
 @njit
 def _motion_views(M):
     """(key, q, v, R_WT, p_WT, J, Jdot, V, xd_r, e_pr, e_pr_dot, s, z) as views of M."""
-    return (M[_M_KEY:_M_KEY + 14].reshape((14,)), M[_M_Q:_M_Q + 7].reshape((7,)),
-            M[_M_V:_M_V + 7].reshape((7,)), M[_M_R:_M_R + 9].reshape((3, 3)),
-            M[_M_P:_M_P + 3].reshape((3,)), M[_M_J:_M_J + 42].reshape((6, 7)),
-            M[_M_JDOT:_M_JDOT + 42].reshape((6, 7)), M[_M_VEL:_M_VEL + 6].reshape((6,)),
-            M[_M_XDR:_M_XDR + 3].reshape((3,)), M[_M_EPR:_M_EPR + 6].reshape((6,)),
-            M[_M_EPRD:_M_EPRD + 6].reshape((6,)), M[_M_S:_M_S + 6].reshape((6,)),
-            M[_M_Z:_M_Z + 6].reshape((6,)))
+    return (M[_M_KEY:_M_KEY + 14], M[_M_Q:_M_Q + 7],
+            M[_M_V:_M_V + 7], M[_M_R:_M_R + 9].reshape((3, 3)),
+            M[_M_P:_M_P + 3], M[_M_J:_M_J + 42].reshape((6, 7)),
+            M[_M_JDOT:_M_JDOT + 42].reshape((6, 7)), M[_M_VEL:_M_VEL + 6],
+            M[_M_XDR:_M_XDR + 3], M[_M_EPR:_M_EPR + 6],
+            M[_M_EPRD:_M_EPRD + 6], M[_M_S:_M_S + 6],
+            M[_M_Z:_M_Z + 6])
 
 if _chain is not None:
     _chain_kinematics = _chain.kinematics
