@@ -371,6 +371,7 @@ def _motion_views(M):
             M[_M_EPRD:_M_EPRD + 6], M[_M_S:_M_S + 6],
             M[_M_Z:_M_Z + 6])
 
+
 if _chain is not None:
     _chain_kinematics = _chain.kinematics
     _chain_inverse_dynamics = _chain.inverse_dynamics
