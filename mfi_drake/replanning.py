@@ -693,28 +693,6 @@ def _guess_kernel(velocities, first, v0, Mx_knot, col_x, col_v, out):
 
 
 @njit
-def _plan_kernel(h, x0, v0, v, x_out, v_out, a_out):
-    """:func:`accelerations_from_velocities` and :func:`plan_from_accelerations`' integration:
-    from the anchor ``(x0, v0)`` and the solved knot velocities ``v`` (N, 3), the interval
-    accelerations ``a_out`` (N, 3) and the re-integrated knots ``x_out``, ``v_out`` (N+1, 3)."""
-    n = v.shape[0]
-    for i in range(3):
-        previous = v0[i]
-        x_out[0, i] = x0[i]
-        v_out[0, i] = v0[i]
-        velocity_sum = 0.0
-        position_sum = 0.0
-        for k in range(n):
-            a = (v[k, i] - previous) / h
-            previous = v[k, i]
-            a_out[k, i] = a
-            velocity_sum += a
-            v_out[k + 1, i] = v0[i] + h * velocity_sum
-            position_sum += h * v_out[k, i] + 0.5 * h * h * a
-            x_out[k + 1, i] = x0[i] + position_sum
-
-
-@njit
 def _evaluate_plan_kernel(t, t0, h, x, v, a, K_e, D_e, x_e, push_sign, has_push, out):
     """:func:`evaluate_plan` of a ``"qp"`` plan compiled: ``out`` (4, 3) = x_r, x_r', x_r'',
     F_r at ``t``."""
@@ -742,16 +720,6 @@ def _evaluate_plan_kernel(t, t0, h, x, v, a, K_e, D_e, x_e, push_sign, has_push,
 
 
 @njit
-def _sign(value):
-    """``np.sign`` of a float (nan stays nan)."""
-    if value > 0.0:
-        return 1.0
-    if value < 0.0:
-        return -1.0
-    return 0.0 if value == 0.0 else value
-
-
-@njit
 def _event_inputs_kernel(planned, measured, mode, threshold, has_estimate, estimated, F_d, K_e,
                          has_Kd, Kd, Q, Q_stiffness, v0_out, push_out, Q_out):
     """The replan's inputs compiled: ``v0_out`` = :func:`anchor_velocity` (``mode`` 0
@@ -766,9 +734,12 @@ def _event_inputs_kernel(planned, measured, mode, threshold, has_estimate, estim
         else:
             mismatch = abs(measured[i] - planned[i]) > threshold
             v0_out[i] = measured[i] if mismatch else planned[i]
-        sign = _sign(F_d[i])
+        # np.sign (nan stays nan) of F_d, replaced by the estimate's where that is non-zero
+        f = F_d[i]
+        sign = 1.0 if f > 0.0 else (-1.0 if f < 0.0 else (0.0 if f == 0.0 else f))
         if has_estimate:
-            estimate = _sign(estimated[i])
+            e = estimated[i]
+            estimate = 1.0 if e > 0.0 else (-1.0 if e < 0.0 else (0.0 if e == 0.0 else e))
             if estimate != 0.0:
                 sign = estimate
         push_out[i] = sign if K_e[i] > 0.0 else 0.0
@@ -779,10 +750,26 @@ def _event_inputs_kernel(planned, measured, mode, threshold, has_estimate, estim
 
 @njit
 def _held_plan_kernel(h, x0, v0, v, K_e, D_e, x_e, push, out):
-    """:func:`_plan_kernel` into one block ``out`` (3N + 6, 3): rows ``0..N`` x, ``N+1..2N+1``
-    v, ``2N+2..3N+1`` a, then K_e and D_e clamped at 0, x_e and push_sign."""
+    """A held plan's arrays in one block ``out`` (3N + 6, 3): :func:`accelerations_from_velocities`
+    and :func:`plan_from_accelerations`' integration from the anchor ``(x0, v0)`` and the solved
+    knot velocities ``v`` (N, 3): rows ``0..N`` the knot positions x, ``N+1..2N+1`` the knot
+    velocities, ``2N+2..3N+1`` the interval accelerations; then K_e and D_e clamped at 0, x_e
+    and push_sign."""
     n = v.shape[0]
-    _plan_kernel(h, x0, v0, v, out[0:n + 1], out[n + 1:2 * n + 2], out[2 * n + 2:3 * n + 2])
+    for i in range(3):
+        previous = v0[i]
+        out[0, i] = x0[i]
+        out[n + 1, i] = v0[i]
+        velocity_sum = 0.0
+        position_sum = 0.0
+        for k in range(n):
+            a = (v[k, i] - previous) / h
+            previous = v[k, i]
+            out[2 * n + 2 + k, i] = a
+            velocity_sum += a
+            out[n + 2 + k, i] = v0[i] + h * velocity_sum
+            position_sum += h * out[n + 1 + k, i] + 0.5 * h * h * a
+            out[1 + k, i] = x0[i] + position_sum
     for i in range(3):
         out[3 * n + 2, i] = K_e[i] if not K_e[i] <= 0.0 else 0.0
         out[3 * n + 3, i] = D_e[i] if not D_e[i] <= 0.0 else 0.0
@@ -1231,7 +1218,7 @@ class TrajectoryReplanner(LeafSystem):
 
     def _plan(self, t0, x0, v0, v, Ke, De, xe, push) -> HeldPlan:
         """:func:`plan_from_accelerations` of :func:`accelerations_from_velocities`, the
-        integration compiled (:func:`_plan_kernel`; tests: equal to the numpy pair)."""
+        integration compiled (:func:`_held_plan_kernel`; tests: equal to the numpy pair)."""
         n = self._n
         block = np.empty((3 * n + 6, 3))
         _held_plan_kernel(self._period, np.asarray(x0, dtype=float), v0, v,
