@@ -942,10 +942,10 @@ class TrajectoryReplanner(LeafSystem):
         self._F_bounds = np.array([config.F_min, config.F_max], dtype=float)
         # The desired trajectory's piecewise tables, read by the compiled sampler
         # (_desired_samples_kernel; a test checks it equals position_samples/force_samples).
-        self._motion_tables = tuple(np.ascontiguousarray(table, dtype=float) for table in (
-            trajectory._t, trajectory._x, trajectory._v, trajectory._a))
+        self._motion_tables = tuple(np.ascontiguousarray(table, dtype=float)
+                                    for table in trajectory.motion_tables)
         self._force_tables = tuple(np.ascontiguousarray(table, dtype=float)
-                                   for table in trajectory._merged_force)
+                                   for table in trajectory.force_tables)
         self._build_program()
         self.stats = SolveTimeStats()
         self._memo = None

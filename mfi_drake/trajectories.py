@@ -263,6 +263,22 @@ class DesiredTrajectory:
         self._duration = max(float(self._t[-1]), force_end)
 
     @property
+    def motion_tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(t, x, v, a)``: phase start times (P,) and each phase's start position, velocity
+        and constant acceleration (P, 3); within phase k, ``x_d(t) = x_k + v_k tau + a_k
+        tau^2 / 2`` with ``tau = t - t_k`` (the arrays themselves, for compiled samplers: do
+        not modify)."""
+        return self._t, self._x, self._v, self._a
+
+    @property
+    def force_tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(t_start, F_origin, slope)`` of the merged force profile: on the piece starting at
+        ``t_start[k]``, ``F_d(t) = F_origin[k] + slope[k] t`` ((Q,), (Q, 3), (Q, 3); the arrays
+        themselves, for compiled samplers: do not modify; :meth:`force_samples` evaluates
+        them)."""
+        return self._merged_force
+
+    @property
     def duration(self) -> float:
         """Time (s) after which motion and force are constant."""
         return self._duration
