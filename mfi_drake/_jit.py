@@ -10,10 +10,11 @@ where that can be avoided.
 Stale caches. Numba keys a cached function on its own source file's time stamp only, so a
 kernel that inlines a kernel of *another* file (the controller's torque law calls
 :mod:`mfi_drake.chain_dynamics`) would keep the old callee after that file changes. So on
-import this module fingerprints every ``.py`` file of the package and, when the fingerprint
-differs from the one stored beside the in-tree cache (``mfi_drake/__pycache__``), deletes
-the package's cached kernels there: any edit of the package recompiles all kernels once
-(a few seconds). A reinstall rewrites every file, which invalidates numba's own stamps.
+import this module fingerprints the package's kernel sources (every ``.py`` file that uses
+``njit``) and, when the fingerprint differs from the one stored beside the in-tree cache
+(``mfi_drake/__pycache__``), deletes the package's cached kernels there: an edit of any file
+with a kernel recompiles all kernels once (about 15 s on 2 cores). A reinstall rewrites every
+file, which invalidates numba's own stamps.
 """
 
 import hashlib
@@ -28,11 +29,15 @@ _STAMP = "mfi_drake_kernel_sources.sha256"
 
 
 def sources_fingerprint(package: Path = _PACKAGE) -> str:
-    """SHA-256 over the names and bytes of the package's ``.py`` files (sorted)."""
+    """SHA-256 over the names and bytes of the package's kernel sources (sorted): the ``.py``
+    files that use this module's decorator (``njit``), plus this file."""
     digest = hashlib.sha256()
     for path in sorted(package.glob("*.py")):
+        text = path.read_bytes()
+        if path.name != "_jit.py" and b"njit" not in text:
+            continue  # no kernel here: editing it cannot make a cached kernel stale
         digest.update(path.name.encode())
-        digest.update(path.read_bytes())
+        digest.update(text)
     return digest.hexdigest()
 
 

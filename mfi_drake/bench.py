@@ -75,6 +75,8 @@ CONTROLLER_STEP_SYSTEMS = ("compensator", "controller")
 PLANT_OUTPUTS = "plant outputs (C++)"
 TARGETS_US = {"controller_step_median": 50.0, "rls_step_median": 15.0,
               "replan_median": 250.0, "replan_p99": 1000.0}
+#: Simulated seconds of the untimed warm-up run (kernels loaded or compiled, first replans).
+WARM_UP_DURATION = 0.05
 TARGET_FLOOR_RATIO = 2.0
 TARGET_REAL_TIME_FACTOR = 3.0
 
@@ -423,6 +425,11 @@ def run_bench(duration: float | None = None, overrides: list[str] | None = None)
 
     config = load_run_config(BENCH_SCENARIO, overrides=overrides, controller=BENCH_CONTROLLER,
                              duration=duration)
+    # Warm-up: a short run of the same diagram loads (or, after an edit, compiles) every
+    # compiled kernel and the replanner's program, so no timed run below pays for that.
+    warm_up = load_run_config(BENCH_SCENARIO, overrides=overrides, controller=BENCH_CONTROLLER,
+                              duration=WARM_UP_DURATION)
+    run_closed_loop(warm_up)
     plain = run_closed_loop(config)
     timer = CallbackTimer(config.scenario.station.plant.time_step)
     instrumented = run_closed_loop(load_run_config(
@@ -512,9 +519,21 @@ def format_report(results: dict) -> str:
     total = results["python_systems_per_step_us"]
     lines.append(f"  {'all Python systems':<22}{total['median']:9.1f}{total['p99']:9.1f}"
                  f"{total['mean']:9.1f}")
+    lines += ["", "per callback, exclusive time per call (us) and calls per 1 ms step:",
+              f"  {'system':<22}{'callback':<26}{'median':>9}{'p99':>9}{'calls':>7}"]
+    steps = max(results["closed_loop"]["steps"], 1)
+    for name, _ in rows:
+        callbacks = results["callbacks_per_call_us"].get(name, {})
+        for callback, stat in sorted(callbacks.items(), key=lambda kv: -kv[1]["median"]):
+            if stat["count"] <= 1:
+                continue  # initialisation events
+            lines.append(f"  {name:<22}{callback:<26}{stat['median']:9.1f}{stat['p99']:9.1f}"
+                         f"{stat['count'] / steps:7.2f}")
     replan = results["replan_us"]
     lines += ["", "replanner solve (us):"]
-    for key, label in (("wall_s", "update + Solve (wall)"), ("osqp_solve_s", "OSQP solve_time"),
+    for key, label in (("wall_s", "update + Solve (wall)"), ("cpu_s", "update + Solve (CPU)"),
+                       ("osqp_setup_s", "OSQP setup_time"), ("osqp_solve_s", "OSQP solve_time"),
+                       ("osqp_polish_s", "OSQP polish_time"),
                        ("osqp_run_s", "OSQP run_time"), ("event", "whole replan event")):
         stat = replan.get(key)
         if stat:

@@ -5,8 +5,9 @@ from mfi_drake._jit import invalidate_stale_kernels, njit, sources_fingerprint
 
 
 def _package(tmp_path):
-    (tmp_path / "a.py").write_text("x = 1\n")
-    (tmp_path / "b.py").write_text("y = 2\n")
+    (tmp_path / "a.py").write_text("from mfi_drake._jit import njit\n")
+    (tmp_path / "b.py").write_text("from mfi_drake._jit import njit  # y = 2\n")
+    (tmp_path / "c.py").write_text("z = 1  # no kernel here\n")
     cache = tmp_path / "__pycache__"
     cache.mkdir()
     return cache
@@ -19,7 +20,9 @@ def test_an_edit_of_any_source_drops_the_cached_kernels(tmp_path):
         (cache / name).write_bytes(b"compiled")
     assert invalidate_stale_kernels(tmp_path) is False       # sources unchanged: kept
     assert (cache / "a.caller-1.py311.nbi").exists()
-    (tmp_path / "b.py").write_text("y = 3\n")                # the callee's file changes
+    (tmp_path / "c.py").write_text("z = 2\n")                # a file with no kernel: kept
+    assert invalidate_stale_kernels(tmp_path) is False
+    (tmp_path / "b.py").write_text("from mfi_drake._jit import njit  # y = 3\n")  # callee
     assert invalidate_stale_kernels(tmp_path) is True
     assert not list(cache.glob("*.nb*"))
     assert (cache / "mfi_drake_kernel_sources.sha256").read_text() == \
@@ -29,7 +32,7 @@ def test_an_edit_of_any_source_drops_the_cached_kernels(tmp_path):
 def test_fingerprint_sees_names_and_bytes(tmp_path):
     _package(tmp_path)
     before = sources_fingerprint(tmp_path)
-    (tmp_path / "a.py").rename(tmp_path / "c.py")
+    (tmp_path / "a.py").rename(tmp_path / "d.py")
     assert sources_fingerprint(tmp_path) != before
 
 
