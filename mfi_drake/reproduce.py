@@ -638,11 +638,10 @@ def write_report(out: Path, settings: dict, summaries: dict, findings: list[dict
               "cartesian_impedance_example_controller law (200 N/m, no force loop): its "
               "contact force is its spring's, K (x_e - x_d) plus the model's gravity error, "
               "so it does not track F_d; it is in the tables for comparison only.",
-              "- Known open problems of the c1 chain at the time of writing (being fixed "
-              "elsewhere, not worked around here): the replanner's reference in contact makes "
-              "c1's force drift, and the RLS stiffness estimate does not converge in closed "
-              "loop; both show in c1's settling time and steady-state error and on the "
-              "incline (F10, F11).", ""]
+              "- Open problems of the c1 chain, not worked around here: its force settling "
+              "time and steady-state error are in the tables above (a settling time of n/a: "
+              "the force did not stay in the settling band within the run), and the RLS "
+              "estimates do not converge on the incline (F11).", ""]
     lines += ["## Figures", ""]
     for name in figures:
         if name.endswith(".png"):
