@@ -13,7 +13,7 @@ kernel that inlines a kernel of *another* file (the controller's torque law call
 import this module fingerprints the package's kernel sources (every ``.py`` file that uses
 ``njit``) and, when the fingerprint differs from the one stored beside the in-tree cache
 (``mfi_drake/__pycache__``), deletes the package's cached kernels there: an edit of any file
-with a kernel recompiles all kernels once (about 15 s on 2 cores). A reinstall rewrites every
+with a kernel recompiles all kernels once (about 25 s on 2 cores). A reinstall rewrites every
 file, which invalidates numba's own stamps.
 """
 
