@@ -365,13 +365,11 @@ class ForceTorqueSensor(LeafSystem):
     def __init__(self, plant: MultibodyPlant, config: SensorConfig):
         super().__init__()
         config.validate("sensor")
-        self._config = config
         joint = plant.GetJointByName(panda.SENSOR_TOOL_JOINT)
         self._joint_index = int(joint.index())
-        self._tool_mass, self._p_OC_T = panda.tool_mass_properties(plant)
-        self._gravity_W = np.asarray(plant.gravity_field().gravity_vector())
-        self._params = sensor_parameters(config, self._tool_mass, self._p_OC_T,
-                                         panda.P_TOOL_TIP, self._gravity_W)
+        tool_mass, p_OC_T = panda.tool_mass_properties(plant)
+        self._params = sensor_parameters(config, tool_mass, p_OC_T, panda.P_TOOL_TIP,
+                                         plant.gravity_field().gravity_vector())
         self._tare = config.tare_duration > 0  # else the time is not read (never in a tare)
         self._reaction_port = self.DeclareAbstractInputPort(
             "reaction_forces", AbstractValue.Make([SpatialForce()]))
@@ -385,14 +383,6 @@ class ForceTorqueSensor(LeafSystem):
         self.DeclarePeriodicDiscreteUpdateEvent(config.period, 0.0, self._update)
         self.DeclareStateOutputPort("F_ext", force)
         self.DeclareStateOutputPort("M_ext", moment)
-
-    def true_external_wrench(self, context) -> np.ndarray:
-        """The noise-free, bias-free compensated wrench [F; M_T] at the current inputs."""
-        reaction = self._reaction_port.Eval(context)[self._joint_index]
-        R_WT = self._rotation_port.Eval(context).reshape(3, 3)
-        return external_wrench_from_weld_reaction(
-            R_WT, None, reaction, self._tool_mass, self._p_OC_T, panda.P_TOOL_TIP,
-            self._gravity_W, self._config.gravity_compensation)
 
     def _update(self, context, discrete_state) -> None:
         reaction = self._reaction_port.Eval(context)[self._joint_index].get_coeffs()
