@@ -123,19 +123,17 @@ def fault_events(samples: np.ndarray, config: SensorConfig) -> tuple[bool, np.nd
     return False, config.spike_force * spike_direction(u[2], u[3])
 
 
-def external_wrench_from_weld_reaction(R_WT: np.ndarray, p_WO: np.ndarray,
-                                       reaction: SpatialForce, tool_mass: float,
-                                       p_OC_T: np.ndarray, p_OT_T: np.ndarray,
-                                       gravity_W: np.ndarray,
+def external_wrench_from_weld_reaction(R_WT: np.ndarray, reaction: SpatialForce,
+                                       tool_mass: float, p_OC_T: np.ndarray,
+                                       p_OT_T: np.ndarray, gravity_W: np.ndarray,
                                        compensate_gravity: bool = True) -> np.ndarray:
     """External wrench [F; M_T] (world) on the tool from the sensor-tool weld reaction.
 
     Args:
-        R_WT: rotation of the tool frame in world; p_WO its origin (unused, for clarity).
+        R_WT: rotation of the tool frame in world (the wrench does not depend on its origin).
         reaction: F_CJc_Jc from the plant, expressed in the tool frame.
         p_OC_T, p_OT_T: tool CoM and tool point in the tool frame.
     """
-    del p_WO
     R = R_WT.tolist()  # plain floats: numpy's per-call cost dominates at 3-vectors
     fx, fy, fz = _rotate(R, reaction.translational())
     mx, my, mz = _rotate(R, reaction.rotational())

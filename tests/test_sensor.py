@@ -47,7 +47,7 @@ def test_kernel_equals_the_numpy_reference_over_a_run(name):
         faults = rng.random(4)
         time = k * config.period
         true = external_wrench_from_weld_reaction(
-            R, None, reaction, TOOL_MASS, P_OC_T, panda.P_TOOL_TIP, GRAVITY,
+            R, reaction, TOOL_MASS, P_OC_T, panda.P_TOOL_TIP, GRAVITY,
             config.gravity_compensation)
         state_ref, out_ref = sensor_sample_reference(true, noise, faults, time, state_ref,
                                                      config)
