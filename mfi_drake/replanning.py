@@ -1144,7 +1144,8 @@ class TrajectoryReplanner(LeafSystem):
         if not result.is_success():
             return False, None
         Y = result.get_x_val().reshape(3, 2, n)  # [dx_x, dv_x, dx_y, dv_y, dx_z, dv_z] scaled
-        return True, v0 + Y[:, 1, :].T * self._grams.col[n]
+        # C order, as every other (N, 3) array: one compiled variant of _held_plan_kernel
+        return True, v0 + np.ascontiguousarray(Y[:, 1, :].T) * self._grams.col[n]
 
     def _to_solver(self, dx, dv) -> np.ndarray:
         """Solver variables Y from deviations (N, 3) of knot positions and velocities."""
