@@ -242,53 +242,55 @@ def _plant_with(extra):
     instance = panda.AddPanda(plant, "RL")
     extra(plant, instance)
     plant.Finalize()
-    return plant, instance
+    return plant
 
 
-def test_errors_name_the_joint():
-    def prismatic(plant, instance):
-        body = plant.AddRigidBody("carriage", instance, _CUBE)
-        plant.AddJoint(PrismaticJoint("rail", plant.GetFrameByName("tool", instance),
-                                      body.body_frame(), [1.0, 0.0, 0.0]))
+def _prismatic(plant, instance):
+    body = plant.AddRigidBody("carriage", instance, _CUBE)
+    plant.AddJoint(PrismaticJoint("rail", plant.GetFrameByName("tool", instance),
+                                  body.body_frame(), [1.0, 0.0, 0.0]))
 
-    with pytest.raises(ValueError, match="'rail'.*prismatic"):
-        SerialChain.from_plant(_plant_with(prismatic)[0])
 
-    def branch(plant, instance):
-        body = plant.AddRigidBody("side", instance, _CUBE)
-        plant.AddJoint(RevoluteJoint("side_joint", plant.GetFrameByName("panda_link3", instance),
-                                     body.body_frame(), [1.0, 0.0, 0.0]))
+def _branch(plant, instance):
+    body = plant.AddRigidBody("side", instance, _CUBE)
+    plant.AddJoint(RevoluteJoint("side_joint", plant.GetFrameByName("panda_link3", instance),
+                                 body.body_frame(), [1.0, 0.0, 0.0]))
 
-    with pytest.raises(ValueError, match="side_joint.*branch|branch.*side_joint"):
-        SerialChain.from_plant(_plant_with(branch)[0])
 
-    def foreign(plant, instance):
-        other = plant.AddModelInstance("gripper")
-        body = plant.AddRigidBody("finger", other, _CUBE)
-        plant.AddJoint(PrismaticJoint("finger_slide", plant.GetFrameByName("tool", instance),
-                                      body.body_frame(), [1.0, 0.0, 0.0]))
+def _foreign(plant, instance):
+    other = plant.AddModelInstance("gripper")
+    body = plant.AddRigidBody("finger", other, _CUBE)
+    plant.AddJoint(PrismaticJoint("finger_slide", plant.GetFrameByName("tool", instance),
+                                  body.body_frame(), [1.0, 0.0, 0.0]))
 
-    with pytest.raises(ValueError, match="'finger_slide'.*outboard"):
-        SerialChain.from_plant(_plant_with(foreign)[0])
 
-    def floating(plant, instance):
-        plant.AddRigidBody("loose", instance, _CUBE)
+def _floating(plant, instance):
+    plant.AddRigidBody("loose", instance, _CUBE)
 
-    with pytest.raises(ValueError, match="floating|quaternion"):
-        SerialChain.from_plant(_plant_with(floating)[0])
 
-    def off_chain(plant, instance):
-        other = plant.AddModelInstance("cart")
-        cart = plant.AddRigidBody("cart", other, _CUBE)
-        plant.AddJoint(PrismaticJoint("cart_slide", plant.world_frame(), cart.body_frame(),
-                                      [1.0, 0.0, 0.0]))
-        arm = plant.AddRigidBody("second_arm", instance, _CUBE)
-        plant.AddJoint(RevoluteJoint("second_arm_joint", cart.body_frame(), arm.body_frame(),
-                                     [0.0, 0.0, 1.0]))
+def _off_chain(plant, instance):
+    other = plant.AddModelInstance("cart")
+    cart = plant.AddRigidBody("cart", other, _CUBE)
+    plant.AddJoint(PrismaticJoint("cart_slide", plant.world_frame(), cart.body_frame(),
+                                  [1.0, 0.0, 0.0]))
+    arm = plant.AddRigidBody("second_arm", instance, _CUBE)
+    plant.AddJoint(RevoluteJoint("second_arm_joint", cart.body_frame(), arm.body_frame(),
+                                 [0.0, 0.0, 1.0]))
 
-    with pytest.raises(ValueError, match="'second_arm_joint'.*not on the serial chain"):
-        SerialChain.from_plant(_plant_with(off_chain)[0])
 
+@pytest.mark.parametrize("extra, match", [
+    (_prismatic, "'rail'.*prismatic"),
+    (_branch, "side_joint.*branch|branch.*side_joint"),
+    (_foreign, "'finger_slide'.*outboard"),
+    (_floating, "floating|quaternion"),
+    (_off_chain, "'second_arm_joint'.*not on the serial chain"),
+], ids=["prismatic", "branch", "foreign", "floating", "off_chain"])
+def test_errors_name_the_joint(extra, match):
+    with pytest.raises(ValueError, match=match):
+        SerialChain.from_plant(_plant_with(extra))
+
+
+def test_errors_tool_frame_off_the_last_body_and_plant_not_finalized():
     plant = panda.MakeControllerPlant("RL")
     with pytest.raises(ValueError, match="panda_link3.*not on the last"):
         SerialChain.from_plant(plant, "panda_link3")
