@@ -113,9 +113,9 @@ def _in_loop_ns(function, calls: int, repeats: int = 15) -> float:
 @numba.njit(cache=False)
 def _alloc(q, v, vd, with_gravity, joint_R, joint_p, axis, mass, com, inertia, tool_R,
            tool_p, gravity, tau):
-    work = np.empty((q.shape[0], 5, 3))
-    work[0, 0, 0] = q[0]
-    tau[0] = work[0, 0, 0]
+    work = np.empty((q.shape[0], 15))
+    work[0, 0] = q[0]
+    tau[0] = work[0, 0]
 
 
 def main() -> None:
@@ -169,7 +169,7 @@ def main() -> None:
         "kinematics + 2 inverse_dynamics": controller_terms,
         "probe: no-op kernel, same 14 args": lambda k: _noop(
             qs[state(k)], vs[state(k)], vds[state(k)], True, *arrays, tau),
-        "probe: that + one np.empty((7,5,3))": lambda k: _alloc(
+        "probe: that + one np.empty((7, 15))": lambda k: _alloc(
             qs[state(k)], vs[state(k)], vds[state(k)], True, *arrays, tau),
     }
 
