@@ -1233,9 +1233,10 @@ class TrajectoryReplanner(LeafSystem):
                         block[3 * n + 4], None if push is None else block[3 * n + 5])
 
     def _evaluate_plan(self, plan: HeldPlan, t: float) -> np.ndarray:
-        """:func:`evaluate_plan` as one (4, 3) array (rows x_r, x_r', x_r'', F_r), compiled for
-        a ``"qp"`` plan (:func:`_evaluate_plan_kernel`). The array is this system's scratch
-        buffer: read it (or copy it) before the next evaluation."""
+        """:func:`evaluate_plan` as one (4, 3) array (rows x_r, x_r', x_r'', F_r), compiled:
+        :func:`_evaluate_plan_kernel` for a ``"qp"`` plan, ``DesiredTrajectory.sample_into``
+        (the numbers of ``motion`` and ``force``) for the desired one. The array is this
+        system's scratch buffer: read it (or copy it) before the next evaluation."""
         out = self._sample
         self._memo = None  # the buffer is about to change
         if plan.kind == "qp":
@@ -1244,8 +1245,7 @@ class TrajectoryReplanner(LeafSystem):
                                   plan.x_e, self._no_push_held if push is None else push,
                                   push is not None, out)
         else:
-            for row, value in enumerate(evaluate_plan(plan, t, self._trajectory)):
-                out[row] = value
+            self._trajectory.sample_into(t, out)
         return out
 
     def _evaluate(self, context):
