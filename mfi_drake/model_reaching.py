@@ -68,10 +68,11 @@ kinematics and inverse dynamics), which is also the path for any other 7-DOF mod
 check the two agree to 1e-10 of the torque. The kernels hand two rare cases back to the
 reference functions: an orientation error within 1e-3 rad of pi and a damped pseudo-inverse
 (both exact). Per context, one ``motion`` cache entry (kinematics and e_pr, e_pr', s at the
-state, references and z) serves the outputs e_pr, e_pr_dot, s, errors and the update; the
-kinematics are kept when the state has not changed (the loggers' evaluation at the end of a
-step sees the state of that step's update). The ``errors`` output ``[e_pr; e_pr'; e_fr]``
-feeds the compensator through a C++ demultiplexer (:func:`unified.ConnectCompensatorLoop`).
+state, references and z) serves the outputs e_pr, errors and the update (and s on the plant
+path; on the compiled path s fills its own scratch, ``_calc_s``); the kinematics are kept when
+the state has not changed (the loggers' evaluation at the end of a step sees the state of that
+step's update). The ``errors`` output ``[e_pr; e_pr'; e_fr]`` feeds the compensator through a
+C++ demultiplexer (:func:`unified.ConnectCompensatorLoop`).
 """
 
 import math
@@ -618,14 +619,6 @@ def _sliding_variable(e_pr_dot, e_pr, z, F1, F2, s):
 
 
 @njit
-def _force_error(F_ext, F_r, M_ext, e_fr):
-    """``e_fr = [F_ext - F_r; M_ext]`` into ``e_fr``."""
-    for i in range(3):
-        e_fr[i] = F_ext[i] - F_r[i]
-        e_fr[3 + i] = M_ext[i]
-
-
-@njit
 def _error_vector(e_pr, e_pr_dot, F_ext, F_r, M_ext, errors):
     """``errors = [e_pr; e_pr'; F_ext - F_r; M_ext]`` (18) into ``errors``."""
     for i in range(6):
@@ -657,8 +650,9 @@ def _serial_chain(plant: MultibodyPlant):
 class _Motion:
     """Value of the controller's ``motion`` cache entry (one per context): the kinematics at
     the state and the errors ``e_pr, e_pr'`` and ``s`` at the state, the references and z,
-    filled in place by one evaluation that the outputs e_pr, e_pr_dot, s, errors and the
-    update share. All in one vector ``buf`` (offsets ``_M_*``), the attributes are its views."""
+    filled in place by one evaluation that the outputs e_pr, errors (and s on the plant path)
+    and the update share. All in one vector ``buf`` (offsets ``_M_*``), the attributes are its
+    views."""
 
     def __init__(self):
         self.buf = np.zeros(_M_SIZE)
@@ -732,8 +726,6 @@ class RobustModelReachingController(LeafSystem):
         output_ports:
         - tau
         - e_pr
-        - e_pr_dot
-        - e_fr
         - s
         - errors
 
@@ -741,10 +733,11 @@ class RobustModelReachingController(LeafSystem):
     reference of the replanner, m, m/s, m/s^2), ``F_r`` (3, N), ``F_ext`` (3, N, force on the tool
     at T, W), ``M_ext`` (3, N m, torque on the tool about T, W), ``z`` and ``z_dot`` (6 each, the
     DynamicCompensator's). Outputs: ``tau`` (7, N m, discrete state: the torque computed at the
-    last 1 ms update), ``e_pr`` (6), ``e_pr_dot`` (6), ``e_fr`` (6), ``s`` (6, eq. 20), ``errors``
-    (18, ``[e_pr; e_pr_dot; e_fr]`` in one vector: the compensator's feed).
-    ``e_pr, e_pr_dot, e_fr, errors`` depend on neither ``z`` nor ``z_dot`` and ``s`` not on
-    ``z_dot``, so the loop through the compensator is not algebraic. Discrete state: ``tau``
+    last 1 ms update), ``e_pr`` (6), ``s`` (6, eq. 20), ``errors`` (18, ``[e_pr; e_pr_dot;
+    e_fr]``, ``e_pr_dot = [v - x_r'; w]``, ``e_fr = [F_ext - F_r; M_ext]``: the compensator's
+    feed, split by a demultiplexer in :func:`unified.ConnectCompensatorLoop`).
+    ``e_pr, errors`` depend on neither ``z`` nor ``z_dot`` and ``s`` not on ``z_dot``, so the
+    loop through the compensator is not algebraic. Discrete state: ``tau``
     (7), ``status`` (1: number of non-finite torques rejected), ``R_d`` (9, the orientation
     reference, row-major).
     """
@@ -835,12 +828,6 @@ class RobustModelReachingController(LeafSystem):
         self._e_pr_port = self.DeclareVectorOutputPort(
             "e_pr", 6, self._calc_e_pr,
             prerequisites_of_calc=tickets(self._state_port, self._x_r_port) | R_d_ticket)
-        self._e_pr_dot_port = self.DeclareVectorOutputPort(
-            "e_pr_dot", 6, self._calc_e_pr_dot,
-            prerequisites_of_calc=tickets(self._state_port, self._xd_r_port))
-        self._e_fr_port = self.DeclareVectorOutputPort(
-            "e_fr", 6, self._calc_e_fr,
-            prerequisites_of_calc=tickets(self._F_ext_port, self._M_ext_port, self._F_r_port))
         self._s_port = self.DeclareVectorOutputPort(
             "s", 6, self._calc_s,
             prerequisites_of_calc=tickets(self._state_port, self._x_r_port, self._xd_r_port,
@@ -952,13 +939,6 @@ class RobustModelReachingController(LeafSystem):
     def _calc_e_pr(self, context, output: BasicVector):
         output.SetFromVector(self._motion_entry.Eval(context).e_pr)
 
-    def _calc_e_pr_dot(self, context, output: BasicVector):
-        output.SetFromVector(self._motion_entry.Eval(context).e_pr_dot)
-
-    def _calc_e_fr(self, context, output: BasicVector):
-        _force_error(self._F_ext_port.Eval(context), self._F_r_port.Eval(context),
-                     self._M_ext_port.Eval(context), output.get_mutable_value())
-
     def _calc_errors(self, context, output: BasicVector):
         m = self._motion_entry.Eval(context)
         _error_vector(m.e_pr, m.e_pr_dot, self._F_ext_port.Eval(context),
@@ -1020,8 +1000,8 @@ class RobustModelReachingController(LeafSystem):
         if not math.isfinite(float(x.sum())):
             return np.full(7, np.nan)
         q, v = x[:7], x[7:]
-        e_pr = self._e_pr_port.Eval(context)
-        e_pr_dot = self._e_pr_dot_port.Eval(context)
+        m = self._motion_entry.Eval(context)
+        e_pr, e_pr_dot = m.e_pr, m.e_pr_dot
         F2z = self._F2 * self._z_port.Eval(context)
         key = x.tobytes()
         J = self._kinematics(x)[2]

@@ -31,18 +31,13 @@ def ConnectCompensatorLoop(builder: DiagramBuilder, controller, compensator,
     """Wires the loop of eqs. 19-20: the controller's errors and the target model's matrices
     into the compensator, its ``z`` and ``z_dot`` back into the controller.
 
-    A controller with an ``errors`` output (18: ``[e_pr; e_pr'; e_fr]``) feeds the
-    compensator's three inputs through a C++ ``Demultiplexer`` (one Python callback per
-    evaluation instead of three, the same values); else its ``e_pr, e_pr_dot, e_fr``
-    outputs are connected one by one."""
-    if controller.HasOutputPort("errors"):
-        demux = builder.AddSystem(Demultiplexer([6, 6, 6]))
-        builder.Connect(controller.GetOutputPort("errors"), demux.get_input_port(0))
-        for i, name in enumerate(ERROR_PORTS):
-            builder.Connect(demux.get_output_port(i), compensator.GetInputPort(name))
-    else:
-        for name in ERROR_PORTS:
-            builder.Connect(controller.GetOutputPort(name), compensator.GetInputPort(name))
+    The controller's ``errors`` output (18: ``[e_pr; e_pr'; e_fr]``) feeds the compensator's
+    three inputs through a C++ ``Demultiplexer`` (one Python callback per evaluation instead
+    of three)."""
+    demux = builder.AddSystem(Demultiplexer([6, 6, 6]))
+    builder.Connect(controller.GetOutputPort("errors"), demux.get_input_port(0))
+    for i, name in enumerate(ERROR_PORTS):
+        builder.Connect(demux.get_output_port(i), compensator.GetInputPort(name))
     for name in TARGET_MODEL_PORTS:
         builder.Connect(target_model.GetOutputPort(name), compensator.GetInputPort(name))
     for name in ("z", "z_dot"):

@@ -25,7 +25,7 @@ from mfi_drake.unified import ConnectCompensatorLoop
 
 INPUTS = [("state", 14), ("x_r", 3), ("xd_r", 3), ("xdd_r", 3), ("F_r", 3), ("F_ext", 3),
           ("M_ext", 3), ("z", 6), ("z_dot", 6)]
-OUTPUTS = [("tau", 7), ("e_pr", 6), ("e_pr_dot", 6), ("e_fr", 6), ("s", 6), ("errors", 18)]
+OUTPUTS = [("tau", 7), ("e_pr", 6), ("s", 6), ("errors", 18)]
 Q_TEST = panda.Q_HOME + np.array([0.05, -0.1, 0.08, 0.1, -0.05, 0.1, 0.2])
 V_TEST = np.array([0.1, -0.2, 0.15, 0.1, -0.3, 0.2, 0.25])
 
@@ -130,13 +130,10 @@ def test_structure(exact_controller):
         return c.HasDirectFeedthrough(c.GetInputPort(inp).get_index(),
                                       c.GetOutputPort(out).get_index())
 
-    for out in ("e_pr", "e_pr_dot", "e_fr", "s"):
+    for out in ("e_pr", "s"):
         assert not feeds("z_dot", out)  # no algebraic loop through the compensator
-    for out in ("e_pr", "e_pr_dot", "e_fr"):
-        assert not feeds("z", out)
+    assert not feeds("z", "e_pr")
     assert feeds("state", "e_pr") and feeds("x_r", "e_pr") and not feeds("F_ext", "e_pr")
-    assert feeds("xd_r", "e_pr_dot") and not feeds("x_r", "e_pr_dot")
-    assert feeds("F_ext", "e_fr") and not feeds("state", "e_fr")
     assert feeds("z", "s")
     for inp in ("state", "x_r", "xd_r", "F_ext", "F_r", "M_ext"):
         assert feeds(inp, "errors")
@@ -156,14 +153,11 @@ def test_one_step_matches_eq30_by_hand(exact_controller):
     _fix_all(c, context, inputs)
     tau, e_pr, e_pr_dot, s = _expected_torque(c._config, inputs)
     np.testing.assert_allclose(c.GetOutputPort("e_pr").Eval(context), e_pr, atol=1e-12)
-    np.testing.assert_allclose(c.GetOutputPort("e_pr_dot").Eval(context), e_pr_dot, atol=1e-12)
     np.testing.assert_allclose(c.GetOutputPort("s").Eval(context), s, atol=1e-12)
-    np.testing.assert_allclose(c.GetOutputPort("e_fr").Eval(context),
-                               [1.0, -2.0, 3.0, 0.1, -0.05, 0.02], atol=1e-15)
-    np.testing.assert_array_equal(  # the compensator's feed: the three in one vector
-        c.GetOutputPort("errors").Eval(context),
-        np.concatenate([c.GetOutputPort(name).Eval(context)
-                        for name in ("e_pr", "e_pr_dot", "e_fr")]))
+    errors = c.GetOutputPort("errors").Eval(context)  # the compensator's feed: e_pr, e_pr', e_fr
+    np.testing.assert_array_equal(errors[:6], c.GetOutputPort("e_pr").Eval(context))
+    np.testing.assert_allclose(errors[6:12], e_pr_dot, atol=1e-12)
+    np.testing.assert_allclose(errors[12:], [1.0, -2.0, 3.0, 0.1, -0.05, 0.02], atol=1e-15)
     np.testing.assert_allclose(c.compute_torque(context), tau, atol=1e-5)
     # Through the discrete update, from a previous torque within one rate step.
     context.SetDiscreteState(0, tau + 0.4)
@@ -492,10 +486,10 @@ def test_plant_path_model_gives_the_same_outputs_and_update(jdot_correction):
         _fix_all(c, context, inputs)
         context.SetDiscreteState(0, np.linspace(-2.0, 2.0, 7))
         values[c] = {name: c.GetOutputPort(name).Eval(context).copy()
-                     for name in ("e_pr", "e_pr_dot", "e_fr", "s", "errors")}
+                     for name in ("e_pr", "s", "errors")}
         values[c]["tau"] = c.EvalUniquePeriodicDiscreteUpdate(context).get_vector(0) \
             .get_value().copy()
-    for name in ("e_pr", "e_pr_dot", "e_fr", "s", "errors"):
+    for name in ("e_pr", "s", "errors"):
         np.testing.assert_allclose(values[fast][name], values[slow][name], rtol=0, atol=1e-12)
     np.testing.assert_allclose(values[fast]["tau"], values[slow]["tau"], rtol=0,
                                atol=1e-5 if jdot_correction else 1e-10)
