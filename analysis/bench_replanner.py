@@ -52,11 +52,15 @@ def make_trajectory() -> DesiredTrajectory:
     return DesiredTrajectory(motion, force)
 
 
+def make_config(horizon: float, eps: float, polish: bool, **osqp) -> ReplannerConfig:
+    return ReplannerConfig(horizon=horizon, eps_abs=eps, eps_rel=eps, polish=polish, **osqp)
+
+
 def run(replans: int, horizon: float, eps: float, polish: bool, stiffness: float,
         warm_start: bool = True, estimate_jitter: float = 0.0, record: list | None = None,
         **osqp) -> dict:
     trajectory = make_trajectory()
-    config = ReplannerConfig(horizon=horizon, eps_abs=eps, eps_rel=eps, polish=polish, **osqp)
+    config = make_config(horizon, eps, polish, **osqp)
     replanner = TrajectoryReplanner(config, trajectory)
     h, dt = config.period, 0.001
     steps_per_replan = int(round(h / dt))
@@ -118,14 +122,15 @@ def run(replans: int, horizon: float, eps: float, polish: bool, stiffness: float
     return stats
 
 
-def run_event(inputs: list, horizon: float) -> dict:
-    """The replanner as a Drake system, replaying the inputs ``run`` recorded: per replan, the
-    unrestricted update event as the Simulator runs it (``CalcForcedUnrestrictedUpdate`` into
-    a copy of the state, then the copy written back: Drake's two state copies included) and,
-    for each of the five 1 ms steps of the period, one evaluation of the four outputs (what the
-    controller and the loggers read). Thread CPU times (s) per event and per step."""
+def run_event(inputs: list, config: ReplannerConfig) -> dict:
+    """The replanner as a Drake system (``config``: ``run``'s; it always warm-starts), replaying
+    the inputs ``run`` recorded: per replan, the unrestricted update event as the Simulator runs
+    it (``CalcForcedUnrestrictedUpdate`` into a copy of the state, then the copy written back:
+    Drake's two state copies included) and, for each of the five 1 ms steps of the period, one
+    evaluation of the four outputs (what the controller and the loggers read). Thread CPU times
+    (s) per event and per step."""
     trajectory = make_trajectory()
-    system = TrajectoryReplanner(ReplannerConfig(horizon=horizon), trajectory)
+    system = TrajectoryReplanner(config, trajectory)
     context = system.CreateDefaultContext()
     scratch = system.CreateDefaultContext().get_mutable_state()  # the Simulator's update copy
     ports = [system.GetInputPort(name) for name in
@@ -172,13 +177,13 @@ def main() -> None:
     args = parser.parse_args()
     start = time.perf_counter()
     inputs = []
+    osqp = dict(scaling=args.scaling, rho=args.rho, check_termination=args.check_termination)
     stats = run(args.replans, args.horizon, args.eps, not args.no_polish, args.stiffness,
                 warm_start=not args.no_warm_start, estimate_jitter=args.estimate_jitter,
-                record=inputs,
-                scaling=args.scaling, rho=args.rho,
-                check_termination=args.check_termination)
+                record=inputs, **osqp)
     elapsed = time.perf_counter() - start
-    for key, values in run_event(inputs, args.horizon).items():
+    config = make_config(args.horizon, args.eps, not args.no_polish, **osqp)
+    for key, values in run_event(inputs, config).items():
         stats[key] = {"median": float(np.median(values)),
                       "p99": float(np.percentile(values, 99)), "count": len(values)}
     if args.json:
