@@ -612,13 +612,6 @@ def _torque_law(M, xdd_r, F_ext, M_ext, z_dot, P, CH, J_pinv, pinv_given, tau_pr
 
 
 @njit
-def _sliding_variable(e_pr_dot, e_pr, z, F1, F2, s):
-    """Eq. (20): ``s = e_pr' + F1 e_pr + F2 z`` into ``s``."""
-    for i in range(6):
-        s[i] = e_pr_dot[i] + F1[i] * e_pr[i] + F2[i] * z[i]
-
-
-@njit
 def _error_vector(e_pr, e_pr_dot, F_ext, F_r, M_ext, errors):
     """``errors = [e_pr; e_pr'; F_ext - F_r; M_ext]`` (18) into ``errors``."""
     for i in range(6):
@@ -918,22 +911,22 @@ class RobustModelReachingController(LeafSystem):
         R_d = context.get_discrete_state(self._R_d_index).get_value()
         if self._chain is not None:
             if _motion_errors(x, x_r, xd_r, z, R_d, self._gains, self._chain_packed,
-                              m.buf) != _OK:
-                m.e_pr[3:] = rotation_error(m.R_WT, R_d.reshape(3, 3))
-                _sliding_variable(m.e_pr_dot, m.e_pr, z, self._F1, self._F2, m.s)
-            return
-        p, R, J = self._kinematics(x)
-        m.q[:] = x[:7]
-        m.v[:] = x[7:]
-        m.p_WT[:] = p
-        m.R_WT[:] = R
-        m.J[:] = J
-        m.e_pr[:3] = p - x_r
-        m.e_pr[3:] = rotation_error(R, R_d.reshape(3, 3))
-        m.e_pr_dot[:] = J @ x[7:]
-        m.e_pr_dot[:3] -= xd_r
-        m.xd_r[:] = xd_r
-        m.z[:] = z
+                              m.buf) == _OK:
+                return
+            # orientation error near pi: the kernel left e_pr[3:] and s to the reference
+        else:
+            p, R, J = self._kinematics(x)
+            m.q[:] = x[:7]
+            m.v[:] = x[7:]
+            m.p_WT[:] = p
+            m.R_WT[:] = R
+            m.J[:] = J
+            m.e_pr[:3] = p - x_r
+            m.e_pr_dot[:] = J @ x[7:]
+            m.e_pr_dot[:3] -= xd_r
+            m.xd_r[:] = xd_r
+            m.z[:] = z
+        m.e_pr[3:] = rotation_error(m.R_WT, R_d.reshape(3, 3))
         m.s[:] = m.e_pr_dot + self._F1 * m.e_pr + self._F2 * z                  # (20)
 
     def _calc_e_pr(self, context, output: BasicVector):
