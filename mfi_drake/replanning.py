@@ -901,10 +901,11 @@ class TrajectoryReplanner(LeafSystem):
 
     Cost (issue 9; ``analysis/bench_replanner.py``): the coefficients, the desired samples,
     the warm start, the plan integration and the plan sample are compiled kernels, each the
-    equal of a numpy reference kept here (:func:`program_coefficients`, ``evaluate_plan``...;
-    tier-2 tests); ``Solve`` fills one reused ``MathematicalProgramResult``; held plans are
-    read-only and shared, not deep-copied, by Drake's state copies. What remains of a replan is
-    Drake's ``Solve``: its parse and OSQP setup every call (Drake 1.51 keeps no workspace) and
+    equal of a numpy reference (:func:`program_coefficients`, ``evaluate_plan``...; for the
+    desired samples ``DesiredTrajectory.position_samples`` / ``force_samples``; tier-2 tests);
+    ``Solve`` fills one reused ``MathematicalProgramResult``; held plans are read-only and
+    shared, not deep-copied, by Drake's state copies. What remains of a replan is Drake's
+    ``Solve``: its parse and OSQP setup every call (Drake 1.51 keeps no workspace) and
     OSQP's iterations and polish. Measured and not taken: one QuadraticCost for the three axes,
     or the velocity bounds merged into the force rows (both slower to parse and set up); the
     velocity-only program (knot positions eliminated: OSQP 30 % faster, but with no active
@@ -981,12 +982,13 @@ class TrajectoryReplanner(LeafSystem):
         from the constant-velocity motion, in mm (positions) and mm per h (velocities), O(1).
         Per axis: a quadratic cost (H_i), the kinematics (homogeneous in Y: constant), the
         acceleration rows (constant) and the force rows; one linear cost holds all g_i and one
-        bounding box the velocity bounds. H_i and the force-row matrix of an axis depend only on
-        that axis' (K^_e, D^_e): they are rewritten only when those change (a coefficient
-        update costs far more in the next Solve than a bound update: Drake rebuilds its sparse
-        copies). Every period: the linear cost, the velocity bounds and the force-row bounds.
-        The program is a solver workspace on the system, not simulation state: what it holds
-        is a function of the current inputs alone, whether or not an update was skipped."""
+        bounding box the velocity bounds. The force-row matrix of an axis depends only on that
+        axis' (K^_e, D^_e), H_i on (K^_e, D^_e, Q_i): each is rewritten only when those change
+        (a coefficient update costs far more in the next Solve than a bound update: Drake
+        rebuilds its sparse copies). Every period: the linear cost, the velocity bounds and the
+        force-row bounds. The program is a solver workspace on the system, not simulation
+        state: what it holds is a function of the current inputs alone, whether or not an
+        update was skipped."""
         n, m, h = self._n, self._mats, self._period
         col, L = self._grams.col, LENGTH_SCALE
         prog = MathematicalProgram()
