@@ -32,9 +32,9 @@ def ConnectCompensatorLoop(builder: DiagramBuilder, controller, compensator,
     into the compensator, its ``z`` and ``z_dot`` back into the controller.
 
     The controller's ``errors`` output (18: ``[e_pr; e_pr'; e_fr]``) feeds the compensator's
-    three inputs through a C++ ``Demultiplexer`` (one Python callback per evaluation instead
-    of three)."""
-    demux = builder.AddSystem(Demultiplexer([6, 6, 6]))
+    three inputs through a C++ ``Demultiplexer`` named ``errors_split`` (one Python callback
+    per evaluation instead of three)."""
+    demux = builder.AddNamedSystem("errors_split", Demultiplexer([6, 6, 6]))
     builder.Connect(controller.GetOutputPort("errors"), demux.get_input_port(0))
     for i, name in enumerate(ERROR_PORTS):
         builder.Connect(demux.get_output_port(i), compensator.GetInputPort(name))
