@@ -323,9 +323,13 @@ def lambda_max_sym3(a: float, b: float, c: float, d: float, e: float, f: float) 
     return q + 2.0 * p * math.cos(math.acos(r) / 3.0)
 
 
+_lambda_max_sym3_nb = njit(lambda_max_sym3)  # what _rls_step_packed calls: it compiles too
+
+
 def _rls_step_packed(t0, t1, t2, a, b, c, d, e, f, p0, p1, p2, y, mu1, mu2, rho_M):
     """``rls_step`` on scalars for p = 3, Gamma packed as (a, b, c, d, e, f) =
-    (G00, G11, G22, G01, G02, G12); the kernel the system runs (no numpy call per step).
+    (G00, G11, G22, G01, G02, G12): the per-axis step of :func:`estimator_update_reference`
+    and, compiled as is (``_rls_step_packed_nb``), of the system's update.
 
     Returns ``(t0, t1, t2, a, b, c, d, e, f, eps, frozen)``, or None on a numerical breakdown
     (a non-finite value or a negative variance; never seen, the caller then holds the axis).
@@ -341,7 +345,7 @@ def _rls_step_packed(t0, t1, t2, a, b, c, d, e, f, p0, p1, p2, y, mu1, mu2, rho_
     elif a >= rho_M or b >= rho_M or c >= rho_M:
         frozen = True
     else:
-        frozen = lambda_max_sym3(a, b, c, d, e, f) >= rho_M
+        frozen = _lambda_max_sym3_nb(a, b, c, d, e, f) >= rho_M
     if frozen:
         k = eps / (1.0 / mu2 + quad)
         t0, t1, t2 = t0 + g0 * k, t1 + g1 * k, t2 + g2 * k
@@ -584,7 +588,7 @@ def _kernel_parameters(cfg: RlsConfig) -> np.ndarray:
     return p
 
 
-_lambda_max_sym3_nb = njit(lambda_max_sym3)
+_rls_step_packed_nb = njit(_rls_step_packed)
 _contact_detector_step_nb = njit(contact_detector_step)
 _xe_from_offset_nb = njit(xe_from_offset)
 
@@ -597,37 +601,14 @@ def _maximum_nb(value, floor):
 
 @njit
 def _rls_axis_nb(s, o, p0, p1, p2, y, mu1, mu2, rho_M):
-    """:func:`_rls_step_packed` on the axis block at ``s[o:]``, in place (held on a
-    numerical breakdown; the freeze counter incremented when frozen)."""
-    t0, t1, t2 = s[o + _TH_K], s[o + _TH_D], s[o + _TH_B]
-    a, b, c = s[o + _G_KK], s[o + _G_DD], s[o + _G_BB]
-    d, e, f = s[o + _G_KD], s[o + _G_KB], s[o + _G_DB]
-    eps = y - (p0 * t0 + p1 * t1 + p2 * t2)
-    g0 = a * p0 + d * p1 + e * p2
-    g1 = d * p0 + b * p1 + f * p2
-    g2 = e * p0 + f * p1 + c * p2
-    quad = p0 * g0 + p1 * g1 + p2 * g2
-    if a + b + c < rho_M:
-        frozen = False
-    elif a >= rho_M or b >= rho_M or c >= rho_M:
-        frozen = True
-    else:
-        frozen = _lambda_max_sym3_nb(a, b, c, d, e, f) >= rho_M
-    if frozen:
-        k = eps / (1.0 / mu2 + quad)
-        t0, t1, t2 = t0 + g0 * k, t1 + g1 * k, t2 + g2 * k
-    else:
-        inv_s = 1.0 / (mu1 / mu2 + quad)
-        k = eps * inv_s
-        t0, t1, t2 = t0 + g0 * k, t1 + g1 * k, t2 + g2 * k
-        inv_mu1 = 1.0 / mu1
-        a, b, c = ((a - g0 * g0 * inv_s) * inv_mu1, (b - g1 * g1 * inv_s) * inv_mu1,
-                   (c - g2 * g2 * inv_s) * inv_mu1)
-        d, e, f = ((d - g0 * g1 * inv_s) * inv_mu1, (e - g0 * g2 * inv_s) * inv_mu1,
-                   (f - g1 * g2 * inv_s) * inv_mu1)
-    if not (a >= 0.0 and b >= 0.0 and c >= 0.0
-            and math.isfinite(t0 + t1 + t2 + a + b + c + d + e + f)):
+    """:func:`_rls_step_packed` (compiled) on the axis block at ``s[o:]``, in place (held
+    on a numerical breakdown; the freeze counter incremented when frozen)."""
+    out = _rls_step_packed_nb(s[o + _TH_K], s[o + _TH_D], s[o + _TH_B], s[o + _G_KK],
+                              s[o + _G_DD], s[o + _G_BB], s[o + _G_KD], s[o + _G_KB],
+                              s[o + _G_DB], p0, p1, p2, y, mu1, mu2, rho_M)
+    if out is None:
         return
+    t0, t1, t2, a, b, c, d, e, f, _, frozen = out
     s[o + _TH_K], s[o + _TH_D], s[o + _TH_B] = t0, t1, t2
     s[o + _G_KK], s[o + _G_DD], s[o + _G_BB] = a, b, c
     s[o + _G_KD], s[o + _G_KB], s[o + _G_DB] = d, e, f
