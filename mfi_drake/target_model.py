@@ -285,7 +285,6 @@ class TargetModelScheduler(LeafSystem):
                                              md_rate)
         self._T_release = transition_duration(config.Kd_contact, config.Kd, config.Md_contact,
                                               config.Md, config.T_switch, kd_rate, md_rate)
-        self._memo_sigma, self._memo_matrices = None, None
         self._axis = config.switch_axis
         self._period = config.period
 
@@ -341,17 +340,12 @@ class TargetModelScheduler(LeafSystem):
         return True
 
     def matrices(self, sigma: float) -> tuple[np.ndarray, ...]:
-        """(M_d, D_d, K_d, K_f) diagonals at blend variable sigma (a pure function of sigma;
-        the last result is memoised because the four outputs ask for it in turn)."""
-        if sigma == self._memo_sigma:
-            return self._memo_matrices
+        """(M_d, D_d, K_d, K_f) diagonals at blend variable sigma."""
         h = smoothstep(sigma)
         Md = self._Md0 + h * self._dMd
         Kd = self._Kd0 + h * self._dKd
         Kf = self._Kf0 + h * self._dKf
-        matrices = (Md, damping_from_rule(Md, Kd, self._zeta, self._Dd_min), Kd, Kf)
-        self._memo_sigma, self._memo_matrices = sigma, matrices
-        return matrices
+        return Md, damping_from_rule(Md, Kd, self._zeta, self._Dd_min), Kd, Kf
 
     def _sigma_rate(self, sigma: float, latched: bool) -> float:
         if latched and sigma < 1.0:
