@@ -788,7 +788,6 @@ class RlsEnvironmentEstimator(LeafSystem):
                 f"must be an integer >= 1 (got {num_axes!r})")
         self._config = config
         self._n = num_axes
-        self._num_states = _NUM_AXIS_FIELDS * num_axes + _NUM_GLOBAL_FIELDS
         self._global = _NUM_AXIS_FIELDS * num_axes
         self._params = _kernel_parameters(config)
 
