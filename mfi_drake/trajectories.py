@@ -12,8 +12,10 @@ The desired pair of the target model (9) and the input of the replanner (15-16):
   with normal +z is ``F_d,z > 0``).
 
 Both are evaluated exactly and cheaply from piecewise-polynomial tables: ``DesiredTrajectory``
-is a plain Python object shared by the source system and the replanner, which samples it over
-its horizon with ``motion_samples`` / ``force_samples``.
+is a plain Python object shared by the source system (``sample_into``, compiled, equal to
+``motion`` / ``force``) and the replanner, which samples it over its horizon with a compiled
+sampler of ``motion_tables`` / ``force_tables`` (equal to ``position_samples`` /
+``force_samples``).
 """
 
 
