@@ -19,7 +19,6 @@ controller's own kernels call them: no dispatch), with a probe of the one ``np.e
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import numba
@@ -27,6 +26,7 @@ import numpy as np
 from pydrake.multibody.tree import JacobianWrtVariable, MultibodyForces
 
 from mfi_drake import panda
+from mfi_drake.bench import median_us_per_call
 from mfi_drake.chain_dynamics import (
     SerialChain,
     forward_kinematics,
@@ -36,16 +36,6 @@ from mfi_drake.chain_dynamics import (
 )
 
 NUM_STATES = 64
-
-
-def _median_us(function, calls: int, batch: int = 20) -> float:
-    samples = []
-    for start_k in range(0, calls, batch):
-        start = time.thread_time_ns()
-        for k in range(start_k, start_k + batch):
-            function(k)
-        samples.append((time.thread_time_ns() - start) / batch)
-    return statistics.median(samples) / 1e3
 
 
 @numba.njit(cache=False)
@@ -212,7 +202,7 @@ def main() -> None:
     print(f"first calls of the 4 kernels + 2 probes (compile or cache load): {first_calls:.2f} s")
     print("\ncompiled kernels (mfi_drake.chain_dynamics)")
     for name, function in kernels.items():
-        print(f"  {name:<48s} {_median_us(function, calls):8.2f}")
+        print(f"  {name:<48s} {median_us_per_call(function, calls, batch=20):8.2f}")
     loop_calls = 20 * calls
     in_loop = {
         "forward_kinematics": lambda c: _loop_forward_kinematics(qs, *arrays, R_WT, p_WT, c),
@@ -227,7 +217,7 @@ def main() -> None:
         print(f"  {name:<48s} {_in_loop_ns(function, loop_calls):8.0f}")
     print("\nDrake pybind (each '+' row includes the set; the call alone = row - set)")
     for name, function in drake.items():
-        print(f"  {name:<48s} {_median_us(function, calls):8.2f}")
+        print(f"  {name:<48s} {median_us_per_call(function, calls, batch=20):8.2f}")
 
 
 if __name__ == "__main__":

@@ -34,22 +34,11 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
 
 from mfi_drake import panda
+from mfi_drake.bench import median_us_per_call
 from mfi_drake.compensator import DynamicCompensator
 from mfi_drake.model_reaching import ModelReachingConfig, RobustModelReachingController
 from mfi_drake.target_model import TargetModelScheduler
 from mfi_drake.unified import ConnectCompensatorLoop
-
-
-def _median_us(function, calls: int, batch: int = 10) -> float:
-    """Median per-call CPU time of this thread (us), in batches of ``batch`` calls: thread CPU
-    time is not inflated when other processes share the cores (wall time would be)."""
-    samples = []
-    for start_k in range(0, calls, batch):
-        start = time.thread_time_ns()
-        for k in range(start_k, start_k + batch):
-            function(k)
-        samples.append((time.thread_time_ns() - start) / batch)
-    return statistics.median(samples) / 1e3
 
 
 class _Perturber:
@@ -65,7 +54,7 @@ class _Perturber:
 
 
 def _fix_cost(perturb, calls):
-    return _median_us(perturb, calls)
+    return median_us_per_call(perturb, calls)
 
 
 def bench_scheduler(calls: int) -> dict[str, float]:
@@ -87,10 +76,10 @@ def bench_scheduler(calls: int) -> dict[str, float]:
             port.Eval(context)
 
     fix = _fix_cost(perturb, calls)
-    set_state = _median_us(lambda k: context.SetDiscreteState(0, [0.5 + 1e-9 * (k % 7), 1.0]),
-                           calls)
-    return {"scheduler update": _median_us(update, calls) - fix,
-            "scheduler outputs Md,Dd,Kd,Kf": _median_us(outs, calls) - fix - set_state}
+    set_state = median_us_per_call(
+        lambda k: context.SetDiscreteState(0, [0.5 + 1e-9 * (k % 7), 1.0]), calls)
+    return {"scheduler update": median_us_per_call(update, calls) - fix,
+            "scheduler outputs Md,Dd,Kd,Kf": median_us_per_call(outs, calls) - fix - set_state}
 
 
 def bench_compensator(calls: int) -> dict[str, float]:
@@ -114,8 +103,8 @@ def bench_compensator(calls: int) -> dict[str, float]:
         z_dot.Eval(context)
 
     fix = _fix_cost(perturb, calls)
-    return {"compensator update": _median_us(update, calls) - fix,
-            "compensator z_dot output": _median_us(rate, calls) - fix}
+    return {"compensator update": median_us_per_call(update, calls) - fix,
+            "compensator z_dot output": median_us_per_call(rate, calls) - fix}
 
 
 def _plant_path_model(inertials: str = "RL") -> MultibodyPlant:
@@ -161,14 +150,14 @@ def bench_controller(calls: int, plant_path: bool = False, **overrides) -> dict[
             port.Eval(context)
 
     law_samples = []
-    _median_us(torque_law, calls, batch=1)
+    median_us_per_call(torque_law, calls, batch=1)
     fix = _fix_cost(perturb, calls)
     tag = ", ".join(["plant path" if plant_path else "compiled"]
                     + [f"{k}={v}" for k, v in overrides.items()])
-    return {f"controller update [{tag}]": _median_us(update, calls) - fix,
+    return {f"controller update [{tag}]": median_us_per_call(update, calls) - fix,
             f"controller torque law alone (motion cached) [{tag}]":
                 statistics.median(law_samples) / 1e3,
-            f"controller outputs errors,s [{tag}]": _median_us(errors, calls) - fix}
+            f"controller outputs errors,s [{tag}]": median_us_per_call(errors, calls) - fix}
 
 
 def bench_closed_loop(steps: int, plant_path: bool = False) -> dict[str, float]:
@@ -212,7 +201,7 @@ def bench_closed_loop(steps: int, plant_path: bool = False) -> dict[str, float]:
     def step(k):
         simulator.AdvanceTo(0.05 + (k + 1) * 0.001)
 
-    whole = _median_us(step, steps, batch=1)
+    whole = median_us_per_call(step, steps, batch=1)
     per_step = defaultdict(int)
     for system in (controller, compensator):
         for samples in timer.records[system].values():

@@ -21,32 +21,17 @@ hot in a tight loop (caches are cold after the plant's step).
 from __future__ import annotations
 
 import argparse
-import time
 
-import numpy as np
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import BasicVector
 
 from mfi_drake import panda
-from mfi_drake.bench import CallbackTimer, run_closed_loop
+from mfi_drake.bench import CallbackTimer, median_us_per_call, run_closed_loop
 from mfi_drake.config import load_run_config
 from mfi_drake.simulation import build_run_diagram, initialize_context
 from mfi_drake.station import TOOL_KINEMATICS_SIZE, ToolPointKinematics, station_plant
 
 STATION_SYSTEMS = ("ft_sensor", "tool_kinematics", "contact_truth", "plant outputs (C++)")
-
-
-def median_us(function, calls: int) -> float:
-    """Median CPU time of this thread per call (us), less the clock's own cost."""
-    clock = time.thread_time_ns
-    function()
-    overhead = np.median([-(clock() - clock()) for _ in range(1001)])
-    samples = np.empty(calls)
-    for k in range(calls):
-        start = clock()
-        function()
-        samples[k] = clock() - start - overhead
-    return float(np.median(samples)) / 1e3
 
 
 def in_the_loop(duration: float) -> None:
@@ -126,7 +111,7 @@ def parts(calls: int) -> None:
     print(f"\nparts at t = 1.5 s (in contact: {results.num_hydroelastic_contacts()} "
           f"hydroelastic contact(s)), median CPU per call over {calls} calls (us)")
     for label, function in rows:
-        print(f"  {label:62s} {median_us(function, calls):8.2f}")
+        print(f"  {label:62s} {median_us_per_call(lambda _k, f=function: f(), calls):8.2f}")
 
 
 def main() -> None:

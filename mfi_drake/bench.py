@@ -101,6 +101,20 @@ def summary_us(samples_ns) -> dict:
             "mean": float(values.mean()), "count": int(values.size)}
 
 
+def median_us_per_call(function, calls: int, batch: int = 10) -> float:
+    """Median per-call CPU time of this thread (us) of ``function(k)``, ``k = 0 .. calls-1``,
+    timed in batches of ``batch`` calls (the clock's own cost is spread over a batch; thread
+    CPU time is not inflated when other processes share the cores, wall time would be). For
+    the micro-benchmarks in ``analysis/``."""
+    samples = []
+    for start_k in range(0, calls, batch):
+        start = time.thread_time_ns()
+        for k in range(start_k, min(start_k + batch, calls)):
+            function(k)
+        samples.append((time.thread_time_ns() - start) / (min(start_k + batch, calls) - start_k))
+    return float(np.median(samples)) / 1e3
+
+
 # -- callback instrumentation -----------------------------------------------------------------
 class CallbackTimer:
     """Exclusive time of every callback of the Python LeafSystems built under :meth:`patch`.

@@ -110,3 +110,17 @@ def test_in_contact_the_replay_floor_reproduces_the_c1_contact_force():
     assert c1_force > 3.0
     assert abs(replay - c1_force) < 0.2 * c1_force
     assert 8.0 < results["physics_floor"]["contact_force_N"]["final"] < 12.0
+
+
+def test_median_us_per_call_calls_each_index_once_and_is_positive():
+    from mfi_drake.bench import median_us_per_call
+
+    seen = []
+
+    def work(k):
+        seen.append(k)
+        sum(range(2000))  # some CPU work per call
+
+    value = median_us_per_call(work, 25, batch=10)
+    assert seen == list(range(25))   # batches of 10, 10 and a last one of 5
+    assert math.isfinite(value) and value > 0.0
