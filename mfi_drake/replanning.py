@@ -650,27 +650,6 @@ def _program_coefficients_kernel(t_quad, t_knot, h, L, ExTW, VxTW, stacked, diag
 
 
 @njit
-def _desired_samples_kernel(times, t_motion, x_table, v_table, a_table, t_force, f_origin,
-                            f_slope, x_out, F_out):
-    """``DesiredTrajectory.position_samples`` and ``force_samples`` at ``times`` compiled, from
-    the trajectory's piecewise tables (the phase containing t: the last start <= t, else
-    phase 0), into ``x_out``, ``F_out`` (NQ, 3). Tests: equal to the trajectory's own."""
-    k, j = 0, 0  # times are increasing: the phases only move forward
-    for q in range(times.shape[0]):
-        t = times[q]
-        if q == 0 or t < times[q - 1]:
-            k, j = 0, 0
-        while k + 1 < t_motion.shape[0] and t_motion[k + 1] <= t:
-            k += 1
-        while j + 1 < t_force.shape[0] and t_force[j + 1] <= t:
-            j += 1
-        tau = max(t - t_motion[k], 0.0)
-        for i in range(3):
-            x_out[q, i] = x_table[k, i] + tau * (v_table[k, i] + (0.5 * tau) * a_table[k, i])
-            F_out[q, i] = f_origin[j, i] + f_slope[j, i] * t
-
-
-@njit
 def _guess_kernel(velocities, first, v0, Mx_knot, col_x, col_v, out):
     """The initial guess in solver variables ``Y`` (6N) from knot velocities: guess row ``k``
     is ``velocities[min(first + k, M - 1)]`` (``velocities`` (M, 3)); positions follow from
@@ -902,7 +881,8 @@ class TrajectoryReplanner(LeafSystem):
     Cost (issue 9; ``analysis/bench_replanner.py``): the coefficients, the desired samples,
     the warm start, the plan integration and the plan sample are compiled kernels, each the
     equal of a numpy reference (:func:`program_coefficients`, ``evaluate_plan``...; for the
-    desired samples ``DesiredTrajectory.position_samples`` / ``force_samples``; tier-2 tests);
+    desired samples ``DesiredTrajectory.samples_into``, equal to its ``position_samples`` /
+    ``force_samples``; tier-2 tests);
     ``Solve`` fills one reused ``MathematicalProgramResult``; held plans are read-only and
     shared, not deep-copied, by Drake's state copies. What remains of a replan is Drake's
     ``Solve``: its parse and OSQP setup every call (Drake 1.51 keeps no workspace) and
@@ -941,12 +921,6 @@ class TrajectoryReplanner(LeafSystem):
         self._xd_bounds = np.array([config.xd_min, config.xd_max], dtype=float)
         self._xdd_bounds = np.array([config.xdd_min, config.xdd_max], dtype=float)
         self._F_bounds = np.array([config.F_min, config.F_max], dtype=float)
-        # The desired trajectory's piecewise tables, read by the compiled sampler
-        # (_desired_samples_kernel; a test checks it equals position_samples/force_samples).
-        self._motion_tables = tuple(np.ascontiguousarray(table, dtype=float)
-                                    for table in trajectory.motion_tables)
-        self._force_tables = tuple(np.ascontiguousarray(table, dtype=float)
-                                   for table in trajectory.force_tables)
         self._build_program()
         self.stats = SolveTimeStats()
         self._memo = None
@@ -1069,7 +1043,7 @@ class TrajectoryReplanner(LeafSystem):
             F_d = self._trajectory.force_samples(times)
         else:
             x_d, F_d = buffers["x_d"], buffers["F_d"]
-            _desired_samples_kernel(times, *self._motion_tables, *self._force_tables, x_d, F_d)
+            self._trajectory.samples_into(times, x_d, F_d)
         push = self._no_push if push_sign is None else np.asarray(push_sign, dtype=float)
         Ke, De = np.maximum(Ke, 0.0), np.maximum(De, 0.0)
         KD = (Ke[0], Ke[1], Ke[2], De[0], De[1], De[2])

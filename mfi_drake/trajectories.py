@@ -13,9 +13,8 @@ The desired pair of the target model (9) and the input of the replanner (15-16):
 
 Both are evaluated exactly and cheaply from piecewise-polynomial tables: ``DesiredTrajectory``
 is a plain Python object shared by the source system (``sample_into``, compiled, equal to
-``motion`` / ``force``) and the replanner, which samples it over its horizon with a compiled
-sampler of ``motion_tables`` / ``force_tables`` (equal to ``position_samples`` /
-``force_samples``).
+``motion`` / ``force``) and the replanner, which samples it over its horizon with
+``samples_into`` (compiled, equal to ``position_samples`` / ``force_samples``).
 """
 
 
@@ -217,6 +216,27 @@ def _phase_index(t_start: np.ndarray, times: np.ndarray) -> np.ndarray:
 
 
 @njit
+def _samples_nb(times, t_motion, x_table, v_table, a_table, t_force, f_origin, f_slope,
+                x_out, F_out):
+    """:meth:`DesiredTrajectory.position_samples` and :meth:`~DesiredTrajectory.force_samples`
+    at ``times`` from the piecewise tables (the phase containing t: the last start <= t, else
+    phase 0), into ``x_out``, ``F_out`` (N, 3); the same operations as those two."""
+    k, j = 0, 0  # times are increasing: the phases only move forward
+    for q in range(times.shape[0]):
+        t = times[q]
+        if q == 0 or t < times[q - 1]:
+            k, j = 0, 0
+        while k + 1 < t_motion.shape[0] and t_motion[k + 1] <= t:
+            k += 1
+        while j + 1 < t_force.shape[0] and t_force[j + 1] <= t:
+            j += 1
+        tau = max(t - t_motion[k], 0.0)
+        for i in range(3):
+            x_out[q, i] = x_table[k, i] + tau * (v_table[k, i] + (0.5 * tau) * a_table[k, i])
+            F_out[q, i] = f_origin[j, i] + f_slope[j, i] * t
+
+
+@njit
 def _sample_nb(t, t_motion, motion, force, out):
     """:meth:`DesiredTrajectory.motion` and :meth:`~DesiredTrajectory.force` at ``t`` into
     ``out`` (4, 3); ``motion`` (P, 3, 3) holds ``[x, v, a]`` of each phase starting at
@@ -261,24 +281,11 @@ class DesiredTrajectory:
         for i, table in enumerate(self._force_tables):
             for row in range(3):
                 self._force_table[i, row, :len(table[row])] = table[row]
+        # The tables of the compiled samples_into (the replanner's horizon samples).
+        self._samples_tables = tuple(np.ascontiguousarray(table, dtype=float) for table in (
+            self._t, self._x, self._v, self._a, *self._merged_force))
         force_end = max([0.0] + [s.time + s.ramp for axis in _AXES for s in getattr(force, axis)])
         self._duration = max(float(self._t[-1]), force_end)
-
-    @property
-    def motion_tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``(t, x, v, a)``: phase start times (P,) and each phase's start position, velocity
-        and constant acceleration (P, 3); within phase k, ``x_d(t) = x_k + v_k tau + a_k
-        tau^2 / 2`` with ``tau = t - t_k`` (the arrays themselves, for compiled samplers: do
-        not modify)."""
-        return self._t, self._x, self._v, self._a
-
-    @property
-    def force_tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(t_start, F_origin, slope)`` of the merged force profile: on the piece starting at
-        ``t_start[k]``, ``F_d(t) = F_origin[k] + slope[k] t`` ((Q,), (Q, 3), (Q, 3); the arrays
-        themselves, for compiled samplers: do not modify; :meth:`force_samples` evaluates
-        them)."""
-        return self._merged_force
 
     @property
     def duration(self) -> float:
@@ -307,6 +314,12 @@ class DesiredTrajectory:
         float64): the numbers of :meth:`motion` and :meth:`force` (same operations, one
         compiled call), for the source system's one evaluation per context time."""
         _sample_nb(float(t), self._t, self._motion_table, self._force_table, out)
+
+    def samples_into(self, times: np.ndarray, x_out: np.ndarray, F_out: np.ndarray) -> None:
+        """:meth:`position_samples` and :meth:`force_samples` at ``times`` (N,) written into
+        ``x_out`` and ``F_out`` (N, 3, float64), in one compiled call without allocation (the
+        replanner samples its horizon with it every period); fastest for increasing times."""
+        _samples_nb(times, *self._samples_tables, x_out, F_out)
 
     def motion_samples(self, times) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(x_d, x_d', x_d'')`` at each time: three (N, 3) arrays."""

@@ -301,9 +301,9 @@ def test_compiled_plan_helpers_equal_their_numpy_references(trajectory):
     m, n, h = system.horizon, system.horizon.num_intervals, system.horizon.period
     rng = np.random.default_rng(3)
     x_d, F_d = np.zeros((3 * n, 3)), np.zeros((3 * n, 3))
-    for t0 in [-0.1, 0.0, 0.3, 0.999, 1.0, 2.5, 10.0]:
+    for t0 in [-0.1, 0.0, 0.3, 0.999, 1.0, 2.5, 10.0]:   # the horizon's quadrature times
         times = t0 + m.t_quad
-        rp._desired_samples_kernel(times, *system._motion_tables, *system._force_tables, x_d, F_d)
+        trajectory.samples_into(times, x_d, F_d)
         np.testing.assert_allclose(x_d, trajectory.position_samples(times), rtol=0, atol=1e-15)
         np.testing.assert_allclose(F_d, trajectory.force_samples(times), rtol=0, atol=1e-12)
     for case in range(20):

@@ -156,6 +156,24 @@ def test_source_samples_once_per_time_and_equals_motion_and_force():
     np.testing.assert_allclose(ports[0].Eval(context), trajectory.motion(0.7)[0], atol=1e-15)
 
 
+def test_samples_into_equals_position_and_force_samples():
+    """The compiled horizon sampler (the replanner's) against ``position_samples`` /
+    ``force_samples``: increasing times across every phase and breakpoint, then a decreasing
+    stretch (the phase search restarts) and times before 0 and after the end."""
+    config = PointToPointConfig(waypoints=[[0.5, 0, 0.3], [0.5, 0.05, 0.2], [0.45, 0.05, 0.2]],
+                                dwell=[0.1, 0.2, 0.0], **PAPER)
+    force = ForceProfileConfig(z=[ForceStep(0.5, 5.0, 0.25), ForceStep(1.5, 8.0)],
+                               x=[ForceStep(0.3, -1.0, 1.0)])
+    trajectory = DesiredTrajectory(config, force)
+    rising = np.sort(np.concatenate([np.linspace(-0.5, trajectory.duration + 0.5, 2001),
+                                     trajectory._t, [0.3, 0.5, 0.75, 1.3, 1.5]]))
+    for times in (rising, np.concatenate([rising, rising[::-7]])):
+        x_out, F_out = np.full((times.size, 3), np.nan), np.full((times.size, 3), np.nan)
+        trajectory.samples_into(times, x_out, F_out)
+        np.testing.assert_allclose(x_out, trajectory.position_samples(times), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(F_out, trajectory.force_samples(times), rtol=0, atol=1e-12)
+
+
 @pytest.mark.parametrize("config, field", [
     (PointToPointConfig(v_max=[0.0]), "trajectory.motion.v_max[0]"),
     (PointToPointConfig(a_max=[-1.0]), "trajectory.motion.a_max[0]"),
