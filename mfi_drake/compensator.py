@@ -147,7 +147,7 @@ class DynamicCompensator(LeafSystem):
         self._A = np.asarray(config.A, float)
         self._F1 = np.asarray(config.F1, float)
         self._F2 = np.asarray(config.F2, float)
-        self._a, self._b = zoh_coefficients(self._A, config.period)
+        self._b = zoh_coefficients(self._A, config.period)[1]  # z+ = z + b z_dot (docstring)
 
         self._e_pr = self.DeclareVectorInputPort("e_pr", 6)
         self._e_pr_dot = self.DeclareVectorInputPort("e_pr_dot", 6)
