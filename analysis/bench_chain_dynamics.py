@@ -25,15 +25,15 @@ import numba
 import numpy as np
 from pydrake.multibody.tree import JacobianWrtVariable, MultibodyForces
 
-from mfi_drake import panda
-from mfi_drake.bench import median_us_per_call
-from mfi_drake.chain_dynamics import (
+from mfi_drake.robot import panda
+from mfi_drake.robot.chain_dynamics import (
     SerialChain,
     forward_kinematics,
     inverse_dynamics,
     kinematics,
     mass_matrix,
 )
+from mfi_drake.tools.bench.closed_loop import median_us_per_call
 
 NUM_STATES = 64
 
@@ -200,7 +200,7 @@ def main() -> None:
 
     print(f"{args.inertials} model, n = {n}, {calls} calls per row, median thread CPU us per call")
     print(f"first calls of the 4 kernels + 2 probes (compile or cache load): {first_calls:.2f} s")
-    print("\ncompiled kernels (mfi_drake.chain_dynamics)")
+    print("\ncompiled kernels (mfi_drake.robot.chain_dynamics)")
     for name, function in kernels.items():
         print(f"  {name:<48s} {median_us_per_call(function, calls, batch=20):8.2f}")
     loop_calls = 20 * calls

@@ -12,7 +12,7 @@ Run: ``python analysis/bench_controller.py [--calls N] [--steps N]``.
 2. Per 1 ms step in a closed loop (plant + controller + compensator + scheduler + loggers on
    s and z, free space, on each path): the exclusive time of the controller's and the
    compensator's callbacks per step, charged as ``mfi-drake bench`` charges them
-   (:class:`mfi_drake.bench.CallbackTimer`), and the whole step.
+   (:class:`mfi_drake.tools.bench.closed_loop.CallbackTimer`), and the whole step.
 
 Times are CPU time of the calling thread, which other processes on the machine inflate less
 than wall time (on a shared VM they still vary by tens of percent from run to run; compare
@@ -33,12 +33,12 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
 
-from mfi_drake import panda
-from mfi_drake.bench import median_us_per_call
-from mfi_drake.compensator import DynamicCompensator
+from mfi_drake.control.compensator import DynamicCompensator
+from mfi_drake.control.target_model import TargetModelScheduler
+from mfi_drake.control.unified import ConnectCompensatorLoop
 from mfi_drake.model_reaching import ModelReachingConfig, RobustModelReachingController
-from mfi_drake.target_model import TargetModelScheduler
-from mfi_drake.unified import ConnectCompensatorLoop
+from mfi_drake.robot import panda
+from mfi_drake.tools.bench.closed_loop import median_us_per_call
 
 
 class _Perturber:
@@ -162,7 +162,7 @@ def bench_controller(calls: int, plant_path: bool = False, **overrides) -> dict[
 
 def bench_closed_loop(steps: int, plant_path: bool = False) -> dict[str, float]:
     """Per-step exclusive time of the controller and compensator callbacks, and the step."""
-    from mfi_drake.bench import CallbackTimer
+    from mfi_drake.tools.bench.closed_loop import CallbackTimer
 
     builder = DiagramBuilder()
     plant = builder.AddSystem(MultibodyPlant(time_step=0.001))

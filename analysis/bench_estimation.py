@@ -7,15 +7,18 @@ Prints median and p99 (microseconds, CPU time of the thread, ``time.thread_time`
   - ``callback``: its update callback alone (inputs fixed, the state written back each call),
   - ``eval``: ``EvalUniquePeriodicDiscreteUpdate`` (framework overhead included),
   - ``simulated``: the exclusive CPU time per 1 ms step of all its callbacks (update and output
-    calcs, as ``mfi-drake bench`` charges them: :class:`mfi_drake.bench.CallbackTimer`) in a
+    calcs, as ``mfi-drake bench`` charges them:
+    :class:`mfi_drake.tools.bench.closed_loop.CallbackTimer`) in a
     Simulator where C++ sources play a varying contact signal and C++ loggers read every output,
 
   in contact (the RLS runs on 3 axes, inputs vary every call) and in free space (detector
   only);
-- **target_model** (:class:`~mfi_drake.target_model.TargetModelScheduler`), simulated the same
+- **target_model** (:class:`~mfi_drake.control.target_model.TargetModelScheduler`), simulated the
+same
   way with ``Ke_hat`` crossing the switch threshold at 0.2 s (paper values, ``T_switch`` 1 s):
   per-step figures before the switch, during the transition and after it;
-- **desired_trajectory** (:class:`~mfi_drake.trajectories.DesiredTrajectorySource`), simulated
+- **desired_trajectory** (:class:`~mfi_drake.control.trajectories.DesiredTrajectorySource`),
+simulated
   on the paper's point-to-point motion and a force step, with loggers on its four outputs.
 
 Usage: ``python analysis/bench_estimation.py [N]`` (default 20000 calls; the simulated runs take
@@ -31,16 +34,16 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import TrajectorySource, VectorLogSink
 from pydrake.trajectories import PiecewisePolynomial
 
-from mfi_drake.bench import CallbackTimer
-from mfi_drake.estimation import AddRlsEnvironmentEstimator, RlsConfig, RlsEnvironmentEstimator
-from mfi_drake.target_model import TargetModelScheduler
-from mfi_drake.trajectories import (
+from mfi_drake.control.target_model import TargetModelScheduler
+from mfi_drake.control.trajectories import (
     DesiredTrajectory,
     DesiredTrajectorySource,
     ForceProfileConfig,
     ForceStep,
     PointToPointConfig,
 )
+from mfi_drake.estimation import AddRlsEnvironmentEstimator, RlsConfig, RlsEnvironmentEstimator
+from mfi_drake.tools.bench.closed_loop import CallbackTimer
 
 DT = 0.001
 

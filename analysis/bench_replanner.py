@@ -29,14 +29,14 @@ import time
 
 import numpy as np
 
-from mfi_drake.replanning import (
+from mfi_drake.control.replanner import (
     ReplannerConfig,
     TrajectoryReplanner,
     accelerations_from_velocities,
     evaluate_plan,
     plan_from_accelerations,
 )
-from mfi_drake.trajectories import (
+from mfi_drake.control.trajectories import (
     DesiredTrajectory,
     ForceProfileConfig,
     ForceStep,

@@ -3,7 +3,8 @@
 Run: ``python analysis/bench_station.py [--duration S] [--calls N]``. Prints
 
 1. **in the loop**: the case1/c1 closed loop (as ``mfi-drake bench`` builds it) instrumented by
-   :class:`mfi_drake.bench.CallbackTimer`: per 1 ms step, the exclusive CPU time of each station
+   :class:`mfi_drake.tools.bench.closed_loop.CallbackTimer`: per 1 ms step, the exclusive CPU time
+   of each station
    system's callbacks (median, p99) and per callback (the plant outputs the systems read are
    evaluated first and charged to their own row, as in ``mfi-drake bench``);
 2. **parts, at a contact state** (the end of that run): the median CPU time (this thread,
@@ -25,11 +26,11 @@ import argparse
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import BasicVector
 
-from mfi_drake import panda
-from mfi_drake.bench import CallbackTimer, median_us_per_call, run_closed_loop
-from mfi_drake.config import load_run_config
-from mfi_drake.simulation import build_run_diagram, initialize_context
-from mfi_drake.station import TOOL_KINEMATICS_SIZE, ToolPointKinematics, station_plant
+from mfi_drake.robot import panda
+from mfi_drake.run.config import load_run_config
+from mfi_drake.run.simulation import build_run_diagram, initialize_context
+from mfi_drake.station.station import TOOL_KINEMATICS_SIZE, ToolPointKinematics, station_plant
+from mfi_drake.tools.bench.closed_loop import CallbackTimer, median_us_per_call, run_closed_loop
 
 STATION_SYSTEMS = ("ft_sensor", "tool_kinematics", "contact_truth", "plant outputs (C++)")
 

@@ -12,10 +12,12 @@ whole subdivision levels, so neighbouring hints can give the same mesh (identica
 
 For each hint and each contact scenario (case1 soft, case2 stiff):
 
-- **accuracy**: the quasi-static probe (:mod:`mfi_drake.probe`, no cache) gives the effective
+- **accuracy**: the quasi-static probe (:mod:`mfi_drake.station.probe`, no cache) gives the
+effective
   normal stiffness ``dF/d(delta)`` at the operating force (10 N) and the penetration at that force;
   compared with the finest hint of the list (the reference) as a relative error;
-- **cost**: the physics floor of ``mfi-drake bench`` (:func:`mfi_drake.bench.run_physics_floor`:
+- **cost**: the physics floor of ``mfi-drake bench``
+(:func:`mfi_drake.tools.bench.closed_loop.run_physics_floor`:
   the full station plant, SAP, 1 ms, Drake's C++ JointStiffnessController pressing the tool on
   the surface with 10 N for ``--floor-duration`` s) gives the CPU time per step in contact.
 
@@ -38,9 +40,9 @@ import copy
 import json
 import time
 
-from mfi_drake.bench import run_physics_floor
-from mfi_drake.config import load_run_config
-from mfi_drake.probe import effective_stiffness
+from mfi_drake.run.config import load_run_config
+from mfi_drake.station.probe import effective_stiffness
+from mfi_drake.tools.bench.closed_loop import run_physics_floor
 
 DEFAULT_HINTS = (0.02, 0.015, 0.01, 0.0075, 0.005, 0.0035, 0.0025)
 SCENARIOS = ("case1", "case2")

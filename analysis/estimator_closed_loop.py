@@ -5,7 +5,8 @@ but not used) presses the tool into scenario ``case1`` / ``case2`` with a desire
 moves between 3 and 9 mm beyond the surface, so the contact force varies (about 1-9 N on case1,
 5-17 N on case2). Prints, per case and estimator variant, the estimated stiffness along the
 normal (``Ke_hat_z`` at the end and its mean over the last 0.5 s) against the probe
-(:mod:`mfi_drake.probe`): the effective stiffness at the operating force (the probe's slope at
+(:mod:`mfi_drake.station.probe`): the effective stiffness at the operating force (the probe's slope
+at
 10 N +- 20 %, run.json ``environment.effective_stiffness``) and the probe's slope over the
 force range the run actually covers (the contact is hydroelastic, ``F ~ delta^2``, so the local
 stiffness grows like ``sqrt(F)``), plus ``De_hat_z``, ``xe_hat_z`` and the force range.
@@ -25,11 +26,11 @@ import time
 
 import numpy as np
 
-from mfi_drake.config import load_run_config
 from mfi_drake.estimation import RlsConfig
-from mfi_drake.probe import simulate_probe
-from mfi_drake.scenarios import oscillate_beyond_surface
-from mfi_drake.simulation import run_simulation
+from mfi_drake.run.config import load_run_config
+from mfi_drake.run.simulation import run_simulation
+from mfi_drake.scenarios.definitions import oscillate_beyond_surface
+from mfi_drake.station.probe import simulate_probe
 
 #: Desired depths beyond the surface (m) after the approach, each reached at 10 mm/s.
 DEPTHS = [0.007, 0.003, 0.009, 0.004, 0.008, 0.003, 0.008]

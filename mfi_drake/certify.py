@@ -157,7 +157,7 @@ def operational_space_kinematics(q: np.ndarray, v: np.ndarray, plant=None):
     the true plant (section 1, Property 1) and the tool-point velocity ``J_v q'`` (3)."""
     from pydrake.multibody.tree import JacobianWrtVariable
 
-    from mfi_drake import panda
+    from mfi_drake.robot import panda
 
     plant = plant if plant is not None else panda.MakeControllerPlant("G")
     context = plant.CreateDefaultContext()

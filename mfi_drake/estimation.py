@@ -93,7 +93,7 @@ at the output; 0.45 kN/m on case1 with ``x^_e`` clipped 5 mm outside).
 
 Closed loop with the ``pd`` baseline (``analysis/estimator_closed_loop.py``, desired depth
 between 3 and 9 mm, 4.5 s), mean ``K^_e,z`` over the last 0.5 s against the probe
-(:mod:`mfi_drake.probe`): case1 2.09 kN/m (forces 1.1-9.4 N; probe slope over that range
+(:mod:`mfi_drake.station.probe`): case1 2.09 kN/m (forces 1.1-9.4 N; probe slope over that range
 1.91 kN/m, +9 %; the 10 N slope 3.03 kN/m is not the stiffness of that range, ``dF/ddelta``
 growing like ``sqrt(F)``), case2 20.3 kN/m (forces 4.6-17.6 N; probe 18.3 kN/m at 10 N, +11 %;
 over that range 18.6 kN/m, +9 %). With the former defaults: 0.3-0.4 kN/m and 0; with the paper's

@@ -60,7 +60,7 @@ Choices the paper leaves open (physically consistent readings):
 
 Implementation (issue 9: the step must cost tens of microseconds). When the model is a serial
 chain of 7 revolute joints whose only force element is gravity (any Panda model here), the
-1 kHz path is compiled (numba, :mod:`mfi_drake.chain_dynamics` for the kinematics and the
+1 kHz path is compiled (numba, :mod:`mfi_drake.robot.chain_dynamics` for the kinematics and the
 RNEA): ``_motion_errors`` (pose, J, J', e_pr, e_pr') and ``_torque_law`` (everything from
 (20) to the limits, with its own 6x6 Cholesky for ``J+``). The plain implementation stays as
 the reference: the pure functions above and :meth:`compute_torque_reference` (Drake's
@@ -85,7 +85,6 @@ from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import ForceElementIndex, JacobianWrtVariable, MultibodyForces
 from pydrake.systems.framework import BasicVector, LeafSystem, ValueProducer
 
-from mfi_drake import panda, panda_data
 from mfi_drake._jit import njit
 from mfi_drake.errors import (
     check_diagonal,
@@ -95,6 +94,7 @@ from mfi_drake.errors import (
     check_vector,
     require,
 )
+from mfi_drake.robot import panda, panda_data
 
 __all__ = [
     "ModelReachingConfig",
@@ -120,7 +120,7 @@ except ImportError:  # pragma: no cover - another numpy layout
             return np.full_like(A, np.nan)
 
 try:  # the compiled chain kinematics and dynamics (the plant path is the fallback)
-    from mfi_drake import chain_dynamics as _chain
+    from mfi_drake.robot import chain_dynamics as _chain
 except ImportError:  # pragma: no cover - a checkout without it
     _chain = None
 
@@ -323,7 +323,7 @@ class _Friction:
 # ``RobustModelReachingController.compute_torque_reference``, in two compiled calls per step:
 # ``_motion_errors`` (kinematics, e_pr, e_pr') and ``_torque_law`` (eqs. 20, 26, 27, 30, the null
 # space, the speed guard and the limits). They take preallocated float64 C-contiguous arrays
-# and the chain's arrays (:mod:`mfi_drake.chain_dynamics`); the gains travel in one vector P
+# and the chain's arrays (:mod:`mfi_drake.robot.chain_dynamics`); the gains travel in one vector P
 # laid out by the offsets below (see ``_gain_vector``). Cases the kernels hand back to the
 # reference functions (return codes): the orientation error near pi (``rotation_error`` takes
 # the axis from Drake's robust conversion) and a pseudo-inverse whose fast bound does not clear

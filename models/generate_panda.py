@@ -23,7 +23,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from mfi_drake import panda_data as D  # noqa: E402
+from mfi_drake.robot import panda_data as D  # noqa: E402
 
 
 def _fmt(values) -> str:
@@ -141,10 +141,13 @@ def make_urdf(inertials: str) -> str:
 
 
 def main() -> None:
+    # models/ is the home of the model files; the package ships the same bytes
+    # (mfi_drake/robot/models/) so that a wheel install runs without the repository.
     for inertials in ("G", "RL"):
-        path = ROOT / "models" / f"panda_{inertials}.urdf"
-        path.write_text(make_urdf(inertials))
-        print(f"wrote {path.relative_to(ROOT)}")
+        for folder in (ROOT / "models", ROOT / "mfi_drake" / "robot" / "models"):
+            path = folder / f"panda_{inertials}.urdf"
+            path.write_text(make_urdf(inertials))
+            print(f"wrote {path.relative_to(ROOT)}")
 
 
 if __name__ == "__main__":

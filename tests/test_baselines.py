@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 
-from mfi_drake import panda
-from mfi_drake.baselines import (
+from mfi_drake.baselines.impedance import (
     AdmittanceConfig,
     AdmittanceFilter,
     CartesianImpedanceClassic,
@@ -19,12 +18,13 @@ from mfi_drake.baselines import (
     fixed_target_model,
     free_space_equilibrium_offset,
 )
-from mfi_drake.config import CONTROLLERS, load_run_config
+from mfi_drake.control.target_model import TargetModelConfig, TargetModelScheduler
+from mfi_drake.control.trajectories import ForceStep
 from mfi_drake.errors import ConfigError
-from mfi_drake.scenarios import SCENARIOS, tool_point_at
-from mfi_drake.simulation import build_run_diagram, run_simulation
-from mfi_drake.target_model import TargetModelConfig, TargetModelScheduler
-from mfi_drake.trajectories import ForceStep
+from mfi_drake.robot import panda
+from mfi_drake.run.config import CONTROLLERS, load_run_config
+from mfi_drake.run.simulation import build_run_diagram, run_simulation
+from mfi_drake.scenarios.definitions import SCENARIOS, tool_point_at
 
 # -- admittance filter (outer loop of c4) -------------------------------------------------------
 
@@ -146,7 +146,7 @@ def _classic(config=None):
     q = panda.Q_HOME.copy()
     from pydrake.math import RollPitchYaw, RotationMatrix
 
-    from mfi_drake.controllers import initial_torque
+    from mfi_drake.run.controllers import initial_torque
     R_WD = RotationMatrix(RollPitchYaw([math.pi, 0.0, -math.pi / 4])).matrix()
     x0 = tool_point_at(q)
     return CartesianImpedanceClassic(config, R_WD, q, x0, initial_torque(q, "RL")), q, x0

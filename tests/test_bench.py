@@ -5,7 +5,8 @@ import math
 
 import pytest
 
-from mfi_drake import bench, cli
+from mfi_drake.run import cli
+from mfi_drake.tools.bench import closed_loop as bench
 
 DURATION = 0.05  # s: ten replans, fifty control steps; the floor is in contact throughout
 
@@ -113,7 +114,7 @@ def test_in_contact_the_replay_floor_reproduces_the_c1_contact_force():
 
 
 def test_median_us_per_call_calls_each_index_once_and_is_positive():
-    from mfi_drake.bench import median_us_per_call
+    from mfi_drake.tools.bench.closed_loop import median_us_per_call
 
     seen = []
 

@@ -27,16 +27,16 @@ from pydrake.multibody.tree import (
 )
 from pydrake.systems.framework import DiagramBuilder
 
-from mfi_drake import panda
-from mfi_drake.chain_dynamics import (
+from mfi_drake.robot import panda
+from mfi_drake.robot.chain_dynamics import (
     SerialChain,
     forward_kinematics,
     inverse_dynamics,
     kinematics,
     mass_matrix,
 )
-from mfi_drake.environment import SurfaceConfig
-from mfi_drake.station import AddStationPlant, MakeStation, StationConfig, station_plant
+from mfi_drake.station.environment import SurfaceConfig
+from mfi_drake.station.station import AddStationPlant, MakeStation, StationConfig, station_plant
 
 NUM_STATES = 20
 REL = 1e-12

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from mfi_drake.compensator import (
+from mfi_drake.control.compensator import (
     CompensatorConfig,
     DynamicCompensator,
     compensator_gains,

@@ -5,12 +5,12 @@ import sys
 
 import pytest
 
-from mfi_drake.config import dump_run_config, load_run_config
 from mfi_drake.errors import ConfigError
+from mfi_drake.run.config import dump_run_config, load_run_config
 
 
 def run_cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "mfi_drake.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "mfi_drake.run.cli", *args], capture_output=True,
                           text=True, cwd=cwd, timeout=300)
 
 

@@ -4,7 +4,7 @@ observer of the ``pd`` baseline, with a contact force that varies (Remark 5's ex
 The ``pd`` controller presses the tool into the surface with a desired depth moving between 3
 and 9 mm beyond it (10 mm/s), for 4.5 s: about 1-9 N on case1 and 5-17 N on case2. The
 estimated stiffness along the normal (``Ke_hat`` z, mean over the last 0.5 s) is compared with
-the probe (:mod:`mfi_drake.probe`), 20 %:
+the probe (:mod:`mfi_drake.station.probe`), 20 %:
 
 - case2 against the probe's effective stiffness at the 10 N operating force (run.json
   ``environment.effective_stiffness``, 18.3 kN/m; the estimate is about 20.3 kN/m), and against
@@ -22,10 +22,10 @@ offset prior) the same runs gave 0.3-0.4 kN/m (case1) and 0 (case2, negative int
 import numpy as np
 import pytest
 
-from mfi_drake.config import load_run_config
-from mfi_drake.probe import simulate_probe
-from mfi_drake.scenarios import oscillate_beyond_surface
-from mfi_drake.simulation import run_simulation
+from mfi_drake.run.config import load_run_config
+from mfi_drake.run.simulation import run_simulation
+from mfi_drake.scenarios.definitions import oscillate_beyond_surface
+from mfi_drake.station.probe import simulate_probe
 
 DEPTHS = [0.007, 0.003, 0.009, 0.004, 0.008, 0.003, 0.008]  # m beyond the surface
 DURATION = 4.5   # s

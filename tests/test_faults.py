@@ -20,12 +20,13 @@ import pytest
 from pydrake.common import RandomGenerator
 from pydrake.systems.analysis import Simulator
 
-from mfi_drake import faults, panda
-from mfi_drake.environment import SurfaceConfig, surface_offset
-from mfi_drake.metrics import contact_mask
-from mfi_drake.sensor import SensorConfig, fault_events, spike_direction
-from mfi_drake.simulation import run_simulation
-from mfi_drake.station import MakeStation, StationConfig, station_plant
+from mfi_drake.robot import panda
+from mfi_drake.run.metrics import contact_mask
+from mfi_drake.run.simulation import run_simulation
+from mfi_drake.scenarios import faults
+from mfi_drake.station.environment import SurfaceConfig, surface_offset
+from mfi_drake.station.sensor import SensorConfig, fault_events, spike_direction
+from mfi_drake.station.station import MakeStation, StationConfig, station_plant
 
 #: Force bands of the incline for the short run: the paper's first step (z 5 N, y -2.5 N)
 #: brought forward to just after the contact.

@@ -9,8 +9,8 @@ import sys
 
 import pytest
 
-from mfi_drake.config import load_run_config
 from mfi_drake.errors import ConfigError
+from mfi_drake.run.config import load_run_config
 
 S = "scenario.station"
 
@@ -81,7 +81,7 @@ def test_load_run_config_names_field_and_rule(overrides, field, rule):
 
 
 def run_cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "mfi_drake.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "mfi_drake.run.cli", *args], capture_output=True,
                           text=True, cwd=cwd, timeout=300)
 
 

@@ -1,11 +1,11 @@
-"""The comparison metrics against synthetic signals with known answers (mfi_drake.metrics)."""
+"""The comparison metrics against synthetic signals with known answers (mfi_drake.run.metrics)."""
 
 import math
 
 import numpy as np
 import pytest
 
-from mfi_drake.metrics import (
+from mfi_drake.run.metrics import (
     contact_intervals,
     contact_mask,
     contact_metrics,

@@ -10,8 +10,9 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
 
-from mfi_drake import panda
-from mfi_drake.compensator import DynamicCompensator
+from mfi_drake.control.compensator import DynamicCompensator
+from mfi_drake.control.target_model import TargetModelScheduler
+from mfi_drake.control.unified import ConnectCompensatorLoop
 from mfi_drake.errors import ConfigError
 from mfi_drake.model_reaching import (
     ModelReachingConfig,
@@ -20,8 +21,7 @@ from mfi_drake.model_reaching import (
     damped_pseudo_inverse,
     rotation_error,
 )
-from mfi_drake.target_model import TargetModelScheduler
-from mfi_drake.unified import ConnectCompensatorLoop
+from mfi_drake.robot import panda
 
 INPUTS = [("state", 14), ("x_r", 3), ("xd_r", 3), ("xdd_r", 3), ("F_r", 3), ("F_ext", 3),
           ("M_ext", 3), ("z", 6), ("z_dot", 6)]
@@ -415,7 +415,7 @@ def _plant_path_model(inertials="G"):
 
 
 def _exact_jdot(plant, x):
-    from mfi_drake.chain_dynamics import SerialChain, kinematics
+    from mfi_drake.robot.chain_dynamics import SerialChain, kinematics
 
     chain = SerialChain.from_plant(plant)
     R, p, J, Jdot, V = np.zeros((3, 3)), np.zeros(3), np.zeros((6, 7)), np.zeros((6, 7)), \

@@ -5,7 +5,7 @@ import pytest
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import MultibodyPlant
 
-from mfi_drake import panda, panda_data
+from mfi_drake.robot import panda, panda_data
 
 
 @pytest.fixture(scope="module", params=["G", "RL"])

@@ -1,4 +1,4 @@
-"""Tests of mfi_drake.replanning: the MPC replanner of DIGEST eqs. (15-16)."""
+"""Tests of mfi_drake.control.replanner: the MPC replanner of DIGEST eqs. (15-16)."""
 
 import dataclasses
 
@@ -8,8 +8,7 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
-from mfi_drake.errors import ConfigError
-from mfi_drake.replanning import (
+from mfi_drake.control.replanner import (
     ReplannerConfig,
     TrajectoryReplanner,
     accelerations_from_velocities,
@@ -23,12 +22,13 @@ from mfi_drake.replanning import (
     scaled_qp_coefficients,
     unconstrained_solution,
 )
-from mfi_drake.trajectories import (
+from mfi_drake.control.trajectories import (
     DesiredTrajectory,
     ForceProfileConfig,
     ForceStep,
     PointToPointConfig,
 )
+from mfi_drake.errors import ConfigError
 
 WIDE = dict(xd_min=[-10.0] * 3, xd_max=[10.0] * 3, xdd_min=[-1e4] * 3, xdd_max=[1e4] * 3,
             F_min=[-1e5] * 3, F_max=[1e5] * 3)
@@ -237,7 +237,7 @@ def test_compiled_coefficients_equal_the_numpy_reference(trajectory):
     """_program_coefficients_kernel (the update path) against program_coefficients, the
     numpy composition of cost_scale, scaled_hessians, scaled_gradients and
     unilateral_force_bounds: arithmetic, so to round-off (1e-12 of each array's size)."""
-    from mfi_drake.replanning import _program_coefficients_kernel
+    from mfi_drake.control.replanner._kernels import _program_coefficients_kernel
     system = TrajectoryReplanner(ReplannerConfig(), trajectory)
     m, grams, config = system.horizon, scaled_grams(system.horizon), system.config
     bounds = [np.array([getattr(config, low), getattr(config, high)], dtype=float)
@@ -296,7 +296,7 @@ def test_compiled_plan_helpers_equal_their_numpy_references(trajectory):
     then _to_solver), the plan integration (accelerations_from_velocities then
     plan_from_accelerations) and the plan sample (evaluate_plan, within, before and after the
     horizon, with and without the unilateral clip)."""
-    from mfi_drake import replanning as rp
+    from mfi_drake.control.replanner import _kernels as rp
     system = TrajectoryReplanner(ReplannerConfig(), trajectory)
     m, n, h = system.horizon, system.horizon.num_intervals, system.horizon.period
     rng = np.random.default_rng(3)
@@ -552,7 +552,7 @@ def test_reused_program_matches_a_fresh_one(trajectory):
 # --- unilateral contact and scheduled position weights ----------------------------------------
 
 def test_position_weights_vanish_on_a_pure_force_axis():
-    from mfi_drake.replanning import position_weights
+    from mfi_drake.control.replanner import position_weights
 
     Q = position_weights([1.0, 1.0, 2.0], [300.0, 50.0, 0.0], 300.0)
     np.testing.assert_allclose(Q, [0.5, 50.0 / 350.0, 0.0])
@@ -560,7 +560,7 @@ def test_position_weights_vanish_on_a_pure_force_axis():
 
 
 def test_unilateral_bounds_forbid_a_pull_and_stay_reachable():
-    from mfi_drake.replanning import unilateral_force_bounds
+    from mfi_drake.control.replanner import unilateral_force_bounds
 
     t_knot = 0.005 * np.arange(1, 11)
     F_bounds = np.array([[-50.0] * 3, [50.0] * 3])

@@ -5,8 +5,13 @@ import json
 
 import pytest
 
-from mfi_drake.cli import main
-from mfi_drake.reproduce import CASE_CONTROLLERS, CASES, evaluate_findings, planned_runs
+from mfi_drake.run.cli import main
+from mfi_drake.tools.reproduce.report import (
+    CASE_CONTROLLERS,
+    CASES,
+    evaluate_findings,
+    planned_runs,
+)
 
 FIGURES = ["fig3_target_model", "fig4_case1_c1_c2", "fig5_case1_c3_c4", "fig6_case2_c1_c2",
            "fig7_case2_c3_c4", "fig8_incline_yz", "fig9_estimates"]

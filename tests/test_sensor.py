@@ -5,8 +5,8 @@ import pytest
 from pydrake.math import RollPitchYaw
 from pydrake.multibody.math import SpatialForce
 
-from mfi_drake import panda
-from mfi_drake.sensor import (
+from mfi_drake.robot import panda
+from mfi_drake.station.sensor import (
     STATE_SIZE,
     SensorConfig,
     external_wrench_from_weld_reaction,

@@ -7,13 +7,13 @@ import sys
 import numpy as np
 import pytest
 
-from mfi_drake.config import load_run_config
-from mfi_drake.simulation import LOG_SIGNALS, run_simulation
+from mfi_drake.run.config import load_run_config
+from mfi_drake.run.simulation import LOG_SIGNALS, run_simulation
 
 
 def test_short_simulate_run_writes_every_schema_key(tmp_path):
     out = tmp_path / "first"
-    result = subprocess.run([sys.executable, "-m", "mfi_drake.cli", "simulate", "--scenario",
+    result = subprocess.run([sys.executable, "-m", "mfi_drake.run.cli", "simulate", "--scenario",
                              "case1", "--controller", "pd", "--out", str(out), "--duration",
                              "0.05", "--seed", "3"], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr

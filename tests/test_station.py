@@ -8,13 +8,13 @@ from pydrake.multibody.plant import ExternallyAppliedSpatialForce
 from pydrake.multibody.tree import JacobianWrtVariable
 from pydrake.systems.analysis import Simulator
 
-from mfi_drake import panda
-from mfi_drake.environment import SurfaceConfig
 from mfi_drake.errors import ConfigError
-from mfi_drake.probe import effective_stiffness
-from mfi_drake.scenarios import make_scenario
-from mfi_drake.sensor import SensorConfig
-from mfi_drake.station import MakeStation, StationConfig, station_plant
+from mfi_drake.robot import panda
+from mfi_drake.scenarios.definitions import make_scenario
+from mfi_drake.station.environment import SurfaceConfig
+from mfi_drake.station.probe import effective_stiffness
+from mfi_drake.station.sensor import SensorConfig
+from mfi_drake.station.station import MakeStation, StationConfig, station_plant
 
 FAR_SURFACE = SurfaceConfig(point=[0.3, 0.0, 0.0])  # well below the tool
 
@@ -163,7 +163,7 @@ def _random_states(plant, count, seed=0):
 
 @pytest.mark.parametrize("moving_surface", [False, True])
 def test_tool_kinematics_chain_equals_the_plant(moving_surface):
-    from mfi_drake.station import ToolPointKinematics, tool_point_kinematics_reference
+    from mfi_drake.station.station import ToolPointKinematics, tool_point_kinematics_reference
 
     surface = (SurfaceConfig(point=[0.3, 0.0, 0.0], motion_times=[0.0, 1.0],
                              motion_offsets=[0.0, 0.01]) if moving_surface else FAR_SURFACE)
@@ -209,7 +209,7 @@ def test_station_tool_outputs_split_the_one_kinematics_output():
 
 @pytest.mark.parametrize("moving_surface", [False, True])
 def test_contact_truth_fast_path_equals_reading_each_surface(moving_surface):
-    from mfi_drake.station import tool_side_of_hydroelastic_contacts
+    from mfi_drake.station.station import tool_side_of_hydroelastic_contacts
 
     plant0 = station_plant(MakeStation(StationConfig(surface=FAR_SURFACE)))
     context0 = plant0.CreateDefaultContext()
@@ -249,7 +249,7 @@ def test_tool_kinematics_falls_back_to_the_plant_on_a_non_serial_chain():
     from pydrake.multibody.plant import MultibodyPlant
     from pydrake.multibody.tree import FixedOffsetFrame, PrismaticJoint, SpatialInertia
 
-    from mfi_drake.station import ToolPointKinematics
+    from mfi_drake.station.station import ToolPointKinematics
 
     plant = MultibodyPlant(0.001)
     tool = plant.AddRigidBody(panda.TOOL_BODY, SpatialInertia.SolidSphereWithMass(0.1, 0.01))

@@ -3,14 +3,14 @@
 import numpy as np
 import pytest
 
-from mfi_drake.errors import ConfigError
-from mfi_drake.target_model import (
+from mfi_drake.control.target_model import (
     TargetModelConfig,
     TargetModelScheduler,
     damping_from_rule,
     passivity_margins,
     smoothstep,
 )
+from mfi_drake.errors import ConfigError
 
 OUTPUTS = ["Md", "Dd", "Kd", "Kf", "Md_dot", "Kd_dot", "passivity_margin", "passive", "blend"]
 

@@ -1,12 +1,12 @@
-"""Tests of mfi_drake.trajectories: point-to-point motion, force profiles, the source system."""
+"""Tests of mfi_drake.control.trajectories: point-to-point motion, force profiles, the source
+system."""
 
 import math
 
 import numpy as np
 import pytest
 
-from mfi_drake.errors import ConfigError
-from mfi_drake.trajectories import (
+from mfi_drake.control.trajectories import (
     DesiredTrajectory,
     DesiredTrajectorySource,
     ForceProfileConfig,
@@ -14,6 +14,7 @@ from mfi_drake.trajectories import (
     PointToPointConfig,
     trapezoid_phases,
 )
+from mfi_drake.errors import ConfigError
 
 PAPER = dict(v_max=[0.1], a_max=[2.0])  # Sec. IV
 FIG8 = dict(v_max=[0.05], a_max=[1.0])  # Fig. 8

@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-from mfi_drake.config import load_run_config
-from mfi_drake.metrics import CONTACT_ON, contact_mask
-from mfi_drake.simulation import run_simulation
+from mfi_drake.run.config import load_run_config
+from mfi_drake.run.metrics import CONTACT_ON, contact_mask
+from mfi_drake.run.simulation import run_simulation
 
 
 def test_c1_diagram_has_every_component_by_name():
-    from mfi_drake.simulation import build_run_diagram
+    from mfi_drake.run.simulation import build_run_diagram
 
     handles = build_run_diagram(load_run_config("case1", controller="c1"))
     for name in ("estimator", "replanner", "target_model", "compensator", "controller"):
@@ -67,7 +67,7 @@ def test_c1_on_the_incline_keeps_contact_and_tracks_the_force_steps():
     step has brought the tool into contact (within 0.5 s) contact is never lost, and the
     force tracks F_d within 1 N on y and z in the last 0.5 s before the second step and at
     the end."""
-    from mfi_drake.trajectories import ForceStep
+    from mfi_drake.control.trajectories import ForceStep
 
     config = load_run_config("incline", controller="c1", duration=10.0)
     config.scenario.motion.dwell = [0.2, 2.0, 0.2, 0.2, 0.0]

@@ -15,8 +15,9 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from mfi_drake import panda, visualize
-from mfi_drake.cli import main
+from mfi_drake.robot import panda
+from mfi_drake.run import visualize
+from mfi_drake.run.cli import main
 
 SYSTEMS = ("estimator", "replanner", "target_model", "compensator", "controller", "ft_sensor",
            "plant")

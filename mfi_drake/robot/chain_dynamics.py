@@ -76,8 +76,8 @@ from dataclasses import dataclass
 import numpy as np
 from pydrake.multibody.tree import RevoluteJoint
 
-from mfi_drake import panda
 from mfi_drake._jit import njit
+from mfi_drake.robot import panda
 
 __all__ = [
     "SerialChain",

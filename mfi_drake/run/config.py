@@ -14,15 +14,15 @@ from pathlib import Path
 import yaml
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
-from mfi_drake.baseline_pd import CartesianPdConfig
-from mfi_drake.baselines import AdmittanceConfig, ImpedanceClassicConfig, ImpedanceConfig
-from mfi_drake.compensator import CompensatorConfig
+from mfi_drake.baselines.impedance import AdmittanceConfig, ImpedanceClassicConfig, ImpedanceConfig
+from mfi_drake.baselines.pd import CartesianPdConfig
+from mfi_drake.control.compensator import CompensatorConfig
+from mfi_drake.control.replanner import ReplannerConfig
+from mfi_drake.control.target_model import TargetModelConfig
 from mfi_drake.errors import ConfigError, require
 from mfi_drake.estimation import RlsConfig
 from mfi_drake.model_reaching import ModelReachingConfig
-from mfi_drake.replanning import ReplannerConfig
-from mfi_drake.scenarios import SCENARIOS, ScenarioConfig, make_scenario
-from mfi_drake.target_model import TargetModelConfig
+from mfi_drake.scenarios.definitions import SCENARIOS, ScenarioConfig, make_scenario
 
 CONTROLLERS = ("pd", "c1", "c2", "c3", "c4", "impedance_classic")
 

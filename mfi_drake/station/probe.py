@@ -33,14 +33,14 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import TrajectorySource, VectorLogSink
 from pydrake.trajectories import PiecewisePolynomial
 
-from mfi_drake import panda
-from mfi_drake.environment import (
+from mfi_drake.robot import panda
+from mfi_drake.station.environment import (
     AddDissipativeContactMaterial,
     AddSurface,
     SurfaceConfig,
     ToolContactConfig,
 )
-from mfi_drake.station import ContactForceOnTool
+from mfi_drake.station.station import ContactForceOnTool
 
 PROBE_RAMP_TIME = 3.0   # s, 0 -> 2 x operating force
 PROBE_GAP = 0.001       # m, initial clearance

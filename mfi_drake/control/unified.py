@@ -14,11 +14,11 @@ from __future__ import annotations
 from pydrake.systems.framework import Diagram, DiagramBuilder, OutputPort
 from pydrake.systems.primitives import Demultiplexer
 
-from mfi_drake.compensator import DynamicCompensator
+from mfi_drake.control.compensator import DynamicCompensator
+from mfi_drake.control.replanner import TrajectoryReplanner
+from mfi_drake.control.target_model import TargetModelScheduler
 from mfi_drake.estimation import RlsEnvironmentEstimator
 from mfi_drake.model_reaching import RobustModelReachingController
-from mfi_drake.replanning import TrajectoryReplanner
-from mfi_drake.target_model import TargetModelScheduler
 
 TARGET_MODEL_PORTS = ("Md", "Dd", "Kd", "Kf")
 
@@ -51,7 +51,7 @@ def AddUnifiedController(builder: DiagramBuilder, station: Diagram, desired, tra
 
     ``reference`` (only with ``replan=False``) replaces the desired ``x_d, xd_d, xdd_d, F_d`` as
     the controller's ``x_r, xd_r, xdd_r, F_r`` (keys of those names), e.g. the compliant
-    reference of an admittance filter (baseline c4, :mod:`mfi_drake.baselines`)."""
+    reference of an admittance filter (baseline c4, :mod:`mfi_drake.baselines.impedance`)."""
     estimator = builder.AddNamedSystem("estimator", RlsEnvironmentEstimator(config.estimator))
     for name in ("tool_position", "tool_velocity", "F_ext"):
         builder.Connect(station.GetOutputPort(name), estimator.GetInputPort(name))

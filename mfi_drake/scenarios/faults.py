@@ -1,6 +1,6 @@
 """Fault injection: model error, sensor faults and contact faults as run-config edits.
 
-Each function returns a new, validated :class:`mfi_drake.config.RunConfig` built from a
+Each function returns a new, validated :class:`mfi_drake.run.config.RunConfig` built from a
 scenario's defaults, so tests and studies state a fault in one line:
 
 - :func:`model_error` (DIGEST eq. 7, bounded model error): the simulated robot uses the
@@ -9,7 +9,7 @@ scenario's defaults, so tests and studies state a fault in one line:
   scale on its model, and no friction compensation. ``exact=True`` gives the reference case
   (controller model [G], plant without friction).
 - :func:`sensor_faults`: noise, bias with a tare at start, NaN dropouts and spikes
-  (:mod:`mfi_drake.sensor`).
+  (:mod:`mfi_drake.station.sensor`).
 - :func:`stiff_surface`, :func:`stepping_surface`, :func:`near_singular_start`: contact
   faults (a surface ``factor`` times the case2 modulus; a surface that steps away along its
   normal and comes back; a start close to the elbow-stretched singularity).
@@ -23,10 +23,10 @@ import copy
 
 import numpy as np
 
-from mfi_drake import panda
-from mfi_drake.config import RunConfig, load_run_config
 from mfi_drake.errors import check_interval, check_positive, require
-from mfi_drake.scenarios import OVERSHOOT_BEYOND_SURFACE, tool_point_at
+from mfi_drake.robot import panda
+from mfi_drake.run.config import RunConfig, load_run_config
+from mfi_drake.scenarios.definitions import OVERSHOOT_BEYOND_SURFACE, tool_point_at
 
 #: case2's hydroelastic modulus (Pa), the reference of :func:`stiff_surface`.
 CASE2_MODULUS = 3.0e6

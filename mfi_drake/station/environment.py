@@ -6,7 +6,7 @@ The tool tip is a rigid hydroelastic sphere whose tessellation is set by
 ``tip_resolution_hint``. Against a sphere of radius r the normal force grows like
 ``F = pi r E delta^2 / h`` (delta the penetration, h the slab thickness), so the effective
 stiffness around an operating force is measured by a quasi-static probe
-(:mod:`mfi_drake.probe`) rather than stated.
+(:mod:`mfi_drake.station.probe`) rather than stated.
 
 A contact fault "contact lost and made again": with ``motion_times``/``motion_offsets`` set,
 the station mounts the surface box on a prismatic slide along its normal, driven by the
@@ -40,8 +40,8 @@ from pydrake.multibody.tree import (
 )
 from pydrake.systems.framework import BasicVector, LeafSystem
 
-from mfi_drake import panda
 from mfi_drake.errors import ConfigError, check_positive, check_vector, require
+from mfi_drake.robot import panda
 
 #: The moving surface: mass of the slab (kg), slide PD stiffness (N/m) and damping (N s/m):
 #: 10 N of contact moves it by 10 um; critically damped (~110 Hz), implicit in SAP.

@@ -57,8 +57,8 @@ from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import Adder, ConstantVectorSource, TrajectorySource
 from pydrake.trajectories import PiecewisePolynomial
 
-from mfi_drake import panda
 from mfi_drake.errors import ConfigError
+from mfi_drake.robot import panda
 
 BENCH_SCENARIO = "case1"
 BENCH_CONTROLLER = "c1"
@@ -239,14 +239,14 @@ class CallbackTimer:
 
 def _python_leaf_classes():
     """The LeafSystem classes of this package that a run may build."""
-    from mfi_drake.compensator import DynamicCompensator
+    from mfi_drake.control.compensator import DynamicCompensator
+    from mfi_drake.control.replanner import TrajectoryReplanner
+    from mfi_drake.control.target_model import TargetModelScheduler
+    from mfi_drake.control.trajectories import DesiredTrajectorySource
     from mfi_drake.estimation import RlsEnvironmentEstimator
     from mfi_drake.model_reaching import RobustModelReachingController
-    from mfi_drake.replanning import TrajectoryReplanner
-    from mfi_drake.sensor import ForceTorqueSensor
-    from mfi_drake.station import ContactForceOnTool, JointFriction, ToolPointKinematics
-    from mfi_drake.target_model import TargetModelScheduler
-    from mfi_drake.trajectories import DesiredTrajectorySource
+    from mfi_drake.station.sensor import ForceTorqueSensor
+    from mfi_drake.station.station import ContactForceOnTool, JointFriction, ToolPointKinematics
     return (DynamicCompensator, RlsEnvironmentEstimator, RobustModelReachingController,
             TrajectoryReplanner, ForceTorqueSensor, ContactForceOnTool, JointFriction,
             ToolPointKinematics, TargetModelScheduler, DesiredTrajectorySource)
@@ -255,7 +255,7 @@ def _python_leaf_classes():
 # -- the closed loop --------------------------------------------------------------------------
 def run_closed_loop(config, timer: CallbackTimer | None = None) -> dict:
     """One c1 run of ``config`` (as ``simulate`` builds it); wall time of AdvanceTo only."""
-    from mfi_drake.simulation import build_run_diagram, initialize_context
+    from mfi_drake.run.simulation import build_run_diagram, initialize_context
 
     if timer is not None:
         with timer.patch(_python_leaf_classes()):
@@ -265,7 +265,7 @@ def run_closed_loop(config, timer: CallbackTimer | None = None) -> dict:
     context = initialize_context(handles, config)
     simulator = Simulator(handles.diagram, context)
     if timer is not None:
-        from mfi_drake.station import station_plant
+        from mfi_drake.station.station import station_plant
 
         plant = station_plant(handles.station)
         timer.attach_plant(plant, plant.GetMyContextFromRoot(context))
@@ -341,8 +341,8 @@ def run_physics_floor(config, chunks: int = 10, replay=None) -> dict:
     hold, less the gravity torque at the logged state, which the controller adds itself) and
     the logged state as the tracked reference (first-order hold), so the arm follows the
     logged motion and contact force with C++ systems only (TrajectorySource, Adder)."""
-    from mfi_drake.probe import effective_stiffness
-    from mfi_drake.station import AddStationPlant
+    from mfi_drake.station.probe import effective_stiffness
+    from mfi_drake.station.station import AddStationPlant
 
     station = config.scenario.station
     surface = station.surface
@@ -435,7 +435,7 @@ def _normal_contact_force(plant, plant_context, tool_index, n) -> float:
 # -- the benchmark ----------------------------------------------------------------------------
 def run_bench(duration: float | None = None, overrides: list[str] | None = None) -> dict:
     """Every figure of the benchmark (times in microseconds unless named ``_s``)."""
-    from mfi_drake.config import load_run_config
+    from mfi_drake.run.config import load_run_config
 
     config = load_run_config(BENCH_SCENARIO, overrides=overrides, controller=BENCH_CONTROLLER,
                              duration=duration)

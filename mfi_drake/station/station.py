@@ -7,7 +7,7 @@ Exported ports (``MakeStation(config)``):
 - outputs: ``state`` (14, q and v of the robot: the robot's own state estimate),
   ``tool_position`` (3, m), ``tool_velocity`` (3, m/s), ``tool_angular_velocity`` (3, rad/s)
   of the tool point in world; ``F_ext`` (3, N) and ``M_ext`` (3, Nm) measured external wrench
-  on the tool at the tool point (noise, bias, filter: :mod:`mfi_drake.sensor`); ``F_true``
+  on the tool at the tool point (noise, bias, filter: :mod:`mfi_drake.station.sensor`); ``F_true``
   (3, N) the noise-free contact force on the tool from the plant's contact results (ground
   truth for analysis only: no controller may read it); ``contact_results`` and
   ``query_object`` (abstract, for analysis and visualisation).
@@ -44,9 +44,10 @@ from pydrake.systems.primitives import (
     RandomSource,
 )
 
-from mfi_drake import panda
-from mfi_drake.chain_dynamics import SerialChain, kinematics
-from mfi_drake.environment import (
+from mfi_drake.errors import check_positive, require
+from mfi_drake.robot import panda
+from mfi_drake.robot.chain_dynamics import SerialChain, kinematics
+from mfi_drake.station.environment import (
     AddSurface,
     AddToolTipContact,
     SurfaceConfig,
@@ -54,8 +55,7 @@ from mfi_drake.environment import (
     ToolContactConfig,
     surface_weight_feedforward,
 )
-from mfi_drake.errors import check_positive, require
-from mfi_drake.sensor import NUM_FAULT_SAMPLES, ForceTorqueSensor, SensorConfig
+from mfi_drake.station.sensor import NUM_FAULT_SAMPLES, ForceTorqueSensor, SensorConfig
 
 CONTACT_APPROXIMATIONS = ("sap", "lagged", "similar", "tamsi")
 #: The station's tool-point outputs, in the order of ToolPointKinematics' ``tool_kinematics``
@@ -112,7 +112,8 @@ class ToolPointKinematics(LeafSystem):
     the end-of-step publish and the next step's updates would otherwise recompute it).
 
     When the arm is a serial chain of revolute joints (:class:`SerialChain`), the kinematics
-    are one compiled call (:func:`mfi_drake.chain_dynamics.kinematics`, ``V = J v``); otherwise
+    are one compiled call (:func:`mfi_drake.robot.chain_dynamics.kinematics`, ``V = J v``);
+    otherwise
     (``SerialChain.from_plant`` refuses the plant) they come from the plant's own kinematics
     on one scratch context (:func:`tool_point_kinematics_reference`; a cache, not state). The
     two agree to round-off (tested).

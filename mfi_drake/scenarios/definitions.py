@@ -11,7 +11,7 @@ where the surface is.
 - ``case2``: a stiffer surface: 3e6 Pa. Against the 10 mm tip sphere the force grows like the
   square of the penetration, so the effective stiffness at the operating force grows like the
   square root of the modulus: 30x the modulus gives about 5.5x the stiffness (measured by the
-  probe, :mod:`mfi_drake.probe`, and reported in run.json).
+  probe, :mod:`mfi_drake.station.probe`, and reported in run.json).
 - ``incline``: a plane inclined by atan(1/2) about the world x axis (outward normal
   (0, -1, 2)/sqrt(5)), so that a force along the normal has ``F_y = -F_z / 2``: the paper's
   Fig. 8 force steps (z 0 -> 5 -> 10 N and y 0 -> -2.5 -> -5 N at 7 s and 15 s; the plotted y
@@ -24,11 +24,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mfi_drake import panda
-from mfi_drake.environment import SurfaceConfig
+from mfi_drake.control.trajectories import ForceProfileConfig, ForceStep, PointToPointConfig
 from mfi_drake.errors import ConfigError, check_positive, check_vector, require
-from mfi_drake.station import StationConfig
-from mfi_drake.trajectories import ForceProfileConfig, ForceStep, PointToPointConfig
+from mfi_drake.robot import panda
+from mfi_drake.station.environment import SurfaceConfig
+from mfi_drake.station.station import StationConfig
 
 SCENARIOS = ("case1", "case2", "incline")
 

@@ -3,7 +3,7 @@ trajectory in a DiagramBuilder and returns the output ports of the signals it lo
 
 A builder has the signature ``build(builder, station, desired, trajectory, config) ->
 dict[str, OutputPort]``; it must connect the station's ``actuation`` input and return at least
-``tau``. Log names it may return (see :data:`mfi_drake.simulation.LOG_SIGNALS`): ``x_r``,
+``tau``. Log names it may return (see :data:`mfi_drake.run.simulation.LOG_SIGNALS`): ``x_r``,
 ``F_r``, ``Ke_hat``, ``De_hat``, ``xe_hat``, ``in_contact``, ``s``, ``z``, ``Md``, ``Dd``,
 ``Kd``, ``Kf``. Signals a controller does not have are logged as NaN.
 """
@@ -16,9 +16,9 @@ import numpy as np
 from pydrake.math import RollPitchYaw, RotationMatrix
 from pydrake.systems.framework import Diagram, DiagramBuilder, OutputPort
 
-from mfi_drake import panda
-from mfi_drake.baseline_pd import CartesianPdController
+from mfi_drake.baselines.pd import CartesianPdController
 from mfi_drake.estimation import AddRlsEnvironmentEstimator
+from mfi_drake.robot import panda
 
 ControllerBuilder = Callable[..., dict[str, OutputPort]]
 
@@ -65,10 +65,10 @@ def AddEstimatorObserver(builder: DiagramBuilder, station: Diagram,
 def controller_builders() -> dict[str, ControllerBuilder]:
     """Name -> builder of every controller the CLI offers."""
     builders: dict[str, ControllerBuilder] = {"pd": AddPdController}
-    from mfi_drake import unified  # the paper's controllers c1, c2
+    from mfi_drake.control import unified  # the paper's controllers c1, c2
 
     builders.update(unified.BUILDERS)
-    from mfi_drake import baselines  # c3, c4, impedance_classic
+    from mfi_drake.baselines import impedance as baselines  # c3, c4, impedance_classic
 
     builders.update(baselines.BUILDERS)
     return builders

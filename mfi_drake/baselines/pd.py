@@ -19,8 +19,8 @@ from pydrake.math import RotationMatrix
 from pydrake.multibody.tree import JacobianWrtVariable
 from pydrake.systems.framework import LeafSystem
 
-from mfi_drake import panda
 from mfi_drake.errors import check_diagonal, check_positive, check_vector, require
+from mfi_drake.robot import panda
 
 
 @dataclass

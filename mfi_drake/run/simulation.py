@@ -21,12 +21,12 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import VectorLogSink
 
-from mfi_drake import panda
-from mfi_drake.config import RunConfig, config_as_dict
-from mfi_drake.controllers import controller_builders
-from mfi_drake.probe import effective_stiffness
-from mfi_drake.station import MakeStation, station_plant
-from mfi_drake.trajectories import DesiredTrajectory, DesiredTrajectorySource
+from mfi_drake.control.trajectories import DesiredTrajectory, DesiredTrajectorySource
+from mfi_drake.robot import panda
+from mfi_drake.run.config import RunConfig, config_as_dict
+from mfi_drake.run.controllers import controller_builders
+from mfi_drake.station.probe import effective_stiffness
+from mfi_drake.station.station import MakeStation, station_plant
 
 LOG_PERIOD = 0.001  # s
 #: name -> width of every logged array (besides t).
@@ -154,7 +154,7 @@ def run_simulation(config: RunConfig, out_dir: Path | None = None, progress=None
     probe = effective_stiffness(surface, config.scenario.station.tool_contact,
                                 config.scenario.operating_force,
                                 config.scenario.station.plant.time_step)
-    from mfi_drake.metrics import run_metrics  # late import: metrics uses numpy only
+    from mfi_drake.run.metrics import run_metrics  # late import: metrics uses numpy only
 
     run = {
         "scenario": config.scenario.name,

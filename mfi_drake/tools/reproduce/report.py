@@ -6,7 +6,8 @@ Runs c1-c4 on case1 and case2 (Figs. 4-7) and c1 on the inclined surface (Figs. 
 c2 on the incline as a control run (not in the paper: it tells a fault of the replanning chain
 from one of the scenario), writes
 ``DIR/runs/<scenario>_<controller>/run.npz|run.json``, ``DIR/figures/*.png|*.svg`` (the paper's
-layout, ``analysis/figures.py``), ``DIR/metrics.json`` and ``DIR/REPORT.md``: per case a table
+layout, :mod:`mfi_drake.tools.reproduce.figures`), ``DIR/metrics.json`` and ``DIR/REPORT.md``: per
+case a table
 of free-space RMS tracking error, peak contact force, force overshoot over F_d, contact losses
 after the first contact (second contacts), steady-state force error and settling time, and each
 of the paper's findings stated as holds or does not hold with the numbers and, where it does not
@@ -97,8 +98,8 @@ def _init_worker(progress_queue) -> None:
 
 def run_one(task: dict, out_root: str, seed: int) -> dict:
     """Runs one planned run into ``out_root/runs/<name>``; returns its summary."""
-    from mfi_drake.config import load_run_config
-    from mfi_drake.simulation import run_simulation
+    from mfi_drake.run.config import load_run_config
+    from mfi_drake.run.simulation import run_simulation
 
     name = task["name"]
 
@@ -260,7 +261,7 @@ def _finding(fid: str, claim: str, holds, numbers: dict, evidence: str) -> dict:
 
 
 def _offset_text(config_impedance, F_d_z: float) -> str:
-    from mfi_drake.baselines import free_space_equilibrium_offset
+    from mfi_drake.baselines.impedance import free_space_equilibrium_offset
 
     offset = free_space_equilibrium_offset(config_impedance.Kd, config_impedance.Kf,
                                            [0, 0, F_d_z, 0, 0, 0])[2]
@@ -273,7 +274,7 @@ def _offset_text(config_impedance, F_d_z: float) -> str:
 def evaluate_findings(summaries: dict, incline: dict | None = None) -> list[dict]:
     """Each finding of DIGEST section 9 as holds / does not hold / not evaluated
     (F10, F11 from :func:`incline_summary`'s result; not evaluated without it)."""
-    from mfi_drake.baselines import ImpedanceConfig
+    from mfi_drake.baselines.impedance import ImpedanceConfig
 
     impedance = ImpedanceConfig()
     peak = _values(summaries, "peak_contact_force")
@@ -647,27 +648,14 @@ def write_report(out: Path, settings: dict, summaries: dict, findings: list[dict
         if name.endswith(".png"):
             lines.append(f"![{name}](figures/{name})")
     lines += ["", "Figures are also saved as SVG. Regenerate them with "
-              "`python analysis/figures.py DIR/runs DIR/figures_again`.", ""]
+              "`python -m mfi_drake.tools.reproduce.figures DIR/runs DIR/figures_again`.", ""]
     (out / "REPORT.md").write_text("\n".join(lines))
 
 
 def _json_safe(value):
-    from mfi_drake.simulation import json_safe
+    from mfi_drake.run.simulation import json_safe
 
     return json_safe(value)
-
-
-def _load_figures_module():
-    import importlib.util
-
-    path = Path(__file__).resolve().parent.parent / "analysis" / "figures.py"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: reproduce needs the repository checkout "
-                                "(pip install -e .)")
-    spec = importlib.util.spec_from_file_location("mfi_drake_analysis_figures", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def reproduce(out: Path, duration_scale: float = 1.0, jobs: int = 2, seed: int = 0,
@@ -678,7 +666,8 @@ def reproduce(out: Path, duration_scale: float = 1.0, jobs: int = 2, seed: int =
     out.mkdir(parents=True, exist_ok=True)
     summaries_list = run_all(tasks, out, jobs, seed)
     summaries = {s["name"]: s for s in summaries_list}
-    figures_module = _load_figures_module()
+    from mfi_drake.tools.reproduce import figures as figures_module
+
     runs = figures_module.load_runs(out / "runs")
     figure_paths = figures_module.make_all_figures(runs, out / "figures")
     incline = incline_summary(out, summaries)

@@ -35,9 +35,9 @@ from pydrake.multibody.math import SpatialForce
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.systems.framework import LeafSystem
 
-from mfi_drake import panda
 from mfi_drake._jit import njit
 from mfi_drake.errors import check_interval, check_positive, check_vector, require
+from mfi_drake.robot import panda
 
 SENSOR_NOISE_DISTRIBUTIONS = ("uniform", "gaussian")
 
@@ -343,7 +343,7 @@ class ForceTorqueSensor(LeafSystem):
 
     ``reaction_forces`` is the plant's; ``tool_rotation`` (9) the tool frame's rotation R_WT,
     row-major, from the robot's kinematics (as a real sensor's gravity compensation gets it;
-    the station feeds the tool kinematics', :class:`mfi_drake.station.ToolPointKinematics`,
+    the station feeds the tool kinematics', :class:`mfi_drake.station.station.ToolPointKinematics`,
     computed once per step for all its readers); ``random_samples`` (10) the two seeded
     RandomSources' samples, noise (6) then faults (:data:`NUM_FAULT_SAMPLES`).
 

@@ -5,7 +5,8 @@ c3, impedance control. The robust model-reaching machinery of c2 (eqs. 19-30, no
 ``x_r = x_d``, ``F_r = F_d``) with a FIXED target model (9), the same in free space and in
 contact: ``K_d = diag(300, 300, 50, .5, .5, .5)``, ``K_f = diag(0, 0, -0.5, 0, 0, 0)``, ``M_d`` as
 c1, ``D_d = max(2 zeta sqrt(K_d M_d), D_d,min)`` (the rule of section 9 with the damping floor of
-:mod:`mfi_drake.target_model`). Built as c2 with a :class:`TargetModelConfig` whose free-space
+:mod:`mfi_drake.control.target_model`). Built as c2 with a :class:`TargetModelConfig` whose
+free-space
 values equal the contact ones (the scheduler then never changes anything).
 
 c4, admittance control. An outer admittance filter (:class:`AdmittanceFilter`) realises the
@@ -49,10 +50,10 @@ import numpy as np
 from pydrake.multibody.tree import JacobianWrtVariable
 from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem, OutputPort
 
-from mfi_drake import panda
-from mfi_drake.baseline_pd import rotation_error, saturate_torque
+from mfi_drake.baselines.pd import rotation_error, saturate_torque
+from mfi_drake.control.target_model import TargetModelConfig, damping_from_rule
 from mfi_drake.errors import check_diagonal, check_positive, require
-from mfi_drake.target_model import TargetModelConfig, damping_from_rule
+from mfi_drake.robot import panda
 
 __all__ = [
     "AddAdmittanceController",
@@ -377,7 +378,7 @@ class CartesianImpedanceClassic(LeafSystem):
 
 
 # ---------------------------------------------------------------------------------------------
-# Builders (signature of mfi_drake.controllers)
+# Builders (signature of mfi_drake.run.controllers)
 
 
 def _c3_target_model(config) -> TargetModelConfig:
@@ -394,7 +395,7 @@ def _inner_target_model(config) -> TargetModelConfig:
 def AddImpedanceController(builder: DiagramBuilder, station, desired, trajectory,
                            config) -> dict[str, OutputPort]:
     """c3: c2's machinery with the fixed impedance ``config.impedance`` (no switch)."""
-    from mfi_drake.unified import AddUnifiedController
+    from mfi_drake.control.unified import AddUnifiedController
 
     fixed = dataclasses.replace(config, target_model=_c3_target_model(config))
     return AddUnifiedController(builder, station, desired, trajectory, fixed, replan=False)
@@ -404,7 +405,7 @@ def AddAdmittanceController(builder: DiagramBuilder, station, desired, trajector
                             config) -> dict[str, OutputPort]:
     """c4: admittance filter (``config.impedance``, ``config.admittance``) + the model-reaching
     inner loop with the free-space target model of c1/c2. Logs ``x_r = x_c``."""
-    from mfi_drake.unified import AddUnifiedController
+    from mfi_drake.control.unified import AddUnifiedController
 
     admittance = builder.AddNamedSystem(
         "admittance", AdmittanceFilter(config.impedance, config.admittance))
@@ -424,7 +425,7 @@ def AddImpedanceClassicController(builder: DiagramBuilder, station, desired, tra
                                   config) -> dict[str, OutputPort]:
     """impedance_classic: Franka's example law with equilibrium x_d (filtered). Logs the
     filtered equilibrium as ``x_r`` and the RLS estimator as an observer."""
-    from mfi_drake.controllers import AddEstimatorObserver, desired_rotation, initial_torque
+    from mfi_drake.run.controllers import AddEstimatorObserver, desired_rotation, initial_torque
 
     del trajectory
     c = config.impedance_classic

@@ -18,7 +18,8 @@ EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 
 #: Modules that each add one subcommand: ``add_subcommand(subparsers)`` registers a parser
 #: whose ``func(args) -> int`` raises ConfigError on bad input (turned into exit status 2).
-SUBCOMMAND_MODULES: list[str] = ["mfi_drake.reproduce", "mfi_drake.bench", "mfi_drake.certify"]
+SUBCOMMAND_MODULES: list[str] = ["mfi_drake.tools.reproduce.report",
+                                 "mfi_drake.tools.bench.closed_loop", "mfi_drake.certify"]
 
 
 class _Parser(argparse.ArgumentParser):
@@ -54,7 +55,7 @@ def _progress_bar(prefix: str):
 
 
 def _cmd_config(args) -> int:
-    from mfi_drake.config import dump_run_config, load_run_config
+    from mfi_drake.run.config import dump_run_config, load_run_config
 
     config = load_run_config(args.scenario, args.config, args.set, controller=args.controller)
     sys.stdout.write(dump_run_config(config))
@@ -62,7 +63,7 @@ def _cmd_config(args) -> int:
 
 
 def _cmd_simulate(args) -> int:
-    from mfi_drake.config import load_run_config
+    from mfi_drake.run.config import load_run_config
 
     out = Path(args.out)
     if args.duration is not None and args.duration <= 0:
@@ -72,7 +73,7 @@ def _cmd_simulate(args) -> int:
     _require_new_dir(out)
     config = load_run_config(args.scenario, args.config, args.set, controller=args.controller,
                              seed=args.seed, duration=args.duration)
-    from mfi_drake.simulation import run_simulation
+    from mfi_drake.run.simulation import run_simulation
 
     meshcat = None
     if args.meshcat_html:
@@ -90,7 +91,7 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_diagram(args) -> int:
-    from mfi_drake.config import load_run_config
+    from mfi_drake.run.config import load_run_config
 
     if args.depth is not None and args.depth < 1:
         raise ConfigError("--depth", f"must be >= 1 (got {args.depth})")
@@ -98,8 +99,8 @@ def _cmd_diagram(args) -> int:
     if out.suffix.lower() != ".svg":
         raise ConfigError("--out", f"must name an .svg file (got {out})")
     config = load_run_config(args.scenario, args.config, args.set, controller=args.controller)
-    from mfi_drake.simulation import build_run_diagram
-    from mfi_drake.visualize import RenderError, diagram_dot, render_svg
+    from mfi_drake.run.simulation import build_run_diagram
+    from mfi_drake.run.visualize import RenderError, diagram_dot, render_svg
 
     handles = build_run_diagram(config)
     try:

@@ -1,0 +1,116 @@
+"""Configuration of the MPC replanner (DIGEST eqs. 15-16, section 9's gains and bounds).
+
+The discretisation these fields parametrise is documented in
+:mod:`mfi_drake.control.replanner.equations`.
+"""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mfi_drake.errors import (
+    check_bounds,
+    check_diagonal,
+    check_positive,
+    check_vector,
+    require,
+)
+
+_AXES = ("x", "y", "z")
+LENGTH_SCALE = 1e-3  # m: solver variables are in mm (OSQP tolerances then read in mm)
+# 3-point Gauss-Legendre nodes and weights on [0, 1].
+_GAUSS_NODES = 0.5 + 0.5 * np.array([-np.sqrt(0.6), 0.0, np.sqrt(0.6)])
+_GAUSS_WEIGHTS = 0.5 * np.array([5.0, 8.0, 5.0]) / 9.0
+
+
+ANCHOR_VELOCITY_CHOICES = ("mismatch", "plan", "measured")
+
+
+@dataclass
+class ReplannerConfig:
+    """Configuration of the MPC replanner (DIGEST section 5 and section 9's values)."""
+
+    period: float = 0.005  # s, T_sr, also the knot spacing
+    # s, t_p, a positive multiple of the period. 0.05 s (10 knots) keeps the replan near
+    # 0.3 ms on this machine (analysis/bench_replanner.py); 0.1 s costs about twice as much.
+    horizon: float = 0.05
+    # Weights of (15), diagonal: Q >= 0 on position errors (per m^2), R > 0 on force errors
+    # (per N^2); paper Q = I, R = I / 2000^2.
+    Q: list[float] = field(default_factory=lambda: [1.0, 1.0, 1.0])
+    R: list[float] = field(default_factory=lambda: [1.0 / 2000.0**2] * 3)
+    xd_min: list[float] = field(default_factory=lambda: [-0.2] * 3)  # m/s
+    xd_max: list[float] = field(default_factory=lambda: [0.2] * 3)  # m/s
+    xdd_min: list[float] = field(default_factory=lambda: [-3.0] * 3)  # m/s^2
+    xdd_max: list[float] = field(default_factory=lambda: [3.0] * 3)  # m/s^2
+    F_min: list[float] = field(default_factory=lambda: [-50.0] * 3)  # N, force on the tool
+    F_max: list[float] = field(default_factory=lambda: [50.0] * 3)  # N, force on the tool
+    # OSQP settings (https://osqp.org/docs/interfaces/solver_settings.html).
+    # Tolerances on the normalised program (variables in mm): 1e-3 = 1 um; polishing then
+    # refines the solution on the detected active set.
+    eps_abs: float = 1e-3
+    eps_rel: float = 1e-3
+    max_iter: int = 1000  # caps a replan at a few ms; reaching it takes the fallback
+    polish: bool = True
+    check_termination: int = 5  # iterations between convergence checks
+    adaptive_rho_interval: int = 25  # iterations between rho updates (multiple of the above)
+    scaling: int = 0  # Ruiz equilibration iterations (0 = off: the program is pre-normalised)
+    rho: float = 1.0  # ADMM step size (initial; adapted); 1 suits the normalised program
+    # Re-anchoring (16): x_r(t0) = x(t0) always (the paper). The velocity anchor is
+    # "measured" (x_r'(t0) = x'(t0)), "plan" (x_r'(t0) = the held plan's velocity at t0; the
+    # desired velocity before the first plan) or "mismatch" (measured where an axis's
+    # measured velocity differs from the plan's by more than anchor_velocity_mismatch, as at
+    # the moment of contact; plan otherwise). See the module docstring.
+    anchor_velocity: str = "mismatch"
+    anchor_velocity_mismatch: float = 0.02  # m/s
+    # Unilateral contact (module docstring): F_r never pulls against the environment's push
+    # direction (push_sign input, else the sign of F_d); unilateral_reach (0..1] is the
+    # fraction of the acceleration bound the plan must use to regain that sign when the
+    # anchored state starts on the wrong side.
+    unilateral: bool = True
+    unilateral_reach: float = 0.5
+    # N/m: with the optional Kd input (the target model's K_d), Q_i is scaled by
+    # K_d,i / (K_d,i + Q_stiffness): a pure force axis (K_d,i = 0) has no position cost
+    # (position_weights). 300 = the paper's free-space K_d: 1/2 in free space, 1/7 at the
+    # contact K_d,z = 50 of case1/case2.
+    Q_stiffness: float = 300.0
+
+    def validate(self, path: str) -> None:
+        period = check_positive(self.period, f"{path}.period")
+        horizon = check_positive(self.horizon, f"{path}.horizon")
+        ratio = horizon / period
+        require(ratio >= 1.0 - 1e-9 and abs(ratio - round(ratio)) < 1e-6, f"{path}.horizon",
+                f"must be a positive multiple of the period {period:g} s (got {horizon:g} s)")
+        check_diagonal(self.Q, f"{path}.Q", 3, sign="nonnegative")
+        check_diagonal(self.R, f"{path}.R", 3, sign="positive")
+        for low_name, high_name in (("xd_min", "xd_max"), ("xdd_min", "xdd_max"),
+                                    ("F_min", "F_max")):
+            low = check_vector(getattr(self, low_name), f"{path}.{low_name}", 3)
+            high = check_vector(getattr(self, high_name), f"{path}.{high_name}", 3)
+            for i in range(3):
+                check_bounds(low[i], high[i], f"{path}.{low_name}")
+        require(self.anchor_velocity in ANCHOR_VELOCITY_CHOICES, f"{path}.anchor_velocity",
+                f"must be one of {list(ANCHOR_VELOCITY_CHOICES)} (got {self.anchor_velocity!r})")
+        check_positive(self.anchor_velocity_mismatch, f"{path}.anchor_velocity_mismatch")
+        require(isinstance(self.unilateral, bool), f"{path}.unilateral", "must be true or false")
+        check_positive(self.Q_stiffness, f"{path}.Q_stiffness")
+        reach = check_positive(self.unilateral_reach, f"{path}.unilateral_reach")
+        require(reach <= 1.0, f"{path}.unilateral_reach", f"must be in (0, 1] (got {reach:g})")
+        check_positive(self.eps_abs, f"{path}.eps_abs", allow_zero=True)
+        check_positive(self.eps_rel, f"{path}.eps_rel", allow_zero=True)
+        require(isinstance(self.max_iter, int) and self.max_iter >= 1, f"{path}.max_iter",
+                f"must be an integer >= 1 (got {self.max_iter!r})")
+        require(isinstance(self.polish, bool), f"{path}.polish", "must be true or false")
+        for name in ("check_termination", "adaptive_rho_interval"):
+            value = getattr(self, name)
+            require(isinstance(value, int) and value >= 1, f"{path}.{name}",
+                    f"must be an integer >= 1 (got {value!r})")
+        require(isinstance(self.scaling, int) and self.scaling >= 0, f"{path}.scaling",
+                f"must be an integer >= 0 (got {self.scaling!r})")
+        check_positive(self.rho, f"{path}.rho")
+
+    @property
+    def num_intervals(self) -> int:
+        """N = t_p / T_sr."""
+        return int(round(self.horizon / self.period))
+
+
