@@ -44,3 +44,20 @@ def test_njit_defaults_compile_and_run():
         return values.sum()
 
     assert total(np.arange(4.0)) == 6.0
+
+
+def test_a_kernel_file_in_a_subpackage_counts_and_its_cache_is_dropped(tmp_path):
+    """The guard covers every subfolder: an edit in ``control/x.py`` drops the cached kernels
+    of ``robot/__pycache__`` too (a kernel there may inline it), and vice versa."""
+    _package(tmp_path)
+    for sub in ("control", "robot"):
+        (tmp_path / sub / "__pycache__").mkdir(parents=True)
+        (tmp_path / sub / "k.py").write_text("from mfi_drake._jit import njit  # v1\n")
+    assert invalidate_stale_kernels(tmp_path) is False
+    cached = tmp_path / "robot" / "__pycache__" / "k.f-1.py311.nbi"
+    cached.write_bytes(b"compiled")
+    assert invalidate_stale_kernels(tmp_path) is False
+    assert cached.exists()
+    (tmp_path / "control" / "k.py").write_text("from mfi_drake._jit import njit  # v2\n")
+    assert invalidate_stale_kernels(tmp_path) is True
+    assert not cached.exists()

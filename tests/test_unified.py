@@ -18,10 +18,9 @@ def test_c1_diagram_has_every_component_by_name():
     assert not handles.diagram.HasSubsystemNamed("replanner")
 
 
-@pytest.fixture(scope="module", params=["case1", "case2"])
-def c1_run(request):
-    config = load_run_config(request.param, controller="c1", duration=3.0)
-    return request.param, config, *run_simulation(config)
+@pytest.fixture(params=["case1", "case2"])
+def c1_run(request, closed_loop):
+    return request.param, *closed_loop(request.param, "c1", 3.0)
 
 
 @pytest.mark.slow
