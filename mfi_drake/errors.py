@@ -11,6 +11,26 @@ from collections.abc import Sequence
 
 import numpy as np
 
+#: The exit codes of every ``mfi-drake`` command (one copy): success; a run or a check that
+#: failed; invalid input, refused before anything ran (no traceback).
+EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+
+
+def json_safe(value):
+    """``value`` with numpy types as Python ones and NaN/inf as None (strict JSON): the one
+    cleaner every file this package writes as JSON goes through."""
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return json_safe(value.tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
 
 class ConfigError(ValueError):
     """An invalid configuration value: ``field`` is the dotted path, ``rule`` what it breaks."""

@@ -12,9 +12,7 @@ import importlib
 import sys
 from pathlib import Path
 
-from mfi_drake.errors import ConfigError
-
-EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+from mfi_drake.errors import EXIT_FAIL, EXIT_OK, EXIT_USAGE, ConfigError
 
 #: Modules that each add one subcommand: ``add_subcommand(subparsers)`` registers a parser
 #: whose ``func(args) -> int`` raises ConfigError on bad input (turned into exit status 2).

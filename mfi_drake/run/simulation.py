@@ -22,6 +22,7 @@ from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import VectorLogSink
 
 from mfi_drake.control.trajectories import DesiredTrajectory, DesiredTrajectorySource
+from mfi_drake.errors import json_safe
 from mfi_drake.robot import panda
 from mfi_drake.run.config import RunConfig, config_as_dict
 from mfi_drake.run.controllers import controller_builders
@@ -187,18 +188,3 @@ def write_run(out_dir: Path, log: dict[str, np.ndarray], run: dict) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out_dir / "run.npz", **log)
     (out_dir / "run.json").write_text(json.dumps(json_safe(run), indent=2) + "\n")
-
-
-def json_safe(value):
-    """``value`` with numpy types as Python ones and NaN/inf as None (strict JSON)."""
-    if isinstance(value, dict):
-        return {str(k): json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [json_safe(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return json_safe(value.tolist())
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value

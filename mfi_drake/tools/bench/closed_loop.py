@@ -57,7 +57,7 @@ from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import Adder, ConstantVectorSource, TrajectorySource
 from pydrake.trajectories import PiecewisePolynomial
 
-from mfi_drake.errors import ConfigError
+from mfi_drake.errors import ConfigError, json_safe
 from mfi_drake.robot import panda
 
 BENCH_SCENARIO = "case1"
@@ -582,15 +582,13 @@ def format_report(results: dict) -> str:
     return "\n".join(lines)
 
 
-def _json_safe(value):
+def _without_key(value, key: str):
+    """``value`` with every dict entry named ``key`` dropped, at any depth (the raw per-step
+    samples stay out of the JSON file)."""
     if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items() if k != "per_step_ns"}
+        return {k: _without_key(v, key) for k, v in value.items() if k != key}
     if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
+        return [_without_key(v, key) for v in value]
     return value
 
 
@@ -606,7 +604,8 @@ def _cmd_bench(args) -> int:
     results = run_bench(args.duration, args.set)
     print(format_report(results))
     if args.json is not None:
-        Path(args.json).write_text(json.dumps(_json_safe(results), indent=2) + "\n")
+        clean = json_safe(_without_key(results, "per_step_ns"))
+        Path(args.json).write_text(json.dumps(clean, indent=2) + "\n")
         print(f"wrote {args.json}", file=sys.stderr)
     return 0
 

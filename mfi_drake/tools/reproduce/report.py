@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mfi_drake.errors import ConfigError
+from mfi_drake.errors import EXIT_FAIL, EXIT_OK, ConfigError, json_safe
 
 CASE_DURATION = 6.0      # s, case1 and case2
 INCLINE_DURATION = 20.0  # s, the incline's force steps come at 7 s and 15 s
@@ -49,7 +49,6 @@ INCLINE_TARGET_MODEL = (
     "target_model.Kf_contact=[0.0, -0.5, -0.5, 0.0, 0.0, 0.0]",
 )
 CASES = ("case1", "case2")
-EXIT_OK, EXIT_FAIL = 0, 1
 
 TABLE_COLUMNS = [
     ("free_space_rms_error", "free-space RMS error |x - x_d| (mm)", 1e3, "{:.2f}"),
@@ -122,7 +121,7 @@ def run_one(task: dict, out_root: str, seed: int) -> dict:
             "status": run["status"], "error": run["error"],
             "simulated_time": run["simulated_time"], "wall_time": run["wall_time"],
             "cpu_time": time.process_time() - cpu_start,
-            "metrics": _json_safe(run["metrics"])}
+            "metrics": json_safe(run["metrics"])}
 
 
 class _Bar:
@@ -652,12 +651,6 @@ def write_report(out: Path, settings: dict, summaries: dict, findings: list[dict
     (out / "REPORT.md").write_text("\n".join(lines))
 
 
-def _json_safe(value):
-    from mfi_drake.run.simulation import json_safe
-
-    return json_safe(value)
-
-
 def reproduce(out: Path, duration_scale: float = 1.0, jobs: int = 2, seed: int = 0,
               command: str = "mfi-drake reproduce", classic: bool = False) -> dict:
     """Runs the study into ``out`` (must be new or empty); returns metrics.json's content."""
@@ -682,7 +675,7 @@ def reproduce(out: Path, duration_scale: float = 1.0, jobs: int = 2, seed: int =
     tables = {case: {c: {key: _m(summaries, case, c, key) for key, *_ in TABLE_COLUMNS}
                      for c in CASE_CONTROLLERS + (CLASSIC,)
                      if f"{case}_{c}" in summaries} for case in CASES}
-    metrics = _json_safe({"settings": settings, "runs": summaries, "tables": tables,
+    metrics = json_safe({"settings": settings, "runs": summaries, "tables": tables,
                           "findings": findings, "incline": incline,
                           "figures": [p.name for p in figure_paths]})
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
