@@ -15,6 +15,7 @@ from mfi_drake.control.replanner import (
     anchor_velocity,
     axis_qp,
     evaluate_plan,
+    event_inputs,
     horizon_matrices,
     plan_from_accelerations,
     program_coefficients,
@@ -268,13 +269,26 @@ def test_compiled_coefficients_equal_the_numpy_reference(trajectory):
                                        err_msg=f"case {case}: {name}")
 
 
+class _NumpyUpdateReplanner(TrajectoryReplanner):
+    """The replanner with its coefficients from the numpy :func:`program_coefficients` (the
+    readable reference) instead of the compiled kernel: test-only, so it lives here."""
+
+    def _compute_coefficients(self, t0, x0, v0, Ke, De, xe, Q, push, new_cost):
+        times = t0 + self._mats.t_quad
+        coefficients = program_coefficients(
+            self._mats, self._grams, x0, v0, self._trajectory.position_samples(times),
+            self._trajectory.force_samples(times), Ke, De, xe, Q, self._R, self._xd_bounds,
+            self._xdd_bounds, self._F_bounds, push, self.config.unilateral_reach)
+        for name, value in coefficients.items():
+            if new_cost or name not in ("scale", "hessians"):
+                self._buffers[name][...] = value
+
+
 def test_fast_update_solves_like_the_reference_update(trajectory):
     """Seeded problems solved with the compiled update and with the numpy reference update
     (the pre-kernel path, kept reachable): the same plans to round-off."""
     fast = TrajectoryReplanner(ReplannerConfig(), trajectory)
-    slow = TrajectoryReplanner(ReplannerConfig(), trajectory)
-    slow._update_program = lambda *args, **kw: TrajectoryReplanner._update_program(
-        slow, *args, reference=True, **kw)
+    slow = _NumpyUpdateReplanner(ReplannerConfig(), trajectory)
     rng = np.random.default_rng(11)
     solved = 0
     for case in range(30):
@@ -350,8 +364,8 @@ def test_compiled_event_inputs_equal_the_numpy_reference(trajectory, mode, unila
         Ke = rng.choice([-10.0, 0.0, 5000.0], 3)
         Kd = rng.choice([-1.0, 0.0, 50.0, 300.0], 6) if case % 2 else None
         got = system._event_inputs(planned, measured, estimated, F_d, Ke, Kd)
-        expected = system._event_inputs(planned, measured, estimated, F_d, Ke, Kd,
-                                        reference=True)
+        expected = event_inputs(system.config, system._Q, planned, measured, estimated, F_d,
+                                Ke, Kd)
         for name, a, b in zip(("v0", "push", "Q"), got, expected, strict=True):
             if b is None:
                 assert a is None, name

@@ -20,6 +20,7 @@ from mfi_drake.control.replanner.equations import (
     anchor_velocity,
     axis_qp,
     evaluate_plan,
+    event_inputs,
     horizon_matrices,
     plan_from_accelerations,
     position_weights,
@@ -36,7 +37,7 @@ from mfi_drake.control.replanner.system import SolveTimeStats, TrajectoryReplann
 __all__ = [
     "ANCHOR_VELOCITY_CHOICES", "LENGTH_SCALE", "HeldPlan", "HorizonMatrices", "ReplannerConfig",
     "SolveTimeStats", "TrajectoryReplanner", "accelerations_from_velocities", "anchor_velocity",
-    "axis_qp", "evaluate_plan", "horizon_matrices", "plan_from_accelerations",
+    "axis_qp", "evaluate_plan", "event_inputs", "horizon_matrices", "plan_from_accelerations",
     "position_weights", "program_coefficients", "scaled_grams", "scaled_qp_coefficients",
     "unconstrained_solution", "unilateral_force", "unilateral_force_bounds",
     "unilateral_push_sign",

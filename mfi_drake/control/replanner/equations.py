@@ -25,19 +25,10 @@ Discretisation chosen here (the digest gives only the continuous problem):
   ``x_r'(t0) = x_r,prev'(t0)``, so the reference stays C1 across replans; ``"measured"``
   sets ``x_r'(t0) = x'(t0)``; ``"mismatch"`` (default) is measured on an axis whose measured
   velocity differs from the plan's by more than ``anchor_velocity_mismatch`` (0.02 m/s) and
-  plan otherwise. Measured: anchoring the
-  velocity to the measurement in free space feeds the robot's velocity back into its own
-  reference every 5 ms; on the Panda (case1, c1) that gave a ~20 Hz limit cycle of +-10 Nm
-  in the joint torques and 1.1 mm RMS tracking error, against 0.014 mm and smooth torques
-  with the plan's velocity. At contact, though, the plan's velocity is the approach speed
-  while the tool has stopped: continuing it drove the tool on into case2's stiff surface
-  (peak 225 N and a bounce), whereas anchoring to the measured velocity once contact is
-  seen gave 55 N and no bounce. Anchoring to the measured velocity for as long as contact
-  lasts, on the other hand, closed the same loop in contact once the target model had become
-  compliant (a growing +-1 N force oscillation on case1 after 1.5 s). Hence "mismatch": the
-  measurement re-anchors the velocity only where it disagrees with the plan, which is what
-  happens at the moment of contact (the digest: "re-anchoring removes the position/velocity
-  mismatch at the moment of contact"), and never closes a loop on small tracking errors.
+  plan otherwise: the measurement re-anchors the velocity only where it disagrees with the
+  plan, which is what happens at the moment of contact (the digest: "re-anchoring removes the
+  position/velocity mismatch at the moment of contact"), and never closes a loop on small
+  tracking errors (measurements behind this choice: ``docs/design/replanner.md``).
 - ``F_r`` is not a decision variable: it is substituted from the environment equality (16),
   ``F_r(t) = -(K^_e (x_r(t) - x^_e) + D^_e x_r'(t))``. The equality then holds exactly (to
   rounding, at every t, not only at the knots) instead of to OSQP's primal tolerance, and the
@@ -57,7 +48,6 @@ Discretisation chosen here (the digest gives only the continuous problem):
   the RLS estimator) are clamped at 0 before planning.
 
 Beyond the program's horizon the held plan continues with zero acceleration from its end state.
-The measurements behind the velocity-anchoring choice: ``docs/design/replanner.md``.
 """
 
 from dataclasses import dataclass
@@ -477,6 +467,23 @@ def anchor_velocity(config: "ReplannerConfig", planned: np.ndarray,
         return np.asarray(planned, dtype=float)
     mismatch = np.abs(np.asarray(measured) - planned) > config.anchor_velocity_mismatch
     return np.where(mismatch, measured, planned)
+
+
+def event_inputs(config: ReplannerConfig, Q_config, planned, measured, estimated_push, F_d, Ke,
+                 Kd):
+    """``(v0, push, Q)`` of a replan: the velocity anchor (:func:`anchor_velocity`), the
+    unilateral push signs (:func:`unilateral_push_sign`; None when ``unilateral`` is off) and
+    the position weights (:func:`position_weights` of the configured ``Q_config``; None
+    without the K_d input). Push signs only where an environment is estimated: in free space
+    (K^_e = 0) the "force" of (16) is the prior damping's -D^_e x_r' (1e-3 N s/m), and a sign
+    bound on it would forbid the reference from moving against the push direction (0.22 mm
+    RMS free-space error instead of 0.01 mm on case1)."""
+    v0 = anchor_velocity(config, np.array(planned, dtype=float), measured)
+    push = None
+    if config.unilateral:
+        push = np.where(np.asarray(Ke) > 0.0, unilateral_push_sign(estimated_push, F_d), 0.0)
+    Q = None if Kd is None else position_weights(Q_config, Kd[:3], config.Q_stiffness)
+    return v0, push, Q
 
 
 def evaluate_plan(plan: HeldPlan, t: float, trajectory: DesiredTrajectory | None = None):

@@ -30,12 +30,8 @@ from mfi_drake.control.replanner.config import (
 from mfi_drake.control.replanner.equations import (
     HeldPlan,
     HorizonMatrices,
-    anchor_velocity,
     horizon_matrices,
-    position_weights,
-    program_coefficients,
     scaled_grams,
-    unilateral_push_sign,
 )
 from mfi_drake.control.trajectories import DesiredTrajectory
 from mfi_drake.errors import (
@@ -273,45 +269,20 @@ class TrajectoryReplanner(LeafSystem):
                             ("verbose", 0)):
             self._options.SetOption(sid, name, value)
 
-    def _update_program(self, t0, x0, v0, Ke, De, xe, push_sign=None, Q=None,
-                        reference: bool = False) -> None:
+    def _update_program(self, t0, x0, v0, Ke, De, xe, push_sign=None, Q=None) -> None:
         """Writes the coefficients and bounds of the program at ``t0`` (:func:`axis_qp` per
         axis, in the solver variables, vectorised); ``push_sign`` (3, or None): the unilateral
         force bounds of :func:`unilateral_force_bounds`; ``Q`` (3, or None = the configured
-        Q): the position weights of (15), :func:`position_weights`. The coefficients come from
-        the compiled :func:`_program_coefficients_kernel`, or with ``reference`` from the numpy
-        :func:`program_coefficients` (the tests compare the two)."""
-        m, n = self._mats, self._n
+        Q): the position weights of (15), :func:`position_weights`."""
+        n = self._n
         Q = self._Q if Q is None else np.asarray(Q, dtype=float)
-        times = t0 + m.t_quad
         buffers = self._buffers
-        if reference:
-            x_d = self._trajectory.position_samples(times)
-            F_d = self._trajectory.force_samples(times)
-        else:
-            x_d, F_d = buffers["x_d"], buffers["F_d"]
-            self._trajectory.samples_into(times, x_d, F_d)
         push = self._no_push if push_sign is None else np.asarray(push_sign, dtype=float)
         Ke, De = np.maximum(Ke, 0.0), np.maximum(De, 0.0)
         KD = (Ke[0], Ke[1], Ke[2], De[0], De[1], De[2])
         KDQ = KD + (Q[0], Q[1], Q[2])
         new_cost = KDQ != self._written_KDQ
-        if reference:
-            coefficients = program_coefficients(
-                m, self._grams, x0, v0, x_d, F_d, Ke, De, xe, Q, self._R, self._xd_bounds,
-                self._xdd_bounds, self._F_bounds, push, self._config.unilateral_reach)
-            for name, value in coefficients.items():
-                if new_cost or name not in ("scale", "hessians"):
-                    buffers[name][...] = value
-        else:
-            grams = self._grams
-            _program_coefficients_kernel(
-                m.t_quad, m.t_knot, self._period, LENGTH_SCALE, grams.ExTW, grams.VxTW,
-                grams.stacked, grams.diagonals, x0, v0, x_d, F_d, Ke, De, xe, Q, self._R,
-                self._xd_bounds, self._xdd_bounds, self._F_bounds, push,
-                float(self._config.unilateral_reach), new_cost, buffers["scale"],
-                buffers["hessians"], buffers["g"], buffers["box_lb"], buffers["box_ub"],
-                buffers["force_k"], buffers["force_d"], buffers["lb_F"], buffers["ub_F"])
+        self._compute_coefficients(t0, x0, v0, Ke, De, xe, Q, push, new_cost)
         self._box.set_bounds(buffers["box_lb"], buffers["box_ub"])
         self._linear_cost.UpdateCoefficients(buffers["g"], 0.0)
         if new_cost:
@@ -330,6 +301,20 @@ class TrajectoryReplanner(LeafSystem):
             self._written_KD = KD
         else:
             self._force_rows.set_bounds(buffers["lb_F"], buffers["ub_F"])
+
+    def _compute_coefficients(self, t0, x0, v0, Ke, De, xe, Q, push, new_cost: bool) -> None:
+        """Fills the coefficient buffers with the compiled :func:`_program_coefficients_kernel`
+        (the equal of :func:`program_coefficients`; the cost rows only when ``new_cost``)."""
+        m, grams, buffers = self._mats, self._grams, self._buffers
+        x_d, F_d = buffers["x_d"], buffers["F_d"]
+        self._trajectory.samples_into(t0 + m.t_quad, x_d, F_d)
+        _program_coefficients_kernel(
+            m.t_quad, m.t_knot, self._period, LENGTH_SCALE, grams.ExTW, grams.VxTW,
+            grams.stacked, grams.diagonals, x0, v0, x_d, F_d, Ke, De, xe, Q, self._R,
+            self._xd_bounds, self._xdd_bounds, self._F_bounds, push,
+            float(self._config.unilateral_reach), new_cost, buffers["scale"],
+            buffers["hessians"], buffers["g"], buffers["box_lb"], buffers["box_ub"],
+            buffers["force_k"], buffers["force_d"], buffers["lb_F"], buffers["ub_F"])
 
     def solve(self, t0: float, x0, v0, Ke, De, xe, initial_guess=None, push_sign=None,
               Q=None):
@@ -402,24 +387,10 @@ class TrajectoryReplanner(LeafSystem):
         state.get_mutable_abstract_state(self._plan_index).set_value(plan)
         state.get_mutable_discrete_state(self._counts_index).SetFromVector(counts)
 
-    def _event_inputs(self, planned, measured, estimated_push, F_d, Ke, Kd, reference=False):
-        """``(v0, push, Q)`` of a replan: the velocity anchor (:func:`anchor_velocity`), the
-        unilateral push signs (:func:`unilateral_push_sign`; None when ``unilateral`` is off)
-        and the position weights (:func:`position_weights`; None without the Kd input).
-        Push signs only where an environment is estimated: in free space (K^_e = 0) the
-        "force" of (16) is the prior damping's -D^_e x_r' (1e-3 N s/m), and a sign bound on it
-        would forbid the reference from moving against the push direction (0.22 mm RMS
-        free-space error instead of 0.01 mm on case1). Compiled
-        (:func:`_event_inputs_kernel`), or with ``reference`` the numpy functions (tests)."""
+    def _event_inputs(self, planned, measured, estimated_push, F_d, Ke, Kd):
+        """``(v0, push, Q)`` of a replan, compiled (:func:`_event_inputs_kernel`, the equal of
+        :func:`event_inputs`, which documents the rule)."""
         config = self._config
-        if reference:
-            v0 = anchor_velocity(config, np.array(planned, dtype=float), measured)
-            push = None
-            if config.unilateral:
-                push = np.where(np.asarray(Ke) > 0.0,
-                                unilateral_push_sign(estimated_push, F_d), 0.0)
-            Q = None if Kd is None else position_weights(self._Q, Kd[:3], config.Q_stiffness)
-            return v0, push, Q
         v0, push, Q = np.empty(3), np.empty(3), np.empty(3)
         _event_inputs_kernel(
             np.asarray(planned, dtype=float), np.asarray(measured, dtype=float),
