@@ -127,7 +127,7 @@ def run_event(inputs: list, config: ReplannerConfig) -> dict:
     the inputs ``run`` recorded: per replan, the unrestricted update event as the Simulator runs
     it (``CalcForcedUnrestrictedUpdate`` into a copy of the state, then the copy written back:
     Drake's two state copies included) and, for each of the five 1 ms steps of the period, one
-    evaluation of the four outputs (what the controller and the loggers read). Thread CPU times
+    evaluation of the reference output (what the controller and the loggers read). Thread CPU times
     (s) per event and per step."""
     trajectory = make_trajectory()
     system = TrajectoryReplanner(config, trajectory)
@@ -135,7 +135,7 @@ def run_event(inputs: list, config: ReplannerConfig) -> dict:
     scratch = system.CreateDefaultContext().get_mutable_state()  # the Simulator's update copy
     ports = [system.GetInputPort(name) for name in
              ("tool_position", "tool_velocity", "Ke_hat", "De_hat", "xe_hat")]
-    outputs = [system.GetOutputPort(name) for name in ("x_r", "xd_r", "xdd_r", "F_r")]
+    outputs = [system.GetOutputPort("reference")]  # [x_r; x_r'; x_r''; F_r], one evaluation
     h, dt = system.config.period, 0.001
     event, step = [], []
     for t0, *values in inputs:

@@ -64,8 +64,7 @@ def _replan_once(system, t, x, v, env, context=None):
 
 def _reference(system, context, t):
     context.SetTime(t)
-    return [system.GetOutputPort(name).Eval(context).copy()
-            for name in ("x_r", "xd_r", "xdd_r", "F_r")]
+    return list(system.GetOutputPort("reference").Eval(context).copy().reshape(4, 3))
 
 
 # --- structure --------------------------------------------------------------------------------
@@ -78,8 +77,9 @@ def test_structure(trajectory):
     assert [p.get_name() for p in inputs] == [
         "tool_position", "tool_velocity", "Ke_hat", "De_hat", "xe_hat", "push_sign",
         "Kd"]
-    assert [p.get_name() for p in outputs] == ["x_r", "xd_r", "xdd_r", "F_r"]
-    assert all(p.size() == (6 if p.get_name() == "Kd" else 3) for p in inputs + outputs)
+    assert [p.get_name() for p in outputs] == ["reference"]  # [x_r; x_r'; x_r''; F_r]
+    assert outputs[0].size() == 12
+    assert all(p.size() == (6 if p.get_name() == "Kd" else 3) for p in inputs)
     context = system.CreateDefaultContext()
     assert context.num_abstract_states() == 1
     assert context.num_discrete_state_groups() == 1
@@ -163,7 +163,7 @@ def test_periodic_updates_every_5ms_in_a_diagram(trajectory):
         np.testing.assert_allclose(x_r, measured, atol=1e-12)
         np.testing.assert_allclose(xd_r, 0.0, atol=1e-12)
         # ...and the output port (at the context time, 2 ms later) is the plan's value there.
-        np.testing.assert_allclose(system.GetOutputPort("x_r").Eval(context),
+        np.testing.assert_allclose(system.GetOutputPort("reference").Eval(context)[:3],
                                    evaluate_plan(plan, root.get_time())[0], atol=1e-15)
     simulator.AdvanceTo(0.1)
     # Initialization + the periodic event at t = 0, then one per 5 ms up to 0.095 s.
@@ -172,7 +172,7 @@ def test_periodic_updates_every_5ms_in_a_diagram(trajectory):
     metrics = system.run_metrics(context)
     assert metrics["solve_count"] == 21 and metrics["solve_time"]["wall_s"]["count"] == 21
     # x_d(t) moves down: the plan moves the reference down from the measurement.
-    assert system.GetOutputPort("xd_r").Eval(context)[2] < 0.0
+    assert system.GetOutputPort("reference").Eval(context)[5] < 0.0  # x_r'_z
 
 
 # --- pure math --------------------------------------------------------------------------------

@@ -21,6 +21,8 @@ from mfi_drake.estimation import RlsEnvironmentEstimator
 from mfi_drake.model_reaching import RobustModelReachingController
 
 TARGET_MODEL_PORTS = ("Md", "Dd", "Kd", "Kf")
+#: The replanner's ``reference`` output (12) split, in order.
+REFERENCE_PORTS = ("x_r", "xd_r", "xdd_r", "F_r")
 
 
 ERROR_PORTS = ("e_pr", "e_pr_dot", "e_fr")
@@ -67,8 +69,9 @@ def AddUnifiedController(builder: DiagramBuilder, station: Diagram, desired, tra
         for source, name in (("Ke_last", "Ke_hat"), ("De_last", "De_hat"), ("xe_hat", "xe_hat"),
                              ("push_sign", "push_sign")):
             builder.Connect(estimator.GetOutputPort(source), replanner.GetInputPort(name))
-        reference = {name: replanner.GetOutputPort(name)
-                     for name in ("x_r", "xd_r", "xdd_r", "F_r")}
+        split = builder.AddNamedSystem("reference_split", Demultiplexer([3, 3, 3, 3]))
+        builder.Connect(replanner.GetOutputPort("reference"), split.get_input_port(0))
+        reference = {name: split.get_output_port(i) for i, name in enumerate(REFERENCE_PORTS)}
     elif reference is None:
         reference = {"x_r": desired.GetOutputPort("x_d"), "xd_r": desired.GetOutputPort("xd_d"),
                      "xdd_r": desired.GetOutputPort("xdd_d"), "F_r": desired.GetOutputPort("F_d")}

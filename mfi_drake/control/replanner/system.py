@@ -166,8 +166,7 @@ class TrajectoryReplanner(LeafSystem):
         self._F_bounds = np.array([config.F_min, config.F_max], dtype=float)
         self._build_program()
         self.stats = SolveTimeStats()
-        self._memo = None
-        self._sample = np.zeros((4, 3))  # the memoised plan sample (_evaluate)
+        self._sample = np.zeros((4, 3))  # scratch of _evaluate_plan (workspace, not state)
 
         self._position_port = self.DeclareVectorInputPort("tool_position", 3)
         self._velocity_port = self.DeclareVectorInputPort("tool_velocity", 3)
@@ -186,10 +185,10 @@ class TrajectoryReplanner(LeafSystem):
         self.DeclareForcedUnrestrictedUpdateEvent(self._replan)  # for one-step tests
 
         depends = {self.time_ticket(), self.abstract_state_ticket(self._plan_index)}
-        self._output_ports = [
-            self.DeclareVectorOutputPort(name, 3, self._make_output_calc(i),
-                                         prerequisites_of_calc=depends)
-            for i, name in enumerate(("x_r", "xd_r", "xdd_r", "F_r"))]
+        # One output for the one computation, [x_r; x_r'; x_r''; F_r] (12): the wiring splits
+        # it with a C++ Demultiplexer (REFERENCE_PORTS), one evaluation per step.
+        self._reference_port = self.DeclareVectorOutputPort(
+            "reference", 12, self._calc_reference, prerequisites_of_calc=depends)
 
     # --- program ------------------------------------------------------------------------------
 
@@ -432,7 +431,6 @@ class TrajectoryReplanner(LeafSystem):
         (the numbers of ``motion`` and ``force``) for the desired one. The array is this
         system's scratch buffer: read it (or copy it) before the next evaluation."""
         out = self._sample
-        self._memo = None  # the buffer is about to change
         if plan.kind == "qp":
             push = plan.push_sign
             _evaluate_plan_kernel(t, plan.t0, plan.h, plan.x, plan.v, plan.a, plan.K_e, plan.D_e,
@@ -442,24 +440,10 @@ class TrajectoryReplanner(LeafSystem):
             self._trajectory.sample_into(t, out)
         return out
 
-    def _evaluate(self, context):
-        """The plan sample at the context time (:meth:`_evaluate_plan`), memoised on (plan
-        object, time) so the four outputs of one step cost one evaluation. The memo is a pure
-        function of its key (the plan is immutable and held by the memo, so its identity cannot
-        be reused): not state."""
+    def _calc_reference(self, context, output: BasicVector) -> None:
+        """The plan sample at the context time, rows x_r, x_r', x_r'', F_r flattened."""
         plan = context.get_abstract_state(self._plan_index).get_value()
-        t = context.get_time()
-        memo = self._memo
-        if memo is not None and memo[0] is plan and memo[1] == t:
-            return self._sample
-        value = self._evaluate_plan(plan, t)
-        self._memo = (plan, t)
-        return value
-
-    def _make_output_calc(self, which: int):
-        def calc(context, output: BasicVector) -> None:
-            output.SetFromVector(self._evaluate(context)[which])
-        return calc
+        output.SetFromVector(self._evaluate_plan(plan, context.get_time()).ravel())
 
     # --- accessors ----------------------------------------------------------------------------
 
