@@ -36,7 +36,7 @@ from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
 from mfi_drake import panda
 from mfi_drake.bench import median_us_per_call
 from mfi_drake.compensator import DynamicCompensator
-from mfi_drake.model_reaching import ModelReachingConfig, RobustModelReachingController
+from mfi_drake.control.model_reaching import ModelReachingConfig, RobustModelReachingController
 from mfi_drake.target_model import TargetModelScheduler
 from mfi_drake.unified import ConnectCompensatorLoop
 

@@ -10,9 +10,10 @@ where that can be avoided.
 Stale caches. Numba keys a cached function on its own source file's time stamp only, so a
 kernel that inlines a kernel of *another* file (the controller's torque law calls
 :mod:`mfi_drake.chain_dynamics`) would keep the old callee after that file changes. So on
-import this module fingerprints the package's kernel sources (every ``.py`` file that uses
-``njit``) and, when the fingerprint differs from the one stored beside the in-tree cache
-(``mfi_drake/__pycache__``), deletes the package's cached kernels there: an edit of any file
+import this module fingerprints the package's kernel sources (every ``.py`` file, in any
+subfolder, that uses ``njit``) and, when the fingerprint differs from the one stored beside the
+in-tree cache (``mfi_drake/__pycache__``), deletes the package's cached kernels in every
+``__pycache__`` of the package: an edit of any file
 with a kernel recompiles all kernels once (about 25 s on 2 cores). A reinstall rewrites every
 file, which invalidates numba's own stamps.
 """
@@ -32,11 +33,11 @@ def sources_fingerprint(package: Path = _PACKAGE) -> str:
     """SHA-256 over the names and bytes of the package's kernel sources (sorted): the ``.py``
     files that use this module's decorator (``njit``), plus this file."""
     digest = hashlib.sha256()
-    for path in sorted(package.glob("*.py")):
+    for path in sorted(package.rglob("*.py")):
         text = path.read_bytes()
         if path.name != "_jit.py" and b"njit" not in text:
             continue  # no kernel here: editing it cannot make a cached kernel stale
-        digest.update(path.name.encode())
+        digest.update(path.relative_to(package).as_posix().encode())
         digest.update(text)
     return digest.hexdigest()
 
@@ -54,7 +55,8 @@ def invalidate_stale_kernels(package: Path = _PACKAGE) -> bool:
         pass
     deleted = False
     try:
-        for path in list(cache.glob("*.nbi")) + list(cache.glob("*.nbc")):
+        for path in list(package.rglob("__pycache__/*.nbi")) + list(
+                package.rglob("__pycache__/*.nbc")):
             path.unlink(missing_ok=True)
             deleted = True
         cache.mkdir(exist_ok=True)

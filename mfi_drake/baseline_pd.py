@@ -5,7 +5,8 @@
 
 with ``e_R`` the axis-angle vector of ``R R_d^T`` (SO(3) error, DIGEST Remark 1), J the
 tool-point Jacobian of the controller's own model and N = I - J^+ J the null-space projector
-(``J^+`` a damped pseudo-inverse). The torque is computed in a 1 ms periodic update, held
+(``J^+`` the damped pseudo-inverse of :mod:`mfi_drake.control.task_space`). The torque is
+computed in a 1 ms periodic update, held
 (zero-order hold), clamped to the joint torque limits and rate limited to 1000 Nm/s. It is
 not one of the paper's controllers: it is the foundation's smoke-test baseline and the
 "any controller that holds contact" of the estimator tests.
@@ -15,11 +16,15 @@ not one of the paper's controllers: it is the foundation's smoke-test baseline a
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydrake.math import RotationMatrix
 from pydrake.multibody.tree import JacobianWrtVariable
 from pydrake.systems.framework import LeafSystem
 
 from mfi_drake import panda
+from mfi_drake.control.task_space import (
+    apply_torque_limits,
+    damped_pseudo_inverse,
+    rotation_error,
+)
 from mfi_drake.errors import check_diagonal, check_positive, check_vector, require
 
 
@@ -44,24 +49,6 @@ class CartesianPdConfig:
         require(self.controller_model in panda.INERTIAL_SETS, f"{path}.controller_model",
                 f"must be one of {list(panda.INERTIAL_SETS)}")
         check_positive(self.period, f"{path}.period")
-
-
-def rotation_error(R_WT: np.ndarray, R_WD: np.ndarray) -> np.ndarray:
-    """Axis-angle vector (rad, world) of ``R_WT R_WD^T``: the SO(3) orientation error."""
-    angle_axis = RotationMatrix(R_WT @ R_WD.T).ToAngleAxis()
-    return angle_axis.angle() * angle_axis.axis()
-
-
-def damped_pinv(J: np.ndarray, damping: float = 1e-3) -> np.ndarray:
-    """Damped least-squares pseudo-inverse ``J^T (J J^T + damping^2 I)^-1``."""
-    return J.T @ np.linalg.inv(J @ J.T + damping**2 * np.eye(J.shape[0]))
-
-
-def saturate_torque(tau: np.ndarray, tau_previous: np.ndarray, period: float) -> np.ndarray:
-    """Joint torque limits and the 1000 Nm/s rate limit of the real robot."""
-    step = panda.TAU_RATE_MAX * period
-    tau = np.clip(tau, tau_previous - step, tau_previous + step)
-    return np.clip(tau, -panda.TAU_MAX, panda.TAU_MAX)
 
 
 class CartesianPdController(LeafSystem):
@@ -112,7 +99,7 @@ class CartesianPdController(LeafSystem):
         e_R = rotation_error(X_WT.rotation().matrix(), self._R_WD)
         f = self._K_p @ (x_d - X_WT.translation()) + self._D_p @ (xd_d - twist[3:])
         m = -self._K_r @ e_R - self._D_r @ twist[:3]
-        N = np.eye(7) - damped_pinv(J) @ J
+        N = np.eye(7) - damped_pseudo_inverse(J, 0.05, 0.05)[0] @ J
         tau_null = N.T @ (self._config.K_null * (self._q_null - q) - self._config.D_null * v)
         return -plant.CalcGravityGeneralizedForces(ctx) + J_v.T @ f + J_w.T @ m + tau_null
 
@@ -123,4 +110,5 @@ class CartesianPdController(LeafSystem):
         if not np.all(np.isfinite(tau)):
             tau = previous
         discrete_state.get_mutable_vector(self._tau_state).SetFromVector(
-            saturate_torque(tau, previous, self._config.period))
+            apply_torque_limits(tau, previous, panda.TAU_MAX,
+                                panda.TAU_RATE_MAX * self._config.period))

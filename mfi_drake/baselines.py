@@ -50,7 +50,7 @@ from pydrake.multibody.tree import JacobianWrtVariable
 from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem, OutputPort
 
 from mfi_drake import panda
-from mfi_drake.baseline_pd import rotation_error, saturate_torque
+from mfi_drake.control.task_space import apply_torque_limits, rotation_error
 from mfi_drake.errors import check_diagonal, check_positive, require
 from mfi_drake.target_model import TargetModelConfig, damping_from_rule
 
@@ -370,8 +370,8 @@ class CartesianImpedanceClassic(LeafSystem):
         previous = context.get_discrete_state(self._tau_index).get_value()
         tau = self.compute_torque(x[:7], x[7:], x_eq)
         if np.all(np.isfinite(tau)):
-            discrete_state.get_mutable_vector(self._tau_index).SetFromVector(saturate_torque(
-                tau, previous, self._config.delta_tau_max / panda.TAU_RATE_MAX))
+            discrete_state.get_mutable_vector(self._tau_index).SetFromVector(
+                apply_torque_limits(tau, previous, panda.TAU_MAX, self._config.delta_tau_max))
         discrete_state.get_mutable_vector(self._x_eq_index).SetFromVector(
             a * self._x_d.Eval(context) + (1.0 - a) * x_eq)
 

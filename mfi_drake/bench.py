@@ -240,8 +240,8 @@ class CallbackTimer:
 def _python_leaf_classes():
     """The LeafSystem classes of this package that a run may build."""
     from mfi_drake.compensator import DynamicCompensator
+    from mfi_drake.control.model_reaching import RobustModelReachingController
     from mfi_drake.estimation import RlsEnvironmentEstimator
-    from mfi_drake.model_reaching import RobustModelReachingController
     from mfi_drake.replanning import TrajectoryReplanner
     from mfi_drake.sensor import ForceTorqueSensor
     from mfi_drake.station import ContactForceOnTool, JointFriction, ToolPointKinematics
@@ -310,7 +310,7 @@ def pressing_configuration(plant, target: np.ndarray, R_WT: np.ndarray, q_start:
     for _ in range(iterations):
         plant.SetPositions(context, q)
         X = frame_T.CalcPoseInWorld(context)
-        from mfi_drake.model_reaching import rotation_error
+        from mfi_drake.control.task_space import rotation_error
         error = np.concatenate([target - X.translation(),
                                 -rotation_error(X.rotation().matrix(), R_WT)])
         if np.linalg.norm(error) < 1e-10:

@@ -17,9 +17,9 @@ from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 from mfi_drake.baseline_pd import CartesianPdConfig
 from mfi_drake.baselines import AdmittanceConfig, ImpedanceClassicConfig, ImpedanceConfig
 from mfi_drake.compensator import CompensatorConfig
+from mfi_drake.control.model_reaching import ModelReachingConfig
 from mfi_drake.errors import ConfigError, require
 from mfi_drake.estimation import RlsConfig
-from mfi_drake.model_reaching import ModelReachingConfig
 from mfi_drake.replanning import ReplannerConfig
 from mfi_drake.scenarios import SCENARIOS, ScenarioConfig, make_scenario
 from mfi_drake.target_model import TargetModelConfig
@@ -59,6 +59,12 @@ class RunConfig:
         self.impedance.validate("impedance")
         self.admittance.validate("admittance")
         self.impedance_classic.validate("impedance_classic")
+        for name in ("F1", "F2"):  # eq. (20) has one F1, F2: the law's and (23)'s must agree
+            law, compensator = (list(map(float, getattr(c, name)))
+                                for c in (self.model_reaching, self.compensator))
+            require(law == compensator, f"model_reaching.{name}",
+                    f"must equal compensator.{name} (eq. 20 and eq. 23 share one {name}; set "
+                    f"both): {law} != {compensator}")
 
 
 def _parse_override(text: str) -> dict:

@@ -15,8 +15,8 @@ from pydrake.systems.framework import Diagram, DiagramBuilder, OutputPort
 from pydrake.systems.primitives import Demultiplexer
 
 from mfi_drake.compensator import DynamicCompensator
+from mfi_drake.control.model_reaching import AddRobustModelReachingController
 from mfi_drake.estimation import RlsEnvironmentEstimator
-from mfi_drake.model_reaching import RobustModelReachingController
 from mfi_drake.replanning import TrajectoryReplanner
 from mfi_drake.target_model import TargetModelScheduler
 
@@ -80,10 +80,9 @@ def AddUnifiedController(builder: DiagramBuilder, station: Diagram, desired, tra
     if replan:  # (15)'s position weights follow the target model's K_d (position_weights)
         builder.Connect(target_model.GetOutputPort("Kd"), replanner.GetInputPort("Kd"))
 
-    controller = builder.AddNamedSystem(
-        "controller", RobustModelReachingController(config.model_reaching,
-                                                    q0=config.scenario.q0,
-                                                    rpy_d=config.scenario.rpy_d))
+    controller = AddRobustModelReachingController(
+        builder, config.model_reaching, q0=config.scenario.q0, rpy_d=config.scenario.rpy_d,
+        name="controller")
     builder.Connect(station.GetOutputPort("state"), controller.GetInputPort("state"))
     for name in ("F_ext", "M_ext"):
         builder.Connect(station.GetOutputPort(name), controller.GetInputPort(name))

@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from mfi_drake import certify as C
 from mfi_drake import panda
 from mfi_drake.cli import main
 from mfi_drake.estimation import lyapunov_v_theta, rls_step
 from mfi_drake.target_model import TargetModelConfig, TargetModelScheduler, smoothstep
+from mfi_drake.tools import certify as C
 
 DT = 0.001
 T = np.arange(0.0, 1.0 + DT / 2, DT)

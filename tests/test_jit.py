@@ -29,6 +29,19 @@ def test_an_edit_of_any_source_drops_the_cached_kernels(tmp_path):
         sources_fingerprint(tmp_path)
 
 
+def test_a_kernel_in_a_subfolder_is_covered(tmp_path):
+    cache = _package(tmp_path)
+    sub = tmp_path / "control" / "law"
+    (sub / "__pycache__").mkdir(parents=True)
+    (sub / "_kernels.py").write_text("from mfi_drake._jit import njit  # k = 1\n")
+    invalidate_stale_kernels(tmp_path)
+    (sub / "__pycache__" / "_kernels.f-1.py311.nbi").write_bytes(b"compiled")
+    (cache / "a.g-1.py311.nbi").write_bytes(b"compiled")
+    (sub / "_kernels.py").write_text("from mfi_drake._jit import njit  # k = 2\n")
+    assert invalidate_stale_kernels(tmp_path) is True
+    assert not list(sub.glob("__pycache__/*.nb*")) and not list(cache.glob("*.nb*"))
+
+
 def test_fingerprint_sees_names_and_bytes(tmp_path):
     _package(tmp_path)
     before = sources_fingerprint(tmp_path)

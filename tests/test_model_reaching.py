@@ -12,14 +12,16 @@ from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
 
 from mfi_drake import panda
 from mfi_drake.compensator import DynamicCompensator
-from mfi_drake.errors import ConfigError
-from mfi_drake.model_reaching import (
+from mfi_drake.control.model_reaching import (
     ModelReachingConfig,
     RobustModelReachingController,
     apply_torque_limits,
     damped_pseudo_inverse,
     rotation_error,
+    torque_law_on_plant,
 )
+from mfi_drake.control.model_reaching.equations import PlantModel, gains_from_config
+from mfi_drake.errors import ConfigError
 from mfi_drake.target_model import TargetModelScheduler
 from mfi_drake.unified import ConnectCompensatorLoop
 
@@ -388,7 +390,7 @@ def test_constructor_q0_and_rpy_d():
 
 
 def test_joint_speed_guard_acts_only_on_the_excess():
-    from mfi_drake.model_reaching import joint_speed_guard
+    from mfi_drake.control.model_reaching import joint_speed_guard
 
     limit = np.full(7, 1.0)
     damping = np.full(7, 10.0)
@@ -437,6 +439,20 @@ CASES = {  # name: (config overrides, q, v)
 }
 
 
+def _plant_reference(c, context, inputs, jdot=None):
+    """Eq. (30) by :func:`torque_law_on_plant` on a fresh PlantModel of the controller's plant,
+    at the controller's own e_pr, e_pr' (its outputs)."""
+    config = c._config
+    errors = c.GetOutputPort("errors").Eval(context)
+    bounds = (config.delta_MO, config.delta_CO, config.delta_GO, config.delta_F)
+    arrays = {name: np.asarray(inputs[name], float)
+              for name in ("state", "xd_r", "xdd_r", "z", "z_dot", "F_ext", "M_ext")}
+    return torque_law_on_plant(
+        PlantModel(c.plant), config, gains_from_config(config), bounds, arrays["state"],
+        errors[:6].copy(), errors[6:12].copy(), arrays["xd_r"], arrays["xdd_r"], arrays["z"],
+        arrays["z_dot"], arrays["F_ext"], arrays["M_ext"], jdot=jdot)
+
+
 @pytest.mark.parametrize("case", list(CASES))
 def test_compiled_torque_law_equals_the_plant_reference(case):
     """The kernels (chain kinematics, exact J', RNEA, own 6x6 Cholesky) against the plant path
@@ -454,7 +470,7 @@ def test_compiled_torque_law_equals_the_plant_reference(case):
     _fix_all(c, context, inputs)
     x = inputs["state"]
     tau = c.compute_torque(context)
-    reference = c.compute_torque_reference(context, jdot=_exact_jdot(c.plant, x))
+    reference = _plant_reference(c, context, inputs, jdot=_exact_jdot(c.plant, x))
     scale = max(1.0, float(np.abs(reference).max()))
     np.testing.assert_allclose(tau, reference, rtol=0.0, atol=1e-10 * scale)
     if case == "near-singular (damped J+)":
@@ -463,7 +479,7 @@ def test_compiled_torque_law_equals_the_plant_reference(case):
     if case == "speed guard active":
         assert np.any(np.abs(v) > 0.05 * panda.V_MAX)
     # The forward-difference reference differs by the J' approximation only.
-    fd = c.compute_torque_reference(context)
+    fd = _plant_reference(c, context, inputs)
     np.testing.assert_allclose(tau, fd, rtol=0.0, atol=1e-5 * scale)
 
 

@@ -1,0 +1,123 @@
+"""Configuration of the robust model-reaching law (DIGEST section 8, eqs. 20, 25-30)."""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mfi_drake import panda
+from mfi_drake.errors import (
+    check_diagonal,
+    check_finite,
+    check_interval,
+    check_positive,
+    check_vector,
+    require,
+)
+
+__all__ = ["ModelReachingConfig"]
+
+
+@dataclass
+class ModelReachingConfig:
+    """Gains and limits of the robust model-reaching law (25)-(30); paper values where given."""
+
+    K_s: list[float] = field(default_factory=lambda: [15.0, 15.0, 15.0, 15.0, 15.0, 1.0])
+    """Reaching gain K_s (N s/m; N m s/rad), positive definite. The paper uses 15 I. About world
+    z (the tool axis when it points down) our model's task inertia is only ~0.005 kg m^2 (link 7
+    and tool, no rotor inertia in the URDF), and 15 N m s/rad there gives
+    K_s T_s / M_O ~ 3 > 1 at 1 kHz with the one-sample torque delay: a limit cycle held only by
+    the torque-rate limit. Hence 1 on that axis (K_s T_s / M_O ~ 0.2)."""
+    F1: list[float] = field(default_factory=lambda: [0.1] * 6)
+    """F1 of (20) (1/s); must equal the compensator's."""
+    F2: list[float] = field(default_factory=lambda: [10.0] * 6)
+    """F2 of (20) (1/s), non-singular; must equal the compensator's."""
+    delta_MO: float = 0.5
+    """Bound of the task inertia error |M^_O - M_O| (kg), eq. (27)."""
+    delta_CO: float = 0.5
+    """Bound of the Coriolis error |C^_O - C_O| (kg/s), eq. (27)."""
+    delta_GO: float = 2.0
+    """Bound of the gravity error |G^_O - G_O| (N), eq. (27)."""
+    delta_F: float = 1.0
+    """Bound of friction error plus disturbance |F^_f - F_f| + |F~| (N), eq. (27)."""
+    epsilon: float = 0.5
+    """Margin epsilon of (27) (N)."""
+    d_max: float = 10.0
+    """Cap on the robust gain d (N)."""
+    robust_axis_scale: list[float] = field(
+        default_factory=lambda: [1.0, 1.0, 1.0, 0.01, 0.01, 0.01])
+    """Per-axis weight W of the robust term (1; m for rotation: N -> N m)."""
+    boundary_layer: float = 0.02
+    """Boundary-layer width phi (|s| units, m/s); 0 = pure sign law."""
+    controller_model: str = "RL"
+    """Inertial set of the controller's model: "RL" (estimated) or "G" (the exact one)."""
+    mass_scale: float = 1.0
+    """Factor on every link's mass and inertia of the controller's model (model error, eq. 7)."""
+    friction_compensation: bool = False
+    """Add the [G] joint friction model tau^_f(q') to the torque. Only with a plant that has
+    friction (station ``joint_friction``): against a frictionless plant the model's slope at
+    q' = 0 (up to ~1.5 N m s/rad on joint 7) acts as negative damping."""
+    jdot_correction: bool = True
+    """Use J'(q,q') q'_eq instead of J' q' in q''_eq (exact on the compiled path, a forward
+    difference of J on the plant path: module docstring)."""
+    orientation_reference: str = "tool_down"
+    """"tool_down": R_d = RollPitchYaw(pi, 0, tool_down_yaw); "initial": the initial pose."""
+    tool_down_yaw: float = -np.pi / 4
+    """Yaw of the tool-down reference (rad); -pi/4 is the tool orientation at Q_HOME."""
+    K_null: list[float] = field(default_factory=lambda: [10.0] * 7)
+    """Null-space posture stiffness (N m/rad)."""
+    D_null: list[float] = field(default_factory=lambda: [2.0] * 7)
+    """Null-space joint damping (N m s/rad)."""
+    q_null: list[float] = field(default_factory=lambda: panda.Q_HOME.tolist())
+    """Null-space posture (rad)."""
+    sigma_threshold: float = 0.05
+    """Smallest singular value of J below which damping starts (m/rad, mixed units)."""
+    lambda_damping: float = 0.05
+    """Largest damping lambda of the pseudo-inverse (at sigma_min = 0)."""
+    tau_max: list[float] = field(default_factory=lambda: panda.TAU_MAX.tolist())
+    """Joint torque limits (N m), PANDA_FACTS section 2."""
+    tau_rate_max: float = panda.TAU_RATE_MAX
+    """Torque-rate limit (N m/s)."""
+    joint_speed_limit: float = 0.6
+    """Joint-speed guard: above this fraction of the Panda's V_MAX a joint gets extra damping
+    (a safety layer the paper leaves out: near a singularity eq. 30 asks for more joint speed
+    than the arm has, and nothing else bounds it). 0 disables the guard."""
+    joint_speed_damping: list[float] = field(
+        default_factory=lambda: [40.0, 40.0, 40.0, 40.0, 10.0, 10.0, 10.0])
+    """Damping of the guard (N m s/rad) on the speed in excess of the limit."""
+    period: float = 0.001
+    """Control period (s)."""
+
+    def validate(self, path: str = "model_reaching") -> None:
+        """Raises ConfigError naming the dotted field for any invalid value."""
+        check_diagonal(self.K_s, f"{path}.K_s", 6, sign="positive")
+        check_diagonal(self.F1, f"{path}.F1", 6, sign="any")
+        check_diagonal(self.F2, f"{path}.F2", 6, sign="nonzero")
+        for name in ("delta_MO", "delta_CO", "delta_GO", "delta_F", "epsilon", "d_max",
+                     "boundary_layer", "lambda_damping"):
+            check_positive(getattr(self, name), f"{path}.{name}", allow_zero=True)
+        check_diagonal(self.robust_axis_scale, f"{path}.robust_axis_scale", 6,
+                       sign="nonnegative")
+        require(self.controller_model in panda.INERTIAL_SETS, f"{path}.controller_model",
+                f"must be one of {list(panda.INERTIAL_SETS)} (got {self.controller_model!r})")
+        require(0.1 <= check_positive(self.mass_scale, f"{path}.mass_scale") <= 10.0,
+                f"{path}.mass_scale", f"must be in [0.1, 10] (got {self.mass_scale:g})")
+        for name in ("friction_compensation", "jdot_correction"):
+            require(isinstance(getattr(self, name), bool), f"{path}.{name}", "must be a bool")
+        require(self.orientation_reference in ("tool_down", "initial"),
+                f"{path}.orientation_reference",
+                f"must be 'tool_down' or 'initial' (got {self.orientation_reference!r})")
+        check_finite(self.tool_down_yaw, f"{path}.tool_down_yaw")
+        check_diagonal(self.K_null, f"{path}.K_null", 7, sign="nonnegative")
+        check_diagonal(self.D_null, f"{path}.D_null", 7, sign="nonnegative")
+        q_null = check_vector(self.q_null, f"{path}.q_null", 7)
+        require(bool(np.all(q_null >= panda.Q_MIN) and np.all(q_null <= panda.Q_MAX)),
+                f"{path}.q_null", "must lie within the joint limits Q_MIN..Q_MAX")
+        check_positive(self.sigma_threshold, f"{path}.sigma_threshold")
+        tau_max = check_diagonal(self.tau_max, f"{path}.tau_max", 7, sign="positive")
+        require(bool(np.all(tau_max <= panda.TAU_MAX)), f"{path}.tau_max",
+                f"must not exceed the Panda's limits {panda.TAU_MAX.tolist()}")
+        check_positive(self.tau_rate_max, f"{path}.tau_rate_max")
+        check_interval(self.joint_speed_limit, f"{path}.joint_speed_limit", 0.0, 1.0)
+        check_diagonal(self.joint_speed_damping, f"{path}.joint_speed_damping", 7,
+                       sign="nonnegative")
+        check_positive(self.period, f"{path}.period")

@@ -1,0 +1,296 @@
+"""The robust model-reaching law in numpy, named after the paper (DIGEST section 8, eqs. 20,
+25-30, Theorem 2): the readable reference, and the file to change to try a new idea.
+
+Task coordinates are 6-D, translation first: ``x = [p_WT; orientation]`` of the tool point T
+(frame ``tool_tip``), ``x' = J q'`` with ``J`` the geometric Jacobian ``[J_v; J_w]`` in W. The
+orientation error is the axis-angle vector of ``R_WT R_d^T`` (on SO(3), Remark 1) and its rate
+is the angular velocity ``w_WT`` (``R_d`` fixed; the derivative of the log map taken as the
+identity: exact for small errors).
+
+Per 1 ms step (all in W):
+
+    e_pr  = [p - x_r; log(R R_d^T)],   e_pr' = [v - x_r'; w],   e_fr = [F_ext - F_r; M_ext]
+    s     = e_pr' + F1 e_pr + F2 z                                               (20)
+    x'_eq = [x_r'; 0] - F1 e_pr - F2 z,  x''_eq = [x_r''; 0] - F1 e_pr' - F2 z'  (26)
+    d     = delta_MO |x''_eq| + delta_CO |x'_eq| + delta_GO + delta_F + epsilon  (27)
+    q'_eq = J+ x'_eq,  q''_eq = J+ (x''_eq - J' q'_eq)                          (30)
+    tau   = M^ q''_eq + C^(q,q') q'_eq + G^ + tau^_f - J^T [F_ext; M_ext]
+            - J^T (K_s s + d W s / max(|s|, phi)) + (I - J^T J+^T) tau_0           (30)
+
+Sign. ``F_ext`` is the force ON the tool (CONTRIBUTING.md), so the plant reads
+``M q'' + C q' + G + tau_f = tau + J^T F_ext`` and the law carries ``-F_ext``, i.e.
+``T = M^_O x''_eq + C^_O x'_eq + G^_O + F^_f - F_ext - K_s s - d sat(s)`` (25); the paper
+prints ``+F_ext`` with its opposite convention. With the exact model and a non-redundant arm
+the closed loop is ``M_O s' + C_O s = -K_s s - d W sat(s)`` and ``V = 1/2 s^T M_O s`` obeys
+Theorem 2 (29).
+
+Readings the paper leaves open (the reasons and measurements: docs/design/model_reaching.md):
+
+* ``C^(q, q') q'_eq`` by polarisation of Drake's bias term ``c(u) = C(q, u) u``:
+  ``M^ q''_eq + C^ q'_eq = ID(q, (q'+q'_eq)/2, q''_eq) - c((q'-q'_eq)/2)``, exact.
+* ``J' q'_eq`` with ``J' = J'(q, q')`` along the actual motion (``jdot_correction``); without it
+  ``J' q'`` (Drake's bias acceleration).
+* ``J+`` the damped pseudo-inverse of :mod:`mfi_drake.control.task_space`.
+* Robust term ``s / max(|s|, phi)`` (boundary layer ``phi``; 0 is the sign law), weighted per
+  axis by ``W = diag(robust_axis_scale)``.
+* Null space ``tau_0 = -K_null (q - q_null) - D_null q'`` through ``I - J^T J+^T``; a joint-speed
+  guard; then a hold of the previous torque on any non-finite value, the torque-rate limit
+  and the torque limits (:func:`task_space.apply_torque_limits`).
+
+:func:`torque_law_on_plant` is eq. (30) on a Drake plant (its kinematics and inverse dynamics):
+the reference the compiled kernels (:mod:`._kernels`) are tested against, and the path for a
+model that is not a serial revolute chain.
+"""
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import ForceElementIndex, JacobianWrtVariable, MultibodyForces
+
+from mfi_drake import panda, panda_data
+from mfi_drake.control.task_space import damped_pseudo_inverse
+
+__all__ = [
+    "Gains",
+    "JointFriction",
+    "PlantModel",
+    "equivalent_motion",
+    "gains_from_config",
+    "joint_speed_guard",
+    "robust_gain",
+    "saturated_direction",
+    "switching_function",
+    "torque_law_on_plant",
+]
+
+
+def _norm(x: np.ndarray) -> float:
+    return math.sqrt(float(x @ x))
+
+
+def switching_function(e_pr, e_pr_dot, z, F1, F2) -> np.ndarray:
+    """``s = e_pr' + F1 e_pr + F2 z`` (20)."""
+    return e_pr_dot + F1 * e_pr + F2 * z
+
+
+def equivalent_motion(e_pr, e_pr_dot, z, z_dot, xd_r, xdd_r, F1, F2):
+    """``(x'_eq, x''_eq)`` of (26): ``[x_r'; 0] - F1 e_pr - F2 z`` and
+    ``[x_r''; 0] - F1 e_pr' - F2 z'`` (translation first)."""
+    xd_eq = -F1 * e_pr - F2 * z
+    xd_eq[:3] += xd_r
+    xdd_eq = -F1 * e_pr_dot - F2 * z_dot
+    xdd_eq[:3] += xdd_r
+    return xd_eq, xdd_eq
+
+
+def robust_gain(xdd_eq_norm: float, xd_eq_norm: float, delta_MO: float, delta_CO: float,
+                delta_GO: float, delta_F: float, epsilon: float, d_max: float) -> float:
+    """Eq. (27) at equality: ``d = delta_MO |x''_eq| + delta_CO |x'_eq| + delta_GO + delta_F +
+    epsilon``, then ``min(d, d_max)`` (``d_max = inf``: no cap). Scalars only, so the kernels
+    compile this same function (``njit(robust_gain)``)."""
+    d = delta_MO * xdd_eq_norm + delta_CO * xd_eq_norm + delta_GO + delta_F + epsilon
+    if d_max < d:
+        d = d_max
+    return d
+
+
+def saturated_direction(s: np.ndarray, phi: float) -> np.ndarray:
+    """``s / max(|s|, phi)``: the boundary-layer version of ``s/|s|`` (0 at s = 0 when phi = 0)."""
+    denominator = max(_norm(s), phi)
+    if denominator == 0.0:
+        return np.zeros_like(s)
+    return s / denominator
+
+
+def joint_speed_guard(v: np.ndarray, v_limit: np.ndarray, damping: np.ndarray) -> np.ndarray:
+    """Damping torque on the joint speed in excess of ``v_limit``: ``-D (v - clip(v))``.
+
+    Zero while every ``|v_i| <= v_limit_i``; it opposes only the excess, so it never acts in
+    normal operation and bounds the energy that a singular task direction can pump in.
+    """
+    excess = v - np.minimum(np.maximum(v, -v_limit), v_limit)  # np.clip, without its wrappers
+    return -damping * excess
+
+
+class JointFriction:
+    """[G] joint friction ``tau^_f(q')``, same formula as :func:`panda.joint_friction_torque`,
+    with its coefficients converted to arrays once (the per-step cost matters at 1 kHz)."""
+
+    def __init__(self):
+        self.phi1 = np.asarray(panda_data.FRICTION_PHI1, float)
+        self.phi2 = np.asarray(panda_data.FRICTION_PHI2, float)
+        self.phi3 = np.asarray(panda_data.FRICTION_PHI3, float)
+        self.offset = self.phi1 / (1.0 + np.exp(-self.phi2 * self.phi3))
+
+    def __call__(self, v: np.ndarray) -> np.ndarray:
+        return self.phi1 / (1.0 + np.exp(-self.phi2 * (v + self.phi3))) - self.offset
+
+
+@dataclass
+class Gains:
+    """The config's gains and limits as arrays (what both paths read)."""
+
+    F1: np.ndarray
+    F2: np.ndarray
+    K_s: np.ndarray
+    W: np.ndarray
+    K_null: np.ndarray
+    D_null: np.ndarray
+    q_null: np.ndarray
+    tau_max: np.ndarray
+    max_step: float
+    speed_limit: np.ndarray | None
+    speed_damping: np.ndarray
+    friction: JointFriction
+
+
+def gains_from_config(c) -> Gains:
+    """:class:`Gains` of a :class:`ModelReachingConfig`."""
+    return Gains(
+        F1=np.asarray(c.F1, float), F2=np.asarray(c.F2, float), K_s=np.asarray(c.K_s, float),
+        W=np.asarray(c.robust_axis_scale, float), K_null=np.asarray(c.K_null, float),
+        D_null=np.asarray(c.D_null, float), q_null=np.asarray(c.q_null, float),
+        tau_max=np.asarray(c.tau_max, float), max_step=c.tau_rate_max * c.period,
+        speed_limit=(c.joint_speed_limit * panda.V_MAX if c.joint_speed_limit > 0 else None),
+        speed_damping=np.asarray(c.joint_speed_damping, float), friction=JointFriction())
+
+
+class PlantModel:
+    """The controller's model as a Drake plant: tool-point kinematics, the forward difference
+    of ``J`` and the inverse dynamics eq. (30) needs. Pure scratch space: one plant context
+    (and one for the J' difference) plus the kinematics last computed, keyed on the state.
+
+    ``gravity_forces``: when the model's only force element is gravity and no joint has damping,
+    ``CalcForceElementsContribution`` fills it with gravity and one inverse dynamics call gives
+    ``M q'' + c + G`` (cheaper than a separate ``CalcGravityGeneralizedForces``); else None."""
+
+    def __init__(self, plant: MultibodyPlant):
+        self.plant = plant
+        self.frame_T = plant.GetFrameByName(panda.TOOL_TIP_FRAME)
+        self.frame_W = plant.world_frame()
+        self.context = plant.CreateDefaultContext()
+        self.context_fd = plant.CreateDefaultContext()
+        self.forces = MultibodyForces(plant)
+        gravity_only = plant.num_force_elements() == 1 and isinstance(
+            plant.get_force_element(ForceElementIndex(0)),
+            type(plant.gravity_field())) and all(
+            not np.any(plant.get_joint(i).default_damping_vector())
+            for i in plant.GetJointIndices())
+        self.gravity_forces = MultibodyForces(plant) if gravity_only else None
+        self._zero3 = np.zeros(3)
+        self.key = None          # the state (bytes) whose position, rotation, J are held
+        self.context_key = None  # the state ``context`` is at (None: velocities moved)
+        self.position = None
+        self.rotation = None
+        self.J = None
+
+    def kinematics(self, x: np.ndarray):
+        """(p_WT, R_WT, J = [J_v; J_w]) at the state x, memoised on x."""
+        key = x.tobytes()
+        if key != self.key:
+            self.key = None
+            self.context_at(x, key)
+            X_WT = self.frame_T.CalcPoseInWorld(self.context)
+            J = self.plant.CalcJacobianSpatialVelocity(
+                self.context, JacobianWrtVariable.kV, self.frame_T, self._zero3,
+                self.frame_W, self.frame_W)
+            self.position = X_WT.translation()
+            self.rotation = X_WT.rotation().matrix()
+            self.J = np.concatenate((J[3:], J[:3]))  # Drake's [w; v] -> our [v; w]
+            self.key = key
+        return self.position, self.rotation, self.J
+
+    def context_at(self, x: np.ndarray, key: bytes) -> None:
+        """Puts the scratch context at the state x (a no-op when it is there already)."""
+        if self.context_key != key:
+            self.context_key = None
+            self.plant.SetPositionsAndVelocities(self.context, x)
+            self.context_key = key
+
+    def jacobian_derivative_times(self, q: np.ndarray, v: np.ndarray, J: np.ndarray,
+                                  w: np.ndarray) -> np.ndarray:
+        """``J'(q, q') w`` with ``J'`` by a forward difference of J along q' (step <= 1e-6)."""
+        speed = _norm(v)
+        if speed < 1e-12:
+            return np.zeros(6)
+        h = 1e-6 / max(speed, 1.0)
+        self.plant.SetPositions(self.context_fd, q + h * v)
+        J_h = self.plant.CalcJacobianSpatialVelocity(
+            self.context_fd, JacobianWrtVariable.kV, self.frame_T, self._zero3,
+            self.frame_W, self.frame_W)
+        dJ_w = np.dot(J_h, w)
+        dJ_w = np.concatenate((dJ_w[3:], dJ_w[:3])) - np.dot(J, w)  # [w; v] rows -> [v; w]
+        return dJ_w / h
+
+    def bias_acceleration(self) -> np.ndarray:
+        """``J'(q, q') q'`` (Drake's bias spatial acceleration, rows [v; w])."""
+        bias = self.plant.CalcBiasSpatialAcceleration(
+            self.context, JacobianWrtVariable.kV, self.frame_T, self._zero3,
+            self.frame_W, self.frame_W)
+        out = np.empty(6)
+        out[:3] = bias.translational()
+        out[3:] = bias.rotational()
+        return out
+
+
+def torque_law_on_plant(model: PlantModel, config, gains: Gains, d_bounds, x, e_pr, e_pr_dot,
+                        xd_r, xdd_r, z, z_dot, F_ext, M_ext,
+                        jdot: np.ndarray | None = None) -> np.ndarray:
+    """Eq. (30) through the plant (Drake's kinematics and inverse dynamics), before the safety
+    stage. ``d_bounds``: ``(delta_MO, delta_CO, delta_GO, delta_F)`` of (27). ``jdot`` (6, 7):
+    an exact ``J'(q, q')`` for ``J' q'_eq`` instead of the forward difference (the tests compare
+    the compiled kernels with it)."""
+    c, plant = config, model.plant
+    if not math.isfinite(float(x.sum())):
+        return np.full(7, np.nan)
+    q, v = x[:7], x[7:]
+    key = x.tobytes()
+    J = model.kinematics(x)[2]
+    model.context_at(x, key)
+    F1, F2 = gains.F1, gains.F2
+    F2z = F2 * z
+
+    s = e_pr_dot + F1 * e_pr + F2z                                                 # (20)
+    xd_eq = -F1 * e_pr - F2z                                                       # (26)
+    xd_eq[:3] += xd_r
+    xdd_eq = -F1 * e_pr_dot - F2 * z_dot
+    xdd_eq[:3] += xdd_r
+
+    J_pinv, _ = damped_pseudo_inverse(J, c.sigma_threshold, c.lambda_damping)
+    qd_eq = J_pinv @ xd_eq
+    if c.jdot_correction and jdot is not None:                # J'(q, q') q'_eq, exact
+        Jdot_qd_eq = jdot @ qd_eq
+    elif c.jdot_correction:                                   # J'(q, q') q'_eq
+        Jdot_qd_eq = model.jacobian_derivative_times(q, v, J, qd_eq)
+    else:                                                     # J'(q, q') q' (Drake bias)
+        Jdot_qd_eq = model.bias_acceleration()
+    qdd_eq = J_pinv @ (xdd_eq - Jdot_qd_eq)                                        # (30)
+
+    # M^ q''_eq + C^(q, q') q'_eq by polarisation of the bias term, plus G^ (Drake's gravity
+    # force is on the right-hand side: G = -tau_g). The scratch context leaves (q, q') here;
+    # the kinematics memo (position, rotation, J) stays valid.
+    model.context_key = None
+    plant.SetVelocities(model.context, 0.5 * (v + qd_eq))
+    if model.gravity_forces is not None:  # ID = M q'' + c - tau_g in one call
+        plant.CalcForceElementsContribution(model.context, model.gravity_forces)
+        tau = plant.CalcInverseDynamics(model.context, qdd_eq, model.gravity_forces)
+    else:
+        tau = (plant.CalcInverseDynamics(model.context, qdd_eq, model.forces)
+               - plant.CalcGravityGeneralizedForces(model.context))
+    plant.SetVelocities(model.context, 0.5 * (v - qd_eq))
+    tau -= plant.CalcBiasTerm(model.context)
+    if c.friction_compensation:
+        tau += gains.friction(v)
+
+    d = robust_gain(_norm(xdd_eq), _norm(xd_eq), *d_bounds, c.epsilon, c.d_max)    # (27)
+    task_force = gains.K_s * s + (d * gains.W) * saturated_direction(s, c.boundary_layer)
+    task_force[:3] += F_ext
+    task_force[3:] += M_ext
+    tau_0 = -gains.K_null * (q - gains.q_null) - gains.D_null * v
+    # - J^T (F_ext + K_s s + d W sat(s)) + (I - J^T J+^T) tau_0
+    tau += tau_0 - J.T @ (task_force + J_pinv.T @ tau_0)
+    if gains.speed_limit is not None:
+        tau += joint_speed_guard(v, gains.speed_limit, gains.speed_damping)
+    return tau

@@ -1,0 +1,57 @@
+"""``mfi-drake certify RUN_DIR [--out FILE] [--tolerance NAME=VALUE ...]``."""
+
+from dataclasses import fields
+from pathlib import Path
+
+from mfi_drake.errors import ConfigError
+from mfi_drake.tools.certify.common import EXIT_FAIL, EXIT_OK, CertifyTolerances
+from mfi_drake.tools.certify.run import CERTIFICATES, certify_run
+
+__all__ = ["add_subcommand"]
+
+
+def _parse_tolerances(items: list[str]) -> CertifyTolerances:
+    tol = CertifyTolerances()
+    names = {f.name for f in fields(tol)}
+    for item in items:
+        name, sep, raw = item.partition("=")
+        name = name.strip()
+        if not sep or name not in names:
+            raise ConfigError("--tolerance", f"expected NAME=VALUE with NAME one of "
+                                             f"{sorted(names)} (got {item!r})")
+        try:
+            setattr(tol, name, float(raw))
+        except ValueError:
+            raise ConfigError(f"--tolerance {name}", f"not a number: {raw!r}") from None
+    tol.validate()
+    return tol
+
+
+def _cmd_certify(args) -> int:
+    tolerances = _parse_tolerances(args.tolerance)
+    certificate = certify_run(args.run_dir, args.out, tolerances)
+    for name in CERTIFICATES:
+        result = certificate["certificates"][name]
+        margin = result["margin"]
+        margin_text = "n/a" if margin is None else f"{margin:.4g} {result['margin_unit']}"
+        worst = result["worst_time"]
+        worst_text = "" if worst is None else f", worst at t = {worst:.3f} s"
+        reason = f" ({result['reason']})" if result.get("reason") else ""
+        print(f"{name:15s} {result['status']:15s} margin {margin_text}{worst_text}{reason}")
+    out = args.out or str(Path(args.run_dir) / "certificate.json")
+    print(f"{'holds' if certificate['holds'] else 'FAILS'}; wrote {out}")
+    return EXIT_OK if certificate["holds"] else EXIT_FAIL
+
+
+def add_subcommand(subparsers) -> None:
+    """Registers ``mfi-drake certify RUN_DIR [--out FILE] [--tolerance NAME=VALUE ...]``."""
+    parser = subparsers.add_parser(
+        "certify", help="check Theorems 1-2 and Remark 6 on a logged run")
+    parser.add_argument("run_dir", metavar="RUN_DIR", help="folder with run.npz and run.json")
+    parser.add_argument("--out", default=None,
+                        help="certificate JSON to write (default RUN_DIR/certificate.json; "
+                             "the plot goes beside it as .png)")
+    names = ", ".join(f.name for f in fields(CertifyTolerances))
+    parser.add_argument("--tolerance", action="append", default=[], metavar="NAME=VALUE",
+                        help=f"override one tolerance ({names}); repeatable")
+    parser.set_defaults(func=_cmd_certify)

@@ -1,0 +1,71 @@
+"""What every certificate shares: the tolerances, the result record and the exit codes."""
+
+import math
+from dataclasses import dataclass, fields
+
+from mfi_drake.errors import ConfigError
+
+__all__ = ["CertifyTolerances", "EXIT_FAIL", "EXIT_OK", "EXIT_USAGE", "not_applicable",
+           "result"]
+
+EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+
+
+@dataclass
+class CertifyTolerances:
+    """Numeric tolerances of the certificates (settable with ``--tolerance NAME=VALUE``)."""
+
+    theorem2: float = 1e-4
+    """Allowed excess of V' over the bound (29) per step (W = J/s)."""
+    theorem1: float = 0.05
+    """Relative tolerance on Theorem 1's bound: V_theta <= (1 + theorem1) B."""
+    passivity: float = 1e-6
+    """Allowed positive part of M_d' - 2 D_d (kg/s) and of K_d' (N/m/s, N m/rad/s)."""
+    energy: float = 1e-3
+    """Allowed accumulated excess of the energy balance (J)."""
+    s_reach: float = 0.0
+    """Reaching tolerance on ||s|| (6-D norm, m/s and rad/s mixed as in the boundary layer);
+    0 = the run's boundary layer ``model_reaching.boundary_layer`` (0.02 if that is 0): the
+    sliding manifold counts as reached once ``s`` stays inside the layer."""
+    reach_dwell: float = 0.1
+    """||s|| must stay below s_reach for at least this long before the end (s)."""
+    contact_transient: float = 0.05
+    """Window after a contact change where Theorem 2 does not apply (s)."""
+
+    def validate(self, path: str = "--tolerance") -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ConfigError(f"{path} {f.name}", f"must be a finite number >= 0 "
+                                                      f"(got {value!r})")
+
+
+def result(name: str, holds: bool | None, margin: float, worst_time: float, unit: str,
+            counts: dict, **details) -> dict:
+    status = "not_applicable" if holds is None else ("pass" if holds else "fail")
+    return {"name": name, "status": status, "holds": holds,
+            "margin": _finite_or_none(margin), "margin_unit": unit,
+            "worst_time": _finite_or_none(worst_time), "counts": counts, **details}
+
+
+def _finite_or_none(value):
+    if value is None:
+        return None
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def not_applicable(name: str, reason: str) -> dict:
+    return result(name, None, math.nan, math.nan, "", {}, reason=reason)
+
+
+def _get(tree: dict, dotted: str):
+    value = tree
+    for key in dotted.split("."):
+        if not isinstance(value, dict) or key not in value:
+            raise ConfigError("RUN_DIR", f"run.json has no {dotted!r}")
+        value = value[key]
+    return value
+
+
+_result, _not_applicable = result, not_applicable

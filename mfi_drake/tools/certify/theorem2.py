@@ -1,0 +1,119 @@
+"""Theorem 2 (eq. 29): ``V = 1/2 s^T M_O s`` against its bound, sample by sample."""
+
+import math
+
+import numpy as np
+
+from mfi_drake.tools.certify.common import _result
+
+__all__ = ["lyapunov_v", "operational_space_kinematics", "theorem2_bound_rate",
+           "theorem2_certificate"]
+
+
+def operational_space_kinematics(q: np.ndarray, v: np.ndarray, plant=None):
+    """``(M_O, x_dot)`` per sample: ``M_O = (J M^-1 J^T)^-1`` (6x6, rows ``[v; w]`` as ``s``) of
+    the true plant (section 1, Property 1) and the tool-point velocity ``J_v q'`` (3)."""
+    from pydrake.multibody.tree import JacobianWrtVariable
+
+    from mfi_drake import panda
+
+    plant = plant if plant is not None else panda.MakeControllerPlant("G")
+    context = plant.CreateDefaultContext()
+    frame = plant.GetFrameByName(panda.TOOL_TIP_FRAME)
+    world = plant.world_frame()
+    rows = [3, 4, 5, 0, 1, 2]  # Drake's [w; v] -> [v; w]
+    n = q.shape[0]
+    M_O = np.full((n, 6, 6), np.nan)
+    x_dot = np.full((n, 3), np.nan)
+    for k in range(n):
+        if not (np.all(np.isfinite(q[k])) and np.all(np.isfinite(v[k]))):
+            continue
+        plant.SetPositions(context, q[k])
+        J = plant.CalcJacobianSpatialVelocity(context, JacobianWrtVariable.kV, frame,
+                                              np.zeros(3), world, world)[rows]
+        M = plant.CalcMassMatrix(context)
+        Lambda_inv = J @ np.linalg.solve(M, J.T)
+        M_O[k] = np.linalg.inv(0.5 * (Lambda_inv + Lambda_inv.T))
+        x_dot[k] = J[:3] @ v[k]
+    return M_O, x_dot
+
+
+def lyapunov_v(s: np.ndarray, M_O: np.ndarray) -> np.ndarray:
+    """Theorem 2's ``V = 1/2 s^T M_O s`` per sample."""
+    return 0.5 * np.einsum("ni,nij,nj->n", s, M_O, s)
+
+
+def theorem2_bound_rate(V: np.ndarray, lambda_min_Ks: float, k_r2: float,
+                        epsilon: float) -> np.ndarray:
+    """Right-hand side of (29): ``-(2 lambda_min(K_s)/k_r'') V - eps sqrt(2/k_r'') sqrt(V)``."""
+    V = np.maximum(np.asarray(V, float), 0.0)
+    return -(2.0 * lambda_min_Ks / k_r2) * V - epsilon * math.sqrt(2.0 / k_r2) * np.sqrt(V)
+
+
+def theorem2_certificate(t: np.ndarray, V: np.ndarray, lambda_min_Ks: float, k_r2: float,
+                         epsilon: float, not_applicable: dict[str, np.ndarray] | None = None,
+                         tolerance: float = 1e-4,
+                         steps_not_applicable: dict[str, np.ndarray] | None = None) -> dict:
+    """Eq. (29) per step on the samples where it applies (Theorem 2).
+
+    ``not_applicable`` maps a reason to a boolean mask per sample; a step k -> k+1 is tested
+    only if neither end is masked; ``steps_not_applicable`` maps a reason to a mask over the
+    N-1 steps (e.g. a re-anchored reference between two samples). Margin (W):
+    ``min (bound - V')`` over tested steps.
+    For information (not part of the verdict) the steps excluded only by ``boundary_layer``
+    are counted, and how many of them still satisfy the exponential part
+    ``V' <= -(2 lambda_min(K_s)/k_r'') V`` (inside the layer the robust term is a linear
+    damping ``d W s / phi`` instead of the ``eps`` term).
+    """
+    t = np.asarray(t, float)
+    V = np.asarray(V, float)
+    n = len(t)
+    masks = {reason: np.asarray(mask, bool) for reason, mask in (not_applicable or {}).items()}
+    masks["non_finite"] = ~np.isfinite(V)
+    reason_counts, excluded = {}, np.zeros(n, bool)
+    for reason, mask in masks.items():  # counted in order: each sample under its first reason
+        new = mask & ~excluded
+        reason_counts[reason] = int(np.count_nonzero(new))
+        excluded |= mask
+    counts = {"samples": n, "not_applicable": reason_counts}
+    if n < 2:
+        return _result("theorem2", None, math.nan, math.nan, "W", counts,
+                       reason="fewer than two samples")
+    step_ok = ~(excluded[:-1] | excluded[1:])
+    sample_ok = step_ok.copy()
+    step_counts, step_masked = {}, np.zeros(n - 1, bool)
+    for reason, mask in (steps_not_applicable or {}).items():
+        mask = np.asarray(mask, bool)
+        step_counts[reason] = int(np.count_nonzero(mask & step_ok))
+        step_ok &= ~mask
+        step_masked |= mask
+    if step_counts:
+        counts["steps_not_applicable"] = step_counts
+    dt = np.diff(t)
+    with np.errstate(invalid="ignore"):
+        V_dot = np.diff(V) / dt
+        bound = theorem2_bound_rate(0.5 * (V[:-1] + V[1:]), lambda_min_Ks, k_r2, epsilon)
+        excess = V_dot - bound
+    tested = np.flatnonzero(step_ok)
+    if "boundary_layer" in masks:  # informative only: inside the layer (eps term dropped)
+        others = np.zeros(n, bool)
+        for reason, mask in masks.items():
+            if reason != "boundary_layer":
+                others |= mask
+        inside = np.flatnonzero(~(others[:-1] | others[1:]) & ~sample_ok & ~step_masked)
+        exponential = V_dot[inside] + (2.0 * lambda_min_Ks / k_r2) * 0.5 * (
+            V[:-1] + V[1:])[inside]
+        counts["boundary_layer_steps"] = int(inside.size)
+        counts["boundary_layer_steps_decaying"] = int(np.count_nonzero(
+            exponential <= tolerance))
+    counts.update({"steps_tested": int(tested.size),
+                   "steps_violating": int(np.count_nonzero(excess[tested] > tolerance))})
+    details = {"k_r2": k_r2, "lambda_min_Ks": lambda_min_Ks, "epsilon": epsilon,
+               "tolerance": tolerance}
+    if tested.size == 0:
+        return _result("theorem2", True, math.inf, math.nan, "W", counts, vacuous=True,
+                       **details)
+    worst = tested[int(np.argmax(excess[tested]))]
+    margin = -float(excess[worst])
+    return _result("theorem2", margin >= -tolerance, margin, float(t[worst]), "W", counts,
+                   vacuous=False, **details)
