@@ -82,7 +82,8 @@ def AddUnifiedController(builder: DiagramBuilder, station: Diagram, desired, tra
 
     controller = AddRobustModelReachingController(
         builder, config.model_reaching, q0=config.scenario.q0, rpy_d=config.scenario.rpy_d,
-        name="controller")
+        plant_inertials=config.scenario.station.plant.inertials,
+        plant_friction=config.scenario.station.plant.joint_friction, name="controller")
     builder.Connect(station.GetOutputPort("state"), controller.GetInputPort("state"))
     for name in ("F_ext", "M_ext"):
         builder.Connect(station.GetOutputPort(name), controller.GetInputPort(name))

@@ -91,13 +91,30 @@ def test_theorem2_step_masks_drop_reset_steps_only():
     assert result["counts"]["steps_tested"] == len(T) - 2
 
 
-def test_theorem2_all_masked_is_a_vacuous_pass():
+def test_theorem2_all_masked_is_not_applicable_not_a_pass():
     V = _decay_with_bump()
     result = C.theorem2_certificate(T, V, LAMBDA_KS, K_R2, EPS,
                                     {"boundary_layer": np.ones(len(T), bool)})
-    assert result["status"] == "pass" and result["vacuous"]
+    assert result["status"] == "not_applicable" and result["vacuous"]
+    assert result["insufficient_coverage"]
     assert result["counts"]["steps_tested"] == 0
-    assert result["counts"]["boundary_layer_steps"] == len(T) - 1
+
+
+def test_theorem2_below_the_tested_fraction_of_a_phase_is_not_applicable():
+    """The same passing signal, tested on 30 % of its contact phase: not applicable."""
+    V = np.exp(-2.0 * (2 * LAMBDA_KS / K_R2) * T)
+    contact = T >= 0.5
+    layer = contact & (T < 0.85)                 # 70 % of the contact steps masked
+    phases = {"contact_free": ~contact, "contact": contact}
+    result = C.theorem2_certificate(T, V, LAMBDA_KS, K_R2, EPS, {"boundary_layer": layer},
+                                    phases=phases, min_tested_fraction=0.5)
+    assert result["status"] == "not_applicable" and result["margin"] > 0
+    assert result["tested_fraction"]["contact"] == pytest.approx(0.3, abs=0.01)
+    assert result["tested_fraction"]["contact_free"] == pytest.approx(1.0, abs=0.01)
+    assert "contact 30 %" in result["reason"]
+    passing = C.theorem2_certificate(T, V, LAMBDA_KS, K_R2, EPS, {"boundary_layer": layer},
+                                     phases=phases, min_tested_fraction=0.25)
+    assert passing["status"] == "pass"
 
 
 def test_operational_space_kinematics_order_and_inertia():
@@ -193,6 +210,79 @@ def test_theorem1_non_finite_fails_and_no_contact_is_not_applicable():
     assert C.theorem1_certificate(t, V, B, np.zeros(len(t)))["status"] == "not_applicable"
 
 
+
+def _rls_against_truth(theta_true, phi, noise, mu1=0.9996, rho_M=1e4, seed=0):
+    """rls_step on data of a (possibly time-varying) truth theta_true (n, 3): V_theta at the
+    truth before each update, the truth's residual, drift |Delta|_{Gamma^-1}, frozen flags."""
+    rng = np.random.default_rng(seed)
+    n = len(phi)
+    F_e = np.sum(phi * np.vstack([theta_true[1:], theta_true[-1:]]), 1) \
+        + noise * rng.standard_normal(n)
+    theta, Gamma = theta_true[0] + [0.5, 0.02, -0.2], np.diag([1000.0, 1000.0, 1000.0])
+    V, drift, frozen, error, lam = (np.zeros(n) for _ in range(5))
+    for k in range(n):
+        V[k] = lyapunov_v_theta(theta, Gamma, theta_true[k])
+        if k + 1 < n:
+            drift[k] = math.sqrt(lyapunov_v_theta(theta_true[k + 1], Gamma, theta_true[k]))
+        lam[k] = np.linalg.eigvalsh(Gamma)[-1]
+        frozen[k] = lam[k] >= rho_M
+        error[k] = abs(theta[0] - theta_true[k, 0])
+        theta, Gamma, _ = rls_step(theta, Gamma, phi[k], F_e[k], mu1, 0.9996, rho_M)
+    w = F_e - np.sum(phi * np.vstack([theta_true[1:], theta_true[-1:]]), 1)
+    return V, w, drift, frozen.astype(bool), error, lam
+
+
+def _excited_regressor(n=2000):
+    t = np.arange(n) * DT
+    deflection = -(2.0 + 1.0 * np.sin(2 * np.pi * 1.5 * t))
+    velocity = -(2 * np.pi * 1.5) * np.cos(2 * np.pi * 1.5 * t)
+    return t, np.column_stack([deflection, velocity, np.ones(n)])
+
+
+def test_theorem1_truth_bound_holds_for_a_drifting_truth_and_needs_its_drift_term():
+    """A stiffness that ramps 3 -> 4.5 (normalised) over the run: V_theta at the moving truth
+    stays within the bound with the drift term; the bound without it (the constant-truth
+    recursion) is violated, so the drift term is what makes the check a theorem."""
+    t, phi = _excited_regressor()
+    truth = np.column_stack([3.0 + 1.5 * t / t[-1], np.full(len(t), 0.05),
+                             np.full(len(t), 0.5)])
+    V, w, drift, frozen, _, _ = _rls_against_truth(truth, phi, noise=0.05)
+    onset = np.zeros(len(t), bool)
+    onset[0] = True
+    updated = np.ones(len(t), bool)
+    B = C.rls_truth_bound(V, w, drift, onset, updated, frozen, 0.9996, 0.9996)
+    assert C.theorem1_certificate(t, V, B, np.ones(len(t)), 1e-9)["status"] == "pass"
+    B0 = C.rls_truth_bound(V, w, np.zeros(len(t)), onset, updated, frozen, 0.9996, 0.9996)
+    assert C.theorem1_certificate(t, V, B0, np.ones(len(t)), 1e-9)["status"] == "fail"
+
+
+def test_theorem1_without_ground_truth_is_not_applicable():
+    result = C.theorem1_on_run({"x": np.zeros((3, 3))}, {"environment": {}}, None, 2, 0.05)
+    assert result["status"] == "not_applicable"
+    assert "no ground truth" in result["reason"]
+
+
+def test_estimator_with_a_huge_rho_M_and_fast_forgetting_keeps_theorem1():
+    """Negative control 4 (rho_M = 1e12, mu1 = 0.9, an unexcited contact: constant deflection,
+    no velocity): Theorem 1 still holds -- V_theta is bounded, which is all it promises -- and
+    the estimate does not run away here, but the error bound it implies,
+    sqrt(lambda_max(Gamma) B), grows from about 1e2 to about 1e7: the guarantee goes vacuous,
+    it is not violated. (README, Guarantees: this control does not fail.)"""
+    n = 1500
+    phi = np.column_stack([np.full(n, -2.0), np.zeros(n), np.ones(n)])
+    truth = np.tile([3.0, 0.05, 0.5], (n, 1))
+    t = np.arange(n) * DT
+    onset = np.zeros(n, bool)
+    onset[0] = True
+    bounds = {}
+    for mu1, rho_M in ((0.9996, 1e4), (0.9, 1e12)):
+        V, w, drift, frozen, error, lam = _rls_against_truth(truth, phi, 0.05, mu1, rho_M)
+        B = C.rls_truth_bound(V, w, drift, onset, np.ones(n, bool), frozen, mu1, 0.9996)
+        assert C.theorem1_certificate(t, V, B, np.ones(n), 1e-9)["status"] == "pass"
+        bounds[mu1] = math.sqrt(lam.max() * np.nanmax(B))
+        assert error.max() < 0.6            # |K~| stays below its initial 0.5 (+ noise)
+    assert bounds[0.9] > 1e4 * bounds[0.9996]
+
 # -- Remark 6 ----------------------------------------------------------------------------------
 def _schedule(config: TargetModelConfig, start=0.3):
     """The scheduler's matrices along its own engage transition starting at ``start``."""
@@ -241,46 +331,70 @@ def test_passivity_without_a_target_model_is_not_applicable():
     assert C.passivity_certificate(T, nan, nan, nan)["status"] == "not_applicable"
 
 
-def _target_model_response(Kd_of_t, Dd=8.0, Md=1.0, Kf=-0.5, substeps=20):
-    """Integrates M e'' + D e' + K(t) e = -K_f e_f on three axes (e_f a sine), sampled at 1 ms."""
+def _target_model_response(Kd_of_t, Dd=8.0, Md=1.0, Kf=-0.5, substeps=20, injected=None):
+    """Integrates M e'' + D e' + K(t) e = -K_f e_f + F_inj(t) on three axes (e_f a sine),
+    sampled at 1 ms; ``injected(t)`` (3,) a force outside the port (as a reaching term)."""
     h = DT / substeps
     e, ed = np.array([0.01, -0.005, 0.002]), np.zeros(3)
-    E, ED, EF, KD = [], [], [], []
+    E, ED, EF, KD, FI = [], [], [], [], []
     for t in T:
         ef = np.array([1.0, 0.5, -1.0]) * math.sin(2 * math.pi * 2 * t)
         E.append(e.copy())
         ED.append(ed.copy())
         EF.append(ef)
         KD.append(Kd_of_t(t))
+        FI.append(np.zeros(3) if injected is None else injected(t))
         for j in range(substeps):
             tj = t + j * h
             ef_j = np.array([1.0, 0.5, -1.0]) * math.sin(2 * math.pi * 2 * tj)
-            acc = (-Kf * ef_j - Dd * ed - Kd_of_t(tj) * e) / Md
+            f_j = np.zeros(3) if injected is None else injected(tj)
+            acc = (-Kf * ef_j - Dd * ed - Kd_of_t(tj) * e + f_j) / Md
             ed = ed + h * acc
             e = e + h * ed
     n = len(T)
     ones = np.ones((n, 3))
-    return (np.array(E), np.array(ED), Md * ones, np.array(KD)[:, None] * ones, Kf * ones,
-            np.array(EF))
+    out = (np.array(E), np.array(ED), Md * ones, np.array(KD)[:, None] * ones, Kf * ones,
+           np.array(EF))
+    return out if injected is None else out + (np.sum(np.array(ED) * np.array(FI), 1),)
 
 
-def test_energy_balance_of_a_passive_target_model():
+def test_energy_balance_of_the_target_model_closes():
+    """On the target model itself V_e' = P + S: the excess stays at integration error."""
     e, ed, Md, Kd, Kf, ef = _target_model_response(lambda t: 300.0)
-    result = C.energy_balance_certificate(T, e, ed, Md, Kd, Kf, ef, tolerance=1e-4)
+    result = C.energy_balance_certificate(T, e, ed, Md, Kd, Kf, ef, tolerance=1e-5,
+                                          Dd=8.0 * np.ones_like(Md))
     assert result["status"] == "pass"
-    # the storage lost to damping: E(1 s) = -int 2 D_d e'^2 / 2 dt < 0
-    dissipated = -np.sum(8.0 * np.sum(ed**2, 1)) * DT
-    assert result["excess_final"] == pytest.approx(dissipated, rel=0.05)
+    assert abs(result["excess_final"]) < 1e-5
+    assert result["schedule_energy"] < -1e-3        # the damping's dissipation is supplied
 
 
-def test_energy_balance_catches_a_stiffness_increase():
+def test_energy_balance_is_not_the_passivity_test():
+    """A stiffness increase breaks passivity (Remark 6) but not the balance: its energy is
+    the schedule term 1/2 e^T K_d' e, supplied on the right-hand side."""
     def Kd(t):
         return 300.0 + 3000.0 * smoothstep((t - 0.5) / 0.05)
 
     e, ed, Md, Kd_arr, Kf, ef = _target_model_response(Kd, Dd=0.5)
-    result = C.energy_balance_certificate(T, e, ed, Md, Kd_arr, Kf, ef, tolerance=1e-5)
+    result = C.energy_balance_certificate(T, e, ed, Md, Kd_arr, Kf, ef, tolerance=1e-4,
+                                          Dd=0.5 * np.ones_like(Md))
+    assert result["status"] == "pass"
+    Md6, Kd6 = np.hstack([Md, Md]), np.hstack([Kd_arr, Kd_arr])
+    assert C.passivity_certificate(T, Md6, np.full_like(Md6, 0.5), Kd6)["status"] == "fail"
+
+
+def test_energy_balance_catches_energy_from_outside_the_port():
+    """A force outside the port (what a reaching term that does not vanish is) from 0.5 s on:
+    the balance fails there and the reported reaching energy matches the excess."""
+    def push(t):
+        return np.array([0.0, 0.0, 2.0]) * (t >= 0.5)
+
+    e, ed, Md, Kd, Kf, ef, R = _target_model_response(lambda t: 300.0, injected=push)
+    result = C.energy_balance_certificate(T, e, ed, Md, Kd, Kf, ef, R, tolerance=1e-4,
+                                          Dd=8.0 * np.ones_like(Md))
     assert result["status"] == "fail"
-    assert 0.5 <= result["worst_time"] <= 0.6
+    assert result["worst_time"] >= 0.5
+    assert result["reaching_energy"] == pytest.approx(result["excess_final"], rel=0.05,
+                                                      abs=1e-5)
 
 
 def test_energy_balance_skips_storage_resets():
@@ -325,49 +439,74 @@ def test_reaching_fails_when_s_never_settles():
 
 
 # -- real runs through the CLI -----------------------------------------------------------------
+ZERO_BOUNDS = ["--set", "model_reaching.bounds=fixed"] + [
+    arg for name in ("delta_MO", "delta_CO", "delta_GO", "delta_F")
+    for arg in ("--set", f"model_reaching.{name}=0")]
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """Two 1.5 s case1 c1 runs (contact at ~0.84 s): with the exact model, and with a fast
-    stiffness increase at the switch (K_d,z 300 -> 600 N/m in 0.1 s, rate limits off)."""
+    """Short case1 c1 runs (contact at ~0.84 s): the exact model (1.5 s); a fast stiffness
+    increase at the switch (K_d,z 300 -> 600 N/m in 0.1 s, rate limits off; 1.5 s); and two
+    0.3 s negative controls: no reaching (K_s = 0, d = 0) and bounds too small (all delta = 0
+    with a 1.5x mass error)."""
     root = tmp_path_factory.mktemp("certify")
-    exact, fast = root / "c1_exact", root / "c1_stiffening"
-    assert main(["simulate", "--scenario", "case1", "--controller", "c1", "--duration", "1.5",
-                 "--out", str(exact), "--set", "model_reaching.controller_model=G"]) == 0
-    assert main(["simulate", "--scenario", "case1", "--controller", "c1", "--duration", "1.5",
-                 "--out", str(fast),
-                 "--set", "target_model.Kd_contact=[300, 300, 600, 0.5, 0.5, 0.5]",
-                 "--set", "target_model.T_switch=0.1",
-                 "--set", "target_model.Kd_rate_max=[1e6, 1e6, 1e6, 1e6, 1e6, 1e6]"]) == 0
-    return exact, fast
+    paths = {name: root / name for name in ("exact", "stiffening", "no_reaching", "small")}
+    common = ["simulate", "--scenario", "case1", "--controller", "c1"]
+    assert main(common + ["--duration", "1.5", "--out", str(paths["exact"]),
+                          "--set", "model_reaching.controller_model=G"]) == 0
+    assert main(common + ["--duration", "1.5", "--out", str(paths["stiffening"]),
+                          "--set", "target_model.Kd_contact=[300, 300, 600, 0.5, 0.5, 0.5]",
+                          "--set", "target_model.T_switch=0.1",
+                          "--set", "target_model.Kd_rate_max=[1e6, 1e6, 1e6, 1e6, 1e6, 1e6]"]
+                ) == 0
+    assert main(common + ["--duration", "0.3", "--out", str(paths["no_reaching"]),
+                          "--set", "model_reaching.K_s=[0, 0, 0, 0, 0, 0]",
+                          "--set", "model_reaching.epsilon=0"] + ZERO_BOUNDS) == 0
+    assert main(common + ["--duration", "0.3", "--out", str(paths["small"]),
+                          "--set", "model_reaching.mass_scale=1.5"] + ZERO_BOUNDS) == 0
+    return paths
 
 
-def test_certify_passes_on_a_c1_run(runs, capsys):
-    exact, _ = runs
-    assert main(["certify", str(exact)]) == 0
-    certificate = json.loads((exact / "certificate.json").read_text())
+def _certificate(path):
+    return json.loads((path / "certificate.json").read_text())
+
+
+@pytest.mark.slow
+def test_certify_the_exact_model_run_is_not_applicable_not_a_pass(runs, capsys):
+    """With the exact model the measured bounds are 0, d = epsilon and s stays inside the
+    boundary layer: Theorem 2 is tested on no step, so the run is not applicable (exit 3)."""
+    exact = runs["exact"]
+    assert main(["certify", str(exact)]) == 3
+    certificate = _certificate(exact)
     assert (exact / "certificate.png").stat().st_size > 10_000
-    assert certificate["holds"] and certificate["failed"] == []
+    assert certificate["verdict"] == "not_applicable" and certificate["failed"] == []
     results = certificate["certificates"]
     assert set(results) == set(C.CERTIFICATES)
-    # Theorem 1 from the replayed estimator, which reproduces the logged K^_e
-    assert results["theorem1"]["status"] == "pass"
-    assert results["theorem1"]["max_Ke_mismatch"] < 1e-3
-    assert results["theorem1"]["counts"]["rls_steps"] > 500
-    # Theorem 2: every sample accounted for, tested or not applicable with a reason
     t2 = results["theorem2"]
+    assert t2["insufficient_coverage"] and t2["controller_model"] == "G"
+    assert all(t2["model_error_bounds"][n] < 1e-9 for n in ("delta_MO", "delta_GO"))
+    assert t2["model_error_bounds"]["source"] == "measured" and t2["bounds_cover_model_error"]
     assert sum(t2["counts"]["not_applicable"].values()) <= t2["counts"]["samples"]
-    assert t2["controller_model"] == "G"
+    # no ground truth in this log: Theorem 1 says so; the least-squares replay holds
+    assert results["theorem1"]["status"] == "not_applicable"
+    assert "no ground truth" in results["theorem1"]["reason"]
+    assert results["least_squares"]["status"] == "pass"
+    assert results["least_squares"]["max_Ke_mismatch"] < 1e-3
     assert results["passivity"]["status"] == "pass"
     assert results["energy_balance"]["status"] == "pass"
-    assert results["energy_balance"]["excess_final"] < 0.0     # the target model dissipates
-    # reaching: s inside the boundary layer (0.02) from shortly after the contact on
-    assert results["reaching"]["tolerance"] == pytest.approx(0.02)
-    assert results["reaching"]["reach_time"] < 1.4
-    assert "holds" in capsys.readouterr().out
+    assert results["reaching"]["status"] == "pass"
+    assert "NOT APPLICABLE" in capsys.readouterr().out
+    # an earlier certificate is kept unless --force
+    before = (exact / "certificate.json").read_text()
+    assert main(["certify", str(exact)]) == 2
+    assert (exact / "certificate.json").read_text() == before
+    assert main(["certify", str(exact), "--force"]) == 3
 
 
-def test_certify_catches_the_non_passive_schedule(runs, tmp_path):
-    _, fast = runs
+@pytest.mark.slow
+def test_negative_control_non_passive_schedule_fails_passivity_at_the_switch(runs, tmp_path):
+    fast = runs["stiffening"]
     out = tmp_path / "cert.json"
     assert main(["certify", str(fast), "--out", str(out)]) == 1
     certificate = json.loads(out.read_text())
@@ -380,12 +519,31 @@ def test_certify_catches_the_non_passive_schedule(runs, tmp_path):
     first_contact = run["metrics"]["first_contact_time"]
     assert first_contact < passivity["stiffness_increase_time"] < first_contact + 0.3
     assert passivity["stiffness_margin"] == pytest.approx(-1.5 * 300 / 0.1, rel=0.02)
+    # the closed loop's energy balance supplies the schedule term: not a second passivity test
+    assert certificate["certificates"]["energy_balance"]["status"] == "pass"
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["no_reaching", "small"])
+def test_negative_controls_fail_theorem_2_from_the_start(runs, name):
+    """No reaching (K_s = 0, d = 0) and bounds too small for a 1.5x mass error: V rises
+    against (29) from the first step (gravity is mis-compensated at rest)."""
+    assert main(["certify", str(runs[name])]) == 1
+    certificate = _certificate(runs[name])
+    t2 = certificate["certificates"]["theorem2"]
+    assert "theorem2" in certificate["failed"] and t2["margin"] < -0.1
+    assert t2["first_violation_time"] < 0.01
+    assert certificate["certificates"]["reaching"]["status"] == "fail"
+    if name == "small":
+        assert not t2["bounds_cover_model_error"]
+        assert t2["model_error_bounds_measured"]["delta_GO"] > 10.0
+
+
+@pytest.mark.slow
 def test_certify_tolerance_option_changes_the_verdict(runs, tmp_path):
-    exact, _ = runs
     out = tmp_path / "strict.json"
-    assert main(["certify", str(exact), "--out", str(out), "--tolerance", "s_reach=1e-6"]) == 1
+    assert main(["certify", str(runs["exact"]), "--out", str(out),
+                 "--tolerance", "s_reach=1e-6"]) == 1
     certificate = json.loads(out.read_text())
     assert certificate["failed"] == ["reaching"]
     assert certificate["tolerances"]["s_reach"] == 1e-6
@@ -407,3 +565,4 @@ def test_certify_bad_input_exits_2(tmp_path, capsys):
     assert "RUN_DIR" in err and "no array" in err
     assert main(["certify", str(partial), "--tolerance", "energy=-1"]) == 2
     assert main(["certify", str(partial), "--tolerance", "bogus=1"]) == 2
+    assert main(["certify", str(partial), "--tolerance", "min_tested_fraction=2"]) == 2

@@ -57,7 +57,7 @@ def _fix_all(controller, context, values):
         controller.GetInputPort(name).FixValue(context, np.asarray(value, float))
 
 
-def _expected_torque(config, inputs):
+def _expected_torque(config, inputs, bounds):
     """Eq. (30) by hand on a fresh "G" plant: Christoffel C from finite differences of M, J'
     from central differences of J, the plain pseudo-inverse (non-singular pose)."""
     plant = panda.MakeControllerPlant("G")
@@ -103,8 +103,8 @@ def _expected_torque(config, inputs):
     M = plant.CalcMassMatrix(context)
     G = -plant.CalcGravityGeneralizedForces(context)
 
-    d = min(config.d_max, config.delta_MO * np.linalg.norm(xdd_eq)
-            + config.delta_CO * np.linalg.norm(xd_eq) + config.delta_GO + config.delta_F
+    d = min(config.d_max or np.inf, bounds["delta_MO"] * np.linalg.norm(xdd_eq)
+            + bounds["delta_CO"] * np.linalg.norm(xd_eq) + bounds["delta_GO"] + bounds["delta_F"]
             + config.epsilon)
     sat = s / max(np.linalg.norm(s), config.boundary_layer)
     F6 = np.concatenate([inputs["F_ext"], inputs["M_ext"]])
@@ -153,7 +153,7 @@ def test_one_step_matches_eq30_by_hand(exact_controller):
     p_WT = plant.GetFrameByName(panda.TOOL_TIP_FRAME).CalcPoseInWorld(scratch).translation()
     inputs = _inputs(p_WT)
     _fix_all(c, context, inputs)
-    tau, e_pr, e_pr_dot, s = _expected_torque(c._config, inputs)
+    tau, e_pr, e_pr_dot, s = _expected_torque(c._config, inputs, c.model_error_bounds)
     np.testing.assert_allclose(c.GetOutputPort("e_pr").Eval(context), e_pr, atol=1e-12)
     np.testing.assert_allclose(c.GetOutputPort("s").Eval(context), s, atol=1e-12)
     errors = c.GetOutputPort("errors").Eval(context)  # the compensator's feed: e_pr, e_pr', e_fr
@@ -281,8 +281,10 @@ def _simulate(config, x_offset, v0, duration=1.0):
 @pytest.mark.slow
 def test_free_space_step_follows_target_model():
     """A 2 cm + 2 cm step of x_r from rest: the tool follows the critically damped target model
-    (M_d = 1 kg, K_d = 300 N/m, D_d = 2 sqrt(300) N s/m) and ends within 1 mm."""
-    config = ModelReachingConfig(controller_model="G")
+    (M_d = 1 kg, K_d = 300 N/m, D_d = 2 sqrt(300) N s/m) and ends within 1 mm. The fixed
+    bounds of (27) (d about 4 N): the measured ones are zero for the exact model, d = epsilon,
+    and s ends at 3.7e-3 (inside the layer, held by the null-space coupling)."""
+    config = ModelReachingConfig(controller_model="G", bounds="fixed")
     offset = np.array([0.02, 0.0, -0.02])
     data, t = _simulate(config, offset, np.zeros(7))
     error = np.linalg.norm(data["e_pr"][:3], axis=0)
@@ -299,8 +301,9 @@ def test_free_space_step_follows_target_model():
 def test_free_space_reaching_obeys_theorem_2():
     """From a moving start (|s| ~ 1) V = 1/2 s^T M_O s decays within eq. (29) wherever the law
     acts unclipped (the torque-rate limit binds for the first ~20 ms) outside the boundary layer,
-    and s reaches ~0."""
-    config = ModelReachingConfig(controller_model="G")
+    and s reaches ~0 (the fixed bounds, d about 4 N: with the measured ones, zero for the exact
+    model, d = epsilon and s ends at 7.7e-3 inside the layer)."""
+    config = ModelReachingConfig(controller_model="G", bounds="fixed")
     v0 = np.array([0.3, -0.2, 0.3, 0.3, -0.3, 0.3, 0.4])
     data, t = _simulate(config, np.zeros(3), v0)
     plant = panda.MakeControllerPlant("G")
@@ -444,7 +447,8 @@ def _plant_reference(c, context, inputs, jdot=None):
     at the controller's own e_pr, e_pr' (its outputs)."""
     config = c._config
     errors = c.GetOutputPort("errors").Eval(context)
-    bounds = (config.delta_MO, config.delta_CO, config.delta_GO, config.delta_F)
+    bounds = tuple(c.model_error_bounds[n]
+                   for n in ("delta_MO", "delta_CO", "delta_GO", "delta_F"))
     arrays = {name: np.asarray(inputs[name], float)
               for name in ("state", "xd_r", "xdd_r", "z", "z_dot", "F_ext", "M_ext")}
     return torque_law_on_plant(
@@ -529,3 +533,38 @@ def test_orientation_error_near_pi_uses_the_robust_conversion():
     R_d_state = context.get_discrete_state(2).get_value().reshape(3, 3)
     np.testing.assert_allclose(e_pr[3:], rotation_error(R, R_d_state), atol=1e-12)
     assert abs(np.linalg.norm(e_pr[3:]) - (np.pi - 2e-4)) < 1e-9
+
+
+# -- the measured model-error bounds of (27) ---------------------------------------------------
+def test_measured_bounds_vanish_for_the_exact_model_and_grow_with_the_error():
+    from mfi_drake.control.model_reaching.bounds import measure_model_error_bounds
+
+    names = ("delta_MO", "delta_CO", "delta_GO", "delta_F")
+    exact = measure_model_error_bounds("G", 1.0, False, "G", False, Q_TEST, samples=8)
+    assert all(exact[n] < 1e-9 for n in names)
+    rl = measure_model_error_bounds("RL", 1.0, False, "G", False, Q_TEST, samples=8)
+    heavy = measure_model_error_bounds("G", 1.5, False, "G", False, Q_TEST, samples=8)
+    friction = measure_model_error_bounds("G", 1.0, False, "G", True, Q_TEST, samples=8)
+    assert rl["delta_GO"] > 0.5 and rl["delta_MO"] > 0.05       # RL is tens of % off G
+    assert heavy["delta_GO"] > 5.0 * rl["delta_GO"]              # +50 % on every link
+    assert friction["delta_F"] > 1.0 and friction["delta_GO"] < 1e-9
+    # Against the direct definition at one sample: |Jbar^T dG| with Jbar^T = Lambda J M^-1.
+    one = measure_model_error_bounds("G", 1.5, False, "G", False, Q_TEST, samples=1)
+    plant = panda.MakeControllerPlant("G")
+    context = plant.CreateDefaultContext()
+    plant.SetPositions(context, Q_TEST)
+    J = _jacobian(plant, context, plant.GetFrameByName(panda.TOOL_TIP_FRAME))
+    M = plant.CalcMassMatrix(context)
+    Jbar_T = np.linalg.inv(J @ np.linalg.solve(M, J.T)) @ J @ np.linalg.inv(M)
+    dG = -0.5 * plant.CalcGravityGeneralizedForces(context)     # (1.5 - 1) G
+    assert one["delta_GO"] == pytest.approx(np.linalg.norm(Jbar_T @ dG), rel=1e-9)
+
+
+def test_the_controller_reports_its_bounds_and_fixed_ones_are_the_config():
+    fixed = RobustModelReachingController(ModelReachingConfig(bounds="fixed", delta_GO=7.0))
+    assert fixed.model_error_bounds["delta_GO"] == 7.0
+    assert fixed.model_error_bounds["source"] == "fixed"
+    measured = RobustModelReachingController(ModelReachingConfig(bounds_samples=4))
+    report = measured.run_metrics(measured.CreateDefaultContext())["model_error_bounds"]
+    assert report["source"] == "measured" and report["controller_model"] == "RL"
+    assert report["delta_GO"] > 0.5

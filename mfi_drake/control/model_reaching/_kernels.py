@@ -73,7 +73,7 @@ def pack_gains(config, gains, d_bounds) -> np.ndarray:
         F1=g.F1, F2=g.F2, K_s=g.K_s, W=g.W, K_null=g.K_null, D_null=g.D_null, q_null=g.q_null,
         tau_max=g.tau_max, v_damping=g.speed_damping, phi1=g.friction.phi1,
         phi2=g.friction.phi2, phi3=g.friction.phi3, friction_offset=g.friction.offset,
-        epsilon=c.epsilon, d_max=c.d_max, phi=c.boundary_layer,
+        epsilon=c.epsilon, d_max=g.d_max, phi=c.boundary_layer,
         sigma_threshold_sq=c.sigma_threshold ** 2, max_step=g.max_step,
         jdot_correction=float(c.jdot_correction),
         friction_compensation=float(c.friction_compensation),

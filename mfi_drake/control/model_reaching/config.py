@@ -22,7 +22,8 @@ class ModelReachingConfig:
     """Gains and limits of the robust model-reaching law (25)-(30); paper values where given."""
 
     K_s: list[float] = field(default_factory=lambda: [15.0, 15.0, 15.0, 15.0, 15.0, 1.0])
-    """Reaching gain K_s (N s/m; N m s/rad), positive definite. The paper uses 15 I. About world
+    """Reaching gain K_s (N s/m; N m s/rad), positive definite for Theorem 2 (0 is accepted:
+    the no-reaching negative control of certify). The paper uses 15 I. About world
     z (the tool axis when it points down) our model's task inertia is only ~0.005 kg m^2 (link 7
     and tool, no rotor inertia in the URDF), and 15 N m s/rad there gives
     K_s T_s / M_O ~ 3 > 1 at 1 kHz with the one-sample torque delay: a limit cycle held only by
@@ -31,18 +32,29 @@ class ModelReachingConfig:
     """F1 of (20) (1/s); must equal the compensator's."""
     F2: list[float] = field(default_factory=lambda: [10.0] * 6)
     """F2 of (20) (1/s), non-singular; must equal the compensator's."""
+    bounds: str = "measured"
+    """Source of the model-error bounds of (27): "measured" (default: delta_MO, delta_CO,
+    delta_GO, delta_F computed at build time from the controller's model against the plant's,
+    :mod:`.bounds`, and written to run.json) or "fixed" (the four numbers below)."""
     delta_MO: float = 0.5
-    """Bound of the task inertia error |M^_O - M_O| (kg), eq. (27)."""
+    """Fixed bound of the task inertia error |M^_O - M_O| (kg), eq. (27) (bounds: fixed)."""
     delta_CO: float = 0.5
-    """Bound of the Coriolis error |C^_O - C_O| (kg/s), eq. (27)."""
+    """Fixed bound of the Coriolis error |C^_O - C_O| (kg/s), eq. (27) (bounds: fixed)."""
     delta_GO: float = 2.0
-    """Bound of the gravity error |G^_O - G_O| (N), eq. (27)."""
+    """Fixed bound of the gravity error |G^_O - G_O| (N), eq. (27) (bounds: fixed)."""
     delta_F: float = 1.0
-    """Bound of friction error plus disturbance |F^_f - F_f| + |F~| (N), eq. (27)."""
+    """Fixed bound of friction error plus disturbance |F^_f - F_f| + |F~| (N), eq. (27)."""
+    bounds_samples: int = 48
+    """Measured bounds: number of sampled configurations (the first is the start q0)."""
+    bounds_q_spread: float = 0.2
+    """Measured bounds: configurations q0 + U(-spread, spread) per joint (rad)."""
+    bounds_v_fraction: float = 0.6
+    """Measured bounds: joint velocities U(-1, 1) times this fraction of V_MAX."""
     epsilon: float = 0.5
     """Margin epsilon of (27) (N)."""
-    d_max: float = 10.0
-    """Cap on the robust gain d (N)."""
+    d_max: float = 0.0
+    """Cap on the robust gain d (N); 0 = no cap (the default: d is (27) as the bounds give
+    it; where a cap binds, the premise of Theorem 2 does not hold)."""
     robust_axis_scale: list[float] = field(
         default_factory=lambda: [1.0, 1.0, 1.0, 0.01, 0.01, 0.01])
     """Per-axis weight W of the robust term (1; m for rotation: N -> N m)."""
@@ -89,9 +101,15 @@ class ModelReachingConfig:
 
     def validate(self, path: str = "model_reaching") -> None:
         """Raises ConfigError naming the dotted field for any invalid value."""
-        check_diagonal(self.K_s, f"{path}.K_s", 6, sign="positive")
+        check_diagonal(self.K_s, f"{path}.K_s", 6, sign="nonnegative")
         check_diagonal(self.F1, f"{path}.F1", 6, sign="any")
         check_diagonal(self.F2, f"{path}.F2", 6, sign="nonzero")
+        require(self.bounds in ("measured", "fixed"), f"{path}.bounds",
+                f"must be 'measured' or 'fixed' (got {self.bounds!r})")
+        require(isinstance(self.bounds_samples, int) and 1 <= self.bounds_samples <= 10000,
+                f"{path}.bounds_samples", "must be an integer in [1, 10000]")
+        check_interval(self.bounds_q_spread, f"{path}.bounds_q_spread", 0.0, 1.0)
+        check_interval(self.bounds_v_fraction, f"{path}.bounds_v_fraction", 0.0, 1.0)
         for name in ("delta_MO", "delta_CO", "delta_GO", "delta_F", "epsilon", "d_max",
                      "boundary_layer", "lambda_damping"):
             check_positive(getattr(self, name), f"{path}.{name}", allow_zero=True)

@@ -141,6 +141,7 @@ class Gains:
     q_null: np.ndarray
     tau_max: np.ndarray
     max_step: float
+    d_max: float
     speed_limit: np.ndarray | None
     speed_damping: np.ndarray
     friction: JointFriction
@@ -153,6 +154,7 @@ def gains_from_config(c) -> Gains:
         W=np.asarray(c.robust_axis_scale, float), K_null=np.asarray(c.K_null, float),
         D_null=np.asarray(c.D_null, float), q_null=np.asarray(c.q_null, float),
         tau_max=np.asarray(c.tau_max, float), max_step=c.tau_rate_max * c.period,
+        d_max=math.inf if c.d_max == 0.0 else float(c.d_max),
         speed_limit=(c.joint_speed_limit * panda.V_MAX if c.joint_speed_limit > 0 else None),
         speed_damping=np.asarray(c.joint_speed_damping, float), friction=JointFriction())
 
@@ -284,7 +286,7 @@ def torque_law_on_plant(model: PlantModel, config, gains: Gains, d_bounds, x, e_
     if c.friction_compensation:
         tau += gains.friction(v)
 
-    d = robust_gain(_norm(xdd_eq), _norm(xd_eq), *d_bounds, c.epsilon, c.d_max)    # (27)
+    d = robust_gain(_norm(xdd_eq), _norm(xd_eq), *d_bounds, c.epsilon, gains.d_max)  # (27)
     task_force = gains.K_s * s + (d * gains.W) * saturated_direction(s, c.boundary_layer)
     task_force[:3] += F_ext
     task_force[3:] += M_ext

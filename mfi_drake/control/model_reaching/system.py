@@ -42,6 +42,7 @@ from mfi_drake.control.model_reaching._kernels import (
     pack_gains,
     torque_law,
 )
+from mfi_drake.control.model_reaching.bounds import BOUND_NAMES, measure_model_error_bounds
 from mfi_drake.control.model_reaching.config import ModelReachingConfig
 from mfi_drake.control.model_reaching.equations import (
     PlantModel,
@@ -132,13 +133,17 @@ class RobustModelReachingController(LeafSystem):
     """
 
     def __init__(self, config: ModelReachingConfig | None = None,
-                 plant: MultibodyPlant | None = None, *, q0=None, rpy_d=None):
+                 plant: MultibodyPlant | None = None, *, q0=None, rpy_d=None,
+                 plant_inertials: str = "G", plant_friction: bool = False):
         """``config`` (validated here), ``plant`` (the controller's model; default
         ``panda.MakeControllerPlant(config.controller_model)``), ``q0`` (7, rad: the expected
         initial configuration; sets the default torque state to ``G^(q0)`` and, with
         ``orientation_reference = "initial"``, the default ``R_d``), ``rpy_d`` (3, rad: a fixed
         tool orientation reference ``R_d = RollPitchYaw(rpy_d)``, replacing the config's
-        ``tool_down`` one; ``"initial"`` still latches the initial pose at initialization)."""
+        ``tool_down`` one; ``"initial"`` still latches the initial pose at initialization),
+        ``plant_inertials``, ``plant_friction``: the simulated robot the measured bounds of
+        (27) are taken against (``config.bounds = "measured"``, :mod:`.bounds`), around
+        ``q0`` (or ``Q_HOME``)."""
         super().__init__()
         self._config = config = config if config is not None else ModelReachingConfig()
         config.validate("model_reaching")
@@ -151,7 +156,16 @@ class RobustModelReachingController(LeafSystem):
         self._gain_arrays = g = gains_from_config(c)
         self._F1, self._F2 = g.F1, g.F2
         self._tau_max, self._max_step = g.tau_max, g.max_step
-        self._d_bounds = (c.delta_MO, c.delta_CO, c.delta_GO, c.delta_F)
+        if c.bounds == "measured":
+            self._bounds = measure_model_error_bounds(
+                c.controller_model, c.mass_scale, c.friction_compensation, plant_inertials,
+                plant_friction, panda.Q_HOME if q0 is None else q0,
+                samples=c.bounds_samples, q_spread=c.bounds_q_spread,
+                v_max_fraction=c.bounds_v_fraction)
+        else:
+            self._bounds = {"delta_MO": c.delta_MO, "delta_CO": c.delta_CO,
+                            "delta_GO": c.delta_GO, "delta_F": c.delta_F, "source": "fixed"}
+        self._d_bounds = tuple(float(self._bounds[n]) for n in BOUND_NAMES)
         self._zero7 = np.zeros(7)
         self._chain = _serial_chain(self._plant)
         self._chain_packed = (pack_chain(self._chain.arrays) if self._chain is not None
@@ -232,9 +246,17 @@ class RobustModelReachingController(LeafSystem):
         """How many updates produced a non-finite torque (and held the previous one)."""
         return int(context.get_discrete_state(self._status_index).GetAtIndex(0))
 
+    @property
+    def model_error_bounds(self) -> dict:
+        """The bounds of (27) the law uses (``delta_MO, delta_CO, delta_GO, delta_F``) and
+        their source ("measured": how; "fixed": the config's numbers)."""
+        return dict(self._bounds)
+
     def run_metrics(self, context) -> dict:
-        """Counters for run.json: torques rejected as non-finite (the previous one was held)."""
-        return {"rejected_torques": self.nonfinite_count(context)}
+        """For run.json: torques rejected as non-finite (the previous one was held) and the
+        model-error bounds of (27)."""
+        return {"rejected_torques": self.nonfinite_count(context),
+                "model_error_bounds": self.model_error_bounds}
 
     # -- the shared motion evaluation and the output callbacks ---------------------------------
     def _calc_motion(self, context, value):
@@ -373,8 +395,10 @@ class RobustModelReachingController(LeafSystem):
 def AddRobustModelReachingController(builder: DiagramBuilder,
                                      config: ModelReachingConfig | None = None,
                                      plant: MultibodyPlant | None = None, *, q0=None,
-                                     rpy_d=None, name: str = "controller"
+                                     rpy_d=None, plant_inertials: str = "G",
+                                     plant_friction: bool = False, name: str = "controller"
                                      ) -> RobustModelReachingController:
     """Adds a :class:`RobustModelReachingController` named ``name`` to ``builder``."""
-    return builder.AddNamedSystem(
-        name, RobustModelReachingController(config, plant, q0=q0, rpy_d=rpy_d))
+    return builder.AddNamedSystem(name, RobustModelReachingController(
+        config, plant, q0=q0, rpy_d=rpy_d, plant_inertials=plant_inertials,
+        plant_friction=plant_friction))

@@ -69,7 +69,13 @@ is stated), ``worst_time`` (s), and ``counts``. The run holds when no certificat
 """
 
 from mfi_drake.tools.certify.cli import add_subcommand
-from mfi_drake.tools.certify.common import EXIT_FAIL, EXIT_OK, EXIT_USAGE, CertifyTolerances
+from mfi_drake.tools.certify.common import (
+    EXIT_FAIL,
+    EXIT_NOT_APPLICABLE,
+    EXIT_OK,
+    EXIT_USAGE,
+    CertifyTolerances,
+)
 from mfi_drake.tools.certify.reaching import reaching_certificate
 from mfi_drake.tools.certify.remark6 import (
     energy_balance_certificate,
@@ -79,9 +85,12 @@ from mfi_drake.tools.certify.remark6 import (
 )
 from mfi_drake.tools.certify.run import CERTIFICATES, certify_arrays, certify_run, load_run
 from mfi_drake.tools.certify.theorem1 import (
+    least_squares_on_run,
     replay_estimator,
     rls_residual_bound,
+    rls_truth_bound,
     theorem1_certificate,
+    theorem1_on_run,
 )
 from mfi_drake.tools.certify.theorem2 import (
     lyapunov_v,
@@ -93,6 +102,7 @@ from mfi_drake.tools.certify.theorem2 import (
 __all__ = [
     "CERTIFICATES",
     "EXIT_FAIL",
+    "EXIT_NOT_APPLICABLE",
     "EXIT_OK",
     "EXIT_USAGE",
     "CertifyTolerances",
@@ -107,9 +117,12 @@ __all__ = [
     "piecewise_derivative",
     "reaching_certificate",
     "reference_resets",
+    "least_squares_on_run",
     "replay_estimator",
     "rls_residual_bound",
+    "rls_truth_bound",
     "theorem1_certificate",
+    "theorem1_on_run",
     "theorem2_bound_rate",
     "theorem2_certificate",
 ]

@@ -4,7 +4,12 @@ from dataclasses import fields
 from pathlib import Path
 
 from mfi_drake.errors import ConfigError
-from mfi_drake.tools.certify.common import EXIT_FAIL, EXIT_OK, CertifyTolerances
+from mfi_drake.tools.certify.common import (
+    EXIT_FAIL,
+    EXIT_NOT_APPLICABLE,
+    EXIT_OK,
+    CertifyTolerances,
+)
 from mfi_drake.tools.certify.run import CERTIFICATES, certify_run
 
 __all__ = ["add_subcommand"]
@@ -29,7 +34,7 @@ def _parse_tolerances(items: list[str]) -> CertifyTolerances:
 
 def _cmd_certify(args) -> int:
     tolerances = _parse_tolerances(args.tolerance)
-    certificate = certify_run(args.run_dir, args.out, tolerances)
+    certificate = certify_run(args.run_dir, args.out, tolerances, force=args.force)
     for name in CERTIFICATES:
         result = certificate["certificates"][name]
         margin = result["margin"]
@@ -39,14 +44,19 @@ def _cmd_certify(args) -> int:
         reason = f" ({result['reason']})" if result.get("reason") else ""
         print(f"{name:15s} {result['status']:15s} margin {margin_text}{worst_text}{reason}")
     out = args.out or str(Path(args.run_dir) / "certificate.json")
-    print(f"{'holds' if certificate['holds'] else 'FAILS'}; wrote {out}")
-    return EXIT_OK if certificate["holds"] else EXIT_FAIL
+    verdict = certificate["verdict"]
+    text = {"pass": "holds", "fail": "FAILS",
+            "not_applicable": "NOT APPLICABLE (too few tested samples: "
+                              + ", ".join(certificate["not_applicable_by_coverage"]) + ")"}
+    print(f"{text[verdict]}; wrote {out}")
+    return {"pass": EXIT_OK, "fail": EXIT_FAIL, "not_applicable": EXIT_NOT_APPLICABLE}[verdict]
 
 
 def add_subcommand(subparsers) -> None:
     """Registers ``mfi-drake certify RUN_DIR [--out FILE] [--tolerance NAME=VALUE ...]``."""
     parser = subparsers.add_parser(
-        "certify", help="check Theorems 1-2 and Remark 6 on a logged run")
+        "certify", help="check Theorems 1-2 and Remark 6 on a logged run; exit 0 holds, 1 "
+                        "fails, 2 bad input, 3 not applicable (too few tested samples)")
     parser.add_argument("run_dir", metavar="RUN_DIR", help="folder with run.npz and run.json")
     parser.add_argument("--out", default=None,
                         help="certificate JSON to write (default RUN_DIR/certificate.json; "
@@ -54,4 +64,6 @@ def add_subcommand(subparsers) -> None:
     names = ", ".join(f.name for f in fields(CertifyTolerances))
     parser.add_argument("--tolerance", action="append", default=[], metavar="NAME=VALUE",
                         help=f"override one tolerance ({names}); repeatable")
+    parser.add_argument("--force", action="store_true",
+                        help="replace an existing certificate (default: refuse, exit 2)")
     parser.set_defaults(func=_cmd_certify)

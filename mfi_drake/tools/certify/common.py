@@ -5,10 +5,12 @@ from dataclasses import dataclass, fields
 
 from mfi_drake.errors import ConfigError
 
-__all__ = ["CertifyTolerances", "EXIT_FAIL", "EXIT_OK", "EXIT_USAGE", "not_applicable",
-           "result"]
+__all__ = ["CertifyTolerances", "EXIT_FAIL", "EXIT_NOT_APPLICABLE", "EXIT_OK", "EXIT_USAGE",
+           "not_applicable", "result"]
 
-EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+#: ``mfi-drake certify`` exit codes: every check that applies holds; one fails; bad input; none
+#: fails but a theorem was exercised on too few samples to say (``min_tested_fraction``).
+EXIT_OK, EXIT_FAIL, EXIT_USAGE, EXIT_NOT_APPLICABLE = 0, 1, 2, 3
 
 
 @dataclass
@@ -31,6 +33,9 @@ class CertifyTolerances:
     """||s|| must stay below s_reach for at least this long before the end (s)."""
     contact_transient: float = 0.05
     """Window after a contact change where Theorem 2 does not apply (s)."""
+    min_tested_fraction: float = 0.5
+    """Theorem 2 must be tested on at least this fraction of the contact-free steps and of the
+    contact steps (each, where the run has them); else it is not applicable (exit 3)."""
 
     def validate(self, path: str = "--tolerance") -> None:
         for f in fields(self):
@@ -38,6 +43,9 @@ class CertifyTolerances:
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ConfigError(f"{path} {f.name}", f"must be a finite number >= 0 "
                                                       f"(got {value!r})")
+        if self.min_tested_fraction > 1.0:
+            raise ConfigError(f"{path} min_tested_fraction",
+                              f"must be in [0, 1] (got {self.min_tested_fraction!r})")
 
 
 def result(name: str, holds: bool | None, margin: float, worst_time: float, unit: str,

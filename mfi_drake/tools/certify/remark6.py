@@ -43,42 +43,54 @@ def energy_balance_certificate(t: np.ndarray, e: np.ndarray, e_dot: np.ndarray,
                                Md: np.ndarray, Kd: np.ndarray, Kf: np.ndarray,
                                e_f: np.ndarray, reaching_power: np.ndarray | None = None,
                                jumps: np.ndarray | None = None,
-                               tolerance: float = 1e-3) -> dict:
-    """Remark 6's balance ``V_e(t) - V_e(0) <= int_0^t (P + R) dt + tolerance``.
+                               tolerance: float = 1e-3, Dd: np.ndarray | None = None) -> dict:
+    """The closed loop's energy balance of the target model (17), Remark 6:
+    ``V_e(t) - V_e(0) <= int_0^t (P + S) dt + tolerance``.
 
-    ``V_e = 1/2 e'^T M_d e' + 1/2 e^T K_d e``, ``P = e'^T (-K_f e_f)`` (the port power; arrays
-    (N, 3) and diagonals (N, 3)), ``R`` the reaching power of (24) (zeros if None), both
-    integrated by the trapezoidal rule. Steps flagged in ``jumps`` (N-1, storage resets such
-    as a re-anchored reference) are left out of both sides and counted as not applicable.
-    The excess ``E(t) = sum over steps (dV_e - (P + R) dt)`` equals
-    ``int (1/2 e'^T (M_d' - 2 D_d) e' + 1/2 e^T K_d' e) dt`` and is <= 0 for a passive
-    target model; margin = ``tolerance - max_t E(t)`` (J), worst time = its argmax."""
+    ``V_e = 1/2 e'^T M_d e' + 1/2 e^T K_d e``, the port power ``P = e'^T (-K_f e_f)`` and the
+    schedule terms ``S = 1/2 e'^T (M_d' - 2 D_d) e' + 1/2 e^T K_d' e`` (arrays (N, 3), diagonals
+    (N, 3); ``M_d', K_d'`` by forward differences; ``D_d`` None: zero), integrated by the
+    trapezoidal rule. On the target model ``V_e' = P + S`` exactly; what the closed loop adds
+    is the reaching term of (24), ``R = e'^T M_d (s' - A s)``, so the excess
+    ``E(t) = sum over steps (dV_e - (P + S) dt)`` measures energy the loop put into the target
+    model's storage beyond what its ports and schedule supply. The verdict is on
+    ``max_t E <= tolerance``; ``int R dt`` (``reaching_power``, zeros if None) is reported beside
+    it (``reaching_energy``: E should match it) and does not enter the verdict. Steps flagged in
+    ``jumps`` (N-1, storage resets such as a re-anchored reference) are left out of both sides
+    and counted as not applicable. Margin ``tolerance - max_t E`` (J)."""
     t = np.asarray(t, float)
     e, e_dot, Md, Kd, Kf, e_f = (np.asarray(a, float) for a in (e, e_dot, Md, Kd, Kf, e_f))
+    Dd = np.zeros_like(Md) if Dd is None else np.asarray(Dd, float)
     n = len(t)
     if n < 2 or not (np.all(np.isfinite(Md)) and np.all(np.isfinite(Kd))
-                     and np.all(np.isfinite(Kf))):
+                     and np.all(np.isfinite(Kf)) and np.all(np.isfinite(Dd))):
         return _not_applicable("energy_balance", "no (finite) target model in the log")
     V_e = 0.5 * np.sum(Md * e_dot**2, 1) + 0.5 * np.sum(Kd * e**2, 1)
     P = np.sum(e_dot * (-Kf * e_f), 1)
-    R = np.zeros(n) if reaching_power is None else np.asarray(reaching_power, float)
     dt = np.diff(t)
-    supply = 0.5 * (P[:-1] + P[1:]) * dt
-    supply_R = supply + 0.5 * (R[:-1] + R[1:]) * dt
+    Md_dot = np.diff(Md, axis=0) / dt[:, None]
+    Kd_dot = np.diff(Kd, axis=0) / dt[:, None]
+    Md_dot = np.vstack([Md_dot, Md_dot[-1:]])
+    Kd_dot = np.vstack([Kd_dot, Kd_dot[-1:]])
+    S = 0.5 * np.sum((Md_dot - 2.0 * Dd) * e_dot**2, 1) + 0.5 * np.sum(Kd_dot * e**2, 1)
+    R = np.zeros(n) if reaching_power is None else np.asarray(reaching_power, float)
+    port = 0.5 * (P[:-1] + P[1:]) * dt
+    schedule = 0.5 * (S[:-1] + S[1:]) * dt
+    reaching = 0.5 * (R[:-1] + R[1:]) * dt
     dV = np.diff(V_e)
     skip = np.zeros(n - 1, bool) if jumps is None else np.asarray(jumps, bool)
-    skip = skip | ~np.isfinite(dV) | ~np.isfinite(supply_R)
+    skip = skip | ~np.isfinite(dV) | ~np.isfinite(port + schedule)
     ok = ~skip
-    E = np.concatenate([[0.0], np.cumsum(np.where(ok, dV - supply_R, 0.0))])
-    E_plain = np.concatenate([[0.0], np.cumsum(np.where(ok, dV - supply, 0.0))])
+    E = np.concatenate([[0.0], np.cumsum(np.where(ok, dV - port - schedule, 0.0))])
     worst = int(np.argmax(E))
     counts = {"steps": n - 1, "not_applicable": {"storage_reset": int(np.count_nonzero(skip))}}
     margin = tolerance - float(E[worst])
+    reaching_ok = ok & np.isfinite(reaching)
     return _result("energy_balance", margin >= 0.0, margin, float(t[worst]), "J", counts,
                    excess_max=float(E[worst]), excess_final=float(E[-1]),
-                   plain_excess_max=float(np.max(E_plain)),
-                   port_energy=float(np.sum(supply[ok])),
-                   reaching_energy=float(np.sum((supply_R - supply)[ok])),
+                   port_energy=float(np.sum(port[ok])),
+                   schedule_energy=float(np.sum(schedule[ok])),
+                   reaching_energy=float(np.sum(reaching[reaching_ok])),
                    storage_change=float(np.sum(dV[ok])), V_e_max=float(np.nanmax(V_e)),
                    tolerance=tolerance)
 

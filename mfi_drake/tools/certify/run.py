@@ -1,11 +1,13 @@
 """Certificates of a whole logged run: :func:`certify_run` (``mfi-drake certify RUN_DIR``)."""
 
 import json
+import math
 from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
 
+from mfi_drake.control.model_reaching.bounds import BOUND_NAMES
 from mfi_drake.errors import ConfigError
 from mfi_drake.tools.certify.common import CertifyTolerances, _get, _not_applicable
 from mfi_drake.tools.certify.reaching import reaching_certificate
@@ -15,7 +17,11 @@ from mfi_drake.tools.certify.remark6 import (
     piecewise_derivative,
     reference_resets,
 )
-from mfi_drake.tools.certify.theorem1 import theorem1_on_run
+from mfi_drake.tools.certify.theorem1 import (
+    least_squares_on_run,
+    replay_estimator,
+    theorem1_on_run,
+)
 from mfi_drake.tools.certify.theorem2 import (
     lyapunov_v,
     operational_space_kinematics,
@@ -24,7 +30,8 @@ from mfi_drake.tools.certify.theorem2 import (
 
 __all__ = ["CERTIFICATES", "certify_arrays", "certify_run", "load_run"]
 
-CERTIFICATES = ("theorem2", "theorem1", "passivity", "energy_balance", "reaching")
+CERTIFICATES = ("theorem2", "theorem1", "least_squares", "passivity", "energy_balance",
+                "reaching")
 
 
 def load_run(run_dir) -> tuple[dict, dict]:
@@ -61,6 +68,58 @@ def load_run(run_dir) -> tuple[dict, dict]:
     return log, run
 
 
+def _theorem2_masks(t, log, cfg, controller, tol):
+    """Per-sample masks of the samples where Theorem 2 does not apply, by reason (in the
+    order they are counted), and the per-step reference resets."""
+    mr = _get(cfg, "model_reaching")
+    tau = np.asarray(log["tau"], float)
+    s_norm = np.linalg.norm(np.asarray(log["s"], float), axis=1)
+    contact = np.nan_to_num(np.asarray(log["in_contact"], float)) > 0.5
+    tau_max = np.asarray(mr["tau_max"], float)
+    step = float(mr["tau_rate_max"]) * float(mr["period"])
+    tau_sat = np.any(np.abs(tau) >= tau_max - 1e-9, axis=1)
+    dtau = np.abs(np.diff(tau, axis=0, prepend=tau[:1]))
+    rate_sat = np.any(dtau >= step - 1e-9, axis=1)
+    change = np.flatnonzero(np.diff(contact.astype(int)) != 0) + 1
+    transient = np.zeros(len(t), bool)
+    for k in change:
+        transient |= (t >= t[k]) & (t < t[k] + tol.contact_transient)
+    reasons = {"torque_saturation": tau_sat, "rate_saturation": rate_sat,
+               "contact_transient": transient,
+               "boundary_layer": s_norm < float(mr["boundary_layer"])}
+    resets = reference_resets(t, float(_get(cfg, "replanner.period"))
+                              if controller == "c1" else None)
+    return reasons, resets, contact
+
+
+def _bounds_of_run(run: dict, mr: dict) -> dict:
+    """The bounds of (27) the run's controller used (run.json metrics; older runs: the
+    config's fixed numbers)."""
+    reported = run.get("metrics", {}).get("controller", {}).get("model_error_bounds")
+    if isinstance(reported, dict):
+        return reported
+    return {"delta_MO": mr.get("delta_MO"), "delta_CO": mr.get("delta_CO"),
+            "delta_GO": mr.get("delta_GO"), "delta_F": mr.get("delta_F"),
+            "source": "fixed (run.json without model_error_bounds)"}
+
+
+def _measured_bounds(cfg: dict, mr: dict):
+    """The bounds of (27) measured from the run's controller model and plant (None when the
+    config lacks a field)."""
+    from mfi_drake.control.model_reaching.bounds import measure_model_error_bounds
+
+    try:
+        plant = cfg["scenario"]["station"]["plant"]
+        return measure_model_error_bounds(
+            mr["controller_model"], float(mr["mass_scale"]), bool(mr["friction_compensation"]),
+            plant["inertials"], bool(plant["joint_friction"]), cfg["scenario"]["q0"],
+            samples=int(mr.get("bounds_samples", 48)),
+            q_spread=float(mr.get("bounds_q_spread", 0.2)),
+            v_max_fraction=float(mr.get("bounds_v_fraction", 0.6)))
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
 def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = None,
                    kinematics=None) -> dict:
     """All certificates of one run (log arrays + run.json dict); see the module docstring."""
@@ -68,9 +127,9 @@ def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = 
     tol.validate()
     cfg = run["config"]
     t = np.asarray(log["t"], float)
-    q, v, tau, s = (np.asarray(log[k], float) for k in ("q", "v", "tau", "s"))
+    q, v, s = (np.asarray(log[k], float) for k in ("q", "v", "s"))
     M_O, x_dot = kinematics if kinematics is not None else operational_space_kinematics(q, v)
-    results = {}
+    results, series = {}, {}
     controller = run.get("controller", cfg.get("controller"))
     has_s = bool(np.any(np.isfinite(s)))
     contact = np.nan_to_num(np.asarray(log["in_contact"], float)) > 0.5
@@ -78,47 +137,71 @@ def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = 
     # Theorem 2
     if has_s and controller in ("c1", "c2"):
         mr = _get(cfg, "model_reaching")
-        s_norm = np.linalg.norm(s, axis=1)
         V = lyapunov_v(s, M_O)
         eig_max = np.linalg.eigvalsh(M_O[np.all(np.isfinite(M_O), axis=(1, 2))])[:, -1]
         k_r2 = float(np.max(eig_max))
-        tau_max = np.asarray(mr["tau_max"], float)
-        step = float(mr["tau_rate_max"]) * float(mr["period"])
-        tau_sat = np.any(np.abs(tau) >= tau_max - 1e-9, axis=1)
-        dtau = np.abs(np.diff(tau, axis=0, prepend=tau[:1]))
-        rate_sat = np.any(dtau >= step - 1e-9, axis=1)
-        change = np.flatnonzero(np.diff(contact.astype(int)) != 0) + 1
-        transient = np.zeros(len(t), bool)
-        for k in change:
-            transient |= (t >= t[k]) & (t < t[k] + tol.contact_transient)
-        reasons = {"torque_saturation": tau_sat, "rate_saturation": rate_sat,
-                   "contact_transient": transient,
-                   "boundary_layer": s_norm < float(mr["boundary_layer"])}
+        reasons, resets, contact = _theorem2_masks(t, log, cfg, controller, tol)
         eps = float(mr["epsilon"]) * float(np.min(mr["robust_axis_scale"]))
-        resets = reference_resets(t, float(_get(cfg, "replanner.period"))
-                                  if controller == "c1" else None)
-        results["theorem2"] = theorem2_certificate(
-            t, V, float(np.min(mr["K_s"])), k_r2, eps, reasons, tol.theorem2,
-            {"reference_reset": resets})
-        results["theorem2"]["controller_model"] = mr["controller_model"]
-        results["theorem2"]["V_max"] = float(np.nanmax(V))
+        lam = float(np.min(mr["K_s"]))
+        result = theorem2_certificate(
+            t, V, lam, k_r2, eps, reasons, tol.theorem2, {"reference_reset": resets},
+            phases={"contact_free": ~contact, "contact": contact},
+            min_tested_fraction=tol.min_tested_fraction)
+        limited = reasons["torque_saturation"] | reasons["rate_saturation"]
+        bounds = _bounds_of_run(run, mr)
+        result.update(controller_model=mr["controller_model"],
+                      mass_scale=mr.get("mass_scale"), V_max=float(np.nanmax(V)),
+                      model_error_bounds=bounds, d_max=mr.get("d_max"))
+        result["counts"]["robust_gain_unrealisable"] = {
+            "samples": int(np.count_nonzero(limited)),
+            "torque_saturation": int(np.count_nonzero(reasons["torque_saturation"])),
+            "rate_saturation": int(np.count_nonzero(reasons["rate_saturation"])),
+            "first_time": float(t[np.argmax(limited)]) if np.any(limited) else None}
+        # What the bounds should have been: measured again from the run's models.
+        measured = _measured_bounds(cfg, mr)
+        if measured is not None:
+            result["model_error_bounds_measured"] = measured
+            result["bounds_cover_model_error"] = bool(all(
+                float(bounds[n]) >= float(measured[n]) - 1e-9 for n in BOUND_NAMES))
+            bounds_for_premise = measured
+        else:
+            bounds_for_premise = bounds
+        # The premise of (27) at rest (x'_eq = x''_eq = 0): the weighted robust term
+        # d W s/|s| gives at least d min(W) |s| against |dF| <= delta_GO + delta_F.
+        W = np.asarray(mr["robust_axis_scale"], float)
+        try:
+            at_rest = (float(bounds_for_premise["delta_GO"])
+                       + float(bounds_for_premise["delta_F"]))
+            d_used = float(bounds["delta_GO"]) + float(bounds["delta_F"])
+            d_rest = d_used + float(mr["epsilon"])
+            result["premise_27_at_rest"] = {
+                "model_error_bound": at_rest, "d": d_rest, "d_min_W": d_rest * float(W.min()),
+                "holds": bool(d_rest * float(W.min()) > at_rest)}
+        except (KeyError, TypeError, ValueError):
+            result["premise_27_at_rest"] = None
+        results["theorem2"] = result
+        series["theorem2"] = {"V": V, "reasons": reasons, "a": 2.0 * lam / k_r2,
+                              "b": eps * np.sqrt(2.0 / k_r2)}
     else:
         results["theorem2"] = _not_applicable("theorem2", "no switching function s")
 
-    # Theorem 1
+    # Theorem 1 (against the ground truth) and the least-squares consistency of the estimator
     env = run["environment"]
     normal = np.asarray(env.get("surface_normal", [0, 0, 1]), float)
     axis = int(np.argmax(np.abs(normal)))
     logged_Ke = np.asarray(log["Ke_hat"], float)
     if np.any(np.isfinite(logged_Ke)) and np.any(contact):
         try:
-            results["theorem1"] = theorem1_on_run(log, run, x_dot, axis, normal,
-                                                   tol.theorem1)
+            replay = replay_estimator(log, run, x_dot)
+            results["theorem1"] = theorem1_on_run(log, run, x_dot, axis, tol.theorem1, replay)
+            results["least_squares"] = least_squares_on_run(log, run, x_dot, axis, normal,
+                                                            tol.theorem1, replay)
         except ConfigError as error:  # e.g. a run of an older estimator: Gamma is unknown
-            results["theorem1"] = _not_applicable("theorem1", f"cannot replay the estimator "
-                                                              f"({error})")
+            for name in ("theorem1", "least_squares"):
+                results[name] = _not_applicable(name, f"cannot replay the estimator ({error})")
     else:
-        results["theorem1"] = _not_applicable("theorem1", "no estimator or no contact in the log")
+        for name in ("theorem1", "least_squares"):
+            results[name] = _not_applicable(name, "no estimator or no contact in the log")
 
     # Remark 6
     Md, Dd, Kd, Kf = (np.asarray(log[k], float) for k in ("Md", "Dd", "Kd", "Kf"))
@@ -137,7 +220,7 @@ def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = 
             e_dot * Md[:, :3] * (piecewise_derivative(t, s3, resets) - A * s3), 1)
         results["energy_balance"] = energy_balance_certificate(
             t, e, e_dot, Md[:, :3], Kd[:, :3], Kf[:, :3], e_f, reaching_power, resets,
-            tol.energy)
+            tol.energy, Dd=Dd[:, :3])
     else:
         results["energy_balance"] = _not_applicable("energy_balance", "no target model")
 
@@ -148,28 +231,37 @@ def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = 
     results["reaching"] = reaching_certificate(t, np.linalg.norm(s, axis=1), s_reach,
                                                tol.reach_dwell)
     failed = [name for name in CERTIFICATES if results[name]["status"] == "fail"]
+    uncovered = [name for name in CERTIFICATES
+                 if results[name].get("insufficient_coverage") and name not in failed]
+    verdict = "fail" if failed else ("not_applicable" if uncovered else "pass")
     return {"run": {"scenario": run.get("scenario"), "controller": controller,
                     "status": run.get("status"), "duration": float(t[-1] - t[0])},
-            "holds": not failed, "failed": failed,
+            "verdict": verdict, "holds": not failed, "failed": failed,
+            "not_applicable_by_coverage": uncovered,
             "tolerances": {f.name: getattr(tol, f.name) for f in fields(tol)},
-            "certificates": results}
+            "certificates": results, "_series": series}
 
 
 def certify_run(run_dir, out: Path | None = None, tolerances: CertifyTolerances | None = None,
-                plot: bool = True) -> dict:
+                plot: bool = True, force: bool = False) -> dict:
     """Certifies ``run_dir``; writes ``certificate.json`` (or ``out``) and ``certificate.png``
-    beside it. Returns the certificate dict."""
+    beside it, refusing to replace an existing certificate unless ``force``. Returns the
+    certificate dict."""
     run_dir = Path(run_dir)
+    out = Path(out) if out is not None else run_dir / "certificate.json"
+    if not force and (out.exists() or (plot and out.with_suffix(".png").exists())):
+        raise ConfigError("--out", f"{out} (or its .png) exists: not overwritten without "
+                                   "--force")
     log, run = load_run(run_dir)
     t = np.asarray(log["t"], float)
     kinematics = operational_space_kinematics(np.asarray(log["q"], float),
                                               np.asarray(log["v"], float))
     certificate = certify_arrays(log, run, tolerances, kinematics)
-    out = Path(out) if out is not None else run_dir / "certificate.json"
+    series = certificate.pop("_series")
     out.parent.mkdir(parents=True, exist_ok=True)
     if plot:
         png = out.with_suffix(".png")
-        _plot(png, t, log, run, kinematics, certificate)
+        _plot(png, t, log, certificate, series)
         certificate["plot"] = png.name
     certificate["run_dir"] = str(run_dir)
     out.write_text(json.dumps(certificate, indent=2, default=_json_default) + "\n")
@@ -182,7 +274,42 @@ def _json_default(value):
     raise TypeError(f"not JSON serialisable: {type(value)}")
 
 
-def _plot(path: Path, t, log, run, kinematics, certificate) -> None:
+def theorem2_envelope(t: np.ndarray, V: np.ndarray, excluded: np.ndarray, a: float,
+                      b: float) -> np.ndarray:
+    """The bound (29) integrated over each stretch of applicable samples from its first ``V``:
+    ``sqrt(V_b(t)) = (sqrt(V_0) + b/a) exp(-a (t - t_0)/2) - b/a`` (``sqrt(V_0) - b (t - t_0)/2``
+    when ``a = 0``; clipped at 0); NaN on excluded samples."""
+    out = np.full(len(t), np.nan)
+    start = None
+    for k in range(len(t)):
+        if excluded[k] or not np.isfinite(V[k]):
+            start = None
+            continue
+        if start is None:
+            start = k
+        root0, elapsed = math.sqrt(max(V[start], 0.0)), t[k] - t[start]
+        if a > 0.0:
+            root = (root0 + b / a) * math.exp(-0.5 * a * elapsed) - b / a
+        else:  # lambda_min(K_s) = 0: sqrt(V) falls at b/2 at most
+            root = root0 - 0.5 * b * elapsed
+        out[k] = max(root, 0.0) ** 2
+    return out
+
+
+_REASON_COLOURS = {"torque_saturation": "tab:red", "rate_saturation": "tab:orange",
+                   "contact_transient": "tab:purple", "boundary_layer": "0.85",
+                   "reference_reset": "tab:green"}
+
+
+def _shade(ax, t, mask, colour, label):
+    mask = np.asarray(mask, bool)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(int), [0]])))
+    for i, (k0, k1) in enumerate(zip(edges[::2], edges[1::2], strict=True)):
+        ax.axvspan(t[k0], t[min(k1, len(t) - 1)], color=colour, alpha=0.35, lw=0,
+                   label=label if i == 0 else None)
+
+
+def _plot(path: Path, t, log, certificate, series) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -191,8 +318,17 @@ def _plot(path: Path, t, log, run, kinematics, certificate) -> None:
     results = certificate["certificates"]
     s = np.asarray(log["s"], float)
     fig, axes = plt.subplots(4, 1, figsize=(8, 10), sharex=True)
-    V = lyapunov_v(s, kinematics[0]) if np.any(np.isfinite(s)) else np.full(len(t), np.nan)
-    axes[0].semilogy(t, np.maximum(V, 1e-16), label="V = 1/2 s^T M_O s")
+    if "theorem2" in series:
+        data = series["theorem2"]
+        V = data["V"]
+        excluded = np.zeros(len(t), bool)
+        for reason, mask in data["reasons"].items():  # shaded by the reason counted first
+            _shade(axes[0], t, mask & ~excluded, _REASON_COLOURS.get(reason, "0.7"), reason)
+            excluded |= mask
+        axes[0].semilogy(t, np.maximum(V, 1e-16), color="C0", label="V = 1/2 s^T M_O s")
+        bound = theorem2_envelope(t, V, excluded, data["a"], data["b"])
+        axes[0].semilogy(t, np.maximum(bound, 1e-16), color="k", ls="--", lw=0.8,
+                         label="bound (29) from each applicable stretch")
     axes[0].set_title(f"Theorem 2: {results['theorem2']['status']}")
     axes[1].plot(t, np.linalg.norm(s, axis=1), label="||s||")
     s_reach = results["reaching"].get("tolerance")
@@ -204,16 +340,15 @@ def _plot(path: Path, t, log, run, kinematics, certificate) -> None:
     axes[2].set_title(f"Remark 6 passivity: {results['passivity']['status']}, "
                       f"energy balance: {results['energy_balance']['status']}")
     axes[3].plot(t, np.asarray(log["Ke_hat"], float), label=["Ke x", "Ke y", "Ke z"])
-    K_true = results["theorem1"].get("K_true")
-    if K_true is not None:
-        axes[3].axhline(K_true, color="k", ls="--", label="K_e (probe)")
-    axes[3].set_title(f"Theorem 1 (estimator): {results['theorem1']['status']}")
+    if "Ke_true" in log:
+        axes[3].plot(t, np.asarray(log["Ke_true"], float), "k--", lw=0.8)
+    axes[3].set_title(f"Theorem 1 (estimator vs truth): {results['theorem1']['status']}")
     axes[3].set_xlabel("t (s)")
     for name, ax in zip(("theorem2", "reaching", "passivity", "theorem1"), axes, strict=True):
         worst = results[name].get("worst_time")
         if worst is not None and results[name]["status"] == "fail":
             ax.axvline(worst, color="r", ls=":", label="worst sample")
-        ax.legend(loc="best", fontsize=7)
+        ax.legend(loc="best", fontsize=6)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)

@@ -8,8 +8,8 @@ import numpy as np
 from mfi_drake.errors import ConfigError
 from mfi_drake.tools.certify.common import _get, _not_applicable, _result
 
-__all__ = ["replay_estimator", "rls_residual_bound", "theorem1_certificate",
-           "theorem1_on_run"]
+__all__ = ["least_squares_on_run", "replay_estimator", "rls_residual_bound",
+           "rls_truth_bound", "theorem1_certificate", "theorem1_on_run"]
 
 
 def rls_residual_bound(V: np.ndarray, w: np.ndarray, onset: np.ndarray, updated: np.ndarray,
@@ -137,12 +137,118 @@ def theorem1_certificate(t: np.ndarray, V_theta: np.ndarray, bound: np.ndarray,
                    bound_final=float(B[idx[-1]]))
 
 
-def theorem1_on_run(log, run, x_dot, axis, normal, tolerance) -> dict:
-    """Theorem 1 along the surface normal's dominant axis, from the replayed estimator."""
+def rls_truth_bound(V: np.ndarray, w: np.ndarray, drift: np.ndarray, onset: np.ndarray,
+                    updated: np.ndarray, frozen: np.ndarray, mu1: float,
+                    mu2: float) -> np.ndarray:
+    """Theorem 1's bound on ``V_theta(k) = |theta_k - theta*_k|^2_{Gamma_k^-1}`` for the
+    implemented law and a true parameter ``theta*_k`` that may vary, per sample.
+
+    Derivation. With ``P = Gamma^-1``, an update of (13) at sample k is
+    ``P_{k+1} = mu1 P_k + mu2 phi phi^T``, ``P_{k+1} theta_{k+1} = mu1 P_k theta_k + mu2 phi y``
+    and the data are ``y = phi^T theta*_{k+1} + w_k`` (``w`` the residual of the truth: noise
+    and whatever the Kelvin-Voigt model does not hold), so ``u = P theta~`` obeys
+    ``u_{k+1} = mu1 P_k (theta~_k - Delta_k) + mu2 phi w_k``, ``Delta_k = theta*_{k+1} -
+    theta*_k``. The matrix-fractional function ``f(u, P) = u^T P^-1 u`` is jointly convex and
+    positively homogeneous, hence subadditive: with ``mu1 P_k`` and ``mu2 phi phi^T`` as the
+    two parts, ``V_{k+1} <= mu1 |theta~_k - Delta_k|^2_{P_k} + mu2 w_k^2``, so
+
+        B_{k+1} = mu1 (sqrt(B_k) + |Delta_k|_{P_k})^2 + mu2 w_k^2,     B_k0 = V(k0)
+
+    bounds ``V`` from each contact onset ``k0``. With ``Gamma`` frozen (``lambda_max >= rho_M``)
+    the step ``theta + Gamma phi eps / (1/mu2 + phi^T Gamma phi)`` is a contraction in the
+    ``P`` norm and moves the error by at most ``sqrt(mu2) |w| / 2`` there:
+    ``B_{k+1} = (sqrt(B_k) + |Delta_k|_{P_k} + sqrt(mu2) |w_k| / 2)^2``. ``B`` is bounded while
+    ``w`` and the drift are and ``mu1 < 1``: Theorem 1's statement. ``drift[k]`` is
+    ``|Delta_k|_{P_k}``; NaN before the first onset.
+    """
+    n = len(V)
+    B = np.full(n, np.nan)
+    bound = math.nan
+    for k in range(n):
+        if onset[k]:
+            bound = float(V[k])
+        B[k] = bound
+        if updated[k] and math.isfinite(bound):
+            r = math.sqrt(max(bound, 0.0)) + float(drift[k])
+            wk = float(w[k])
+            if not math.isfinite(r + wk):
+                bound = math.inf
+            elif frozen[k]:
+                bound = (r + 0.5 * math.sqrt(mu2) * abs(wk)) ** 2
+            else:
+                bound = mu1 * r * r + mu2 * wk * wk
+    return B
+
+
+def theorem1_on_run(log, run, x_dot, axis, tolerance, replay=None) -> dict:
+    """Theorem 1 against the ground truth of the run (``Ke_true, De_true`` in run.npz and
+    ``environment.truth`` in run.json), along ``axis``; not applicable ("no ground truth")
+    without them. ``theta* = [K_e L, D_e L, b]`` with ``b = K_e (x_latch - x_e)`` (the truth's
+    ``x_e``), per sample; :func:`rls_truth_bound` gives the bound."""
+    from mfi_drake.estimation import lyapunov_v_theta
+
+    truth = run.get("environment", {}).get("truth")
+    if "Ke_true" not in log or "De_true" not in log or not isinstance(truth, dict):
+        return _not_applicable("theorem1", "no ground truth (run.npz has no Ke_true/De_true "
+                                           "or run.json no environment.truth)")
+    replay = replay if replay is not None else replay_estimator(log, run, x_dot)
+    config = replay["config"]
+    L = config.length_scale
+    contact = replay["in_contact"]
+    K_true = np.asarray(log["Ke_true"], float)[:, axis]
+    D_true = np.asarray(log["De_true"], float)[:, axis]
+    usable = contact & np.isfinite(K_true) & np.isfinite(D_true)
+    if not np.any(usable):
+        return _not_applicable("theorem1", "no contact sample with a ground truth")
+    x = np.asarray(log["x"], float)
+    x_latch = replay["x_latch"][:, axis]
+    x_e = truth.get("x_e")
+    if config.Gamma0_offset > 0.0 and x_e is None:
+        return _not_applicable("theorem1", "the truth has no x_e for the estimated offset")
+    b_true = (K_true * (x_latch - float(np.asarray(x_e, float)[axis]))
+              if config.Gamma0_offset > 0.0 else np.zeros(len(x)))
+    theta_true = np.column_stack([K_true * L, D_true * L, b_true])
+    n = len(x)
+    V = np.full(n, np.nan)
+    drift = np.zeros(n)
+    error_bound = np.full(n, np.nan)
+    for k in np.flatnonzero(usable):
+        Gamma = replay["Gamma"][k, axis]
+        V[k] = lyapunov_v_theta(replay["theta"][k, axis], Gamma, theta_true[k])
+        if k + 1 < n and usable[k + 1]:
+            drift[k] = math.sqrt(max(lyapunov_v_theta(theta_true[k + 1], Gamma,
+                                                      theta_true[k]), 0.0))
+    x_next = np.concatenate([x[1:, axis], [np.nan]])   # the replay's alignment
+    xd_next = np.concatenate([x_dot[1:, axis], [np.nan]])
+    phi = np.column_stack([(x_next - x_latch) / L, xd_next / L, np.ones(n)])
+    theta_next = np.vstack([theta_true[1:], theta_true[-1:]])
+    F_e = -np.asarray(log["F_ext"], float)[:, axis]
+    w = F_e - np.sum(phi * theta_next, axis=1)
+    onset = usable & ~np.concatenate([[False], usable[:-1]])
+    B = rls_truth_bound(V, w, drift, onset, replay["updated"] & usable,
+                        replay["frozen"][:, axis], config.mu1, config.mu2)
+    for k in np.flatnonzero(usable):                   # |theta~| <= sqrt(lambda_max(Gamma) B)
+        lam = float(np.linalg.eigvalsh(replay["Gamma"][k, axis])[-1])
+        error_bound[k] = math.sqrt(max(lam * B[k], 0.0)) / L
+    result = theorem1_certificate(np.asarray(log["t"], float), V, B, usable, tolerance)
+    K_hat = replay["theta"][:, axis, 0] / L
+    final = np.flatnonzero(usable)[-1]
+    result.update({"axis": axis, "truth_kind": truth.get("kind"), "length_scale": L,
+                   "K_true_final": float(K_true[final]), "Ke_final": float(K_hat[final]),
+                   "Ke_error_max": float(np.nanmax(np.abs(K_hat - K_true)[usable])),
+                   "Ke_error_bound_max": float(np.nanmax(error_bound)),
+                   "drift_max": float(np.max(drift))})
+    return result
+
+
+def least_squares_on_run(log, run, x_dot, axis, normal, tolerance, replay=None) -> dict:
+    """The estimator is least squares: ``V_theta(theta*) <= J_k(theta*)`` for the probe's
+    approximate ``theta*`` (any ``theta*`` satisfies it for an exact RLS, so this checks the
+    implementation, not that the error is bounded: the check Theorem 1 used to be)."""
     from mfi_drake.estimation import lyapunov_v_theta
 
     env, cfg = run["environment"], run["config"]
-    replay = replay_estimator(log, run, x_dot)
+    replay = replay if replay is not None else replay_estimator(log, run, x_dot)
     config = replay["config"]
     L = config.length_scale
     K_true = float(env["effective_stiffness"]) * normal[axis] ** 2
@@ -177,8 +283,9 @@ def theorem1_on_run(log, run, x_dot, axis, normal, tolerance) -> dict:
     faithful = float(np.nanmax(mismatch)) <= 1e-6 * max(1.0, float(np.nanmax(np.abs(logged))))
     if faithful:
         result = theorem1_certificate(np.asarray(log["t"], float), V, B, contact, tolerance)
+        result["name"] = "least_squares"
     else:
-        result = _not_applicable("theorem1", "replaying the estimator does not reproduce the "
+        result = _not_applicable("least_squares", "replaying the estimator does not reproduce the "
                                              "logged Ke_hat (a run of another estimator "
                                              "version?): Gamma is unknown")
     result.setdefault("counts", {})

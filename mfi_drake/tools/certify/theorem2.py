@@ -53,7 +53,9 @@ def theorem2_bound_rate(V: np.ndarray, lambda_min_Ks: float, k_r2: float,
 def theorem2_certificate(t: np.ndarray, V: np.ndarray, lambda_min_Ks: float, k_r2: float,
                          epsilon: float, not_applicable: dict[str, np.ndarray] | None = None,
                          tolerance: float = 1e-4,
-                         steps_not_applicable: dict[str, np.ndarray] | None = None) -> dict:
+                         steps_not_applicable: dict[str, np.ndarray] | None = None,
+                         phases: dict[str, np.ndarray] | None = None,
+                         min_tested_fraction: float = 0.0) -> dict:
     """Eq. (29) per step on the samples where it applies (Theorem 2).
 
     ``not_applicable`` maps a reason to a boolean mask per sample; a step k -> k+1 is tested
@@ -64,6 +66,12 @@ def theorem2_certificate(t: np.ndarray, V: np.ndarray, lambda_min_Ks: float, k_r
     are counted, and how many of them still satisfy the exponential part
     ``V' <= -(2 lambda_min(K_s)/k_r'') V`` (inside the layer the robust term is a linear
     damping ``d W s / phi`` instead of the ``eps`` term).
+
+    Coverage: ``phases`` maps a phase name (``contact_free``, ``contact``) to a per-sample mask;
+    a step belongs to the phase of its first sample. When a phase that has steps has fewer
+    than ``min_tested_fraction`` of them tested and no tested step violates (29), the
+    certificate is *not applicable* (``insufficient_coverage``: too little was tested to call
+    it a pass); a violation on tested steps is a failure whatever the coverage.
     """
     t = np.asarray(t, float)
     V = np.asarray(V, float)
@@ -110,10 +118,28 @@ def theorem2_certificate(t: np.ndarray, V: np.ndarray, lambda_min_Ks: float, k_r
                    "steps_violating": int(np.count_nonzero(excess[tested] > tolerance))})
     details = {"k_r2": k_r2, "lambda_min_Ks": lambda_min_Ks, "epsilon": epsilon,
                "tolerance": tolerance}
+    fractions, short = {}, []
+    for phase, mask in (phases or {}).items():
+        in_phase = np.asarray(mask, bool)[:-1]
+        if np.any(in_phase):
+            fractions[phase] = float(np.count_nonzero(step_ok & in_phase)
+                                     / np.count_nonzero(in_phase))
+            if fractions[phase] < min_tested_fraction:
+                short.append(phase)
+    details.update(tested_fraction=fractions, min_tested_fraction=min_tested_fraction,
+                   steps_total=n - 1)
     if tested.size == 0:
-        return _result("theorem2", True, math.inf, math.nan, "W", counts, vacuous=True,
-                       **details)
+        return _result("theorem2", None, math.nan, math.nan, "W", counts, vacuous=True,
+                       insufficient_coverage=True, reason="no step tested", **details)
     worst = tested[int(np.argmax(excess[tested]))]
     margin = -float(excess[worst])
+    violating = tested[excess[tested] > tolerance]
+    details["first_violation_time"] = float(t[violating[0]]) if violating.size else None
+    if short and margin >= -tolerance:  # a violation on tested steps fails whatever the coverage
+        text = ", ".join(f"{p} {100 * fractions[p]:.0f} %" for p in short)
+        return _result("theorem2", None, margin, float(t[worst]), "W", counts, vacuous=False,
+                       insufficient_coverage=True,
+                       reason=f"tested fraction below {100 * min_tested_fraction:.0f} %: {text}",
+                       **details)
     return _result("theorem2", margin >= -tolerance, margin, float(t[worst]), "W", counts,
-                   vacuous=False, **details)
+                   vacuous=False, insufficient_coverage=bool(short), **details)
