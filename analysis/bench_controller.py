@@ -34,9 +34,9 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
 
 from mfi_drake.control.compensator import DynamicCompensator
+from mfi_drake.control.model_reaching import ModelReachingConfig, RobustModelReachingController
 from mfi_drake.control.target_model import TargetModelScheduler
 from mfi_drake.control.unified import ConnectCompensatorLoop
-from mfi_drake.model_reaching import ModelReachingConfig, RobustModelReachingController
 from mfi_drake.robot import panda
 from mfi_drake.tools.bench.closed_loop import median_us_per_call
 

@@ -10,11 +10,11 @@ where that can be avoided.
 Stale caches. Numba keys a cached function on its own source file's time stamp only, so a
 kernel that inlines a kernel of *another* file (the controller's torque law calls
 :mod:`mfi_drake.robot.chain_dynamics`) would keep the old callee after that file changes. So on
-import this module fingerprints the package's kernel sources (every ``.py`` file, in every
-subpackage, that uses ``njit``) and, when the fingerprint differs from the one stored in the
-package's top-level ``mfi_drake/__pycache__``, deletes the cached kernels in every
-``__pycache__`` of the package: an edit of any file with a kernel recompiles all kernels once
-(about 25 s on 2 cores). A reinstall rewrites every
+import this module fingerprints the package's kernel sources (every ``.py`` file, in any
+subfolder, that uses ``njit``) and, when the fingerprint differs from the one stored beside the
+in-tree cache (``mfi_drake/__pycache__``), deletes the package's cached kernels in every
+``__pycache__`` of the package: an edit of any file
+with a kernel recompiles all kernels once (about 25 s on 2 cores). A reinstall rewrites every
 file, which invalidates numba's own stamps.
 """
 

@@ -11,16 +11,18 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
 
 from mfi_drake.control.compensator import DynamicCompensator
-from mfi_drake.control.target_model import TargetModelScheduler
-from mfi_drake.control.unified import ConnectCompensatorLoop
-from mfi_drake.errors import ConfigError
-from mfi_drake.model_reaching import (
+from mfi_drake.control.model_reaching import (
     ModelReachingConfig,
     RobustModelReachingController,
     apply_torque_limits,
     damped_pseudo_inverse,
     rotation_error,
+    torque_law_on_plant,
 )
+from mfi_drake.control.model_reaching.equations import PlantModel, gains_from_config
+from mfi_drake.control.target_model import TargetModelScheduler
+from mfi_drake.control.unified import ConnectCompensatorLoop
+from mfi_drake.errors import ConfigError
 from mfi_drake.robot import panda
 
 INPUTS = [("state", 14), ("x_r", 3), ("xd_r", 3), ("xdd_r", 3), ("F_r", 3), ("F_ext", 3),
@@ -55,7 +57,7 @@ def _fix_all(controller, context, values):
         controller.GetInputPort(name).FixValue(context, np.asarray(value, float))
 
 
-def _expected_torque(config, inputs):
+def _expected_torque(config, inputs, bounds):
     """Eq. (30) by hand on a fresh "G" plant: Christoffel C from finite differences of M, J'
     from central differences of J, the plain pseudo-inverse (non-singular pose)."""
     plant = panda.MakeControllerPlant("G")
@@ -101,8 +103,8 @@ def _expected_torque(config, inputs):
     M = plant.CalcMassMatrix(context)
     G = -plant.CalcGravityGeneralizedForces(context)
 
-    d = min(config.d_max, config.delta_MO * np.linalg.norm(xdd_eq)
-            + config.delta_CO * np.linalg.norm(xd_eq) + config.delta_GO + config.delta_F
+    d = min(config.d_max or np.inf, bounds["delta_MO"] * np.linalg.norm(xdd_eq)
+            + bounds["delta_CO"] * np.linalg.norm(xd_eq) + bounds["delta_GO"] + bounds["delta_F"]
             + config.epsilon)
     sat = s / max(np.linalg.norm(s), config.boundary_layer)
     F6 = np.concatenate([inputs["F_ext"], inputs["M_ext"]])
@@ -151,7 +153,7 @@ def test_one_step_matches_eq30_by_hand(exact_controller):
     p_WT = plant.GetFrameByName(panda.TOOL_TIP_FRAME).CalcPoseInWorld(scratch).translation()
     inputs = _inputs(p_WT)
     _fix_all(c, context, inputs)
-    tau, e_pr, e_pr_dot, s = _expected_torque(c._config, inputs)
+    tau, e_pr, e_pr_dot, s = _expected_torque(c._config, inputs, c.model_error_bounds)
     np.testing.assert_allclose(c.GetOutputPort("e_pr").Eval(context), e_pr, atol=1e-12)
     np.testing.assert_allclose(c.GetOutputPort("s").Eval(context), s, atol=1e-12)
     errors = c.GetOutputPort("errors").Eval(context)  # the compensator's feed: e_pr, e_pr', e_fr
@@ -279,8 +281,10 @@ def _simulate(config, x_offset, v0, duration=1.0):
 @pytest.mark.slow
 def test_free_space_step_follows_target_model():
     """A 2 cm + 2 cm step of x_r from rest: the tool follows the critically damped target model
-    (M_d = 1 kg, K_d = 300 N/m, D_d = 2 sqrt(300) N s/m) and ends within 1 mm."""
-    config = ModelReachingConfig(controller_model="G")
+    (M_d = 1 kg, K_d = 300 N/m, D_d = 2 sqrt(300) N s/m) and ends within 1 mm. The fixed
+    bounds of (27) (d about 4 N): the measured ones are zero for the exact model, d = epsilon,
+    and s ends at 3.7e-3 (inside the layer, held by the null-space coupling)."""
+    config = ModelReachingConfig(controller_model="G", bounds="fixed")
     offset = np.array([0.02, 0.0, -0.02])
     data, t = _simulate(config, offset, np.zeros(7))
     error = np.linalg.norm(data["e_pr"][:3], axis=0)
@@ -297,8 +301,9 @@ def test_free_space_step_follows_target_model():
 def test_free_space_reaching_obeys_theorem_2():
     """From a moving start (|s| ~ 1) V = 1/2 s^T M_O s decays within eq. (29) wherever the law
     acts unclipped (the torque-rate limit binds for the first ~20 ms) outside the boundary layer,
-    and s reaches ~0."""
-    config = ModelReachingConfig(controller_model="G")
+    and s reaches ~0 (the fixed bounds, d about 4 N: with the measured ones, zero for the exact
+    model, d = epsilon and s ends at 7.7e-3 inside the layer)."""
+    config = ModelReachingConfig(controller_model="G", bounds="fixed")
     v0 = np.array([0.3, -0.2, 0.3, 0.3, -0.3, 0.3, 0.4])
     data, t = _simulate(config, np.zeros(3), v0)
     plant = panda.MakeControllerPlant("G")
@@ -388,7 +393,7 @@ def test_constructor_q0_and_rpy_d():
 
 
 def test_joint_speed_guard_acts_only_on_the_excess():
-    from mfi_drake.model_reaching import joint_speed_guard
+    from mfi_drake.control.model_reaching import joint_speed_guard
 
     limit = np.full(7, 1.0)
     damping = np.full(7, 10.0)
@@ -437,6 +442,21 @@ CASES = {  # name: (config overrides, q, v)
 }
 
 
+def _plant_reference(c, context, inputs, jdot=None):
+    """Eq. (30) by :func:`torque_law_on_plant` on a fresh PlantModel of the controller's plant,
+    at the controller's own e_pr, e_pr' (its outputs)."""
+    config = c._config
+    errors = c.GetOutputPort("errors").Eval(context)
+    bounds = tuple(c.model_error_bounds[n]
+                   for n in ("delta_MO", "delta_CO", "delta_GO", "delta_F"))
+    arrays = {name: np.asarray(inputs[name], float)
+              for name in ("state", "xd_r", "xdd_r", "z", "z_dot", "F_ext", "M_ext")}
+    return torque_law_on_plant(
+        PlantModel(c.plant), config, gains_from_config(config), bounds, arrays["state"],
+        errors[:6].copy(), errors[6:12].copy(), arrays["xd_r"], arrays["xdd_r"], arrays["z"],
+        arrays["z_dot"], arrays["F_ext"], arrays["M_ext"], jdot=jdot)
+
+
 @pytest.mark.parametrize("case", list(CASES))
 def test_compiled_torque_law_equals_the_plant_reference(case):
     """The kernels (chain kinematics, exact J', RNEA, own 6x6 Cholesky) against the plant path
@@ -454,7 +474,7 @@ def test_compiled_torque_law_equals_the_plant_reference(case):
     _fix_all(c, context, inputs)
     x = inputs["state"]
     tau = c.compute_torque(context)
-    reference = c.compute_torque_reference(context, jdot=_exact_jdot(c.plant, x))
+    reference = _plant_reference(c, context, inputs, jdot=_exact_jdot(c.plant, x))
     scale = max(1.0, float(np.abs(reference).max()))
     np.testing.assert_allclose(tau, reference, rtol=0.0, atol=1e-10 * scale)
     if case == "near-singular (damped J+)":
@@ -463,7 +483,7 @@ def test_compiled_torque_law_equals_the_plant_reference(case):
     if case == "speed guard active":
         assert np.any(np.abs(v) > 0.05 * panda.V_MAX)
     # The forward-difference reference differs by the J' approximation only.
-    fd = c.compute_torque_reference(context)
+    fd = _plant_reference(c, context, inputs)
     np.testing.assert_allclose(tau, fd, rtol=0.0, atol=1e-5 * scale)
 
 
@@ -513,3 +533,38 @@ def test_orientation_error_near_pi_uses_the_robust_conversion():
     R_d_state = context.get_discrete_state(2).get_value().reshape(3, 3)
     np.testing.assert_allclose(e_pr[3:], rotation_error(R, R_d_state), atol=1e-12)
     assert abs(np.linalg.norm(e_pr[3:]) - (np.pi - 2e-4)) < 1e-9
+
+
+# -- the measured model-error bounds of (27) ---------------------------------------------------
+def test_measured_bounds_vanish_for_the_exact_model_and_grow_with_the_error():
+    from mfi_drake.control.model_reaching.bounds import measure_model_error_bounds
+
+    names = ("delta_MO", "delta_CO", "delta_GO", "delta_F")
+    exact = measure_model_error_bounds("G", 1.0, False, "G", False, Q_TEST, samples=8)
+    assert all(exact[n] < 1e-9 for n in names)
+    rl = measure_model_error_bounds("RL", 1.0, False, "G", False, Q_TEST, samples=8)
+    heavy = measure_model_error_bounds("G", 1.5, False, "G", False, Q_TEST, samples=8)
+    friction = measure_model_error_bounds("G", 1.0, False, "G", True, Q_TEST, samples=8)
+    assert rl["delta_GO"] > 0.5 and rl["delta_MO"] > 0.05       # RL is tens of % off G
+    assert heavy["delta_GO"] > 5.0 * rl["delta_GO"]              # +50 % on every link
+    assert friction["delta_F"] > 1.0 and friction["delta_GO"] < 1e-9
+    # Against the direct definition at one sample: |Jbar^T dG| with Jbar^T = Lambda J M^-1.
+    one = measure_model_error_bounds("G", 1.5, False, "G", False, Q_TEST, samples=1)
+    plant = panda.MakeControllerPlant("G")
+    context = plant.CreateDefaultContext()
+    plant.SetPositions(context, Q_TEST)
+    J = _jacobian(plant, context, plant.GetFrameByName(panda.TOOL_TIP_FRAME))
+    M = plant.CalcMassMatrix(context)
+    Jbar_T = np.linalg.inv(J @ np.linalg.solve(M, J.T)) @ J @ np.linalg.inv(M)
+    dG = -0.5 * plant.CalcGravityGeneralizedForces(context)     # (1.5 - 1) G
+    assert one["delta_GO"] == pytest.approx(np.linalg.norm(Jbar_T @ dG), rel=1e-9)
+
+
+def test_the_controller_reports_its_bounds_and_fixed_ones_are_the_config():
+    fixed = RobustModelReachingController(ModelReachingConfig(bounds="fixed", delta_GO=7.0))
+    assert fixed.model_error_bounds["delta_GO"] == 7.0
+    assert fixed.model_error_bounds["source"] == "fixed"
+    measured = RobustModelReachingController(ModelReachingConfig(bounds_samples=4))
+    report = measured.run_metrics(measured.CreateDefaultContext())["model_error_bounds"]
+    assert report["source"] == "measured" and report["controller_model"] == "RL"
+    assert report["delta_GO"] > 0.5

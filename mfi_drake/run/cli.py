@@ -16,8 +16,9 @@ from mfi_drake.errors import EXIT_FAIL, EXIT_OK, EXIT_USAGE, ConfigError
 
 #: Modules that each add one subcommand: ``add_subcommand(subparsers)`` registers a parser
 #: whose ``func(args) -> int`` raises ConfigError on bad input (turned into exit status 2).
-SUBCOMMAND_MODULES: list[str] = ["mfi_drake.tools.reproduce.report",
-                                 "mfi_drake.tools.bench.closed_loop", "mfi_drake.certify"]
+SUBCOMMAND_MODULES: list[str] = [
+    "mfi_drake.tools.reproduce.report", "mfi_drake.tools.bench.closed_loop",
+    "mfi_drake.tools.certify"]
 
 
 class _Parser(argparse.ArgumentParser):

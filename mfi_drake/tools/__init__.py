@@ -1,1 +1,1 @@
-"""tools"""
+"""Tools around the controller: certificates, reproduction, benchmarks."""
