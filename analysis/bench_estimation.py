@@ -2,7 +2,7 @@
 
 Prints median and p99 (microseconds, CPU time of the thread, ``time.thread_time``):
 
-- **estimator** (:class:`~mfi_drake.estimation.RlsEnvironmentEstimator`):
+- **estimator** (:class:`~mfi_drake.control.estimator.RlsEnvironmentEstimator`):
 
   - ``callback``: its update callback alone (inputs fixed, the state written back each call),
   - ``eval``: ``EvalUniquePeriodicDiscreteUpdate`` (framework overhead included),
@@ -32,7 +32,11 @@ from pydrake.systems.primitives import TrajectorySource, VectorLogSink
 from pydrake.trajectories import PiecewisePolynomial
 
 from mfi_drake.bench import CallbackTimer
-from mfi_drake.estimation import AddRlsEnvironmentEstimator, RlsConfig, RlsEnvironmentEstimator
+from mfi_drake.control.estimator import (
+    AddRlsEnvironmentEstimator,
+    RlsConfig,
+    RlsEnvironmentEstimator,
+)
 from mfi_drake.target_model import TargetModelScheduler
 from mfi_drake.trajectories import (
     DesiredTrajectory,

@@ -26,7 +26,7 @@ import time
 import numpy as np
 
 from mfi_drake.config import load_run_config
-from mfi_drake.estimation import RlsConfig
+from mfi_drake.control.estimator import RlsConfig
 from mfi_drake.probe import simulate_probe
 from mfi_drake.scenarios import oscillate_beyond_surface
 from mfi_drake.simulation import run_simulation

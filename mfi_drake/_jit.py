@@ -10,9 +10,10 @@ where that can be avoided.
 Stale caches. Numba keys a cached function on its own source file's time stamp only, so a
 kernel that inlines a kernel of *another* file (the controller's torque law calls
 :mod:`mfi_drake.chain_dynamics`) would keep the old callee after that file changes. So on
-import this module fingerprints the package's kernel sources (every ``.py`` file that uses
-``njit``) and, when the fingerprint differs from the one stored beside the in-tree cache
-(``mfi_drake/__pycache__``), deletes the package's cached kernels there: an edit of any file
+import this module fingerprints the package's kernel sources (every ``.py`` file, in any
+subfolder, that uses ``njit`` or ``jitable``) and, when the fingerprint differs from the one
+stored beside the in-tree cache (``mfi_drake/__pycache__``), deletes the package's cached
+kernels in every ``__pycache__`` folder of the package: an edit of any file
 with a kernel recompiles all kernels once (about 25 s on 2 cores). A reinstall rewrites every
 file, which invalidates numba's own stamps.
 """
@@ -21,22 +22,24 @@ import hashlib
 from pathlib import Path
 
 import numba
+from numba.extending import register_jitable
 
-__all__ = ["njit"]
+__all__ = ["jitable", "njit"]
 
 _PACKAGE = Path(__file__).resolve().parent
 _STAMP = "mfi_drake_kernel_sources.sha256"
 
 
 def sources_fingerprint(package: Path = _PACKAGE) -> str:
-    """SHA-256 over the names and bytes of the package's kernel sources (sorted): the ``.py``
-    files that use this module's decorator (``njit``), plus this file."""
+    """SHA-256 over the names and bytes of the package's kernel sources (sorted, in every
+    subfolder): the ``.py`` files that use this module's decorators (``njit``, ``jitable``),
+    plus this file."""
     digest = hashlib.sha256()
-    for path in sorted(package.glob("*.py")):
+    for path in sorted(package.rglob("*.py")):
         text = path.read_bytes()
-        if path.name != "_jit.py" and b"njit" not in text:
+        if path.name != "_jit.py" and b"njit" not in text and b"jitable" not in text:
             continue  # no kernel here: editing it cannot make a cached kernel stale
-        digest.update(path.name.encode())
+        digest.update(path.relative_to(package).as_posix().encode())
         digest.update(text)
     return digest.hexdigest()
 
@@ -54,7 +57,8 @@ def invalidate_stale_kernels(package: Path = _PACKAGE) -> bool:
         pass
     deleted = False
     try:
-        for path in list(cache.glob("*.nbi")) + list(cache.glob("*.nbc")):
+        for path in list(package.rglob("__pycache__/*.nbi")) + list(
+                package.rglob("__pycache__/*.nbc")):
             path.unlink(missing_ok=True)
             deleted = True
         cache.mkdir(exist_ok=True)
@@ -65,6 +69,13 @@ def invalidate_stale_kernels(package: Path = _PACKAGE) -> bool:
 
 
 invalidate_stale_kernels()
+
+
+def jitable(function):
+    """A plain Python function (the numpy reference of an equation) that compiled kernels may
+    call: called from Python it runs as written, called from an ``njit`` kernel it is compiled
+    into it (``numba.extending.register_jitable``)."""
+    return register_jitable(function)
 
 
 def njit(function=None, **options):

@@ -240,7 +240,7 @@ class CallbackTimer:
 def _python_leaf_classes():
     """The LeafSystem classes of this package that a run may build."""
     from mfi_drake.compensator import DynamicCompensator
-    from mfi_drake.estimation import RlsEnvironmentEstimator
+    from mfi_drake.control.estimator import RlsEnvironmentEstimator
     from mfi_drake.model_reaching import RobustModelReachingController
     from mfi_drake.replanning import TrajectoryReplanner
     from mfi_drake.sensor import ForceTorqueSensor

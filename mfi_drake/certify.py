@@ -25,7 +25,7 @@ conditions of the paper's results held during the run, and where they could not 
   error, and a failure then is a finding, reported with its margin and worst time.
 * ``theorem1``: ``V_theta = theta~^T Gamma^-1 theta~`` (14) of the estimator stays bounded.
   The log holds ``Ke_hat, De_hat, xe_hat`` but not ``Gamma``, so the run's estimator
-  (mfi_drake/estimation.py, its config from run.json) is replayed on the logged ``x``,
+  (mfi_drake/control/estimator, its config from run.json) is replayed on the logged ``x``,
   ``x' = J_v q'`` and ``F_ext``; the replay must reproduce the logged ``K^_e`` (to 1e-6 relative,
   reported as ``max_Ke_mismatch``), else the certificate is not applicable. ``V_theta`` is
   taken along the dominant axis of the surface normal in the estimator's own (normalised)
@@ -268,7 +268,7 @@ def rls_residual_bound(V: np.ndarray, w: np.ndarray, onset: np.ndarray, updated:
 
     From a contact onset ``k0`` the discrete RLS (13) estimate ``theta_k`` minimises
     ``J_k(theta) = mu1^(k-k0) |theta - theta_k0|^2_{Gamma_k0^-1} + sum_j mu2 mu1^(k-j)
-    (F_e,j - phi_j^T theta)^2`` (module docstring of mfi_drake/estimation.py), a quadratic
+    (F_e,j - phi_j^T theta)^2`` (module docstring of mfi_drake/control/estimator), a quadratic
     with Hessian ``2 Gamma_k^-1``, hence ``V_theta(k) = J_k(theta_true) - J_k(theta_k) <=
     J_k(theta_true) = B_k``: ``B_k0 = V_theta(k0)`` and, after a step of (13) at sample ``k``
     with the residual ``w_k = F_e,k - phi_k^T theta_true`` of the true model,
@@ -288,7 +288,7 @@ def rls_residual_bound(V: np.ndarray, w: np.ndarray, onset: np.ndarray, updated:
 
 
 def replay_estimator(log: dict, run: dict, x_dot: np.ndarray) -> dict:
-    """Replays the run's RLS estimator (mfi_drake/estimation.py, section 4) on the logged
+    """Replays the run's RLS estimator (mfi_drake/control/estimator, section 4) on the logged
     ``x``, ``x' = J_v q'`` and ``F_ext``, recording its state *before* each sample's update (as
     the log records outputs). ``Gamma`` is not in the log; the replay gives it exactly when
     its inputs are the estimator's (``max_Ke_mismatch`` says how well the replayed ``K^_e``
@@ -303,7 +303,7 @@ def replay_estimator(log: dict, run: dict, x_dot: np.ndarray) -> dict:
     (N, axes, 3, 3), ``x_latch`` (N, axes), ``in_contact``, ``updated`` (an RLS step ran at
     that sample), ``frozen`` (N, axes), ``Ke_hat`` (N, axes), and ``config``.
     """
-    from mfi_drake.estimation import RlsConfig, RlsEnvironmentEstimator
+    from mfi_drake.control.estimator import RlsConfig, RlsEnvironmentEstimator
 
     data = dict(_get(run["config"], "estimator"))
     names = {f.name for f in fields(RlsConfig)}
@@ -560,7 +560,7 @@ def _get(tree: dict, dotted: str):
 
 def _theorem1_on_run(log, run, x_dot, axis, normal, tolerance) -> dict:
     """Theorem 1 along the surface normal's dominant axis, from the replayed estimator."""
-    from mfi_drake.estimation import lyapunov_v_theta
+    from mfi_drake.control.estimator import lyapunov_v_theta
 
     env, cfg = run["environment"], run["config"]
     replay = replay_estimator(log, run, x_dot)

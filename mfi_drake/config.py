@@ -17,8 +17,8 @@ from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 from mfi_drake.baseline_pd import CartesianPdConfig
 from mfi_drake.baselines import AdmittanceConfig, ImpedanceClassicConfig, ImpedanceConfig
 from mfi_drake.compensator import CompensatorConfig
+from mfi_drake.control.estimator import RlsConfig
 from mfi_drake.errors import ConfigError, require
-from mfi_drake.estimation import RlsConfig
 from mfi_drake.model_reaching import ModelReachingConfig
 from mfi_drake.replanning import ReplannerConfig
 from mfi_drake.scenarios import SCENARIOS, ScenarioConfig, make_scenario

@@ -18,7 +18,7 @@ from pydrake.systems.framework import Diagram, DiagramBuilder, OutputPort
 
 from mfi_drake import panda
 from mfi_drake.baseline_pd import CartesianPdController
-from mfi_drake.estimation import AddRlsEnvironmentEstimator
+from mfi_drake.control.estimator import AddRlsEnvironmentEstimator
 
 ControllerBuilder = Callable[..., dict[str, OutputPort]]
 

@@ -15,7 +15,7 @@ from pydrake.systems.framework import Diagram, DiagramBuilder, OutputPort
 from pydrake.systems.primitives import Demultiplexer
 
 from mfi_drake.compensator import DynamicCompensator
-from mfi_drake.estimation import RlsEnvironmentEstimator
+from mfi_drake.control.estimator import RlsEnvironmentEstimator
 from mfi_drake.model_reaching import RobustModelReachingController
 from mfi_drake.replanning import TrajectoryReplanner
 from mfi_drake.target_model import TargetModelScheduler
@@ -62,8 +62,8 @@ def AddUnifiedController(builder: DiagramBuilder, station: Diagram, desired, tra
         for name in ("tool_position", "tool_velocity"):
             builder.Connect(station.GetOutputPort(name), replanner.GetInputPort(name))
         # The MPC (15-16) plans with the last contact's estimate, kept after a release, and
-        # with the unilateral bound from the push direction seen at contact onset (estimation
-        # module docstring, "Unilateral contact"); the target model (17) switches on Ke_hat.
+        # with the unilateral bound from the push direction seen at contact onset (estimator
+        # equations' docstring, "Unilateral contact"); the target model (17) switches on Ke_hat.
         for source, name in (("Ke_last", "Ke_hat"), ("De_last", "De_hat"), ("xe_hat", "xe_hat"),
                              ("push_sign", "push_sign")):
             builder.Connect(estimator.GetOutputPort(source), replanner.GetInputPort(name))

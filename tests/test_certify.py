@@ -10,7 +10,7 @@ import pytest
 from mfi_drake import certify as C
 from mfi_drake import panda
 from mfi_drake.cli import main
-from mfi_drake.estimation import lyapunov_v_theta, rls_step
+from mfi_drake.control.estimator import lyapunov_v_theta, rls_step
 from mfi_drake.target_model import TargetModelConfig, TargetModelScheduler, smoothstep
 
 DT = 0.001

@@ -8,19 +8,19 @@ from pydrake.common.yaml import yaml_load_typed
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
 
-from mfi_drake.errors import ConfigError
-from mfi_drake.estimation import (
+from mfi_drake.control.estimator import (
     AddRlsEnvironmentEstimator,
     RlsConfig,
     RlsEnvironmentEstimator,
-    _rls_step_packed,
     contact_detector_step,
     estimator_outputs_reference,
     estimator_update_reference,
     lambda_max_sym3,
     lyapunov_v_theta,
     rls_step,
+    rls_step_packed,
 )
+from mfi_drake.errors import ConfigError
 
 DT = 0.001
 NOISE = 0.2  # N, uniform per axis, as measured in the paper (Sec. IV)
@@ -206,7 +206,7 @@ def test_packed_kernel_and_lambda_max_match_numpy():
         assert lambda_max_sym3(a, b, c, d, e, f) == pytest.approx(lam, rel=1e-9)
         theta, phi = rng.normal(size=3) * 100.0, rng.normal(size=3) * 1e-2
         rho = lam * rng.choice([0.5, 2.0])  # both branches
-        out = _rls_step_packed(*theta, a, b, c, d, e, f, *phi, 1.5, 0.9996, 0.9996, rho)
+        out = rls_step_packed(*theta, a, b, c, d, e, f, *phi, 1.5, 0.9996, 0.9996, rho)
         theta_ref, Gamma_ref, eps_ref = rls_step(theta, Gamma, phi, 1.5, 0.9996, 0.9996, rho)
         np.testing.assert_allclose(out[:3], theta_ref, rtol=1e-9, atol=1e-9)
         packed_ref = [Gamma_ref[0, 0], Gamma_ref[1, 1], Gamma_ref[2, 2], Gamma_ref[0, 1],

@@ -15,7 +15,7 @@ the probe (:mod:`mfi_drake.probe`), 20 %:
   10 N slope (3.03 kN/m; the estimate is 31 % below it), and no Kelvin-Voigt estimate of this
   run can (or should) reach that one.
 
-Before the fix in :mod:`mfi_drake.estimation` (regressor normalised by ``length_scale``, weak
+Before the fix in :mod:`mfi_drake.control.estimator` (regressor normalised by ``length_scale``, weak
 offset prior) the same runs gave 0.3-0.4 kN/m (case1) and 0 (case2, negative internally).
 """
 
