@@ -18,6 +18,7 @@ from mfi_drake.control.estimator import (
     lambda_max_sym3,
     lyapunov_v_theta,
     rls_step,
+    rls_step_directional,
     rls_step_packed,
 )
 from mfi_drake.errors import ConfigError
@@ -195,6 +196,118 @@ def test_rls_step_freezes_covariance_at_rho_M():
     assert abs(3.0 - phi @ theta_new) < abs(eps)
 
 
+def _directional_information_form(theta, Gamma, phi, F_e, mu1, mu2):
+    """Directional forgetting (Kulhavy) in information form: the information about
+    phi^T theta, 1 / (phi^T Gamma phi), is discounted by mu1 and the sample added with weight
+    mu2: Gamma_k^-1 = Gamma^-1 - (1 - mu1) phi phi^T / r + mu2 phi phi^T."""
+    r = phi @ Gamma @ phi
+    information = np.linalg.inv(Gamma) - (1.0 - mu1) * np.outer(phi, phi) / r
+    Gamma_new = np.linalg.inv(information + mu2 * np.outer(phi, phi))
+    eps = F_e - phi @ theta
+    return theta + mu2 * Gamma_new @ phi * eps, Gamma_new, eps
+
+
+def test_directional_step_matches_information_form_and_forgets_only_along_phi():
+    rng = np.random.default_rng(8)
+    for _ in range(50):
+        A = rng.normal(size=(3, 3))
+        Gamma = A @ A.T + 0.1 * np.eye(3)
+        theta, phi = rng.normal(size=3) * 10.0, rng.normal(size=3)
+        F_e = float(rng.normal())
+        theta_new, Gamma_new, eps = rls_step_directional(theta, Gamma, phi, F_e, 0.99, 0.98,
+                                                         1e6)
+        theta_ref, Gamma_ref, eps_ref = _directional_information_form(theta, Gamma, phi, F_e,
+                                                                      0.99, 0.98)
+        assert eps == pytest.approx(eps_ref)
+        np.testing.assert_allclose(theta_new, theta_ref, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(Gamma_new, Gamma_ref, rtol=1e-8, atol=1e-12)
+        assert np.linalg.eigvalsh(Gamma_new)[0] > 0.0
+        # Nothing changes along a direction w the sample does not excite (w^T Gamma phi = 0):
+        # w^T Gamma_k w = w^T Gamma w.
+        w = np.cross(Gamma @ phi, rng.normal(size=3))
+        assert abs(w @ Gamma @ phi) < 1e-9 * np.linalg.norm(w) * np.linalg.norm(Gamma @ phi)
+        assert w @ Gamma_new @ w == pytest.approx(w @ Gamma @ w, rel=1e-9)
+    # The parameter update is the exponential law's (only Gamma differs).
+    theta_exp, _, _ = rls_step(theta, Gamma, phi, F_e, 0.99, 0.98, 1e6)
+    np.testing.assert_allclose(theta_new, theta_exp, rtol=1e-12)
+    # No excitation at all: nothing moves.
+    theta_0, Gamma_0, _ = rls_step_directional(theta, Gamma, np.zeros(3), 3.0, 0.99, 0.98, 1e6)
+    np.testing.assert_array_equal(theta_0, theta)
+    np.testing.assert_array_equal(Gamma_0, Gamma)
+
+
+def _identify_then_hold(forgetting, hold_seconds, seed=4, noise=NOISE):
+    """Synthetic Kelvin-Voigt data with known theta on z: a 0.3 s approach, 2.7 s of a
+    2 +- 1 mm, 1.5 Hz deflection (excitation), then ``hold_seconds`` at a constant 2 mm
+    deflection (no excitation). Returns the estimator, its context and the probes (every
+    0.5 s) from the simulated diagram."""
+    excite, t_ramp = 3.0, 0.3
+    num = round((excite + hold_seconds) / DT)
+    t = np.arange(num) * DT
+    w = 2.0 * np.pi * 1.5
+    d = np.where(t < t_ramp, -1e-3 + 1.5e-3 * (1.0 - np.cos(np.pi * t / t_ramp)),
+                 2e-3 + 1e-3 * np.sin(w * (t - t_ramp)))
+    d_dot = np.where(t < t_ramp, 1.5e-3 * np.pi / t_ramp * np.sin(np.pi * t / t_ramp),
+                     1e-3 * w * np.cos(w * (t - t_ramp)))
+    # Hold: from the first crossing of 2 mm after `excite` s (continuous deflection).
+    hold_start = excite + (np.pi - (w * (excite - t_ramp)) % (2 * np.pi)) / w
+    hold = t >= hold_start
+    d[hold], d_dot[hold] = 2e-3, 0.0
+    zeros = np.zeros(num)
+    position = np.stack([np.full(num, 0.4), zeros, XE_TRUE[2] - d], axis=1)
+    velocity = np.stack([zeros, zeros, -d_dot], axis=1)
+    force_z = np.where(d > 0.0, np.maximum(3000.0 * d + 20.0 * d_dot, 0.0), 0.0)
+    rng = np.random.default_rng(seed)
+    force = np.stack([zeros, zeros, force_z], axis=1)
+    force += rng.uniform(-noise, noise, size=force.shape)
+    est, ctx, probes = _simulate(RlsConfig(forgetting=forgetting), position, velocity, force,
+                                 probe_every=500)
+    return est, ctx, probes, hold_start
+
+
+@pytest.mark.slow
+def test_directional_forgetting_holds_still_through_a_minute_without_excitation():
+    """After 3 s of excitation the estimate is identified; then 60 s at a constant deflection
+    with the +-0.2 N noise. Directional forgetting: Gamma stays bounded by what the data gave
+    (no wind-up, never frozen) and K^_e, D^_e do not move (a drift is a trend over the minute:
+    both stay within 0.5 % and 5 % of their value at the start of the hold, and within 1 % /
+    10 % of the truth). The paper's exponential law on the same data winds Gamma up towards
+    the rho_M freeze (Gamma grows by over two decades in 30 s)."""
+    est, ctx, probes, hold_start = _identify_then_hold("directional", 60.0)
+    t = np.array([p[0] for p in probes])
+    K = np.array([p[1][2, 0] for p in probes])
+    D = np.array([p[1][2, 1] for p in probes])
+    lam = np.array([np.linalg.eigvalsh(p[2][2])[-1] for p in probes])
+    start = int(np.searchsorted(t, hold_start + 0.5))
+    np.testing.assert_allclose(K[start:], K[start], rtol=0.005)
+    np.testing.assert_allclose(D[start:], D[start], rtol=0.05)
+    np.testing.assert_allclose(K[start:], 3000.0, rtol=0.01)
+    np.testing.assert_allclose(D[start:], 20.0, rtol=0.10)
+    assert lam[start:].max() <= 1.01 * lam[start]  # no wind-up
+    assert np.all(est.get_freeze_counts(ctx) == 0)
+    _, _, probes_exp, _ = _identify_then_hold("exponential", 30.0)
+    lam_exp = np.array([np.linalg.eigvalsh(p[2][2])[-1] for p in probes_exp])
+    assert lam_exp[-1] >= 100.0 * lam_exp[start]  # winds up (on its way to rho_M)
+
+
+def test_directional_forgetting_without_noise_does_not_move_at_all():
+    """At the true theta with noise-free data and a constant regressor the a-priori error is
+    round-off: theta stays put to 1e-9 relative over 20 s, and Gamma converges (to
+    ``r = phi^T Gamma phi = (1 - mu1) / mu2``) instead of growing."""
+    cfg = RlsConfig(forgetting="directional")
+    L = cfg.length_scale
+    theta_true = np.array([3000.0 * L, 20.0 * L, 0.7])
+    theta, Gamma = theta_true.copy(), np.diag([1000.0, 1000.0, 1000.0])
+    phi = np.array([2.0, 0.0, 1.0])  # 2 mm deflection at rest, normalised
+    F_e = float(phi @ theta_true)
+    for _ in range(20_000):
+        theta, Gamma, _ = rls_step_directional(theta, Gamma, phi, F_e, cfg.mu1, cfg.mu2,
+                                               cfg.rho_M)
+    np.testing.assert_allclose(theta, theta_true, rtol=1e-9)
+    assert phi @ Gamma @ phi == pytest.approx((1 - cfg.mu1) / cfg.mu2, rel=1e-3)
+    assert np.linalg.eigvalsh(Gamma)[-1] <= 1000.0 * (1 + 1e-9)
+
+
 def test_packed_kernel_and_lambda_max_match_numpy():
     rng = np.random.default_rng(3)
     for _ in range(200):
@@ -206,8 +319,11 @@ def test_packed_kernel_and_lambda_max_match_numpy():
         assert lambda_max_sym3(a, b, c, d, e, f) == pytest.approx(lam, rel=1e-9)
         theta, phi = rng.normal(size=3) * 100.0, rng.normal(size=3) * 1e-2
         rho = lam * rng.choice([0.5, 2.0])  # both branches
-        out = rls_step_packed(*theta, a, b, c, d, e, f, *phi, 1.5, 0.9996, 0.9996, rho)
-        theta_ref, Gamma_ref, eps_ref = rls_step(theta, Gamma, phi, 1.5, 0.9996, 0.9996, rho)
+        directional = bool(rng.integers(2))
+        out = rls_step_packed(*theta, a, b, c, d, e, f, *phi, 1.5, 0.9996, 0.9996, rho,
+                              directional)
+        law = rls_step_directional if directional else rls_step
+        theta_ref, Gamma_ref, eps_ref = law(theta, Gamma, phi, 1.5, 0.9996, 0.9996, rho)
         np.testing.assert_allclose(out[:3], theta_ref, rtol=1e-9, atol=1e-9)
         packed_ref = [Gamma_ref[0, 0], Gamma_ref[1, 1], Gamma_ref[2, 2], Gamma_ref[0, 1],
                       Gamma_ref[0, 2], Gamma_ref[1, 2]]
@@ -256,6 +372,8 @@ def _contact_story(num_axes, seed):
     (RlsConfig(Gamma0_offset=0.0, contact_samples_on=3, Ke_min=-1e9), 3),
     (RlsConfig(rho_M=1001.0, mu1=0.9), 3),  # closed-form lambda_max, then frozen
     (RlsConfig(contact_samples_on=4, contact_samples_off=3), 2),
+    (RlsConfig(forgetting="directional"), 3),
+    (RlsConfig(forgetting="directional", rho_M=1001.0, mu1=0.9), 3),
 ])
 def test_compiled_update_equals_reference(config, num_axes):
     """The system's compiled update (one call for state and outputs) gives the numbers of the
@@ -553,7 +671,7 @@ BAD_FIELDS = [
     ("contact_samples_on", 0), ("contact_samples_off", 2.5), ("De_prior", -1.0),
     ("xe_correction_max", 0.0), ("mu1", float("nan")), ("Ke_prior", -1.0),
     ("Ke_min", float("inf")), ("De_min", float("nan")), ("contact_samples_on", True),
-    ("period", -0.001),
+    ("period", -0.001), ("forgetting", "none"),
 ]
 
 

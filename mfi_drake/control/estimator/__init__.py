@@ -10,7 +10,7 @@
 Measurements behind the design: ``docs/design/estimator.md``.
 """
 
-from mfi_drake.control.estimator.config import RlsConfig
+from mfi_drake.control.estimator.config import FORGETTING_LAWS, RlsConfig
 from mfi_drake.control.estimator.equations import (
     contact_detector_step,
     estimator_outputs_reference,
@@ -18,6 +18,7 @@ from mfi_drake.control.estimator.equations import (
     lambda_max_sym3,
     lyapunov_v_theta,
     rls_step,
+    rls_step_directional,
     rls_step_packed,
     xe_from_offset,
 )
@@ -27,6 +28,7 @@ from mfi_drake.control.estimator.system import (
 )
 
 __all__ = [
+    "FORGETTING_LAWS",
     "AddRlsEnvironmentEstimator",
     "RlsConfig",
     "RlsEnvironmentEstimator",
@@ -36,6 +38,7 @@ __all__ = [
     "lambda_max_sym3",
     "lyapunov_v_theta",
     "rls_step",
+    "rls_step_directional",
     "rls_step_packed",
     "xe_from_offset",
 ]

@@ -51,10 +51,12 @@ PARAMETERS = PackedLayout("estimator.parameters", [
     ("force_on", 1), ("force_off", 1), ("samples_on", 1), ("samples_off", 1),
     ("Gamma0_K", 1), ("Gamma0_D", 1), ("Gamma0_b", 1), ("push_threshold", 1),
     ("Ke_prior", 1), ("De_prior", 1), ("Ke_min", 1), ("De_min", 1), ("xe_max", 1),
+    ("directional", 1),
 ])
 (_P_MU1, _P_MU2, _P_RHO_M, _P_INV_L, _P_L, _P_FORCE_ON, _P_FORCE_OFF, _P_SAMPLES_ON,
  _P_SAMPLES_OFF, _P_GAMMA0_K, _P_GAMMA0_D, _P_GAMMA0_B, _P_PUSH_THRESHOLD, _P_KE_PRIOR,
- _P_DE_PRIOR, _P_KE_MIN, _P_DE_MIN, _P_XE_MAX) = (PARAMETERS.offset(n) for n in PARAMETERS.names)
+ _P_DE_PRIOR, _P_KE_MIN, _P_DE_MIN, _P_XE_MAX, _P_DIRECTIONAL) = (
+    PARAMETERS.offset(n) for n in PARAMETERS.names)
 
 
 def kernel_parameters(cfg: RlsConfig) -> np.ndarray:
@@ -65,7 +67,8 @@ def kernel_parameters(cfg: RlsConfig) -> np.ndarray:
         samples_on=cfg.contact_samples_on, samples_off=cfg.contact_samples_off,
         Gamma0_K=cfg.Gamma0[0], Gamma0_D=cfg.Gamma0[1], Gamma0_b=cfg.Gamma0_offset,
         push_threshold=cfg.push_sign_threshold, Ke_prior=cfg.Ke_prior, De_prior=cfg.De_prior,
-        Ke_min=cfg.Ke_min, De_min=cfg.De_min, xe_max=cfg.xe_correction_max)
+        Ke_min=cfg.Ke_min, De_min=cfg.De_min, xe_max=cfg.xe_correction_max,
+        directional=1.0 if cfg.forgetting == "directional" else 0.0)
 
 
 rls_step_packed_nb = njit(equations.rls_step_packed)
@@ -81,12 +84,12 @@ def _maximum_nb(value, floor):
 
 
 @njit
-def _rls_axis_nb(s, o, p0, p1, p2, y, mu1, mu2, rho_M):
+def _rls_axis_nb(s, o, p0, p1, p2, y, mu1, mu2, rho_M, directional):
     """:func:`~.equations.rls_step_packed` (compiled) on the axis block at ``s[o:]``, in place (held
     on a numerical breakdown; the freeze counter incremented when frozen)."""
     out = rls_step_packed_nb(s[o + _TH_K], s[o + _TH_D], s[o + _TH_B], s[o + _G_KK],
                               s[o + _G_DD], s[o + _G_BB], s[o + _G_KD], s[o + _G_KB],
-                              s[o + _G_DB], p0, p1, p2, y, mu1, mu2, rho_M)
+                              s[o + _G_DB], p0, p1, p2, y, mu1, mu2, rho_M, directional)
     if out is None:
         return
     t0, t1, t2, a, b, c, d, e, f, _, frozen = out
@@ -209,10 +212,11 @@ def estimator_step_nb(state, x, v, f, force_norm, p, s, Ke_hat, De_hat, xe_hat, 
             s[g + _ONSETS] += 1.0
     elif in_contact and force_norm >= force_off:
         mu1, mu2, rho_M = p[_P_MU1], p[_P_MU2], p[_P_RHO_M]
+        directional = p[_P_DIRECTIONAL] > 0.5
         for i in range(n):
             o = _NUM_AXIS_FIELDS * i
             _rls_axis_nb(s, o, (x[i] - s[o + _X_LATCH]) * inv_L, v[i] * inv_L, 1.0, -f[i],
-                         mu1, mu2, rho_M)
+                         mu1, mu2, rho_M, directional)
         s[g + _RLS_STEPS] += 1.0
     s[g + _IN_CONTACT] = 1.0 if in_contact else 0.0
     s[g + _COUNT_ON] = float(count_on)

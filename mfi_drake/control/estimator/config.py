@@ -13,7 +13,10 @@ from mfi_drake.errors import (
     require,
 )
 
-__all__ = ["RlsConfig"]
+__all__ = ["FORGETTING_LAWS", "RlsConfig"]
+
+#: The forgetting laws of (13) (``RlsConfig.forgetting``).
+FORGETTING_LAWS = ("exponential", "directional")
 
 
 @dataclass
@@ -62,6 +65,11 @@ class RlsConfig:
     push_sign_threshold: float = 0.25
     """|latch-window mean force on the tool| (N) above which an axis gets a push sign
     (``push_sign`` output, unilateral contact; module docstring); below it the sign is 0."""
+    forgetting: str = "exponential"
+    """The forgetting of (13): ``"exponential"`` (the paper's law: all directions of Gamma
+    forgotten by mu1 per sample, frozen at rho_M) or ``"directional"`` (Kulhavy's directional
+    forgetting: information forgotten only along the regressor of the new sample, so an
+    unexcited direction neither winds up nor drifts; :mod:`~.equations`)."""
 
     def validate(self, path: str) -> None:
         """Raises ConfigError naming ``{path}.<field>`` and the rule broken."""
@@ -90,3 +98,5 @@ class RlsConfig:
         check_finite(self.De_min, f"{path}.De_min")
         check_positive(self.xe_correction_max, f"{path}.xe_correction_max")
         check_positive(self.push_sign_threshold, f"{path}.push_sign_threshold")
+        require(self.forgetting in FORGETTING_LAWS, f"{path}.forgetting",
+                f"must be one of {list(FORGETTING_LAWS)} (got {self.forgetting!r})")

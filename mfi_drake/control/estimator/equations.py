@@ -65,6 +65,33 @@ which is contractive for any gain. Without excitation (``phi ~ 0``) forgetting i
 non-increasing in that phase). Only the upper triangle is computed, so ``Gamma`` stays exactly
 symmetric.
 
+Directional forgetting (``forgetting: directional``, :func:`rls_step_directional`)
+----------------------------------------------------------------------------------
+Exponential forgetting discounts the information of every direction by ``mu1`` per sample,
+also of the directions the data no longer excite. At a constant force the regressor is a
+constant vector: the information about ``phi^T theta`` (the force at this deflection) is
+replenished, the information separating ``K_e`` from ``b`` and ``D_e`` is not, so ``Gamma``
+grows along those directions until the ``rho_M`` freeze, and the estimate wanders along them
+with the noise (the drift of issue 15). Directional forgetting (R. Kulhavy, "Restricted
+exponential forgetting in real-time identification", Automatica 23(5), 1987, 589-600; the
+form analysed by S. Bittanti, P. Bolzern, M. Campi, IEEE TAC 35(9), 1990) forgets only along
+the direction the new sample excites: the information about ``phi_k^T theta``, which is
+``1 / r_k`` with ``r_k = phi_k^T Gamma_{k-1} phi_k``, is discounted by ``mu1`` and the sample
+is added with weight ``mu2``::
+
+    Gamma_k^-1 = Gamma_{k-1}^-1 + beta_k phi_k phi_k^T,   beta_k = mu2 - (1 - mu1) / r_k
+    theta_k    = theta_{k-1} + mu2 Gamma_k phi_k eps_k
+               = theta_{k-1} + Gamma_{k-1} phi_k eps_k / (mu1 / mu2 + r_k)    (as (13))
+    Gamma_k    = Gamma_{k-1} - beta_k Gamma_{k-1} phi_k phi_k^T Gamma_{k-1} / (mu1 + mu2 r_k)
+
+(``1 + beta_k r_k = mu1 + mu2 r_k > 0``: ``Gamma_k`` stays positive definite). With
+``mu1 = mu2 = mu`` this is Kulhavy's law with ``epsilon_k = mu - (1 - mu) / r_k``. Along a
+constant regressor ``r_k`` converges to ``(1 - mu1) / mu2`` (the exponential law's memory of
+``phi^T theta``) and ``Gamma`` stops changing; directions the data do not excite keep their
+information, so no excitation means no wind-up and no drift, and Remark 5 still holds (no
+excitation, no new information). The parameter update is the exponential law's; the
+``rho_M`` freeze is kept (Theorem 1's condition), and is not reached in practice.
+
 Contact, release and re-contact (Remark 4; :func:`estimator_update_reference`)
 -------------------------------------------------------------------------------
 Contact is declared when the force norm exceeds ``contact_force_on`` for
@@ -120,6 +147,7 @@ __all__ = [
     "lambda_max_sym3",
     "lyapunov_v_theta",
     "rls_step",
+    "rls_step_directional",
     "rls_step_packed",
     "xe_from_offset",
 ]
@@ -219,6 +247,32 @@ def rls_step(theta: np.ndarray, Gamma: np.ndarray, phi: np.ndarray, F_e: float,
     return theta + Gamma_phi * (eps / s), 0.5 * (Gamma_new + Gamma_new.T), eps
 
 
+def rls_step_directional(theta: np.ndarray, Gamma: np.ndarray, phi: np.ndarray, F_e: float,
+                         mu1: float, mu2: float, rho_M: float
+                         ) -> tuple[np.ndarray, np.ndarray, float]:
+    """One step of (13) with directional forgetting (Kulhavy 1987; module docstring,
+    "Directional forgetting"): in information form
+    ``Gamma_k^-1 = Gamma^-1 + (mu2 - (1 - mu1) / r) phi phi^T``, ``r = phi^T Gamma phi``,
+    ``theta_k = theta + mu2 Gamma_k phi eps``. Arguments and returns as :func:`rls_step`
+    (the same freeze at ``rho_M``); ``phi^T Gamma phi = 0`` leaves both unchanged.
+    """
+    theta = np.asarray(theta, dtype=float)
+    Gamma = np.asarray(Gamma, dtype=float)
+    phi = np.asarray(phi, dtype=float)
+    eps = float(F_e - phi @ theta)
+    Gamma_phi = Gamma @ phi
+    r = float(phi @ Gamma_phi)
+    if float(np.linalg.eigvalsh(Gamma)[-1]) >= rho_M:
+        return theta + Gamma_phi * (eps / (1.0 / mu2 + r)), Gamma.copy(), eps
+    if r <= 0.0:
+        return theta.copy(), Gamma.copy(), eps
+    beta = mu2 - (1.0 - mu1) / r            # weight of phi phi^T: data minus forgotten
+    denominator = mu1 + mu2 * r             # = 1 + beta r > 0
+    Gamma_new = Gamma - np.outer(Gamma_phi, Gamma_phi) * (beta / denominator)
+    return (theta + Gamma_phi * (mu2 * eps / denominator), 0.5 * (Gamma_new + Gamma_new.T),
+            eps)
+
+
 def lyapunov_v_theta(theta_hat: np.ndarray, Gamma: np.ndarray, theta_true: np.ndarray) -> float:
     """Eq. (14): ``V_theta = theta~^T Gamma^-1 theta~``, ``theta~ = theta_hat - theta_true``.
 
@@ -252,10 +306,12 @@ def lambda_max_sym3(a: float, b: float, c: float, d: float, e: float, f: float) 
 
 
 @jitable
-def rls_step_packed(t0, t1, t2, a, b, c, d, e, f, p0, p1, p2, y, mu1, mu2, rho_M):
-    """``rls_step`` on scalars for p = 3, Gamma packed as (a, b, c, d, e, f) =
-    (G00, G11, G22, G01, G02, G12): the per-axis step of :func:`estimator_update_reference`
-    and, compiled as is (``_kernels.rls_step_packed_nb``), of the system's update.
+def rls_step_packed(t0, t1, t2, a, b, c, d, e, f, p0, p1, p2, y, mu1, mu2, rho_M,
+                    directional):
+    """:func:`rls_step` (``directional`` false) or :func:`rls_step_directional` (true) on
+    scalars for p = 3, Gamma packed as (a, b, c, d, e, f) = (G00, G11, G22, G01, G02, G12):
+    the per-axis step of :func:`estimator_update_reference` and, compiled as is
+    (``_kernels.rls_step_packed_nb``), of the system's update.
 
     Returns ``(t0, t1, t2, a, b, c, d, e, f, eps, frozen)``, or None on a numerical breakdown
     (a non-finite value or a negative variance; never seen, the caller then holds the axis).
@@ -275,6 +331,14 @@ def rls_step_packed(t0, t1, t2, a, b, c, d, e, f, p0, p1, p2, y, mu1, mu2, rho_M
     if frozen:
         k = eps / (1.0 / mu2 + quad)
         t0, t1, t2 = t0 + g0 * k, t1 + g1 * k, t2 + g2 * k
+    elif directional:
+        if quad > 0.0:  # else Gamma phi = 0 (Gamma PSD): nothing to learn or forget
+            inv_den = 1.0 / (mu1 + mu2 * quad)
+            k = mu2 * eps * inv_den
+            t0, t1, t2 = t0 + g0 * k, t1 + g1 * k, t2 + g2 * k
+            w = (mu2 - (1.0 - mu1) / quad) * inv_den
+            a, b, c = a - g0 * g0 * w, b - g1 * g1 * w, c - g2 * g2 * w
+            d, e, f = d - g0 * g1 * w, e - g0 * g2 * w, f - g1 * g2 * w
     else:
         inv_s = 1.0 / (mu1 / mu2 + quad)
         k = eps * inv_s
@@ -413,10 +477,11 @@ def _rls_all_axes(s: list, offsets, x: list, v: list, F_e: list, cfg: RlsConfig)
     """One step of (13) per axis with phi = [(x - x_latch) / L, x' / L, 1] (module
     docstring)."""
     mu1, mu2, rho_M = cfg.mu1, cfg.mu2, cfg.rho_M
+    directional = cfg.forgetting == "directional"
     inv_L = 1.0 / cfg.length_scale
     for i, o in enumerate(offsets):
         out = rls_step_packed(*s[o:o + 9], (x[i] - s[o + _X_LATCH]) * inv_L, v[i] * inv_L,
-                               1.0, F_e[i], mu1, mu2, rho_M)
+                              1.0, F_e[i], mu1, mu2, rho_M, directional)
         if out is None:
             continue  # numerical breakdown (never seen): hold this axis' estimate
         s[o + _RLS_BLOCK.start:o + _RLS_BLOCK.stop] = out[:9]
