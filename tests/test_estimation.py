@@ -398,7 +398,9 @@ def test_compiled_update_equals_reference(config, num_axes):
                                        atol=1e-12, err_msg=f"{port.get_name()}, step {k}")
     assert est.get_nan_event_count(ctx) == 2 and est.get_contact_onset_count(ctx) == 2
     assert est.get_rls_step_count(ctx) > 100
-    assert np.all(est.get_freeze_counts(ctx) > 0) == (config.rho_M < 2000.0)
+    # The exponential law winds up to a low rho_M; directional forgetting does not wind up.
+    assert np.all(est.get_freeze_counts(ctx) > 0) == (config.rho_M < 2000.0
+                                                      and config.forgetting == "exponential")
 
 
 def test_contact_detector_hysteresis_and_debounce():
