@@ -40,6 +40,7 @@ from mfi_drake.environment import (
     SurfaceConfig,
     ToolContactConfig,
 )
+from mfi_drake.kelvin_voigt import AddKelvinVoigtPlate, KelvinVoigtConfig
 from mfi_drake.station import ContactForceOnTool
 
 PROBE_RAMP_TIME = 3.0   # s, 0 -> 2 x operating force
@@ -54,9 +55,12 @@ def _cache_path() -> Path:
 
 
 def _key(surface: SurfaceConfig, tool: ToolContactConfig, operating_force: float,
-         time_step: float) -> str:
-    text = json.dumps([asdict(surface), asdict(tool), operating_force, time_step,
-                       panda.TOOL_TIP_RADIUS, _CACHE_VERSION], sort_keys=True)
+         time_step: float, extra=None) -> str:
+    items = [asdict(surface), asdict(tool), operating_force, time_step,
+             panda.TOOL_TIP_RADIUS, _CACHE_VERSION]
+    if extra is not None:  # only then: the keys of earlier results stay valid
+        items.append(extra)
+    text = json.dumps(items, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:24]
 
 
@@ -71,16 +75,26 @@ def fit_effective_stiffness(penetration: np.ndarray, force: np.ndarray,
 
 
 def simulate_probe(surface: SurfaceConfig, tool: ToolContactConfig, operating_force: float,
-                   time_step: float = 0.001) -> tuple[np.ndarray, np.ndarray]:
+                   time_step: float = 0.001, plate: KelvinVoigtConfig | None = None,
+                   force_max: float | None = None, dissipation: bool = False
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """Runs the probe; returns (penetration m, normal contact force N) samples.
 
     The contact's dissipation (SAP's relaxation time, Hunt-Crossley) is switched off in the
     probe so that the contact force is the elastic one at any ramp speed (with SAP's default
     0.1 s relaxation time the damping force adds tau F / t, about 7 % at 10 N on this ramp);
-    the prismatic joint's own damping keeps the probe quasi-static.
+    the prismatic joint's own damping keeps the probe quasi-static. ``dissipation=True`` keeps
+    it (:func:`contact_relaxation_time` compares the two). The push ramps from 0 to
+    ``force_max`` (default twice the operating force) at ``2 operating_force / 3 s``. With an
+    enabled ``plate`` (:mod:`mfi_drake.kelvin_voigt`) the probe pushes on the plate (its joint
+    undamped: the elastic force of spring and contact in series).
     """
-    surface = dataclasses.replace(surface, relaxation_time=0.0, hunt_crossley_dissipation=0.0)
-    tool = dataclasses.replace(tool, relaxation_time=0.0, hunt_crossley_dissipation=0.0)
+    force_max = 2.0 * operating_force if force_max is None else float(force_max)
+    ramp_time = PROBE_RAMP_TIME * force_max / (2.0 * operating_force)
+    if not dissipation:
+        surface = dataclasses.replace(surface, relaxation_time=0.0,
+                                      hunt_crossley_dissipation=0.0)
+        tool = dataclasses.replace(tool, relaxation_time=0.0, hunt_crossley_dissipation=0.0)
     builder = DiagramBuilder()
     plant, _ = AddMultibodyPlant(MultibodyPlantConfig(
         time_step=time_step, discrete_contact_approximation="sap",
@@ -93,7 +107,10 @@ def simulate_probe(surface: SurfaceConfig, tool: ToolContactConfig, operating_fo
     AddDissipativeContactMaterial(props, tool)
     plant.RegisterCollisionGeometry(body, RigidTransform(), Sphere(panda.TOOL_TIP_RADIUS),
                                     "probe_tip", props)
-    AddSurface(plant, surface)
+    if plate is not None and plate.enabled:
+        AddKelvinVoigtPlate(plant, surface, plate, damping=False)
+    else:
+        AddSurface(plant, surface)
     n = surface.unit_normal()
     X_WJ = RigidTransform(RotationMatrix.MakeFromOneVector(n, 2),
                           np.asarray(surface.point) + n * (panda.TOOL_TIP_RADIUS + PROBE_GAP))
@@ -103,34 +120,38 @@ def simulate_probe(surface: SurfaceConfig, tool: ToolContactConfig, operating_fo
     plant.AddJointActuator("probe_push", joint)
     plant.Finalize()
     push = PiecewisePolynomial.FirstOrderHold(
-        [0.0, PROBE_RAMP_TIME], np.array([[0.0, -2.0 * operating_force]]))
+        [0.0, ramp_time], np.array([[0.0, -force_max]]))
     source = builder.AddSystem(TrajectorySource(push))
     builder.Connect(source.get_output_port(), plant.get_actuation_input_port())
     truth = builder.AddSystem(ContactForceOnTool(plant))
     builder.Connect(plant.get_contact_results_output_port(), truth.GetInputPort("contact_results"))
     force_log = builder.AddSystem(VectorLogSink(3, time_step))
-    state_log = builder.AddSystem(VectorLogSink(2, time_step))
+    state_log = builder.AddSystem(VectorLogSink(plant.num_multibody_states(), time_step))
     builder.Connect(truth.get_output_port(), force_log.get_input_port())
     builder.Connect(plant.get_state_output_port(), state_log.get_input_port())
     diagram = builder.Build()
     simulator = Simulator(diagram)
-    simulator.AdvanceTo(PROBE_RAMP_TIME)
+    simulator.AdvanceTo(ramp_time)
     context = simulator.get_context()
     force = force_log.FindLog(context).data().T @ n
-    slide = state_log.FindLog(context).data()[0]
+    slide = state_log.FindLog(context).data()[joint.position_start()]
     penetration = -(slide + PROBE_GAP)
     return penetration, force
 
 
 def effective_stiffness(surface: SurfaceConfig, tool: ToolContactConfig,
                         operating_force: float, time_step: float = 0.001,
-                        use_cache: bool = True) -> dict:
-    """Effective normal stiffness (N/m) of ``surface`` around ``operating_force`` (N).
+                        use_cache: bool = True, plate: KelvinVoigtConfig | None = None) -> dict:
+    """Effective normal stiffness (N/m) of ``surface`` (or of an enabled Kelvin-Voigt
+    ``plate``) around ``operating_force`` (N).
 
     Returns ``{"stiffness": N/m, "penetration_at_operating_force": m, "operating_force": N,
     "cached": bool}``.
     """
+    plate = plate if plate is not None and plate.enabled else None
     key = _key(surface, tool, operating_force, time_step)
+    if plate is not None:
+        key = _key(surface, tool, operating_force, time_step, extra=asdict(plate))
     path = _cache_path()
     cache: dict = {}
     if use_cache:
@@ -140,7 +161,7 @@ def effective_stiffness(surface: SurfaceConfig, tool: ToolContactConfig,
             cache = {}
         if key in cache:
             return {**cache[key], "cached": True}
-    penetration, force = simulate_probe(surface, tool, operating_force, time_step)
+    penetration, force = simulate_probe(surface, tool, operating_force, time_step, plate)
     result = {
         "stiffness": fit_effective_stiffness(penetration, force, operating_force),
         "penetration_at_operating_force": float(np.interp(operating_force, force, penetration)),
@@ -156,3 +177,94 @@ def effective_stiffness(surface: SurfaceConfig, tool: ToolContactConfig,
         except OSError:
             pass
     return {**result, "cached": False}
+
+
+def _downsample_curve(penetration: np.ndarray, force: np.ndarray, num: int = 400):
+    """The loading curve in contact (force > 0), at most ``num`` samples evenly in time."""
+    inside = force > 0.0
+    penetration, force = penetration[inside], force[inside]
+    if penetration.size > num:
+        index = np.unique(np.linspace(0, penetration.size - 1, num).round().astype(int))
+        penetration, force = penetration[index], force[index]
+    return penetration, force
+
+
+def force_penetration_curve(surface: SurfaceConfig, tool: ToolContactConfig,
+                            operating_force: float, force_max: float,
+                            time_step: float = 0.001, plate: KelvinVoigtConfig | None = None,
+                            use_cache: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The elastic loading curve along the normal, ``(penetration m, force N)``, from 0 to
+    ``force_max`` (:func:`simulate_probe` without dissipation; at most 400 samples in
+    contact), cached on disk as :func:`effective_stiffness`."""
+    plate = plate if plate is not None and plate.enabled else None
+    key = "curve-" + _key(surface, tool, operating_force, time_step,
+                          extra=[float(force_max), asdict(plate) if plate else None])
+    path = _cache_path()
+    cache: dict = {}
+    if use_cache:
+        try:
+            cache = json.loads(path.read_text())
+        except (OSError, ValueError):
+            cache = {}
+        if key in cache:
+            return np.asarray(cache[key]["delta"]), np.asarray(cache[key]["force"])
+    penetration, force = _downsample_curve(*simulate_probe(
+        surface, tool, operating_force, time_step, plate, force_max=force_max))
+    if use_cache:
+        cache[key] = {"delta": penetration.tolist(), "force": force.tolist()}
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            partial = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+            partial.write_text(json.dumps(cache, indent=1))
+            os.replace(partial, path)
+        except OSError:
+            pass
+    return penetration, force
+
+
+def contact_relaxation_time(surface: SurfaceConfig, tool: ToolContactConfig,
+                            operating_force: float, time_step: float = 0.001,
+                            use_cache: bool = True) -> dict:
+    """The contact's damping as SAP models it, measured: the probe with dissipation on and
+    off on the same ramp; at each penetration within +-20 % of the operating force the extra
+    force is ``D delta'``, and ``tau = D / (dF/d(delta))`` (s). Returns the median ``tau`` and
+    the sum of the two geometries' relaxation times it is compared with (cached on disk as
+    :func:`effective_stiffness`)."""
+    key = "tau-" + _key(surface, tool, operating_force, time_step)
+    path = _cache_path()
+    cache: dict = {}
+    if use_cache:
+        try:
+            cache = json.loads(path.read_text())
+        except (OSError, ValueError):
+            cache = {}
+        if key in cache:
+            return cache[key]
+    result = _measure_relaxation_time(surface, tool, operating_force, time_step)
+    if use_cache:
+        cache[key] = result
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            partial = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+            partial.write_text(json.dumps(cache, indent=1))
+            os.replace(partial, path)
+        except OSError:
+            pass
+    return result
+
+
+def _measure_relaxation_time(surface, tool, operating_force, time_step) -> dict:
+    delta_off, force_off = simulate_probe(surface, tool, operating_force, time_step)
+    delta_on, force_on = simulate_probe(surface, tool, operating_force, time_step,
+                                        dissipation=True)
+    loading = np.flatnonzero(force_off > 0.0)
+    delta_off, force_off = delta_off[loading], force_off[loading]
+    order = np.argsort(delta_off)
+    rate = np.gradient(delta_on, time_step)
+    band = (np.abs(force_on - operating_force) <= PROBE_BAND * operating_force) & (rate > 0)
+    elastic = np.interp(delta_on[band], delta_off[order], force_off[order])
+    slope = fit_effective_stiffness(delta_off, force_off, operating_force)
+    tau = (force_on[band] - elastic) / (slope * rate[band])
+    return {"relaxation_time": float(np.median(tau)), "samples": int(tau.size),
+            "configured_sum": float(surface.relaxation_time + tool.relaxation_time),
+            "stiffness": slope, "penetration_rate": float(np.median(rate[band]))}

@@ -30,7 +30,7 @@ from mfi_drake.errors import ConfigError, check_positive, check_vector, require
 from mfi_drake.station import StationConfig
 from mfi_drake.trajectories import ForceProfileConfig, ForceStep, PointToPointConfig
 
-SCENARIOS = ("case1", "case2", "incline")
+SCENARIOS = ("case1", "case2", "incline", "kelvin_voigt")
 
 #: How far beyond the surface the desired motion ends (m), DIGEST section 9: 5..10 mm.
 OVERSHOOT_BEYOND_SURFACE = 0.007
@@ -137,4 +137,8 @@ def make_scenario(name: str) -> ScenarioConfig:
         return _contact_case("case2", 3.0e6)
     if name == "incline":
         return _incline()
+    if name == "kelvin_voigt":
+        scenario = _contact_case("kelvin_voigt", 1.0e5)
+        scenario.station.plate.enabled = True
+        return scenario
     raise ConfigError("scenario", f"unknown scenario {name!r}; choose one of {list(SCENARIOS)}")

@@ -24,7 +24,13 @@ from pydrake.systems.primitives import VectorLogSink
 from mfi_drake import panda
 from mfi_drake.config import RunConfig, config_as_dict
 from mfi_drake.controllers import controller_builders
-from mfi_drake.probe import effective_stiffness
+from mfi_drake.environment_truth import (
+    CURVE_FORCE_FACTOR,
+    environment_truth,
+    estimator_errors,
+    truth_series,
+)
+from mfi_drake.probe import contact_relaxation_time, effective_stiffness, force_penetration_curve
 from mfi_drake.station import MakeStation, station_plant
 from mfi_drake.trajectories import DesiredTrajectory, DesiredTrajectorySource
 
@@ -153,8 +159,12 @@ def run_simulation(config: RunConfig, out_dir: Path | None = None, progress=None
     surface = config.scenario.station.surface
     probe = effective_stiffness(surface, config.scenario.station.tool_contact,
                                 config.scenario.operating_force,
-                                config.scenario.station.plant.time_step)
+                                config.scenario.station.plant.time_step,
+                                plate=config.scenario.station.plate)
     from mfi_drake.metrics import run_metrics  # late import: metrics uses numpy only
+
+    truth = run_truth(config)
+    log["Ke_true"], log["De_true"] = truth_series(log, truth)
 
     run = {
         "scenario": config.scenario.name,
@@ -170,16 +180,35 @@ def run_simulation(config: RunConfig, out_dir: Path | None = None, progress=None
             "effective_stiffness": probe["stiffness"],
             "penetration_at_operating_force": probe["penetration_at_operating_force"],
             "operating_force": probe["operating_force"],
+            "truth": truth,
         },
         "metrics": run_metrics(log, surface, handles, context),
         "config": config_as_dict(config),
     }
+    run["metrics"]["estimator_error"] = estimator_errors(log, truth, log["Ke_true"],
+                                                         log["De_true"])
     if out_dir is not None:
         write_run(Path(out_dir), log, run)
         if replay_html is not None:
             (Path(out_dir) / "replay.html").write_text(replay_html)
             run["replay"] = "replay.html"
     return log, run
+
+
+def run_truth(config: RunConfig) -> dict:
+    """``run.json["environment"]["truth"]`` (:mod:`mfi_drake.environment_truth`): the
+    probe's loading curve up to ``CURVE_FORCE_FACTOR`` times the operating force, and the
+    contact's damping measured by the probe with dissipation on."""
+    station, scenario = config.scenario.station, config.scenario
+    curve = force_penetration_curve(station.surface, station.tool_contact,
+                                    scenario.operating_force,
+                                    CURVE_FORCE_FACTOR * scenario.operating_force,
+                                    station.plant.time_step, plate=station.plate)
+    relaxation = None
+    if not station.plate.enabled:
+        relaxation = contact_relaxation_time(station.surface, station.tool_contact,
+                                             scenario.operating_force, station.plant.time_step)
+    return environment_truth(station, scenario.operating_force, curve, relaxation)
 
 
 def write_run(out_dir: Path, log: dict[str, np.ndarray], run: dict) -> None:

@@ -55,6 +55,7 @@ from mfi_drake.environment import (
     surface_weight_feedforward,
 )
 from mfi_drake.errors import check_positive, require
+from mfi_drake.kelvin_voigt import AddKelvinVoigtPlate, KelvinVoigtConfig
 from mfi_drake.sensor import NUM_FAULT_SAMPLES, ForceTorqueSensor, SensorConfig
 
 CONTACT_APPROXIMATIONS = ("sap", "lagged", "similar", "tamsi")
@@ -91,12 +92,18 @@ class StationConfig:
     surface: SurfaceConfig = field(default_factory=SurfaceConfig)
     tool_contact: ToolContactConfig = field(default_factory=ToolContactConfig)
     sensor: SensorConfig = field(default_factory=SensorConfig)
+    # A Kelvin-Voigt plate (spring and damper) in place of the hydroelastic surface, at the
+    # surface's point and normal (mfi_drake.kelvin_voigt; scenario kelvin_voigt).
+    plate: KelvinVoigtConfig = field(default_factory=KelvinVoigtConfig)
 
     def validate(self, path: str) -> None:
         self.plant.validate(f"{path}.plant")
         self.surface.validate(f"{path}.surface")
         self.tool_contact.validate(f"{path}.tool_contact")
         self.sensor.validate(f"{path}.sensor")
+        self.plate.validate(f"{path}.plate")
+        require(not (self.plate.enabled and self.surface.is_moving()), f"{path}.plate.enabled",
+                "a Kelvin-Voigt plate cannot be combined with a moving surface")
 
 
 class ToolPointKinematics(LeafSystem):
@@ -287,7 +294,10 @@ def AddStationPlant(builder: DiagramBuilder, config: StationConfig):
         builder)
     panda.AddPanda(plant, config.plant.inertials)
     AddToolTipContact(plant, config.tool_contact)
-    AddSurface(plant, config.surface, movable=True)
+    if config.plate.enabled:
+        AddKelvinVoigtPlate(plant, config.surface, config.plate)
+    else:
+        AddSurface(plant, config.surface, movable=True)
     plant.Finalize()
     return plant, scene_graph
 

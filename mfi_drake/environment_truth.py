@@ -1,0 +1,212 @@
+"""The environment's ground truth on every run, and the estimator's error against it.
+
+Two kinds of truth (``run.json["environment"]["truth"]``, the data contract of issue 15):
+
+- ``kelvin_voigt`` (:mod:`mfi_drake.kelvin_voigt`): ``K_e``, ``D_e`` and ``x_e`` as
+  configured, exact up to the contact in series and the plate's inertia (stated there).
+- ``hydroelastic`` (case1, case2, incline): the force grows like the square of the
+  penetration, so the local stiffness ``dF/d(delta)`` depends on the force. The probe
+  (:func:`mfi_drake.probe.force_penetration_curve`) records the elastic force-penetration
+  curve along the normal up to :data:`CURVE_FORCE_FACTOR` times the operating force; the local
+  stiffness at a force ``F`` is the slope of its least-squares line over ``F +- 20 %`` (the
+  probe's definition of the effective stiffness at the operating force). The damping is SAP's
+  linear dissipation: each contact quadrature point's force is ``k (delta + tau delta')``
+  with ``k`` its share of the stiffness and ``tau`` the contact's relaxation time, so the
+  damping along the normal is ``D = tau_eff dF/d(delta)``. ``tau_eff`` is measured by a
+  probe with dissipation on (:func:`mfi_drake.probe.contact_relaxation_time`): it scales with
+  the sum of the two geometries' relaxation times (:func:`combined_relaxation_time`, 0.2 s by
+  default) times a factor below 1 that falls with the depth of the patch (0.66 on case1 at
+  10 N, 0.92 on case2): each face of the tessellated tip dissipates along its own normal, so
+  the tilted faces of a deep patch add stiffness along the surface normal with a cosine and
+  damping with its cube (``(1 + cos^2 theta_max) / 2`` for a spherical cap: 0.58 and 0.88).
+  The truth uses ``tau_eff`` at the operating force for every force.
+
+"Along world axes" (``K_e``, ``D_e``, ``Ke_true``, ``De_true``): a per-axis Kelvin-Voigt fit
+(eq. 8 per axis, what the estimator identifies) of a contact with normal ``n`` pushed along
+``n`` sees the normal stiffness on every axis with ``n_i != 0``; an axis orthogonal to the
+normal sees no force (no truth: NaN). The estimate along the normal is
+``sum_i n_i^2 K^_e,i`` (equal to the normal stiffness when every axis agrees).
+"""
+
+import math
+
+import numpy as np
+
+from mfi_drake.metrics import contact_intervals, contact_mask
+
+__all__ = [
+    "CURVE_FORCE_FACTOR",
+    "combined_relaxation_time",
+    "environment_truth",
+    "estimator_errors",
+    "local_stiffness",
+    "truth_series",
+]
+
+#: The probe's curve reaches this multiple of the scenario's operating force (the peak forces
+#: of the c1-c4 runs are below 6x 10 N).
+CURVE_FORCE_FACTOR = 6.0
+#: Fit band of the local stiffness (as the probe's effective stiffness): F +- 20 %.
+LOCAL_BAND = 0.2
+#: Plateaus of the desired force shorter than this are not judged (s); the judged window is
+#: the last PLATEAU_WINDOW s of a plateau (at most half of it).
+PLATEAU_MIN = 1.0
+PLATEAU_WINDOW = 2.0
+_AXIS_TOLERANCE = 1e-6
+
+
+def combined_relaxation_time(surface, tool) -> float:
+    """The sum of the two geometries' ``relaxation_time`` (s), which SAP's dissipation
+    scales with (measured: 0.1 + 0 and 0.05 + 0.05 give the same damping, 0.1 + 0.1 twice
+    it; :func:`mfi_drake.probe.contact_relaxation_time`)."""
+    return float(surface.relaxation_time + tool.relaxation_time)
+
+
+def local_stiffness(delta: np.ndarray, force: np.ndarray, at_force) -> np.ndarray:
+    """dF/d(delta) (N/m) of the curve at each force of ``at_force``: the slope of the
+    least-squares line over the curve's samples within +-20 % of it (NaN with fewer than 3)."""
+    delta, force = np.asarray(delta, dtype=float), np.asarray(force, dtype=float)
+    at = np.atleast_1d(np.asarray(at_force, dtype=float))
+    out = np.full(at.shape, np.nan)
+    for k, f0 in enumerate(at):
+        if not (f0 > 0.0):
+            continue
+        band = np.abs(force - f0) <= LOCAL_BAND * f0
+        if np.count_nonzero(band) >= 3:
+            out[k] = float(np.polyfit(delta[band], force[band], 1)[0])
+    return out
+
+
+def _axes(normal) -> np.ndarray:
+    n = np.asarray(normal, dtype=float)
+    return np.abs(n / np.linalg.norm(n)) > _AXIS_TOLERANCE
+
+
+def _along_axes(value: float, normal) -> list:
+    return [float(value) if on else float("nan") for on in _axes(normal)]
+
+
+def environment_truth(station, operating_force: float, curve,
+                      relaxation: dict | None = None) -> dict:
+    """``run.json["environment"]["truth"]`` for a station config, the probe's curve
+    ``(delta, force)`` (or None) and, for a hydroelastic surface, the probe's measured
+    damping (:func:`mfi_drake.probe.contact_relaxation_time`; without it the configured sum
+    of relaxation times is used): the contract of issue 15, plus ``relaxation_time`` (s,
+    ``D = relaxation_time dF/d(delta)``) for a hydroelastic surface."""
+    surface, plate = station.surface, station.plate
+    normal = surface.unit_normal()
+    fp = None
+    if curve is not None:
+        fp = {"delta": [float(v) for v in curve[0]], "force": [float(v) for v in curve[1]]}
+    if plate.enabled:
+        return {"kind": "kelvin_voigt", "K_e": _along_axes(plate.K_e, normal),
+                "D_e": _along_axes(plate.D_e, normal),
+                "x_e": [float(v) for v in surface.point], "normal": normal.tolist(),
+                "force_penetration": fp}
+    K = float("nan")
+    if curve is not None:
+        K = float(local_stiffness(curve[0], curve[1], operating_force)[0])
+    tau = (relaxation["relaxation_time"] if relaxation is not None
+           else combined_relaxation_time(surface, station.tool_contact))
+    return {"kind": "hydroelastic", "K_e": _along_axes(K, normal),
+            "D_e": _along_axes(tau * K, normal), "x_e": None, "normal": normal.tolist(),
+            "force_penetration": fp, "relaxation_time": tau}
+
+
+def truth_series(log: dict, truth: dict | None) -> tuple[np.ndarray, np.ndarray]:
+    """``Ke_true``, ``De_true`` (N, 3) of a log: the truth at the noise-free normal contact
+    force of each sample (``F_true . n``); NaN out of contact (metrics' contact mask), on
+    axes orthogonal to the normal, and where the curve does not reach the force."""
+    num = len(log["t"])
+    nan = np.full((num, 3), np.nan)
+    if not truth:
+        return nan, nan.copy()
+    normal = np.asarray(truth["normal"], dtype=float)
+    force_normal = np.asarray(log["F_true"], dtype=float) @ normal
+    mask = contact_mask(force_normal)
+    axes = _axes(normal)
+    if truth["kind"] == "kelvin_voigt":
+        K = np.where(mask, float(np.nanmax(truth["K_e"])), np.nan)
+        D = np.where(mask, float(np.nanmax(truth["D_e"])), np.nan)
+    else:
+        fp = truth.get("force_penetration")
+        if not fp:
+            return nan, nan.copy()
+        delta, force = np.asarray(fp["delta"]), np.asarray(fp["force"])
+        grid = np.linspace(0.25, float(force.max()) / (1.0 + LOCAL_BAND), 400)
+        k_grid = local_stiffness(delta, force, grid)
+        ok = np.isfinite(k_grid)
+        K = np.full(num, np.nan)
+        inside = mask & (force_normal >= grid[ok][0]) & (force_normal <= grid[ok][-1])
+        K[inside] = np.interp(force_normal[inside], grid[ok], k_grid[ok])
+        D = truth["relaxation_time"] * K
+    Ke = np.where(axes[None, :], K[:, None], np.nan)
+    De = np.where(axes[None, :], D[:, None], np.nan)
+    return Ke, De
+
+
+def _along_normal(values: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    weights = np.asarray(normal, dtype=float) ** 2
+    return np.asarray(values, dtype=float) @ weights
+
+
+def _relative(estimate: float, truth: float):
+    if not (math.isfinite(estimate) and math.isfinite(truth)) or truth == 0.0:
+        return None
+    return float(estimate / truth - 1.0)
+
+
+def estimator_errors(log: dict, truth: dict | None, Ke_true: np.ndarray,
+                     De_true: np.ndarray) -> dict | None:
+    """``K^_e``, ``D^_e`` along the normal relative to the truth (``estimate / truth - 1``):
+
+    - ``contact_phases``: at the end of each contact phase (the last sample of the phase
+      where the estimator is in contact and the truth is known);
+    - ``force_plateaus``: over the last ``PLATEAU_WINDOW`` s (at most half) of each plateau of
+      the desired normal force lasting ``PLATEAU_MIN`` s or more, in contact (means of the
+      estimate and of the truth over the window), with ``Ke_variation``, the estimate's
+      ``(max - min) / truth`` over the window.
+
+    None without truth or without the estimator's signals."""
+    if not truth or not np.any(np.isfinite(log["Ke_hat"])):
+        return None
+    normal = np.asarray(truth["normal"], dtype=float)
+    t = np.asarray(log["t"])
+    K_hat = _along_normal(log["Ke_hat"], normal)
+    D_hat = _along_normal(log["De_hat"], normal)
+    K_true = np.nanmax(np.where(np.isfinite(Ke_true), Ke_true, -np.inf), axis=1)
+    D_true = np.nanmax(np.where(np.isfinite(De_true), De_true, -np.inf), axis=1)
+    K_true[~np.isfinite(K_true)] = np.nan
+    D_true[~np.isfinite(D_true)] = np.nan
+    estimating = (np.asarray(log["in_contact"]) > 0.5) & np.isfinite(K_true)
+    phases = []
+    mask = contact_mask(np.asarray(log["F_true"]) @ normal)
+    for start, end in contact_intervals(t, mask):
+        index = np.flatnonzero(estimating & (t >= start) & (t <= end))
+        if index.size == 0:
+            continue
+        k = int(index[-1])
+        phases.append({"start": start, "end": end, "time": float(t[k]),
+                       "Ke_true": float(K_true[k]), "Ke_hat": float(K_hat[k]),
+                       "Ke_error": _relative(K_hat[k], K_true[k]),
+                       "De_true": float(D_true[k]), "De_hat": float(D_hat[k]),
+                       "De_error": _relative(D_hat[k], D_true[k])})
+    plateaus = []
+    desired = np.asarray(log["F_d"]) @ normal
+    changes = np.flatnonzero(np.abs(np.diff(desired)) > 1e-9)
+    bounds = np.concatenate([[0], changes + 1, [len(t)]])
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        if b - a < 2 or t[b - 1] - t[a] < PLATEAU_MIN:
+            continue
+        window = min(PLATEAU_WINDOW, 0.5 * (t[b - 1] - t[a]))
+        index = np.flatnonzero(estimating & (t >= t[b - 1] - window) & (t <= t[b - 1]))
+        if index.size == 0:
+            continue
+        K_t, K_e = float(np.mean(K_true[index])), float(np.mean(K_hat[index]))
+        D_t, D_e = float(np.mean(D_true[index])), float(np.mean(D_hat[index]))
+        plateaus.append({"start": float(t[a]), "end": float(t[b - 1]),
+                         "force": float(desired[a]), "window": float(window),
+                         "Ke_true": K_t, "Ke_hat": K_e, "Ke_error": _relative(K_e, K_t),
+                         "Ke_variation": float((K_hat[index].max() - K_hat[index].min()) / K_t),
+                         "De_true": D_t, "De_hat": D_e, "De_error": _relative(D_e, D_t)})
+    return {"contact_phases": phases, "force_plateaus": plateaus}
