@@ -1,138 +1,211 @@
-"""Closed-loop study of the RLS environment estimator (DIGEST section 4) on the real station.
+"""Closed-loop study of the RLS environment estimator (DIGEST section 4) against the truth.
 
-The ``pd`` baseline (Cartesian PD; the estimator runs as an observer, its outputs are logged
-but not used) presses the tool into scenario ``case1`` / ``case2`` with a desired depth that
-moves between 3 and 9 mm beyond the surface, so the contact force varies (about 1-9 N on case1,
-5-17 N on case2). Prints, per case and estimator variant, the estimated stiffness along the
-normal (``Ke_hat_z`` at the end and its mean over the last 0.5 s) against the probe
-(:mod:`mfi_drake.probe`): the effective stiffness at the operating force (the probe's slope at
-10 N +- 20 %, run.json ``environment.effective_stiffness``) and the probe's slope over the
-force range the run actually covers (the contact is hydroelastic, ``F ~ delta^2``, so the local
-stiffness grows like ``sqrt(F)``), plus ``De_hat_z``, ``xe_hat_z`` and the force range.
+c1 (the paper's method: the estimate drives the replanner and the target model) on:
 
-Variants (``RlsConfig``): ``default`` (the library's defaults: regressor normalised by
-``length_scale = 1 mm``, offset prior ``Gamma0_offset = 1000``), ``previous`` (the former
-defaults: SI regressor, ``Gamma0_offset = 1e-3``), ``paper`` (SI regressor, the paper's
-two-parameter law, ``Gamma0_offset = 0``).
+- ``kv_varying``: the Kelvin-Voigt plate (exact ``K_e``, ``D_e``; ``mfi_drake.kelvin_voigt``)
+  with the desired force stepping by +-3 N around 10 N every second (0.2 s ramps);
+  judged 3 s after the first contact: ``K^_e`` within 5 %, ``D^_e`` within 25 %;
+- ``kv_constant``: the plate at a constant 10 N for 10 s: ``K^_e`` within 10 % at the end and
+  moving by less than 3 % (of the truth) over the last 5 s;
+- ``case1``, ``case2``: the hydroelastic surfaces at 10 N for 10 s: ``K^_e`` along the normal
+  within 20 % of the local stiffness at the measured force (``Ke_true``) at the end;
+- ``incline``: Fig. 8's force steps, 20 s: at the end of each force plateau (the mean over
+  the last 0.5 s before 15 s and before 20 s) within 20 % of the local stiffness there;
 
-Usage: ``python analysis/estimator_closed_loop.py [case ...] [--variants NAME ...]
-[--plot PATH]`` (defaults: case1 case2, all variants; about 12 s of wall time per run).
+each with both forgetting laws of (13) (``estimator.forgetting``: ``exponential``, the
+paper's, and ``directional``). The truth is the run's own (``run.json
+environment.truth``, ``run.npz`` ``Ke_true``/``De_true``, :mod:`mfi_drake.environment_truth`).
+
+Usage::
+
+    python analysis/estimator_closed_loop.py run --out DIR [--jobs 2] [--cases ...]
+    python analysis/estimator_closed_loop.py report --out DIR [--plot FIG.png]
+
+``run`` writes ``DIR/<case>_<law>/run.{npz,json}``; ``report`` prints the table (scenario,
+truth, estimate, error per law and judged point) and draws the figure (estimates against
+truth over time, one row per scenario).
 """
 
 import argparse
-import dataclasses
-import time
+import json
+import math
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 import numpy as np
 
-from mfi_drake.config import load_run_config
-from mfi_drake.control.estimator import RlsConfig
-from mfi_drake.probe import simulate_probe
-from mfi_drake.scenarios import oscillate_beyond_surface
-from mfi_drake.simulation import run_simulation
-
-#: Desired depths beyond the surface (m) after the approach, each reached at 10 mm/s.
-DEPTHS = [0.007, 0.003, 0.009, 0.004, 0.008, 0.003, 0.008]
-DURATION = 4.5      # s
-LAST = 0.5          # s, averaging window of the estimate
-MEMORY = 3.0        # s, the window whose forces the estimate reflects (RLS memory 2.5 s)
-
-VARIANTS = {
-    "default": RlsConfig(),
-    "previous": RlsConfig(length_scale=1.0, Gamma0_offset=1e-3),
-    "paper": RlsConfig(length_scale=1.0, Gamma0_offset=0.0),
-}
+CASES = ("kv_varying", "kv_constant", "case1", "case2", "incline")
+LAWS = ("exponential", "directional")
 
 
-def varying_force_config(case: str, estimator: RlsConfig | None = None):
-    """The run config: ``pd`` on ``case``, approach then depths oscillating in 3-9 mm."""
-    cfg = load_run_config(case, controller="pd")
-    oscillate_beyond_surface(cfg.scenario, DEPTHS)
-    cfg.scenario.duration = DURATION
-    if estimator is not None:
-        cfg.estimator = dataclasses.replace(estimator)
+def case_config(case: str, law: str):
+    """The run config of one study case with one forgetting law."""
+    from mfi_drake.config import load_run_config
+    from mfi_drake.trajectories import ForceStep
+
+    scenario = {"kv_varying": "kelvin_voigt", "kv_constant": "kelvin_voigt"}.get(case, case)
+    cfg = load_run_config(scenario, controller="c1")
+    cfg.estimator.forgetting = law
+    if case == "kv_varying":
+        steps = [ForceStep(time=0.0, value=10.0)]
+        for k, value in enumerate([13.0, 7.0, 13.0, 7.0, 13.0]):
+            steps.append(ForceStep(time=1.5 + k, value=value, ramp=0.2))
+        cfg.scenario.force.z = steps
+        cfg.scenario.duration = 6.5
+    elif case in ("kv_constant", "case1", "case2"):
+        cfg.scenario.duration = 10.0
     return cfg
 
 
-def probe_slope_over(cfg, force_low: float, force_high: float) -> float:
-    """Least-squares slope dF/d(delta) (N/m) of the probe's loading curve over a force range."""
-    station = cfg.scenario.station
-    penetration, force = simulate_probe(station.surface, station.tool_contact,
-                                        cfg.scenario.operating_force, station.plant.time_step)
-    band = (force >= force_low) & (force <= force_high)
-    return float(np.polyfit(penetration[band], force[band], 1)[0])
+def _run_one(args) -> str:
+    case, law, out = args
+    from mfi_drake.simulation import run_simulation
+
+    target = Path(out) / f"{case}_{law}"
+    if (target / "run.json").exists():
+        return f"{target} exists"
+    _, run = run_simulation(case_config(case, law), target)
+    return f"{target}: {run['status']} in {run['wall_time']:.0f} s wall"
 
 
-def contact_force_range(log, duration: float = DURATION) -> tuple[float, float]:
-    """Min and max of the true normal force over the last MEMORY seconds (in contact)."""
-    mask = (log["t"] >= duration - MEMORY) & (log["in_contact"] > 0.5)
-    force = log["F_true"][mask, 2]
-    return float(force.min()), float(force.max())
+def run_all(out: str, cases, jobs: int) -> None:
+    work = [(case, law, out) for case in cases for law in LAWS]
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        for line in pool.map(_run_one, work):
+            print(line, flush=True)
 
 
-def study(case: str, variants: list[str], plot=None) -> None:
-    slope_range = None
-    logs = {}
-    for name in variants:
-        cfg = varying_force_config(case, VARIANTS[name])
-        wall = time.perf_counter()
-        log, run = run_simulation(cfg)
-        wall = time.perf_counter() - wall
-        z_surface = cfg.scenario.station.surface.point[2]
-        probe = run["environment"]["effective_stiffness"]
-        f_low, f_high = contact_force_range(log)
-        if slope_range is None:
-            slope_range = probe_slope_over(cfg, f_low, f_high)
-            print(f"{case}: probe {probe:.0f} N/m at {cfg.scenario.operating_force:g} N, "
-                  f"{slope_range:.0f} N/m over {f_low:.1f}-{f_high:.1f} N (the run's range)")
-        K = log["Ke_hat"][:, 2]
-        K_mean = float(K[-round(LAST / 1e-3):].mean())
-        metrics = run["metrics"]["estimator"]
-        print(f"  {name:9s} Ke_z end {K[-1]:8.0f}  mean last {LAST:g} s {K_mean:8.0f} N/m "
-              f"({K_mean / probe - 1:+6.1%} vs probe, {K_mean / slope_range - 1:+6.1%} vs range)"
-              f"  De_z {log['De_hat'][-1, 2]:7.0f} N s/m"
-              f"  xe_z - surface {1e3 * (log['xe_hat'][-1, 2] - z_surface):+6.2f} mm"
-              f"  Fz {f_low:.1f}-{f_high:.1f} N  onsets {metrics['contact_onsets']}"
-              f"  freezes {metrics['covariance_freeze_steps'][2]}  wall {wall:.1f} s")
-        logs[name] = (log, z_surface)
+def _load(out: str, case: str, law: str):
+    path = Path(out) / f"{case}_{law}"
+    if not (path / "run.json").exists():
+        return None, None
+    return dict(np.load(path / "run.npz")), json.loads((path / "run.json").read_text())
+
+
+def _along_normal(values, normal):
+    return np.asarray(values) @ (np.asarray(normal) ** 2)
+
+
+def _truth_along_normal(series):
+    finite = np.where(np.isfinite(series), series, -np.inf).max(axis=1)
+    finite[~np.isfinite(finite)] = np.nan
+    return finite
+
+
+def judged_points(case: str, log: dict, run: dict) -> list[dict]:
+    """The points the issue judges, with truth, estimate and error (relative)."""
+    truth = run["environment"].get("truth")
+    if not truth:
+        return []
+    n = np.asarray(truth["normal"])
+    t = log["t"]
+    K_hat, D_hat = _along_normal(log["Ke_hat"], n), _along_normal(log["De_hat"], n)
+    K_true, D_true = _truth_along_normal(log["Ke_true"]), _truth_along_normal(log["De_true"])
+    first = run["metrics"]["first_contact_time"]
+
+    def point(label, window_end, window=0.5, with_D=False, variation=None):
+        sel = (t > window_end - window) & (t <= window_end) & np.isfinite(K_true)
+        rows = [("K_e", K_true, K_hat, None)]
+        if with_D:
+            rows.append(("D_e", D_true, D_hat, None))
+        out = []
+        for name, tr, est, _ in rows:
+            a, b = float(np.mean(tr[sel])), float(np.mean(est[sel]))
+            out.append({"point": label, "param": name, "truth": a, "estimate": b,
+                        "error": b / a - 1.0})
+        if variation is not None:
+            sel_v = (t > t[-1] - variation) & np.isfinite(K_true)
+            out[0]["variation"] = float((K_hat[sel_v].max() - K_hat[sel_v].min())
+                                        / np.mean(K_true[sel_v]))
+        return out
+
+    if first is None:
+        return []
+    if case == "kv_varying":
+        return point(f"contact + 3 s ({first + 3:.2f} s)", first + 3.0, with_D=True)
+    if case == "kv_constant":
+        return point("end (10 s)", t[-1], with_D=True, variation=5.0)
+    if case in ("case1", "case2"):
+        return point("end (10 s)", t[-1], with_D=True)
+    if case == "incline":
+        return point("end of plateau 1 (15 s)", 15.0 - 1e-3) + point("end (20 s)", t[-1])
+    return []
+
+
+TARGETS = {"kv_varying": {"K_e": 0.05, "D_e": 0.25}, "kv_constant": {"K_e": 0.10},
+           "case1": {"K_e": 0.20}, "case2": {"K_e": 0.20}, "incline": {"K_e": 0.20}}
+
+
+def report(out: str, plot: str | None) -> None:
+    print("| scenario | point | param | truth | law | estimate | error | target | met |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for case in CASES:
+        for law in LAWS:
+            log, run = _load(out, case, law)
+            if log is None:
+                print(f"| {case} | (not run) | | | {law} | | | | |")
+                continue
+            for p in judged_points(case, log, run):
+                target = TARGETS[case].get(p["param"])
+                met = "" if target is None else ("yes" if abs(p["error"]) <= target else "no")
+                extra = ""
+                if "variation" in p:
+                    ok = "yes" if p["variation"] < 0.03 else "no"
+                    extra = f" (moves {p['variation']:.1%} over the last 5 s: {ok})"
+                print(f"| {case} | {p['point']} | {p['param']} | {p['truth']:.0f} | {law} | "
+                      f"{p['estimate']:.0f} | {p['error']:+.1%}{extra} | "
+                      f"{'' if target is None else f'{target:.0%}'} | {met} |")
     if plot:
-        _plot(case, logs, plot)
+        _plot(out, plot)
 
 
-def _plot(case, logs, path) -> None:
+def _plot(out: str, path: str) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(4, 1, figsize=(9, 10), sharex=True)
-    for name, (log, z_surface) in logs.items():
-        t = log["t"]
-        ax[2].plot(t, log["Ke_hat"][:, 2], label=name)
-        ax[3].plot(t, log["De_hat"][:, 2], label=name)
-        ax[0].plot(t, 1e3 * (log["xe_hat"][:, 2] - z_surface), label=f"xe_hat {name}")
-    ax[0].plot(t, 1e3 * (log["x"][:, 2] - z_surface), "k", label="x")
-    ax[0].plot(t, 1e3 * (log["x_d"][:, 2] - z_surface), "k:", label="x_d")
-    ax[0].set_ylim(-12, 6)
-    ax[1].plot(t, log["F_ext"][:, 2], label="F_ext z")
-    ax[1].plot(t, log["F_true"][:, 2], label="F_true z")
-    for a, label in zip(ax, ("z - surface (mm)", "force (N)", "Ke_hat z (N/m)",
-                             "De_hat z (N s/m)"), strict=True):
-        a.set_ylabel(label)
-        a.legend(fontsize=7)
-        a.grid(True)
-    ax[-1].set_xlabel("t (s)")
-    fig.suptitle(f"{case}: pd baseline, estimator as observer")
-    fig.savefig(path.replace("{case}", case) if "{case}" in path else f"{path}.{case}.png")
+
+    fig, axes = plt.subplots(len(CASES), 2, figsize=(12, 2.6 * len(CASES)), squeeze=False)
+    for row, case in enumerate(CASES):
+        for law, style in zip(LAWS, ("-", "--"), strict=True):
+            log, run = _load(out, case, law)
+            if log is None:
+                continue
+            n = np.asarray(run["environment"]["truth"]["normal"])
+            t = log["t"]
+            axes[row, 0].plot(t, _along_normal(log["Ke_hat"], n), style, label=f"K^_e {law}")
+            axes[row, 1].plot(t, _along_normal(log["De_hat"], n), style, label=f"D^_e {law}")
+        if log is not None:
+            axes[row, 0].plot(t, _truth_along_normal(log["Ke_true"]), "k", lw=1, label="truth")
+            axes[row, 1].plot(t, _truth_along_normal(log["De_true"]), "k", lw=1, label="truth")
+            top = np.nanmax(_truth_along_normal(log["Ke_true"]))
+            if math.isfinite(top):
+                axes[row, 0].set_ylim(0, 2.0 * top)
+                axes[row, 1].set_ylim(0, 2.5 * np.nanmax(_truth_along_normal(log["De_true"])))
+        axes[row, 0].set_ylabel(f"{case}\nK_e along n (N/m)")
+        axes[row, 1].set_ylabel("D_e along n (N s/m)")
+        for ax in axes[row]:
+            ax.grid(True)
+            ax.legend(fontsize=7)
+    for ax in axes[-1]:
+        ax.set_xlabel("t (s)")
+    fig.suptitle("c1: RLS estimates against the truth, exponential vs directional forgetting")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    print(f"wrote {path}")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("cases", nargs="*", default=["case1", "case2"])
-    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
-    parser.add_argument("--plot", default=None,
-                        help="figure path; '{case}' is replaced by the case name")
+    parser.add_argument("command", choices=("run", "report"))
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
+    parser.add_argument("--plot", default=None)
     args = parser.parse_args()
-    for case in args.cases:
-        study(case, args.variants, args.plot)
+    if args.command == "run":
+        run_all(args.out, args.cases, args.jobs)
+    else:
+        report(args.out, args.plot)
 
 
 if __name__ == "__main__":

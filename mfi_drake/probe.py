@@ -180,7 +180,11 @@ def effective_stiffness(surface: SurfaceConfig, tool: ToolContactConfig,
 
 
 def _downsample_curve(penetration: np.ndarray, force: np.ndarray, num: int = 400):
-    """The loading curve in contact (force > 0), at most ``num`` samples evenly in time."""
+    """The loading curve in contact (force > 0) up to its largest force (a probe pushed
+    deeper than a compliant layer's deepest point sees the force fall again: not a loading
+    curve), at most ``num`` samples evenly in time."""
+    peak = int(np.argmax(force)) + 1
+    penetration, force = penetration[:peak], force[:peak]
     inside = force > 0.0
     penetration, force = penetration[inside], force[inside]
     if penetration.size > num:
@@ -197,7 +201,7 @@ def force_penetration_curve(surface: SurfaceConfig, tool: ToolContactConfig,
     ``force_max`` (:func:`simulate_probe` without dissipation; at most 400 samples in
     contact), cached on disk as :func:`effective_stiffness`."""
     plate = plate if plate is not None and plate.enabled else None
-    key = "curve-" + _key(surface, tool, operating_force, time_step,
+    key = "curve2-" + _key(surface, tool, operating_force, time_step,
                           extra=[float(force_max), asdict(plate) if plate else None])
     path = _cache_path()
     cache: dict = {}
