@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
+from mfi_drake.control.estimator import lyapunov_v_theta, rls_step
 from mfi_drake.control.target_model import TargetModelConfig, TargetModelScheduler, smoothstep
-from mfi_drake.estimation import lyapunov_v_theta, rls_step
 from mfi_drake.robot import panda
 from mfi_drake.run.cli import main
 from mfi_drake.tools import certify as C

@@ -17,11 +17,11 @@ from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 from mfi_drake.baselines.impedance import AdmittanceConfig, ImpedanceClassicConfig, ImpedanceConfig
 from mfi_drake.baselines.pd import CartesianPdConfig
 from mfi_drake.control.compensator import CompensatorConfig
+from mfi_drake.control.estimator import RlsConfig
 from mfi_drake.control.model_reaching import ModelReachingConfig
 from mfi_drake.control.replanner import ReplannerConfig
 from mfi_drake.control.target_model import TargetModelConfig
 from mfi_drake.errors import ConfigError, require
-from mfi_drake.estimation import RlsConfig
 from mfi_drake.scenarios.definitions import SCENARIOS, ScenarioConfig, make_scenario
 
 CONTROLLERS = ("pd", "c1", "c2", "c3", "c4", "impedance_classic")

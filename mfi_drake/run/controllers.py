@@ -17,7 +17,7 @@ from pydrake.math import RollPitchYaw, RotationMatrix
 from pydrake.systems.framework import Diagram, DiagramBuilder, OutputPort
 
 from mfi_drake.baselines.pd import CartesianPdController
-from mfi_drake.estimation import AddRlsEnvironmentEstimator
+from mfi_drake.control.estimator import AddRlsEnvironmentEstimator
 from mfi_drake.robot import panda
 
 ControllerBuilder = Callable[..., dict[str, OutputPort]]

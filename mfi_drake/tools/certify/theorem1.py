@@ -53,7 +53,7 @@ def replay_estimator(log: dict, run: dict, x_dot: np.ndarray) -> dict:
     (N, axes, 3, 3), ``x_latch`` (N, axes), ``in_contact``, ``updated`` (an RLS step ran at
     that sample), ``frozen`` (N, axes), ``Ke_hat`` (N, axes), and ``config``.
     """
-    from mfi_drake.estimation import RlsConfig, RlsEnvironmentEstimator
+    from mfi_drake.control.estimator import RlsConfig, RlsEnvironmentEstimator
 
     data = dict(_get(run["config"], "estimator"))
     names = {f.name for f in fields(RlsConfig)}
@@ -185,7 +185,7 @@ def theorem1_on_run(log, run, x_dot, axis, tolerance, replay=None) -> dict:
     ``environment.truth`` in run.json), along ``axis``; not applicable ("no ground truth")
     without them. ``theta* = [K_e L, D_e L, b]`` with ``b = K_e (x_latch - x_e)`` (the truth's
     ``x_e``), per sample; :func:`rls_truth_bound` gives the bound."""
-    from mfi_drake.estimation import lyapunov_v_theta
+    from mfi_drake.control.estimator import lyapunov_v_theta
 
     truth = run.get("environment", {}).get("truth")
     if "Ke_true" not in log or "De_true" not in log or not isinstance(truth, dict):
@@ -245,7 +245,7 @@ def least_squares_on_run(log, run, x_dot, axis, normal, tolerance, replay=None) 
     """The estimator is least squares: ``V_theta(theta*) <= J_k(theta*)`` for the probe's
     approximate ``theta*`` (any ``theta*`` satisfies it for an exact RLS, so this checks the
     implementation, not that the error is bounded: the check Theorem 1 used to be)."""
-    from mfi_drake.estimation import lyapunov_v_theta
+    from mfi_drake.control.estimator import lyapunov_v_theta
 
     env, cfg = run["environment"], run["config"]
     replay = replay if replay is not None else replay_estimator(log, run, x_dot)
