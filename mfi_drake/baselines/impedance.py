@@ -48,23 +48,34 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from pydrake.multibody.tree import JacobianWrtVariable
-from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem, OutputPort
+from pydrake.systems.framework import BasicVector, Diagram, LeafSystem
 
 from mfi_drake.baselines.pd import rotation_error, saturate_torque
+from mfi_drake.control.interface import (
+    AddEstimatorObserver,
+    ControllerDiagramBuilder,
+    desired_rotation,
+    initial_torque,
+)
 from mfi_drake.control.target_model import TargetModelConfig, damping_from_rule
+from mfi_drake.control.unified import (
+    AddUnifiedControllerSystems,
+    MakeUnifiedController,
+    UnifiedControllerConfig,
+)
 from mfi_drake.errors import check_diagonal, check_positive, require
+from mfi_drake.estimation import RlsConfig
 from mfi_drake.robot import panda
 
 __all__ = [
-    "AddAdmittanceController",
-    "AddImpedanceClassicController",
-    "AddImpedanceController",
     "AdmittanceConfig",
     "AdmittanceFilter",
-    "BUILDERS",
     "CartesianImpedanceClassic",
     "ImpedanceClassicConfig",
     "ImpedanceConfig",
+    "MakeAdmittanceController",
+    "MakeImpedanceClassicController",
+    "MakeImpedanceController",
     "admittance_discretization",
     "fixed_target_model",
     "free_space_equilibrium_offset",
@@ -378,68 +389,71 @@ class CartesianImpedanceClassic(LeafSystem):
 
 
 # ---------------------------------------------------------------------------------------------
-# Builders (signature of mfi_drake.run.controllers)
+# Builders: controller Diagrams with the fixed interface of mfi_drake.control.interface
 
 
-def _c3_target_model(config) -> TargetModelConfig:
-    imp = config.impedance
-    return fixed_target_model(config.target_model, imp.Md, imp.Kd, imp.Kf, imp.zeta,
-                              imp.Dd_min)
+def MakeImpedanceController(impedance: ImpedanceConfig | None = None,
+                            config: UnifiedControllerConfig | None = None, *, q0=None,
+                            rpy_d=None, estimator=None, name: str = "c3") -> Diagram:
+    """c3: c2's machinery (``config``: its components) with the fixed impedance
+    ``impedance`` as the target model (no switch)."""
+    impedance = impedance if impedance is not None else ImpedanceConfig()
+    impedance.validate("impedance")
+    config = config if config is not None else UnifiedControllerConfig()
+    fixed = dataclasses.replace(config, target_model=fixed_target_model(
+        config.target_model, impedance.Md, impedance.Kd, impedance.Kf, impedance.zeta,
+        impedance.Dd_min))
+    return MakeUnifiedController(fixed, q0=q0, rpy_d=rpy_d, replan=False, estimator=estimator,
+                                 name=name)
 
 
-def _inner_target_model(config) -> TargetModelConfig:
+def MakeAdmittanceController(impedance: ImpedanceConfig | None = None,
+                             admittance: AdmittanceConfig | None = None,
+                             config: UnifiedControllerConfig | None = None, *, q0=None,
+                             rpy_d=None, estimator=None, name: str = "c4") -> Diagram:
+    """c4: admittance filter (``impedance``, ``admittance``) + the model-reaching inner loop
+    (``config``) held on the free-space target model of c1/c2. Logs ``x_r = x_c``."""
+    impedance = impedance if impedance is not None else ImpedanceConfig()
+    config = config if config is not None else UnifiedControllerConfig()
     tm = config.target_model
-    return fixed_target_model(tm, tm.Md, tm.Kd, tm.Kf)
+    inner = dataclasses.replace(config, target_model=fixed_target_model(tm, tm.Md, tm.Kd, tm.Kf))
+    inner.validate()
+    cb = ControllerDiagramBuilder(name)
+    filter_ = cb.AddNamedSystem("admittance", AdmittanceFilter(impedance, admittance))
+    for port in ("x_d", "xd_d", "xdd_d", "F_d", "F_ext"):
+        cb.ConnectInput(port, filter_.GetInputPort(port))
+    reference = {"x_r": filter_.GetOutputPort("x_c"), "xd_r": filter_.GetOutputPort("xd_c"),
+                 "xdd_r": filter_.GetOutputPort("xdd_c"), "F_r": "F_d"}
+    AddUnifiedControllerSystems(cb, inner, q0=q0, rpy_d=rpy_d, replan=False,
+                                estimator=estimator, reference=reference)
+    return cb.Build()
 
 
-def AddImpedanceController(builder: DiagramBuilder, station, desired, trajectory,
-                           config) -> dict[str, OutputPort]:
-    """c3: c2's machinery with the fixed impedance ``config.impedance`` (no switch)."""
-    from mfi_drake.control.unified import AddUnifiedController
-
-    fixed = dataclasses.replace(config, target_model=_c3_target_model(config))
-    return AddUnifiedController(builder, station, desired, trajectory, fixed, replan=False)
-
-
-def AddAdmittanceController(builder: DiagramBuilder, station, desired, trajectory,
-                            config) -> dict[str, OutputPort]:
-    """c4: admittance filter (``config.impedance``, ``config.admittance``) + the model-reaching
-    inner loop with the free-space target model of c1/c2. Logs ``x_r = x_c``."""
-    from mfi_drake.control.unified import AddUnifiedController
-
-    admittance = builder.AddNamedSystem(
-        "admittance", AdmittanceFilter(config.impedance, config.admittance))
-    for name in ("x_d", "xd_d", "xdd_d", "F_d"):
-        builder.Connect(desired.GetOutputPort(name), admittance.GetInputPort(name))
-    builder.Connect(station.GetOutputPort("F_ext"), admittance.GetInputPort("F_ext"))
-    reference = {"x_r": admittance.GetOutputPort("x_c"),
-                 "xd_r": admittance.GetOutputPort("xd_c"),
-                 "xdd_r": admittance.GetOutputPort("xdd_c"),
-                 "F_r": desired.GetOutputPort("F_d")}
-    inner = dataclasses.replace(config, target_model=_inner_target_model(config))
-    return AddUnifiedController(builder, station, desired, trajectory, inner, replan=False,
-                                reference=reference)
+def MakeImpedanceClassicController(config: ImpedanceClassicConfig | None = None,
+                                   estimator_config: RlsConfig | None = None, *, q0=None,
+                                   rpy_d=None, x_eq0=None,
+                                   name: str = "impedance_classic") -> Diagram:
+    """impedance_classic: Franka's example law with equilibrium x_d (filtered), starting at
+    ``x_eq0`` (m; default the tool point at ``q0``). Logs the filtered equilibrium as ``x_r``
+    and the RLS estimator (``estimator_config``) as an observer."""
+    c = config if config is not None else ImpedanceClassicConfig()
+    q0 = np.asarray(q0 if q0 is not None else panda.Q_HOME, float)
+    rpy_d = rpy_d if rpy_d is not None else [math.pi, 0.0, -math.pi / 4]
+    x_eq0 = np.asarray(x_eq0, float) if x_eq0 is not None else tool_point(q0)
+    cb = ControllerDiagramBuilder(name)
+    system = cb.AddNamedSystem("controller", CartesianImpedanceClassic(
+        c, desired_rotation(rpy_d), q0, x_eq0, initial_torque(q0, c.controller_model)))
+    cb.ConnectInput("state", system.GetInputPort("state"))
+    cb.ConnectInput("x_d", system.GetInputPort("x_d"))
+    cb.ExportOutput(system.GetOutputPort("tau"), "tau")
+    cb.ExportOutput(system.GetOutputPort("x_eq"), "x_r")
+    AddEstimatorObserver(cb, estimator_config if estimator_config is not None else RlsConfig())
+    return cb.Build()
 
 
-def AddImpedanceClassicController(builder: DiagramBuilder, station, desired, trajectory,
-                                  config) -> dict[str, OutputPort]:
-    """impedance_classic: Franka's example law with equilibrium x_d (filtered). Logs the
-    filtered equilibrium as ``x_r`` and the RLS estimator as an observer."""
-    from mfi_drake.run.controllers import AddEstimatorObserver, desired_rotation, initial_torque
-
-    del trajectory
-    c = config.impedance_classic
-    q0 = np.asarray(config.scenario.q0, float)
-    x_eq0 = np.asarray(config.scenario.motion.waypoints[0], float)
-    system = builder.AddNamedSystem("controller", CartesianImpedanceClassic(
-        c, desired_rotation(config), q0, x_eq0, initial_torque(q0, c.controller_model)))
-    builder.Connect(station.GetOutputPort("state"), system.GetInputPort("state"))
-    builder.Connect(desired.GetOutputPort("x_d"), system.GetInputPort("x_d"))
-    builder.Connect(system.GetOutputPort("tau"), station.GetInputPort("actuation"))
-    ports = {"tau": system.GetOutputPort("tau"), "x_r": system.GetOutputPort("x_eq")}
-    ports.update(AddEstimatorObserver(builder, station, config))
-    return ports
-
-
-BUILDERS = {"c3": AddImpedanceController, "c4": AddAdmittanceController,
-            "impedance_classic": AddImpedanceClassicController}
+def tool_point(q: np.ndarray, inertials: str = "G") -> np.ndarray:
+    """The tool point (m, world) at ``q`` by the model's kinematics."""
+    plant = panda.MakeControllerPlant(inertials)
+    context = plant.CreateDefaultContext()
+    plant.SetPositions(context, np.asarray(q, float))
+    return plant.GetFrameByName(panda.TOOL_TIP_FRAME).CalcPoseInWorld(context).translation()

@@ -17,9 +17,16 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydrake.math import RotationMatrix
 from pydrake.multibody.tree import JacobianWrtVariable
-from pydrake.systems.framework import LeafSystem
+from pydrake.systems.framework import Diagram, LeafSystem
 
+from mfi_drake.control.interface import (
+    AddEstimatorObserver,
+    ControllerDiagramBuilder,
+    desired_rotation,
+    initial_torque,
+)
 from mfi_drake.errors import check_diagonal, check_positive, check_vector, require
+from mfi_drake.estimation import RlsConfig
 from mfi_drake.robot import panda
 
 
@@ -124,3 +131,23 @@ class CartesianPdController(LeafSystem):
             tau = previous
         discrete_state.get_mutable_vector(self._tau_state).SetFromVector(
             saturate_torque(tau, previous, self._config.period))
+
+
+def MakePdController(config: CartesianPdConfig | None = None,
+                     estimator_config: RlsConfig | None = None, *, q0=None, rpy_d=None,
+                     name: str = "pd") -> Diagram:
+    """Baseline ``pd`` as a controller Diagram (the fixed interface of
+    :mod:`mfi_drake.control.interface`): the Cartesian PD following ``x_d``, ``xd_d`` from
+    ``q0`` (7, rad; default ``panda.Q_HOME``) with orientation reference ``rpy_d`` (rad), and
+    the RLS estimator (``estimator_config``, an RlsConfig) as a logged observer."""
+    config = config if config is not None else CartesianPdConfig()
+    q0 = np.asarray(q0 if q0 is not None else panda.Q_HOME, float)
+    rpy_d = rpy_d if rpy_d is not None else [np.pi, 0.0, -np.pi / 4]
+    cb = ControllerDiagramBuilder(name)
+    pd = cb.AddNamedSystem("pd_controller", CartesianPdController(
+        config, desired_rotation(rpy_d), q0, initial_torque(q0, config.controller_model)))
+    for port in ("state", "x_d", "xd_d"):
+        cb.ConnectInput(port, pd.GetInputPort(port))
+    cb.ExportOutput(pd.GetOutputPort("tau"), "tau")
+    AddEstimatorObserver(cb, estimator_config if estimator_config is not None else RlsConfig())
+    return cb.Build()

@@ -5,20 +5,36 @@ time-varying target model (17) -> dynamic compensator z (19, 23) -> robust model
 torque law (20, 25-27, 30). c2 is the same without replanning: ``x_r = x_d``, ``F_r = F_d``
 (the estimator still drives the target-model switch, as in the paper).
 
-Subsystems are named ``estimator``, ``replanner`` (c1 only), ``target_model``,
-``compensator`` and ``controller``.
+:func:`MakeUnifiedController` returns the controller as a Diagram with the fixed port
+interface of :mod:`mfi_drake.control.interface` (inputs ``state``, ``tool_position``,
+``tool_velocity``, ``F_ext``, ``M_ext``, ``x_d``, ``xd_d``, ``xdd_d``, ``F_d``; outputs ``tau``,
+``x_r``, ``F_r``, ``Ke_hat``, ``De_hat``, ``xe_hat``, ``in_contact``, ``s``, ``z``, ``Md``,
+``Dd``, ``Kd``, ``Kf``). Its subsystems are named ``estimator``, ``replanner`` (c1 only),
+``target_model``, ``compensator`` and ``controller``. The estimator may be any system with the
+estimator's ports (``estimator=``; :data:`~mfi_drake.control.interface.ESTIMATOR_OUTPUTS`).
+c1's replanner previews the desired trajectory over its horizon, so it is given the
+:class:`~mfi_drake.control.trajectories.DesiredTrajectory` itself (the one the Diagram's
+``x_d``... inputs come from); c2 follows the ``x_d``, ``xd_d``, ``xdd_d``, ``F_d`` inputs.
 """
 
-from __future__ import annotations
+from dataclasses import dataclass, field
 
-from pydrake.systems.framework import Diagram, DiagramBuilder, OutputPort
+from pydrake.systems.framework import Diagram, DiagramBuilder, System
 from pydrake.systems.primitives import Demultiplexer
 
-from mfi_drake.control.compensator import DynamicCompensator
-from mfi_drake.control.replanner import TrajectoryReplanner
-from mfi_drake.control.target_model import TargetModelScheduler
-from mfi_drake.estimation import RlsEnvironmentEstimator
-from mfi_drake.model_reaching import RobustModelReachingController
+from mfi_drake.control.compensator import CompensatorConfig, DynamicCompensator
+from mfi_drake.control.interface import (
+    ESTIMATOR_OUTPUTS,
+    ESTIMATOR_OUTPUTS_WITHOUT_REPLANNER,
+    ConnectEstimator,
+    ControllerDiagramBuilder,
+)
+from mfi_drake.control.replanner import ReplannerConfig, TrajectoryReplanner
+from mfi_drake.control.target_model import TargetModelConfig, TargetModelScheduler
+from mfi_drake.control.trajectories import DesiredTrajectory
+from mfi_drake.errors import ConfigError
+from mfi_drake.estimation import RlsConfig, RlsEnvironmentEstimator
+from mfi_drake.model_reaching import ModelReachingConfig, RobustModelReachingController
 
 TARGET_MODEL_PORTS = ("Md", "Dd", "Kd", "Kf")
 
@@ -44,74 +60,115 @@ def ConnectCompensatorLoop(builder: DiagramBuilder, controller, compensator,
         builder.Connect(compensator.GetOutputPort(name), controller.GetInputPort(name))
 
 
-def AddUnifiedController(builder: DiagramBuilder, station: Diagram, desired, trajectory,
-                         config, replan: bool = True,
-                         reference: dict[str, OutputPort] | None = None) -> dict[str, OutputPort]:
-    """Adds c1 (``replan=True``) or c2 between ``station`` and ``desired``; returns log ports.
+#: c2's reference: the desired motion and force inputs (``x_r = x_d``, ``F_r = F_d``).
+DESIRED_REFERENCE = {"x_r": "x_d", "xd_r": "xd_d", "xdd_r": "xdd_d", "F_r": "F_d"}
 
-    ``reference`` (only with ``replan=False``) replaces the desired ``x_d, xd_d, xdd_d, F_d`` as
-    the controller's ``x_r, xd_r, xdd_r, F_r`` (keys of those names), e.g. the compliant
-    reference of an admittance filter (baseline c4, :mod:`mfi_drake.baselines.impedance`)."""
-    estimator = builder.AddNamedSystem("estimator", RlsEnvironmentEstimator(config.estimator))
-    for name in ("tool_position", "tool_velocity", "F_ext"):
-        builder.Connect(station.GetOutputPort(name), estimator.GetInputPort(name))
+
+@dataclass
+class UnifiedControllerConfig:
+    """The configs of the unified controller's components (the paper's values by default);
+    the fields are those of the same names in :class:`mfi_drake.run.config.RunConfig`."""
+
+    estimator: RlsConfig = field(default_factory=RlsConfig)
+    replanner: ReplannerConfig = field(default_factory=ReplannerConfig)
+    target_model: TargetModelConfig = field(default_factory=TargetModelConfig)
+    compensator: CompensatorConfig = field(default_factory=CompensatorConfig)
+    model_reaching: ModelReachingConfig = field(default_factory=ModelReachingConfig)
+
+    def validate(self, path: str = "") -> None:
+        prefix = f"{path}." if path else ""
+        self.estimator.validate(f"{prefix}estimator")
+        self.replanner.validate(f"{prefix}replanner")
+        self.target_model.validate(f"{prefix}target_model")
+        self.compensator.validate(f"{prefix}compensator")
+        self.model_reaching.validate(f"{prefix}model_reaching")
+
+
+def AddUnifiedControllerSystems(cb: ControllerDiagramBuilder, config: UnifiedControllerConfig,
+                                *, trajectory: DesiredTrajectory | None = None, q0=None,
+                                rpy_d=None, replan: bool = True, estimator: System | None = None,
+                                reference: dict | None = None) -> None:
+    """Adds c1 (``replan=True``) or c2 to the controller builder ``cb`` and exports its
+    outputs (:func:`MakeUnifiedController` for the arguments).
+
+    ``reference`` (only with ``replan=False``) maps ``x_r, xd_r, xdd_r, F_r`` to an output
+    port of ``cb`` or to the name of a controller input (default :data:`DESIRED_REFERENCE`),
+    e.g. the compliant reference of an admittance filter (baseline c4,
+    :mod:`mfi_drake.baselines.impedance`)."""
+    if replan and reference is not None:
+        raise ConfigError("reference", "is the replanner's when replan=True")
+    if replan and not isinstance(trajectory, DesiredTrajectory):
+        raise ConfigError("trajectory", "c1's replanner previews the desired trajectory: "
+                                        "give the DesiredTrajectory the x_d... inputs come from")
+    if estimator is None:
+        estimator = RlsEnvironmentEstimator(config.estimator)
+    estimator = cb.AddNamedSystem("estimator", estimator)
+    ConnectEstimator(cb, estimator, tuple(ESTIMATOR_OUTPUTS) if replan
+                     else ESTIMATOR_OUTPUTS_WITHOUT_REPLANNER)
 
     if replan:
-        replanner = builder.AddNamedSystem(
+        replanner = cb.AddNamedSystem(
             "replanner", TrajectoryReplanner(config.replanner, trajectory))
         for name in ("tool_position", "tool_velocity"):
-            builder.Connect(station.GetOutputPort(name), replanner.GetInputPort(name))
+            cb.ConnectInput(name, replanner.GetInputPort(name))
         # The MPC (15-16) plans with the last contact's estimate, kept after a release, and
         # with the unilateral bound from the push direction seen at contact onset (estimation
         # module docstring, "Unilateral contact"); the target model (17) switches on Ke_hat.
         for source, name in (("Ke_last", "Ke_hat"), ("De_last", "De_hat"), ("xe_hat", "xe_hat"),
                              ("push_sign", "push_sign")):
-            builder.Connect(estimator.GetOutputPort(source), replanner.GetInputPort(name))
+            cb.builder.Connect(estimator.GetOutputPort(source), replanner.GetInputPort(name))
         reference = {name: replanner.GetOutputPort(name)
                      for name in ("x_r", "xd_r", "xdd_r", "F_r")}
     elif reference is None:
-        reference = {"x_r": desired.GetOutputPort("x_d"), "xd_r": desired.GetOutputPort("xd_d"),
-                     "xdd_r": desired.GetOutputPort("xdd_d"), "F_r": desired.GetOutputPort("F_d")}
+        reference = DESIRED_REFERENCE
 
-    target_model = builder.AddNamedSystem("target_model",
-                                          TargetModelScheduler(config.target_model))
-    builder.Connect(estimator.GetOutputPort("Ke_hat"), target_model.GetInputPort("Ke_hat"))
-    builder.Connect(estimator.GetOutputPort("in_contact"), target_model.GetInputPort("in_contact"))
+    target_model = cb.AddNamedSystem("target_model", TargetModelScheduler(config.target_model))
+    cb.builder.Connect(estimator.GetOutputPort("Ke_hat"), target_model.GetInputPort("Ke_hat"))
+    cb.builder.Connect(estimator.GetOutputPort("in_contact"),
+                       target_model.GetInputPort("in_contact"))
     if replan:  # (15)'s position weights follow the target model's K_d (position_weights)
-        builder.Connect(target_model.GetOutputPort("Kd"), replanner.GetInputPort("Kd"))
+        cb.builder.Connect(target_model.GetOutputPort("Kd"), replanner.GetInputPort("Kd"))
 
-    controller = builder.AddNamedSystem(
-        "controller", RobustModelReachingController(config.model_reaching,
-                                                    q0=config.scenario.q0,
-                                                    rpy_d=config.scenario.rpy_d))
-    builder.Connect(station.GetOutputPort("state"), controller.GetInputPort("state"))
-    for name in ("F_ext", "M_ext"):
-        builder.Connect(station.GetOutputPort(name), controller.GetInputPort(name))
-    for name, port in reference.items():
-        builder.Connect(port, controller.GetInputPort(name))
+    controller = cb.AddNamedSystem(
+        "controller", RobustModelReachingController(config.model_reaching, q0=q0, rpy_d=rpy_d))
+    for name in ("state", "F_ext", "M_ext"):
+        cb.ConnectInput(name, controller.GetInputPort(name))
+    for name, source in reference.items():
+        if isinstance(source, str):
+            cb.ConnectInput(source, controller.GetInputPort(name))
+        else:
+            cb.builder.Connect(source, controller.GetInputPort(name))
 
-    compensator = builder.AddNamedSystem("compensator", DynamicCompensator(config.compensator))
-    ConnectCompensatorLoop(builder, controller, compensator, target_model)
-    builder.Connect(controller.GetOutputPort("tau"), station.GetInputPort("actuation"))
+    compensator = cb.AddNamedSystem("compensator", DynamicCompensator(config.compensator))
+    ConnectCompensatorLoop(cb.builder, controller, compensator, target_model)
 
-    ports = {"tau": controller.GetOutputPort("tau"), "s": controller.GetOutputPort("s"),
-             "z": compensator.GetOutputPort("z"), "x_r": reference["x_r"],
-             "F_r": reference["F_r"]}
-    for name in ("Ke_hat", "De_hat", "xe_hat", "in_contact"):
-        ports[name] = estimator.GetOutputPort(name)
+    cb.ExportOutput(controller.GetOutputPort("tau"), "tau")
+    for name in ("x_r", "F_r"):
+        source = reference[name]
+        cb.ExportOutput(cb.InputAsOutput(source) if isinstance(source, str) else source, name)
+    for name in ESTIMATOR_OUTPUTS_WITHOUT_REPLANNER:
+        cb.ExportOutput(estimator.GetOutputPort(name), name)
+    cb.ExportOutput(controller.GetOutputPort("s"), "s")
+    cb.ExportOutput(compensator.GetOutputPort("z"), "z")
     for name in TARGET_MODEL_PORTS:
-        ports[name] = target_model.GetOutputPort(name)
-    return ports
+        cb.ExportOutput(target_model.GetOutputPort(name), name)
 
 
-def AddC1(builder, station, desired, trajectory, config) -> dict[str, OutputPort]:
-    """c1: the proposed method."""
-    return AddUnifiedController(builder, station, desired, trajectory, config, replan=True)
+def MakeUnifiedController(config: UnifiedControllerConfig | None = None, *,
+                          trajectory: DesiredTrajectory | None = None, q0=None, rpy_d=None,
+                          replan: bool = True, estimator: System | None = None,
+                          name: str | None = None) -> Diagram:
+    """The paper's controller as a Diagram: c1 (``replan=True``) or c2 (``replan=False``).
 
-
-def AddC2(builder, station, desired, trajectory, config) -> dict[str, OutputPort]:
-    """c2: c1 without trajectory adaptation (x_r = x_d, F_r = F_d)."""
-    return AddUnifiedController(builder, station, desired, trajectory, config, replan=False)
-
-
-BUILDERS = {"c1": AddC1, "c2": AddC2}
+    ``config`` (the paper's values by default), ``trajectory`` (c1: the desired trajectory
+    the replanner previews), ``q0`` (7, rad: the expected initial configuration; the first
+    held torque is the model's gravity there), ``rpy_d`` (3, rad: the tool orientation
+    reference; default ``model_reaching.tool_down_yaw``'s), ``estimator`` (a System with the
+    estimator's ports, in place of the RLS), ``name`` (default ``c1`` / ``c2``). Ports: module
+    docstring."""
+    config = config if config is not None else UnifiedControllerConfig()
+    config.validate()
+    cb = ControllerDiagramBuilder(name or ("c1" if replan else "c2"))
+    AddUnifiedControllerSystems(cb, config, trajectory=trajectory, q0=q0, rpy_d=rpy_d,
+                                replan=replan, estimator=estimator)
+    return cb.Build()

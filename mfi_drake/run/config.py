@@ -22,9 +22,11 @@ from mfi_drake.control.target_model import TargetModelConfig
 from mfi_drake.errors import ConfigError, require
 from mfi_drake.estimation import RlsConfig
 from mfi_drake.model_reaching import ModelReachingConfig
+from mfi_drake.run.controllers import CONTROLLER_NAMES
 from mfi_drake.scenarios.definitions import SCENARIOS, ScenarioConfig, make_scenario
 
-CONTROLLERS = ("pd", "c1", "c2", "c3", "c4", "impedance_classic")
+#: The controller names, from the registry (:mod:`mfi_drake.run.controllers`).
+CONTROLLERS = CONTROLLER_NAMES
 
 
 @dataclass

@@ -1,74 +1,101 @@
-"""Controller builders: each wires one controller between the station and the desired
-trajectory in a DiagramBuilder and returns the output ports of the signals it logs.
+"""The controller registry: name -> how a run builds that controller from its RunConfig.
 
-A builder has the signature ``build(builder, station, desired, trajectory, config) ->
-dict[str, OutputPort]``; it must connect the station's ``actuation`` input and return at least
-``tau``. Log names it may return (see :data:`mfi_drake.run.simulation.LOG_SIGNALS`): ``x_r``,
-``F_r``, ``Ke_hat``, ``De_hat``, ``xe_hat``, ``in_contact``, ``s``, ``z``, ``Md``, ``Dd``,
-``Kd``, ``Kf``. Signals a controller does not have are logged as NaN.
+Each entry is a :class:`ControllerEntry` whose ``make(config, trajectory) -> Diagram`` picks
+the fields of the :class:`~mfi_drake.run.config.RunConfig` its controller needs and calls the
+public ``Make...Controller`` function (the same one a script calls: one path). Every Diagram
+has the fixed port interface of :mod:`mfi_drake.control.interface`. The controller names of
+the CLI and of ``RunConfig.controller`` are :data:`CONTROLLER_NAMES`, the registry's keys.
+
+This module imports the controllers; none of them imports it (no cycle).
 """
 
-from __future__ import annotations
-
 from collections.abc import Callable
+from dataclasses import dataclass
 
-import numpy as np
-from pydrake.math import RollPitchYaw, RotationMatrix
-from pydrake.systems.framework import Diagram, DiagramBuilder, OutputPort
+from pydrake.systems.framework import Diagram
 
-from mfi_drake.baselines.pd import CartesianPdController
-from mfi_drake.estimation import AddRlsEnvironmentEstimator
-from mfi_drake.robot import panda
+from mfi_drake.baselines.impedance import (
+    MakeAdmittanceController,
+    MakeImpedanceClassicController,
+    MakeImpedanceController,
+)
+from mfi_drake.baselines.pd import MakePdController
+from mfi_drake.control.trajectories import DesiredTrajectory
+from mfi_drake.control.unified import MakeUnifiedController, UnifiedControllerConfig
 
-ControllerBuilder = Callable[..., dict[str, OutputPort]]
-
-
-def desired_rotation(config) -> np.ndarray:
-    """R_WD of the scenario's desired tool orientation (roll-pitch-yaw, rad)."""
-    return RotationMatrix(RollPitchYaw(config.scenario.rpy_d)).matrix()
-
-
-def initial_torque(q0, inertials: str) -> np.ndarray:
-    """Gravity-holding torque at q0 from the given model (the controller's first held torque)."""
-    plant = panda.MakeControllerPlant(inertials)
-    context = plant.CreateDefaultContext()
-    plant.SetPositions(context, np.asarray(q0, dtype=float))
-    return -plant.CalcGravityGeneralizedForces(context)
+#: ``make(config: RunConfig, trajectory: DesiredTrajectory) -> Diagram``.
+ControllerFactory = Callable[..., Diagram]
 
 
-def AddPdController(builder: DiagramBuilder, station: Diagram, desired, trajectory,
-                    config) -> dict[str, OutputPort]:
-    """Baseline ``pd``: gravity-compensated Cartesian PD following x_d."""
+@dataclass(frozen=True)
+class ControllerEntry:
+    """One controller the CLI offers."""
+
+    name: str
+    summary: str
+    make: ControllerFactory
+
+
+def unified_config(config) -> UnifiedControllerConfig:
+    """The unified controller's component configs of a RunConfig (shared, not copied)."""
+    return UnifiedControllerConfig(
+        estimator=config.estimator, replanner=config.replanner,
+        target_model=config.target_model, compensator=config.compensator,
+        model_reaching=config.model_reaching)
+
+
+def _task(config) -> dict:
+    return {"q0": config.scenario.q0, "rpy_d": config.scenario.rpy_d}
+
+
+def _make_c1(config, trajectory: DesiredTrajectory) -> Diagram:
+    return MakeUnifiedController(unified_config(config), trajectory=trajectory, replan=True,
+                                 **_task(config))
+
+
+def _make_c2(config, trajectory: DesiredTrajectory) -> Diagram:
     del trajectory
-    pd = builder.AddNamedSystem("pd_controller", CartesianPdController(
-        config.pd, desired_rotation(config), np.asarray(config.scenario.q0),
-        initial_torque(config.scenario.q0, config.pd.controller_model)))
-    builder.Connect(station.GetOutputPort("state"), pd.GetInputPort("state"))
-    builder.Connect(desired.GetOutputPort("x_d"), pd.GetInputPort("x_d"))
-    builder.Connect(desired.GetOutputPort("xd_d"), pd.GetInputPort("xd_d"))
-    builder.Connect(pd.GetOutputPort("tau"), station.GetInputPort("actuation"))
-    ports = {"tau": pd.GetOutputPort("tau")}
-    ports.update(AddEstimatorObserver(builder, station, config))
-    return ports
+    return MakeUnifiedController(unified_config(config), replan=False, **_task(config))
 
 
-def AddEstimatorObserver(builder: DiagramBuilder, station: Diagram,
-                         config) -> dict[str, OutputPort]:
-    """The RLS estimator as an observer (logged, not used): baselines log Ke_hat etc. too."""
-    estimator = AddRlsEnvironmentEstimator(builder, config.estimator)
-    for name in ("tool_position", "tool_velocity", "F_ext"):
-        builder.Connect(station.GetOutputPort(name), estimator.GetInputPort(name))
-    return {name: estimator.GetOutputPort(name)
-            for name in ("Ke_hat", "De_hat", "xe_hat", "in_contact")}
+def _make_c3(config, trajectory: DesiredTrajectory) -> Diagram:
+    del trajectory
+    return MakeImpedanceController(config.impedance, unified_config(config), **_task(config))
 
 
-def controller_builders() -> dict[str, ControllerBuilder]:
-    """Name -> builder of every controller the CLI offers."""
-    builders: dict[str, ControllerBuilder] = {"pd": AddPdController}
-    from mfi_drake.control import unified  # the paper's controllers c1, c2
+def _make_c4(config, trajectory: DesiredTrajectory) -> Diagram:
+    del trajectory
+    return MakeAdmittanceController(config.impedance, config.admittance, unified_config(config),
+                                    **_task(config))
 
-    builders.update(unified.BUILDERS)
-    from mfi_drake.baselines import impedance as baselines  # c3, c4, impedance_classic
 
-    builders.update(baselines.BUILDERS)
-    return builders
+def _make_pd(config, trajectory: DesiredTrajectory) -> Diagram:
+    del trajectory
+    return MakePdController(config.pd, config.estimator, **_task(config))
+
+
+def _make_impedance_classic(config, trajectory: DesiredTrajectory) -> Diagram:
+    del trajectory
+    return MakeImpedanceClassicController(config.impedance_classic, config.estimator,
+                                          x_eq0=config.scenario.motion.waypoints[0],
+                                          **_task(config))
+
+
+REGISTRY: dict[str, ControllerEntry] = {entry.name: entry for entry in (
+    ControllerEntry("pd", "gravity-compensated Cartesian PD (smoke-test baseline)", _make_pd),
+    ControllerEntry("c1", "the paper's method: RLS + MPC replanner + target model + "
+                          "model-reaching law", _make_c1),
+    ControllerEntry("c2", "c1 without replanning (x_r = x_d, F_r = F_d)", _make_c2),
+    ControllerEntry("c3", "impedance control: c2 with a fixed target model", _make_c3),
+    ControllerEntry("c4", "admittance control: impedance filter on a stiff motion loop",
+                    _make_c4),
+    ControllerEntry("impedance_classic", "Franka's cartesian_impedance_example_controller",
+                    _make_impedance_classic),
+)}
+#: Every controller name, in the CLI's order.
+CONTROLLER_NAMES: tuple[str, ...] = tuple(REGISTRY)
+
+
+def MakeController(config, trajectory: DesiredTrajectory) -> Diagram:
+    """The controller Diagram of ``config.controller`` (a registry name) for ``config``."""
+    return REGISTRY[config.controller].make(config, trajectory)

@@ -21,10 +21,16 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import VectorLogSink
 
+from mfi_drake.control.interface import (
+    CONTROLLER_LOG_OUTPUTS,
+    ConnectController,
+    controller_subsystems,
+)
 from mfi_drake.control.trajectories import DesiredTrajectory, DesiredTrajectorySource
 from mfi_drake.robot import panda
 from mfi_drake.run.config import RunConfig, config_as_dict
-from mfi_drake.run.controllers import controller_builders
+from mfi_drake.run.controllers import MakeController
+from mfi_drake.run.visualize import AddMeshcatVisualizer
 from mfi_drake.station.probe import effective_stiffness
 from mfi_drake.station.station import MakeStation, station_plant
 
@@ -47,19 +53,27 @@ class RunHandles:
     loggers: dict = field(default_factory=dict)   # log name -> VectorLogSink
     systems: dict = field(default_factory=dict)   # named controller subsystems
     visualizer: object = None                     # MeshcatVisualizer when recording
+    controller: Diagram | None = None             # the controller Diagram (fixed interface)
 
 
-def build_run_diagram(config: RunConfig, meshcat=None) -> RunHandles:
-    """The whole diagram of a run, named ``mfi_drake_run``, with a logger per signal."""
+def build_run_diagram(config: RunConfig, meshcat=None, controller=None) -> RunHandles:
+    """The whole diagram of a run, named ``mfi_drake_run``, with a logger per signal.
+
+    The controller is the registry's for ``config.controller``
+    (:func:`mfi_drake.run.controllers.MakeController`), or ``controller(config, trajectory)
+    -> Diagram`` if given: any Diagram with the fixed port interface of
+    :mod:`mfi_drake.control.interface` (e.g. c1 with an estimator of your own)."""
     config.validate()
     builder = DiagramBuilder()
     station = builder.AddNamedSystem("station", MakeStation(config.scenario.station))
     trajectory = DesiredTrajectory(config.scenario.motion, config.scenario.force,
                                    path="scenario")
     desired = builder.AddNamedSystem("desired_trajectory", DesiredTrajectorySource(trajectory))
-    ports = controller_builders()[config.controller](builder, station, desired, trajectory,
-                                                     config)
-    ports = dict(ports)
+    make = controller if controller is not None else MakeController
+    control = builder.AddSystem(make(config, trajectory))
+    ConnectController(builder, station, desired, control)
+    ports = {name: control.GetOutputPort(name) for name in ("tau", *CONTROLLER_LOG_OUTPUTS)
+             if control.HasOutputPort(name)}
     ports.update({"state": station.GetOutputPort("state"),
                   "x": station.GetOutputPort("tool_position"),
                   "x_d": desired.GetOutputPort("x_d"),
@@ -75,18 +89,15 @@ def build_run_diagram(config: RunConfig, meshcat=None) -> RunHandles:
         loggers[name] = sink
     visualizer = None
     if meshcat is not None:
-        from pydrake.geometry import MeshcatVisualizer, MeshcatVisualizerParams
-
-        visualizer = MeshcatVisualizer.AddToBuilder(
-            builder, station.GetOutputPort("query_object"), meshcat,
-            MeshcatVisualizerParams(publish_period=1.0 / 30.0))
+        visualizer = AddMeshcatVisualizer(builder, station, meshcat)
     diagram = builder.Build()
     diagram.set_name("mfi_drake_run")
-    systems = {name: diagram.GetSubsystemByName(name) for name in
+    inside = controller_subsystems(control)
+    systems = {name: inside[name] for name in
                ("estimator", "replanner", "target_model", "compensator", "controller")
-               if diagram.HasSubsystemNamed(name)}
+               if name in inside}
     systems["sensor"] = station.GetSubsystemByName("ft_sensor")  # fault counts in run.json
-    return RunHandles(diagram, station, trajectory, loggers, systems, visualizer)
+    return RunHandles(diagram, station, trajectory, loggers, systems, visualizer, control)
 
 
 def initialize_context(handles: RunHandles, config: RunConfig):
@@ -121,13 +132,16 @@ def collect_log(handles: RunHandles, context) -> dict[str, np.ndarray]:
 
 
 def run_simulation(config: RunConfig, out_dir: Path | None = None, progress=None,
-                   meshcat=None) -> tuple[dict[str, np.ndarray], dict]:
+                   meshcat=None, controller=None) -> tuple[dict[str, np.ndarray], dict]:
     """Builds and runs ``config``; writes run.npz and run.json into ``out_dir`` if given.
 
     Returns (log arrays, run.json dict). ``progress(t, duration)`` is called as it runs.
+    ``meshcat``: a ``pydrake.geometry.Meshcat`` to record the run into (replay.html);
+    ``controller``: a ``(config, trajectory) -> Diagram`` factory in place of the registry's
+    (:func:`build_run_diagram`).
     """
     wall_start = time.perf_counter()
-    handles = build_run_diagram(config, meshcat)
+    handles = build_run_diagram(config, meshcat, controller)
     context = initialize_context(handles, config)
     simulator = Simulator(handles.diagram, context)
     status, error = "completed", None

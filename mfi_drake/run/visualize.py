@@ -1,4 +1,9 @@
-"""Pictures of a run: the whole control diagram as SVG, and a Meshcat HTML replay.
+"""Pictures of a run: the whole control diagram as SVG, and Meshcat (live or an HTML replay).
+
+:func:`AddMeshcatVisualizer` adds Drake's ``MeshcatVisualizer`` on a station's
+``query_object``: with ``pydrake.geometry.StartMeshcat()`` in a notebook it is a live view;
+``meshcat.StartRecording()`` ... ``PublishRecording()`` then ``meshcat.StaticHtml()`` is the
+self-contained replay ``mfi-drake simulate --meshcat-html`` writes.
 
 The SVG comes from ``Diagram.GetGraphvizString`` rendered by a ``dot`` program: the
 ``graphviz-pure`` package (a dependency, so it works after the README's install with no system
@@ -11,6 +16,16 @@ import sys
 from pathlib import Path
 
 from pydrake.systems.framework import Diagram
+
+
+def AddMeshcatVisualizer(builder, station, meshcat, publish_period: float = 1.0 / 30.0):
+    """Adds a ``MeshcatVisualizer`` of ``station`` (a MakeStation Diagram in ``builder``) to
+    ``meshcat`` (a ``pydrake.geometry.Meshcat``, e.g. ``StartMeshcat()``); returns it."""
+    from pydrake.geometry import MeshcatVisualizer, MeshcatVisualizerParams
+
+    return MeshcatVisualizer.AddToBuilder(
+        builder, station.GetOutputPort("query_object"), meshcat,
+        MeshcatVisualizerParams(publish_period=publish_period))
 
 
 class RenderError(RuntimeError):

@@ -62,6 +62,9 @@ CONTACT_APPROXIMATIONS = ("sap", "lagged", "similar", "tamsi")
 #: (which ends with the tool rotation, 9, for the F/T sensor).
 TOOL_KINEMATICS_OUTPUTS = ("tool_position", "tool_velocity", "tool_angular_velocity")
 TOOL_KINEMATICS_SIZE = 18
+#: The station Diagram's output ports, in port order (its one input is ``actuation``).
+STATION_OUTPUT_PORTS = ("state", *TOOL_KINEMATICS_OUTPUTS, "F_ext", "M_ext", "F_true",
+                        "contact_results", "query_object")
 
 
 @dataclass
