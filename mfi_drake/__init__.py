@@ -29,7 +29,8 @@ Controllers (Diagrams with one fixed port interface: ``CONTROLLER_INPUTS`` = ``s
     estimator=)`` c1 / c2; ``MakeImpedanceController`` c3; ``MakeAdmittanceController`` c4;
     ``MakeImpedanceClassicController``; ``MakePdController``. ``ConnectController(builder,
     station, desired, controller)`` wires one by name. ``ESTIMATOR_OUTPUTS``: what a system
-    must output to replace the RLS (``estimator=``). ``CONTROLLER_NAMES``,
+    must output to replace the RLS (``estimator=``). ``ControllerDiagramBuilder``: builds a
+    controller Diagram of your own with the same interface. ``CONTROLLER_NAMES``,
     ``MakeController(run_config, trajectory)``: the CLI's registry.
 Components (LeafSystem and config each)
     ``RlsEnvironmentEstimator``/``RlsConfig`` (10-14), ``TrajectoryReplanner``/

@@ -134,8 +134,8 @@ def test_c3_logs_the_fixed_model_and_c4_the_free_space_inner_model():
         np.testing.assert_allclose(log["Kd"][:, 2], kd_z)
         np.testing.assert_allclose(log["Kf"][:, 2], kf_z)
     handles = build_run_diagram(load_run_config("case1", controller="c4"))
-    assert handles.diagram.HasSubsystemNamed("admittance")
-    assert not handles.diagram.HasSubsystemNamed("replanner")
+    assert handles.controller.HasSubsystemNamed("admittance")
+    assert not handles.controller.HasSubsystemNamed("replanner")
 
 
 # -- Franka's Cartesian impedance example -------------------------------------------------------
@@ -146,7 +146,7 @@ def _classic(config=None):
     q = panda.Q_HOME.copy()
     from pydrake.math import RollPitchYaw, RotationMatrix
 
-    from mfi_drake.run.controllers import initial_torque
+    from mfi_drake.control.interface import initial_torque
     R_WD = RotationMatrix(RollPitchYaw([math.pi, 0.0, -math.pi / 4])).matrix()
     x0 = tool_point_at(q)
     return CartesianImpedanceClassic(config, R_WD, q, x0, initial_torque(q, "RL")), q, x0

@@ -12,10 +12,11 @@ def test_c1_diagram_has_every_component_by_name():
     from mfi_drake.run.simulation import build_run_diagram
 
     handles = build_run_diagram(load_run_config("case1", controller="c1"))
+    assert handles.diagram.HasSubsystemNamed("c1")  # the controller Diagram, in the run's
     for name in ("estimator", "replanner", "target_model", "compensator", "controller"):
-        assert handles.diagram.HasSubsystemNamed(name), name
+        assert handles.controller.HasSubsystemNamed(name), name
     handles = build_run_diagram(load_run_config("case1", controller="c2"))
-    assert not handles.diagram.HasSubsystemNamed("replanner")
+    assert not handles.controller.HasSubsystemNamed("replanner")
 
 
 @pytest.fixture(scope="module", params=["case1", "case2"])

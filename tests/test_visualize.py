@@ -48,9 +48,14 @@ def test_diagram_depth_and_controller(tmp_path):
     assert main(["diagram", "--scenario", "case2", "--controller", "c2", "--out", str(out),
                  "--depth", "1"]) == 0
     texts = _svg_texts(out)
-    assert "name=estimator" in texts and "name=station" in texts
+    assert "name=c2" in texts and "name=station" in texts  # the controller Diagram and station
+    assert "name=estimator" not in texts          # neither is expanded at depth 1
+    assert "name=plant" not in texts
+    assert main(["diagram", "--scenario", "case2", "--controller", "c2", "--out",
+                 str(tmp_path / "c2_2.svg"), "--depth", "2"]) == 0
+    texts = _svg_texts(tmp_path / "c2_2.svg")
+    assert "name=estimator" in texts and "name=plant" in texts
     assert "name=replanner" not in texts          # c2 has no replanning
-    assert "name=plant" not in texts              # the station is not expanded at depth 1
 
 
 def test_diagram_bad_arguments_exit_2(tmp_path):

@@ -188,6 +188,9 @@ def run_simulation(config: RunConfig, out_dir: Path | None = None, progress=None
         "metrics": run_metrics(log, surface, handles, context),
         "config": config_as_dict(config),
     }
+    if controller is not None:  # a controller of the caller's, not the registry's
+        run["controller_factory"] = (f"{getattr(controller, '__module__', '?')}."
+                                     f"{getattr(controller, '__qualname__', repr(controller))}")
     if out_dir is not None:
         write_run(Path(out_dir), log, run)
         if replay_html is not None:
