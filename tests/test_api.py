@@ -74,7 +74,10 @@ def test_station_exports_the_documented_ports():
 
 class FixedStiffnessEstimator(LeafSystem):
     """A user's estimator, not the package's: a known stiffness along z, contact when the
-    measured force exceeds 1 N, the surface latched where contact began."""
+    measured force exceeds 1 N, and the rest position where that line meets the measured
+    force, ``x_e = x + F_ext / K`` (a rest position latched at contact onset instead makes
+    c1's MPC model disagree with the hydroelastic surface, and the force ran away from 1.8 s
+    in a 3 s run: what the replanner needs is a model that agrees with the measurement)."""
 
     K = 2500.0  # N/m, a plausible guess of case1's stiffness (the probe: 1.9-3.2 kN/m)
 
@@ -82,7 +85,7 @@ class FixedStiffnessEstimator(LeafSystem):
         super().__init__()
         self.F = self.DeclareVectorInputPort("F_ext", 3)
         self.x = self.DeclareVectorInputPort("tool_position", 3)
-        self.s = self.DeclareDiscreteState(5)  # [touched, in contact, x_onset]
+        self.s = self.DeclareDiscreteState(5)  # [touched, in contact, x_e]
         self.DeclarePeriodicDiscreteUpdateEvent(0.001, 0.0, self.update)
         Ke = np.array([0.0, 0.0, self.K])
         outputs = {"Ke_hat": (3, lambda s: Ke * s[1]), "De_hat": (3, lambda s: 0.1 * Ke * s[1]),
@@ -97,9 +100,10 @@ class FixedStiffnessEstimator(LeafSystem):
 
     def update(self, context, discrete_state):
         s = context.get_discrete_state(self.s).get_value().copy()
-        touching = float(np.linalg.norm(self.F.Eval(context)) > 1.0)
-        if touching and not s[1]:
-            s[2:5] = self.x.Eval(context)
+        F = self.F.Eval(context)
+        touching = float(np.linalg.norm(F) > 1.0)
+        if touching:
+            s[2:5] = self.x.Eval(context) + np.array([0.0, 0.0, F[2] / self.K])
         s[0], s[1] = max(s[0], touching), touching
         discrete_state.get_mutable_vector(self.s).SetFromVector(s)
 
