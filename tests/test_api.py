@@ -170,3 +170,27 @@ def test_an_estimator_without_a_needed_port_is_refused_by_name():
 def test_c1_needs_the_trajectory_it_previews():
     with pytest.raises(ConfigError, match="trajectory"):
         mfi.MakeUnifiedController()
+
+
+def test_package_data_covers_every_file_the_package_ships():
+    """A wheel holds the .py files of the packages and what package-data names: every other
+    file under mfi_drake/ that git tracks must match a package-data pattern (else a regular
+    install lacks it; .ci/wheel_check runs the installed wheel)."""
+    import fnmatch
+    import tomllib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    patterns = tomllib.loads((root / "pyproject.toml").read_text())[
+        "tool"]["setuptools"]["package-data"]["mfi_drake"]
+    tracked = subprocess.run(["git", "ls-files", "mfi_drake"], cwd=root, capture_output=True,
+                             text=True, check=True).stdout.split()
+    if not tracked:
+        pytest.skip("not a git checkout")
+    data = [Path(p).relative_to("mfi_drake").as_posix() for p in tracked
+            if not p.endswith(".py")]
+    assert "robot/models/panda_G.urdf" in data
+    missing = [p for p in data if not any(fnmatch.fnmatch(p, pat) for pat in patterns)]
+    assert not missing, f"not in [tool.setuptools.package-data]: {missing}"
+    for directory in {Path(p).parent for p in tracked if p.endswith(".py")}:
+        assert (root / directory / "__init__.py").is_file(), f"{directory} is not a package"
