@@ -83,3 +83,26 @@ def test_readme_config_command_runs(capsys):
 
     assert main(["config", "--scenario", "case1"]) == 0
     assert "controller: c1" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_readme_by_hand_diagram_is_the_run_simulation_path(tmp_path, monkeypatch):
+    """The README's c1-by-hand script and ``run_simulation`` build the same controller through
+    the same functions: with the same seed the measured force is the same, bit for bit."""
+    import matplotlib
+    import numpy as np
+
+    from mfi_drake.run.config import load_run_config
+    from mfi_drake.run.simulation import run_simulation
+
+    matplotlib.use("Agg")
+    monkeypatch.chdir(tmp_path)
+    code = DURATION.sub(f"duration = {TEST_DURATION}", PYTHON_BLOCKS[0])
+    assert "RandomGenerator(0)" in code and "MakeUnifiedController(" in code
+    namespace = {"__name__": "__readme__"}
+    exec(compile(code, "README.md python block 0", "exec"), namespace)
+    by_hand = namespace["log"].data().T
+    log, run = run_simulation(load_run_config("case1", controller="c1", seed=0,
+                                              duration=TEST_DURATION))
+    assert by_hand.shape == log["F_ext"].shape
+    assert np.array_equal(by_hand, log["F_ext"])
