@@ -220,7 +220,7 @@ def test_rotation_error_and_damped_pseudo_inverse():
 
 
 @pytest.mark.parametrize("field, value, match", [
-    ("K_s", [15, 15, 15, 15, 15, 0], "positive definite"),
+    ("K_s", [15, 15, 15, 15, 15, -1], "positive semi-definite"),
     ("F2", [10, 10, 0, 10, 10, 10], "non-singular"),
     ("controller_model", "X", "one of"),
     ("boundary_layer", -0.1, ">= 0"),
@@ -568,3 +568,19 @@ def test_the_controller_reports_its_bounds_and_fixed_ones_are_the_config():
     report = measured.run_metrics(measured.CreateDefaultContext())["model_error_bounds"]
     assert report["source"] == "measured" and report["controller_model"] == "RL"
     assert report["delta_GO"] > 0.5
+
+
+def test_measured_bounds_skip_near_singular_configurations():
+    """Near a singularity Lambda and J+ are unbounded: those samples are skipped and counted;
+    with none left the controller falls back to the fixed numbers and says so."""
+    from mfi_drake.control.model_reaching.bounds import measure_model_error_bounds
+
+    stretched = [0.0, 1.0, 0.0, -0.3, 0.0, 1.3, np.pi / 4]       # sigma_min(J) = 0.024
+    kept = measure_model_error_bounds("RL", 1.0, False, "G", False, stretched, samples=48)
+    assert 0 < kept["samples_near_singular"] < 48
+    assert kept["delta_GO"] < 50.0                                 # not the 710 N of q0 itself
+    upright = [0.0, 0.0, 0.0, -0.3, 0.0, 1.3, np.pi / 4]
+    controller = RobustModelReachingController(ModelReachingConfig(bounds_samples=8),
+                                               q0=upright)
+    assert controller.model_error_bounds["source"].startswith("fixed: every sampled")
+    assert controller.model_error_bounds["delta_GO"] == ModelReachingConfig().delta_GO

@@ -65,13 +65,18 @@ def measure_model_error_bounds(controller_model: str, mass_scale: float,
                                friction_compensation: bool, plant_inertials: str,
                                plant_friction: bool, q_center, *, samples: int = 48,
                                q_spread: float = 0.2, v_max_fraction: float = 0.6,
-                               seed: int = 0) -> dict:
+                               seed: int = 0, sigma_threshold: float = 0.05) -> dict:
     """``delta_MO, delta_CO, delta_GO, delta_F`` (module docstring) of the controller's model
     (``controller_model`` inertials times ``mass_scale``, [G] friction if
     ``friction_compensation``) against the plant (``plant_inertials``, [G] friction if
     ``plant_friction``), over ``samples`` configurations ``q_center + U(-q_spread, q_spread)``
     (rad, clipped to the joint limits; the first is ``q_center``) and joint velocities
-    ``U(-1, 1) v_max_fraction V_MAX``. Returns the bounds and how they were measured."""
+    ``U(-1, 1) v_max_fraction V_MAX``. Configurations whose smallest singular value of ``J``
+    is below ``sigma_threshold`` are skipped and counted (``samples_near_singular``): there
+    ``Lambda`` and ``J+`` are unbounded (Property 1 fails), the law damps its pseudo-inverse
+    and Theorem 2 does not apply; without the skip one near-singular sample makes ``d``
+    thousands of newtons (a near-singular start then diverged). Returns the bounds and how
+    they were measured."""
     model = panda.MakeControllerPlant(controller_model, mass_scale)
     truth = panda.MakeControllerPlant(plant_inertials)
     m_ctx, t_ctx = model.CreateDefaultContext(), truth.CreateDefaultContext()
@@ -80,11 +85,15 @@ def measure_model_error_bounds(controller_model: str, mass_scale: float,
     q_center = np.asarray(q_center, float)
     worst = {"delta_MO": 0.0, "delta_CO": 0.0, "delta_GO": 0.0, "delta_F": 0.0}
     v_limit = v_max_fraction * panda.V_MAX
+    near_singular = 0
     for k in range(samples):
         q = q_center if k == 0 else np.clip(
             q_center + rng.uniform(-q_spread, q_spread, 7), panda.Q_MIN, panda.Q_MAX)
         v = rng.uniform(-1.0, 1.0, 7) * v_limit
         J, Jdot = _jacobian_and_derivative(truth, t_ctx, frame, q, v)
+        if np.linalg.svd(J, compute_uv=False)[-1] < sigma_threshold:
+            near_singular += 1
+            continue
         truth.SetPositions(t_ctx, q)
         model.SetPositions(m_ctx, q)
         M = truth.CalcMassMatrix(t_ctx)
@@ -109,5 +118,5 @@ def measure_model_error_bounds(controller_model: str, mass_scale: float,
             "controller_model": controller_model, "mass_scale": float(mass_scale),
             "friction_compensation": bool(friction_compensation),
             "plant_inertials": plant_inertials, "plant_friction": bool(plant_friction),
-            "samples": samples, "q_spread": q_spread, "v_max_fraction": v_max_fraction,
-            "seed": seed}
+            "samples": samples, "samples_near_singular": near_singular, "q_spread": q_spread,
+            "v_max_fraction": v_max_fraction, "sigma_threshold": sigma_threshold, "seed": seed}

@@ -156,15 +156,20 @@ class RobustModelReachingController(LeafSystem):
         self._gain_arrays = g = gains_from_config(c)
         self._F1, self._F2 = g.F1, g.F2
         self._tau_max, self._max_step = g.tau_max, g.max_step
+        self._bounds = None
         if c.bounds == "measured":
             self._bounds = measure_model_error_bounds(
                 c.controller_model, c.mass_scale, c.friction_compensation, plant_inertials,
                 plant_friction, panda.Q_HOME if q0 is None else q0,
                 samples=c.bounds_samples, q_spread=c.bounds_q_spread,
-                v_max_fraction=c.bounds_v_fraction)
-        else:
+                v_max_fraction=c.bounds_v_fraction, sigma_threshold=c.sigma_threshold)
+            if self._bounds["samples_near_singular"] == c.bounds_samples:
+                self._bounds = None  # nothing measured: the fixed numbers, and say so
+        if self._bounds is None or c.bounds == "fixed":
+            reason = ("fixed" if c.bounds == "fixed" else
+                      "fixed: every sampled configuration is near-singular")
             self._bounds = {"delta_MO": c.delta_MO, "delta_CO": c.delta_CO,
-                            "delta_GO": c.delta_GO, "delta_F": c.delta_F, "source": "fixed"}
+                            "delta_GO": c.delta_GO, "delta_F": c.delta_F, "source": reason}
         self._d_bounds = tuple(float(self._bounds[n]) for n in BOUND_NAMES)
         self._zero7 = np.zeros(7)
         self._chain = _serial_chain(self._plant)

@@ -115,7 +115,8 @@ def _measured_bounds(cfg: dict, mr: dict):
             plant["inertials"], bool(plant["joint_friction"]), cfg["scenario"]["q0"],
             samples=int(mr.get("bounds_samples", 48)),
             q_spread=float(mr.get("bounds_q_spread", 0.2)),
-            v_max_fraction=float(mr.get("bounds_v_fraction", 0.6)))
+            v_max_fraction=float(mr.get("bounds_v_fraction", 0.6)),
+            sigma_threshold=float(mr.get("sigma_threshold", 0.05)))
     except (KeyError, TypeError, ValueError):
         return None
 
