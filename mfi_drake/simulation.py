@@ -49,11 +49,18 @@ class RunHandles:
     visualizer: object = None                     # MeshcatVisualizer when recording
 
 
-def build_run_diagram(config: RunConfig, meshcat=None) -> RunHandles:
-    """The whole diagram of a run, named ``mfi_drake_run``, with a logger per signal."""
+def build_run_diagram(config: RunConfig, meshcat=None, station: Diagram | None = None,
+                      extra_logs: tuple[str, ...] = ()) -> RunHandles:
+    """The whole diagram of a run, named ``mfi_drake_run``, with a logger per signal.
+
+    ``station`` replaces the simulated station by another Diagram with its ports (the
+    hardware interface, :mod:`mfi_drake.hardware`); an output it lacks (``F_true``) is logged
+    as NaN. ``extra_logs`` names station outputs logged under their own names too."""
     config.validate()
     builder = DiagramBuilder()
-    station = builder.AddNamedSystem("station", MakeStation(config.scenario.station))
+    if station is None:
+        station = MakeStation(config.scenario.station)
+    station = builder.AddNamedSystem(station.get_name() or "station", station)
     trajectory = DesiredTrajectory(config.scenario.motion, config.scenario.force,
                                    path="scenario")
     desired = builder.AddNamedSystem("desired_trajectory", DesiredTrajectorySource(trajectory))
@@ -64,11 +71,13 @@ def build_run_diagram(config: RunConfig, meshcat=None) -> RunHandles:
                   "x": station.GetOutputPort("tool_position"),
                   "x_d": desired.GetOutputPort("x_d"),
                   "F_ext": station.GetOutputPort("F_ext"),
-                  "F_true": station.GetOutputPort("F_true"),
                   "F_d": desired.GetOutputPort("F_d")})
+    if station.HasOutputPort("F_true"):
+        ports["F_true"] = station.GetOutputPort("F_true")
+    ports.update({name: station.GetOutputPort(name) for name in extra_logs})
     loggers = {}
     for name, port in ports.items():
-        if name != "state" and name not in LOG_SIGNALS:
+        if name != "state" and name not in LOG_SIGNALS and name not in extra_logs:
             continue
         sink = builder.AddNamedSystem(f"log_{name}", VectorLogSink(port.size(), LOG_PERIOD))
         builder.Connect(port, sink.get_input_port())
@@ -85,7 +94,8 @@ def build_run_diagram(config: RunConfig, meshcat=None) -> RunHandles:
     systems = {name: diagram.GetSubsystemByName(name) for name in
                ("estimator", "replanner", "target_model", "compensator", "controller")
                if diagram.HasSubsystemNamed(name)}
-    systems["sensor"] = station.GetSubsystemByName("ft_sensor")  # fault counts in run.json
+    if station.HasSubsystemNamed("ft_sensor"):
+        systems["sensor"] = station.GetSubsystemByName("ft_sensor")  # fault counts in run.json
     return RunHandles(diagram, station, trajectory, loggers, systems, visualizer)
 
 
@@ -117,6 +127,9 @@ def collect_log(handles: RunHandles, context) -> dict[str, np.ndarray]:
         if array is None or array.shape[0] != n:
             array = np.full((n, width), np.nan)
         out[name] = array.reshape(n, width) if width > 1 else array.reshape(n)
+    for name, array in data.items():  # extra logs (build_run_diagram's extra_logs)
+        if name not in out and array.shape[0] == n:
+            out[name] = array if array.shape[1] > 1 else array.reshape(n)
     return out
 
 

@@ -45,6 +45,7 @@ from pydrake.systems.primitives import (
 )
 
 from mfi_drake import panda
+from mfi_drake.actuation_delay import ActuationDelay
 from mfi_drake.chain_dynamics import SerialChain, kinematics
 from mfi_drake.environment import (
     AddSurface,
@@ -72,6 +73,7 @@ class PlantConfig:
     discrete_contact_approximation: str = "sap"
     inertials: str = "G"               # the simulated robot's inertial set ("G" or "RL")
     joint_friction: bool = False       # apply the [G] friction model (PANDA_FACTS section 4)
+    actuation_delay_steps: int = 0     # steps between the actuation input and the plant (LCM)
 
     def validate(self, path: str) -> None:
         check_positive(self.time_step, f"{path}.time_step")
@@ -81,6 +83,9 @@ class PlantConfig:
         require(self.inertials in panda.INERTIAL_SETS, f"{path}.inertials",
                 f"must be one of {list(panda.INERTIAL_SETS)} (got {self.inertials!r})")
         require(isinstance(self.joint_friction, bool), f"{path}.joint_friction", "must be a bool")
+        require(isinstance(self.actuation_delay_steps, int) and not isinstance(
+            self.actuation_delay_steps, bool) and 0 <= self.actuation_delay_steps <= 100,
+                f"{path}.actuation_delay_steps", "must be an integer in [0, 100]")
 
 
 @dataclass
@@ -360,7 +365,13 @@ def MakeStation(config: StationConfig) -> Diagram:
             [surface_weight_feedforward(plant, config.surface)]))
         builder.Connect(hold.get_output_port(0), plant.get_actuation_input_port(surface))
 
-    builder.ExportInput(plant.get_actuation_input_port(instance), "actuation")
+    if config.plant.actuation_delay_steps > 0:
+        delay = builder.AddNamedSystem("actuation_delay", ActuationDelay(
+            panda.NUM_JOINTS, config.plant.actuation_delay_steps, config.plant.time_step))
+        builder.Connect(delay.get_output_port(0), plant.get_actuation_input_port(instance))
+        builder.ExportInput(delay.get_input_port(0), "actuation")
+    else:
+        builder.ExportInput(plant.get_actuation_input_port(instance), "actuation")
     builder.ExportOutput(plant.get_state_output_port(instance), "state")
     for i, name in enumerate(TOOL_KINEMATICS_OUTPUTS):
         builder.ExportOutput(split.get_output_port(i), name)

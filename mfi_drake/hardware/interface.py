@@ -1,0 +1,452 @@
+"""The hardware interface: the simulated station's ports, served by a Panda over LCM.
+
+``MakeHardwareInterface(config, lcm, ...)`` builds a Diagram (named ``hardware``) that a
+controller builder (:mod:`mfi_drake.controllers`) wires exactly as it wires the station:
+
+- input ``actuation`` (7, N m): the controller's full joint torque (it includes the gravity
+  of the controller's model, as it does against the simulated plant);
+- outputs ``state`` (14: q from ``joint_position``, v from ``joint_velocity``),
+  ``tool_position``, ``tool_velocity``, ``tool_angular_velocity`` (3 each, world: our model's
+  kinematics, :class:`mfi_drake.station.ToolPointKinematics`), ``F_ext`` and ``M_ext``
+  (3 each, on the tool at the tool point, world, as the station's sensor gives them), and for
+  the log ``torque_command`` (7, what is sent) and ``stop_code`` (1, :data:`STOP_REASONS`).
+
+Inside: an ``LcmInterfaceSystem`` pumps the bus; the ``lcmt_panda_status`` channel feeds
+Drake's ``PandaStatusReceiver`` (through a C++-serializer subscriber) and, as a Python message
+(a second subscriber of the same channel), the :class:`StatusMonitor`; the wrench comes from
+the ``lcmt_force_torque`` channel through :class:`ForceTorqueMessageWrench` (the sensor
+module's gravity compensation, tare and low-pass kernel, :func:`mfi_drake.sensor.sensor_sample`)
+or, configurable, from the status's ``joint_torque_external`` through
+:class:`ExternalTorqueWrench`; :class:`TorqueCommandSender` publishes ``lcmt_panda_command``
+at 1 kHz, stamped from the wall clock.
+
+What the real driver (RobotLocomotion/drake-franka-driver, ``--control_mode=torque``) needs:
+
+- **Stamps.** It drops a command whose ``utime`` is more than ``--expire_sec`` (0.1 s) from
+  its own ``system_clock`` (microseconds since the epoch), and then holds the arm with
+  gravity compensation and damping. Drake's ``PandaCommandSender`` stamps simulation time, so
+  the sender here is our own: ``utime = time.time_ns() // 1000`` taken right before
+  ``Publish``.
+- **Gravity.** libfranka adds the robot's gravity to a torque command, so the command is the
+  controller's torque less our model's gravity torque ``G^(q)`` (the model the controller
+  itself used: its gravity term is then replaced by Franka's) unless
+  ``command_includes_gravity`` (the driver's ``--remove_gravity_compensation=true``).
+- **Stops.** :class:`StatusMonitor` latches a stop on a stale status (no new ``utime`` for
+  ``status_timeout`` s of wall time), a stale F/T channel, ``robot_mode`` reflex or user
+  stopped, a status of the wrong size, and any non-finite status, wrench or controller torque.
+  From the tick of the stop on, the command is zero torque (the driver then holds gravity) and
+  the runner ends the run with the reason (:func:`mfi_drake.hardware.run.run_hardware`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+
+import numpy as np
+from drake import lcmt_force_torque, lcmt_panda_command, lcmt_panda_status
+from pydrake.common.value import AbstractValue
+from pydrake.lcm import DrakeLcmInterface
+from pydrake.manipulation import PandaStatusReceiver
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, LeafSystem
+from pydrake.systems.lcm import LcmInterfaceSystem, LcmSubscriberSystem
+from pydrake.systems.primitives import Demultiplexer, Multiplexer
+
+from mfi_drake import panda
+from mfi_drake.chain_dynamics import SerialChain, kinematics
+from mfi_drake.hardware.config import HardwareConfig
+from mfi_drake.sensor import STATE_SIZE as SENSOR_STATE_SIZE
+from mfi_drake.sensor import SensorConfig, sensor_parameters, sensor_sample
+from mfi_drake.station import TOOL_KINEMATICS_OUTPUTS, ToolPointKinematics
+
+NUM_JOINTS = panda.NUM_JOINTS
+#: stop_code -> reason. 0 is running; every other code ends the run with zero torque.
+STOP_REASONS = ("running", "stale_status", "reflex", "user_stopped", "invalid_status",
+                "nonfinite_status", "stale_ft", "nonfinite_wrench", "nonfinite_command")
+STOP_CODES = {name: code for code, name in enumerate(STOP_REASONS)}
+#: robot_mode values of lcmt_panda_status that stop the run.
+STOPPING_MODES = {lcmt_panda_status.kReflex: "reflex",
+                  lcmt_panda_status.kUserStopped: "user_stopped"}
+
+
+def wall_clock_utime() -> int:
+    """Microseconds since the epoch, the clock drake-franka-driver compares ``utime`` with."""
+    return time.time_ns() // 1000
+
+
+def gravity_torque(plant: MultibodyPlant, context, q: np.ndarray) -> np.ndarray:
+    """``G^(q)``: the joint torque that holds the model against gravity (N m)."""
+    plant.SetPositions(context, q)
+    return -plant.CalcGravityGeneralizedForces(context)
+
+
+def torque_command(tau: np.ndarray, gravity: np.ndarray | None, stop_code: int) -> np.ndarray:
+    """The torque sent: zero once stopped or if anything is non-finite, else ``tau - G^``
+    (``gravity`` None: ``tau`` whole)."""
+    if stop_code != 0:
+        return np.zeros(NUM_JOINTS)
+    command = tau - gravity if gravity is not None else np.array(tau, dtype=float)
+    if not np.all(np.isfinite(command)):
+        return np.zeros(NUM_JOINTS)
+    return command
+
+
+class StatusMonitor(LeafSystem):
+    """Latches the first reason to stop (:data:`STOP_REASONS`) at every 1 ms tick.
+
+    .. pydrake_system::
+
+        name: StatusMonitor
+        input_ports:
+        - status
+        - ft
+        - tau
+        - F_ext
+        - M_ext
+        output_ports:
+        - stop_code
+
+    ``status`` (Python ``lcmt_panda_status``) and ``ft`` (``lcmt_force_torque``, read only with
+    ``check_ft``) from Python-serializer subscribers; ``tau`` (7) the controller's torque,
+    ``F_ext``, ``M_ext`` (3) the interface's wrench. Discrete state: ``stop_code`` (1, a state
+    output) and the bookkeeping ``[status utime, wall time it was first seen, F/T stamp, wall
+    time it was first seen, wall time of the stop]``. Staleness is on wall time (``clock``,
+    default ``time.monotonic``, s): a message is new when its stamp changes, and a channel is
+    stale when no new message came for its timeout. Once non-zero the code never changes.
+    """
+
+    def __init__(self, config: HardwareConfig, check_ft: bool,
+                 clock: Callable[[], float] = time.monotonic):
+        super().__init__()
+        self._config, self._check_ft, self._clock = config, check_ft, clock
+        self._use_tau_ext = config.wrench_source == "joint_torque_external"
+        self._status = self.DeclareAbstractInputPort(
+            "status", AbstractValue.Make(lcmt_panda_status()))
+        self._ft = self.DeclareAbstractInputPort("ft", AbstractValue.Make(lcmt_force_torque()))
+        self._tau = self.DeclareVectorInputPort("tau", NUM_JOINTS)
+        self._F = self.DeclareVectorInputPort("F_ext", 3)
+        self._M = self.DeclareVectorInputPort("M_ext", 3)
+        self._code = self.DeclareDiscreteState(1)
+        self._book = self.DeclareDiscreteState(5)
+        self.DeclareStateOutputPort("stop_code", self._code)
+        self.DeclarePeriodicDiscreteUpdateEvent(config.period, 0.0, self._update)
+        self.DeclareInitializationDiscreteUpdateEvent(self._initialize)
+
+    def _initialize(self, context, discrete_state) -> None:
+        now = self._clock()
+        ft = self._ft.Eval(context).timestamp if self._check_ft else 0.0
+        discrete_state.get_mutable_vector(self._book).SetFromVector(
+            [self._status.Eval(context).utime, now, ft, now, math.nan])
+
+    def _update(self, context, discrete_state) -> None:
+        if context.get_discrete_state(self._code).GetAtIndex(0) != 0:
+            return
+        book = context.get_discrete_state(self._book).get_value().copy()
+        now = self._clock()
+        reason = self.reason_to_stop(context, book, now)
+        discrete_state.get_mutable_vector(self._book).SetFromVector(book)
+        if reason != "running":
+            discrete_state.get_mutable_vector(self._code).SetAtIndex(0, STOP_CODES[reason])
+            discrete_state.get_mutable_vector(self._book).SetAtIndex(4, now)
+
+    def reason_to_stop(self, context, book: np.ndarray, now: float) -> str:
+        """The first reason to stop at wall time ``now`` (updates ``book``'s stamps)."""
+        status = self._status.Eval(context)
+        if (status.num_joints != NUM_JOINTS or len(status.joint_position) != NUM_JOINTS
+                or len(status.joint_velocity) != NUM_JOINTS):
+            return "invalid_status"
+        if status.robot_mode in STOPPING_MODES:
+            return STOPPING_MODES[status.robot_mode]
+        values = list(status.joint_position) + list(status.joint_velocity)
+        if self._use_tau_ext:
+            values += list(status.joint_torque_external)
+        if not all(math.isfinite(x) for x in values):
+            return "nonfinite_status"
+        if status.utime != book[0]:
+            book[0], book[1] = status.utime, now
+        elif now - book[1] > self._config.status_timeout:
+            return "stale_status"
+        if self._check_ft:
+            ft = self._ft.Eval(context)
+            if ft.timestamp != book[2]:
+                book[2], book[3] = ft.timestamp, now
+            elif now - book[3] > self._config.ft_timeout:
+                return "stale_ft"
+        wrench = np.concatenate([self._F.Eval(context), self._M.Eval(context)])
+        if not np.all(np.isfinite(wrench)):
+            return "nonfinite_wrench"
+        if not np.all(np.isfinite(self._tau.Eval(context))):
+            return "nonfinite_command"
+        return "running"
+
+    def stop_reason(self, context) -> str:
+        return STOP_REASONS[int(context.get_discrete_state(self._code).GetAtIndex(0))]
+
+
+class TorqueCommandSender(LeafSystem):
+    """Publishes ``lcmt_panda_command`` (torque mode) every ``period``, wall-clock stamped.
+
+    .. pydrake_system::
+
+        name: TorqueCommandSender
+        input_ports:
+        - tau
+        - state
+        - stop_code
+        output_ports:
+        - torque_command
+
+    ``tau`` (7) the controller's torque, ``state`` (14, for ``G^(q)``), ``stop_code`` (1). The
+    periodic publish event sends :func:`torque_command` (zero once stopped) with
+    ``control_mode_expected = CONTROL_MODE_TORQUE``, no position or velocity, and ``utime``
+    from :func:`wall_clock_utime` taken immediately before ``lcm.Publish``. The output
+    ``torque_command`` is the same torque, for the log. ``gravity_plant`` None: no gravity is
+    subtracted. ``on_publish(message, wall_utime_after_publish)`` is called after each publish
+    (a probe for tests). The scratch context for ``G^`` is a cache, not state.
+    """
+
+    def __init__(self, lcm: DrakeLcmInterface, channel: str, period: float,
+                 gravity_plant: MultibodyPlant | None,
+                 on_publish: Callable[[lcmt_panda_command, int], None] | None = None):
+        super().__init__()
+        self._lcm, self._channel, self._on_publish = lcm, channel, on_publish
+        self._plant = gravity_plant
+        self._scratch = gravity_plant.CreateDefaultContext() if gravity_plant else None
+        self._tau = self.DeclareVectorInputPort("tau", NUM_JOINTS)
+        self._state = self.DeclareVectorInputPort("state", 2 * NUM_JOINTS)
+        self._stop = self.DeclareVectorInputPort("stop_code", 1)
+        self.DeclareVectorOutputPort("torque_command", NUM_JOINTS, self._calc)
+        self.DeclarePeriodicPublishEvent(period, 0.0, self._publish)
+
+    def command(self, context) -> np.ndarray:
+        code = int(self._stop.Eval(context)[0])
+        if code != 0:
+            return np.zeros(NUM_JOINTS)
+        gravity = None
+        if self._plant is not None:
+            q = self._state.Eval(context)[:NUM_JOINTS]
+            if not np.all(np.isfinite(q)):
+                return np.zeros(NUM_JOINTS)
+            gravity = gravity_torque(self._plant, self._scratch, q)
+        return torque_command(self._tau.Eval(context), gravity, code)
+
+    def _calc(self, context, output: BasicVector) -> None:
+        output.SetFromVector(self.command(context))
+
+    def _publish(self, context) -> None:
+        self.publish_torque(self.command(context))
+
+    def publish_torque(self, torque: np.ndarray) -> None:
+        """Sends one torque command now (also used by the runner for its final zero)."""
+        message = lcmt_panda_command()
+        message.control_mode_expected = lcmt_panda_status.CONTROL_MODE_TORQUE
+        message.num_joint_position = 0
+        message.num_joint_velocity = 0
+        message.num_joint_torque = NUM_JOINTS
+        message.joint_torque = [float(x) for x in torque]
+        message.utime = wall_clock_utime()
+        self._lcm.Publish(self._channel, message.encode())
+        if self._on_publish is not None:
+            self._on_publish(message, wall_clock_utime())
+
+
+def wrench_to_sensor_message(F_ext: np.ndarray, M_ext: np.ndarray, R_WT: np.ndarray,
+                             tool_weight_W: np.ndarray, p_OC_T: np.ndarray,
+                             p_OT_T: np.ndarray) -> np.ndarray:
+    """What an F/T sensor between flange and tool reads, ``[f; tau]`` (6, tool frame, about the
+    tool frame origin O): the wrench the tool exerts on the sensor, given the external wrench
+    on the tool ``[F_ext; M_ext]`` (world, about the tool point T) and the tool's weight
+    ``m g`` (world, N). The inverse of :func:`mfi_drake.sensor.external_wrench_from_weld_reaction`
+    (the sensor on the tool is ``R = -(F_ext + m g)`` at rest; its moment about O balances the
+    external moment moved from T to O and the weight's moment about O).
+    """
+    R = np.asarray(R_WT, dtype=float).reshape(3, 3)
+    p_OC_W, p_OT_W = R @ p_OC_T, R @ p_OT_T
+    force_on_sensor = F_ext + tool_weight_W
+    moment_on_sensor = M_ext + np.cross(p_OT_W, F_ext) + np.cross(p_OC_W, tool_weight_W)
+    return np.concatenate([R.T @ force_on_sensor, R.T @ moment_on_sensor])
+
+
+def tool_sensor_constants(plant: MultibodyPlant) -> tuple[float, np.ndarray, np.ndarray]:
+    """(tool mass, its CoM in the tool frame, gravity vector) of our model."""
+    mass, p_OC_T = panda.tool_mass_properties(plant)
+    return mass, np.asarray(p_OC_T, dtype=float), plant.gravity_field().gravity_vector()
+
+
+class ForceTorqueMessageWrench(LeafSystem):
+    """``[F_ext; M_ext]`` (world, at the tool point) from ``lcmt_force_torque`` messages.
+
+    .. pydrake_system::
+
+        name: ForceTorqueMessageWrench
+        input_ports:
+        - ft
+        - tool_rotation
+        output_ports:
+        - wrench
+
+    ``ft``: the wrench the tool exerts on the sensor (``fx..tz``, tool frame, about the tool
+    origin), ``tool_rotation`` (9, R_WT row-major, from our kinematics at the measured q).
+    Each sample is the sensor module's compiled step (:func:`mfi_drake.sensor.sensor_sample`:
+    rotation to world, tool-gravity compensation with our model's tool mass and CoM, tare over
+    the first ``tare_duration`` s, optional low-pass) with zero noise, bias and faults; the
+    weld reaction it expects is minus the message. The output ``wrench`` (6) is that step
+    applied to the current message from the committed state (direct feedthrough: a message
+    reaches the controller in the tick it is latched, as the simulated sensor's sample does);
+    a periodic update at ``period`` commits it (the sensor's internal state: tare sums and
+    counts, filter state).
+    """
+
+    def __init__(self, config: HardwareConfig, plant: MultibodyPlant):
+        super().__init__()
+        mass, p_OC_T, gravity = tool_sensor_constants(plant)
+        processing = SensorConfig(period=config.period, noise_force=0.0, noise_torque=0.0,
+                                  cutoff_frequency=config.ft_cutoff_frequency,
+                                  tare_duration=config.tare_duration)
+        processing.validate("hardware.ft_processing")
+        self._params = sensor_parameters(processing, mass, p_OC_T, panda.P_TOOL_TIP, gravity)
+        self._samples = np.zeros(10)  # no noise, no faults: the message is the measurement
+        self._reaction = np.zeros(6)
+        self._scratch = np.zeros(SENSOR_STATE_SIZE)
+        self._F, self._M = np.zeros(3), np.zeros(3)
+        self._ft = self.DeclareAbstractInputPort("ft", AbstractValue.Make(lcmt_force_torque()))
+        self._rotation = self.DeclareVectorInputPort("tool_rotation", 9)
+        self._internal = self.DeclareDiscreteState(SENSOR_STATE_SIZE)
+        self.DeclarePeriodicDiscreteUpdateEvent(config.period, 0.0, self._update)
+        self.DeclareVectorOutputPort("wrench", 6, self._calc)
+
+    def _sample(self, context, state: np.ndarray) -> None:
+        m = self._ft.Eval(context)
+        # SpatialForce coefficients [moment; force] of the sensor's push on the tool.
+        self._reaction[:] = (-m.tx, -m.ty, -m.tz, -m.fx, -m.fy, -m.fz)
+        sensor_sample(np.ascontiguousarray(self._rotation.Eval(context)), self._reaction,
+                      self._samples, context.get_time(), self._params, state, self._F,
+                      self._M)
+
+    def _calc(self, context, output: BasicVector) -> None:
+        self._scratch[:] = context.get_discrete_state(self._internal).get_value()
+        self._sample(context, self._scratch)
+        output.SetFromVector(np.concatenate([self._F, self._M]))
+
+    def _update(self, context, discrete_state) -> None:
+        self._sample(context, discrete_state.get_mutable_value(self._internal))
+
+
+def tool_jacobian(chain: SerialChain, q: np.ndarray) -> np.ndarray:
+    """The tool point's geometric Jacobian ``[J_v; J_w]`` (6x7, world) of our model."""
+    R, p, J, Jdot, V = np.zeros((3, 3)), np.zeros(3), np.zeros((6, chain.n)), \
+        np.zeros((6, chain.n)), np.zeros(6)
+    kinematics(np.ascontiguousarray(q, dtype=float), np.zeros(chain.n), *chain.arrays,
+               R, p, J, Jdot, V)
+    return J
+
+
+def wrench_from_joint_torque(J: np.ndarray, tau_ext: np.ndarray) -> np.ndarray:
+    """``[F; M]`` with ``J^T [F; M] = tau_ext`` in least squares, ``(J J^T)^-1 J tau_ext``
+    (exact when ``tau_ext`` is in the range of ``J^T``)."""
+    return np.linalg.solve(J @ J.T, J @ tau_ext)
+
+
+class ExternalTorqueWrench(LeafSystem):
+    """``[F_ext; M_ext]`` (6, world, at the tool point) from ``joint_torque_external``.
+
+    Inputs ``state`` (14) and ``torque_external`` (7, from ``PandaStatusReceiver``); output
+    ``wrench`` (6) ``= sign * (J J^T)^-1 J tau_ext`` (:func:`wrench_from_joint_torque`, J of
+    our model at the measured q). ``sign`` is ``joint_torque_external_sign``.
+    """
+
+    def __init__(self, config: HardwareConfig, plant: MultibodyPlant):
+        super().__init__()
+        self._chain = SerialChain.from_plant(plant, tool_frame=panda.TOOL_TIP_FRAME)
+        self._sign = float(config.joint_torque_external_sign)
+        self._state = self.DeclareVectorInputPort("state", 2 * NUM_JOINTS)
+        self._tau_ext = self.DeclareVectorInputPort("torque_external", NUM_JOINTS)
+        self.DeclareVectorOutputPort("wrench", 6, self._calc)
+
+    def _calc(self, context, output: BasicVector) -> None:
+        q = self._state.Eval(context)[:NUM_JOINTS]
+        tau_ext = self._tau_ext.Eval(context)
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(tau_ext))):
+            output.SetFromVector(np.full(6, np.nan))
+            return
+        output.SetFromVector(self._sign * wrench_from_joint_torque(
+            tool_jacobian(self._chain, q), tau_ext))
+
+
+def MakeHardwareInterface(config: HardwareConfig, lcm: DrakeLcmInterface,
+                          gravity_model: tuple[str, float] = ("RL", 1.0),
+                          clock: Callable[[], float] = time.monotonic,
+                          on_publish=None) -> Diagram:
+    """The interface Diagram (named ``hardware``); see the module docstring for its ports.
+
+    ``lcm`` is the bus (a ``DrakeLcm``; the diagram adds the ``LcmInterfaceSystem`` that pumps
+    it during simulation). ``gravity_model`` (inertial set, mass scale) is the model whose
+    ``G^(q)`` is subtracted from the command (:func:`mfi_drake.hardware.config.gravity_model_of`),
+    unused with ``command_includes_gravity``. ``clock`` is the monitor's wall clock.
+    """
+    config.validate("hardware")
+    builder = DiagramBuilder()
+    interface = builder.AddNamedSystem("lcm_interface", LcmInterfaceSystem(lcm))
+    status_cpp = builder.AddNamedSystem("status_subscriber", LcmSubscriberSystem.Make(
+        config.status_channel, lcmt_panda_status, interface, use_cpp_serializer=True))
+    receiver = builder.AddNamedSystem("status_receiver", PandaStatusReceiver(NUM_JOINTS))
+    builder.Connect(status_cpp.get_output_port(), receiver.get_input_port())
+    status_py = builder.AddNamedSystem("status_messages", LcmSubscriberSystem.Make(
+        config.status_channel, lcmt_panda_status, interface))
+
+    state = builder.AddNamedSystem("state_mux", Multiplexer([NUM_JOINTS, NUM_JOINTS]))
+    builder.Connect(receiver.GetOutputPort("position_measured"), state.get_input_port(0))
+    builder.Connect(receiver.GetOutputPort("velocity_measured"), state.get_input_port(1))
+
+    model = panda.MakeControllerPlant("G")  # kinematics only: geometry is the same in G, RL
+    kinematics_system = builder.AddNamedSystem("tool_kinematics", ToolPointKinematics(model))
+    builder.Connect(state.get_output_port(), kinematics_system.GetInputPort("plant_state"))
+    split = builder.AddNamedSystem("tool_kinematics_split", Demultiplexer([3, 3, 3, 9]))
+    builder.Connect(kinematics_system.GetOutputPort("tool_kinematics"), split.get_input_port(0))
+
+    use_ft = config.wrench_source == "ft_sensor"
+    if use_ft:
+        ft = builder.AddNamedSystem("ft_messages", LcmSubscriberSystem.Make(
+            config.ft_channel, lcmt_force_torque, interface))
+        wrench = builder.AddNamedSystem("ft_wrench", ForceTorqueMessageWrench(config, model))
+        builder.Connect(ft.get_output_port(), wrench.GetInputPort("ft"))
+        builder.Connect(split.get_output_port(3), wrench.GetInputPort("tool_rotation"))
+    else:
+        wrench = builder.AddNamedSystem("external_torque_wrench",
+                                        ExternalTorqueWrench(config, model))
+        builder.Connect(state.get_output_port(), wrench.GetInputPort("state"))
+        builder.Connect(receiver.GetOutputPort("torque_external"),
+                        wrench.GetInputPort("torque_external"))
+    wrench_split = builder.AddNamedSystem("wrench_split", Demultiplexer([3, 3]))
+    builder.Connect(wrench.GetOutputPort("wrench"), wrench_split.get_input_port(0))
+    F_port, M_port = wrench_split.get_output_port(0), wrench_split.get_output_port(1)
+
+    monitor = builder.AddNamedSystem("monitor", StatusMonitor(config, use_ft, clock))
+    builder.Connect(status_py.get_output_port(), monitor.GetInputPort("status"))
+    if use_ft:  # else the monitor's ft input stays unconnected (never evaluated)
+        builder.Connect(ft.get_output_port(), monitor.GetInputPort("ft"))
+    builder.Connect(F_port, monitor.GetInputPort("F_ext"))
+    builder.Connect(M_port, monitor.GetInputPort("M_ext"))
+
+    gravity_plant = None
+    if not config.command_includes_gravity:
+        gravity_plant = panda.MakeControllerPlant(*gravity_model)
+    sender = builder.AddNamedSystem("command_sender", TorqueCommandSender(
+        lcm, config.command_channel, config.period, gravity_plant, on_publish))
+    builder.Connect(state.get_output_port(), sender.GetInputPort("state"))
+    builder.Connect(monitor.GetOutputPort("stop_code"), sender.GetInputPort("stop_code"))
+
+    builder.ExportInput(sender.GetInputPort("tau"), "actuation")
+    builder.ConnectInput("actuation", monitor.GetInputPort("tau"))
+    builder.ExportOutput(state.get_output_port(), "state")
+    for i, name in enumerate(TOOL_KINEMATICS_OUTPUTS):
+        builder.ExportOutput(split.get_output_port(i), name)
+    builder.ExportOutput(F_port, "F_ext")
+    builder.ExportOutput(M_port, "M_ext")
+    builder.ExportOutput(sender.GetOutputPort("torque_command"), "torque_command")
+    builder.ExportOutput(monitor.GetOutputPort("stop_code"), "stop_code")
+    diagram = builder.Build()
+    diagram.set_name("hardware")
+    return diagram

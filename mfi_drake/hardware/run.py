@@ -1,0 +1,315 @@
+"""Running a controller over LCM: against a Panda (or ``sim-driver``) in real time, or in
+lock-step with a simulated driver on one in-process bus.
+
+- :func:`run_hardware` (``mfi-drake run --hardware lcm``): the run diagram of
+  :func:`mfi_drake.simulation.build_run_diagram` with the hardware interface in place of the
+  station, under ``Simulator.set_target_realtime_rate``; waits for the first status, then
+  ticks at 1 kHz measuring each tick's wall time, stops on the interface's first stop reason
+  (the command is zero from that tick on) or at the scenario's duration, sends a final
+  zero-torque command, and writes run.npz / run.json (the simulated run's schema; ``F_true``
+  is NaN, the contact metrics use the measured ``F_ext``) and the LCM traffic to ``lcm.log``.
+- :func:`run_sim_driver` (``mfi-drake sim-driver``): the simulated driver in real time.
+- :func:`run_lockstep`: both diagrams on one ``memq://`` bus, stepped alternately at 1 ms
+  (the controller, then the driver), for tests.
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from urllib.parse import urlparse
+
+import numpy as np
+from pydrake.lcm import DrakeLcm
+from pydrake.systems.analysis import Simulator
+
+from mfi_drake.config import config_as_dict
+from mfi_drake.hardware.config import HardwareConfig, gravity_model_of
+from mfi_drake.hardware.driver import (
+    DriverHandles,
+    MakeSimulatedDriver,
+    controller_silent_for,
+    driver_log,
+)
+from mfi_drake.hardware.interface import STOP_REASONS, MakeHardwareInterface
+from mfi_drake.hardware.tcpq_hub import loopback_address
+from mfi_drake.simulation import (
+    RunHandles,
+    build_run_diagram,
+    collect_log,
+    initialize_context,
+    json_safe,
+    write_run,
+)
+
+HARDWARE_LOGS = ("torque_command", "stop_code")
+
+
+@dataclass
+class TickTimes:
+    """Wall time of each 1 ms tick (s), and the summary run.json reports."""
+
+    seconds: np.ndarray
+
+    def summary(self, period: float) -> dict:
+        if self.seconds.size == 0:
+            return {"ticks": 0}
+        ms = self.seconds * 1e3
+        return {"ticks": int(ms.size), "median_ms": float(np.median(ms)),
+                "p99_ms": float(np.percentile(ms, 99)), "worst_ms": float(ms.max()),
+                "over_period": int(np.count_nonzero(ms > period * 1e3)),
+                "period_ms": period * 1e3}
+
+
+def build_hardware_run(config, hardware: HardwareConfig, lcm, clock=time.monotonic,
+                       on_publish=None) -> RunHandles:
+    """The run diagram with the hardware interface (named ``hardware``) as its station."""
+    interface = MakeHardwareInterface(hardware, lcm, gravity_model_of(hardware, config), clock,
+                                      on_publish)
+    return build_run_diagram(config, station=interface, extra_logs=HARDWARE_LOGS)
+
+
+def stop_reason(handles: RunHandles, context) -> str:
+    monitor = handles.station.GetSubsystemByName("monitor")
+    return monitor.stop_reason(monitor.GetMyContextFromRoot(context))
+
+
+def _stop_monitor(handles: RunHandles):
+    from pydrake.systems.framework import EventStatus
+
+    monitor = handles.station.GetSubsystemByName("monitor")
+
+    def check(root_context):
+        reason = monitor.stop_reason(monitor.GetMyContextFromRoot(root_context))
+        if reason != "running":
+            return EventStatus.ReachedTermination(monitor, f"stopped: {reason}")
+        return EventStatus.Succeeded()
+    return check
+
+
+#: The interface's subscribers, latched at the start of every tick (:func:`latch_messages`).
+INTERFACE_SUBSCRIBERS = ("status_subscriber", "status_messages", "ft_messages")
+
+
+def wait_for_status(lcm, handles: RunHandles, timeout: float) -> bool:
+    """Pumps ``lcm`` until the status subscriber has a message (True) or ``timeout`` (s)."""
+    subscriber = handles.station.GetSubsystemByName("status_messages")
+    deadline = time.monotonic() + timeout
+    while subscriber.WaitForMessage(0, timeout=0.0) == 0:
+        if time.monotonic() > deadline:
+            return False
+        lcm.HandleSubscriptions(10)
+    return True
+
+
+def latch_messages(lcm, handles: RunHandles, context) -> None:
+    """Receives what is on the bus and copies the newest messages into the interface's
+    subscribers now, before the tick's updates (their forced events). Without this, a message
+    the ``LcmInterfaceSystem`` finds is latched only after that tick's periodic updates: one
+    period more between a status and the torque computed from it."""
+    lcm.HandleSubscriptions(0)
+    for name in INTERFACE_SUBSCRIBERS:
+        if handles.station.HasSubsystemNamed(name):
+            subscriber = handles.station.GetSubsystemByName(name)
+            subscriber.ExecuteForcedEvents(subscriber.GetMyMutableContextFromRoot(context))
+
+
+def _hardware_report(handles: RunHandles, context, reason: str, ticks: TickTimes,
+                     hardware: HardwareConfig, wall_start: float, realtime: float | None):
+    return {"stop_reason": reason, "tick_wall_time": ticks.summary(hardware.period),
+            "actual_realtime_rate": realtime, "lcm_url": hardware.lcm_url,
+            "wall_time": time.perf_counter() - wall_start}
+
+
+def hardware_run_json(config, hardware: HardwareConfig, log: dict, status: str, error,
+                      simulated_time: float, wall_time: float, report: dict) -> dict:
+    """run.json of a hardware run: the simulated run's keys; metrics on the measured force."""
+    from mfi_drake.metrics import run_metrics
+
+    surface = config.scenario.station.surface
+    metrics_log = dict(log, F_true=log["F_ext"])  # no ground truth on a robot
+    metrics = run_metrics(metrics_log, surface)
+    metrics["contact_force_source"] = "F_ext (measured; no F_true on hardware)"
+    return {
+        "scenario": config.scenario.name, "controller": config.controller,
+        "seed": config.seed, "status": status, "error": error,
+        "simulated_time": simulated_time, "wall_time": wall_time,
+        "environment": {"kind": "hardware", "surface_normal": surface.unit_normal().tolist(),
+                        "note": "the scenario's surface is not known to a hardware run; its "
+                                "normal is used for the contact metrics only"},
+        "metrics": metrics, "hardware": report,
+        "config": config_as_dict(config), "hardware_config": json_safe(vars(hardware)),
+    }
+
+
+def open_lcm_log(lcm, path: Path):
+    """Copies every message on ``lcm`` into an LCM event log at ``path`` (returned: keep it)."""
+    log = DrakeLcm(f"file://{path}?mode=w")
+    lcm.SubscribeAllChannels(lambda channel, data: log.Publish(channel, data))
+    return log
+
+
+def run_hardware(config, hardware: HardwareConfig, out_dir: Path | None = None, lcm=None,
+                 progress=None, clock=time.monotonic) -> tuple[dict, dict]:
+    """Runs ``config``'s controller against the robot on ``hardware.lcm_url`` (or ``lcm``)."""
+    hardware.validate("hardware")
+    wall_start = time.perf_counter()
+    lcm = lcm if lcm is not None else DrakeLcm(hardware.lcm_url)
+    lcm_log = None
+    if out_dir is not None:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        if hardware.lcm_log:
+            lcm_log = open_lcm_log(lcm, Path(out_dir) / "lcm.log")
+    handles = build_hardware_run(config, hardware, lcm, clock)
+    context = handles.diagram.CreateDefaultContext()
+    sender = handles.station.GetSubsystemByName("command_sender")
+    ticks = []
+    status, error, reason, realtime = "completed", None, "running", None
+    if not wait_for_status(lcm, handles, hardware.first_status_timeout):
+        status, reason = "failed", "no_status"
+        error = (f"no lcmt_panda_status on {hardware.status_channel!r} within "
+                 f"{hardware.first_status_timeout:g} s; nothing was sent")
+    else:
+        simulator = Simulator(handles.diagram, context)
+        simulator.set_target_realtime_rate(hardware.realtime_rate)
+        simulator.set_monitor(_stop_monitor(handles))
+        try:
+            latch_messages(lcm, handles, context)  # initialization events read the status
+            simulator.Initialize()
+            steps = int(round(config.scenario.duration / hardware.period))
+            for k in range(1, steps + 1):
+                start = time.perf_counter()
+                latch_messages(lcm, handles, context)
+                result = simulator.AdvanceTo(k * hardware.period)
+                ticks.append(time.perf_counter() - start)
+                if progress is not None and k % 100 == 0:
+                    progress(context.get_time(), config.scenario.duration)
+                if result.reason() == result.ReturnReason.kReachedTerminationCondition:
+                    break
+            realtime = simulator.get_actual_realtime_rate()
+        except Exception as exc:
+            status, error = "failed", f"{type(exc).__name__}: {exc}"
+        reason = stop_reason(handles, context)
+        if reason != "running":
+            status = "stopped"
+            error = f"stopped on {reason} at t = {context.get_time():.3f} s"
+        sender.publish_torque(np.zeros(7))  # leave the robot to the driver's gravity hold
+    log = collect_log(handles, context)
+    report = _hardware_report(handles, context, reason, TickTimes(np.asarray(ticks)), hardware,
+                              wall_start, realtime)
+    run = hardware_run_json(config, hardware, log, status, error, float(context.get_time()),
+                            time.perf_counter() - wall_start, report)
+    if out_dir is not None:
+        if lcm_log is not None:
+            lcm.HandleSubscriptions(0)  # the log subscription copies what is still queued
+            run["lcm_log"] = "lcm.log"
+        write_run(Path(out_dir), log, run)
+    return log, run
+
+
+class LockstepClock:
+    """The monitor's clock in lock-step: the time of the tick being stepped (s), so that the
+    stale-status timeout counts ticks, not the wall time a slow machine takes per tick."""
+
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def run_lockstep(config, hardware: HardwareConfig, duration: float, lcm=None,
+                 clock=None, on_publish=None, driver_steps=None):
+    """Controller and simulated driver on one bus (default a new ``memq://``), stepped in
+    turn every ``hardware.period``: the controller to ``t_k`` (its update at ``t_(k-1)`` on
+    the status of ``x(t_(k-1))``, latched first), then the driver to ``t_k`` (its plant step
+    from ``t_(k-1)``, with the command its ``LcmInterfaceSystem`` latched before: the one
+    computed at ``t_(k-2)``, as the simulated station's zero-order hold gives the plant).
+
+    ``clock`` is the monitor's (default a :class:`LockstepClock`); ``driver_steps(k)``
+    (optional) returns False to skip the driver's step k (a driver that stops publishing).
+    Returns (controller log, driver log, run handles, controller context, driver handles,
+    driver context).
+    """
+    lcm = lcm if lcm is not None else DrakeLcm("memq://")
+    lockstep_clock = LockstepClock() if clock is None else None
+    clock = lockstep_clock if clock is None else clock
+    handles = build_hardware_run(config, hardware, lcm, clock, on_publish)
+    driver = MakeSimulatedDriver(config, hardware, lcm)
+    driver_context = initialize_context(RunHandles(driver.diagram, driver.station, None), config)
+    driver_sim = Simulator(driver.diagram, driver_context)
+    driver_sim.Initialize()
+    lcm.HandleSubscriptions(0)
+    context = handles.diagram.CreateDefaultContext()
+    simulator = Simulator(handles.diagram, context)
+    simulator.set_monitor(_stop_monitor(handles))
+    latch_messages(lcm, handles, context)  # initialization events read the first status
+    simulator.Initialize()
+    steps = int(round(duration / hardware.period))
+    for k in range(1, steps + 1):
+        t = k * hardware.period
+        if lockstep_clock is not None:
+            lockstep_clock.now = t
+        latch_messages(lcm, handles, context)  # the status of x(t_(k-1))
+        result = simulator.AdvanceTo(t)        # the update at t_(k-1), its command published
+        if result.reason() == result.ReturnReason.kReachedTerminationCondition:
+            break
+        if driver_steps is None or driver_steps(k):
+            driver_sim.AdvanceTo(t)            # the plant's step from t_(k-1); status of x(t_k)
+    lcm.HandleSubscriptions(0)
+    return (collect_log(handles, context), driver_log(driver, driver_context), handles, context,
+            driver, driver_context)
+
+
+def run_sim_driver(config, hardware: HardwareConfig, duration: float, idle_exit: float = 2.0,
+                   lcm=None, progress=None) -> dict:
+    """The simulated driver in real time (``hardware.realtime_rate``) on ``hardware.lcm_url``.
+
+    Runs until ``duration`` simulated seconds, or until the controller has been silent (no
+    fresh command) for ``idle_exit`` wall seconds after its first command. Returns a report.
+    """
+    hardware.validate("hardware")
+    lcm = lcm if lcm is not None else DrakeLcm(hardware.lcm_url)
+    driver: DriverHandles = MakeSimulatedDriver(config, hardware, lcm)
+    context = initialize_context(RunHandles(driver.diagram, driver.station, None), config)
+    simulator = Simulator(driver.diagram, context)
+    simulator.set_target_realtime_rate(hardware.realtime_rate)
+    simulator.Initialize()
+    wall_start, chunk, ended = time.perf_counter(), 0.01, "duration"
+    for k in range(1, int(math.ceil(duration / chunk)) + 1):
+        simulator.AdvanceTo(min(k * chunk, duration))
+        if progress is not None and k % 10 == 0:
+            progress(context.get_time(), duration)
+        if controller_silent_for(driver, context, time.time()) > idle_exit and \
+                driver.libfranka.counts(driver.libfranka.GetMyContextFromRoot(context))[
+                    "fresh_ticks"] > 0:
+            ended = "controller_silent"
+            break
+    counts = driver.libfranka.counts(driver.libfranka.GetMyContextFromRoot(context))
+    return {"ended": ended, "simulated_time": float(context.get_time()),
+            "wall_time": time.perf_counter() - wall_start,
+            "actual_realtime_rate": simulator.get_actual_realtime_rate(), **counts}
+
+
+def start_hub_if_tcpq(url: str):
+    """For a ``tcpq://`` URL, starts the loopback hub as a child process (returned; the
+    caller terminates it); None for other URLs. The hub must be another process: pydrake
+    holds the GIL while a ``DrakeLcm`` blocks on its socket."""
+    if urlparse(url).scheme != "tcpq":
+        return None
+    host, port = loopback_address(url)
+    hub = subprocess.Popen([sys.executable, "-m", "mfi_drake.hardware.tcpq_hub", "--host", host,
+                            "--port", str(port)], stdout=subprocess.PIPE, text=True)
+    line = hub.stdout.readline()  # "serving ..." once it listens
+    if not line.startswith("serving"):
+        hub.terminate()
+        raise RuntimeError(f"the tcpq hub did not start on {host}:{port}")
+    return hub
+
+
+__all__ = ["STOP_REASONS", "TickTimes", "build_hardware_run", "run_hardware", "run_lockstep",
+           "run_sim_driver", "start_hub_if_tcpq"]
