@@ -79,7 +79,7 @@ class LibfrankaTorque(LeafSystem):
         super().__init__()
         self._plant = panda.MakeControllerPlant(inertials)
         self._scratch = self._plant.CreateDefaultContext()  # a cache, not state
-        self._expire_us = expire_sec * 1e6
+        self._expire_us = expire_sec * 1e6  # inf: never expires
         self._command = self.DeclareAbstractInputPort(
             "command", AbstractValue.Make(lcmt_panda_command()))
         self._torque = self.DeclareVectorInputPort("torque", NUM_JOINTS)

@@ -30,6 +30,7 @@ from pydrake.systems.analysis import Simulator
 from mfi_drake.config import config_as_dict
 from mfi_drake.hardware.config import HardwareConfig, gravity_model_of
 from mfi_drake.hardware.driver import (
+    DRIVER_EXPIRE_SEC,
     DriverHandles,
     MakeSimulatedDriver,
     controller_silent_for,
@@ -222,8 +223,23 @@ class LockstepClock:
         return self.now
 
 
+@dataclass
+class LockstepResult:
+    """What :func:`run_lockstep` returns: the controller's log and run.json dict (as
+    :func:`run_hardware` writes them), the driver's log, and the diagrams and contexts."""
+
+    log: dict
+    run: dict
+    driver_log: dict
+    handles: RunHandles
+    context: object
+    driver: DriverHandles
+    driver_context: object
+
+
 def run_lockstep(config, hardware: HardwareConfig, duration: float, lcm=None,
-                 clock=None, on_publish=None, driver_steps=None):
+                 clock=None, on_publish=None, driver_steps=None, after_driver_step=None,
+                 driver_expire_sec: float = DRIVER_EXPIRE_SEC) -> LockstepResult:
     """Controller and simulated driver on one bus (default a new ``memq://``), stepped in
     turn every ``hardware.period``: the controller to ``t_k`` (its update at ``t_(k-1)`` on
     the status of ``x(t_(k-1))``, latched first), then the driver to ``t_k`` (its plant step
@@ -231,38 +247,57 @@ def run_lockstep(config, hardware: HardwareConfig, duration: float, lcm=None,
     computed at ``t_(k-2)``, as the simulated station's zero-order hold gives the plant).
 
     ``clock`` is the monitor's (default a :class:`LockstepClock`); ``driver_steps(k)``
-    (optional) returns False to skip the driver's step k (a driver that stops publishing).
-    Returns (controller log, driver log, run handles, controller context, driver handles,
-    driver context).
+    (optional) returns False to skip the driver's step k (a driver that stops publishing);
+    ``after_driver_step(k, lcm)`` (optional) runs after it (e.g. publishes a faulty status).
+    ``driver_expire_sec`` is the driver's command expiry on the wall clock (inf: never; a
+    lock-step tick on a loaded machine can take longer than the real driver's 0.1 s).
+    The run ends at ``duration`` or at the interface's first stop, then one zero-torque
+    command is sent, as :func:`run_hardware` does.
     """
+    wall_start = time.perf_counter()
     lcm = lcm if lcm is not None else DrakeLcm("memq://")
     lockstep_clock = LockstepClock() if clock is None else None
     clock = lockstep_clock if clock is None else clock
     handles = build_hardware_run(config, hardware, lcm, clock, on_publish)
-    driver = MakeSimulatedDriver(config, hardware, lcm)
+    driver = MakeSimulatedDriver(config, hardware, lcm, driver_expire_sec)
     driver_context = initialize_context(RunHandles(driver.diagram, driver.station, None), config)
     driver_sim = Simulator(driver.diagram, driver_context)
     driver_sim.Initialize()
-    lcm.HandleSubscriptions(0)
     context = handles.diagram.CreateDefaultContext()
     simulator = Simulator(handles.diagram, context)
     simulator.set_monitor(_stop_monitor(handles))
     latch_messages(lcm, handles, context)  # initialization events read the first status
     simulator.Initialize()
     steps = int(round(duration / hardware.period))
+    ticks = []
     for k in range(1, steps + 1):
         t = k * hardware.period
         if lockstep_clock is not None:
             lockstep_clock.now = t
+        start = time.perf_counter()
         latch_messages(lcm, handles, context)  # the status of x(t_(k-1))
         result = simulator.AdvanceTo(t)        # the update at t_(k-1), its command published
+        ticks.append(time.perf_counter() - start)
         if result.reason() == result.ReturnReason.kReachedTerminationCondition:
             break
         if driver_steps is None or driver_steps(k):
             driver_sim.AdvanceTo(t)            # the plant's step from t_(k-1); status of x(t_k)
+        if after_driver_step is not None:
+            after_driver_step(k, lcm)
+    reason = stop_reason(handles, context)
+    status, error = "completed", None
+    if reason != "running":
+        status, error = "stopped", f"stopped on {reason} at t = {context.get_time():.3f} s"
+    handles.station.GetSubsystemByName("command_sender").publish_torque(np.zeros(7))
     lcm.HandleSubscriptions(0)
-    return (collect_log(handles, context), driver_log(driver, driver_context), handles, context,
-            driver, driver_context)
+    log = collect_log(handles, context)
+    report = _hardware_report(handles, context, reason, TickTimes(np.asarray(ticks)), hardware,
+                              wall_start, None)
+    report["mode"] = "lockstep"
+    run = hardware_run_json(config, hardware, log, status, error, float(context.get_time()),
+                            time.perf_counter() - wall_start, report)
+    return LockstepResult(log, run, driver_log(driver, driver_context), handles, context,
+                          driver, driver_context)
 
 
 def run_sim_driver(config, hardware: HardwareConfig, duration: float, idle_exit: float = 2.0,
@@ -311,5 +346,5 @@ def start_hub_if_tcpq(url: str):
     return hub
 
 
-__all__ = ["STOP_REASONS", "TickTimes", "build_hardware_run", "run_hardware", "run_lockstep",
-           "run_sim_driver", "start_hub_if_tcpq"]
+__all__ = ["STOP_REASONS", "LockstepResult", "TickTimes", "build_hardware_run", "run_hardware",
+           "run_lockstep", "run_sim_driver", "start_hub_if_tcpq"]

@@ -1,0 +1,315 @@
+"""The hardware path over LCM (issue 19): interface structure, the wrench and gravity
+conventions, command stamps, the stops, and the lock-step run against the simulated driver.
+
+Everything runs on in-process ``memq://`` buses (no network); tests/test_hardware_tcpq.py
+covers the loopback TCP transport.
+"""
+
+import math
+import time
+
+import numpy as np
+import pytest
+from drake import lcmt_force_torque, lcmt_panda_command, lcmt_panda_status
+from pydrake.lcm import DrakeLcm
+from pydrake.math import RollPitchYaw
+from pydrake.multibody.math import SpatialForce
+
+from mfi_drake import panda
+from mfi_drake.config import load_run_config
+from mfi_drake.errors import ConfigError
+from mfi_drake.hardware.config import (
+    HardwareConfig,
+    controller_gravity_model,
+    gravity_model_of,
+    load_hardware_config,
+)
+from mfi_drake.hardware.interface import (
+    ForceTorqueMessageWrench,
+    MakeHardwareInterface,
+    gravity_torque,
+    tool_jacobian,
+    tool_sensor_constants,
+    torque_command,
+    wrench_from_joint_torque,
+    wrench_to_sensor_message,
+)
+from mfi_drake.hardware.run import open_lcm_log, run_lockstep
+from mfi_drake.sensor import external_wrench_from_weld_reaction
+from mfi_drake.simulation import run_simulation
+from mfi_drake.station import MakeStation, StationConfig
+
+RNG = np.random.default_rng(19)
+CONTROLLER_PORTS = ("state", "tool_position", "tool_velocity", "tool_angular_velocity",
+                    "F_ext", "M_ext")
+
+
+# -- tier 1: structure ---------------------------------------------------------------------------
+@pytest.mark.parametrize("source", ["ft_sensor", "joint_torque_external"])
+def test_interface_exports_the_station_ports_the_controllers_use(source):
+    interface = MakeHardwareInterface(HardwareConfig(wrench_source=source), DrakeLcm("memq://"))
+    station = MakeStation(StationConfig())
+    assert interface.get_name() == "hardware"
+    assert interface.GetInputPort("actuation").size() == station.GetInputPort("actuation").size()
+    for name in CONTROLLER_PORTS:
+        assert interface.GetOutputPort(name).size() == station.GetOutputPort(name).size(), name
+    assert interface.GetOutputPort("torque_command").size() == 7
+    assert not interface.HasOutputPort("F_true")  # no ground truth on a robot
+    assert interface.HasSubsystemNamed("status_receiver")  # Drake's PandaStatusReceiver
+    assert interface.HasSubsystemNamed("ft_messages") == (source == "ft_sensor")
+
+
+@pytest.mark.parametrize("field, value, rule", [
+    ("wrench_source", "wishful", "must be one of"),
+    ("status_timeout", 0.0005, "at least two periods"),
+    ("status_timeout", 0.5, "at most 0.1 s"),
+    ("lcm_url", "http://127.0.0.1:1", "LCM URL"),
+    ("lcm_url", "file:///tmp/x.log", "a log, not a bus"),
+    ("gravity_model", "sometimes", "must be one of"),
+    ("realtime_rate", 2.0, "in [0.05, 1]"),
+    ("tare_duration", -1.0, "must be in [0, 10]"),
+    ("joint_torque_external_sign", 0.5, "+1 or -1"),
+])
+def test_invalid_hardware_config_names_the_field(field, value, rule):
+    config = HardwareConfig(**{field: value})
+    with pytest.raises(ConfigError, match=rf"hardware\.{field}.*{re_escape(rule)}"):
+        config.validate("hardware")
+
+
+def re_escape(text: str) -> str:
+    import re
+    return re.escape(text)
+
+
+def test_cli_overrides_reach_the_hardware_config_and_unknown_keys_are_named():
+    config = load_hardware_config(["hardware.status_timeout=0.05"], "memq://", 0.5)
+    assert config.status_timeout == 0.05 and config.realtime_rate == 0.5
+    with pytest.raises(ConfigError, match="hardware.no_such_key"):
+        load_hardware_config(["hardware.no_such_key=1"])
+
+
+def test_gravity_model_follows_the_controller():
+    config = load_run_config("case1", None, ["model_reaching.mass_scale=1.2"], controller="c1")
+    assert controller_gravity_model(config) == ("RL", 1.2)
+    assert gravity_model_of(HardwareConfig(gravity_model="G"), config) == ("G", 1.0)
+    config.controller = "pd"
+    assert controller_gravity_model(config) == (config.pd.controller_model, 1.0)
+
+
+# -- tier 2: one step against the conventions ------------------------------------------------
+def test_sensor_message_is_the_inverse_of_the_sensor_gravity_compensation():
+    """What the simulated driver publishes, compensated with mfi_drake.sensor's function,
+    gives back the external wrench (the interface's conversion, both directions)."""
+    plant = panda.MakeControllerPlant("G")
+    mass, p_OC_T, gravity = tool_sensor_constants(plant)
+    for _ in range(5):
+        R = RollPitchYaw(RNG.uniform(-np.pi, np.pi, 3)).ToRotationMatrix().matrix()
+        F, M = RNG.normal(0, 10, 3), RNG.normal(0, 1, 3)
+        raw = wrench_to_sensor_message(F, M, R.ravel(), mass * gravity, p_OC_T,
+                                       panda.P_TOOL_TIP)
+        reaction = SpatialForce(-raw[3:], -raw[:3])  # the sensor's push on the tool
+        back = external_wrench_from_weld_reaction(R, reaction, mass, p_OC_T, panda.P_TOOL_TIP,
+                                                  gravity)
+        np.testing.assert_allclose(back, np.concatenate([F, M]), atol=1e-12)
+
+
+def test_ft_message_system_compensates_gravity_and_tares():
+    """The interface's F/T system: the tool's weight alone reads zero; a tare removes a
+    bias seen during the tare window."""
+    plant = panda.MakeControllerPlant("G")
+    mass, p_OC_T, gravity = tool_sensor_constants(plant)
+    R = RollPitchYaw(np.pi, 0.0, -np.pi / 4).ToRotationMatrix().matrix()
+    system = ForceTorqueMessageWrench(HardwareConfig(tare_duration=0.002), plant)
+    context = system.CreateDefaultContext()
+    system.GetInputPort("tool_rotation").FixValue(context, R.ravel())
+    bias = np.array([0.3, -0.2, 0.5])
+
+    def message(F):
+        raw = wrench_to_sensor_message(F, np.zeros(3), R.ravel(), mass * gravity, p_OC_T,
+                                       panda.P_TOOL_TIP)
+        m = lcmt_force_torque()
+        m.fx, m.fy, m.fz, m.tx, m.ty, m.tz = (float(v) for v in raw)
+        return m
+
+    for k in range(2):  # two tare samples with the bias only
+        context.SetTime(k * 0.001)
+        system.GetInputPort("ft").FixValue(context, message(bias))
+        context.SetDiscreteState(system.EvalUniquePeriodicDiscreteUpdate(context))
+    context.SetTime(0.002)
+    F_contact = np.array([0.0, 0.0, 10.0])
+    system.GetInputPort("ft").FixValue(context, message(bias + F_contact))
+    np.testing.assert_allclose(system.GetOutputPort("wrench").Eval(context)[:3], F_contact,
+                               atol=1e-12)
+
+
+def test_wrench_from_joint_torque_inverts_the_jacobian_transpose():
+    chain = _chain()
+    q = panda.Q_HOME + RNG.normal(0, 0.1, 7)
+    J = tool_jacobian(chain, q)
+    w = RNG.normal(0, 5, 6)
+    np.testing.assert_allclose(wrench_from_joint_torque(J, J.T @ w), w, atol=1e-9)
+
+
+def _chain():
+    from mfi_drake.chain_dynamics import SerialChain
+    return SerialChain.from_plant(panda.MakeControllerPlant("G"),
+                                  tool_frame=panda.TOOL_TIP_FRAME)
+
+
+def test_command_excludes_gravity_and_falls_back_to_zero():
+    plant = panda.MakeControllerPlant("RL")
+    G = gravity_torque(plant, plant.CreateDefaultContext(), panda.Q_HOME)
+    assert np.abs(G).max() > 5.0  # the arm's weight is tens of N m at the home pose
+    tau = G + np.arange(7.0)
+    np.testing.assert_allclose(torque_command(tau, G, 0), np.arange(7.0), atol=1e-12)
+    np.testing.assert_allclose(torque_command(tau, None, 0), tau)  # command_includes_gravity
+    assert not torque_command(tau, G, 2).any()            # stopped: zero
+    bad = tau.copy()
+    bad[3] = math.nan
+    assert not torque_command(bad, G, 0).any()            # never a NaN on the wire
+
+
+# -- the wire: stamps, stops ----------------------------------------------------------------
+def _short_config(duration=0.06, controller="c1"):
+    return load_run_config("case1", None, ["model_reaching.controller_model=G"],
+                           controller=controller, duration=duration)
+
+
+def test_commands_carry_wall_clock_stamps_within_1ms_of_publication():
+    published = []
+    received = []
+    lcm = DrakeLcm("memq://")
+    lcm.Subscribe("PANDA_COMMAND",
+                  lambda data: received.append(lcmt_panda_command.decode(data)))
+    result = run_lockstep(_short_config(0.05), HardwareConfig(), 0.05, lcm=lcm,
+                          on_publish=lambda message, now: published.append((message, now)))
+    assert result.run["status"] == "completed"
+    assert len(published) >= 50
+    # The stamp is taken right before Publish: never after it returned, and within 1 ms of
+    # it (on this shared 2-core machine the OS can deschedule the process between the two
+    # for tens of ms now and then: at least 95 % of the commands must be within 1 ms).
+    lag_us = np.array([now - message.utime for message, now in published])
+    assert lag_us.min() >= 0
+    assert np.mean(lag_us <= 1000) >= 0.95, f"lags (us): median {np.median(lag_us):.0f}, " \
+        f"max {lag_us.max()}"
+    stamps = np.array([m.utime for m in received])
+    assert abs(stamps[-1] / 1e6 - time.time()) < 60  # the epoch clock, not simulation time
+    assert np.all(np.diff(stamps) >= 0)
+    assert {m.control_mode_expected for m in received} == {lcmt_panda_status.CONTROL_MODE_TORQUE}
+    assert {m.num_joint_torque for m in received} == {7}
+    counts = result.driver.libfranka.counts(
+        result.driver.libfranka.GetMyContextFromRoot(result.driver_context))
+    assert counts["expired_ticks"] == 0 and counts["fresh_ticks"] >= 45
+
+
+def _faulty_status(mutate):
+    """An after_driver_step hook that, from tick 30 on, republishes the driver's latest
+    status changed by ``mutate`` (so the controller latches the faulty one)."""
+    latest = {}
+
+    def hook(k, lcm):
+        if k < 30:
+            return
+        message = latest.get("status")
+        if message is not None:
+            mutate(message)
+            message.utime += 1  # a new message
+            lcm.Publish("PANDA_STATUS", message.encode())
+
+    def keep(data):
+        latest["status"] = lcmt_panda_status.decode(data)
+    return hook, keep
+
+
+@pytest.mark.parametrize("fault, reason", [
+    ("reflex", "reflex"), ("nan", "nonfinite_status"), ("stale", "stale_status")])
+def test_each_stop_ends_the_run_with_its_reason_and_zero_torque(fault, reason):
+    lcm = DrakeLcm("memq://")
+    published = []
+    hook, keep = None, None
+    driver_steps = None
+    if fault == "reflex":
+        hook, keep = _faulty_status(lambda m: setattr(m, "robot_mode", lcmt_panda_status.kReflex))
+    elif fault == "nan":
+        def poison(m):
+            position = list(m.joint_position)
+            position[3] = math.nan
+            m.joint_position = position
+        hook, keep = _faulty_status(poison)
+    else:
+        def driver_steps(k):
+            return k < 30  # the driver stops publishing after tick 29
+    if keep is not None:
+        lcm.Subscribe("PANDA_STATUS", keep)
+    hardware = HardwareConfig(status_timeout=0.01)
+    result = run_lockstep(_short_config(0.2), hardware, 0.2, lcm=lcm,
+                          on_publish=lambda message, now: published.append(message),
+                          driver_steps=driver_steps, after_driver_step=hook)
+    run = result.run
+    assert run["status"] == "stopped" and run["hardware"]["stop_reason"] == reason
+    assert reason in run["error"]
+    stop_time = run["simulated_time"]
+    limit = 0.031 + (hardware.status_timeout if fault == "stale" else 0.0) + 0.003
+    assert 0.029 < stop_time <= limit
+    assert not np.any([m.joint_torque for m in published[-2:]])  # the last commands: zero
+    assert not result.log["torque_command"][-1].any()
+    assert np.abs(published[10].joint_torque).max() > 0  # before the stop it was not zero
+
+
+# -- tier 3: the lock-step run against the directly wired simulation ---------------------------
+@pytest.mark.slow
+def test_lockstep_over_lcm_matches_the_wired_simulation_through_first_contact(tmp_path):
+    """c1 on case1, 1.2 s (first contact at 0.83 s), controller and simulated driver on one
+    memq bus stepped together at 1 ms, against the directly wired simulation.
+
+    The controller uses the exact model ("G") so that the gravity the interface subtracts and
+    the gravity the driver (libfranka) adds are the same model: the torque reaching the plant
+    is then the controller's, as in the wired run. Stepping order makes the loop's latency the
+    wired simulation's (the plant integrates the torque computed one period before), so it is
+    compared with ``actuation_delay_steps = 0``. What differs: the LCM path (float64, exact),
+    G(q) subtracted at the status q and added at the plant's q, and round-off; the loop
+    amplifies those (the lateral contact forces differ most), so the tolerances are on the
+    physics: first contact within 2 ms, the tool within 0.5 mm of the wired run throughout,
+    the peak normal force within 10 % and the normal force over the last 0.1 s within 1 N.
+    The LCM traffic is logged and read back from the log file.
+    """
+    duration = 1.2
+    config = _short_config(duration)
+    lcm = DrakeLcm("memq://")
+    log_path = tmp_path / "lcm.log"
+    lcm_log = open_lcm_log(lcm, log_path)
+    result = run_lockstep(config, HardwareConfig(tare_duration=0.0), duration, lcm=lcm,
+                          driver_expire_sec=math.inf)
+    del lcm_log  # closes the log file
+    assert result.run["status"] == "completed"
+    wired, wired_run = run_simulation(config)
+    driver = result.driver_log
+    n = min(len(driver["t"]), len(wired["t"]))
+    normal = np.array([0.0, 0.0, 1.0])
+    from mfi_drake.metrics import contact_metrics
+    lockstep_metrics = contact_metrics(driver["t"][:n], driver["x"][:n], wired["x_d"][:n],
+                                       driver["F_true"][:n], wired["F_d"][:n], normal)
+    first = wired_run["metrics"]["first_contact_time"]
+    assert first is not None and 0.8 < first < 0.86
+    assert abs(lockstep_metrics["first_contact_time"] - first) <= 0.002
+    assert np.abs(driver["x"][:n] - wired["x"][:n]).max() < 5e-4
+    peak, peak_lcm = wired_run["metrics"]["peak_contact_force"], \
+        lockstep_metrics["peak_contact_force"]
+    assert abs(peak_lcm - peak) <= 0.1 * peak
+    last = slice(n - 100, n)
+    assert abs(np.mean(driver["F_true"][last, 2]) - np.mean(wired["F_true"][last, 2])) < 1.0
+    # The log holds the traffic: statuses, commands and F/T samples, decodable.
+    counts = {}
+    first_command = []
+    reader = DrakeLcm(f"file://{log_path}?mode=r")
+
+    def count(channel, data):
+        counts[channel] = counts.get(channel, 0) + 1
+        if channel == "PANDA_COMMAND" and not first_command:
+            first_command.append(lcmt_panda_command.decode(data))
+    reader.SubscribeAllChannels(count)
+    while reader.HandleSubscriptions(100) > 0:
+        pass
+    assert counts.get("PANDA_STATUS", 0) >= 1000 and counts.get("PANDA_COMMAND", 0) >= 1000
+    assert counts.get("FT_SENSOR", 0) >= 1000
+    assert first_command[0].num_joint_torque == 7
