@@ -280,7 +280,7 @@ def test_lockstep_over_lcm_matches_the_wired_simulation_through_first_contact(tm
     lcm_log = open_lcm_log(lcm, log_path)
     result = run_lockstep(config, HardwareConfig(tare_duration=0.0), duration, lcm=lcm,
                           driver_expire_sec=math.inf)
-    del lcm_log  # closes the log file
+    lcm_log.close()
     assert result.run["status"] == "completed"
     wired, wired_run = run_simulation(config)
     driver = result.driver_log
@@ -301,7 +301,7 @@ def test_lockstep_over_lcm_matches_the_wired_simulation_through_first_contact(tm
     # The log holds the traffic: statuses, commands and F/T samples, decodable.
     counts = {}
     first_command = []
-    reader = DrakeLcm(f"file://{log_path}?mode=r")
+    reader = DrakeLcm(f"file://{log_path}?mode=r&speed=0")
 
     def count(channel, data):
         counts[channel] = counts.get(channel, 0) + 1

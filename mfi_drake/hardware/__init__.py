@@ -7,7 +7,15 @@
 - :mod:`.cli`: ``mfi-drake sim-driver`` and ``mfi-drake run --hardware lcm``.
 """
 
-from mfi_drake.hardware.config import HardwareConfig
-from mfi_drake.hardware.interface import MakeHardwareInterface
-
 __all__ = ["HardwareConfig", "MakeHardwareInterface"]
+
+
+def __getattr__(name):
+    """Lazy exports: ``python -m mfi_drake.hardware.tcpq_hub`` must not import pydrake."""
+    if name == "HardwareConfig":
+        from mfi_drake.hardware.config import HardwareConfig
+        return HardwareConfig
+    if name == "MakeHardwareInterface":
+        from mfi_drake.hardware.interface import MakeHardwareInterface
+        return MakeHardwareInterface
+    raise AttributeError(name)

@@ -32,6 +32,9 @@ def _add_common(parser) -> None:
     parser.add_argument("--duration", type=float, help="s")
     parser.add_argument("--realtime-rate", type=float, default=None,
                         help="target real-time rate (default 1; below 1 only for rehearsals)")
+    parser.add_argument("--paced", action="store_true",
+                        help="rehearsal only: controller and sim-driver wait for each other's "
+                             "messages (lock-step over the bus) instead of real time")
 
 
 def _configs(args, controller: str | None):
@@ -44,6 +47,8 @@ def _configs(args, controller: str | None):
     config = load_run_config(args.scenario, args.config, run_sets, controller=controller,
                              seed=getattr(args, "seed", None), duration=args.duration)
     hardware = load_hardware_config(hardware_sets, args.lcm_url, args.realtime_rate)
+    if args.paced:
+        hardware.paced = True
     return config, hardware
 
 

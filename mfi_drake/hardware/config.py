@@ -63,6 +63,11 @@ class HardwareConfig:
     realtime_rate: float = 1.0
     """``Simulator.set_target_realtime_rate``: 1 on a robot; below 1 only for a rehearsal
     against a simulated driver slower than real time (both processes at the same rate)."""
+    paced: bool = False
+    """Rehearsal only, never on a robot: the controller waits for each new status and the
+    simulated driver for each new command (two processes in lock-step over the bus), without
+    real-time pacing; for a machine too slow or too loaded to run the simulation in real
+    time. The stale-status stop then fires when no status comes for ``first_status_timeout``."""
     lcm_log: bool = True
     """Also write the LCM traffic to ``DIR/lcm.log`` (an LCM event log, replayable)."""
 
@@ -107,6 +112,7 @@ class HardwareConfig:
                 and 0.05 <= self.realtime_rate <= 1.0, f"{path}.realtime_rate",
                 "must be in [0.05, 1]")
         require(isinstance(self.lcm_log, bool), f"{path}.lcm_log", "must be a bool")
+        require(isinstance(self.paced, bool), f"{path}.paced", "must be a bool")
 
 
 def controller_gravity_model(run_config) -> tuple[str, float]:

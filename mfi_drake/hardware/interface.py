@@ -114,13 +114,18 @@ class StatusMonitor(LeafSystem):
     output) and the bookkeeping ``[status utime, wall time it was first seen, F/T stamp, wall
     time it was first seen, wall time of the stop]``. Staleness is on wall time (``clock``,
     default ``time.monotonic``, s): a message is new when its stamp changes, and a channel is
-    stale when no new message came for its timeout. Once non-zero the code never changes.
+    stale when no new message came for its timeout (divided by ``realtime_rate``: a
+    rehearsal slowed down waits as long in the robot's time). Once non-zero the code never
+    changes.
     """
 
     def __init__(self, config: HardwareConfig, check_ft: bool,
                  clock: Callable[[], float] = time.monotonic):
         super().__init__()
         self._config, self._check_ft, self._clock = config, check_ft, clock
+        # Timeouts are in the robot's time: a rehearsal slowed to realtime_rate r waits 1/r.
+        self._status_timeout = config.status_timeout / config.realtime_rate
+        self._ft_timeout = config.ft_timeout / config.realtime_rate
         self._use_tau_ext = config.wrench_source == "joint_torque_external"
         self._status = self.DeclareAbstractInputPort(
             "status", AbstractValue.Make(lcmt_panda_status()))
@@ -166,13 +171,13 @@ class StatusMonitor(LeafSystem):
             return "nonfinite_status"
         if status.utime != book[0]:
             book[0], book[1] = status.utime, now
-        elif now - book[1] > self._config.status_timeout:
+        elif now - book[1] > self._status_timeout:
             return "stale_status"
         if self._check_ft:
             ft = self._ft.Eval(context)
             if ft.timestamp != book[2]:
                 book[2], book[3] = ft.timestamp, now
-            elif now - book[3] > self._config.ft_timeout:
+            elif now - book[3] > self._ft_timeout:
                 return "stale_ft"
         wrench = np.concatenate([self._F.Eval(context), self._M.Eval(context)])
         if not np.all(np.isfinite(wrench)):

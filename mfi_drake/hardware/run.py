@@ -96,15 +96,25 @@ def _stop_monitor(handles: RunHandles):
 INTERFACE_SUBSCRIBERS = ("status_subscriber", "status_messages", "ft_messages")
 
 
-def wait_for_status(lcm, handles: RunHandles, timeout: float) -> bool:
-    """Pumps ``lcm`` until the status subscriber has a message (True) or ``timeout`` (s)."""
-    subscriber = handles.station.GetSubsystemByName("status_messages")
+def wait_for_status(lcm, channel: str, timeout: float) -> bool:
+    """Pumps ``lcm`` until a message arrives on ``channel`` (True) or ``timeout`` (s)."""
+    seen = []
+    lcm.Subscribe(channel, lambda data: seen.append(True) if not seen else None)
     deadline = time.monotonic() + timeout
-    while subscriber.WaitForMessage(0, timeout=0.0) == 0:
+    while not seen:
         if time.monotonic() > deadline:
             return False
         lcm.HandleSubscriptions(10)
+    drain(lcm)
     return True
+
+
+def drain(lcm, limit: float = 5.0) -> None:
+    """Handles everything queued on ``lcm`` (the backlog of a slow start) for at most
+    ``limit`` s, so that the first tick starts from the newest messages."""
+    deadline = time.monotonic() + limit
+    while lcm.HandleSubscriptions(0) > 0 and time.monotonic() < deadline:
+        pass
 
 
 def latch_messages(lcm, handles: RunHandles, context) -> None:
@@ -147,11 +157,28 @@ def hardware_run_json(config, hardware: HardwareConfig, log: dict, status: str, 
     }
 
 
-def open_lcm_log(lcm, path: Path):
-    """Copies every message on ``lcm`` into an LCM event log at ``path`` (returned: keep it)."""
-    log = DrakeLcm(f"file://{path}?mode=w")
-    lcm.SubscribeAllChannels(lambda channel, data: log.Publish(channel, data))
-    return log
+class LcmLogWriter:
+    """Copies every message on a bus into an LCM event log file (``DrakeLcm("file://PATH?
+    mode=w")``, replayable with ``lcm-logplayer`` or ``DrakeLcm("file://PATH?mode=r")``).
+    ``close()`` ends the copy and closes the file (the bus keeps the subscription)."""
+
+    def __init__(self, lcm, path: Path):
+        self.path, self.count = Path(path), 0
+        self._log = DrakeLcm(f"file://{self.path}?mode=w")
+        lcm.SubscribeAllChannels(self._write)
+
+    def _write(self, channel: str, data: bytes) -> None:
+        if self._log is not None:
+            self._log.Publish(channel, data)
+            self.count += 1
+
+    def close(self) -> None:
+        self._log = None  # the DrakeLcm's destructor closes the file
+
+
+def open_lcm_log(lcm, path: Path) -> LcmLogWriter:
+    """Starts logging ``lcm``'s traffic to ``path`` (:class:`LcmLogWriter`)."""
+    return LcmLogWriter(lcm, path)
 
 
 def run_hardware(config, hardware: HardwareConfig, out_dir: Path | None = None, lcm=None,
@@ -165,24 +192,30 @@ def run_hardware(config, hardware: HardwareConfig, out_dir: Path | None = None, 
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         if hardware.lcm_log:
             lcm_log = open_lcm_log(lcm, Path(out_dir) / "lcm.log")
-    handles = build_hardware_run(config, hardware, lcm, clock)
+    paced_clock = LockstepClock() if hardware.paced else None
+    handles = build_hardware_run(config, hardware, lcm, paced_clock or clock)
+    new_status = StatusCounter(lcm, hardware.status_channel)
     context = handles.diagram.CreateDefaultContext()
     sender = handles.station.GetSubsystemByName("command_sender")
     ticks = []
     status, error, reason, realtime = "completed", None, "running", None
-    if not wait_for_status(lcm, handles, hardware.first_status_timeout):
+    if not wait_for_status(lcm, hardware.status_channel, hardware.first_status_timeout):
         status, reason = "failed", "no_status"
         error = (f"no lcmt_panda_status on {hardware.status_channel!r} within "
                  f"{hardware.first_status_timeout:g} s; nothing was sent")
     else:
         simulator = Simulator(handles.diagram, context)
-        simulator.set_target_realtime_rate(hardware.realtime_rate)
+        simulator.set_target_realtime_rate(0.0 if hardware.paced else hardware.realtime_rate)
         simulator.set_monitor(_stop_monitor(handles))
         try:
             latch_messages(lcm, handles, context)  # initialization events read the status
             simulator.Initialize()
             steps = int(round(config.scenario.duration / hardware.period))
             for k in range(1, steps + 1):
+                if paced_clock is not None:  # wait for the status of the driver's last step
+                    paced_clock.now = (k - 1) * hardware.period
+                    if not new_status.wait(hardware.first_status_timeout):
+                        paced_clock.now += 2 * hardware.status_timeout  # -> stale_status
                 start = time.perf_counter()
                 latch_messages(lcm, handles, context)
                 result = simulator.AdvanceTo(k * hardware.period)
@@ -202,14 +235,37 @@ def run_hardware(config, hardware: HardwareConfig, out_dir: Path | None = None, 
     log = collect_log(handles, context)
     report = _hardware_report(handles, context, reason, TickTimes(np.asarray(ticks)), hardware,
                               wall_start, realtime)
+    report["paced"] = hardware.paced
     run = hardware_run_json(config, hardware, log, status, error, float(context.get_time()),
                             time.perf_counter() - wall_start, report)
     if out_dir is not None:
         if lcm_log is not None:
             lcm.HandleSubscriptions(0)  # the log subscription copies what is still queued
             run["lcm_log"] = "lcm.log"
+            run["hardware"]["lcm_log_messages"] = lcm_log.count
+            lcm_log.close()
         write_run(Path(out_dir), log, run)
     return log, run
+
+
+class StatusCounter:
+    """Counts the messages on a channel; ``wait(timeout)`` pumps the bus until a new one."""
+
+    def __init__(self, lcm, channel: str):
+        self._lcm, self.count, self._seen = lcm, 0, 0
+        lcm.Subscribe(channel, self._on_message)
+
+    def _on_message(self, data: bytes) -> None:
+        self.count += 1
+
+    def wait(self, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while self.count == self._seen:
+            if time.monotonic() > deadline:
+                return False
+            self._lcm.HandleSubscriptions(1)
+        self._seen = self.count
+        return True
 
 
 class LockstepClock:
@@ -309,12 +365,32 @@ def run_sim_driver(config, hardware: HardwareConfig, duration: float, idle_exit:
     """
     hardware.validate("hardware")
     lcm = lcm if lcm is not None else DrakeLcm(hardware.lcm_url)
-    driver: DriverHandles = MakeSimulatedDriver(config, hardware, lcm)
+    driver: DriverHandles = MakeSimulatedDriver(
+        config, hardware, lcm, math.inf if hardware.paced else DRIVER_EXPIRE_SEC)
     context = initialize_context(RunHandles(driver.diagram, driver.station, None), config)
     simulator = Simulator(driver.diagram, context)
-    simulator.set_target_realtime_rate(hardware.realtime_rate)
+    simulator.set_target_realtime_rate(0.0 if hardware.paced else hardware.realtime_rate)
     simulator.Initialize()
     wall_start, chunk, ended = time.perf_counter(), 0.01, "duration"
+    if hardware.paced:  # one step per new command; the first status went out at Initialize
+        commands = StatusCounter(lcm, hardware.command_channel)
+        k, silent_since = 0, time.perf_counter()
+        while k * hardware.period < duration - 1e-9:
+            if not commands.wait(0.1):  # re-send the status, as an idle robot keeps doing
+                for name in ("status_publisher", "ft_publisher"):
+                    publisher = driver.diagram.GetSubsystemByName(name)
+                    publisher.ForcedPublish(publisher.GetMyContextFromRoot(context))
+                silent = time.perf_counter() - silent_since
+                if (k > 0 and silent > idle_exit) or silent > 120.0:
+                    ended = "controller_silent" if k > 0 else "no_controller"
+                    break
+                continue
+            silent_since = time.perf_counter()
+            k += 1
+            simulator.AdvanceTo(k * hardware.period)
+            if progress is not None and k % 100 == 0:
+                progress(context.get_time(), duration)
+        duration = 0.0  # the real-time loop below does nothing
     for k in range(1, int(math.ceil(duration / chunk)) + 1):
         simulator.AdvanceTo(min(k * chunk, duration))
         if progress is not None and k % 10 == 0:
@@ -325,7 +401,7 @@ def run_sim_driver(config, hardware: HardwareConfig, duration: float, idle_exit:
             ended = "controller_silent"
             break
     counts = driver.libfranka.counts(driver.libfranka.GetMyContextFromRoot(context))
-    return {"ended": ended, "simulated_time": float(context.get_time()),
+    return {"ended": ended, "paced": hardware.paced, "simulated_time": float(context.get_time()),
             "wall_time": time.perf_counter() - wall_start,
             "actual_realtime_rate": simulator.get_actual_realtime_rate(), **counts}
 

@@ -12,7 +12,11 @@ The protocol (big-endian 32-bit words; the client's side is lcm_tcpq.c): the cli
 ``SUBSCRIBE, len, regex`` / ``UNSUBSCRIBE, len, regex`` / ``PUBLISH, len, channel, size, data``
 and the server forwards each ``PUBLISH`` to every client with a subscription whose regular
 expression matches the whole channel name (the publisher included, as a multicast loopback
-does), as ``PUBLISH, len, channel, size, data``.
+does), as ``PUBLISH, len, channel, size, data``. Each client has its own outbound queue
+(``queue_size`` messages) and sender thread: a client that stops reading (a process busy
+building its diagram) fills only its own queue, whose newest messages are then dropped, as a
+full UDP buffer drops them; relaying synchronously instead deadlocks two clients that both
+publish while neither reads.
 
 Latency: LCM's client writes a message in five small ``send`` calls and does not disable
 Nagle's algorithm, so each one after the first waits for the server's acknowledgement; the
@@ -23,6 +27,7 @@ server therefore acknowledges at once (``TCP_QUICKACK`` after every read) and se
 from __future__ import annotations
 
 import ipaddress
+import queue
 import re
 import socket
 import struct
@@ -48,21 +53,44 @@ def loopback_address(url: str) -> tuple[str, int]:
 
 
 class _Client:
-    def __init__(self, connection: socket.socket):
+    """One connected client: its subscriptions and an outbound queue drained by its own
+    sender thread, so that a client that is not reading never blocks the others."""
+
+    def __init__(self, connection: socket.socket, queue_size: int):
         self.connection = connection
         self.patterns: dict[str, re.Pattern] = {}
-        self.send_lock = threading.Lock()
+        self.outbox: queue.Queue = queue.Queue(maxsize=queue_size)
+        self.dropped = 0
+        self.sender = threading.Thread(target=self._send_loop, name="tcpq-hub-sender",
+                                       daemon=True)
+        self.sender.start()
 
     def wants(self, channel: str) -> bool:
         return any(p.fullmatch(channel) for p in list(self.patterns.values()))
 
-    def send(self, frame: bytes) -> bool:
+    def enqueue(self, frame: bytes) -> bool:
         try:
-            with self.send_lock:
-                self.connection.sendall(frame)
+            self.outbox.put_nowait(frame)
             return True
-        except OSError:
+        except queue.Full:
+            self.dropped += 1  # like a full UDP socket buffer: the newest message is lost
             return False
+
+    def close(self) -> None:
+        try:
+            self.outbox.put_nowait(None)
+        except queue.Full:
+            pass
+
+    def _send_loop(self) -> None:
+        while True:
+            frame = self.outbox.get()
+            if frame is None:
+                return
+            try:
+                self.connection.sendall(frame)
+            except OSError:
+                return
 
 
 class TcpqHub:
@@ -71,7 +99,7 @@ class TcpqHub:
     ``messages_relayed`` counts forwarded deliveries (one message to two subscribers is two).
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 7700):
+    def __init__(self, host: str = "127.0.0.1", port: int = 7700, queue_size: int = 2000):
         loopback_address(f"tcpq://{host}:{port}")  # refuses a non-loopback host
         self._server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self._server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -81,6 +109,7 @@ class TcpqHub:
         self._clients: list[_Client] = []
         self._lock = threading.Lock()
         self._stopping = threading.Event()
+        self._queue_size = queue_size
         self.messages_relayed = 0
         self._threads: list[threading.Thread] = []
 
@@ -134,7 +163,7 @@ class TcpqHub:
             if magic != MAGIC_CLIENT:
                 return
             connection.sendall(_WORD.pack(MAGIC_SERVER) + _WORD.pack(PROTOCOL_VERSION))
-            client = _Client(connection)
+            client = _Client(connection, self._queue_size)
             with self._lock:
                 self._clients.append(client)
             while not self._stopping.is_set():
@@ -155,6 +184,7 @@ class TcpqHub:
             if client is not None:
                 with self._lock:
                     self._clients.remove(client)
+                client.close()
             try:
                 connection.close()
             except OSError:
@@ -167,7 +197,7 @@ class TcpqHub:
         with self._lock:
             targets = [c for c in self._clients if c.wants(channel)]
         for client in targets:
-            if client.send(frame):
+            if client.enqueue(frame):
                 self.messages_relayed += 1
 
 
