@@ -57,6 +57,8 @@ class TickTimes:
     seconds: np.ndarray
 
     def summary(self, period: float) -> dict:
+        """Median, p99 and worst tick (ms) and the ticks longer than ``period`` (s: the
+        control period in wall time, ``hardware.period / realtime_rate``)."""
         if self.seconds.size == 0:
             return {"ticks": 0}
         ms = self.seconds * 1e3
@@ -131,7 +133,8 @@ def latch_messages(lcm, handles: RunHandles, context) -> None:
 
 def _hardware_report(handles: RunHandles, context, reason: str, ticks: TickTimes,
                      hardware: HardwareConfig, wall_start: float, realtime: float | None):
-    return {"stop_reason": reason, "tick_wall_time": ticks.summary(hardware.period),
+    return {"stop_reason": reason,
+            "tick_wall_time": ticks.summary(hardware.period / hardware.realtime_rate),
             "actual_realtime_rate": realtime, "lcm_url": hardware.lcm_url,
             "wall_time": time.perf_counter() - wall_start}
 
