@@ -379,10 +379,11 @@ def run_sim_driver(config, hardware: HardwareConfig, duration: float, idle_exit:
         commands = StatusCounter(lcm, hardware.command_channel)
         k, silent_since = 0, time.perf_counter()
         while k * hardware.period < duration - 1e-9:
-            if not commands.wait(0.1):  # re-send the status, as an idle robot keeps doing
-                for name in ("status_publisher", "ft_publisher"):
-                    publisher = driver.diagram.GetSubsystemByName(name)
-                    publisher.ForcedPublish(publisher.GetMyContextFromRoot(context))
+            if not commands.wait(0.1):
+                if k == 0:  # until the controller is there, re-send the first status
+                    for name in ("status_publisher", "ft_publisher"):
+                        publisher = driver.diagram.GetSubsystemByName(name)
+                        publisher.ForcedPublish(publisher.GetMyContextFromRoot(context))
                 silent = time.perf_counter() - silent_since
                 if (k > 0 and silent > idle_exit) or silent > 120.0:
                     ended = "controller_silent" if k > 0 else "no_controller"
