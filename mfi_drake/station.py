@@ -18,6 +18,10 @@ source ``ft_sensor_noise`` for the sensor's one samples input). The tool kinemat
 Python output split by a C++ ``Demultiplexer`` (``tool_kinematics_split``) into the three
 tool outputs and the tool rotation the sensor's gravity compensation reads.
 
+``plant.actuation_delay_steps = N`` (default 0) puts N more plant steps between the
+``actuation`` input and the plant (:class:`mfi_drake.actuation_delay.ActuationDelay`): the
+latency of a command that misses the robot's next tick over LCM (:mod:`mfi_drake.hardware`).
+
 A surface with a prescribed motion (``surface.motion_times``) is a PD-driven slide fed by a
 ``SurfaceMotionSource`` (``surface_motion``), and then the plant has one more degree of
 freedom than the arm: address the arm by its model instance ``panda``.

@@ -313,3 +313,16 @@ def test_lockstep_over_lcm_matches_the_wired_simulation_through_first_contact(tm
     assert counts.get("PANDA_STATUS", 0) >= 1000 and counts.get("PANDA_COMMAND", 0) >= 1000
     assert counts.get("FT_SENSOR", 0) >= 1000
     assert first_command[0].num_joint_torque == 7
+
+
+def test_joint_torque_external_path_recovers_the_sensor_wrench():
+    """wrench_source=joint_torque_external: the driver sends J^T [F_ext; M_ext] in the status,
+    the interface solves it back at the same q: the controller's F_ext is the station's, one
+    tick later (the status hop), to round-off."""
+    hardware = HardwareConfig(wrench_source="joint_torque_external", tare_duration=0.0)
+    result = run_lockstep(_short_config(0.05), hardware, 0.05)
+    assert result.run["status"] == "completed"
+    controller_F, driver_F = result.log["F_ext"], result.driver_log["F_ext"]
+    n = min(len(controller_F), len(driver_F)) - 1
+    assert np.abs(driver_F[:n]).max() > 0.05  # the sensor noise: a non-trivial signal
+    np.testing.assert_allclose(controller_F[1:n + 1], driver_F[:n], atol=1e-9)
