@@ -326,3 +326,19 @@ def test_joint_torque_external_path_recovers_the_sensor_wrench():
     n = min(len(controller_F), len(driver_F)) - 1
     assert np.abs(driver_F[:n]).max() > 0.05  # the sensor noise: a non-trivial signal
     np.testing.assert_allclose(controller_F[1:n + 1], driver_F[:n], atol=1e-9)
+
+
+@pytest.mark.parametrize("argv, field", [
+    (["run", "--hardware", "lcm", "--lcm-url", "http://127.0.0.1:1", "--scenario", "case1",
+      "--controller", "c1", "--out", "OUT"], "hardware.lcm_url"),
+    (["run", "--hardware", "lcm", "--lcm-url", "memq://", "--scenario", "case1",
+      "--controller", "c1", "--out", "OUT", "--set", "hardware.status_timeout=5"],
+     "hardware.status_timeout"),
+    (["sim-driver", "--lcm-url", "tcpq://10.1.2.3:7700", "--scenario", "case1"], "--lcm-url"),
+])
+def test_cli_rejects_bad_hardware_input_with_status_2(argv, field, tmp_path, capsys):
+    from mfi_drake.cli import main
+    argv = [str(tmp_path / "out") if a == "OUT" else a for a in argv]
+    assert main(argv) == 2
+    assert field in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
