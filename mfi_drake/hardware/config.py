@@ -109,8 +109,8 @@ class HardwareConfig:
             require(self.ft_cutoff_frequency < 0.5 / self.period, f"{path}.ft_cutoff_frequency",
                     f"must be below the Nyquist frequency {0.5 / self.period:g} Hz")
         require(isinstance(self.realtime_rate, int | float) and math.isfinite(self.realtime_rate)
-                and 0.05 <= self.realtime_rate <= 1.0, f"{path}.realtime_rate",
-                "must be in [0.05, 1]")
+                and 0.01 <= self.realtime_rate <= 1.0, f"{path}.realtime_rate",
+                "must be in [0.01, 1]")
         require(isinstance(self.lcm_log, bool), f"{path}.lcm_log", "must be a bool")
         require(isinstance(self.paced, bool), f"{path}.paced", "must be a bool")
 
