@@ -18,7 +18,7 @@ from mfi_drake.errors import EXIT_FAIL, EXIT_OK, EXIT_USAGE, ConfigError
 #: whose ``func(args) -> int`` raises ConfigError on bad input (turned into exit status 2).
 SUBCOMMAND_MODULES: list[str] = [
     "mfi_drake.tools.reproduce.report", "mfi_drake.tools.bench.closed_loop",
-    "mfi_drake.tools.certify"]
+    "mfi_drake.tools.certify", "mfi_drake.hardware.cli"]
 
 
 class _Parser(argparse.ArgumentParser):

@@ -67,16 +67,23 @@ class RunHandles:
     controller: Diagram | None = None             # the controller Diagram (fixed interface)
 
 
-def build_run_diagram(config: RunConfig, meshcat=None, controller=None) -> RunHandles:
+def build_run_diagram(config: RunConfig, meshcat=None, controller=None,
+                      station: Diagram | None = None,
+                      extra_logs: tuple[str, ...] = ()) -> RunHandles:
     """The whole diagram of a run, named ``mfi_drake_run``, with a logger per signal.
 
     The controller is the registry's for ``config.controller``
     (:func:`mfi_drake.run.controllers.MakeController`), or ``controller(config, trajectory)
     -> Diagram`` if given: any Diagram with the fixed port interface of
-    :mod:`mfi_drake.control.interface` (e.g. c1 with an estimator of your own)."""
+    :mod:`mfi_drake.control.interface` (e.g. c1 with an estimator of your own).
+    ``station`` replaces the simulated station by another Diagram with its ports (the
+    hardware interface, :mod:`mfi_drake.hardware`); an output it lacks (``F_true``) is logged
+    as NaN. ``extra_logs`` names station outputs logged under their own names too."""
     config.validate()
     builder = DiagramBuilder()
-    station = builder.AddNamedSystem("station", MakeStation(config.scenario.station))
+    if station is None:
+        station = MakeStation(config.scenario.station)
+    station = builder.AddNamedSystem(station.get_name() or "station", station)
     trajectory = DesiredTrajectory(config.scenario.motion, config.scenario.force,
                                    path="scenario")
     desired = builder.AddNamedSystem("desired_trajectory", DesiredTrajectorySource(trajectory))
@@ -89,11 +96,13 @@ def build_run_diagram(config: RunConfig, meshcat=None, controller=None) -> RunHa
                   "x": station.GetOutputPort("tool_position"),
                   "x_d": desired.GetOutputPort("x_d"),
                   "F_ext": station.GetOutputPort("F_ext"),
-                  "F_true": station.GetOutputPort("F_true"),
                   "F_d": desired.GetOutputPort("F_d")})
+    if station.HasOutputPort("F_true"):
+        ports["F_true"] = station.GetOutputPort("F_true")
+    ports.update({name: station.GetOutputPort(name) for name in extra_logs})
     loggers = {}
     for name, port in ports.items():
-        if name != "state" and name not in LOG_SIGNALS:
+        if name != "state" and name not in LOG_SIGNALS and name not in extra_logs:
             continue
         sink = builder.AddNamedSystem(f"log_{name}", VectorLogSink(port.size(), LOG_PERIOD))
         builder.Connect(port, sink.get_input_port())
@@ -107,7 +116,8 @@ def build_run_diagram(config: RunConfig, meshcat=None, controller=None) -> RunHa
     systems = {name: inside[name] for name in
                ("estimator", "replanner", "target_model", "compensator", "controller")
                if name in inside}
-    systems["sensor"] = station.GetSubsystemByName("ft_sensor")  # fault counts in run.json
+    if station.HasSubsystemNamed("ft_sensor"):
+        systems["sensor"] = station.GetSubsystemByName("ft_sensor")  # fault counts in run.json
     return RunHandles(diagram, station, trajectory, loggers, systems, visualizer, control)
 
 
@@ -139,6 +149,9 @@ def collect_log(handles: RunHandles, context) -> dict[str, np.ndarray]:
         if array is None or array.shape[0] != n:
             array = np.full((n, width), np.nan)
         out[name] = array.reshape(n, width) if width > 1 else array.reshape(n)
+    for name, array in data.items():  # extra logs (build_run_diagram's extra_logs)
+        if name not in out and array.shape[0] == n:
+            out[name] = array if array.shape[1] > 1 else array.reshape(n)
     return out
 
 

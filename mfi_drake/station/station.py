@@ -18,6 +18,10 @@ source ``ft_sensor_noise`` for the sensor's one samples input). The tool kinemat
 Python output split by a C++ ``Demultiplexer`` (``tool_kinematics_split``) into the three
 tool outputs and the tool rotation the sensor's gravity compensation reads.
 
+``plant.actuation_delay_steps = N`` (default 0) puts N more plant steps between the
+``actuation`` input and the plant (:class:`mfi_drake.station.actuation_delay.ActuationDelay`): the
+latency of a command that misses the robot's next tick over LCM (:mod:`mfi_drake.hardware`).
+
 A surface with a prescribed motion (``surface.motion_times``) is a PD-driven slide fed by a
 ``SurfaceMotionSource`` (``surface_motion``), and then the plant has one more degree of
 freedom than the arm: address the arm by its model instance ``panda``.
@@ -47,6 +51,7 @@ from pydrake.systems.primitives import (
 from mfi_drake.errors import check_positive, require
 from mfi_drake.robot import panda
 from mfi_drake.robot.chain_dynamics import SerialChain, kinematics
+from mfi_drake.station.actuation_delay import ActuationDelay
 from mfi_drake.station.environment import (
     AddSurface,
     AddToolTipContact,
@@ -76,6 +81,7 @@ class PlantConfig:
     discrete_contact_approximation: str = "sap"
     inertials: str = "G"               # the simulated robot's inertial set ("G" or "RL")
     joint_friction: bool = False       # apply the [G] friction model (PANDA_FACTS section 4)
+    actuation_delay_steps: int = 0     # steps between the actuation input and the plant (LCM)
 
     def validate(self, path: str) -> None:
         check_positive(self.time_step, f"{path}.time_step")
@@ -85,6 +91,9 @@ class PlantConfig:
         require(self.inertials in panda.INERTIAL_SETS, f"{path}.inertials",
                 f"must be one of {list(panda.INERTIAL_SETS)} (got {self.inertials!r})")
         require(isinstance(self.joint_friction, bool), f"{path}.joint_friction", "must be a bool")
+        require(isinstance(self.actuation_delay_steps, int) and not isinstance(
+            self.actuation_delay_steps, bool) and 0 <= self.actuation_delay_steps <= 100,
+                f"{path}.actuation_delay_steps", "must be an integer in [0, 100]")
 
 
 @dataclass
@@ -374,7 +383,13 @@ def MakeStation(config: StationConfig) -> Diagram:
             [surface_weight_feedforward(plant, config.surface)]))
         builder.Connect(hold.get_output_port(0), plant.get_actuation_input_port(surface))
 
-    builder.ExportInput(plant.get_actuation_input_port(instance), "actuation")
+    if config.plant.actuation_delay_steps > 0:
+        delay = builder.AddNamedSystem("actuation_delay", ActuationDelay(
+            panda.NUM_JOINTS, config.plant.actuation_delay_steps, config.plant.time_step))
+        builder.Connect(delay.get_output_port(0), plant.get_actuation_input_port(instance))
+        builder.ExportInput(delay.get_input_port(0), "actuation")
+    else:
+        builder.ExportInput(plant.get_actuation_input_port(instance), "actuation")
     builder.ExportOutput(plant.get_state_output_port(instance), "state")
     for i, name in enumerate(TOOL_KINEMATICS_OUTPUTS):
         builder.ExportOutput(split.get_output_port(i), name)
