@@ -3,6 +3,11 @@
 Every invalid argument or config is rejected before anything runs: one line on stderr naming
 the field and the rule, exit status 2, no traceback, and an existing output folder is left
 untouched.
+
+Exit status of ``simulate``: 0 completed, 1 failed, 2 invalid input (nothing simulated),
+3 unsafe (the safety monitor found the run outside what a Panda can do; the reasons are in
+run.json's ``safety``), 130 / 143 interrupted by SIGINT / SIGTERM (the partial log is written,
+status ``interrupted``; retry into the same folder with ``--force``).
 """
 
 from __future__ import annotations
@@ -10,16 +15,16 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from pathlib import Path
 
 from mfi_drake.errors import ConfigError
 
-EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+EXIT_OK, EXIT_FAIL, EXIT_USAGE, EXIT_UNSAFE = 0, 1, 2, 3
 
 #: Modules that each add one subcommand: ``add_subcommand(subparsers)`` registers a parser
 #: whose ``func(args) -> int`` raises ConfigError on bad input (turned into exit status 2).
 SUBCOMMAND_MODULES: list[str] = ["mfi_drake.tools.reproduce.report",
-                                 "mfi_drake.tools.bench.closed_loop", "mfi_drake.certify"]
+                                 "mfi_drake.tools.bench.closed_loop", "mfi_drake.certify",
+                                 "mfi_drake.run.summary"]
 
 
 class _Parser(argparse.ArgumentParser):
@@ -33,12 +38,6 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", help="YAML file layered over the scenario's defaults")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override one field, e.g. --set estimator.mu1=0.999 (repeatable)")
-
-
-def _require_new_dir(path: Path, option: str = "--out") -> None:
-    if path.exists() and (not path.is_dir() or any(path.iterdir())):
-        raise ConfigError(option, f"{path} exists and is not empty; results are never "
-                                  "overwritten: choose a new directory")
 
 
 def _progress_bar(prefix: str):
@@ -64,50 +63,72 @@ def _cmd_config(args) -> int:
 
 def _cmd_simulate(args) -> int:
     from mfi_drake.run.config import load_run_config
+    from mfi_drake.run.output import RunFolder, StopRequest, check_output_path
+    from mfi_drake.run.preflight import SEED_MAX, probe_environment
 
-    out = Path(args.out)
+    out = check_output_path(args.out, "--out")
     if args.duration is not None and args.duration <= 0:
         raise ConfigError("--duration", f"must be > 0 (got {args.duration:g})")
     if args.seed is not None and args.seed < 0:
         raise ConfigError("--seed", f"must be >= 0 (got {args.seed})")
-    _require_new_dir(out)
+    if args.seed is not None and args.seed > SEED_MAX:
+        raise ConfigError("--seed", f"must be <= {SEED_MAX}, the 32-bit seed of Drake's "
+                                    f"RandomGenerator (got {args.seed})")
     config = load_run_config(args.scenario, args.config, args.set, controller=args.controller,
                              seed=args.seed, duration=args.duration)
+    probe_environment(config)  # a probe that cannot measure is refused before any folder
     from mfi_drake.run.simulation import run_simulation
+    from mfi_drake.run.summary import summary_text
 
-    meshcat = None
-    if args.meshcat_html:
-        from pydrake.geometry import Meshcat
-        meshcat = Meshcat()
-    progress = _progress_bar(f"{args.scenario}/{args.controller}")
-    _, run = run_simulation(config, out, progress=progress,
-                            meshcat=meshcat)
+    with StopRequest() as stop, RunFolder.claim(out, "--out", force=args.force) as folder:
+        if folder.replaced:
+            print(f"--force: replacing the {folder.replaced} run in {out}", file=sys.stderr)
+        meshcat = None
+        if args.meshcat_html:
+            from pydrake.geometry import Meshcat
+            meshcat = Meshcat()
+        progress = _progress_bar(f"{args.scenario}/{args.controller}")
+        _, run = run_simulation(config, folder, progress=progress, meshcat=meshcat, stop=stop,
+                                stop_on_unsafe=args.stop_on_unsafe)
     print(f"{run['status']}: {run['simulated_time']:.3f} s simulated in "
-          f"{run['wall_time']:.1f} s wall; wrote {out}/run.npz and {out}/run.json")
-    if run["status"] != "completed":
+          f"{run['wall_time']:.1f} s wall; wrote {out}/run.npz, {out}/run.json"
+          + (f" and {out}/summary.png" if run.get("summary") else ""))
+    if run["status"] == "interrupted":
+        print(f"interrupted: {run['error']}; retry with --force --out {out}", file=sys.stderr)
+        return stop.exit_code
+    if run["status"] == "failed":
         print(f"error: {run['error']}", file=sys.stderr)
         return EXIT_FAIL
+    if run["status"] == "unsafe":
+        print(summary_text(run), file=sys.stderr)
+        return EXIT_UNSAFE
     return EXIT_OK
 
 
 def _cmd_diagram(args) -> int:
     from mfi_drake.run.config import load_run_config
+    from mfi_drake.run.output import check_output_path, write_text_atomic
 
     if args.depth is not None and args.depth < 1:
         raise ConfigError("--depth", f"must be >= 1 (got {args.depth})")
-    out = Path(args.out)
+    out = check_output_path(args.out, "--out", kind="file")
     if out.suffix.lower() != ".svg":
         raise ConfigError("--out", f"must name an .svg file (got {out})")
+    if out.exists() and not args.force:
+        raise ConfigError("--out", f"{out} exists; it is never overwritten (use --force to "
+                                   "replace it)")
     config = load_run_config(args.scenario, args.config, args.set, controller=args.controller)
     from mfi_drake.run.simulation import build_run_diagram
-    from mfi_drake.run.visualize import RenderError, diagram_dot, render_svg
+    from mfi_drake.run.visualize import RenderError, diagram_dot, svg_text
 
     handles = build_run_diagram(config)
     try:
-        render_svg(diagram_dot(handles.diagram, args.depth), out)
+        svg = svg_text(diagram_dot(handles.diagram, args.depth))
     except RenderError as error:
         sys.stderr.write(f"mfi-drake: cannot render the diagram: {error}\n")
         return EXIT_FAIL
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out, svg, exclusive=not args.force)
     print(f"wrote {out}")
     return EXIT_OK
 
@@ -124,12 +145,19 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--seed", type=int, help="seed of every random draw")
     simulate.add_argument("--meshcat-html", action="store_true",
                           help="also save a self-contained Meshcat HTML replay in --out")
+    simulate.add_argument("--force", action="store_true",
+                          help="retry into a folder left by a run that did not finish "
+                               "(interrupted, failed or killed); a finished one is never "
+                               "replaced")
+    simulate.add_argument("--stop-on-unsafe", action="store_true",
+                          help="end the run at the first safety violation (exit status 3)")
     simulate.set_defaults(func=_cmd_simulate)
 
     diagram = sub.add_parser("diagram", help="render the whole control diagram as SVG")
     _add_run_arguments(diagram)
     diagram.add_argument("--controller", required=True)
     diagram.add_argument("--out", required=True, help="the .svg file to write")
+    diagram.add_argument("--force", action="store_true", help="replace an existing --out")
     diagram.add_argument("--depth", type=int, default=None,
                          help="how many levels of subdiagrams to expand (default: all)")
     diagram.set_defaults(func=_cmd_diagram)

@@ -7,7 +7,9 @@ Any problem is a :class:`mfi_drake.errors.ConfigError` naming the field and the 
 """
 
 
+import codecs
 import dataclasses
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,6 +24,8 @@ from mfi_drake.control.target_model import TargetModelConfig
 from mfi_drake.errors import ConfigError, require
 from mfi_drake.estimation import RlsConfig
 from mfi_drake.model_reaching import ModelReachingConfig
+from mfi_drake.run.preflight import check_runnable
+from mfi_drake.run.safety import SafetyConfig
 from mfi_drake.scenarios.definitions import SCENARIOS, ScenarioConfig, make_scenario
 
 CONTROLLERS = ("pd", "c1", "c2", "c3", "c4", "impedance_classic")
@@ -43,6 +47,7 @@ class RunConfig:
     impedance: ImpedanceConfig = field(default_factory=ImpedanceConfig)          # c3, c4
     admittance: AdmittanceConfig = field(default_factory=AdmittanceConfig)       # c4
     impedance_classic: ImpedanceClassicConfig = field(default_factory=ImpedanceClassicConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)   # the monitor's thresholds
 
     def validate(self) -> None:
         self.scenario.validate("scenario")
@@ -59,6 +64,8 @@ class RunConfig:
         self.impedance.validate("impedance")
         self.admittance.validate("admittance")
         self.impedance_classic.validate("impedance_classic")
+        self.safety.validate("safety")
+        check_runnable(self)  # what would make the run impossible or endless (issue 17)
 
 
 def _parse_override(text: str) -> dict:
@@ -79,18 +86,102 @@ def _parse_override(text: str) -> dict:
     return tree
 
 
-def _check_keys(data, schema, path: str) -> None:
-    """Names the first unknown key with its dotted path (yaml_load_typed's message does not)."""
-    if not isinstance(data, dict) or not dataclasses.is_dataclass(schema):
+#: A config file or ``--set`` value larger than this is refused before it is parsed (a full
+#: dump of the config is about 6 KiB; /dev/zero or a 2.8 MB list would parse for minutes).
+MAX_CONFIG_BYTES = 64 * 1024
+#: At most this many YAML values are checked against the schema (aliases can multiply them).
+MAX_CONFIG_VALUES = 100_000
+
+
+def _show(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+class _Budget:
+    def __init__(self):
+        self.left = MAX_CONFIG_VALUES
+
+    def spend(self, where: str) -> None:
+        self.left -= 1
+        require(self.left >= 0, where or "config",
+                f"holds more than {MAX_CONFIG_VALUES} values; a config has a few hundred")
+
+
+def _check_value(value, kind, where: str, budget: _Budget) -> None:
+    """Names the first value that does not fit the field's type, by its dotted path."""
+    budget.spend(where)
+    origin = typing.get_origin(kind)
+    if dataclasses.is_dataclass(kind):
+        _check_keys(value, kind, where, budget)
+    elif origin is list:
+        require(isinstance(value, list), where, f"must be a list (got {_show(value)})")
+        (item,) = typing.get_args(kind) or (typing.Any,)
+        for i, element in enumerate(value):
+            _check_value(element, item, f"{where}[{i}]", budget)
+    elif kind is bool:
+        require(isinstance(value, bool), where, f"must be true or false (got {_show(value)})")
+    elif kind is int:
+        require(isinstance(value, int) and not isinstance(value, bool), where,
+                f"must be an integer (got {_show(value)})")
+    elif kind is float:
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        if isinstance(value, str):  # yaml_load_typed reads '1e5' (YAML 1.1: a string) as 1e5
+            try:
+                float(value)
+                ok = True
+            except ValueError:
+                ok = False
+        require(ok, where, f"must be a number (got {_show(value)})")
+    elif kind is str:
+        require(isinstance(value, str), where, f"must be a string (got {_show(value)})")
+
+
+def _check_keys(data, schema, path: str, budget: _Budget | None = None) -> None:
+    """Names the first unknown key or ill-typed value with its dotted path (yaml_load_typed's
+    messages name only the last key, ``'_'`` or ``['bogus']``)."""
+    budget = budget or _Budget()
+    if not dataclasses.is_dataclass(schema):
         return
-    fields = {f.name: f for f in dataclasses.fields(schema)}
+    cls = schema if isinstance(schema, type) else type(schema)
+    require(isinstance(data, dict), path or "config",
+            f"must be a mapping of {cls.__name__} fields (got {_show(data)})")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    hints = typing.get_type_hints(cls)
     for key, value in data.items():
         where = f"{path}.{key}" if path else str(key)
         if key not in fields:
             raise ConfigError(where, f"unknown config key; known keys: {sorted(fields)}")
-        sub = getattr(schema, key) if not isinstance(schema, type) else None
-        if sub is not None and dataclasses.is_dataclass(sub):
-            _check_keys(value, sub, where)
+        _check_value(value, hints[key], where, budget)
+
+
+def read_config_text(path: Path, option: str = "--config") -> str:
+    """The UTF-8 text of a config file, read with a size limit; a clear ConfigError for a
+    folder, an unreadable, oversized, binary or UTF-16 file."""
+    require(not path.is_dir(), option, f"{path} is a folder, not a YAML file")
+    try:
+        with open(path, "rb") as handle:
+            data = handle.read(MAX_CONFIG_BYTES + 1)
+    except OSError as error:
+        raise ConfigError(option, f"cannot read {path} ({error.strerror})") from None
+    require(len(data) <= MAX_CONFIG_BYTES, option,
+            f"{path} is larger than {MAX_CONFIG_BYTES // 1024} KiB (a full config is about "
+            "6 KiB): not read")
+    require(not data.startswith((codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE)), option,
+            f"{path} is UTF-16 text; save it as UTF-8")
+    require(b"\x00" not in data, option,
+            f"{path} is a binary file (it holds NUL bytes), not YAML text")
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as error:
+        raise ConfigError(option, f"{path} is not UTF-8 text (byte {error.start}: "
+                                  f"{data[error.start:error.start + 1]!r})") from None
+
+
+def _leaf(tree):
+    while isinstance(tree, dict) and len(tree) == 1:
+        tree = next(iter(tree.values()))
+    return tree
 
 
 def _layer(config: RunConfig, text: str, source: str) -> RunConfig:
@@ -137,14 +228,21 @@ def load_run_config(scenario: str, config_file: str | Path | None = None,
     config = default_run_config(scenario)
     if config_file is not None:
         path = Path(config_file)
-        try:
-            text = path.read_text()
-        except OSError as error:
-            raise ConfigError("--config", f"cannot read {path} ({error.strerror})") from None
-        config = _layer(config, text, f"--config {path}")
+        config = _layer(config, read_config_text(path), f"--config {path}")
+    flags = {"controller": ("--controller", controller), "seed": ("--seed", seed),
+             "scenario.duration": ("--duration", duration)}
     for item in overrides or []:
-        text = yaml.safe_dump(_parse_override(item))
-        config = _layer(config, text, f"--set {item.partition('=')[0]}")
+        require(len(item.encode()) <= MAX_CONFIG_BYTES, "--set",
+                f"a value longer than {MAX_CONFIG_BYTES // 1024} KiB is not read")
+        tree = _parse_override(item)
+        key = item.partition("=")[0].strip()
+        flag, given = flags.get(key, (None, None))
+        if given is not None:
+            value = _leaf(tree)
+            require(value == given, f"--set {key}",
+                    f"{value!r} conflicts with {flag} {given!r}, which would replace it: give "
+                    "one of the two")
+        config = _layer(config, yaml.safe_dump(tree), f"--set {key}")
     if controller is not None:
         config.controller = controller
     if seed is not None:

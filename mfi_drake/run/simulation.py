@@ -4,13 +4,16 @@ The log is the project's contract (world frame, SI units, one row per 1 ms), wri
 ``DIR/run.npz`` with the arrays of :data:`LOG_SIGNALS` (NaN where a controller has no such
 signal) and ``DIR/run.json`` with the scenario, controller, seed, full config, environment
 (surface point and normal, probe-measured effective stiffness), metrics, wall and simulated
-time and the run's status. A run that fails part-way still writes what it has, marked failed.
+time and the run's status (``running`` while it runs, then ``completed``, ``failed``,
+``interrupted`` or ``unsafe``: see :func:`run_simulation`); every file is written atomically
+(:mod:`mfi_drake.run.output`), and a run that fails part-way still writes what it has.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,14 +21,16 @@ from pathlib import Path
 import numpy as np
 from pydrake.common import RandomGenerator
 from pydrake.systems.analysis import Simulator
-from pydrake.systems.framework import Diagram, DiagramBuilder
+from pydrake.systems.framework import Diagram, DiagramBuilder, EventStatus
 from pydrake.systems.primitives import VectorLogSink
 
 from mfi_drake.control.trajectories import DesiredTrajectory, DesiredTrajectorySource
 from mfi_drake.robot import panda
 from mfi_drake.run.config import RunConfig, config_as_dict
 from mfi_drake.run.controllers import controller_builders
-from mfi_drake.station.probe import effective_stiffness
+from mfi_drake.run.output import RunFolder, write_atomic, write_text_atomic
+from mfi_drake.run.preflight import probe_environment
+from mfi_drake.run.safety import Limits, OnlineMonitor, evaluate_log, safety_report
 from mfi_drake.station.station import MakeStation, station_plant
 
 LOG_PERIOD = 0.001  # s
@@ -120,28 +125,101 @@ def collect_log(handles: RunHandles, context) -> dict[str, np.ndarray]:
     return out
 
 
-def run_simulation(config: RunConfig, out_dir: Path | None = None, progress=None,
-                   meshcat=None) -> tuple[dict[str, np.ndarray], dict]:
-    """Builds and runs ``config``; writes run.npz and run.json into ``out_dir`` if given.
+def _monitor(handles: RunHandles, stop, online: OnlineMonitor | None, verdict: dict):
+    """A Simulator monitor: ends the run at a stop request (a signal) or, with ``online``, at
+    the first safety violation; ``verdict`` receives the reason."""
+    plant_state = handles.station.GetOutputPort("state")
+    ports = {name: handles.loggers[name] for name in ("tau", "F_true", "F_d", "x_d")}
 
-    Returns (log arrays, run.json dict). ``progress(t, duration)`` is called as it runs.
+    def evaluate(name, root):
+        sink = ports[name]
+        return sink.get_input_port().Eval(sink.GetMyContextFromRoot(root))
+
+    def monitor(root):
+        reason = stop() if stop is not None else None
+        if reason is not None:
+            verdict.update(status="interrupted", reason=reason)
+            return EventStatus.ReachedTermination(handles.diagram, reason)
+        if online is not None:
+            x = plant_state.Eval(handles.station.GetMyContextFromRoot(root))
+            found = online.check(root.get_time(), x[:7], x[7:14], evaluate("tau", root),
+                                 evaluate("F_true", root), evaluate("F_d", root),
+                                 evaluate("x_d", root))
+            if found is not None:
+                verdict.update(status="unsafe", reason=found["message"])
+                return EventStatus.ReachedTermination(handles.diagram, found["message"])
+        return EventStatus.Succeeded()
+    return monitor
+
+
+def _advance(simulator: Simulator, duration: float, progress, verdict: dict) -> None:
+    simulator.Initialize()
+    chunk = 0.1
+    steps = int(math.ceil(duration / chunk - 1e-9))
+    for k in range(1, steps + 1):
+        simulator.AdvanceTo(min(k * chunk, duration))
+        if progress is not None:
+            progress(simulator.get_context().get_time(), duration)
+        if "status" in verdict:
+            return
+
+
+def run_simulation(config: RunConfig, out_dir: Path | RunFolder | None = None, progress=None,
+                   meshcat=None, *, stop=None, stop_on_unsafe: bool = False,
+                   summary: bool = True) -> tuple[dict[str, np.ndarray], dict]:
+    """Builds and runs ``config``; writes run.npz, run.json and summary.png into ``out_dir``.
+
+    Everything that can be known before simulating is checked first (the config, the probe);
+    ``out_dir`` (a path, claimed exclusively, or a :class:`RunFolder` already claimed) then
+    holds run.json with status ``running`` until the run ends with ``completed``, ``failed``,
+    ``interrupted`` (``stop()`` returned a reason, e.g. a signal) or ``unsafe`` (the safety
+    monitor, :mod:`mfi_drake.run.safety`; ``stop_on_unsafe`` ends the run there). Returns
+    (log arrays, run.json dict). ``progress(t, duration)`` is called as it runs.
     """
     wall_start = time.perf_counter()
+    config.validate()
+    probe = probe_environment(config)
+    folder = out_dir
+    if out_dir is not None and not isinstance(out_dir, RunFolder):
+        folder = RunFolder.claim(Path(out_dir))
+    try:
+        if folder is not None:
+            folder.write_json("run.json", json_safe(_header(config, "running")))
+        return _run(config, folder, probe, progress, meshcat, stop, stop_on_unsafe, summary,
+                    wall_start)
+    except BaseException as error:
+        if folder is not None and not folder.finished:
+            interrupted = isinstance(error, KeyboardInterrupt)
+            run = _header(config, "interrupted" if interrupted else "failed")
+            run["error"] = "interrupted" if interrupted else f"{type(error).__name__}: {error}"
+            folder.write_json("run.json", json_safe(run))
+            folder.finished = True
+        raise
+    finally:
+        if folder is not None and folder is not out_dir:
+            folder.release()
+
+
+def _header(config: RunConfig, status: str) -> dict:
+    return {"scenario": config.scenario.name, "controller": config.controller,
+            "seed": config.seed, "status": status, "error": None, "pid": os.getpid()}
+
+
+def _run(config, folder, probe, progress, meshcat, stop, stop_on_unsafe, summary, wall_start):
     handles = build_run_diagram(config, meshcat)
     context = initialize_context(handles, config)
     simulator = Simulator(handles.diagram, context)
+    limits = Limits.from_config(config)
+    online = OnlineMonitor(limits) if stop_on_unsafe else None
+    verdict: dict = {}
+    if stop is not None or online is not None:
+        simulator.set_monitor(_monitor(handles, stop, online, verdict))
     status, error = "completed", None
     duration = config.scenario.duration
     if handles.visualizer is not None:
         handles.visualizer.StartRecording(set_transforms_while_recording=False)
     try:
-        simulator.Initialize()
-        chunk = 0.1
-        steps = int(math.ceil(duration / chunk - 1e-9))
-        for k in range(1, steps + 1):
-            simulator.AdvanceTo(min(k * chunk, duration))
-            if progress is not None:
-                progress(context.get_time(), duration)
+        _advance(simulator, duration, progress, verdict)
     except Exception as exc:
         status, error = "failed", f"{type(exc).__name__}: {exc}"
     log = collect_log(handles, context)
@@ -150,20 +228,24 @@ def run_simulation(config: RunConfig, out_dir: Path | None = None, progress=None
         handles.visualizer.StopRecording()
         handles.visualizer.PublishRecording()
         replay_html = meshcat.StaticHtml()
+    violations = evaluate_log(log, limits)
+    if online is not None and online.violation is not None and not any(
+            v["rule"] == online.violation["rule"] for v in violations):
+        violations = sorted([*violations, online.violation], key=lambda v: v["time"])
+    if status == "completed" and verdict.get("status") == "interrupted":
+        status, error = "interrupted", verdict["reason"]
+    elif status == "completed" and violations:
+        status = "unsafe"
     surface = config.scenario.station.surface
-    probe = effective_stiffness(surface, config.scenario.station.tool_contact,
-                                config.scenario.operating_force,
-                                config.scenario.station.plant.time_step)
     from mfi_drake.run.metrics import run_metrics  # late import: metrics uses numpy only
 
     run = {
-        "scenario": config.scenario.name,
-        "controller": config.controller,
-        "seed": config.seed,
-        "status": status,
+        **_header(config, status),
         "error": error,
         "simulated_time": float(context.get_time()),
+        "duration": duration,
         "wall_time": time.perf_counter() - wall_start,
+        "safety": safety_report(violations, limits),
         "environment": {
             "surface_point": list(map(float, surface.point)),
             "surface_normal": surface.unit_normal().tolist(),
@@ -174,19 +256,44 @@ def run_simulation(config: RunConfig, out_dir: Path | None = None, progress=None
         "metrics": run_metrics(log, surface, handles, context),
         "config": config_as_dict(config),
     }
-    if out_dir is not None:
-        write_run(Path(out_dir), log, run)
-        if replay_html is not None:
-            (Path(out_dir) / "replay.html").write_text(replay_html)
-            run["replay"] = "replay.html"
+    if violations:
+        run["unsafe_reason"], run["unsafe_time"] = violations[0]["message"], violations[0]["time"]
+    if verdict.get("status") == "unsafe":
+        run["stopped_on_unsafe"] = True
+    if folder is not None:
+        _write_outputs(folder, log, run, replay_html, stop, summary)
     return log, run
 
 
+def _write_outputs(folder: RunFolder, log, run: dict, replay_html, stop, summary: bool):
+    """Every file atomically, run.json last; a stop request during the writes still lets them
+    finish (the log is whole) and marks the run interrupted."""
+    folder.write("run.npz", lambda handle: np.savez_compressed(handle, **log))
+    if replay_html is not None:
+        folder.write("replay.html", lambda handle: handle.write(replay_html.encode()))
+        run["replay"] = "replay.html"
+    if summary:
+        try:
+            from mfi_drake.run.summary import plot_summary
+
+            folder.write("summary.png", lambda handle: plot_summary(log, run, handle))
+            run["summary"] = "summary.png"
+        except Exception as error:  # a picture never costs a result
+            run["summary_error"] = f"{type(error).__name__}: {error}"
+    reason = stop() if stop is not None else None
+    if reason is not None and run["status"] != "interrupted" and run["status"] != "failed":
+        run["status"] = "interrupted"
+        run["error"] = f"{reason} while the results were written (the log is whole)"
+    folder.write_json("run.json", json_safe(run))
+    folder.finished = True
+
+
 def write_run(out_dir: Path, log: dict[str, np.ndarray], run: dict) -> None:
-    """Writes ``run.npz`` and ``run.json`` (NaN/inf in JSON become null)."""
+    """Writes ``run.npz`` and ``run.json`` (NaN/inf in JSON become null), each atomically."""
+    out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(out_dir / "run.npz", **log)
-    (out_dir / "run.json").write_text(json.dumps(json_safe(run), indent=2) + "\n")
+    write_atomic(out_dir / "run.npz", lambda handle: np.savez_compressed(handle, **log))
+    write_text_atomic(out_dir / "run.json", json.dumps(json_safe(run), indent=2) + "\n")
 
 
 def json_safe(value):

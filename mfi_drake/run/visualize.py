@@ -35,8 +35,8 @@ def diagram_dot(diagram: Diagram, max_depth: int | None = None) -> str:
     return diagram.GetGraphvizString(max_depth=max_depth)
 
 
-def render_svg(dot_text: str, out: Path, timeout: float = 120.0) -> Path:
-    """Renders DOT text to an SVG file."""
+def svg_text(dot_text: str, timeout: float = 120.0) -> str:
+    """Renders DOT text to SVG text."""
     dot = find_dot()
     try:
         result = subprocess.run([dot, "-Tsvg"], input=dot_text, capture_output=True, text=True,
@@ -46,7 +46,14 @@ def render_svg(dot_text: str, out: Path, timeout: float = 120.0) -> Path:
     if result.returncode != 0 or "<svg" not in result.stdout:
         message = result.stderr.strip().splitlines()[:1]
         raise RenderError(f"{dot} could not render the diagram: {' '.join(message)}")
+    return result.stdout
+
+
+def render_svg(dot_text: str, out: Path, timeout: float = 120.0) -> Path:
+    """Renders DOT text to an SVG file (written atomically)."""
+    from mfi_drake.run.output import write_text_atomic
+
+    svg = svg_text(dot_text, timeout)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(result.stdout)
-    return out
+    return write_text_atomic(out, svg)

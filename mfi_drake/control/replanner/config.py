@@ -78,6 +78,8 @@ class ReplannerConfig:
         period = check_positive(self.period, f"{path}.period")
         horizon = check_positive(self.horizon, f"{path}.horizon")
         ratio = horizon / period
+        require(ratio <= 200.0, f"{path}.horizon",  # a QP of that many knots per replan
+                f"must be at most 200 periods (got {ratio:.3g})")
         require(ratio >= 1.0 - 1e-9 and abs(ratio - round(ratio)) < 1e-6, f"{path}.horizon",
                 f"must be a positive multiple of the period {period:g} s (got {horizon:g} s)")
         check_diagonal(self.Q, f"{path}.Q", 3, sign="nonnegative")
