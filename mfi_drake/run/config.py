@@ -9,6 +9,7 @@ Any problem is a :class:`mfi_drake.errors.ConfigError` naming the field and the 
 
 import codecs
 import dataclasses
+import reprlib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +25,7 @@ from mfi_drake.control.target_model import TargetModelConfig
 from mfi_drake.errors import ConfigError, require
 from mfi_drake.estimation import RlsConfig
 from mfi_drake.model_reaching import ModelReachingConfig
-from mfi_drake.run.preflight import check_runnable
+from mfi_drake.run.preflight import MAX_DURATION, check_runnable
 from mfi_drake.run.safety import SafetyConfig
 from mfi_drake.scenarios.definitions import SCENARIOS, ScenarioConfig, make_scenario
 
@@ -90,11 +91,11 @@ def _parse_override(text: str) -> dict:
 #: dump of the config is about 6 KiB; /dev/zero or a 2.8 MB list would parse for minutes).
 MAX_CONFIG_BYTES = 64 * 1024
 #: At most this many YAML values are checked against the schema (aliases can multiply them).
-MAX_CONFIG_VALUES = 100_000
+MAX_CONFIG_VALUES = 20_000
 
 
 def _show(value) -> str:
-    text = repr(value)
+    text = reprlib.repr(value)  # bounded: it is formatted for every value checked
     return text if len(text) <= 60 else text[:57] + "..."
 
 
@@ -102,8 +103,8 @@ class _Budget:
     def __init__(self):
         self.left = MAX_CONFIG_VALUES
 
-    def spend(self, where: str) -> None:
-        self.left -= 1
+    def spend(self, where: str, count: int = 1) -> None:
+        self.left -= count
         require(self.left >= 0, where or "config",
                 f"holds more than {MAX_CONFIG_VALUES} values; a config has a few hundred")
 
@@ -117,6 +118,9 @@ def _check_value(value, kind, where: str, budget: _Budget) -> None:
     elif origin is list:
         require(isinstance(value, list), where, f"must be a list (got {_show(value)})")
         (item,) = typing.get_args(kind) or (typing.Any,)
+        if item is float and all(type(v) in (int, float) for v in value):
+            budget.spend(where, len(value))  # the common case, without a call per number
+            return
         for i, element in enumerate(value):
             _check_value(element, item, f"{where}[{i}]", budget)
     elif kind is bool:
@@ -249,6 +253,8 @@ def load_run_config(scenario: str, config_file: str | Path | None = None,
         config.seed = seed
     if duration is not None:
         require(duration > 0, "--duration", f"must be > 0 (got {duration:g})")
+        require(duration <= MAX_DURATION, "--duration",
+                f"must be <= {MAX_DURATION:g} s of simulated time (got {duration:g})")
         config.scenario.duration = float(duration)
     require(config.scenario.name == scenario, "scenario.name",
             f"must match --scenario ({scenario!r}); got {config.scenario.name!r}")
