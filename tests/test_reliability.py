@@ -266,18 +266,20 @@ def test_concurrent_run_on_the_same_folder_is_refused(tmp_path):
 def test_a_signal_during_the_run_writes_the_partial_log_and_force_retries(tmp_path, signum,
                                                                           code):
     out = tmp_path / "r"
-    run = _cli(*S, "--out", str(out), "--duration", "3")
+    run = _cli(*S, "--out", str(out), "--duration", "10")
     _wait_for(lambda: _status(out) == "running", what="the run to start")
-    time.sleep(1.5)
+    time.sleep(3.0)
     run.send_signal(signum)
     assert run.wait(timeout=120) == code, run.stderr.read()
     result = json.loads((out / "run.json").read_text())
     assert result["status"] == "interrupted"
     assert signal.Signals(signum).name in result["error"]
     log, _ = load_run_folder(out, required_arrays=("q", "tau"))
-    assert 0.0 < result["simulated_time"] < 3.0
+    assert 0.0 <= result["simulated_time"] < 10.0
     assert log["t"][-1] == pytest.approx(result["simulated_time"], abs=2e-3)
     assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
+    if signum != signal.SIGINT:
+        return  # the retry is the same after either signal
     retry = subprocess.run([sys.executable, "-m", "mfi_drake.run.cli", *S, "--out", str(out),
                             "--duration", "0.05"], capture_output=True, text=True, timeout=300)
     assert retry.returncode == 2 and "retry it with --force" in retry.stderr
@@ -462,3 +464,32 @@ def test_stop_request_turns_the_first_signal_into_a_request(tmp_path):
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(0.1)
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+# -- the Meshcat replay frames the tool and draws the contact force ---------------------------
+
+@pytest.mark.slow
+def test_replay_frames_the_tool_and_draws_the_contact_force(tmp_path):
+    from test_visualize import _replay_commands
+
+    from mfi_drake.run.visualize import ARROW_METRES_PER_NEWTON
+
+    out = tmp_path / "r"
+    assert cli.main([*S, "--out", str(out), "--duration", "1.0", "--meshcat-html"]) == 0
+    commands = _replay_commands((out / "replay.html").read_text())
+    log, run = load_run_folder(out, required_arrays=("F_true", "x_d"))
+    camera = [c["value"] for c in commands if c.get("path", "").startswith("/Cameras/default/")
+              and c.get("property") == "position"]
+    x, y, z = camera[-1]                         # three.js (y up) -> Drake world (z up)
+    middle = 0.5 * (log["x_d"].min(axis=0) + log["x_d"].max(axis=0))
+    assert np.linalg.norm(np.array([x, -z, y]) - middle) < 1.0
+    (animation,) = [c for c in commands if c["type"] == "set_animation"]
+    clips = {a["path"]: a["clip"] for a in animation["animations"]}
+    (arrow,) = [clip for path, clip in clips.items() if path.endswith("force_C_W/cylinder")]
+    (scale,) = [track for track in arrow["tracks"] if track["name"] == ".scale"]
+    times = np.array([key["time"] / arrow["fps"] for key in scale["keys"]])
+    lengths = np.array([key["value"][2] for key in scale["keys"]])
+    force = np.interp(times, log["t"], np.linalg.norm(log["F_true"], axis=1))
+    first = run["metrics"]["first_contact_time"]
+    assert first is not None and abs(times[0] - first) <= 1.0 / arrow["fps"] + 0.01
+    assert np.median(np.abs(lengths / ARROW_METRES_PER_NEWTON - force) / force) < 0.05

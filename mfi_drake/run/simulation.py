@@ -85,6 +85,11 @@ def build_run_diagram(config: RunConfig, meshcat=None) -> RunHandles:
         visualizer = MeshcatVisualizer.AddToBuilder(
             builder, station.GetOutputPort("query_object"), meshcat,
             MeshcatVisualizerParams(publish_period=1.0 / 30.0))
+        from mfi_drake.run.visualize import add_contact_force_arrows, frame_the_tool
+
+        add_contact_force_arrows(builder, station, meshcat)
+        frame_the_tool(meshcat, config.scenario.motion.waypoints,
+                       config.scenario.station.surface.unit_normal())
     diagram = builder.Build()
     diagram.set_name("mfi_drake_run")
     systems = {name: diagram.GetSubsystemByName(name) for name in

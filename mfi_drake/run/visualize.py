@@ -1,5 +1,8 @@
 """Pictures of a run: the whole control diagram as SVG, and a Meshcat HTML replay.
 
+The replay's camera looks at the tool's path (:func:`frame_the_tool`) and the contact force on
+the tool is drawn as an arrow (Drake's ``ContactVisualizer``, :func:`add_contact_force_arrows`).
+
 The SVG comes from ``Diagram.GetGraphvizString`` rendered by a ``dot`` program: the
 ``graphviz-pure`` package (a dependency, so it works after the README's install with no system
 step) or, failing that, a Graphviz ``dot`` on the PATH.
@@ -10,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 from pydrake.systems.framework import Diagram
 
 
@@ -57,3 +61,34 @@ def render_svg(dot_text: str, out: Path, timeout: float = 120.0) -> Path:
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     return write_text_atomic(out, svg)
+
+
+#: Arrow length per newton of contact force in the replay (10 N: 10 cm).
+ARROW_METRES_PER_NEWTON = 0.01
+
+
+def add_contact_force_arrows(builder, station, meshcat):
+    """Draws the contact force on the tool in ``meshcat`` (recorded with the replay)."""
+    from pydrake.multibody.meshcat import ContactVisualizer, ContactVisualizerParams
+
+    params = ContactVisualizerParams()
+    params.publish_period = 1.0 / 30.0
+    params.newtons_per_meter = 1.0 / ARROW_METRES_PER_NEWTON
+    params.force_threshold = 0.1
+    return ContactVisualizer.AddToBuilder(builder, station.GetOutputPort("contact_results"),
+                                          station.GetOutputPort("query_object"), meshcat, params)
+
+
+def frame_the_tool(meshcat, waypoints, normal) -> tuple[np.ndarray, np.ndarray]:
+    """Points the replay's camera at the middle of the tool's desired path, from 0.6 m away
+    across the surface normal and a little above; returns (camera, target) in world."""
+    points = np.asarray(waypoints, float)
+    target = 0.5 * (points.min(axis=0) + points.max(axis=0))
+    n = np.asarray(normal, float) / np.linalg.norm(normal)
+    side = np.cross(n, [1.0, 0.0, 0.0])
+    if np.linalg.norm(side) < 1e-6:
+        side = np.cross(n, [0.0, 1.0, 0.0])
+    side /= np.linalg.norm(side)
+    camera = target + 0.55 * side + 0.25 * n + np.array([0.3, 0.0, 0.0])
+    meshcat.SetCameraPose(camera, target)
+    return camera, target

@@ -96,6 +96,11 @@ def _init_worker(progress_queue) -> None:
     _progress_queue = progress_queue
 
 
+#: Statuses of a run whose log is whole: an ``unsafe`` run (the safety monitor, issue 17) is
+#: evaluated like a completed one and named unsafe in the report.
+FINISHED = ("completed", "unsafe")
+
+
 def run_one(task: dict, out_root: str, seed: int) -> dict:
     """Runs one planned run into ``out_root/runs/<name>``; returns its summary."""
     from mfi_drake.run.config import load_run_config
@@ -120,6 +125,7 @@ def run_one(task: dict, out_root: str, seed: int) -> dict:
                 "cpu_time": time.process_time() - cpu_start, "metrics": {}}
     return {"name": name, "scenario": task["scenario"], "controller": task["controller"],
             "status": run["status"], "error": run["error"],
+            "unsafe_reason": run.get("unsafe_reason"),
             "simulated_time": run["simulated_time"], "wall_time": run["wall_time"],
             "cpu_time": time.process_time() - cpu_start,
             "metrics": _json_safe(run["metrics"])}
@@ -203,7 +209,7 @@ def run_all(tasks: list[dict], out: Path, jobs: int, seed: int) -> list[dict]:
 
 def _m(summaries: dict, case: str, controller: str, key: str):
     run = summaries.get(f"{case}_{controller}")
-    if run is None or run["status"] != "completed":
+    if run is None or run["status"] not in FINISHED:
         return None
     return run["metrics"].get(key)
 
@@ -494,7 +500,7 @@ def incline_summary(out: Path, summaries: dict, name: str = "incline_c1") -> dic
     (y, z), whether the stiffness/damping estimates converge (spread over the last 20 % of the
     run), and how far the tool and reference left the plane after the first contact."""
     run = summaries.get(name)
-    if run is None or run["status"] != "completed":
+    if run is None or run["status"] not in FINISHED:
         return {"status": "not evaluated", "reason": f"{name} missing or failed"}
     with np.load(out / "runs" / name / "run.npz") as data:
         t, F, F_d = data["t"], data["F_ext"], data["F_d"]
@@ -567,9 +573,12 @@ def write_report(out: Path, settings: dict, summaries: dict, findings: list[dict
               f"{settings['cpu_time']:.0f} s of CPU time in all (wall time grows when other "
               "processes share the cores; on an idle machine with N jobs expect about "
               "CPU time / N plus start-up).", ""]
-    failed = [s for s in summaries.values() if s["status"] != "completed"]
+    failed = [s for s in summaries.values() if s["status"] not in FINISHED]
     for s in failed:
         lines.append(f"- **{s['name']} failed**: {s['error']}")
+    for s in summaries.values():
+        if s["status"] == "unsafe":  # a whole log, evaluated, but beyond what a Panda can do
+            lines.append(f"- **{s['name']} unsafe** (safety monitor): {s.get('unsafe_reason')}")
     if failed:
         lines.append("")
     lines += ["Nothing was tuned for this comparison: every run uses the scenario defaults "
