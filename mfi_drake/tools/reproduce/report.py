@@ -685,7 +685,9 @@ def reproduce(out: Path, duration_scale: float = 1.0, jobs: int = 2, seed: int =
     settings = {"command": command, "duration_scale": duration_scale, "jobs": jobs,
                 "seed": seed, "case_duration": CASE_DURATION * duration_scale,
                 "incline_duration": INCLINE_DURATION * duration_scale, "runs": len(tasks),
-                "completed": sum(s["status"] == "completed" for s in summaries_list),
+                # runs whose log is whole (completed or unsafe), and of them the unsafe ones
+                "completed": sum(s["status"] in FINISHED for s in summaries_list),
+                "unsafe": sum(s["status"] == "unsafe" for s in summaries_list),
                 "cpu_time": sum(s["cpu_time"] for s in summaries_list),
                 "wall_time": time.perf_counter() - start}
     tables = {case: {c: {key: _m(summaries, case, c, key) for key, *_ in TABLE_COLUMNS}
@@ -720,9 +722,9 @@ def _cmd_reproduce(args) -> int:
     metrics = reproduce(out, scale, args.jobs, args.seed, command=command,
                         classic=args.with_classic)
     settings = metrics["settings"]
-    print(f"{settings['completed']}/{settings['runs']} runs completed in "
-          f"{settings['wall_time']:.0f} s; wrote {out}/metrics.json, {out}/REPORT.md and "
-          f"{len(metrics['figures'])} figure files")
+    print(f"{settings['completed']}/{settings['runs']} runs completed ({settings['unsafe']} "
+          f"unsafe) in {settings['wall_time']:.0f} s; wrote {out}/metrics.json, "
+          f"{out}/REPORT.md and {len(metrics['figures'])} figure files")
     for finding in metrics["findings"]:
         print(f"  {finding['id']} {finding['status']}: {finding['claim']}")
     return EXIT_OK if settings["completed"] == settings["runs"] else EXIT_FAIL
