@@ -131,6 +131,8 @@ REFUSED = [
      "must name a .png file"),
     ("7 plot of a broken run", ["plot", "CUT", "--out", "T/p.png"], 2,
      "run.npz: unreadable or truncated"),
+    ("7 plot of no run", ["plot", "T/none", "--out", "T/p.png"], 2, "is not a run folder"),
+    ("8 plot into /proc", ["plot", "DONE", "--out", "/proc/p.png"], 2, "is under /proc"),
 ]
 
 
@@ -263,8 +265,8 @@ def test_concurrent_run_on_the_same_folder_is_refused(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("signum, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
-def test_a_signal_during_the_run_writes_the_partial_log_and_force_retries(tmp_path, signum,
-                                                                          code):
+def test_a_signal_during_the_run_writes_the_partial_log_and_force_retries(tmp_path, capsys,
+                                                                          signum, code):
     out = tmp_path / "r"
     run = _cli(*S, "--out", str(out), "--duration", "10")
     _wait_for(lambda: _status(out) == "running", what="the run to start")
@@ -280,14 +282,10 @@ def test_a_signal_during_the_run_writes_the_partial_log_and_force_retries(tmp_pa
     assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
     if signum != signal.SIGINT:
         return  # the retry is the same after either signal
-    retry = subprocess.run([sys.executable, "-m", "mfi_drake.run.cli", *S, "--out", str(out),
-                            "--duration", "0.05"], capture_output=True, text=True, timeout=300)
-    assert retry.returncode == 2 and "retry it with --force" in retry.stderr
-    retry = subprocess.run([sys.executable, "-m", "mfi_drake.run.cli", *S, "--out", str(out),
-                            "--duration", "0.05", "--force"], capture_output=True, text=True,
-                           timeout=300)
-    assert retry.returncode == 0, retry.stderr
-    assert "replacing the interrupted run" in retry.stderr
+    assert cli.main([*S, "--out", str(out), "--duration", "0.05"]) == 2
+    assert "retry it with --force" in capsys.readouterr().err
+    assert cli.main([*S, "--out", str(out), "--duration", "0.05", "--force"]) == 0
+    assert "replacing the interrupted run" in capsys.readouterr().err
     assert _status(out) == "completed"
 
 
@@ -493,3 +491,21 @@ def test_replay_frames_the_tool_and_draws_the_contact_force(tmp_path):
     first = run["metrics"]["first_contact_time"]
     assert first is not None and abs(times[0] - first) <= 1.0 / arrow["fps"] + 0.01
     assert np.median(np.abs(lengths / ARROW_METRES_PER_NEWTON - force) / force) < 0.05
+
+
+@pytest.mark.slow
+def test_a_probe_that_cannot_measure_is_refused_before_simulating(tmp_path, capsys,
+                                                                   monkeypatch):
+    """Without the depth model's check, the real probe runs and fails: still exit 2, naming
+    the surface, and no run folder (it used to fail after the whole simulation)."""
+    from mfi_drake.run import preflight
+
+    monkeypatch.setattr(preflight, "check_environment", lambda config: None)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    out = tmp_path / "r"
+    status = cli.main([*S, "--out", str(out), "--duration", "0.05", "--set",
+                       f"{ST}.surface.hydroelastic_modulus=1e2"])
+    err = capsys.readouterr().err
+    assert status == 2, err
+    assert "scenario.station.surface: the stiffness probe cannot measure" in err
+    assert "too few samples" in err and not out.exists()
