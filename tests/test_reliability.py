@@ -81,7 +81,7 @@ REFUSED = [
     ("5 operating_force", [*S, "--set", "scenario.operating_force=1e308"], 2,
      "scenario.operating_force: must be <= 1000 N"),
     ("5 slab_thickness", [*S, "--set", f"{ST}.surface.slab_thickness=1e-9"], 2,
-     f"{ST}.surface.slab_thickness: must be in [0.0001, 1] m"),
+     f"{ST}.surface.slab_thickness: must be in [0.0001, 1] (got 1e-09)"),
     ("5 --out /proc", [*S[:-1], "c1", "--out", "/proc/x"], 2, "is under /proc, a kernel"),
     ("5 dangling symlink", [*S, "--out", "DANGLING"], 2, "is a dangling symbolic link"),
     ("5 under a file", [*S, "--out", "FILE/run"], 2, "which is a file, not a folder"),

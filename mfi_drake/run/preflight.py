@@ -22,10 +22,6 @@ MIN_PERIOD = 1.0e-4      # s: finer periods make a run of seconds last hours
 MAX_STEPS = 4.0e6        # duration / finest period
 MAX_SOLVER_ITERATIONS = 1_000_000
 MAX_OPERATING_FORCE = 1000.0      # N
-MAX_MODULUS = 1.0e12              # Pa (steel: 2e11)
-SLAB_THICKNESS = (1.0e-4, 1.0)    # m
-#: m: the probe takes 12 s at 5 mm (the default), 24 s at 2 mm, minutes below; the run too.
-TIP_RESOLUTION = (2.0e-3, 2.0 * panda.TOOL_TIP_RADIUS)
 PROBE_BAND_TOP = 1.2     # the probe fits up to 1.2 x the operating force ...
 PROBE_DEPTH_FRACTION = 0.9   # ... which must press less than 90 % of the slab and the sphere
 
@@ -68,27 +64,17 @@ def probe_depth(surface, operating_force: float) -> float:
     """Penetration (m) of the tip sphere at ``operating_force``, by the hydroelastic model of a
     rigid sphere on a slab: pressure ``E d / h``, force ``pi E R d^2 / h`` for ``d << R``."""
     E, h, R = surface.hydroelastic_modulus, surface.slab_thickness, panda.TOOL_TIP_RADIUS
-    with np.errstate(over="ignore"):
-        depth = math.sqrt(operating_force * h / (math.pi * E * R))
-    return depth
+    return math.sqrt(operating_force * h / (math.pi * E * R))
 
 
 def check_environment(config) -> None:
-    """The probe and the contact can work on this surface and tool (before any simulation)."""
+    """The probe can measure this surface at the operating force (before any simulation); the
+    surface's and tool's own ranges are in ``SurfaceConfig`` / ``ToolContactConfig.validate``."""
     scenario = config.scenario
-    surface, tool = scenario.station.surface, scenario.station.tool_contact
+    surface = scenario.station.surface
     where = "scenario.station"
     require(scenario.operating_force <= MAX_OPERATING_FORCE, "scenario.operating_force",
             f"must be <= {MAX_OPERATING_FORCE:g} N (got {scenario.operating_force:g})")
-    require(surface.hydroelastic_modulus <= MAX_MODULUS, f"{where}.surface.hydroelastic_modulus",
-            f"must be <= {MAX_MODULUS:g} Pa (steel is 2e11; got {surface.hydroelastic_modulus:g})")
-    low, high = SLAB_THICKNESS
-    require(low <= surface.slab_thickness <= high, f"{where}.surface.slab_thickness",
-            f"must be in [{low:g}, {high:g}] m (got {surface.slab_thickness:g})")
-    low, high = TIP_RESOLUTION
-    require(low <= tool.tip_resolution_hint <= high, f"{where}.tool_contact.tip_resolution_hint",
-            f"must be in [{low:g}, {high:g}] m: finer meshes the 10 mm tip sphere so densely "
-            f"that a run does not end, coarser is no sphere (got {tool.tip_resolution_hint:g})")
     depth = probe_depth(surface, PROBE_BAND_TOP * scenario.operating_force)
     limit = PROBE_DEPTH_FRACTION * min(surface.slab_thickness, panda.TOOL_TIP_RADIUS)
     require(depth <= limit, f"{where}.surface.hydroelastic_modulus",
@@ -98,7 +84,8 @@ def check_environment(config) -> None:
             f"the tip radius ({panda.TOOL_TIP_RADIUS * 1e3:g} mm); the probe cannot measure it")
 
 
-def _desired_force_extremes(force) -> dict[str, tuple[int, float]]:
+def _desired_force_extremes(force) -> dict[str, tuple[int, float, int]]:
+    """Per axis, (step index, value, axis index) of the largest desired force."""
     out = {}
     for k, axis in enumerate("xyz"):
         for i, step in enumerate(getattr(force, axis)):

@@ -40,8 +40,13 @@ from pydrake.multibody.tree import (
 )
 from pydrake.systems.framework import BasicVector, LeafSystem
 
-from mfi_drake.errors import ConfigError, check_positive, check_vector, require
+from mfi_drake.errors import ConfigError, check_interval, check_positive, check_vector, require
 from mfi_drake.robot import panda
+
+MAX_MODULUS = 1.0e12              # Pa, hydroelastic modulus (steel: 2e11)
+SLAB_THICKNESS = (1.0e-4, 1.0)    # m
+#: m: the probe takes 12 s at 5 mm (the default), 24 s at 2 mm, minutes below; the run too.
+TIP_RESOLUTION = (2.0e-3, 2.0 * panda.TOOL_TIP_RADIUS)
 
 #: The moving surface: mass of the slab (kg), slide PD stiffness (N/m) and damping (N s/m):
 #: 10 N of contact moves it by 10 um; critically damped (~110 Hz), implicit in SAP.
@@ -78,8 +83,10 @@ class SurfaceConfig:
         check_vector(self.point, f"{path}.point", 3)
         n = check_vector(self.normal, f"{path}.normal", 3)
         require(np.linalg.norm(n) > 1e-9, f"{path}.normal", "must be a non-zero vector")
-        check_positive(self.hydroelastic_modulus, f"{path}.hydroelastic_modulus")
-        check_positive(self.slab_thickness, f"{path}.slab_thickness")
+        modulus = check_positive(self.hydroelastic_modulus, f"{path}.hydroelastic_modulus")
+        require(modulus <= MAX_MODULUS, f"{path}.hydroelastic_modulus",
+                f"must be <= {MAX_MODULUS:g} Pa (steel is 2e11; got {modulus:g})")
+        check_interval(self.slab_thickness, f"{path}.slab_thickness", *SLAB_THICKNESS)
         check_positive(self.hunt_crossley_dissipation, f"{path}.hunt_crossley_dissipation",
                        allow_zero=True)
         check_positive(self.relaxation_time, f"{path}.relaxation_time", allow_zero=True)
@@ -163,7 +170,11 @@ class ToolContactConfig:
     hunt_crossley_dissipation: float = 5.0  # s/m, TAMSI/similar/lagged
 
     def validate(self, path: str) -> None:
-        check_positive(self.tip_resolution_hint, f"{path}.tip_resolution_hint")
+        hint = check_positive(self.tip_resolution_hint, f"{path}.tip_resolution_hint")
+        low, high = TIP_RESOLUTION
+        require(low <= hint <= high, f"{path}.tip_resolution_hint",
+                f"must be in [{low:g}, {high:g}] m: finer meshes the 10 mm tip sphere so densely "
+                f"that a run does not end, coarser is no sphere (got {hint:g})")
         check_positive(self.friction, f"{path}.friction", allow_zero=True)
         check_positive(self.hunt_crossley_dissipation, f"{path}.hunt_crossley_dissipation",
                        allow_zero=True)
