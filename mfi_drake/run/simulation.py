@@ -225,6 +225,8 @@ def _run(config, folder, probe, progress, meshcat, stop, stop_on_unsafe, summary
         handles.visualizer.StartRecording(set_transforms_while_recording=False)
     try:
         _advance(simulator, duration, progress, verdict)
+    except KeyboardInterrupt:  # a second signal: stop at once, still write the partial log
+        status, error = "interrupted", "interrupted by a second signal"
     except Exception as exc:
         status, error = "failed", f"{type(exc).__name__}: {exc}"
     log = collect_log(handles, context)
