@@ -12,8 +12,11 @@ from collections.abc import Sequence
 import numpy as np
 
 #: The exit codes of every ``mfi-drake`` command (one copy): success; a run or a check that
-#: failed; invalid input, refused before anything ran (no traceback).
-EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+#: failed; invalid input, refused before anything ran (no traceback); a run that went outside
+#: what a Panda can do (``simulate``'s safety monitor) or, for ``certify``, a run on which no
+#: check applies.
+EXIT_OK, EXIT_FAIL, EXIT_USAGE, EXIT_UNSAFE = 0, 1, 2, 3
+EXIT_NOT_APPLICABLE = 3
 
 
 def json_safe(value):

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import sys
-from pathlib import Path
 
 from mfi_drake.errors import ConfigError
 
@@ -79,12 +78,14 @@ def _cmd_sim_driver(args) -> int:
 
 def _cmd_run(args) -> int:
     from mfi_drake.hardware.run import run_hardware
-    from mfi_drake.run.cli import _progress_bar, _require_new_dir
+    from mfi_drake.run.cli import _progress_bar
+    from mfi_drake.run.output import check_output_path
 
     if args.seed is not None and args.seed < 0:
         raise ConfigError("--seed", f"must be >= 0 (got {args.seed})")
-    out = Path(args.out)
-    _require_new_dir(out)
+    out = check_output_path(args.out)  # a valid, writable place (issue 17's rules)
+    if out.exists() and any(out.iterdir()):
+        raise ConfigError("--out", f"{out} exists and is not empty: choose a new folder")
     config, hardware = _configs(args, controller=args.controller)
     _, run = run_hardware(config, hardware, out,
                           progress=_progress_bar(f"{args.scenario}/{args.controller} (lcm)"))

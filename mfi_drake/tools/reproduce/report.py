@@ -95,6 +95,11 @@ def _init_worker(progress_queue) -> None:
     _progress_queue = progress_queue
 
 
+#: Statuses of a run whose log is whole: an ``unsafe`` run (the safety monitor, issue 17) is
+#: evaluated like a completed one and named unsafe in the report.
+FINISHED = ("completed", "unsafe")
+
+
 def run_one(task: dict, out_root: str, seed: int) -> dict:
     """Runs one planned run into ``out_root/runs/<name>``; returns its summary."""
     from mfi_drake.run.config import load_run_config
@@ -119,6 +124,7 @@ def run_one(task: dict, out_root: str, seed: int) -> dict:
                 "cpu_time": time.process_time() - cpu_start, "metrics": {}}
     return {"name": name, "scenario": task["scenario"], "controller": task["controller"],
             "status": run["status"], "error": run["error"],
+            "unsafe_reason": run.get("unsafe_reason"),
             "simulated_time": run["simulated_time"], "wall_time": run["wall_time"],
             "cpu_time": time.process_time() - cpu_start,
             "metrics": json_safe(run["metrics"])}
@@ -202,7 +208,7 @@ def run_all(tasks: list[dict], out: Path, jobs: int, seed: int) -> list[dict]:
 
 def _m(summaries: dict, case: str, controller: str, key: str):
     run = summaries.get(f"{case}_{controller}")
-    if run is None or run["status"] != "completed":
+    if run is None or run["status"] not in FINISHED:
         return None
     return run["metrics"].get(key)
 
@@ -493,7 +499,7 @@ def incline_summary(out: Path, summaries: dict, name: str = "incline_c1") -> dic
     (y, z), whether the stiffness/damping estimates converge (spread over the last 20 % of the
     run), and how far the tool and reference left the plane after the first contact."""
     run = summaries.get(name)
-    if run is None or run["status"] != "completed":
+    if run is None or run["status"] not in FINISHED:
         return {"status": "not evaluated", "reason": f"{name} missing or failed"}
     with np.load(out / "runs" / name / "run.npz") as data:
         t, F, F_d = data["t"], data["F_ext"], data["F_d"]
@@ -566,9 +572,12 @@ def write_report(out: Path, settings: dict, summaries: dict, findings: list[dict
               f"{settings['cpu_time']:.0f} s of CPU time in all (wall time grows when other "
               "processes share the cores; on an idle machine with N jobs expect about "
               "CPU time / N plus start-up).", ""]
-    failed = [s for s in summaries.values() if s["status"] != "completed"]
+    failed = [s for s in summaries.values() if s["status"] not in FINISHED]
     for s in failed:
         lines.append(f"- **{s['name']} failed**: {s['error']}")
+    for s in summaries.values():
+        if s["status"] == "unsafe":  # a whole log, evaluated, but beyond what a Panda can do
+            lines.append(f"- **{s['name']} unsafe** (safety monitor): {s.get('unsafe_reason')}")
     if failed:
         lines.append("")
     lines += ["Nothing was tuned for this comparison: every run uses the scenario defaults "
@@ -669,7 +678,9 @@ def reproduce(out: Path, duration_scale: float = 1.0, jobs: int = 2, seed: int =
     settings = {"command": command, "duration_scale": duration_scale, "jobs": jobs,
                 "seed": seed, "case_duration": CASE_DURATION * duration_scale,
                 "incline_duration": INCLINE_DURATION * duration_scale, "runs": len(tasks),
-                "completed": sum(s["status"] == "completed" for s in summaries_list),
+                # runs whose log is whole (completed or unsafe), and of them the unsafe ones
+                "completed": sum(s["status"] in FINISHED for s in summaries_list),
+                "unsafe": sum(s["status"] == "unsafe" for s in summaries_list),
                 "cpu_time": sum(s["cpu_time"] for s in summaries_list),
                 "wall_time": time.perf_counter() - start}
     tables = {case: {c: {key: _m(summaries, case, c, key) for key, *_ in TABLE_COLUMNS}
@@ -704,9 +715,9 @@ def _cmd_reproduce(args) -> int:
     metrics = reproduce(out, scale, args.jobs, args.seed, command=command,
                         classic=args.with_classic)
     settings = metrics["settings"]
-    print(f"{settings['completed']}/{settings['runs']} runs completed in "
-          f"{settings['wall_time']:.0f} s; wrote {out}/metrics.json, {out}/REPORT.md and "
-          f"{len(metrics['figures'])} figure files")
+    print(f"{settings['completed']}/{settings['runs']} runs completed ({settings['unsafe']} "
+          f"unsafe) in {settings['wall_time']:.0f} s; wrote {out}/metrics.json, "
+          f"{out}/REPORT.md and {len(metrics['figures'])} figure files")
     for finding in metrics["findings"]:
         print(f"  {finding['id']} {finding['status']}: {finding['claim']}")
     return EXIT_OK if settings["completed"] == settings["runs"] else EXIT_FAIL
