@@ -60,10 +60,12 @@ def test_readme_python_block_runs(index, tmp_path, monkeypatch, capsys):
 def _cli_lines() -> list[list[str]]:
     lines = []
     for code in blocks("bash"):
+        code = code.replace("\\\n", " ")  # a command continued over lines is one command
         for line in code.splitlines():
             line = line.strip()
             if line.startswith("mfi-drake "):
-                lines.append(shlex.split(line)[1:])
+                argv = shlex.split(line, comments=True)[1:]
+                lines.append(argv[:-1] if argv and argv[-1] == "&" else argv)  # background
     return lines
 
 
