@@ -28,7 +28,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scenario", required=True, help="case1, case2 or incline")
+    parser.add_argument("--scenario", required=True, help="case1, case2, incline or kelvin_voigt")
     parser.add_argument("--config", help="YAML file layered over the scenario's defaults")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override one field, e.g. --set estimator.mu1=0.999 (repeatable)")

@@ -18,6 +18,10 @@ S = "scenario.station"
 INVALID = [
     ("estimator.mu1=1.5", "estimator.mu1", "must be in"),
     ("estimator.nonsense=1", "estimator.nonsense", "unknown config key"),
+    ("estimator.forgetting=none", "estimator.forgetting", "must be one of"),
+    (f"{S}.plate.K_e=-1", f"{S}.plate.K_e", "must be > 0"),
+    (f"{S}.plate.enabled=true", f"{S}.plate.enabled", "moving surface",
+     [f"{S}.surface.motion_times=[1.0, 2.0]", f"{S}.surface.motion_offsets=[0, 0]"]),
     ("scenario.duration=-1", "scenario.duration", "must be > 0"),
     ("seed=-3", "seed", "non-negative integer"),
     ("compensator.F2=[10, 10, 0, 10, 10, 10]", "compensator.F2", "non-singular"),
