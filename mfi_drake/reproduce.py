@@ -248,8 +248,11 @@ CRITERIA = {
     "F10": "on the incline C1's mean measured force is within 1 N of F_d on y and z over the "
            "last 0.5 s before 15 s and before the end (F_d = (-2.5, 5) and (-5, 10) N); "
            "losing contact while F_d = 0 (before 7 s, K_d,y = K_d,z = 0) is not held against it",
-    "F11": "on the incline the estimates K^_e and D^_e (y, z) vary by at most 10 % of their "
-           "mean over the last 20 % of the run",
+    "F11": "on the incline K^_e along the normal (sum n_i^2 K^_e,i) is within 20 % of the "
+           "true local stiffness at the measured force (run.npz Ke_true) over the last 0.5 s "
+           "before 15 s and before the end; without a ground truth in the log (older runs): "
+           "the estimates K^_e and D^_e (y, z) vary by at most 10 % of their mean over the "
+           "last 20 % of the run",
 }
 
 
@@ -465,7 +468,15 @@ def _incline_findings(incline: dict | None) -> list[dict]:
     estimates = incline["estimates"]
     values = [estimates.get(k) for k in ("Ke_hat_y", "Ke_hat_z", "De_hat_y", "De_hat_z")]
     holds11 = None if any(v is None for v in values) else all(v["converged"] for v in values)
-    evidence11 = "; ".join(
+    truth = incline.get("truth")
+    truth_text = "No ground truth in the log. "
+    if truth:
+        holds11 = all(w["error"] is not None and abs(w["error"]) <= 0.2
+                      for w in truth.values())
+        truth_text = "Against the truth: " + "; ".join(
+            f"{label}: K^_e along n {w['Ke_hat']:.0f} N/m, local stiffness {w['Ke_true']:.0f}"
+            f" N/m ({_fmt(w['error'], 1, '{:+.1%}')})" for label, w in truth.items()) + ". "
+    evidence11 = truth_text + "Spread: " + "; ".join(
         f"{k}: " + ("no estimate" if v is None else
                     f"final {v['final']:.1f}, mean {v['tail_mean']:.1f}, spread "
                     f"{v['tail_spread']:.1f}")
@@ -538,7 +549,27 @@ def incline_summary(out: Path, summaries: dict, name: str = "incline_c1") -> dic
                       x_r[after] - x_d[after], axis=1))),
                   "max_replanned_force": float(np.nanmax(np.linalg.norm(F_r[after], axis=1)))}
     return {"status": "evaluated", "metrics": run["metrics"], "force_windows": windows,
-            "estimates": estimates, "motion": motion}
+            "estimates": estimates, "motion": motion,
+            "truth": _estimates_against_truth(out / "runs" / name / "run.npz", normal)}
+
+
+def _estimates_against_truth(path: Path, normal: np.ndarray) -> dict | None:
+    """K^_e along the normal (``sum n_i^2 K^_e,i``) against the log's ``Ke_true`` over the
+    last 0.5 s before 15 s and before the end; None for a log without ``Ke_true``."""
+    with np.load(path) as data:
+        if "Ke_true" not in data.files:
+            return None
+        t, Ke, Ke_true = data["t"], data["Ke_hat"], data["Ke_true"]
+    K_hat = Ke @ (normal**2)
+    K_true = np.nanmax(np.where(np.isfinite(Ke_true), Ke_true, -np.inf), axis=1)
+    out = {}
+    for label, end in (("before 15 s", 15.0), ("end", float(t[-1]))):
+        mask = (t > end - 0.5) & (t <= end) & np.isfinite(K_true)
+        if end > float(t[-1]) + 1e-9 or not np.any(mask):
+            continue
+        a, b = float(np.mean(K_true[mask])), float(np.mean(K_hat[mask]))
+        out[label] = {"Ke_true": a, "Ke_hat": b, "error": b / a - 1.0 if a > 0 else None}
+    return out or None
 
 
 # ---------------------------------------------------------------------------------------------

@@ -170,6 +170,16 @@ def test_incline_findings():
     # Losing contact alone (e.g. while F_d = 0) does not fail F10; missing the force does.
     lost = {f["id"]: f for f in evaluate_findings(summaries, _incline(3, 0.3))}
     assert lost["F10"]["status"] == "holds"
+    # With a ground truth in the log, F11 judges K^_e against it, not the spread.
+    truthful = _incline(0, 0.3)
+    truthful["truth"] = {"before 15 s": {"Ke_true": 9000.0, "Ke_hat": 8000.0, "error": -1 / 9},
+                         "end": {"Ke_true": 11000.0, "Ke_hat": 7000.0, "error": -4 / 11}}
+    judged = {f["id"]: f for f in evaluate_findings(summaries, truthful)}
+    assert judged["F11"]["status"] == "does not hold"
+    assert "local stiffness 11000 N/m (-36.4%)" in judged["F11"]["evidence"]
+    truthful["truth"]["end"].update(Ke_hat=10000.0, error=-1 / 11)
+    judged = {f["id"]: f for f in evaluate_findings(summaries, truthful)}
+    assert judged["F11"]["status"] == "holds"
     incline = _incline(12, 4.0)
     incline["control_c2"] = _incline(1, 0.2)
     bad = {f["id"]: f for f in evaluate_findings(summaries, incline)}
