@@ -369,11 +369,11 @@ def _contact_story(num_axes, seed):
 
 @pytest.mark.parametrize("config, num_axes", [
     (RlsConfig(), 3),
+    (RlsConfig(forgetting="exponential"), 3),
     (RlsConfig(Gamma0_offset=0.0, contact_samples_on=3, Ke_min=-1e9), 3),
-    (RlsConfig(rho_M=1001.0, mu1=0.9), 3),  # closed-form lambda_max, then frozen
+    (RlsConfig(rho_M=1001.0, mu1=0.9, forgetting="exponential"), 3),  # frozen at rho_M
     (RlsConfig(contact_samples_on=4, contact_samples_off=3), 2),
-    (RlsConfig(forgetting="directional"), 3),
-    (RlsConfig(forgetting="directional", rho_M=1001.0, mu1=0.9), 3),
+    (RlsConfig(rho_M=1001.0, mu1=0.9), 3),  # closed-form lambda_max, never frozen
 ])
 def test_compiled_update_equals_reference(config, num_axes):
     """The system's compiled update (one call for state and outputs) gives the numbers of the
@@ -416,8 +416,9 @@ def test_contact_detector_hysteresis_and_debounce():
                      True, True, True, True, False, False]
 
 
-def test_one_update_latches_then_one_rls_step_matches_by_hand():
-    config = RlsConfig(contact_samples_on=1)
+@pytest.mark.parametrize("forgetting", ["exponential", "directional"])
+def test_one_update_latches_then_one_rls_step_matches_by_hand(forgetting):
+    config = RlsConfig(contact_samples_on=1, forgetting=forgetting)
     L = config.length_scale  # phi = [(x - x_latch) / L, x' / L, 1], theta = [K L, D L, b]
     est = RlsEnvironmentEstimator(config)
     ctx = est.CreateDefaultContext()
@@ -444,9 +445,9 @@ def test_one_update_latches_then_one_rls_step_matches_by_hand():
         [0.25, -0.1, 5.5])
     Gamma0 = np.diag([1000.0, 1000.0, 1000.0])
     theta_n = theta * [L, L, 1.0]
-    expected = [_information_form(theta_n[i], Gamma0,
-                                  np.array([(p2[i] - p1[i]) / L, v2[i] / L, 1.0]),
-                                  -F2[i], 0.9996, 0.9996) for i in range(3)]
+    step = _information_form if forgetting == "exponential" else _directional_information_form
+    expected = [step(theta_n[i], Gamma0, np.array([(p2[i] - p1[i]) / L, v2[i] / L, 1.0]),
+                     -F2[i], 0.9996, 0.9996) for i in range(3)]
     _step(est, ctx, p2, v2, F2)
     assert est.get_rls_step_count(ctx) == 1
     np.testing.assert_allclose(est.get_normalised_theta(ctx), [e[0] for e in expected],
@@ -534,8 +535,10 @@ def test_sixty_seconds_at_constant_deflection_stay_bounded():
     """Contact, then 60 s at a constant 2 mm deflection (no excitation of K-vs-offset or D):
     forgetting inflates Gamma until rho_M, then it freezes; estimates and V_theta (14)
     stay bounded and V_theta does not grow beyond the noise floor (the approach alone
-    identifies K_e within 3 % with the normalised regressor, so V_theta starts there)."""
-    config = RlsConfig()
+    identifies K_e within 3 % with the normalised regressor, so V_theta starts there). The
+    paper's exponential forgetting (directional forgetting does not wind up at all: see
+    test_directional_forgetting_holds_still_through_a_minute_without_excitation)."""
+    config = RlsConfig(forgetting="exponential")
     num, t_ramp = 60_500, 0.2
     t = np.arange(num) * DT
     ramp = t < t_ramp

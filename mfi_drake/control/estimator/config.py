@@ -65,11 +65,12 @@ class RlsConfig:
     push_sign_threshold: float = 0.25
     """|latch-window mean force on the tool| (N) above which an axis gets a push sign
     (``push_sign`` output, unilateral contact; module docstring); below it the sign is 0."""
-    forgetting: str = "exponential"
-    """The forgetting of (13): ``"exponential"`` (the paper's law: all directions of Gamma
-    forgotten by mu1 per sample, frozen at rho_M) or ``"directional"`` (Kulhavy's directional
-    forgetting: information forgotten only along the regressor of the new sample, so an
-    unexcited direction neither winds up nor drifts; :mod:`~.equations`)."""
+    forgetting: str = "directional"
+    """The forgetting of (13): ``"directional"`` (Kulhavy's directional forgetting, the
+    default: information forgotten only along the regressor of the new sample, so an
+    unexcited direction neither winds up nor drifts; :mod:`~.equations`) or
+    ``"exponential"`` (the paper's law: every direction of Gamma forgotten by mu1 per
+    sample, frozen at rho_M). Why directional is the default: docs/design/estimator.md."""
 
     def validate(self, path: str) -> None:
         """Raises ConfigError naming ``{path}.<field>`` and the rule broken."""
