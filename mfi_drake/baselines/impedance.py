@@ -51,7 +51,7 @@ from pydrake.multibody.tree import JacobianWrtVariable
 from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem, OutputPort
 
 from mfi_drake.baselines.pd import rotation_error, saturate_torque
-from mfi_drake.control.target_model import TargetModelConfig, damping_from_rule
+from mfi_drake.control.target_model import TargetModelConfig, damping_from_rule, smoothstep
 from mfi_drake.errors import check_diagonal, check_positive, require
 from mfi_drake.robot import panda
 
@@ -64,15 +64,20 @@ __all__ = [
     "BUILDERS",
     "CartesianImpedanceClassic",
     "ImpedanceClassicConfig",
+    "FORCE_ONSETS",
+    "ForceOnsetGate",
     "ImpedanceConfig",
     "admittance_discretization",
     "fixed_target_model",
     "free_space_equilibrium_offset",
+    "gated_force",
 ]
 
 
 # ---------------------------------------------------------------------------------------------
 # Configs
+
+FORCE_ONSETS = ("contact", "start")
 
 
 @dataclass
@@ -92,9 +97,20 @@ class ImpedanceConfig:
     """Damping ratio of the rule D_d = 2 zeta sqrt(K_d M_d)."""
     Dd_min: list[float] = field(default_factory=lambda: [10.0, 10.0, 10.0, 0.02, 0.02, 0.02])
     """Damping floor (N s/m; N m s/rad), as target_model.Dd_min."""
+    force_onset: str = "contact"
+    """When ``F_d`` enters target model (9) (module docstring, "Reading of the paper"):
+    ``"contact"`` from the detected first contact (the RLS estimator's ``in_contact`` latch),
+    ramped in by a smoothstep over ``force_ramp``; ``"start"`` from t = 0 as printed (the
+    0.1 m free-space offset)."""
+    force_ramp: float = 1.0
+    """Duration (s) of the smoothstep that brings ``F_d`` in after the detected contact, the
+    target model's ``T_switch`` (Fig. 3): c2 brings its ``K_f`` in over the same second."""
 
     def validate(self, path: str = "impedance") -> None:
         """Raises ConfigError naming the dotted field for any invalid value."""
+        require(self.force_onset in FORCE_ONSETS, f"{path}.force_onset",
+                f"must be one of {list(FORCE_ONSETS)} (got {self.force_onset!r})")
+        check_positive(self.force_ramp, f"{path}.force_ramp")
         check_diagonal(self.Md, f"{path}.Md", 6, sign="positive")
         kd = check_diagonal(self.Kd, f"{path}.Kd", 6, sign="nonnegative")
         check_diagonal(self.Kf, f"{path}.Kf", 6, sign="any")
@@ -302,6 +318,58 @@ class AdmittanceFilter(LeafSystem):
         return calc
 
 
+def gated_force(F_d: np.ndarray, t: float, onset: float, ramp: float) -> np.ndarray:
+    """``F_d`` as target model (9) of c3/c4 sees it with ``force_onset = "contact"``: zero
+    before the detected first contact (``onset < 0``: not yet), then ``h((t - onset) / ramp)
+    F_d`` with the C1 smoothstep ``h`` of the target model's switch (Fig. 3)."""
+    if onset < 0.0:
+        return np.zeros_like(np.asarray(F_d, float))
+    return smoothstep((t - onset) / ramp) * np.asarray(F_d, float)
+
+
+class ForceOnsetGate(LeafSystem):
+    """The desired force of c3/c4 from the detected first contact on (:func:`gated_force`).
+
+    .. pydrake_system::
+
+        name: ForceOnsetGate
+        input_ports:
+        - F_d
+        - in_contact
+        output_ports:
+        - F_gated
+
+    Inputs: ``F_d`` (3, N), ``in_contact`` (1, the RLS estimator's latch: the force norm
+    above its ``contact_force_on`` for ``samples_on`` samples). Discrete state (1): the time of
+    the first sample seen in contact (-1 until then; latched for the rest of the run, a later
+    release does not take the force back). Output ``F_gated`` (3, N), feedthrough from ``F_d``.
+    """
+
+    def __init__(self, ramp: float, period: float = 0.001):
+        super().__init__()
+        check_positive(ramp, "impedance.force_ramp")
+        self._ramp = float(ramp)
+        self._F_d = self.DeclareVectorInputPort("F_d", 3)
+        self._in_contact = self.DeclareVectorInputPort("in_contact", 1)
+        self._onset_index = self.DeclareDiscreteState(np.array([-1.0]))
+        self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
+        self.DeclareVectorOutputPort(
+            "F_gated", 3, self._calc,
+            prerequisites_of_calc={self.time_ticket(), self.all_state_ticket(),
+                                   self.input_port_ticket(self._F_d.get_index())})
+
+    def _update(self, context, discrete_state):
+        onset = context.get_discrete_state(self._onset_index).get_value()[0]
+        if onset < 0.0 and self._in_contact.Eval(context)[0] > 0.5:
+            discrete_state.get_mutable_vector(self._onset_index).SetFromVector(
+                [context.get_time()])
+
+    def _calc(self, context, output: BasicVector):
+        onset = context.get_discrete_state(self._onset_index).get_value()[0]
+        output.SetFromVector(gated_force(self._F_d.Eval(context), context.get_time(), onset,
+                                         self._ramp))
+
+
 class CartesianImpedanceClassic(LeafSystem):
     """Franka's Cartesian impedance example law (module docstring), baseline
     ``impedance_classic``.
@@ -392,13 +460,35 @@ def _inner_target_model(config) -> TargetModelConfig:
     return fixed_target_model(tm, tm.Md, tm.Kd, tm.Kf)
 
 
+def _desired_force(builder: DiagramBuilder, desired, config):
+    """(F_d port the impedance sees, gate or None): the gate when ``force_onset`` is
+    ``"contact"`` (its ``in_contact`` input is connected by :func:`_connect_gate`)."""
+    if config.impedance.force_onset == "start":
+        return desired.GetOutputPort("F_d"), None
+    gate = builder.AddNamedSystem("force_onset", ForceOnsetGate(
+        config.impedance.force_ramp, config.admittance.period))
+    builder.Connect(desired.GetOutputPort("F_d"), gate.GetInputPort("F_d"))
+    return gate.GetOutputPort("F_gated"), gate
+
+
+def _connect_gate(builder: DiagramBuilder, gate, ports: dict) -> dict:
+    if gate is not None:
+        builder.Connect(ports["in_contact"], gate.GetInputPort("in_contact"))
+    return ports
+
+
 def AddImpedanceController(builder: DiagramBuilder, station, desired, trajectory,
                            config) -> dict[str, OutputPort]:
-    """c3: c2's machinery with the fixed impedance ``config.impedance`` (no switch)."""
+    """c3: c2's machinery with the fixed impedance ``config.impedance`` (no switch), ``F_r``
+    the desired force from the detected contact (``force_onset``)."""
     from mfi_drake.control.unified import AddUnifiedController
 
     fixed = dataclasses.replace(config, target_model=_c3_target_model(config))
-    return AddUnifiedController(builder, station, desired, trajectory, fixed, replan=False)
+    F_r, gate = _desired_force(builder, desired, config)
+    reference = {"x_r": desired.GetOutputPort("x_d"), "xd_r": desired.GetOutputPort("xd_d"),
+                 "xdd_r": desired.GetOutputPort("xdd_d"), "F_r": F_r}
+    return _connect_gate(builder, gate, AddUnifiedController(
+        builder, station, desired, trajectory, fixed, replan=False, reference=reference))
 
 
 def AddAdmittanceController(builder: DiagramBuilder, station, desired, trajectory,
@@ -409,16 +499,18 @@ def AddAdmittanceController(builder: DiagramBuilder, station, desired, trajector
 
     admittance = builder.AddNamedSystem(
         "admittance", AdmittanceFilter(config.impedance, config.admittance))
-    for name in ("x_d", "xd_d", "xdd_d", "F_d"):
+    for name in ("x_d", "xd_d", "xdd_d"):
         builder.Connect(desired.GetOutputPort(name), admittance.GetInputPort(name))
+    F_d, gate = _desired_force(builder, desired, config)
+    builder.Connect(F_d, admittance.GetInputPort("F_d"))
     builder.Connect(station.GetOutputPort("F_ext"), admittance.GetInputPort("F_ext"))
     reference = {"x_r": admittance.GetOutputPort("x_c"),
                  "xd_r": admittance.GetOutputPort("xd_c"),
                  "xdd_r": admittance.GetOutputPort("xdd_c"),
-                 "F_r": desired.GetOutputPort("F_d")}
+                 "F_r": F_d}
     inner = dataclasses.replace(config, target_model=_inner_target_model(config))
-    return AddUnifiedController(builder, station, desired, trajectory, inner, replan=False,
-                                reference=reference)
+    return _connect_gate(builder, gate, AddUnifiedController(
+        builder, station, desired, trajectory, inner, replan=False, reference=reference))
 
 
 def AddImpedanceClassicController(builder: DiagramBuilder, station, desired, trajectory,

@@ -71,7 +71,8 @@ class PlantConfig:
     time_step: float = 0.001           # s, discrete plant step
     discrete_contact_approximation: str = "sap"
     inertials: str = "G"               # the simulated robot's inertial set ("G" or "RL")
-    joint_friction: bool = False       # apply the [G] friction model (PANDA_FACTS section 4)
+    joint_friction: bool = True        # the [G] friction model (PANDA_FACTS section 4); no
+    #                                    controller models it unless configured (issue 14)
 
     def validate(self, path: str) -> None:
         check_positive(self.time_step, f"{path}.time_step")
