@@ -12,11 +12,13 @@ from mfi_drake.baselines.impedance import (
     AdmittanceConfig,
     AdmittanceFilter,
     CartesianImpedanceClassic,
+    ForceOnsetGate,
     ImpedanceClassicConfig,
     ImpedanceConfig,
     admittance_discretization,
     fixed_target_model,
     free_space_equilibrium_offset,
+    gated_force,
 )
 from mfi_drake.control.target_model import TargetModelConfig, TargetModelScheduler
 from mfi_drake.control.trajectories import ForceStep
@@ -180,6 +182,50 @@ def test_classic_equilibrium_filter_and_rate_limit():
     tau1, x_eq1 = update.get_vector(0).get_value(), update.get_vector(1).get_value()
     np.testing.assert_allclose(x_eq1, x0 - [0, 0, 0.005 * 0.1])   # a = 0.005 per step
     assert np.max(np.abs(tau1 - tau0)) <= 1.0 + 1e-12             # 1 N m per 1 ms step
+
+
+# -- the desired force of c3/c4 from the detected contact (issue 14) ---------------------------
+
+
+def test_gated_force_is_zero_before_contact_and_the_smoothstep_after():
+    F_d = np.array([0.0, 0.0, 10.0])
+    np.testing.assert_array_equal(gated_force(F_d, 5.0, -1.0, 1.0), 0.0)
+    np.testing.assert_array_equal(gated_force(F_d, 0.8, 0.8, 1.0), 0.0)
+    # h(0.5) = 3/4 - 2/8 = 0.5; h(0.25) = 3/16 - 2/64 = 0.15625
+    np.testing.assert_allclose(gated_force(F_d, 1.3, 0.8, 1.0), [0, 0, 5.0])
+    np.testing.assert_allclose(gated_force(F_d, 1.05, 0.8, 1.0), [0, 0, 1.5625])
+    np.testing.assert_allclose(gated_force(F_d, 9.0, 0.8, 1.0), F_d)
+
+
+def test_force_onset_gate_latches_the_first_contact_and_keeps_it():
+    gate = ForceOnsetGate(ramp=0.5)
+    context = gate.CreateDefaultContext()
+    gate.GetInputPort("F_d").FixValue(context, [0.0, 0.0, 10.0])
+    contact = gate.GetInputPort("in_contact")
+    contact.FixValue(context, [0.0])
+    simulator = Simulator(gate, context)
+    simulator.AdvanceTo(0.2)
+    np.testing.assert_array_equal(gate.get_output_port(0).Eval(context), 0.0)
+    contact.FixValue(context, [1.0])
+    simulator.AdvanceTo(0.2005)      # the update at 0.2 s sees in_contact: onset 0.2 s
+    contact.FixValue(context, [0.0])  # a release does not take the force back
+    simulator.AdvanceTo(0.45)
+    np.testing.assert_allclose(gate.get_output_port(0).Eval(context), [0, 0, 5.0], atol=1e-9)
+    simulator.AdvanceTo(1.0)
+    np.testing.assert_allclose(gate.get_output_port(0).Eval(context), [0, 0, 10.0])
+
+
+def test_the_printed_reading_stays_selectable():
+    for reading, gated in (("contact", True), ("start", False)):
+        config = load_run_config("case1", controller="c3", duration=0.01,
+                                 overrides=[f"impedance.force_onset={reading}"])
+        diagram = build_run_diagram(config).diagram
+        assert diagram.HasSubsystemNamed("controller")
+        assert diagram.HasSubsystemNamed("force_onset") is gated
+    with pytest.raises(ConfigError, match=r"impedance\.force_onset"):
+        load_run_config("case1", overrides=["impedance.force_onset=later"])
+    with pytest.raises(ConfigError, match=r"impedance\.force_ramp"):
+        load_run_config("case1", overrides=["impedance.force_ramp=0"])
 
 
 # -- configs -----------------------------------------------------------------------------------

@@ -2,7 +2,7 @@
 impedance controller as people run it on a Panda today.
 
 c3, impedance control. The robust model-reaching machinery of c2 (eqs. 19-30, no replanning:
-``x_r = x_d``, ``F_r = F_d``) with a FIXED target model (9), the same in free space and in
+``x_r = x_d``, ``F_r`` = ``F_d`` from the detected contact, below) with a FIXED target model (9), the same in free space and in
 contact: ``K_d = diag(300, 300, 50, .5, .5, .5)``, ``K_f = diag(0, 0, -0.5, 0, 0, 0)``, ``M_d`` as
 c1, ``D_d = max(2 zeta sqrt(K_d M_d), D_d,min)`` (the rule of section 9 with the damping floor of
 :mod:`mfi_drake.control.target_model`). Built as c2 with a :class:`TargetModelConfig` whose
@@ -19,12 +19,34 @@ with the free-space target model of c1/c2 (``config.target_model``'s ``Md, Kd, K
 K_f = 0, held in contact too) and no replanning. The inner loop is given ``F_r = F_d``; with
 ``K_f = 0`` it does not use it (``K_fz = 0``, eq. 23).
 
-Reading of the paper. ``F_d`` is the desired contact force for the whole run in our scenarios
-(case1/case2: 10 N from t = 0, as the flat ``F_d`` line of Figs. 4-7). With ``K_f,z = -0.5`` the
-target model (9) in free space (``F_ext = 0``) has the equilibrium
-``e_z = -K_f,z F_d,z / K_d,z`` below ``x_d``: for c3 and c4 alike 0.5 * 10 / 50 = 0.1 m. This is
-what makes C3 track worst in free space; for c4 the inner loop tracks ``x_c`` closely, but
-``x_c`` itself carries the same offset. We implement the equation as printed and report it.
+Reading of the paper (issue 14). ``F_d`` (10 N in case1/case2) enters (9) from the detected
+first contact, ramped in: ``F_d(t) = h((t - t_c) / T) F_d`` with ``t_c`` the first sample the
+RLS estimator's ``in_contact`` latch is set (force norm above ``estimator.contact_force_on``
+for ``samples_on`` samples; used as an observer only, no estimate enters the law), ``h`` the
+C1 smoothstep of the target model's switch and ``T = impedance.force_ramp`` = 1 s, Fig. 3's
+``T_switch`` (:class:`ForceOnsetGate`). Before contact (9) is then homogeneous in ``e`` and
+C3/C4 approach along ``x_d``. Chosen from the paper's Figs. 4-7, which command every controller
+with the same 0.1 m/s approach and plot C3's and C4's free-space error on a 0-10 mm axis.
+Measured on case1/case2 with the plant's joint friction (``analysis/baseline_readings.py``,
+seed 0, 1.5 s):
+
+=====================  ==============  ===============  ==========================
+reading                first contact   impact speed     free-space RMS (max) |x - x_d|
+=====================  ==============  ===============  ==========================
+``start`` (as printed)   0.27 s          0.30 m/s         c3 30.6 (55.7), c4 30.7 (56.0) mm
+``contact`` (default)    0.83 s          0.10 m/s         c3 0.62 (1.03), c4 0.35 (0.54) mm
+=====================  ==============  ===============  ==========================
+
+With ``start`` the equilibrium of (9) in free space is ``e_z = -K_f,z F_d,z / K_d,z`` =
+0.5 * 10 / 50 = 0.1 m beyond ``x_d`` (:func:`free_space_equilibrium_offset`): C3 and C4's
+reference head for the surface at once, 3x faster than commanded, off the figures' scale.
+A third candidate, C3 as a classical torque-level impedance law (``J^T (-K_d e - D_d e')`` plus
+the controller model's gravity and Coriolis, no model reaching), was ruled out statically:
+the gravity error of the controller's [RL] model against the plant's [G] at ``q0`` is a tool
+wrench of (1.26, 0.34, -1.55) N, (0.66, 0.60, -0.04) N m, i.e. 31 mm of z error at
+``K_d,z = 50`` N/m and 1.3 rad of orientation error at 0.5 N m/rad, before any inertial
+lag: off the figures' scale by 3x. ``impedance.force_onset = "start"`` keeps the printed
+reading selectable (the report shows both).
 
 impedance_classic. Franka's ``cartesian_impedance_example_controller`` (franka_ros):
 
@@ -133,8 +155,9 @@ class AdmittanceConfig:
     period: float = 0.001
     """Update period (s), the control period."""
     deflection_max: float = 0.2
-    """Bound on |x_c - x_d| per axis (m): a safety clamp of the compliant reference (the
-    free-space equilibrium of the paper's values is 0.1 m, module docstring)."""
+    """Bound on |x_c - x_d| per axis (m): a safety clamp of the compliant reference (with
+    ``force_onset = "start"`` the free-space equilibrium of the paper's values is 0.1 m,
+    module docstring)."""
 
     def validate(self, path: str = "admittance") -> None:
         check_positive(self.period, f"{path}.period")
