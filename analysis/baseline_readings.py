@@ -37,6 +37,10 @@ def measure(scenario, controller, overrides, seed, duration, out):
     return row
 
 
+def fmt(v, s=1.0, f="{:.3f}"):
+    return "n/a" if v is None else f.format(v * s)
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--duration", type=float, default=2.0)
@@ -61,8 +65,6 @@ def main():
                             row.update(case=case, controller=controller, reading=reading,
                                        friction=friction, seed=seed)
                             rows.append(row)
-                            fmt = (lambda v, s=1.0, f="{:.3f}": "n/a" if v is None
-                                   else f.format(v * s))
                             print(f"{name:32s} contact {fmt(row['first_contact_time'])} s, "
                                   f"speed {fmt(row['impact_speed'])} m/s, free RMS "
                                   f"{fmt(row['free_space_rms_error'], 1e3, '{:.2f}')} mm, max "

@@ -2,12 +2,12 @@
 impedance controller as people run it on a Panda today.
 
 c3, impedance control. The robust model-reaching machinery of c2 (eqs. 19-30, no replanning:
-``x_r = x_d``, ``F_r`` = ``F_d`` from the detected contact, below) with a FIXED target model (9), the same in free space and in
-contact: ``K_d = diag(300, 300, 50, .5, .5, .5)``, ``K_f = diag(0, 0, -0.5, 0, 0, 0)``, ``M_d`` as
-c1, ``D_d = max(2 zeta sqrt(K_d M_d), D_d,min)`` (the rule of section 9 with the damping floor of
+``x_r = x_d``, ``F_r`` = ``F_d`` from the detected contact, below) with a FIXED target model
+(9), the same in free space and in contact: ``K_d = diag(300, 300, 50, .5, .5, .5)``,
+``K_f = diag(0, 0, -0.5, 0, 0, 0)``, ``M_d`` as c1, ``D_d = max(2 zeta sqrt(K_d M_d),
+D_d,min)`` (the rule of section 9 with the damping floor of
 :mod:`mfi_drake.control.target_model`). Built as c2 with a :class:`TargetModelConfig` whose
-free-space
-values equal the contact ones (the scheduler then never changes anything).
+free-space values equal the contact ones (the scheduler then never changes anything).
 
 c4, admittance control. An outer admittance filter (:class:`AdmittanceFilter`) realises the
 same impedance as c3 on a compliant reference ``x_c``:
