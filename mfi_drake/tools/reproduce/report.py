@@ -390,11 +390,15 @@ def _json_safe(value):
 
 def reproduce(out: Path, duration_scale: float = 1.0, jobs: int = 2, seeds=DEFAULT_SEEDS,
               command: str = "mfi-drake reproduce", classic: bool = False,
-              variants: bool = True) -> dict:
-    """Runs the study into ``out`` (must be new or empty); returns metrics.json's content."""
+              variants: bool = True, only=None) -> dict:
+    """Runs the study into ``out`` (must be new or empty); returns metrics.json's content.
+    ``only`` (base names, e.g. ``["case2_c3"]``) keeps a subset of the runs (tests, quick
+    looks); the findings without their runs are then not evaluated."""
     start = time.perf_counter()
     seeds = list(seeds)
     tasks = planned_runs(duration_scale, classic, seeds, variants)
+    if only is not None:
+        tasks = [t for t in tasks if t["base"] in set(only)]
     out.mkdir(parents=True, exist_ok=True)
     summaries_list = run_all(tasks, out, jobs, seeds[0])
     by_seed: dict[int, dict] = {s: {} for s in seeds}
