@@ -222,7 +222,7 @@ def evaluate_findings(summaries: dict, incline: dict | None = None) -> list[dict
     margin = None
     if _complete(sub):
         touched = all(first[c][k] is not None for c in CASES for k in ("c1", "c2"))
-        margin = -float(sum(sub[c][k] for c in CASES for k in ("c1", "c2"))) if touched \
+        margin = float(-sum(sub[c][k] for c in CASES for k in ("c1", "c2"))) if touched \
             else -1.0
     findings.append(_finding("F7", "C1 and C2 establish contact stably (no second contact)",
                              margin, {"contact_losses": sub},
@@ -317,7 +317,7 @@ def _incline_findings(incline: dict | None) -> list[dict]:
     values = [estimates.get(k) for k in keys]
     margin11 = None
     truth = incline.get("truth_available", False)
-    if all(v is not None for v in values):
+    if len(judged) == 2 and all(v is not None for v in values):
         margins = [1.0 - v["tail_spread"] / (F11_SPREAD * abs(v["tail_mean"]))
                    if v["tail_mean"] else -1.0 for v in values]
         for key, v in zip(keys, values, strict=True):
@@ -333,6 +333,8 @@ def _incline_findings(incline: dict | None) -> list[dict]:
                         f", truth {v['truth_mean']:.1f} (error {v['truth_error']:.0%})"
                         if v.get("truth_error") is not None else ""))
         for k, v in estimates.items()) + " (N/m, N s/m; last 20 % of the run)."
+    if len(judged) < 2:
+        evidence11 += " The run is shorter than 15 s: the estimates are judged on full runs."
     if not truth:
         evidence11 = ("No ground truth (the run logs no Ke_true/De_true): judged on the "
                       "spread only, not against the environment. " + evidence11)

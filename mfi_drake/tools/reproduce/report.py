@@ -337,6 +337,13 @@ def write_report(out: Path, settings: dict, stats: dict, findings: list[dict],
     for f in findings:
         lines += [f"- **{f['id']} {f['status'].upper()}**: {f['claim']}. *Criterion*: "
                   f"{f['criterion']}. Seed {f['worst_seed']}: {f['evidence']}", ""]
+        for seed, alt in (f.get("printed_anchoring") or {}).items():
+            if alt is not None:
+                c1 = alt["peak_contact_force_c1"]
+                lines += [f"  With the paper's printed anchoring (`replanner.anchor_velocity="
+                          f"measured`, seed {seed}): C1's peak case1 {c1['case1']:.1f} N, "
+                          f"case2 {c1['case2']:.1f} N; the criterion {alt['status']} (margin "
+                          f"{_margin_text(alt['margin'])}).", ""]
     if printed:
         lines += [f"## C3/C4 with the printed reading (F_d from t = 0), seed {seeds[0]}", "",
                   "`--set impedance.force_onset=start`: the target model (9) as printed in "
@@ -372,6 +379,23 @@ def write_report(out: Path, settings: dict, stats: dict, findings: list[dict],
                   f"{fmt(m.get('contact_losses'), 1, '{:d}')} ({fmt(step.get('losses'), 1, '{:d}')}"
                   f" after the first force step); mean force / F_d over the last 0.5 s: "
                   f"{windows or 'no window reached'}.", ""]
+    lines += ["## Notes", "",
+              "- C3/C4's reading of `F_d` (mfi_drake/baselines/impedance.py, next to (9)): "
+              "from the detected first contact (the RLS estimator's `in_contact` latch, used "
+              "as an observer), ramped in by the target model's 1 s smoothstep. The printed "
+              "reading (from t = 0) puts (9)'s free-space equilibrium 100 mm beyond x_d: C3 "
+              "and C4 then hit the surface at 0.3 m/s at 0.27 s, off the 0-10 mm error axis "
+              "of Figs. 5 and 7 and against the paper's common 0.1 m/s approach (table above).",
+              "- First-contact peaks are impacts: every controller meets the surface at "
+              "0.1 m/s with the arm's reflected inertia (about 4.1 kg along z at the contact "
+              "pose). On Case II the peak comes 5 ms after touching, before the estimator "
+              "latches contact; a passive 4.1 kg tool on this contact (hydroelastic F ~ "
+              "delta^2 at 19.7 kN/m at 10 N, SAP dissipation with 0.1 s relaxation time) "
+              "peaks at 49.6 N, and the 1000 N m/s torque rate limit lets any controller "
+              "change the z force by at most 5.4 N per ms (analysis/c1_contact_transient.py). "
+              "Findings that compare peak forces (F1, F5, F9) compare these impacts.",
+              "- The simulated robot has the identified joint friction [G]; no controller "
+              "models it (`model_reaching.friction_compensation: false`).", ""]
     lines += ["## Figures", "", f"The first seed's ({seeds[0]}) runs.", ""]
     for name in figures:
         if name.endswith(".png"):
