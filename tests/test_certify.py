@@ -327,12 +327,14 @@ def test_reaching_fails_when_s_never_settles():
 # -- real runs through the CLI -----------------------------------------------------------------
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """Two 1.5 s case1 c1 runs (contact at ~0.84 s): with the exact model, and with a fast
+    """Two 1.5 s case1 c1 runs (contact at ~0.84 s): with the exact model (the controller's
+    inertials [G] and a plant without the joint friction it does not model), and with a fast
     stiffness increase at the switch (K_d,z 300 -> 600 N/m in 0.1 s, rate limits off)."""
     root = tmp_path_factory.mktemp("certify")
     exact, fast = root / "c1_exact", root / "c1_stiffening"
     assert main(["simulate", "--scenario", "case1", "--controller", "c1", "--duration", "1.5",
-                 "--out", str(exact), "--set", "model_reaching.controller_model=G"]) == 0
+                 "--out", str(exact), "--set", "model_reaching.controller_model=G",
+                 "--set", "scenario.station.plant.joint_friction=false"]) == 0
     assert main(["simulate", "--scenario", "case1", "--controller", "c1", "--duration", "1.5",
                  "--out", str(fast),
                  "--set", "target_model.Kd_contact=[300, 300, 600, 0.5, 0.5, 0.5]",
