@@ -446,7 +446,8 @@ ZERO_BOUNDS = ["--set", "model_reaching.bounds=fixed"] + [
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """Short case1 c1 runs (contact at ~0.84 s): the exact model (1.5 s); a fast stiffness
+    """Short case1 c1 runs (contact at ~0.84 s): the exact model (controller [G], a plant without
+    the joint friction it does not model; 1.5 s); a fast stiffness
     increase at the switch (K_d,z 300 -> 600 N/m in 0.1 s, rate limits off; 1.5 s); and two
     0.3 s negative controls: no reaching (K_s = 0, d = 0) and bounds too small (all delta = 0
     with a 1.5x mass error)."""
@@ -454,7 +455,8 @@ def runs(tmp_path_factory):
     paths = {name: root / name for name in ("exact", "stiffening", "no_reaching", "small")}
     common = ["simulate", "--scenario", "case1", "--controller", "c1"]
     assert main(common + ["--duration", "1.5", "--out", str(paths["exact"]),
-                          "--set", "model_reaching.controller_model=G"]) == 0
+                          "--set", "model_reaching.controller_model=G",
+                          "--set", "scenario.station.plant.joint_friction=false"]) == 0
     assert main(common + ["--duration", "1.5", "--out", str(paths["stiffening"]),
                           "--set", "target_model.Kd_contact=[300, 300, 600, 0.5, 0.5, 0.5]",
                           "--set", "target_model.T_switch=0.1",

@@ -2,12 +2,12 @@
 impedance controller as people run it on a Panda today.
 
 c3, impedance control. The robust model-reaching machinery of c2 (eqs. 19-30, no replanning:
-``x_r = x_d``, ``F_r = F_d``) with a FIXED target model (9), the same in free space and in
-contact: ``K_d = diag(300, 300, 50, .5, .5, .5)``, ``K_f = diag(0, 0, -0.5, 0, 0, 0)``, ``M_d`` as
-c1, ``D_d = max(2 zeta sqrt(K_d M_d), D_d,min)`` (the rule of section 9 with the damping floor of
+``x_r = x_d``, ``F_r`` = ``F_d`` from the detected contact, below) with a FIXED target model
+(9), the same in free space and in contact: ``K_d = diag(300, 300, 50, .5, .5, .5)``,
+``K_f = diag(0, 0, -0.5, 0, 0, 0)``, ``M_d`` as c1, ``D_d = max(2 zeta sqrt(K_d M_d),
+D_d,min)`` (the rule of section 9 with the damping floor of
 :mod:`mfi_drake.control.target_model`). Built as c2 with a :class:`TargetModelConfig` whose
-free-space
-values equal the contact ones (the scheduler then never changes anything).
+free-space values equal the contact ones (the scheduler then never changes anything).
 
 c4, admittance control. An outer admittance filter (:class:`AdmittanceFilter`) realises the
 same impedance as c3 on a compliant reference ``x_c``:
@@ -19,12 +19,34 @@ with the free-space target model of c1/c2 (``config.target_model``'s ``Md, Kd, K
 K_f = 0, held in contact too) and no replanning. The inner loop is given ``F_r = F_d``; with
 ``K_f = 0`` it does not use it (``K_fz = 0``, eq. 23).
 
-Reading of the paper. ``F_d`` is the desired contact force for the whole run in our scenarios
-(case1/case2: 10 N from t = 0, as the flat ``F_d`` line of Figs. 4-7). With ``K_f,z = -0.5`` the
-target model (9) in free space (``F_ext = 0``) has the equilibrium
-``e_z = -K_f,z F_d,z / K_d,z`` below ``x_d``: for c3 and c4 alike 0.5 * 10 / 50 = 0.1 m. This is
-what makes C3 track worst in free space; for c4 the inner loop tracks ``x_c`` closely, but
-``x_c`` itself carries the same offset. We implement the equation as printed and report it.
+Reading of the paper (issue 14). ``F_d`` (10 N in case1/case2) enters (9) from the detected
+first contact, ramped in: ``F_d(t) = h((t - t_c) / T) F_d`` with ``t_c`` the first sample the
+RLS estimator's ``in_contact`` latch is set (force norm above ``estimator.contact_force_on``
+for ``samples_on`` samples; used as an observer only, no estimate enters the law), ``h`` the
+C1 smoothstep of the target model's switch and ``T = impedance.force_ramp`` = 1 s, Fig. 3's
+``T_switch`` (:class:`ForceOnsetGate`). Before contact (9) is then homogeneous in ``e`` and
+C3/C4 approach along ``x_d``. Chosen from the paper's Figs. 4-7, which command every controller
+with the same 0.1 m/s approach and plot C3's and C4's free-space error on a 0-10 mm axis.
+Measured on case1/case2 with the plant's joint friction (``analysis/baseline_readings.py``,
+seed 0, 1.5 s):
+
+=====================  ==============  ===============  ==========================
+reading                first contact   impact speed     free-space RMS (max) |x - x_d|
+=====================  ==============  ===============  ==========================
+``start`` (as printed)   0.27 s          0.30 m/s         c3 30.6 (55.7), c4 30.7 (56.0) mm
+``contact`` (default)    0.83 s          0.10 m/s         c3 0.62 (1.03), c4 0.35 (0.54) mm
+=====================  ==============  ===============  ==========================
+
+With ``start`` the equilibrium of (9) in free space is ``e_z = -K_f,z F_d,z / K_d,z`` =
+0.5 * 10 / 50 = 0.1 m beyond ``x_d`` (:func:`free_space_equilibrium_offset`): C3 and C4's
+reference head for the surface at once, 3x faster than commanded, off the figures' scale.
+A third candidate, C3 as a classical torque-level impedance law (``J^T (-K_d e - D_d e')`` plus
+the controller model's gravity and Coriolis, no model reaching), was ruled out statically:
+the gravity error of the controller's [RL] model against the plant's [G] at ``q0`` is a tool
+wrench of (1.26, 0.34, -1.55) N, (0.66, 0.60, -0.04) N m, i.e. 31 mm of z error at
+``K_d,z = 50`` N/m and 1.3 rad of orientation error at 0.5 N m/rad, before any inertial
+lag: off the figures' scale by 3x. ``impedance.force_onset = "start"`` keeps the printed
+reading selectable (the report shows both).
 
 impedance_classic. Franka's ``cartesian_impedance_example_controller`` (franka_ros):
 
@@ -57,11 +79,10 @@ from mfi_drake.control.interface import (
     desired_rotation,
     initial_torque,
 )
-from mfi_drake.control.target_model import TargetModelConfig, damping_from_rule
+from mfi_drake.control.target_model import TargetModelConfig, damping_from_rule, smoothstep
 from mfi_drake.control.task_space import apply_torque_limits, rotation_error
 from mfi_drake.control.unified import (
     AddUnifiedControllerSystems,
-    MakeUnifiedController,
     UnifiedControllerConfig,
 )
 from mfi_drake.errors import check_diagonal, check_positive, require
@@ -72,6 +93,8 @@ __all__ = [
     "AdmittanceFilter",
     "CartesianImpedanceClassic",
     "ImpedanceClassicConfig",
+    "FORCE_ONSETS",
+    "ForceOnsetGate",
     "ImpedanceConfig",
     "MakeAdmittanceController",
     "MakeImpedanceClassicController",
@@ -79,11 +102,14 @@ __all__ = [
     "admittance_discretization",
     "fixed_target_model",
     "free_space_equilibrium_offset",
+    "gated_force",
 ]
 
 
 # ---------------------------------------------------------------------------------------------
 # Configs
+
+FORCE_ONSETS = ("contact", "start")
 
 
 @dataclass
@@ -103,9 +129,20 @@ class ImpedanceConfig:
     """Damping ratio of the rule D_d = 2 zeta sqrt(K_d M_d)."""
     Dd_min: list[float] = field(default_factory=lambda: [10.0, 10.0, 10.0, 0.02, 0.02, 0.02])
     """Damping floor (N s/m; N m s/rad), as target_model.Dd_min."""
+    force_onset: str = "contact"
+    """When ``F_d`` enters target model (9) (module docstring, "Reading of the paper"):
+    ``"contact"`` from the detected first contact (the RLS estimator's ``in_contact`` latch),
+    ramped in by a smoothstep over ``force_ramp``; ``"start"`` from t = 0 as printed (the
+    0.1 m free-space offset)."""
+    force_ramp: float = 1.0
+    """Duration (s) of the smoothstep that brings ``F_d`` in after the detected contact, the
+    target model's ``T_switch`` (Fig. 3): c2 brings its ``K_f`` in over the same second."""
 
     def validate(self, path: str = "impedance") -> None:
         """Raises ConfigError naming the dotted field for any invalid value."""
+        require(self.force_onset in FORCE_ONSETS, f"{path}.force_onset",
+                f"must be one of {list(FORCE_ONSETS)} (got {self.force_onset!r})")
+        check_positive(self.force_ramp, f"{path}.force_ramp")
         check_diagonal(self.Md, f"{path}.Md", 6, sign="positive")
         kd = check_diagonal(self.Kd, f"{path}.Kd", 6, sign="nonnegative")
         check_diagonal(self.Kf, f"{path}.Kf", 6, sign="any")
@@ -128,8 +165,9 @@ class AdmittanceConfig:
     period: float = 0.001
     """Update period (s), the control period."""
     deflection_max: float = 0.2
-    """Bound on |x_c - x_d| per axis (m): a safety clamp of the compliant reference (the
-    free-space equilibrium of the paper's values is 0.1 m, module docstring)."""
+    """Bound on |x_c - x_d| per axis (m): a safety clamp of the compliant reference (with
+    ``force_onset = "start"`` the free-space equilibrium of the paper's values is 0.1 m,
+    module docstring)."""
 
     def validate(self, path: str = "admittance") -> None:
         check_positive(self.period, f"{path}.period")
@@ -313,6 +351,58 @@ class AdmittanceFilter(LeafSystem):
         return calc
 
 
+def gated_force(F_d: np.ndarray, t: float, onset: float, ramp: float) -> np.ndarray:
+    """``F_d`` as target model (9) of c3/c4 sees it with ``force_onset = "contact"``: zero
+    before the detected first contact (``onset < 0``: not yet), then ``h((t - onset) / ramp)
+    F_d`` with the C1 smoothstep ``h`` of the target model's switch (Fig. 3)."""
+    if onset < 0.0:
+        return np.zeros_like(np.asarray(F_d, float))
+    return smoothstep((t - onset) / ramp) * np.asarray(F_d, float)
+
+
+class ForceOnsetGate(LeafSystem):
+    """The desired force of c3/c4 from the detected first contact on (:func:`gated_force`).
+
+    .. pydrake_system::
+
+        name: ForceOnsetGate
+        input_ports:
+        - F_d
+        - in_contact
+        output_ports:
+        - F_gated
+
+    Inputs: ``F_d`` (3, N), ``in_contact`` (1, the RLS estimator's latch: the force norm
+    above its ``contact_force_on`` for ``samples_on`` samples). Discrete state (1): the time of
+    the first sample seen in contact (-1 until then; latched for the rest of the run, a later
+    release does not take the force back). Output ``F_gated`` (3, N), feedthrough from ``F_d``.
+    """
+
+    def __init__(self, ramp: float, period: float = 0.001):
+        super().__init__()
+        check_positive(ramp, "impedance.force_ramp")
+        self._ramp = float(ramp)
+        self._F_d = self.DeclareVectorInputPort("F_d", 3)
+        self._in_contact = self.DeclareVectorInputPort("in_contact", 1)
+        self._onset_index = self.DeclareDiscreteState(np.array([-1.0]))
+        self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
+        self.DeclareVectorOutputPort(
+            "F_gated", 3, self._calc,
+            prerequisites_of_calc={self.time_ticket(), self.all_state_ticket(),
+                                   self.input_port_ticket(self._F_d.get_index())})
+
+    def _update(self, context, discrete_state):
+        onset = context.get_discrete_state(self._onset_index).get_value()[0]
+        if onset < 0.0 and self._in_contact.Eval(context)[0] > 0.5:
+            discrete_state.get_mutable_vector(self._onset_index).SetFromVector(
+                [context.get_time()])
+
+    def _calc(self, context, output: BasicVector):
+        onset = context.get_discrete_state(self._onset_index).get_value()[0]
+        output.SetFromVector(gated_force(self._F_d.Eval(context), context.get_time(), onset,
+                                         self._ramp))
+
+
 class CartesianImpedanceClassic(LeafSystem):
     """Franka's Cartesian impedance example law (module docstring), baseline
     ``impedance_classic``.
@@ -392,6 +482,25 @@ class CartesianImpedanceClassic(LeafSystem):
 # Builders: controller Diagrams with the fixed interface of mfi_drake.control.interface
 
 
+def _desired_force(cb: ControllerDiagramBuilder, impedance: ImpedanceConfig, period: float):
+    """The desired force the impedance sees: the controller input ``F_d`` itself with
+    ``force_onset = "start"``, else the output of a :class:`ForceOnsetGate` named
+    ``force_onset`` (its ``in_contact`` is connected by :func:`_connect_gate` once the
+    estimator is in ``cb``)."""
+    if impedance.force_onset == "start":
+        return "F_d"
+    gate = cb.AddNamedSystem("force_onset", ForceOnsetGate(impedance.force_ramp, period))
+    cb.ConnectInput("F_d", gate.GetInputPort("F_d"))
+    return gate.GetOutputPort("F_gated")
+
+
+def _connect_gate(cb: ControllerDiagramBuilder) -> None:
+    builder = cb.builder
+    if builder.HasSubsystemNamed("force_onset"):
+        builder.Connect(builder.GetSubsystemByName("estimator").GetOutputPort("in_contact"),
+                        builder.GetSubsystemByName("force_onset").GetInputPort("in_contact"))
+
+
 def MakeImpedanceController(impedance: ImpedanceConfig | None = None,
                             config: UnifiedControllerConfig | None = None, *, q0=None,
                             rpy_d=None, estimator=None, name: str = "c3") -> Diagram:
@@ -403,8 +512,13 @@ def MakeImpedanceController(impedance: ImpedanceConfig | None = None,
     fixed = dataclasses.replace(config, target_model=fixed_target_model(
         config.target_model, impedance.Md, impedance.Kd, impedance.Kf, impedance.zeta,
         impedance.Dd_min))
-    return MakeUnifiedController(fixed, q0=q0, rpy_d=rpy_d, replan=False, estimator=estimator,
-                                 name=name)
+    cb = ControllerDiagramBuilder(name)
+    reference = {"x_r": "x_d", "xd_r": "xd_d", "xdd_r": "xdd_d",
+                 "F_r": _desired_force(cb, impedance, period=config.compensator.period)}
+    AddUnifiedControllerSystems(cb, fixed, q0=q0, rpy_d=rpy_d, replan=False,
+                                estimator=estimator, reference=reference)
+    _connect_gate(cb)
+    return cb.Build()
 
 
 def MakeAdmittanceController(impedance: ImpedanceConfig | None = None,
@@ -420,12 +534,19 @@ def MakeAdmittanceController(impedance: ImpedanceConfig | None = None,
     inner.validate()
     cb = ControllerDiagramBuilder(name)
     filter_ = cb.AddNamedSystem("admittance", AdmittanceFilter(impedance, admittance))
-    for port in ("x_d", "xd_d", "xdd_d", "F_d", "F_ext"):
+    for port in ("x_d", "xd_d", "xdd_d", "F_ext"):
         cb.ConnectInput(port, filter_.GetInputPort(port))
+    F_d = _desired_force(cb, impedance,
+                         period=(admittance or AdmittanceConfig()).period)
+    if isinstance(F_d, str):
+        cb.ConnectInput(F_d, filter_.GetInputPort("F_d"))
+    else:
+        cb.builder.Connect(F_d, filter_.GetInputPort("F_d"))
     reference = {"x_r": filter_.GetOutputPort("x_c"), "xd_r": filter_.GetOutputPort("xd_c"),
-                 "xdd_r": filter_.GetOutputPort("xdd_c"), "F_r": "F_d"}
+                 "xdd_r": filter_.GetOutputPort("xdd_c"), "F_r": F_d}
     AddUnifiedControllerSystems(cb, inner, q0=q0, rpy_d=rpy_d, replan=False,
                                 estimator=estimator, reference=reference)
+    _connect_gate(cb)
     return cb.Build()
 
 

@@ -80,7 +80,8 @@ class PlantConfig:
     time_step: float = 0.001           # s, discrete plant step
     discrete_contact_approximation: str = "sap"
     inertials: str = "G"               # the simulated robot's inertial set ("G" or "RL")
-    joint_friction: bool = False       # apply the [G] friction model (PANDA_FACTS section 4)
+    joint_friction: bool = True        # the [G] friction model (PANDA_FACTS section 4); no
+    #                                    controller models it unless configured (issue 14)
     actuation_delay_steps: int = 0     # steps between the actuation input and the plant (LCM)
 
     def validate(self, path: str) -> None:
