@@ -44,3 +44,47 @@ def test_njit_defaults_compile_and_run():
         return values.sum()
 
     assert total(np.arange(4.0)) == 6.0
+
+
+def test_a_stale_cache_another_process_holds_is_left_alone(tmp_path):
+    """A second open of the lock file stands for another live process that imported the
+    package (flock locks belong to the open file, so this conflicts within one process too)."""
+    import fcntl
+
+    from mfi_drake._jit import cache_in_use_elsewhere
+
+    cache = _package(tmp_path)
+    assert invalidate_stale_kernels(tmp_path) is False       # stamp written
+    (cache / "a.caller-1.py311.nbi").write_bytes(b"compiled")
+    other = open(cache / "mfi_drake_kernel_cache.lock", "a+b")
+    try:
+        fcntl.flock(other, fcntl.LOCK_SH)                    # another process loads the cache
+        (tmp_path / "b.py").write_text("from mfi_drake._jit import njit  # y = 4\n")
+        assert invalidate_stale_kernels(tmp_path) is False   # stale, but in use: kept
+        assert (cache / "a.caller-1.py311.nbi").exists()
+        assert cache_in_use_elsewhere(tmp_path)
+        assert (cache / "mfi_drake_kernel_sources.sha256").read_text() != \
+            sources_fingerprint(tmp_path)                    # still marked stale
+    finally:
+        other.close()                                        # that process exits
+    assert invalidate_stale_kernels(tmp_path) is True        # now the guard deletes
+    assert not (cache / "a.caller-1.py311.nbi").exists()
+    assert not cache_in_use_elsewhere(tmp_path)
+
+
+def test_the_importing_process_holds_the_shared_lock():
+    """This process imported mfi_drake._jit: an exclusive lock on the package's cache lock
+    (what a deleting guard needs) is refused while it lives."""
+    import fcntl
+
+    import mfi_drake._jit as jit
+
+    lock = jit._PACKAGE / "__pycache__" / "mfi_drake_kernel_cache.lock"
+    with open(lock, "a+b") as probe:
+        try:
+            fcntl.flock(probe, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            held = True
+        else:
+            held = False
+    assert held
