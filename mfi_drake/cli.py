@@ -18,7 +18,8 @@ EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 
 #: Modules that each add one subcommand: ``add_subcommand(subparsers)`` registers a parser
 #: whose ``func(args) -> int`` raises ConfigError on bad input (turned into exit status 2).
-SUBCOMMAND_MODULES: list[str] = ["mfi_drake.reproduce", "mfi_drake.bench", "mfi_drake.certify"]
+SUBCOMMAND_MODULES: list[str] = ["mfi_drake.reproduce", "mfi_drake.bench", "mfi_drake.certify",
+                                   "mfi_drake.tools.sweep.cli"]
 
 
 class _Parser(argparse.ArgumentParser):

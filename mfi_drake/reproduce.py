@@ -19,15 +19,14 @@ incline runs its full 20 s (force steps at 7 s and 15 s). ``--duration-scale`` m
 (the tests use 0.05). Nothing in the scenarios is tuned for the comparison: every run uses the
 scenario defaults and the controllers' paper values.
 
-Runs go ``--jobs`` at a time (default 2, one per core here) in separate processes.
+Runs go ``--jobs`` at a time (default 2, one per core here) on the sweep engine
+(:mod:`mfi_drake.tools.sweep.engine`): a local Dask cluster of ``--jobs`` process workers.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import multiprocessing
-import queue as queue_module
 import sys
 import time
 from pathlib import Path
@@ -87,112 +86,42 @@ def planned_runs(duration_scale: float, classic: bool = False) -> list[dict]:
 # Running
 
 
-_progress_queue = None
-
-
-def _init_worker(progress_queue) -> None:
-    global _progress_queue
-    _progress_queue = progress_queue
-
-
-def run_one(task: dict, out_root: str, seed: int) -> dict:
-    """Runs one planned run into ``out_root/runs/<name>``; returns its summary."""
-    from mfi_drake.config import load_run_config
-    from mfi_drake.simulation import run_simulation
-
-    name = task["name"]
-
-    def progress(t: float, duration: float) -> None:
-        if _progress_queue is not None:
-            _progress_queue.put((name, t))
-
-    cpu_start = time.process_time()
-    try:
-        config = load_run_config(task["scenario"], overrides=task.get("overrides"),
-                                 controller=task["controller"], seed=seed,
-                                 duration=task["duration"])
-        _, run = run_simulation(config, Path(out_root) / "runs" / name, progress=progress)
-    except Exception as error:  # a run that cannot even be built is reported, not fatal
-        return {"name": name, "scenario": task["scenario"], "controller": task["controller"],
-                "status": "failed", "error": f"{type(error).__name__}: {error}",
-                "simulated_time": 0.0, "wall_time": 0.0,
-                "cpu_time": time.process_time() - cpu_start, "metrics": {}}
-    return {"name": name, "scenario": task["scenario"], "controller": task["controller"],
-            "status": run["status"], "error": run["error"],
-            "simulated_time": run["simulated_time"], "wall_time": run["wall_time"],
-            "cpu_time": time.process_time() - cpu_start,
-            "metrics": _json_safe(run["metrics"])}
-
-
-class _Bar:
-    """One-line progress over the study's total simulated time (stderr)."""
-
-    def __init__(self, tasks: list[dict]):
-        self._total = sum(t["duration"] for t in tasks)
-        self._done = {t["name"]: 0.0 for t in tasks}
-        self._finished = 0
-        self._count = len(tasks)
-        self._interactive = sys.stderr.isatty()
-        self._start = time.perf_counter()
-
-    def update(self, name: str, t: float) -> None:
-        self._done[name] = t
-        if self._interactive:
-            self._draw("\r")
-
-    def finished(self, summary: dict) -> None:
-        self._finished += 1
-        self._done[summary["name"]] = summary["simulated_time"]
-        self._draw("\r" if self._interactive else "")
-        sys.stderr.write(f"  {summary['name']}: {summary['status']}, "
-                         f"{summary['simulated_time']:.2f} s simulated in "
-                         f"{summary['wall_time']:.1f} s wall\n")
-        sys.stderr.flush()
-
-    def _draw(self, prefix: str) -> None:
-        width = 30
-        done = sum(self._done.values())
-        fill = int(width * min(done / self._total, 1.0)) if self._total > 0 else width
-        elapsed = time.perf_counter() - self._start
-        sys.stderr.write(f"{prefix}reproduce [{'#' * fill}{'.' * (width - fill)}] "
-                         f"{done:6.1f}/{self._total:.1f} s simulated, "
-                         f"{self._finished}/{self._count} runs, {elapsed:5.0f} s"
-                         + ("" if self._interactive else "\n"))
-        sys.stderr.flush()
+def _summary(task: dict, result: dict) -> dict:
+    """The study's summary of one run from the sweep engine's."""
+    return {"name": task["name"], "scenario": task["scenario"],
+            "controller": task["controller"], "status": result["status"],
+            "error": result["error"], "simulated_time": result["simulated_time"] or 0.0,
+            "wall_time": result["wall_time"] or 0.0, "cpu_time": result["cpu_time"] or 0.0,
+            "metrics": _json_safe(result["metrics"])}
 
 
 def run_all(tasks: list[dict], out: Path, jobs: int, seed: int) -> list[dict]:
-    """Runs every task, ``jobs`` at a time; returns the summaries in task order."""
-    bar = _Bar(tasks)
+    """Runs every task on the sweep engine (:mod:`mfi_drake.tools.sweep.engine`: a local Dask
+    cluster of ``jobs`` single-threaded process workers, kernels compiled once before);
+    returns the summaries in task order."""
+    from mfi_drake.config import load_run_config
+    from mfi_drake.tools.sweep.engine import ProgressBar, point_from_config, run_points
+
     summaries: dict[str, dict] = {}
-    if jobs == 1:
-        class _Direct:
-            def put(self, item):
-                bar.update(*item)
-        _init_worker(_Direct())
-        try:
-            for task in tasks:
-                summaries[task["name"]] = summary = run_one(task, str(out), seed)
-                bar.finished(summary)
-        finally:
-            _init_worker(None)
-        return [summaries[t["name"]] for t in tasks]
-    context = multiprocessing.get_context("spawn")
-    progress_queue = context.Queue()
-    # Longest runs first so the two workers finish together.
+    points = []
+    # Longest runs first so the workers finish together.
     order = sorted(tasks, key=lambda t: -t["duration"] * (1.4 if t["controller"] == "c1" else 1))
-    with context.Pool(processes=jobs, initializer=_init_worker,
-                      initargs=(progress_queue,)) as pool:
-        pending = {t["name"]: pool.apply_async(run_one, (t, str(out), seed)) for t in order}
-        while pending:
-            try:
-                while True:
-                    bar.update(*progress_queue.get(timeout=0.2))
-            except queue_module.Empty:
-                pass
-            for name in [n for n, r in pending.items() if r.ready()]:
-                summaries[name] = summary = pending.pop(name).get()
-                bar.finished(summary)
+    by_name = {t["name"]: t for t in tasks}
+    for task in order:
+        try:
+            config = load_run_config(task["scenario"], overrides=task.get("overrides"),
+                                     controller=task["controller"], seed=seed,
+                                     duration=task["duration"])
+        except ConfigError as error:  # a run that cannot even be configured is reported
+            summaries[task["name"]] = _summary(task, {
+                "status": "failed", "error": f"ConfigError: {error}", "simulated_time": 0.0,
+                "wall_time": 0.0, "cpu_time": 0.0, "metrics": {}})
+            continue
+        points.append(point_from_config(task["name"], config))
+    results = run_points(points, out, workers=jobs,
+                         progress=ProgressBar(len(points), prefix="reproduce"))
+    for result in results:
+        summaries[result["id"]] = _summary(by_name[result["id"]], result)
     return [summaries[t["name"]] for t in tasks]
 
 
@@ -738,7 +667,8 @@ def add_subcommand(subparsers) -> None:
     parser.add_argument("--duration-scale", type=float, default=1.0,
                         help=f"multiplies the durations ({CASE_DURATION:g} s per case run, "
                              f"{INCLINE_DURATION:g} s incline); default 1")
-    parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (default 2)")
+    parser.add_argument("--jobs", type=int, default=2,
+                        help="runs in parallel: Dask workers of the local cluster (default 2)")
     parser.add_argument("--seed", type=int, default=0, help="seed of every run")
     parser.add_argument("--with-classic", action="store_true",
                         help="also run Franka's example impedance law (impedance_classic) on "

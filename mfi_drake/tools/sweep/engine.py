@@ -1,0 +1,286 @@
+"""Run many simulations on Dask distributed, each into its own folder; return their metrics.
+
+A *point* is a plain dict: ``id`` (its folder name under ``OUT/runs/``), ``config`` (the full
+run config as YAML, :func:`mfi_drake.config.dump_run_config`), and labels the tables use
+(``scenario``, ``controller``, ``seed``, ``values`` = the swept fields). A task carries only
+that: every pydrake object is built in the worker (:func:`run_point`), which writes
+``run.npz``/``run.json`` into the point's folder and returns a small summary (status, error,
+times, the run's metrics, its pid and peak memory).
+
+:func:`run_points` is the one entry point (``mfi-drake sweep`` and ``reproduce`` use it):
+
+- cluster: a given ``client``; else ``Client(scheduler)`` for an existing cluster; else a
+  ``LocalCluster`` of ``workers`` process workers with one thread each, scheduler and workers
+  on 127.0.0.1, no dashboard, Dask's logging silenced below errors;
+- compiled kernels: before any task is submitted, :func:`warm_up_kernels` runs each distinct
+  scenario/controller briefly in the client process, so every kernel that run touches is
+  compiled (or loaded) once into the on-disk numba cache and the workers only load it (the
+  cache guard of :mod:`mfi_drake._jit` never deletes a cache another live process holds);
+- faults: a run that raises is a failed summary with its error (the worker catches it); a task
+  whose worker dies is rescheduled by Dask on another worker (``retries`` also covers errors
+  outside the run, e.g. unpickling); a task Dask gives up on (``KilledWorker`` after
+  ``distributed.scheduler.allowed-failures`` deaths) is a failed summary too, never the end of
+  the sweep;
+- ``resume``: a point whose folder is complete (``run.json`` readable with status
+  ``completed`` and ``run.npz`` present) is read back, not run again; the rest run.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import os
+import sys
+import time
+import uuid
+from pathlib import Path
+
+COMPLETED = "completed"
+FAILED = "failed"
+#: Simulated seconds of the client's warm-up run per scenario/controller (capped by the
+#: points' own duration): long enough for case1's first contact (about 0.85 s), so the
+#: kernels of the contact switch are compiled too.
+WARM_UP_DURATION = 1.0
+DEFAULT_WORKERS = 2
+DEFAULT_RETRIES = 2
+
+Point = dict  # {"id", "config" (YAML), "scenario", "controller", "seed", "values"}
+
+
+def point_from_config(point_id: str, config, values: dict | None = None) -> Point:
+    """A point of ``config`` (a validated :class:`mfi_drake.config.RunConfig`)."""
+    from mfi_drake.config import dump_run_config
+
+    if not point_id or "/" in point_id or point_id.startswith("."):
+        raise ValueError(f"bad point id {point_id!r}")
+    return {"id": point_id, "config": dump_run_config(config), "scenario": config.scenario.name,
+            "controller": config.controller, "seed": config.seed,
+            "duration": config.scenario.duration, "values": dict(values or {})}
+
+
+def config_from_point(point: Point):
+    """The RunConfig a point carries (validated)."""
+    from pydrake.common.yaml import yaml_load_typed
+
+    from mfi_drake.config import RunConfig
+
+    config = yaml_load_typed(schema=RunConfig, data=point["config"])
+    config.validate()
+    return config
+
+
+def _peak_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def run_point(point: Point, out_root: str) -> dict:
+    """Runs one point into ``out_root/runs/<id>`` (in a worker); returns its summary.
+
+    Any error of the run (a config the worker refuses, a failing build or step) is caught and
+    returned as a failed summary; a failed run's folder holds a run.json saying so."""
+    from mfi_drake.simulation import json_safe, run_simulation
+
+    folder = Path(out_root) / "runs" / point["id"]
+    cpu_start, wall_start = time.process_time(), time.perf_counter()
+    summary = {"id": point["id"], "pid": os.getpid()}
+    try:
+        config = config_from_point(point)
+        _, run = run_simulation(config, folder)
+        summary.update(status=run["status"], error=run["error"],
+                       simulated_time=run["simulated_time"], metrics=json_safe(run["metrics"]))
+    except Exception as error:  # reported, never the end of the sweep
+        message = f"{type(error).__name__}: {error}"
+        summary.update(status=FAILED, error=message, simulated_time=0.0, metrics={})
+        with contextlib.suppress(OSError):
+            folder.mkdir(parents=True, exist_ok=True)
+            (folder / "run.json").write_text(json.dumps(
+                {"status": FAILED, "error": message, "point": point["id"]}, indent=2) + "\n")
+    summary.update(wall_time=time.perf_counter() - wall_start,
+                   cpu_time=time.process_time() - cpu_start, peak_rss_mb=_peak_rss_mb())
+    return summary
+
+
+def completed_summary(folder: Path) -> dict | None:
+    """The summary of a complete run folder (run.json with status completed and run.npz),
+    else None (missing, partly written, failed)."""
+    try:
+        run = json.loads((Path(folder) / "run.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(run, dict) or run.get("status") != COMPLETED \
+            or not (Path(folder) / "run.npz").is_file():
+        return None
+    return {"id": Path(folder).name, "status": COMPLETED, "error": None,
+            "simulated_time": run.get("simulated_time"), "wall_time": run.get("wall_time"),
+            "cpu_time": None, "metrics": run.get("metrics") or {}, "pid": None,
+            "peak_rss_mb": None}
+
+
+def warm_up_kernels(points: list[Point], duration: float = WARM_UP_DURATION) -> int:
+    """Runs the first point of each scenario/controller in this process for at most
+    ``duration`` simulated seconds, writing nothing: the compiled kernels it touches are then
+    in the on-disk cache before any worker starts. Returns how many warm-up runs it made."""
+    from mfi_drake.simulation import run_simulation
+
+    seen = set()
+    for point in points:
+        key = (point["scenario"], point["controller"])
+        if key in seen:
+            continue
+        seen.add(key)
+        try:
+            config = config_from_point(point)
+        except Exception:  # the worker reports it as the point's error
+            continue
+        config.scenario.duration = min(config.scenario.duration, duration)
+        run_simulation(config, None)
+    return len(seen)
+
+
+@contextlib.contextmanager
+def _silenced_dask_logs():
+    names = ("distributed", "distributed.nanny", "distributed.scheduler", "distributed.worker",
+             "distributed.core", "distributed.http.proxy", "tornado", "asyncio")
+    previous = {name: logging.getLogger(name).level for name in names}
+    for name in names:
+        logging.getLogger(name).setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        for name, level in previous.items():
+            logging.getLogger(name).setLevel(level)
+
+
+@contextlib.contextmanager
+def dask_client(client=None, scheduler: str | None = None, workers: int = DEFAULT_WORKERS):
+    """``client`` as is; else a Client of the cluster at ``scheduler``; else a LocalCluster of
+    ``workers`` single-threaded process workers on 127.0.0.1 (closed on exit)."""
+    if client is not None:
+        yield client
+        return
+    from distributed import Client, LocalCluster
+
+    with _silenced_dask_logs():
+        if scheduler is not None:
+            remote = Client(scheduler, timeout="30s")
+            try:
+                yield remote
+            finally:
+                remote.close()
+            return
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                               host="127.0.0.1", dashboard_address=None,
+                               silence_logs=logging.ERROR)
+        local = Client(cluster)
+        try:
+            yield local
+        finally:
+            local.close()
+            cluster.close()
+
+
+class ProgressBar:
+    """One line per finished run on stderr (redrawn in place on a terminal)."""
+
+    def __init__(self, total: int, done: int = 0, prefix: str = "sweep", stream=None):
+        self.total, self.done, self.failed, self.prefix = total, done, 0, prefix
+        self.stream = stream if stream is not None else sys.stderr
+        self.start = time.perf_counter()
+        self.interactive = self.stream.isatty()
+        if done:
+            self._draw(f"{done} already complete (resumed)")
+
+    def finished(self, summary: dict) -> None:
+        self.done += 1
+        self.failed += summary["status"] != COMPLETED
+        note = f"{summary['id']}: {summary['status']}"
+        if summary.get("error"):
+            note += f" ({summary['error'].splitlines()[0][:120]})"
+        self._draw(note)
+
+    def _draw(self, note: str) -> None:
+        width = 30
+        fill = int(width * self.done / self.total) if self.total else width
+        elapsed = time.perf_counter() - self.start
+        line = (f"{self.prefix} [{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.total} "
+                f"runs, {self.failed} failed, {elapsed:5.0f} s  {note}")
+        if self.interactive:
+            end = "\n" if self.done >= self.total else ""
+            self.stream.write("\r\x1b[K" + line + end)
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+
+def _lost_summary(point: Point, error: BaseException) -> dict:
+    return {"id": point["id"], "status": FAILED, "error": f"{type(error).__name__}: {error}",
+            "simulated_time": 0.0, "wall_time": None, "cpu_time": None, "metrics": {},
+            "pid": None, "peak_rss_mb": None}
+
+
+def run_points(points: list[Point], out_root: str | Path, client=None,
+               scheduler: str | None = None, workers: int = DEFAULT_WORKERS,
+               resume: bool = False, retries: int = DEFAULT_RETRIES, warm_up: bool = True,
+               progress: ProgressBar | bool = True, on_submitted=None) -> list[dict]:
+    """Runs ``points`` (see the module docstring); returns their summaries in points order,
+    each with ``resumed`` telling whether it was read back from a complete folder.
+
+    ``on_submitted(client, futures)`` is called once every task is submitted (the fault test
+    uses it to find a busy worker)."""
+    out_root = Path(out_root)
+    ids = [p["id"] for p in points]
+    if len(set(ids)) != len(ids):
+        raise ValueError("point ids must be unique")
+    results: dict[str, dict] = {}
+    todo = []
+    for point in points:
+        done = completed_summary(out_root / "runs" / point["id"]) if resume else None
+        if done is not None:
+            results[point["id"]] = {**done, "resumed": True}
+        else:
+            todo.append(point)
+    bar = progress if isinstance(progress, ProgressBar) else (
+        ProgressBar(len(points), done=len(results)) if progress else None)
+    if not todo:
+        return [results[i] for i in ids]
+    (out_root / "runs").mkdir(parents=True, exist_ok=True)
+    if warm_up:
+        warm_up_kernels(todo, min(WARM_UP_DURATION, max(p["duration"] for p in todo)))
+    token = uuid.uuid4().hex[:8]
+    with dask_client(client, scheduler, workers) as dask:
+        from distributed import as_completed
+
+        futures = {}
+        for rank, point in enumerate(todo):
+            future = dask.submit(run_point, point, str(out_root), retries=retries, pure=False,
+                                 key=f"mfi-drake-run-{point['id']}-{token}",
+                                 priority=len(todo) - rank)
+            futures[future] = point
+        if on_submitted is not None:
+            on_submitted(dask, list(futures))
+        for future in as_completed(futures):
+            point = futures[future]
+            try:
+                summary = future.result()
+            except Exception as error:  # e.g. KilledWorker: a row, not the end
+                summary = _lost_summary(point, error)
+            summary["resumed"] = False
+            results[point["id"]] = summary
+            if bar is not None:
+                bar.finished(summary)
+            future.release()
+    return [results[i] for i in ids]
+
+
+def worker_peak_memory(summaries: list[dict]) -> dict[int, float]:
+    """pid -> the largest peak RSS (MiB) its runs reported (runs read back have none)."""
+    peaks: dict[int, float] = {}
+    for s in summaries:
+        if s.get("pid") is not None and s.get("peak_rss_mb") is not None \
+                and math.isfinite(s["peak_rss_mb"]):
+            peaks[s["pid"]] = max(peaks.get(s["pid"], 0.0), s["peak_rss_mb"])
+    return peaks
