@@ -155,6 +155,17 @@ def _silenced_dask_logs():
             logging.getLogger(name).setLevel(level)
 
 
+def local_cluster(workers: int = DEFAULT_WORKERS):
+    """A LocalCluster of ``workers`` process workers (each behind a nanny that restarts it),
+    one thread each, everything on 127.0.0.1: no dashboard, and the scheduler's small HTTP
+    server on a free loopback port (not 8787, which another cluster may hold)."""
+    from distributed import LocalCluster
+
+    return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                        host="127.0.0.1", dashboard_address=None, silence_logs=logging.ERROR,
+                        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
+
+
 @contextlib.contextmanager
 def dask_client(client=None, scheduler: str | None = None, workers: int = DEFAULT_WORKERS):
     """``client`` as is; else a Client of the cluster at ``scheduler``; else a LocalCluster of
@@ -162,7 +173,7 @@ def dask_client(client=None, scheduler: str | None = None, workers: int = DEFAUL
     if client is not None:
         yield client
         return
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
     with _silenced_dask_logs():
         if scheduler is not None:
@@ -172,9 +183,7 @@ def dask_client(client=None, scheduler: str | None = None, workers: int = DEFAUL
             finally:
                 remote.close()
             return
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                               host="127.0.0.1", dashboard_address=None,
-                               silence_logs=logging.ERROR)
+        cluster = local_cluster(workers)
         local = Client(cluster)
         try:
             yield local
