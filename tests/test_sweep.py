@@ -17,7 +17,12 @@ import pytest
 
 from mfi_drake.cli import main
 from mfi_drake.config import load_run_config
-from mfi_drake.tools.sweep.engine import local_cluster, point_from_config, run_points
+from mfi_drake.tools.sweep.engine import (
+    completed_summary,
+    local_cluster,
+    point_from_config,
+    run_points,
+)
 from mfi_drake.tools.sweep.grid import parse_grid, parse_seeds, split_values
 from mfi_drake.tools.sweep.report import write_tables
 
@@ -220,11 +225,11 @@ def test_resume_after_a_real_interruption_reruns_only_what_is_missing(tmp_path):
         os.killpg(process.pid, signal.SIGKILL)  # the client, its scheduler and its workers
         process.wait()
     complete_before = {p.parent.name: p.stat().st_mtime_ns for p in out.glob("runs/*/run.json")
-                       if json.loads(p.read_text())["status"] == "completed"}
+                       if completed_summary(p.parent) is not None}  # not a half-written one
     assert 1 <= len(complete_before) < 4, complete_before
     assert not (out / "sweep.csv").exists()
 
-    assert main(_sweep_args(out, "--resume")) == 0
+    assert main(_sweep_args(out, "--resume", "--workers", "1")) == 0
     rows = {r["id"]: r for r in _read_csv(out / "sweep.csv")}
     assert len(rows) == 4 and all(r["status"] == "completed" for r in rows.values())
     assert {i for i, r in rows.items() if r["resumed"] == "True"} == set(complete_before)

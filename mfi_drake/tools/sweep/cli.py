@@ -18,6 +18,7 @@ runs whose folders are not complete.
 from __future__ import annotations
 
 import json
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -88,7 +89,8 @@ def cmd_sweep(args) -> int:
     # Everything is valid: from here on, files are written.
     out.mkdir(parents=True, exist_ok=True)
     workers = args.workers or DEFAULT_WORKERS
-    manifest = {"command": "mfi-drake sweep " + " ".join(sys.argv[2:]),
+    command = ("mfi-drake " + shlex.join(sys.argv[1:])) if sys.argv[1:2] == ["sweep"] else None
+    manifest = {"command": command,
                 "scenario": args.scenario, "controllers": args.controller,
                 "grid": {k: list(v) for k, v in grid.items()}, "seeds": seeds,
                 "duration": args.duration, "config": args.config, "set": args.set,
