@@ -164,6 +164,8 @@ def test_a_failing_point_is_a_row_with_its_error(client, tmp_path):
     bad["config"] = bad["config"].replace("controller: c1", "controller: c9")
     summaries = run_points([good, bad], tmp_path, client=client, progress=False)
     assert [s["status"] for s in summaries] == ["completed", "failed"]
+    # The client compiled (or loaded) the kernels before submitting: the worker only loads.
+    assert summaries[0]["kernels"]["compiled"] == 0 and summaries[0]["kernels"]["loaded"] > 0
     assert "controller" in summaries[1]["error"] and "c9" in summaries[1]["error"]
     write_tables(tmp_path, [good, bad], summaries)
     rows = {r["id"]: r for r in _read_csv(tmp_path / "sweep.csv")}
@@ -199,6 +201,7 @@ def test_a_worker_killed_by_pid_mid_sweep_is_replaced_and_its_run_retried(client
     assert killed, "no worker was busy within 60 s"
     assert [s["status"] for s in summaries] == ["completed"] * 4
     assert killed["pid"] not in {s["pid"] for s in summaries}  # its run did not return
+    assert all(s["kernels"]["compiled"] == 0 for s in summaries)  # the new worker loads too
     for s in summaries:
         run = json.loads((tmp_path / "runs" / s["id"] / "run.json").read_text())
         assert run["status"] == "completed"

@@ -111,6 +111,14 @@ def cmd_sweep(args) -> int:
     print(f"{completed}/{len(points)} runs completed ({resumed} read back from complete "
           f"folders) on {where} in {time.perf_counter() - start:.0f} s; wrote {out}/sweep.csv, "
           f"{out}/summary.csv and {len(plots)} plot files")
+    per_worker: dict = {}  # the counters are per process and cumulative
+    for s in summaries:
+        if s.get("kernels") and s.get("pid") is not None:
+            per_worker[s["pid"]] = max(per_worker.get(s["pid"], 0), s["kernels"]["compiled"])
+    compiled = sum(per_worker.values())
+    if compiled:
+        print(f"note: workers compiled {compiled} kernel signature(s) themselves (not in the "
+              "cache the client's warm-up filled)", file=sys.stderr)
     if peaks:
         print("peak memory per worker process (MiB): "
               + ", ".join(f"pid {pid}: {mb:.0f}" for pid, mb in sorted(peaks.items())))

@@ -77,6 +77,25 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
 
 
+def kernel_cache_stats() -> dict:
+    """This process's numba cache counters over the package's compiled kernels so far:
+    ``loaded`` (signatures read from the on-disk cache), ``compiled`` (cache misses: compiled
+    here). A worker after the client's warm-up should show ``compiled == 0``."""
+    from numba.core.registry import CPUDispatcher
+
+    loaded = compiled = 0
+    seen = set()
+    for name, module in list(sys.modules.items()):
+        if not name.startswith("mfi_drake") or module is None:
+            continue
+        for value in list(vars(module).values()):
+            if isinstance(value, CPUDispatcher) and id(value) not in seen:
+                seen.add(id(value))
+                loaded += sum(value.stats.cache_hits.values())
+                compiled += sum(value.stats.cache_misses.values())
+    return {"loaded": loaded, "compiled": compiled}
+
+
 def run_point(point: Point, out_root: str) -> dict:
     """Runs one point into ``out_root/runs/<id>`` (in a worker); returns its summary.
 
@@ -100,7 +119,8 @@ def run_point(point: Point, out_root: str) -> dict:
             (folder / "run.json").write_text(json.dumps(
                 {"status": FAILED, "error": message, "point": point["id"]}, indent=2) + "\n")
     summary.update(wall_time=time.perf_counter() - wall_start,
-                   cpu_time=time.process_time() - cpu_start, peak_rss_mb=_peak_rss_mb())
+                   cpu_time=time.process_time() - cpu_start, peak_rss_mb=_peak_rss_mb(),
+                   kernels=kernel_cache_stats())
     return summary
 
 
