@@ -12,8 +12,8 @@ times, the run's metrics, its pid and peak memory).
 - cluster: a given ``client``; else ``Client(scheduler)`` for an existing cluster; else a
   ``LocalCluster`` of ``workers`` process workers with one thread each, scheduler and workers
   on 127.0.0.1, no dashboard, Dask's logging silenced below errors;
-- compiled kernels: before any task is submitted, :func:`warm_up_kernels` runs each distinct
-  scenario/controller briefly in the client process, so every kernel that run touches is
+- compiled kernels: before any task is submitted, :func:`warm_up_kernels` runs each
+  controller briefly in the client process, so every kernel that run touches is
   compiled (or loaded) once into the on-disk numba cache and the workers only load it (the
   cache guard of :mod:`mfi_drake._jit` never deletes a cache another live process holds);
 - faults: a run that raises is a failed summary with its error (the worker catches it); a task
@@ -141,14 +141,15 @@ def completed_summary(folder: Path) -> dict | None:
 
 
 def warm_up_kernels(points: list[Point], duration: float = WARM_UP_DURATION) -> int:
-    """Runs the first point of each scenario/controller in this process for at most
-    ``duration`` simulated seconds, writing nothing: the compiled kernels it touches are then
-    in the on-disk cache before any worker starts. Returns how many warm-up runs it made."""
+    """Runs the first point of each controller in this process for at most ``duration``
+    simulated seconds, writing nothing: the compiled kernels it touches are then in the
+    on-disk cache before any worker starts (the kernels' types do not depend on the
+    scenario). Returns how many warm-up runs it made."""
     from mfi_drake.simulation import run_simulation
 
     seen = set()
     for point in points:
-        key = (point["scenario"], point["controller"])
+        key = point["controller"]
         if key in seen:
             continue
         seen.add(key)
