@@ -241,3 +241,19 @@ def test_resume_after_a_real_interruption_reruns_only_what_is_missing(tmp_path):
     for run_id in set(rows) - set(complete_before):  # run now, completely
         run = json.loads((out / "runs" / run_id / "run.json").read_text())
         assert run["status"] == "completed" and (out / "runs" / run_id / "run.npz").is_file()
+
+
+@pytest.mark.slow
+def test_sweep_on_an_existing_cluster_by_address(client, tmp_path):
+    out = tmp_path / "remote"
+    argv = ["sweep", "--scenario", "case1", "--controller", "c1", "--controller", "pd",
+            "--duration", SHORT, "--seeds", "4", "--out", str(out),
+            "--scheduler", client.scheduler.address]
+    assert main(argv) == 0
+    rows = _read_csv(out / "sweep.csv")
+    assert sorted((r["controller"], r["seed"]) for r in rows) == [("c1", "4"), ("pd", "4")]
+    workers = set(client.run(os.getpid).values())
+    for row in rows:
+        run = json.loads((out / "runs" / row["id"] / "run.json").read_text())
+        assert run["controller"] == row["controller"] and run["status"] == "completed"
+    assert workers  # the cluster is still up: the sweep did not close what it did not start
