@@ -206,10 +206,16 @@ def test_a_worker_killed_by_pid_mid_sweep_is_replaced_and_its_run_retried(client
         run = json.loads((tmp_path / "runs" / s["id"] / "run.json").read_text())
         assert run["status"] == "completed"
         assert run["simulated_time"] == pytest.approx(0.4)
-    deadline = time.monotonic() + 60  # the nanny restarts the worker
-    while len(client.scheduler_info()["workers"]) < 2 and time.monotonic() < deadline:
-        time.sleep(0.2)
-    assert len(client.scheduler_info()["workers"]) == 2
+    # The nanny restarts the worker (a new process: it imports distributed again, which on
+    # this shared 2-core machine took over a minute under heavy load).
+    deadline, pids = time.monotonic() + 240, {}
+    while len(pids) < 2 and time.monotonic() < deadline:
+        time.sleep(0.5)
+        try:
+            pids = client.run(os.getpid)
+        except OSError:  # a worker that is just leaving or joining
+            pids = {}
+    assert len(pids) == 2 and killed["pid"] not in pids.values(), pids
 
 
 @pytest.mark.slow
