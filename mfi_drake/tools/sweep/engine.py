@@ -45,6 +45,7 @@ FAILED = "failed"
 WARM_UP_DURATION = 1.0
 DEFAULT_WORKERS = 2
 DEFAULT_RETRIES = 2
+LOST_WORKER_TIMEOUT = "300s"
 
 Point = dict  # {"id", "config" (YAML), "scenario", "controller", "seed", "values"}
 
@@ -179,9 +180,16 @@ def _silenced_dask_logs():
 def local_cluster(workers: int = DEFAULT_WORKERS):
     """A LocalCluster of ``workers`` process workers (each behind a nanny that restarts it),
     one thread each, everything on 127.0.0.1: no dashboard, and the scheduler's small HTTP
-    server on a free loopback port (not 8787, which another cluster may hold)."""
+    server on a free loopback port (not 8787, which another cluster may hold).
+
+    A worker that dies is restarted by its nanny; the cluster drops a nanny whose worker has
+    not re-registered within ``distributed.deploy.lost-worker-timeout`` (15 s by default, less
+    than a restart takes on a loaded 2-core machine), so this sets it to 5 minutes (for this
+    process: the cluster reads it when a worker is lost)."""
+    import dask
     from distributed import LocalCluster
 
+    dask.config.set({"distributed.deploy.lost-worker-timeout": LOST_WORKER_TIMEOUT})
     return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                         host="127.0.0.1", dashboard_address=None, silence_logs=logging.ERROR,
                         scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
