@@ -12,7 +12,7 @@ values), ``_min``, ``_max`` over the completed runs with a value.
 
 Plots: for each chosen metric and each swept field, the mean over seeds with error bars of
 one standard deviation against the field's values, one line per controller (and per value of
-the other swept fields); a log x axis where the values are positive and span a factor of 100.
+the other swept fields); a log x axis where the values are positive and span a factor of 10.
 """
 
 from __future__ import annotations
@@ -26,6 +26,12 @@ import numpy as np
 DEFAULT_PLOT_METRICS = ("peak_contact_force", "steady_state_force_error",
                         "free_space_rms_error")
 STATS = ("mean", "std", "min", "max")
+#: Units of the metrics of mfi_drake/metrics.py that a plot axis names most often.
+METRIC_UNITS = {"peak_contact_force": "N", "steady_state_force_error": "N",
+                "force_overshoot": "N", "second_contact_peak_force": "N",
+                "free_space_rms_error": "m", "free_space_rms_reference_error": "m",
+                "first_contact_time": "s", "settling_time": "s", "time_out_of_contact": "s",
+                "impact_speed": "m/s"}
 
 
 def scalar_metrics(metrics: dict, prefix: str = "") -> dict:
@@ -181,14 +187,14 @@ def plot_metric(out_dir: Path, points: list[dict], rows: list[dict], field: str,
         plt.close(figure)
         return []
     if numeric and min(positions.values()) > 0 \
-            and max(positions.values()) / min(positions.values()) >= 100:
+            and max(positions.values()) / min(positions.values()) >= 10:
         axes.set_xscale("log")
     if not numeric:
         axes.set_xticks(list(positions.values()), list(positions))
     seeds = len({p["seed"] for p in points})
     axes.set_xlabel(field)
-    axes.set_ylabel(metric)
-    axes.set_title(f"{metric} vs {field.split('.')[-1]} (mean +- 1 std over {seeds} seed"
+    axes.set_ylabel(f"{metric} ({METRIC_UNITS[metric]})" if metric in METRIC_UNITS else metric)
+    axes.set_title(f"{metric} vs {field.split('.')[-1]} (mean ± 1 std over {seeds} seed"
                    f"{'s' if seeds != 1 else ''})", fontsize=10)
     axes.grid(True, alpha=0.3)
     axes.legend(fontsize=8)
