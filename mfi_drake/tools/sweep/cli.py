@@ -107,7 +107,8 @@ def cmd_sweep(args) -> int:
     completed = sum(s["status"] == "completed" for s in summaries)
     resumed = sum(bool(s.get("resumed")) for s in summaries)
     peaks = worker_peak_memory(summaries)
-    where = args.scheduler or f"a local cluster of {workers} worker(s)"
+    where = "no cluster" if resumed == len(points) else (
+        args.scheduler or f"a local cluster of {workers} worker(s)")
     print(f"{completed}/{len(points)} runs completed ({resumed} read back from complete "
           f"folders) on {where} in {time.perf_counter() - start:.0f} s; wrote {out}/sweep.csv, "
           f"{out}/summary.csv and {len(plots)} plot files")
