@@ -22,7 +22,8 @@ from mfi_drake.errors import EXIT_FAIL, EXIT_OK, EXIT_UNSAFE, EXIT_USAGE, Config
 #: whose ``func(args) -> int`` raises ConfigError on bad input (turned into exit status 2).
 SUBCOMMAND_MODULES: list[str] = [
     "mfi_drake.tools.reproduce.report", "mfi_drake.tools.bench.closed_loop",
-    "mfi_drake.tools.certify", "mfi_drake.hardware.cli", "mfi_drake.run.summary"]
+    "mfi_drake.tools.certify", "mfi_drake.hardware.cli", "mfi_drake.run.summary",
+    "mfi_drake.tools.sweep.cli"]
 
 
 class _Parser(argparse.ArgumentParser):
