@@ -1,7 +1,11 @@
 """Contact environments: a compliant hydroelastic surface and the rigid hydroelastic tool tip.
 
-The surface is a compliant hydroelastic box whose top face is the surface, rotated so that
-its outward normal is ``normal`` (pressure = E * depth / slab thickness near the top face).
+The surface is a compliant layer of modulus E and thickness h under the plane through
+``point`` with outward normal ``normal`` (pressure = E * depth / h), represented by default
+as Drake's compliant half space (``geometry="half_space"``, the field analytic) or as a
+compliant box whose top face is the surface (``"box"``, the field on the box's tetrahedra;
+the same force law for depths below h, about twice the cost per step:
+``analysis/contact_resolution_study.py``).
 The tool tip is a rigid hydroelastic sphere whose tessellation is set by
 ``tip_resolution_hint``. Against a sphere of radius r the normal force grows like
 ``F = pi r E delta^2 / h`` (delta the penetration, h the slab thickness), so the effective
@@ -22,9 +26,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydrake.geometry import (
     AddCompliantHydroelasticProperties,
+    AddCompliantHydroelasticPropertiesForHalfSpace,
     AddContactMaterial,
     AddRigidHydroelasticProperties,
     Box,
+    HalfSpace,
     ProximityProperties,
     Sphere,
 )
@@ -53,6 +59,15 @@ TIP_RESOLUTION = (2.0e-3, 2.0 * panda.TOOL_TIP_RADIUS)
 MOVING_SURFACE_MASS = 2.0
 MOVING_SURFACE_KP = 1.0e6
 MOVING_SURFACE_KD = 2.0 * np.sqrt(MOVING_SURFACE_KP * MOVING_SURFACE_MASS)
+#: How the surface's collision geometry is represented: a compliant half space bounded by the
+#: surface plane (pressure ``E * depth / slab_thickness``, evaluated analytically: the cheapest
+#: pair, see ``analysis/contact_resolution_study.py``) or a compliant box ``2 * slab_thickness``
+#: thick (the same field down to ``slab_thickness`` below the surface, on a tetrahedral mesh).
+SURFACE_GEOMETRIES = ("half_space", "box")
+#: Which side of the contact carries the compliance: the surface (``rigid`` tip, the physical
+#: reading) or the tip (``compliant``: the tip sphere with the modulus that gives the surface's
+#: force law, on a rigid surface; a study option, see :func:`equivalent_tip_modulus`).
+TIP_MODELS = ("rigid", "compliant")
 #: Largest offset (m) and speed (m/s) a prescribed surface motion may have.
 MOVING_SURFACE_MAX_OFFSET = 0.2
 MOVING_SURFACE_MAX_SPEED = 1.0
@@ -73,6 +88,7 @@ class SurfaceConfig:
     relaxation_time: float = 0.1
     hunt_crossley_dissipation: float = 5.0
     friction: float = 0.3                 # Coulomb coefficient (static = dynamic)
+    geometry: str = "half_space"          # collision representation, SURFACE_GEOMETRIES
     visual_size: list[float] = field(default_factory=lambda: [0.4, 0.4, 0.02])  # m (x, y used)
     # Prescribed motion along the outward normal (contact fault): knot times (s) and offsets
     # (m, + outward), piecewise linear, held outside the knots; both empty = a welded surface.
@@ -91,6 +107,8 @@ class SurfaceConfig:
                        allow_zero=True)
         check_positive(self.relaxation_time, f"{path}.relaxation_time", allow_zero=True)
         check_positive(self.friction, f"{path}.friction", allow_zero=True)
+        require(self.geometry in SURFACE_GEOMETRIES, f"{path}.geometry",
+                f"must be one of {list(SURFACE_GEOMETRIES)} (got {self.geometry!r})")
         size = check_vector(self.visual_size, f"{path}.visual_size", 3)
         require(bool(np.all(size > 0)), f"{path}.visual_size", "every entry must be > 0")
         check_surface_motion(self.motion_times, self.motion_offsets, path)
@@ -164,7 +182,10 @@ class SurfaceMotionSource(LeafSystem):
 class ToolContactConfig:
     """Hydroelastic properties of the tool's spherical tip."""
 
-    tip_resolution_hint: float = 0.005  # m, tessellation of the rigid sphere
+    tip_resolution_hint: float = 0.005  # m, tessellation of the sphere
+    tip: str = "rigid"  # TIP_MODELS: the compliance on the surface (rigid tip) or on the tip
+    # Pa, modulus of a compliant tip; 0 = equivalent_tip_modulus(surface). Unused when rigid.
+    tip_modulus: float = 0.0
     friction: float = 0.3
     relaxation_time: float = 0.1  # s, SAP's dissipation (see SurfaceConfig)
     hunt_crossley_dissipation: float = 5.0  # s/m, TAMSI/similar/lagged
@@ -175,6 +196,9 @@ class ToolContactConfig:
         require(low <= hint <= high, f"{path}.tip_resolution_hint",
                 f"must be in [{low:g}, {high:g}] m: finer meshes the 10 mm tip sphere so densely "
                 f"that a run does not end, coarser is no sphere (got {hint:g})")
+        require(self.tip in TIP_MODELS, f"{path}.tip",
+                f"must be one of {list(TIP_MODELS)} (got {self.tip!r})")
+        check_positive(self.tip_modulus, f"{path}.tip_modulus", allow_zero=True)
         check_positive(self.friction, f"{path}.friction", allow_zero=True)
         check_positive(self.hunt_crossley_dissipation, f"{path}.hunt_crossley_dissipation",
                        allow_zero=True)
@@ -189,25 +213,56 @@ def AddDissipativeContactMaterial(props: ProximityProperties, config) -> None:
     props.AddProperty("material", "relaxation_time", config.relaxation_time)
 
 
-def AddToolTipContact(plant: MultibodyPlant, config: ToolContactConfig) -> None:
-    """Registers the tip sphere of the tool as rigid hydroelastic collision geometry."""
+def equivalent_tip_modulus(surface: SurfaceConfig) -> float:
+    """Modulus (Pa) of a compliant tip sphere on a rigid plane with the surface's force law.
+
+    A rigid sphere of radius r pressed by delta into a compliant layer (pressure
+    ``E depth / h``) carries ``F = pi r E delta^2 / h``; a compliant sphere (Drake's field
+    ``E_t (1 - rho / r)``, rho the distance from the centre) on a rigid plane carries
+    ``F = pi E_t delta^2`` to first order in delta / r: ``E_t = E r / h``.
+    """
+    return surface.hydroelastic_modulus * panda.TOOL_TIP_RADIUS / surface.slab_thickness
+
+
+def tip_contact_properties(config: ToolContactConfig, surface: SurfaceConfig
+                           ) -> ProximityProperties:
+    """Hydroelastic properties of the tip sphere: rigid, or compliant with the modulus of
+    :func:`equivalent_tip_modulus` (or ``config.tip_modulus``) when ``config.tip ==
+    "compliant"``."""
     props = ProximityProperties()
-    AddRigidHydroelasticProperties(config.tip_resolution_hint, props)
+    if config.tip == "compliant":
+        modulus = config.tip_modulus or equivalent_tip_modulus(surface)
+        AddCompliantHydroelasticProperties(config.tip_resolution_hint, modulus, props)
+    else:
+        AddRigidHydroelasticProperties(config.tip_resolution_hint, props)
     AddDissipativeContactMaterial(props, config)
+    return props
+
+
+def AddToolTipContact(plant: MultibodyPlant, config: ToolContactConfig,
+                      surface: SurfaceConfig | None = None) -> None:
+    """Registers the tip sphere of the tool as hydroelastic collision geometry (rigid unless
+    ``config.tip == "compliant"``, which needs the ``surface`` it stands in for)."""
+    if config.tip == "compliant" and surface is None:
+        raise ConfigError("tool_contact.tip", "a compliant tip needs the surface's config")
+    props = tip_contact_properties(config, surface if surface is not None else SurfaceConfig())
     tool = plant.GetBodyByName(panda.TOOL_BODY)
     plant.RegisterCollisionGeometry(tool, RigidTransform(panda.P_TOOL_SPHERE),
                                     Sphere(panda.TOOL_TIP_RADIUS), "tool_tip_collision", props)
 
 
 def AddSurface(plant: MultibodyPlant, config: SurfaceConfig,
-               movable: bool = False) -> ModelInstanceIndex | None:
-    """Adds the compliant hydroelastic surface (a box, visual and collision) to ``plant``.
+               movable: bool = False, rigid: bool = False) -> ModelInstanceIndex | None:
+    """Adds the compliant hydroelastic surface (collision and a box visual) to ``plant``.
 
-    The box's top face passes through ``point`` with outward normal ``normal``; it is
+    The surface plane passes through ``point`` with outward normal ``normal``. As a
+    ``half_space`` (``config.geometry``) its pressure is ``E * depth / slab_thickness`` at any
+    depth below the plane (Drake's compliant half space); as a ``box`` the box is
     ``2 * slab_thickness`` thick, so that Drake's box pressure field (zero on the boundary,
-    ``hydroelastic_modulus`` at the deepest interior point, linear in between) rises by
-    ``E / slab_thickness`` per metre of penetration below the top face, like a compliant
-    slab of that thickness over a rigid core.
+    ``hydroelastic_modulus`` at the deepest interior point, linear in between) rises by the
+    same ``E / slab_thickness`` per metre of penetration down to ``slab_thickness``. Either
+    is a compliant slab of that thickness over a rigid core, for a tip that stays within the
+    layer. ``rigid``: the same geometry as rigid hydroelastic (for a compliant tip).
 
     Welded to the world unless ``movable`` and the config prescribes a motion: then the box
     is a body of model instance ``surface`` on the prismatic joint ``surface_slide`` along the
@@ -218,13 +273,22 @@ def AddSurface(plant: MultibodyPlant, config: SurfaceConfig,
     size = [config.visual_size[0], config.visual_size[1], 2.0 * config.slab_thickness]
     X_SBox = RigidTransform([0.0, 0.0, -config.slab_thickness])
     props = ProximityProperties()
-    AddCompliantHydroelasticProperties(config.slab_thickness, config.hydroelastic_modulus, props)
+    if rigid:
+        AddRigidHydroelasticProperties(props)
+    elif config.geometry == "half_space":
+        AddCompliantHydroelasticPropertiesForHalfSpace(config.slab_thickness,
+                                                       config.hydroelastic_modulus, props)
+    else:
+        AddCompliantHydroelasticProperties(config.slab_thickness, config.hydroelastic_modulus,
+                                           props)
     AddDissipativeContactMaterial(props, config)
+    # The half space's frame has its boundary plane z = 0 and outward normal +z: the frame S.
+    shape, X_SC = ((HalfSpace(), RigidTransform()) if config.geometry == "half_space"
+                   else (Box(*size), X_SBox))
     color = np.array([0.3, 0.6, 0.9, 0.6])
     if not (movable and config.is_moving()):
         world = plant.world_body()
-        plant.RegisterCollisionGeometry(world, X_WS @ X_SBox, Box(*size), "surface_collision",
-                                        props)
+        plant.RegisterCollisionGeometry(world, X_WS @ X_SC, shape, "surface_collision", props)
         plant.RegisterVisualGeometry(world, X_WS @ X_SBox, Box(*size), "surface_visual", color)
         return None
     if plant.HasModelInstanceNamed("surface"):
@@ -239,7 +303,7 @@ def AddSurface(plant: MultibodyPlant, config: SurfaceConfig,
                                                  config.motion_offsets)[0])
     actuator = plant.AddJointActuator("surface_drive", slide)
     actuator.set_controller_gains(PdControllerGains(p=MOVING_SURFACE_KP, d=MOVING_SURFACE_KD))
-    plant.RegisterCollisionGeometry(body, X_SBox, Box(*size), "surface_collision", props)
+    plant.RegisterCollisionGeometry(body, X_SC, shape, "surface_collision", props)
     plant.RegisterVisualGeometry(body, X_SBox, Box(*size), "surface_visual", color)
     return instance
 

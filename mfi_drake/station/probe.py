@@ -20,11 +20,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
-from pydrake.geometry import (
-    AddRigidHydroelasticProperties,
-    ProximityProperties,
-    Sphere,
-)
+from pydrake.geometry import Sphere
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.multibody.tree import FixedOffsetFrame, PrismaticJoint, SpatialInertia, UnitInertia
@@ -35,10 +31,10 @@ from pydrake.trajectories import PiecewisePolynomial
 
 from mfi_drake.robot import panda
 from mfi_drake.station.environment import (
-    AddDissipativeContactMaterial,
     AddSurface,
     SurfaceConfig,
     ToolContactConfig,
+    tip_contact_properties,
 )
 from mfi_drake.station.kelvin_voigt import AddKelvinVoigtPlate, KelvinVoigtConfig
 from mfi_drake.station.station import ContactForceOnTool
@@ -46,7 +42,7 @@ from mfi_drake.station.station import ContactForceOnTool
 PROBE_RAMP_TIME = 3.0   # s, 0 -> 2 x operating force
 PROBE_GAP = 0.001       # m, initial clearance
 PROBE_BAND = 0.2        # fit window: operating force +- 20 %
-_CACHE_VERSION = 2
+_CACHE_VERSION = 3  # 3: the surface's geometry and the tip model enter the key
 
 
 def _cache_path() -> Path:
@@ -103,15 +99,12 @@ def simulate_probe(surface: SurfaceConfig, tool: ToolContactConfig, operating_fo
     plant.mutable_gravity_field().set_gravity_vector([0.0, 0.0, 0.0])
     body = plant.AddRigidBody(panda.TOOL_BODY, SpatialInertia(
         0.1, np.zeros(3), UnitInertia.SolidSphere(panda.TOOL_TIP_RADIUS)))
-    props = ProximityProperties()
-    AddRigidHydroelasticProperties(tool.tip_resolution_hint, props)
-    AddDissipativeContactMaterial(props, tool)
     plant.RegisterCollisionGeometry(body, RigidTransform(), Sphere(panda.TOOL_TIP_RADIUS),
-                                    "probe_tip", props)
+                                    "probe_tip", tip_contact_properties(tool, surface))
     if plate is not None and plate.enabled:
         AddKelvinVoigtPlate(plant, surface, plate, damping=False)
     else:
-        AddSurface(plant, surface)
+        AddSurface(plant, surface, rigid=tool.tip == "compliant")
     n = surface.unit_normal()
     X_WJ = RigidTransform(RotationMatrix.MakeFromOneVector(n, 2),
                           np.asarray(surface.point) + n * (panda.TOOL_TIP_RADIUS + PROBE_GAP))

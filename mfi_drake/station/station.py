@@ -307,11 +307,12 @@ def AddStationPlant(builder: DiagramBuilder, config: StationConfig):
             contact_model="hydroelastic_with_fallback"),
         builder)
     panda.AddPanda(plant, config.plant.inertials)
-    AddToolTipContact(plant, config.tool_contact)
+    AddToolTipContact(plant, config.tool_contact, config.surface)
     if config.plate.enabled:
         AddKelvinVoigtPlate(plant, config.surface, config.plate)
     else:
-        AddSurface(plant, config.surface, movable=True)
+        AddSurface(plant, config.surface, movable=True,
+                   rigid=config.tool_contact.tip == "compliant")
     plant.Finalize()
     return plant, scene_graph
 
