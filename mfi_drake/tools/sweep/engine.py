@@ -56,7 +56,9 @@ def point_from_config(point_id: str, config, values: dict | None = None) -> Poin
     """A point of ``config`` (a validated :class:`mfi_drake.run.config.RunConfig`)."""
     from mfi_drake.run.config import dump_run_config
 
-    if not point_id or "/" in point_id or point_id.startswith("."):
+    # A relative folder under DIR/runs/: one name or nested names (reproduce's seed<S>/<run>),
+    # none empty or starting with a dot (no "..", no hidden or absolute paths).
+    if not point_id or any(not part or part.startswith(".") for part in point_id.split("/")):
         raise ValueError(f"bad point id {point_id!r}")
     return {"id": point_id, "config": dump_run_config(config), "scenario": config.scenario.name,
             "controller": config.controller, "seed": config.seed,
