@@ -21,6 +21,7 @@ slide), never seen by a controller. The probe measures the material on a welded 
 """
 
 
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -59,6 +60,18 @@ TIP_RESOLUTION = (2.0e-3, 2.0 * panda.TOOL_TIP_RADIUS)
 MOVING_SURFACE_MASS = 2.0
 MOVING_SURFACE_KP = 1.0e6
 MOVING_SURFACE_KD = 2.0 * np.sqrt(MOVING_SURFACE_KP * MOVING_SURFACE_MASS)
+class _NoDeformableHalfSpaceWarning(logging.Filter):
+    """Drops Drake's warning that a half space takes no part in *deformable* (FEM) contact,
+    printed at every context of a plant holding one: no body here is deformable, and the
+    half space's hydroelastic contact with the tool is unaffected (the study's probe)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "half spaces are not currently supported for deformable" not in record.getMessage()
+
+
+logging.getLogger("drake").addFilter(_NoDeformableHalfSpaceWarning())
+
+
 #: How the surface's collision geometry is represented: a compliant half space bounded by the
 #: surface plane (pressure ``E * depth / slab_thickness``, evaluated analytically: the cheapest
 #: pair, see ``analysis/contact_resolution_study.py``) or a compliant box ``2 * slab_thickness``
