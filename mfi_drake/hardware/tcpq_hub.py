@@ -21,7 +21,7 @@ publish while neither reads.
 Latency: LCM's client writes a message in five small ``send`` calls and does not disable
 Nagle's algorithm, so each one after the first waits for the server's acknowledgement; the
 server therefore acknowledges at once (``TCP_QUICKACK`` after every read) and sends with
-``TCP_NODELAY``. ``tests/test_hardware_tcpq.py`` measures the round trip.
+``TCP_NODELAY``. ``tests/hardware/test_hardware_tcpq.py`` measures the round trip.
 """
 
 from __future__ import annotations

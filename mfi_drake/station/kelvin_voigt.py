@@ -15,7 +15,7 @@ bounded by :func:`truth_error_bounds`):
   The tessellated tip sphere is softer than that sphere: the probe
   (:func:`mfi_drake.station.probe.simulate_probe` on the plate, spring and contact in series)
   measures 2980 N/m at 10 N (-0.7 %), 2969 N/m at 5 N (-1.0 %), 2944 N/m at 2 N (-1.9 %),
-  which ``tests/test_kelvin_voigt.py`` checks (< 2 % from 2 N up);
+  which ``tests/station/test_kelvin_voigt.py`` checks (< 2 % from 2 N up);
 - the plate's inertia, ``m x''``: relative to the spring force ``m w^2 / K_e`` at a
   frequency ``w`` of the motion (0.05 kg on 3 kN/m: 0.07 % at 1 Hz, 1.6 % at 5 Hz; the plate
   on the spring alone rings at ``sqrt(K_e / m) / 2 pi`` = 39 Hz, damped by ``D_e``).

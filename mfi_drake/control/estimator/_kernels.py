@@ -5,7 +5,7 @@ The scalar equations are ``njit`` of their numpy reference in
 :func:`estimator_step_nb` is :func:`~.equations.estimator_update_reference` followed by
 :func:`~.equations.estimator_outputs_reference`, written in place on the packed state for
 speed (one Python-to-numba call per step): the same operations in the same order, so the same
-numbers (``tests/test_estimation.py`` compares them step by step to 1e-12). The config
+numbers (``tests/control/test_estimation.py`` compares them step by step to 1e-12). The config
 travels as the packed vector :data:`PARAMETERS` (:func:`kernel_parameters`).
 """
 

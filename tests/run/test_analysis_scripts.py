@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-ANALYSIS = Path(__file__).resolve().parents[1] / "analysis"
+ANALYSIS = Path(__file__).resolve().parents[2] / "analysis"
 SCRIPTS = sorted(p.name for p in ANALYSIS.glob("*.py"))
 #: Scripts without --help: the arguments of a tiny run (expected exit status).
 TINY_RUNS = {

@@ -221,7 +221,7 @@ def test_a_worker_killed_by_pid_mid_sweep_is_replaced_and_its_run_retried(client
 @pytest.mark.slow
 def test_resume_after_a_real_interruption_reruns_only_what_is_missing(tmp_path):
     out = tmp_path / "interrupted"
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
     command = [sys.executable, "-m", "mfi_drake.run.cli", *_sweep_args(out, "--workers", "1")]
     process = subprocess.Popen(command, env=env, start_new_session=True,
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

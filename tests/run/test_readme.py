@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+README = Path(__file__).resolve().parents[2] / "README.md"
 BLOCK = re.compile(r"^```(\w+)\n(.*?)^```", re.MULTILINE | re.DOTALL)
 DURATION = re.compile(r"^duration = [0-9.]+(?=  #|$)", re.MULTILINE)
 #: Simulated time of each README script in the tests (s): enough to build, initialise and

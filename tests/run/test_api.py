@@ -32,7 +32,7 @@ def test_import_is_cheap_and_every_public_name_resolves():
 def test_version_matches_pyproject():
     from pathlib import Path
 
-    text = (Path(__file__).resolve().parents[1] / "pyproject.toml").read_text()
+    text = (Path(__file__).resolve().parents[2] / "pyproject.toml").read_text()
     assert f'version = "{mfi.__version__}"' in text
 
 
@@ -180,7 +180,7 @@ def test_package_data_covers_every_file_the_package_ships():
     import tomllib
     from pathlib import Path
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     patterns = tomllib.loads((root / "pyproject.toml").read_text())[
         "tool"]["setuptools"]["package-data"]["mfi_drake"]
     tracked = subprocess.run(["git", "ls-files", "mfi_drake"], cwd=root, capture_output=True,

@@ -1,7 +1,7 @@
 """The hardware path over LCM (issue 19): interface structure, the wrench and gravity
 conventions, command stamps, the stops, and the lock-step run against the simulated driver.
 
-Everything runs on in-process ``memq://`` buses (no network); tests/test_hardware_tcpq.py
+Everything runs on in-process ``memq://`` buses (no network); tests/hardware/test_hardware_tcpq.py
 covers the loopback TCP transport.
 """
 
