@@ -146,15 +146,9 @@ def effective_stiffness(surface: SurfaceConfig, tool: ToolContactConfig,
     key = _key(surface, tool, operating_force, time_step)
     if plate is not None:
         key = _key(surface, tool, operating_force, time_step, extra=asdict(plate))
-    path = _cache_path()
-    cache: dict = {}
-    if use_cache:
-        try:
-            cache = json.loads(path.read_text())
-        except (OSError, ValueError):
-            cache = {}
-        if key in cache:
-            return {**cache[key], "cached": True}
+    cached = _cache_get(key) if use_cache else None
+    if cached is not None:
+        return {**cached, "cached": True}
     penetration, force = simulate_probe(surface, tool, operating_force, time_step, plate)
     result = {
         "stiffness": fit_effective_stiffness(penetration, force, operating_force),
@@ -162,15 +156,35 @@ def effective_stiffness(surface: SurfaceConfig, tool: ToolContactConfig,
         "operating_force": float(operating_force),
     }
     if use_cache:
-        cache[key] = result
-        try:  # atomic: parallel runs (reproduce --jobs) may write at the same time
-            path.parent.mkdir(parents=True, exist_ok=True)
-            partial = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-            partial.write_text(json.dumps(cache, indent=1))
-            os.replace(partial, path)
-        except OSError:
-            pass
+        _cache_put(key, result)
     return {**result, "cached": False}
+
+
+def _cache_get(key: str):
+    """The cached probe result under ``key``, or None (no cache, unreadable, absent)."""
+    try:
+        return json.loads(_cache_path().read_text()).get(key)
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def _cache_put(key: str, value) -> None:
+    """Stores ``value`` under ``key``, atomically (parallel runs may write at the same time:
+    each writes its own file and renames it into place); a cache that cannot be written is
+    skipped."""
+    path = _cache_path()
+    try:
+        cache = json.loads(path.read_text())
+    except (OSError, ValueError):
+        cache = {}
+    cache[key] = value
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        partial.write_text(json.dumps(cache, indent=1))
+        os.replace(partial, path)
+    except OSError:
+        pass
 
 
 def _downsample_curve(penetration: np.ndarray, force: np.ndarray, num: int = 400):
@@ -197,26 +211,13 @@ def force_penetration_curve(surface: SurfaceConfig, tool: ToolContactConfig,
     plate = plate if plate is not None and plate.enabled else None
     key = "curve2-" + _key(surface, tool, operating_force, time_step,
                           extra=[float(force_max), asdict(plate) if plate else None])
-    path = _cache_path()
-    cache: dict = {}
-    if use_cache:
-        try:
-            cache = json.loads(path.read_text())
-        except (OSError, ValueError):
-            cache = {}
-        if key in cache:
-            return np.asarray(cache[key]["delta"]), np.asarray(cache[key]["force"])
+    cached = _cache_get(key) if use_cache else None
+    if cached is not None:
+        return np.asarray(cached["delta"]), np.asarray(cached["force"])
     penetration, force = _downsample_curve(*simulate_probe(
         surface, tool, operating_force, time_step, plate, force_max=force_max))
     if use_cache:
-        cache[key] = {"delta": penetration.tolist(), "force": force.tolist()}
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            partial = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-            partial.write_text(json.dumps(cache, indent=1))
-            os.replace(partial, path)
-        except OSError:
-            pass
+        _cache_put(key, {"delta": penetration.tolist(), "force": force.tolist()})
     return penetration, force
 
 
@@ -229,25 +230,12 @@ def contact_relaxation_time(surface: SurfaceConfig, tool: ToolContactConfig,
     the sum of the two geometries' relaxation times it is compared with (cached on disk as
     :func:`effective_stiffness`)."""
     key = "tau-" + _key(surface, tool, operating_force, time_step)
-    path = _cache_path()
-    cache: dict = {}
-    if use_cache:
-        try:
-            cache = json.loads(path.read_text())
-        except (OSError, ValueError):
-            cache = {}
-        if key in cache:
-            return cache[key]
+    cached = _cache_get(key) if use_cache else None
+    if cached is not None:
+        return cached
     result = _measure_relaxation_time(surface, tool, operating_force, time_step)
     if use_cache:
-        cache[key] = result
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            partial = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-            partial.write_text(json.dumps(cache, indent=1))
-            os.replace(partial, path)
-        except OSError:
-            pass
+        _cache_put(key, result)
     return result
 
 
