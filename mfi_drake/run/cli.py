@@ -106,16 +106,11 @@ def _cmd_simulate(args) -> int:
 
 def _cmd_diagram(args) -> int:
     from mfi_drake.run.config import load_run_config
-    from mfi_drake.run.output import check_output_path, write_text_atomic
+    from mfi_drake.run.output import check_output_file, write_text_atomic
 
     if args.depth is not None and args.depth < 1:
         raise ConfigError("--depth", f"must be >= 1 (got {args.depth})")
-    out = check_output_path(args.out, "--out", kind="file")
-    if out.suffix.lower() != ".svg":
-        raise ConfigError("--out", f"must name an .svg file (got {out})")
-    if out.exists() and not args.force:
-        raise ConfigError("--out", f"{out} exists; it is never overwritten (use --force to "
-                                   "replace it)")
+    out = check_output_file(args.out, ".svg", args.force)
     config = load_run_config(args.scenario, args.config, args.set, controller=args.controller)
     from mfi_drake.run.simulation import build_run_diagram
     from mfi_drake.run.visualize import RenderError, diagram_dot, svg_text

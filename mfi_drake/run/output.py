@@ -91,6 +91,18 @@ def check_output_path(text: str, option: str = "--out", kind: str = "dir") -> Pa
     return path
 
 
+def check_output_file(text: str, suffix: str, force: bool, option: str = "--out") -> Path:
+    """A file to write (``check_output_path``'s rules) whose name ends in ``suffix`` and that
+    does not exist yet unless ``force``: an earlier result is never overwritten silently."""
+    out = check_output_path(text, option, kind="file")
+    if out.suffix.lower() != suffix:
+        raise ConfigError(option, f"must name a {suffix} file (got {out})")
+    if out.exists() and not force:
+        raise ConfigError(option, f"{out} exists; it is never overwritten (use --force to "
+                                  "replace it)")
+    return out
+
+
 def write_atomic(path: Path, write: Callable, *, exclusive: bool = False,
                  option: str = "--out") -> Path:
     """Writes ``path`` whole or not at all: ``write(binary_file)`` fills a temporary file in

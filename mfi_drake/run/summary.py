@@ -14,8 +14,6 @@ from pathlib import Path
 
 import numpy as np
 
-from mfi_drake.errors import ConfigError
-
 
 def _along(values, n: np.ndarray) -> np.ndarray:
     return np.asarray(values, float).reshape(len(values), -1)[:, :3] @ n
@@ -134,14 +132,9 @@ def add_subcommand(sub) -> None:
 
 
 def _cmd_plot(args) -> int:
-    from mfi_drake.run.output import check_output_path, write_atomic
+    from mfi_drake.run.output import check_output_file, write_atomic
 
-    out = check_output_path(args.out, "--out", kind="file")
-    if out.suffix.lower() != ".png":
-        raise ConfigError("--out", f"must name a .png file (got {out})")
-    if out.exists() and not args.force:
-        raise ConfigError("--out", f"{out} exists; it is never overwritten (use --force to "
-                                   "replace it)")
+    out = check_output_file(args.out, ".png", args.force)
     for folder in args.runs:
         load_run(Path(folder))  # every folder checked before anything is drawn
     out.parent.mkdir(parents=True, exist_ok=True)
