@@ -244,10 +244,19 @@ def theorem1_on_run(log, run, x_dot, axis, tolerance, replay=None) -> dict:
 def least_squares_on_run(log, run, x_dot, axis, normal, tolerance, replay=None) -> dict:
     """The estimator is least squares: ``V_theta(theta*) <= J_k(theta*)`` for the probe's
     approximate ``theta*`` (any ``theta*`` satisfies it for an exact RLS, so this checks the
-    implementation, not that the error is bounded: the check Theorem 1 used to be)."""
+    implementation, not that the error is bounded: the check Theorem 1 used to be).
+
+    Not applicable with directional forgetting (``estimator.forgetting: directional``, the
+    default since 0.2): :func:`rls_residual_bound` is the recursion of the exponentially
+    weighted cost (12); directional forgetting discounts only the excited direction, so its
+    estimate is not that cost's minimiser and the bound does not apply to it."""
     from mfi_drake.control.estimator import lyapunov_v_theta
 
     env, cfg = run["environment"], run["config"]
+    forgetting = _get(cfg, "estimator").get("forgetting", "exponential")
+    if forgetting != "exponential":
+        return _not_applicable("least_squares", f"estimator.forgetting is {forgetting!r}: the "
+                               "least-squares bound is that of exponential forgetting (12)")
     replay = replay if replay is not None else replay_estimator(log, run, x_dot)
     config = replay["config"]
     L = config.length_scale
