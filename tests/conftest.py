@@ -13,6 +13,14 @@ and run dict are shared: tests must not modify them.
 import pytest
 
 
+def pytest_configure(config):
+    """Import the kernel-cache guard once in the main process, before any ``-n`` (xdist)
+    worker starts: it checks the compiled-kernel cache against the sources and writes its
+    stamp, so that the workers (and the command-line runs the tests start) load one cache
+    instead of racing for it (:mod:`mfi_drake._jit`)."""
+    import mfi_drake._jit  # noqa: F401
+
+
 @pytest.fixture(scope="session")
 def closed_loop():
     """``closed_loop(scenario, controller, duration, seed=0, overrides=()) -> (config, log,
