@@ -490,9 +490,10 @@ def test_certify_the_exact_model_run_is_not_applicable_not_a_pass(runs, capsys):
     assert all(t2["model_error_bounds"][n] < 1e-9 for n in ("delta_MO", "delta_GO"))
     assert t2["model_error_bounds"]["source"] == "measured" and t2["bounds_cover_model_error"]
     assert sum(t2["counts"]["not_applicable"].values()) <= t2["counts"]["samples"]
-    # no ground truth in this log: Theorem 1 says so; the least-squares replay holds
+    # the log's truth (Ke_true, De_true) has no x_e for the estimated offset: Theorem 1 says
+    # so; the least-squares replay holds
     assert results["theorem1"]["status"] == "not_applicable"
-    assert "no ground truth" in results["theorem1"]["reason"]
+    assert "no x_e" in results["theorem1"]["reason"]
     assert results["least_squares"]["status"] == "pass"
     assert results["least_squares"]["max_Ke_mismatch"] < 1e-3
     assert results["passivity"]["status"] == "pass"
@@ -564,7 +565,7 @@ def test_certify_bad_input_exits_2(tmp_path, capsys):
     (partial / "run.json").write_text(json.dumps({"config": {}, "environment": {}}))
     assert main(["certify", str(partial)]) == 2
     err = capsys.readouterr().err
-    assert "RUN_DIR" in err and "no array" in err
+    assert "partial/run.npz:q: array missing from the log" in err
     assert main(["certify", str(partial), "--tolerance", "energy=-1"]) == 2
     assert main(["certify", str(partial), "--tolerance", "bogus=1"]) == 2
     assert main(["certify", str(partial), "--tolerance", "min_tested_fraction=2"]) == 2

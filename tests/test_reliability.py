@@ -434,8 +434,8 @@ def test_evidence_reader_names_the_file_and_the_key(finished_run, tmp_path):
     with pytest.raises(ConfigError) as info:
         load_run_folder(keyless, required_keys=("environment.surface_normal",))
     assert str(info.value).endswith("run.json:environment.surface_normal: key missing")
-    with pytest.raises(ConfigError, match=r"run\.npz:Ke_true: array missing"):
-        load_run_folder(finished_run, required_arrays=("Ke_true",))
+    with pytest.raises(ConfigError, match=r"run\.npz:no_such_signal: array missing"):
+        load_run_folder(finished_run, required_arrays=("no_such_signal",))
     half = _copy(finished_run, tmp_path / "half")
     (half / "run.json").write_text('{"status": "compl')
     with pytest.raises(ConfigError, match=r"run\.json: unreadable or truncated"):

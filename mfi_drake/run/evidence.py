@@ -63,13 +63,18 @@ def _read_json(path: Path, required: Iterable[str]) -> dict:
                                      f"{' '.join(str(error).split())[:120]})") from None
     if not isinstance(run, dict):
         raise ConfigError(str(path), "must hold a JSON object")
-    for key in required:
+    require_keys(run, required, path)
+    return run
+
+
+def require_keys(run: dict, keys: Iterable[str], path: Path | str = "run.json") -> None:
+    """ConfigError ``<path>:<key>: key missing`` for the first dotted key ``run`` lacks."""
+    for key in keys:
         node = run
         for part in key.split("."):
             if not isinstance(node, dict) or part not in node:
                 raise ConfigError(f"{path}:{key}", "key missing")
             node = node[part]
-    return run
 
 
 def load_run_folder(path: Path | str, required_arrays: Iterable[str] = ("t",),

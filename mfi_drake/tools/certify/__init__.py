@@ -32,8 +32,11 @@ paper's results held during the run, and where they could not apply. One module 
 
 Each result has ``status`` (``pass``, ``fail``, ``not_applicable``), ``margin`` (>= 0 when it
 holds; unit stated), ``worst_time`` and ``counts``. The run's ``verdict``: ``fail`` if any
-check fails (exit 1), else ``not_applicable`` if a theorem lacked coverage (exit 3), else
-``pass`` (exit 0); bad input exits 2. Readings and measurements: docs/design/certify.md.
+check fails (exit 1), else ``not_applicable`` (exit 3) if a theorem lacked coverage, a check
+had non-finite samples in a signal it reads (``NEEDS``; counted in ``counts.non_finite_log``,
+a pass becomes not applicable) or no check applies (e.g. a ``pd`` run), else ``pass`` (exit
+0). Bad input exits 2: the run folder is read by :func:`mfi_drake.run.evidence.load_run_folder`
+(one line naming the file and the key). Readings and measurements: docs/design/certify.md.
 """
 
 from mfi_drake.tools.certify.cli import add_subcommand
@@ -51,7 +54,14 @@ from mfi_drake.tools.certify.remark6 import (
     piecewise_derivative,
     reference_resets,
 )
-from mfi_drake.tools.certify.run import CERTIFICATES, certify_arrays, certify_run, load_run
+from mfi_drake.tools.certify.run import (
+    CERTIFICATES,
+    NEEDS,
+    REQUIRED_ARRAYS,
+    certify_arrays,
+    certify_run,
+    load_run,
+)
 from mfi_drake.tools.certify.theorem1 import (
     least_squares_on_run,
     replay_estimator,
@@ -73,6 +83,8 @@ __all__ = [
     "EXIT_NOT_APPLICABLE",
     "EXIT_OK",
     "EXIT_USAGE",
+    "NEEDS",
+    "REQUIRED_ARRAYS",
     "CertifyTolerances",
     "add_subcommand",
     "certify_arrays",

@@ -32,6 +32,20 @@ def _parse_tolerances(items: list[str]) -> CertifyTolerances:
     return tol
 
 
+def _not_applicable_text(certificate: dict) -> str:
+    why = []
+    if not certificate["applicable"]:
+        why.append("no check applies to this run (controller "
+                   f"{certificate['run']['controller']})")
+    if certificate["not_applicable_by_coverage"]:
+        why.append("too few tested samples: "
+                   + ", ".join(certificate["not_applicable_by_coverage"]))
+    if certificate["not_applicable_by_evidence"]:
+        why.append("non-finite samples in the log: "
+                   + ", ".join(certificate["not_applicable_by_evidence"]))
+    return f"NOT APPLICABLE ({'; '.join(why)})"
+
+
 def _cmd_certify(args) -> int:
     tolerances = _parse_tolerances(args.tolerance)
     certificate = certify_run(args.run_dir, args.out, tolerances, force=args.force)
@@ -45,9 +59,7 @@ def _cmd_certify(args) -> int:
         print(f"{name:15s} {result['status']:15s} margin {margin_text}{worst_text}{reason}")
     out = args.out or str(Path(args.run_dir) / "certificate.json")
     verdict = certificate["verdict"]
-    text = {"pass": "holds", "fail": "FAILS",
-            "not_applicable": "NOT APPLICABLE (too few tested samples: "
-                              + ", ".join(certificate["not_applicable_by_coverage"]) + ")"}
+    text = {"pass": "holds", "fail": "FAILS", "not_applicable": _not_applicable_text(certificate)}
     print(f"{text[verdict]}; wrote {out}")
     return {"pass": EXIT_OK, "fail": EXIT_FAIL, "not_applicable": EXIT_NOT_APPLICABLE}[verdict]
 
@@ -56,7 +68,9 @@ def add_subcommand(subparsers) -> None:
     """Registers ``mfi-drake certify RUN_DIR [--out FILE] [--tolerance NAME=VALUE ...]``."""
     parser = subparsers.add_parser(
         "certify", help="check Theorems 1-2 and Remark 6 on a logged run; exit 0 holds, 1 "
-                        "fails, 2 bad input, 3 not applicable (too few tested samples)")
+                        "fails, 2 bad input (an unreadable or incomplete run folder), 3 not "
+                        "applicable (too few tested samples, non-finite samples, or no check "
+                        "applies)")
     parser.add_argument("run_dir", metavar="RUN_DIR", help="folder with run.npz and run.json")
     parser.add_argument("--out", default=None,
                         help="certificate JSON to write (default RUN_DIR/certificate.json; "

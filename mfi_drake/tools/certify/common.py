@@ -71,7 +71,7 @@ def _get(tree: dict, dotted: str):
     value = tree
     for key in dotted.split("."):
         if not isinstance(value, dict) or key not in value:
-            raise ConfigError("RUN_DIR", f"run.json has no {dotted!r}")
+            raise ConfigError(f"run.json:{dotted}", "key missing")
         value = value[key]
     return value
 

@@ -12,7 +12,8 @@ def passivity_certificate(t: np.ndarray, Md: np.ndarray, Dd: np.ndarray, Kd: np.
                           tolerance: float = 1e-6) -> dict:
     """Remark 6: ``M_d' - 2 D_d <= 0`` and ``K_d' <= 0`` on every axis, from forward
     differences of the logged diagonals (N, 6). Margin: ``min(2 D_d - M_d', -K_d')`` (mixed
-    units: kg/s and N/m/s), at least ``-tolerance`` to hold."""
+    units: kg/s and N/m/s), at least ``-tolerance`` to hold. A target model with any NaN or
+    infinite sample is not applicable (``certify_arrays`` names the count of such rows)."""
     t = np.asarray(t, float)
     Md, Dd, Kd = (np.asarray(a, float) for a in (Md, Dd, Kd))
     counts = {"samples": len(t)}
@@ -57,7 +58,10 @@ def energy_balance_certificate(t: np.ndarray, e: np.ndarray, e_dot: np.ndarray,
     ``max_t E <= tolerance``; ``int R dt`` (``reaching_power``, zeros if None) is reported beside
     it (``reaching_energy``: E should match it) and does not enter the verdict. Steps flagged in
     ``jumps`` (N-1, storage resets such as a re-anchored reference) are left out of both sides
-    and counted as not applicable. Margin ``tolerance - max_t E`` (J)."""
+    and counted as not applicable (``storage_reset``). Steps with a NaN or infinite sample
+    (bad evidence, not a reset) are left out too but counted apart (``non_finite``); a run with
+    any is never a pass (:func:`mfi_drake.tools.certify.run.certify_arrays` makes a passing
+    balance not applicable, a failing one stays failed). Margin ``tolerance - max_t E`` (J)."""
     t = np.asarray(t, float)
     e, e_dot, Md, Kd, Kf, e_f = (np.asarray(a, float) for a in (e, e_dot, Md, Kd, Kf, e_f))
     Dd = np.zeros_like(Md) if Dd is None else np.asarray(Dd, float)
@@ -78,12 +82,17 @@ def energy_balance_certificate(t: np.ndarray, e: np.ndarray, e_dot: np.ndarray,
     schedule = 0.5 * (S[:-1] + S[1:]) * dt
     reaching = 0.5 * (R[:-1] + R[1:]) * dt
     dV = np.diff(V_e)
-    skip = np.zeros(n - 1, bool) if jumps is None else np.asarray(jumps, bool)
-    skip = skip | ~np.isfinite(dV) | ~np.isfinite(port + schedule)
-    ok = ~skip
+    resets = np.zeros(n - 1, bool) if jumps is None else np.asarray(jumps, bool)
+    non_finite = ~(np.isfinite(dV) & np.isfinite(port + schedule)) & ~resets
+    ok = ~(resets | non_finite)
+    counts = {"steps": n - 1, "steps_tested": int(np.count_nonzero(ok)),
+              "not_applicable": {"storage_reset": int(np.count_nonzero(resets)),
+                                 "non_finite": int(np.count_nonzero(non_finite))}}
+    if not np.any(ok):
+        return _result("energy_balance", None, np.nan, np.nan, "J", counts,
+                       reason="no step with finite samples to test")
     E = np.concatenate([[0.0], np.cumsum(np.where(ok, dV - port - schedule, 0.0))])
     worst = int(np.argmax(E))
-    counts = {"steps": n - 1, "not_applicable": {"storage_reset": int(np.count_nonzero(skip))}}
     margin = tolerance - float(E[worst])
     reaching_ok = ok & np.isfinite(reaching)
     return _result("energy_balance", margin >= 0.0, margin, float(t[worst]), "J", counts,

@@ -9,6 +9,13 @@ import numpy as np
 
 from mfi_drake.control.model_reaching.bounds import BOUND_NAMES
 from mfi_drake.errors import ConfigError
+from mfi_drake.run.evidence import (
+    finite_rows,
+    load_run_folder,
+    logged,
+    nonfinite_counts,
+    require_keys,
+)
 from mfi_drake.tools.certify.common import CertifyTolerances, _get, _not_applicable
 from mfi_drake.tools.certify.reaching import reaching_certificate
 from mfi_drake.tools.certify.remark6 import (
@@ -28,44 +35,87 @@ from mfi_drake.tools.certify.theorem2 import (
     theorem2_certificate,
 )
 
-__all__ = ["CERTIFICATES", "certify_arrays", "certify_run", "load_run"]
+__all__ = ["CERTIFICATES", "NEEDS", "REQUIRED_ARRAYS", "certify_arrays", "certify_run",
+           "load_run"]
 
 CERTIFICATES = ("theorem2", "theorem1", "least_squares", "passivity", "energy_balance",
                 "reaching")
 
 
+#: The log arrays certify reads (the log contract); a missing one is exit 2.
+REQUIRED_ARRAYS = ("t", "q", "v", "tau", "x", "x_r", "F_ext", "F_r", "Ke_hat", "De_hat",
+                   "xe_hat", "in_contact", "s", "Md", "Dd", "Kd", "Kf")
+
+#: Per check, the logged signals it reads: a NaN or infinite row in one that is logged (not
+#: NaN throughout, see :func:`mfi_drake.run.evidence.logged`) is bad evidence for it. The
+#: truth (``Ke_true``, ``De_true``) is NaN off contact by design: theorem1 uses its finite rows.
+NEEDS = {
+    "theorem2": ("t", "q", "v", "s", "tau", "in_contact"),
+    "theorem1": ("t", "x", "q", "v", "F_ext", "Ke_hat", "in_contact"),
+    "least_squares": ("t", "x", "q", "v", "F_ext", "Ke_hat", "in_contact"),
+    "passivity": ("t", "Md", "Dd", "Kd"),
+    "energy_balance": ("t", "x", "x_r", "q", "v", "s", "F_ext", "F_r", "Md", "Dd", "Kd", "Kf"),
+    "reaching": ("t", "s"),
+}
+
+_MODEL_REACHING_KEYS = ("tau_max", "tau_rate_max", "period", "boundary_layer", "epsilon",
+                        "robust_axis_scale", "K_s", "controller_model")
+
+
+def _controller(run: dict) -> str | None:
+    return run.get("controller", run.get("config", {}).get("controller"))
+
+
+def _required_keys(log: dict, run: dict) -> list[str]:
+    """The dotted run.json keys the checks that apply to this log read."""
+    controller = _controller(run)
+    contact = np.nan_to_num(np.asarray(log["in_contact"], float)) > 0.5
+    keys = []
+    theorem2 = logged(log, "s") and controller in ("c1", "c2")
+    energy = logged(log, "Md") and logged(log, "x_r")
+    if theorem2:
+        keys += [f"config.model_reaching.{name}" for name in _MODEL_REACHING_KEYS]
+    if controller == "c1" and (theorem2 or energy):
+        keys.append("config.replanner.period")
+    if energy:
+        keys.append("config.compensator.A")
+    if logged(log, "Ke_hat") and np.any(contact):
+        keys += ["config.estimator", "environment.effective_stiffness",
+                 "environment.surface_point",
+                 "config.scenario.station.surface.hunt_crossley_dissipation"]
+    return keys
+
+
 def load_run(run_dir) -> tuple[dict, dict]:
-    """(log arrays, run.json) of a run folder; ConfigError on a missing/malformed one."""
+    """(log arrays, run.json) of a run folder, read by
+    :func:`mfi_drake.run.evidence.load_run_folder`: a missing, unreadable or truncated file, a
+    missing array of the contract or a missing run.json key a check needs is a ConfigError
+    naming the file and the key (exit 2)."""
     run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise ConfigError("RUN_DIR", f"{run_dir} is not a directory")
-    try:
-        with np.load(run_dir / "run.npz") as data:
-            log = {k: np.asarray(data[k]) for k in data.files}
-    except (OSError, ValueError, KeyError) as error:
-        raise ConfigError("RUN_DIR", f"cannot read {run_dir / 'run.npz'} ({error})") from None
-    try:
-        run = json.loads((run_dir / "run.json").read_text())
-    except (OSError, ValueError) as error:
-        raise ConfigError("RUN_DIR", f"cannot read {run_dir / 'run.json'} ({error})") from None
-    required = {"t": None, "q": 7, "v": 7, "tau": 7, "x": 3, "x_r": 3, "F_ext": 3, "F_r": 3,
-                "Ke_hat": 3, "De_hat": 3, "xe_hat": 3, "in_contact": None, "s": 6, "Md": 6,
-                "Dd": 6, "Kd": 6, "Kf": 6}
-    n = None
-    for name, width in required.items():
-        if name not in log:
-            raise ConfigError("RUN_DIR", f"run.npz has no array {name!r} (log contract)")
-        array = log[name]
-        n = len(log["t"]) if n is None else n
-        shape_ok = array.shape[0] == n and (array.ndim == 1 if width is None
-                                            else array.shape[1:] == (width,))
-        if not shape_ok:
-            raise ConfigError("RUN_DIR", f"run.npz array {name!r} has shape {array.shape}")
-    if n < 2:
-        raise ConfigError("RUN_DIR", "run.npz holds fewer than two samples")
-    if not isinstance(run, dict) or "config" not in run or "environment" not in run:
-        raise ConfigError("RUN_DIR", "run.json has no 'config' or 'environment'")
+    log, run = load_run_folder(run_dir, REQUIRED_ARRAYS, ("config", "environment"))
+    if len(log["t"]) < 2:
+        raise ConfigError(f"{run_dir / 'run.npz'}:t", "fewer than two samples")
+    require_keys(run, _required_keys(log, run), run_dir / "run.json")
     return log, run
+
+
+def _judge_evidence(name: str, result: dict, log: dict) -> dict:
+    """Bad evidence is never a pass: with NaN or infinite rows in a logged signal the check
+    needs (:data:`NEEDS`), the rows are counted per signal (``counts.non_finite_log``) and a
+    pass becomes *not applicable* (``bad_evidence``); a failure stays a failure (it failed on
+    the finite samples)."""
+    present = [k for k in NEEDS[name] if k in log and logged(log, k)]
+    bad = {k: n for k, n in nonfinite_counts(log, present).items() if n}
+    if not bad:
+        return result
+    result.setdefault("counts", {})["non_finite_log"] = bad
+    text = ", ".join(f"{k} {n}" for k, n in bad.items())
+    note = f"non-finite samples in the log ({text} of {len(log['t'])} rows)"
+    if result["status"] == "fail":
+        result["reason"] = note + (f"; {result['reason']}" if result.get("reason") else "")
+        return result
+    result.update(status="not_applicable", holds=None, bad_evidence=True, reason=note)
+    return result
 
 
 def _theorem2_masks(t, log, cfg, controller, tol):
@@ -84,7 +134,8 @@ def _theorem2_masks(t, log, cfg, controller, tol):
     transient = np.zeros(len(t), bool)
     for k in change:
         transient |= (t >= t[k]) & (t < t[k] + tol.contact_transient)
-    reasons = {"torque_saturation": tau_sat, "rate_saturation": rate_sat,
+    reasons = {"non_finite_log": ~finite_rows(log, ("q", "v", "s", "tau")),
+               "torque_saturation": tau_sat, "rate_saturation": rate_sat,
                "contact_transient": transient,
                "boundary_layer": s_norm < float(mr["boundary_layer"])}
     resets = reference_resets(t, float(_get(cfg, "replanner.period"))
@@ -131,8 +182,8 @@ def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = 
     q, v, s = (np.asarray(log[k], float) for k in ("q", "v", "s"))
     M_O, x_dot = kinematics if kinematics is not None else operational_space_kinematics(q, v)
     results, series = {}, {}
-    controller = run.get("controller", cfg.get("controller"))
-    has_s = bool(np.any(np.isfinite(s)))
+    controller = _controller(run)
+    has_s = logged(log, "s")
     contact = np.nan_to_num(np.asarray(log["in_contact"], float)) > 0.5
 
     # Theorem 2
@@ -190,8 +241,7 @@ def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = 
     env = run["environment"]
     normal = np.asarray(env.get("surface_normal", [0, 0, 1]), float)
     axis = int(np.argmax(np.abs(normal)))
-    logged_Ke = np.asarray(log["Ke_hat"], float)
-    if np.any(np.isfinite(logged_Ke)) and np.any(contact):
+    if logged(log, "Ke_hat") and np.any(contact):
         try:
             replay = replay_estimator(log, run, x_dot)
             results["theorem1"] = theorem1_on_run(log, run, x_dot, axis, tol.theorem1, replay)
@@ -209,7 +259,7 @@ def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = 
     results["passivity"] = passivity_certificate(t, Md, Dd, Kd, tol.passivity)
     x = np.asarray(log["x"], float)
     x_r = np.asarray(log["x_r"], float)
-    if np.all(np.isfinite(Md)) and np.all(np.isfinite(x_r)):
+    if logged(log, "Md") and logged(log, "x_r"):
         resets = reference_resets(t, float(_get(cfg, "replanner.period"))
                                   if controller == "c1" else None)
         xd_r = piecewise_derivative(t, x_r, resets)
@@ -231,14 +281,25 @@ def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = 
         s_reach = phi if phi > 0.0 else 0.02
     results["reaching"] = reaching_certificate(t, np.linalg.norm(s, axis=1), s_reach,
                                                tol.reach_dwell)
+    for name in CERTIFICATES:
+        results[name] = _judge_evidence(name, results[name], log)
     failed = [name for name in CERTIFICATES if results[name]["status"] == "fail"]
     uncovered = [name for name in CERTIFICATES
                  if results[name].get("insufficient_coverage") and name not in failed]
-    verdict = "fail" if failed else ("not_applicable" if uncovered else "pass")
+    bad_evidence = [name for name in CERTIFICATES if results[name].get("bad_evidence")]
+    applicable = [name for name in CERTIFICATES
+                  if results[name]["status"] != "not_applicable"]
+    verdict = "fail" if failed else (
+        "not_applicable" if uncovered or bad_evidence or not applicable else "pass")
     return {"run": {"scenario": run.get("scenario"), "controller": controller,
                     "status": run.get("status"), "duration": float(t[-1] - t[0])},
-            "verdict": verdict, "holds": not failed, "failed": failed,
+            "verdict": verdict, "holds": True if verdict == "pass" else (
+                False if failed else None), "failed": failed,
             "not_applicable_by_coverage": uncovered,
+            "not_applicable_by_evidence": bad_evidence,
+            "applicable": applicable,
+            "non_finite_log": nonfinite_counts(
+                log, [k for k in REQUIRED_ARRAYS if logged(log, k)]),
             "tolerances": {f.name: getattr(tol, f.name) for f in fields(tol)},
             "certificates": results, "_series": series}
 
@@ -257,7 +318,10 @@ def certify_run(run_dir, out: Path | None = None, tolerances: CertifyTolerances 
     t = np.asarray(log["t"], float)
     kinematics = operational_space_kinematics(np.asarray(log["q"], float),
                                               np.asarray(log["v"], float))
-    certificate = certify_arrays(log, run, tolerances, kinematics)
+    try:
+        certificate = certify_arrays(log, run, tolerances, kinematics)
+    except KeyError as error:  # a key the pre-check does not know of (a run of another version)
+        raise ConfigError(f"{run_dir / 'run.json'}:{error.args[0]}", "key missing") from None
     series = certificate.pop("_series")
     out.parent.mkdir(parents=True, exist_ok=True)
     if plot:
@@ -349,7 +413,8 @@ def _plot(path: Path, t, log, certificate, series) -> None:
         worst = results[name].get("worst_time")
         if worst is not None and results[name]["status"] == "fail":
             ax.axvline(worst, color="r", ls=":", label="worst sample")
-        ax.legend(loc="best", fontsize=6)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="best", fontsize=6)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)

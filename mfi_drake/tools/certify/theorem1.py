@@ -184,7 +184,11 @@ def theorem1_on_run(log, run, x_dot, axis, tolerance, replay=None) -> dict:
     """Theorem 1 against the ground truth of the run (``Ke_true, De_true`` in run.npz and
     ``environment.truth`` in run.json), along ``axis``; not applicable ("no ground truth")
     without them. ``theta* = [K_e L, D_e L, b]`` with ``b = K_e (x_latch - x_e)`` (the truth's
-    ``x_e``), per sample; :func:`rls_truth_bound` gives the bound."""
+    ``x_e``), per sample; :func:`rls_truth_bound` gives the bound. Bad evidence (NaN or
+    infinite rows in ``x, q, v, F_ext, Ke_hat, in_contact``; the truth is NaN off contact by
+    design and only its finite contact rows are used): the replay
+    is fed them as logged, a non-finite ``V_theta`` in contact fails, and ``certify_arrays``
+    makes any pass not applicable with the count per signal."""
     from mfi_drake.control.estimator import lyapunov_v_theta
 
     truth = run.get("environment", {}).get("truth")
@@ -244,7 +248,8 @@ def theorem1_on_run(log, run, x_dot, axis, tolerance, replay=None) -> dict:
 def least_squares_on_run(log, run, x_dot, axis, normal, tolerance, replay=None) -> dict:
     """The estimator is least squares: ``V_theta(theta*) <= J_k(theta*)`` for the probe's
     approximate ``theta*`` (any ``theta*`` satisfies it for an exact RLS, so this checks the
-    implementation, not that the error is bounded: the check Theorem 1 used to be)."""
+    implementation, not that the error is bounded: the check Theorem 1 used to be). Bad
+    evidence as :func:`theorem1_on_run`: never a pass with a non-finite sample it needs."""
     from mfi_drake.control.estimator import lyapunov_v_theta
 
     env, cfg = run["environment"], run["config"]

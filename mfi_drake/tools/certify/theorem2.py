@@ -72,6 +72,11 @@ def theorem2_certificate(t: np.ndarray, V: np.ndarray, lambda_min_Ks: float, k_r
     than ``min_tested_fraction`` of them tested and no tested step violates (29), the
     certificate is *not applicable* (``insufficient_coverage``: too little was tested to call
     it a pass); a violation on tested steps is a failure whatever the coverage.
+
+    Bad evidence: a sample whose ``V`` is NaN or infinite is masked (``non_finite``);
+    ``certify_arrays`` also masks the samples where ``q, v, s`` or ``tau`` is not finite
+    (``non_finite_log``, first) and, with any such sample, turns a pass into *not applicable*
+    with the count per signal (a violation on the finite steps still fails).
     """
     t = np.asarray(t, float)
     V = np.asarray(V, float)
