@@ -33,16 +33,6 @@ from mfi_drake.scenarios.definitions import SCENARIOS, ScenarioConfig, make_scen
 #: The controller names, from the registry (:mod:`mfi_drake.run.controllers`).
 CONTROLLERS = CONTROLLER_NAMES
 
-#: The run's contact-transient default (issue 14, analysis/c1_contact_transient.py), set here
-#: over the estimator's own default: ``estimator.contact_samples_on`` 5 (RlsConfig: 10). The
-#: force passes 1 N within 1-2 ms of touching at 0.1 m/s; 10 ms of debounce is 1 mm of travel
-#: before the estimator, the replanner and the target model know of the contact, and on case1
-#: that set c1's first-contact peak (25.8 / 33.8 N on seeds 0 / 1). 3 samples lowered it
-#: further but latched inside case2's impact (damping-dominated force) and c1 then lost
-#: contact once on every seed; raising the replanner's acceleration bound to the Panda's
-#: 13 m/s^2 gave case2 limit cycles (17-24 losses on 3 of 5 seeds). Noise (0.35 N norm) never
-#: stays above 1 N for 5 samples.
-RUN_ESTIMATOR_DEFAULTS: dict = {"contact_samples_on": 5}
 RUN_REPLANNER_DEFAULTS: dict = {}
 
 
@@ -54,7 +44,7 @@ class RunConfig:
     controller: str = "c1"
     seed: int = 0
     pd: CartesianPdConfig = field(default_factory=CartesianPdConfig)
-    estimator: RlsConfig = field(default_factory=lambda: RlsConfig(**RUN_ESTIMATOR_DEFAULTS))
+    estimator: RlsConfig = field(default_factory=RlsConfig)
     replanner: ReplannerConfig = field(
         default_factory=lambda: ReplannerConfig(**RUN_REPLANNER_DEFAULTS))
     target_model: TargetModelConfig = field(default_factory=TargetModelConfig)

@@ -20,6 +20,7 @@ from mfi_drake.baselines.impedance import (
     free_space_equilibrium_offset,
     gated_force,
 )
+from mfi_drake.control.interface import controller_subsystems
 from mfi_drake.control.target_model import TargetModelConfig, TargetModelScheduler
 from mfi_drake.control.trajectories import ForceStep
 from mfi_drake.errors import ConfigError
@@ -219,9 +220,10 @@ def test_the_printed_reading_stays_selectable():
     for reading, gated in (("contact", True), ("start", False)):
         config = load_run_config("case1", controller="c3", duration=0.01,
                                  overrides=[f"impedance.force_onset={reading}"])
-        diagram = build_run_diagram(config).diagram
-        assert diagram.HasSubsystemNamed("controller")
-        assert diagram.HasSubsystemNamed("force_onset") is gated
+        handles = build_run_diagram(config)
+        inside = controller_subsystems(handles.controller)
+        assert "controller" in inside
+        assert ("force_onset" in inside) is gated
     with pytest.raises(ConfigError, match=r"impedance\.force_onset"):
         load_run_config("case1", overrides=["impedance.force_onset=later"])
     with pytest.raises(ConfigError, match=r"impedance\.force_ramp"):

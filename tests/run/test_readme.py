@@ -22,6 +22,15 @@ def blocks(language: str) -> list[str]:
 
 
 PYTHON_BLOCKS = blocks("python")
+#: Python the tests cannot run here (the SLURM example needs a SLURM cluster and the
+#: ``cluster`` extra): fenced ``python3`` in the README, and at least compiled.
+UNRUNNABLE_BLOCKS = blocks("python3")
+
+
+def test_readme_unrunnable_python_blocks_compile():
+    assert UNRUNNABLE_BLOCKS, "the SLURM example"
+    for code in UNRUNNABLE_BLOCKS:
+        compile(code, "README.md", "exec")
 
 
 def test_readme_has_the_python_scripts():

@@ -39,7 +39,7 @@ def test_diagram_svg_names_the_systems(tmp_path):
         assert f"name={name}" in texts, name
     # the algorithm classes and the signals between them are readable too
     assert "mfi_drake.control.estimator.system.RlsEnvironmentEstimator" in texts
-    assert "mfi_drake.control.model_reaching.RobustModelReachingController" in texts
+    assert "mfi_drake.control.model_reaching.system.RobustModelReachingController" in texts
     assert {"Ke_hat", "x_r", "F_ext", "tau", "z", "s"} <= texts
 
 

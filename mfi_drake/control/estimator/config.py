@@ -52,7 +52,14 @@ class RlsConfig:
     """Force-norm threshold releasing contact (N); hysteresis, above the 0.35 N noise norm so a
     free tool is recognised deterministically."""
     contact_samples_on: int = 10
-    """Consecutive samples above contact_force_on to declare contact (debounce, = latch window)."""
+    """Consecutive samples above contact_force_on to declare contact (debounce, = latch window).
+    The force passes 1 N within 1-2 ms of touching at 0.1 m/s, so 10 samples are 1 mm of travel
+    before the estimator, the replanner and the target model know of the contact: that sets
+    c1's case1 first-contact peak (25.8 / 33.8 N on seeds 0 / 1). 5 samples bring it to
+    20.1-20.3 N on case1 (issue 14, ``analysis/c1_contact_transient.py``) but, with the
+    measured bounds of eq. (27) and the plant's friction, make the incline press up to 149 N
+    and lose contact 7 times in 2.5 s (38 N and 1 loss with 10); 3 samples latch inside
+    case2's damping-dominated impact (a contact loss on every seed). So 10 stays."""
     contact_samples_off: int = 20
     """Consecutive samples below contact_force_off to release contact."""
     Ke_min: float = 0.0
