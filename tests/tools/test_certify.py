@@ -456,7 +456,9 @@ def runs(tmp_path_factory):
     common = ["simulate", "--scenario", "case1", "--controller", "c1"]
     assert main(common + ["--duration", "1.5", "--out", str(paths["exact"]),
                           "--set", "model_reaching.controller_model=G",
-                          "--set", "scenario.station.plant.joint_friction=false"]) == 0
+                          "--set", "scenario.station.plant.joint_friction=false",
+                          # the least-squares check applies to exponential forgetting only
+                          "--set", "estimator.forgetting=exponential"]) == 0
     assert main(common + ["--duration", "1.5", "--out", str(paths["stiffening"]),
                           "--set", "target_model.Kd_contact=[300, 300, 600, 0.5, 0.5, 0.5]",
                           "--set", "target_model.T_switch=0.1",
