@@ -192,7 +192,7 @@ _MD0, _DMD, _KD0, _DKD, _KF0, _DKF, _ZETA, _DD_MIN = range(8)
 
 
 @njit
-def _schedule_nb(sigma, latched, table, rate_engage, rate_release, state, Md_out, Dd_out,
+def _schedule_kernel(sigma, latched, table, rate_engage, rate_release, state, Md_out, Dd_out,
                  Kd_out, Kf_out, Md_dot_out, Kd_dot_out, margin, passive_out, blend_out):
     """:meth:`TargetModelScheduler.outputs_at` (``matrices``, ``derivatives`` and the
     margins, same operations) into the arrays of the discrete-state groups: ``state =
@@ -362,7 +362,7 @@ class TargetModelScheduler(LeafSystem):
     def outputs_at(self, sigma: float, latched: bool) -> dict:
         """Every output at state ``(sigma, latched)`` (the reference implementation, numpy):
         ``{name: array}``. The system holds them as state, computed by the compiled
-        :func:`_schedule_nb` in the update whenever the state changes."""
+        :func:`_schedule_kernel` in the update whenever the state changes."""
         Md, Dd, Kd, Kf = self.matrices(sigma)
         Md_dot, Kd_dot = self.derivatives(sigma, latched)
         dm, ks = passivity_margins(Md_dot, Dd, Kd_dot)
@@ -398,6 +398,6 @@ class TargetModelScheduler(LeafSystem):
             latched = False
         new_sigma = min(max(sigma + self._sigma_rate(sigma, latched) * self._period, 0.0), 1.0)
         if new_sigma != sigma or latched != was_latched:
-            _schedule_nb(new_sigma, latched, self._table, self._rates[0], self._rates[1],
+            _schedule_kernel(new_sigma, latched, self._table, self._rates[0], self._rates[1],
                          *self._scratch_groups)
             discrete_state.SetFrom(self._scratch)

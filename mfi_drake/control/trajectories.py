@@ -216,7 +216,7 @@ def _phase_index(t_start: np.ndarray, times: np.ndarray) -> np.ndarray:
 
 
 @njit
-def _samples_nb(times, t_motion, x_table, v_table, a_table, t_force, f_origin, f_slope,
+def _samples_kernel(times, t_motion, x_table, v_table, a_table, t_force, f_origin, f_slope,
                 x_out, F_out):
     """:meth:`DesiredTrajectory.position_samples` and :meth:`~DesiredTrajectory.force_samples`
     at ``times`` from the piecewise tables (the phase containing t: the last start <= t, else
@@ -237,7 +237,7 @@ def _samples_nb(times, t_motion, x_table, v_table, a_table, t_force, f_origin, f
 
 
 @njit
-def _sample_nb(t, t_motion, motion, force, out):
+def _sample_kernel(t, t_motion, motion, force, out):
     """:meth:`DesiredTrajectory.motion` and :meth:`~DesiredTrajectory.force` at ``t`` into
     ``out`` (4, 3); ``motion`` (P, 3, 3) holds ``[x, v, a]`` of each phase starting at
     ``t_motion``, ``force`` (3, 3, Q) per axis ``[t_start, F_start, slope]`` (inf-padded)."""
@@ -313,13 +313,13 @@ class DesiredTrajectory:
         """Writes ``x_d, x_d', x_d'', F_d`` at time ``t`` into the rows of ``out`` (4, 3,
         float64): the numbers of :meth:`motion` and :meth:`force` (same operations, one
         compiled call), for the source system's one evaluation per context time."""
-        _sample_nb(float(t), self._t, self._motion_table, self._force_table, out)
+        _sample_kernel(float(t), self._t, self._motion_table, self._force_table, out)
 
     def samples_into(self, times: np.ndarray, x_out: np.ndarray, F_out: np.ndarray) -> None:
         """:meth:`position_samples` and :meth:`force_samples` at ``times`` (N,) written into
         ``x_out`` and ``F_out`` (N, 3, float64), in one compiled call without allocation (the
         replanner samples its horizon with it every period); fastest for increasing times."""
-        _samples_nb(times, *self._samples_tables, x_out, F_out)
+        _samples_kernel(times, *self._samples_tables, x_out, F_out)
 
     def motion_samples(self, times) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(x_d, x_d', x_d'')`` at each time: three (N, 3) arrays."""

@@ -16,7 +16,7 @@ Drake's ``PandaStatusReceiver`` (through a C++-serializer subscriber) and, as a 
 (a second subscriber of the same channel), the :class:`StatusMonitor`; the wrench comes from
 the ``lcmt_force_torque`` channel through :class:`ForceTorqueMessageWrench` (the sensor
 module's gravity compensation, tare and low-pass kernel,
-:func:`mfi_drake.station.sensor.sensor_sample`)
+:func:`mfi_drake.station.sensor.sensor_sample_kernel`)
 or, configurable, from the status's ``joint_torque_external`` through
 :class:`ExternalTorqueWrench`; :class:`TorqueCommandSender` publishes ``lcmt_panda_command``
 at 1 kHz, stamped from the wall clock.
@@ -59,7 +59,7 @@ from mfi_drake.hardware.config import HardwareConfig
 from mfi_drake.robot import panda
 from mfi_drake.robot.chain_dynamics import SerialChain, kinematics
 from mfi_drake.station.sensor import STATE_SIZE as SENSOR_STATE_SIZE
-from mfi_drake.station.sensor import SensorConfig, sensor_parameters, sensor_sample
+from mfi_drake.station.sensor import SensorConfig, sensor_parameters, sensor_sample_kernel
 from mfi_drake.station.station import TOOL_KINEMATICS_OUTPUTS, ToolPointKinematics
 
 NUM_JOINTS = panda.NUM_JOINTS
@@ -297,7 +297,7 @@ class ForceTorqueMessageWrench(LeafSystem):
     ``ft``: the wrench the tool exerts on the sensor (``fx..tz``, tool frame, about the tool
     origin), ``tool_rotation`` (9, R_WT row-major, from our kinematics at the measured q).
     Each sample is the sensor module's compiled step
-    (:func:`mfi_drake.station.sensor.sensor_sample`:
+    (:func:`mfi_drake.station.sensor.sensor_sample_kernel`:
     rotation to world, tool-gravity compensation with our model's tool mass and CoM, tare over
     the first ``tare_duration`` s, optional low-pass) with zero noise, bias and faults; the
     weld reaction it expects is minus the message. The output ``wrench`` (6) is that step
@@ -329,7 +329,7 @@ class ForceTorqueMessageWrench(LeafSystem):
         m = self._ft.Eval(context)
         # SpatialForce coefficients [moment; force] of the sensor's push on the tool.
         self._reaction[:] = (-m.tx, -m.ty, -m.tz, -m.fx, -m.fy, -m.fz)
-        sensor_sample(np.ascontiguousarray(self._rotation.Eval(context)), self._reaction,
+        sensor_sample_kernel(np.ascontiguousarray(self._rotation.Eval(context)), self._reaction,
                       self._samples, context.get_time(), self._params, state, self._F,
                       self._M)
 

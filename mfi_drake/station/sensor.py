@@ -190,7 +190,7 @@ def tare_end_time(config: SensorConfig) -> float:
 
 def sensor_parameters(config: SensorConfig, tool_mass: float, p_OC_T: np.ndarray,
                       p_OT_T: np.ndarray, gravity_W: np.ndarray) -> np.ndarray:
-    """The constant parameter vector of :func:`sensor_sample` (layout above)."""
+    """The constant parameter vector of :func:`sensor_sample_kernel` (layout above)."""
     params = np.zeros(NUM_PARAMETERS)
     if config.gravity_compensation:
         params[_P_WEIGHT:_P_WEIGHT + 3] = tool_mass * np.asarray(gravity_W, dtype=float)
@@ -245,7 +245,7 @@ def sensor_sample_reference(true_wrench: np.ndarray, noise_samples: np.ndarray,
 
 
 @njit
-def sensor_sample(R_WT, reaction, samples, time, params, state, F_out, M_out):
+def sensor_sample_kernel(R_WT, reaction, samples, time, params, state, F_out, M_out):
     """One sensor sample in place (the compiled :func:`sensor_sample_reference`).
 
     ``R_WT`` (9) the tool frame's rotation, row-major; ``reaction`` the weld reaction's
@@ -355,7 +355,7 @@ class ForceTorqueSensor(LeafSystem):
     tare samples) and the tare sum).
 
     One periodic update per sample: the three inputs are evaluated once, and the whole sample
-    is one compiled call (:func:`sensor_sample`, equal to :func:`sensor_sample_reference`)
+    is one compiled call (:func:`sensor_sample_kernel`, equal to :func:`sensor_sample_reference`)
     writing in place into the discrete state the update receives (pre-initialised to the
     current state).
     """
@@ -385,7 +385,7 @@ class ForceTorqueSensor(LeafSystem):
     def _update(self, context, discrete_state) -> None:
         reaction = self._reaction_port.Eval(context)[self._joint_index].get_coeffs()
         force, moment, internal = self._groups
-        sensor_sample(self._rotation_port.Eval(context), reaction,
+        sensor_sample_kernel(self._rotation_port.Eval(context), reaction,
                       self._samples_port.Eval(context),
                       context.get_time() if self._tare else 0.0, self._params,
                       discrete_state.get_mutable_value(internal),

@@ -11,7 +11,7 @@ from mfi_drake.station.sensor import (
     SensorConfig,
     external_wrench_from_weld_reaction,
     sensor_parameters,
-    sensor_sample,
+    sensor_sample_kernel,
     sensor_sample_reference,
 )
 
@@ -51,7 +51,8 @@ def test_kernel_equals_the_numpy_reference_over_a_run(name):
             config.gravity_compensation)
         state_ref, out_ref = sensor_sample_reference(true, noise, faults, time, state_ref,
                                                      config)
-        sensor_sample(R.ravel(), reaction.get_coeffs(), np.concatenate([noise, faults]), time,
+        sensor_sample_kernel(R.ravel(), reaction.get_coeffs(), np.concatenate([noise, faults]),
+        time,
                       params, state, F, M)
         np.testing.assert_allclose(state, state_ref, rtol=0.0, atol=1e-10)
         np.testing.assert_allclose(np.concatenate([F, M]), out_ref, rtol=0.0, atol=1e-10)

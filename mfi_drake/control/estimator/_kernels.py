@@ -2,7 +2,7 @@
 
 The scalar equations are ``njit`` of their numpy reference in
 :mod:`mfi_drake.control.estimator.equations` (compiled from there, not written twice).
-:func:`estimator_step_nb` is :func:`~.equations.estimator_update_reference` followed by
+:func:`estimator_step_kernel` is :func:`~.equations.estimator_update_reference` followed by
 :func:`~.equations.estimator_outputs_reference`, written in place on the packed state for
 speed (one Python-to-numba call per step): the same operations in the same order, so the same
 numbers (``tests/control/test_estimation.py`` compares them step by step to 1e-12). The config
@@ -43,7 +43,7 @@ from mfi_drake.control.estimator.equations import (
     _X_LATCH,
 )
 
-__all__ = ["PARAMETERS", "estimator_step_nb", "kernel_parameters"]
+__all__ = ["PARAMETERS", "estimator_step_kernel", "kernel_parameters"]
 
 #: The config as the float64 vector the compiled step reads.
 PARAMETERS = PackedLayout("estimator.parameters", [
@@ -71,23 +71,23 @@ def kernel_parameters(cfg: RlsConfig) -> np.ndarray:
         directional=1.0 if cfg.forgetting == "directional" else 0.0)
 
 
-rls_step_packed_nb = njit(equations.rls_step_packed)
-_contact_detector_step_nb = njit(equations.contact_detector_step)
-_xe_from_offset_nb = njit(equations.xe_from_offset)
+rls_step_packed_kernel = njit(equations.rls_step_packed)
+_contact_detector_step_kernel = njit(equations.contact_detector_step)
+_xe_from_offset_kernel = njit(equations.xe_from_offset)
 
 
 
 @njit
-def _maximum_nb(value, floor):
+def _maximum_kernel(value, floor):
     """``np.maximum(value, floor)`` on scalars (NaN propagates)."""
     return value if (value >= floor or value != value) else floor
 
 
 @njit
-def _rls_axis_nb(s, o, p0, p1, p2, y, mu1, mu2, rho_M, directional):
+def _rls_axis_kernel(s, o, p0, p1, p2, y, mu1, mu2, rho_M, directional):
     """:func:`~.equations.rls_step_packed` (compiled) on the axis block at ``s[o:]``, in place (held
     on a numerical breakdown; the freeze counter incremented when frozen)."""
-    out = rls_step_packed_nb(s[o + _TH_K], s[o + _TH_D], s[o + _TH_B], s[o + _G_KK],
+    out = rls_step_packed_kernel(s[o + _TH_K], s[o + _TH_D], s[o + _TH_B], s[o + _G_KK],
                               s[o + _G_DD], s[o + _G_BB], s[o + _G_KD], s[o + _G_KB],
                               s[o + _G_DB], p0, p1, p2, y, mu1, mu2, rho_M, directional)
     if out is None:
@@ -101,7 +101,7 @@ def _rls_axis_nb(s, o, p0, p1, p2, y, mu1, mu2, rho_M, directional):
 
 
 @njit
-def _outputs_nb(s, p, n, Ke_hat, De_hat, xe_hat, contact, Ke_last, De_last, push_sign):
+def _outputs_kernel(s, p, n, Ke_hat, De_hat, xe_hat, contact, Ke_last, De_last, push_sign):
     """:func:`~.equations.estimator_outputs_reference` of the main state ``s`` into the
     output arrays."""
     g = _NUM_AXIS_FIELDS * n
@@ -113,23 +113,23 @@ def _outputs_nb(s, p, n, Ke_hat, De_hat, xe_hat, contact, Ke_last, De_last, push
         push_sq = 0.0
         for i in range(n):
             o = _NUM_AXIS_FIELDS * i
-            Ke = _maximum_nb(s[o + _TH_K] / L, 0.0)
-            xe = _xe_from_offset_nb(s[o + _X_LATCH], Ke, s[o + _TH_B], xe_max)
-            push = _maximum_nb(-Ke * (s[o + _LAST_X] - xe) * s[o + _PUSH], 0.0)
+            Ke = _maximum_kernel(s[o + _TH_K] / L, 0.0)
+            xe = _xe_from_offset_kernel(s[o + _X_LATCH], Ke, s[o + _TH_B], xe_max)
+            push = _maximum_kernel(-Ke * (s[o + _LAST_X] - xe) * s[o + _PUSH], 0.0)
             push_sq += push * push
         holds = math.sqrt(push_sq) <= p[_P_FORCE_ON]
     for i in range(n):
         o = _NUM_AXIS_FIELDS * i
         Ke = s[o + _TH_K] / L
         De = s[o + _TH_D] / L
-        Ke_out = _maximum_nb(Ke, p[_P_KE_MIN])
-        De_out = _maximum_nb(De, p[_P_DE_MIN])
+        Ke_out = _maximum_kernel(Ke, p[_P_KE_MIN])
+        De_out = _maximum_kernel(De, p[_P_DE_MIN])
         Ke_hat[i] = Ke_out if in_contact else p[_P_KE_PRIOR]
         De_hat[i] = De_out if in_contact else p[_P_DE_PRIOR]
         if not in_contact and no_onset:
             xe_hat[i] = s[o + _LAST_X]
         else:
-            xe_hat[i] = _xe_from_offset_nb(s[o + _X_LATCH], Ke, s[o + _TH_B], xe_max)
+            xe_hat[i] = _xe_from_offset_kernel(s[o + _X_LATCH], Ke, s[o + _TH_B], xe_max)
         Ke_last[i] = Ke_out if holds else p[_P_KE_PRIOR]
         De_last[i] = De_out if holds else p[_P_DE_PRIOR]
         push_sign[i] = s[o + _PUSH]
@@ -137,7 +137,7 @@ def _outputs_nb(s, p, n, Ke_hat, De_hat, xe_hat, contact, Ke_last, De_last, push
 
 
 @njit
-def estimator_step_nb(state, x, v, f, force_norm, p, s, Ke_hat, De_hat, xe_hat, contact,
+def estimator_step_kernel(state, x, v, f, force_norm, p, s, Ke_hat, De_hat, xe_hat, contact,
                       Ke_last, De_last, push_sign):
     """:func:`~.equations.estimator_update_reference` of the main state ``state`` into ``s``,
     and the outputs of the new state (:func:`~.equations.estimator_outputs_reference`) into the
@@ -168,11 +168,11 @@ def estimator_step_nb(state, x, v, f, force_norm, p, s, Ke_hat, De_hat, xe_hat, 
     s[:] = state
     if not finite:
         s[g + _NAN_EVENTS] += 1.0
-        _outputs_nb(s, p, n, Ke_hat, De_hat, xe_hat, contact, Ke_last, De_last, push_sign)
+        _outputs_kernel(s, p, n, Ke_hat, De_hat, xe_hat, contact, Ke_last, De_last, push_sign)
         return True
     inv_L = p[_P_INV_L]
     was_in_contact = s[g + _IN_CONTACT] > 0.5
-    in_contact, count_on, count_off = _contact_detector_step_nb(
+    in_contact, count_on, count_off = _contact_detector_step_kernel(
         was_in_contact, int(s[g + _COUNT_ON]), int(s[g + _COUNT_OFF]), force_norm, force_on,
         force_off, int(p[_P_SAMPLES_ON]), int(p[_P_SAMPLES_OFF]))
     if not was_in_contact:
@@ -215,7 +215,7 @@ def estimator_step_nb(state, x, v, f, force_norm, p, s, Ke_hat, De_hat, xe_hat, 
         directional = p[_P_DIRECTIONAL] > 0.5
         for i in range(n):
             o = _NUM_AXIS_FIELDS * i
-            _rls_axis_nb(s, o, (x[i] - s[o + _X_LATCH]) * inv_L, v[i] * inv_L, 1.0, -f[i],
+            _rls_axis_kernel(s, o, (x[i] - s[o + _X_LATCH]) * inv_L, v[i] * inv_L, 1.0, -f[i],
                          mu1, mu2, rho_M, directional)
         s[g + _RLS_STEPS] += 1.0
     s[g + _IN_CONTACT] = 1.0 if in_contact else 0.0
@@ -223,5 +223,5 @@ def estimator_step_nb(state, x, v, f, force_norm, p, s, Ke_hat, De_hat, xe_hat, 
     s[g + _COUNT_OFF] = float(count_off)
     for i in range(n):
         s[_NUM_AXIS_FIELDS * i + _LAST_X] = x[i]
-    _outputs_nb(s, p, n, Ke_hat, De_hat, xe_hat, contact, Ke_last, De_last, push_sign)
+    _outputs_kernel(s, p, n, Ke_hat, De_hat, xe_hat, contact, Ke_last, De_last, push_sign)
     return True

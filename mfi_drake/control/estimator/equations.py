@@ -311,7 +311,7 @@ def rls_step_packed(t0, t1, t2, a, b, c, d, e, f, p0, p1, p2, y, mu1, mu2, rho_M
     """:func:`rls_step` (``directional`` false) or :func:`rls_step_directional` (true) on
     scalars for p = 3, Gamma packed as (a, b, c, d, e, f) = (G00, G11, G22, G01, G02, G12):
     the per-axis step of :func:`estimator_update_reference` and, compiled as is
-    (``_kernels.rls_step_packed_nb``), of the system's update.
+    (``_kernels.rls_step_packed_kernel``), of the system's update.
 
     Returns ``(t0, t1, t2, a, b, c, d, e, f, eps, frozen)``, or None on a numerical breakdown
     (a non-finite value or a negative variance; never seen, the caller then holds the axis).
@@ -389,7 +389,7 @@ def xe_from_offset(x_latch: float, Ke: float, b: float, correction_max: float) -
 
 # ---------------------------------------------------------------------------------------------
 # One update and the outputs (plain Python and numpy): the documented behaviour, which the
-# compiled step (_kernels.estimator_step_nb) reproduces (tests compare them).
+# compiled step (_kernels.estimator_step_kernel) reproduces (tests compare them).
 
 
 def _axis_field(state: np.ndarray, field_id: int, num_axes: int) -> np.ndarray:

@@ -10,7 +10,7 @@ import math
 import numpy as np
 from pydrake.systems.framework import Context, LeafSystem
 
-from mfi_drake.control.estimator._kernels import estimator_step_nb, kernel_parameters
+from mfi_drake.control.estimator._kernels import estimator_step_kernel, kernel_parameters
 from mfi_drake.control.estimator.config import RlsConfig
 from mfi_drake.control.estimator.equations import (
     AXIS_STATE,
@@ -62,7 +62,7 @@ class RlsEnvironmentEstimator(LeafSystem):
     update and held as one discrete group each (groups 1-7, in port order), so every output
     is a state output port (no callback, no direct feedthrough). A context whose state is set
     from outside must set all groups (``get_mutable_discrete_state().SetFrom(...)``, as the
-    Simulator does). The update is one compiled call (:func:`._kernels.estimator_step_nb`,
+    Simulator does). The update is one compiled call (:func:`._kernels.estimator_step_kernel`,
     equal to :func:`~.equations.estimator_update_reference`) and one copy of all groups into
     the result.
     """
@@ -109,8 +109,8 @@ class RlsEnvironmentEstimator(LeafSystem):
         f = self._force_port.Eval(context)
         x, v = self._position_port.Eval(context), self._velocity_port.Eval(context)
         state = discrete_state.get_mutable_value(self._state_index)  # read only
-        if not estimator_step_nb(state, x, v, f, -1.0, self._params, *self._scratch_groups):
-            estimator_step_nb(state, x, v, f, math.hypot(*f.tolist()), self._params,
+        if not estimator_step_kernel(state, x, v, f, -1.0, self._params, *self._scratch_groups):
+            estimator_step_kernel(state, x, v, f, math.hypot(*f.tolist()), self._params,
                                *self._scratch_groups)  # |F_ext| at a threshold: exact norm
         discrete_state.SetFrom(self._scratch)
 

@@ -1,7 +1,9 @@
 """Compiled kernels of the model-reaching law (the 1 kHz path): the same equations as
 :mod:`.equations`, in two compiled calls per step.
 
-``motion_errors`` (kinematics, e_pr, e_pr', s) and ``torque_law`` (eqs. 20, 26, 27, 30, the
+``motion_errors_kernel`` (kinematics, e_pr, e_pr', s) and ``torque_law_kernel`` (eqs. 20, 26, 27,
+30,
+  the
 null space, the speed guard and the limits). They take preallocated float64 C-contiguous
 arrays: the gains in one vector laid out by :data:`GAINS`, the chain's arrays
 (:mod:`mfi_drake.robot.chain_dynamics`) in one vector laid out by :data:`CHAIN`, and the motion
@@ -95,11 +97,11 @@ def pack_chain(arrays) -> np.ndarray:
     return np.ascontiguousarray(packed, dtype=float)
 
 
-_robust_gain = njit(equations.robust_gain)
+_robust_gain_kernel = njit(equations.robust_gain)
 
 
 @njit
-def _chain_views(CH):
+def _chain_views_kernel(CH):
     """The chain's arrays (joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p,
     gravity) as views of the packed vector."""
     return (CH[_CH_JR:_CH_JP].reshape((7, 3, 3)), CH[_CH_JP:_CH_AX].reshape((7, 3)),
@@ -110,7 +112,7 @@ def _chain_views(CH):
 
 
 @njit
-def _motion_views(M):
+def _motion_views_kernel(M):
     """(key, q, v, R_WT, p_WT, J, Jdot, V, xd_r, e_pr, e_pr_dot, s, z) as views of M."""
     return (M[_M_KEY:_M_KEY + 14], M[_M_Q:_M_Q + 7],
             M[_M_V:_M_V + 7], M[_M_R:_M_R + 9].reshape((3, 3)),
@@ -127,7 +129,7 @@ if _chain is not None:
 
 
 @njit
-def motion_errors(x, x_r, xd_r, z, R_d, P, CH, M):
+def motion_errors_kernel(x, x_r, xd_r, z, R_d, P, CH, M):
     """Kinematics at the state ``x`` (q, v, xd_r and z copied out), ``e_pr``, ``e_pr'`` (module
     docstring) and ``s`` (20). The kinematics are kept when ``x`` equals ``key`` (the state
     they were computed at; NaN: none), as at the loggers' evaluation, which sees the state of
@@ -135,8 +137,9 @@ def motion_errors(x, x_r, xd_r, z, R_d, P, CH, M):
     pi (``e_pr[3:]`` and ``s`` are then left to ``task_space.rotation_error`` and the
     caller), else
     _OK. ``CH``: the packed chain; ``M``: the motion buffers (:data:`MOTION`), filled here."""
-    joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p, gravity = _chain_views(CH)
-    key, q, v, R_WT, p_WT, J, Jdot, V, xd_r_copy, e_pr, e_pr_dot, s, z_copy = _motion_views(M)
+    joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p, gravity = _chain_views_kernel(CH)
+    (key, q, v, R_WT, p_WT, J, Jdot, V, xd_r_copy, e_pr, e_pr_dot, s,
+     z_copy) = _motion_views_kernel(M)
     same = True
     for i in range(14):
         if not x[i] == key[i]:
@@ -184,7 +187,7 @@ def motion_errors(x, x_r, xd_r, z, R_d, P, CH, M):
 
 
 @njit
-def _fast_pseudo_inverse(J, thr_sq, J_pinv):
+def _fast_pseudo_inverse_kernel(J, thr_sq, J_pinv):
     """``damped_pseudo_inverse``'s fast path: ``J^T (J J^T)^-1`` by a Cholesky factorisation
     of ``A = J J^T`` when ``1 / |A^-1|_F >= thr_sq`` (then lambda = 0). Returns False (J_pinv
     unspecified) when A is not numerically positive definite or the bound does not clear."""
@@ -239,7 +242,7 @@ def _fast_pseudo_inverse(J, thr_sq, J_pinv):
 
 
 @njit
-def torque_law(M, xdd_r, F_ext, M_ext, z_dot, P, CH, J_pinv, pinv_given, tau_previous,
+def torque_law_kernel(M, xdd_r, F_ext, M_ext, z_dot, P, CH, J_pinv, pinv_given, tau_previous,
                 limit, tau_raw, tau_out):
     """Eq. (30) with the robust term (27), null space and speed guard into ``tau_raw``; with
     ``limit``, and when ``tau_raw`` is finite, the rate and torque limits into ``tau_out``.
@@ -248,9 +251,9 @@ def torque_law(M, xdd_r, F_ext, M_ext, z_dot, P, CH, J_pinv, pinv_given, tau_pre
     _NEEDS_REFERENCE (the pseudo-inverse needs the reference's eigen-decomposition: nothing
     else done) or _NONFINITE (``tau_raw`` or the state not finite: ``tau_out`` untouched).
     ``M``: the motion buffers (state, kinematics, errors, z: :data:`MOTION`); ``CH``: the chain."""
-    joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p, gravity = _chain_views(CH)
+    joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p, gravity = _chain_views_kernel(CH)
     (_key, q, v, _R_WT, _p_WT, J, Jdot, _V, xd_r, e_pr, e_pr_dot, _s,
-     z) = _motion_views(M)
+     z) = _motion_views_kernel(M)
     state_sum = 0.0
     for i in range(7):
         state_sum += q[i] + v[i]
@@ -258,7 +261,7 @@ def torque_law(M, xdd_r, F_ext, M_ext, z_dot, P, CH, J_pinv, pinv_given, tau_pre
         for i in range(7):
             tau_raw[i] = math.nan
         return _NONFINITE
-    if not pinv_given and not _fast_pseudo_inverse(J, P[_P_THRSQ], J_pinv):
+    if not pinv_given and not _fast_pseudo_inverse_kernel(J, P[_P_THRSQ], J_pinv):
         return _NEEDS_REFERENCE
     s = np.empty(6)
     xd_eq = np.empty(6)
@@ -318,7 +321,7 @@ def torque_law(M, xdd_r, F_ext, M_ext, z_dot, P, CH, J_pinv, pinv_given, tau_pre
         n_xdd += xdd_eq[i] * xdd_eq[i]
         n_xd += xd_eq[i] * xd_eq[i]
         n_s += s[i] * s[i]
-    d = _robust_gain(math.sqrt(n_xdd), math.sqrt(n_xd), P[_P_DMO], P[_P_DCO], P[_P_DGO],
+    d = _robust_gain_kernel(math.sqrt(n_xdd), math.sqrt(n_xd), P[_P_DMO], P[_P_DCO], P[_P_DGO],
                      P[_P_DF], P[_P_EPS], P[_P_DMAX])                       # (27)
     n_s = math.sqrt(n_s)
     denominator = P[_P_PHI] if P[_P_PHI] > n_s else n_s   # max(|s|, phi), NaN kept
@@ -359,7 +362,7 @@ def torque_law(M, xdd_r, F_ext, M_ext, z_dot, P, CH, J_pinv, pinv_given, tau_pre
 
 
 @njit
-def error_vector(e_pr, e_pr_dot, F_ext, F_r, M_ext, errors):
+def error_vector_kernel(e_pr, e_pr_dot, F_ext, F_r, M_ext, errors):
     """``errors = [e_pr; e_pr'; F_ext - F_r; M_ext]`` (18) into ``errors``."""
     for i in range(6):
         errors[i] = e_pr[i]

@@ -35,11 +35,11 @@ from mfi_drake.control.model_reaching._kernels import (
     NONFINITE,
     OK,
     _chain,
-    error_vector,
-    motion_errors,
+    error_vector_kernel,
+    motion_errors_kernel,
     pack_chain,
     pack_gains,
-    torque_law,
+    torque_law_kernel,
 )
 from mfi_drake.control.model_reaching.bounds import BOUND_NAMES, measure_model_error_bounds
 from mfi_drake.control.model_reaching.config import ModelReachingConfig
@@ -277,7 +277,7 @@ class RobustModelReachingController(LeafSystem):
         # discrete update rewrites, so invalidates, every discrete state group).
         R_d = context.get_discrete_state(self._R_d_index).get_value()
         if self._chain is not None:
-            if motion_errors(x, x_r, xd_r, z, R_d, self._gains, self._chain_packed,
+            if motion_errors_kernel(x, x_r, xd_r, z, R_d, self._gains, self._chain_packed,
                              m.buf) == OK:
                 return
             # orientation error near pi: the kernel left e_pr[3:] and s to the reference
@@ -301,7 +301,7 @@ class RobustModelReachingController(LeafSystem):
 
     def _calc_errors(self, context, output: BasicVector):
         m = self._motion_entry.Eval(context)
-        error_vector(m.e_pr, m.e_pr_dot, self._F_ext_port.Eval(context),
+        error_vector_kernel(m.e_pr, m.e_pr_dot, self._F_ext_port.Eval(context),
                       self._F_r_port.Eval(context), self._M_ext_port.Eval(context),
                       output.get_mutable_value())
 
@@ -337,7 +337,7 @@ class RobustModelReachingController(LeafSystem):
             tau_previous = self._zero7
         if tau_out is None:
             tau_out = tau_raw
-        status = torque_law(*args, False, tau_previous, limit, tau_raw, tau_out)
+        status = torque_law_kernel(*args, False, tau_previous, limit, tau_raw, tau_out)
         if status == NEEDS_REFERENCE:
             c = self._config
             try:
@@ -346,7 +346,7 @@ class RobustModelReachingController(LeafSystem):
             except np.linalg.LinAlgError:
                 tau_raw[:] = np.nan
                 return NONFINITE
-            status = torque_law(*args, True, tau_previous, limit, tau_raw, tau_out)
+            status = torque_law_kernel(*args, True, tau_previous, limit, tau_raw, tau_out)
         return status
 
     def _torque_on_plant(self, context) -> np.ndarray:
