@@ -452,7 +452,8 @@ def test_free_space_plan_follows_the_desired_motion(trajectory):
 
 @pytest.mark.parametrize("case", ["velocity", "force"])
 def test_infeasible_bounds_take_the_fallback(trajectory, case):
-    config = ReplannerConfig(anchor_velocity="measured")
+    # relax_force_bounds=False: a failed solve takes the fallback at once (force case).
+    config = ReplannerConfig(anchor_velocity="measured", relax_force_bounds=False)
     x_ok, v_ok = np.array([0.5, 0.0, 0.29]), np.array([0.0, 0.0, -0.1])
     if case == "velocity":
         # Anchored at 1 m/s: 0.005 s at 3 m/s^2 cannot bring it inside +-0.2 m/s.
@@ -488,6 +489,36 @@ def test_infeasible_bounds_take_the_fallback(trajectory, case):
     stats = system.solve_time_stats()
     assert stats["wall_s"]["count"] == n + 3
     assert stats["wall_s"]["median"] > 0.0 and stats["osqp_run_s"]["p99"] > 0.0
+
+
+def test_unreachable_force_bounds_are_relaxed_not_the_plan_kept(trajectory):
+    """2 cm deep in a 1e5 N/m floor (2000 N, F_max = 50 N unreachable within the horizon):
+    with ``relax_force_bounds`` (default) the program is solved once more without the force
+    bounds. The plan then leaves the surface as fast as the acceleration bound allows (the
+    force cost of (15) dominates), F_r falls over the horizon, and the replan counts as
+    relaxed, not as a fallback."""
+    config = ReplannerConfig(anchor_velocity="measured", horizon=0.02)
+    system = TrajectoryReplanner(config, trajectory)
+    env = dict(Ke=np.array([0, 0, 1e5]), De=np.array([0.001, 0.001, 50.0]),
+               xe=np.array([0, 0, 0.275]))
+    context = _replan_once(system, 0.3, np.array([0.5, 0.0, 0.255]),
+                           np.array([0.0, 0.0, -0.1]), env)
+    assert system.get_fallback_count(context) == 0
+    assert system.get_relaxed_count(context) == 1 and system.get_solve_count(context) == 1
+    plan = system.get_plan(context)
+    assert plan.kind == "qp"
+    np.testing.assert_allclose(plan.a[:, 2], config.xdd_max[2], rtol=1e-3)
+    # F_r on the braking motion x = x0 + v0 t + a t^2 / 2 (16): above F_max throughout.
+    t = system.horizon.t_knot
+    x, v = 0.255 - 0.1 * t + 0.5 * config.xdd_max[2] * t**2, -0.1 + config.xdd_max[2] * t
+    F = [_reference(system, context, 0.3 + tk)[3][2] for tk in t]
+    np.testing.assert_allclose(F, -(1e5 * (x - 0.275) + 50.0 * v), rtol=1e-6)
+    assert min(F) > config.F_max[2]
+    # A feasible replan afterwards writes the force bounds back (not left relaxed).
+    _replan_once(system, 0.305, np.array([0.5, 0.0, 0.29]), np.array([0.0, 0.0, -0.1]), FREE,
+                 context)
+    assert system.get_relaxed_count(context) == 1 and system.get_solve_count(context) == 2
+    assert np.isfinite(system._force_rows.upper_bound()).all()
 
 
 def test_negative_estimates_are_clamped(trajectory):

@@ -51,15 +51,17 @@ class RlsConfig:
     contact_force_off: float = 0.5
     """Force-norm threshold releasing contact (N); hysteresis, above the 0.35 N noise norm so a
     free tool is recognised deterministically."""
-    contact_samples_on: int = 10
+    contact_samples_on: int = 5
     """Consecutive samples above contact_force_on to declare contact (debounce, = latch window).
-    The force passes 1 N within 1-2 ms of touching at 0.1 m/s, so 10 samples are 1 mm of travel
-    before the estimator, the replanner and the target model know of the contact: that sets
-    c1's case1 first-contact peak (25.8 / 33.8 N on seeds 0 / 1). 5 samples bring it to
-    20.1-20.3 N on case1 (issue 14, ``analysis/c1_contact_transient.py``) but, with the
-    measured bounds of eq. (27) and the plant's friction, make the incline press up to 149 N
-    and lose contact 7 times in 2.5 s (38 N and 1 loss with 10); 3 samples latch inside
-    case2's damping-dominated impact (a contact loss on every seed). So 10 stays."""
+    The force passes 1 N within 1-2 ms of touching at 0.1 m/s, so every sample of debounce is
+    0.1 mm of travel before the estimator, the replanner and the target model know of the
+    contact: it sets c1's case1 first-contact peak (issue 14, c1 seed 0, 6 s; peak / steady
+    force error): 10 samples 26.0 N / 0.15 N, 5 samples 20.4 N / 0.29 N, 3 samples 14.4 N /
+    0.18 N; on case2 the peak stays 55.0 N (the impact, one replan period after touching)
+    and the steady error is 0.09 / 0.12 / 0.39 N. 5 is the shortest that keeps case2's steady
+    error near 10's; it still rejects the sensor's one-sample spikes. (Before the replanner
+    relaxed unreachable force bounds, 5 samples made the incline press 149 N: a failed replan
+    kept the free-space plan; now 27.9 N and one loss at first contact, 38.3 N with 10.)"""
     contact_samples_off: int = 20
     """Consecutive samples below contact_force_off to release contact."""
     Ke_min: float = 0.0

@@ -68,6 +68,11 @@ class ReplannerConfig:
     # anchored state starts on the wrong side.
     unilateral: bool = True
     unilateral_reach: float = 0.5
+    # When the program with the force bounds fails (infeasible or at max_iter: a fast approach
+    # onto a surface stiffer than planned, where F_max cannot hold within the acceleration
+    # bound), solve it once more without the force bounds, the cost (15) alone then holding
+    # F_r near F_d; false keeps the previous plan instead (module docstring, "Fallback").
+    relax_force_bounds: bool = True
     # N/m: with the optional Kd input (the target model's K_d), Q_i is scaled by
     # K_d,i / (K_d,i + Q_stiffness): a pure force axis (K_d,i = 0) has no position cost
     # (position_weights). 300 = the paper's free-space K_d: 1/2 in free space, 1/7 at the
@@ -94,6 +99,8 @@ class ReplannerConfig:
                 f"must be one of {list(ANCHOR_VELOCITY_CHOICES)} (got {self.anchor_velocity!r})")
         check_positive(self.anchor_velocity_mismatch, f"{path}.anchor_velocity_mismatch")
         require(isinstance(self.unilateral, bool), f"{path}.unilateral", "must be true or false")
+        require(isinstance(self.relax_force_bounds, bool), f"{path}.relax_force_bounds",
+                "must be true or false")
         check_positive(self.Q_stiffness, f"{path}.Q_stiffness")
         reach = check_positive(self.unilateral_reach, f"{path}.unilateral_reach")
         require(reach <= 1.0, f"{path}.unilateral_reach", f"must be in (0, 1] (got {reach:g})")

@@ -111,7 +111,7 @@ class TrajectoryReplanner(LeafSystem):
     depend on time and state only (no direct feedthrough).
 
     State: abstract state 0 holds the ``HeldPlan``; discrete state 0 holds
-    ``[fallback_count, solve_count]``. A periodic unrestricted update (offset 0), an
+    ``[fallback_count, solve_count, relaxed_count]``. A periodic unrestricted update (offset 0), an
     initialization event and a forced event (``CalcForcedUnrestrictedUpdate``) run the
     replanning.
 
@@ -140,7 +140,19 @@ class TrajectoryReplanner(LeafSystem):
     0 are clamped to 0. ``solve_time_stats()`` reports the instrumentation (``self.stats``,
     not simulation state).
 
-    Fallback: when OSQP does not report success (infeasible bounds, iteration limit), the
+    Relaxed force bounds: when OSQP does not report success (infeasible bounds, iteration
+    limit) and ``relax_force_bounds`` is set (default), the same program is solved once more
+    with the force rows' bounds ``F_min <= F_r <= F_max`` and the unilateral bound dropped
+    (the rows stay, unbounded); the velocity and acceleration bounds stay. The force cost of
+    (15) then alone keeps ``F_r`` near ``F_d``. This is the case at first contact on a surface
+    stiffer than the estimate the last plan used: on case1 (c1, seed 0) the replans at 0.845 s
+    (iteration limit) and 0.850 s (infeasible: stopping from 0.13 m/s at 3 m/s^2 takes 2.8 mm,
+    which at K^_e = 12 kN/m exceeds F_max = 50 N) failed, the fallback below kept the 0.840 s
+    plan (made with K^_e = 0.7 N/m, the estimate one sample after onset) and carried the
+    approach 10 ms further into the surface: 36.8 N peak. Each relaxed solve increments
+    ``relaxed_count``; its plan is held and used like any other.
+
+    Fallback: when the solve (and the relaxed one) does not report success, the
     previous plan is kept (it is indexed by absolute time, so it continues shifted in time) if
     its horizon covers the next period; otherwise the plan becomes the desired trajectory
     (``x_r = x_d``, ``F_r = F_d``). Every fallback increments ``fallback_count``; the simulation
@@ -179,7 +191,7 @@ class TrajectoryReplanner(LeafSystem):
         self._Kd_port = self.DeclareVectorInputPort("Kd", 6)
 
         self._plan_index = self.DeclareAbstractState(AbstractValue.Make(HeldPlan("desired")))
-        self._counts_index = self.DeclareDiscreteState(2)
+        self._counts_index = self.DeclareDiscreteState(3)
         self.DeclarePeriodicUnrestrictedUpdateEvent(self._period, 0.0, self._replan)
         self.DeclareInitializationUnrestrictedUpdateEvent(self._replan)
         self.DeclareForcedUnrestrictedUpdateEvent(self._replan)  # for one-step tests
@@ -227,6 +239,8 @@ class TrajectoryReplanner(LeafSystem):
             self._A_F[n * i:n * (i + 1), 2 * n * i:2 * n * (i + 1)] = np.hstack(
                 [np.eye(n), np.eye(n)])
         self._zeros = np.zeros(2 * n)
+        self._unbounded, self._unbounded_above = np.full(3 * n, -np.inf), np.full(3 * n, np.inf)
+        self._relaxed = False  # whether the last solve dropped the force bounds (workspace)
         self._no_push = np.zeros(3)
         self._no_push_held = np.zeros(3)  # read-only like a held plan's push_sign
         self._no_push_held.flags.writeable = False
@@ -346,6 +360,11 @@ class TrajectoryReplanner(LeafSystem):
             _guess_kernel(guess[0], guess[1], v0, self._mats.Mx_knot, col[0], col[n], Y0)
         result = self._result
         self._solver.Solve(self._prog, Y0, self._options, result)
+        self._relaxed = False
+        if not result.is_success() and self._config.relax_force_bounds:
+            self._force_rows.set_bounds(self._unbounded, self._unbounded_above)
+            self._solver.Solve(self._prog, Y0, self._options, result)
+            self._relaxed = True
         wall, cpu = time.perf_counter() - start, time.thread_time() - start_cpu
         self.stats.record(wall, result.get_solver_details(), cpu)
         if not result.is_success():
@@ -379,6 +398,7 @@ class TrajectoryReplanner(LeafSystem):
         if ok:
             plan = self._plan(t0, x0, v0, v, Ke, De, xe, push)
             counts[1] += 1
+            counts[2] += self._relaxed
         else:
             counts[0] += 1
             keep = previous.kind == "qp" and previous.t_end >= t0 + self._period - 1e-12
@@ -456,13 +476,18 @@ class TrajectoryReplanner(LeafSystem):
         return int(context.get_discrete_state(self._counts_index).get_value()[0])
 
     def get_solve_count(self, context) -> int:
-        """Number of successful replans."""
+        """Number of successful replans (the relaxed ones included)."""
         return int(context.get_discrete_state(self._counts_index).get_value()[1])
+
+    def get_relaxed_count(self, context) -> int:
+        """Number of successful replans solved without the force bounds."""
+        return int(context.get_discrete_state(self._counts_index).get_value()[2])
 
     def run_metrics(self, context) -> dict:
         """Counters and solve times for run.json (``metrics.run_metrics`` looks for this)."""
         return {"solve_count": self.get_solve_count(context),
                 "fallback_count": self.get_fallback_count(context),
+                "relaxed_count": self.get_relaxed_count(context),
                 "solve_time": self.solve_time_stats()}
 
     def solve_time_stats(self) -> dict:
