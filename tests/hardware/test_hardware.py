@@ -262,10 +262,6 @@ def test_each_stop_ends_the_run_with_its_reason_and_zero_torque(fault, reason):
 
 # -- tier 3: the lock-step run against the directly wired simulation ---------------------------
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "after the 0.2 merges (measured bounds of eq. 27, plant friction on, half-space contact) "
-    "the LCM run leaves the wired one by 1.69 mm (0.67 mm with friction off) against the "
-    "0.5 mm tolerance; on the hardware branch alone it was 0.08 mm: open in issue 19"))
 def test_lockstep_over_lcm_matches_the_wired_simulation_through_first_contact(tmp_path):
     """c1 on case1, 1.2 s (first contact at 0.83 s), controller and simulated driver on one
     memq bus stepped together at 1 ms, against the directly wired simulation.
@@ -279,7 +275,10 @@ def test_lockstep_over_lcm_matches_the_wired_simulation_through_first_contact(tm
     amplifies those (the lateral contact forces differ most), so the tolerances are on the
     physics: first contact within 2 ms, the tool within 0.5 mm of the wired run throughout,
     the peak normal force within 10 % and the normal force over the last 0.1 s within 1 N.
-    The LCM traffic is logged and read back from the log file.
+    The LCM traffic is logged and read back from the log file. Measured: 0.16 mm at most
+    (0.44 mm with a 10-sample contact debounce). Before the replanner relaxed unreachable force
+    bounds it was 1.69 mm: a replan that failed in one run and not in the other (the fallback
+    kept the free-space plan) split the two runs at first contact.
     """
     duration = 1.2
     config = _short_config(duration)
