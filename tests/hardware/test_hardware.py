@@ -275,8 +275,8 @@ def test_lockstep_over_lcm_matches_the_wired_simulation_through_first_contact(tm
     amplifies those (the lateral contact forces differ most), so the tolerances are on the
     physics: first contact within 2 ms, the tool within 0.5 mm of the wired run throughout,
     the peak normal force within 10 % and the normal force over the last 0.1 s within 1 N.
-    The LCM traffic is logged and read back from the log file. Measured: 0.16 mm at most
-    (0.44 mm with a 10-sample contact debounce). Before the replanner relaxed unreachable force
+    The LCM traffic is logged and read back from the log file. Measured: 0.44 mm at most
+    (0.16 mm with a 5-sample contact debounce). Before the replanner relaxed unreachable force
     bounds it was 1.69 mm: a replan that failed in one run and not in the other (the fallback
     kept the free-space plan) split the two runs at first contact.
     """

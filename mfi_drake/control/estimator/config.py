@@ -51,17 +51,18 @@ class RlsConfig:
     contact_force_off: float = 0.5
     """Force-norm threshold releasing contact (N); hysteresis, above the 0.35 N noise norm so a
     free tool is recognised deterministically."""
-    contact_samples_on: int = 5
+    contact_samples_on: int = 10
     """Consecutive samples above contact_force_on to declare contact (debounce, = latch window).
     The force passes 1 N within 1-2 ms of touching at 0.1 m/s, so every sample of debounce is
     0.1 mm of travel before the estimator, the replanner and the target model know of the
-    contact: it sets c1's case1 first-contact peak (issue 14, c1 seed 0, 6 s; peak / steady
-    force error): 10 samples 26.0 N / 0.15 N, 5 samples 20.4 N / 0.29 N, 3 samples 14.4 N /
-    0.18 N; on case2 the peak stays 55.0 N (the impact, one replan period after touching)
-    and the steady error is 0.09 / 0.12 / 0.39 N. 5 is the shortest that keeps case2's steady
-    error near 10's; it still rejects the sensor's one-sample spikes. (Before the replanner
-    relaxed unreachable force bounds, 5 samples made the incline press 149 N: a failed replan
-    kept the free-space plan; now 27.9 N and one loss at first contact, 38.3 N with 10.)"""
+    contact: it sets c1's case1 first-contact peak (issue 14, c1 seed 0): 10 samples 26.0 N,
+    5 samples 20.4 N, 3 samples 14.4 N (case2 stays 55.0 N: the impact). But the latch window
+    is also the estimator's first data: with 5 or 3 samples it lies inside case2's
+    damping-dominated impact, and the estimate never recovers (case2, 4 s: K^_e 0-409 N/m
+    against 19.7 kN/m, D^_e 1.0-1.7 kN s/m, x^_e at its 5 mm clip; at rest K and b are not
+    separately excited); 10 samples give K^_e 30 kN/m, D^_e 3.7 kN s/m. So 10 stays.
+    (With the replanner's relaxed force bounds, 5 samples no longer break the incline:
+    27.9 N and one loss at first contact, where the fallback used to make it press 149 N.)"""
     contact_samples_off: int = 20
     """Consecutive samples below contact_force_off to release contact."""
     Ke_min: float = 0.0
