@@ -316,6 +316,16 @@ def test_losses_after_the_force_step_are_counted():
     assert losses_after(t, early, 7.0)["losses"] == 0
     lifted = np.where(t > 6.9, 0.0, force)          # out of contact at the step: one loss
     assert losses_after(t, lifted, 7.0)["losses"] == 1
+    assert losses_after(t, lifted, 7.0)["time_to_contact"] is None
+    lost_at_step = np.where((t >= 7.0) & (t < 7.05), 0.0, force)  # lost at the step itself
+    assert losses_after(t, lost_at_step, 7.0)["losses"] == 1
+    # Hovering at zero force before the step (F_d = 0), in contact 2 ms after it: no loss.
+    hover = np.where(t >= 7.002, 5.0, 0.02)
+    result = losses_after(t, hover, 7.0)
+    assert result["losses"] == 0
+    assert result["time_to_contact"] == pytest.approx(0.002, abs=1e-9)
+    hover[(t > 9.0) & (t < 9.2)] = 0.0              # then a real loss
+    assert losses_after(t, hover, 7.0)["losses"] == 1
 
 
 def _incline(step_losses: int, error: float, spread: float = 20.0, truth=None) -> dict:

@@ -66,7 +66,8 @@ CRITERIA = {
     "F9": f"C2's peak contact force is at least {F9_GAP:g}x C1's on both cases and C2 - C1 is "
           f"larger on Case II; margin = min(min over cases of C2 / C1 / {F9_GAP:g} - 1, "
           f"gap II / gap I - 1)",
-    "F10": f"on the incline C1 does not lose contact after the first force step (7 s) and its "
+    "F10": f"on the incline C1 does not lose contact after the first force step (7 s; with "
+           f"F_d = 0 before it, making contact at the step is not a loss) and its "
            f"mean measured force over the last 0.5 s before 15 s and before the end is within "
            f"{F10_FORCE:g} N of F_d on y and z; margin = {F10_FORCE:g} N - the largest plateau "
            f"error (N), or -(losses after the step) when it loses contact",
@@ -299,8 +300,10 @@ def _incline_findings(incline: dict | None) -> list[dict]:
              f"{w['z']['F_ext_mean']:.2f} (F_d {w['z']['F_d']:.2f}) N"
              for label, w in windows.items()]
     evidence = (f"contact losses after the first force step ({fmt(step.get('time'), 1, '{:.2f}')}"
-                f" s): {fmt(step.get('losses'), 1, '{:d}')}, time out of contact after it "
-                f"{fmt(step.get('time_out_of_contact'), 1, '{:.3f}')} s; mean force over the last "
+                f" s): {fmt(step.get('losses'), 1, '{:d}')}, in contact "
+                f"{fmt(step.get('time_to_contact'), 1, '{:.3f}')} s after it, then out of "
+                f"contact {fmt(step.get('time_out_of_contact'), 1, '{:.3f}')} s; mean force over "
+                "the last "
                 "0.5 s: " + ("; ".join(parts) if parts else "no window reached") + ".")
     if len(judged) < 2:
         evidence += " The run is shorter than 15 s: the force steps were not all reached."
@@ -350,17 +353,32 @@ def _incline_findings(incline: dict | None) -> list[dict]:
 
 
 def losses_after(t: np.ndarray, force_normal: np.ndarray, start: float) -> dict:
-    """Contact losses from ``start`` on (a sample out of contact at ``start`` counts as one:
-    the contact was already lost), the time out of contact after ``start`` (s); on the metrics'
-    hysteresis (:func:`mfi_drake.run.metrics.contact_mask`)."""
+    """Contact losses from ``start`` on, on the metrics' hysteresis
+    (:func:`mfi_drake.run.metrics.contact_mask`): every contact -> no-contact transition from
+    the sample before ``start`` on. A tool out of contact at ``start`` counts as one loss when
+    it was in contact at the sample before (the contact was lost at the step), not when it
+    was already out: with ``F_d = 0`` before the step (the incline before 7 s) the tool may
+    hover at zero force, and the step is where the contact is made, not lost; a tool that
+    never makes contact after ``start`` counts as one loss. Also the time out of contact
+    after ``start`` (s) and ``time_to_contact`` (s from ``start`` to the first sample in
+    contact; None if never)."""
     mask = contact_mask(force_normal)
-    after = mask[t >= start]
-    if after.size == 0:
-        return {"time": float(start), "losses": None, "time_out_of_contact": None}
-    count = int(np.count_nonzero(after[:-1] & ~after[1:])) + (0 if after[0] else 1)
+    after = t >= start
+    if not np.any(after):
+        return {"time": float(start), "losses": None, "time_out_of_contact": None,
+                "time_to_contact": None}
+    first = int(np.flatnonzero(after)[0])
+    window = mask[max(first - 1, 0):]
+    on = np.flatnonzero(mask[first:])
+    count = int(np.count_nonzero(window[:-1] & ~window[1:])) + (0 if on.size else 1)
     dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    # Out of contact: after the first contact from start, or from start when the contact was
+    # on before it (lost at the step) or never made.
+    counted = mask[first:] if (first > 0 and mask[first - 1]) or not on.size \
+        else mask[first + on[0]:]
     return {"time": float(start), "losses": count,
-            "time_out_of_contact": float(np.count_nonzero(~after) * dt)}
+            "time_out_of_contact": float(np.count_nonzero(~counted) * dt),
+            "time_to_contact": float(t[first + on[0]] - start) if on.size else None}
 
 
 def estimate_summary(t, series, truth=None, axes=(("y", 1), ("z", 2))) -> dict:
@@ -420,7 +438,8 @@ def incline_summary(runs_dir: Path, summaries: dict, name: str = "incline_c1") -
                           for axis, i in (("y", 1), ("z", 2))}
     stepped = np.flatnonzero(np.linalg.norm(F_d, axis=1) > 1e-9)
     after_step = (losses_after(t, F_true @ normal, float(t[stepped[0]])) if stepped.size
-                  else {"time": None, "losses": None, "time_out_of_contact": None})
+                  else {"time": None, "losses": None, "time_out_of_contact": None,
+                        "time_to_contact": None})
     estimates = {}
     for signal, series, truth in (("Ke_hat", Ke, Ke_true), ("De_hat", De, De_true)):
         for axis, entry in estimate_summary(t, series, truth).items():
