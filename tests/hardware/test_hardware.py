@@ -262,24 +262,33 @@ def test_each_stop_ends_the_run_with_its_reason_and_zero_torque(fault, reason):
 
 # -- tier 3: the lock-step run against the directly wired simulation ---------------------------
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "after the 0.2 merges (measured bounds of eq. 27, plant friction on, half-space contact) "
-    "the LCM run leaves the wired one by 1.69 mm (0.67 mm with friction off) against the "
-    "0.5 mm tolerance; on the hardware branch alone it was 0.08 mm: open in issue 19"))
 def test_lockstep_over_lcm_matches_the_wired_simulation_through_first_contact(tmp_path):
     """c1 on case1, 1.2 s (first contact at 0.83 s), controller and simulated driver on one
-    memq bus stepped together at 1 ms, against the directly wired simulation.
+    memq bus stepped together at 1 ms, against the directly wired simulation with one step of
+    actuation delay (``station.plant.actuation_delay_steps = 1``).
+
+    Why one step: the station's discrete plant steps in an unrestricted update (its sampled
+    output ports are abstract state), which Drake's Simulator runs before the discrete
+    updates of the same instant, so in the wired run the controller's update at ``t_k`` reads
+    the state ``x_(k+1)`` the plant has just stepped to, and that torque drives the plant from
+    ``t_(k+1)``: no latency. Over LCM the command computed from the status of ``x_k`` drives
+    the plant from ``t_(k+1)`` (the driver latches it while its plant steps on the previous
+    one): one step, the real driver's minimum. Against the undelayed wired run the tool was
+    1.69 mm away (the 0.2 merges' measured bounds and friction made the loop sensitive to
+    that step; 0.08 mm before them); against the delayed one 0.13 mm.
 
     The controller uses the exact model ("G") so that the gravity the interface subtracts and
-    the gravity the driver (libfranka) adds are the same model: the torque reaching the plant
-    is then the controller's, as in the wired run. Stepping order makes the loop's latency the
-    wired simulation's (the plant integrates the torque computed one period before), so it is
-    compared with ``actuation_delay_steps = 0``. What differs: the LCM path (float64, exact),
-    G(q) subtracted at the status q and added at the plant's q, and round-off; the loop
-    amplifies those (the lateral contact forces differ most), so the tolerances are on the
-    physics: first contact within 2 ms, the tool within 0.5 mm of the wired run throughout,
-    the peak normal force within 10 % and the normal force over the last 0.1 s within 1 N.
-    The LCM traffic is logged and read back from the log file.
+    the gravity the driver (libfranka) adds are the same model. What still differs is no
+    round-off but one sample of timing, each shown to matter in isolation
+    (docs/design/hardware_lockstep.md): the wired controller's clock is one step behind the
+    state it reads (its references are 1 ms earlier; its replanner, an unrestricted update
+    too, reads ``x_k`` where the rest of the controller reads ``x_(k+1)``); its F/T sample is
+    one step older than the LCM one; and ``G(q)`` is subtracted at the status q and added at
+    the plant's q one step later. With those three removed by hand the two runs are
+    bit-identical through 4 ms. The loop amplifies them in the contact transient, so the
+    tolerances are on the physics: first contact within 2 ms, the tool within 0.5 mm of the
+    wired run throughout, the peak normal force within 10 % and the normal force over the
+    last 0.1 s within 1 N. The LCM traffic is logged and read back from the log file.
     """
     duration = 1.2
     config = _short_config(duration)
@@ -290,7 +299,11 @@ def test_lockstep_over_lcm_matches_the_wired_simulation_through_first_contact(tm
                           driver_expire_sec=math.inf)
     lcm_log.close()
     assert result.run["status"] == "completed"
-    wired, wired_run = run_simulation(config)
+    wired_config = load_run_config(
+        "case1", None, ["model_reaching.controller_model=G",
+                        "scenario.station.plant.actuation_delay_steps=1"],
+        controller="c1", duration=duration)
+    wired, wired_run = run_simulation(wired_config)
     driver = result.driver_log
     n = min(len(driver["t"]), len(wired["t"]))
     normal = np.array([0.0, 0.0, 1.0])
