@@ -278,17 +278,19 @@ def test_lockstep_over_lcm_matches_the_wired_simulation_through_first_contact(tm
     that step; 0.08 mm before them); against the delayed one 0.13 mm.
 
     The controller uses the exact model ("G") so that the gravity the interface subtracts and
-    the gravity the driver (libfranka) adds are the same model. What still differs is no
-    round-off but one sample of timing, each shown to matter in isolation
-    (docs/design/hardware_lockstep.md): the wired controller's clock is one step behind the
-    state it reads (its references are 1 ms earlier; its replanner, an unrestricted update
-    too, reads ``x_k`` where the rest of the controller reads ``x_(k+1)``); its F/T sample is
-    one step older than the LCM one; and ``G(q)`` is subtracted at the status q and added at
-    the plant's q one step later. With those three removed by hand the two runs are
-    bit-identical through 4 ms. The loop amplifies them in the contact transient, so the
-    tolerances are on the physics: first contact within 2 ms, the tool within 0.5 mm of the
-    wired run throughout, the peak normal force within 10 % and the normal force over the
-    last 0.1 s within 1 N. The LCM traffic is logged and read back from the log file.
+    the gravity the driver (libfranka) adds are the same model. What still differs is not
+    round-off but one sample of timing (analysis/lockstep_timing.py): the wired controller's
+    clock is one step behind the state it reads (its references are 1 ms earlier, and its
+    replanner, an unrestricted update too, reads ``x_k`` where the rest reads ``x_(k+1)``); its
+    F/T sample is one step older than the LCM one; and ``G(q)`` is subtracted at the status q
+    and added at the plant's q one step later. With the last two and the clock removed by
+    hand the plants agree to round-off for c2 (no replanner: the tool within 1e-16 m, the
+    state difference growing from 5e-20 to 6e-15 in 1.2 s); for c1 the replanner's phase
+    is left (its x_r first differs at 5 ms, and the tool ends up to 0.15 mm away). The loop
+    amplifies these in the contact transient, so the tolerances are on the physics: first
+    contact within 2 ms, the tool within 0.5 mm of the wired run throughout, the peak normal
+    force within 10 % and the normal force over the last 0.1 s within 1 N. The LCM traffic is
+    logged and read back from the log file.
     """
     duration = 1.2
     config = _short_config(duration)
