@@ -303,7 +303,12 @@ def run_lockstep(config, hardware: HardwareConfig, duration: float, lcm=None,
     turn every ``hardware.period``: the controller to ``t_k`` (its update at ``t_(k-1)`` on
     the status of ``x(t_(k-1))``, latched first), then the driver to ``t_k`` (its plant step
     from ``t_(k-1)``, with the command its ``LcmInterfaceSystem`` latched before: the one
-    computed at ``t_(k-2)``, as the simulated station's zero-order hold gives the plant).
+    computed at ``t_(k-2)`` from ``x(t_(k-2))``). That is one step of latency between a
+    state and the torque computed from it, which the directly wired simulation does not
+    have (there the plant's step, an unrestricted update, runs before the controller's
+    update of the same instant, so the controller reads the state the plant has just stepped
+    to): compare a lock-step run with a wired one with
+    ``station.plant.actuation_delay_steps = 1`` (analysis/lockstep_timing.py).
 
     ``clock`` is the monitor's (default a :class:`LockstepClock`); ``driver_steps(k)``
     (optional) returns False to skip the driver's step k (a driver that stops publishing);
