@@ -40,17 +40,35 @@ def test_station_with_delay_keeps_its_ports_and_rejects_bad_values():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("scenario", ["case1", pytest.param("case2", marks=pytest.mark.xfail(
-    strict=True, reason="after the 0.2 merges 1.37 % of the settled steps ride the torque "
-    "rate limit on case2 with one step of delay (criterion < 1 %): open in issue 19"))])
-def test_c1_stays_stable_with_one_step_of_actuation_delay(scenario):
-    """c1 with one more step between its torque and the plant (2 s: contact at 0.83 s):
-    contact is made and kept, from 0.3 s after contact on the torque never rides its rate
-    limit (with two steps of delay it does on 57-93 % of the steps, the joints reach
-    4.5-5.6 rad/s and the force is lost or quadrupled: README), the joint speeds stay below
-    1 rad/s and the normal force over the last 0.2 s is within 0.5 N of F_d = 10 N."""
-    config = load_run_config(scenario, None, ["scenario.station.plant.actuation_delay_steps=1"],
-                             controller="c1", duration=2.0)
+@pytest.mark.parametrize("scenario, ft_cutoff", [
+    ("case1", 0.0),
+    pytest.param("case2", 0.0, marks=pytest.mark.xfail(strict=True, reason=(
+        "1.37 % of the settled steps ride the torque-rate limit (criterion < 1 %): a 333 Hz "
+        "lateral oscillation through the stiff sticking contact and the law's unfiltered "
+        "F_ext feedthrough, there without delay too (docstring)"))),
+    ("case2", 100.0),
+])
+def test_c1_stays_stable_with_one_step_of_actuation_delay(scenario, ft_cutoff):
+    """c1 with one step between a state and the torque computed from it, the LCM path's
+    latency (the wired station alone has none: tests/hardware/test_hardware.py's lock-step),
+    2 s, contact at 0.83 s: contact is made and kept, from 0.3 s after contact on the torque
+    never rides its rate limit (with two steps of delay it does on 57-93 % of the steps, the
+    joints reach 4.5-5.6 rad/s and the force is lost or quadrupled: README), the joint speeds
+    stay below 1 rad/s and the normal force over the last 0.2 s is within 0.5 N of F_d = 10 N.
+
+    On case2 (the stiff surface) the contact's friction sticks the tip, and the law feeds the
+    measured wrench straight into the torque (eq. 30's ``J^T F_ext``): lateral force swings
+    of ~1 N between samples at 333 Hz, with torque steps up to 0.6 N m per sample on joint
+    1 without delay and on the 1 N m rate limit with one step. Without contact friction, or
+    with the F/T sensor's first-order low-pass at 100 Hz (``station.sensor.cutoff_frequency``;
+    on a robot ``hardware.ft_cutoff_frequency``), the swings and the rate limiting go (the
+    settled torque steps' 99th percentile drops from 1.0 to 0.05 N m on joint 1); filtering
+    only the wrench the law feeds through does the same (analysis/delay_oscillation.py).
+    """
+    overrides = ["scenario.station.plant.actuation_delay_steps=1"]
+    if ft_cutoff:
+        overrides.append(f"scenario.station.sensor.cutoff_frequency={ft_cutoff}")
+    config = load_run_config(scenario, None, overrides, controller="c1", duration=2.0)
     log, run = run_simulation(config)
     assert run["status"] == "completed"
     metrics = run["metrics"]
