@@ -18,6 +18,10 @@ import sys
 from mfi_drake.errors import ConfigError
 
 EXIT_OK, EXIT_FAIL = 0, 1
+#: s the hub sim-driver hosts keeps relaying after the driver ends, while clients remain
+#: (a controller that outlives the driver then stops on the stale status instead of aborting
+#: in LCM's tcpq client: :func:`mfi_drake.hardware.tcpq_hub.main`).
+HUB_LINGER = 60.0
 
 
 def _add_common(parser) -> None:
@@ -60,7 +64,8 @@ def _cmd_sim_driver(args) -> int:
     duration = args.duration if args.duration is not None else config.scenario.duration + 60.0
     hub = None
     try:
-        hub = start_hub_if_tcpq(hardware.lcm_url) if not args.no_hub else None
+        hub = (start_hub_if_tcpq(hardware.lcm_url, linger=HUB_LINGER) if not args.no_hub
+               else None)
     except ValueError as error:
         raise ConfigError("--lcm-url", str(error)) from None
     try:
@@ -70,8 +75,7 @@ def _cmd_sim_driver(args) -> int:
         report = run_sim_driver(config, hardware, duration, idle_exit=args.idle_exit)
     finally:
         if hub is not None:
-            hub.terminate()
-            hub.wait(timeout=5)
+            hub.terminate()  # it exits once the controller has disconnected (HUB_LINGER)
     print(json.dumps(report, indent=2))
     return EXIT_OK
 

@@ -415,15 +415,18 @@ def run_sim_driver(config, hardware: HardwareConfig, duration: float, idle_exit:
             "actual_realtime_rate": simulator.get_actual_realtime_rate(), **counts}
 
 
-def start_hub_if_tcpq(url: str):
+def start_hub_if_tcpq(url: str, linger: float = 0.0):
     """For a ``tcpq://`` URL, starts the loopback hub as a child process (returned; the
     caller terminates it); None for other URLs. The hub must be another process: pydrake
-    holds the GIL while a ``DrakeLcm`` blocks on its socket."""
+    holds the GIL while a ``DrakeLcm`` blocks on its socket. ``linger`` (s): after the
+    terminate, the hub relays on until its clients have disconnected, at most that long
+    (:func:`mfi_drake.hardware.tcpq_hub.main`: a vanished hub aborts a tcpq client)."""
     if urlparse(url).scheme != "tcpq":
         return None
     host, port = loopback_address(url)
     hub = subprocess.Popen([sys.executable, "-m", "mfi_drake.hardware.tcpq_hub", "--host", host,
-                            "--port", str(port)], stdout=subprocess.PIPE, text=True)
+                            "--port", str(port), "--linger", str(linger)],
+                           stdout=subprocess.PIPE, text=True)
     line = hub.stdout.readline()  # "serving ..." once it listens
     if not line.startswith("serving"):
         hub.terminate()

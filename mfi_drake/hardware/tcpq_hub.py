@@ -113,6 +113,11 @@ class TcpqHub:
         self.messages_relayed = 0
         self._threads: list[threading.Thread] = []
 
+    def client_count(self) -> int:
+        """How many clients are connected now."""
+        with self._lock:
+            return len(self._clients)
+
     @property
     def url(self) -> str:
         return f"tcpq://{self.address[0]}:{self.address[1]}"
@@ -228,21 +233,39 @@ def _quickack(connection: socket.socket) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m mfi_drake.hardware.tcpq_hub [--port P]``: serve until interrupted."""
+    """``python -m mfi_drake.hardware.tcpq_hub [--port P] [--linger S]``: serve until
+    interrupted (Ctrl-C or SIGTERM).
+
+    ``--linger S``: once asked to stop, keep relaying until every client has disconnected,
+    for at most S seconds. A process whose hub vanishes does not get a stale bus it can stop
+    on: LCM's tcpq client then selects on the closed socket's descriptor (-1) in its next
+    ``HandleSubscriptions`` and glibc aborts the process ("bit out of range 0 - FD_SETSIZE on
+    fd_set"), before our stale-status stop can fire. ``mfi-drake sim-driver`` hosts its hub
+    with a linger, so a controller that outlives the driver stops on the stale status, sends
+    its zero command and writes its run."""
     import argparse
+    import signal
     import time
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, default=7700)
+    parser.add_argument("--linger", type=float, default=0.0,
+                        help="s to keep relaying after a stop request while clients remain")
     args = parser.parse_args(argv)
     hub = TcpqHub(args.host, args.port).start()
+    stopping = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stopping.set())
     print(f"serving {hub.url} (Ctrl-C to stop)", flush=True)
     try:
-        while True:
-            time.sleep(1.0)
+        while not stopping.wait(0.2):
+            pass
     except KeyboardInterrupt:
-        hub.stop()
+        pass
+    deadline = time.monotonic() + max(args.linger, 0.0)
+    while hub.client_count() > 0 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    hub.stop()
     return 0
 
 

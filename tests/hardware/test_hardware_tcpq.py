@@ -78,3 +78,54 @@ def test_hub_script_serves_until_stopped():
     finally:
         hub.terminate()
         hub.wait(timeout=5)
+
+
+CLIENT_OUTLIVES_HUB = """
+import sys, time
+from pydrake.lcm import DrakeLcm
+lcm = DrakeLcm(sys.argv[1])
+got = []
+lcm.Subscribe("X", got.append)
+lcm.Publish("X", b"x")
+deadline = time.monotonic() + 10
+while not got and time.monotonic() < deadline:
+    lcm.HandleSubscriptions(10)
+print("connected", flush=True)
+sys.stdin.readline()                 # the test has asked the hub to stop
+for _ in range(20):                  # a stale bus, pumped as the controller pumps it
+    lcm.HandleSubscriptions(10)
+print("survived", flush=True)
+"""
+
+
+@pytest.mark.parametrize("linger", [0.0, 30.0])
+def test_a_lingering_hub_outlives_its_clients_and_then_exits(linger):
+    """Once asked to stop, the hub with a linger relays on until its last client leaves
+    (then exits at once); without one it exits at once, and LCM's tcpq client then aborts
+    its process (SIGABRT) in the next HandleSubscriptions: why sim-driver's hub lingers."""
+    port = free_port()
+    url = f"tcpq://127.0.0.1:{port}"
+    hub = subprocess.Popen([sys.executable, "-m", "mfi_drake.hardware.tcpq_hub", "--port",
+                            str(port), "--linger", str(linger)], stdout=subprocess.PIPE,
+                           text=True)
+    client = None
+    try:
+        assert hub.stdout.readline().startswith("serving")
+        client = subprocess.Popen([sys.executable, "-c", CLIENT_OUTLIVES_HUB, url],
+                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                  stderr=subprocess.PIPE, text=True)
+        assert client.stdout.readline().strip() == "connected"
+        hub.terminate()
+        time.sleep(0.5)
+        assert (hub.poll() is None) == (linger > 0)  # lingering while the client is there
+        out, _ = client.communicate("go\n", timeout=30)
+        if linger > 0:
+            assert client.returncode == 0 and "survived" in out
+            hub.wait(timeout=5)                        # the client left: the hub ends
+        else:
+            assert client.returncode == -6 and "survived" not in out  # SIGABRT in LCM
+    finally:
+        for process in (client, hub):
+            if process is not None and process.poll() is None:
+                process.kill()
+                process.wait(timeout=5)
