@@ -1,14 +1,19 @@
 """The station's actuation delay (station.plant.actuation_delay_steps): the latency of an LCM
-round trip in simulation, and c1's stability with one step of it (issue 19)."""
+round trip in simulation (the wired station alone has none), and c1's stability with one step
+of it (issue 19)."""
 
 import numpy as np
 import pytest
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import VectorLogSink
 
 from mfi_drake.errors import ConfigError
+from mfi_drake.robot import panda
 from mfi_drake.run.config import load_run_config
 from mfi_drake.run.simulation import run_simulation
 from mfi_drake.station.actuation_delay import ActuationDelay
-from mfi_drake.station.station import MakeStation, StationConfig
+from mfi_drake.station.station import MakeStation, StationConfig, station_plant
 
 
 def test_delay_outputs_the_input_of_n_steps_ago_and_starts_full():
@@ -37,6 +42,72 @@ def test_station_with_delay_keeps_its_ports_and_rejects_bad_values():
     config.plant.actuation_delay_steps = -1
     with pytest.raises(ConfigError, match="station.plant.actuation_delay_steps"):
         MakeStation(config)
+
+
+class _GravityHoldWithKick(LeafSystem):
+    """A controller stand-in: a periodic update (1 ms, discrete state ``tau``, a state output
+    as the model-reaching law's) that holds the arm's gravity and adds 1 N m on joint 7 in
+    the one update at ``kick_time``; it records the state each update reads."""
+
+    def __init__(self, kick_time: float):
+        super().__init__()
+        self._plant = panda.MakeControllerPlant("G")
+        self._scratch = self._plant.CreateDefaultContext()
+        self._kick_time, self.read = kick_time, []
+        self._state = self.DeclareVectorInputPort("state", 14)
+        # The default torque holds gravity at the start, as the law's (its q0): the delay's
+        # register is filled from it (initialization events are simultaneous).
+        self._plant.SetPositions(self._scratch, panda.Q_HOME)
+        self._tau = self.DeclareDiscreteState(
+            -self._plant.CalcGravityGeneralizedForces(self._scratch))
+        self.DeclareStateOutputPort("tau", self._tau)
+        self.DeclarePeriodicDiscreteUpdateEvent(0.001, 0.0, self._update)
+        self.DeclareInitializationDiscreteUpdateEvent(self._update)
+
+    def _update(self, context, discrete_state):
+        x = self._state.Eval(context).copy()
+        self.read.append((round(context.get_time() * 1000), x))
+        self._plant.SetPositions(self._scratch, x[:7])
+        tau = -self._plant.CalcGravityGeneralizedForces(self._scratch)
+        if abs(context.get_time() - self._kick_time) < 1e-9:
+            tau[6] += 1.0
+        discrete_state.get_mutable_vector(self._tau).SetFromVector(tau)
+
+
+@pytest.mark.parametrize("delay", [0, 1])
+def test_the_wired_station_has_no_latency_and_each_delay_step_adds_one(delay):
+    """The station's plant steps in an unrestricted update (its sampled output ports are
+    abstract state), which Drake runs before the discrete updates of the same instant: a
+    controller's update at ``t_k`` reads ``x_(k+1)``, and the torque it computes drives the
+    plant from ``t_(k+1)``, so a torque computed from ``x_j`` first shows in ``x_(j+1)`` (no
+    latency). With ``actuation_delay_steps = 1`` it shows in ``x_(j+2)``: one step, the LCM
+    path's (tests/hardware/test_hardware.py's lock-step)."""
+    config = StationConfig()
+    config.plant.joint_friction = False  # the arm at rest stays at rest to round-off
+    config.plant.actuation_delay_steps = delay
+    builder = DiagramBuilder()
+    station = builder.AddNamedSystem("station", MakeStation(config))
+    kick = 0.003
+    controller = builder.AddNamedSystem("controller", _GravityHoldWithKick(kick))
+    builder.Connect(station.GetOutputPort("state"), controller.GetInputPort("state"))
+    builder.Connect(controller.GetOutputPort("tau"), station.GetInputPort("actuation"))
+    logger = builder.AddNamedSystem("log", VectorLogSink(14, 0.001))
+    builder.Connect(station.GetOutputPort("state"), logger.get_input_port())
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    plant = station_plant(station)
+    plant.SetPositions(plant.GetMyMutableContextFromRoot(context),
+                       plant.GetModelInstanceByName("panda"), panda.Q_HOME)
+    simulator = Simulator(diagram, context)
+    simulator.Initialize()
+    simulator.AdvanceTo(0.010)
+    logged = logger.FindLog(context).data().T  # x_k at t_k = k ms
+    read = dict(controller.read[1:])           # update time (ms) -> the state it read
+    for k in range(0, 8):
+        np.testing.assert_array_equal(read[k], logged[k + 1])  # the update at t_k reads x_(k+1)
+    j = round(kick * 1000) + 1                 # the kicked torque is computed from x_j = x_4
+    moved = [k for k in range(len(logged)) if abs(logged[k][13]) > 1e-6]
+    assert moved[0] == j + 1 + delay, (moved[:3], j)
 
 
 @pytest.mark.slow
