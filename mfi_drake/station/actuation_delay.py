@@ -1,10 +1,12 @@
 """A delay of the actuation by whole plant steps: the latency of an LCM round trip in simulation.
 
-On the real robot the command the controller computes from status k reaches the joints one
-period or more later (the controller's own zero-order hold, then the LCM hop to the driver
-and libfranka's next 1 kHz tick). ``station.plant.actuation_delay_steps = N`` puts ``N`` more
-steps between the controller's torque and the plant (:class:`ActuationDelay`), so a
-controller's gains can be checked against the latency before it runs over LCM.
+The wired station has none (a controller's update at ``t_k`` reads the state ``x_(k+1)`` the
+plant has just stepped to: :mod:`mfi_drake.station.station`). On the real robot the command the
+controller computes from status k reaches the joints one period or more later (the LCM hop to
+the driver and libfranka's next 1 kHz tick). ``station.plant.actuation_delay_steps = N`` puts
+``N`` steps between the controller's torque and the plant (:class:`ActuationDelay`): 1 is the
+lock-step LCM path's latency (tests/hardware/test_hardware.py), so a controller's gains can be
+checked against the latency before it runs over LCM.
 """
 
 import numpy as np

@@ -19,8 +19,12 @@ Python output split by a C++ ``Demultiplexer`` (``tool_kinematics_split``) into 
 tool outputs and the tool rotation the sensor's gravity compensation reads.
 
 ``plant.actuation_delay_steps = N`` (default 0) puts N more plant steps between the
-``actuation`` input and the plant (:class:`mfi_drake.station.actuation_delay.ActuationDelay`): the
-latency of a command that misses the robot's next tick over LCM (:mod:`mfi_drake.hardware`).
+``actuation`` input and the plant (:class:`mfi_drake.station.actuation_delay.ActuationDelay`).
+Without it there is no latency: the plant's step is an unrestricted update (its sampled output
+ports are abstract state), which Drake runs before the discrete updates of the same instant, so
+a controller's update at ``t_k`` reads ``x_(k+1)`` and its torque drives the plant from
+``t_(k+1)``. One step is the LCM path's latency (:mod:`mfi_drake.hardware`'s lock-step), more a
+command that misses the robot's next tick.
 
 A surface with a prescribed motion (``surface.motion_times``) is a PD-driven slide fed by a
 ``SurfaceMotionSource`` (``surface_motion``), and then the plant has one more degree of
