@@ -26,8 +26,10 @@ class ActuationDelay(LeafSystem):
 
     Discrete state: the ``num_steps`` last inputs, oldest first (``num_steps * size``); the
     output is the oldest (a state output: no direct feedthrough). At initialization every slot
-    is filled with the input then (the controller's initial torque, e.g. its gravity hold), so
-    the delay adds no start-up transient; a periodic update at ``period`` shifts the register.
+    is filled with the input then: the controller's torque *before* its own initialization
+    event (Drake runs them simultaneously), so its default must be a sensible torque (the
+    model-reaching law's is its gravity hold at ``q0``); then the delay adds no start-up
+    transient. A periodic update at ``period`` shifts the register.
     """
 
     def __init__(self, size: int, num_steps: int, period: float):
