@@ -53,13 +53,16 @@ class RlsConfig:
     free tool is recognised deterministically."""
     contact_samples_on: int = 10
     """Consecutive samples above contact_force_on to declare contact (debounce, = latch window).
-    The force passes 1 N within 1-2 ms of touching at 0.1 m/s, so 10 samples are 1 mm of travel
-    before the estimator, the replanner and the target model know of the contact: that sets
-    c1's case1 first-contact peak (25.8 / 33.8 N on seeds 0 / 1). 5 samples bring it to
-    20.1-20.3 N on case1 (issue 14, ``analysis/c1_contact_transient.py``) but, with the
-    measured bounds of eq. (27) and the plant's friction, make the incline press up to 149 N
-    and lose contact 7 times in 2.5 s (38 N and 1 loss with 10); 3 samples latch inside
-    case2's damping-dominated impact (a contact loss on every seed). So 10 stays."""
+    The force passes 1 N within 1-2 ms of touching at 0.1 m/s, so every sample of debounce is
+    0.1 mm of travel before the estimator, the replanner and the target model know of the
+    contact: it sets c1's case1 first-contact peak (issue 14, c1 seed 0): 10 samples 26.0 N,
+    5 samples 20.4 N, 3 samples 14.4 N (case2 stays 55.0 N: the impact). But the latch window
+    is also the estimator's first data: with 5 or 3 samples it lies inside case2's
+    damping-dominated impact, and the estimate never recovers (case2, 4 s: K^_e 0-409 N/m
+    against 19.7 kN/m, D^_e 1.0-1.7 kN s/m, x^_e at its 5 mm clip; at rest K and b are not
+    separately excited); 10 samples give K^_e 30 kN/m, D^_e 3.7 kN s/m. So 10 stays.
+    (With the replanner's relaxed force bounds, 5 samples no longer break the incline:
+    27.9 N and one loss at first contact, where the fallback used to make it press 149 N.)"""
     contact_samples_off: int = 20
     """Consecutive samples below contact_force_off to release contact."""
     Ke_min: float = 0.0
