@@ -273,9 +273,11 @@ def test_lockstep_over_lcm_matches_the_wired_simulation_through_first_contact(tm
     the state ``x_(k+1)`` the plant has just stepped to, and that torque drives the plant from
     ``t_(k+1)``: no latency. Over LCM the command computed from the status of ``x_k`` drives
     the plant from ``t_(k+1)`` (the driver latches it while its plant steps on the previous
-    one): one step, the real driver's minimum. Against the undelayed wired run the tool was
-    1.69 mm away (the 0.2 merges' measured bounds and friction made the loop sensitive to
-    that step; 0.08 mm before them); against the delayed one 0.13 mm.
+    one): one step, the real driver's minimum. Against the undelayed wired run the tool is
+    0.44 mm away (1.69 mm before the replanner re-solved unreachable force bounds: a replan
+    failing in one run and not the other split them; 0.08 mm with the fixed bounds of eq. 27
+    and no joint friction, a loop less sensitive to the step); against the delayed one
+    0.13 mm, the peak force 24.7 N against 26.1 N.
 
     The controller uses the exact model ("G") so that the gravity the interface subtracts and
     the gravity the driver (libfranka) adds are the same model. What still differs is not
