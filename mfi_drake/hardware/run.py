@@ -303,7 +303,12 @@ def run_lockstep(config, hardware: HardwareConfig, duration: float, lcm=None,
     turn every ``hardware.period``: the controller to ``t_k`` (its update at ``t_(k-1)`` on
     the status of ``x(t_(k-1))``, latched first), then the driver to ``t_k`` (its plant step
     from ``t_(k-1)``, with the command its ``LcmInterfaceSystem`` latched before: the one
-    computed at ``t_(k-2)``, as the simulated station's zero-order hold gives the plant).
+    computed at ``t_(k-2)`` from ``x(t_(k-2))``). That is one step of latency between a
+    state and the torque computed from it, which the directly wired simulation does not
+    have (there the plant's step, an unrestricted update, runs before the controller's
+    update of the same instant, so the controller reads the state the plant has just stepped
+    to): compare a lock-step run with a wired one with
+    ``station.plant.actuation_delay_steps = 1`` (analysis/lockstep_timing.py).
 
     ``clock`` is the monitor's (default a :class:`LockstepClock`); ``driver_steps(k)``
     (optional) returns False to skip the driver's step k (a driver that stops publishing);
@@ -410,15 +415,18 @@ def run_sim_driver(config, hardware: HardwareConfig, duration: float, idle_exit:
             "actual_realtime_rate": simulator.get_actual_realtime_rate(), **counts}
 
 
-def start_hub_if_tcpq(url: str):
+def start_hub_if_tcpq(url: str, linger: float = 0.0):
     """For a ``tcpq://`` URL, starts the loopback hub as a child process (returned; the
     caller terminates it); None for other URLs. The hub must be another process: pydrake
-    holds the GIL while a ``DrakeLcm`` blocks on its socket."""
+    holds the GIL while a ``DrakeLcm`` blocks on its socket. ``linger`` (s): after the
+    terminate, the hub relays on until its clients have disconnected, at most that long
+    (:func:`mfi_drake.hardware.tcpq_hub.main`: a vanished hub aborts a tcpq client)."""
     if urlparse(url).scheme != "tcpq":
         return None
     host, port = loopback_address(url)
     hub = subprocess.Popen([sys.executable, "-m", "mfi_drake.hardware.tcpq_hub", "--host", host,
-                            "--port", str(port)], stdout=subprocess.PIPE, text=True)
+                            "--port", str(port), "--linger", str(linger)],
+                           stdout=subprocess.PIPE, text=True)
     line = hub.stdout.readline()  # "serving ..." once it listens
     if not line.startswith("serving"):
         hub.terminate()
