@@ -59,8 +59,15 @@ class HardwareConfig:
     """s: the F/T samples of the first ``tare_duration`` are averaged and subtracted (the
     robot is at rest and out of contact at the start; :mod:`mfi_drake.station.sensor`'s tare). 0:
     none."""
-    ft_cutoff_frequency: float = 0.0
-    """Hz, first-order low-pass of the F/T wrench (:mod:`mfi_drake.station.sensor`); 0: none."""
+    ft_cutoff_frequency: float = 100.0
+    """Hz, first-order low-pass of the F/T wrench (:mod:`mfi_drake.station.sensor`); 0: none.
+    100 by default on a robot: the LCM round trip adds one step of latency, and with one step
+    c1 on the stiff case2 surface rides its torque-rate limit on 1.37 % of the settled steps
+    (a 333 Hz lateral oscillation through the sticking contact and eq. 30's wrench
+    feedthrough); the 100 Hz filter removes it (0 %, 10.06 N; README's hardware section,
+    ``analysis/delay_oscillation.py``). The simulated station's sensor keeps no filter by
+    default (``station.sensor.cutoff_frequency``), so lock-step comparisons with a wired run
+    set 0 here."""
     realtime_rate: float = 1.0
     """``Simulator.set_target_realtime_rate``: 1 on a robot; below 1 only for a rehearsal
     against a simulated driver slower than real time (both processes at the same rate)."""

@@ -119,7 +119,8 @@ def test_ft_message_system_compensates_gravity_and_tares():
     plant = panda.MakeControllerPlant("G")
     mass, p_OC_T, gravity = tool_sensor_constants(plant)
     R = RollPitchYaw(np.pi, 0.0, -np.pi / 4).ToRotationMatrix().matrix()
-    system = ForceTorqueMessageWrench(HardwareConfig(tare_duration=0.002), plant)
+    system = ForceTorqueMessageWrench(HardwareConfig(tare_duration=0.002,
+                                                     ft_cutoff_frequency=0.0), plant)
     context = system.CreateDefaultContext()
     system.GetInputPort("tool_rotation").FixValue(context, R.ravel())
     bias = np.array([0.3, -0.2, 0.5])
@@ -167,6 +168,42 @@ def test_command_excludes_gravity_and_falls_back_to_zero():
     bad = tau.copy()
     bad[3] = math.nan
     assert not torque_command(bad, G, 0).any()            # never a NaN on the wire
+
+
+def test_ft_message_system_low_passes_at_100_hz_by_default():
+    """On a robot the wrench is low-passed at 100 Hz by default (the one-step LCM latency's
+    case2 oscillation, HardwareConfig.ft_cutoff_frequency): a 10 N step reaches the output
+    rising monotonically as the filter's discrete step response, never above the step."""
+    config = HardwareConfig(tare_duration=0.0)
+    assert config.ft_cutoff_frequency == 100.0
+    plant = panda.MakeControllerPlant("G")
+    mass, p_OC_T, gravity = tool_sensor_constants(plant)
+    R = RollPitchYaw(np.pi, 0.0, -np.pi / 4).ToRotationMatrix().matrix()
+    system = ForceTorqueMessageWrench(config, plant)
+    context = system.CreateDefaultContext()
+    system.GetInputPort("tool_rotation").FixValue(context, R.ravel())
+    def message(Fz):
+        raw = wrench_to_sensor_message(np.array([0.0, 0.0, Fz]), np.zeros(3), R.ravel(),
+                                       mass * gravity, p_OC_T, panda.P_TOOL_TIP)
+        m = lcmt_force_torque()
+        m.fx, m.fy, m.fz, m.tx, m.ty, m.tz = (float(v) for v in raw)
+        return m
+
+    outputs = []
+    for k in range(23):  # the filter starts at its first sample: 3 samples at 0 N first
+        context.SetTime(k * 0.001)
+        system.GetInputPort("ft").FixValue(context, message(0.0 if k < 3 else 10.0))
+        outputs.append(system.GetOutputPort("wrench").Eval(context)[2])
+        context.SetDiscreteState(system.EvalUniquePeriodicDiscreteUpdate(context))
+    assert np.allclose(outputs[:3], 0.0, atol=1e-9)
+    outputs = np.array(outputs[3:])
+    assert 0.0 < outputs[0] < 10.0 and np.all(np.diff(outputs) >= 0.0)
+    assert outputs.max() <= 10.0 + 1e-9
+    # The backward-Euler first-order low-pass: alpha = T / (tau + T), tau = 1 / (2 pi 100).
+    tau, T = 1.0 / (2.0 * np.pi * 100.0), 0.001
+    alpha = T / (tau + T)
+    np.testing.assert_allclose(outputs, 10.0 * (1.0 - (1.0 - alpha)**np.arange(1, 21)),
+                               rtol=1e-9)
 
 
 # -- the wire: stamps, stops ----------------------------------------------------------------
@@ -299,7 +336,8 @@ def test_lockstep_over_lcm_matches_the_wired_simulation_through_first_contact(tm
     lcm = DrakeLcm("memq://")
     log_path = tmp_path / "lcm.log"
     lcm_log = open_lcm_log(lcm, log_path)
-    result = run_lockstep(config, HardwareConfig(tare_duration=0.0), duration, lcm=lcm,
+    result = run_lockstep(config, HardwareConfig(tare_duration=0.0, ft_cutoff_frequency=0.0),
+                          duration, lcm=lcm,
                           driver_expire_sec=math.inf)
     lcm_log.close()
     assert result.run["status"] == "completed"
@@ -344,7 +382,8 @@ def test_joint_torque_external_path_recovers_the_sensor_wrench():
     """wrench_source=joint_torque_external: the driver sends J^T [F_ext; M_ext] in the status,
     the interface solves it back at the same q: the controller's F_ext is the station's, one
     tick later (the status hop), to round-off."""
-    hardware = HardwareConfig(wrench_source="joint_torque_external", tare_duration=0.0)
+    hardware = HardwareConfig(wrench_source="joint_torque_external", tare_duration=0.0,
+                              ft_cutoff_frequency=0.0)
     result = run_lockstep(_short_config(0.05), hardware, 0.05)
     assert result.run["status"] == "completed"
     controller_F, driver_F = result.log["F_ext"], result.driver_log["F_ext"]
