@@ -317,14 +317,14 @@ def torque_law_kernel(M, xdd_r, F_ext, M_ext, z_dot, P, CH, J_pinv, pinv_given, 
     n_xdd = 0.0
     n_xd = 0.0
     n_s = 0.0
-    for i in range(6):
-        n_xdd += xdd_eq[i] * xdd_eq[i]
-        n_xd += xd_eq[i] * xd_eq[i]
-        n_s += s[i] * s[i]
+    for i in range(6):                         # the weighted norms |.|_W (equations)
+        n_xdd += P[_P_W + i] * xdd_eq[i] * xdd_eq[i]
+        n_xd += P[_P_W + i] * xd_eq[i] * xd_eq[i]
+        n_s += P[_P_W + i] * s[i] * s[i]
     d = _robust_gain_kernel(math.sqrt(n_xdd), math.sqrt(n_xd), P[_P_DMO], P[_P_DCO], P[_P_DGO],
                      P[_P_DF], P[_P_EPS], P[_P_DMAX])                       # (27)
     n_s = math.sqrt(n_s)
-    denominator = P[_P_PHI] if P[_P_PHI] > n_s else n_s   # max(|s|, phi), NaN kept
+    denominator = P[_P_PHI] if P[_P_PHI] > n_s else n_s   # max(|s|_W, phi), NaN kept
     task = np.empty(6)
     for i in range(6):
         sat = 0.0 if denominator == 0.0 else s[i] / denominator

@@ -65,7 +65,8 @@ def measure_model_error_bounds(controller_model: str, mass_scale: float,
                                friction_compensation: bool, plant_inertials: str,
                                plant_friction: bool, q_center, *, samples: int = 48,
                                q_spread: float = 0.2, v_max_fraction: float = 0.6,
-                               seed: int = 0, sigma_threshold: float = 0.05) -> dict:
+                               seed: int = 0, sigma_threshold: float = 0.05,
+                               axis_weight=None) -> dict:
     """``delta_MO, delta_CO, delta_GO, delta_F`` (module docstring) of the controller's model
     (``controller_model`` inertials times ``mass_scale``, [G] friction if
     ``friction_compensation``) against the plant (``plant_inertials``, [G] friction if
@@ -75,8 +76,10 @@ def measure_model_error_bounds(controller_model: str, mass_scale: float,
     is below ``sigma_threshold`` are skipped and counted (``samples_near_singular``): there
     ``Lambda`` and ``J+`` are unbounded (Property 1 fails), the law damps its pseudo-inverse
     and Theorem 2 does not apply; without the skip one near-singular sample makes ``d``
-    thousands of newtons (a near-singular start then diverged). Returns the bounds and how
-    they were measured."""
+    thousands of newtons (a near-singular start then diverged). ``axis_weight``: the metric
+    ``W = S^2`` of the task coordinates (``robust_axis_scale``; None: 1, the paper's unweighted
+    norm): the bounds are then of the weighted error ``S^-1 dF`` against the weighted
+    ``S x''_eq, S x'_eq`` (module docstring). Returns the bounds and how they were measured."""
     model = panda.MakeControllerPlant(controller_model, mass_scale)
     truth = panda.MakeControllerPlant(plant_inertials)
     m_ctx, t_ctx = model.CreateDefaultContext(), truth.CreateDefaultContext()
@@ -86,6 +89,8 @@ def measure_model_error_bounds(controller_model: str, mass_scale: float,
     worst = {"delta_MO": 0.0, "delta_CO": 0.0, "delta_GO": 0.0, "delta_F": 0.0}
     v_limit = v_max_fraction * panda.V_MAX
     near_singular = 0
+    W = np.ones(6) if axis_weight is None else np.asarray(axis_weight, float)
+    S_inv = 1.0 / np.sqrt(W)  # the weighted coordinates' S^-1 (diagonal)
     for k in range(samples):
         q = q_center if k == 0 else np.clip(
             q_center + rng.uniform(-q_spread, q_spread, 7), panda.Q_MIN, panda.Q_MAX)
@@ -107,10 +112,11 @@ def measure_model_error_bounds(controller_model: str, mass_scale: float,
         tau_f_model = panda.joint_friction_torque(v) if friction_compensation else np.zeros(7)
         tau_f_plant = panda.joint_friction_torque(v) if plant_friction else np.zeros(7)
         values = {
-            "delta_MO": np.linalg.norm(Jbar_T @ dM @ J_pinv, 2),
-            "delta_CO": np.linalg.norm(Jbar_T @ (dC - dM @ J_pinv @ Jdot) @ J_pinv, 2),
-            "delta_GO": np.linalg.norm(Jbar_T @ dG),
-            "delta_F": np.linalg.norm(Jbar_T @ (tau_f_model - tau_f_plant)),
+            "delta_MO": np.linalg.norm(S_inv[:, None] * (Jbar_T @ dM @ J_pinv) * S_inv, 2),
+            "delta_CO": np.linalg.norm(S_inv[:, None] * (
+                Jbar_T @ (dC - dM @ J_pinv @ Jdot) @ J_pinv) * S_inv, 2),
+            "delta_GO": np.linalg.norm(S_inv * (Jbar_T @ dG)),
+            "delta_F": np.linalg.norm(S_inv * (Jbar_T @ (tau_f_model - tau_f_plant))),
         }
         for name, value in values.items():
             worst[name] = max(worst[name], float(value))
@@ -119,4 +125,5 @@ def measure_model_error_bounds(controller_model: str, mass_scale: float,
             "friction_compensation": bool(friction_compensation),
             "plant_inertials": plant_inertials, "plant_friction": bool(plant_friction),
             "samples": samples, "samples_near_singular": near_singular, "q_spread": q_spread,
-            "v_max_fraction": v_max_fraction, "sigma_threshold": sigma_threshold, "seed": seed}
+            "v_max_fraction": v_max_fraction, "sigma_threshold": sigma_threshold, "seed": seed,
+            "axis_weight": W.tolist()}

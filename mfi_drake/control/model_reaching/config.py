@@ -57,9 +57,17 @@ class ModelReachingConfig:
     it; where a cap binds, the premise of Theorem 2 does not hold)."""
     robust_axis_scale: list[float] = field(
         default_factory=lambda: [1.0, 1.0, 1.0, 0.01, 0.01, 0.01])
-    """Per-axis weight W of the robust term (1; m for rotation: N -> N m)."""
-    boundary_layer: float = 0.02
-    """Boundary-layer width phi (|s| units, m/s); 0 = pure sign law."""
+    """Metric ``W = S^2`` of the task coordinates the robust term, (27) and Theorem 2 are
+    written in (1; m^2 for rotation): rotation as arc length at ``l = sqrt(W)`` (0.1 m),
+    moments as forces at that lever (:mod:`.equations`, "Units of the robust term"). The law
+    is ``d W s / max(|s|_W, phi)`` with ``|s|_W = sqrt(s^T W s)``; the measured bounds and
+    certify use the same ``W``. All 1 is the paper's unweighted law."""
+    boundary_layer: float = 0.25
+    """Boundary-layer width phi on ``|s|_W`` (m/s); 0 = pure sign law. Inside the layer the
+    robust term is the damping ``(d/phi) W``; 0.25 keeps it realisable at 1 kHz with the
+    one-sample delay at the default run's ``d`` (about 23 N at rest: 93 N s/m, 0.93 N m s/rad;
+    the loop factor ``T lambda_max(M_O^-1 (K_s + (d/phi) W))`` is 0.84 < 1 at case1's
+    configurations; docs/design/model_reaching.md). The earlier 0.02 gave 3.5."""
     controller_model: str = "RL"
     """Inertial set of the controller's model: "RL" (estimated) or "G" (the exact one)."""
     mass_scale: float = 1.0
@@ -114,7 +122,7 @@ class ModelReachingConfig:
                      "boundary_layer", "lambda_damping"):
             check_positive(getattr(self, name), f"{path}.{name}", allow_zero=True)
         check_diagonal(self.robust_axis_scale, f"{path}.robust_axis_scale", 6,
-                       sign="nonnegative")
+                       sign="positive")
         require(self.controller_model in panda.INERTIAL_SETS, f"{path}.controller_model",
                 f"must be one of {list(panda.INERTIAL_SETS)} (got {self.controller_model!r})")
         require(0.1 <= check_positive(self.mass_scale, f"{path}.mass_scale") <= 10.0,

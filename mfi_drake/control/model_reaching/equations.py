@@ -12,10 +12,37 @@ Per 1 ms step (all in W):
     e_pr  = [p - x_r; log(R R_d^T)],   e_pr' = [v - x_r'; w],   e_fr = [F_ext - F_r; M_ext]
     s     = e_pr' + F1 e_pr + F2 z                                               (20)
     x'_eq = [x_r'; 0] - F1 e_pr - F2 z,  x''_eq = [x_r''; 0] - F1 e_pr' - F2 z'  (26)
-    d     = delta_MO |x''_eq| + delta_CO |x'_eq| + delta_GO + delta_F + epsilon  (27)
+    d     = delta_MO |x''_eq|_W + delta_CO |x'_eq|_W + delta_GO + delta_F + epsilon (27)
     q'_eq = J+ x'_eq,  q''_eq = J+ (x''_eq - J' q'_eq)                          (30)
     tau   = M^ q''_eq + C^(q,q') q'_eq + G^ + tau^_f - J^T [F_ext; M_ext]
-            - J^T (K_s s + d W s / max(|s|, phi)) + (I - J^T J+^T) tau_0           (30)
+            - J^T (K_s s + d W s / max(|s|_W, phi)) + (I - J^T J+^T) tau_0         (30)
+
+with ``|y|_W = sqrt(y^T W y)``, ``W = diag(robust_axis_scale) = S^2``.
+
+Units of the robust term (the weighted coordinates). The 6-D ``s`` mixes m/s and rad/s, so
+``s/|s|`` of (25) needs a choice of units; we take the task coordinates
+``x_w = S x = [p; l theta]`` (rotation as arc length at the radius ``l_i = sqrt(W_i)`` m,
+``W = (1, 1, 1, 0.01, 0.01, 0.01)``: ``l = 0.1 m``), in which forces are ``F_w = S^-1 F``
+(moments as forces at the lever ``l``), ``s_w = S s``, ``M_O,w = S^-1 M_O S^-1``,
+``K_s,w = S^-1 K_s S^-1``. The law (25) written verbatim in those coordinates,
+``F_w = ... - K_s,w s_w - d s_w / max(|s_w|, phi)``, is the law above in ours
+(``S d s_w / |s_w| = d W s / |s|_W``), ``V = 1/2 s_w^T M_O,w s_w = 1/2 s^T M_O s`` is
+unchanged, and (27) bounds the weighted error ``|S^-1 dF|`` (:mod:`.bounds`, measured with the
+same ``W``): Theorem 2 holds word for word with ``k_r'' = lambda_max(M_O,w)``,
+``lambda_min(K_s,w) = min K_s,i / W_i`` and ``|s_w| >= sqrt(2 V / k_r'')``. ``W = 1`` is the
+paper's unweighted law.
+
+Boundary layer (Theorem 2's boundary-layer version). With ``|S^-1 dF| <= d - epsilon``:
+
+    V' = -s^T K_s s - d min(1, |s|_W / phi) |s|_W + s_w^T S^-1 dF
+       <= -(2 lambda_min(K_s,w) / k_r'') V - d min(1, |s|_W / phi) |s|_W + (d - eps) |s|_W
+
+outside the layer (``|s|_W >= phi``) this is (29); inside it is
+``V' <= -(2 lambda_min(K_s,w)/k_r'') V - (d / phi) |s|_W^2 + (d - eps) |s|_W``, negative
+whenever ``|s|_W > phi (1 - eps/d)``: ``s`` is ultimately bounded, ``|s|_W <= phi``,
+``V <= 1/2 k_r'' phi^2`` (certify tests both inequalities, :mod:`mfi_drake.tools.certify.theorem2`).
+Inside the layer the robust term is the linear damping ``(d/phi) W``; ``phi`` is chosen so
+that it is realisable at 1 kHz with the one-sample torque delay (docs/design/model_reaching.md).
 
 Sign. ``F_ext`` is the force ON the tool (CONTRIBUTING.md), so the plant reads
 ``M q'' + C q' + G + tau_f = tau + J^T F_ext`` and the law carries ``-F_ext``, i.e.
@@ -31,8 +58,8 @@ Readings the paper leaves open (the reasons and measurements: docs/design/model_
 * ``J' q'_eq`` with ``J' = J'(q, q')`` along the actual motion (``jdot_correction``); without it
   ``J' q'`` (Drake's bias acceleration).
 * ``J+`` the damped pseudo-inverse of :mod:`mfi_drake.control.task_space`.
-* Robust term ``s / max(|s|, phi)`` (boundary layer ``phi``; 0 is the sign law), weighted per
-  axis by ``W = diag(robust_axis_scale)``.
+* Robust term ``W s / max(|s|_W, phi)`` (boundary layer ``phi``; 0 is the sign law), in the
+  weighted coordinates above.
 * Null space ``tau_0 = -K_null (q - q_null) - D_null q'`` through ``I - J^T J+^T``; a joint-speed
   guard; then a hold of the previous torque on any non-finite value, the torque-rate limit
   and the torque limits (:func:`task_space.apply_torque_limits`).
@@ -63,6 +90,7 @@ __all__ = [
     "saturated_direction",
     "switching_function",
     "torque_law_on_plant",
+    "weighted_norm",
 ]
 
 
@@ -96,9 +124,15 @@ def robust_gain(xdd_eq_norm: float, xd_eq_norm: float, delta_MO: float, delta_CO
     return d
 
 
-def saturated_direction(s: np.ndarray, phi: float) -> np.ndarray:
-    """``s / max(|s|, phi)``: the boundary-layer version of ``s/|s|`` (0 at s = 0 when phi = 0)."""
-    denominator = max(_norm(s), phi)
+def weighted_norm(y: np.ndarray, W: np.ndarray) -> float:
+    """``|y|_W = sqrt(y^T W y)`` (``W`` diagonal, as a vector): the norm of ``S y``."""
+    return math.sqrt(float(np.dot(W * y, y)))
+
+
+def saturated_direction(s: np.ndarray, phi: float, W: np.ndarray | None = None) -> np.ndarray:
+    """``s / max(|s|_W, phi)``: the boundary-layer version of ``s_w/|s_w|`` in the weighted
+    coordinates (module docstring; ``W`` None: 1), 0 at s = 0 when phi = 0."""
+    denominator = max(_norm(s) if W is None else weighted_norm(s, W), phi)
     if denominator == 0.0:
         return np.zeros_like(s)
     return s / denominator
@@ -286,8 +320,10 @@ def torque_law_on_plant(model: PlantModel, config, gains: Gains, d_bounds, x, e_
     if c.friction_compensation:
         tau += gains.friction(v)
 
-    d = robust_gain(_norm(xdd_eq), _norm(xd_eq), *d_bounds, c.epsilon, gains.d_max)  # (27)
-    task_force = gains.K_s * s + (d * gains.W) * saturated_direction(s, c.boundary_layer)
+    W = gains.W
+    d = robust_gain(weighted_norm(xdd_eq, W), weighted_norm(xd_eq, W), *d_bounds, c.epsilon,
+                    gains.d_max)                                                   # (27)
+    task_force = gains.K_s * s + (d * W) * saturated_direction(s, c.boundary_layer, W)
     task_force[:3] += F_ext
     task_force[3:] += M_ext
     tau_0 = -gains.K_null * (q - gains.q_null) - gains.D_null * v

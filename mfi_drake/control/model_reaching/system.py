@@ -162,7 +162,8 @@ class RobustModelReachingController(LeafSystem):
                 c.controller_model, c.mass_scale, c.friction_compensation, plant_inertials,
                 plant_friction, panda.Q_HOME if q0 is None else q0,
                 samples=c.bounds_samples, q_spread=c.bounds_q_spread,
-                v_max_fraction=c.bounds_v_fraction, sigma_threshold=c.sigma_threshold)
+                v_max_fraction=c.bounds_v_fraction, sigma_threshold=c.sigma_threshold,
+                axis_weight=c.robust_axis_scale)
             if self._bounds["samples_near_singular"] == c.bounds_samples:
                 self._bounds = None  # nothing measured: the fixed numbers, and say so
         if self._bounds is None or c.bounds == "fixed":

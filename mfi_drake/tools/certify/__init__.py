@@ -75,6 +75,7 @@ from mfi_drake.tools.certify.theorem2 import (
     operational_space_kinematics,
     theorem2_bound_rate,
     theorem2_certificate,
+    theorem2_layer_bound_rate,
 )
 
 __all__ = [
@@ -105,4 +106,5 @@ __all__ = [
     "theorem1_on_run",
     "theorem2_bound_rate",
     "theorem2_certificate",
+    "theorem2_layer_bound_rate",
 ]

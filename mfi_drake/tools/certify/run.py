@@ -118,12 +118,20 @@ def _judge_evidence(name: str, result: dict, log: dict) -> dict:
     return result
 
 
-def _theorem2_masks(t, log, cfg, controller, tol):
+def _weights(mr: dict) -> np.ndarray:
+    """The metric ``W`` of the weighted task coordinates (``robust_axis_scale``)."""
+    return np.asarray(mr["robust_axis_scale"], float)
+
+
+def _theorem2_masks(t, log, cfg, controller, tol, layer_tested=False):
     """Per-sample masks of the samples where Theorem 2 does not apply, by reason (in the
-    order they are counted), and the per-step reference resets."""
+    order they are counted), and the per-step reference resets. The boundary layer is a
+    reason only when it is not tested by its own bound (``layer_tested``)."""
     mr = _get(cfg, "model_reaching")
     tau = np.asarray(log["tau"], float)
-    s_norm = np.linalg.norm(np.asarray(log["s"], float), axis=1)
+    W = _weights(mr)
+    s_norm = np.sqrt(np.einsum("ni,i,ni->n", np.asarray(log["s"], float), W,
+                               np.asarray(log["s"], float)))
     contact = np.nan_to_num(np.asarray(log["in_contact"], float)) > 0.5
     tau_max = np.asarray(mr["tau_max"], float)
     step = float(mr["tau_rate_max"]) * float(mr["period"])
@@ -136,8 +144,9 @@ def _theorem2_masks(t, log, cfg, controller, tol):
         transient |= (t >= t[k]) & (t < t[k] + tol.contact_transient)
     reasons = {"non_finite_log": ~finite_rows(log, ("q", "v", "s", "tau")),
                "torque_saturation": tau_sat, "rate_saturation": rate_sat,
-               "contact_transient": transient,
-               "boundary_layer": s_norm < float(mr["boundary_layer"])}
+               "contact_transient": transient}
+    if not layer_tested:  # the layer is tested by its own bound (theorem2_layer_bound_rate)
+        reasons["boundary_layer"] = s_norm < float(mr["boundary_layer"])
     resets = reference_resets(t, float(_get(cfg, "replanner.period"))
                               if controller == "c1" else None)
     return reasons, resets, contact
@@ -167,9 +176,35 @@ def _measured_bounds(cfg: dict, mr: dict):
             samples=int(mr.get("bounds_samples", 48)),
             q_spread=float(mr.get("bounds_q_spread", 0.2)),
             v_max_fraction=float(mr.get("bounds_v_fraction", 0.6)),
-            sigma_threshold=float(mr.get("sigma_threshold", 0.05)))
+            sigma_threshold=float(mr.get("sigma_threshold", 0.05)),
+            axis_weight=_weights(mr))
     except (KeyError, TypeError, ValueError):
         return None
+
+
+def _layer_series(t, s, x_twist, W, bounds, mr):
+    """What the boundary-layer bound needs per sample: ``|s|_W``, the law's ``d`` of (27)
+    rebuilt from the log and the bounds the run used (``x'_eq = x' - s`` exactly, by (20) and
+    (26); ``x''_eq`` its forward difference), and ``phi``. None when the layer is not tested:
+    a run without the 6-D ``x'`` or its bounds, or the sign law (``phi = 0``)."""
+    phi = float(mr.get("boundary_layer", 0.0) or 0.0)
+    try:
+        delta = [float(bounds[name]) for name in BOUND_NAMES]
+    except (KeyError, TypeError, ValueError):
+        return None
+    if x_twist is None or phi <= 0.0 or not all(map(math.isfinite, delta)):
+        return None
+    s_w = np.sqrt(np.einsum("ni,i,ni->n", s, W, s))
+    xd_eq = x_twist - s
+    xdd_eq = np.diff(xd_eq, axis=0, append=xd_eq[-1:]) / np.diff(t, append=2 * t[-1] - t[-2])[
+        :, None]
+    norm_w = lambda y: np.sqrt(np.einsum("ni,i,ni->n", y, W, y))  # noqa: E731
+    d = (delta[0] * norm_w(xdd_eq) + delta[1] * norm_w(xd_eq) + delta[2] + delta[3]
+         + float(mr["epsilon"]))
+    d_max = float(mr.get("d_max", 0.0) or 0.0)
+    if d_max > 0.0:
+        d = np.minimum(d, d_max)
+    return {"s_w": s_w, "d": d, "phi": phi}
 
 
 def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = None,
@@ -180,7 +215,10 @@ def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = 
     cfg = run["config"]
     t = np.asarray(log["t"], float)
     q, v, s = (np.asarray(log[k], float) for k in ("q", "v", "s"))
-    M_O, x_dot = kinematics if kinematics is not None else operational_space_kinematics(q, v)
+    if kinematics is None:
+        kinematics = operational_space_kinematics(q, v, twist=True)
+    M_O, x_dot = kinematics[:2]
+    x_twist = kinematics[2] if len(kinematics) > 2 else None
     results, series = {}, {}
     controller = _controller(run)
     has_s = logged(log, "s")
@@ -190,17 +228,24 @@ def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = 
     if has_s and controller in ("c1", "c2"):
         mr = _get(cfg, "model_reaching")
         V = lyapunov_v(s, M_O)
-        eig_max = np.linalg.eigvalsh(M_O[np.all(np.isfinite(M_O), axis=(1, 2))])[:, -1]
+        # Theorem 2 in the weighted task coordinates (s_w = S s, M_O,w = S^-1 M_O S^-1,
+        # K_s,w = S^-1 K_s S^-1, W = S^2; model_reaching.equations): V is the same.
+        W = _weights(mr)
+        S_inv = 1.0 / np.sqrt(W)
+        finite = np.all(np.isfinite(M_O), axis=(1, 2))
+        eig_max = np.linalg.eigvalsh(M_O[finite] * np.outer(S_inv, S_inv))[:, -1]
         k_r2 = float(np.max(eig_max))
-        reasons, resets, contact = _theorem2_masks(t, log, cfg, controller, tol)
-        eps = float(mr["epsilon"]) * float(np.min(mr["robust_axis_scale"]))
-        lam = float(np.min(mr["K_s"]))
+        bounds = _bounds_of_run(run, mr)
+        layer = _layer_series(t, s, x_twist, W, bounds, mr)
+        reasons, resets, contact = _theorem2_masks(t, log, cfg, controller, tol,
+                                                   layer_tested=layer is not None)
+        eps = float(mr["epsilon"])
+        lam = float(np.min(np.asarray(mr["K_s"], float) / W))
         result = theorem2_certificate(
             t, V, lam, k_r2, eps, reasons, tol.theorem2, {"reference_reset": resets},
             phases={"contact_free": ~contact, "contact": contact},
-            min_tested_fraction=tol.min_tested_fraction)
+            min_tested_fraction=tol.min_tested_fraction, layer=layer)
         limited = reasons["torque_saturation"] | reasons["rate_saturation"]
-        bounds = _bounds_of_run(run, mr)
         result.update(controller_model=mr["controller_model"],
                       mass_scale=mr.get("mass_scale"), V_max=float(np.nanmax(V)),
                       model_error_bounds=bounds, d_max=mr.get("d_max"))
@@ -218,22 +263,26 @@ def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = 
             bounds_for_premise = measured
         else:
             bounds_for_premise = bounds
-        # The premise of (27) at rest (x'_eq = x''_eq = 0): the weighted robust term
-        # d W s/|s| gives at least d min(W) |s| against |dF| <= delta_GO + delta_F.
-        W = np.asarray(mr["robust_axis_scale"], float)
+        # The premise of (27) at rest (x'_eq = x''_eq = 0), in the weighted coordinates:
+        # d = delta_GO + delta_F + eps (the run's bounds) against |S^-1 dF| <= the measured
+        # delta_GO + delta_F (measured with the same W).
         try:
             at_rest = (float(bounds_for_premise["delta_GO"])
                        + float(bounds_for_premise["delta_F"]))
             d_used = float(bounds["delta_GO"]) + float(bounds["delta_F"])
             d_rest = d_used + float(mr["epsilon"])
             result["premise_27_at_rest"] = {
-                "model_error_bound": at_rest, "d": d_rest, "d_min_W": d_rest * float(W.min()),
-                "holds": bool(d_rest * float(W.min()) > at_rest)}
+                "model_error_bound": at_rest, "d": d_rest, "holds": bool(d_rest > at_rest)}
         except (KeyError, TypeError, ValueError):
             result["premise_27_at_rest"] = None
+        result["axis_weight"] = W.tolist()
+        result["boundary_layer"] = float(mr["boundary_layer"])
+        if layer is not None:
+            result["d_range"] = [float(np.nanmin(layer["d"])), float(np.nanmax(layer["d"]))]
         results["theorem2"] = result
         series["theorem2"] = {"V": V, "reasons": reasons, "a": 2.0 * lam / k_r2,
-                              "b": eps * np.sqrt(2.0 / k_r2)}
+                              "b": eps * np.sqrt(2.0 / k_r2),
+                              "layer": None if layer is None else layer["s_w"] < layer["phi"]}
     else:
         results["theorem2"] = _not_applicable("theorem2", "no switching function s")
 
@@ -276,11 +325,14 @@ def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = 
         results["energy_balance"] = _not_applicable("energy_balance", "no target model")
 
     s_reach = tol.s_reach
+    mr_cfg = cfg.get("model_reaching", {})
     if s_reach == 0.0:
-        phi = float(cfg.get("model_reaching", {}).get("boundary_layer", 0.0) or 0.0)
+        phi = float(mr_cfg.get("boundary_layer", 0.0) or 0.0)
         s_reach = phi if phi > 0.0 else 0.02
-    results["reaching"] = reaching_certificate(t, np.linalg.norm(s, axis=1), s_reach,
-                                               tol.reach_dwell)
+    W_reach = (np.asarray(mr_cfg["robust_axis_scale"], float)
+               if "robust_axis_scale" in mr_cfg else np.ones(s.shape[1]))
+    results["reaching"] = reaching_certificate(
+        t, np.sqrt(np.einsum("ni,i,ni->n", s, W_reach, s)), s_reach, tol.reach_dwell)
     for name in CERTIFICATES:
         results[name] = _judge_evidence(name, results[name], log)
     failed = [name for name in CERTIFICATES if results[name]["status"] == "fail"]
@@ -317,7 +369,7 @@ def certify_run(run_dir, out: Path | None = None, tolerances: CertifyTolerances 
     log, run = load_run(run_dir)
     t = np.asarray(log["t"], float)
     kinematics = operational_space_kinematics(np.asarray(log["q"], float),
-                                              np.asarray(log["v"], float))
+                                              np.asarray(log["v"], float), twist=True)
     try:
         certificate = certify_arrays(log, run, tolerances, kinematics)
     except KeyError as error:  # a key the pre-check does not know of (a run of another version)
@@ -390,10 +442,15 @@ def _plot(path: Path, t, log, certificate, series) -> None:
         for reason, mask in data["reasons"].items():  # shaded by the reason counted first
             _shade(axes[0], t, mask & ~excluded, _REASON_COLOURS.get(reason, "0.7"), reason)
             excluded |= mask
+        if data.get("layer") is not None:  # tested, by the layer bound: lighter shade
+            _shade(axes[0], t, data["layer"] & ~excluded, "0.93",
+                   "boundary layer (tested by its bound)")
         axes[0].semilogy(t, np.maximum(V, 1e-16), color="C0", label="V = 1/2 s^T M_O s")
-        bound = theorem2_envelope(t, V, excluded, data["a"], data["b"])
+        layer = data.get("layer")
+        bound = theorem2_envelope(t, V, excluded | (layer if layer is not None else False),
+                                  data["a"], data["b"])
         axes[0].semilogy(t, np.maximum(bound, 1e-16), color="k", ls="--", lw=0.8,
-                         label="bound (29) from each applicable stretch")
+                         label="bound (29) from each stretch outside the layer")
     axes[0].set_title(f"Theorem 2: {results['theorem2']['status']}")
     axes[1].plot(t, np.linalg.norm(s, axis=1), label="||s||")
     s_reach = results["reaching"].get("tolerance")

@@ -7,12 +7,14 @@ import numpy as np
 from mfi_drake.tools.certify.common import _result
 
 __all__ = ["lyapunov_v", "operational_space_kinematics", "theorem2_bound_rate",
-           "theorem2_certificate"]
+           "theorem2_certificate", "theorem2_layer_bound_rate"]
 
 
-def operational_space_kinematics(q: np.ndarray, v: np.ndarray, plant=None):
+def operational_space_kinematics(q: np.ndarray, v: np.ndarray, plant=None,
+                                 twist: bool = False):
     """``(M_O, x_dot)`` per sample: ``M_O = (J M^-1 J^T)^-1`` (6x6, rows ``[v; w]`` as ``s``) of
-    the true plant (section 1, Property 1) and the tool-point velocity ``J_v q'`` (3)."""
+    the true plant (section 1, Property 1) and the tool-point velocity ``J_v q'`` (3); with
+    ``twist``, also the 6-D ``x' = J q'`` (rows ``[v; w]``) as a third element."""
     from pydrake.multibody.tree import JacobianWrtVariable
 
     from mfi_drake.robot import panda
@@ -25,6 +27,7 @@ def operational_space_kinematics(q: np.ndarray, v: np.ndarray, plant=None):
     n = q.shape[0]
     M_O = np.full((n, 6, 6), np.nan)
     x_dot = np.full((n, 3), np.nan)
+    x_twist = np.full((n, 6), np.nan)
     for k in range(n):
         if not (np.all(np.isfinite(q[k])) and np.all(np.isfinite(v[k]))):
             continue
@@ -34,8 +37,9 @@ def operational_space_kinematics(q: np.ndarray, v: np.ndarray, plant=None):
         M = plant.CalcMassMatrix(context)
         Lambda_inv = J @ np.linalg.solve(M, J.T)
         M_O[k] = np.linalg.inv(0.5 * (Lambda_inv + Lambda_inv.T))
-        x_dot[k] = J[:3] @ v[k]
-    return M_O, x_dot
+        x_twist[k] = J @ v[k]
+        x_dot[k] = x_twist[k, :3]
+    return (M_O, x_dot, x_twist) if twist else (M_O, x_dot)
 
 
 def lyapunov_v(s: np.ndarray, M_O: np.ndarray) -> np.ndarray:
@@ -50,13 +54,42 @@ def theorem2_bound_rate(V: np.ndarray, lambda_min_Ks: float, k_r2: float,
     return -(2.0 * lambda_min_Ks / k_r2) * V - epsilon * math.sqrt(2.0 / k_r2) * np.sqrt(V)
 
 
+def theorem2_layer_bound_rate(V: np.ndarray, s_w: np.ndarray, d: np.ndarray, phi: float,
+                              lambda_min_Ks: float, k_r2: float, epsilon: float) -> np.ndarray:
+    """Theorem 2 with the boundary layer, the bound on ``V'`` where ``|s_w| < phi``.
+
+    Derivation (weighted coordinates, :mod:`mfi_drake.control.model_reaching.equations`). The
+    closed loop is ``M_O,w s_w' + C_O,w s_w = -K_s,w s_w - d s_w / max(|s_w|, phi) + dF_w``
+    with ``|dF_w| <= d - eps`` (the premise of (27)), so with Property 2
+
+        V' = -s_w^T K_s,w s_w - d min(1, |s_w|/phi) |s_w| + s_w^T dF_w
+           <= -(2 lambda_min(K_s,w)/k_r'') V - d min(1, |s_w|/phi) |s_w| + (d - eps) |s_w|.
+
+    Outside the layer this is (29) (``|s_w| >= sqrt(2V/k_r'')``); inside it is
+    ``-(2 lambda_min/k_r'') V - (d/phi) |s_w|^2 + (d - eps) |s_w|`` (this function), negative
+    once ``|s_w| > phi (1 - eps/d)``: ``s`` is ultimately bounded by the layer,
+    ``V <= 1/2 k_r'' phi^2``. It fails when the model error exceeds ``d - eps`` (bounds too
+    small: with ``d = eps`` it asks ``V`` to decay) or the reaching term is missing."""
+    V = np.maximum(np.asarray(V, float), 0.0)
+    n = np.asarray(s_w, float)
+    d = np.asarray(d, float)
+    gain = d / phi if phi > 0.0 else np.zeros_like(d)
+    return -(2.0 * lambda_min_Ks / k_r2) * V - gain * n * n + (d - epsilon) * n
+
+
 def theorem2_certificate(t: np.ndarray, V: np.ndarray, lambda_min_Ks: float, k_r2: float,
                          epsilon: float, not_applicable: dict[str, np.ndarray] | None = None,
                          tolerance: float = 1e-4,
                          steps_not_applicable: dict[str, np.ndarray] | None = None,
                          phases: dict[str, np.ndarray] | None = None,
-                         min_tested_fraction: float = 0.0) -> dict:
+                         min_tested_fraction: float = 0.0, layer: dict | None = None) -> dict:
     """Eq. (29) per step on the samples where it applies (Theorem 2).
+
+    ``layer`` (``{"s_w": |s|_W per sample, "d": the law's d per sample, "phi": width}``): the
+    boundary-layer version. A step with either end inside the layer (``|s_w| < phi``) is then
+    tested against :func:`theorem2_layer_bound_rate` (at the step's mean ``V``, ``|s_w|`` and
+    its first sample's ``d``) instead of (29) (``counts.steps_tested_layer``); without it
+    the caller masks the layer as ``boundary_layer`` (not applicable).
 
     ``not_applicable`` maps a reason to a boolean mask per sample; a step k -> k+1 is tested
     only if neither end is masked; ``steps_not_applicable`` maps a reason to a mask over the
@@ -103,11 +136,29 @@ def theorem2_certificate(t: np.ndarray, V: np.ndarray, lambda_min_Ks: float, k_r
     if step_counts:
         counts["steps_not_applicable"] = step_counts
     dt = np.diff(t)
+    in_layer = np.zeros(n - 1, bool)
     with np.errstate(invalid="ignore"):
         V_dot = np.diff(V) / dt
-        bound = theorem2_bound_rate(0.5 * (V[:-1] + V[1:]), lambda_min_Ks, k_r2, epsilon)
+        V_mid = 0.5 * (V[:-1] + V[1:])
+        bound = theorem2_bound_rate(V_mid, lambda_min_Ks, k_r2, epsilon)
+        if layer is not None:
+            s_w = np.asarray(layer["s_w"], float)
+            phi = float(layer["phi"])
+            in_layer = (s_w[:-1] < phi) | (s_w[1:] < phi)
+            d = np.asarray(layer["d"], float)[:-1]
+            layer_bound = theorem2_layer_bound_rate(
+                V_mid, 0.5 * (s_w[:-1] + s_w[1:]), d, phi, lambda_min_Ks, k_r2, epsilon)
+            bound = np.where(in_layer, layer_bound, bound)
+            bad_d = in_layer & ~np.isfinite(layer_bound)
+            step_ok &= ~bad_d
+            if np.any(bad_d):
+                counts.setdefault("steps_not_applicable", {})["non_finite_d"] = int(
+                    np.count_nonzero(bad_d))
         excess = V_dot - bound
     tested = np.flatnonzero(step_ok)
+    if layer is not None:
+        counts["steps_tested_layer"] = int(np.count_nonzero(step_ok & in_layer))
+        counts["steps_tested_outside_layer"] = int(np.count_nonzero(step_ok & ~in_layer))
     if "boundary_layer" in masks:  # informative only: inside the layer (eps term dropped)
         others = np.zeros(n, bool)
         for reason, mask in masks.items():
