@@ -103,10 +103,11 @@ def _expected_torque(config, inputs, bounds):
     M = plant.CalcMassMatrix(context)
     G = -plant.CalcGravityGeneralizedForces(context)
 
-    d = min(config.d_max or np.inf, bounds["delta_MO"] * np.linalg.norm(xdd_eq)
-            + bounds["delta_CO"] * np.linalg.norm(xd_eq) + bounds["delta_GO"] + bounds["delta_F"]
-            + config.epsilon)
-    sat = s / max(np.linalg.norm(s), config.boundary_layer)
+    W = np.asarray(config.robust_axis_scale)          # |y|_W = |S y|, W = S^2
+    d = min(config.d_max or np.inf, bounds["delta_MO"] * np.linalg.norm(np.sqrt(W) * xdd_eq)
+            + bounds["delta_CO"] * np.linalg.norm(np.sqrt(W) * xd_eq) + bounds["delta_GO"]
+            + bounds["delta_F"] + config.epsilon)
+    sat = s / max(np.linalg.norm(np.sqrt(W) * s), config.boundary_layer)
     F6 = np.concatenate([inputs["F_ext"], inputs["M_ext"]])
     tau = (M @ qdd_eq + C @ qd_eq + G + panda.joint_friction_torque(v)
            - J.T @ (F6 + np.asarray(config.K_s) * s
@@ -283,7 +284,9 @@ def test_free_space_step_follows_target_model():
     """A 2 cm + 2 cm step of x_r from rest: the tool follows the critically damped target model
     (M_d = 1 kg, K_d = 300 N/m, D_d = 2 sqrt(300) N s/m) and ends within 1 mm. The fixed
     bounds of (27) (d about 4 N): the measured ones are zero for the exact model, d = epsilon,
-    and s ends at 3.7e-3 (inside the layer, held by the null-space coupling)."""
+    and s ends at 3.7e-3 (inside the layer, held by the null-space coupling). With the fixed
+    bounds s ends at 5.1e-3: the layer's damping (d/phi) W is 18 N s/m at phi = 0.25 (it was
+    225 N s/m at phi = 0.02, s then ended below 2e-3), well inside |s|_W < phi."""
     config = ModelReachingConfig(controller_model="G", bounds="fixed")
     offset = np.array([0.02, 0.0, -0.02])
     data, t = _simulate(config, offset, np.zeros(7))
@@ -293,7 +296,7 @@ def test_free_space_step_follows_target_model():
     assert np.max(np.abs(error - model)) < 0.1 * np.linalg.norm(offset)  # 2.8 mm
     assert error[-1] < 1e-3
     assert np.max(np.abs(data["e_pr"][3:, -1])) < 2e-3  # orientation held (rad)
-    assert np.linalg.norm(data["s"][:, -1]) < 2e-3
+    assert np.linalg.norm(data["s"][:, -1]) < 1e-2
     assert np.max(np.abs(data["tau"])) < panda.TAU_MAX.max()
 
 
@@ -302,8 +305,9 @@ def test_free_space_reaching_obeys_theorem_2():
     """From a moving start (|s| ~ 1) V = 1/2 s^T M_O s decays within eq. (29) wherever the law
     acts unclipped (the torque-rate limit binds for the first ~20 ms) outside the boundary layer,
     and s reaches ~0 (the fixed bounds, d about 4 N: with the measured ones, zero for the exact
-    model, d = epsilon and s ends at 7.7e-3 inside the layer)."""
-    config = ModelReachingConfig(controller_model="G", bounds="fixed")
+    model, d = epsilon and s ends at 7.7e-3 inside the layer). A narrow layer (phi = 0.02 on
+    |s|_W, the default is 0.25) so that (29) is exercised outside it over many samples."""
+    config = ModelReachingConfig(controller_model="G", bounds="fixed", boundary_layer=0.02)
     v0 = np.array([0.3, -0.2, 0.3, 0.3, -0.3, 0.3, 0.4])
     data, t = _simulate(config, np.zeros(3), v0)
     plant = panda.MakeControllerPlant("G")
@@ -312,11 +316,13 @@ def test_free_space_reaching_obeys_theorem_2():
     s = data["s"]
     V = np.empty(s.shape[1])
     k_r2 = 0.0
+    W = np.asarray(config.robust_axis_scale)  # Theorem 2 in the weighted coordinates s_w = S s
+    S_inv = 1.0 / np.sqrt(W)
     for k in range(s.shape[1]):
         plant.SetPositions(context, data["x"][:7, k])
         J = _jacobian(plant, context, frame)
         M_O = np.linalg.inv(J @ np.linalg.solve(plant.CalcMassMatrix(context), J.T))
-        k_r2 = max(k_r2, float(np.linalg.eigvalsh(M_O).max()))
+        k_r2 = max(k_r2, float(np.linalg.eigvalsh(M_O * np.outer(S_inv, S_inv)).max()))
         V[k] = 0.5 * s[:, k] @ M_O @ s[:, k]
     assert np.linalg.norm(s[:, 0]) > 0.5
     assert np.linalg.norm(s[:, -1]) < 2e-3
@@ -324,10 +330,10 @@ def test_free_space_reaching_obeys_theorem_2():
     rate_limited = np.max(np.abs(np.diff(data["tau"], axis=1)), axis=0) >= 1.0 - 1e-9
     k0 = int(np.nonzero(rate_limited)[0].max()) + 2  # first sample the law acts unclipped
     assert t[k0] < 0.05
-    lam = min(config.K_s)
-    eps = config.epsilon * min(config.robust_axis_scale)
+    lam = float(np.min(np.asarray(config.K_s) / W))
+    eps = config.epsilon
     a, b = 2.0 * lam / k_r2, eps * np.sqrt(2.0 / k_r2)
-    outside = np.linalg.norm(s, axis=0) > config.boundary_layer
+    outside = np.linalg.norm(np.sqrt(W)[:, None] * s, axis=0) > config.boundary_layer
     window = 10
     checked = 0
     for k in range(k0, s.shape[1] - window):

@@ -140,8 +140,17 @@ def _theorem2_masks(t, log, cfg, controller, tol, layer_tested=False):
     rate_sat = np.any(dtau >= step - 1e-9, axis=1)
     change = np.flatnonzero(np.diff(contact.astype(int)) != 0) + 1
     transient = np.zeros(len(t), bool)
+    # The logged flag is the estimator's debounced one: it rises contact_samples_on samples
+    # after the force crossed its threshold and falls contact_samples_off after it dropped.
+    # The window starts at the physical change (the impact ramps the force by ~1.2 N per ms,
+    # which the law, one sample late, does not cancel: a disturbance outside the bounds).
+    est = cfg.get("estimator", {}) if isinstance(cfg.get("estimator"), dict) else {}
+    period = float(est.get("period", 0.001))
+    lag_on = float(est.get("contact_samples_on", 0)) * period
+    lag_off = float(est.get("contact_samples_off", 0)) * period
     for k in change:
-        transient |= (t >= t[k]) & (t < t[k] + tol.contact_transient)
+        lag = lag_on if contact[k] else lag_off
+        transient |= (t >= t[k] - lag) & (t < t[k] + tol.contact_transient)
     reasons = {"non_finite_log": ~finite_rows(log, ("q", "v", "s", "tau")),
                "torque_saturation": tau_sat, "rate_saturation": rate_sat,
                "contact_transient": transient}
