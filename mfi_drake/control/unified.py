@@ -85,6 +85,9 @@ class UnifiedControllerConfig:
     # robot, the best model of it that you have.
     plant_inertials: str = "G"
     plant_friction: bool = False
+    # Per-axis bound (N, N m) of the force sensor's error, in delta_F of (27) (the disturbance
+    # F~ of (7)); None: 0. A run takes it from its station's sensor (bounds.sensor_error_bound).
+    sensor_error: list[float] | None = None
 
     def validate(self, path: str = "") -> None:
         prefix = f"{path}." if path else ""
@@ -144,7 +147,7 @@ def AddUnifiedControllerSystems(cb: ControllerDiagramBuilder, config: UnifiedCon
     controller = AddRobustModelReachingController(
         cb.builder, config.model_reaching, q0=q0, rpy_d=rpy_d,
         plant_inertials=config.plant_inertials, plant_friction=config.plant_friction,
-        name="controller")
+        name="controller", sensor_error=config.sensor_error)
     for name in ("state", "F_ext", "M_ext"):
         cb.ConnectInput(name, controller.GetInputPort(name))
     for name, source in reference.items():

@@ -20,6 +20,7 @@ from mfi_drake.baselines.impedance import (
     MakeImpedanceController,
 )
 from mfi_drake.baselines.pd import MakePdController
+from mfi_drake.control.model_reaching.bounds import sensor_error_bound
 from mfi_drake.control.trajectories import DesiredTrajectory
 from mfi_drake.control.unified import MakeUnifiedController, UnifiedControllerConfig
 
@@ -43,7 +44,8 @@ def unified_config(config) -> UnifiedControllerConfig:
         target_model=config.target_model, compensator=config.compensator,
         model_reaching=config.model_reaching,
         plant_inertials=config.scenario.station.plant.inertials,
-        plant_friction=config.scenario.station.plant.joint_friction)
+        plant_friction=config.scenario.station.plant.joint_friction,
+        sensor_error=sensor_error_bound(config.scenario.station.sensor).tolist())
 
 
 def _task(config) -> dict:

@@ -64,6 +64,40 @@ def test_theorem2_growth_fails_at_the_right_time():
     assert result["counts"]["steps_violating"] <= 21
 
 
+def test_theorem2_layer_bound_from_the_proof():
+    """Inside the layer the bound is -(2 lam/k'') V - (d/phi) |s_w|^2 + (d - eps) |s_w|: it is
+    negative once |s_w| > phi (1 - eps/d), equals (29)'s exponential part plus -eps phi at
+    the layer's edge, and with d = eps (bounds of zero) it asks V to decay everywhere."""
+    phi, d, eps = 0.25, 20.0, 0.5
+    n = np.array([0.0, 0.5 * phi, phi * (1 - eps / d), phi])
+    V = np.full(4, 0.01)
+    rate = C.theorem2_layer_bound_rate(V, n, np.full(4, d), phi, LAMBDA_KS, K_R2, eps)
+    base = -(2 * LAMBDA_KS / K_R2) * 0.01
+    assert rate[0] == pytest.approx(base)
+    assert rate[1] > base                                          # V may rise deep inside
+    assert rate[2] == pytest.approx(base)                          # the turning radius
+    assert rate[3] == pytest.approx(base - eps * phi)              # the edge
+    zero_bounds = C.theorem2_layer_bound_rate(V, n, np.full(4, eps), phi, LAMBDA_KS, K_R2, eps)
+    assert np.all(zero_bounds <= base)
+
+
+def test_theorem2_layer_steps_are_tested_and_catch_a_rising_V():
+    """With ``layer`` the steps inside it are tested (not excluded): a V that holds within the
+    layer bound passes with every step tested; one pushed up by an error beyond d - eps fails
+    at the step where it starts."""
+    n = len(T)
+    s_w = np.full(n, 0.01)
+    V = np.full(n, 1e-4)                       # constant: V' = 0 <= -a V + (d - eps - ...) s_w
+    layer = {"s_w": s_w, "d": np.full(n, 5.0), "phi": 0.25}
+    ok = C.theorem2_certificate(T, V, LAMBDA_KS, K_R2, EPS, None, 1e-4, layer=layer)
+    assert ok["status"] == "pass" and ok["counts"]["steps_tested_layer"] == n - 1
+    small = dict(layer, d=np.full(n, EPS))     # d = eps: V must decay, it rises from t = 0.5
+    V2 = np.where(T < 0.5, 1e-4 * np.exp(-T), 1e-4 * np.exp(-0.5) + 0.01 * (T - 0.5))
+    bad = C.theorem2_certificate(T, V2, LAMBDA_KS, K_R2, EPS, None, 1e-4, layer=small)
+    assert bad["status"] == "fail"
+    assert bad["first_violation_time"] == pytest.approx(0.5, abs=2 * DT)
+
+
 def test_theorem2_masks_report_not_applicable_samples():
     V = _decay_with_bump()
     V[100] = np.nan
@@ -477,18 +511,23 @@ def _certificate(path):
 
 
 @pytest.mark.slow
-def test_certify_the_exact_model_run_is_not_applicable_not_a_pass(runs, capsys):
-    """With the exact model the measured bounds are 0, d = epsilon and s stays inside the
-    boundary layer: Theorem 2 is tested on no step, so the run is not applicable (exit 3)."""
+def test_certify_the_exact_model_run_fails_theorem_2_in_the_layer(runs, capsys):
+    """With the exact model the measured bounds are 0 and d = epsilon = 0.5 N: s stays inside
+    the boundary layer, where Theorem 2 is now tested by its layer bound, and that bound asks
+    V to decay against disturbances the model-only bounds leave out (the one-sample torque
+    delay, the null-space coupling, sensor noise): it fails (measured: 209 of 1126 steps,
+    margin -1.9e-3 W, from t = 0.04 s), where it used to be vacuously untested."""
     exact = runs["exact"]
-    assert main(["certify", str(exact)]) == 3
+    assert main(["certify", str(exact)]) == 1
     certificate = _certificate(exact)
     assert (exact / "certificate.png").stat().st_size > 10_000
-    assert certificate["verdict"] == "not_applicable" and certificate["failed"] == []
+    assert certificate["failed"] == ["theorem2"]
     results = certificate["certificates"]
     assert set(results) == set(C.CERTIFICATES)
     t2 = results["theorem2"]
-    assert t2["insufficient_coverage"] and t2["controller_model"] == "G"
+    assert t2["controller_model"] == "G" and t2["d_range"] == pytest.approx([0.5, 0.5])
+    assert t2["counts"]["steps_tested_layer"] > 0.5 * t2["steps_total"]
+    assert -0.05 < t2["margin"] < 0.0
     assert all(t2["model_error_bounds"][n] < 1e-9 for n in ("delta_MO", "delta_GO"))
     assert t2["model_error_bounds"]["source"] == "measured" and t2["bounds_cover_model_error"]
     assert sum(t2["counts"]["not_applicable"].values()) <= t2["counts"]["samples"]
@@ -501,12 +540,12 @@ def test_certify_the_exact_model_run_is_not_applicable_not_a_pass(runs, capsys):
     assert results["passivity"]["status"] == "pass"
     assert results["energy_balance"]["status"] == "pass"
     assert results["reaching"]["status"] == "pass"
-    assert "NOT APPLICABLE" in capsys.readouterr().out
+    assert "FAILS" in capsys.readouterr().out
     # an earlier certificate is kept unless --force
     before = (exact / "certificate.json").read_text()
     assert main(["certify", str(exact)]) == 2
     assert (exact / "certificate.json").read_text() == before
-    assert main(["certify", str(exact), "--force"]) == 3
+    assert main(["certify", str(exact), "--force"]) == 1
 
 
 @pytest.mark.slow
@@ -538,7 +577,10 @@ def test_negative_controls_fail_theorem_2_from_the_start(runs, name):
     t2 = certificate["certificates"]["theorem2"]
     assert "theorem2" in certificate["failed"] and t2["margin"] < -0.1
     assert t2["first_violation_time"] < 0.01
-    assert certificate["certificates"]["reaching"]["status"] == "fail"
+    # reaching (|s|_W settles inside phi = 0.25) catches the missing reaching term only: with
+    # the small bounds the layer's damping still holds s inside the wide layer
+    assert certificate["certificates"]["reaching"]["status"] == (
+        "fail" if name == "no_reaching" else "pass")
     if name == "small":
         assert not t2["bounds_cover_model_error"]
         assert t2["model_error_bounds_measured"]["delta_GO"] > 10.0
@@ -550,7 +592,8 @@ def test_certify_tolerance_option_changes_the_verdict(runs, tmp_path):
     assert main(["certify", str(runs["exact"]), "--out", str(out),
                  "--tolerance", "s_reach=1e-6"]) == 1
     certificate = json.loads(out.read_text())
-    assert certificate["failed"] == ["reaching"]
+    assert certificate["failed"] == ["theorem2", "reaching"]  # theorem2: as without the option
+    assert certificate["certificates"]["reaching"]["tolerance"] == 1e-6
     assert certificate["tolerances"]["s_reach"] == 1e-6
 
 

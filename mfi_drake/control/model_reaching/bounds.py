@@ -19,6 +19,14 @@ joint velocities within the controller's joint-speed guard. ``C`` is the Christo
 ``C(q, q') w = c((q' + w)/2) - c((q' - w)/2)`` by polarisation of Drake's bias term ``c``. The
 null-space coupling (the posture torque through ``I - J^T J+^T``, not dynamically consistent)
 is not a model error and is not in the bound: it is small with the default null-space gains.
+
+The force measurement enters too: the law cancels the measured wrench ``-J^T F_ext`` while the
+plant feels the true one, so ``dF`` holds ``F_true - F_ext`` (the disturbance ``F~`` of (7)).
+:func:`sensor_error_bound` bounds it per axis from the sensor model (noise amplitude, bias,
+spikes) and ``delta_F`` adds its weighted norm (``delta_F_sensor``; ``delta_F_friction`` is the
+friction part). Without it the exact-model run, whose model bounds are all 0 (d = epsilon),
+fails Theorem 2's layer bound on 70 of 463 free-space steps from the +-0.2 N noise alone
+(margin -6.2e-4 W; with the noise off: no violation).
 """
 
 import numpy as np
@@ -26,11 +34,29 @@ from pydrake.multibody.tree import JacobianWrtVariable
 
 from mfi_drake.robot import panda
 
-__all__ = ["BOUND_NAMES", "measure_model_error_bounds"]
+__all__ = ["BOUND_NAMES", "measure_model_error_bounds", "sensor_error_bound"]
 
 BOUND_NAMES = ("delta_MO", "delta_CO", "delta_GO", "delta_F")
 
 _ROWS = [3, 4, 5, 0, 1, 2]  # Drake's [w; v] -> our [v; w]
+
+
+def sensor_error_bound(sensor) -> np.ndarray:
+    """Per-axis bound (6: N, N m) of ``|F_ext - F_true|`` for a station sensor config
+    (:class:`mfi_drake.station.sensor.SensorConfig` or its dict): the noise amplitude
+    (uniform) or 4 standard deviations (gaussian: a bound with probability 1 - 6e-5 per axis
+    and sample, not a hard one), plus the bias, plus ``spike_force`` when spikes are on. The
+    low-pass filter's lag (``cutoff_frequency``) and a tare error are not in it."""
+    get = (sensor.get if isinstance(sensor, dict) else
+           lambda name, default=None: getattr(sensor, name, default))
+    scale = 1.0 if get("noise_distribution", "uniform") == "uniform" else 4.0
+    bound = np.array([float(get("noise_force", 0.0))] * 3 + [float(get("noise_torque", 0.0))] * 3)
+    bound = scale * bound + np.abs(np.concatenate([np.asarray(get("bias_force", [0.0] * 3), float),
+                                                   np.asarray(get("bias_torque", [0.0] * 3),
+                                                              float)]))
+    if float(get("spike_rate", 0.0) or 0.0) > 0.0:
+        bound[:3] += float(get("spike_force", 0.0))
+    return bound
 
 
 def _christoffel(plant, context, q, v) -> np.ndarray:
@@ -66,7 +92,7 @@ def measure_model_error_bounds(controller_model: str, mass_scale: float,
                                plant_friction: bool, q_center, *, samples: int = 48,
                                q_spread: float = 0.2, v_max_fraction: float = 0.6,
                                seed: int = 0, sigma_threshold: float = 0.05,
-                               axis_weight=None) -> dict:
+                               axis_weight=None, sensor_error=None) -> dict:
     """``delta_MO, delta_CO, delta_GO, delta_F`` (module docstring) of the controller's model
     (``controller_model`` inertials times ``mass_scale``, [G] friction if
     ``friction_compensation``) against the plant (``plant_inertials``, [G] friction if
@@ -79,7 +105,9 @@ def measure_model_error_bounds(controller_model: str, mass_scale: float,
     thousands of newtons (a near-singular start then diverged). ``axis_weight``: the metric
     ``W = S^2`` of the task coordinates (``robust_axis_scale``; None: 1, the paper's unweighted
     norm): the bounds are then of the weighted error ``S^-1 dF`` against the weighted
-    ``S x''_eq, S x'_eq`` (module docstring). Returns the bounds and how they were measured."""
+    ``S x''_eq, S x'_eq`` (module docstring). ``sensor_error`` (6, :func:`sensor_error_bound`):
+    the force measurement's error bound, whose weighted norm ``delta_F`` adds. Returns the
+    bounds and how they were measured."""
     model = panda.MakeControllerPlant(controller_model, mass_scale)
     truth = panda.MakeControllerPlant(plant_inertials)
     m_ctx, t_ctx = model.CreateDefaultContext(), truth.CreateDefaultContext()
@@ -120,7 +148,12 @@ def measure_model_error_bounds(controller_model: str, mass_scale: float,
         }
         for name, value in values.items():
             worst[name] = max(worst[name], float(value))
-    return {**worst, "source": "measured",
+    sensor = np.zeros(6) if sensor_error is None else np.asarray(sensor_error, float)
+    delta_sensor = float(np.linalg.norm(S_inv * sensor))
+    worst["delta_F_friction"] = worst["delta_F"]
+    worst["delta_F_sensor"] = delta_sensor
+    worst["delta_F"] += delta_sensor
+    return {**worst, "source": "measured", "sensor_error": sensor.tolist(),
             "controller_model": controller_model, "mass_scale": float(mass_scale),
             "friction_compensation": bool(friction_compensation),
             "plant_inertials": plant_inertials, "plant_friction": bool(plant_friction),

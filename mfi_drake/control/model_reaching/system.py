@@ -134,7 +134,8 @@ class RobustModelReachingController(LeafSystem):
 
     def __init__(self, config: ModelReachingConfig | None = None,
                  plant: MultibodyPlant | None = None, *, q0=None, rpy_d=None,
-                 plant_inertials: str = "G", plant_friction: bool = False):
+                 plant_inertials: str = "G", plant_friction: bool = False,
+                 sensor_error=None):
         """``config`` (validated here), ``plant`` (the controller's model; default
         ``panda.MakeControllerPlant(config.controller_model)``), ``q0`` (7, rad: the expected
         initial configuration; sets the default torque state to ``G^(q0)`` and, with
@@ -143,7 +144,8 @@ class RobustModelReachingController(LeafSystem):
         ``tool_down`` one; ``"initial"`` still latches the initial pose at initialization),
         ``plant_inertials``, ``plant_friction``: the simulated robot the measured bounds of
         (27) are taken against (``config.bounds = "measured"``, :mod:`.bounds`), around
-        ``q0`` (or ``Q_HOME``)."""
+        ``q0`` (or ``Q_HOME``); ``sensor_error`` (6, N and N m): the bound of the force
+        measurement's error that ``delta_F`` adds (:func:`.bounds.sensor_error_bound`)."""
         super().__init__()
         self._config = config = config if config is not None else ModelReachingConfig()
         config.validate("model_reaching")
@@ -163,7 +165,7 @@ class RobustModelReachingController(LeafSystem):
                 plant_friction, panda.Q_HOME if q0 is None else q0,
                 samples=c.bounds_samples, q_spread=c.bounds_q_spread,
                 v_max_fraction=c.bounds_v_fraction, sigma_threshold=c.sigma_threshold,
-                axis_weight=c.robust_axis_scale)
+                axis_weight=c.robust_axis_scale, sensor_error=sensor_error)
             if self._bounds["samples_near_singular"] == c.bounds_samples:
                 self._bounds = None  # nothing measured: the fixed numbers, and say so
         if self._bounds is None or c.bounds == "fixed":
@@ -402,9 +404,9 @@ def AddRobustModelReachingController(builder: DiagramBuilder,
                                      config: ModelReachingConfig | None = None,
                                      plant: MultibodyPlant | None = None, *, q0=None,
                                      rpy_d=None, plant_inertials: str = "G",
-                                     plant_friction: bool = False, name: str = "controller"
-                                     ) -> RobustModelReachingController:
+                                     plant_friction: bool = False, name: str = "controller",
+                                     sensor_error=None) -> RobustModelReachingController:
     """Adds a :class:`RobustModelReachingController` named ``name`` to ``builder``."""
     return builder.AddNamedSystem(name, RobustModelReachingController(
         config, plant, q0=q0, rpy_d=rpy_d, plant_inertials=plant_inertials,
-        plant_friction=plant_friction))
+        plant_friction=plant_friction, sensor_error=sensor_error))

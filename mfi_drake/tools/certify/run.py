@@ -175,10 +175,14 @@ def _bounds_of_run(run: dict, mr: dict) -> dict:
 def _measured_bounds(cfg: dict, mr: dict):
     """The bounds of (27) measured from the run's controller model and plant (None when the
     config lacks a field)."""
-    from mfi_drake.control.model_reaching.bounds import measure_model_error_bounds
+    from mfi_drake.control.model_reaching.bounds import (
+        measure_model_error_bounds,
+        sensor_error_bound,
+    )
 
     try:
         plant = cfg["scenario"]["station"]["plant"]
+        sensor = cfg["scenario"]["station"].get("sensor")
         return measure_model_error_bounds(
             mr["controller_model"], float(mr["mass_scale"]), bool(mr["friction_compensation"]),
             plant["inertials"], bool(plant["joint_friction"]), cfg["scenario"]["q0"],
@@ -186,7 +190,8 @@ def _measured_bounds(cfg: dict, mr: dict):
             q_spread=float(mr.get("bounds_q_spread", 0.2)),
             v_max_fraction=float(mr.get("bounds_v_fraction", 0.6)),
             sigma_threshold=float(mr.get("sigma_threshold", 0.05)),
-            axis_weight=_weights(mr))
+            axis_weight=_weights(mr),
+            sensor_error=None if sensor is None else sensor_error_bound(sensor))
     except (KeyError, TypeError, ValueError):
         return None
 
