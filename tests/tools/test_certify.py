@@ -486,8 +486,14 @@ def runs(tmp_path_factory):
     0.3 s negative controls: no reaching (K_s = 0, d = 0) and bounds too small (all delta = 0
     with a 1.5x mass error)."""
     root = tmp_path_factory.mktemp("certify")
-    paths = {name: root / name for name in ("exact", "stiffening", "no_reaching", "small")}
+    paths = {name: root / name for name in ("exact", "stiffening", "no_reaching", "small",
+                                            "default", "default_zero")}
     common = ["simulate", "--scenario", "case1", "--controller", "c1"]
+    # the default run (RL model, G plant with friction, measured bounds) and the same run
+    # with every delta = 0 (bounds too small for its own model error)
+    assert main(common + ["--duration", "1.5", "--out", str(paths["default"])]) == 0
+    assert main(common + ["--duration", "1.5", "--out", str(paths["default_zero"])]
+                + ZERO_BOUNDS) == 0
     assert main(common + ["--duration", "1.5", "--out", str(paths["exact"]),
                           "--set", "model_reaching.controller_model=G",
                           "--set", "scenario.station.plant.joint_friction=false",
@@ -511,12 +517,15 @@ def _certificate(path):
 
 
 @pytest.mark.slow
-def test_certify_the_exact_model_run_fails_theorem_2_in_the_layer(runs, capsys):
-    """With the exact model the measured bounds are 0 and d = epsilon = 0.5 N: s stays inside
-    the boundary layer, where Theorem 2 is now tested by its layer bound, and that bound asks
-    V to decay against disturbances the model-only bounds leave out (the one-sample torque
-    delay, the null-space coupling, sensor noise): it fails (measured: 209 of 1126 steps,
-    margin -1.9e-3 W, from t = 0.04 s), where it used to be vacuously untested."""
+def test_certify_the_exact_model_run_is_tested_in_the_layer(runs, capsys):
+    """With the exact model the model-error bounds are 0 and d = epsilon + the sensor's error
+    bound (0.5 + 0.357 N): s stays inside the boundary layer, where Theorem 2 is now tested by
+    its layer bound (it used to be untested there: "not applicable"). It holds on all but one
+    of 1126 tested steps: at 1.467 s, in contact, the tangential friction force alternates
+    between 0 and 1.6 N every sample (stick-slip at the sampling rate) and the law cancels the
+    measured force one sample late, a disturbance (F~ of (7)) that no bound of the model
+    covers (margin -1.7e-4 W against the 1e-4 W tolerance). Without the sensor's share of
+    delta_F it failed on 209 steps (the +-0.2 N noise)."""
     exact = runs["exact"]
     assert main(["certify", str(exact)]) == 1
     certificate = _certificate(exact)
@@ -525,9 +534,13 @@ def test_certify_the_exact_model_run_fails_theorem_2_in_the_layer(runs, capsys):
     results = certificate["certificates"]
     assert set(results) == set(C.CERTIFICATES)
     t2 = results["theorem2"]
-    assert t2["controller_model"] == "G" and t2["d_range"] == pytest.approx([0.5, 0.5])
+    assert t2["controller_model"] == "G"
+    assert t2["d_range"] == pytest.approx([0.857, 0.857], abs=1e-3)
     assert t2["counts"]["steps_tested_layer"] > 0.5 * t2["steps_total"]
-    assert -0.05 < t2["margin"] < 0.0
+    assert min(t2["tested_fraction"].values()) > 0.5
+    assert 1 <= t2["counts"]["steps_violating"] <= 5 and t2["margin"] > -1e-3
+    first_contact = json.loads((exact / "run.json").read_text())["metrics"]["first_contact_time"]
+    assert t2["first_violation_time"] > first_contact + 0.3
     assert all(t2["model_error_bounds"][n] < 1e-9 for n in ("delta_MO", "delta_GO"))
     assert t2["model_error_bounds"]["source"] == "measured" and t2["bounds_cover_model_error"]
     assert sum(t2["counts"]["not_applicable"].values()) <= t2["counts"]["samples"]
@@ -546,6 +559,50 @@ def test_certify_the_exact_model_run_fails_theorem_2_in_the_layer(runs, capsys):
     assert main(["certify", str(exact)]) == 2
     assert (exact / "certificate.json").read_text() == before
     assert main(["certify", str(exact), "--force"]) == 1
+
+
+@pytest.mark.slow
+def test_theorem2_holds_on_the_default_run_and_fails_with_its_bounds_zeroed(runs):
+    """The default c1 case1 run (RL model on the G plant with friction; bounds measured in the
+    weighted coordinates, d about 23.6 N at rest; boundary layer 0.25): Theorem 2 holds on
+    every tested step, outside the layer by (29) and inside by the layer bound, on more than
+    half of the contact-free and of the contact steps. The same run with every delta = 0
+    (d = epsilon) fails from the first steps: the gravity error of the RL model pushes V up."""
+    assert main(["certify", str(runs["default"])]) == 0
+    t2 = _certificate(runs["default"])["certificates"]["theorem2"]
+    assert t2["status"] == "pass" and t2["margin"] > 0.0
+    assert t2["counts"]["steps_violating"] == 0 and t2["bounds_cover_model_error"]
+    assert min(t2["tested_fraction"].values()) > 0.5
+    assert t2["premise_27_at_rest"]["holds"] and 20.0 < t2["d_range"][0] < 30.0
+    bounds = t2["model_error_bounds"]
+    assert bounds["delta_F_sensor"] == pytest.approx(0.357, abs=1e-3)
+    assert main(["certify", str(runs["default_zero"])]) == 1
+    zero = _certificate(runs["default_zero"])["certificates"]["theorem2"]
+    assert zero["status"] == "fail" and not zero["bounds_cover_model_error"]
+    assert zero["first_violation_time"] < 0.01
+    assert zero["counts"]["steps_violating"] > 0.5 * zero["counts"]["steps_tested"]
+
+
+@pytest.mark.slow
+def test_negative_control_growing_estimator_error_keeps_theorem_1_on_a_run(tmp_path):
+    """Negative control 4 on a real run (kelvin_voigt: the truth is exact, x_e known):
+    exponential forgetting with rho_M = 1e12 and mu1 = 0.9 on a contact at constant force.
+    The error of K^_e grows after the onset (measured: to 14.8e3 N/m, 4.9 K_true, 0.14 s after
+    it; the default estimator's largest error is its initial 3000 N/m) in the directions
+    Gamma winds up in, but V_theta = theta~^T Gamma^-1 theta~ stays within the proof's bound:
+    Theorem 1 holds, and the error stays below the bound it implies,
+    sqrt(lambda_max(Gamma) B) (128e3 N/m). Theorem 1 bounds V_theta, not the error: it cannot
+    fail on the implemented law (README, Guarantees)."""
+    out = tmp_path / "grow"
+    assert main(["simulate", "--scenario", "kelvin_voigt", "--controller", "c1",
+                 "--duration", "1.2", "--out", str(out),
+                 "--set", "estimator.forgetting=exponential", "--set", "estimator.rho_M=1e12",
+                 "--set", "estimator.mu1=0.9"]) == 0
+    main(["certify", str(out)])
+    t1 = _certificate(out)["certificates"]["theorem1"]
+    assert t1["status"] == "pass" and t1["counts"]["samples_above_bound"] == 0
+    assert t1["Ke_error_max"] > 3.0 * t1["K_true_final"]
+    assert t1["Ke_error_max"] <= t1["Ke_error_bound_max"]
 
 
 @pytest.mark.slow
@@ -592,7 +649,7 @@ def test_certify_tolerance_option_changes_the_verdict(runs, tmp_path):
     assert main(["certify", str(runs["exact"]), "--out", str(out),
                  "--tolerance", "s_reach=1e-6"]) == 1
     certificate = json.loads(out.read_text())
-    assert certificate["failed"] == ["theorem2", "reaching"]  # theorem2: as without the option
+    assert certificate["failed"] == ["theorem2", "reaching"]  # theorem2: as without it
     assert certificate["certificates"]["reaching"]["tolerance"] == 1e-6
     assert certificate["tolerances"]["s_reach"] == 1e-6
 

@@ -130,15 +130,23 @@ def test_nan_rows_in_tau_are_counted_and_spoil_the_pass(runs, tmp_path, capsys):
     assert "tau 50" in t2["reason"]
     assert certificate["not_applicable_by_evidence"] == ["theorem2"]
     assert certificate["non_finite_log"]["tau"] == 50
-    # with the default tolerances Theorem 2 fails on the finite steps: it stays a failure,
-    # with the count beside it (not the clean certificate)
+    # with the default tolerances the clean run holds (exit 0) and the NaN rows make it not
+    # applicable; a run that fails on its finite steps (here the run.json's bounds of (27)
+    # zeroed: d = epsilon against the RL model's error) stays a failure with the count
     code, clean = runs["clean"]["strict"]
-    assert clean["certificates"]["theorem2"]["status"] == "fail"
+    assert code == EXIT_OK and clean["certificates"]["theorem2"]["status"] == "pass"
+    assert main(["certify", str(folder), "--out", str(tmp_path / "nan.json")]) \
+        == EXIT_NOT_APPLICABLE
+
+    def zero_bounds(run):
+        for name in ("delta_MO", "delta_CO", "delta_GO", "delta_F"):
+            run["metrics"]["controller"]["model_error_bounds"][name] = 0.0
+
+    _edit_json(folder, zero_bounds)
     out = tmp_path / "strict.json"
-    assert main(["certify", str(folder), "--out", str(out)]) == code == EXIT_FAIL
+    assert main(["certify", str(folder), "--out", str(out)]) == EXIT_FAIL
     strict = json.loads(out.read_text())["certificates"]["theorem2"]
     assert strict["status"] == "fail" and strict["counts"]["non_finite_log"] == {"tau": 50}
-    assert strict["counts"] != clean["certificates"]["theorem2"]["counts"]
 
 
 def test_nan_in_q_spoils_every_check_that_reads_it(runs, tmp_path):

@@ -241,6 +241,8 @@ def theorem1_on_run(log, run, x_dot, axis, tolerance, replay=None) -> dict:
                    "K_true_final": float(K_true[final]), "Ke_final": float(K_hat[final]),
                    "Ke_error_max": float(np.nanmax(np.abs(K_hat - K_true)[usable])),
                    "Ke_error_bound_max": float(np.nanmax(error_bound)),
+                   "Ke_error_final": float(abs(K_hat[final] - K_true[final])),
+                   "Ke_error_bound_final": float(error_bound[final]),
                    "drift_max": float(np.max(drift))})
     return result
 
