@@ -36,18 +36,19 @@ GAINS = PackedLayout("model_reaching_gains", [
     ("F1", 6), ("F2", 6), ("K_s", 6), ("W", 6), ("K_null", 7), ("D_null", 7), ("q_null", 7),
     ("tau_max", 7), ("v_limit", 7), ("v_damping", 7), ("phi1", 7), ("phi2", 7), ("phi3", 7),
     ("friction_offset", 7), ("delta_MO", 1), ("delta_CO", 1), ("delta_GO", 1), ("delta_F", 1),
-    ("epsilon", 1), ("d_max", 1), ("phi", 1), ("sigma_threshold_sq", 1), ("max_step", 1),
+    ("epsilon", 1), ("d_max", 1), ("phi", 1), ("layer_gain_max", 1),
+    ("sigma_threshold_sq", 1), ("max_step", 1),
     ("jdot_correction", 1), ("friction_compensation", 1), ("speed_guard", 1)])
 _P_F1, _P_F2, _P_KS, _P_W = (GAINS.offset(n) for n in ("F1", "F2", "K_s", "W"))
 _P_KNULL, _P_DNULL, _P_QNULL, _P_TAUMAX, _P_VLIM, _P_VDAMP = (
     GAINS.offset(n) for n in ("K_null", "D_null", "q_null", "tau_max", "v_limit", "v_damping"))
 _P_PHI1, _P_PHI2, _P_PHI3, _P_FOFF = (
     GAINS.offset(n) for n in ("phi1", "phi2", "phi3", "friction_offset"))
-(_P_DMO, _P_DCO, _P_DGO, _P_DF, _P_EPS, _P_DMAX, _P_PHI, _P_THRSQ, _P_MAXSTEP, _P_JDOT,
- _P_FRICTION, _P_GUARD) = (GAINS.offset(n) for n in (
+(_P_DMO, _P_DCO, _P_DGO, _P_DF, _P_EPS, _P_DMAX, _P_PHI, _P_LGAIN, _P_THRSQ, _P_MAXSTEP,
+ _P_JDOT, _P_FRICTION, _P_GUARD) = (GAINS.offset(n) for n in (
      "delta_MO", "delta_CO", "delta_GO", "delta_F", "epsilon", "d_max", "phi",
-     "sigma_threshold_sq", "max_step", "jdot_correction", "friction_compensation",
-     "speed_guard"))
+     "layer_gain_max", "sigma_threshold_sq", "max_step", "jdot_correction",
+     "friction_compensation", "speed_guard"))
 
 #: ``SerialChain.arrays`` of a 7-joint chain, packed (:func:`pack_chain`).
 CHAIN = PackedLayout("serial_chain_7", [
@@ -76,6 +77,7 @@ def pack_gains(config, gains, d_bounds) -> np.ndarray:
         tau_max=g.tau_max, v_damping=g.speed_damping, phi1=g.friction.phi1,
         phi2=g.friction.phi2, phi3=g.friction.phi3, friction_offset=g.friction.offset,
         epsilon=c.epsilon, d_max=g.d_max, phi=c.boundary_layer,
+        layer_gain_max=c.layer_gain_max,
         sigma_threshold_sq=c.sigma_threshold ** 2, max_step=g.max_step,
         jdot_correction=float(c.jdot_correction),
         friction_compensation=float(c.friction_compensation),
@@ -98,6 +100,7 @@ def pack_chain(arrays) -> np.ndarray:
 
 
 _robust_gain_kernel = njit(equations.robust_gain)
+_layer_width_kernel = njit(equations.layer_width)
 
 
 @njit
@@ -324,7 +327,8 @@ def torque_law_kernel(M, xdd_r, F_ext, M_ext, z_dot, P, CH, J_pinv, pinv_given, 
     d = _robust_gain_kernel(math.sqrt(n_xdd), math.sqrt(n_xd), P[_P_DMO], P[_P_DCO], P[_P_DGO],
                      P[_P_DF], P[_P_EPS], P[_P_DMAX])                       # (27)
     n_s = math.sqrt(n_s)
-    denominator = P[_P_PHI] if P[_P_PHI] > n_s else n_s   # max(|s|_W, phi), NaN kept
+    phi = _layer_width_kernel(d, P[_P_PHI], P[_P_LGAIN])                    # phi(d)
+    denominator = phi if phi > n_s else n_s   # max(|s|_W, phi), NaN kept
     task = np.empty(6)
     for i in range(6):
         sat = 0.0 if denominator == 0.0 else s[i] / denominator

@@ -62,12 +62,20 @@ class ModelReachingConfig:
     moments as forces at that lever (:mod:`.equations`, "Units of the robust term"). The law
     is ``d W s / max(|s|_W, phi)`` with ``|s|_W = sqrt(s^T W s)``; the measured bounds and
     certify use the same ``W``. All 1 is the paper's unweighted law."""
-    boundary_layer: float = 0.25
-    """Boundary-layer width phi on ``|s|_W`` (m/s); 0 = pure sign law. Inside the layer the
-    robust term is the damping ``(d/phi) W``; 0.25 keeps it realisable at 1 kHz with the
-    one-sample delay at the default run's ``d`` (about 23 N at rest: 93 N s/m, 0.93 N m s/rad;
-    the loop factor ``T lambda_max(M_O^-1 (K_s + (d/phi) W))`` is 0.84 < 1 at case1's
-    configurations; docs/design/model_reaching.md). The earlier 0.02 gave 3.5."""
+    boundary_layer: float = 0.02
+    """Smallest boundary-layer width phi on ``|s|_W`` (m/s); 0 with ``layer_gain_max = 0`` is
+    the pure sign law. The width is ``phi = max(boundary_layer, d / layer_gain_max)``."""
+    layer_gain_max: float = 50.0
+    """Largest damping ``d/phi`` of the boundary layer (N s/m on ``|s|_W``; 0.5 N m s/rad on
+    rotation with ``W = 0.01``); 0 = a fixed width ``boundary_layer``. Inside the layer the
+    robust term is the damping ``(d/phi) W``: with the one-sample torque delay a mode is stable
+    only if ``T lambda_max(M_O^-1 (K_s + (d/phi) W)) < 1``; at case1's configurations that
+    factor is 0.62 with ``K_s`` alone, 0.73 at 50 and 0.85 at 100 (the translation-rotation
+    coupling of ``M_O^-1`` binds), while a fixed 0.02 at the default run's ``d`` (23.6 N at
+    rest, weighted) gives 3.5. 90 and 70 meet the criterion on case1 but, after the bounce of
+    the stepping-surface fault, keep the torque at its rate limit and do not settle by 2.6 s
+    (max |v| 1.0 and 0.57 rad/s); 50 settles (0.02 rad/s). Default run: phi = 0.47 at rest
+    (docs/design/model_reaching.md)."""
     controller_model: str = "RL"
     """Inertial set of the controller's model: "RL" (estimated) or "G" (the exact one)."""
     mass_scale: float = 1.0
@@ -119,7 +127,7 @@ class ModelReachingConfig:
         check_interval(self.bounds_q_spread, f"{path}.bounds_q_spread", 0.0, 1.0)
         check_interval(self.bounds_v_fraction, f"{path}.bounds_v_fraction", 0.0, 1.0)
         for name in ("delta_MO", "delta_CO", "delta_GO", "delta_F", "epsilon", "d_max",
-                     "boundary_layer", "lambda_damping"):
+                     "boundary_layer", "layer_gain_max", "lambda_damping"):
             check_positive(getattr(self, name), f"{path}.{name}", allow_zero=True)
         check_diagonal(self.robust_axis_scale, f"{path}.robust_axis_scale", 6,
                        sign="positive")

@@ -13,6 +13,7 @@ Per 1 ms step (all in W):
     s     = e_pr' + F1 e_pr + F2 z                                               (20)
     x'_eq = [x_r'; 0] - F1 e_pr - F2 z,  x''_eq = [x_r''; 0] - F1 e_pr' - F2 z'  (26)
     d     = delta_MO |x''_eq|_W + delta_CO |x'_eq|_W + delta_GO + delta_F + epsilon (27)
+    phi   = max(boundary_layer, d / layer_gain_max)
     q'_eq = J+ x'_eq,  q''_eq = J+ (x''_eq - J' q'_eq)                          (30)
     tau   = M^ q''_eq + C^(q,q') q'_eq + G^ + tau^_f - J^T [F_ext; M_ext]
             - J^T (K_s s + d W s / max(|s|_W, phi)) + (I - J^T J+^T) tau_0         (30)
@@ -41,8 +42,11 @@ outside the layer (``|s|_W >= phi``) this is (29); inside it is
 ``V' <= -(2 lambda_min(K_s,w)/k_r'') V - (d / phi) |s|_W^2 + (d - eps) |s|_W``, negative
 whenever ``|s|_W > phi (1 - eps/d)``: ``s`` is ultimately bounded, ``|s|_W <= phi``,
 ``V <= 1/2 k_r'' phi^2`` (certify tests both inequalities, :mod:`mfi_drake.tools.certify.theorem2`).
-Inside the layer the robust term is the linear damping ``(d/phi) W``; ``phi`` is chosen so
-that it is realisable at 1 kHz with the one-sample torque delay (docs/design/model_reaching.md).
+Inside the layer the robust term is the linear damping ``(d/phi) W``; ``phi`` grows with ``d``
+(``phi = max(boundary_layer, d / layer_gain_max)``) so that this damping stays at most
+``layer_gain_max W``, realisable at 1 kHz with the one-sample torque delay
+(docs/design/model_reaching.md). The derivation above holds sample by sample with a varying
+``phi``; the ultimate bound is then ``|s|_W <= phi(t)``.
 
 Sign. ``F_ext`` is the force ON the tool (CONTRIBUTING.md), so the plant reads
 ``M q'' + C q' + G + tau_f = tau + J^T F_ext`` and the law carries ``-F_ext``, i.e.
@@ -86,6 +90,7 @@ __all__ = [
     "equivalent_motion",
     "gains_from_config",
     "joint_speed_guard",
+    "layer_width",
     "robust_gain",
     "saturated_direction",
     "switching_function",
@@ -122,6 +127,17 @@ def robust_gain(xdd_eq_norm: float, xd_eq_norm: float, delta_MO: float, delta_CO
     if d_max < d:
         d = d_max
     return d
+
+
+def layer_width(d: float, phi_min: float, gain_max: float) -> float:
+    """The boundary layer's width ``phi = max(phi_min, d / gain_max)`` (``gain_max = 0``: the
+    fixed ``phi_min``): the layer's damping ``d/phi`` never exceeds ``gain_max``, whatever
+    ``d`` of (27) is. Scalars only (compiled as is by the kernels)."""
+    if gain_max > 0.0:
+        wide = d / gain_max
+        if wide > phi_min:
+            return wide
+    return phi_min
 
 
 def weighted_norm(y: np.ndarray, W: np.ndarray) -> float:
@@ -323,7 +339,8 @@ def torque_law_on_plant(model: PlantModel, config, gains: Gains, d_bounds, x, e_
     W = gains.W
     d = robust_gain(weighted_norm(xdd_eq, W), weighted_norm(xd_eq, W), *d_bounds, c.epsilon,
                     gains.d_max)                                                   # (27)
-    task_force = gains.K_s * s + (d * W) * saturated_direction(s, c.boundary_layer, W)
+    phi = layer_width(d, c.boundary_layer, c.layer_gain_max)
+    task_force = gains.K_s * s + (d * W) * saturated_direction(s, phi, W)
     task_force[:3] += F_ext
     task_force[3:] += M_ext
     tau_0 = -gains.K_null * (q - gains.q_null) - gains.D_null * v

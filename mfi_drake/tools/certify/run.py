@@ -200,13 +200,15 @@ def _layer_series(t, s, x_twist, W, bounds, mr):
     """What the boundary-layer bound needs per sample: ``|s|_W``, the law's ``d`` of (27)
     rebuilt from the log and the bounds the run used (``x'_eq = x' - s`` exactly, by (20) and
     (26); ``x''_eq`` its forward difference), and ``phi``. None when the layer is not tested:
-    a run without the 6-D ``x'`` or its bounds, or the sign law (``phi = 0``)."""
+    a run without the 6-D ``x'`` or its bounds, or the sign law (``phi = 0``). The width per
+    sample is the law's ``phi = max(boundary_layer, d / layer_gain_max)``."""
     phi = float(mr.get("boundary_layer", 0.0) or 0.0)
     try:
         delta = [float(bounds[name]) for name in BOUND_NAMES]
     except (KeyError, TypeError, ValueError):
         return None
-    if x_twist is None or phi <= 0.0 or not all(map(math.isfinite, delta)):
+    if x_twist is None or not all(map(math.isfinite, delta)) or (
+            phi <= 0.0 and not float(mr.get("layer_gain_max", 0.0) or 0.0) > 0.0):
         return None
     s_w = np.sqrt(np.einsum("ni,i,ni->n", s, W, s))
     xd_eq = x_twist - s
@@ -218,7 +220,9 @@ def _layer_series(t, s, x_twist, W, bounds, mr):
     d_max = float(mr.get("d_max", 0.0) or 0.0)
     if d_max > 0.0:
         d = np.minimum(d, d_max)
-    return {"s_w": s_w, "d": d, "phi": phi}
+    gain = float(mr.get("layer_gain_max", 0.0) or 0.0)   # phi = max(phi_min, d / gain)
+    phi_k = np.maximum(phi, d / gain) if gain > 0.0 else np.full(len(d), phi)
+    return {"s_w": s_w, "d": d, "phi": phi_k}
 
 
 def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = None,
@@ -293,10 +297,14 @@ def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = 
         result["boundary_layer"] = float(mr["boundary_layer"])
         if layer is not None:
             result["d_range"] = [float(np.nanmin(layer["d"])), float(np.nanmax(layer["d"]))]
+            result["phi_range"] = [float(np.nanmin(layer["phi"])),
+                                   float(np.nanmax(layer["phi"]))]
+            result["layer_gain_max"] = mr.get("layer_gain_max")
         results["theorem2"] = result
         series["theorem2"] = {"V": V, "reasons": reasons, "a": 2.0 * lam / k_r2,
                               "b": eps * np.sqrt(2.0 / k_r2),
-                              "layer": None if layer is None else layer["s_w"] < layer["phi"]}
+                              "layer": None if layer is None else layer["s_w"] < layer["phi"],
+                              "phi": None if layer is None else layer["phi"]}
     else:
         results["theorem2"] = _not_applicable("theorem2", "no switching function s")
 
@@ -340,13 +348,19 @@ def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = 
 
     s_reach = tol.s_reach
     mr_cfg = cfg.get("model_reaching", {})
-    if s_reach == 0.0:
-        phi = float(mr_cfg.get("boundary_layer", 0.0) or 0.0)
-        s_reach = phi if phi > 0.0 else 0.02
     W_reach = (np.asarray(mr_cfg["robust_axis_scale"], float)
                if "robust_axis_scale" in mr_cfg else np.ones(s.shape[1]))
-    results["reaching"] = reaching_certificate(
-        t, np.sqrt(np.einsum("ni,i,ni->n", s, W_reach, s)), s_reach, tol.reach_dwell)
+    s_w_norm = np.sqrt(np.einsum("ni,i,ni->n", s, W_reach, s))
+    layer_phi = series.get("theorem2", {}).get("phi")
+    if s_reach == 0.0 and layer_phi is not None:  # inside the law's layer: |s|_W / phi < 1
+        results["reaching"] = reaching_certificate(t, s_w_norm / layer_phi, 1.0,
+                                                   tol.reach_dwell)
+        results["reaching"]["normalised_by_layer_width"] = True
+    else:
+        if s_reach == 0.0:
+            phi = float(mr_cfg.get("boundary_layer", 0.0) or 0.0)
+            s_reach = phi if phi > 0.0 else 0.02
+        results["reaching"] = reaching_certificate(t, s_w_norm, s_reach, tol.reach_dwell)
     for name in CERTIFICATES:
         results[name] = _judge_evidence(name, results[name], log)
     failed = [name for name in CERTIFICATES if results[name]["status"] == "fail"]

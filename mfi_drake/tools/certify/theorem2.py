@@ -73,7 +73,9 @@ def theorem2_layer_bound_rate(V: np.ndarray, s_w: np.ndarray, d: np.ndarray, phi
     V = np.maximum(np.asarray(V, float), 0.0)
     n = np.asarray(s_w, float)
     d = np.asarray(d, float)
-    gain = d / phi if phi > 0.0 else np.zeros_like(d)
+    phi = np.broadcast_to(np.asarray(phi, float), d.shape)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        gain = np.where(phi > 0.0, d / phi, 0.0)
     return -(2.0 * lambda_min_Ks / k_r2) * V - gain * n * n + (d - epsilon) * n
 
 
@@ -85,7 +87,8 @@ def theorem2_certificate(t: np.ndarray, V: np.ndarray, lambda_min_Ks: float, k_r
                          min_tested_fraction: float = 0.0, layer: dict | None = None) -> dict:
     """Eq. (29) per step on the samples where it applies (Theorem 2).
 
-    ``layer`` (``{"s_w": |s|_W per sample, "d": the law's d per sample, "phi": width}``): the
+    ``layer`` (``{"s_w": |s|_W per sample, "d": the law's d per sample, "phi": width, a
+    number or per sample}``): the
     boundary-layer version. A step with either end inside the layer (``|s_w| < phi``) is then
     tested against :func:`theorem2_layer_bound_rate` (at the step's mean ``V``, ``|s_w|`` and
     its first sample's ``d``) instead of (29) (``counts.steps_tested_layer``); without it
@@ -143,11 +146,11 @@ def theorem2_certificate(t: np.ndarray, V: np.ndarray, lambda_min_Ks: float, k_r
         bound = theorem2_bound_rate(V_mid, lambda_min_Ks, k_r2, epsilon)
         if layer is not None:
             s_w = np.asarray(layer["s_w"], float)
-            phi = float(layer["phi"])
-            in_layer = (s_w[:-1] < phi) | (s_w[1:] < phi)
+            phi = np.broadcast_to(np.asarray(layer["phi"], float), s_w.shape)
+            in_layer = (s_w[:-1] < phi[:-1]) | (s_w[1:] < phi[1:])
             d = np.asarray(layer["d"], float)[:-1]
             layer_bound = theorem2_layer_bound_rate(
-                V_mid, 0.5 * (s_w[:-1] + s_w[1:]), d, phi, lambda_min_Ks, k_r2, epsilon)
+                V_mid, 0.5 * (s_w[:-1] + s_w[1:]), d, phi[:-1], lambda_min_Ks, k_r2, epsilon)
             bound = np.where(in_layer, layer_bound, bound)
             bad_d = in_layer & ~np.isfinite(layer_bound)
             step_ok &= ~bad_d
