@@ -107,7 +107,8 @@ def _expected_torque(config, inputs, bounds):
     d = min(config.d_max or np.inf, bounds["delta_MO"] * np.linalg.norm(np.sqrt(W) * xdd_eq)
             + bounds["delta_CO"] * np.linalg.norm(np.sqrt(W) * xd_eq) + bounds["delta_GO"]
             + bounds["delta_F"] + config.epsilon)
-    sat = s / max(np.linalg.norm(np.sqrt(W) * s), config.boundary_layer)
+    phi = max(config.boundary_layer, d / config.layer_gain_max if config.layer_gain_max else 0.0)
+    sat = s / max(np.linalg.norm(np.sqrt(W) * s), phi)
     F6 = np.concatenate([inputs["F_ext"], inputs["M_ext"]])
     tau = (M @ qdd_eq + C @ qd_eq + G + panda.joint_friction_torque(v)
            - J.T @ (F6 + np.asarray(config.K_s) * s
@@ -285,8 +286,7 @@ def test_free_space_step_follows_target_model():
     (M_d = 1 kg, K_d = 300 N/m, D_d = 2 sqrt(300) N s/m) and ends within 1 mm. The fixed
     bounds of (27) (d about 4 N): the measured ones are zero for the exact model, d = epsilon,
     and s ends at 3.7e-3 (inside the layer, held by the null-space coupling). With the fixed
-    bounds s ends at 5.1e-3: the layer's damping (d/phi) W is 18 N s/m at phi = 0.25 (it was
-    225 N s/m at phi = 0.02, s then ended below 2e-3), well inside |s|_W < phi."""
+    bounds (d 4.5 N, phi = d/50 = 0.09) s ends at 5.1e-4."""
     config = ModelReachingConfig(controller_model="G", bounds="fixed")
     offset = np.array([0.02, 0.0, -0.02])
     data, t = _simulate(config, offset, np.zeros(7))
@@ -296,7 +296,7 @@ def test_free_space_step_follows_target_model():
     assert np.max(np.abs(error - model)) < 0.1 * np.linalg.norm(offset)  # 2.8 mm
     assert error[-1] < 1e-3
     assert np.max(np.abs(data["e_pr"][3:, -1])) < 2e-3  # orientation held (rad)
-    assert np.linalg.norm(data["s"][:, -1]) < 1e-2
+    assert np.linalg.norm(data["s"][:, -1]) < 2e-3
     assert np.max(np.abs(data["tau"])) < panda.TAU_MAX.max()
 
 
@@ -305,9 +305,11 @@ def test_free_space_reaching_obeys_theorem_2():
     """From a moving start (|s| ~ 1) V = 1/2 s^T M_O s decays within eq. (29) wherever the law
     acts unclipped (the torque-rate limit binds for the first ~20 ms) outside the boundary layer,
     and s reaches ~0 (the fixed bounds, d about 4 N: with the measured ones, zero for the exact
-    model, d = epsilon and s ends at 7.7e-3 inside the layer). A narrow layer (phi = 0.02 on
-    |s|_W, the default is 0.25) so that (29) is exercised outside it over many samples."""
-    config = ModelReachingConfig(controller_model="G", bounds="fixed", boundary_layer=0.02)
+    model, d = epsilon and s ends at 7.7e-3 inside the layer). A fixed narrow layer (phi = 0.02
+    on |s|_W; by default it widens with d) so that (29) is exercised outside it over many
+    samples."""
+    config = ModelReachingConfig(controller_model="G", bounds="fixed", boundary_layer=0.02,
+                                 layer_gain_max=0.0)
     v0 = np.array([0.3, -0.2, 0.3, 0.3, -0.3, 0.3, 0.4])
     data, t = _simulate(config, np.zeros(3), v0)
     plant = panda.MakeControllerPlant("G")
@@ -442,7 +444,8 @@ CASES = {  # name: (config overrides, q, v)
                               Q_TEST, V_TEST),
     "J' q' (no correction)": ({"jdot_correction": False}, Q_TEST, V_TEST),
     "speed guard active": ({"joint_speed_limit": 0.05}, Q_TEST, 3.0 * V_TEST),
-    "pure sign law": ({"boundary_layer": 0.0}, Q_TEST, V_TEST),
+    "pure sign law": ({"boundary_layer": 0.0, "layer_gain_max": 0.0}, Q_TEST, V_TEST),
+    "fixed layer": ({"layer_gain_max": 0.0}, Q_TEST, V_TEST),
     "near-singular (damped J+)": ({}, np.array([0.226, -0.202, 2.498, -0.07, 1.344, 2.299,
                                                 -2.733]), V_TEST),  # sigma_min 0.029
 }
