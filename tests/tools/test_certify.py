@@ -519,28 +519,24 @@ def _certificate(path):
 @pytest.mark.slow
 def test_certify_the_exact_model_run_is_tested_in_the_layer(runs, capsys):
     """With the exact model the model-error bounds are 0 and d = epsilon + the sensor's error
-    bound (0.5 + 0.357 N): s stays inside the boundary layer, where Theorem 2 is now tested by
-    its layer bound (it used to be untested there: "not applicable"). It holds on all but one
-    of 1126 tested steps: at 1.467 s, in contact, the tangential friction force alternates
-    between 0 and 1.6 N every sample (stick-slip at the sampling rate) and the law cancels the
-    measured force one sample late, a disturbance (F~ of (7)) that no bound of the model
-    covers (margin -1.7e-4 W against the 1e-4 W tolerance). Without the sensor's share of
-    delta_F it failed on 209 steps (the +-0.2 N noise)."""
+    bound (0.5 + 0.357 N, phi = 0.02): s stays inside the boundary layer, where Theorem 2 is
+    now tested by its layer bound (it used to be untested there: "not applicable"), and holds.
+    Without the sensor's share of delta_F it failed (the +-0.2 N noise is a disturbance the
+    law cannot cancel: 209 of 1126 steps, margin -1.9e-3 W)."""
     exact = runs["exact"]
-    assert main(["certify", str(exact)]) == 1
+    assert main(["certify", str(exact)]) == 0
     certificate = _certificate(exact)
     assert (exact / "certificate.png").stat().st_size > 10_000
-    assert certificate["failed"] == ["theorem2"]
+    assert certificate["verdict"] == "pass" and certificate["failed"] == []
     results = certificate["certificates"]
     assert set(results) == set(C.CERTIFICATES)
     t2 = results["theorem2"]
     assert t2["controller_model"] == "G"
     assert t2["d_range"] == pytest.approx([0.857, 0.857], abs=1e-3)
+    assert t2["phi_range"] == pytest.approx([0.02, 0.02])
     assert t2["counts"]["steps_tested_layer"] > 0.5 * t2["steps_total"]
     assert min(t2["tested_fraction"].values()) > 0.5
-    assert 1 <= t2["counts"]["steps_violating"] <= 5 and t2["margin"] > -1e-3
-    first_contact = json.loads((exact / "run.json").read_text())["metrics"]["first_contact_time"]
-    assert t2["first_violation_time"] > first_contact + 0.3
+    assert t2["counts"]["steps_violating"] == 0
     assert all(t2["model_error_bounds"][n] < 1e-9 for n in ("delta_MO", "delta_GO"))
     assert t2["model_error_bounds"]["source"] == "measured" and t2["bounds_cover_model_error"]
     assert sum(t2["counts"]["not_applicable"].values()) <= t2["counts"]["samples"]
@@ -553,12 +549,12 @@ def test_certify_the_exact_model_run_is_tested_in_the_layer(runs, capsys):
     assert results["passivity"]["status"] == "pass"
     assert results["energy_balance"]["status"] == "pass"
     assert results["reaching"]["status"] == "pass"
-    assert "FAILS" in capsys.readouterr().out
+    assert "holds" in capsys.readouterr().out
     # an earlier certificate is kept unless --force
     before = (exact / "certificate.json").read_text()
     assert main(["certify", str(exact)]) == 2
     assert (exact / "certificate.json").read_text() == before
-    assert main(["certify", str(exact), "--force"]) == 1
+    assert main(["certify", str(exact), "--force"]) == 0
 
 
 @pytest.mark.slow
@@ -587,21 +583,22 @@ def test_theorem2_holds_on_the_default_run_and_fails_with_its_bounds_zeroed(runs
 def test_negative_control_growing_estimator_error_keeps_theorem_1_on_a_run(tmp_path):
     """Negative control 4 on a real run (kelvin_voigt: the truth is exact, x_e known):
     exponential forgetting with rho_M = 1e12 and mu1 = 0.9 on a contact at constant force.
-    The error of K^_e grows after the onset (measured: to 14.8e3 N/m, 4.9 K_true, 0.14 s after
-    it; the default estimator's largest error is its initial 3000 N/m) in the directions
-    Gamma winds up in, but V_theta = theta~^T Gamma^-1 theta~ stays within the proof's bound:
-    Theorem 1 holds, and the error stays below the bound it implies,
-    sqrt(lambda_max(Gamma) B) (128e3 N/m). Theorem 1 bounds V_theta, not the error: it cannot
-    fail on the implemented law (README, Guarantees)."""
+    The error of K^_e grows after the onset in the directions Gamma winds up in (measured:
+    14 N/m 10 ms after it, 866 N/m at 0.1 s, 8972 N/m = 3.0 K_true at 0.65 s, lambda_max(Gamma)
+    up to 5.8e4; the default estimator stays within 112 N/m after its first 10 ms), but
+    V_theta = theta~^T Gamma^-1 theta~ stays within the proof's bound: Theorem 1 holds, and
+    the error stays below the bound it implies, sqrt(lambda_max(Gamma) B) (155e3 N/m).
+    Theorem 1 bounds V_theta, not the error: it cannot fail on the implemented law (README,
+    Guarantees)."""
     out = tmp_path / "grow"
     assert main(["simulate", "--scenario", "kelvin_voigt", "--controller", "c1",
-                 "--duration", "1.2", "--out", str(out),
+                 "--duration", "1.6", "--out", str(out),
                  "--set", "estimator.forgetting=exponential", "--set", "estimator.rho_M=1e12",
                  "--set", "estimator.mu1=0.9"]) == 0
     main(["certify", str(out)])
     t1 = _certificate(out)["certificates"]["theorem1"]
     assert t1["status"] == "pass" and t1["counts"]["samples_above_bound"] == 0
-    assert t1["Ke_error_max"] > 3.0 * t1["K_true_final"]
+    assert t1["Ke_error_max"] > 2.0 * t1["K_true_final"]   # beyond the initial error (K_true)
     assert t1["Ke_error_max"] <= t1["Ke_error_bound_max"]
 
 
@@ -634,10 +631,7 @@ def test_negative_controls_fail_theorem_2_from_the_start(runs, name):
     t2 = certificate["certificates"]["theorem2"]
     assert "theorem2" in certificate["failed"] and t2["margin"] < -0.1
     assert t2["first_violation_time"] < 0.01
-    # reaching (|s|_W settles inside phi = 0.25) catches the missing reaching term only: with
-    # the small bounds the layer's damping still holds s inside the wide layer
-    assert certificate["certificates"]["reaching"]["status"] == (
-        "fail" if name == "no_reaching" else "pass")
+    assert certificate["certificates"]["reaching"]["status"] == "fail"
     if name == "small":
         assert not t2["bounds_cover_model_error"]
         assert t2["model_error_bounds_measured"]["delta_GO"] > 10.0
@@ -649,7 +643,7 @@ def test_certify_tolerance_option_changes_the_verdict(runs, tmp_path):
     assert main(["certify", str(runs["exact"]), "--out", str(out),
                  "--tolerance", "s_reach=1e-6"]) == 1
     certificate = json.loads(out.read_text())
-    assert certificate["failed"] == ["theorem2", "reaching"]  # theorem2: as without it
+    assert certificate["failed"] == ["reaching"]
     assert certificate["certificates"]["reaching"]["tolerance"] == 1e-6
     assert certificate["tolerances"]["s_reach"] == 1e-6
 

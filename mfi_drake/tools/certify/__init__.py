@@ -5,17 +5,22 @@
 paper's results held during the run, and where they could not apply. One module per check:
 
 * ``theorem2`` (:mod:`.theorem2`): ``V = 1/2 s^T M_O s`` against (29),
-  ``V' <= -(2 lambda_min(K_s)/k_r'') V - eps sqrt(2/k_r'') sqrt(V)``, per 1 ms step, with
-  ``M_O = (J M^-1 J^T)^-1`` of the true plant at the logged ``q``, ``k_r''`` its largest
-  eigenvalue over the run and ``eps = epsilon min(robust_axis_scale)``. Samples where a premise
-  does not hold are *not applicable*, counted per reason: ``torque_saturation``,
-  ``rate_saturation`` (together: ``robust_gain_unrealisable``, the law's torque with its ``d``
-  was not applied), ``contact_transient``, ``boundary_layer`` (``||s|| < phi``), ``non_finite``
-  and, per step, c1's ``reference_reset``. Model error is not a reason: the bounds of (27) the
-  run used (run.json ``metrics.controller.model_error_bounds``) are reported beside the ones
-  certify measures again from the run's models (``bounds_cover_model_error``), with the premise
-  of (27) at rest (``premise_27_at_rest``: ``d min(W) > |dF|``). Coverage: a run tested on less
-  than ``min_tested_fraction`` (50 %) of its contact-free or of its contact steps, with no
+  ``V' <= -(2 lambda_min(K_s,w)/k_r'') V - eps sqrt(2/k_r'') sqrt(V)``, per 1 ms step, in the
+  law's weighted task coordinates (``W = S^2 = robust_axis_scale``): ``M_O = (J M^-1 J^T)^-1``
+  of the true plant at the logged ``q``, ``k_r''`` the largest eigenvalue of
+  ``S^-1 M_O S^-1`` over the run, ``lambda_min(K_s,w) = min K_s,i / W_i``, ``eps = epsilon``.
+  Inside the boundary layer (``|s|_W < phi``, the law's ``phi = max(boundary_layer,
+  d / layer_gain_max)``) the step is tested against the layer bound of the same proof
+  (:func:`.theorem2.theorem2_layer_bound_rate`, with the law's ``d`` rebuilt from the log).
+  Samples where a premise does not hold are *not applicable*, counted per reason:
+  ``torque_saturation``, ``rate_saturation`` (together: ``robust_gain_unrealisable``, the
+  law's torque with its ``d`` was not applied), ``contact_transient`` (from the physical
+  contact change), ``non_finite`` and, per step, c1's ``reference_reset``. Model error is
+  not a reason: the bounds of (27) the run used (run.json
+  ``metrics.controller.model_error_bounds``) are reported beside the ones certify measures
+  again from the run's models (``bounds_cover_model_error``), with the premise of (27) at rest
+  (``premise_27_at_rest``: ``d > |S^-1 dF|``). Coverage: a run tested on less than
+  ``min_tested_fraction`` (50 %) of its contact-free or of its contact steps, with no
   violation, is *not applicable* (exit 3), never a pass.
 * ``theorem1`` (:mod:`.theorem1`): ``V_theta = theta~^T Gamma^-1 theta~`` at the ground truth
   (``Ke_true, De_true`` in run.npz, ``environment.truth`` in run.json) against the bound the
@@ -28,7 +33,8 @@ paper's results held during the run, and where they could not apply. One module 
 * ``passivity`` (:mod:`.remark6`, Remark 6): ``M_d' - 2 D_d <= 0`` and ``K_d' <= 0``.
 * ``energy_balance`` (Remark 6): the closed loop's balance of ``V_e`` against the port power
   and the schedule terms; the reaching term of (24) is reported beside it.
-* ``reaching`` (:mod:`.reaching`): ``||s||`` settles inside the boundary layer.
+* ``reaching`` (:mod:`.reaching`): ``|s|_W`` settles inside the boundary layer (``|s|_W/phi``
+  below 1, with the law's ``phi`` per sample).
 
 Each result has ``status`` (``pass``, ``fail``, ``not_applicable``), ``margin`` (>= 0 when it
 holds; unit stated), ``worst_time`` and ``counts``. The run's ``verdict``: ``fail`` if any

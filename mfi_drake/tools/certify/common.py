@@ -26,9 +26,9 @@ class CertifyTolerances:
     energy: float = 1e-3
     """Allowed accumulated excess of the energy balance (J)."""
     s_reach: float = 0.0
-    """Reaching tolerance on ||s|| (6-D norm, m/s and rad/s mixed as in the boundary layer);
-    0 = the run's boundary layer ``model_reaching.boundary_layer`` (0.02 if that is 0): the
-    sliding manifold counts as reached once ``s`` stays inside the layer."""
+    """Reaching tolerance on ``|s|_W`` (the law's weighted norm, m/s); 0 = the law's boundary
+    layer, sample by sample (``|s|_W / phi < 1``; runs without it: ``boundary_layer``, 0.02 if
+    that is 0): the sliding manifold counts as reached once ``s`` stays inside the layer."""
     reach_dwell: float = 0.1
     """||s|| must stay below s_reach for at least this long before the end (s)."""
     contact_transient: float = 0.05
