@@ -302,7 +302,7 @@ def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = 
             result["layer_gain_max"] = mr.get("layer_gain_max")
         results["theorem2"] = result
         series["theorem2"] = {"V": V, "reasons": reasons, "a": 2.0 * lam / k_r2,
-                              "b": eps * np.sqrt(2.0 / k_r2),
+                              "b": eps * np.sqrt(2.0 / k_r2), "k_r2": k_r2,
                               "layer": None if layer is None else layer["s_w"] < layer["phi"],
                               "phi": None if layer is None else layer["phi"]}
     else:
@@ -479,8 +479,17 @@ def _plot(path: Path, t, log, certificate, series) -> None:
                                   data["a"], data["b"])
         axes[0].semilogy(t, np.maximum(bound, 1e-16), color="k", ls="--", lw=0.8,
                          label="bound (29) from each stretch outside the layer")
+        if data.get("phi") is not None:  # the layer's ultimate bound V <= 1/2 k_r'' phi^2
+            axes[0].semilogy(t, 0.5 * data["k_r2"] * np.asarray(data["phi"]) ** 2, color="k",
+                             ls=":", lw=0.8, label="ultimate bound 1/2 k_r'' phi^2 (layer)")
     axes[0].set_title(f"Theorem 2: {results['theorem2']['status']}")
-    axes[1].plot(t, np.linalg.norm(s, axis=1), label="||s||")
+    if results["reaching"].get("normalised_by_layer_width"):
+        phi = series["theorem2"]["phi"]
+        W = np.asarray(results["theorem2"].get("axis_weight", [1.0] * s.shape[1]), float)
+        axes[1].plot(t, np.sqrt(np.einsum("ni,i,ni->n", s, W, s)) / phi,
+                     label="|s|_W / phi (inside the layer below 1)")
+    else:
+        axes[1].plot(t, np.linalg.norm(s, axis=1), label="||s||")
     s_reach = results["reaching"].get("tolerance")
     if s_reach is not None:
         axes[1].axhline(s_reach, color="k", ls="--", label="s_reach")
