@@ -40,9 +40,8 @@ def test_station_with_delay_keeps_its_ports_and_rejects_bad_values():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("scenario", ["case1", pytest.param("case2", marks=pytest.mark.xfail(
-    strict=True, reason="after the 0.2 merges 1.37 % of the settled steps ride the torque "
-    "rate limit on case2 with one step of delay (criterion < 1 %): open in issue 19"))])
+@pytest.mark.parametrize("scenario", ["case1", "case2"])  # case2: 1.37 % before issue 16's
+# law (weighted robust term, layer damping capped at 50 N s/m), 0 % with it
 def test_c1_stays_stable_with_one_step_of_actuation_delay(scenario):
     """c1 with one more step between its torque and the plant (2 s: contact at 0.83 s):
     contact is made and kept, from 0.3 s after contact on the torque never rides its rate
