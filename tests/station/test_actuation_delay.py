@@ -45,8 +45,8 @@ def test_station_with_delay_keeps_its_ports_and_rejects_bad_values():
 def test_c1_stays_stable_with_one_step_of_actuation_delay(scenario):
     """c1 with one more step between its torque and the plant (2 s: contact at 0.83 s):
     contact is made and kept, from 0.3 s after contact on the torque never rides its rate
-    limit (with two steps of delay it does on 57-93 % of the steps, the joints reach
-    4.5-5.6 rad/s and the force is lost or quadrupled: README), the joint speeds stay below
+    limit (with two steps of delay it does on 46 % of the steps, joints up to 0.81 rad/s;
+    57-93 % and 4.5-5.6 rad/s before issue 16's law: README), the joint speeds stay below
     1 rad/s and the normal force over the last 0.2 s is within 0.5 N of F_d = 10 N."""
     config = load_run_config(scenario, None, ["scenario.station.plant.actuation_delay_steps=1"],
                              controller="c1", duration=2.0)
