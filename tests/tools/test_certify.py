@@ -64,6 +64,40 @@ def test_theorem2_growth_fails_at_the_right_time():
     assert result["counts"]["steps_violating"] <= 21
 
 
+def test_theorem2_layer_bound_from_the_proof():
+    """Inside the layer the bound is -(2 lam/k'') V - (d/phi) |s_w|^2 + (d - eps) |s_w|: it is
+    negative once |s_w| > phi (1 - eps/d), equals (29)'s exponential part plus -eps phi at
+    the layer's edge, and with d = eps (bounds of zero) it asks V to decay everywhere."""
+    phi, d, eps = 0.25, 20.0, 0.5
+    n = np.array([0.0, 0.5 * phi, phi * (1 - eps / d), phi])
+    V = np.full(4, 0.01)
+    rate = C.theorem2_layer_bound_rate(V, n, np.full(4, d), phi, LAMBDA_KS, K_R2, eps)
+    base = -(2 * LAMBDA_KS / K_R2) * 0.01
+    assert rate[0] == pytest.approx(base)
+    assert rate[1] > base                                          # V may rise deep inside
+    assert rate[2] == pytest.approx(base)                          # the turning radius
+    assert rate[3] == pytest.approx(base - eps * phi)              # the edge
+    zero_bounds = C.theorem2_layer_bound_rate(V, n, np.full(4, eps), phi, LAMBDA_KS, K_R2, eps)
+    assert np.all(zero_bounds <= base)
+
+
+def test_theorem2_layer_steps_are_tested_and_catch_a_rising_V():
+    """With ``layer`` the steps inside it are tested (not excluded): a V that holds within the
+    layer bound passes with every step tested; one pushed up by an error beyond d - eps fails
+    at the step where it starts."""
+    n = len(T)
+    s_w = np.full(n, 0.01)
+    V = np.full(n, 1e-4)                       # constant: V' = 0 <= -a V + (d - eps - ...) s_w
+    layer = {"s_w": s_w, "d": np.full(n, 5.0), "phi": 0.25}
+    ok = C.theorem2_certificate(T, V, LAMBDA_KS, K_R2, EPS, None, 1e-4, layer=layer)
+    assert ok["status"] == "pass" and ok["counts"]["steps_tested_layer"] == n - 1
+    small = dict(layer, d=np.full(n, EPS))     # d = eps: V must decay, it rises from t = 0.5
+    V2 = np.where(T < 0.5, 1e-4 * np.exp(-T), 1e-4 * np.exp(-0.5) + 0.01 * (T - 0.5))
+    bad = C.theorem2_certificate(T, V2, LAMBDA_KS, K_R2, EPS, None, 1e-4, layer=small)
+    assert bad["status"] == "fail"
+    assert bad["first_violation_time"] == pytest.approx(0.5, abs=2 * DT)
+
+
 def test_theorem2_masks_report_not_applicable_samples():
     V = _decay_with_bump()
     V[100] = np.nan
@@ -452,8 +486,14 @@ def runs(tmp_path_factory):
     0.3 s negative controls: no reaching (K_s = 0, d = 0) and bounds too small (all delta = 0
     with a 1.5x mass error)."""
     root = tmp_path_factory.mktemp("certify")
-    paths = {name: root / name for name in ("exact", "stiffening", "no_reaching", "small")}
+    paths = {name: root / name for name in ("exact", "stiffening", "no_reaching", "small",
+                                            "default", "default_zero")}
     common = ["simulate", "--scenario", "case1", "--controller", "c1"]
+    # the default run (RL model, G plant with friction, measured bounds) and the same run
+    # with every delta = 0 (bounds too small for its own model error)
+    assert main(common + ["--duration", "1.5", "--out", str(paths["default"])]) == 0
+    assert main(common + ["--duration", "1.5", "--out", str(paths["default_zero"])]
+                + ZERO_BOUNDS) == 0
     assert main(common + ["--duration", "1.5", "--out", str(paths["exact"]),
                           "--set", "model_reaching.controller_model=G",
                           "--set", "scenario.station.plant.joint_friction=false",
@@ -477,18 +517,26 @@ def _certificate(path):
 
 
 @pytest.mark.slow
-def test_certify_the_exact_model_run_is_not_applicable_not_a_pass(runs, capsys):
-    """With the exact model the measured bounds are 0, d = epsilon and s stays inside the
-    boundary layer: Theorem 2 is tested on no step, so the run is not applicable (exit 3)."""
+def test_certify_the_exact_model_run_is_tested_in_the_layer(runs, capsys):
+    """With the exact model the model-error bounds are 0 and d = epsilon + the sensor's error
+    bound (0.5 + 0.357 N, phi = 0.02): s stays inside the boundary layer, where Theorem 2 is
+    now tested by its layer bound (it used to be untested there: "not applicable"), and holds.
+    Without the sensor's share of delta_F it failed (the +-0.2 N noise is a disturbance the
+    law cannot cancel: 209 of 1126 steps, margin -1.9e-3 W)."""
     exact = runs["exact"]
-    assert main(["certify", str(exact)]) == 3
+    assert main(["certify", str(exact)]) == 0
     certificate = _certificate(exact)
     assert (exact / "certificate.png").stat().st_size > 10_000
-    assert certificate["verdict"] == "not_applicable" and certificate["failed"] == []
+    assert certificate["verdict"] == "pass" and certificate["failed"] == []
     results = certificate["certificates"]
     assert set(results) == set(C.CERTIFICATES)
     t2 = results["theorem2"]
-    assert t2["insufficient_coverage"] and t2["controller_model"] == "G"
+    assert t2["controller_model"] == "G"
+    assert t2["d_range"] == pytest.approx([0.857, 0.857], abs=1e-3)
+    assert t2["phi_range"] == pytest.approx([0.02, 0.02])
+    assert t2["counts"]["steps_tested_layer"] > 0.5 * t2["steps_total"]
+    assert min(t2["tested_fraction"].values()) > 0.5
+    assert t2["counts"]["steps_violating"] == 0
     assert all(t2["model_error_bounds"][n] < 1e-9 for n in ("delta_MO", "delta_GO"))
     assert t2["model_error_bounds"]["source"] == "measured" and t2["bounds_cover_model_error"]
     assert sum(t2["counts"]["not_applicable"].values()) <= t2["counts"]["samples"]
@@ -501,12 +549,57 @@ def test_certify_the_exact_model_run_is_not_applicable_not_a_pass(runs, capsys):
     assert results["passivity"]["status"] == "pass"
     assert results["energy_balance"]["status"] == "pass"
     assert results["reaching"]["status"] == "pass"
-    assert "NOT APPLICABLE" in capsys.readouterr().out
+    assert "holds" in capsys.readouterr().out
     # an earlier certificate is kept unless --force
     before = (exact / "certificate.json").read_text()
     assert main(["certify", str(exact)]) == 2
     assert (exact / "certificate.json").read_text() == before
-    assert main(["certify", str(exact), "--force"]) == 3
+    assert main(["certify", str(exact), "--force"]) == 0
+
+
+@pytest.mark.slow
+def test_theorem2_holds_on_the_default_run_and_fails_with_its_bounds_zeroed(runs):
+    """The default c1 case1 run (RL model on the G plant with friction; bounds measured in the
+    weighted coordinates, d about 23.6 N at rest; boundary layer 0.25): Theorem 2 holds on
+    every tested step, outside the layer by (29) and inside by the layer bound, on more than
+    half of the contact-free and of the contact steps. The same run with every delta = 0
+    (d = epsilon) fails from the first steps: the gravity error of the RL model pushes V up."""
+    assert main(["certify", str(runs["default"])]) == 0
+    t2 = _certificate(runs["default"])["certificates"]["theorem2"]
+    assert t2["status"] == "pass" and t2["margin"] > 0.0
+    assert t2["counts"]["steps_violating"] == 0 and t2["bounds_cover_model_error"]
+    assert min(t2["tested_fraction"].values()) > 0.5
+    assert t2["premise_27_at_rest"]["holds"] and 20.0 < t2["d_range"][0] < 30.0
+    bounds = t2["model_error_bounds"]
+    assert bounds["delta_F_sensor"] == pytest.approx(0.357, abs=1e-3)
+    assert main(["certify", str(runs["default_zero"])]) == 1
+    zero = _certificate(runs["default_zero"])["certificates"]["theorem2"]
+    assert zero["status"] == "fail" and not zero["bounds_cover_model_error"]
+    assert zero["first_violation_time"] < 0.01
+    assert zero["counts"]["steps_violating"] > 0.5 * zero["counts"]["steps_tested"]
+
+
+@pytest.mark.slow
+def test_negative_control_growing_estimator_error_keeps_theorem_1_on_a_run(tmp_path):
+    """Negative control 4 on a real run (kelvin_voigt: the truth is exact, x_e known):
+    exponential forgetting with rho_M = 1e12 and mu1 = 0.9 on a contact at constant force.
+    The error of K^_e grows after the onset in the directions Gamma winds up in (measured:
+    14 N/m 10 ms after it, 866 N/m at 0.1 s, 8972 N/m = 3.0 K_true at 0.65 s, lambda_max(Gamma)
+    up to 5.8e4; the default estimator stays within 112 N/m after its first 10 ms), but
+    V_theta = theta~^T Gamma^-1 theta~ stays within the proof's bound: Theorem 1 holds, and
+    the error stays below the bound it implies, sqrt(lambda_max(Gamma) B) (155e3 N/m).
+    Theorem 1 bounds V_theta, not the error: it cannot fail on the implemented law (README,
+    Guarantees)."""
+    out = tmp_path / "grow"
+    assert main(["simulate", "--scenario", "kelvin_voigt", "--controller", "c1",
+                 "--duration", "1.6", "--out", str(out),
+                 "--set", "estimator.forgetting=exponential", "--set", "estimator.rho_M=1e12",
+                 "--set", "estimator.mu1=0.9"]) == 0
+    main(["certify", str(out)])
+    t1 = _certificate(out)["certificates"]["theorem1"]
+    assert t1["status"] == "pass" and t1["counts"]["samples_above_bound"] == 0
+    assert t1["Ke_error_max"] > 2.0 * t1["K_true_final"]   # beyond the initial error (K_true)
+    assert t1["Ke_error_max"] <= t1["Ke_error_bound_max"]
 
 
 @pytest.mark.slow
@@ -551,6 +644,7 @@ def test_certify_tolerance_option_changes_the_verdict(runs, tmp_path):
                  "--tolerance", "s_reach=1e-6"]) == 1
     certificate = json.loads(out.read_text())
     assert certificate["failed"] == ["reaching"]
+    assert certificate["certificates"]["reaching"]["tolerance"] == 1e-6
     assert certificate["tolerances"]["s_reach"] == 1e-6
 
 
