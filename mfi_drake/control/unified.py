@@ -157,7 +157,9 @@ def AddUnifiedControllerSystems(cb: ControllerDiagramBuilder, config: UnifiedCon
     ConnectCompensatorLoop(cb.builder, controller, compensator, target_model)
 
     cb.ExportOutput(controller.GetOutputPort("tau"), "tau")
-    for name in ("x_r", "F_r"):
+    # xd_r: logged (not written) so that the run computes s from the log after the run
+    # (mfi_drake.run.simulation.DERIVED_FROM)
+    for name in ("x_r", "F_r", "xd_r"):
         source = reference[name]
         cb.ExportOutput(cb.InputAsOutput(source) if isinstance(source, str) else source, name)
     for name in ESTIMATOR_OUTPUTS_WITHOUT_REPLANNER:

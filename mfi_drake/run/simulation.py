@@ -22,7 +22,6 @@ import numpy as np
 from pydrake.common import RandomGenerator
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Diagram, DiagramBuilder, EventStatus
-from pydrake.systems.primitives import VectorLogSink
 
 from mfi_drake.control.interface import (
     CONTROLLER_LOG_OUTPUTS,
@@ -34,6 +33,7 @@ from mfi_drake.errors import json_safe
 from mfi_drake.robot import panda
 from mfi_drake.run.config import RunConfig, config_as_dict
 from mfi_drake.run.controllers import MakeController
+from mfi_drake.run.log_sink import AddRunLog, RunLog
 from mfi_drake.run.output import RunFolder, write_atomic, write_text_atomic
 from mfi_drake.run.preflight import probe_environment
 from mfi_drake.run.safety import Limits, OnlineMonitor, evaluate_log, safety_report
@@ -54,6 +54,20 @@ LOG_SIGNALS = {
     "F_d": 3, "F_r": 3, "Ke_hat": 3, "De_hat": 3, "xe_hat": 3, "in_contact": 1,
     "s": 6, "z": 6, "Md": 6, "Dd": 6, "Kd": 6, "Kf": 6,
 }
+#: Logged only to compute a signal of LOG_SIGNALS after the run (not written to run.npz):
+#: the reference velocity, from which and the logged state, x_r and z the controller's own
+#: kernel gives s (eq. 20) after the run (:func:`collect_log`).
+DERIVED_FROM = ("xd_r",)
+
+
+def _s_is_derived(ports: dict, systems: dict) -> bool:
+    """Whether ``s`` is computed after the run instead of logged: the controller exports the
+    reference velocity ``xd_r`` next to ``x_r``, ``z`` and ``s`` (the unified controllers,
+    :func:`mfi_drake.control.unified.AddUnifiedControllerSystems`) and its torque law can
+    evaluate s on logged inputs (``switching_variable_series``)."""
+    if not all(name in ports for name in ("s", "x_r", "z", *DERIVED_FROM)):
+        return False
+    return hasattr(systems.get("controller"), "switching_variable_series")
 
 
 @dataclass
@@ -63,16 +77,18 @@ class RunHandles:
     diagram: Diagram
     station: Diagram
     trajectory: DesiredTrajectory
-    loggers: dict = field(default_factory=dict)   # log name -> VectorLogSink
+    loggers: dict = field(default_factory=dict)   # log name -> its view of ``log``
     systems: dict = field(default_factory=dict)   # named controller subsystems
     visualizer: object = None                     # MeshcatVisualizer when recording
     controller: Diagram | None = None             # the controller Diagram (fixed interface)
+    log: RunLog | None = None                     # the one sink of every logged signal
 
 
 def build_run_diagram(config: RunConfig, meshcat=None, controller=None,
                       station: Diagram | None = None,
                       extra_logs: tuple[str, ...] = ()) -> RunHandles:
-    """The whole diagram of a run, named ``mfi_drake_run``, with a logger per signal.
+    """The whole diagram of a run, named ``mfi_drake_run``, with one logger of every signal
+    (:mod:`mfi_drake.run.log_sink`: a C++ ``Multiplexer`` into one ``VectorLogSink`` at 1 ms).
 
     The controller is the registry's for ``config.controller``
     (:func:`mfi_drake.run.controllers.MakeController`), or ``controller(config, trajectory)
@@ -92,7 +108,8 @@ def build_run_diagram(config: RunConfig, meshcat=None, controller=None,
     make = controller if controller is not None else MakeController
     control = builder.AddSystem(make(config, trajectory))
     ConnectController(builder, station, desired, control)
-    ports = {name: control.GetOutputPort(name) for name in ("tau", *CONTROLLER_LOG_OUTPUTS)
+    ports = {name: control.GetOutputPort(name)
+             for name in ("tau", *CONTROLLER_LOG_OUTPUTS, *DERIVED_FROM)
              if control.HasOutputPort(name)}
     ports.update({"state": station.GetOutputPort("state"),
                   "x": station.GetOutputPort("tool_position"),
@@ -102,13 +119,17 @@ def build_run_diagram(config: RunConfig, meshcat=None, controller=None,
     if station.HasOutputPort("F_true"):
         ports["F_true"] = station.GetOutputPort("F_true")
     ports.update({name: station.GetOutputPort(name) for name in extra_logs})
-    loggers = {}
-    for name, port in ports.items():
-        if name != "state" and name not in LOG_SIGNALS and name not in extra_logs:
-            continue
-        sink = builder.AddNamedSystem(f"log_{name}", VectorLogSink(port.size(), LOG_PERIOD))
-        builder.Connect(port, sink.get_input_port())
-        loggers[name] = sink
+    inside = controller_subsystems(control)
+    # s (20) is a function of logged inputs (state, x_r, xd_r, z; R_d is fixed after the
+    # initialization): computed from them after the run (collect_log), bit-identical, instead
+    # of a Python output evaluated at every step for the log alone.
+    if _s_is_derived(ports, inside):
+        del ports["s"]
+    else:
+        ports.pop("xd_r", None)
+    log = AddRunLog(builder, {name: port for name, port in ports.items()
+                              if name in ("state", *DERIVED_FROM) or name in LOG_SIGNALS
+                              or name in extra_logs}, LOG_PERIOD)
     visualizer = None
     if meshcat is not None:
         visualizer = AddMeshcatVisualizer(builder, station, meshcat)
@@ -119,13 +140,13 @@ def build_run_diagram(config: RunConfig, meshcat=None, controller=None,
                        config.scenario.station.surface.unit_normal())
     diagram = builder.Build()
     diagram.set_name("mfi_drake_run")
-    inside = controller_subsystems(control)
     systems = {name: inside[name] for name in
                ("estimator", "replanner", "target_model", "compensator", "controller")
                if name in inside}
     if station.HasSubsystemNamed("ft_sensor"):
         systems["sensor"] = station.GetSubsystemByName("ft_sensor")  # fault counts in run.json
-    return RunHandles(diagram, station, trajectory, loggers, systems, visualizer, control)
+    return RunHandles(diagram, station, trajectory, log.loggers, systems, visualizer, control,
+                      log)
 
 
 def initialize_context(handles: RunHandles, config: RunConfig):
@@ -143,12 +164,17 @@ def initialize_context(handles: RunHandles, config: RunConfig):
 
 def collect_log(handles: RunHandles, context) -> dict[str, np.ndarray]:
     """The log arrays of the contract; NaN for signals this controller has not."""
-    data = {name: sink.FindLog(context).data().T for name, sink in handles.loggers.items()}
-    times = handles.loggers["x"].FindLog(context).sample_times()
+    times, data = handles.log.signals(context)
     n = len(times)
-    out = {"t": np.asarray(times)}
+    out = {"t": times}
     state = data.pop("state")
     out["q"], out["v"] = state[:, :7], state[:, 7:]
+    derived = {name: data.pop(name) for name in DERIVED_FROM if name in data}
+    controller = handles.systems.get("controller")
+    if "s" not in data and "xd_r" in derived:
+        data["s"] = controller.switching_variable_series(
+            controller.GetMyContextFromRoot(context), state, data["x_r"], derived["xd_r"],
+            data["z"])
     for name, width in LOG_SIGNALS.items():
         if name in ("q", "v"):
             continue

@@ -55,13 +55,19 @@ def diagram_dot(diagram: Diagram, max_depth: int | None = None) -> str:
 
 
 def svg_text(dot_text: str, timeout: float = 120.0) -> str:
-    """Renders DOT text to SVG text."""
+    """Renders DOT text to SVG text. Where dot's spline router fails (``triangulation
+    failed``, seen on the run diagram's many-input log ``Multiplexer``), the edges are drawn
+    as straight lines instead (``-Gsplines=line``)."""
     dot = find_dot()
-    try:
-        result = subprocess.run([dot, "-Tsvg"], input=dot_text, capture_output=True, text=True,
-                                timeout=timeout, check=False)
-    except (OSError, subprocess.TimeoutExpired) as error:
-        raise RenderError(f"{dot} failed: {error}") from None
+    for options in ([], ["-Gsplines=line"]):
+        try:
+            result = subprocess.run([dot, "-Tsvg", *options], input=dot_text,
+                                    capture_output=True, text=True, timeout=timeout,
+                                    check=False)
+        except (OSError, subprocess.TimeoutExpired) as error:
+            raise RenderError(f"{dot} failed: {error}") from None
+        if result.returncode == 0 and "<svg" in result.stdout:
+            break
     if result.returncode != 0 or "<svg" not in result.stdout:
         message = result.stderr.strip().splitlines()[:1]
         raise RenderError(f"{dot} could not render the diagram: {' '.join(message)}")

@@ -269,13 +269,30 @@ class RobustModelReachingController(LeafSystem):
         self._fill_motion(context, value.get_value())
 
     def _fill_motion(self, context, m: _Motion) -> None:
-        x = self._state_port.Eval(context)
-        x_r = self._x_r_port.Eval(context)
-        xd_r = self._xd_r_port.Eval(context)
-        z = self._z_port.Eval(context)
-        # Read directly: a cache entry on R_d would be recomputed every step anyway (each
+        # R_d read directly: a cache entry on R_d would be recomputed every step anyway (each
         # discrete update rewrites, so invalidates, every discrete state group).
-        R_d = context.get_discrete_state(self._R_d_index).get_value()
+        self._fill_motion_at(self._state_port.Eval(context), self._x_r_port.Eval(context),
+                             self._xd_r_port.Eval(context), self._z_port.Eval(context),
+                             context.get_discrete_state(self._R_d_index).get_value(), m)
+
+    def switching_variable_series(self, context, x: np.ndarray, x_r: np.ndarray,
+                                  xd_r: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """``s`` (N, 6), eq. (20), at each row of logged inputs (state (N, 14), ``x_r``,
+        ``xd_r`` (N, 3), ``z`` (N, 6)), with the orientation reference ``R_d`` of ``context``
+        (latched at initialization, constant in a run): the ``s`` output's own computation,
+        so a run logs these inputs and computes s after the run instead of evaluating the
+        output at every step (bit-identical, ``tests/run/test_log_sink.py``)."""
+        R_d = np.array(context.get_discrete_state(self._R_d_index).get_value())
+        m, out = _Motion(), np.full((len(x), 6), np.nan)
+        for k in range(len(x)):
+            self._fill_motion_at(np.ascontiguousarray(x[k], dtype=float),
+                                 np.ascontiguousarray(x_r[k], dtype=float),
+                                 np.ascontiguousarray(xd_r[k], dtype=float),
+                                 np.ascontiguousarray(z[k], dtype=float), R_d, m)
+            out[k] = m.s
+        return out
+
+    def _fill_motion_at(self, x, x_r, xd_r, z, R_d, m: _Motion) -> None:
         if self._chain is not None:
             if motion_errors_kernel(x, x_r, xd_r, z, R_d, self._gains, self._chain_packed,
                              m.buf) == OK:

@@ -284,9 +284,9 @@ def run_closed_loop(config, timer: CallbackTimer | None = None) -> dict:
     result["final_contact_force_N"] = float(np.linalg.norm(truth))
     if replanner is not None:
         result["replanner"] = replanner.solve_time_stats()
-    log = handles.loggers["state"].FindLog(context)
-    tau = handles.loggers["tau"].FindLog(context).data().T
-    result["state_log"] = (np.array(log.sample_times()), np.array(log.data()).T, np.array(tau))
+    times, logged = handles.log.signals(context)
+    result["state_log"] = (times, logged["state"], logged["tau"])
+    result["log_widths"] = handles.log.widths
     return result
 
 
