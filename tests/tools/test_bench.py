@@ -6,6 +6,7 @@ import math
 import pytest
 
 from mfi_drake.run import cli
+from mfi_drake.tools.bench import breakdown as bench_breakdown
 from mfi_drake.tools.bench import closed_loop as bench
 
 DURATION = 0.05  # s: ten replans, fifty control steps; the floor is in contact throughout
@@ -41,6 +42,22 @@ def test_every_figure_is_finite_and_positive(results):
         _positive(value, key)
         _positive(limit, key)
         assert isinstance(results["targets_met"][key], bool)
+
+
+def test_the_breakdown_sums_to_the_measured_step(results):
+    """Every part of the step (plant, each Python system, plant outputs, dispatch, logging,
+    the Simulator's rest) adds up to the plain run's mean CPU per step (issue 20)."""
+    breakdown = results["breakdown_us"]
+    total = sum(breakdown["parts"].values()) + sum(breakdown["python_systems"].values())
+    assert total == pytest.approx(results["closed_loop"]["per_step_cpu_us"], rel=1e-9)
+    for name, value in breakdown["parts"].items():
+        assert math.isfinite(value), name
+        if "rest" not in name:
+            assert value >= 0.0, name
+    _positive(breakdown["parts"][bench_breakdown.PARTS[0]], "plant step")
+    _positive(breakdown["dispatch_us_per_call"], "dispatch")
+    assert breakdown["callbacks_per_step"] > 5  # about fifteen Python callbacks a step
+    assert set(breakdown["python_systems"]) >= {"controller", "replanner", "estimator"}
 
 
 def test_every_python_system_of_the_loop_is_timed(results):
@@ -88,6 +105,7 @@ def test_cli_prints_and_writes_json(tmp_path, capsys):
     assert cli.main(["bench", "--duration", "0.02", "--json", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "physics floor" in printed and "targets (" in printed
+    assert "by part (sums to the measured total)" in printed and "side by side" in printed
     data = json.loads(out.read_text())
     assert data["scenario"] == "case1" and data["controller"] == "c1"
     assert set(data["targets"]) == set(data["targets_met"])

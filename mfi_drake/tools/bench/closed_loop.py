@@ -25,6 +25,10 @@ on scenario ``case1`` with controller ``c1`` (the paper's method, DIGEST section
    with the scenario's operating force along the normal for the whole run (so it is in contact
    throughout, where c1 spends the first ~0.8 s in free space: the floor is the conservative
    one). ``ratio = closed-loop wall / floor wall``.
+4. **breakdown** (issue 20): the plain loop's mean step split into the plant step (the replay
+   floor), each Python system, the plant outputs they read, the C++ -> Python dispatch of
+   every callback, the logging and the Simulator's own rest, summing to the measured total
+   (:mod:`mfi_drake.tools.bench.breakdown`).
 
 Clock: all loop and callback times are CPU time of the simulating thread
 (``time.thread_time``), with wall time next to the loops: on a shared machine wall time also
@@ -32,8 +36,9 @@ counts the time other processes hold the core (the replanner's own figures are w
 
 Targets (issue 9, this 2-core machine): controller step (compensator + torque law) median
 <= 50 us; RLS step <= 15 us; replan median <= 250 us and p99 <= 1000 us; closed loop <= 2x the
-floor's wall time; real-time factor >= 3. The command prints the figures against them; nothing
-asserts a time (tests check that every figure is there, finite and positive).
+floor's CPU time; issue 20: closed loop <= 1.3x the replay floor, real-time factor (CPU) >= 1.
+The command prints the figures against them; nothing asserts a time (tests check that every
+figure is there, finite and positive).
 """
 
 from __future__ import annotations
@@ -78,7 +83,11 @@ TARGETS_US = {"controller_step_median": 50.0, "rls_step_median": 15.0,
 #: Simulated seconds of the untimed warm-up run (kernels loaded or compiled, first replans).
 WARM_UP_DURATION = 0.05
 TARGET_FLOOR_RATIO = 2.0
-TARGET_REAL_TIME_FACTOR = 3.0
+#: Issue 20: the closed loop within 1.3x the replay floor (the plant replaying c1's motion on
+#: the same contact) and at real time or better on one core (CPU time). Issue 9 asked for 3x
+#: real time; the plant alone does not reach that (README "Speed").
+TARGET_REPLAY_RATIO = 1.3
+TARGET_REAL_TIME_FACTOR = 1.0
 
 _DECLARE_METHODS = (
     "DeclareVectorOutputPort", "DeclareAbstractOutputPort",
@@ -471,10 +480,11 @@ def run_bench(duration: float | None = None, overrides: list[str] | None = None)
         "scenario": BENCH_SCENARIO, "controller": BENCH_CONTROLLER,
         "duration_s": config.scenario.duration,
         "tip_resolution_hint_m": config.scenario.station.tool_contact.tip_resolution_hint,
-        "closed_loop": {k: v for k, v in plain.items() if k not in ("replanner", "state_log")},
+        "closed_loop": {k: v for k, v in plain.items()
+                        if k not in ("replanner", "state_log", "log_widths")},
         "instrumented_closed_loop_wall_s": instrumented["wall_s"],
         "instrumented_closed_loop": {k: v for k, v in instrumented.items()
-                                     if k not in ("replanner", "state_log")},
+                                     if k not in ("replanner", "state_log", "log_widths")},
         "clock_overhead_ns": timer.clock_overhead_ns,
         "physics_floor": floor,
         "floor_ratio": plain["cpu_s"] / floor["cpu_s"],
@@ -498,6 +508,8 @@ def run_bench(duration: float | None = None, overrides: list[str] | None = None)
         "plant_outputs": systems.get(PLANT_OUTPUTS, {}).get("per_step", {}).get("mean", 0.0),
         "rest": instrumented["per_step_cpu_us"] - timed_mean,
         "total": instrumented["per_step_cpu_us"]}
+    results["breakdown_us"] = _breakdown(results, systems, plain, floor_replay,
+                                         log_widths=plain["log_widths"])
     results["targets"] = {
         "controller_step_median_us": [results["controller_step_us"]["median"],
                                       TARGETS_US["controller_step_median"]],
@@ -507,6 +519,7 @@ def run_bench(duration: float | None = None, overrides: list[str] | None = None)
         "replan_p99_us": [replan_us.get("wall_s", {}).get("p99", math.nan),
                           TARGETS_US["replan_p99"]],
         "floor_ratio": [results["floor_ratio"], TARGET_FLOOR_RATIO],
+        "floor_replay_ratio": [results["floor_replay_ratio"], TARGET_REPLAY_RATIO],
     }
     results["targets_met"] = {key: bool(value <= limit) for key, (value, limit)
                               in results["targets"].items()}
@@ -515,6 +528,26 @@ def run_bench(duration: float | None = None, overrides: list[str] | None = None)
     results["targets_met"]["real_time_factor"] = bool(
         plain["real_time_factor_cpu"] >= TARGET_REAL_TIME_FACTOR)
     return results
+
+
+def _breakdown(results: dict, systems: dict, plain: dict, floor_replay: dict,
+               log_widths) -> dict:
+    """The plain loop's mean step split into its parts (:mod:`mfi_drake.tools.bench.breakdown`)."""
+    from mfi_drake.tools.bench.breakdown import (
+        logging_us_per_step,
+        python_dispatch_us,
+        step_breakdown,
+    )
+
+    steps = max(plain["steps"], 1)
+    python = {name: data["per_step"]["mean"] for name, data in systems.items()
+              if name != PLANT_OUTPUTS}
+    calls = sum(stat["count"] for name, callbacks in results["callbacks_per_call_us"].items()
+                if name != PLANT_OUTPUTS for stat in callbacks.values() if stat["count"] > 1)
+    plant_outputs = systems.get(PLANT_OUTPUTS, {}).get("per_step", {}).get("mean", 0.0)
+    return step_breakdown(plain["per_step_cpu_us"], floor_replay["per_step_cpu_us"], python,
+                          plant_outputs, calls / steps, python_dispatch_us(),
+                          logging_us_per_step(log_widths))
 
 
 def format_report(results: dict) -> str:
@@ -574,6 +607,17 @@ def format_report(results: dict) -> str:
               f"{split['python_systems']:.0f} us, plant outputs they read "
               f"{split['plant_outputs']:.0f} us, rest (plant step, loggers, Simulator) "
               f"{split['rest']:.0f} us of {split['total']:.0f} us",
+              ""]
+    from mfi_drake.tools.bench.breakdown import format_breakdown
+
+    lines += format_breakdown(results["breakdown_us"])
+    lines += ["", "side by side (one run, CPU time per 1 ms step):",
+              f"  c1 closed loop                          {loop['per_step_cpu_us']:8.1f} us, "
+              f"real-time factor {loop['real_time_factor_cpu']:.2f} (target >= "
+              f"{TARGET_REAL_TIME_FACTOR:g})",
+              f"  replay floor (plant alone, c1's motion) {replay['per_step_cpu_us']:8.1f} us: "
+              f"closed loop / replay floor {results['floor_replay_ratio']:.2f} "
+              f"(target <= {TARGET_REPLAY_RATIO:g})",
               "", "targets (CPU time; the replan figures are the replanner's own wall times):"]
     for key, (value, limit) in results["targets"].items():
         relation = ">=" if key == "real_time_factor" else "<="
