@@ -47,7 +47,9 @@ STATION_SIGNALS = ("state", "tool_position", "tool_velocity", "F_ext", "M_ext")
 DESIRED_SIGNALS = ("x_d", "xd_d", "xdd_d", "F_d")
 #: The log outputs a controller may have besides ``tau``, in port order.
 CONTROLLER_LOG_OUTPUTS = ("x_r", "F_r", "Ke_hat", "De_hat", "xe_hat", "in_contact", "s", "z",
-                          "Md", "Dd", "Kd", "Kf")
+                          "Md", "Dd", "Kd", "Kf", "xd_r")
+#: ``xd_r`` (3, the reference velocity) is logged, not written to run.npz: with it the run
+#: computes ``s`` after the run (:data:`mfi_drake.run.simulation.DERIVED_FROM`).
 #: name -> size of the estimator outputs the unified controller reads (target model (17):
 #: the first four; the replanner (15-16), c1 only: Ke_last, De_last, xe_hat, push_sign).
 ESTIMATOR_OUTPUTS: dict[str, int] = {

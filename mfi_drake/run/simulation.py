@@ -108,8 +108,7 @@ def build_run_diagram(config: RunConfig, meshcat=None, controller=None,
     make = controller if controller is not None else MakeController
     control = builder.AddSystem(make(config, trajectory))
     ConnectController(builder, station, desired, control)
-    ports = {name: control.GetOutputPort(name)
-             for name in ("tau", *CONTROLLER_LOG_OUTPUTS, *DERIVED_FROM)
+    ports = {name: control.GetOutputPort(name) for name in ("tau", *CONTROLLER_LOG_OUTPUTS)
              if control.HasOutputPort(name)}
     ports.update({"state": station.GetOutputPort("state"),
                   "x": station.GetOutputPort("tool_position"),

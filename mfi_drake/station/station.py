@@ -329,7 +329,9 @@ class JointFriction(LeafSystem):
         self._n = num_positions
         self._size = num_plant_velocities if num_plant_velocities is not None else num_positions
         self._state = self.DeclareVectorInputPort("state", 2 * num_positions)
-        self.DeclareVectorOutputPort("generalized_force", self._size, self._calc)
+        self.DeclareVectorOutputPort(
+            "generalized_force", self._size, self._calc,
+            prerequisites_of_calc={self.input_port_ticket(self._state.get_index())})
 
     def _calc(self, context, output: BasicVector) -> None:
         v = self._state.Eval(context)[self._n:]
