@@ -58,6 +58,11 @@ def test_the_breakdown_sums_to_the_measured_step(results):
     _positive(breakdown["dispatch_us_per_call"], "dispatch")
     assert breakdown["callbacks_per_step"] > 5  # about fifteen Python callbacks a step
     assert set(breakdown["python_systems"]) >= {"controller", "replanner", "estimator"}
+    inter = results["interleaved"]
+    for key in ("closed_loop_per_step_cpu_us", "replay_floor_per_step_cpu_us", "ratio",
+                "ratio_median_slice", "closed_loop_real_time_factor_cpu"):
+        _positive(inter[key], f"interleaved.{key}")
+    assert results["targets"]["floor_replay_ratio"][0] == inter["ratio"]
 
 
 def test_every_python_system_of_the_loop_is_timed(results):

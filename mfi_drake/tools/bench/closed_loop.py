@@ -28,7 +28,9 @@ on scenario ``case1`` with controller ``c1`` (the paper's method, DIGEST section
 4. **breakdown** (issue 20): the plain loop's mean step split into the plant step (the replay
    floor), each Python system, the plant outputs they read, the C++ -> Python dispatch of
    every callback, the logging and the Simulator's own rest, summing to the measured total
-   (:mod:`mfi_drake.tools.bench.breakdown`).
+   (:mod:`mfi_drake.tools.bench.breakdown`); and the closed loop and the replay floor advanced
+   in turns in slices of the run (:func:`run_interleaved`), so that their ratio, the issue's
+   target, is taken under the same load of a shared machine.
 
 Clock: all loop and callback times are CPU time of the simulating thread
 (``time.thread_time``), with wall time next to the loops: on a shared machine wall time also
@@ -350,6 +352,26 @@ def run_physics_floor(config, chunks: int = 10, replay=None) -> dict:
     hold, less the gravity torque at the logged state, which the controller adds itself) and
     the logged state as the tracked reference (first-order hold), so the arm follows the
     logged motion and contact force with C++ systems only (TrajectorySource, Adder)."""
+    simulator, plant, plant_context, n = build_physics_floor(config, replay)
+    duration = config.scenario.duration
+    tool = plant.GetBodyByName(panda.TOOL_BODY).index()
+    wall, cpu, forces = 0.0, 0.0, []
+    for k in range(1, chunks + 1):
+        start, start_cpu = time.perf_counter(), time.thread_time()
+        simulator.AdvanceTo(duration * k / chunks)
+        wall += time.perf_counter() - start
+        cpu += time.thread_time() - start_cpu
+        forces.append(_normal_contact_force(plant, plant_context, tool, n))
+    steps = int(round(duration / config.scenario.station.plant.time_step))
+    return {**_loop_figures(wall, cpu, float(simulator.get_context().get_time()), steps),
+            "contact_force_N": {"min": float(min(forces)), "max": float(max(forces)),
+                                "final": float(forces[-1])},
+            "kp": FLOOR_KP.tolist(), "kd": FLOOR_KD.tolist()}
+
+
+def build_physics_floor(config, replay=None):
+    """``(simulator, plant, plant_context, n)`` of :func:`run_physics_floor`'s diagram,
+    initialized at t = 0 (``n``: the surface normal)."""
     from mfi_drake.station.probe import effective_stiffness
     from mfi_drake.station.station import AddStationPlant
 
@@ -394,20 +416,35 @@ def run_physics_floor(config, chunks: int = 10, replay=None) -> dict:
     plant_context = plant.GetMyMutableContextFromRoot(context)
     plant.SetPositionsAndVelocities(plant_context, instance, x_start)
     simulator.Initialize()
+    return simulator, plant, plant_context, n
+
+
+def run_interleaved(config, replay, chunks: int = 40) -> dict:
+    """The c1 closed loop and the replay floor (:func:`run_physics_floor` with ``replay``)
+    advanced in turns, ``chunks`` slices of the run each, so that both see the same load of
+    a shared machine: CPU time per step of each and their ratio (total, and the median of
+    the per-slice ratios)."""
+    from mfi_drake.run.simulation import build_run_diagram, initialize_context
+
+    handles = build_run_diagram(config)
+    loop = Simulator(handles.diagram, initialize_context(handles, config))
+    loop.Initialize()
+    floor = build_physics_floor(config, replay)[0]
     duration = config.scenario.duration
-    tool = plant.GetBodyByName(panda.TOOL_BODY).index()
-    wall, cpu, forces = 0.0, 0.0, []
+    cpu = {"closed_loop": [], "replay_floor": []}
     for k in range(1, chunks + 1):
-        start, start_cpu = time.perf_counter(), time.thread_time()
-        simulator.AdvanceTo(duration * k / chunks)
-        wall += time.perf_counter() - start
-        cpu += time.thread_time() - start_cpu
-        forces.append(_normal_contact_force(plant, plant_context, tool, n))
-    steps = int(round(duration / station.plant.time_step))
-    return {**_loop_figures(wall, cpu, float(context.get_time()), steps),
-            "contact_force_N": {"min": float(min(forces)), "max": float(max(forces)),
-                                "final": float(forces[-1])},
-            "kp": FLOOR_KP.tolist(), "kd": FLOOR_KD.tolist()}
+        for name, simulator in (("closed_loop", loop), ("replay_floor", floor)):
+            start = time.thread_time()
+            simulator.AdvanceTo(duration * k / chunks)
+            cpu[name].append(time.thread_time() - start)
+    steps = int(round(duration / config.scenario.station.plant.time_step))
+    loop_s, floor_s = sum(cpu["closed_loop"]), sum(cpu["replay_floor"])
+    slices = [a / b for a, b in zip(cpu["closed_loop"], cpu["replay_floor"], strict=True)
+              if b > 0]
+    return {"chunks": chunks, "closed_loop_per_step_cpu_us": 1e6 * loop_s / steps,
+            "replay_floor_per_step_cpu_us": 1e6 * floor_s / steps,
+            "closed_loop_real_time_factor_cpu": duration / loop_s,
+            "ratio": loop_s / floor_s, "ratio_median_slice": float(np.median(slices))}
 
 
 def _gravity_torques(config, q: np.ndarray) -> np.ndarray:
@@ -460,6 +497,7 @@ def run_bench(duration: float | None = None, overrides: list[str] | None = None)
         timer)
     floor = run_physics_floor(config)
     floor_replay = run_physics_floor(config, replay=plain["state_log"])
+    interleaved = run_interleaved(config, plain["state_log"])
     systems = timer.per_system()
 
     def combined(names):
@@ -491,6 +529,7 @@ def run_bench(duration: float | None = None, overrides: list[str] | None = None)
         "floor_ratio_wall": plain["wall_s"] / floor["wall_s"],
         "physics_floor_replay": floor_replay,
         "floor_replay_ratio": plain["cpu_s"] / floor_replay["cpu_s"],
+        "interleaved": interleaved,
         "systems_per_step_us": {name: data["per_step"] for name, data in systems.items()},
         "callbacks_per_call_us": {name: data["callbacks"] for name, data in systems.items()},
         "python_systems_per_step_us": python_total,
@@ -519,7 +558,7 @@ def run_bench(duration: float | None = None, overrides: list[str] | None = None)
         "replan_p99_us": [replan_us.get("wall_s", {}).get("p99", math.nan),
                           TARGETS_US["replan_p99"]],
         "floor_ratio": [results["floor_ratio"], TARGET_FLOOR_RATIO],
-        "floor_replay_ratio": [results["floor_replay_ratio"], TARGET_REPLAY_RATIO],
+        "floor_replay_ratio": [interleaved["ratio"], TARGET_REPLAY_RATIO],
     }
     results["targets_met"] = {key: bool(value <= limit) for key, (value, limit)
                               in results["targets"].items()}
@@ -554,6 +593,7 @@ def format_report(results: dict) -> str:
     """The human-readable table ``mfi-drake bench`` prints."""
     loop, floor = results["closed_loop"], results["physics_floor"]
     split = results["instrumented_split_us"]
+    inter = results["interleaved"]
     lines = [f"bench: {results['scenario']}/{results['controller']}, "
              f"{results['duration_s']:g} s simulated, tip resolution hint "
              f"{1e3 * results['tip_resolution_hint_m']:g} mm",
@@ -617,8 +657,14 @@ def format_report(results: dict) -> str:
               f"{TARGET_REAL_TIME_FACTOR:g})",
               f"  replay floor (plant alone, c1's motion) {replay['per_step_cpu_us']:8.1f} us: "
               f"closed loop / replay floor {results['floor_replay_ratio']:.2f} "
-              f"(target <= {TARGET_REPLAY_RATIO:g})",
-              "", "targets (CPU time; the replan figures are the replanner's own wall times):"]
+              f"(target <= {TARGET_REPLAY_RATIO:g}; the two runs one after the other)",
+              f"  interleaved (the two advanced in turns, {inter['chunks']} slices each: the "
+              f"same load): closed loop {inter['closed_loop_per_step_cpu_us']:.1f} us, replay "
+              f"floor {inter['replay_floor_per_step_cpu_us']:.1f} us per step; ratio "
+              f"{inter['ratio']:.2f} (median of the slices {inter['ratio_median_slice']:.2f}), "
+              f"closed-loop real-time factor {inter['closed_loop_real_time_factor_cpu']:.2f}",
+              "", "targets (CPU time; floor_replay_ratio: the interleaved one; the replan "
+              "figures are the replanner's own wall times):"]
     for key, (value, limit) in results["targets"].items():
         relation = ">=" if key == "real_time_factor" else "<="
         verdict = "met" if results["targets_met"][key] else "NOT met"
