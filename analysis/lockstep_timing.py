@@ -80,11 +80,12 @@ def aligned_lockstep(config, duration: float):
     driver_module.SensorMessageSource._calc = older_sensor_sample
     driver_module.LibfrankaTorque._calc = torque_without_gravity
     try:
-        hardware = HardwareConfig(tare_duration=0.0, ft_cutoff_frequency=0.0, command_includes_gravity=True)
+        hardware = HardwareConfig(tare_duration=0.0, ft_cutoff_frequency=0.0,
+                                  command_includes_gravity=True)
         lcm, clock = DrakeLcm("memq://"), LockstepClock()
         handles = build_hardware_run(config, hardware, lcm, clock)
-        driver = driver_module.MakeSimulatedDriver(config, HardwareConfig(tare_duration=0.0, ft_cutoff_frequency=0.0),
-                                                   lcm, math.inf)
+        driver = driver_module.MakeSimulatedDriver(
+            config, HardwareConfig(tare_duration=0.0, ft_cutoff_frequency=0.0), lcm, math.inf)
         driver_context = initialize_context(RunHandles(driver.diagram, driver.station, None),
                                             config)
         driver_sim = Simulator(driver.diagram, driver_context)
@@ -120,7 +121,8 @@ def main() -> int:
     duration, controller = args.duration, args.controller
     wired = {delay: run_simulation(config_of(duration, delay, controller), summary=False)[0]
              for delay in (0, 1)}
-    result = run_lockstep(config_of(duration, 0, controller), HardwareConfig(tare_duration=0.0, ft_cutoff_frequency=0.0),
+    result = run_lockstep(config_of(duration, 0, controller),
+                          HardwareConfig(tare_duration=0.0, ft_cutoff_frequency=0.0),
                           duration, driver_expire_sec=math.inf)
     x_lcm = result.driver_log["x"]
     for delay, log in wired.items():
