@@ -12,11 +12,17 @@ the kinematics are kept when the state has not changed. The ``errors`` output
 ``[e_pr; e_pr'; e_fr]`` feeds the compensator through a C++ demultiplexer
 (:func:`unified.ConnectCompensatorLoop`).
 
-The commanded torque is discrete state (zero-order hold): the plant sees the torque computed
-at the previous sample, a one-sample delay as on the real robot. An initialization event sets
-it to the model's gravity torque ``G^(q_0)`` and, with ``orientation_reference = "initial"``,
-latches ``R_d`` from the initial pose. Safety (as libfranka does): a non-finite torque is never
-commanded (the previous one is held and counted), then the rate and torque limits.
+The commanded torque is discrete state (zero-order hold). In the simulated station the plant
+steps (an unrestricted update) before this system's update at the same instant, so the torque
+computed from the state ``x_k`` drives the step that starts from ``x_k``: no latency
+(tests/station/test_actuation_delay.py). On a robot the LCM round trip adds one step
+(``station.plant.actuation_delay_steps = 1`` simulates it); the gain rules of the config
+(``K_s``, ``layer_gain_max``) are stated for that one-step case, with a < 1 for the mode
+``z^2 - z + a``, and are conservative without delay (``z - 1 + a``: a < 2). An
+initialization event sets it to the model's gravity torque ``G^(q_0)`` and, with
+``orientation_reference = "initial"``, latches ``R_d`` from the initial pose. Safety (as
+libfranka does): a non-finite torque is never commanded (the previous one is held and
+counted), then the rate and torque limits.
 Design notes and measurements: docs/design/model_reaching.md.
 """
 
