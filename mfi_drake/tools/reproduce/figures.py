@@ -107,7 +107,8 @@ def fig3_target_model(runs: dict, out_dir: Path) -> list[Path]:
     axes[0, 1].set_title("(b) Variation in Fig. 8")
     for ax in axes.flat:
         ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=7)
+        if ax.get_legend_handles_labels()[0]:  # an empty panel (no incline run) has none
+            ax.legend(fontsize=7)
     axes[0, 0].set_ylabel("Kd / (N/m)")
     axes[1, 0].set_ylabel("Kf")
     for ax in axes[1]:
