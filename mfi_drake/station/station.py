@@ -32,6 +32,7 @@ freedom than the arm: address the arm by its model instance ``panda``.
 """
 
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -52,6 +53,7 @@ from pydrake.systems.primitives import (
     RandomSource,
 )
 
+from mfi_drake._jit import njit
 from mfi_drake.errors import check_positive, require
 from mfi_drake.robot import panda
 from mfi_drake.robot.chain_dynamics import SerialChain, kinematics
@@ -338,10 +340,21 @@ class JointFriction(LeafSystem):
             prerequisites_of_calc={self.input_port_ticket(self._state.get_index())})
 
     def _calc(self, context, output: BasicVector) -> None:
-        v = self._state.Eval(context)[self._n:]
-        force = np.zeros(self._size)
-        force[:self._n] = -panda.joint_friction_torque(v)
-        output.SetFromVector(force)
+        joint_friction_kernel(self._state.Eval(context), self._n, panda.FRICTION_PHI1,
+                              panda.FRICTION_PHI2, panda.FRICTION_PHI3,
+                              panda.FRICTION_AT_REST, output.get_mutable_value())
+
+
+@njit
+def joint_friction_kernel(state, n, phi1, phi2, phi3, at_rest, out):
+    """``out[:n] = -tau_f(v)`` at the joint velocities ``v = state[n:2n]``, ``out[n:] = 0``:
+    :func:`mfi_drake.robot.panda.joint_friction_torque`'s operations in its order (equal to the
+    bit, tested), without its per-call numpy temporaries (about 20 us a step in the loop)."""
+    for i in range(n):
+        out[i] = -(phi1[i] / (1.0 + math.exp(-phi2[i] * (state[n + i] + phi3[i])))
+                   - at_rest[i])
+    for i in range(n, out.shape[0]):
+        out[i] = 0.0
 
 
 def MakeStation(config: StationConfig) -> Diagram:

@@ -268,3 +268,20 @@ def test_tool_kinematics_falls_back_to_the_plant_on_a_non_serial_chain():
     np.testing.assert_allclose(out[3:6], -0.5 * axis, atol=1e-12)
     np.testing.assert_allclose(out[6:9], 0.0, atol=1e-12)
     np.testing.assert_allclose(out[9:], np.eye(3).ravel(), atol=1e-12)
+
+
+def test_joint_friction_system_equals_the_friction_law_to_the_bit():
+    """The station's JointFriction output is ``-tau_f(v)`` of [G]
+    (:func:`mfi_drake.robot.panda.joint_friction_torque`) on the arm's velocities, bit for bit
+    (its compiled kernel keeps the law's operations and order), and 0 on the other bodies'."""
+    from mfi_drake.station.station import JointFriction
+
+    system = JointFriction(7, 9)
+    context = system.CreateDefaultContext()
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        state = np.concatenate([rng.uniform(-2.0, 2.0, 7), rng.uniform(-2.5, 2.5, 7)])
+        system.GetInputPort("state").FixValue(context, state)
+        force = system.GetOutputPort("generalized_force").Eval(context)
+        assert np.array_equal(force[:7], -panda.joint_friction_torque(state[7:]))
+        assert np.array_equal(force[7:], np.zeros(2))
