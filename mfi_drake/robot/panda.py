@@ -45,12 +45,12 @@ _PHI1 = np.asarray(_data.FRICTION_PHI1)
 _PHI2 = np.asarray(_data.FRICTION_PHI2)
 _PHI3 = np.asarray(_data.FRICTION_PHI3)
 _FRICTION_AT_REST = _PHI1 / (1.0 + np.exp(-_PHI2 * _PHI3))
-# Read-only views for compiled callers (mfi_drake.station.station.joint_friction_kernel).
+# The [G] constants for compiled callers (mfi_drake.station.station.joint_friction_kernel),
+# read-only like the law's own.
 FRICTION_PHI1, FRICTION_PHI2, FRICTION_PHI3, FRICTION_AT_REST = (
-    a.view() for a in (_PHI1, _PHI2, _PHI3, _FRICTION_AT_REST))
-for _a in (FRICTION_PHI1, FRICTION_PHI2, FRICTION_PHI3, FRICTION_AT_REST):
-    _a.flags.writeable = False
-del _a
+    _PHI1, _PHI2, _PHI3, _FRICTION_AT_REST)
+for _constant in (_PHI1, _PHI2, _PHI3, _FRICTION_AT_REST):
+    _constant.flags.writeable = False
 
 #: Nominal configuration: Franka's "ready" pose, tool pointing straight down.
 Q_HOME = np.array([0.0, -np.pi / 4, 0.0, -3 * np.pi / 4, 0.0, np.pi / 2, np.pi / 4])

@@ -239,8 +239,7 @@ class TrajectoryReplanner(LeafSystem):
             self._A_F[n * i:n * (i + 1), 2 * n * i:2 * n * (i + 1)] = np.hstack(
                 [np.eye(n), np.eye(n)])
         self._zeros = np.zeros(2 * n)
-        self._unbounded, self._unbounded_above = np.full(3 * n, -np.inf), np.full(3 * n, np.inf)
-        self._relaxed = False  # whether the last solve dropped the force bounds (workspace)
+        self._no_lower, self._no_upper = np.full(3 * n, -np.inf), np.full(3 * n, np.inf)
         self._no_push = np.zeros(3)
         self._no_push_held = np.zeros(3)  # read-only like a held plan's push_sign
         self._no_push_held.flags.writeable = False
@@ -342,11 +341,12 @@ class TrajectoryReplanner(LeafSystem):
             velocities = np.array(initial_guess, dtype=float)
             velocities.flags.writeable = False
             guess = (velocities, 0)
-        return self._solve(t0, x0, v0, Ke, De, xe, guess, push_sign, Q)
+        return self._solve(t0, x0, v0, Ke, De, xe, guess, push_sign, Q)[:2]
 
     def _solve(self, t0, x0, v0, Ke, De, xe, guess, push_sign, Q):
         """:meth:`solve` with ``guess`` = None or ``(velocities, first)`` of
-        :func:`_guess_kernel`."""
+        :func:`_guess_kernel`; also returns whether the force bounds were dropped (class
+        docstring, "Relaxed force bounds")."""
         start, start_cpu = time.perf_counter(), time.thread_time()
         n = self._n
         x0, v0 = np.asarray(x0, dtype=float), np.asarray(v0, dtype=float)
@@ -360,18 +360,17 @@ class TrajectoryReplanner(LeafSystem):
             _guess_kernel(guess[0], guess[1], v0, self._mats.Mx_knot, col[0], col[n], Y0)
         result = self._result
         self._solver.Solve(self._prog, Y0, self._options, result)
-        self._relaxed = False
-        if not result.is_success() and self._config.relax_force_bounds:
-            self._force_rows.set_bounds(self._unbounded, self._unbounded_above)
+        relaxed = not result.is_success() and self._config.relax_force_bounds
+        if relaxed:  # the next _update_program writes the force bounds back
+            self._force_rows.set_bounds(self._no_lower, self._no_upper)
             self._solver.Solve(self._prog, Y0, self._options, result)
-            self._relaxed = True
         wall, cpu = time.perf_counter() - start, time.thread_time() - start_cpu
         self.stats.record(wall, result.get_solver_details(), cpu)
         if not result.is_success():
-            return False, None
+            return False, None, relaxed
         Y = result.get_x_val().reshape(3, 2, n)  # [dx_x, dv_x, dx_y, dv_y, dx_z, dv_z] scaled
         # C order, as every other (N, 3) array: one compiled variant of _held_plan_kernel
-        return True, v0 + np.ascontiguousarray(Y[:, 1, :].T) * self._grams.col[n]
+        return True, v0 + np.ascontiguousarray(Y[:, 1, :].T) * self._grams.col[n], relaxed
 
     def _to_solver(self, dx, dv) -> np.ndarray:
         """Solver variables Y from deviations (N, 3) of knot positions and velocities."""
@@ -393,12 +392,12 @@ class TrajectoryReplanner(LeafSystem):
         guess = None
         if previous.kind == "qp":  # _warm_start, compiled: the previous plan, shifted
             guess = (previous.v, max(int(round((t0 - previous.t0) / self._period)), 0) + 1)
-        ok, v = self._solve(t0, x0, v0, Ke, De, xe, guess, push, Q)
+        ok, v, relaxed = self._solve(t0, x0, v0, Ke, De, xe, guess, push, Q)
         counts = context.get_discrete_state(self._counts_index).get_value().copy()
         if ok:
             plan = self._plan(t0, x0, v0, v, Ke, De, xe, push)
             counts[1] += 1
-            counts[2] += self._relaxed
+            counts[2] += relaxed
         else:
             counts[0] += 1
             keep = previous.kind == "qp" and previous.t_end >= t0 + self._period - 1e-12

@@ -303,8 +303,7 @@ def _incline_findings(incline: dict | None) -> list[dict]:
                 f" s): {fmt(step.get('losses'), 1, '{:d}')}, in contact "
                 f"{fmt(step.get('time_to_contact'), 1, '{:.3f}')} s after it, then out of "
                 f"contact {fmt(step.get('time_out_of_contact'), 1, '{:.3f}')} s; mean force over "
-                "the last "
-                "0.5 s: " + ("; ".join(parts) if parts else "no window reached") + ".")
+                "the last 0.5 s: " + ("; ".join(parts) if parts else "no window reached") + ".")
     if len(judged) < 2:
         evidence += " The run is shorter than 15 s: the force steps were not all reached."
     control = incline.get("control_c2")
@@ -372,12 +371,12 @@ def losses_after(t: np.ndarray, force_normal: np.ndarray, start: float) -> dict:
     on = np.flatnonzero(mask[first:])
     count = int(np.count_nonzero(window[:-1] & ~window[1:])) + (0 if on.size else 1)
     dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
-    # Out of contact: after the first contact from start, or from start when the contact was
-    # on before it (lost at the step) or never made.
-    counted = mask[first:] if (first > 0 and mask[first - 1]) or not on.size \
-        else mask[first + on[0]:]
+    # Out of contact from start when the contact was lost at the step or never made, else
+    # from the contact made after it.
+    lost_at_step = first > 0 and bool(mask[first - 1])
+    begin = first if lost_at_step or not on.size else first + int(on[0])
     return {"time": float(start), "losses": count,
-            "time_out_of_contact": float(np.count_nonzero(~counted) * dt),
+            "time_out_of_contact": float(np.count_nonzero(~mask[begin:]) * dt),
             "time_to_contact": float(t[first + on[0]] - start) if on.size else None}
 
 
