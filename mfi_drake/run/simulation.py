@@ -39,7 +39,12 @@ from mfi_drake.run.preflight import probe_environment
 from mfi_drake.run.safety import Limits, OnlineMonitor, evaluate_log, safety_report
 from mfi_drake.run.visualize import AddMeshcatVisualizer
 from mfi_drake.station.probe import contact_relaxation_time, force_penetration_curve
-from mfi_drake.station.station import MakeStation, station_plant
+from mfi_drake.station.station import (
+    MakeStation,
+    contact_force_is_derivable,
+    contact_force_series,
+    station_plant,
+)
 from mfi_drake.station.truth import (
     CURVE_FORCE_FACTOR,
     environment_truth,
@@ -56,8 +61,25 @@ LOG_SIGNALS = {
 }
 #: Logged only to compute a signal of LOG_SIGNALS after the run (not written to run.npz):
 #: the reference velocity, from which and the logged state, x_r and z the controller's own
-#: kernel gives s (eq. 20) after the run (:func:`collect_log`).
-DERIVED_FROM = ("xd_r",)
+#: kernel gives s (eq. 20) after the run; the arm's generalized contact forces, from which
+#: and the logged q the tool's contact force F_true (:func:`collect_log`). Each replaces a
+#: Python output evaluated at every step for the log alone (issue 20).
+DERIVED_FROM = ("xd_r", "tau_contact")
+
+
+def _contact_force_is_derived(station: Diagram, ports: dict, extra_logs) -> bool:
+    """Whether ``F_true`` is computed after the run from the logged ``tau_contact`` and q
+    (:func:`mfi_drake.station.station.contact_force_series`) instead of logged from the
+    Python ``contact_truth``: the station exports both, one log row is one plant step, the
+    arm's only contact body is the tool (:func:`contact_force_is_derivable`) and ``F_true``
+    is not asked for by name (``extra_logs``)."""
+    if "F_true" not in ports or "F_true" in extra_logs \
+            or not station.HasOutputPort("tau_contact") \
+            or not station.HasSubsystemNamed("plant"):
+        return False
+    plant = station_plant(station)
+    return (abs(plant.time_step() - LOG_PERIOD) < 1e-12
+            and contact_force_is_derivable(plant))
 
 
 def _s_is_derived(ports: dict, systems: dict) -> bool:
@@ -65,7 +87,7 @@ def _s_is_derived(ports: dict, systems: dict) -> bool:
     reference velocity ``xd_r`` next to ``x_r``, ``z`` and ``s`` (the unified controllers,
     :func:`mfi_drake.control.unified.AddUnifiedControllerSystems`) and its torque law can
     evaluate s on logged inputs (``switching_variable_series``)."""
-    if not all(name in ports for name in ("s", "x_r", "z", *DERIVED_FROM)):
+    if not all(name in ports for name in ("s", "x_r", "z", "xd_r")):
         return False
     return hasattr(systems.get("controller"), "switching_variable_series")
 
@@ -126,6 +148,9 @@ def build_run_diagram(config: RunConfig, meshcat=None, controller=None,
         del ports["s"]
     else:
         ports.pop("xd_r", None)
+    if _contact_force_is_derived(station, ports, extra_logs):
+        del ports["F_true"]
+        ports["tau_contact"] = station.GetOutputPort("tau_contact")
     log = AddRunLog(builder, {name: port for name, port in ports.items()
                               if name in ("state", *DERIVED_FROM) or name in LOG_SIGNALS
                               or name in extra_logs}, LOG_PERIOD)
@@ -174,6 +199,9 @@ def collect_log(handles: RunHandles, context) -> dict[str, np.ndarray]:
         data["s"] = controller.switching_variable_series(
             controller.GetMyContextFromRoot(context), state, data["x_r"], derived["xd_r"],
             data["z"])
+    if "F_true" not in data and "tau_contact" in derived:
+        data["F_true"] = contact_force_series(station_plant(handles.station), state[:, :7],
+                                              derived["tau_contact"])
     for name, width in LOG_SIGNALS.items():
         if name in ("q", "v"):
             continue
@@ -191,10 +219,14 @@ def _monitor(handles: RunHandles, stop, online: OnlineMonitor | None, verdict: d
     """A Simulator monitor: ends the run at a stop request (a signal) or, with ``online``, at
     the first safety violation; ``verdict`` receives the reason."""
     plant_state = handles.station.GetOutputPort("state")
-    ports = {name: handles.loggers[name] for name in ("tau", "F_true", "F_d", "x_d")}
+    ports = {name: handles.loggers[name] for name in ("tau", "F_true", "F_d", "x_d")
+             if name in handles.loggers}
 
     def evaluate(name, root):
-        sink = ports[name]
+        sink = ports.get(name)
+        if sink is None:  # F_true derived after the run (not logged): the station's own
+            station = handles.station
+            return station.GetOutputPort(name).Eval(station.GetMyContextFromRoot(root))
         return sink.get_input_port().Eval(sink.GetMyContextFromRoot(root))
 
     def monitor(root):

@@ -9,7 +9,9 @@ Exported ports (``MakeStation(config)``):
   of the tool point in world; ``F_ext`` (3, N) and ``M_ext`` (3, Nm) measured external wrench
   on the tool at the tool point (noise, bias, filter: :mod:`mfi_drake.station.sensor`); ``F_true``
   (3, N) the noise-free contact force on the tool from the plant's contact results (ground
-  truth for analysis only: no controller may read it); ``contact_results`` and
+  truth for analysis only: no controller may read it); ``tau_contact`` (7, Nm) the generalized
+  contact forces on the arm (the plant's C++ output, from which the run's log derives
+  ``F_true`` after the run: :func:`contact_force_series`); ``contact_results`` and
   ``query_object`` (abstract, for analysis and visualisation).
 
 Sensor faults (dropouts, spikes) draw from a second seeded ``RandomSource``
@@ -76,7 +78,7 @@ TOOL_KINEMATICS_OUTPUTS = ("tool_position", "tool_velocity", "tool_angular_veloc
 TOOL_KINEMATICS_SIZE = 18
 #: The station Diagram's output ports, in port order (its one input is ``actuation``).
 STATION_OUTPUT_PORTS = ("state", *TOOL_KINEMATICS_OUTPUTS, "F_ext", "M_ext", "F_true",
-                        "contact_results", "query_object")
+                        "tau_contact", "contact_results", "query_object")
 
 
 @dataclass
@@ -278,6 +280,61 @@ class ContactForceOnTool(LeafSystem):
         return total
 
 
+def contact_force_is_derivable(plant: MultibodyPlant) -> bool:
+    """Whether :func:`contact_force_series` gives ``F_true`` exactly on ``plant``: the arm is a
+    :class:`SerialChain` and, of the arm's bodies, only the tool has collision geometry (so
+    the arm's generalized contact forces are the tool's contacts alone)."""
+    if _serial_chain(plant) is None:
+        return False
+    tool = plant.GetBodyByName(panda.TOOL_BODY)
+    arm = plant.GetModelInstanceByName("panda")
+    for index in plant.GetBodyIndices(arm):
+        if index != tool.index() and plant.GetCollisionGeometriesForBody(plant.get_body(index)):
+            return False
+    return bool(plant.GetCollisionGeometriesForBody(tool))
+
+
+def contact_force_series(plant: MultibodyPlant, q: np.ndarray, tau_contact: np.ndarray
+                         ) -> np.ndarray:
+    """``F_true`` (N, 3: the total contact force on the tool, world) of a log, from the arm's
+    generalized contact forces ``tau_contact`` (N, 7) and joint positions ``q`` (N, 7), one
+    row per plant step.
+
+    The plant's outputs are sampled: row k's ``tau_contact`` is the step from ``x_(k-1)`` to
+    ``x_k``, ``J(q_(k-1))^T W_k`` with ``W_k = [F; M_T]`` the contact wrench on the tool (at the
+    tool point; the force does not depend on the point) and ``J = [J_v; J_w]`` the tool
+    Jacobian of :func:`mfi_drake.robot.chain_dynamics.kinematics` (6 x 7, full row rank away
+    from singularities), so ``W_k = pinv(J^T) tau_contact_k``. Equal to
+    :class:`ContactForceOnTool`'s output to round-off (2.3e-14 N on case1; tested) where
+    :func:`contact_force_is_derivable`; rows with no contact force are exact zeros, as there.
+    Row 0 (the initial state, before any step) uses ``q_0``.
+    """
+    q = np.ascontiguousarray(q, dtype=float)
+    tau_contact = np.asarray(tau_contact, dtype=float)
+    F = np.zeros((q.shape[0], 3))
+    rows = np.flatnonzero(np.any(tau_contact != 0.0, axis=1))
+    if rows.size == 0:
+        return F
+    chain = _serial_chain(plant)
+    J = np.empty((rows.size, 6, chain.n))
+    _tool_jacobians_kernel(np.ascontiguousarray(q[np.maximum(rows - 1, 0)]), *chain.arrays, J)
+    W = np.linalg.pinv(J.transpose(0, 2, 1)) @ tau_contact[rows][:, :, None]
+    F[rows] = W[:, :3, 0]
+    return F
+
+
+@njit
+def _tool_jacobians_kernel(q, joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p,
+                           gravity, J):
+    """``J[i]`` (6 x n, ``[J_v; J_w]``) of the tool point at each row ``q[i]``."""
+    n = q.shape[1]
+    R_WT, p_WT = np.empty((3, 3)), np.empty(3)
+    Jdot, V, v = np.empty((6, n)), np.empty(6), np.zeros(n)
+    for i in range(q.shape[0]):
+        kinematics(q[i], v, joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p, gravity,
+                   R_WT, p_WT, J[i], Jdot, V)
+
+
 def tool_side_of_hydroelastic_contacts(plant: MultibodyPlant, tool) -> str | None:
     """``"M"`` or ``"N"``: the tool's side in every hydroelastic contact of ``plant``, when
     the plant's collision geometries fix it; None when they do not.
@@ -417,6 +474,8 @@ def MakeStation(config: StationConfig) -> Diagram:
     builder.ExportOutput(sensor.GetOutputPort("F_ext"), "F_ext")
     builder.ExportOutput(sensor.GetOutputPort("M_ext"), "M_ext")
     builder.ExportOutput(truth.GetOutputPort("F_true"), "F_true")
+    builder.ExportOutput(plant.get_generalized_contact_forces_output_port(instance),
+                         "tau_contact")
     builder.ExportOutput(plant.get_contact_results_output_port(), "contact_results")
     builder.ExportOutput(scene_graph.get_query_output_port(), "query_object")
     diagram = builder.Build()

@@ -1,4 +1,4 @@
-"""The run's single log sink and its derived signal (issue 20): what a run computes after the
+"""The run's single log sink and its derived signals (issue 20): what a run computes after the
 run instead of at every step equals what the step-by-step evaluation gives, and the
 per-signal views read the same values as the shared sink."""
 
@@ -30,16 +30,24 @@ def test_s_from_logged_inputs_equals_the_s_output_at_every_step():
     simulator.Initialize()
     s_port = handles.controller.GetOutputPort("s")
     controller_context = handles.controller.GetMyContextFromRoot(context)
+    truth_port = handles.station.GetOutputPort("F_true")
+    station_context = handles.station.GetMyContextFromRoot(context)
     s_steps = [s_port.Eval(controller_context).copy()]  # the publish at t = 0
+    truth_steps = [truth_port.Eval(station_context).copy()]
     for k in range(1, 901):
         simulator.AdvanceTo(k * 0.001)
         s_steps.append(s_port.Eval(controller_context).copy())
+        truth_steps.append(truth_port.Eval(station_context).copy())
     log = collect_log(handles, context)
     assert log["s"].shape == (901, 6)
     assert not any(name in log for name in DERIVED_FROM)  # logged, not written
     assert set(LOG_SIGNALS) <= set(log)
     assert np.max(np.abs(log["F_true"][:, 2])) > 1.0  # the run reached the contact
     np.testing.assert_array_equal(log["s"], np.array(s_steps))
+    # F_true from the logged tau_contact and q equals the contact-results truth to round-off
+    assert "F_true" not in handles.log.columns and "tau_contact" in handles.log.columns
+    np.testing.assert_allclose(log["F_true"], np.array(truth_steps), rtol=0, atol=1e-11)
+    np.testing.assert_array_equal(log["F_true"] == 0.0, np.array(truth_steps) == 0.0)
     # the per-signal views (handles.loggers) read the shared sink's columns and live values
     view = handles.loggers["tau"]
     np.testing.assert_array_equal(view.FindLog(context).data().T, log["tau"])
@@ -49,13 +57,27 @@ def test_s_from_logged_inputs_equals_the_s_output_at_every_step():
 
 
 def test_a_controller_without_s_logs_no_derived_signal():
-    """The pd baseline exports no s: nothing is derived, s is NaN in the log."""
+    """The pd baseline exports no s: s is not derived, it is NaN in the log (F_true is, from
+    the station's tau_contact, whatever the controller)."""
     config = load_run_config("case1", controller="pd", duration=0.005)
     handles = build_run_diagram(config)
-    assert not any(name in handles.log.columns for name in ("s", *DERIVED_FROM))
+    assert not any(name in handles.log.columns for name in ("s", "xd_r", "F_true"))
+    assert "tau_contact" in handles.log.columns
     context = initialize_context(handles, config)
     simulator = Simulator(handles.diagram, context)
     simulator.AdvanceTo(0.005)
     log = collect_log(handles, context)
     assert log["s"].shape == (6, 6) and np.all(np.isnan(log["s"]))
     assert np.all(np.isfinite(log["tau"]))
+
+
+def test_F_true_asked_for_by_name_is_logged_from_the_truth_system():
+    """extra_logs=("F_true",) logs the contact_truth output itself (no derivation); so does a
+    plant whose step is not the log's period (a log row is then not one step)."""
+    config = load_run_config("case1", controller="pd", duration=0.005)
+    handles = build_run_diagram(config, extra_logs=("F_true",))
+    assert "F_true" in handles.log.columns and "tau_contact" not in handles.log.columns
+    config = load_run_config("case1", controller="pd", duration=0.005,
+                             overrides=["scenario.station.plant.time_step=0.0005"])
+    handles = build_run_diagram(config)
+    assert "F_true" in handles.log.columns and "tau_contact" not in handles.log.columns

@@ -33,7 +33,7 @@ def test_ports():
     station, _, _, _ = make_station()
     assert station.GetInputPort("actuation").size() == 7
     sizes = {"state": 14, "tool_position": 3, "tool_velocity": 3, "tool_angular_velocity": 3,
-             "F_ext": 3, "M_ext": 3, "F_true": 3}
+             "F_ext": 3, "M_ext": 3, "F_true": 3, "tau_contact": 7}
     for name, size in sizes.items():
         assert station.GetOutputPort(name).size() == size
     station.GetOutputPort("contact_results")
@@ -242,6 +242,104 @@ def test_contact_truth_fast_path_equals_reading_each_surface(moving_surface):
     general = truth._hydroelastic_general(results)
     np.testing.assert_array_equal(F_true, general)
     assert F_true @ normal > 0.1  # the surface pushes the tool out
+
+
+def _pressed_station(normal):
+    """A station whose surface (tilted normal) holds the tip sphere 1.5 mm deep at Q_HOME,
+    the arm held against gravity; returns (station, plant, context, plant_context)."""
+    plant0 = station_plant(MakeStation(StationConfig(surface=FAR_SURFACE)))
+    context0 = plant0.CreateDefaultContext()
+    plant0.SetPositions(context0, panda.Q_HOME)
+    center = plant0.GetBodyByName(panda.TOOL_BODY).EvalPoseInWorld(context0) @ \
+        panda.P_TOOL_SPHERE
+    point = center - normal * (panda.TOOL_TIP_RADIUS - 0.0015)
+    station = MakeStation(StationConfig(surface=SurfaceConfig(point=point.tolist(),
+                                                              normal=normal.tolist())))
+    plant = station_plant(station)
+    context = station.CreateDefaultContext()
+    plant_context = plant.GetMyMutableContextFromRoot(context)
+    plant.SetPositions(plant_context, plant.GetModelInstanceByName("panda"), panda.Q_HOME)
+    station.GetInputPort("actuation").FixValue(
+        context, -plant.CalcGravityGeneralizedForces(plant_context)[:7])
+    return station, plant, context, plant_context
+
+
+def test_contact_force_from_generalized_forces_equals_the_contact_truth():
+    """F_true derived from the arm's generalized contact forces and the q the step started
+    from (contact_force_series) equals the contact-results truth at every step of a press."""
+    from mfi_drake.station.station import contact_force_is_derivable, contact_force_series
+
+    normal = np.array([0.2, -0.1, 1.0]) / np.linalg.norm([0.2, -0.1, 1.0])
+    station, plant, context, plant_context = _pressed_station(normal)
+    assert contact_force_is_derivable(plant)
+    arm = plant.GetModelInstanceByName("panda")
+    simulator = Simulator(station, context)
+    simulator.Initialize()  # row 0: the initial state (AdvanceTo(0) would take a step)
+    q, tau, truth = [], [], []
+    for k in range(0, 21):
+        if k:
+            simulator.AdvanceTo(k * 0.001)
+        q.append(plant.GetPositions(plant_context, arm).copy())
+        tau.append(station.GetOutputPort("tau_contact").Eval(context).copy())
+        truth.append(station.GetOutputPort("F_true").Eval(context).copy())
+    truth = np.array(truth)
+    assert np.all(truth[1:] @ normal > 0.1)  # pressed at every step
+    assert np.ptp(np.array(q), axis=0).max() > 1e-6  # and the arm moves (q_(k-1) != q_k)
+    derived = contact_force_series(plant, np.array(q), np.array(tau))
+    np.testing.assert_allclose(derived, truth, rtol=0, atol=1e-11)
+
+
+def test_contact_force_series_inverts_the_tool_jacobian():
+    """Eq.: tau_c = J(q)^T [F; M] with the plant's own tool-point Jacobian; the series
+    returns F (of the row's step start q_(k-1)) and exact zeros where tau_c is zero."""
+    from mfi_drake.station.station import contact_force_series
+
+    station, plant, _, _ = make_station()
+    context = plant.CreateDefaultContext()
+    arm = plant.GetModelInstanceByName("panda")
+    rng = np.random.default_rng(3)
+    q = panda.Q_HOME + 0.2 * rng.standard_normal((4, 7))
+    wrenches = rng.standard_normal((4, 6)) * [20, 20, 20, 1, 1, 1]
+    tau = np.zeros((4, 7))
+    tip = plant.GetFrameByName(panda.TOOL_TIP_FRAME)
+    for k in (1, 3):  # row k is the step from q[k-1]
+        plant.SetPositions(context, arm, q[k - 1])
+        J = plant.CalcJacobianSpatialVelocity(context, JacobianWrtVariable.kV, tip,
+                                              np.zeros(3), plant.world_frame(),
+                                              plant.world_frame())[:, :7]  # [w; v] rows
+        tau[k] = J[3:].T @ wrenches[k, :3] + J[:3].T @ wrenches[k, 3:]
+    F = contact_force_series(plant, q, tau)
+    np.testing.assert_array_equal(F[[0, 2]], 0.0)
+    np.testing.assert_allclose(F[[1, 3]], wrenches[[1, 3], :3], rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize("elbow_geometry", [False, True])
+def test_contact_force_is_derived_only_when_the_tool_alone_can_touch(elbow_geometry):
+    """With a collision geometry on another arm body, the arm's generalized contact forces
+    are no longer the tool's contacts alone: F_true is then not derived from them."""
+    from pydrake.geometry import Sphere
+    from pydrake.math import RigidTransform
+    from pydrake.multibody.plant import (
+        AddMultibodyPlant,
+        CoulombFriction,
+        MultibodyPlantConfig,
+    )
+    from pydrake.systems.framework import DiagramBuilder
+
+    from mfi_drake.station.environment import AddSurface, AddToolTipContact
+    from mfi_drake.station.station import contact_force_is_derivable
+
+    config = StationConfig(surface=FAR_SURFACE)
+    plant, _ = AddMultibodyPlant(MultibodyPlantConfig(
+        time_step=0.001, contact_model="hydroelastic_with_fallback"), DiagramBuilder())
+    panda.AddPanda(plant, config.plant.inertials)
+    AddToolTipContact(plant, config.tool_contact, config.surface)
+    AddSurface(plant, config.surface, movable=True)
+    if elbow_geometry:
+        plant.RegisterCollisionGeometry(plant.GetBodyByName("panda_link5"), RigidTransform(),
+                                        Sphere(0.05), "elbow", CoulombFriction(0.3, 0.3))
+    plant.Finalize()
+    assert contact_force_is_derivable(plant) is (not elbow_geometry)
 
 
 def test_tool_kinematics_falls_back_to_the_plant_on_a_non_serial_chain():

@@ -147,14 +147,17 @@ class CallbackTimer:
         self._prefetch = None
         self._last_step = None
 
-    def attach_plant(self, plant, plant_context) -> None:
+    def attach_plant(self, plant, plant_context, contact_results: bool = True) -> None:
         """Evaluates the plant's outputs that the Python systems read besides the state (the
-        reaction forces for the F/T sensor, the contact results for the ground truth; C++) at
-        the start of every step, before the first Python callback, and charges them to
-        ``PLANT_OUTPUTS``: the values and the cache the plant's own step uses are unchanged,
-        but their C++ cost no longer shows up in whichever Python system asked first."""
-        ports = [("reaction_forces", plant.get_reaction_forces_output_port()),
-                 ("contact_results", plant.get_contact_results_output_port())]
+        reaction forces for the F/T sensor; the contact results for the ground truth, when
+        ``contact_truth`` is evaluated every step, i.e. ``F_true`` is logged rather than
+        derived after the run; C++) at the start of every step, before the first Python
+        callback, and charges them to ``PLANT_OUTPUTS``: the values and the cache the plant's
+        own step uses are unchanged, but their C++ cost no longer shows up in whichever
+        Python system asked first."""
+        ports = [("reaction_forces", plant.get_reaction_forces_output_port())]
+        if contact_results:
+            ports.append(("contact_results", plant.get_contact_results_output_port()))
         self._prefetch = (plant_context, ports)
 
     def _prefetch_plant_outputs(self, step: int) -> None:
@@ -235,6 +238,8 @@ class CallbackTimer:
     def per_system(self) -> dict:
         """system name -> {"per_step": summary over steps, "callbacks": {label: summary}}."""
         out = {}
+        steps = sorted({step for callbacks in self.records.values()
+                        for samples in callbacks.values() for step, _ in samples})
         for system, callbacks in self.records.items():
             per_step = defaultdict(int)
             details = {}
@@ -243,8 +248,9 @@ class CallbackTimer:
                     per_step[step] += ns
                 details[label] = summary_us([ns for _, ns in samples])
             name = system if isinstance(system, str) else system.get_name()
-            out[name] = {"per_step": summary_us(list(per_step.values())),
-                                      "per_step_ns": per_step, "callbacks": details}
+            # over every step of the run: a system not called at a step costs 0 there
+            out[name] = {"per_step": summary_us([per_step.get(step, 0) for step in steps]),
+                         "per_step_ns": per_step, "callbacks": details}
         return out
 
 
@@ -266,7 +272,7 @@ def _python_leaf_classes():
 # -- the closed loop --------------------------------------------------------------------------
 def run_closed_loop(config, timer: CallbackTimer | None = None) -> dict:
     """One c1 run of ``config`` (as ``simulate`` builds it); wall time of AdvanceTo only."""
-    from mfi_drake.run.simulation import build_run_diagram, initialize_context
+    from mfi_drake.run.simulation import build_run_diagram, collect_log, initialize_context
 
     if timer is not None:
         with timer.patch(_python_leaf_classes()):
@@ -279,7 +285,8 @@ def run_closed_loop(config, timer: CallbackTimer | None = None) -> dict:
         from mfi_drake.station.station import station_plant
 
         plant = station_plant(handles.station)
-        timer.attach_plant(plant, plant.GetMyContextFromRoot(context))
+        timer.attach_plant(plant, plant.GetMyContextFromRoot(context),
+                           contact_results="F_true" in handles.log.columns)
     simulator.Initialize()
     replanner = handles.systems.get("replanner")
     if replanner is not None:
@@ -290,9 +297,9 @@ def run_closed_loop(config, timer: CallbackTimer | None = None) -> dict:
     wall, cpu = time.perf_counter() - start, time.thread_time() - start_cpu
     steps = int(round(duration / config.scenario.station.plant.time_step))
     result = _loop_figures(wall, cpu, float(context.get_time()), steps)
-    truth = handles.station.GetOutputPort("F_true").Eval(
-        handles.station.GetMyContextFromRoot(context))
-    result["final_contact_force_N"] = float(np.linalg.norm(truth))
+    # from the log (F_true derived after the run, or logged): no system evaluated for it here
+    result["final_contact_force_N"] = float(np.linalg.norm(
+        collect_log(handles, context)["F_true"][-1]))
     if replanner is not None:
         result["replanner"] = replanner.solve_time_stats()
     times, logged = handles.log.signals(context)
