@@ -67,8 +67,10 @@ def test_the_breakdown_sums_to_the_measured_step(results):
 
 def test_every_python_system_of_the_loop_is_timed(results):
     expected = {"controller", "compensator", "target_model", "estimator", "replanner",
-                "ft_sensor", "tool_kinematics", "contact_truth", "desired_trajectory"}
+                "ft_sensor", "tool_kinematics", "joint_friction", "desired_trajectory"}
     assert expected <= set(results["systems_per_step_us"])
+    # The log derives F_true after the run: the Python truth is never evaluated in the loop.
+    assert "contact_truth" not in results["systems_per_step_us"]
     steps = round(DURATION / 0.001)
     for name in expected:
         stat = results["systems_per_step_us"][name]
