@@ -12,7 +12,8 @@ Station (the simulated world; nothing in it is known to a controller)
     outputs ``STATION_OUTPUT_PORTS``: ``state`` (14: q, v), ``tool_position``,
     ``tool_velocity``, ``tool_angular_velocity`` (3), ``F_ext``, ``M_ext`` (3: measured wrench
     on the tool at the tool point), ``F_true`` (3: noise-free contact force, for analysis),
-    ``contact_results``, ``query_object`` (abstract). Configs ``StationConfig``,
+    ``tau_contact`` (7: the arm's generalized contact forces), ``contact_results``,
+    ``query_object`` (abstract). Configs ``StationConfig``,
     ``PlantConfig``, ``SurfaceConfig``, ``ToolContactConfig``, ``SensorConfig``;
     ``station_plant(station)`` its MultibodyPlant; ``effective_stiffness(surface,
     tool_contact, force, time_step)`` the probe's measured stiffness of a surface.

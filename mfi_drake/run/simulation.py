@@ -118,7 +118,11 @@ def build_run_diagram(config: RunConfig, meshcat=None, controller=None,
     :mod:`mfi_drake.control.interface` (e.g. c1 with an estimator of your own).
     ``station`` replaces the simulated station by another Diagram with its ports (the
     hardware interface, :mod:`mfi_drake.hardware`); an output it lacks (``F_true``) is logged
-    as NaN. ``extra_logs`` names station outputs logged under their own names too."""
+    as NaN. ``extra_logs`` names station outputs logged under their own names too.
+
+    ``F_true`` is computed after the run from the logged ``tau_contact`` where that is exact
+    (:func:`_contact_force_is_derived`), so the Python ``contact_truth`` is not evaluated at
+    every step; ``extra_logs=("F_true",)`` logs that output itself."""
     config.validate()
     builder = DiagramBuilder()
     if station is None:

@@ -228,6 +228,10 @@ class ContactForceOnTool(LeafSystem):
     ones and as N if they are the larger ones (:func:`tool_side_of_hydroelastic_contacts`).
     Then only the forces are read; otherwise (:meth:`_hydroelastic_general`) each surface's
     ids. The two agree exactly (tested).
+
+    A run's log does not evaluate it at every step where :func:`contact_force_series` gives
+    the same force from the C++ ``tau_contact`` (issue 20); it stays the station's ``F_true``
+    output, read by the online safety monitor and by scripts.
     """
 
     def __init__(self, plant: MultibodyPlant):
