@@ -150,3 +150,16 @@ def test_median_us_per_call_calls_each_index_once_and_is_positive():
     value = median_us_per_call(work, 25, batch=10)
     assert seen == list(range(25))   # batches of 10, 10 and a last one of 5
     assert math.isfinite(value) and value > 0.0
+
+
+def test_a_negative_rest_is_explained_not_hidden():
+    """The rest is what the other parts leave of the plain run's total; when the three runs
+    behind the parts saw different loads it can be negative, and the table says why."""
+    quiet = bench_breakdown.step_breakdown(800.0, 350.0, {"controller": 100.0}, 20.0, 12.0, 2.0,
+                                           4.0)
+    busy = bench_breakdown.step_breakdown(500.0, 350.0, {"controller": 200.0}, 20.0, 12.0, 2.0,
+                                          4.0)
+    assert quiet["parts"][bench_breakdown.PARTS[4]] == pytest.approx(302.0)
+    assert busy["parts"][bench_breakdown.PARTS[4]] == pytest.approx(-98.0)
+    assert not any("negative" in line for line in bench_breakdown.format_breakdown(quiet))
+    assert any("negative" in line for line in bench_breakdown.format_breakdown(busy))

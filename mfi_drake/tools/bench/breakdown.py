@@ -146,4 +146,7 @@ def format_breakdown(breakdown: dict) -> list[str]:
                      f"{breakdown['dispatch_us_per_call']:.1f} us")
         row(label, parts[name])
     row("total (measured, plain run)", total)
+    if parts[PARTS[4]] < 0:  # the parts come from three runs: the load changed between them
+        lines.append("  (the rest is negative: the plain run, the replay floor and the "
+                     "instrumented run saw different loads; read the interleaved ratio)")
     return lines
