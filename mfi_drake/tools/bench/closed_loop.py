@@ -297,13 +297,13 @@ def run_closed_loop(config, timer: CallbackTimer | None = None) -> dict:
     wall, cpu = time.perf_counter() - start, time.thread_time() - start_cpu
     steps = int(round(duration / config.scenario.station.plant.time_step))
     result = _loop_figures(wall, cpu, float(context.get_time()), steps)
-    # from the log (F_true derived after the run, or logged): no system evaluated for it here
-    result["final_contact_force_N"] = float(np.linalg.norm(
-        collect_log(handles, context)["F_true"][-1]))
+    # One read of the log (F_true derived after the run, or logged): no system is evaluated
+    # for the final force, and the replay gets the same rows.
+    log = collect_log(handles, context)
+    result["final_contact_force_N"] = float(np.linalg.norm(log["F_true"][-1]))
     if replanner is not None:
         result["replanner"] = replanner.solve_time_stats()
-    times, logged = handles.log.signals(context)
-    result["state_log"] = (times, logged["state"], logged["tau"])
+    result["state_log"] = (log["t"], np.hstack([log["q"], log["v"]]), log["tau"])
     result["log_widths"] = handles.log.widths
     return result
 
