@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from record import CONTROLLERS, replay
 
 FIXTURE = Path(__file__).with_name("case1_seed0.npz")
