@@ -1,41 +1,17 @@
 """Packed float64 vectors declared once: the offsets the compiled kernels read and the named
-views Python reads both come from one :class:`PackedLayout`.
+views Python reads both come from one :class:`PackedLayout`::
 
-A kernel cannot take a dataclass, so gains and per-axis state travel as one flat float64
-array. Writing its offsets by hand in several places (the kernel, the packing function, the
-tests) lets them drift apart; instead a module declares the layout once::
-
-    RLS_AXIS = PackedLayout("rls_axis", [("theta", 3), ("Gamma", 6), ("x_latch", 1)])
-    _THETA = RLS_AXIS.offset("theta")        # 0: module-level ints are compile-time
-    _GAMMA = RLS_AXIS.offset("Gamma")        # constants for numba
-    RLS_AXIS.size                            # 10
-
-and Python code reads a packed vector by name (``RLS_AXIS.view(vector).x_latch``), never by a
-hand-numbered index.
+    RLS_AXIS = PackedLayout("rls_axis", [("theta", 3), ("Gamma", (3, 3)), ("x_latch", 1)])
+    _GAMMA = RLS_AXIS.offset("Gamma")        # 3: module-level ints are compile-time
+    RLS_AXIS.size                            # 13     constants for numba
+    RLS_AXIS.view(vector).x_latch            # Python reads by name
 """
 
-from dataclasses import dataclass
+import math
 
 import numpy as np
 
 __all__ = ["PackedLayout"]
-
-
-def _field_size(shape) -> int:
-    if isinstance(shape, int):
-        return shape
-    return int(np.prod(shape))
-
-
-@dataclass(frozen=True)
-class _Field:
-    name: str
-    offset: int
-    shape: tuple
-
-    @property
-    def size(self) -> int:
-        return _field_size(self.shape)
 
 
 class PackedLayout:
@@ -43,16 +19,18 @@ class PackedLayout:
 
     def __init__(self, name: str, fields):
         self.name = name
-        self._fields: dict[str, _Field] = {}
+        #: field name -> (offset, shape, size)
+        self._fields: dict[str, tuple[int, tuple, int]] = {}
         offset = 0
         for field_name, shape in fields:
             if field_name in self._fields:
                 raise ValueError(f"{name}: field {field_name!r} declared twice")
             shape = (shape,) if isinstance(shape, int) else tuple(shape)
-            if _field_size(shape) <= 0:
+            size = math.prod(shape)
+            if size <= 0:
                 raise ValueError(f"{name}.{field_name}: size must be positive")
-            self._fields[field_name] = _Field(field_name, offset, shape)
-            offset += _field_size(shape)
+            self._fields[field_name] = (offset, shape, size)
+            offset += size
         self.size = offset
 
     @property
@@ -61,30 +39,26 @@ class PackedLayout:
 
     def offset(self, name: str) -> int:
         """The first index of field ``name``."""
-        return self._fields[name].offset
+        return self._fields[name][0]
 
     def slice(self, name: str) -> slice:
-        f = self._fields[name]
-        return slice(f.offset, f.offset + f.size)
-
-    def field_size(self, name: str) -> int:
-        return self._fields[name].size
+        offset, _, size = self._fields[name]
+        return slice(offset, offset + size)
 
     def zeros(self) -> np.ndarray:
         return np.zeros(self.size)
 
     def get(self, vector: np.ndarray, name: str):
-        """Field ``name`` of ``vector``: a float for a scalar field, else a view shaped as
-        declared (writes through)."""
-        f = self._fields[name]
-        values = vector[f.offset:f.offset + f.size]
-        if f.shape == (1,):
-            return float(values[0])
-        return values.reshape(f.shape)
+        """Field ``name`` of ``vector`` (or of each row of a stack, shape (..., size)): a float
+        for a scalar field of one vector, else a view shaped as declared (writes through)."""
+        offset, shape, size = self._fields[name]
+        values = vector[..., offset:offset + size]
+        if shape == (1,):
+            return float(values[0]) if values.ndim == 1 else values[..., 0]
+        return values.reshape(values.shape[:-1] + shape)
 
     def set(self, vector: np.ndarray, name: str, value) -> None:
-        f = self._fields[name]
-        vector[f.offset:f.offset + f.size] = np.asarray(value, dtype=float).ravel()
+        vector[self.slice(name)] = np.asarray(value, dtype=float).ravel()
 
     def pack(self, **values) -> np.ndarray:
         """A new vector with the given fields set (the others zero); unknown names raise."""
@@ -103,7 +77,8 @@ class PackedLayout:
         return _View(self, vector)
 
     def __repr__(self) -> str:
-        body = ", ".join(f"{f.name}@{f.offset}:{f.shape}" for f in self._fields.values())
+        body = ", ".join(f"{name}@{offset}:{shape}"
+                         for name, (offset, shape, _) in self._fields.items())
         return f"PackedLayout({self.name!r}, size={self.size}: {body})"
 
 
