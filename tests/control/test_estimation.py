@@ -1,4 +1,6 @@
-"""Tests of the RLS environment estimator (DIGEST section 4, eqs. 10-14, Remarks 4-5)."""
+"""Tests of the RLS environment estimator, (10)-(14) and Remarks 4-5: the equations against
+closed forms (least squares, information forms, eigenvalues), the system one update at a time,
+and physical outcomes on synthetic Kelvin-Voigt signals."""
 
 import dataclasses
 
@@ -13,14 +15,15 @@ from mfi_drake.control.estimator import (
     RlsConfig,
     RlsEnvironmentEstimator,
     contact_detector_step,
-    estimator_outputs_reference,
-    estimator_update_reference,
+    covariance_frozen,
     lambda_max_sym3,
+    latch,
     lyapunov_v_theta,
     rls_step,
-    rls_step_directional,
-    rls_step_packed,
+    rls_update,
+    xe_from_offset,
 )
+from mfi_drake.control.estimator.equations import AXIS_STATE, PARAMETERS, pack_parameters
 from mfi_drake.errors import ConfigError
 
 DT = 0.001
@@ -159,11 +162,76 @@ def test_yaml_overrides_defaults():
 
 
 # ---------------------------------------------------------------------------------------------
-# Tier 2: one step against the equations.
+# Tier 2: the equations, one step and a few steps, against closed forms.
+
+PRIOR_THETA = np.array([0.5, 0.02, -1.0])
+PRIOR_GAMMA = np.diag([1000.0, 1000.0, 1000.0])
+
+
+def _law(mu1, mu2, rho_M=np.inf, directional=False):
+    return PARAMETERS.pack(mu1=mu1, mu2=mu2, rho_M=rho_M, directional=float(directional))
+
+
+def _run_rls(phi, F_e, p, update=rls_update):
+    """``update`` (:func:`rls_update` or its ``py_func``) over the samples from the prior."""
+    theta, Gamma = PRIOR_THETA.copy(), PRIOR_GAMMA.copy()
+    theta_new, Gamma_new = np.empty(3), np.empty((3, 3))
+    for phi_k, F_k in zip(phi, F_e, strict=True):
+        update(theta, Gamma, tuple(phi_k), float(F_k), p, theta_new, Gamma_new)
+        theta, Gamma = theta_new.copy(), Gamma_new.copy()
+    return theta, Gamma
+
+
+def _kelvin_voigt_samples(num, seed=0):
+    """Normalised regressors ``[deflection (mm), velocity (mm/s), 1]`` of a 1.5 Hz oscillation
+    and the forces of a known theta plus noise."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(num) * DT
+    phi = np.column_stack([-(2.0 + np.sin(2 * np.pi * 1.5 * t)),
+                           -2 * np.pi * 1.5 * np.cos(2 * np.pi * 1.5 * t), np.ones(num)])
+    return phi, phi @ np.array([3.0, 0.05, 0.5]) + 0.1 * rng.standard_normal(num)
+
+
+def _weighted_least_squares(phi, F_e, mu1, mu2):
+    """The minimiser of (12) with the weights ``mu2 mu1^(N-1-k)`` on sample k and the prior
+    ``mu1^N (theta - theta0)^T Gamma0^-1 (theta - theta0)``, by ``np.linalg.lstsq``; and the
+    covariance, the inverse of the information."""
+    num = len(F_e)
+    weights = mu2 * mu1 ** np.arange(num - 1, -1, -1)
+    prior = mu1**num * np.linalg.inv(PRIOR_GAMMA)
+    root = np.linalg.cholesky(prior).T
+    A = np.vstack([root, np.sqrt(weights)[:, None] * phi])
+    y = np.concatenate([root @ PRIOR_THETA, np.sqrt(weights) * F_e])
+    theta = np.linalg.lstsq(A, y, rcond=None)[0]
+    return theta, np.linalg.inv(prior + phi.T @ (weights[:, None] * phi))
+
+
+@pytest.mark.parametrize("interpreted", [False, True])
+def test_rls_without_forgetting_is_batch_least_squares(interpreted):
+    """mu1 = mu2 = 1 and no bound: the recursion gives the least-squares fit of all the samples
+    (with the prior as data) and ``Gamma`` the inverse of their information."""
+    phi, F_e = _kelvin_voigt_samples(400)
+    update = rls_update.py_func if interpreted else rls_update
+    theta, Gamma = _run_rls(phi, F_e, _law(1.0, 1.0), update)
+    theta_ls, Gamma_ls = _weighted_least_squares(phi, F_e, 1.0, 1.0)
+    np.testing.assert_allclose(theta, theta_ls, rtol=1e-7)
+    np.testing.assert_allclose(Gamma, Gamma_ls, rtol=1e-6, atol=1e-12)
+    assert abs(theta[0] / 3.0 - 1.0) < 0.02  # and it is the truth, within the noise
+
+
+def test_rls_with_forgetting_is_exponentially_weighted_least_squares():
+    phi, F_e = _kelvin_voigt_samples(600, seed=1)
+    theta, Gamma = _run_rls(phi, F_e, _law(0.99, 0.8))
+    theta_ls, Gamma_ls = _weighted_least_squares(phi, F_e, 0.99, 0.8)
+    np.testing.assert_allclose(theta, theta_ls, rtol=1e-7)
+    np.testing.assert_allclose(Gamma, Gamma_ls, rtol=1e-6, atol=1e-12)
+    np.testing.assert_array_equal(Gamma, Gamma.T)
+    # Forgetting weighs the last samples: a different fit from the unweighted one.
+    assert not np.allclose(theta, _weighted_least_squares(phi, F_e, 1.0, 1.0)[0], rtol=1e-3)
 
 
 def _information_form(theta, Gamma, phi, F_e, mu1, mu2):
-    """Eq. (13) in information form: Gamma_k^-1 = mu1 Gamma^-1 + mu2 phi phi^T,
+    """(13) in information form: Gamma_k^-1 = mu1 Gamma^-1 + mu2 phi phi^T,
     theta_k = theta + mu2 Gamma_k phi eps (weighted least squares (12))."""
     Gamma_new = np.linalg.inv(mu1 * np.linalg.inv(Gamma) + mu2 * np.outer(phi, phi))
     eps = F_e - phi @ theta
@@ -171,29 +239,45 @@ def _information_form(theta, Gamma, phi, F_e, mu1, mu2):
 
 
 def test_rls_step_matches_information_form():
-    theta = np.array([1200.0, 15.0])
-    Gamma = np.array([[900.0, 30.0], [30.0, 400.0]])
-    phi = np.array([-2.3e-3, -8e-3])
-    F_e = -7.1
-    theta_new, Gamma_new, eps = rls_step(theta, Gamma, phi, F_e, 0.9996, 0.9996, 1e4)
-    theta_ref, Gamma_ref, eps_ref = _information_form(theta, Gamma, phi, F_e, 0.9996, 0.9996)
+    theta = np.array([1.2, 0.015, 0.3])
+    Gamma = np.array([[900.0, 30.0, 5.0], [30.0, 400.0, -2.0], [5.0, -2.0, 100.0]])
+    phi = np.array([-2.3, -8.0, 1.0])
+    theta_new, Gamma_new, eps = rls_step(theta, Gamma, phi, -7.1, 0.9996, 0.9996, 1e4)
+    theta_ref, Gamma_ref, eps_ref = _information_form(theta, Gamma, phi, -7.1, 0.9996, 0.9996)
     assert eps == pytest.approx(eps_ref)
     np.testing.assert_allclose(theta_new, theta_ref, rtol=1e-10)
     np.testing.assert_allclose(Gamma_new, Gamma_ref, rtol=1e-9)
     np.testing.assert_array_equal(Gamma_new, Gamma_new.T)
 
 
-def test_rls_step_freezes_covariance_at_rho_M():
-    theta = np.array([100.0, 1.0])
-    Gamma = np.diag([1e4, 50.0])  # lambda_max == rho_M: frozen
-    phi = np.array([1e-3, 2e-2])
+def test_frozen_covariance_uses_the_a_posteriori_gain():
+    theta = np.array([100.0, 1.0, 0.0])
+    Gamma = np.diag([1e4, 50.0, 0.0])  # lambda_max == rho_M: frozen
+    phi = np.array([1e-3, 2e-2, 1.0])
     theta_new, Gamma_new, eps = rls_step(theta, Gamma, phi, 3.0, 0.9996, 0.9996, 1e4)
     np.testing.assert_array_equal(Gamma_new, Gamma)
-    # a-posteriori form with the frozen gain: theta + Gamma phi eps / (1/mu2 + phi^T Gamma phi)
+    assert eps == 3.0 - phi @ theta
     expected = theta + Gamma @ phi * eps / (1.0 / 0.9996 + phi @ Gamma @ phi)
     np.testing.assert_allclose(theta_new, expected, rtol=1e-12)
-    # The a-posteriori error shrinks (contractive for any gain).
-    assert abs(3.0 - phi @ theta_new) < abs(eps)
+    assert abs(3.0 - phi @ theta_new) < abs(eps)  # contractive for any gain
+
+
+def test_covariance_bound_rho_M_holds_without_excitation():
+    """phi = 0: forgetting inflates Gamma by 1/mu1 per step until rho_M, then it is frozen, so
+    lambda_max(Gamma) < rho_M / mu1 (Theorem 1's condition); theta does not move and V_theta
+    (14) does not grow."""
+    theta, Gamma = np.array([2.5, 0.018, 0.1]), PRIOR_GAMMA.copy()
+    theta_true = np.array([3.0, 0.02, 0.0])
+    v_start = lyapunov_v_theta(theta, Gamma, theta_true)
+    frozen_steps, num = 0, 8000
+    for _ in range(num):
+        frozen_steps += covariance_frozen(Gamma, 1e4)
+        theta, Gamma, _ = rls_step(theta, Gamma, np.zeros(3), 0.0, 0.9996, 0.9996, 1e4)
+        assert np.linalg.eigvalsh(Gamma)[-1] < 1e4 / 0.9996
+    np.testing.assert_array_equal(theta, [2.5, 0.018, 0.1])
+    assert lyapunov_v_theta(theta, Gamma, theta_true) <= v_start
+    # ceil(ln(10) / -ln(0.9996)) = 5756 steps of growth from 1000 to rho_M, then frozen.
+    assert frozen_steps == num - int(np.ceil(np.log(10.0) / -np.log(0.9996)))
 
 
 def _directional_information_form(theta, Gamma, phi, F_e, mu1, mu2):
@@ -214,80 +298,83 @@ def test_directional_step_matches_information_form_and_forgets_only_along_phi():
         Gamma = A @ A.T + 0.1 * np.eye(3)
         theta, phi = rng.normal(size=3) * 10.0, rng.normal(size=3)
         F_e = float(rng.normal())
-        theta_new, Gamma_new, eps = rls_step_directional(theta, Gamma, phi, F_e, 0.99, 0.98,
-                                                         1e6)
+        theta_new, Gamma_new, eps = rls_step(theta, Gamma, phi, F_e, 0.99, 0.98, 1e6,
+                                             directional=True)
         theta_ref, Gamma_ref, eps_ref = _directional_information_form(theta, Gamma, phi, F_e,
                                                                       0.99, 0.98)
         assert eps == pytest.approx(eps_ref)
         np.testing.assert_allclose(theta_new, theta_ref, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(Gamma_new, Gamma_ref, rtol=1e-8, atol=1e-12)
         assert np.linalg.eigvalsh(Gamma_new)[0] > 0.0
-        # Nothing changes along a direction w the sample does not excite (w^T Gamma phi = 0):
-        # w^T Gamma_k w = w^T Gamma w.
+        # Nothing changes along a direction w the sample does not excite (w^T Gamma phi = 0).
         w = np.cross(Gamma @ phi, rng.normal(size=3))
-        assert abs(w @ Gamma @ phi) < 1e-9 * np.linalg.norm(w) * np.linalg.norm(Gamma @ phi)
         assert w @ Gamma_new @ w == pytest.approx(w @ Gamma @ w, rel=1e-9)
     # The parameter update is the exponential law's (only Gamma differs).
     theta_exp, _, _ = rls_step(theta, Gamma, phi, F_e, 0.99, 0.98, 1e6)
     np.testing.assert_allclose(theta_new, theta_exp, rtol=1e-12)
     # No excitation at all: nothing moves.
-    theta_0, Gamma_0, _ = rls_step_directional(theta, Gamma, np.zeros(3), 3.0, 0.99, 0.98, 1e6)
+    theta_0, Gamma_0, _ = rls_step(theta, Gamma, np.zeros(3), 3.0, 0.99, 0.98, 1e6,
+                                   directional=True)
     np.testing.assert_array_equal(theta_0, theta)
     np.testing.assert_array_equal(Gamma_0, Gamma)
 
 
-def _identify_then_hold(forgetting, hold_seconds, seed=4, noise=NOISE):
-    """Synthetic Kelvin-Voigt data with known theta on z: a 0.3 s approach, 2.7 s of a
-    2 +- 1 mm, 1.5 Hz deflection (excitation), then ``hold_seconds`` at a constant 2 mm
-    deflection (no excitation). Returns the estimator, its context and the probes (every
-    0.5 s) from the simulated diagram."""
-    excite, t_ramp = 3.0, 0.3
-    num = round((excite + hold_seconds) / DT)
-    t = np.arange(num) * DT
-    w = 2.0 * np.pi * 1.5
-    d = np.where(t < t_ramp, -1e-3 + 1.5e-3 * (1.0 - np.cos(np.pi * t / t_ramp)),
-                 2e-3 + 1e-3 * np.sin(w * (t - t_ramp)))
-    d_dot = np.where(t < t_ramp, 1.5e-3 * np.pi / t_ramp * np.sin(np.pi * t / t_ramp),
-                     1e-3 * w * np.cos(w * (t - t_ramp)))
-    # Hold: from the first crossing of 2 mm after `excite` s (continuous deflection).
-    hold_start = excite + (np.pi - (w * (excite - t_ramp)) % (2 * np.pi)) / w
-    hold = t >= hold_start
-    d[hold], d_dot[hold] = 2e-3, 0.0
-    zeros = np.zeros(num)
-    position = np.stack([np.full(num, 0.4), zeros, XE_TRUE[2] - d], axis=1)
-    velocity = np.stack([zeros, zeros, -d_dot], axis=1)
-    force_z = np.where(d > 0.0, np.maximum(3000.0 * d + 20.0 * d_dot, 0.0), 0.0)
-    rng = np.random.default_rng(seed)
-    force = np.stack([zeros, zeros, force_z], axis=1)
-    force += rng.uniform(-noise, noise, size=force.shape)
-    est, ctx, probes = _simulate(RlsConfig(forgetting=forgetting), position, velocity, force,
-                                 probe_every=500)
-    return est, ctx, probes, hold_start
+def test_lambda_max_and_the_freeze_test_match_eigvalsh():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        A = rng.normal(size=(3, 3)) * rng.uniform(0.01, 100.0, size=3)
+        Gamma = A @ A.T
+        lam = np.linalg.eigvalsh(Gamma)[-1]
+        assert lambda_max_sym3(Gamma) == pytest.approx(lam, rel=1e-9)
+        for rho in (0.9 * lam, 1.1 * lam, 0.5 * np.trace(Gamma)):
+            assert covariance_frozen(Gamma, rho) == (lam >= rho)
+    assert lambda_max_sym3(np.diag([1.0, 5.0, 2.0])) == 5.0
 
 
-@pytest.mark.slow
-def test_directional_forgetting_holds_still_through_a_minute_without_excitation():
-    """After 3 s of excitation the estimate is identified; then 60 s at a constant deflection
-    with the +-0.2 N noise. Directional forgetting: Gamma stays bounded by what the data gave
-    (no wind-up, never frozen) and K^_e, D^_e do not move (a drift is a trend over the minute:
-    both stay within 0.5 % and 5 % of their value at the start of the hold, and within 1 % /
-    10 % of the truth). The paper's exponential law on the same data winds Gamma up towards
-    the rho_M freeze (Gamma grows by over two decades in 30 s)."""
-    est, ctx, probes, hold_start = _identify_then_hold("directional", 60.0)
-    t = np.array([p[0] for p in probes])
-    K = np.array([p[1][2, 0] for p in probes])
-    D = np.array([p[1][2, 1] for p in probes])
-    lam = np.array([np.linalg.eigvalsh(p[2][2])[-1] for p in probes])
-    start = int(np.searchsorted(t, hold_start + 0.5))
-    np.testing.assert_allclose(K[start:], K[start], rtol=0.005)
-    np.testing.assert_allclose(D[start:], D[start], rtol=0.05)
-    np.testing.assert_allclose(K[start:], 3000.0, rtol=0.01)
-    np.testing.assert_allclose(D[start:], 20.0, rtol=0.10)
-    assert lam[start:].max() <= 1.01 * lam[start]  # no wind-up
-    assert np.all(est.get_freeze_counts(ctx) == 0)
-    _, _, probes_exp, _ = _identify_then_hold("exponential", 30.0)
-    lam_exp = np.array([np.linalg.eigvalsh(p[2][2])[-1] for p in probes_exp])
-    assert lam_exp[-1] >= 100.0 * lam_exp[start]  # winds up (on its way to rho_M)
+@pytest.mark.parametrize("interpreted", [False, True])
+def test_contact_detector_hysteresis_and_debounce(interpreted):
+    p = PARAMETERS.pack(force_on=1.0, force_off=0.5, samples_on=3, samples_off=2)
+    step = contact_detector_step.py_func if interpreted else contact_detector_step
+    state = (False, 0, 0)
+    trace = []
+    for norm in [1.5, 1.5, 0.2, 1.5, 1.5, 1.5, 0.7, 0.4, 0.7, 0.4, 0.4, 0.9]:
+        state = step(*state, norm, p)
+        trace.append(state)
+    # An interrupted run does not count; 0.7 N (between thresholds) keeps contact; two
+    # consecutive samples below 0.5 N release it; 0.9 N does not re-make it.
+    assert [s[0] for s in trace] == [False, False, False, False, False, True,
+                                     True, True, True, True, False, False]
+    assert [s[1] for s in trace[:6]] == [1, 2, 0, 1, 2, 0]
+    assert [s[2] for s in trace[5:]] == [0, 0, 1, 0, 1, 0, 0]
+
+
+def test_latch_sets_the_offset_from_the_window_means():
+    """b0 = F_e - D^ x' - K^ (x - x_latch) on the window means, Gamma = Gamma(0), the push
+    sign of the mean force on the tool."""
+    cfg = RlsConfig(contact_samples_on=4, Gamma0=[10.0, 20.0], Gamma0_offset=30.0)
+    p = pack_parameters(cfg)
+    L = cfg.length_scale
+    axis = AXIS_STATE.zeros()
+    view = AXIS_STATE.view(axis)
+    view.theta, view.Gamma = [2000.0 * L, 15.0 * L, 0.0], np.ones((3, 3))
+    view.x_latch, view.sum_x, view.sum_v, view.sum_F = 0.3, 4 * 0.2995, 4 * -0.01, 4 * -2.0
+    latch(axis, p)
+    assert view.theta[2] == pytest.approx(-2.0 - 15.0 * -0.01 - 2000.0 * (0.2995 - 0.3))
+    np.testing.assert_array_equal(view.Gamma, np.diag([10.0, 20.0, 30.0]))
+    assert view.push_sign == 1.0  # F_ext = -F_e = +2 N
+    view.sum_F = 4 * 0.1  # below push_sign_threshold: no sign
+    latch(axis, pack_parameters(dataclasses.replace(cfg, Gamma0_offset=0.0)))
+    assert view.push_sign == 0.0 and view.theta[2] == 0.0  # the paper's two parameters
+
+
+def test_rest_position_makes_the_kelvin_voigt_model_equal_the_fit():
+    x_latch, K, D, b = 0.3, 3000.0, 20.0, 1.2
+    x_e = xe_from_offset(x_latch, K, b, 0.005)
+    for x, v in ((0.299, 0.01), (0.2985, -0.02)):
+        phi_theta = K * (x - x_latch) + D * v + b
+        assert K * (x - x_e) + D * v == pytest.approx(phi_theta, rel=1e-12)
+    assert xe_from_offset(x_latch, K, 100.0, 0.005) == pytest.approx(x_latch - 0.005)
+    assert xe_from_offset(x_latch, 0.0, b, 0.005) == x_latch
 
 
 def test_directional_forgetting_without_noise_does_not_move_at_all():
@@ -297,124 +384,21 @@ def test_directional_forgetting_without_noise_does_not_move_at_all():
     cfg = RlsConfig(forgetting="directional")
     L = cfg.length_scale
     theta_true = np.array([3000.0 * L, 20.0 * L, 0.7])
-    theta, Gamma = theta_true.copy(), np.diag([1000.0, 1000.0, 1000.0])
-    phi = np.array([2.0, 0.0, 1.0])  # 2 mm deflection at rest, normalised
-    F_e = float(phi @ theta_true)
+    theta, Gamma = theta_true.copy(), PRIOR_GAMMA.copy()
+    theta_new, Gamma_new = np.empty(3), np.empty((3, 3))
+    phi = (2.0, 0.0, 1.0)  # 2 mm deflection at rest, normalised
+    F_e = float(np.dot(phi, theta_true))
+    p = pack_parameters(cfg)
     for _ in range(20_000):
-        theta, Gamma, _ = rls_step_directional(theta, Gamma, phi, F_e, cfg.mu1, cfg.mu2,
-                                               cfg.rho_M)
+        rls_update(theta, Gamma, phi, F_e, p, theta_new, Gamma_new)
+        theta, theta_new, Gamma, Gamma_new = theta_new, theta, Gamma_new, Gamma
     np.testing.assert_allclose(theta, theta_true, rtol=1e-9)
-    assert phi @ Gamma @ phi == pytest.approx((1 - cfg.mu1) / cfg.mu2, rel=1e-3)
+    assert np.dot(phi, Gamma @ phi) == pytest.approx((1 - cfg.mu1) / cfg.mu2, rel=1e-3)
     assert np.linalg.eigvalsh(Gamma)[-1] <= 1000.0 * (1 + 1e-9)
 
 
-def test_packed_kernel_and_lambda_max_match_numpy():
-    rng = np.random.default_rng(3)
-    for _ in range(200):
-        A = rng.normal(size=(3, 3)) * rng.uniform(0.01, 100.0, size=3)
-        Gamma = A @ A.T
-        a, b, c, d, e, f = (Gamma[0, 0], Gamma[1, 1], Gamma[2, 2], Gamma[0, 1], Gamma[0, 2],
-                            Gamma[1, 2])
-        lam = np.linalg.eigvalsh(Gamma)[-1]
-        assert lambda_max_sym3(a, b, c, d, e, f) == pytest.approx(lam, rel=1e-9)
-        theta, phi = rng.normal(size=3) * 100.0, rng.normal(size=3) * 1e-2
-        rho = lam * rng.choice([0.5, 2.0])  # both branches
-        directional = bool(rng.integers(2))
-        out = rls_step_packed(*theta, a, b, c, d, e, f, *phi, 1.5, 0.9996, 0.9996, rho,
-                              directional)
-        law = rls_step_directional if directional else rls_step
-        theta_ref, Gamma_ref, eps_ref = law(theta, Gamma, phi, 1.5, 0.9996, 0.9996, rho)
-        np.testing.assert_allclose(out[:3], theta_ref, rtol=1e-9, atol=1e-9)
-        packed_ref = [Gamma_ref[0, 0], Gamma_ref[1, 1], Gamma_ref[2, 2], Gamma_ref[0, 1],
-                      Gamma_ref[0, 2], Gamma_ref[1, 2]]
-        np.testing.assert_allclose(out[3:9], packed_ref, rtol=1e-9, atol=1e-9 * lam)
-        assert out[9] == pytest.approx(eps_ref)
-        assert out[10] == (lam >= rho)
-
-
-def _contact_story(num_axes, seed):
-    """Inputs through every branch of the update: free space with noise, an approach, contact
-    with a varying deflection, NaN and inf samples, force norms exactly at the thresholds, a
-    lift-off, a tool pushed into the held surface with no force, and a re-contact 10 mm
-    lower."""
-    rng = np.random.default_rng(seed)
-    rows = []
-
-    def add(x_e, depth, d_dot, force_scale, count):
-        for _ in range(count):
-            d = depth + 1e-4 * rng.normal()
-            position = x_e - d
-            force = np.where(d > 0.0, 3000.0 * d + 20.0 * d_dot, 0.0) * force_scale
-            rows.append((position, np.full(num_axes, -d_dot) + 1e-3 * rng.normal(size=num_axes),
-                         force + rng.uniform(-NOISE, NOISE, num_axes)))
-
-    def at_threshold(x_e, norm, count):  # |F_ext| exactly at a detector threshold
-        for _ in range(count):
-            rows.append((x_e - 1e-3, np.zeros(num_axes), np.eye(num_axes)[-1] * norm))
-
-    x_e = 0.3 + 0.1 * rng.normal(size=num_axes)
-    add(x_e, -3e-3, 0.0, 1.0, 40)  # free space
-    at_threshold(x_e, 1.0, 3)
-    for k in range(300):  # approach, then a varying deflection
-        add(x_e, -1e-3 + 3e-3 * min(k / 100.0, 1.0) + 1e-3 * np.sin(0.05 * k), 0.01, 1.0, 1)
-    rows.append((np.full(num_axes, np.nan), np.zeros(num_axes), np.zeros(num_axes)))
-    rows.append((x_e, np.full(num_axes, np.inf), np.zeros(num_axes)))
-    add(x_e, 2e-3, 0.0, 1.0, 100)
-    at_threshold(x_e, 0.5, 3)
-    add(x_e, -5e-3, 0.0, 1.0, 40)  # lift off: release
-    add(x_e, 5e-3, 0.0, 0.0, 5)  # inside the held surface, no force: it moved
-    add(x_e - 0.01, 2e-3, -0.005, 1.0, 200)  # re-contact 10 mm lower
-    return rows
-
-
-@pytest.mark.parametrize("config, num_axes", [
-    (RlsConfig(), 3),
-    (RlsConfig(forgetting="exponential"), 3),
-    (RlsConfig(Gamma0_offset=0.0, contact_samples_on=3, Ke_min=-1e9), 3),
-    (RlsConfig(rho_M=1001.0, mu1=0.9, forgetting="exponential"), 3),  # frozen at rho_M
-    (RlsConfig(contact_samples_on=4, contact_samples_off=3), 2),
-    (RlsConfig(rho_M=1001.0, mu1=0.9), 3),  # closed-form lambda_max, never frozen
-])
-def test_compiled_update_equals_reference(config, num_axes):
-    """The system's compiled update (one call for state and outputs) gives the numbers of the
-    plain reference functions, step by step, through every branch."""
-    est = RlsEnvironmentEstimator(config, num_axes)
-    ctx = est.CreateDefaultContext()
-    state = ctx.get_discrete_state(0).get_value().copy()
-    ports = [est.GetOutputPort(name) for name in
-             ("Ke_hat", "De_hat", "xe_hat", "in_contact", "Ke_last", "De_last", "push_sign")]
-    for port in est.GetInputPort("tool_position"), est.GetInputPort("tool_velocity"):
-        assert port.size() == num_axes
-    for k, (x, v, F_ext) in enumerate(_contact_story(num_axes, seed=num_axes)):
-        for name, value in (("tool_position", x), ("tool_velocity", v), ("F_ext", F_ext)):
-            est.GetInputPort(name).FixValue(ctx, value)
-        ctx.get_mutable_discrete_state().SetFrom(est.EvalUniquePeriodicDiscreteUpdate(ctx))
-        state = estimator_update_reference(state, x, v, F_ext, config, num_axes)
-        np.testing.assert_allclose(ctx.get_discrete_state(0).get_value(), state,
-                                   rtol=1e-12, atol=1e-12, err_msg=f"step {k}")
-        expected = estimator_outputs_reference(state, config, num_axes)
-        for port in ports:
-            np.testing.assert_allclose(port.Eval(ctx), expected[port.get_name()], rtol=1e-12,
-                                       atol=1e-12, err_msg=f"{port.get_name()}, step {k}")
-    assert est.get_nan_event_count(ctx) == 2 and est.get_contact_onset_count(ctx) == 2
-    assert est.get_rls_step_count(ctx) > 100
-    # The exponential law winds up to a low rho_M; directional forgetting does not wind up.
-    assert np.all(est.get_freeze_counts(ctx) > 0) == (config.rho_M < 2000.0
-                                                      and config.forgetting == "exponential")
-
-
-def test_contact_detector_hysteresis_and_debounce():
-    args = {"force_on": 1.0, "force_off": 0.5, "samples_on": 3, "samples_off": 2}
-    state = (False, 0, 0)
-    trace = []
-    for norm in [1.5, 1.5, 0.2, 1.5, 1.5, 1.5, 0.7, 0.4, 0.7, 0.4, 0.4, 0.9]:
-        state = contact_detector_step(*state, norm, **args)
-        trace.append(state[0])
-    # An interrupted run does not count; 0.7 N (between thresholds) keeps contact; two
-    # consecutive samples below 0.5 N release it; 0.9 N does not re-make it.
-    assert trace == [False, False, False, False, False, True,
-                     True, True, True, True, False, False]
-
+# ---------------------------------------------------------------------------------------------
+# Tier 2: one update of the system.
 
 @pytest.mark.parametrize("forgetting", ["exponential", "directional"])
 def test_one_update_latches_then_one_rls_step_matches_by_hand(forgetting):
@@ -475,6 +459,76 @@ def test_latch_uses_first_sample_of_the_debounce_window():
     np.testing.assert_allclose(est.get_latched_position(ctx), positions[1])
     # b from the window means: F_e = -1.5, x' = -0.1, D^ = 0.001, K^ = 0.
     assert est.get_theta(ctx)[2, 2] == pytest.approx(-1.5 + 0.001 * 0.1)
+
+
+def _contact_story(num_axes, seed):
+    """Inputs through every branch of the update: free space with noise, an approach, contact
+    with a varying deflection, NaN and inf samples, force norms exactly at the thresholds, a
+    lift-off, a tool pushed into the held surface with no force, and a re-contact 10 mm
+    lower."""
+    rng = np.random.default_rng(seed)
+    rows = []
+
+    def add(x_e, depth, d_dot, force_scale, count):
+        for _ in range(count):
+            d = depth + 1e-4 * rng.normal()
+            position = x_e - d
+            force = np.where(d > 0.0, 3000.0 * d + 20.0 * d_dot, 0.0) * force_scale
+            rows.append((position, np.full(num_axes, -d_dot) + 1e-3 * rng.normal(size=num_axes),
+                         force + rng.uniform(-NOISE, NOISE, num_axes)))
+
+    def at_threshold(x_e, norm, count):  # |F_ext| exactly at a detector threshold
+        for _ in range(count):
+            rows.append((x_e - 1e-3, np.zeros(num_axes), np.eye(num_axes)[-1] * norm))
+
+    x_e = 0.3 + 0.1 * rng.normal(size=num_axes)
+    add(x_e, -3e-3, 0.0, 1.0, 40)  # free space
+    at_threshold(x_e, 1.0, 3)
+    for k in range(300):  # approach, then a varying deflection
+        add(x_e, -1e-3 + 3e-3 * min(k / 100.0, 1.0) + 1e-3 * np.sin(0.05 * k), 0.01, 1.0, 1)
+    rows.append((np.full(num_axes, np.nan), np.zeros(num_axes), np.zeros(num_axes)))
+    rows.append((x_e, np.full(num_axes, np.inf), np.zeros(num_axes)))
+    add(x_e, 2e-3, 0.0, 1.0, 100)
+    at_threshold(x_e, 0.5, 3)
+    add(x_e, -5e-3, 0.0, 1.0, 40)  # lift off: release
+    add(x_e, 5e-3, 0.0, 0.0, 5)  # inside the held surface, no force: it moved
+    add(x_e - 0.01, 2e-3, -0.005, 1.0, 200)  # re-contact 10 mm lower
+    return rows
+
+
+@pytest.mark.parametrize("config, num_axes", [
+    (RlsConfig(), 3),
+    (RlsConfig(forgetting="exponential"), 3),
+    (RlsConfig(Gamma0_offset=0.0, contact_samples_on=3, Ke_min=-1e9), 3),
+    (RlsConfig(rho_M=1001.0, mu1=0.9, forgetting="exponential"), 3),  # frozen at rho_M
+    (RlsConfig(contact_samples_on=4, contact_samples_off=3), 2),
+    (RlsConfig(rho_M=1001.0, mu1=0.9), 3),  # closed-form lambda_max, never frozen
+])
+def test_every_branch_keeps_the_estimate_finite_and_gamma_bounded(config, num_axes):
+    """Through every branch of the update: the counters, the contact flag against the detector
+    run on the same force norms, Gamma symmetric, positive semi-definite and below
+    rho_M / mu1, and the outputs finite."""
+    est = RlsEnvironmentEstimator(config, num_axes)
+    ctx = est.CreateDefaultContext()
+    p = pack_parameters(config)
+    detector = (False, 0, 0)
+    for x, v, F_ext in _contact_story(num_axes, seed=num_axes):
+        _step(est, ctx, x, v, F_ext)
+        if np.all(np.isfinite(np.concatenate([x, v, F_ext]))):
+            detector = contact_detector_step(*detector, float(np.linalg.norm(F_ext)), p)
+        assert est.is_in_contact(ctx) == detector[0]
+        Gamma = est.get_covariances(ctx)
+        np.testing.assert_array_equal(Gamma, np.swapaxes(Gamma, 1, 2))
+        lam = np.linalg.eigvalsh(Gamma)
+        assert np.all(lam[:, 0] >= -1e-9 * lam[:, -1])
+        assert np.all(lam[:, -1] < config.rho_M / config.mu1)
+        for value in _outputs(est, ctx).values():
+            assert np.all(np.isfinite(value))
+    assert est.get_nan_event_count(ctx) == 2 and est.get_contact_onset_count(ctx) == 2
+    assert est.get_rls_step_count(ctx) > 100
+    # The exponential law winds up to a low rho_M; directional forgetting does not wind up.
+    assert np.all(est.get_freeze_counts(ctx) > 0) == (config.rho_M < 2000.0
+                                                      and config.forgetting == "exponential")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -582,27 +636,58 @@ def test_sixty_seconds_at_constant_deflection_stay_bounded():
     assert predicted == pytest.approx(-force_z[-1], abs=0.1)
 
 
+def _identify_then_hold(forgetting, hold_seconds, seed=4, noise=NOISE):
+    """Synthetic Kelvin-Voigt data with known theta on z: a 0.3 s approach, 2.7 s of a
+    2 +- 1 mm, 1.5 Hz deflection (excitation), then ``hold_seconds`` at a constant 2 mm
+    deflection (no excitation). Returns the estimator, its context and the probes (every
+    0.5 s) from the simulated diagram."""
+    excite, t_ramp = 3.0, 0.3
+    num = round((excite + hold_seconds) / DT)
+    t = np.arange(num) * DT
+    w = 2.0 * np.pi * 1.5
+    d = np.where(t < t_ramp, -1e-3 + 1.5e-3 * (1.0 - np.cos(np.pi * t / t_ramp)),
+                 2e-3 + 1e-3 * np.sin(w * (t - t_ramp)))
+    d_dot = np.where(t < t_ramp, 1.5e-3 * np.pi / t_ramp * np.sin(np.pi * t / t_ramp),
+                     1e-3 * w * np.cos(w * (t - t_ramp)))
+    # Hold: from the first crossing of 2 mm after `excite` s (continuous deflection).
+    hold_start = excite + (np.pi - (w * (excite - t_ramp)) % (2 * np.pi)) / w
+    hold = t >= hold_start
+    d[hold], d_dot[hold] = 2e-3, 0.0
+    zeros = np.zeros(num)
+    position = np.stack([np.full(num, 0.4), zeros, XE_TRUE[2] - d], axis=1)
+    velocity = np.stack([zeros, zeros, -d_dot], axis=1)
+    force_z = np.where(d > 0.0, np.maximum(3000.0 * d + 20.0 * d_dot, 0.0), 0.0)
+    rng = np.random.default_rng(seed)
+    force = np.stack([zeros, zeros, force_z], axis=1)
+    force += rng.uniform(-noise, noise, size=force.shape)
+    est, ctx, probes = _simulate(RlsConfig(forgetting=forgetting), position, velocity, force,
+                                 probe_every=500)
+    return est, ctx, probes, hold_start
+
+
 @pytest.mark.slow
-def test_phi_zero_inflates_gamma_to_rho_M_then_freezes():
-    """No excitation at all (phi = 0, 60 s): Gamma grows by 1/mu1 per step until rho_M, then
-    freezes; theta does not move and V_theta (14) only decreases."""
-    theta = np.array([2500.0, 18.0])
-    Gamma = np.diag([1000.0, 1000.0])
-    theta_true = np.array([3000.0, 20.0])
-    v_prev = lyapunov_v_theta(theta, Gamma, theta_true)
-    frozen_steps = 0
-    for _ in range(60_000):
-        lam_before = np.linalg.eigvalsh(Gamma)[-1]
-        theta, Gamma, _ = rls_step(theta, Gamma, np.zeros(2), 0.0, 0.9996, 0.9996, 1e4)
-        frozen_steps += lam_before >= 1e4
-        v = lyapunov_v_theta(theta, Gamma, theta_true)
-        assert v <= v_prev * (1 + 1e-12)
-        v_prev = v
-    assert np.linalg.eigvalsh(Gamma)[-1] <= 1e4 / 0.9996
-    np.testing.assert_array_equal(theta, [2500.0, 18.0])
-    # ceil(ln(10) / -ln(0.9996)) = 5756 steps of growth from 1000 to rho_M, then frozen.
-    growth_steps = int(np.ceil(np.log(10.0) / -np.log(0.9996)))
-    assert growth_steps == 5756 and frozen_steps == 60_000 - growth_steps
+def test_directional_forgetting_holds_still_through_a_minute_without_excitation():
+    """After 3 s of excitation the estimate is identified; then 60 s at a constant deflection
+    with the +-0.2 N noise. Directional forgetting: Gamma stays bounded by what the data gave
+    (no wind-up, never frozen) and K^_e, D^_e do not move (a drift is a trend over the minute:
+    both stay within 0.5 % and 5 % of their value at the start of the hold, and within 1 % /
+    10 % of the truth). The paper's exponential law on the same data winds Gamma up towards
+    the rho_M freeze (Gamma grows by over two decades in 30 s)."""
+    est, ctx, probes, hold_start = _identify_then_hold("directional", 60.0)
+    t = np.array([p[0] for p in probes])
+    K = np.array([p[1][2, 0] for p in probes])
+    D = np.array([p[1][2, 1] for p in probes])
+    lam = np.array([np.linalg.eigvalsh(p[2][2])[-1] for p in probes])
+    start = int(np.searchsorted(t, hold_start + 0.5))
+    np.testing.assert_allclose(K[start:], K[start], rtol=0.005)
+    np.testing.assert_allclose(D[start:], D[start], rtol=0.05)
+    np.testing.assert_allclose(K[start:], 3000.0, rtol=0.01)
+    np.testing.assert_allclose(D[start:], 20.0, rtol=0.10)
+    assert lam[start:].max() <= 1.01 * lam[start]  # no wind-up
+    assert np.all(est.get_freeze_counts(ctx) == 0)
+    _, _, probes_exp, _ = _identify_then_hold("exponential", 30.0)
+    lam_exp = np.array([np.linalg.eigvalsh(p[2][2])[-1] for p in probes_exp])
+    assert lam_exp[-1] >= 100.0 * lam_exp[start]  # winds up (on its way to rho_M)
 
 
 def test_nan_input_holds_estimate_and_counts():

@@ -17,7 +17,6 @@ frozen while ``lambda_max(Gamma) >= rho_M``. Why these readings, and what was me
 """
 
 import math
-from collections import namedtuple
 
 import numpy as np
 
@@ -30,7 +29,6 @@ __all__ = [
     "GLOBAL_STATE",
     "OUTPUT_NAMES",
     "PARAMETERS",
-    "EstimatorOutputs",
     "contact_detector_step",
     "covariance_frozen",
     "estimator_outputs",
@@ -70,10 +68,9 @@ PARAMETERS = PackedLayout("estimator.parameters", [
 ])
 
 #: The outputs, in port order (discrete-state groups 1-7): ``num_axes`` values each,
-#: ``in_contact`` 1.
+#: ``in_contact`` 1. :func:`estimator_outputs` fills a tuple of arrays in this order (a plain
+#: tuple: numba takes it as fast as separate arguments, a namedtuple costs 1 us more a call).
 OUTPUT_NAMES = ("Ke_hat", "De_hat", "xe_hat", "in_contact", "Ke_last", "De_last", "push_sign")
-#: The output arrays :func:`estimator_outputs` fills, by name.
-EstimatorOutputs = namedtuple("EstimatorOutputs", OUTPUT_NAMES)
 
 # Offsets: module-level ints, compile-time constants in the kernels.
 _AXIS = AXIS_STATE.size
@@ -329,40 +326,40 @@ def _last_estimate_holds(s, p, n: int) -> bool:
     if s[_AXIS * n + _IN_CONTACT] > 0.5:
         return True
     push_sq = 0.0
-    for i in range(n):
-        axis = s[_AXIS * i:_AXIS * (i + 1)]
-        Ke = max(axis[_THETA] / p[_L], 0.0)
-        xe = xe_from_offset(axis[_X_LATCH], Ke, axis[_THETA + 2], p[_XE_MAX])
-        push = max(-Ke * (axis[_LAST_X] - xe) * axis[_PUSH], 0.0)
+    for o in range(0, _AXIS * n, _AXIS):
+        Ke = max(s[o + _THETA] / p[_L], 0.0)
+        xe = xe_from_offset(s[o + _X_LATCH], Ke, s[o + _THETA + 2], p[_XE_MAX])
+        push = max(-Ke * (s[o + _LAST_X] - xe) * s[o + _PUSH], 0.0)
         push_sq += push * push
     return math.sqrt(push_sq) <= p[_FORCE_ON]
 
 
 @njit
 def estimator_outputs(s, p, out) -> None:
-    """The outputs of the state ``s`` into ``out`` (:class:`EstimatorOutputs`): in contact
+    """The outputs of the state ``s`` into ``out`` (arrays, :data:`OUTPUT_NAMES`): in contact
     ``K^_e``, ``D^_e`` clamped below at ``Ke_min``, ``De_min``, else the prior; ``x^_e`` of
     :func:`xe_from_offset` (the tool position before the first contact); ``Ke_last``,
     ``De_last`` the last contact's estimate while it holds (:func:`_last_estimate_holds`),
     else the prior; the push signs."""
-    n = out.Ke_hat.shape[0]
+    Ke_hat, De_hat, xe_hat, contact, Ke_last, De_last, push_sign = out
+    n = Ke_hat.shape[0]
     in_contact = s[_AXIS * n + _IN_CONTACT] > 0.5
     no_onset = s[_AXIS * n + _ONSETS] < 0.5
     holds = _last_estimate_holds(s, p, n)
     for i in range(n):
-        axis = s[_AXIS * i:_AXIS * (i + 1)]
-        Ke, De = axis[_THETA] / p[_L], axis[_THETA + 1] / p[_L]
+        o = _AXIS * i
+        Ke, De = s[o + _THETA] / p[_L], s[o + _THETA + 1] / p[_L]
         Ke_out, De_out = max(Ke, p[_KE_MIN]), max(De, p[_DE_MIN])
-        out.Ke_hat[i] = Ke_out if in_contact else p[_KE_PRIOR]
-        out.De_hat[i] = De_out if in_contact else p[_DE_PRIOR]
+        Ke_hat[i] = Ke_out if in_contact else p[_KE_PRIOR]
+        De_hat[i] = De_out if in_contact else p[_DE_PRIOR]
         if not in_contact and no_onset:
-            out.xe_hat[i] = axis[_LAST_X]
+            xe_hat[i] = s[o + _LAST_X]
         else:
-            out.xe_hat[i] = xe_from_offset(axis[_X_LATCH], Ke, axis[_THETA + 2], p[_XE_MAX])
-        out.Ke_last[i] = Ke_out if holds else p[_KE_PRIOR]
-        out.De_last[i] = De_out if holds else p[_DE_PRIOR]
-        out.push_sign[i] = axis[_PUSH]
-    out.in_contact[0] = 1.0 if in_contact else 0.0
+            xe_hat[i] = xe_from_offset(s[o + _X_LATCH], Ke, s[o + _THETA + 2], p[_XE_MAX])
+        Ke_last[i] = Ke_out if holds else p[_KE_PRIOR]
+        De_last[i] = De_out if holds else p[_DE_PRIOR]
+        push_sign[i] = s[o + _PUSH]
+    contact[0] = 1.0 if in_contact else 0.0
 
 
 @njit
@@ -378,19 +375,21 @@ def _update_state(state, x, v, F_ext, force_norm: float, p, s) -> None:
         was_in_contact, int(s[g + _COUNT_ON]), int(s[g + _COUNT_OFF]), force_norm, p)
     inv_L = 1.0 / p[_L]
     for i in range(n):
-        axis, old = s[_AXIS * i:_AXIS * (i + 1)], state[_AXIS * i:_AXIS * (i + 1)]
+        o = _AXIS * i
         if not was_in_contact:
             if force_norm > p[_FORCE_ON]:
-                _accumulate_latch_window(axis, x[i], v[i], -F_ext[i], s[g + _COUNT_ON] < 0.5)
+                _accumulate_latch_window(s[o:o + _AXIS], x[i], v[i], -F_ext[i],
+                                         s[g + _COUNT_ON] < 0.5)
             if in_contact:
-                latch(axis, p)
+                latch(s[o:o + _AXIS], p)
         elif in_contact and force_norm >= p[_FORCE_OFF]:
+            old, new = state[o:o + _AXIS], s[o:o + _AXIS]
             phi = ((x[i] - old[_X_LATCH]) * inv_L, v[i] * inv_L, 1.0)
-            _, frozen = rls_update(_theta(old), _Gamma(old), phi, -F_ext[i], p, _theta(axis),
-                                   _Gamma(axis))
+            _, frozen = rls_update(_theta(old), _Gamma(old), phi, -F_ext[i], p, _theta(new),
+                                   _Gamma(new))
             if frozen:
-                axis[_FREEZE] += 1.0
-        axis[_LAST_X] = x[i]
+                new[_FREEZE] += 1.0
+        s[o + _LAST_X] = x[i]
     if not was_in_contact and in_contact:
         s[g + _ONSETS] += 1.0
     elif was_in_contact and in_contact and force_norm >= p[_FORCE_OFF]:
@@ -403,7 +402,7 @@ def _update_state(state, x, v, F_ext, force_norm: float, p, s) -> None:
 @njit
 def estimator_step(state, x, v, F_ext, force_norm: float, p, s, out) -> bool:
     """The periodic update: the new state from ``state`` and the inputs (m, m/s, N, ``num_axes``
-    each) into ``s``, and its outputs into ``out`` (:class:`EstimatorOutputs`). A sample with a
+    each) into ``s``, and its outputs into ``out`` (:func:`estimator_outputs`). A sample with a
     non-finite input is skipped (only ``nan_events`` grows).
 
     ``force_norm`` is ``math.hypot(*F_ext)``, or negative: then ``sqrt(sum F_ext^2)`` is used

@@ -12,7 +12,6 @@ from mfi_drake.control.estimator.equations import (
     AXIS_STATE,
     GLOBAL_STATE,
     OUTPUT_NAMES,
-    EstimatorOutputs,
     estimator_outputs,
     estimator_step,
     initial_state,
@@ -75,8 +74,8 @@ class RlsEnvironmentEstimator(LeafSystem):
         initial = initial_state(config, num_axes)
         self._state_index = self.DeclareDiscreteState(initial)
         self.DeclarePeriodicDiscreteUpdateEvent(config.period, 0.0, self._update)
-        initial_outputs = EstimatorOutputs(*(np.zeros(1 if name == "in_contact" else num_axes)
-                                             for name in OUTPUT_NAMES))
+        initial_outputs = tuple(np.zeros(1 if name == "in_contact" else num_axes)
+                                for name in OUTPUT_NAMES)
         estimator_outputs(initial, self._params, initial_outputs)
         for name, value in zip(OUTPUT_NAMES, initial_outputs, strict=True):
             self.DeclareStateOutputPort(name, self.DeclareDiscreteState(value))
@@ -85,7 +84,7 @@ class RlsEnvironmentEstimator(LeafSystem):
         # groups before they are copied into its result.
         self._scratch = self.AllocateDiscreteVariables()
         groups = [self._scratch.get_mutable_value(i) for i in range(self._scratch.num_groups())]
-        self._new_state, self._new_outputs = groups[0], EstimatorOutputs(*groups[1:])
+        self._new_state, self._new_outputs = groups[0], tuple(groups[1:])
 
     def _update(self, context: Context, discrete_state) -> None:
         """One compiled call computes the new state and outputs from the inputs and the state
