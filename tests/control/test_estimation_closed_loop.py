@@ -1,22 +1,13 @@
-"""Closed loop on the real station: the RLS estimator (DIGEST section 4, eqs. 10-14) as an
-observer of the ``pd`` baseline, with a contact force that varies (Remark 5's excitation).
+"""Closed loop on the real station: the RLS estimator, (10)-(14), as an observer of the ``pd``
+baseline, with a contact force that varies (Remark 5's excitation).
 
 The ``pd`` controller presses the tool into the surface with a desired depth moving between 3
-and 9 mm beyond it (10 mm/s), for 4.5 s: about 1-9 N on case1 and 5-17 N on case2. The
-estimated stiffness along the normal (``Ke_hat`` z, mean over the last 0.5 s) is compared with
-the probe (:mod:`mfi_drake.station.probe`), 20 %:
-
-- case2 against the probe's effective stiffness at the 10 N operating force (run.json
-  ``environment.effective_stiffness``, 18.3 kN/m; the estimate is about 20.3 kN/m), and against
-  the probe's slope over the run's force range (4.6-17.6 N, 18.6 kN/m);
-- case1 against the probe's slope over the run's force range only (1.1-9.4 N: 1.91 kN/m;
-  the estimate is about 2.09 kN/m). The contact is hydroelastic, ``F ~ delta^2`` against the tip
-  sphere, so its local stiffness grows like ``sqrt(F)``: over 1.1-9.4 N it is 37 % below the
-  10 N slope (3.03 kN/m; the estimate is 31 % below it), and no Kelvin-Voigt estimate of this
-  run can (or should) reach that one.
-
-Before the fix in :mod:`mfi_drake.control.estimator` (regressor normalised by ``length_scale``, weak
-offset prior) the same runs gave 0.3-0.4 kN/m (case1) and 0 (case2, negative internally).
+and 9 mm beyond it (10 mm/s), for 4.5 s. The estimated stiffness along the normal (``Ke_hat``
+z, mean over the last 0.5 s) must be within 20 % of the probe's
+(:mod:`mfi_drake.station.probe`) loading-curve slope over the run's force range, and on case2
+also of the probe's effective stiffness at the operating force. On case1 the hydroelastic
+contact stiffens like ``sqrt(F)``, so the operating-point stiffness is not the stiffness of
+the run's force range (the numbers: ``docs/design/estimator.md``).
 """
 
 import numpy as np

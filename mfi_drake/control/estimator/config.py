@@ -1,5 +1,6 @@
-"""Configuration of the RLS environment estimator (eqs. 10-14; the paper's
-values of section 9). The equations are in :mod:`mfi_drake.control.estimator.equations`."""
+"""Configuration of the RLS environment estimator, (10)-(14), with the paper's values (Sec. IV).
+The equations are in :mod:`mfi_drake.control.estimator.equations`; the choices behind the
+defaults in ``docs/design/estimator.md``."""
 
 from dataclasses import dataclass, field
 
@@ -25,14 +26,14 @@ class RlsConfig:
 
     Gamma0: list[float] = field(default_factory=lambda: [1000.0, 1000.0])
     """Diagonal of Gamma(0) for [K_e L, D_e L] on every axis (N^2, (N s)^2 per N^2: the
-    parameters of the regressor normalised by ``length_scale``; module docstring)."""
+    parameters of the regressor normalised by ``length_scale``)."""
     Gamma0_offset: float = 1000.0
     """Initial variance of the force offset b = K_e (x_latch - x_e) (N^2 per N^2, the same
     weak prior as Gamma0; 0 = the paper's two-parameter law with x_e fixed at the latch)."""
     length_scale: float = 1.0e-3
-    """L (m) normalising the regressor, phi = [(x - x_latch) / L, x' / L, 1]: the order of a
-    contact deflection, so that Gamma0 is a weak prior for every parameter (module docstring).
-    1.0 = the paper's law read in SI units (regressor in m and m/s)."""
+    """L (m) normalising the regressor (11), phi = [(x - x_latch) / L, x' / L, 1]: the order of
+    a contact deflection, so that Gamma0 is a weak prior for every parameter. 1.0 = the
+    paper's law read in SI units (regressor in m and m/s)."""
     mu1: float = 0.9996
     """Forgetting factor per sample, 0 < mu1 <= 1 (memory T_s / (1 - mu1) = 2.5 s)."""
     mu2: float = 0.9996
@@ -52,17 +53,8 @@ class RlsConfig:
     """Force-norm threshold releasing contact (N); hysteresis, above the 0.35 N noise norm so a
     free tool is recognised deterministically."""
     contact_samples_on: int = 10
-    """Consecutive samples above contact_force_on to declare contact (debounce, = latch window).
-    The force passes 1 N within 1-2 ms of touching at 0.1 m/s, so every sample of debounce is
-    0.1 mm of travel before the estimator, the replanner and the target model know of the
-    contact: it sets c1's case1 first-contact peak (c1 seed 0): 10 samples 26.0 N,
-    5 samples 20.4 N, 3 samples 14.4 N (case2 stays 55.0 N: the impact). But the latch window
-    is also the estimator's first data: with 5 or 3 samples it lies inside case2's
-    damping-dominated impact, and the estimate never recovers (case2, 4 s: K^_e 0-409 N/m
-    against 19.7 kN/m, D^_e 1.0-1.7 kN s/m, x^_e at its 5 mm clip; at rest K and b are not
-    separately excited); 10 samples give K^_e 30 kN/m, D^_e 3.7 kN s/m. So 10 stays.
-    (With the replanner's relaxed force bounds, 5 samples no longer break the incline:
-    27.9 N and one loss at first contact, where the fallback used to make it press 149 N.)"""
+    """Consecutive samples above contact_force_on to declare contact (debounce, = latch window;
+    why 10: docs/design/estimator.md)."""
     contact_samples_off: int = 20
     """Consecutive samples below contact_force_off to release contact."""
     Ke_min: float = 0.0
@@ -74,13 +66,13 @@ class RlsConfig:
     barely identified surfaces)."""
     push_sign_threshold: float = 0.25
     """|latch-window mean force on the tool| (N) above which an axis gets a push sign
-    (``push_sign`` output, unilateral contact; module docstring); below it the sign is 0."""
+    (``push_sign`` output, unilateral contact); below it the sign is 0."""
     forgetting: str = "directional"
     """The forgetting of (13): ``"directional"`` (Kulhavy's directional forgetting, the
     default: information forgotten only along the regressor of the new sample, so an
-    unexcited direction neither winds up nor drifts; :mod:`~.equations`) or
-    ``"exponential"`` (the paper's law: every direction of Gamma forgotten by mu1 per
-    sample, frozen at rho_M). Why directional is the default: docs/design/estimator.md."""
+    unexcited direction neither winds up nor drifts) or ``"exponential"`` (the paper's law:
+    every direction of Gamma forgotten by mu1 per sample, frozen at rho_M). Why directional
+    is the default: docs/design/estimator.md."""
 
     def validate(self, path: str) -> None:
         """Raises ConfigError naming ``{path}.<field>`` and the rule broken."""

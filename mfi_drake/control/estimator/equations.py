@@ -68,8 +68,7 @@ PARAMETERS = PackedLayout("estimator.parameters", [
 ])
 
 #: The outputs, in port order (discrete-state groups 1-7): ``num_axes`` values each,
-#: ``in_contact`` 1. :func:`estimator_outputs` fills a tuple of arrays in this order (a plain
-#: tuple: numba takes it as fast as separate arguments, a namedtuple costs 1 us more a call).
+#: ``in_contact`` 1. :func:`estimator_outputs` fills a plain tuple of arrays in this order.
 OUTPUT_NAMES = ("Ke_hat", "De_hat", "xe_hat", "in_contact", "Ke_last", "De_last", "push_sign")
 
 # Offsets: module-level ints, compile-time constants in the kernels.
