@@ -174,12 +174,12 @@ def _law(mu1, mu2, rho_M=np.inf, directional=False):
 
 def _run_rls(phi, F_e, p, update=rls_update):
     """``update`` (:func:`rls_update` or its ``py_func``) over the samples from the prior."""
-    theta, Gamma = PRIOR_THETA.copy(), PRIOR_GAMMA.copy()
-    theta_new, Gamma_new = np.empty(3), np.empty((3, 3))
+    theta, Gamma = PRIOR_THETA.copy(), PRIOR_GAMMA.ravel()  # Gamma row major
+    theta_new, Gamma_new = np.empty(3), np.empty(9)
     for phi_k, F_k in zip(phi, F_e, strict=True):
         update(theta, Gamma, tuple(phi_k), float(F_k), p, theta_new, Gamma_new)
         theta, Gamma = theta_new.copy(), Gamma_new.copy()
-    return theta, Gamma
+    return theta, Gamma.reshape(3, 3)
 
 
 def _kelvin_voigt_samples(num, seed=0):
@@ -271,7 +271,7 @@ def test_covariance_bound_rho_M_holds_without_excitation():
     v_start = lyapunov_v_theta(theta, Gamma, theta_true)
     frozen_steps, num = 0, 8000
     for _ in range(num):
-        frozen_steps += covariance_frozen(Gamma, 1e4)
+        frozen_steps += covariance_frozen(Gamma.ravel(), 1e4)
         theta, Gamma, _ = rls_step(theta, Gamma, np.zeros(3), 0.0, 0.9996, 0.9996, 1e4)
         assert np.linalg.eigvalsh(Gamma)[-1] < 1e4 / 0.9996
     np.testing.assert_array_equal(theta, [2.5, 0.018, 0.1])
@@ -325,10 +325,10 @@ def test_lambda_max_and_the_freeze_test_match_eigvalsh():
         A = rng.normal(size=(3, 3)) * rng.uniform(0.01, 100.0, size=3)
         Gamma = A @ A.T
         lam = np.linalg.eigvalsh(Gamma)[-1]
-        assert lambda_max_sym3(Gamma) == pytest.approx(lam, rel=1e-9)
+        assert lambda_max_sym3(Gamma.ravel()) == pytest.approx(lam, rel=1e-9)
         for rho in (0.9 * lam, 1.1 * lam, 0.5 * np.trace(Gamma)):
-            assert covariance_frozen(Gamma, rho) == (lam >= rho)
-    assert lambda_max_sym3(np.diag([1.0, 5.0, 2.0])) == 5.0
+            assert covariance_frozen(Gamma.ravel(), rho) == (lam >= rho)
+    assert lambda_max_sym3(np.diag([1.0, 5.0, 2.0]).ravel()) == 5.0
 
 
 @pytest.mark.parametrize("interpreted", [False, True])
@@ -384,8 +384,8 @@ def test_directional_forgetting_without_noise_does_not_move_at_all():
     cfg = RlsConfig(forgetting="directional")
     L = cfg.length_scale
     theta_true = np.array([3000.0 * L, 20.0 * L, 0.7])
-    theta, Gamma = theta_true.copy(), PRIOR_GAMMA.copy()
-    theta_new, Gamma_new = np.empty(3), np.empty((3, 3))
+    theta, Gamma = theta_true.copy(), PRIOR_GAMMA.ravel()  # Gamma row major
+    theta_new, Gamma_new = np.empty(3), np.empty(9)
     phi = (2.0, 0.0, 1.0)  # 2 mm deflection at rest, normalised
     F_e = float(np.dot(phi, theta_true))
     p = pack_parameters(cfg)
@@ -393,6 +393,7 @@ def test_directional_forgetting_without_noise_does_not_move_at_all():
         rls_update(theta, Gamma, phi, F_e, p, theta_new, Gamma_new)
         theta, theta_new, Gamma, Gamma_new = theta_new, theta, Gamma_new, Gamma
     np.testing.assert_allclose(theta, theta_true, rtol=1e-9)
+    Gamma = Gamma.reshape(3, 3)
     assert np.dot(phi, Gamma @ phi) == pytest.approx((1 - cfg.mu1) / cfg.mu2, rel=1e-3)
     assert np.linalg.eigvalsh(Gamma)[-1] <= 1000.0 * (1 + 1e-9)
 

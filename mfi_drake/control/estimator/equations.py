@@ -102,19 +102,20 @@ def initial_state(cfg: RlsConfig, num_axes: int) -> np.ndarray:
     return np.concatenate([np.tile(block, num_axes), GLOBAL_STATE.zeros()])
 
 
-@njit
+@njit(inline="always")
 def _theta(axis):
     """``theta`` (3,) of an axis block of :data:`AXIS_STATE` (a view)."""
     return axis[_THETA:_THETA + 3]
 
 
-@njit
+@njit(inline="always")
 def _Gamma(axis):
-    """``Gamma`` (3, 3) of an axis block of :data:`AXIS_STATE` (a view)."""
-    return axis[_GAMMA:_GAMMA + 9].reshape((3, 3))
+    """``Gamma`` of an axis block of :data:`AXIS_STATE`: the 3x3 covariance as 9 values, row
+    major (a view; a reshape to (3, 3) would cost a helper call in the compiled code)."""
+    return axis[_GAMMA:_GAMMA + 9]
 
 
-@njit
+@njit(inline="always")
 def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
@@ -123,12 +124,12 @@ def _dot(a, b):
 # (12)-(13): one RLS step per axis, and the covariance bound rho_M.
 
 
-@njit
+@njit(inline="always")
 def lambda_max_sym3(Gamma) -> float:
-    """Largest eigenvalue of a symmetric 3x3 ``Gamma`` in closed form (trigonometric solution
-    of the characteristic cubic)."""
-    a, b, c = Gamma[0, 0], Gamma[1, 1], Gamma[2, 2]
-    d, e, f = Gamma[0, 1], Gamma[0, 2], Gamma[1, 2]
+    """Largest eigenvalue of a symmetric 3x3 ``Gamma`` (9 values, row major) in closed form
+    (trigonometric solution of the characteristic cubic)."""
+    a, b, c = Gamma[0], Gamma[4], Gamma[8]
+    d, e, f = Gamma[1], Gamma[2], Gamma[5]
     off = d * d + e * e + f * f
     if off == 0.0:
         return max(a, b, c)
@@ -142,18 +143,19 @@ def lambda_max_sym3(Gamma) -> float:
     return q + 2.0 * p * math.cos(math.acos(r) / 3.0)
 
 
-@njit
+@njit(inline="always")
 def covariance_frozen(Gamma, rho_M: float) -> bool:
-    """The wind-up bound of (13): ``lambda_max(Gamma) >= rho_M`` for a PSD ``Gamma`` (3, 3)
-    (``max(diag) <= lambda_max <= trace``: the closed form only near the bound)."""
-    if Gamma[0, 0] + Gamma[1, 1] + Gamma[2, 2] < rho_M:
+    """The wind-up bound of (13): ``lambda_max(Gamma) >= rho_M`` for a PSD 3x3 ``Gamma`` (9
+    values, row major; ``max(diag) <= lambda_max <= trace``: the closed form only near the
+    bound)."""
+    if Gamma[0] + Gamma[4] + Gamma[8] < rho_M:
         return False
-    if Gamma[0, 0] >= rho_M or Gamma[1, 1] >= rho_M or Gamma[2, 2] >= rho_M:
+    if Gamma[0] >= rho_M or Gamma[4] >= rho_M or Gamma[8] >= rho_M:
         return True
     return lambda_max_sym3(Gamma) >= rho_M
 
 
-@njit
+@njit(inline="always")
 def _step_scalars(eps: float, r: float, frozen: bool, p):
     """``(gain, w, scale)`` of one step of (13) for ``eps`` and ``r = phi^T Gamma phi``:
     ``theta_k = theta + gain Gamma phi``, ``Gamma_k = (Gamma - w Gamma phi phi^T Gamma) scale``.
@@ -178,12 +180,13 @@ def _step_scalars(eps: float, r: float, frozen: bool, p):
     return eps * inv_s, inv_s, 1.0 / mu1
 
 
-@njit
+@njit(inline="always")
 def rls_update(theta, Gamma, phi, F_e: float, p, theta_new, Gamma_new):
     """One step of the RLS law (12)-(13) on one axis, with forgetting and the bound ``rho_M``.
 
     Args:
-        theta (3,), Gamma (3, 3) symmetric PSD: before the step (read only).
+        theta (3,), Gamma (9,): before the step (read only); ``Gamma`` is the symmetric PSD
+            3x3 covariance, row major.
         phi: the regressor (11), 3 values; F_e: the measured force on the environment (N).
         p: :data:`PARAMETERS` (``mu1``, ``mu2``, ``rho_M``, ``directional`` are read).
         theta_new, Gamma_new: receive the step (:func:`_step_scalars`); on a numerical
@@ -195,7 +198,7 @@ def rls_update(theta, Gamma, phi, F_e: float, p, theta_new, Gamma_new):
         whether ``Gamma`` was frozen (False on a breakdown).
     """
     eps = F_e - _dot(phi, theta)
-    Gamma_phi = (_dot(Gamma[0], phi), _dot(Gamma[1], phi), _dot(Gamma[2], phi))
+    Gamma_phi = (_dot(Gamma[0:3], phi), _dot(Gamma[3:6], phi), _dot(Gamma[6:9], phi))
     frozen = covariance_frozen(Gamma, p[_RHO_M])
     gain, w, scale = _step_scalars(eps, _dot(phi, Gamma_phi), frozen, p)
     total = 0.0
@@ -203,16 +206,17 @@ def rls_update(theta, Gamma, phi, F_e: float, p, theta_new, Gamma_new):
         theta_new[i] = theta[i] + Gamma_phi[i] * gain
         total += theta_new[i]
         for j in range(3):
+            ij = 3 * i + j
             if frozen:
-                Gamma_new[i, j] = Gamma[i, j]
+                Gamma_new[ij] = Gamma[ij]
             else:
-                Gamma_new[i, j] = (Gamma[i, j] - Gamma_phi[i] * Gamma_phi[j] * w) * scale
-            total += Gamma_new[i, j]
-    if (Gamma_new[0, 0] >= 0.0 and Gamma_new[1, 1] >= 0.0 and Gamma_new[2, 2] >= 0.0
-            and math.isfinite(total)):
+                Gamma_new[ij] = (Gamma[ij] - Gamma_phi[i] * Gamma_phi[j] * w) * scale
+            total += Gamma_new[ij]
+    variances = Gamma_new[0] >= 0.0 and Gamma_new[4] >= 0.0 and Gamma_new[8] >= 0.0
+    if variances and math.isfinite(total):
         return eps, frozen
     theta_new[:] = theta
-    Gamma_new[:, :] = Gamma
+    Gamma_new[:] = Gamma
     return eps, False
 
 
@@ -221,12 +225,11 @@ def rls_step(theta, Gamma, phi, F_e: float, mu1: float, mu2: float, rho_M: float
     """:func:`rls_update` on new arrays (for analyses and tests): returns
     ``(theta, Gamma, eps)`` after one step of (13)."""
     p = PARAMETERS.pack(mu1=mu1, mu2=mu2, rho_M=rho_M, directional=float(directional))
-    theta_new, Gamma_new = np.empty(3), np.empty((3, 3))
-    eps, _ = rls_update(np.ascontiguousarray(theta, dtype=float),
-                        np.ascontiguousarray(Gamma, dtype=float),
+    theta_new, Gamma_new = np.empty(3), np.empty(9)
+    eps, _ = rls_update(np.array(theta, dtype=float), np.array(Gamma, dtype=float).ravel(),
                         tuple(float(value) for value in phi), float(F_e), p, theta_new,
                         Gamma_new)
-    return theta_new, Gamma_new, eps
+    return theta_new, Gamma_new.reshape(3, 3), eps
 
 
 def lyapunov_v_theta(theta_hat: np.ndarray, Gamma: np.ndarray, theta_true: np.ndarray) -> float:
@@ -244,7 +247,7 @@ def lyapunov_v_theta(theta_hat: np.ndarray, Gamma: np.ndarray, theta_true: np.nd
 # Remark 4: the contact detector, the latch and the rest position.
 
 
-@njit
+@njit(inline="always")
 def contact_detector_step(in_contact: bool, count_on: int, count_off: int, force_norm: float,
                           p) -> tuple[bool, int, int]:
     """Force-norm threshold with hysteresis and debounce (Remark 4's contact).
@@ -265,7 +268,7 @@ def contact_detector_step(in_contact: bool, count_on: int, count_off: int, force
     return True, 0, count_off
 
 
-@njit
+@njit(inline="always")
 def _accumulate_latch_window(axis, x: float, v: float, F_e: float, first: bool) -> None:
     """The latch window of an axis block: ``x_latch`` is the position at the first sample above
     ``force_on``; the sums of ``x``, ``x'``, ``F_e`` over the window initialise ``b``."""
@@ -279,7 +282,7 @@ def _accumulate_latch_window(axis, x: float, v: float, F_e: float, first: bool) 
     axis[_SUM_F] += F_e
 
 
-@njit
+@njit(inline="always")
 def latch(axis, p) -> None:
     """Contact made, on an axis block: ``b`` from the window means,
     ``b0 = F_e - D^_e x' - K^_e (x - x_latch)`` with the current (warm-started) ``K^_e``,
@@ -298,10 +301,10 @@ def latch(axis, p) -> None:
     Gamma = _Gamma(axis)
     for i in range(3):
         for j in range(3):
-            Gamma[i, j] = p[_GAMMA0 + i] if i == j else 0.0
+            Gamma[3 * i + j] = p[_GAMMA0 + i] if i == j else 0.0
 
 
-@njit
+@njit(inline="always")
 def xe_from_offset(x_latch: float, Ke: float, b: float, correction_max: float) -> float:
     """The rest position of (8) that makes ``K^_e (x - x^_e) + D^_e x' = phi^T theta^``:
     ``x^_e = x_latch - b / K^_e`` (m), ``|b / K^_e|`` clipped to ``correction_max``;
@@ -315,7 +318,7 @@ def xe_from_offset(x_latch: float, Ke: float, b: float, correction_max: float) -
 # The outputs and the periodic update.
 
 
-@njit
+@njit(inline="always")
 def _last_estimate_holds(s, p, n: int) -> bool:
     """Whether the last contact's estimate still describes the world: in contact, or after a
     release while the tool is not where that estimate predicts a push (norm over the axes of
@@ -333,7 +336,7 @@ def _last_estimate_holds(s, p, n: int) -> bool:
     return math.sqrt(push_sq) <= p[_FORCE_ON]
 
 
-@njit
+@njit(inline="always")
 def estimator_outputs(s, p, out) -> None:
     """The outputs of the state ``s`` into ``out`` (arrays, :data:`OUTPUT_NAMES`): in contact
     ``K^_e``, ``D^_e`` clamped below at ``Ke_min``, ``De_min``, else the prior; ``x^_e`` of
@@ -361,7 +364,7 @@ def estimator_outputs(s, p, out) -> None:
     contact[0] = 1.0 if in_contact else 0.0
 
 
-@njit
+@njit(inline="always")
 def _update_state(state, x, v, F_ext, force_norm: float, p, s) -> None:
     """One sample of finite inputs, from ``state`` into ``s`` (a copy of it on entry): the
     contact detector; out of contact the latch window and, at contact, the latch; in contact

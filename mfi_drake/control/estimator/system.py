@@ -84,7 +84,7 @@ class RlsEnvironmentEstimator(LeafSystem):
         # groups before they are copied into its result.
         self._scratch = self.AllocateDiscreteVariables()
         groups = [self._scratch.get_mutable_value(i) for i in range(self._scratch.num_groups())]
-        self._new_state, self._new_outputs = groups[0], tuple(groups[1:])
+        self._step_args = (self._params, groups[0], tuple(groups[1:]))  # p, s, out
 
     def _update(self, context: Context, discrete_state) -> None:
         """One compiled call computes the new state and outputs from the inputs and the state
@@ -92,9 +92,8 @@ class RlsEnvironmentEstimator(LeafSystem):
         f = self._force_port.Eval(context)
         x, v = self._position_port.Eval(context), self._velocity_port.Eval(context)
         state = discrete_state.get_mutable_value(self._state_index)  # read only
-        args = (self._params, self._new_state, self._new_outputs)
-        if not estimator_step(state, x, v, f, -1.0, *args):
-            estimator_step(state, x, v, f, math.hypot(*f.tolist()), *args)  # exact |F_ext|
+        if not estimator_step(state, x, v, f, -1.0, *self._step_args):
+            estimator_step(state, x, v, f, math.hypot(*f.tolist()), *self._step_args)
         discrete_state.SetFrom(self._scratch)
 
     # -- accessors for analysis and tests ---------------------------------------------------
