@@ -111,7 +111,7 @@ def _theta(axis):
 @njit(inline="always")
 def _Gamma(axis):
     """``Gamma`` of an axis block of :data:`AXIS_STATE`: the 3x3 covariance as 9 values, row
-    major (a view; a reshape to (3, 3) would cost a helper call in the compiled code)."""
+    major (a view)."""
     return axis[_GAMMA:_GAMMA + 9]
 
 
