@@ -32,3 +32,11 @@ def test_errors_name_the_field():
         layout.pack(b=1.0)
     with pytest.raises(ValueError, match="expected 2"):
         layout.view(np.zeros(3))
+
+
+def test_get_reads_a_field_of_every_row_of_a_stack():
+    layout = PackedLayout("demo", [("theta", 3), ("Gamma", (2, 2)), ("x_latch", 1)])
+    stack = np.arange(16.0).reshape(2, 8)
+    np.testing.assert_array_equal(layout.get(stack, "x_latch"), [7.0, 15.0])
+    assert layout.get(stack, "Gamma").shape == (2, 2, 2)
+    np.testing.assert_array_equal(layout.get(stack, "Gamma")[1], [[11.0, 12.0], [13.0, 14.0]])
