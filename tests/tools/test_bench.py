@@ -46,7 +46,7 @@ def test_every_figure_is_finite_and_positive(results):
 
 def test_the_breakdown_sums_to_the_measured_step(results):
     """Every part of the step (plant, each Python system, plant outputs, dispatch, logging,
-    the Simulator's rest) adds up to the plain run's mean CPU per step (issue 20)."""
+    the Simulator's rest) adds up to the plain run's mean CPU per step."""
     breakdown = results["breakdown_us"]
     total = sum(breakdown["parts"].values()) + sum(breakdown["python_systems"].values())
     assert total == pytest.approx(results["closed_loop"]["per_step_cpu_us"], rel=1e-9)

@@ -1,5 +1,5 @@
-"""Certificates (mfi_drake/certify.py): each against synthetic signals with known answers,
-then ``mfi-drake certify`` on real short c1 runs (DIGEST sections 4, 6, 8)."""
+"""Certificates (mfi_drake/tools/certify): each against synthetic signals with known answers
+(Theorem 1, Theorem 2, Remark 6), then ``mfi-drake certify`` on real short c1 runs."""
 
 import json
 import math
@@ -18,6 +18,7 @@ T = np.arange(0.0, 1.0 + DT / 2, DT)
 LAMBDA_KS, K_R2, EPS = 1.0, 10.0, 0.05
 A = 2.0 * LAMBDA_KS / K_R2                     # exponential rate of (29)
 B = EPS * math.sqrt(2.0 / K_R2)                # sqrt(V) coefficient of (29)
+CONSTANTS = C.Theorem2Constants(LAMBDA_KS, K_R2, EPS)
 
 
 def comparison_solution(t, V0, slowdown=1.0):
@@ -31,7 +32,7 @@ def comparison_solution(t, V0, slowdown=1.0):
 # -- Theorem 2 ---------------------------------------------------------------------------------
 def test_theorem2_decreasing_V_at_the_bound_passes():
     V = comparison_solution(T, 1.0)
-    result = C.theorem2_certificate(T, V, LAMBDA_KS, K_R2, EPS, tolerance=1e-6)
+    result = C.theorem2_certificate(T, V, CONSTANTS, tolerance=1e-6)
     assert result["status"] == "pass"
     assert result["counts"]["steps_tested"] == len(T) - 1
     assert result["margin"] > -1e-6          # the equality case: margin ~ 0 (O(dt^2))
@@ -40,7 +41,7 @@ def test_theorem2_decreasing_V_at_the_bound_passes():
 
 def test_theorem2_too_slow_decay_fails_from_the_start():
     V = comparison_solution(T, 1.0, slowdown=2.0)   # decays at half the guaranteed rate
-    result = C.theorem2_certificate(T, V, LAMBDA_KS, K_R2, EPS)
+    result = C.theorem2_certificate(T, V, CONSTANTS)
     assert result["status"] == "fail"
     assert result["counts"]["steps_violating"] == len(T) - 1
     # the worst excess is where V (hence the bound) is largest: the first step
@@ -57,7 +58,7 @@ def _decay_with_bump(start=0.6, width=0.02, height=0.05):
 
 def test_theorem2_growth_fails_at_the_right_time():
     V = _decay_with_bump()
-    result = C.theorem2_certificate(T, V, LAMBDA_KS, K_R2, EPS)
+    result = C.theorem2_certificate(T, V, CONSTANTS)
     assert result["status"] == "fail"
     assert 0.6 <= result["worst_time"] <= 0.62
     assert result["worst_time"] == pytest.approx(0.61, abs=0.002)   # steepest rise
@@ -71,13 +72,14 @@ def test_theorem2_layer_bound_from_the_proof():
     phi, d, eps = 0.25, 20.0, 0.5
     n = np.array([0.0, 0.5 * phi, phi * (1 - eps / d), phi])
     V = np.full(4, 0.01)
-    rate = C.theorem2_layer_bound_rate(V, n, np.full(4, d), phi, LAMBDA_KS, K_R2, eps)
+    constants = C.Theorem2Constants(LAMBDA_KS, K_R2, eps)
+    rate = C.theorem2_layer_bound_rate(V, n, np.full(4, d), phi, constants)
     base = -(2 * LAMBDA_KS / K_R2) * 0.01
     assert rate[0] == pytest.approx(base)
     assert rate[1] > base                                          # V may rise deep inside
     assert rate[2] == pytest.approx(base)                          # the turning radius
     assert rate[3] == pytest.approx(base - eps * phi)              # the edge
-    zero_bounds = C.theorem2_layer_bound_rate(V, n, np.full(4, eps), phi, LAMBDA_KS, K_R2, eps)
+    zero_bounds = C.theorem2_layer_bound_rate(V, n, np.full(4, eps), phi, constants)
     assert np.all(zero_bounds <= base)
 
 
@@ -88,12 +90,12 @@ def test_theorem2_layer_steps_are_tested_and_catch_a_rising_V():
     n = len(T)
     s_w = np.full(n, 0.01)
     V = np.full(n, 1e-4)                       # constant: V' = 0 <= -a V + (d - eps - ...) s_w
-    layer = {"s_w": s_w, "d": np.full(n, 5.0), "phi": 0.25}
-    ok = C.theorem2_certificate(T, V, LAMBDA_KS, K_R2, EPS, None, 1e-4, layer=layer)
+    layer = C.BoundaryLayer(s_w, np.full(n, 5.0), 0.25)
+    ok = C.theorem2_certificate(T, V, CONSTANTS, None, 1e-4, layer=layer)
     assert ok["status"] == "pass" and ok["counts"]["steps_tested_layer"] == n - 1
-    small = dict(layer, d=np.full(n, EPS))     # d = eps: V must decay, it rises from t = 0.5
+    small = C.BoundaryLayer(s_w, np.full(n, EPS), 0.25)  # d = eps: V must decay, it rises
     V2 = np.where(T < 0.5, 1e-4 * np.exp(-T), 1e-4 * np.exp(-0.5) + 0.01 * (T - 0.5))
-    bad = C.theorem2_certificate(T, V2, LAMBDA_KS, K_R2, EPS, None, 1e-4, layer=small)
+    bad = C.theorem2_certificate(T, V2, CONSTANTS, None, 1e-4, layer=small)
     assert bad["status"] == "fail"
     assert bad["first_violation_time"] == pytest.approx(0.5, abs=2 * DT)
 
@@ -102,7 +104,7 @@ def test_theorem2_masks_report_not_applicable_samples():
     V = _decay_with_bump()
     V[100] = np.nan
     saturated = (T >= 0.595) & (T <= 0.625)
-    result = C.theorem2_certificate(T, V, LAMBDA_KS, K_R2, EPS,
+    result = C.theorem2_certificate(T, V, CONSTANTS,
                                     {"torque_saturation": saturated})
     assert result["status"] == "pass"
     assert result["counts"]["not_applicable"]["torque_saturation"] == int(saturated.sum())
@@ -114,11 +116,11 @@ def test_theorem2_masks_report_not_applicable_samples():
 def test_theorem2_step_masks_drop_reset_steps_only():
     V = np.exp(-5.0 * A * T)
     V[600:] += 0.05                 # a jump between samples 599 and 600 (a re-anchored s)
-    assert C.theorem2_certificate(T, V, LAMBDA_KS, K_R2, EPS)["worst_time"] == \
+    assert C.theorem2_certificate(T, V, CONSTANTS)["worst_time"] == \
         pytest.approx(0.599)
     reset = np.zeros(len(T) - 1, bool)
     reset[599] = True
-    result = C.theorem2_certificate(T, V, LAMBDA_KS, K_R2, EPS,
+    result = C.theorem2_certificate(T, V, CONSTANTS,
                                     steps_not_applicable={"reference_reset": reset})
     assert result["status"] == "pass"
     assert result["counts"]["steps_not_applicable"] == {"reference_reset": 1}
@@ -127,7 +129,7 @@ def test_theorem2_step_masks_drop_reset_steps_only():
 
 def test_theorem2_all_masked_is_not_applicable_not_a_pass():
     V = _decay_with_bump()
-    result = C.theorem2_certificate(T, V, LAMBDA_KS, K_R2, EPS,
+    result = C.theorem2_certificate(T, V, CONSTANTS,
                                     {"boundary_layer": np.ones(len(T), bool)})
     assert result["status"] == "not_applicable" and result["vacuous"]
     assert result["insufficient_coverage"]
@@ -140,13 +142,13 @@ def test_theorem2_below_the_tested_fraction_of_a_phase_is_not_applicable():
     contact = T >= 0.5
     layer = contact & (T < 0.85)                 # 70 % of the contact steps masked
     phases = {"contact_free": ~contact, "contact": contact}
-    result = C.theorem2_certificate(T, V, LAMBDA_KS, K_R2, EPS, {"boundary_layer": layer},
+    result = C.theorem2_certificate(T, V, CONSTANTS, {"boundary_layer": layer},
                                     phases=phases, min_tested_fraction=0.5)
     assert result["status"] == "not_applicable" and result["margin"] > 0
     assert result["tested_fraction"]["contact"] == pytest.approx(0.3, abs=0.01)
     assert result["tested_fraction"]["contact_free"] == pytest.approx(1.0, abs=0.01)
     assert "contact 30 %" in result["reason"]
-    passing = C.theorem2_certificate(T, V, LAMBDA_KS, K_R2, EPS, {"boundary_layer": layer},
+    passing = C.theorem2_certificate(T, V, CONSTANTS, {"boundary_layer": layer},
                                      phases=phases, min_tested_fraction=0.25)
     assert passing["status"] == "pass"
 
@@ -395,8 +397,8 @@ def _target_model_response(Kd_of_t, Dd=8.0, Md=1.0, Kf=-0.5, substeps=20, inject
 def test_energy_balance_of_the_target_model_closes():
     """On the target model itself V_e' = P + S: the excess stays at integration error."""
     e, ed, Md, Kd, Kf, ef = _target_model_response(lambda t: 300.0)
-    result = C.energy_balance_certificate(T, e, ed, Md, Kd, Kf, ef, tolerance=1e-5,
-                                          Dd=8.0 * np.ones_like(Md))
+    result = C.energy_balance_certificate(
+        T, e, ed, ef, C.TargetModelLog(Md, Kd, Kf, 8.0 * np.ones_like(Md)), tolerance=1e-5)
     assert result["status"] == "pass"
     assert abs(result["excess_final"]) < 1e-5
     assert result["schedule_energy"] < -1e-3        # the damping's dissipation is supplied
@@ -409,8 +411,8 @@ def test_energy_balance_is_not_the_passivity_test():
         return 300.0 + 3000.0 * smoothstep((t - 0.5) / 0.05)
 
     e, ed, Md, Kd_arr, Kf, ef = _target_model_response(Kd, Dd=0.5)
-    result = C.energy_balance_certificate(T, e, ed, Md, Kd_arr, Kf, ef, tolerance=1e-4,
-                                          Dd=0.5 * np.ones_like(Md))
+    result = C.energy_balance_certificate(
+        T, e, ed, ef, C.TargetModelLog(Md, Kd_arr, Kf, 0.5 * np.ones_like(Md)), tolerance=1e-4)
     assert result["status"] == "pass"
     Md6, Kd6 = np.hstack([Md, Md]), np.hstack([Kd_arr, Kd_arr])
     assert C.passivity_certificate(T, Md6, np.full_like(Md6, 0.5), Kd6)["status"] == "fail"
@@ -423,8 +425,8 @@ def test_energy_balance_catches_energy_from_outside_the_port():
         return np.array([0.0, 0.0, 2.0]) * (t >= 0.5)
 
     e, ed, Md, Kd, Kf, ef, R = _target_model_response(lambda t: 300.0, injected=push)
-    result = C.energy_balance_certificate(T, e, ed, Md, Kd, Kf, ef, R, tolerance=1e-4,
-                                          Dd=8.0 * np.ones_like(Md))
+    result = C.energy_balance_certificate(
+        T, e, ed, ef, C.TargetModelLog(Md, Kd, Kf, 8.0 * np.ones_like(Md)), R, tolerance=1e-4)
     assert result["status"] == "fail"
     assert result["worst_time"] >= 0.5
     assert result["reaching_energy"] == pytest.approx(result["excess_final"], rel=0.05,
@@ -437,9 +439,9 @@ def test_energy_balance_skips_storage_resets():
     e[600:] += 0.05                             # a re-anchoring jump between 599 and 600
     jumps = np.zeros(len(T) - 1, bool)
     jumps[599] = True
-    assert C.energy_balance_certificate(T, e, ed, Md, Kd, Kf, ef)["status"] == "fail"
-    result = C.energy_balance_certificate(T, e, ed, Md, Kd, Kf, ef, jumps=jumps,
-                                          tolerance=1e-3)
+    model = C.TargetModelLog(Md, Kd, Kf)
+    assert C.energy_balance_certificate(T, e, ed, ef, model)["status"] == "fail"
+    result = C.energy_balance_certificate(T, e, ed, ef, model, jumps=jumps, tolerance=1e-3)
     assert result["counts"]["not_applicable"]["storage_reset"] == 1
 
 

@@ -1,4 +1,4 @@
-"""``mfi-drake certify`` on bad evidence (issue 17, item 7): an unreadable or incomplete run
+"""``mfi-drake certify`` on bad evidence: an unreadable or incomplete run
 folder is exit 2 with one line naming the file and the key; non-finite samples in a signal a
 check needs make that check fail or be not applicable with the count, never a clean pass; a
 run on which no check applies (a pd run) is exit 3, not "holds"."""

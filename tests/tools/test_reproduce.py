@@ -1,5 +1,5 @@
 """``mfi-drake reproduce``: end to end on a tiny duration scale, bad input, and the findings'
-logic on synthetic summaries (DIGEST section 9)."""
+logic on synthetic summaries (Sec. IV)."""
 
 import json
 

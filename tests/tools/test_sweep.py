@@ -227,7 +227,7 @@ def test_resume_after_a_real_interruption_reruns_only_what_is_missing(tmp_path):
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 180
-        # a run.json says "running" from a run's start (issue 17): wait for a finished one
+        # a run.json says "running" from a run's start: wait for a finished one
         while time.monotonic() < deadline and not any(
                 completed_summary(p.parent) for p in out.glob("runs/*/run.json")):
             assert process.poll() is None, "the sweep ended before it could be interrupted"

@@ -3,10 +3,12 @@
 import math
 from dataclasses import dataclass, fields
 
+import numpy as np
+
 from mfi_drake.errors import ConfigError
 
 __all__ = ["CertifyTolerances", "EXIT_FAIL", "EXIT_NOT_APPLICABLE", "EXIT_OK", "EXIT_USAGE",
-           "not_applicable", "result"]
+           "config_value", "not_applicable", "result", "weighted_norm"]
 
 #: ``mfi-drake certify`` exit codes: every check that applies holds; one fails; bad input; none
 #: fails but a theorem was exercised on too few samples to say (``min_tested_fraction``).
@@ -26,9 +28,8 @@ class CertifyTolerances:
     energy: float = 1e-3
     """Allowed accumulated excess of the energy balance (J)."""
     s_reach: float = 0.0
-    """Reaching tolerance on ``|s|_W`` (the law's weighted norm, m/s); 0 = the law's boundary
-    layer, sample by sample (``|s|_W / phi < 1``; runs without it: ``boundary_layer``, 0.02 if
-    that is 0): the sliding manifold counts as reached once ``s`` stays inside the layer."""
+    """Reaching tolerance on ``|s|_W`` (m/s); 0 = the law's boundary layer, sample by sample
+    (``|s|_W / phi < 1``; runs without it: ``boundary_layer``, 0.02 if that is 0)."""
     reach_dwell: float = 0.1
     """||s|| must stay below s_reach for at least this long before the end (s)."""
     contact_transient: float = 0.05
@@ -49,7 +50,9 @@ class CertifyTolerances:
 
 
 def result(name: str, holds: bool | None, margin: float, worst_time: float, unit: str,
-            counts: dict, **details) -> dict:
+           counts: dict, **details) -> dict:
+    """One certificate: ``status`` from ``holds`` (None: not applicable), non-finite numbers
+    as None."""
     status = "not_applicable" if holds is None else ("pass" if holds else "fail")
     return {"name": name, "status": status, "holds": holds,
             "margin": _finite_or_none(margin), "margin_unit": unit,
@@ -67,7 +70,8 @@ def not_applicable(name: str, reason: str) -> dict:
     return result(name, None, math.nan, math.nan, "", {}, reason=reason)
 
 
-def _get(tree: dict, dotted: str):
+def config_value(tree: dict, dotted: str):
+    """``tree[a][b]...`` for ``dotted = "a.b..."``; a missing key is a ConfigError naming it."""
     value = tree
     for key in dotted.split("."):
         if not isinstance(value, dict) or key not in value:
@@ -76,4 +80,6 @@ def _get(tree: dict, dotted: str):
     return value
 
 
-_result, _not_applicable = result, not_applicable
+def weighted_norm(y: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """``|y|_W = sqrt(y^T diag(W) y)`` per row of ``y`` (N, n)."""
+    return np.sqrt(np.einsum("ni,i,ni->n", y, W, y))

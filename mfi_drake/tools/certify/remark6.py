@@ -1,11 +1,25 @@
-"""Remark 6: passivity of the varying target model and the energy balance of ``V_e``."""
+"""Remark 6: passivity of the varying target model (17) and the energy balance of ``V_e``."""
+
+from dataclasses import dataclass
 
 import numpy as np
 
-from mfi_drake.tools.certify.common import _not_applicable, _result
+from mfi_drake.run.evidence import logged
+from mfi_drake.tools.certify.common import config_value, not_applicable, result
 
-__all__ = ["energy_balance_certificate", "passivity_certificate", "piecewise_derivative",
-           "reference_resets"]
+__all__ = ["TargetModelLog", "energy_balance_certificate", "passivity_certificate",
+           "piecewise_derivative", "reference_resets", "remark6_on_run"]
+
+
+@dataclass(frozen=True)
+class TargetModelLog:
+    """Diagonals of the target model (17) per sample, (N, axes): ``M_d`` (kg), ``K_d`` (N/m),
+    ``K_f`` (1) and ``D_d`` (kg/s; None: zero)."""
+
+    Md: np.ndarray
+    Kd: np.ndarray
+    Kf: np.ndarray
+    Dd: np.ndarray | None = None
 
 
 def passivity_certificate(t: np.ndarray, Md: np.ndarray, Dd: np.ndarray, Kd: np.ndarray,
@@ -19,7 +33,7 @@ def passivity_certificate(t: np.ndarray, Md: np.ndarray, Dd: np.ndarray, Kd: np.
     counts = {"samples": len(t)}
     if len(t) < 2 or not np.all(np.isfinite(Md)) or not np.all(np.isfinite(Kd)) \
             or not np.all(np.isfinite(Dd)):
-        return _not_applicable("passivity", "no (finite) target model in the log")
+        return not_applicable("passivity", "no (finite) target model in the log")
     dt = np.diff(t)[:, None]
     Md_dot = np.diff(Md, axis=0) / dt
     Kd_dot = np.diff(Kd, axis=0) / dt
@@ -33,42 +47,36 @@ def passivity_certificate(t: np.ndarray, Md: np.ndarray, Dd: np.ndarray, Kd: np.
     m_d, m_k = float(damping[worst_damping]) + 0.0, float(stiffness[worst_stiffness]) + 0.0
     worst = worst_damping if m_d < m_k else worst_stiffness
     margin = min(m_d, m_k) + 0.0  # + 0.0: no "-0" for a constant schedule
-    return _result("passivity", margin >= -tolerance, margin, float(t[worst[0]]),
-                   "kg/s | N/m/s", counts, damping_margin=m_d, stiffness_margin=m_k,
-                   worst_axis=int(worst[1]), tolerance=tolerance,
-                   stiffness_increase_time=(float(t[worst_stiffness[0]])
-                                            if m_k < -tolerance else None))
+    return result("passivity", margin >= -tolerance, margin, float(t[worst[0]]),
+                  "kg/s | N/m/s", counts, damping_margin=m_d, stiffness_margin=m_k,
+                  worst_axis=int(worst[1]), tolerance=tolerance,
+                  stiffness_increase_time=(float(t[worst_stiffness[0]])
+                                           if m_k < -tolerance else None))
 
 
 def energy_balance_certificate(t: np.ndarray, e: np.ndarray, e_dot: np.ndarray,
-                               Md: np.ndarray, Kd: np.ndarray, Kf: np.ndarray,
-                               e_f: np.ndarray, reaching_power: np.ndarray | None = None,
+                               e_f: np.ndarray, model: TargetModelLog,
+                               reaching_power: np.ndarray | None = None,
                                jumps: np.ndarray | None = None,
-                               tolerance: float = 1e-3, Dd: np.ndarray | None = None) -> dict:
+                               tolerance: float = 1e-3) -> dict:
     """The closed loop's energy balance of the target model (17), Remark 6:
-    ``V_e(t) - V_e(0) <= int_0^t (P + S) dt + tolerance``.
+    ``V_e(t) - V_e(0) <= int_0^t (P + S) dt + tolerance``, margin ``tolerance - max_t E`` (J).
 
     ``V_e = 1/2 e'^T M_d e' + 1/2 e^T K_d e``, the port power ``P = e'^T (-K_f e_f)`` and the
-    schedule terms ``S = 1/2 e'^T (M_d' - 2 D_d) e' + 1/2 e^T K_d' e`` (arrays (N, 3), diagonals
-    (N, 3); ``M_d', K_d'`` by forward differences; ``D_d`` None: zero), integrated by the
-    trapezoidal rule. On the target model ``V_e' = P + S`` exactly; what the closed loop adds
-    is the reaching term of (24), ``R = e'^T M_d (s' - A s)``, so the excess
-    ``E(t) = sum over steps (dV_e - (P + S) dt)`` measures energy the loop put into the target
-    model's storage beyond what its ports and schedule supply. The verdict is on
-    ``max_t E <= tolerance``; ``int R dt`` (``reaching_power``, zeros if None) is reported beside
-    it (``reaching_energy``: E should match it) and does not enter the verdict. Steps flagged in
-    ``jumps`` (N-1, storage resets such as a re-anchored reference) are left out of both sides
-    and counted as not applicable (``storage_reset``). Steps with a NaN or infinite sample
-    (bad evidence, not a reset) are left out too but counted apart (``non_finite``); a run with
-    any is never a pass (:func:`mfi_drake.tools.certify.run.certify_arrays` makes a passing
-    balance not applicable, a failing one stays failed). Margin ``tolerance - max_t E`` (J)."""
+    schedule terms ``S = 1/2 e'^T (M_d' - 2 D_d) e' + 1/2 e^T K_d' e`` (``e, e', e_f`` (N, 3);
+    ``M_d', K_d'`` by forward differences), integrated by the trapezoidal rule; ``E(t)`` is
+    the accumulated excess ``dV_e - (P + S) dt``. The integral of the reaching term of (24),
+    ``reaching_power = e'^T M_d (s' - A s)`` (W), is reported beside it, not judged. Steps
+    flagged in ``jumps`` (N-1, storage resets) are not tested (``storage_reset``), nor are
+    steps with a non-finite sample (``non_finite``)."""
     t = np.asarray(t, float)
-    e, e_dot, Md, Kd, Kf, e_f = (np.asarray(a, float) for a in (e, e_dot, Md, Kd, Kf, e_f))
-    Dd = np.zeros_like(Md) if Dd is None else np.asarray(Dd, float)
+    e, e_dot, e_f = (np.asarray(a, float) for a in (e, e_dot, e_f))
+    Md, Kd, Kf = (np.asarray(a, float) for a in (model.Md, model.Kd, model.Kf))
+    Dd = np.zeros_like(Md) if model.Dd is None else np.asarray(model.Dd, float)
     n = len(t)
     if n < 2 or not (np.all(np.isfinite(Md)) and np.all(np.isfinite(Kd))
                      and np.all(np.isfinite(Kf)) and np.all(np.isfinite(Dd))):
-        return _not_applicable("energy_balance", "no (finite) target model in the log")
+        return not_applicable("energy_balance", "no (finite) target model in the log")
     V_e = 0.5 * np.sum(Md * e_dot**2, 1) + 0.5 * np.sum(Kd * e**2, 1)
     P = np.sum(e_dot * (-Kf * e_f), 1)
     dt = np.diff(t)
@@ -89,19 +97,19 @@ def energy_balance_certificate(t: np.ndarray, e: np.ndarray, e_dot: np.ndarray,
               "not_applicable": {"storage_reset": int(np.count_nonzero(resets)),
                                  "non_finite": int(np.count_nonzero(non_finite))}}
     if not np.any(ok):
-        return _result("energy_balance", None, np.nan, np.nan, "J", counts,
-                       reason="no step with finite samples to test")
+        return result("energy_balance", None, np.nan, np.nan, "J", counts,
+                      reason="no step with finite samples to test")
     E = np.concatenate([[0.0], np.cumsum(np.where(ok, dV - port - schedule, 0.0))])
     worst = int(np.argmax(E))
     margin = tolerance - float(E[worst])
     reaching_ok = ok & np.isfinite(reaching)
-    return _result("energy_balance", margin >= 0.0, margin, float(t[worst]), "J", counts,
-                   excess_max=float(E[worst]), excess_final=float(E[-1]),
-                   port_energy=float(np.sum(port[ok])),
-                   schedule_energy=float(np.sum(schedule[ok])),
-                   reaching_energy=float(np.sum(reaching[reaching_ok])),
-                   storage_change=float(np.sum(dV[ok])), V_e_max=float(np.nanmax(V_e)),
-                   tolerance=tolerance)
+    return result("energy_balance", margin >= 0.0, margin, float(t[worst]), "J", counts,
+                  excess_max=float(E[worst]), excess_final=float(E[-1]),
+                  port_energy=float(np.sum(port[ok])),
+                  schedule_energy=float(np.sum(schedule[ok])),
+                  reaching_energy=float(np.sum(reaching[reaching_ok])),
+                  storage_change=float(np.sum(dV[ok])), V_e_max=float(np.nanmax(V_e)),
+                  tolerance=tolerance)
 
 
 def reference_resets(t: np.ndarray, replan_period: float | None) -> np.ndarray:
@@ -128,3 +136,27 @@ def piecewise_derivative(t: np.ndarray, y: np.ndarray, resets: np.ndarray) -> np
     for k in bad:
         out[k] = forward[k - 1] if k >= 1 and not resets[k - 1] else np.nan
     return out
+
+
+def remark6_on_run(t, log, cfg: dict, x_dot: np.ndarray, controller: str, tol) -> tuple:
+    """``(passivity, energy_balance)`` certificates of a logged run: the errors to c1's
+    reference ``x_r`` (its derivative one-sided, never across a re-anchoring step) and the
+    reaching term of (24) with the compensator's ``A``."""
+    Md, Dd, Kd, Kf = (np.asarray(log[k], float) for k in ("Md", "Dd", "Kd", "Kf"))
+    passivity = passivity_certificate(t, Md, Dd, Kd, tol.passivity)
+    if not (logged(log, "Md") and logged(log, "x_r")):
+        return passivity, not_applicable("energy_balance", "no target model")
+    resets = reference_resets(t, float(config_value(cfg, "replanner.period"))
+                              if controller == "c1" else None)
+    x_r = np.asarray(log["x_r"], float)
+    e = np.asarray(log["x"], float) - x_r
+    e_dot = x_dot - piecewise_derivative(t, x_r, resets)
+    e_f = np.asarray(log["F_ext"], float) - np.asarray(log["F_r"], float)
+    A = np.asarray(config_value(cfg, "compensator.A"), float)[:3]
+    s3 = np.asarray(log["s"], float)[:, :3]
+    reaching_power = np.sum(
+        e_dot * Md[:, :3] * (piecewise_derivative(t, s3, resets) - A * s3), 1)
+    model = TargetModelLog(Md[:, :3], Kd[:, :3], Kf[:, :3], Dd[:, :3])
+    energy = energy_balance_certificate(t, e, e_dot, e_f, model, reaching_power, resets,
+                                        tol.energy)
+    return passivity, energy
