@@ -33,7 +33,7 @@ from mfi_drake.robot.chain_dynamics import (
     kinematics,
     mass_matrix,
 )
-from mfi_drake.tools.bench.closed_loop import median_us_per_call
+from mfi_drake.tools.bench.timer import median_us_per_call
 
 NUM_STATES = 64
 

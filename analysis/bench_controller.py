@@ -38,7 +38,7 @@ from mfi_drake.control.model_reaching import ModelReachingConfig, RobustModelRea
 from mfi_drake.control.target_model import TargetModelScheduler
 from mfi_drake.control.unified import ConnectCompensatorLoop
 from mfi_drake.robot import panda
-from mfi_drake.tools.bench.closed_loop import median_us_per_call
+from mfi_drake.tools.bench.timer import median_us_per_call
 
 
 class _Perturber:
@@ -162,7 +162,7 @@ def bench_controller(calls: int, plant_path: bool = False, **overrides) -> dict[
 
 def bench_closed_loop(steps: int, plant_path: bool = False) -> dict[str, float]:
     """Per-step exclusive time of the controller and compensator callbacks, and the step."""
-    from mfi_drake.tools.bench.closed_loop import CallbackTimer
+    from mfi_drake.tools.bench.timer import CallbackTimer
 
     builder = DiagramBuilder()
     plant = builder.AddSystem(MultibodyPlant(time_step=0.001))

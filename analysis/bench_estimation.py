@@ -47,7 +47,7 @@ from mfi_drake.control.trajectories import (
     ForceStep,
     PointToPointConfig,
 )
-from mfi_drake.tools.bench.closed_loop import CallbackTimer
+from mfi_drake.tools.bench.timer import CallbackTimer
 
 DT = 0.001
 

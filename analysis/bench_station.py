@@ -30,7 +30,8 @@ from mfi_drake.robot import panda
 from mfi_drake.run.config import load_run_config
 from mfi_drake.run.simulation import build_run_diagram, initialize_context
 from mfi_drake.station.station import TOOL_KINEMATICS_SIZE, ToolPointKinematics, station_plant
-from mfi_drake.tools.bench.closed_loop import CallbackTimer, median_us_per_call, run_closed_loop
+from mfi_drake.tools.bench.closed_loop import run_closed_loop
+from mfi_drake.tools.bench.timer import CallbackTimer, median_us_per_call
 
 STATION_SYSTEMS = ("ft_sensor", "tool_kinematics", "contact_truth", "plant outputs (C++)")
 

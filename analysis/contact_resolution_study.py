@@ -60,7 +60,7 @@ from mfi_drake.robot import panda
 from mfi_drake.run.config import load_run_config
 from mfi_drake.station.environment import equivalent_tip_modulus
 from mfi_drake.station.probe import fit_effective_stiffness, simulate_probe
-from mfi_drake.tools.bench.closed_loop import run_physics_floor
+from mfi_drake.tools.bench.floor import run_physics_floor
 
 DEFAULT_HINTS = (0.01, 0.0075, 0.005, 0.0035, 0.0025)
 DEFAULT_COMPLIANT_HINTS = (0.01, 0.005, 0.0025)

@@ -139,7 +139,7 @@ def test_in_contact_the_replay_floor_reproduces_the_c1_contact_force():
 
 
 def test_median_us_per_call_calls_each_index_once_and_is_positive():
-    from mfi_drake.tools.bench.closed_loop import median_us_per_call
+    from mfi_drake.tools.bench.timer import median_us_per_call
 
     seen = []
 

@@ -1,24 +1,7 @@
-"""Where the closed loop's step goes: every part of it, summing to the measured total.
-
-``mfi-drake bench`` measures, in one process, the plain closed loop (CPU time per 1 ms step),
-an instrumented run of the same diagram (each Python callback's exclusive time), and the
-replay floor (the station's plant alone replaying c1's motion and torques through C++
-systems). :func:`step_breakdown` splits the plain loop's mean step into
-
-- **plant step** (C++: SAP, geometry, the plant's own caches), the replay floor's mean step
-  (it also holds a C++ ``JointStiffnessController`` and two trajectory sources, a few us);
-- each **Python system** (exclusive time of its callbacks; instrumented run, mean per step);
-- the **plant outputs** the Python systems read (C++; the sampled reaction forces and contact
-  results are copied into their output caches);
-- **Python dispatch**: the C++ -> Python transition of every callback (GIL, argument casts,
-  the return) outside the callback's own body, which the instrumentation cannot see:
-  callbacks per step x the per-call cost :func:`python_dispatch_us` measures;
-- **logging** (C++): the run's ``Multiplexer`` + ``VectorLogSink`` at 1 ms,
-  :func:`logging_us_per_step` on a diagram of the same widths;
-- **Simulator and framework**: what is left (event collection and dispatch, cache
-  invalidation, the time and witness bookkeeping per step, and the noise between runs; on
-  this shared machine a few tens of us either way).
-"""
+"""Where the closed loop's step goes: the plain loop's mean step split into the plant step
+(the replay floor), each Python system, the plant outputs they read, the C++ -> Python dispatch
+of every callback, the logging and the Simulator's rest, summing to the measured total (the
+parts: docs/design/speed.md)."""
 
 from __future__ import annotations
 
@@ -115,9 +98,8 @@ def logging_us_per_step(widths, steps: int = 3000) -> float:
 def step_breakdown(total_us: float, replay_floor_us: float, python_systems_us: dict,
                    plant_outputs_us: float, callbacks_per_step: float, dispatch_us: float,
                    logging_us: float) -> dict:
-    """``{"parts": {name: us}, "python_systems": {name: us}, "total": us}``: the mean step of
-    the closed loop split as the module docstring says; the parts sum to ``total_us`` (the
-    last one, the Simulator and framework, is what the others leave)."""
+    """``{"parts": {name: us}, "python_systems": {name: us}, "total": us, ...}``: the parts sum
+    to ``total_us`` (the last, the Simulator and framework, is what the others leave)."""
     parts = {PARTS[0]: replay_floor_us, PARTS[1]: plant_outputs_us,
              PARTS[2]: callbacks_per_step * dispatch_us, PARTS[3]: logging_us}
     python_total = float(sum(python_systems_us.values()))

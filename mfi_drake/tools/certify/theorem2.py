@@ -22,23 +22,20 @@ __all__ = ["BoundaryLayer", "Theorem2Constants", "lyapunov_v", "operational_spac
 
 @dataclass(frozen=True)
 class Theorem2Constants:
-    """The constants of (29) in the weighted coordinates."""
+    """The constants of (29) in the weighted coordinates: ``lambda_min(K_s,w) = min K_s,i /
+    W_i`` (kg/s), ``k_r''`` the largest eigenvalue of ``S^-1 M_O S^-1`` over the run (kg) and
+    ``eps`` of (27) (N); (29) reads ``V' <= -a V - b sqrt(V)``."""
 
     lambda_min_Ks: float
-    """``lambda_min(K_s,w) = min K_s,i / W_i`` (kg/s)."""
     k_r2: float
-    """``k_r''``, the largest eigenvalue of ``S^-1 M_O S^-1`` over the run (kg)."""
     epsilon: float
-    """``eps`` of (27) (N)."""
 
     @property
     def a(self) -> float:
-        """The exponential rate of (29), ``2 lambda_min(K_s) / k_r''`` (1/s)."""
         return 2.0 * self.lambda_min_Ks / self.k_r2
 
     @property
     def b(self) -> float:
-        """The ``sqrt(V)`` coefficient of (29), ``eps sqrt(2 / k_r'')``."""
         return self.epsilon * math.sqrt(2.0 / self.k_r2)
 
 
@@ -112,8 +109,8 @@ def theorem2_layer_bound_rate(V: np.ndarray, s_w: np.ndarray, d: np.ndarray, phi
 
 
 def _sample_exclusions(not_applicable_masks: dict | None, V: np.ndarray):
-    """The per-sample masks (with ``non_finite`` V last), each sample counted under its first
-    reason, and the union of the masks."""
+    """The per-sample masks, the samples of each (counted under their first reason), and the
+    union."""
     masks = {reason: np.asarray(mask, bool)
              for reason, mask in (not_applicable_masks or {}).items()}
     masks["non_finite"] = ~np.isfinite(V)
@@ -125,8 +122,8 @@ def _sample_exclusions(not_applicable_masks: dict | None, V: np.ndarray):
 
 
 def _step_exclusions(excluded: np.ndarray, steps_not_applicable: dict | None):
-    """Steps with neither end excluded (``sample_ok``), and of them those no step mask drops
-    (``step_ok``); the steps each step mask dropped, and the union of the step masks."""
+    """The steps to test, those with neither end excluded, the count of each step mask, and
+    the union of the step masks."""
     step_ok = ~(excluded[:-1] | excluded[1:])
     sample_ok = step_ok.copy()
     counts, step_masked = {}, np.zeros(len(excluded) - 1, bool)
@@ -139,9 +136,8 @@ def _step_exclusions(excluded: np.ndarray, steps_not_applicable: dict | None):
 
 
 def _rate_excess(t, V, constants: Theorem2Constants, layer: BoundaryLayer | None):
-    """``V'`` per step (forward differences), its excess over the bound at the step's mean
-    ``V`` ((29), or the layer bound on steps with either end inside the layer), the steps in
-    the layer, and those where the layer bound is not finite."""
+    """``V'`` per step, its excess over (29) or the layer bound at the step's mean ``V``, the
+    steps in the layer and those with a non-finite layer bound."""
     n = len(t)
     in_layer = bad_d = np.zeros(n - 1, bool)
     with np.errstate(invalid="ignore"):
@@ -162,8 +158,8 @@ def _rate_excess(t, V, constants: Theorem2Constants, layer: BoundaryLayer | None
 
 
 def _boundary_layer_counts(masks, V, V_dot, sample_ok, step_masked, a, tolerance) -> dict:
-    """For information: the steps excluded by ``boundary_layer`` only, and how many of them
-    satisfy the exponential part ``V' <= -(2 lambda_min(K_s)/k_r'') V`` of (29)."""
+    """For information: the steps excluded by ``boundary_layer`` only, and how many satisfy
+    the exponential part of (29), ``V' <= -a V``."""
     others = np.zeros(len(V), bool)
     for reason, mask in masks.items():
         if reason != "boundary_layer":
@@ -175,8 +171,8 @@ def _boundary_layer_counts(masks, V, V_dot, sample_ok, step_masked, a, tolerance
 
 
 def _coverage(phases: dict | None, step_ok: np.ndarray, min_tested_fraction: float):
-    """The tested fraction of each phase's steps (a step is in the phase of its first
-    sample), and the phases below ``min_tested_fraction``."""
+    """The tested fraction of each phase's steps (by their first sample), and the phases
+    below ``min_tested_fraction``."""
     fractions, short = {}, []
     for phase, mask in (phases or {}).items():
         in_phase = np.asarray(mask, bool)[:-1]
@@ -256,9 +252,8 @@ def theorem2_certificate(t: np.ndarray, V: np.ndarray, constants: Theorem2Consta
 
 # -- on a logged run ---------------------------------------------------------------------------
 def _exclusion_masks(t, log, cfg, controller, tol, layer_tested: bool):
-    """Per-sample masks of the samples where Theorem 2 does not apply, by reason (in the order
-    they are counted), and the contact flags. The boundary layer is a reason only when it is
-    not tested by its own bound (``layer_tested``)."""
+    """Per-sample masks where Theorem 2 does not apply, by reason in counting order (the
+    layer only when it is not tested by its own bound), and the contact flags."""
     mr = config_value(cfg, "model_reaching")
     tau = np.asarray(log["tau"], float)
     contact = np.nan_to_num(np.asarray(log["in_contact"], float)) > 0.5
@@ -276,9 +271,8 @@ def _exclusion_masks(t, log, cfg, controller, tol, layer_tested: bool):
 
 
 def _contact_transient(t, contact, cfg, tol) -> np.ndarray:
-    """The samples from the physical contact change (the logged flag is the estimator's,
-    debounced by ``contact_samples_on`` / ``_off`` samples) to ``contact_transient`` s after
-    the logged one."""
+    """From the physical contact change (the logged flag is debounced by the estimator) to
+    ``contact_transient`` s after the logged one."""
     est = cfg.get("estimator", {}) if isinstance(cfg.get("estimator"), dict) else {}
     period = float(est.get("period", 0.001))
     lag_on = float(est.get("contact_samples_on", 0)) * period
@@ -296,8 +290,7 @@ def _weights(mr: dict) -> np.ndarray:
 
 
 def _bounds_of_run(run: dict, mr: dict) -> dict:
-    """The bounds of (27) the run's controller used (run.json metrics; older runs: the
-    config's fixed numbers)."""
+    """The bounds of (27) the run used (run.json metrics; older runs: the config's)."""
     reported = run.get("metrics", {}).get("controller", {}).get("model_error_bounds")
     if isinstance(reported, dict):
         return reported
@@ -307,8 +300,7 @@ def _bounds_of_run(run: dict, mr: dict) -> dict:
 
 
 def _measured_bounds(cfg: dict, mr: dict):
-    """The bounds of (27) measured from the run's controller model and plant (None when the
-    config lacks a field)."""
+    """The bounds of (27) measured again from the run's models (None without the fields)."""
     from mfi_drake.control.model_reaching.bounds import (
         measure_model_error_bounds,
         sensor_error_bound,
@@ -331,10 +323,9 @@ def _measured_bounds(cfg: dict, mr: dict):
 
 
 def _layer_series(t, s, x_twist, W, bounds, mr) -> BoundaryLayer | None:
-    """The law's boundary layer rebuilt from the log: ``d`` of (27) from the bounds the run
-    used, ``x'_eq = x' - s`` (by (20) and (26)) and ``x''_eq`` its forward difference, and
-    ``phi = max(boundary_layer, d / layer_gain_max)``. None when the layer is not tested: a
-    run without the 6-D ``x'`` or its bounds, or the sign law (``phi = 0``)."""
+    """The law's layer rebuilt from the log: ``d`` of (27) with ``x'_eq = x' - s`` (by (20) and
+    (26)) and ``x''_eq`` its forward difference. None without the 6-D ``x'`` or the bounds, or
+    for the sign law (``phi = 0``)."""
     phi = float(mr.get("boundary_layer", 0.0) or 0.0)
     try:
         delta = [float(bounds[name]) for name in BOUND_NAMES]
@@ -356,8 +347,8 @@ def _layer_series(t, s, x_twist, W, bounds, mr) -> BoundaryLayer | None:
 
 
 def _premise_at_rest(bounds: dict, premise_bounds: dict, epsilon: float) -> dict | None:
-    """The premise of (27) at rest (``x'_eq = x''_eq = 0``) in the weighted coordinates: the
-    run's ``d = delta_GO + delta_F + eps`` against the model error ``delta_GO + delta_F``."""
+    """The premise of (27) at rest: ``d = delta_GO + delta_F + eps`` against the model error
+    ``delta_GO + delta_F``."""
     try:
         at_rest = float(premise_bounds["delta_GO"]) + float(premise_bounds["delta_F"])
         d_rest = float(bounds["delta_GO"]) + float(bounds["delta_F"]) + epsilon
@@ -367,8 +358,7 @@ def _premise_at_rest(bounds: dict, premise_bounds: dict, epsilon: float) -> dict
 
 
 def _run_details(result_: dict, t, reasons, bounds, cfg, mr) -> None:
-    """What the run adds to the certificate: the law's settings and bounds, the samples where
-    the robust gain was not realisable, the bounds measured again from the run's models and
+    """The samples where the robust gain was not realisable, the bounds measured again and
     the premise of (27)."""
     limited = reasons["torque_saturation"] | reasons["rate_saturation"]
     result_["counts"]["robust_gain_unrealisable"] = {
