@@ -141,110 +141,104 @@ def _finding(fid: str, claim: str, margin, numbers: dict, evidence: str) -> dict
 # Findings on one seed
 
 
-def evaluate_findings(summaries: dict, incline: dict | None = None) -> list[dict]:
-    """F1-F11 on one seed's summaries (by base name) and incline summary."""
-    peak = _values(summaries, "peak_contact_force")
-    rmse = _values(summaries, "free_space_rms_error")
-    losses = _values(summaries, "contact_losses")
-    out_time = _values(summaries, "time_out_of_contact")
-    first = _values(summaries, "first_contact_time")
-    speed = _values(summaries, "impact_speed")
-    second_peak = _values(summaries, "second_contact_peak_force")
-    timing = (f"first contact: {_line(first, 's', 1.0, '{:.3f}')}; impact speed: "
-              f"{_line(speed, 'm/s', 1.0, '{:.3f}')}")
-    findings = []
+#: The findings that compare two numbers of every case with a required gap: (id, claim, metric,
+#: the number that must be larger, the one it must exceed, the gap).
+RATIO_FINDINGS = (
+    ("F1", "C3 is the most compliant: the smallest contact force (Case I and II)", "peak",
+     lambda r: min(r["c1"], r["c2"], r["c4"]), lambda r: r["c3"], F1_GAP),
+    ("F2", "C3 tracks worst in free space", "rmse",
+     lambda r: r["c3"], lambda r: max(r["c1"], r["c2"], r["c4"]), F2_GAP),
+    ("F4", "C4 tracks well in free space (better than C3)", "rmse",
+     lambda r: r["c3"], lambda r: r["c4"], F4_GAP),
+    ("F5", "C4 has the largest contact force", "peak",
+     lambda r: r["c4"], lambda r: max(r["c1"], r["c2"], r["c3"]), F5_GAP),
+    ("F8", "C1 and C2 track better than C3 in free space", "rmse",
+     lambda r: r["c3"], lambda r: max(r["c1"], r["c2"]), F8_GAP),
+)
 
-    # F1: C3 the most compliant (smallest contact force).
+
+def _case_metrics(summaries: dict) -> dict:
+    """The metrics the case findings read, per case and controller."""
+    m = {name: _values(summaries, key) for name, key in (
+        ("peak", "peak_contact_force"), ("rmse", "free_space_rms_error"),
+        ("losses", "contact_losses"), ("out_time", "time_out_of_contact"),
+        ("first", "first_contact_time"), ("speed", "impact_speed"),
+        ("second_peak", "second_contact_peak_force"))}
+    m["timing"] = (f"first contact: {_line(m['first'], 's', 1.0, '{:.3f}')}; impact speed: "
+                   f"{_line(m['speed'], 'm/s', 1.0, '{:.3f}')}")
+    return m
+
+
+def _ratio_finding(spec, m: dict) -> dict:
+    fid, claim, metric, larger, smaller, gap = spec
+    values = m[metric]
     margin = None
-    if _complete(peak):
-        margin = min(ratio_margin(min(peak[c][k] for k in ("c1", "c2", "c4")), peak[c]["c3"],
-                                  F1_GAP) for c in CASES)
-    findings.append(_finding(
-        "F1", "C3 is the most compliant: the smallest contact force (Case I and II)", margin,
-        {"peak_contact_force": peak}, f"peak contact force: {_line(peak, 'N')}; {timing}."))
+    if _complete(values):
+        margin = min(ratio_margin(larger(values[c]), smaller(values[c]), gap) for c in CASES)
+    if metric == "peak":
+        return _finding(fid, claim, margin, {"peak_contact_force": values},
+                        f"peak contact force: {_line(values, 'N')}; {m['timing']}.")
+    return _finding(fid, claim, margin, {"free_space_rms_error": values},
+                    f"free-space RMS |x - x_d|: {_line(values, 'mm', 1e3, '{:.2f}')}.")
 
-    # F2: C3 tracks worst in free space, by a real gap.
-    margin = None
-    if _complete(rmse):
-        margin = min(ratio_margin(rmse[c]["c3"], max(rmse[c][k] for k in ("c1", "c2", "c4")),
-                                  F2_GAP) for c in CASES)
-    findings.append(_finding("F2", "C3 tracks worst in free space", margin,
-                             {"free_space_rms_error": rmse},
-                             f"free-space RMS |x - x_d|: {_line(rmse, 'mm', 1e3, '{:.2f}')}."))
 
-    # F3: C3 bounces on Case II.
+def _f3(summaries: dict, m: dict) -> dict:
+    """C3 bounces on Case II."""
     value = _m(summaries, "case2", "c3", "contact_losses")
     touched = _m(summaries, "case2", "c3", "first_contact_time") is not None
     margin = None if value is None else (value - 1 if touched else -1)
-    findings.append(_finding(
+    return _finding(
         "F3", "C3 bounces (a second contact) on Case II", margin,
-        {"contact_losses": losses, "time_out_of_contact": out_time},
-        f"contact losses after first contact: {_line(losses, '', 1.0, '{:d}')}; time out of "
-        f"contact: {_line(out_time, 's', 1.0, '{:.3f}')}."))
+        {"contact_losses": m["losses"], "time_out_of_contact": m["out_time"]},
+        f"contact losses after first contact: {_line(m['losses'], '', 1.0, '{:d}')}; time out "
+        f"of contact: {_line(m['out_time'], 's', 1.0, '{:.3f}')}.")
 
-    # F4: C4 tracks well in free space (better than C3 by 2x).
-    margin = None
-    if _complete(rmse):
-        margin = min(ratio_margin(rmse[c]["c3"], rmse[c]["c4"], F4_GAP) for c in CASES)
-    findings.append(_finding("F4", "C4 tracks well in free space (better than C3)", margin,
-                             {"free_space_rms_error": rmse},
-                             f"free-space RMS |x - x_d|: {_line(rmse, 'mm', 1e3, '{:.2f}')}."))
 
-    # F5: C4 has the largest contact force.
+def _f6(m: dict) -> dict:
+    """C4's second contact worse than C3's, worst on Case II."""
+    losses, out_time, second_peak = m["losses"], m["out_time"], m["second_peak"]
+    pair = ("c3", "c4")
+    sub = {c: {k: losses[c][k] for k in pair} for c in CASES}
     margin = None
-    if _complete(peak):
-        margin = min(ratio_margin(peak[c]["c4"], max(peak[c][k] for k in ("c1", "c2", "c3")),
-                                  F5_GAP) for c in CASES)
-    findings.append(_finding("F5", "C4 has the largest contact force", margin,
-                             {"peak_contact_force": peak},
-                             f"peak contact force: {_line(peak, 'N')}; {timing}."))
-
-    # F6: C4's second contact worse than C3's, worst on Case II.
-    margin = None
-    sub = {c: {k: losses[c][k] for k in ("c3", "c4")} for c in CASES}
-    pair = {c: {k: out_time[c][k] for k in ("c3", "c4")} for c in CASES}
     if _complete(sub):
         if losses["case2"]["c4"] < 1:
             margin = -1.0
         else:
-            sp = {c: {k: second_peak[c][k] or 0.0 for k in ("c3", "c4")} for c in CASES}
-            ot = {k: out_time["case2"][k] or 0.0 for k in ("c3", "c4")}
+            sp = {c: {k: second_peak[c][k] or 0.0 for k in pair} for c in CASES}
+            ot = {k: out_time["case2"][k] or 0.0 for k in pair}
             margin = min(ratio_margin(sp["case2"]["c4"], sp["case2"]["c3"], F6_GAP),
                          ratio_margin(ot["c4"], ot["c3"], F6_GAP),
                          ratio_margin(sp["case2"]["c4"], sp["case1"]["c4"], 1.0))
-    findings.append(_finding(
+    times = {c: {k: out_time[c][k] for k in pair} for c in CASES}
+    peaks = {c: {k: second_peak[c][k] for k in pair} for c in CASES}
+    return _finding(
         "F6", "C4 has a worse second contact than C3, worst on Case II", margin,
         {"contact_losses": losses, "time_out_of_contact": out_time,
          "second_contact_peak_force": second_peak},
         f"contact losses: {_line(sub, '', 1.0, '{:d}')}; second-contact peak force: "
-        f"{_line({c: {k: second_peak[c][k] for k in ('c3', 'c4')} for c in CASES}, 'N')} "
-        f"(n/a: no loss); time out of contact: "
-        f"{_line(pair, 's', 1.0, '{:.3f}')}."))
+        f"{_line(peaks, 'N')} (n/a: no loss); time out of contact: "
+        f"{_line(times, 's', 1.0, '{:.3f}')}.")
 
-    # F7: C1 and C2 establish contact stably.
-    sub = {c: {k: losses[c][k] for k in ("c1", "c2")} for c in CASES}
+
+def _f7(m: dict) -> dict:
+    """C1 and C2 establish contact stably."""
+    sub = {c: {k: m["losses"][c][k] for k in ("c1", "c2")} for c in CASES}
     margin = None
     if _complete(sub):
-        touched = all(first[c][k] is not None for c in CASES for k in ("c1", "c2"))
+        touched = all(m["first"][c][k] is not None for c in CASES for k in ("c1", "c2"))
         margin = float(-sum(sub[c][k] for c in CASES for k in ("c1", "c2"))) if touched \
             else -1.0
-    findings.append(_finding("F7", "C1 and C2 establish contact stably (no second contact)",
-                             margin, {"contact_losses": sub},
-                             f"contact losses: {_line(sub, '', 1.0, '{:d}')}."))
+    return _finding("F7", "C1 and C2 establish contact stably (no second contact)", margin,
+                    {"contact_losses": sub}, f"contact losses: {_line(sub, '', 1.0, '{:d}')}.")
 
-    # F8: C1 and C2 track better than C3.
-    margin = None
-    if _complete(rmse):
-        margin = min(ratio_margin(rmse[c]["c3"], max(rmse[c]["c1"], rmse[c]["c2"]), F8_GAP)
-                     for c in CASES)
-    findings.append(_finding("F8", "C1 and C2 track better than C3 in free space", margin,
-                             {"free_space_rms_error": rmse},
-                             f"free-space RMS |x - x_d|: {_line(rmse, 'mm', 1e3, '{:.2f}')}."))
 
-    # F9: C2's contact force exceeds C1's, most on Case II; also with the printed anchoring.
-    findings.append(_f9(summaries, "c1"))
-    findings += _incline_findings(incline)
-    return findings
+def evaluate_findings(summaries: dict, incline: dict | None = None) -> list[dict]:
+    """F1-F11 on one seed's summaries (by base name) and incline summary."""
+    m = _case_metrics(summaries)
+    findings = [_ratio_finding(spec, m) for spec in RATIO_FINDINGS]
+    findings += [_f3(summaries, m), _f6(m), _f7(m), _f9(summaries, "c1")]
+    findings.sort(key=lambda f: int(f["id"][1:]))
+    return findings + _incline_findings(incline)
 
 
 def f9_margin(c1: dict, c2: dict) -> float:
@@ -256,6 +250,7 @@ def f9_margin(c1: dict, c2: dict) -> float:
 
 
 def _f9(summaries: dict, c1_name: str) -> dict:
+    """C2's contact force exceeds C1's, most on Case II; also with the printed anchoring."""
     c1 = {c: _m(summaries, c, c1_name, "peak_contact_force") for c in CASES}
     c2 = {c: _m(summaries, c, "c2", "peak_contact_force") for c in CASES}
     margin, evidence = None, ""
@@ -280,22 +275,30 @@ def _f9(summaries: dict, c1_name: str) -> dict:
     return finding
 
 
+_CLAIM10 = "C1 tracks the y/z force steps on the inclined surface (Fig. 8)"
+_CLAIM11 = "The estimated stiffness and damping converge (Fig. 9)"
+
+
 def _incline_findings(incline: dict | None) -> list[dict]:
     """F10 (Fig. 8) and F11 (Fig. 9) from the incline summary."""
-    claim10 = "C1 tracks the y/z force steps on the inclined surface (Fig. 8)"
-    claim11 = "The estimated stiffness and damping converge (Fig. 9)"
     if not incline or incline.get("status") != "evaluated":
         reason = (incline or {}).get("reason", "no incline run")
-        return [_finding("F10", claim10, None, {}, f"Not evaluated: {reason}."),
-                _finding("F11", claim11, None, {}, f"Not evaluated: {reason}.")]
+        return [_finding("F10", _CLAIM10, None, {}, f"Not evaluated: {reason}."),
+                _finding("F11", _CLAIM11, None, {}, f"Not evaluated: {reason}.")]
+    judged = {label: w for label, w in incline["force_windows"].items()
+              if label in ("before 15 s", "end")}
+    return [_f10(incline, judged), _f11(incline, judged)]
+
+
+def _f10(incline: dict, judged: dict) -> dict:
+    """The plateaus of the force steps, and no contact loss after the first step."""
     windows = incline["force_windows"]
-    judged = {label: w for label, w in windows.items() if label in ("before 15 s", "end")}
     step = incline.get("after_step") or {}
-    margin10 = None
+    margin = None
     if len(judged) == 2 and step.get("losses") is not None:
         worst = max(abs(w[a]["F_ext_mean"] - w[a]["F_d"]) for w in judged.values()
                     for a in ("y", "z"))
-        margin10 = (F10_FORCE - worst) if step["losses"] == 0 else -float(step["losses"])
+        margin = (F10_FORCE - worst) if step["losses"] == 0 else -float(step["losses"])
     parts = [f"{label}: F_y {w['y']['F_ext_mean']:.2f} (F_d {w['y']['F_d']:.2f}), F_z "
              f"{w['z']['F_ext_mean']:.2f} (F_d {w['z']['F_d']:.2f}) N"
              for label, w in windows.items()]
@@ -314,24 +317,25 @@ def _incline_findings(incline: dict | None) -> list[dict]:
         evidence += (" Control run (not in the paper): c2 on the same incline: losses after "
                      f"the step {fmt(cstep.get('losses'), 1, '{:d}')}; " + "; ".join(cparts)
                      + ".")
-    f10 = _finding("F10", claim10, margin10, {"force_windows": windows, "after_step": step},
-                   evidence)
+    return _finding("F10", _CLAIM10, margin, {"force_windows": windows, "after_step": step},
+                    evidence)
 
+
+def _f11(incline: dict, judged: dict) -> dict:
+    """The estimates' spread over the end of the run, and their error to the logged truth."""
     estimates = incline["estimates"]
     keys = ("Ke_hat_y", "Ke_hat_z", "De_hat_y", "De_hat_z")
     values = [estimates.get(k) for k in keys]
-    margin11 = None
-    truth = incline.get("truth_available", False)
+    margin = None
     if len(judged) == 2 and all(v is not None for v in values):
         margins = [1.0 - v["tail_spread"] / (F11_SPREAD * abs(v["tail_mean"]))
                    if v["tail_mean"] else -1.0 for v in values]
         for key, v in zip(keys, values, strict=True):
-            error = v.get("truth_error")
-            if error is not None:
+            if v.get("truth_error") is not None:
                 limit = F11_KE_ERROR if key.startswith("Ke") else F11_DE_ERROR
-                margins.append(1.0 - error / limit)
-        margin11 = min(margins)
-    evidence11 = "; ".join(
+                margins.append(1.0 - v["truth_error"] / limit)
+        margin = min(margins)
+    evidence = "; ".join(
         f"{k}: " + ("no estimate" if v is None else
                     f"final {v['final']:.1f}, mean {v['tail_mean']:.1f}, spread "
                     f"{v['tail_spread']:.1f}" + (
@@ -339,12 +343,11 @@ def _incline_findings(incline: dict | None) -> list[dict]:
                         if v.get("truth_error") is not None else ""))
         for k, v in estimates.items()) + " (N/m, N s/m; last 20 % of the run)."
     if len(judged) < 2:
-        evidence11 += " The run is shorter than 15 s: the estimates are judged on full runs."
-    if not truth:
-        evidence11 = ("No ground truth (the run logs no Ke_true/De_true): judged on the "
-                      "spread only, not against the environment. " + evidence11)
-    f11 = _finding("F11", claim11, margin11, {"estimates": estimates}, evidence11)
-    return [f10, f11]
+        evidence += " The run is shorter than 15 s: the estimates are judged on full runs."
+    if not incline.get("truth_available", False):
+        evidence = ("No ground truth (the run logs no Ke_true/De_true): judged on the "
+                    "spread only, not against the environment. " + evidence)
+    return _finding("F11", _CLAIM11, margin, {"estimates": estimates}, evidence)
 
 
 # ---------------------------------------------------------------------------------------------
