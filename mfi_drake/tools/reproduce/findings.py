@@ -23,9 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from mfi_drake.run.metrics import contact_mask
-
-#: Statuses of a run whose log is whole: an ``unsafe`` run (the safety monitor) is judged too.
-FINISHED = ("completed", "unsafe")
+from mfi_drake.tools.sweep.engine import FINISHED
 
 CASES = ("case1", "case2")
 CASE_CONTROLLERS = ("c1", "c2", "c3", "c4")

@@ -2,34 +2,13 @@
 
     mfi-drake reproduce --out DIR [--duration-scale F] [--jobs N] [--seeds 0:5] [--with-classic]
 
-Runs c1-c4 on case1 and case2 (Figs. 4-7) and c1 on the inclined surface (Figs. 8-9), plus
-c2 on the incline as a control run (not in the paper: it tells a fault of the replanning chain
-from one of the scenario), writes
-``DIR/runs/<scenario>_<controller>/run.npz|run.json``, ``DIR/figures/*.png|*.svg`` (the paper's
-layout, :mod:`mfi_drake.tools.reproduce.figures`), ``DIR/metrics.json`` and ``DIR/REPORT.md``: per
-case a table
-of free-space RMS tracking error, peak contact force, force overshoot over F_d, contact losses
-after the first contact (second contacts), steady-state force error and settling time, and each
-of the paper's findings stated as holds or does not hold with the numbers and, where it does not
-hold, the evidence from the logs.
-
-Durations. case1/case2 run ``CASE_DURATION`` = 6 s: the approach takes 0.8-1.0 s (the desired
-motion reaches the surface after 0.2 s dwell + 0.6 s travel at 0.1 m/s), leaving 5 s in contact,
-the span the paper plots after its contact (its runs are 10 s with a longer approach). The
-incline runs its full 20 s (force steps at 7 s and 15 s). ``--duration-scale`` multiplies both
-(the tests use 0.05). Nothing in the scenarios is tuned for the comparison: every run uses the
-scenario defaults and the controllers' paper values.
-
-Seeds. ``--seeds A:B`` (default ``0:5``, five seeds; also ``S`` or ``S1,S2``) runs
-every case on each seed into ``DIR/runs/seed<S>/<name>``. A finding holds when it holds on
-every seed; REPORT.md shows each metric as the mean and min-max over the seeds and each
-finding's worst-seed margin (:mod:`mfi_drake.tools.reproduce.findings`). The first seed also
-runs the variants the report sets beside the defaults: C3/C4 with the printed reading of
-``F_d`` (``impedance.force_onset=start``: from t = 0) and C1 with the paper's printed velocity
-anchoring (``replanner.anchor_velocity=measured``, for F9). The figures are the first seed's.
-
-Runs go ``--jobs`` at a time (default 2, one per core here) on the sweep engine
-(:mod:`mfi_drake.tools.sweep.engine`): a local Dask cluster of ``--jobs`` process workers.
+Runs c1-c4 on case1 and case2 (Figs. 4-7), c1 on the inclined surface (Figs. 8-9) and c2 there
+as a control run (not in the paper), on every seed, on the sweep engine
+(:mod:`mfi_drake.tools.sweep.engine`); the first seed also runs the variants the report sets
+beside the defaults (:data:`VARIANTS`). Writes ``DIR/runs/seed<S>/<scenario>_<controller>/``,
+``DIR/figures/`` (the first seed's, :mod:`.figures`), ``DIR/metrics.json`` and
+``DIR/REPORT.md``: per case a table of metrics (mean and min-max over the seeds) and each of
+the paper's findings (:mod:`.findings`) with its worst-seed margin and evidence.
 """
 
 from __future__ import annotations
@@ -42,7 +21,10 @@ from pathlib import Path
 
 from mfi_drake.errors import EXIT_FAIL, EXIT_OK, ConfigError, json_safe
 from mfi_drake.tools.reproduce.findings import (  # noqa: F401  (re-exported)
+    CASE_CONTROLLERS,
+    CASES,
     CRITERIA,
+    FINISHED,
     aggregate_findings,
     evaluate_findings,
     fmt,
@@ -50,9 +32,10 @@ from mfi_drake.tools.reproduce.findings import (  # noqa: F401  (re-exported)
     metric_statistics,
 )
 
-CASE_DURATION = 6.0      # s, case1 and case2
+#: s: the approach takes 0.8-1.0 s, leaving 5 s in contact, the span the paper plots after its
+#: contact (its runs are 10 s with a longer approach). ``--duration-scale`` multiplies both.
+CASE_DURATION = 6.0
 INCLINE_DURATION = 20.0  # s, the incline's force steps come at 7 s and 15 s
-CASE_CONTROLLERS = ("c1", "c2", "c3", "c4")
 CLASSIC = "impedance_classic"
 #: Fig. 8's target model change (Sec. IV): from K_d = diag(300, 300, 300, .5, .5, .5),
 #: K_f = 0 to K_d = diag(300, 0, 0, .5, .5, .5), K_f = diag(0, -0.5, -0.5, 0, 0, 0). The run
@@ -61,7 +44,6 @@ INCLINE_TARGET_MODEL = (
     "target_model.Kd_contact=[300.0, 0.0, 0.0, 0.5, 0.5, 0.5]",
     "target_model.Kf_contact=[0.0, -0.5, -0.5, 0.0, 0.0, 0.0]",
 )
-CASES = ("case1", "case2")
 DEFAULT_SEEDS = (0, 1, 2, 3, 4)
 #: Variant runs of the first seed: (suffix, scenario controller, overrides).
 VARIANTS = (
@@ -136,11 +118,6 @@ def planned_runs(duration_scale: float, classic: bool = False, seeds=(0,),
 
 # ---------------------------------------------------------------------------------------------
 # Running
-
-
-#: Statuses of a run whose log is whole: an ``unsafe`` run (the safety monitor) is
-#: evaluated like a completed one and named unsafe in the report.
-FINISHED = ("completed", "unsafe")
 
 
 def _summary(task: dict, result: dict) -> dict:
@@ -221,49 +198,54 @@ def printed_reading_findings(summaries: dict, incline: dict) -> list[dict]:
             ("F1", "F2", "F3", "F4", "F5", "F6", "F8")]
 
 
-def write_report(out: Path, settings: dict, stats: dict, findings: list[dict],
-                 inclines: dict, figures: list[str], printed: list[dict],
-                 failed: list[dict], unsafe: list[dict] = ()) -> None:
+def _header_lines(settings: dict, failed: list[dict], unsafe) -> list[str]:
     seeds = settings["seeds"]
-    lines = ["# Reproduction of Lin, Chen, Yao (AIM 2021), Sec. IV, in simulation", ""]
-    lines += [f"Command: `{settings['command']}`. Runs: {settings['runs']} "
-              f"({settings['completed']} completed) in {settings['wall_time']:.0f} s wall with "
-              f"{settings['jobs']} job(s); case1/case2 {settings['case_duration']:g} s, incline "
-              f"{settings['incline_duration']:g} s simulated (duration scale "
-              f"{settings['duration_scale']:g}), seeds {', '.join(map(str, seeds))}. The runs "
-              f"took {settings['cpu_time']:.0f} s of CPU time in all (wall time grows when other "
-              "processes share the cores).", ""]
-    for s in failed:
-        lines.append(f"- **{s['name']} failed**: {s['error']}")
-    for s in unsafe:  # a whole log, evaluated, but beyond what a Panda can do
-        lines.append(f"- **{s['name']} unsafe** (safety monitor): {s.get('unsafe_reason')}")
+    lines = ["# Reproduction of Lin, Chen, Yao (AIM 2021), Sec. IV, in simulation", "",
+             f"Command: `{settings['command']}`. Runs: {settings['runs']} "
+             f"({settings['completed']} completed) in {settings['wall_time']:.0f} s wall with "
+             f"{settings['jobs']} job(s); case1/case2 {settings['case_duration']:g} s, incline "
+             f"{settings['incline_duration']:g} s simulated (duration scale "
+             f"{settings['duration_scale']:g}), seeds {', '.join(map(str, seeds))}. The runs "
+             f"took {settings['cpu_time']:.0f} s of CPU time in all (wall time grows when other "
+             "processes share the cores).", ""]
+    lines += [f"- **{s['name']} failed**: {s['error']}" for s in failed]
+    lines += [f"- **{s['name']} unsafe** (safety monitor): {s.get('unsafe_reason')}"
+              for s in unsafe]  # a whole log, evaluated, but beyond what a Panda can do
     if failed or unsafe:
         lines.append("")
-    lines += ["Nothing was tuned for this comparison: every run uses the scenario defaults "
-              "(`mfi-drake config --scenario NAME`) and the controllers' paper values; the "
-              "incline runs set the paper's Fig. 8 target model (`--set "
-              + "`, `--set ".join(INCLINE_TARGET_MODEL) + "`). The simulated robot has the "
-              "identified joint friction, which no controller models "
-              "(`scenario.station.plant.joint_friction`). C3 and C4 see `F_d` from their "
-              "detected first contact, ramped in over 1 s (`impedance.force_onset`, "
-              "mfi_drake/baselines/impedance.py). Contact metrics use the noise-free normal "
-              "contact force with hysteresis (on above 0.5 N, off below 0.05 N); a contact loss "
-              "after the first contact is a bounce, the paper's \"second contact\". Each cell "
-              f"is the mean over the {len(seeds)} seed(s) and, where they differ, the min-max.",
-              ""]
+    return lines + [
+        "Nothing was tuned for this comparison: every run uses the scenario defaults "
+        "(`mfi-drake config --scenario NAME`) and the controllers' paper values; the "
+        "incline runs set the paper's Fig. 8 target model (`--set "
+        + "`, `--set ".join(INCLINE_TARGET_MODEL) + "`). The simulated robot has the "
+        "identified joint friction, which no controller models "
+        "(`scenario.station.plant.joint_friction`). C3 and C4 see `F_d` from their "
+        "detected first contact, ramped in over 1 s (`impedance.force_onset`, "
+        "mfi_drake/baselines/impedance.py). Contact metrics use the noise-free normal "
+        "contact force with hysteresis (on above 0.5 N, off below 0.05 N); a contact loss "
+        "after the first contact is a bounce, the paper's \"second contact\". Each cell "
+        f"is the mean over the {len(seeds)} seed(s) and, where they differ, the min-max.", ""]
+
+
+def _case_lines(stats: dict) -> list[str]:
     titles = {"case1": "Case I (case1, soft surface)", "case2": "Case II (case2, stiffer)"}
     controllers = CASE_CONTROLLERS + ((CLASSIC,) if any(
         f"{case}_{CLASSIC}" in stats for case in CASES) else ())
+    lines = []
     for case in CASES:
         lines += [f"## {titles[case]}", "", _table(stats, case, controllers), ""]
-    lines += ["## Findings (Sec. IV)", "",
-              f"A finding holds when its margin is >= 0 on every seed ({len(seeds)}); the "
-              "margin column is the worst seed's, the evidence is that seed's.", ""]
+    return lines
+
+
+def _findings_lines(findings: list[dict], seeds) -> list[str]:
+    lines = ["## Findings (Sec. IV)", "",
+             f"A finding holds when its margin is >= 0 on every seed ({len(seeds)}); the "
+             "margin column is the worst seed's, the evidence is that seed's.", ""]
     by_status = {status: [f["id"] for f in findings if f["status"] == status]
                  for status in ("holds", "does not hold", "not evaluated")}
     lines += ["Summary: " + "; ".join(f"{status}: {len(ids)} ({', '.join(ids)})"
-                                      for status, ids in by_status.items() if ids) + ".", ""]
-    lines += ["| finding | status | worst-seed margin (seed) | margins per seed |",
+                                      for status, ids in by_status.items() if ids) + ".", "",
+              "| finding | status | worst-seed margin (seed) | margins per seed |",
               "|---|---|---|---|"]
     for f in findings:
         per_seed = ", ".join(_margin_text(f["margins"][s]) for s in seeds)
@@ -280,26 +262,34 @@ def write_report(out: Path, settings: dict, stats: dict, findings: list[dict],
                           f"measured`, seed {seed}): C1's peak case1 {c1['case1']:.1f} N, "
                           f"case2 {c1['case2']:.1f} N; the criterion {alt['status']} (margin "
                           f"{_margin_text(alt['margin'])}).", ""]
-    if printed:
-        lines += [f"## C3/C4 with the printed reading (F_d from t = 0), seed {seeds[0]}", "",
-                  "`--set impedance.force_onset=start`: the target model (9) as printed in "
-                  "free space, its equilibrium 100 mm beyond x_d. Shown beside the default "
-                  "reading, not judged in the summary above.", "",
-                  "| run | first contact (s) | impact speed (m/s) | free-space RMS (mm) | "
-                  "peak force (N) | contact losses |", "|---|---|---|---|---|---|"]
-        for case in CASES:
-            for c in ("c3", "c4"):
-                row = stats.get(f"{case}_{c}_printed") or {}
-                lines.append(
-                    f"| {case} {c} | {_cell(row.get('first_contact_time'), 1, '{:.3f}')} | "
-                    f"{_cell(row.get('impact_speed'), 1, '{:.3f}')} | "
-                    f"{_cell(row.get('free_space_rms_error'), 1e3, '{:.2f}')} | "
-                    f"{_cell(row.get('peak_contact_force'), 1, '{:.1f}')} | "
-                    f"{_cell(row.get('contact_losses'), 1, '{:d}')} |")
-        lines += ["", "Findings under the printed reading: " + "; ".join(
-            f"{f['id']} {f['status']} (margin {_margin_text(f['margin'])})" for f in printed)
-            + ".", ""]
-    lines += ["## Continuous y/z tracking on the incline (Figs. 8, 9)", ""]
+    return lines
+
+
+def _printed_lines(stats: dict, printed: list[dict], seed: int) -> list[str]:
+    if not printed:
+        return []
+    lines = [f"## C3/C4 with the printed reading (F_d from t = 0), seed {seed}", "",
+             "`--set impedance.force_onset=start`: the target model (9) as printed in "
+             "free space, its equilibrium 100 mm beyond x_d. Shown beside the default "
+             "reading, not judged in the summary above.", "",
+             "| run | first contact (s) | impact speed (m/s) | free-space RMS (mm) | "
+             "peak force (N) | contact losses |", "|---|---|---|---|---|---|"]
+    for case in CASES:
+        for c in ("c3", "c4"):
+            row = stats.get(f"{case}_{c}_printed") or {}
+            lines.append(
+                f"| {case} {c} | {_cell(row.get('first_contact_time'), 1, '{:.3f}')} | "
+                f"{_cell(row.get('impact_speed'), 1, '{:.3f}')} | "
+                f"{_cell(row.get('free_space_rms_error'), 1e3, '{:.2f}')} | "
+                f"{_cell(row.get('peak_contact_force'), 1, '{:.1f}')} | "
+                f"{_cell(row.get('contact_losses'), 1, '{:d}')} |")
+    return lines + ["", "Findings under the printed reading: " + "; ".join(
+        f"{f['id']} {f['status']} (margin {_margin_text(f['margin'])})" for f in printed)
+        + ".", ""]
+
+
+def _incline_lines(inclines: dict, seeds) -> list[str]:
+    lines = ["## Continuous y/z tracking on the incline (Figs. 8, 9)", ""]
     for seed in seeds:
         incline = inclines.get(seed) or {}
         if incline.get("status") != "evaluated":
@@ -315,30 +305,46 @@ def write_report(out: Path, settings: dict, stats: dict, findings: list[dict],
                   f"{fmt(m.get('contact_losses'), 1, '{:d}')} ({fmt(step.get('losses'), 1, '{:d}')}"
                   f" after the first force step); mean force / F_d over the last 0.5 s: "
                   f"{windows or 'no window reached'}.", ""]
-    lines += ["## Notes", "",
-              "- C3/C4's reading of `F_d` (mfi_drake/baselines/impedance.py, next to (9)): "
-              "from the detected first contact (the RLS estimator's `in_contact` latch, used "
-              "as an observer), ramped in by the target model's 1 s smoothstep. The printed "
-              "reading (from t = 0) puts (9)'s free-space equilibrium 100 mm beyond x_d: C3 "
-              "and C4 then hit the surface at 0.3 m/s at 0.27 s, off the 0-10 mm error axis "
-              "of Figs. 5 and 7 and against the paper's common 0.1 m/s approach (table above).",
-              "- First-contact peaks are impacts: every controller meets the surface at "
-              "0.1 m/s with the arm's reflected inertia (about 4.1 kg along z at the contact "
-              "pose). On Case II the peak comes 5 ms after touching, before the estimator "
-              "latches contact; a passive 4.1 kg tool on this contact (hydroelastic F ~ "
-              "delta^2 at 19.7 kN/m at 10 N, SAP dissipation with 0.1 s relaxation time) "
-              "peaks at 49.6 N, and the 1000 N m/s torque rate limit lets any controller "
-              "change the z force by at most 5.4 N per ms (analysis/c1_contact_transient.py). "
-              "Findings that compare peak forces (F1, F5, F9) compare these impacts.",
-              "- The simulated robot has the identified joint friction [G]; no controller "
-              "models it (`model_reaching.friction_compensation: false`).", ""]
-    lines += ["## Figures", "", f"The first seed's ({seeds[0]}) runs.", ""]
-    for name in figures:
-        if name.endswith(".png"):
-            lines.append(f"![{name}](figures/{name})")
-    lines += ["", "Figures are also saved as SVG. Regenerate them with "
-              f"`python -m mfi_drake.tools.reproduce.figures DIR/runs/seed{seeds[0]} "
-              "DIR/figures_again`.", ""]
+    return lines
+
+
+NOTES = [
+    "## Notes", "",
+    "- C3/C4's reading of `F_d` (mfi_drake/baselines/impedance.py, next to (9)): "
+    "from the detected first contact (the RLS estimator's `in_contact` latch, used "
+    "as an observer), ramped in by the target model's 1 s smoothstep. The printed "
+    "reading (from t = 0) puts (9)'s free-space equilibrium 100 mm beyond x_d: C3 "
+    "and C4 then hit the surface at 0.3 m/s at 0.27 s, off the 0-10 mm error axis "
+    "of Figs. 5 and 7 and against the paper's common 0.1 m/s approach (table above).",
+    "- First-contact peaks are impacts: every controller meets the surface at "
+    "0.1 m/s with the arm's reflected inertia (about 4.1 kg along z at the contact "
+    "pose). On Case II the peak comes 5 ms after touching, before the estimator "
+    "latches contact; a passive 4.1 kg tool on this contact (hydroelastic F ~ "
+    "delta^2 at 19.7 kN/m at 10 N, SAP dissipation with 0.1 s relaxation time) "
+    "peaks at 49.6 N, and the 1000 N m/s torque rate limit lets any controller "
+    "change the z force by at most 5.4 N per ms (analysis/c1_contact_transient.py). "
+    "Findings that compare peak forces (F1, F5, F9) compare these impacts.",
+    "- The simulated robot has the identified joint friction [G]; no controller "
+    "models it (`model_reaching.friction_compensation: false`).", ""]
+
+
+def _figure_lines(figures: list[str], seed: int) -> list[str]:
+    return (["## Figures", "", f"The first seed's ({seed}) runs.", ""]
+            + [f"![{name}](figures/{name})" for name in figures if name.endswith(".png")]
+            + ["", "Figures are also saved as SVG. Regenerate them with "
+               f"`python -m mfi_drake.tools.reproduce.figures DIR/runs/seed{seed} "
+               "DIR/figures_again`.", ""])
+
+
+def write_report(out: Path, settings: dict, stats: dict, findings: list[dict],
+                 inclines: dict, figures: list[str], printed: list[dict],
+                 failed: list[dict], unsafe: list[dict] = ()) -> None:
+    """``out/REPORT.md``: the settings, the tables per case, the findings, the printed reading,
+    the incline, the notes and the figures."""
+    seeds = settings["seeds"]
+    lines = (_header_lines(settings, failed, unsafe) + _case_lines(stats)
+             + _findings_lines(findings, seeds) + _printed_lines(stats, printed, seeds[0])
+             + _incline_lines(inclines, seeds) + NOTES + _figure_lines(figures, seeds[0]))
     (out / "REPORT.md").write_text("\n".join(lines))
 
 
