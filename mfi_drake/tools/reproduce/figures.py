@@ -1,21 +1,10 @@
-"""The paper's figures (Lin, Chen, Yao, AIM 2021, Sec. IV) drawn from logged runs.
+"""The paper's figures (Sec. IV) drawn from logged runs: Fig. 3 (the target model's ``K_d``,
+``K_f``), Figs. 4-7 (force, position and error along z for two controllers on one case),
+Fig. 8 (y/z motion and force on the incline) and Fig. 9 (the estimates ``K^_e``, ``D^_e``).
 
-Each function takes ``runs``, a dict ``"<scenario>_<controller>" -> (log, run)`` with ``log``
-the arrays of ``run.npz`` and ``run`` the ``run.json`` dict (:func:`load_runs` reads a folder
-of run folders), and an output folder; it writes ``<name>.png`` and ``<name>.svg`` and
-returns the paths. Missing runs are skipped (the function returns fewer paths).
-
-- Fig. 3, :func:`fig3_target_model`: the target model's ``K_d`` and ``K_f`` over time, (a) for
-  c1 and c2 (case1, case2) and (b) for the inclined-surface run.
-- Figs. 4-7, :func:`fig_case`: force, position and error along the surface normal (z) for two
-  controllers on one case: Fig. 4 c1/c2 case1, Fig. 5 c3/c4 case1, Fig. 6 c1/c2 case2, Fig. 7
-  c3/c4 case2. The error row shows ``x - x_d`` and the environment uncertainty ``x_e - x_d``.
-- Fig. 8, :func:`fig8_incline`: y/z motion (``x_d, x_r, x``) and force (``F_d, F_r, F_ext``).
-- Fig. 9, :func:`fig9_estimates`: estimated stiffness ``K^_e`` and damping ``D^_e`` (y, z).
-
-Usage: ``python -m mfi_drake.tools.reproduce.figures RUNS_DIR OUT_DIR`` (or
-``analysis/figures.py``) (``RUNS_DIR`` holds one folder per run,
-e.g. ``runs/reproduce/runs``); ``mfi-drake reproduce`` calls :func:`make_all_figures`.
+Each function takes ``runs`` (``"<scenario>_<controller>" -> (log, run.json)``, from
+:func:`load_runs`) and an output folder, writes ``<name>.png`` and ``.svg`` and returns the
+paths (none for missing runs). ``python -m mfi_drake.tools.reproduce.figures RUNS_DIR OUT_DIR``.
 """
 
 from __future__ import annotations
@@ -55,6 +44,17 @@ def _save(fig, out_dir: Path, name: str) -> list[Path]:
     fig.savefig(paths[1])
     plt.close(fig)
     return paths
+
+
+def _finish(fig, axes, title: str, out_dir: Path, name: str) -> list[Path]:
+    """A grid and a legend on every panel, the title, and the PNG and SVG files."""
+    for ax in np.ravel(axes):
+        ax.grid(True, alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:  # an empty panel (a missing run) has none
+            ax.legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, out_dir, name)
 
 
 def _surface_level(run: dict, axis: int) -> float:
@@ -105,17 +105,12 @@ def fig3_target_model(runs: dict, out_dir: Path) -> list[Path]:
             axes[0, 1].plot(log["t"], log["Kd"][:, axis], label=f"Kd,{label}")
             axes[1, 1].plot(log["t"], log["Kf"][:, axis], label=f"Kf,{label}")
     axes[0, 1].set_title("(b) Variation in Fig. 8")
-    for ax in axes.flat:
-        ax.grid(True, alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:  # an empty panel (no incline run) has none
-            ax.legend(fontsize=7)
     axes[0, 0].set_ylabel("Kd / (N/m)")
     axes[1, 0].set_ylabel("Kf")
     for ax in axes[1]:
         ax.set_xlabel("Time / s")
-    fig.suptitle("Fig. 3. Variations of target model")
-    fig.tight_layout()
-    return _save(fig, out_dir, "fig3_target_model")
+    return _finish(fig, axes, "Fig. 3. Variations of target model", out_dir,
+                   "fig3_target_model")
 
 
 def fig_case(runs: dict, number: int, out_dir: Path) -> list[Path]:
@@ -151,13 +146,9 @@ def fig_case(runs: dict, number: int, out_dir: Path) -> list[Path]:
                    label="x_e - x_d")
         ax.set_ylabel("Error Z / mm")
         ax.set_xlabel("Time / s")
-    for ax in axes.flat:
-        ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=7)
     names = " and ".join(c.upper() for c, _ in present)
-    fig.suptitle(f"Fig. {number}. {names} under {CASE_TITLES[case]}")
-    fig.tight_layout()
-    return _save(fig, out_dir, f"fig{number}_{case}_{'_'.join(c for c, _ in present)}")
+    return _finish(fig, axes, f"Fig. {number}. {names} under {CASE_TITLES[case]}", out_dir,
+                   f"fig{number}_{case}_{'_'.join(c for c, _ in present)}")
 
 
 def fig8_incline(runs: dict, out_dir: Path) -> list[Path]:
@@ -179,12 +170,8 @@ def fig8_incline(runs: dict, out_dir: Path) -> list[Path]:
         ax.plot(t, log["F_ext"][:, axis], label="F_ext", lw=0.8)
         ax.set_ylabel(f"Force {label} / N")
         ax.set_xlabel("Time / s")
-    for ax in axes.flat:
-        ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.suptitle("Fig. 8. Continuous motion and force tracking in Y and Z (C1, incline)")
-    fig.tight_layout()
-    return _save(fig, out_dir, "fig8_incline_yz")
+    return _finish(fig, axes, "Fig. 8. Continuous motion and force tracking in Y and Z (C1, "
+                   "incline)", out_dir, "fig8_incline_yz")
 
 
 def fig9_estimates(runs: dict, out_dir: Path) -> list[Path]:
@@ -204,12 +191,8 @@ def fig9_estimates(runs: dict, out_dir: Path) -> list[Path]:
     axes[0].set_ylabel("Stiffness / (N/m)")
     axes[1].set_ylabel("Damping / (N s/m)")
     axes[1].set_xlabel("Time / s")
-    for ax in axes:
-        ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.suptitle("Fig. 9. Estimated stiffness and damping of the environment")
-    fig.tight_layout()
-    return _save(fig, out_dir, "fig9_estimates")
+    return _finish(fig, axes, "Fig. 9. Estimated stiffness and damping of the environment",
+                   out_dir, "fig9_estimates")
 
 
 def make_all_figures(runs: dict, out_dir: Path) -> list[Path]:
