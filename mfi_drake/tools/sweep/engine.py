@@ -1,28 +1,13 @@
 """Run many simulations on Dask distributed, each into its own folder; return their metrics.
 
-A *point* is a plain dict: ``id`` (its folder name under ``OUT/runs/``), ``config`` (the full
-run config as YAML, :func:`mfi_drake.run.config.dump_run_config`), and labels the tables use
-(``scenario``, ``controller``, ``seed``, ``values`` = the swept fields). A task carries only
-that: every pydrake object is built in the worker (:func:`run_point`), which writes
-``run.npz``/``run.json`` into the point's folder and returns a small summary (status, error,
-times, the run's metrics, its pid and peak memory).
-
-:func:`run_points` is the one entry point (``mfi-drake sweep`` and ``reproduce`` use it):
-
-- cluster: a given ``client``; else ``Client(scheduler)`` for an existing cluster; else a
-  ``LocalCluster`` of ``workers`` process workers with one thread each, scheduler and workers
-  on 127.0.0.1, no dashboard, Dask's logging silenced below errors;
-- compiled kernels: before any task is submitted, :func:`warm_up_kernels` runs each
-  controller briefly in the client process, so every kernel that run touches is
-  compiled (or loaded) once into the on-disk numba cache and the workers only load it (the
-  cache guard of :mod:`mfi_drake._jit` never deletes a cache another live process holds);
-- faults: a run that raises is a failed summary with its error (the worker catches it); a task
-  whose worker dies is rescheduled by Dask on another worker (``retries`` also covers errors
-  outside the run, e.g. unpickling); a task Dask gives up on (``KilledWorker`` after
-  ``distributed.scheduler.allowed-failures`` deaths) is a failed summary too, never the end of
-  the sweep;
-- ``resume``: a point whose folder is complete (``run.json`` readable with status
-  ``completed`` and ``run.npz`` present) is read back, not run again; the rest run.
+A *point* is a plain dict: ``id`` (its folder under ``OUT/runs/``), ``config`` (the run config
+as YAML) and the labels the tables use (``scenario``, ``controller``, ``seed``, ``values``, the
+swept fields). Every pydrake object is built in the worker (:func:`run_point`), which writes
+``run.npz``/``run.json`` and returns a small summary. :func:`run_points` is the one entry point
+(``sweep`` and ``reproduce``): it compiles the kernels once in the client
+(:func:`warm_up_kernels`) before a local or given cluster runs the points; a run that raises,
+or a task Dask gives up on, is a failed summary, never the end of the sweep; with ``resume``, a
+complete folder is read back instead of run again.
 """
 
 from __future__ import annotations
@@ -83,9 +68,8 @@ def _peak_rss_mb() -> float:
 
 
 def kernel_cache_stats() -> dict:
-    """This process's numba cache counters over the package's compiled kernels so far:
-    ``loaded`` (signatures read from the on-disk cache), ``compiled`` (cache misses: compiled
-    here). A worker after the client's warm-up should show ``compiled == 0``."""
+    """This process's numba cache counters over the package's kernels so far: ``loaded`` (read
+    from the on-disk cache) and ``compiled`` (cache misses, compiled here)."""
     from numba.core.registry import CPUDispatcher
 
     loaded = compiled = 0
@@ -102,10 +86,8 @@ def kernel_cache_stats() -> dict:
 
 
 def run_point(point: Point, out_root: str) -> dict:
-    """Runs one point into ``out_root/runs/<id>`` (in a worker); returns its summary.
-
-    Any error of the run (a config the worker refuses, a failing build or step) is caught and
-    returned as a failed summary; a failed run's folder holds a run.json saying so."""
+    """Runs one point into ``out_root/runs/<id>`` (in a worker); returns its summary. An error
+    of the run is a failed summary, and a run.json saying so."""
     from mfi_drake.errors import json_safe
     from mfi_drake.run.output import RunFolder
     from mfi_drake.run.simulation import run_simulation
@@ -156,10 +138,9 @@ def completed_summary(folder: Path, point_id: str | None = None) -> dict | None:
 
 
 def warm_up_kernels(points: list[Point], duration: float = WARM_UP_DURATION) -> int:
-    """Runs the first point of each controller in this process for at most ``duration``
-    simulated seconds, writing nothing: the compiled kernels it touches are then in the
-    on-disk cache before any worker starts (the kernels' types do not depend on the
-    scenario). Returns how many warm-up runs it made."""
+    """Runs the first point of each controller here for at most ``duration`` simulated
+    seconds, writing nothing, so that its kernels are in the on-disk cache before any worker
+    starts. Returns how many warm-up runs it made."""
     from mfi_drake.run.simulation import run_simulation
 
     seen = set()
@@ -192,14 +173,9 @@ def _silenced_dask_logs():
 
 
 def local_cluster(workers: int = DEFAULT_WORKERS):
-    """A LocalCluster of ``workers`` process workers (each behind a nanny that restarts it),
-    one thread each, everything on 127.0.0.1: no dashboard, and the scheduler's small HTTP
-    server on a free loopback port (not 8787, which another cluster may hold).
-
-    A worker that dies is restarted by its nanny; the cluster drops a nanny whose worker has
-    not re-registered within ``distributed.deploy.lost-worker-timeout`` (15 s by default, less
-    than a restart takes on a loaded 2-core machine), so this sets it to 5 minutes (for this
-    process: the cluster reads it when a worker is lost)."""
+    """A LocalCluster of ``workers`` single-threaded process workers behind nannies, on
+    127.0.0.1, without dashboard (the scheduler's HTTP server on a free port). The lost-worker
+    timeout is 5 minutes, not 15 s: a restart takes longer on a loaded 2-core machine."""
     import dask
     from distributed import LocalCluster
 
@@ -279,10 +255,8 @@ def run_points(points: list[Point], out_root: str | Path, client=None,
                resume: bool = False, retries: int = DEFAULT_RETRIES, warm_up: bool = True,
                progress: ProgressBar | bool = True, on_submitted=None) -> list[dict]:
     """Runs ``points`` (see the module docstring); returns their summaries in points order,
-    each with ``resumed`` telling whether it was read back from a complete folder.
-
-    ``on_submitted(client, futures)`` is called once every task is submitted (the fault test
-    uses it to find a busy worker)."""
+    each with ``resumed`` (read back from a complete folder). ``on_submitted(client,
+    futures)`` is called once every task is submitted."""
     out_root = Path(out_root)
     ids = [p["id"] for p in points]
     if len(set(ids)) != len(ids):

@@ -1,18 +1,11 @@
 """A sweep's tables and plots: ``sweep.csv``, ``summary.csv``, ``plots/*.png|svg``.
 
-``sweep.csv``: one row per run: ``id``, the swept fields (their dotted names), ``controller``,
-``seed``, ``status``, ``error``, ``resumed`` (read back from a complete folder by
-``--resume``), ``wall_time`` and every scalar metric of run.json (nested dicts flattened with
-dots, e.g. ``replanner.solve_count``; lists such as ``max_abs_torque`` left out). An empty
-cell is a metric the run did not have (a failed run, or ``null`` in run.json: e.g. no contact).
-
-``summary.csv``: one row per grid point and controller: ``n`` runs, ``completed``, and for
-each metric ``_mean``, ``_std`` (sample standard deviation over seeds, empty below two
-values), ``_min``, ``_max`` over the completed runs with a value.
-
-Plots: for each chosen metric and each swept field, the mean over seeds with error bars of
-one standard deviation against the field's values, one line per controller (and per value of
-the other swept fields); a log x axis where the values are positive and span a factor of 10.
+``sweep.csv`` has one row per run: its id, swept fields, controller, seed, status, error,
+``resumed``, wall time and every scalar metric of run.json (nested dicts flattened with dots;
+an empty cell: no value). ``summary.csv`` has one row per grid point and controller: ``n``,
+``completed`` and each metric's mean, sample standard deviation, min and max over the completed
+runs. The plots show each chosen metric's mean over seeds (+-1 std) against each swept field,
+one line per controller and value of the other fields (log x when positive and spanning 10x).
 """
 
 from __future__ import annotations
