@@ -163,7 +163,7 @@ def test_operational_space_kinematics_order_and_inertia():
     frame = plant.GetFrameByName(panda.TOOL_TIP_FRAME)
     v = np.array([0.1, -0.2, 0.15, 0.1, -0.3, 0.2, 0.4])
     q = np.array([panda.Q_HOME + v * t for t in (0.0, 1e-6)])
-    M_O, x_dot = C.operational_space_kinematics(q, np.array([v, v]), plant)
+    M_O, x_dot, _ = C.operational_space_kinematics(q, np.array([v, v]), plant)
     positions = []
     for qi in q:
         plant.SetPositions(context, qi)

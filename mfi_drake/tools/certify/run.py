@@ -126,7 +126,7 @@ def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = 
     s = np.asarray(log["s"], float)
     if kinematics is None:
         kinematics = operational_space_kinematics(np.asarray(log["q"], float),
-                                                  np.asarray(log["v"], float), twist=True)
+                                                  np.asarray(log["v"], float))
     x_dot = kinematics[1]
     controller = _controller(run)
     contact = np.nan_to_num(np.asarray(log["in_contact"], float)) > 0.5
@@ -165,7 +165,7 @@ def certify_run(run_dir, out: Path | None = None, tolerances: CertifyTolerances 
     log, run = load_run(run_dir)
     t = np.asarray(log["t"], float)
     kinematics = operational_space_kinematics(np.asarray(log["q"], float),
-                                              np.asarray(log["v"], float), twist=True)
+                                              np.asarray(log["v"], float))
     try:
         certificate = certify_arrays(log, run, tolerances, kinematics)
     except KeyError as error:  # a key the pre-check does not know of (a run of another version)

@@ -49,11 +49,10 @@ class BoundaryLayer:
     phi: np.ndarray | float
 
 
-def operational_space_kinematics(q: np.ndarray, v: np.ndarray, plant=None,
-                                 twist: bool = False):
-    """``(M_O, x_dot)`` per sample: ``M_O = (J M^-1 J^T)^-1`` (6x6, rows ``[v; w]`` as ``s``) of
-    the true plant (Property 1) and the tool-point velocity ``J_v q'`` (m/s); with ``twist``,
-    also the 6-D ``x' = J q'`` (rows ``[v; w]``) as a third element."""
+def operational_space_kinematics(q: np.ndarray, v: np.ndarray, plant=None):
+    """``(M_O, x_dot, x_twist)`` per sample: ``M_O = (J M^-1 J^T)^-1`` (6x6, rows ``[v; w]`` as
+    ``s``) of the true plant (Property 1), the tool-point velocity ``J_v q'`` (m/s) and the 6-D
+    ``x' = J q'`` (rows ``[v; w]``)."""
     from pydrake.multibody.tree import JacobianWrtVariable
 
     from mfi_drake.robot import panda
@@ -78,7 +77,7 @@ def operational_space_kinematics(q: np.ndarray, v: np.ndarray, plant=None,
         M_O[k] = np.linalg.inv(0.5 * (Lambda_inv + Lambda_inv.T))
         x_twist[k] = J @ v[k]
         x_dot[k] = x_twist[k, :3]
-    return (M_O, x_dot, x_twist) if twist else (M_O, x_dot)
+    return M_O, x_dot, x_twist
 
 
 def lyapunov_v(s: np.ndarray, M_O: np.ndarray) -> np.ndarray:
@@ -324,15 +323,15 @@ def _measured_bounds(cfg: dict, mr: dict):
 
 def _layer_series(t, s, x_twist, W, bounds, mr) -> BoundaryLayer | None:
     """The law's layer rebuilt from the log: ``d`` of (27) with ``x'_eq = x' - s`` (by (20) and
-    (26)) and ``x''_eq`` its forward difference. None without the 6-D ``x'`` or the bounds, or
-    for the sign law (``phi = 0``)."""
+    (26)) and ``x''_eq`` its forward difference. None without the bounds, or for the sign law
+    (``phi = 0``)."""
     phi = float(mr.get("boundary_layer", 0.0) or 0.0)
     try:
         delta = [float(bounds[name]) for name in BOUND_NAMES]
     except (KeyError, TypeError, ValueError):
         return None
     gain = float(mr.get("layer_gain_max", 0.0) or 0.0)
-    if x_twist is None or not all(map(math.isfinite, delta)) or (phi <= 0.0 and not gain > 0.0):
+    if not all(map(math.isfinite, delta)) or (phi <= 0.0 and not gain > 0.0):
         return None
     xd_eq = x_twist - s
     dt = np.diff(t, append=2 * t[-1] - t[-2])
@@ -377,12 +376,11 @@ def _run_details(result_: dict, t, reasons, bounds, cfg, mr) -> None:
 
 def theorem2_on_run(t, log, run: dict, kinematics, controller: str, tol):
     """Theorem 2 on a logged c1 or c2 run: ``(certificate, plot series)``; ``kinematics``
-    from :func:`operational_space_kinematics` with ``twist``."""
+    from :func:`operational_space_kinematics`."""
     cfg = run["config"]
     mr = config_value(cfg, "model_reaching")
     s = np.asarray(log["s"], float)
-    M_O = kinematics[0]
-    x_twist = kinematics[2] if len(kinematics) > 2 else None
+    M_O, _, x_twist = kinematics
     V = lyapunov_v(s, M_O)
     W = _weights(mr)
     S_inv = 1.0 / np.sqrt(W)
