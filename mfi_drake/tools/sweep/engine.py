@@ -250,7 +250,7 @@ def _lost_summary(point: Point, error: BaseException) -> dict:
             "pid": None, "peak_rss_mb": None}
 
 
-def run_points(points: list[Point], out_root: str | Path, client=None,
+def run_points(points: list[Point], out_root: str | Path, *, client=None,
                scheduler: str | None = None, workers: int = DEFAULT_WORKERS,
                resume: bool = False, retries: int = DEFAULT_RETRIES, warm_up: bool = True,
                progress: ProgressBar | bool = True, on_submitted=None) -> list[dict]:
