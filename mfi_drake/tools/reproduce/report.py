@@ -20,10 +20,9 @@ import time
 from pathlib import Path
 
 from mfi_drake.errors import EXIT_FAIL, EXIT_OK, ConfigError, json_safe
-from mfi_drake.tools.reproduce.findings import (  # noqa: F401  (re-exported)
+from mfi_drake.tools.reproduce.findings import (
     CASE_CONTROLLERS,
     CASES,
-    CRITERIA,
     FINISHED,
     aggregate_findings,
     evaluate_findings,
