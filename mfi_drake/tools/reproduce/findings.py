@@ -1,17 +1,10 @@
-"""The paper's findings (Sec. IV) judged on reproduce's metrics, with margins, and
-their aggregation over seeds.
+"""The paper's findings (Sec. IV) judged on reproduce's metrics, with margins, and their
+aggregation over seeds.
 
-Every criterion is a number, its *margin*, that is >= 0 exactly when the finding holds; each
-criterion states its margin in words (:data:`CRITERIA`) and REPORT.md prints it. Ratios carry
-a required gap (a tie is not a pass): e.g. F2 needs C3's free-space RMS at least 1.5x the next
-worst, margin ``ratio / 1.5 - 1``. Counts (F3, F7) have integer margins. A finding holds over
-several seeds when it holds on every seed; its margin over seeds is the worst seed's
-(:func:`aggregate_findings`).
-
-``evaluate_findings(summaries, incline)`` takes one seed's run summaries by base name
-(``case1_c1`` ...) and the incline's :func:`incline_summary`; optional variant runs of the
-same seed (``case1_c1_anchor_measured``: the paper's printed velocity anchoring for F9) are
-read from the same dict when present.
+Every criterion is a number, its *margin*, >= 0 exactly when the finding holds, stated in words
+in :data:`CRITERIA`. Ratios carry a required gap (a tie is not a pass: F2 needs C3's free-space
+RMS at least 1.5x the next worst, margin ``ratio / 1.5 - 1``); counts (F3, F7) have integer
+margins. Over seeds a finding holds when it holds on every seed, with the worst seed's margin.
 """
 
 from __future__ import annotations
