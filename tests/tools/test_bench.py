@@ -46,7 +46,7 @@ def test_every_figure_is_finite_and_positive(results):
 
 def test_the_breakdown_sums_to_the_measured_step(results):
     """Every part of the step (plant, each Python system, plant outputs, dispatch, logging,
-    the Simulator's rest) adds up to the plain run's mean CPU per step (issue 20)."""
+    the Simulator's rest) adds up to the plain run's mean CPU per step."""
     breakdown = results["breakdown_us"]
     total = sum(breakdown["parts"].values()) + sum(breakdown["python_systems"].values())
     assert total == pytest.approx(results["closed_loop"]["per_step_cpu_us"], rel=1e-9)
@@ -139,7 +139,7 @@ def test_in_contact_the_replay_floor_reproduces_the_c1_contact_force():
 
 
 def test_median_us_per_call_calls_each_index_once_and_is_positive():
-    from mfi_drake.tools.bench.closed_loop import median_us_per_call
+    from mfi_drake.tools.bench.timer import median_us_per_call
 
     seen = []
 
