@@ -419,7 +419,7 @@ def tool_jacobian(chain: SerialChain, q: np.ndarray) -> np.ndarray:
     """The tool point's geometric Jacobian ``[J_v; J_w]`` (6x7, world) of our model."""
     R, p, J, Jdot, V = np.zeros((3, 3)), np.zeros(3), np.zeros((6, chain.n)), \
         np.zeros((6, chain.n)), np.zeros(6)
-    kinematics(np.ascontiguousarray(q, dtype=float), np.zeros(chain.n), *chain.arrays,
+    kinematics(np.ascontiguousarray(q, dtype=float), np.zeros(chain.n), chain.arrays,
                R, p, J, Jdot, V)
     return J
 

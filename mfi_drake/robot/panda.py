@@ -20,6 +20,7 @@ from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import FixedOffsetFrame, ModelInstanceIndex
 
+from mfi_drake._jit import njit
 from mfi_drake.robot import panda_data as _data
 
 NUM_JOINTS = 7
@@ -41,16 +42,12 @@ P_TOOL_TIP = np.array([0.0, 0.0, _data.TOOL_LENGTH])
 #: Centre of the tip sphere in the tool body frame.
 P_TOOL_SPHERE = np.array([0.0, 0.0, _data.ROD_LENGTH + _data.TIP_RADIUS])
 
-_PHI1 = np.asarray(_data.FRICTION_PHI1)
-_PHI2 = np.asarray(_data.FRICTION_PHI2)
-_PHI3 = np.asarray(_data.FRICTION_PHI3)
-_FRICTION_AT_REST = _PHI1 / (1.0 + np.exp(-_PHI2 * _PHI3))
-# The [G] constants for compiled callers (mfi_drake.station.station.joint_friction_kernel),
-# read-only like the law's own.
-FRICTION_PHI1, FRICTION_PHI2, FRICTION_PHI3, FRICTION_AT_REST = (
-    _PHI1, _PHI2, _PHI3, _FRICTION_AT_REST)
-for _constant in (_PHI1, _PHI2, _PHI3, _FRICTION_AT_REST):
-    _constant.flags.writeable = False
+#: [G] Table I joint friction, per joint: rows phi1 (N m), phi2 (s/rad), phi3 (rad/s) and the
+#: torque at rest phi1 / (1 + exp(-phi2 phi3)) that :func:`joint_friction` subtracts.
+FRICTION = np.array([_data.FRICTION_PHI1, _data.FRICTION_PHI2, _data.FRICTION_PHI3,
+                     np.zeros(NUM_JOINTS)])
+FRICTION[3] = FRICTION[0] / (1.0 + np.exp(-FRICTION[1] * FRICTION[2]))
+FRICTION.flags.writeable = False
 
 #: Nominal configuration: Franka's "ready" pose, tool pointing straight down.
 Q_HOME = np.array([0.0, -np.pi / 4, 0.0, -3 * np.pi / 4, 0.0, np.pi / 2, np.pi / 4])
@@ -151,11 +148,17 @@ def dh_forward_kinematics(q: np.ndarray) -> np.ndarray:
     return T
 
 
-def joint_friction_torque(v: np.ndarray) -> np.ndarray:
-    """Joint friction torque (Nm) at joint velocities ``v`` (rad/s), [G] Table I.
+@njit
+def joint_friction(friction, i, v):
+    """Friction torque (N m) of joint ``i`` at the joint speed ``v`` (rad/s), [G] Table I:
+    ``phi1 / (1 + exp(-phi2 (v + phi3))) - phi1 / (1 + exp(-phi2 phi3))``, coefficients in the
+    columns of ``friction`` (:data:`FRICTION`). It opposes motion, appears on the left of (1)
+    and is zero at rest. The station's simulated friction and the controller's compensation
+    both call this function."""
+    return (friction[0, i] / (1.0 + math.exp(-friction[1, i] * (v + friction[2, i])))
+            - friction[3, i])
 
-    ``tau_f = phi1 / (1 + exp(-phi2 (v + phi3))) - phi1 / (1 + exp(-phi2 phi3))``: it opposes
-    motion, appears on the left of eq. (1) and is zero at rest.
-    """
-    v = np.asarray(v, dtype=float)
-    return _PHI1 / (1.0 + np.exp(-_PHI2 * (v + _PHI3))) - _FRICTION_AT_REST
+
+def joint_friction_torque(v) -> np.ndarray:
+    """:func:`joint_friction` of every joint at the joint speeds ``v`` (rad/s), N m."""
+    return np.array([joint_friction(FRICTION, i, float(speed)) for i, speed in enumerate(v)])

@@ -38,7 +38,6 @@ freedom than the arm: address the arm by its model instance ``panda``.
 """
 
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -63,6 +62,7 @@ from mfi_drake._jit import njit
 from mfi_drake.errors import check_positive, require
 from mfi_drake.robot import panda
 from mfi_drake.robot.chain_dynamics import SerialChain, kinematics
+from mfi_drake.robot.panda import joint_friction
 from mfi_drake.station.actuation_delay import ActuationDelay
 from mfi_drake.station.environment import (
     AddSurface,
@@ -183,7 +183,7 @@ class ToolPointKinematics(LeafSystem):
     def _calc(self, context, output: BasicVector) -> None:
         x = self._state.Eval(context)
         if self._chain is not None:
-            kinematics(x[self._q], x[self._v], *self._arrays, self._R_WT, self._p_WT,
+            kinematics(x[self._q], x[self._v], self._arrays, self._R_WT, self._p_WT,
                        self._J, self._Jdot, self._V)
             output.SetFromVector(self._out)
             return
@@ -330,22 +330,20 @@ def contact_force_series(plant: MultibodyPlant, q: np.ndarray, tau_contact: np.n
         return F
     chain = _serial_chain(plant)
     J = np.empty((rows.size, 6, chain.n))
-    _tool_jacobians_kernel(np.ascontiguousarray(q[np.maximum(rows - 1, 0)]), *chain.arrays, J)
+    _tool_jacobians_kernel(np.ascontiguousarray(q[np.maximum(rows - 1, 0)]), chain.arrays, J)
     W = np.linalg.pinv(J.transpose(0, 2, 1)) @ tau_contact[rows][:, :, None]
     F[rows] = W[:, :3, 0]
     return F
 
 
 @njit
-def _tool_jacobians_kernel(q, joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p,
-                           gravity, J):
+def _tool_jacobians_kernel(q, chain, J):
     """``J[i]`` (6 x n, ``[J_v; J_w]``) of the tool point at each row ``q[i]``."""
     n = q.shape[1]
     R_WT, p_WT = np.empty((3, 3)), np.empty(3)
     Jdot, V, v = np.empty((6, n)), np.empty(6), np.zeros(n)
     for i in range(q.shape[0]):
-        kinematics(q[i], v, joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p, gravity,
-                   R_WT, p_WT, J[i], Jdot, V)
+        kinematics(q[i], v, chain, R_WT, p_WT, J[i], Jdot, V)
 
 
 def tool_side_of_hydroelastic_contacts(plant: MultibodyPlant, tool) -> str | None:
@@ -410,19 +408,16 @@ class JointFriction(LeafSystem):
             prerequisites_of_calc={self.input_port_ticket(self._state.get_index())})
 
     def _calc(self, context, output: BasicVector) -> None:
-        joint_friction_kernel(self._state.Eval(context), self._n, panda.FRICTION_PHI1,
-                              panda.FRICTION_PHI2, panda.FRICTION_PHI3,
-                              panda.FRICTION_AT_REST, output.get_mutable_value())
+        joint_friction_kernel(self._state.Eval(context), self._n, panda.FRICTION,
+                              output.get_mutable_value())
 
 
 @njit
-def joint_friction_kernel(state, n, phi1, phi2, phi3, at_rest, out):
-    """``out[:n] = -tau_f(v)`` at the joint velocities ``v = state[n:2n]``, ``out[n:] = 0``:
-    :func:`mfi_drake.robot.panda.joint_friction_torque`'s operations in its order (equal to the
-    bit, tested), without its per-call numpy temporaries (about 20 us a step in the loop)."""
+def joint_friction_kernel(state, n, friction, out):
+    """``out[:n] = -tau_f(v)`` at the joint speeds ``v = state[n:2n]``
+    (:func:`mfi_drake.robot.panda.joint_friction`, coefficients ``friction``), ``out[n:] = 0``."""
     for i in range(n):
-        out[i] = -(phi1[i] / (1.0 + math.exp(-phi2[i] * (state[n + i] + phi3[i])))
-                   - at_rest[i])
+        out[i] = -joint_friction(friction, i, state[n + i])
     for i in range(n, out.shape[0]):
         out[i] = 0.0
 
