@@ -14,28 +14,25 @@ from mfi_drake.control.compensator import DynamicCompensator
 from mfi_drake.control.model_reaching import (
     ModelReachingConfig,
     RobustModelReachingController,
-    apply_torque_limits,
-    damped_pseudo_inverse,
-    rotation_error,
-    torque_law_on_plant,
+    joint_speed_guard,
 )
 from mfi_drake.control.model_reaching.equations import (
-    PlantModel,
     cancellation_mask,
     force_admission,
     force_gain_at_force_control,
-    gains_from_config,
 )
 from mfi_drake.control.target_model import TargetModelScheduler
+from mfi_drake.control.task_space import apply_torque_limits, damped_pseudo_inverse, rotation_error
 from mfi_drake.control.unified import ConnectCompensatorLoop
 from mfi_drake.errors import ConfigError
-from mfi_drake.robot import panda
+from mfi_drake.robot import panda, panda_data
 
 INPUTS = [("state", 14), ("x_r", 3), ("xd_r", 3), ("xdd_r", 3), ("F_r", 3), ("F_ext", 3),
           ("M_ext", 3), ("z", 6), ("z_dot", 6)]
 OUTPUTS = [("tau", 7), ("e_pr", 6), ("s", 6), ("errors", 18)]
 Q_TEST = panda.Q_HOME + np.array([0.05, -0.1, 0.08, 0.1, -0.05, 0.1, 0.2])
 V_TEST = np.array([0.1, -0.2, 0.15, 0.1, -0.3, 0.2, 0.25])
+ALL_AXES = np.ones(6)
 
 
 @pytest.fixture(scope="module")
@@ -63,14 +60,32 @@ def _fix_all(controller, context, values):
         controller.GetInputPort(name).FixValue(context, np.asarray(value, float))
 
 
-def _expected_torque(config, inputs, bounds):
-    """Eq. (30) by hand on a fresh "G" plant: Christoffel C from finite differences of M, J'
-    from central differences of J, the plain pseudo-inverse (non-singular pose)."""
-    plant = panda.MakeControllerPlant("G")
+def _friction(v):
+    """[G] Table I friction, written out from the published coefficients."""
+    phi1, phi2, phi3 = (np.asarray(c) for c in (panda_data.FRICTION_PHI1,
+                                                 panda_data.FRICTION_PHI2,
+                                                 panda_data.FRICTION_PHI3))
+    return phi1 / (1 + np.exp(-phi2 * (v + phi3))) - phi1 / (1 + np.exp(-phi2 * phi3))
+
+
+def _damped_pinv(J, config):
+    """``J^T (J J^T + lambda^2 I)^-1`` with lambda from the SVD's smallest singular value."""
+    sigma_min = np.linalg.svd(J, compute_uv=False).min()
+    ratio = min(sigma_min / config.sigma_threshold, 1.0)
+    lam_sq = (1.0 - ratio ** 2) * config.lambda_damping ** 2
+    return J.T @ np.linalg.inv(J @ J.T + lam_sq * np.eye(6)), lam_sq
+
+
+def _expected_torque(config, inputs, bounds, P=ALL_AXES):
+    """Eq. (30) by hand on Drake's plant of the controller's model: M from CalcMassMatrix, the
+    Christoffel C from finite differences of M, J' from central differences of J, G from
+    CalcGravityGeneralizedForces, J+ from the SVD, friction and the speed guard written out."""
+    plant = panda.MakeControllerPlant(config.controller_model, config.mass_scale)
     context = plant.CreateDefaultContext()
     frame = plant.GetFrameByName(panda.TOOL_TIP_FRAME)
-    q, v = Q_TEST, V_TEST
-    plant.SetPositionsAndVelocities(context, np.concatenate([q, v]))
+    x = np.asarray(inputs["state"], float)
+    q, v = x[:7], x[7:]
+    plant.SetPositionsAndVelocities(context, x)
     X_WT = frame.CalcPoseInWorld(context)
     J = _jacobian(plant, context, frame)
     R_d = RollPitchYaw(np.pi, 0.0, config.tool_down_yaw).ToRotationMatrix()
@@ -82,8 +97,7 @@ def _expected_torque(config, inputs, bounds):
     s = e_pr_dot + F1 * e_pr + F2 * z
     xd_eq = np.concatenate([inputs["xd_r"], np.zeros(3)]) - F1 * e_pr - F2 * z
     xdd_eq = np.concatenate([inputs["xdd_r"], np.zeros(3)]) - F1 * e_pr_dot - F2 * inputs["z_dot"]
-    assert np.linalg.svd(J, compute_uv=False).min() > config.sigma_threshold
-    J_pinv = np.linalg.pinv(J)
+    J_pinv, _ = _damped_pinv(J, config)
     qd_eq = J_pinv @ xd_eq
 
     h = 1e-6
@@ -92,7 +106,7 @@ def _expected_torque(config, inputs, bounds):
         plant.SetPositions(context, q + sign * h * v)
         store.append(_jacobian(plant, context, frame))
     Jdot = (J_plus[0] - J_minus[0]) / (2 * h)
-    qdd_eq = J_pinv @ (xdd_eq - Jdot @ qd_eq)
+    qdd_eq = J_pinv @ (xdd_eq - Jdot @ (qd_eq if config.jdot_correction else v))
 
     dM = np.zeros((7, 7, 7))  # dM[:, :, k] = dM/dq_k
     for k in range(7):
@@ -104,7 +118,7 @@ def _expected_torque(config, inputs, bounds):
         dM[:, :, k] = (M_plus - plant.CalcMassMatrix(context)) / 2e-6
     Gamma = 0.5 * (dM + dM.transpose(0, 2, 1) - dM.transpose(2, 1, 0))  # Gamma[i, j, k]
     C = np.einsum("ijk,k->ij", Gamma, v)
-    plant.SetPositionsAndVelocities(context, np.concatenate([q, v]))
+    plant.SetPositionsAndVelocities(context, x)
     np.testing.assert_allclose(C @ v, plant.CalcBiasTerm(context), atol=1e-7)  # Christoffel
     M = plant.CalcMassMatrix(context)
     G = -plant.CalcGravityGeneralizedForces(context)
@@ -114,14 +128,19 @@ def _expected_torque(config, inputs, bounds):
             + bounds["delta_CO"] * np.linalg.norm(np.sqrt(W) * xd_eq) + bounds["delta_GO"]
             + bounds["delta_F"] + config.epsilon)
     phi = max(config.boundary_layer, d / config.layer_gain_max if config.layer_gain_max else 0.0)
-    sat = s / max(np.linalg.norm(np.sqrt(W) * s), phi)
+    norm_s = max(np.linalg.norm(np.sqrt(W) * s), phi)
+    sat = s / norm_s if norm_s > 0 else np.zeros(6)
     F6 = np.concatenate([inputs["F_ext"], inputs["M_ext"]])
-    tau = (M @ qdd_eq + C @ qd_eq + G + panda.joint_friction_torque(v)
-           - J.T @ (F6 + np.asarray(config.K_s) * s
-                    + d * np.asarray(config.robust_axis_scale) * sat))
+    tau = (M @ qdd_eq + C @ qd_eq + G - J.T @ (P * F6 + np.asarray(config.K_s) * s
+                                               + d * W * sat))
+    if config.friction_compensation:
+        tau += _friction(v)
     tau_0 = -np.asarray(config.K_null) * (q - np.asarray(config.q_null)) \
         - np.asarray(config.D_null) * v
     tau += (np.eye(7) - J.T @ J_pinv.T) @ tau_0
+    if config.joint_speed_limit > 0:
+        limit = config.joint_speed_limit * panda.V_MAX
+        tau -= np.asarray(config.joint_speed_damping) * (v - np.clip(v, -limit, limit))
     return tau, e_pr, e_pr_dot, s
 
 
@@ -408,43 +427,18 @@ def test_constructor_q0_and_rpy_d():
 
 
 def test_joint_speed_guard_acts_only_on_the_excess():
-    from mfi_drake.control.model_reaching import joint_speed_guard
-
     limit = np.full(7, 1.0)
     damping = np.full(7, 10.0)
-    np.testing.assert_array_equal(joint_speed_guard(np.full(7, 0.9), limit, damping), 0.0)
+    tau = np.full(7, 2.0)
+    joint_speed_guard(np.full(7, 0.9), limit, damping, tau)
+    np.testing.assert_array_equal(tau, 2.0)
     v = np.array([1.5, -2.0, 0.0, 1.0, -1.0, 0.2, 3.0])
-    np.testing.assert_allclose(joint_speed_guard(v, limit, damping),
-                               [-5.0, 10.0, 0.0, 0.0, 0.0, 0.0, -20.0])
+    tau = np.zeros(7)
+    joint_speed_guard.py_func(v, limit, damping, tau)
+    np.testing.assert_allclose(tau, [-5.0, 10.0, 0.0, 0.0, 0.0, 0.0, -20.0])
 
 
-# -- tier 2: the compiled path equals the plant-based reference -------------------------------
-def _plant_path_model(inertials="G"):
-    """The arm with a zero spring between two links: not gravity-only, so the controller
-    takes the plant path (the reference), on the same dynamics (the spring does nothing and
-    the law's model applies no force element but gravity either way)."""
-    from pydrake.multibody.tree import LinearSpringDamper
-
-    plant = MultibodyPlant(time_step=0.0)
-    panda.AddPanda(plant, inertials)
-    plant.AddForceElement(LinearSpringDamper(
-        plant.GetBodyByName("panda_link2"), np.zeros(3), plant.GetBodyByName("panda_link5"),
-        np.zeros(3), 0.3, 0.0, 0.0))
-    plant.Finalize()
-    return plant
-
-
-def _exact_jdot(plant, x):
-    from mfi_drake.robot.chain_dynamics import SerialChain, kinematics
-
-    chain = SerialChain.from_plant(plant)
-    R, p, J, Jdot, V = np.zeros((3, 3)), np.zeros(3), np.zeros((6, 7)), np.zeros((6, 7)), \
-        np.zeros(6)
-    kinematics(np.ascontiguousarray(x[:7]), np.ascontiguousarray(x[7:]), *chain.arrays, R, p, J,
-               Jdot, V)
-    return Jdot
-
-
+NEAR_SINGULAR = np.array([0.226, -0.202, 2.498, -0.07, 1.344, 2.299, -2.733])  # sigma_min 0.029
 CASES = {  # name: (config overrides, q, v)
     "default": ({}, Q_TEST, V_TEST),
     "exact model, friction": ({"controller_model": "G", "friction_compensation": True},
@@ -453,55 +447,51 @@ CASES = {  # name: (config overrides, q, v)
     "speed guard active": ({"joint_speed_limit": 0.05}, Q_TEST, 3.0 * V_TEST),
     "pure sign law": ({"boundary_layer": 0.0, "layer_gain_max": 0.0}, Q_TEST, V_TEST),
     "fixed layer": ({"layer_gain_max": 0.0}, Q_TEST, V_TEST),
-    "near-singular (damped J+)": ({}, np.array([0.226, -0.202, 2.498, -0.07, 1.344, 2.299,
-                                                -2.733]), V_TEST),  # sigma_min 0.029
+    "heavier model": ({"mass_scale": 1.3, "bounds": "fixed"}, Q_TEST, V_TEST),
+    "near-singular (damped J+)": ({}, NEAR_SINGULAR, V_TEST),
 }
 
 
-def _plant_reference(c, context, inputs, jdot=None, force_axes=None):
-    """Eq. (30) by :func:`torque_law_on_plant` on a fresh PlantModel of the controller's plant,
-    at the controller's own e_pr, e_pr' (its outputs); ``force_axes`` as the controller's."""
-    config = c._config
-    errors = c.GetOutputPort("errors").Eval(context)
-    bounds = tuple(c.model_error_bounds[n]
-                   for n in ("delta_MO", "delta_CO", "delta_GO", "delta_F"))
-    arrays = {name: np.asarray(inputs[name], float)
-              for name in ("state", "xd_r", "xdd_r", "z", "z_dot", "F_ext", "M_ext")}
-    return torque_law_on_plant(
-        PlantModel(c.plant), config, gains_from_config(config, force_axes), bounds,
-        arrays["state"],
-        errors[:6].copy(), errors[6:12].copy(), arrays["xd_r"], arrays["xdd_r"], arrays["z"],
-        arrays["z_dot"], arrays["F_ext"], arrays["M_ext"], jdot=jdot)
-
-
 @pytest.mark.parametrize("case", list(CASES))
-def test_compiled_torque_law_equals_the_plant_reference(case):
-    """The kernels (chain kinematics, exact J', RNEA, own 6x6 Cholesky) against the plant path
-    with the same exact J' (the reference's default forward difference of J differs by
-    ~1e-6 relative in J' q'_eq): arithmetic only, to 1e-10 of the torque's scale."""
+def test_torque_law_against_drake_by_hand(case):
+    """(30) in each reading against the hand computation on Drake's plant (M, C from M's
+    finite differences, G, J and J' by central differences, J+ from the SVD): 1e-5 of the
+    torque's scale, the finite differences' error."""
     overrides, q, v = CASES[case]
-    c = RobustModelReachingController(ModelReachingConfig(**overrides))
-    assert c.uses_compiled_kernels
+    config = ModelReachingConfig(**overrides)
+    c = RobustModelReachingController(config)
     context = c.CreateDefaultContext()
     scratch = c.plant.CreateDefaultContext()
     c.plant.SetPositions(scratch, q)
-    p_WT = c.plant.GetFrameByName(panda.TOOL_TIP_FRAME).CalcPoseInWorld(scratch).translation()
-    inputs = _inputs(p_WT)
+    frame = c.plant.GetFrameByName(panda.TOOL_TIP_FRAME)
+    inputs = _inputs(frame.CalcPoseInWorld(scratch).translation())
     inputs["state"] = np.concatenate([q, v])
     _fix_all(c, context, inputs)
-    x = inputs["state"]
-    tau = c.compute_torque(context)
-    reference = _plant_reference(c, context, inputs, jdot=_exact_jdot(c.plant, x))
-    scale = max(1.0, float(np.abs(reference).max()))
-    np.testing.assert_allclose(tau, reference, rtol=0.0, atol=1e-10 * scale)
+    expected, e_pr, _, s = _expected_torque(config, inputs, c.model_error_bounds)
+    np.testing.assert_allclose(c.GetOutputPort("e_pr").Eval(context), e_pr, atol=1e-12)
+    np.testing.assert_allclose(c.GetOutputPort("s").Eval(context), s, atol=1e-12)
+    scale = max(1.0, float(np.abs(expected).max()))
+    np.testing.assert_allclose(c.compute_torque(context), expected, rtol=0, atol=1e-5 * scale)
     if case == "near-singular (damped J+)":
-        J = _jacobian(c.plant, scratch, c.plant.GetFrameByName(panda.TOOL_TIP_FRAME))
-        assert damped_pseudo_inverse(J, 0.05, 0.05)[1] > 0.0  # the damped branch ran
+        assert _damped_pinv(_jacobian(c.plant, scratch, frame), config)[1] > 0.0
     if case == "speed guard active":
         assert np.any(np.abs(v) > 0.05 * panda.V_MAX)
-    # The forward-difference reference differs by the J' approximation only.
-    fd = _plant_reference(c, context, inputs)
-    np.testing.assert_allclose(tau, fd, rtol=0.0, atol=1e-5 * scale)
+
+
+def test_a_model_that_is_not_a_serial_chain_with_the_tool_frame_is_refused():
+    from pydrake.multibody.tree import RevoluteJoint, SpatialInertia
+
+    plant = MultibodyPlant(time_step=0.0)
+    parent = plant.world_body()
+    for i in range(7):  # seven revolute joints, no tool_tip frame
+        body = plant.AddRigidBody(f"link{i}", SpatialInertia.SolidBoxWithMass(1, .1, .1, .1))
+        plant.AddJoint(RevoluteJoint(f"joint{i}", parent.body_frame(), body.body_frame(),
+                                     [0.0, 0.0, 1.0]))
+        parent = body
+    plant.Finalize()
+    with pytest.raises(ConfigError, match="serial chain of revolute joints") as info:
+        RobustModelReachingController(ModelReachingConfig(bounds="fixed"), plant=plant)
+    assert info.value.field == "model_reaching.plant"
 
 
 CASE1_AXES = [False, False, True, False, False, False]  # K_f != 0: z (case1, case2)
@@ -522,7 +512,6 @@ def test_the_law_cancels_the_measured_force_only_along_the_force_axes(case):
     mode, axes, P = CANCELLATION_CASES[case]
     c = RobustModelReachingController(ModelReachingConfig(external_force=mode), force_axes=axes)
     np.testing.assert_array_equal(c.cancelled_axes, P)
-    assert c.uses_compiled_kernels
     context = c.CreateDefaultContext()
     scratch = c.plant.CreateDefaultContext()
     c.plant.SetPositions(scratch, Q_TEST)
@@ -530,10 +519,8 @@ def test_the_law_cancels_the_measured_force_only_along_the_force_axes(case):
     inputs = _inputs(frame.CalcPoseInWorld(scratch).translation())
     _fix_all(c, context, inputs)
     tau = c.compute_torque(context)
-    reference = _plant_reference(c, context, inputs, jdot=_exact_jdot(c.plant, inputs["state"]),
-                                 force_axes=axes)
-    scale = max(1.0, float(np.abs(reference).max()))
-    np.testing.assert_allclose(tau, reference, rtol=0.0, atol=1e-10 * scale)
+    expected = _expected_torque(c._config, inputs, c.model_error_bounds, np.asarray(P, float))[0]
+    np.testing.assert_allclose(tau, expected, rtol=0, atol=1e-5 * np.abs(expected).max())
     for name in ("F_ext", "M_ext"):
         c.GetInputPort(name).FixValue(context, np.zeros(3))
     J = _jacobian(c.plant, scratch, frame)
@@ -582,34 +569,6 @@ def test_cancellation_mask_rejects_a_wrong_size():
     with pytest.raises(ValueError, match="6 entries"):
         cancellation_mask("force_axes", [True, False, True])
     np.testing.assert_array_equal(cancellation_mask("all", [False] * 6), np.ones(6))
-
-
-@pytest.mark.parametrize("jdot_correction", [False, True])
-def test_plant_path_model_gives_the_same_outputs_and_update(jdot_correction):
-    """A model with a force element besides gravity takes the plant path; its outputs and
-    update equal the compiled path's on the same arm (J' by forward difference on the plant
-    path: 1e-10 without the correction, 1e-5 N m with it)."""
-    config = ModelReachingConfig(controller_model="G", jdot_correction=jdot_correction)
-    fast = RobustModelReachingController(config)
-    slow = RobustModelReachingController(config, plant=_plant_path_model("G"))
-    assert fast.uses_compiled_kernels and not slow.uses_compiled_kernels
-    scratch = fast.plant.CreateDefaultContext()
-    fast.plant.SetPositions(scratch, Q_TEST)
-    inputs = _inputs(
-        fast.plant.GetFrameByName(panda.TOOL_TIP_FRAME).CalcPoseInWorld(scratch).translation())
-    values = {}
-    for c in (fast, slow):
-        context = c.CreateDefaultContext()
-        _fix_all(c, context, inputs)
-        context.SetDiscreteState(0, np.linspace(-2.0, 2.0, 7))
-        values[c] = {name: c.GetOutputPort(name).Eval(context).copy()
-                     for name in ("e_pr", "s", "errors")}
-        values[c]["tau"] = c.EvalUniquePeriodicDiscreteUpdate(context).get_vector(0) \
-            .get_value().copy()
-    for name in ("e_pr", "s", "errors"):
-        np.testing.assert_allclose(values[fast][name], values[slow][name], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(values[fast]["tau"], values[slow]["tau"], rtol=0,
-                               atol=1e-5 if jdot_correction else 1e-10)
 
 
 def test_orientation_error_near_pi_uses_the_robust_conversion():

@@ -29,7 +29,9 @@ from pydrake.systems.framework import DiagramBuilder
 
 from mfi_drake.robot import panda
 from mfi_drake.robot.chain_dynamics import (
+    CHAIN_FIELDS,
     SerialChain,
+    chain_dtype,
     forward_kinematics,
     inverse_dynamics,
     kinematics,
@@ -38,6 +40,7 @@ from mfi_drake.robot.chain_dynamics import (
 from mfi_drake.station.environment import SurfaceConfig
 from mfi_drake.station.station import AddStationPlant, MakeStation, StationConfig, station_plant
 
+FIELD_NAMES = [name for name, _ in CHAIN_FIELDS]
 NUM_STATES = 20
 REL = 1e-12
 REL_FD = 1e-8
@@ -175,11 +178,12 @@ def test_panda_chain_structure():
     chain = SerialChain.from_plant(panda.MakeControllerPlant("RL"))
     assert chain.n == 7 and chain.position_start == 0 and chain.velocity_start == 0
     assert chain.joint_names == tuple(panda.JOINT_NAMES)
-    for array, shape in zip(chain.arrays, [(7, 3, 3), (7, 3), (7, 3), (7,), (7, 3),
-                                           (7, 3, 3), (3, 3), (3,), (3,)], strict=True):
-        assert array.shape == shape and array.dtype == np.float64
-        # one compiled specialization: numba types read-only arrays apart from writable ones
-        assert array.flags.c_contiguous and array.flags.writeable
+    record = chain.arrays
+    assert record.shape == (1,) and record.flags.c_contiguous and record.flags.writeable
+    assert record.dtype == chain_dtype(7)
+    for name, shape in zip(FIELD_NAMES, [(7, 3, 3), (7, 3), (7, 3), (7,), (7, 3), (7, 3, 3),
+                                         (3, 3), (3,), (3,)], strict=True):
+        assert getattr(chain, name).shape == shape
     np.testing.assert_allclose(np.linalg.norm(chain.axis, axis=1), 1.0)
     np.testing.assert_allclose(chain.gravity, [0.0, 0.0, -9.81])
     np.testing.assert_allclose(chain.inertia, np.swapaxes(chain.inertia, 1, 2))
@@ -206,9 +210,8 @@ def test_mass_scale_scales_mass_and_inertia_only():
     np.testing.assert_allclose(scaled.mass, 1.3 * base.mass, rtol=1e-14)
     np.testing.assert_allclose(scaled.inertia, 1.3 * base.inertia, rtol=1e-12, atol=1e-16)
     np.testing.assert_allclose(scaled.com, base.com, rtol=1e-12, atol=1e-16)
-    for a, b in zip(scaled.arrays[:3] + scaled.arrays[6:], base.arrays[:3] + base.arrays[6:],
-                    strict=True):
-        np.testing.assert_array_equal(a, b)
+    for name in ("joint_R", "joint_p", "axis", "tool_R", "tool_p", "gravity"):
+        np.testing.assert_array_equal(getattr(scaled, name), getattr(base, name))
 
 
 def test_station_plant_with_moving_surface():
@@ -217,8 +220,9 @@ def test_station_plant_with_moving_surface():
     chain = SerialChain.from_plant(plant)
     assert chain.n == 7 and chain.position_start == 0
     reference = SerialChain.from_plant(panda.MakeControllerPlant("G"))
-    for a, b in zip(chain.arrays, reference.arrays, strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-14, atol=1e-16)
+    for name in FIELD_NAMES:
+        np.testing.assert_allclose(getattr(chain, name), getattr(reference, name), rtol=1e-14,
+                                   atol=1e-16)
 
 
 def test_make_station_plant():
@@ -305,8 +309,8 @@ def test_forward_kinematics_and_jacobian(case):
     R_WT, p_WT, J, Jdot, V = _outputs(chain.n)
     R_fk, p_fk = np.empty((3, 3)), np.empty(3)
     for q, v, _, q_full, _ in case.states(1):
-        forward_kinematics(q, *chain.arrays, R_fk, p_fk)
-        kinematics(q, v, *chain.arrays, R_WT, p_WT, J, Jdot, V)
+        forward_kinematics(q, chain.arrays, R_fk, p_fk)
+        kinematics(q, v, chain.arrays, R_WT, p_WT, J, Jdot, V)
         case.plant.SetPositions(case.context, q_full)
         X_WT = case.frame_T.CalcPoseInWorld(case.context)
         _close(R_fk, X_WT.rotation().matrix())
@@ -327,7 +331,7 @@ def test_velocity_and_bias_acceleration(case):
         v_full = np.zeros_like(v_full)   # only the chain moves (the kernel knows no other dof)
         v_full[s:s + chain.n] = v
         plant.SetPositionsAndVelocities(context, np.concatenate([q_full, v_full]))
-        kinematics(q, v, *chain.arrays, R_WT, p_WT, J, Jdot, V)
+        kinematics(q, v, chain.arrays, R_WT, p_WT, J, Jdot, V)
         V_drake = case.frame_T.CalcSpatialVelocityInWorld(context).get_coeffs()
         _close(V, V_drake[REORDER])
         bias = plant.CalcBiasSpatialAcceleration(
@@ -342,9 +346,9 @@ def test_jdot_is_the_derivative_of_j(case):
     J_plus, J_minus = np.empty((6, chain.n)), np.empty((6, chain.n))
     h = 1e-5
     for q, v, _, _, _ in case.states(3):
-        kinematics(q, v, *chain.arrays, R_WT, p_WT, J, Jdot, V)
-        kinematics(q + h * v, v, *chain.arrays, R_WT, p_WT, J_plus, np.empty_like(J), V)
-        kinematics(q - h * v, v, *chain.arrays, R_WT, p_WT, J_minus, np.empty_like(J), V)
+        kinematics(q, v, chain.arrays, R_WT, p_WT, J, Jdot, V)
+        kinematics(q + h * v, v, chain.arrays, R_WT, p_WT, J_plus, np.empty_like(J), V)
+        kinematics(q - h * v, v, chain.arrays, R_WT, p_WT, J_minus, np.empty_like(J), V)
         _close(Jdot, (J_plus - J_minus) / (2.0 * h), rel=REL_FD)
 
 
@@ -353,7 +357,7 @@ def test_mass_matrix(case):
     M = np.empty((chain.n, chain.n))
     s = chain.velocity_start
     for q, _, _, q_full, _ in case.states(4):
-        mass_matrix(q, *chain.arrays, M)
+        mass_matrix(q, chain.arrays, M)
         case.plant.SetPositions(case.context, q_full)
         M_drake = case.plant.CalcMassMatrix(case.context)[s:s + chain.n, s:s + chain.n]
         _close(M, M_drake)
@@ -376,16 +380,16 @@ def test_inverse_dynamics_and_gravity(case):
         plant.SetPositionsAndVelocities(context, np.concatenate([q_full, v_full]))
         no_gravity = plant.CalcInverseDynamics(context, vd_full, forces)[s:s + chain.n]
         tau_g = plant.CalcGravityGeneralizedForces(context)[s:s + chain.n]
-        inverse_dynamics(q, v, vd, False, *chain.arrays, tau)
+        inverse_dynamics(q, v, vd, False, chain.arrays, tau)
         _close(tau, no_gravity)
-        inverse_dynamics(q, v, vd, True, *chain.arrays, tau)
+        inverse_dynamics(q, v, vd, True, chain.arrays, tau)
         _close(tau, no_gravity - tau_g)
-        inverse_dynamics(q, zero, zero, True, *chain.arrays, tau)
+        inverse_dynamics(q, zero, zero, True, chain.arrays, tau)
         _close(tau, -tau_g)
         # and the parts fit together: M vd + C v from the bias term and the mass matrix
-        mass_matrix(q, *chain.arrays, M)
+        mass_matrix(q, chain.arrays, M)
         bias = plant.CalcBiasTerm(context)[s:s + chain.n]
-        inverse_dynamics(q, v, vd, False, *chain.arrays, tau)
+        inverse_dynamics(q, v, vd, False, chain.arrays, tau)
         _close(tau, M @ vd + bias)
 
 
@@ -400,15 +404,15 @@ def test_outputs_are_overwritten_entirely():
     dirty = _outputs(7)
     for out in dirty:
         out[...] = np.nan
-    kinematics(q, v, *chain.arrays, *clean)
-    kinematics(q, v, *chain.arrays, *dirty)
+    kinematics(q, v, chain.arrays, *clean)
+    kinematics(q, v, chain.arrays, *dirty)
     for a, b in zip(clean, dirty, strict=True):
         np.testing.assert_array_equal(a, b)
     for fill in (0.0, np.nan):
         tau, M, R_WT, p_WT = np.full(7, fill), np.full((7, 7), fill), np.full((3, 3), fill), \
             np.full(3, fill)
-        inverse_dynamics(q, v, vd, True, *chain.arrays, tau)
-        mass_matrix(q, *chain.arrays, M)
-        forward_kinematics(q, *chain.arrays, R_WT, p_WT)
+        inverse_dynamics(q, v, vd, True, chain.arrays, tau)
+        mass_matrix(q, chain.arrays, M)
+        forward_kinematics(q, chain.arrays, R_WT, p_WT)
         assert np.all(np.isfinite(tau)) and np.all(np.isfinite(M))
         assert np.all(np.isfinite(R_WT)) and np.all(np.isfinite(p_WT))

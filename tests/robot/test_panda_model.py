@@ -94,7 +94,15 @@ def test_tool_points_down_at_home():
 
 
 def test_friction_model_opposes_motion_and_vanishes_at_rest():
+    """[G] Table I: tau_f(0) = 0, odd-signed around rest, and at v = -phi3 the sigmoid is 1/2,
+    so tau_f = phi1 / 2 - phi1 / (1 + exp(-phi2 phi3)) (a closed form of the coefficients)."""
     np.testing.assert_allclose(panda.joint_friction_torque(np.zeros(7)), 0.0, atol=1e-15)
-    tau = panda.joint_friction_torque(np.full(7, 0.5))
-    assert np.all(tau > 0)
+    assert np.all(panda.joint_friction_torque(np.full(7, 0.5)) > 0)
     assert np.all(panda.joint_friction_torque(np.full(7, -0.5)) < 0)
+    phi1, phi2, phi3 = (np.asarray(c) for c in (panda_data.FRICTION_PHI1,
+                                                 panda_data.FRICTION_PHI2,
+                                                 panda_data.FRICTION_PHI3))
+    np.testing.assert_allclose(panda.joint_friction_torque(-phi3),
+                               phi1 / 2 - phi1 / (1 + np.exp(-phi2 * phi3)), rtol=1e-14)
+    assert panda.joint_friction.py_func(panda.FRICTION, 3, -phi3[3]) == pytest.approx(
+        phi1[3] / 2 - phi1[3] / (1 + np.exp(-phi2[3] * phi3[3])), rel=1e-14)

@@ -34,7 +34,7 @@ from mfi_drake.control.model_reaching.equations import force_admission, sliding_
 from mfi_drake.control.task_space import damped_pseudo_inverse, rotation_error
 from mfi_drake.errors import check_vector, require
 from mfi_drake.robot import panda
-from mfi_drake.robot.chain_dynamics import SerialChain, forward_kinematics, inverse_dynamics
+from mfi_drake.robot.chain_dynamics import SerialChain
 
 __all__ = ["AddRobustModelReachingController", "RobustModelReachingController"]
 
@@ -73,19 +73,14 @@ def _model_error_bounds(c: ModelReachingConfig, q0, plant_inertials, plant_frict
             "delta_F": c.delta_F, "source": reason}
 
 
-def _gravity_torque(chain: SerialChain, q, tau_max) -> np.ndarray:
-    """The model's gravity torque ``G^(q)`` (N m), clipped to the torque limits."""
-    tau = np.empty(7)
-    inverse_dynamics(np.ascontiguousarray(q, dtype=float), np.zeros(7), np.zeros(7), True,
-                     chain.arrays, tau)
-    return np.clip(tau, -tau_max, tau_max)
-
-
-def _tool_rotation(chain: SerialChain, q) -> np.ndarray:
-    """``R_WT`` (3, 3) of the model at the joint positions ``q``."""
-    R_WT, p_WT = np.empty((3, 3)), np.empty(3)
-    forward_kinematics(np.ascontiguousarray(q, dtype=float), chain.arrays, R_WT, p_WT)
-    return R_WT
+def _initial_pose_and_torque(plant: MultibodyPlant, q, tau_max):
+    """``R_WT`` (3, 3) of the tool frame and the model's gravity torque ``G^(q)`` clipped to
+    the torque limits (N m), at the joint positions ``q``, from Drake's plant of the model."""
+    context = plant.CreateDefaultContext()
+    plant.SetPositions(context, q)
+    R_WT = plant.GetFrameByName(panda.TOOL_TIP_FRAME).CalcPoseInWorld(context).rotation()
+    tau_g = -plant.CalcGravityGeneralizedForces(context)
+    return R_WT.matrix(), np.clip(tau_g, -tau_max, tau_max)
 
 
 class _Motion:
@@ -184,10 +179,9 @@ class RobustModelReachingController(LeafSystem):
         R_d0 = RollPitchYaw(rpy).ToRotationMatrix().matrix()
         if q0 is None:
             return np.zeros(7), R_d0
-        q0 = check_vector(q0, "model_reaching.q0", 7)
-        if c.orientation_reference == "initial":
-            R_d0 = _tool_rotation(self._chain, q0)
-        return _gravity_torque(self._chain, q0, self._tau_max), R_d0
+        R_WT, tau0 = _initial_pose_and_torque(
+            self._plant, check_vector(q0, "model_reaching.q0", 7), self._tau_max)
+        return tau0, R_WT if c.orientation_reference == "initial" else R_d0
 
     def _declare_inputs(self) -> None:
         self._ports = {name: self.DeclareVectorInputPort(name, size)
@@ -327,11 +321,10 @@ class RobustModelReachingController(LeafSystem):
         x = self._state_port.Eval(context)
         if not np.all(np.isfinite(x)):
             return
+        R_WT, tau0 = _initial_pose_and_torque(self._plant, x[:7], self._tau_max)
         if self._config.orientation_reference == "initial":
-            discrete_state.get_mutable_vector(self._R_d_index).SetFromVector(
-                _tool_rotation(self._chain, x[:7]).reshape(-1))
-        discrete_state.get_mutable_vector(self._tau_index).SetFromVector(
-            _gravity_torque(self._chain, x[:7], self._tau_max))
+            discrete_state.get_mutable_vector(self._R_d_index).SetFromVector(R_WT.reshape(-1))
+        discrete_state.get_mutable_vector(self._tau_index).SetFromVector(tau0)
 
 
 def AddRobustModelReachingController(builder: DiagramBuilder,
