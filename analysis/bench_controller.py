@@ -4,13 +4,10 @@ Run: ``python analysis/bench_controller.py [--calls N] [--steps N]``.
 
 1. Per call, on the system's own context with fixed inputs: one input is changed in place by a
    tiny amount before every call so no cached result is reused (the cost of that change is
-   measured separately and subtracted). The controller is timed on both of its paths: the
-   compiled one (the default for the Panda models) and the plant-based reference (forced with
-   a model carrying a zero spring, which is not gravity-only). "torque law alone" is eq. (30)
-   with the shared motion evaluation cached (as in a diagram, where the compensator has asked
-   for the errors first).
+   measured separately and subtracted). "torque law alone" is eq. (30) with the shared motion
+   evaluation cached (as in a diagram, where the compensator has asked for the errors first).
 2. Per 1 ms step in a closed loop (plant + controller + compensator + scheduler + loggers on
-   s and z, free space, on each path): the exclusive time of the controller's and the
+   s and z, free space): the exclusive time of the controller's and the
    compensator's callbacks per step, charged as ``mfi-drake bench`` charges them
    (:class:`mfi_drake.tools.bench.closed_loop.CallbackTimer`), and the whole step.
 
@@ -28,7 +25,6 @@ from collections import defaultdict
 
 import numpy as np
 from pydrake.multibody.plant import MultibodyPlant
-from pydrake.multibody.tree import LinearSpringDamper
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
@@ -107,22 +103,9 @@ def bench_compensator(calls: int) -> dict[str, float]:
             "compensator z_dot output": median_us_per_call(rate, calls) - fix}
 
 
-def _plant_path_model(inertials: str = "RL") -> MultibodyPlant:
-    """The arm with a zero spring: not gravity-only, so the controller takes its plant path."""
-    plant = MultibodyPlant(time_step=0.0)
-    panda.AddPanda(plant, inertials)
-    plant.AddForceElement(LinearSpringDamper(
-        plant.GetBodyByName("panda_link2"), np.zeros(3), plant.GetBodyByName("panda_link5"),
-        np.zeros(3), 0.3, 0.0, 0.0))
-    plant.Finalize()
-    return plant
-
-
-def bench_controller(calls: int, plant_path: bool = False, **overrides) -> dict[str, float]:
+def bench_controller(calls: int, **overrides) -> dict[str, float]:
     config = ModelReachingConfig(**overrides)
-    plant = _plant_path_model(config.controller_model) if plant_path else None
-    system = RobustModelReachingController(config, plant=plant)
-    assert system.uses_compiled_kernels is not plant_path
+    system = RobustModelReachingController(config)
     context = system.CreateDefaultContext()
     rng = np.random.default_rng(1)
     x = np.concatenate([panda.Q_HOME + 0.05 * rng.normal(size=7), 0.2 * rng.normal(size=7)])
@@ -152,15 +135,14 @@ def bench_controller(calls: int, plant_path: bool = False, **overrides) -> dict[
     law_samples = []
     median_us_per_call(torque_law, calls, batch=1)
     fix = _fix_cost(perturb, calls)
-    tag = ", ".join(["plant path" if plant_path else "compiled"]
-                    + [f"{k}={v}" for k, v in overrides.items()])
+    tag = ", ".join(["compiled"] + [f"{k}={v}" for k, v in overrides.items()])
     return {f"controller update [{tag}]": median_us_per_call(update, calls) - fix,
             f"controller torque law alone (motion cached) [{tag}]":
                 statistics.median(law_samples) / 1e3,
             f"controller outputs errors,s [{tag}]": median_us_per_call(errors, calls) - fix}
 
 
-def bench_closed_loop(steps: int, plant_path: bool = False) -> dict[str, float]:
+def bench_closed_loop(steps: int) -> dict[str, float]:
     """Per-step exclusive time of the controller and compensator callbacks, and the step."""
     from mfi_drake.tools.bench.closed_loop import CallbackTimer
 
@@ -171,8 +153,7 @@ def bench_closed_loop(steps: int, plant_path: bool = False) -> dict[str, float]:
     timer = CallbackTimer(0.001)
     with timer.patch([RobustModelReachingController, DynamicCompensator]):
         controller = builder.AddNamedSystem("controller", RobustModelReachingController(
-            ModelReachingConfig(controller_model="G"),
-            plant=_plant_path_model("G") if plant_path else None))
+            ModelReachingConfig(controller_model="G")))
         compensator = builder.AddNamedSystem("compensator", DynamicCompensator())
     scheduler = builder.AddSystem(TargetModelScheduler())
 
@@ -207,7 +188,7 @@ def bench_closed_loop(steps: int, plant_path: bool = False) -> dict[str, float]:
         for samples in timer.records[system].values():
             for step_index, ns in samples:
                 per_step[step_index] += ns
-    tag = "plant path" if plant_path else "compiled"
+    tag = "compiled"
     return {f"closed loop: controller + compensator callbacks per step [{tag}]":
                 statistics.median(per_step.values()) / 1e3,
             f"closed loop: whole step, timed callbacks included [{tag}]": whole}
@@ -221,12 +202,10 @@ def main() -> None:
     results = {}
     results.update(bench_scheduler(args.calls))
     results.update(bench_compensator(args.calls))
-    for plant_path in (False, True):
-        results.update(bench_controller(args.calls, plant_path))
+    results.update(bench_controller(args.calls))
     results.update(bench_controller(args.calls, jdot_correction=False))
     results.update(bench_controller(args.calls, friction_compensation=True))
-    for plant_path in (False, True):
-        results.update(bench_closed_loop(args.steps, plant_path))
+    results.update(bench_closed_loop(args.steps))
     width = max(len(k) for k in results)
     print(f"median per call over {args.calls} calls, per step over {args.steps} steps "
           "(microseconds, thread CPU):")

@@ -40,12 +40,13 @@ GAINS = np.dtype([
 ], align=True)
 
 #: The motion record: the state, the kinematics at it (``key``: the state they were computed
-#: at, NaN: none), ``J+``, the references and ``z``, and the errors.
+#: at, NaN: none), ``J+`` (once ``J_pinv_ready``: computed by the first torque step at the
+#: state), the references and ``z``, and the errors.
 MOTION = np.dtype([
     ("q", "f8", 7), ("v", "f8", 7), ("key", "f8", 14), ("R_WT", "f8", (3, 3)),
     ("p_WT", "f8", 3), ("J", "f8", (6, 7)), ("Jdot", "f8", (6, 7)), ("V", "f8", 6),
-    ("J_pinv", "f8", (7, 6)), ("xd_r", "f8", 3), ("e_pr", "f8", 6), ("e_pr_dot", "f8", 6),
-    ("s", "f8", 6), ("z", "f8", 6),
+    ("J_pinv", "f8", (7, 6)), ("J_pinv_ready", "f8"), ("xd_r", "f8", 3), ("e_pr", "f8", 6),
+    ("e_pr_dot", "f8", 6), ("s", "f8", 6), ("z", "f8", 6),
 ], align=True)
 
 
@@ -83,20 +84,17 @@ def new_motion() -> np.ndarray:
 
 @njit
 def motion_kernel(x, x_r, xd_r, z, R_d, gains, chain, motion):
-    """The motion record at the state ``x`` (14): ``q, v``, the kinematics and ``J+`` (kept
-    when ``x`` equals ``key``), ``e_pr``, ``e_pr'`` and ``s`` (20), ``x_r'`` and ``z`` copied.
-    ``R_d`` row-major (9,). Returns OK or the flags of what is left to the caller:
-    ORIENTATION_NEEDS_REFERENCE (``e_pr[3:]`` and ``s``), PSEUDO_INVERSE_NEEDS_REFERENCE
-    (``J_pinv``)."""
+    """The motion record at the state ``x`` (14): ``q, v`` and the kinematics (kept when ``x``
+    equals ``key``), ``e_pr``, ``e_pr'`` and ``s`` (20), ``x_r'`` and ``z`` copied. ``R_d``
+    row-major (9,). Returns OK or ORIENTATION_NEEDS_REFERENCE (``e_pr[3:]`` and ``s`` left to
+    the caller)."""
     m, g = motion[0], gains[0]
-    status = OK
     if not _same_state(x, m.key):
         for i in range(7):
             m.q[i] = x[i]
             m.v[i] = x[7 + i]
         kinematics(m.q, m.v, chain, m.R_WT, m.p_WT, m.J, m.Jdot, m.V)
-        if _finite_sum(x) and not pseudo_inverse(m.J, g.sigma_threshold_sq, m.J_pinv):
-            status = PSEUDO_INVERSE_NEEDS_REFERENCE
+        m.J_pinv_ready = 0.0
     for i in range(3):
         m.e_pr[i] = m.p_WT[i] - x_r[i]
         m.e_pr_dot[i] = m.V[i] - xd_r[i]
@@ -105,9 +103,9 @@ def motion_kernel(x, x_r, xd_r, z, R_d, gains, chain, motion):
     for i in range(6):
         m.z[i] = z[i]
     if not orientation_error(m.R_WT, R_d, m.e_pr[3:]):
-        return status | ORIENTATION_NEEDS_REFERENCE
+        return ORIENTATION_NEEDS_REFERENCE
     sliding_variable(m.e_pr, m.e_pr_dot, m.z, g.F1, g.F2, m.s)
-    return status
+    return OK
 
 
 @njit
@@ -198,12 +196,17 @@ def torque_step_kernel(motion, xdd_r, F_ext, M_ext, z_dot, gains, chain, tau_pre
                        tau_raw, tau_out):
     """Eq. (30) (:func:`.equations.torque_law`) into ``tau_raw`` and, when it is finite, the
     torque-rate and torque limits from ``tau_previous`` into ``tau_out`` (which may be
-    ``tau_previous`` itself). Returns OK or NONFINITE (the state or ``tau_raw`` not finite:
-    ``tau_out`` untouched)."""
+    ``tau_previous`` itself). Returns OK, NONFINITE (the state or ``tau_raw`` not finite:
+    ``tau_out`` untouched) or PSEUDO_INVERSE_NEEDS_REFERENCE (nothing done: the caller puts
+    the damped ``J+`` in the motion record, sets ``J_pinv_ready`` and calls again)."""
     m, g = motion[0], gains[0]
     if not (_finite_sum(m.q) and _finite_sum(m.v)):
         tau_raw[:] = math.nan
         return NONFINITE
+    if m.J_pinv_ready == 0.0:
+        if not pseudo_inverse(m.J, g.sigma_threshold_sq, m.J_pinv):
+            return PSEUDO_INVERSE_NEEDS_REFERENCE
+        m.J_pinv_ready = 1.0
     torque_law(chain, m, g, xdd_r, z_dot, F_ext, M_ext, tau_raw)
     if not _finite_sum(tau_raw):
         return NONFINITE

@@ -265,14 +265,7 @@ class RobustModelReachingController(LeafSystem):
 
     def _fill_motion(self, x, x_r, xd_r, z, R_d, m: _Motion) -> None:
         status = motion_kernel(x, x_r, xd_r, z, R_d, self._gains, self._chain.arrays, m.buf)
-        if status & PSEUDO_INVERSE_NEEDS_REFERENCE:  # the damped pseudo-inverse
-            c = self._config
-            try:
-                m.J_pinv[:] = damped_pseudo_inverse(m.J, c.sigma_threshold,
-                                                    c.lambda_damping)[0]
-            except np.linalg.LinAlgError:
-                m.J_pinv[:] = np.nan
-        if status & ORIENTATION_NEEDS_REFERENCE:     # within 1e-3 rad of a half turn
+        if status == ORIENTATION_NEEDS_REFERENCE:     # within 1e-3 rad of a half turn
             g = self._gains[0]
             m.e_pr[3:] = rotation_error(m.R_WT, R_d.reshape(3, 3))
             sliding_variable(m.e_pr, m.e_pr_dot, m.z, g["F1"], g["F2"], m.s)
@@ -303,10 +296,20 @@ class RobustModelReachingController(LeafSystem):
         if self._Kf_port is not None:   # (30)'s cancellation in step with the target model
             w = force_admission(self._Kf_port.Eval(context), self._Kf_force)
             F_ext, M_ext = F_ext * w[:3], M_ext * w[3:]
-        return torque_step_kernel(self._motion_entry.Eval(context).buf,
-                                  p["xdd_r"].Eval(context), F_ext, M_ext,
-                                  p["z_dot"].Eval(context), self._gains, self._chain.arrays,
-                                  tau_previous, tau_raw, tau_out)
+        m = self._motion_entry.Eval(context)
+        args = (m.buf, p["xdd_r"].Eval(context), F_ext, M_ext, p["z_dot"].Eval(context),
+                self._gains, self._chain.arrays, tau_previous, tau_raw, tau_out)
+        status = torque_step_kernel(*args)
+        if status == PSEUDO_INVERSE_NEEDS_REFERENCE:  # the damped pseudo-inverse
+            c = self._config
+            try:
+                m.J_pinv[:] = damped_pseudo_inverse(m.J, c.sigma_threshold,
+                                                    c.lambda_damping)[0]
+            except np.linalg.LinAlgError:
+                m.J_pinv[:] = np.nan
+            m.buf["J_pinv_ready"][0] = 1.0
+            status = torque_step_kernel(*args)
+        return status
 
     # -- events --------------------------------------------------------------------------------
     def _update(self, context, discrete_state):
