@@ -10,10 +10,10 @@ Drake rows: ``SetPositionsAndVelocities`` alone, then each query *after* setting
 own cost = the row minus the set), and the controller's per-step set of pybind calls
 (model_reaching: set state, tool pose, J, bias acceleration, inverse dynamics + gravity, bias
 term). Kernel rows called from Python include numba's dispatch (typing and unboxing each
-argument, ~0.15 us per array: most of the time of a 14-16 argument kernel), shown by a no-op
+argument, ~0.15 us per array; the chain goes in as one structured record), shown by a no-op
 kernel with the same arguments and by the same kernels called from a compiled loop (as the
 controller's own kernels call them: no dispatch), with a probe of the one ``np.empty`` that
-``inverse_dynamics`` / ``mass_matrix`` make inside the kernel.
+``inverse_dynamics`` makes inside the kernel.
 """
 
 from __future__ import annotations
@@ -26,56 +26,29 @@ import numpy as np
 from pydrake.multibody.tree import JacobianWrtVariable, MultibodyForces
 
 from mfi_drake.robot import panda
-from mfi_drake.robot.chain_dynamics import (
-    SerialChain,
-    forward_kinematics,
-    inverse_dynamics,
-    kinematics,
-    mass_matrix,
-)
+from mfi_drake.robot.chain_dynamics import SerialChain, inverse_dynamics, kinematics
 from mfi_drake.tools.bench.closed_loop import median_us_per_call
 
 NUM_STATES = 64
 
 
 @numba.njit(cache=False)
-def _noop(q, v, vd, with_gravity, joint_R, joint_p, axis, mass, com, inertia, tool_R,
-          tool_p, gravity, tau):
+def _noop(q, v, vd, with_gravity, chain, tau):
     tau[0] = q[0]
 
 
 @numba.njit(cache=False)
-def _loop_kinematics(qs, vs, joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p,
-                     gravity, R_WT, p_WT, J, Jdot, V, calls):
+def _loop_kinematics(qs, vs, chain, R_WT, p_WT, J, Jdot, V, calls):
     for k in range(calls):
         i = k % qs.shape[0]
-        kinematics(qs[i], vs[i], joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p,
-                   gravity, R_WT, p_WT, J, Jdot, V)
+        kinematics(qs[i], vs[i], chain, R_WT, p_WT, J, Jdot, V)
 
 
 @numba.njit(cache=False)
-def _loop_forward_kinematics(qs, joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p,
-                             gravity, R_WT, p_WT, calls):
-    for k in range(calls):
-        forward_kinematics(qs[k % qs.shape[0]], joint_R, joint_p, axis, mass, com, inertia,
-                           tool_R, tool_p, gravity, R_WT, p_WT)
-
-
-@numba.njit(cache=False)
-def _loop_inverse_dynamics(qs, vs, vds, with_gravity, joint_R, joint_p, axis, mass, com,
-                           inertia, tool_R, tool_p, gravity, tau, calls):
+def _loop_inverse_dynamics(qs, vs, vds, with_gravity, chain, tau, calls):
     for k in range(calls):
         i = k % qs.shape[0]
-        inverse_dynamics(qs[i], vs[i], vds[i], with_gravity, joint_R, joint_p, axis, mass, com,
-                         inertia, tool_R, tool_p, gravity, tau)
-
-
-@numba.njit(cache=False)
-def _loop_mass_matrix(qs, joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p, gravity,
-                      M, calls):
-    for k in range(calls):
-        mass_matrix(qs[k % qs.shape[0]], joint_R, joint_p, axis, mass, com, inertia, tool_R,
-                    tool_p, gravity, M)
+        inverse_dynamics(qs[i], vs[i], vds[i], with_gravity, chain, tau)
 
 
 @numba.njit(cache=False)
@@ -101,8 +74,7 @@ def _in_loop_ns(function, calls: int, repeats: int = 15) -> float:
 
 
 @numba.njit(cache=False)
-def _alloc(q, v, vd, with_gravity, joint_R, joint_p, axis, mass, com, inertia, tool_R,
-           tool_p, gravity, tau):
+def _alloc(q, v, vd, with_gravity, chain, tau):
     work = np.empty((q.shape[0], 15))
     work[0, 0] = q[0]
     tau[0] = work[0, 0]
@@ -126,41 +98,37 @@ def main() -> None:
     xs = np.concatenate([qs, vs], axis=1)
     R_WT, p_WT = np.empty((3, 3)), np.empty(3)
     J, Jdot, V = np.empty((6, n)), np.empty((6, n)), np.empty(6)
-    tau, tau_g, M = np.empty(n), np.empty(n), np.empty((n, n))
+    tau, tau_g = np.empty(n), np.empty(n)
 
     def state(k):
         return k % NUM_STATES
 
     # compile / load from cache outside the timing
     start = time.perf_counter()
-    forward_kinematics(qs[0], *arrays, R_WT, p_WT)
-    kinematics(qs[0], vs[0], *arrays, R_WT, p_WT, J, Jdot, V)
-    inverse_dynamics(qs[0], vs[0], vds[0], True, *arrays, tau)
-    mass_matrix(qs[0], *arrays, M)
-    _noop(qs[0], vs[0], vds[0], True, *arrays, tau)
-    _alloc(qs[0], vs[0], vds[0], True, *arrays, tau)
+    kinematics(qs[0], vs[0], arrays, R_WT, p_WT, J, Jdot, V)
+    inverse_dynamics(qs[0], vs[0], vds[0], True, arrays, tau)
+    _noop(qs[0], vs[0], vds[0], True, arrays, tau)
+    _alloc(qs[0], vs[0], vds[0], True, arrays, tau)
     first_calls = time.perf_counter() - start
 
     def controller_terms(k):
         i = state(k)
-        kinematics(qs[i], vs[i], *arrays, R_WT, p_WT, J, Jdot, V)
-        inverse_dynamics(qs[i], vs[i], vds[i], True, *arrays, tau)
-        inverse_dynamics(qs[i], vs[i], vds[i], False, *arrays, tau_g)
+        kinematics(qs[i], vs[i], arrays, R_WT, p_WT, J, Jdot, V)
+        inverse_dynamics(qs[i], vs[i], vds[i], True, arrays, tau)
+        inverse_dynamics(qs[i], vs[i], vds[i], False, arrays, tau_g)
 
     kernels = {
-        "forward_kinematics": lambda k: forward_kinematics(qs[state(k)], *arrays, R_WT, p_WT),
         "kinematics (pose, J, Jdot, V)": lambda k: kinematics(
-            qs[state(k)], vs[state(k)], *arrays, R_WT, p_WT, J, Jdot, V),
+            qs[state(k)], vs[state(k)], arrays, R_WT, p_WT, J, Jdot, V),
         "inverse_dynamics, with gravity": lambda k: inverse_dynamics(
-            qs[state(k)], vs[state(k)], vds[state(k)], True, *arrays, tau),
+            qs[state(k)], vs[state(k)], vds[state(k)], True, arrays, tau),
         "inverse_dynamics, no gravity": lambda k: inverse_dynamics(
-            qs[state(k)], vs[state(k)], vds[state(k)], False, *arrays, tau),
-        "mass_matrix": lambda k: mass_matrix(qs[state(k)], *arrays, M),
+            qs[state(k)], vs[state(k)], vds[state(k)], False, arrays, tau),
         "kinematics + 2 inverse_dynamics": controller_terms,
-        "probe: no-op kernel, same 14 args": lambda k: _noop(
-            qs[state(k)], vs[state(k)], vds[state(k)], True, *arrays, tau),
+        "probe: no-op kernel, same 6 args": lambda k: _noop(
+            qs[state(k)], vs[state(k)], vds[state(k)], True, arrays, tau),
         "probe: that + one np.empty((7, 15))": lambda k: _alloc(
-            qs[state(k)], vs[state(k)], vds[state(k)], True, *arrays, tau),
+            qs[state(k)], vs[state(k)], vds[state(k)], True, arrays, tau),
     }
 
     context = plant.CreateDefaultContext()
@@ -199,17 +167,15 @@ def main() -> None:
     }
 
     print(f"{args.inertials} model, n = {n}, {calls} calls per row, median thread CPU us per call")
-    print(f"first calls of the 4 kernels + 2 probes (compile or cache load): {first_calls:.2f} s")
+    print(f"first calls of the 2 kernels + 2 probes (compile or cache load): {first_calls:.2f} s")
     print("\ncompiled kernels (mfi_drake.robot.chain_dynamics)")
     for name, function in kernels.items():
         print(f"  {name:<48s} {median_us_per_call(function, calls, batch=20):8.2f}")
     loop_calls = 20 * calls
     in_loop = {
-        "forward_kinematics": lambda c: _loop_forward_kinematics(qs, *arrays, R_WT, p_WT, c),
-        "kinematics": lambda c: _loop_kinematics(qs, vs, *arrays, R_WT, p_WT, J, Jdot, V, c),
+        "kinematics": lambda c: _loop_kinematics(qs, vs, arrays, R_WT, p_WT, J, Jdot, V, c),
         "inverse_dynamics, with gravity": lambda c: _loop_inverse_dynamics(
-            qs, vs, vds, True, *arrays, tau, c),
-        "mass_matrix": lambda c: _loop_mass_matrix(qs, *arrays, M, c),
+            qs, vs, vds, True, arrays, tau, c),
         "probe: np.empty((7, 15)) alone": lambda c: _loop_alloc(n, c),
     }
     print("\nthe same kernels called from a compiled loop (no dispatch), best-of-15 ns per call")

@@ -8,7 +8,6 @@ model (1), each in one compiled call (:func:`mfi_drake._jit.njit`), equal to Dra
     chain = SerialChain.from_plant(plant)
     kinematics(q, v, chain.arrays, R_WT, p_WT, J, Jdot, V)
     inverse_dynamics(q, v, vd, True, chain.arrays, tau)
-    mass_matrix(q, chain.arrays, M)
 
 ``chain.arrays`` is one structured record (:func:`chain_dtype`): per moving body i (the child
 of revolute joint i) the joint's inboard frame in the parent body, the joint axis, and the
@@ -40,10 +39,8 @@ __all__ = [
     "CHAIN_FIELDS",
     "SerialChain",
     "chain_dtype",
-    "forward_kinematics",
     "inverse_dynamics",
     "kinematics",
-    "mass_matrix",
 ]
 
 #: The fields of a chain record and their shapes for n joints (:func:`chain_dtype`).
@@ -64,7 +61,7 @@ _FIXED_SHAPES = {"tool_R": (3, 3), "tool_p": (3,), "gravity": (3,)}
 def chain_dtype(n: int) -> np.dtype:
     """The structured dtype of an n-joint chain record (:data:`CHAIN_FIELDS`)."""
     return np.dtype([(name, np.float64, _FIXED_SHAPES[name] if shape is None else (n, *shape))
-                     for name, shape in CHAIN_FIELDS])
+                     for name, shape in CHAIN_FIELDS], align=True)
 
 
 @dataclass(frozen=True, eq=False)
@@ -290,39 +287,6 @@ def _advance_rotation(R_WT, c, i, cos_q, sin_q):
 
 
 @njit
-def _apply_tool_rotation(R_WT, c):
-    """``R_WT <- R_WT tool_R``: the last body's rotation in world to the tool frame's."""
-    for k in range(3):
-        w0, w1, w2 = R_WT[k, 0], R_WT[k, 1], R_WT[k, 2]
-        R_WT[k, 0] = w0 * c.tool_R[0, 0] + w1 * c.tool_R[1, 0] + w2 * c.tool_R[2, 0]
-        R_WT[k, 1] = w0 * c.tool_R[0, 1] + w1 * c.tool_R[1, 1] + w2 * c.tool_R[2, 1]
-        R_WT[k, 2] = w0 * c.tool_R[0, 2] + w1 * c.tool_R[1, 2] + w2 * c.tool_R[2, 2]
-
-
-@njit
-def _set_identity(R_WT, p_WT):
-    for r in range(3):
-        p_WT[r] = 0.0
-        for k in range(3):
-            R_WT[r, k] = 1.0 if r == k else 0.0
-
-
-@njit
-def forward_kinematics(q, chain, R_WT, p_WT):
-    """Tool frame pose in world: fills ``R_WT`` (3,3) and ``p_WT`` (3,) (m)."""
-    c = chain[0]
-    _set_identity(R_WT, p_WT)
-    for i in range(q.shape[0]):
-        px, py, pz = c.joint_p[i, 0], c.joint_p[i, 1], c.joint_p[i, 2]
-        for k in range(3):
-            p_WT[k] += R_WT[k, 0] * px + R_WT[k, 1] * py + R_WT[k, 2] * pz
-        _advance_rotation(R_WT, c, i, np.cos(q[i]), np.sin(q[i]))
-    for k in range(3):
-        p_WT[k] += R_WT[k, 0] * c.tool_p[0] + R_WT[k, 1] * c.tool_p[1] + R_WT[k, 2] * c.tool_p[2]
-    _apply_tool_rotation(R_WT, c)
-
-
-@njit
 def kinematics(q, v, chain, R_WT, p_WT, J, Jdot, V):
     """Tool pose, Jacobian, its time derivative and spatial velocity, in world: the task-space
     map of (2) and its derivative.
@@ -344,7 +308,10 @@ def _outward_kinematics(q, v, c, R_WT, p_WT, J, Jdot, V):
     """The outward pass of :func:`kinematics`: body i's pose in ``R_WT, p_WT``, o_i in J's
     top rows and v_{o_i} in Jdot's (until the tool point is known), z_i in J's bottom rows,
     ``w_i x z_i`` in Jdot's; the last body's origin velocity and angular velocity in ``V``."""
-    _set_identity(R_WT, p_WT)
+    for r in range(3):
+        p_WT[r] = 0.0
+        for k in range(3):
+            R_WT[r, k] = 1.0 if r == k else 0.0
     wx = wy = wz = 0.0   # angular velocity of the current body
     ux = uy = uz = 0.0   # velocity of the current body's origin
     for i in range(q.shape[0]):
@@ -391,7 +358,11 @@ def _tool_point_columns(c, R_WT, p_WT, J, Jdot, V):
     p_WT[0] += dx
     p_WT[1] += dy
     p_WT[2] += dz
-    _apply_tool_rotation(R_WT, c)
+    for k in range(3):   # R_WT <- R_WT tool_R
+        w0, w1, w2 = R_WT[k, 0], R_WT[k, 1], R_WT[k, 2]
+        R_WT[k, 0] = w0 * c.tool_R[0, 0] + w1 * c.tool_R[1, 0] + w2 * c.tool_R[2, 0]
+        R_WT[k, 1] = w0 * c.tool_R[0, 1] + w1 * c.tool_R[1, 1] + w2 * c.tool_R[2, 1]
+        R_WT[k, 2] = w0 * c.tool_R[0, 2] + w1 * c.tool_R[1, 2] + w2 * c.tool_R[2, 2]
     for i in range(J.shape[1]):
         rx, ry, rz = p_WT[0] - J[0, i], p_WT[1] - J[1, i], p_WT[2] - J[2, i]
         sx, sy, sz = vtx - Jdot[0, i], vty - Jdot[1, i], vtz - Jdot[2, i]
@@ -515,105 +486,3 @@ def _inward_newton_euler(c, work, tau):
             fx, fy, fz = work[i, 9], work[i, 10], work[i, 11]
             nx, ny, nz = work[i, 12], work[i, 13], work[i, 14]
         tau[i] = c.axis[i, 0] * nx + c.axis[i, 1] * ny + c.axis[i, 2] * nz
-
-
-@njit
-def mass_matrix(q, chain, M):
-    """Composite-rigid-body algorithm: ``M <- M(q)`` (n, n, kg m^2), symmetric: the inertia
-    matrix of (1).
-
-    The composite of bodies i..n-1 is carried in body i's frame as mass ``m``, first moment
-    ``h = m c`` and rotational inertia ``I_o`` about body i's origin (``composite``: m, h,
-    then I_o's upper triangle). Column i is the momentum of that composite for a unit rate of
-    joint i, carried inward joint by joint; ``M[j, i]`` is its moment along joint j's axis.
-    """
-    c = chain[0]
-    n = q.shape[0]
-    Rs = np.empty((n, 9))   # R_{i-1,i} row-major
-    for i in range(n):
-        cos_q, sin_q = np.cos(q[i]), np.sin(q[i])
-        for k in range(3):
-            Rs[i, 3 * k], Rs[i, 3 * k + 1], Rs[i, 3 * k + 2] = _joint_row(c, i, k, cos_q, sin_q)
-    composite = np.zeros(10)
-    for i in range(n - 1, -1, -1):
-        if i < n - 1:
-            _composite_into_parent(Rs[i + 1], c.joint_p[i + 1], composite)
-        _add_body(c, i, composite)
-        _mass_matrix_column(Rs, c, i, composite, M)
-
-
-@njit
-def _composite_into_parent(R, p, composite):
-    """The composite (m, h, I_o) from body i+1's frame into body i's (R = R_{i,i+1} row-major,
-    p = joint_p[i+1]): h' = R h + m p; I' = R I R^T + m (|p|^2 1 - p p^T)
-    + 2 (Rh . p) 1 - (Rh p^T + p Rh^T)."""
-    m, hx, hy, hz, I00, I01, I02, I11, I12, I22 = composite
-    R00, R01, R02, R10, R11, R12, R20, R21, R22 = R
-    px, py, pz = p[0], p[1], p[2]
-    rhx = R00 * hx + R01 * hy + R02 * hz
-    rhy = R10 * hx + R11 * hy + R12 * hz
-    rhz = R20 * hx + R21 * hy + R22 * hz
-    a00 = R00 * I00 + R01 * I01 + R02 * I02      # A = R I
-    a01 = R00 * I01 + R01 * I11 + R02 * I12
-    a02 = R00 * I02 + R01 * I12 + R02 * I22
-    a10 = R10 * I00 + R11 * I01 + R12 * I02
-    a11 = R10 * I01 + R11 * I11 + R12 * I12
-    a12 = R10 * I02 + R11 * I12 + R12 * I22
-    a20 = R20 * I00 + R21 * I01 + R22 * I02
-    a21 = R20 * I01 + R21 * I11 + R22 * I12
-    a22 = R20 * I02 + R21 * I12 + R22 * I22
-    pp = px * px + py * py + pz * pz
-    hp = 2.0 * (rhx * px + rhy * py + rhz * pz)
-    composite[1], composite[2], composite[3] = rhx + m * px, rhy + m * py, rhz + m * pz
-    # A R^T (upper triangle), then the shift
-    composite[4] = a00 * R00 + a01 * R01 + a02 * R02 + m * (pp - px * px) + hp - 2.0 * rhx * px
-    composite[5] = a00 * R10 + a01 * R11 + a02 * R12 - m * px * py - (rhx * py + px * rhy)
-    composite[6] = a00 * R20 + a01 * R21 + a02 * R22 - m * px * pz - (rhx * pz + px * rhz)
-    composite[7] = a10 * R10 + a11 * R11 + a12 * R12 + m * (pp - py * py) + hp - 2.0 * rhy * py
-    composite[8] = a10 * R20 + a11 * R21 + a12 * R22 - m * py * pz - (rhy * pz + py * rhz)
-    composite[9] = a20 * R20 + a21 * R21 + a22 * R22 + m * (pp - pz * pz) + hp - 2.0 * rhz * pz
-
-
-@njit
-def _add_body(c, i, composite):
-    """Adds body i (about its origin: I_com + m_i (|c|^2 1 - c c^T)) to the composite."""
-    mi = c.mass[i]
-    cx, cy, cz = c.com[i, 0], c.com[i, 1], c.com[i, 2]
-    cc = cx * cx + cy * cy + cz * cz
-    composite[4] += c.inertia[i, 0, 0] + mi * (cc - cx * cx)
-    composite[5] += c.inertia[i, 0, 1] - mi * cx * cy
-    composite[6] += c.inertia[i, 0, 2] - mi * cx * cz
-    composite[7] += c.inertia[i, 1, 1] + mi * (cc - cy * cy)
-    composite[8] += c.inertia[i, 1, 2] - mi * cy * cz
-    composite[9] += c.inertia[i, 2, 2] + mi * (cc - cz * cz)
-    composite[0] += mi
-    composite[1] += mi * cx
-    composite[2] += mi * cy
-    composite[3] += mi * cz
-
-
-@njit
-def _mass_matrix_column(Rs, c, i, composite, M):
-    """Column (and row) i of M: the composite's momentum for a unit rate of joint i (force
-    ``a_i x h``, moment ``I_o a_i`` about the joint origin), carried inward."""
-    _, hx, hy, hz, I00, I01, I02, I11, I12, I22 = composite
-    ax, ay, az = c.axis[i, 0], c.axis[i, 1], c.axis[i, 2]
-    fx, fy, fz = _cross(ax, ay, az, hx, hy, hz)
-    nx = I00 * ax + I01 * ay + I02 * az
-    ny = I01 * ax + I11 * ay + I12 * az
-    nz = I02 * ax + I12 * ay + I22 * az
-    M[i, i] = ax * nx + ay * ny + az * nz
-    for j in range(i - 1, -1, -1):
-        k = j + 1
-        f0 = Rs[k, 0] * fx + Rs[k, 1] * fy + Rs[k, 2] * fz
-        f1 = Rs[k, 3] * fx + Rs[k, 4] * fy + Rs[k, 5] * fz
-        f2 = Rs[k, 6] * fx + Rs[k, 7] * fy + Rs[k, 8] * fz
-        n0 = Rs[k, 0] * nx + Rs[k, 1] * ny + Rs[k, 2] * nz
-        n1 = Rs[k, 3] * nx + Rs[k, 4] * ny + Rs[k, 5] * nz
-        n2 = Rs[k, 6] * nx + Rs[k, 7] * ny + Rs[k, 8] * nz
-        mx, my, mz = _cross(c.joint_p[k, 0], c.joint_p[k, 1], c.joint_p[k, 2], f0, f1, f2)
-        fx, fy, fz = f0, f1, f2
-        nx, ny, nz = n0 + mx, n1 + my, n2 + mz
-        value = c.axis[j, 0] * nx + c.axis[j, 1] * ny + c.axis[j, 2] * nz
-        M[j, i] = value
-        M[i, j] = value

@@ -32,10 +32,8 @@ from mfi_drake.robot.chain_dynamics import (
     CHAIN_FIELDS,
     SerialChain,
     chain_dtype,
-    forward_kinematics,
     inverse_dynamics,
     kinematics,
-    mass_matrix,
 )
 from mfi_drake.station.environment import SurfaceConfig
 from mfi_drake.station.station import AddStationPlant, MakeStation, StationConfig, station_plant
@@ -304,19 +302,15 @@ def test_errors_tool_frame_off_the_last_body_and_plant_not_finalized():
 
 # ------------------------------------------------------------- tier 2: against the plant
 
-def test_forward_kinematics_and_jacobian(case):
+def test_pose_and_jacobian(case):
     chain = case.chain
     R_WT, p_WT, J, Jdot, V = _outputs(chain.n)
-    R_fk, p_fk = np.empty((3, 3)), np.empty(3)
     for q, v, _, q_full, _ in case.states(1):
-        forward_kinematics(q, chain.arrays, R_fk, p_fk)
         kinematics(q, v, chain.arrays, R_WT, p_WT, J, Jdot, V)
         case.plant.SetPositions(case.context, q_full)
         X_WT = case.frame_T.CalcPoseInWorld(case.context)
-        _close(R_fk, X_WT.rotation().matrix())
-        _close(p_fk, X_WT.translation())
-        np.testing.assert_array_equal(R_WT, R_fk)
-        np.testing.assert_array_equal(p_WT, p_fk)
+        _close(R_WT, X_WT.rotation().matrix())
+        _close(p_WT, X_WT.translation())
         _close(J, case.jacobian(q_full))
         _close(V, J @ v)
 
@@ -352,23 +346,10 @@ def test_jdot_is_the_derivative_of_j(case):
         _close(Jdot, (J_plus - J_minus) / (2.0 * h), rel=REL_FD)
 
 
-def test_mass_matrix(case):
-    chain = case.chain
-    M = np.empty((chain.n, chain.n))
-    s = chain.velocity_start
-    for q, _, _, q_full, _ in case.states(4):
-        mass_matrix(q, chain.arrays, M)
-        case.plant.SetPositions(case.context, q_full)
-        M_drake = case.plant.CalcMassMatrix(case.context)[s:s + chain.n, s:s + chain.n]
-        _close(M, M_drake)
-        np.testing.assert_array_equal(M, M.T)
-
-
 def test_inverse_dynamics_and_gravity(case):
     """tau = M vd + C v (+ g) == CalcInverseDynamics (- CalcGravityGeneralizedForces)."""
     chain, plant, context = case.chain, case.plant, case.context
     tau = np.empty(chain.n)
-    M = np.empty((chain.n, chain.n))
     zero = np.zeros(chain.n)
     forces = MultibodyForces(plant)
     s = chain.velocity_start
@@ -386,8 +367,8 @@ def test_inverse_dynamics_and_gravity(case):
         _close(tau, no_gravity - tau_g)
         inverse_dynamics(q, zero, zero, True, chain.arrays, tau)
         _close(tau, -tau_g)
-        # and the parts fit together: M vd + C v from the bias term and the mass matrix
-        mass_matrix(q, chain.arrays, M)
+        # and the parts fit together: M vd + C v from Drake's mass matrix and bias term
+        M = plant.CalcMassMatrix(context)[s:s + chain.n, s:s + chain.n]
         bias = plant.CalcBiasTerm(context)[s:s + chain.n]
         inverse_dynamics(q, v, vd, False, chain.arrays, tau)
         _close(tau, M @ vd + bias)
@@ -409,10 +390,6 @@ def test_outputs_are_overwritten_entirely():
     for a, b in zip(clean, dirty, strict=True):
         np.testing.assert_array_equal(a, b)
     for fill in (0.0, np.nan):
-        tau, M, R_WT, p_WT = np.full(7, fill), np.full((7, 7), fill), np.full((3, 3), fill), \
-            np.full(3, fill)
+        tau = np.full(7, fill)
         inverse_dynamics(q, v, vd, True, chain.arrays, tau)
-        mass_matrix(q, chain.arrays, M)
-        forward_kinematics(q, chain.arrays, R_WT, p_WT)
-        assert np.all(np.isfinite(tau)) and np.all(np.isfinite(M))
-        assert np.all(np.isfinite(R_WT)) and np.all(np.isfinite(p_WT))
+        assert np.all(np.isfinite(tau))
