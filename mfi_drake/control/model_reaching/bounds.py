@@ -1,4 +1,4 @@
-"""The model-error bounds of eq. (7) measured from the models: ``delta_MO, delta_CO, delta_GO``
+"""The model-error bounds of (7) measured from the models: ``delta_MO, delta_CO, delta_GO``
 and the friction bound ``delta_F`` of the controller's model against the plant's.
 
 With the true plant ``M q'' + C q' + G + tau_f = tau + J^T F_ext`` and the law (30), multiplying
@@ -24,9 +24,7 @@ The force measurement enters too: the law cancels the measured wrench ``-J^T F_e
 plant feels the true one, so ``dF`` holds ``F_true - F_ext`` (the disturbance ``F~`` of (7)).
 :func:`sensor_error_bound` bounds it per axis from the sensor model (noise amplitude, bias,
 spikes) and ``delta_F`` adds its weighted norm (``delta_F_sensor``; ``delta_F_friction`` is the
-friction part). Without it the exact-model run, whose model bounds are all 0 (d = epsilon),
-fails Theorem 2's layer bound on 70 of 463 free-space steps from the +-0.2 N noise alone
-(margin -6.2e-4 W; with the noise off: no violation).
+friction part).
 """
 
 import numpy as np
@@ -101,8 +99,7 @@ def measure_model_error_bounds(controller_model: str, mass_scale: float,
     ``U(-1, 1) v_max_fraction V_MAX``. Configurations whose smallest singular value of ``J``
     is below ``sigma_threshold`` are skipped and counted (``samples_near_singular``): there
     ``Lambda`` and ``J+`` are unbounded (Property 1 fails), the law damps its pseudo-inverse
-    and Theorem 2 does not apply; without the skip one near-singular sample makes ``d``
-    thousands of newtons (a near-singular start then diverged). ``axis_weight``: the metric
+    and Theorem 2 does not apply. ``axis_weight``: the metric
     ``W = S^2`` of the task coordinates (``robust_axis_scale``; None: 1, the paper's unweighted
     norm): the bounds are then of the weighted error ``S^-1 dF`` against the weighted
     ``S x''_eq, S x'_eq`` (module docstring). ``sensor_error`` (6, :func:`sensor_error_bound`):

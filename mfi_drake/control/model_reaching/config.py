@@ -1,4 +1,4 @@
-"""Configuration of the robust model-reaching law (eqs. 20, 25-30)."""
+"""Configuration of the robust model-reaching law, (20) and (25)-(30)."""
 
 from dataclasses import dataclass, field
 
@@ -27,28 +27,24 @@ class ModelReachingConfig:
     """Gains and limits of the robust model-reaching law (25)-(30); paper values where given."""
 
     K_s: list[float] = field(default_factory=lambda: [15.0, 15.0, 15.0, 15.0, 15.0, 1.0])
-    """Reaching gain K_s (N s/m; N m s/rad), positive definite for Theorem 2 (0 is accepted:
-    the no-reaching negative control of certify). The paper uses 15 I. About world
-    z (the tool axis when it points down) our model's task inertia is only ~0.005 kg m^2 (link 7
-    and tool, no rotor inertia in the URDF), and 15 N m s/rad there gives
-    K_s T_s / M_O ~ 3 > 1 at 1 kHz with the one-sample torque delay: a limit cycle held only by
-    the torque-rate limit. Hence 1 on that axis (K_s T_s / M_O ~ 0.2)."""
+    """Reaching gain K_s of (25) (N s/m; N m s/rad), positive definite for Theorem 2 (0 is
+    accepted: certify's no-reaching negative control). The paper's 15 I, but 1 about world z
+    (the design page says why)."""
     F1: list[float] = field(default_factory=lambda: [0.1] * 6)
     """F1 of (20) (1/s); must equal the compensator's."""
     F2: list[float] = field(default_factory=lambda: [10.0] * 6)
     """F2 of (20) (1/s), non-singular; must equal the compensator's."""
     bounds: str = "measured"
-    """Source of the model-error bounds of (27): "measured" (default: delta_MO, delta_CO,
-    delta_GO, delta_F computed at build time from the controller's model against the plant's,
-    :mod:`.bounds`, and written to run.json) or "fixed" (the four numbers below)."""
+    """Source of the bounds of (27): "measured" (at build time, the controller's model against
+    the plant's, :mod:`.bounds`; written to run.json) or "fixed" (the four numbers below)."""
     delta_MO: float = 0.5
-    """Fixed bound of the task inertia error |M^_O - M_O| (kg), eq. (27) (bounds: fixed)."""
+    """Fixed bound of the task inertia error |M^_O - M_O| (kg) of (27) (bounds: fixed)."""
     delta_CO: float = 0.5
-    """Fixed bound of the Coriolis error |C^_O - C_O| (kg/s), eq. (27) (bounds: fixed)."""
+    """Fixed bound of the Coriolis error |C^_O - C_O| (kg/s) of (27) (bounds: fixed)."""
     delta_GO: float = 2.0
-    """Fixed bound of the gravity error |G^_O - G_O| (N), eq. (27) (bounds: fixed)."""
+    """Fixed bound of the gravity error |G^_O - G_O| (N) of (27) (bounds: fixed)."""
     delta_F: float = 1.0
-    """Fixed bound of friction error plus disturbance |F^_f - F_f| + |F~| (N), eq. (27)."""
+    """Fixed bound of friction error plus disturbance |F^_f - F_f| + |F~| (N) of (27)."""
     bounds_samples: int = 48
     """Measured bounds: number of sampled configurations (the first is the start q0)."""
     bounds_q_spread: float = 0.2
@@ -58,57 +54,39 @@ class ModelReachingConfig:
     epsilon: float = 0.5
     """Margin epsilon of (27) (N)."""
     d_max: float = 0.0
-    """Cap on the robust gain d (N); 0 = no cap (the default: d is (27) as the bounds give
-    it; where a cap binds, the premise of Theorem 2 does not hold)."""
+    """Cap on the robust gain d of (27) (N); 0 = no cap (where a cap binds, the premise of
+    Theorem 2 does not hold)."""
     robust_axis_scale: list[float] = field(
         default_factory=lambda: [1.0, 1.0, 1.0, 0.01, 0.01, 0.01])
-    """Metric ``W = S^2`` of the task coordinates the robust term, (27) and Theorem 2 are
-    written in (1; m^2 for rotation): rotation as arc length at ``l = sqrt(W)`` (0.1 m),
-    moments as forces at that lever (:mod:`.equations`, "Units of the robust term"). The law
-    is ``d W s / max(|s|_W, phi)`` with ``|s|_W = sqrt(s^T W s)``; the measured bounds and
-    certify use the same ``W``. All 1 is the paper's unweighted law."""
+    """Metric ``W = S^2`` of the task coordinates of the robust term, (27) and Theorem 2 (1;
+    m^2 for rotation: rotation as arc length at ``sqrt(W)`` = 0.1 m). The law is
+    ``d W s / max(|s|_W, phi)``, ``|s|_W = sqrt(s^T W s)``; all 1 is the paper's law."""
     boundary_layer: float = 0.02
     """Smallest boundary-layer width phi on ``|s|_W`` (m/s); 0 with ``layer_gain_max = 0`` is
     the pure sign law. The width is ``phi = max(boundary_layer, d / layer_gain_max)``."""
     layer_gain_max: float = 50.0
     """Largest damping ``d/phi`` of the boundary layer (N s/m on ``|s|_W``; 0.5 N m s/rad on
-    rotation with ``W = 0.01``); 0 = a fixed width ``boundary_layer``. Inside the layer the
-    robust term is the damping ``(d/phi) W``: with the one-sample torque delay a mode is stable
-    only if ``T lambda_max(M_O^-1 (K_s + (d/phi) W)) < 1``; at case1's configurations that
-    factor is 0.62 with ``K_s`` alone, 0.73 at 50 and 0.85 at 100 (the translation-rotation
-    coupling of ``M_O^-1`` binds), while a fixed 0.02 at the default run's ``d`` (23.6 N at
-    rest, weighted) gives 3.5. 90 and 70 meet the criterion on case1 but, after the bounce of
-    the stepping-surface fault, keep the torque at its rate limit and do not settle by 2.6 s
-    (max |v| 1.0 and 0.57 rad/s); 50 settles (0.02 rad/s). Default run: phi = 0.47 at rest
-    (docs/design/model_reaching.md)."""
+    rotation with ``W = 0.01``); 0 = a fixed width ``boundary_layer``. Chosen for stability at
+    1 kHz with a one-sample delay (the design page's measurements)."""
     external_force: str = "force_axes"
-    """Which components of the measured ``[F_ext; M_ext]`` the law (25)/(30) cancels:
-    ``"force_axes"`` (default) only those along which the target model regulates the force
-    (``K_f != 0`` in its free-space or contact values: z on case1/case2, y and z on the
-    incline), ``"all"`` every axis (the paper's literal law). On an axis with ``K_f = 0`` a
-    stuck frictional contact then meets a motion loop that resists the force instead of a
-    loop blind to it, which walked the tangential force up to the friction cone
-    (:mod:`.equations`, "External force"; docs/design/model_reaching.md)."""
+    """Which components of the measured ``[F_ext; M_ext]`` the law (25)/(30) cancels
+    (``P``): ``"force_axes"`` only those along which the target model regulates the force
+    (``K_f != 0``), ``"all"`` every axis (the paper's literal law). The design page says
+    why the default is the first."""
     force_admission: str = "full"
-    """How much of the measured force the law cancels along those axes: ``"full"`` (default,
-    as (30) prints) all of it from the first touch; ``"target_model"`` in step with the target
-    model's ``K_f(t)`` (:func:`.equations.force_admission`, with ``external_force =
-    "force_axes"`` in c1/c2). The second keeps the tool from being rigid against the surface
-    before the switch has let the force in (case2, 2 s: c1's first-contact peak 64 -> 36 N,
-    c2's 183 -> 34 N), but the closed loop then leaves the target model while it switches:
-    certify's energy balance of Remark 6 fails on case1 (excess 2.6 mJ, equal to the reaching
-    energy, against its 1 mJ tolerance). docs/design/model_reaching.md."""
+    """How much of the measured force the law cancels along those axes: ``"full"`` (as (30)
+    prints) or ``"target_model"``, in step with the target model's ``K_f(t)``
+    (:func:`.equations.force_admission`): lower first-contact peaks, but certify's energy
+    balance of Remark 6 fails (the design page has the numbers)."""
     controller_model: str = "RL"
     """Inertial set of the controller's model: "RL" (estimated) or "G" (the exact one)."""
     mass_scale: float = 1.0
-    """Factor on every link's mass and inertia of the controller's model (model error, eq. 7)."""
+    """Factor on every link's mass and inertia of the controller's model (model error, (7))."""
     friction_compensation: bool = False
-    """Add the [G] joint friction model tau^_f(q') to the torque. Only with a plant that has
-    friction (station ``joint_friction``): against a frictionless plant the model's slope at
-    q' = 0 (up to ~1.5 N m s/rad on joint 7) acts as negative damping."""
+    """Add the [G] joint friction model tau^_f(q') (:func:`mfi_drake.robot.panda.joint_friction`)
+    to the torque; only against a plant with friction (else it acts as negative damping)."""
     jdot_correction: bool = True
-    """Use J'(q,q') q'_eq instead of J' q' in q''_eq (exact on the compiled path, a forward
-    difference of J on the plant path: module docstring)."""
+    """Use J'(q,q') q'_eq instead of the paper's J' q' in q''_eq of (30)."""
     orientation_reference: str = "tool_down"
     """"tool_down": R_d = RollPitchYaw(pi, 0, tool_down_yaw); "initial": the initial pose."""
     tool_down_yaw: float = -np.pi / 4
@@ -129,8 +107,8 @@ class ModelReachingConfig:
     """Torque-rate limit (N m/s)."""
     joint_speed_limit: float = 0.6
     """Joint-speed guard: above this fraction of the Panda's V_MAX a joint gets extra damping
-    (a safety layer the paper leaves out: near a singularity eq. 30 asks for more joint speed
-    than the arm has, and nothing else bounds it). 0 disables the guard."""
+    (a safety layer beside (30): near a singularity (30) asks for more joint speed than the
+    arm has). 0 disables the guard."""
     joint_speed_damping: list[float] = field(
         default_factory=lambda: [40.0, 40.0, 40.0, 40.0, 10.0, 10.0, 10.0])
     """Damping of the guard (N m s/rad) on the speed in excess of the limit."""
