@@ -8,6 +8,19 @@ from pydrake.multibody.plant import MultibodyPlant
 from mfi_drake.robot import panda, panda_data
 
 
+def dh_forward_kinematics(q):
+    """Flange pose (4x4) in the base frame from the published modified-DH table [D]."""
+    T = np.eye(4)
+    for i, (a, d, alpha) in enumerate(panda_data.DH_MODIFIED):
+        theta = q[i] if i < panda.NUM_JOINTS else 0.0
+        ca, sa, ct, st = np.cos(alpha), np.sin(alpha), np.cos(theta), np.sin(theta)
+        T = T @ np.array([[ct, -st, 0, a],
+                          [st * ca, ct * ca, -sa, -sa * d],
+                          [st * sa, ct * sa, ca, ca * d],
+                          [0, 0, 0, 1]])
+    return T
+
+
 @pytest.fixture(scope="module", params=["G", "RL"])
 def plant_and_context(request):
     plant = panda.MakeControllerPlant(request.param)
@@ -44,11 +57,11 @@ def test_forward_kinematics_matches_published_dh_table(plant_and_context):
         q = rng.uniform(panda.Q_MIN, panda.Q_MAX)
         plant.SetPositions(context, q)
         X = flange.CalcPoseInWorld(context).GetAsMatrix4()
-        np.testing.assert_allclose(X, panda.dh_forward_kinematics(q), atol=1e-9)
+        np.testing.assert_allclose(X, dh_forward_kinematics(q), atol=1e-9)
 
 
 def test_flange_at_zero_configuration():
-    np.testing.assert_allclose(panda.dh_forward_kinematics(np.zeros(7))[:3, 3],
+    np.testing.assert_allclose(dh_forward_kinematics(np.zeros(7))[:3, 3],
                                [0.088, 0.0, 0.926], atol=1e-12)
 
 
