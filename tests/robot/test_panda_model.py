@@ -8,6 +8,19 @@ from pydrake.multibody.plant import MultibodyPlant
 from mfi_drake.robot import panda, panda_data
 
 
+def dh_forward_kinematics(q):
+    """Flange pose (4x4) in the base frame from the published modified-DH table [D]."""
+    T = np.eye(4)
+    for i, (a, d, alpha) in enumerate(panda_data.DH_MODIFIED):
+        theta = q[i] if i < panda.NUM_JOINTS else 0.0
+        ca, sa, ct, st = np.cos(alpha), np.sin(alpha), np.cos(theta), np.sin(theta)
+        T = T @ np.array([[ct, -st, 0, a],
+                          [st * ca, ct * ca, -sa, -sa * d],
+                          [st * sa, ct * sa, ca, ca * d],
+                          [0, 0, 0, 1]])
+    return T
+
+
 @pytest.fixture(scope="module", params=["G", "RL"])
 def plant_and_context(request):
     plant = panda.MakeControllerPlant(request.param)
@@ -44,11 +57,11 @@ def test_forward_kinematics_matches_published_dh_table(plant_and_context):
         q = rng.uniform(panda.Q_MIN, panda.Q_MAX)
         plant.SetPositions(context, q)
         X = flange.CalcPoseInWorld(context).GetAsMatrix4()
-        np.testing.assert_allclose(X, panda.dh_forward_kinematics(q), atol=1e-9)
+        np.testing.assert_allclose(X, dh_forward_kinematics(q), atol=1e-9)
 
 
 def test_flange_at_zero_configuration():
-    np.testing.assert_allclose(panda.dh_forward_kinematics(np.zeros(7))[:3, 3],
+    np.testing.assert_allclose(dh_forward_kinematics(np.zeros(7))[:3, 3],
                                [0.088, 0.0, 0.926], atol=1e-12)
 
 
@@ -94,7 +107,15 @@ def test_tool_points_down_at_home():
 
 
 def test_friction_model_opposes_motion_and_vanishes_at_rest():
+    """[G] Table I: tau_f(0) = 0, odd-signed around rest, and at v = -phi3 the sigmoid is 1/2,
+    so tau_f = phi1 / 2 - phi1 / (1 + exp(-phi2 phi3)) (a closed form of the coefficients)."""
     np.testing.assert_allclose(panda.joint_friction_torque(np.zeros(7)), 0.0, atol=1e-15)
-    tau = panda.joint_friction_torque(np.full(7, 0.5))
-    assert np.all(tau > 0)
+    assert np.all(panda.joint_friction_torque(np.full(7, 0.5)) > 0)
     assert np.all(panda.joint_friction_torque(np.full(7, -0.5)) < 0)
+    phi1, phi2, phi3 = (np.asarray(c) for c in (panda_data.FRICTION_PHI1,
+                                                 panda_data.FRICTION_PHI2,
+                                                 panda_data.FRICTION_PHI3))
+    np.testing.assert_allclose(panda.joint_friction_torque(-phi3),
+                               phi1 / 2 - phi1 / (1 + np.exp(-phi2 * phi3)), rtol=1e-14)
+    assert panda.joint_friction.py_func(panda.FRICTION, 3, -phi3[3]) == pytest.approx(
+        phi1[3] / 2 - phi1[3] / (1 + np.exp(-phi2[3] * phi3[3])), rel=1e-14)
