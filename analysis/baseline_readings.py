@@ -1,4 +1,4 @@
-"""Issue 14: the candidate readings of C3/C4 before contact, measured against Figs. 4-7.
+"""The candidate readings of C3/C4 before contact, measured against Figs. 4-7.
 
     python analysis/baseline_readings.py [--duration 2.0] [--seeds 0] [--out runs/readings]
 

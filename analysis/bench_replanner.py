@@ -1,4 +1,4 @@
-"""Benchmark of the MPC replanner (DIGEST section 5): replan wall time and OSQP's own times.
+"""Benchmark of the MPC replanner (15)-(16): replan wall time and OSQP's own times.
 
 A realistic contact case, closed loop at 1 kHz without Drake's plant: a tool obeying the
 time-varying target model (17) exactly (an ideal inner controller) tracks the replanned

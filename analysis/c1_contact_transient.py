@@ -1,4 +1,4 @@
-"""Issue 14, item 3: what sets c1's first-contact peak force, and what bounds it.
+"""What sets c1's first-contact peak force, and what bounds it.
 
     python analysis/c1_contact_transient.py [--seeds 0 1] [--duration 1.2] [--variants ...]
 

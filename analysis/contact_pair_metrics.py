@@ -6,7 +6,7 @@ Run: ``python analysis/contact_pair_metrics.py REPRODUCE_DIR [--seed 0] [--set K
 Each run of ``REPRODUCE_DIR/runs/seed<S>/<run>`` (a ``mfi-drake reproduce --out`` folder) is
 simulated again from its own ``run.json`` config with the ``--set`` overrides layered on top
 (default ``scenario.station.surface.geometry=box``: the compliant box that version 0.2 replaced
-by the half space of the same modulus and layer, issue 20), and the comparison's metrics
+by the half space of the same modulus and layer), and the comparison's metrics
 (peak contact force, free-space RMS error, steady force error, contact losses, first contact)
 are printed for both, with the CPU time of each simulation. The runs go into ``--out``
 (default a new temporary folder).

@@ -1,5 +1,5 @@
 """c1 on the stiff surface (case2) with one step of actuation delay: what rides the torque-rate
-limit, and what removes it (issue 19).
+limit, and what removes it.
 
     python analysis/delay_oscillation.py [--scenario case2] [--duration 2.0]
 

@@ -1,4 +1,4 @@
-"""Closed-loop study of the RLS environment estimator (DIGEST section 4) against the truth.
+"""Closed-loop study of the RLS environment estimator (10)-(14) against the truth.
 
 c1 (the paper's method: the estimate drives the replanner and the target model) on:
 

@@ -1,4 +1,4 @@
-"""Two-process rehearsal of the hardware path (issue 19): ``mfi-drake sim-driver`` and
+"""Two-process rehearsal of the hardware path: ``mfi-drake sim-driver`` and
 ``mfi-drake run --hardware lcm`` as two processes on one machine, over LCM's tcpq transport
 through the loopback hub (127.0.0.1 only; no multicast).
 

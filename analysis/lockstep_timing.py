@@ -1,4 +1,4 @@
-"""Where the LCM lock-step run and the directly wired simulation part (issue 19): case1.
+"""Where the LCM lock-step run and the directly wired simulation part: case1.
 
     python analysis/lockstep_timing.py [--duration 1.2] [--controller c1]
 

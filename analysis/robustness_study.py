@@ -1,4 +1,4 @@
-"""How much c1's errors grow under bounded model error (DIGEST eq. 7), scenario by scenario.
+"""How much c1's errors grow under bounded model error (eq. (7)), scenario by scenario.
 
 For each scenario, c1 runs twice on the same short contact task:
 

@@ -4,7 +4,7 @@ Run: ``python analysis/truth_log_ab.py [--scenario case1] [--duration 6] [--slic
 
 Run A is the default build (the log holds ``tau_contact``; ``F_true`` is computed after the
 run, :func:`mfi_drake.station.station.contact_force_series`). Run B logs the Python
-``contact_truth`` output at every step (``extra_logs=("F_true",)``, as before issue 20). The two
+``contact_truth`` output at every step (``extra_logs=("F_true",)``, as version 0.2 did). The two
 are advanced slice by slice in turns, alternating which goes first, so both see the same load.
 Printed: the thread CPU time per step of each, the median and quartiles of the per-slice
 saving (B - A), and the largest difference of the two logs' ``F_true`` (every other array is
