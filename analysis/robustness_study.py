@@ -22,9 +22,9 @@ import time
 import numpy as np
 
 from mfi_drake.robot import panda
+from mfi_drake.run import faults
 from mfi_drake.run.metrics import contact_mask
 from mfi_drake.run.simulation import run_simulation
-from mfi_drake.scenarios import faults
 
 #: Short runs into contact (contact at ~0.83 s on case1/case2, ~0.93 s on incline).
 DURATIONS = {"case1": 1.5, "case2": 1.5, "incline": 1.8}

@@ -1,7 +1,7 @@
-"""Configuration errors and small validation helpers shared by every config dataclass.
+"""Configuration errors and the validation helpers every config dataclass uses.
 
-Every invalid input is reported as a :class:`ConfigError` naming the dotted field path and
-the rule it breaks, before anything runs. The CLI turns it into one line and exit status 2.
+An invalid input is a :class:`ConfigError` naming the dotted field and the rule it breaks,
+raised before anything runs; the CLI prints it on one line and exits with status 2.
 """
 
 from __future__ import annotations
@@ -11,17 +11,15 @@ from collections.abc import Sequence
 
 import numpy as np
 
-#: The exit codes of every ``mfi-drake`` command (one copy): success; a run or a check that
-#: failed; invalid input, refused before anything ran (no traceback); a run that went outside
-#: what a Panda can do (``simulate``'s safety monitor) or, for ``certify``, a run on which no
-#: check applies.
+#: The exit codes of every ``mfi-drake`` command: success; a run or a check that failed;
+#: invalid input (refused before anything ran); a run outside what a Panda can do
+#: (``simulate``) or, for ``certify``, a run on which no check applies.
 EXIT_OK, EXIT_FAIL, EXIT_USAGE, EXIT_UNSAFE = 0, 1, 2, 3
 EXIT_NOT_APPLICABLE = 3
 
 
 def json_safe(value):
-    """``value`` with numpy types as Python ones and NaN/inf as None (strict JSON): the one
-    cleaner every file this package writes as JSON goes through."""
+    """``value`` with numpy types as Python ones and NaN/inf as None (strict JSON)."""
     if isinstance(value, dict):
         return {str(k): json_safe(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
@@ -50,6 +48,13 @@ def require(condition: bool, field: str, rule: str) -> None:
         raise ConfigError(field, rule)
 
 
+def shown(x: float) -> str:
+    """A number as given: the shortest text that reads back as the same float (``1.0000001``,
+    ``1e-09``), without a trailing ``.0`` (``3``)."""
+    text = repr(float(x))
+    return text[:-2] if text.endswith(".0") else text
+
+
 def _as_finite_array(value, field: str) -> np.ndarray:
     try:
         array = np.asarray(value, dtype=float)
@@ -69,10 +74,8 @@ def check_finite(value: float, field: str) -> float:
 def check_positive(value: float, field: str, *, allow_zero: bool = False) -> float:
     """A finite scalar > 0 (>= 0 with allow_zero)."""
     x = check_finite(value, field)
-    if allow_zero:
-        require(x >= 0.0, field, f"must be >= 0 (got {x:g})")
-    else:
-        require(x > 0.0, field, f"must be > 0 (got {x:g})")
+    bound = ">=" if allow_zero else ">"
+    require(x >= 0.0 if allow_zero else x > 0.0, field, f"must be {bound} 0 (got {shown(x)})")
     return x
 
 
@@ -84,7 +87,8 @@ def check_interval(value: float, field: str, low: float, high: float, *,
     right = ")" if high_open else "]"
     ok_low = x > low if low_open else x >= low
     ok_high = x < high if high_open else x <= high
-    require(ok_low and ok_high, field, f"must be in {left}{low:g}, {high:g}{right} (got {x:g})")
+    require(ok_low and ok_high, field,
+            f"must be in {left}{low:g}, {high:g}{right} (got {shown(x)})")
     return x
 
 
@@ -96,22 +100,22 @@ def check_vector(value: Sequence[float], field: str, size: int) -> np.ndarray:
     return array
 
 
+#: check_diagonal's signs: the test of the entries and the rule it states.
+_DIAGONAL_RULES = {
+    "positive": (lambda a: a > 0, "must be positive definite (every entry > 0)"),
+    "nonnegative": (lambda a: a >= 0, "must be positive semi-definite (every entry >= 0)"),
+    "negative_semidefinite": (lambda a: a <= 0,
+                              "must be negative semi-definite (every entry <= 0)"),
+    "nonzero": (lambda a: a != 0, "must be non-singular (no zero entry)"),
+    "any": (lambda a: np.ones_like(a, dtype=bool), ""),
+}
+
+
 def check_diagonal(value: Sequence[float], field: str, size: int, *, sign: str) -> np.ndarray:
-    """Diagonal of a matrix given as a list. ``sign`` is one of
-    'positive' (> 0, positive definite), 'nonnegative' (>= 0, positive semi-definite),
-    'negative_semidefinite' (<= 0), 'nonzero' (non-singular), 'any'."""
+    """Diagonal of a matrix given as a list; ``sign`` is a key of ``_DIAGONAL_RULES``."""
     array = check_vector(value, field, size)
-    rules = {
-        "positive": (lambda a: bool(np.all(a > 0)), "must be positive definite (every entry > 0)"),
-        "nonnegative": (lambda a: bool(np.all(a >= 0)),
-                        "must be positive semi-definite (every entry >= 0)"),
-        "negative_semidefinite": (lambda a: bool(np.all(a <= 0)),
-                                  "must be negative semi-definite (every entry <= 0)"),
-        "nonzero": (lambda a: bool(np.all(a != 0)), "must be non-singular (no zero entry)"),
-        "any": (lambda a: True, ""),
-    }
-    test, rule = rules[sign]
-    require(test(array), field, f"{rule} (got {array.tolist()})")
+    test, rule = _DIAGONAL_RULES[sign]
+    require(bool(np.all(test(array))), field, f"{rule} (got {array.tolist()})")
     return array
 
 

@@ -82,7 +82,7 @@ def _cmd_sim_driver(args) -> int:
 
 def _cmd_run(args) -> int:
     from mfi_drake.hardware.run import run_hardware
-    from mfi_drake.run.cli import _progress_bar
+    from mfi_drake.run.cli import progress_bar
     from mfi_drake.run.output import check_output_path
 
     if args.seed is not None and args.seed < 0:
@@ -92,7 +92,7 @@ def _cmd_run(args) -> int:
         raise ConfigError("--out", f"{out} exists and is not empty: choose a new folder")
     config, hardware = _configs(args, controller=args.controller)
     _, run = run_hardware(config, hardware, out,
-                          progress=_progress_bar(f"{args.scenario}/{args.controller} (lcm)"))
+                          progress=progress_bar(f"{args.scenario}/{args.controller} (lcm)"))
     ticks = run["hardware"]["tick_wall_time"]
     print(f"{run['status']}: {run['simulated_time']:.3f} s in {run['wall_time']:.1f} s wall; "
           f"stop reason {run['hardware']['stop_reason']}; ticks {ticks.get('ticks', 0)}, "

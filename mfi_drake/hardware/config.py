@@ -27,8 +27,6 @@ from mfi_drake.robot import panda
 WRENCH_SOURCES = ("ft_sensor", "joint_torque_external")
 GRAVITY_MODELS = ("controller", "G", "RL")
 LCM_SCHEMES = ("memq", "tcpq", "udpm", "file")
-#: Drake's default LCM URL: UDP multicast, for a user's own robot network (never used here).
-MULTICAST_URL_EXAMPLE = "udpm://239.241.129.92:20185?ttl=0"
 
 
 @dataclass
@@ -180,28 +178,15 @@ def gravity_model_of(config: HardwareConfig, run_config) -> tuple[str, float]:
 def load_hardware_config(overrides: list[str] | None = None, lcm_url: str | None = None,
                          realtime_rate: float | None = None) -> HardwareConfig:
     """``HardwareConfig`` defaults, then ``hardware.key=value`` overrides (the CLI's
-    ``--set hardware.status_timeout=0.05``), ``--lcm-url`` and ``--realtime-rate``;
-    validated. Unknown keys and bad values are ConfigErrors naming ``hardware.<key>``."""
-    import yaml
-    from pydrake.common.yaml import yaml_load_typed
-
-    from mfi_drake.errors import ConfigError
-    from mfi_drake.run.config import _check_keys, _parse_override
+    ``--set hardware.status_timeout=0.05``, read as the run config's), ``--lcm-url`` and
+    ``--realtime-rate``; validated. Unknown keys and bad values are ConfigErrors naming
+    ``hardware.<key>``."""
+    from mfi_drake.run.config import merge_yaml, parse_override
 
     config = HardwareConfig()
     for item in overrides or []:
-        tree = _parse_override(item)
-        data = tree.get("hardware")
-        if not isinstance(data, dict):
-            raise ConfigError("--set", f"expected hardware.<key>=<value>, got {item!r}")
-        _check_keys(data, config, "hardware")
-        try:
-            config = yaml_load_typed(schema=HardwareConfig, data=yaml.safe_dump(data),
-                                     defaults=config)
-        except Exception as error:  # yaml_load_typed raises RuntimeError/TypeError/ValueError
-            message = " ".join(str(error).split())
-            raise ConfigError(f"--set {item.partition('=')[0]}",
-                              f"does not match the config schema ({message})") from None
+        _, tree = parse_override(item)
+        merge_yaml(config, tree.get("hardware"), "hardware")
     if lcm_url is not None:
         config.lcm_url = lcm_url
     if realtime_rate is not None:

@@ -39,7 +39,9 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         help="override one field, e.g. --set estimator.mu1=0.999 (repeatable)")
 
 
-def _progress_bar(prefix: str):
+def progress_bar(prefix: str):
+    """``report(t, duration)``: a progress bar on stderr (redrawn on a terminal, else written
+    once at the end)."""
     interactive = sys.stderr.isatty()
 
     def report(t: float, duration: float) -> None:
@@ -86,7 +88,7 @@ def _cmd_simulate(args) -> int:
         if args.meshcat_html:
             from pydrake.geometry import Meshcat
             meshcat = Meshcat()
-        progress = _progress_bar(f"{args.scenario}/{args.controller}")
+        progress = progress_bar(f"{args.scenario}/{args.controller}")
         _, run = run_simulation(config, folder, progress=progress, meshcat=meshcat, stop=stop,
                                 stop_on_unsafe=args.stop_on_unsafe)
     print(f"{run['status']}: {run['simulated_time']:.3f} s simulated in "

@@ -1,14 +1,15 @@
 """The run configuration: one dataclass tree, defaults in code, YAML layered over them.
 
-``load_run_config(scenario, config_file, overrides)`` builds the scenario's defaults, layers
-a YAML file and ``dotted.key=value`` overrides over them with
-``pydrake.common.yaml.yaml_load_typed`` (unknown keys are errors), then validates every field.
-Any problem is a :class:`mfi_drake.errors.ConfigError` naming the field and the rule.
+``load_run_config(scenario, config_file, overrides)`` starts from the scenario's file
+(:func:`default_run_config`), layers a YAML file and ``dotted.key=value`` overrides over it,
+each value read by ``pydrake.common.yaml.yaml_load_typed`` into its field
+(:func:`merge_yaml`), then validates every field. Any problem is a
+:class:`mfi_drake.errors.ConfigError` naming the dotted field and the rule.
 """
-
 
 import codecs
 import dataclasses
+import functools
 import reprlib
 import typing
 from dataclasses import dataclass, field
@@ -24,16 +25,19 @@ from mfi_drake.control.estimator import RlsConfig
 from mfi_drake.control.model_reaching import ModelReachingConfig
 from mfi_drake.control.replanner import ReplannerConfig
 from mfi_drake.control.target_model import TargetModelConfig
-from mfi_drake.errors import ConfigError, require
+from mfi_drake.errors import ConfigError, require, shown
 from mfi_drake.run.controllers import CONTROLLER_NAMES
 from mfi_drake.run.preflight import MAX_DURATION, check_runnable
 from mfi_drake.run.safety import SafetyConfig
-from mfi_drake.scenarios.definitions import SCENARIOS, ScenarioConfig, make_scenario
+from mfi_drake.scenarios.definitions import (
+    SCENARIOS,
+    ScenarioConfig,
+    make_scenario,
+    scenario_file,
+)
 
 #: The controller names, from the registry (:mod:`mfi_drake.run.controllers`).
 CONTROLLERS = CONTROLLER_NAMES
-
-RUN_REPLANNER_DEFAULTS: dict = {}
 
 
 @dataclass
@@ -45,8 +49,7 @@ class RunConfig:
     seed: int = 0
     pd: CartesianPdConfig = field(default_factory=CartesianPdConfig)
     estimator: RlsConfig = field(default_factory=RlsConfig)
-    replanner: ReplannerConfig = field(
-        default_factory=lambda: ReplannerConfig(**RUN_REPLANNER_DEFAULTS))
+    replanner: ReplannerConfig = field(default_factory=ReplannerConfig)
     target_model: TargetModelConfig = field(default_factory=TargetModelConfig)
     compensator: CompensatorConfig = field(default_factory=CompensatorConfig)
     model_reaching: ModelReachingConfig = field(default_factory=ModelReachingConfig)
@@ -61,15 +64,9 @@ class RunConfig:
                 f"unknown controller {self.controller!r}; choose one of {list(CONTROLLERS)}")
         require(isinstance(self.seed, int) and self.seed >= 0, "seed",
                 "must be a non-negative integer")
-        self.pd.validate("pd")
-        self.estimator.validate("estimator")
-        self.replanner.validate("replanner")
-        self.target_model.validate("target_model")
-        self.compensator.validate("compensator")
-        self.model_reaching.validate("model_reaching")
-        self.impedance.validate("impedance")
-        self.admittance.validate("admittance")
-        self.impedance_classic.validate("impedance_classic")
+        for name in ("pd", "estimator", "replanner", "target_model", "compensator",
+                     "model_reaching", "impedance", "admittance", "impedance_classic"):
+            getattr(self, name).validate(name)
         for name in ("F1", "F2"):  # eq. (20) has one F1, F2: the law's and (23)'s must agree
             law, compensator = (list(map(float, getattr(c, name)))
                                 for c in (self.model_reaching, self.compensator))
@@ -80,94 +77,114 @@ class RunConfig:
         check_runnable(self)  # what would make the run impossible or endless
 
 
-def _parse_override(text: str) -> dict:
-    """``a.b.c=value`` -> ``{"a": {"b": {"c": value}}}`` with value read as YAML."""
-    if "=" not in text:
-        raise ConfigError("--set", f"expected dotted.key=value, got {text!r}")
-    key, _, raw = text.partition("=")
-    parts = key.strip().split(".")
-    if not all(parts):
-        raise ConfigError("--set", f"malformed key {key!r}")
-    try:
-        value = yaml.safe_load(raw) if raw.strip() else None
-    except yaml.YAMLError as error:
-        raise ConfigError(key, f"value is not valid YAML ({error})") from None
-    tree: dict = {parts[-1]: value}
-    for part in reversed(parts[:-1]):
-        tree = {part: tree}
-    return tree
-
-
 #: A config file or ``--set`` value larger than this is refused before it is parsed (a full
 #: dump of the config is about 6 KiB; /dev/zero or a 2.8 MB list would parse for minutes).
 MAX_CONFIG_BYTES = 64 * 1024
-#: At most this many YAML values are checked against the schema (aliases can multiply them).
+#: At most this many YAML values are read (aliases can multiply them).
 MAX_CONFIG_VALUES = 20_000
+#: At most this deep (a config is 6 levels deep; the YAML reader recurses per level).
+MAX_CONFIG_DEPTH = 32
 
 
 def _show(value) -> str:
-    text = reprlib.repr(value)  # bounded: it is formatted for every value checked
+    text = reprlib.repr(value)  # bounded: a refused value may be a long list
     return text if len(text) <= 60 else text[:57] + "..."
 
 
-class _Budget:
-    def __init__(self):
-        self.left = MAX_CONFIG_VALUES
-
-    def spend(self, where: str, count: int = 1) -> None:
-        self.left -= count
-        require(self.left >= 0, where or "config",
+def parse_yaml(text: str, source: str):
+    """The YAML value of ``text`` (None if blank), refused as a ConfigError naming ``source``
+    if it is malformed, holds more than MAX_CONFIG_VALUES values or is nested deeper than
+    MAX_CONFIG_DEPTH levels."""
+    try:
+        data = yaml.safe_load(text) if text.strip() else None
+    except yaml.YAMLError as error:
+        first = str(error).splitlines()[0] if str(error) else "parse error"
+        raise ConfigError(source, f"malformed YAML ({first})") from None
+    except RecursionError:
+        raise ConfigError(source, f"is nested deeper than {MAX_CONFIG_DEPTH} levels; a "
+                                  "config has 6") from None
+    stack, count = [(data, 0)], 0
+    while stack:
+        node, depth = stack.pop()
+        count += 1
+        require(count <= MAX_CONFIG_VALUES, source,
                 f"holds more than {MAX_CONFIG_VALUES} values; a config has a few hundred")
+        require(depth <= MAX_CONFIG_DEPTH, source,
+                f"is nested deeper than {MAX_CONFIG_DEPTH} levels; a config has 6")
+        children = node.values() if isinstance(node, dict) else node
+        if isinstance(node, dict | list):
+            stack.extend((child, depth + 1) for child in children)
+    return data
 
 
-def _check_value(value, kind, where: str, budget: _Budget) -> None:
-    """Names the first value that does not fit the field's type, by its dotted path."""
-    budget.spend(where)
-    origin = typing.get_origin(kind)
-    if dataclasses.is_dataclass(kind):
-        _check_keys(value, kind, where, budget)
-    elif origin is list:
-        require(isinstance(value, list), where, f"must be a list (got {_show(value)})")
-        (item,) = typing.get_args(kind) or (typing.Any,)
-        if item is float and all(type(v) in (int, float) for v in value):
-            budget.spend(where, len(value))  # the common case, without a call per number
-            return
-        for i, element in enumerate(value):
-            _check_value(element, item, f"{where}[{i}]", budget)
-    elif kind is bool:
-        require(isinstance(value, bool), where, f"must be true or false (got {_show(value)})")
-    elif kind is int:
-        require(isinstance(value, int) and not isinstance(value, bool), where,
-                f"must be an integer (got {_show(value)})")
-    elif kind is float:
-        ok = isinstance(value, int | float) and not isinstance(value, bool)
-        if isinstance(value, str):  # yaml_load_typed reads '1e5' (YAML 1.1: a string) as 1e5
-            try:
-                float(value)
-                ok = True
-            except ValueError:
-                ok = False
-        require(ok, where, f"must be a number (got {_show(value)})")
-    elif kind is str:
-        require(isinstance(value, str), where, f"must be a string (got {_show(value)})")
+@functools.cache
+def _holder(hint):
+    """A one-field dataclass: what ``yaml_load_typed`` reads a value of type ``hint`` into."""
+    return dataclasses.make_dataclass("Value", [("value", hint, field(default=None))])
 
 
-def _check_keys(data, schema, path: str, budget: _Budget | None = None) -> None:
-    """Names the first unknown key or ill-typed value with its dotted path (yaml_load_typed's
-    messages name only the last key, ``'_'`` or ``['bogus']``)."""
-    budget = budget or _Budget()
-    if not dataclasses.is_dataclass(schema):
-        return
-    cls = schema if isinstance(schema, type) else type(schema)
+def _kind(hint) -> str:
+    if typing.get_origin(hint) is list:
+        return "a list"
+    return {float: "a number", int: "an integer", bool: "true or false",
+            str: "a string"}.get(hint, f"a {getattr(hint, '__name__', hint)}")
+
+
+def _typed(hint, value, where: str):
+    """``value`` (parsed YAML) as a ``hint``, read by ``yaml_load_typed``; a ConfigError naming
+    ``where`` (or the first bad item of a list, ``where[i]``) if it is not one."""
+    listed = typing.get_origin(hint) is list
+    if listed == isinstance(value, list):
+        try:
+            data = yaml.safe_dump({"value": value})
+            return yaml_load_typed(schema=_holder(hint), data=data).value
+        except (RuntimeError, TypeError, ValueError):
+            pass
+        if listed:
+            (item,) = typing.get_args(hint)
+            for i, element in enumerate(value):
+                _typed(item, element, f"{where}[{i}]")
+    raise ConfigError(where, f"must be {_kind(hint)} (got {_show(value)})")
+
+
+def merge_yaml(target, data, path: str = "") -> None:
+    """Layers ``data`` (parsed YAML) over the config dataclass ``target`` in place: a mapping
+    over a dataclass field key by key, a list of mappings into a list of dataclasses item by
+    item, every other value read by :func:`_typed` into its field. An unknown key or a value
+    of the wrong type is a ConfigError naming its dotted path (``path.key``, ``path.key[i]``)."""
+    cls = type(target)
     require(isinstance(data, dict), path or "config",
             f"must be a mapping of {cls.__name__} fields (got {_show(data)})")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
     hints = typing.get_type_hints(cls)
     for key, value in data.items():
         where = f"{path}.{key}" if path else str(key)
-        if key not in fields:
-            raise ConfigError(where, f"unknown config key; known keys: {sorted(fields)}")
-        _check_value(value, hints[key], where, budget)
+        if key not in hints:
+            raise ConfigError(where, f"unknown config key; known keys: {sorted(hints)}")
+        hint, current = hints[key], getattr(target, key)
+        (item,) = typing.get_args(hint) or (None,)
+        if dataclasses.is_dataclass(current):
+            merge_yaml(current, value, where)
+        elif dataclasses.is_dataclass(item) and isinstance(value, list):
+            items = [item() for _ in value]
+            for i, (element, loaded) in enumerate(zip(value, items, strict=True)):
+                merge_yaml(loaded, element, f"{where}[{i}]")
+            setattr(target, key, items)
+        else:
+            setattr(target, key, _typed(hint, value, where))
+
+
+def parse_override(item: str) -> tuple[str, dict]:
+    """``a.b.c=value`` -> ``("a.b.c", {"a": {"b": {"c": value}}})``, the value read as YAML."""
+    key, equals, raw = item.partition("=")
+    key = key.strip()
+    require(bool(equals) and all(key.split(".")), "--set",
+            f"expected dotted.key=value, got {item!r}")
+    require(len(item.encode()) <= MAX_CONFIG_BYTES, "--set",
+            f"a value longer than {MAX_CONFIG_BYTES // 1024} KiB is not read")
+    tree = parse_yaml(raw, f"--set {key}")
+    for part in reversed(key.split(".")):
+        tree = {part: tree}
+    return key, tree
 
 
 def read_config_text(path: Path, option: str = "--config") -> str:
@@ -193,45 +210,25 @@ def read_config_text(path: Path, option: str = "--config") -> str:
                                   f"{data[error.start:error.start + 1]!r})") from None
 
 
-def _leaf(tree):
-    while isinstance(tree, dict) and len(tree) == 1:
-        tree = next(iter(tree.values()))
-    return tree
-
-
-def _layer(config: RunConfig, text: str, source: str) -> RunConfig:
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as error:
-        first = str(error).splitlines()[0] if str(error) else "parse error"
-        raise ConfigError(source, f"malformed YAML ({first})") from None
-    if data is None:
-        return config
-    if not isinstance(data, dict):
-        raise ConfigError(source, "must be a YAML mapping of config keys")
-    _check_keys(data, config, "")
-    try:
-        return yaml_load_typed(schema=RunConfig, data=text, defaults=config)
-    except Exception as error:  # yaml_load_typed raises RuntimeError/TypeError/ValueError
-        message = " ".join(str(error).split())
-        raise ConfigError(source, f"does not match the config schema ({message})") from None
-
-
-#: The paper's Fig. 8 target model for the incline (Sec. IV): from K_d = diag(300,
-#: 300, 300, .5, .5, .5), K_f = 0 to K_d = diag(300, 0, 0, .5, .5, .5), K_f = diag(0, -0.5,
-#: -0.5, 0, 0, 0). Figs. 4-7 (case1, case2) switch z only: the TargetModelConfig defaults.
-INCLINE_KD_CONTACT = [300.0, 0.0, 0.0, 0.5, 0.5, 0.5]
-INCLINE_KF_CONTACT = [0.0, -0.5, -0.5, 0.0, 0.0, 0.0]
-
-
 def default_run_config(scenario: str) -> RunConfig:
-    """The defaults of a run on ``scenario``: the scenario's world and the paper's controller
-    values for that experiment."""
+    """The defaults of a run on ``scenario``: its file's scenario, and the paper's controller
+    values for that experiment (the file's ``run`` section, if any)."""
     config = RunConfig(scenario=make_scenario(scenario))
-    if scenario == "incline":
-        config.target_model.Kd_contact = list(INCLINE_KD_CONTACT)
-        config.target_model.Kf_contact = list(INCLINE_KF_CONTACT)
+    document = parse_yaml(scenario_file(scenario).read_text(), str(scenario_file(scenario)))
+    merge_yaml(config, document.get("run", {}))
     return config
+
+
+def _apply_flags(config: RunConfig, controller, seed, duration) -> None:
+    if controller is not None:
+        config.controller = controller
+    if seed is not None:
+        config.seed = seed
+    if duration is not None:
+        require(duration > 0, "--duration", f"must be > 0 (got {shown(duration)})")
+        require(duration <= MAX_DURATION, "--duration",
+                f"must be <= {MAX_DURATION:g} s of simulated time (got {shown(duration)})")
+        config.scenario.duration = float(duration)
 
 
 def load_run_config(scenario: str, config_file: str | Path | None = None,
@@ -243,30 +240,25 @@ def load_run_config(scenario: str, config_file: str | Path | None = None,
     config = default_run_config(scenario)
     if config_file is not None:
         path = Path(config_file)
-        config = _layer(config, read_config_text(path), f"--config {path}")
+        data = parse_yaml(read_config_text(path), f"--config {path}")
+        if data is not None:
+            require(isinstance(data, dict), f"--config {path}",
+                    "must be a YAML mapping of config keys")
+            merge_yaml(config, data)
     flags = {"controller": ("--controller", controller), "seed": ("--seed", seed),
              "scenario.duration": ("--duration", duration)}
     for item in overrides or []:
-        require(len(item.encode()) <= MAX_CONFIG_BYTES, "--set",
-                f"a value longer than {MAX_CONFIG_BYTES // 1024} KiB is not read")
-        tree = _parse_override(item)
-        key = item.partition("=")[0].strip()
+        key, tree = parse_override(item)
         flag, given = flags.get(key, (None, None))
         if given is not None:
-            value = _leaf(tree)
+            value = tree
+            for part in key.split("."):
+                value = value[part]
             require(value == given, f"--set {key}",
                     f"{value!r} conflicts with {flag} {given!r}, which would replace it: give "
                     "one of the two")
-        config = _layer(config, yaml.safe_dump(tree), f"--set {key}")
-    if controller is not None:
-        config.controller = controller
-    if seed is not None:
-        config.seed = seed
-    if duration is not None:
-        require(duration > 0, "--duration", f"must be > 0 (got {duration:g})")
-        require(duration <= MAX_DURATION, "--duration",
-                f"must be <= {MAX_DURATION:g} s of simulated time (got {duration:g})")
-        config.scenario.duration = float(duration)
+        merge_yaml(config, tree)
+    _apply_flags(config, controller, seed, duration)
     require(config.scenario.name == scenario, "scenario.name",
             f"must match --scenario ({scenario!r}); got {config.scenario.name!r}")
     config.validate()

@@ -10,26 +10,16 @@ from __future__ import annotations
 
 import numpy as np
 
-CONTACT_ON = 0.5     # N
-CONTACT_OFF = 0.05   # N
+from mfi_drake.station.truth import CONTACT_OFF, CONTACT_ON, contact_intervals, contact_mask
+
+__all__ = ["CONTACT_OFF", "CONTACT_ON", "contact_intervals", "contact_mask", "contact_metrics",
+           "count_contact_losses", "first_contact_index", "rms", "run_metrics",
+           "settling_time"]
+
 SETTLE_BAND_FRACTION = 0.05   # settling band: 5 % of |F_d| ...
 SETTLE_BAND_MIN = 0.5         # ... but at least 0.5 N
 SETTLE_HOLD = 0.2             # s, the final stay inside the band must last this long
 STEADY_WINDOW = 0.5           # s, the last part of the run used for steady-state error
-
-
-def contact_mask(force_normal: np.ndarray, on: float = CONTACT_ON,
-                 off: float = CONTACT_OFF) -> np.ndarray:
-    """Boolean contact state per sample with hysteresis."""
-    state = False
-    mask = np.zeros(force_normal.shape, dtype=bool)
-    for i, f in enumerate(force_normal):
-        if not state and f > on:
-            state = True
-        elif state and f < off:
-            state = False
-        mask[i] = state
-    return mask
 
 
 def first_contact_index(mask: np.ndarray) -> int | None:
@@ -64,22 +54,6 @@ def settling_time(t: np.ndarray, error: np.ndarray, band: float, start_index: in
     if last >= len(t) - 1 or t[-1] - t[last + 1] < min_hold:
         return float("nan")
     return float(t[last + 1] - t[start_index])
-
-
-def contact_intervals(t: np.ndarray, mask: np.ndarray) -> list[tuple[float, float]]:
-    """(start, end) times (s) of each contact interval of ``mask`` (end = last sample in
-    contact; an interval still open at the end of the log ends at ``t[-1]``)."""
-    mask = np.asarray(mask, dtype=bool)
-    if mask.size == 0:
-        return []
-    edges = np.diff(mask.astype(np.int8))
-    starts = list(np.flatnonzero(edges == 1) + 1)
-    ends = list(np.flatnonzero(edges == -1))
-    if mask[0]:
-        starts.insert(0, 0)
-    if mask[-1]:
-        ends.append(mask.size - 1)
-    return [(float(t[a]), float(t[b])) for a, b in zip(starts, ends, strict=True)]
 
 
 def contact_metrics(t: np.ndarray, x: np.ndarray, x_d: np.ndarray, F_true: np.ndarray,

@@ -34,10 +34,12 @@ import math
 
 import numpy as np
 
-from mfi_drake.run.metrics import contact_intervals, contact_mask
-
 __all__ = [
+    "CONTACT_OFF",
+    "CONTACT_ON",
     "CURVE_FORCE_FACTOR",
+    "contact_intervals",
+    "contact_mask",
     "combined_relaxation_time",
     "environment_truth",
     "estimator_errors",
@@ -58,6 +60,40 @@ PLATEAU_WINDOW = 2.0
 #: The estimate judged this long after the first contact (s).
 AFTER_CONTACT = 5.0
 _AXIS_TOLERANCE = 1e-6
+#: Contact is made when the normal force F_true . n exceeds CONTACT_ON and lost when it falls
+#: below CONTACT_OFF (hysteresis).
+CONTACT_ON = 0.5     # N
+CONTACT_OFF = 0.05   # N
+
+
+def contact_mask(force_normal: np.ndarray, on: float = CONTACT_ON,
+                 off: float = CONTACT_OFF) -> np.ndarray:
+    """Boolean contact state per sample with hysteresis."""
+    state = False
+    mask = np.zeros(force_normal.shape, dtype=bool)
+    for i, f in enumerate(force_normal):
+        if not state and f > on:
+            state = True
+        elif state and f < off:
+            state = False
+        mask[i] = state
+    return mask
+
+
+def contact_intervals(t: np.ndarray, mask: np.ndarray) -> list[tuple[float, float]]:
+    """(start, end) times (s) of each contact interval of ``mask`` (end = last sample in
+    contact; an interval still open at the end of the log ends at ``t[-1]``)."""
+    mask = np.asarray(mask, dtype=bool)
+    if mask.size == 0:
+        return []
+    edges = np.diff(mask.astype(np.int8))
+    starts = list(np.flatnonzero(edges == 1) + 1)
+    ends = list(np.flatnonzero(edges == -1))
+    if mask[0]:
+        starts.insert(0, 0)
+    if mask[-1]:
+        ends.append(mask.size - 1)
+    return [(float(t[a]), float(t[b])) for a, b in zip(starts, ends, strict=True)]
 
 
 def combined_relaxation_time(surface, tool) -> float:

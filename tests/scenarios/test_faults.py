@@ -21,9 +21,9 @@ from pydrake.common import RandomGenerator
 from pydrake.systems.analysis import Simulator
 
 from mfi_drake.robot import panda
+from mfi_drake.run import faults
 from mfi_drake.run.metrics import contact_mask
 from mfi_drake.run.simulation import run_simulation
-from mfi_drake.scenarios import faults
 from mfi_drake.station.environment import SurfaceConfig, surface_offset
 from mfi_drake.station.sensor import SensorConfig, fault_events, spike_direction
 from mfi_drake.station.station import MakeStation, StationConfig, station_plant

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import itertools
+import math
 
 import yaml
 
@@ -107,10 +108,10 @@ def build_points(scenario: str, controllers: list[str], grid: dict[str, list[str
         raise ConfigError("--controller", "give at least one")
     if len(set(controllers)) != len(controllers):
         raise ConfigError("--controller", f"repeats a controller: {controllers}")
-    combos = list(itertools.product(*grid.values())) if grid else [()]
-    count = len(combos) * len(controllers) * len(seeds)
-    if count > MAX_POINTS:
+    count = math.prod(len(values) for values in grid.values()) * len(controllers) * len(seeds)
+    if count > MAX_POINTS:  # from the axes' lengths, before the product is built
         raise ConfigError("--grid", f"{count} runs; at most {MAX_POINTS} in one sweep")
+    combos = list(itertools.product(*grid.values())) if grid else [()]
     # Each grid value alone first: a bad one is named before the product is built.
     for key, values in grid.items():
         for value in values:
