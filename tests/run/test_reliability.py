@@ -46,6 +46,7 @@ def _files(tmp: Path) -> dict:
     row = "[" + ", ".join(["0.0"] * 1000) + "]"
     (tmp / "aliases.yaml").write_text(  # 10 kB that YAML expands to a million numbers
         "scenario:\n  motion:\n    waypoints: [&r " + row + ", " + ", ".join(["*r"] * 999) + "]\n")
+    (tmp / "deep.yaml").write_text("scenario: " + "[" * 5000 + "]" * 5000 + "\n")
     (tmp / "exists.svg").write_text("<svg/>")
     done = tmp / "done"
     done.mkdir()
@@ -64,6 +65,10 @@ REFUSED = [
     ("3 /dev/zero", [*S, "--config", "/dev/zero"], 2, "--config: /dev/zero is larger than 64 KiB"),
     ("3 2.8 MB YAML", [*S, "--config", "T/big.yaml"], 2, "is larger than 64 KiB"),
     ("3 YAML aliases", [*S, "--config", "T/aliases.yaml"], 2, "holds more than 20000 values"),
+    ("3 5000-deep YAML", [*S, "--config", "T/deep.yaml"], 2,
+     "deep.yaml: is nested deeper than 32 levels; a config has 6"),
+    ("3 5000-deep --set", [*S, "--set", "scenario.q0=" + "[" * 5000 + "]" * 5000], 2,
+     "--set scenario.q0: is nested deeper than 32 levels"),
     ("8 binary config", [*S, "--config", "T/binary.yaml"], 2, "is a binary file"),
     ("8 UTF-16 config", [*S, "--config", "T/utf16.yaml"], 2, "is UTF-16 text"),
     ("8 latin-1 config", [*S, "--config", "T/latin1.yaml"], 2, "is not UTF-8 text"),
@@ -110,6 +115,8 @@ REFUSED = [
      "scenario.force.z[0].bogus: unknown config key"),
     ("11 schema type path", [*S, "--set", "estimator.Gamma0=[1, x]"], 2,
      "estimator.Gamma0[1]: must be a number (got 'x')"),
+    ("11 value as given", [*S, "--set", "estimator.mu1=1.0000001"], 2,
+     "estimator.mu1: must be in (0, 1] (got 1.0000001)"),
     ("11 --set seed vs --seed", [*S, "--set", "seed=3", "--seed", "5"], 2,
      "--set seed: 3 conflicts with --seed 5"),
     ("11 --set controller vs flag", [*S, "--set", "controller=c2"], 2,
@@ -174,6 +181,19 @@ def test_hostile_input_is_refused_before_simulating(tmp_path, capsys, name, args
     assert not (tmp_path / "OUT").exists()  # nothing was claimed, nothing simulated
     assert {p: p.read_bytes() for p in before} == before
     assert elapsed < 20.0, f"a refusal took {elapsed:.1f} s: it must come before simulating"
+
+
+def test_a_huge_sweep_grid_is_refused_from_its_axes_at_once(capsys):
+    """200 million runs (8 axes of 10 values x 2 seeds) are counted from the axes' lengths,
+    not by building the grid (which took 29 s)."""
+    grid = [f"--grid=estimator.axis{k}=" + ",".join(map(str, range(10))) for k in range(8)]
+    started = time.perf_counter()
+    status = cli.main(["sweep", "--scenario", "case1", "--controller", "c1", *grid,
+                       "--seeds", "0:2", "--out", "unused"])
+    elapsed = time.perf_counter() - started
+    err = capsys.readouterr().err
+    assert status == 2 and "200000000 runs; at most 100000 in one sweep" in err, err
+    assert elapsed < 3.0, f"the refusal took {elapsed:.1f} s"
 
 
 # -- atomic, exclusive output ------------------------------------------------------------------
