@@ -1,67 +1,12 @@
 """The hardware interface: the simulated station's ports, served by a Panda over LCM.
 
-``MakeHardwareInterface(config, lcm, ...)`` builds a Diagram (named ``hardware``) that a
-controller builder (:mod:`mfi_drake.run.controllers`) wires exactly as it wires the station:
-
-- input ``actuation`` (7, N m): the controller's full joint torque (it includes the gravity
-  of the controller's model, as it does against the simulated plant);
-- outputs ``state`` (14: q from ``joint_position``, v from ``joint_velocity``),
-  ``tool_position``, ``tool_velocity``, ``tool_angular_velocity`` (3 each, world: our model's
-  kinematics, :class:`mfi_drake.station.station.ToolPointKinematics`), ``F_ext`` and ``M_ext``
-  (3 each, on the tool at the tool point, world, as the station's sensor gives them), and for
-  the log ``torque_command`` (7, what is sent) and ``stop_code`` (1, :data:`STOP_REASONS`).
-
-Inside: subscribers on the bus itself, which only the runner pumps, from Python, between two
-ticks (:data:`PUMPED_FROM_PYTHON`); the ``lcmt_panda_status`` channel feeds
-Drake's ``PandaStatusReceiver`` (through a C++-serializer subscriber) and, as a Python message
-(a second subscriber of the same channel), the :class:`StatusMonitor`; the wrench comes from
-the ``lcmt_force_torque`` channel through :class:`ForceTorqueMessageWrench` (the sensor
-module's gravity compensation, tare and low-pass kernel,
-:func:`mfi_drake.station.sensor.sensor_sample_kernel`)
-or, configurable, from the status's ``joint_torque_external`` through
-:class:`ExternalTorqueWrench`; :class:`TorqueCommandSender` publishes ``lcmt_panda_command``
-at 1 kHz, stamped from the wall clock.
-
-What the real driver (RobotLocomotion/drake-franka-driver, ``--control_mode=torque``) needs and
-gives, as read in its source (``franka-driver/franka_driver.cc``, commit 0a42044; "the driver"
-below) and libfranka's (0.9.0 / 0.10.0, the versions it pins):
-
-- **Status fields** (``PandaDriver::PublishRobotState``, called at the top of every 1 kHz
-  control callback, before the commands are polled): ``joint_position`` = ``state.q``,
-  ``joint_velocity`` = ``state.dq`` (what ``state`` is made of here), ``joint_torque_external``
-  = ``state.tau_ext_hat_filtered`` unchanged (read with ``wrench_source =
-  joint_torque_external``; its sign: :class:`ExternalTorqueWrench`), ``joint_torque`` =
-  ``tau_J``, ``joint_torque_desired`` = ``tau_J_d`` (both unread), ``num_joints`` = 7, ``utime``
-  = its ``system_clock`` in microseconds (read only for change: a new stamp each publish),
-  ``robot_mode`` = ``state.robot_mode`` mapped one to one (see **Stops**).
-- **Stamps.** It drops a command whose ``utime`` is more than ``--expire_sec`` (0.1 s) from
-  its own ``system_clock`` (microseconds since the epoch; ``std::abs(now - utime) >
-  expire_usec_`` in ``PandaDriver::DoTorqueControl``), and then commands ``-kd * v``, which
-  libfranka adds gravity to (the driver's "gravity compensation and damping"). Drake's
-  ``PandaCommandSender`` stamps simulation time, so the sender here is our own: ``utime =
-  time.time_ns() // 1000`` taken right before ``Publish``.
-- **Command fields.** ``DoTorqueControl`` throws unless ``control_mode_expected ==
-  CONTROL_MODE_TORQUE``, ``num_joint_position == 0``, ``num_joint_velocity == 0`` and
-  ``num_joint_torque == 7`` (the throw ends its control loop: error recovery, then the driver
-  exits). :meth:`TorqueCommandSender.publish_torque` fills exactly these.
-- **Gravity.** libfranka adds the robot's gravity (and motor friction, not Coriolis) to a
-  torque command, so the command is the controller's torque less our model's gravity torque
-  ``G^(q)`` (the model the controller itself used: its gravity term is then replaced by
-  Franka's) unless ``command_includes_gravity`` (the driver's
-  ``--remove_gravity_compensation=true`` with ``--use_mbp=true``); the sources are quoted at
-  :attr:`HardwareConfig.command_includes_gravity`. The driver passes the torque on otherwise
-  unchanged; libfranka low-passes it (30 Hz unless the driver runs with
-  ``--low_pass_freq=1000``) and limits its rate (:mod:`mfi_drake.hardware.config`).
-- **Stops.** :class:`StatusMonitor` latches a stop on a stale status (no new ``utime`` for
-  ``status_timeout`` s of wall time), a stale F/T channel, ``robot_mode`` reflex or user
-  stopped, a status of the wrong size, and any non-finite status, wrench or controller torque.
-  From the tick of the stop on, the command is zero torque (the driver then holds gravity) and
-  the runner ends the run with the reason (:func:`mfi_drake.hardware.run.run_hardware`). With
-  this driver a reflex arrives as ``stale_status``, not ``reflex``: libfranka throws from
-  ``Robot::control`` as soon as the robot leaves ``kMove`` (``Robot::Impl::throwOnMotionError``,
-  ``src/robot_impl.cpp``), before the next callback could publish it, and the driver's
-  ``PandaDriver::ControlLoop`` then runs ``automaticErrorRecovery`` and the process exits, so
-  the statuses stop. The ``robot_mode`` check is for drivers that keep publishing.
+``MakeHardwareInterface(config, lcm, ...)`` builds a Diagram named ``hardware`` that a
+controller builder wires exactly as it wires the station: input ``actuation`` (7, N m, the
+controller's full torque); outputs ``state`` (14), ``tool_position``, ``tool_velocity``,
+``tool_angular_velocity``, ``F_ext``, ``M_ext`` (3 each, world, at the tool point),
+``torque_command`` (7, what is sent) and ``stop_code`` (1, :data:`STOP_REASONS`). What the
+driver (drake-franka-driver, torque mode) needs and gives, with its sources:
+docs/design/hardware.md.
 """
 
 from __future__ import annotations
@@ -72,6 +17,7 @@ from collections.abc import Callable
 
 import numpy as np
 from drake import lcmt_force_torque, lcmt_panda_command, lcmt_panda_status
+from pydrake.common.containers import namedview
 from pydrake.common.value import AbstractValue
 from pydrake.lcm import DrakeLcmInterface
 from pydrake.manipulation import PandaStatusReceiver
@@ -89,14 +35,8 @@ from mfi_drake.station.station import TOOL_KINEMATICS_OUTPUTS, ToolPointKinemati
 
 NUM_JOINTS = panda.NUM_JOINTS
 
-#: How the bus is pumped. No diagram here has an ``LcmInterfaceSystem``: the subscribers are
-#: built on the ``DrakeLcm`` itself, and only Python code calls ``HandleSubscriptions``
-#: (:func:`pump`), between ticks, with the GIL held. An ``LcmInterfaceSystem`` pumps from
-#: inside ``Simulator.AdvanceTo``, which pydrake runs with the GIL released; any Python
-#: handler on the bus (``DrakeLcm.Subscribe``: a log writer, a counter, a test's probe) is then
-#: called without the GIL, and pydrake builds its ``bytes`` argument there. Python 3.11 let
-#: that pass by chance; 3.12's per-interpreter allocator reads the (absent) thread state and
-#: the process dies with a segmentation fault in ``PyBytes_FromStringAndSize``.
+#: The bus is pumped from Python only, between ticks, with the GIL held (:func:`pump`); no
+#: diagram here has an ``LcmInterfaceSystem`` (docs/design/hardware.md says why).
 PUMPED_FROM_PYTHON = True
 
 
@@ -111,10 +51,16 @@ def pump(lcm, diagram=None, context=None, subscribers=()) -> int:
             subscriber = diagram.GetSubsystemByName(name)
             subscriber.ExecuteForcedEvents(subscriber.GetMyMutableContextFromRoot(context))
     return handled
+
+
 #: stop_code -> reason. 0 is running; every other code ends the run with zero torque.
 STOP_REASONS = ("running", "stale_status", "reflex", "user_stopped", "invalid_status",
                 "nonfinite_status", "stale_ft", "nonfinite_wrench", "nonfinite_command")
 STOP_CODES = {name: code for code, name in enumerate(STOP_REASONS)}
+#: The monitor's bookkeeping (discrete state): the last stamps and the wall time each was
+#: first seen, and the wall time of the stop.
+MonitorBook = namedview("MonitorBook", ["status_utime", "status_seen", "ft_stamp", "ft_seen",
+                                        "stop_time"])
 #: robot_mode values of lcmt_panda_status that stop the run.
 STOPPING_MODES = {lcmt_panda_status.kReflex: "reflex",
                   lcmt_panda_status.kUserStopped: "user_stopped"}
@@ -127,19 +73,14 @@ def wall_clock_utime() -> int:
 
 def gravity_torque(plant: MultibodyPlant, context, q: np.ndarray) -> np.ndarray:
     """``G^(q)``: the joint torque that holds the model against gravity (N m), the sign of
-    libfranka's ``tau_g`` ("the torque required for compensating the gravity", FCI docs
-    ``source/libfranka.rst``), which is minus Drake's ``CalcGravityGeneralizedForces``."""
+    libfranka's ``tau_g``: minus Drake's ``CalcGravityGeneralizedForces``."""
     plant.SetPositions(context, q)
     return -plant.CalcGravityGeneralizedForces(context)
 
 
 def torque_command(tau: np.ndarray, gravity: np.ndarray | None, stop_code: int) -> np.ndarray:
-    """The torque sent: zero once stopped or if anything is non-finite, else ``tau - G^``
-    (``gravity`` None: ``tau`` whole). Joint torques in the joints' own positive sense (the
-    sign of ``q``), as libfranka's ``franka::Torques`` takes them: "Desired joint-level torques
-    without gravity and friction" (``include/franka/control_types.h``); Control adds ``tau_g``
-    and ``tau_f`` back, so the torque on the joints is ``tau`` when ``G^`` is the robot's
-    gravity (:attr:`HardwareConfig.command_includes_gravity`)."""
+    """The torque sent (N m, libfranka's ``franka::Torques``, without gravity): zero once
+    stopped or if anything is non-finite, else ``tau - G^`` (``gravity`` None: ``tau``)."""
     if stop_code != 0:
         return np.zeros(NUM_JOINTS)
     command = tau - gravity if gravity is not None else np.array(tau, dtype=float)
@@ -163,21 +104,17 @@ class StatusMonitor(LeafSystem):
         output_ports:
         - stop_code
 
-    ``status`` (Python ``lcmt_panda_status``) and ``ft`` (``lcmt_force_torque``, read only with
-    ``check_ft``) from Python-serializer subscribers; ``tau`` (7) the controller's torque,
-    ``F_ext``, ``M_ext`` (3) the interface's wrench. Discrete state: ``stop_code`` (1, a state
-    output) and the bookkeeping ``[status utime, wall time it was first seen, F/T stamp, wall
-    time it was first seen, wall time of the stop]``. Staleness is on wall time (``clock``,
-    default ``time.monotonic``, s): a message is new when its stamp changes, and a channel is
-    stale when no new message came for its timeout (divided by ``realtime_rate``: a
-    rehearsal slowed down waits as long in the robot's time). Once non-zero the code never
-    changes.
+    ``status`` (``lcmt_panda_status``) and ``ft`` (``lcmt_force_torque``, read only with
+    ``check_ft``) are messages, ``tau`` (7) the controller's torque, ``F_ext``, ``M_ext`` (3)
+    the interface's wrench. Discrete state: ``stop_code`` (never changes once non-zero) and
+    the :data:`MonitorBook`. A channel is stale when its stamp has not changed for its timeout
+    on ``clock`` (wall time, s), divided by ``realtime_rate``.
     """
 
     def __init__(self, config: HardwareConfig, check_ft: bool,
                  clock: Callable[[], float] = time.monotonic):
         super().__init__()
-        self._config, self._check_ft, self._clock = config, check_ft, clock
+        self._check_ft, self._clock = check_ft, clock
         # Timeouts are in the robot's time: a rehearsal slowed to realtime_rate r waits 1/r.
         self._status_timeout = config.status_timeout / config.realtime_rate
         self._ft_timeout = config.ft_timeout / config.realtime_rate
@@ -189,7 +126,7 @@ class StatusMonitor(LeafSystem):
         self._F = self.DeclareVectorInputPort("F_ext", 3)
         self._M = self.DeclareVectorInputPort("M_ext", 3)
         self._code = self.DeclareDiscreteState(1)
-        self._book = self.DeclareDiscreteState(5)
+        self._book = self.DeclareDiscreteState(len(MonitorBook.get_fields()))
         self.DeclareStateOutputPort("stop_code", self._code)
         self.DeclarePeriodicDiscreteUpdateEvent(config.period, 0.0, self._update)
         self.DeclareInitializationDiscreteUpdateEvent(self._initialize)
@@ -197,27 +134,24 @@ class StatusMonitor(LeafSystem):
     def _initialize(self, context, discrete_state) -> None:
         now = self._clock()
         ft = self._ft.Eval(context).timestamp if self._check_ft else 0.0
-        discrete_state.get_mutable_vector(self._book).SetFromVector(
-            [self._status.Eval(context).utime, now, ft, now, math.nan])
+        book = MonitorBook(np.zeros(len(MonitorBook.get_fields())))
+        book.status_utime, book.status_seen = self._status.Eval(context).utime, now
+        book.ft_stamp, book.ft_seen, book.stop_time = ft, now, math.nan
+        discrete_state.get_mutable_vector(self._book).SetFromVector(book[:])
 
     def _update(self, context, discrete_state) -> None:
         if context.get_discrete_state(self._code).GetAtIndex(0) != 0:
             return
-        book = context.get_discrete_state(self._book).get_value().copy()
+        book = MonitorBook(context.get_discrete_state(self._book).get_value().copy())
         now = self._clock()
         reason = self.reason_to_stop(context, book, now)
-        discrete_state.get_mutable_vector(self._book).SetFromVector(book)
         if reason != "running":
             discrete_state.get_mutable_vector(self._code).SetAtIndex(0, STOP_CODES[reason])
-            discrete_state.get_mutable_vector(self._book).SetAtIndex(4, now)
+            book.stop_time = now
+        discrete_state.get_mutable_vector(self._book).SetFromVector(book[:])
 
-    def reason_to_stop(self, context, book: np.ndarray, now: float) -> str:
+    def reason_to_stop(self, context, book, now: float) -> str:
         """The first reason to stop at wall time ``now`` (updates ``book``'s stamps)."""
-        # drake-franka-driver fills num_joints = 7 and every array with 7 entries, robot_mode
-        # from franka::RobotMode one to one and utime from its wall clock at each publish
-        # (PandaDriver::PublishRobotState). In torque mode it publishes only while libfranka
-        # is in kMove: a reflex ends its control loop (module docstring), so here it shows
-        # as a stale status; the robot_mode check serves drivers that keep publishing.
         status = self._status.Eval(context)
         if (status.num_joints != NUM_JOINTS or len(status.joint_position) != NUM_JOINTS
                 or len(status.joint_velocity) != NUM_JOINTS):
@@ -229,15 +163,15 @@ class StatusMonitor(LeafSystem):
             values += list(status.joint_torque_external)
         if not all(math.isfinite(x) for x in values):
             return "nonfinite_status"
-        if status.utime != book[0]:
-            book[0], book[1] = status.utime, now
-        elif now - book[1] > self._status_timeout:
+        if status.utime != book.status_utime:
+            book.status_utime, book.status_seen = status.utime, now
+        elif now - book.status_seen > self._status_timeout:
             return "stale_status"
         if self._check_ft:
             ft = self._ft.Eval(context)
-            if ft.timestamp != book[2]:
-                book[2], book[3] = ft.timestamp, now
-            elif now - book[3] > self._ft_timeout:
+            if ft.timestamp != book.ft_stamp:
+                book.ft_stamp, book.ft_seen = ft.timestamp, now
+            elif now - book.ft_seen > self._ft_timeout:
                 return "stale_ft"
         wrench = np.concatenate([self._F.Eval(context), self._M.Eval(context)])
         if not np.all(np.isfinite(wrench)):
@@ -263,13 +197,10 @@ class TorqueCommandSender(LeafSystem):
         output_ports:
         - torque_command
 
-    ``tau`` (7) the controller's torque, ``state`` (14, for ``G^(q)``), ``stop_code`` (1). The
-    periodic publish event sends :func:`torque_command` (zero once stopped) with
-    ``control_mode_expected = CONTROL_MODE_TORQUE``, no position or velocity, and ``utime``
-    from :func:`wall_clock_utime` taken immediately before ``lcm.Publish``. The output
-    ``torque_command`` is the same torque, for the log. ``gravity_plant`` None: no gravity is
-    subtracted. ``on_publish(message, wall_utime_after_publish)`` is called after each publish
-    (a probe for tests). The scratch context for ``G^`` is a cache, not state.
+    ``tau`` (7) the controller's torque, ``state`` (14, for ``G^(q)``; ``gravity_plant`` None:
+    none subtracted), ``stop_code`` (1). The periodic publish sends :func:`torque_command`;
+    the output is the same torque, for the log. ``on_publish(message, wall_utime)`` is called
+    after each publish (a probe for tests).
     """
 
     def __init__(self, lcm: DrakeLcmInterface, channel: str, period: float,
@@ -278,6 +209,7 @@ class TorqueCommandSender(LeafSystem):
         super().__init__()
         self._lcm, self._channel, self._on_publish = lcm, channel, on_publish
         self._plant = gravity_plant
+        # A scratch context for G^(q): it carries nothing between calls.
         self._scratch = gravity_plant.CreateDefaultContext() if gravity_plant else None
         self._tau = self.DeclareVectorInputPort("tau", NUM_JOINTS)
         self._state = self.DeclareVectorInputPort("state", 2 * NUM_JOINTS)
@@ -304,11 +236,9 @@ class TorqueCommandSender(LeafSystem):
         self.publish_torque(self.command(context))
 
     def publish_torque(self, torque: np.ndarray) -> None:
-        """Sends one torque command now (also used by the runner for its final zero).
-
-        The fields drake-franka-driver checks in torque mode (``PandaDriver::DoTorqueControl``
-        throws otherwise): ``control_mode_expected == CONTROL_MODE_TORQUE``, no positions, no
-        velocities, 7 torques; ``utime`` within ``--expire_sec`` of its wall clock."""
+        """Sends one torque command now, in the fields drake-franka-driver's torque mode
+        checks, stamped from the wall clock just before ``Publish`` (also the runner's final
+        zero)."""
         message = lcmt_panda_command()
         message.control_mode_expected = lcmt_panda_status.CONTROL_MODE_TORQUE
         message.num_joint_position = 0
@@ -325,13 +255,10 @@ def wrench_to_sensor_message(F_ext: np.ndarray, M_ext: np.ndarray, R_WT: np.ndar
                              tool_weight_W: np.ndarray, p_OC_T: np.ndarray,
                              p_OT_T: np.ndarray) -> np.ndarray:
     """What an F/T sensor between flange and tool reads, ``[f; tau]`` (6, tool frame, about the
-    tool frame origin O): the wrench the tool exerts on the sensor, given the external wrench
-    on the tool ``[F_ext; M_ext]`` (world, about the tool point T) and the tool's weight
-    ``m g`` (world, N). The inverse of
-    :func:`mfi_drake.station.sensor.external_wrench_from_weld_reaction`
-    (the sensor on the tool is ``R = -(F_ext + m g)`` at rest; its moment about O balances the
-    external moment moved from T to O and the weight's moment about O).
-    """
+    tool frame origin O): the wrench the tool exerts on the sensor for the external wrench
+    ``[F_ext; M_ext]`` on the tool (world, about the tool point T) and the tool's weight
+    ``m g`` (world, N); the inverse of
+    :func:`mfi_drake.station.sensor.external_wrench_from_weld_reaction`."""
     R = np.asarray(R_WT, dtype=float).reshape(3, 3)
     p_OC_W, p_OT_W = R @ p_OC_T, R @ p_OT_T
     force_on_sensor = F_ext + tool_weight_W
@@ -357,27 +284,12 @@ class ForceTorqueMessageWrench(LeafSystem):
         output_ports:
         - wrench
 
-    ``ft``: the wrench the tool exerts on the sensor (``fx..tz``, tool frame, about the tool
-    origin), ``tool_rotation`` (9, R_WT row-major, from our kinematics at the measured q).
-    That convention is ours, not verified against any source: drake-franka-driver publishes no
-    ``lcmt_force_torque`` (its sources use only ``lcmt_panda_*`` and, in the hand driver,
-    ``lcmt_schunk_wsg_*``), and Drake's type states no frame or sign (the generated
-    ``drake/lcmt_force_torque.py`` of Drake 1.51.1 documents only "The timestamp in
-    milliseconds."; ``libdrake.so`` names the type nowhere, so no Drake system publishes it,
-    and among the message types it is only a field of ``lcmt_planar_gripper_finger_status``,
-    "Torques here are ignored"). A real sensor's driver must publish the sensor's
-    reading in the tool body's frame (``panda.TOOL_BODY``, whose origin is the moment point and
-    in which our tool mass and CoM are given) and with this sign; ``timestamp`` is only watched
-    for change.
-    Each sample is the sensor module's compiled step
-    (:func:`mfi_drake.station.sensor.sensor_sample_kernel`:
-    rotation to world, tool-gravity compensation with our model's tool mass and CoM, tare over
-    the first ``tare_duration`` s, optional low-pass) with zero noise, bias and faults; the
-    weld reaction it expects is minus the message. The output ``wrench`` (6) is that step
-    applied to the current message from the committed state (direct feedthrough: a message
-    reaches the controller in the tick it is latched, as the simulated sensor's sample does);
-    a periodic update at ``period`` commits it (the sensor's internal state: tare sums and
-    counts, filter state).
+    ``ft``: the wrench the tool exerts on the sensor (tool frame, about its origin; the
+    convention: docs/design/hardware.md); ``tool_rotation`` (9, R_WT row-major). Each sample is
+    the station sensor's compiled step (:func:`mfi_drake.station.sensor.sensor_sample_kernel`:
+    to world, tool gravity removed, tare, low-pass) with no noise or faults; the output applies
+    it to the current message from the committed state (direct feedthrough), and a periodic
+    update commits the sensor's state.
     """
 
     def __init__(self, config: HardwareConfig, plant: MultibodyPlant):
@@ -389,6 +301,7 @@ class ForceTorqueMessageWrench(LeafSystem):
         processing.validate("hardware.ft_processing")
         self._params = sensor_parameters(processing, mass, p_OC_T, panda.P_TOOL_TIP, gravity)
         self._samples = np.zeros(10)  # no noise, no faults: the message is the measurement
+        # Scratch buffers of each sample, filled and read within one call (no state).
         self._reaction = np.zeros(6)
         self._scratch = np.zeros(SENSOR_STATE_SIZE)
         self._F, self._M = np.zeros(3), np.zeros(3)
@@ -403,8 +316,8 @@ class ForceTorqueMessageWrench(LeafSystem):
         # SpatialForce coefficients [moment; force] of the sensor's push on the tool.
         self._reaction[:] = (-m.tx, -m.ty, -m.tz, -m.fx, -m.fy, -m.fz)
         sensor_sample_kernel(np.ascontiguousarray(self._rotation.Eval(context)), self._reaction,
-                      self._samples, context.get_time(), self._params, state, self._F,
-                      self._M)
+                             self._samples, context.get_time(), self._params, state, self._F,
+                             self._M)
 
     def _calc(self, context, output: BasicVector) -> None:
         self._scratch[:] = context.get_discrete_state(self._internal).get_value()
@@ -434,13 +347,8 @@ class ExternalTorqueWrench(LeafSystem):
     """``[F_ext; M_ext]`` (6, world, at the tool point) from ``joint_torque_external``.
 
     Inputs ``state`` (14) and ``torque_external`` (7, from ``PandaStatusReceiver``); output
-    ``wrench`` (6) ``= sign * (J J^T)^-1 J tau_ext`` (:func:`wrench_from_joint_torque`, J of
-    our model at the measured q). ``sign`` is ``joint_torque_external_sign``, -1 by default:
-    drake-franka-driver's ``joint_torque_external`` is libfranka's ``tau_ext_hat_filtered``
-    (``PandaDriver::PublishRobotState``), ``tau_J`` less the model's expected torque, which is
-    ``-J^T [F; M]`` for a wrench ``[F; M]`` on the tool at rest (the sources are quoted at
-    :attr:`HardwareConfig.joint_torque_external_sign`). The estimate is taken as is: libfranka
-    removes the end effector and load configured in Desk, nothing here tares or filters it.
+    ``wrench = sign * (J J^T)^-1 J tau_ext`` (:func:`wrench_from_joint_torque`, J of our model
+    at the measured q), ``sign`` the config's ``joint_torque_external_sign`` (libfranka's -1).
     """
 
     def __init__(self, config: HardwareConfig, plant: MultibodyPlant):
@@ -465,13 +373,9 @@ def MakeHardwareInterface(config: HardwareConfig, lcm: DrakeLcmInterface,
                           gravity_model: tuple[str, float] = ("RL", 1.0),
                           clock: Callable[[], float] = time.monotonic,
                           on_publish=None) -> Diagram:
-    """The interface Diagram (named ``hardware``); see the module docstring for its ports.
-
-    ``lcm`` is the bus (a ``DrakeLcm``), pumped by the caller between ticks
-    (:data:`PUMPED_FROM_PYTHON`). ``gravity_model`` (inertial set, mass scale) is the model whose
-    ``G^(q)`` is subtracted from the command (:func:`mfi_drake.hardware.config.gravity_model_of`),
-    unused with ``command_includes_gravity``. ``clock`` is the monitor's wall clock.
-    """
+    """The interface Diagram (named ``hardware``; its ports: the module docstring) on the bus
+    ``lcm``, pumped by the caller between ticks. ``gravity_model`` (inertial set, mass scale):
+    the model whose ``G^(q)`` is subtracted from the command; ``clock``: the monitor's."""
     config.validate("hardware")
     builder = DiagramBuilder()
     status_cpp = builder.AddNamedSystem("status_subscriber", LcmSubscriberSystem.Make(

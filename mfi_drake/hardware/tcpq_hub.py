@@ -1,27 +1,9 @@
 """A loopback hub for LCM's ``tcpq`` transport: LCM traffic between processes without multicast.
 
-LCM's usual URL (``udpm://239.x.x.x:port``) sends every message to a UDP multicast group. LCM
-also has a TCP transport, ``tcpq://HOST:PORT`` (``lcm/lcm_tcpq.c``, compiled into Drake's
-``DrakeLcm``): each process is a client of one TCP server that relays messages; LCM ships
-that server only in Java (``lcm.lcm.TCPService``). This module is the server, in Python, bound
-to a loopback address only (127.0.0.0/8): ``mfi-drake sim-driver --lcm-url tcpq://127.0.0.1:P``
-hosts it in a thread, and every process on the machine then uses ``DrakeLcm("tcpq://...")``.
-
-The protocol (big-endian 32-bit words; the client's side is lcm_tcpq.c): the client sends
-``MAGIC_CLIENT, VERSION``, the server answers ``MAGIC_SERVER, VERSION``; then the client sends
-``SUBSCRIBE, len, regex`` / ``UNSUBSCRIBE, len, regex`` / ``PUBLISH, len, channel, size, data``
-and the server forwards each ``PUBLISH`` to every client with a subscription whose regular
-expression matches the whole channel name (the publisher included, as a multicast loopback
-does), as ``PUBLISH, len, channel, size, data``. Each client has its own outbound queue
-(``queue_size`` messages) and sender thread: a client that stops reading (a process busy
-building its diagram) fills only its own queue, whose newest messages are then dropped, as a
-full UDP buffer drops them; relaying synchronously instead deadlocks two clients that both
-publish while neither reads.
-
-Latency: LCM's client writes a message in five small ``send`` calls and does not disable
-Nagle's algorithm, so each one after the first waits for the server's acknowledgement; the
-server therefore acknowledges at once (``TCP_QUICKACK`` after every read) and sends with
-``TCP_NODELAY``. ``tests/hardware/test_hardware_tcpq.py`` measures the round trip.
+Each process is a client (``DrakeLcm("tcpq://127.0.0.1:P")``) of this server, which relays
+every ``PUBLISH`` to the clients whose subscription matches the channel, through a queue and a
+sender thread per client. It binds only to a loopback address. The protocol, the queues, the
+latency and the linger: docs/design/hardware.md.
 """
 
 from __future__ import annotations
@@ -234,15 +216,8 @@ def _quickack(connection: socket.socket) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m mfi_drake.hardware.tcpq_hub [--port P] [--linger S]``: serve until
-    interrupted (Ctrl-C or SIGTERM).
-
-    ``--linger S``: once asked to stop, keep relaying until every client has disconnected,
-    for at most S seconds. A process whose hub vanishes does not get a stale bus it can stop
-    on: LCM's tcpq client then selects on the closed socket's descriptor (-1) in its next
-    ``HandleSubscriptions`` and glibc aborts the process ("bit out of range 0 - FD_SETSIZE on
-    fd_set"), before our stale-status stop can fire. ``mfi-drake sim-driver`` hosts its hub
-    with a linger, so a controller that outlives the driver stops on the stale status, sends
-    its zero command and writes its run."""
+    interrupted (Ctrl-C or SIGTERM), then relay on while clients remain, for at most S s (a
+    vanished hub aborts LCM's tcpq client before it can stop on a stale status)."""
     import argparse
     import signal
     import time

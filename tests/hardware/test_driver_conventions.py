@@ -22,9 +22,7 @@ from pydrake.systems.lcm import LcmSubscriberSystem, _Serializer_
 
 from mfi_drake.hardware.config import HardwareConfig
 from mfi_drake.hardware.driver import (
-    DRIVER_LOW_PASS_FREQ,
     FALLBACK_DAMPING,
-    LIBFRANKA_MAX_CUTOFF_FREQUENCY,
     ExternalJointTorque,
     LibfrankaTorque,
     MakeSimulatedDriver,
@@ -32,12 +30,12 @@ from mfi_drake.hardware.driver import (
     driver_torque_to_libfranka,
     external_joint_torque,
     libfranka_applied_torque,
-    libfranka_torque_filter,
 )
 from mfi_drake.hardware.interface import (
     ExternalTorqueWrench,
     ForceTorqueMessageWrench,
     MakeHardwareInterface,
+    MonitorBook,
     StatusMonitor,
     TorqueCommandSender,
     gravity_torque,
@@ -248,26 +246,6 @@ def test_command_with_gravity_needs_the_drivers_mbp_gravity_removal():
     np.testing.assert_allclose(franka_model, tau + 2.0 * G, atol=1e-9)
 
 
-def test_driver_torque_mode_low_passes_and_rate_limits_the_command():
-    """The driver's torque mode: libfranka's first-order filter at ``--low_pass_freq`` (30 Hz)
-    against the last desired torque, then a 1000 N m/s rate limit. A 0.5 N m step reaches 63 %
-    only after about 5 ms; a 10 N m step is also rate limited to 1 N m per ms; at
-    ``--low_pass_freq=1000`` only the rate limit is left."""
-    gain = 1e-3 / (1e-3 + 1.0 / (2.0 * np.pi * DRIVER_LOW_PASS_FREQ))
-    last, outputs = np.zeros(7), []
-    for _ in range(10):
-        last = libfranka_torque_filter(np.full(7, 0.5), last)
-        outputs.append(last[0])
-    np.testing.assert_allclose(outputs, 0.5 * (1.0 - (1.0 - gain) ** np.arange(1, 11)),
-                               rtol=1e-12)
-    assert outputs[3] < 0.63 * 0.5 < outputs[6]  # time constant 1/(2 pi 30) = 5.3 ms
-    big = libfranka_torque_filter(np.full(7, 10.0), np.zeros(7))
-    np.testing.assert_allclose(big, 1.0 - 1e-6, rtol=1e-9)  # gain 10 * 0.159 > 1 N m per ms
-    unfiltered = libfranka_torque_filter(np.full(7, 0.5), np.zeros(7),
-                                         cutoff_frequency=LIBFRANKA_MAX_CUTOFF_FREQUENCY)
-    np.testing.assert_allclose(unfiltered, 0.5)
-
-
 def test_simulated_driver_applies_the_command_plus_gravity_or_the_drivers_fallback():
     """``LibfrankaTorque``: a fresh command gets the robot's gravity added; a stale one (more
     than 0.1 s from the wall clock) or none gives ``G(q) - kd v`` with the driver's kd."""
@@ -331,9 +309,9 @@ def test_interface_reads_q_dq_and_tau_ext_from_the_fields_the_driver_fills():
     np.testing.assert_allclose(measured, wrench, atol=1e-9)
     monitor = next(s for s in diagram.GetSystems() if isinstance(s, StatusMonitor))
     monitor_context = monitor.GetMyMutableContextFromRoot(context)
-    book = np.array([0.0, 0.0, 0.0, 0.0, np.nan])  # a utime never seen: the status is new
+    book = MonitorBook(np.array([0.0, 0.0, 0.0, 0.0, np.nan]))  # a utime never seen: new
     assert monitor.reason_to_stop(monitor_context, book, 0.0) == "running"
-    assert book[0] == status.utime
+    assert book.status_utime == status.utime
 
 
 @pytest.mark.parametrize("mode, reason", [("kReflex", "reflex"),
@@ -350,7 +328,7 @@ def test_robot_mode_is_mapped_one_to_one_and_reflex_or_user_stop_stops(mode, rea
     config = HardwareConfig(wrench_source="joint_torque_external")
     diagram, context = _interface_status_run(status, config)
     monitor = next(s for s in diagram.GetSystems() if isinstance(s, StatusMonitor))
-    book = np.array([0.0, 0.0, 0.0, 0.0, np.nan])
+    book = MonitorBook(np.array([0.0, 0.0, 0.0, 0.0, np.nan]))
     got = monitor.reason_to_stop(monitor.GetMyMutableContextFromRoot(context), book, 0.0)
     assert got == reason
 

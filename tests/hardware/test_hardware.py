@@ -32,7 +32,7 @@ from mfi_drake.hardware.interface import (
     wrench_from_joint_torque,
     wrench_to_sensor_message,
 )
-from mfi_drake.hardware.run import open_lcm_log, run_lockstep
+from mfi_drake.hardware.run import LcmLogWriter, run_lockstep
 from mfi_drake.robot import panda
 from mfi_drake.run.config import load_run_config
 from mfi_drake.run.simulation import run_simulation
@@ -335,7 +335,7 @@ def test_lockstep_over_lcm_matches_the_wired_simulation_through_first_contact(tm
     config = _short_config(duration)
     lcm = DrakeLcm("memq://")
     log_path = tmp_path / "lcm.log"
-    lcm_log = open_lcm_log(lcm, log_path)
+    lcm_log = LcmLogWriter(lcm, log_path)
     result = run_lockstep(config, HardwareConfig(tare_duration=0.0, ft_cutoff_frequency=0.0),
                           duration, lcm=lcm,
                           driver_expire_sec=math.inf)
