@@ -15,9 +15,8 @@ from __future__ import annotations
 import json
 import sys
 
-from mfi_drake.errors import ConfigError
+from mfi_drake.errors import EXIT_FAIL, EXIT_OK, ConfigError
 
-EXIT_OK, EXIT_FAIL = 0, 1
 #: s the hub sim-driver hosts keeps relaying after the driver ends, while clients remain
 #: (a controller that outlives the driver then stops on the stale status instead of aborting
 #: in LCM's tcpq client: :func:`mfi_drake.hardware.tcpq_hub.main`).
@@ -44,8 +43,6 @@ def _configs(args, controller: str | None):
     from mfi_drake.hardware.config import load_hardware_config, split_overrides
     from mfi_drake.run.config import load_run_config
 
-    if args.duration is not None and args.duration <= 0:
-        raise ConfigError("--duration", f"must be > 0 (got {args.duration:g})")
     run_sets, hardware_sets = split_overrides(args.set)
     config = load_run_config(args.scenario, args.config, run_sets, controller=controller,
                              seed=getattr(args, "seed", None), duration=args.duration)
@@ -85,8 +82,6 @@ def _cmd_run(args) -> int:
     from mfi_drake.run.cli import progress_bar
     from mfi_drake.run.output import check_output_path
 
-    if args.seed is not None and args.seed < 0:
-        raise ConfigError("--seed", f"must be >= 0 (got {args.seed})")
     out = check_output_path(args.out)  # a valid, writable place
     if out.exists() and any(out.iterdir()):
         raise ConfigError("--out", f"{out} exists and is not empty: choose a new folder")

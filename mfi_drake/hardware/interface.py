@@ -35,24 +35,6 @@ from mfi_drake.station.station import TOOL_KINEMATICS_OUTPUTS, ToolPointKinemati
 
 NUM_JOINTS = panda.NUM_JOINTS
 
-#: The bus is pumped from Python only, between ticks, with the GIL held (:func:`pump`); no
-#: diagram here has an ``LcmInterfaceSystem`` (docs/design/hardware.md says why).
-PUMPED_FROM_PYTHON = True
-
-
-def pump(lcm, diagram=None, context=None, subscribers=()) -> int:
-    """Handles what is queued on ``lcm`` (from Python, with the GIL held) and, given a
-    ``diagram``'s root ``context``, latches the newest messages into its named
-    ``subscribers`` now (their forced events), before the next step's updates. Returns the
-    number of messages handled."""
-    handled = lcm.HandleSubscriptions(0)
-    for name in subscribers:
-        if diagram.HasSubsystemNamed(name):
-            subscriber = diagram.GetSubsystemByName(name)
-            subscriber.ExecuteForcedEvents(subscriber.GetMyMutableContextFromRoot(context))
-    return handled
-
-
 #: stop_code -> reason. 0 is running; every other code ends the run with zero torque.
 STOP_REASONS = ("running", "stale_status", "reflex", "user_stopped", "invalid_status",
                 "nonfinite_status", "stale_ft", "nonfinite_wrench", "nonfinite_command")

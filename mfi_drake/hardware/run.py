@@ -34,7 +34,7 @@ from mfi_drake.hardware.driver import (
     controller_silent_for,
     driver_log,
 )
-from mfi_drake.hardware.interface import STOP_REASONS, MakeHardwareInterface, pump
+from mfi_drake.hardware.interface import STOP_REASONS, MakeHardwareInterface
 from mfi_drake.hardware.tcpq_hub import loopback_address
 from mfi_drake.run.config import config_as_dict
 from mfi_drake.run.metrics import run_metrics
@@ -111,9 +111,14 @@ def wait_for_status(lcm, channel: str, timeout: float) -> bool:
 
 
 def latch_messages(lcm, handles: RunHandles, context) -> None:
-    """Receives what is on the bus and copies the newest messages into the interface's
-    subscribers now, before the tick's updates (the bus is pumped only from Python)."""
-    pump(lcm, handles.station, context, INTERFACE_SUBSCRIBERS)
+    """Handles what is queued on the bus (from Python, with the GIL held: no diagram here pumps
+    it, docs/design/hardware.md says why) and copies the newest messages into the interface's
+    subscribers now (their forced events), before the tick's updates."""
+    lcm.HandleSubscriptions(0)
+    for name in INTERFACE_SUBSCRIBERS:
+        if handles.station.HasSubsystemNamed(name):
+            subscriber = handles.station.GetSubsystemByName(name)
+            subscriber.ExecuteForcedEvents(subscriber.GetMyMutableContextFromRoot(context))
 
 
 def _finish(config, hardware: HardwareConfig, handles: RunHandles, context, *, status: str,

@@ -65,16 +65,9 @@ def _cmd_config(args) -> int:
 def _cmd_simulate(args) -> int:
     from mfi_drake.run.config import load_run_config
     from mfi_drake.run.output import RunFolder, StopRequest, check_output_path
-    from mfi_drake.run.preflight import SEED_MAX, probe_environment
+    from mfi_drake.run.preflight import probe_environment
 
     out = check_output_path(args.out, "--out")
-    if args.duration is not None and args.duration <= 0:
-        raise ConfigError("--duration", f"must be > 0 (got {args.duration:g})")
-    if args.seed is not None and args.seed < 0:
-        raise ConfigError("--seed", f"must be >= 0 (got {args.seed})")
-    if args.seed is not None and args.seed > SEED_MAX:
-        raise ConfigError("--seed", f"must be <= {SEED_MAX}, the 32-bit seed of Drake's "
-                                    f"RandomGenerator (got {args.seed})")
     config = load_run_config(args.scenario, args.config, args.set, controller=args.controller,
                              seed=args.seed, duration=args.duration)
     probe_environment(config)  # a probe that cannot measure is refused before any folder

@@ -27,7 +27,7 @@ from mfi_drake.control.replanner import ReplannerConfig
 from mfi_drake.control.target_model import TargetModelConfig
 from mfi_drake.errors import ConfigError, require, shown
 from mfi_drake.run.controllers import CONTROLLER_NAMES
-from mfi_drake.run.preflight import MAX_DURATION, check_runnable
+from mfi_drake.run.preflight import MAX_DURATION, SEED_MAX, check_runnable
 from mfi_drake.run.safety import SafetyConfig
 from mfi_drake.scenarios.definitions import (
     SCENARIOS,
@@ -219,16 +219,16 @@ def default_run_config(scenario: str) -> RunConfig:
     return config
 
 
-def _apply_flags(config: RunConfig, controller, seed, duration) -> None:
-    if controller is not None:
-        config.controller = controller
+def _check_flags(seed: int | None, duration: float | None) -> None:
+    """The ranges of ``--seed`` and ``--duration``, checked before any layer is read."""
     if seed is not None:
-        config.seed = seed
+        require(seed >= 0, "--seed", f"must be >= 0 (got {seed})")
+        require(seed <= SEED_MAX, "--seed", f"must be <= {SEED_MAX}, the 32-bit seed of Drake's "
+                                            f"RandomGenerator (got {seed})")
     if duration is not None:
         require(duration > 0, "--duration", f"must be > 0 (got {shown(duration)})")
         require(duration <= MAX_DURATION, "--duration",
                 f"must be <= {MAX_DURATION:g} s of simulated time (got {shown(duration)})")
-        config.scenario.duration = float(duration)
 
 
 def load_run_config(scenario: str, config_file: str | Path | None = None,
@@ -237,6 +237,7 @@ def load_run_config(scenario: str, config_file: str | Path | None = None,
     """The effective, validated configuration of a run."""
     require(scenario in SCENARIOS, "--scenario",
             f"unknown scenario {scenario!r}; choose one of {list(SCENARIOS)}")
+    _check_flags(seed, duration)
     config = default_run_config(scenario)
     if config_file is not None:
         path = Path(config_file)
@@ -258,7 +259,12 @@ def load_run_config(scenario: str, config_file: str | Path | None = None,
                     f"{value!r} conflicts with {flag} {given!r}, which would replace it: give "
                     "one of the two")
         merge_yaml(config, tree)
-    _apply_flags(config, controller, seed, duration)
+    if controller is not None:
+        config.controller = controller
+    if seed is not None:
+        config.seed = seed
+    if duration is not None:
+        config.scenario.duration = float(duration)
     require(config.scenario.name == scenario, "scenario.name",
             f"must match --scenario ({scenario!r}); got {config.scenario.name!r}")
     config.validate()

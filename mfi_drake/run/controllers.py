@@ -1,12 +1,9 @@
 """The controller registry: name -> how a run builds that controller from its RunConfig.
 
-Each entry is a :class:`ControllerEntry` whose ``make(config, trajectory) -> Diagram`` picks
-the fields of the :class:`~mfi_drake.run.config.RunConfig` its controller needs and calls the
-public ``Make...Controller`` function (the same one a script calls: one path). Every Diagram
-has the fixed port interface of :mod:`mfi_drake.control.interface`. The controller names of
-the CLI and of ``RunConfig.controller`` are :data:`CONTROLLER_NAMES`, the registry's keys.
-
-This module imports the controllers; none of them imports it (no cycle).
+Each :class:`ControllerEntry`'s ``make(config, trajectory) -> Diagram`` picks the fields its
+controller needs and calls the public ``Make...Controller`` function a script calls; every
+Diagram has the port interface of :mod:`mfi_drake.control.interface`. The registry's keys are
+the controller names (:data:`CONTROLLER_NAMES`).
 """
 
 from collections.abc import Callable

@@ -1,12 +1,9 @@
 """Reading a run folder as evidence: every problem is one line naming the file and the key.
 
-:func:`load_run_folder` reads ``run.npz`` and ``run.json`` of a run and checks what a reader
-needs, raising :class:`mfi_drake.errors.ConfigError` (exit status 2 in the CLI) for a missing,
-unreadable or truncated ``run.npz`` (every array is decompressed, so a truncated member is
-found here, not later), a missing array or one of the wrong shape, a ``run.json`` that is not
-JSON or lacks a required (dotted) key. :func:`nonfinite_counts` and :func:`finite_rows` tell a
-check how many samples of the signals it needs are NaN or infinite, so that it can fail or be
-not applicable with that count instead of passing on a shorter log.
+:func:`load_run_folder` reads and checks ``run.npz`` (every array decompressed, so a truncated
+member is found here) and ``run.json``, raising :class:`mfi_drake.errors.ConfigError` (exit
+status 2 in the CLI); :func:`nonfinite_counts`, :func:`finite_rows` and :func:`logged` tell a
+check how much of a signal it can use.
 """
 
 from __future__ import annotations
@@ -20,12 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from mfi_drake.errors import ConfigError
+from mfi_drake.run.logs import LOG_SIGNALS
 
-#: Width of each logged array of the contract (``mfi_drake.run.simulation.LOG_SIGNALS``).
-WIDTHS = {"t": 1, "q": 7, "v": 7, "tau": 7, "x": 3, "x_d": 3, "x_r": 3, "F_ext": 3,
-          "F_true": 3, "F_d": 3, "F_r": 3, "Ke_hat": 3, "De_hat": 3, "xe_hat": 3,
-          "in_contact": 1, "s": 6, "z": 6, "Md": 6, "Dd": 6, "Kd": 6, "Kf": 6,
-          "Ke_true": 3, "De_true": 3}
+#: Width of each array of run.npz: the contract's, and the truth series a run adds.
+WIDTHS = {"t": 1, **LOG_SIGNALS, "Ke_true": 3, "De_true": 3}
 
 
 def _read_npz(path: Path, required: Iterable[str]) -> dict[str, np.ndarray]:

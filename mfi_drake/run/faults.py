@@ -1,21 +1,8 @@
 """Fault injection: model error, sensor faults and contact faults as run-config edits.
 
 Each function returns a new, validated :class:`mfi_drake.run.config.RunConfig` built from a
-scenario's defaults, so tests and studies state a fault in one line:
-
-- :func:`model_error` (eq. 7, bounded model error): the simulated robot uses the
-  identified inertials [G] and the [G] joint friction model (PANDA_FACTS section 4); the
-  controller uses the alternative set [RL] (``controller_model``), optionally with a mass
-  scale on its model, and no friction compensation. ``exact=True`` gives the reference case
-  (controller model [G], plant without friction).
-- :func:`sensor_faults`: noise, bias with a tare at start, NaN dropouts and spikes
-  (:mod:`mfi_drake.station.sensor`).
-- :func:`stiff_surface`, :func:`stepping_surface`, :func:`near_singular_start`: contact
-  faults (a surface ``factor`` times the case2 modulus; a surface that steps away along its
-  normal and comes back; a start close to the elbow-stretched singularity).
-
-Limits checked by the fault suite (:func:`limit_violations`) are the Panda's: joint torques
-``|tau| <= TAU_MAX`` and a torque change of at most ``TAU_RATE_MAX * period`` per sample.
+scenario's defaults (what each fault is: docs/design/runs.md); :func:`limit_violations` checks
+a torque log against the Panda's torque and torque-rate limits.
 """
 
 

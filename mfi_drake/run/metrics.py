@@ -1,9 +1,8 @@
 """Metrics of a logged run: pure functions of the log arrays (numpy only).
 
-Contact is judged on the noise-free normal contact force ``F_n = F_true . n`` (n the surface's
-outward normal: positive when the tool presses), with hysteresis: contact is made when F_n
-exceeds ``CONTACT_ON`` (0.5 N) and lost when it falls below ``CONTACT_OFF`` (0.05 N). A
-*contact loss* (a bounce, the paper's "second contact") is a loss after the first contact.
+Contact is judged on the noise-free normal force ``F_n = F_true . n`` with hysteresis
+(:func:`mfi_drake.station.truth.contact_mask`); a *contact loss* (a bounce, the paper's
+"second contact") is a loss after the first contact.
 """
 
 from __future__ import annotations

@@ -1,20 +1,7 @@
-"""Output that never loses or clobbers a result.
-
-- :func:`check_output_path` refuses, before anything runs, an output path that cannot hold a
-  result: empty, a NUL byte, a name or path too long for the file system, under a file, under
-  ``/proc``, ``/sys`` or ``/dev``, a dangling symlink, or a folder that is not writable.
-- :meth:`RunFolder.claim` takes a run folder exclusively: it creates it (``mkdir`` is
-  atomic) and holds an advisory lock (``flock``, released by the kernel even if the process is
-  killed) on ``DIR/.mfi-drake.lock`` while the run lasts. A second run on the same folder is
-  refused; so is a folder that already holds anything, unless ``force`` and the folder holds
-  a run that did not finish (status ``interrupted``, ``failed`` or ``running`` with no live
-  owner: a killed run): then that run's files are removed and the run starts again. A
-  ``completed`` or ``unsafe`` result is never replaced.
-- :func:`write_atomic` writes every file to a temporary name in the same folder, ``fsync``s
-  it and renames it into place, so a file under its final name is always whole.
-- :class:`StopRequest` turns the first SIGINT or SIGTERM into a request to stop at the end of
-  the current simulator step (the partial log is then written, status ``interrupted``); a
-  second one interrupts at once (``KeyboardInterrupt``).
+"""Output that never loses or clobbers a result: a checked output path
+(:func:`check_output_path`), an exclusively held run folder (:class:`RunFolder`), atomic writes
+(:func:`write_atomic`) and SIGINT / SIGTERM as a request to stop (:class:`StopRequest`). The
+rules: docs/design/runs.md.
 """
 
 from __future__ import annotations

@@ -1,9 +1,7 @@
-"""Checks of a whole run config that no single component's ``validate`` can make: what would
-make a run impossible, endless or certain to fail, refused before anything is built.
-
-Each check raises :class:`mfi_drake.errors.ConfigError` naming the dotted field and the rule.
-:func:`check_runnable` is called by ``RunConfig.validate``; :func:`probe_environment` runs the
-(cached) stiffness probe and turns its failure into a ConfigError, and runs before simulating.
+"""Checks of a whole run config that no component's ``validate`` can make: what would make a
+run impossible, endless or certain to fail, refused (a ConfigError naming the dotted field)
+before anything is built. :func:`check_runnable` runs in ``RunConfig.validate``;
+:func:`probe_environment` runs the (cached) stiffness probe before simulating.
 """
 
 import math

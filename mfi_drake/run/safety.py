@@ -1,23 +1,10 @@
 """The safety monitor of every run: did the run stay within what a Panda can do?
 
-Rules, each on the logged signals (:func:`evaluate_log`, run after every run) and, with
-``--stop-on-unsafe``, on the live signals at every simulator step (:class:`OnlineMonitor`,
-a ``Simulator`` monitor that ends the run at the first violation). Both apply the same
-thresholds; the first violation of each rule is reported with its time:
-
-- ``joint_speed``: ``|v_i| > joint_speed_fraction * V_MAX_i`` (the Panda's limits,
-  2.175-2.61 rad/s);
-- ``joint_limit``: a joint within ``joint_limit_margin`` of its limit ``Q_MIN_i, Q_MAX_i``;
-- ``contact_force``: ``|F_true| > max_contact_force`` (default 250 N, the lateral range of the
-  ATI Nano25 SI-250-6 the tool is modelled on);
-- ``torque_saturation``: ``|tau_i| >= 0.99 tau_max_i`` (the controller's own limit where it has
-  one, else the Panda's) for ``saturation_time`` s without a break;
-- ``desired_force``: the desired force ``F_d`` outside ``[F_min, F_max]`` of a controller that
-  replans (c1), or above ``max_contact_force`` for any controller;
-- ``workspace``: the desired tool point ``x_d`` farther than ``REACH`` from the shoulder.
-
-The last two are also refused before simulating (:mod:`mfi_drake.run.preflight`) where the
-config shows them; the monitor catches what only the run shows.
+Six rules (``joint_speed``, ``joint_limit``, ``contact_force``, ``torque_saturation``,
+``desired_force``, ``workspace``; docs/design/runs.md states them) on the logged signals after
+the run (:func:`evaluate_log`) and, with ``--stop-on-unsafe``, on the live signals at every step
+(:class:`OnlineMonitor`), with the same thresholds; the first violation of each rule is
+reported with its time.
 """
 
 from dataclasses import dataclass

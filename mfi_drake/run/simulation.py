@@ -1,12 +1,10 @@
 """Build, run and log one simulation: station + desired trajectory + controller.
 
-The log is the project's contract (world frame, SI units, one row per 1 ms), written to
-``DIR/run.npz`` with the arrays of :data:`LOG_SIGNALS` (NaN where a controller has no such
-signal) and ``DIR/run.json`` with the scenario, controller, seed, full config, environment
-(surface point and normal, probe-measured effective stiffness), metrics, wall and simulated
-time and the run's status (``running`` while it runs, then ``completed``, ``failed``,
-``interrupted`` or ``unsafe``: see :func:`run_simulation`); every file is written atomically
-(:mod:`mfi_drake.run.output`), and a run that fails part-way still writes what it has.
+``run_simulation(config, out_dir)`` writes ``DIR/run.npz`` (the log: world frame, SI units, one
+row per 1 ms, the arrays of :data:`LOG_SIGNALS`, NaN where a controller has no such signal) and
+``DIR/run.json`` (config, environment and its truth, metrics, safety, status), every file
+atomically; a run that fails part-way still writes what it has. The contract and the statuses:
+docs/design/runs.md.
 """
 
 from __future__ import annotations
@@ -34,6 +32,8 @@ from mfi_drake.robot import panda
 from mfi_drake.run.config import RunConfig, config_as_dict
 from mfi_drake.run.controllers import MakeController
 from mfi_drake.run.log_sink import AddRunLog, RunLog
+from mfi_drake.run.logs import LOG_SIGNALS
+from mfi_drake.run.metrics import run_metrics
 from mfi_drake.run.output import RunFolder, write_atomic, write_text_atomic
 from mfi_drake.run.preflight import probe_environment
 from mfi_drake.run.safety import Limits, OnlineMonitor, evaluate_log, safety_report
@@ -59,26 +59,15 @@ from mfi_drake.station.truth import (
 )
 
 LOG_PERIOD = 0.001  # s
-#: name -> width of every logged array (besides t).
-LOG_SIGNALS = {
-    "q": 7, "v": 7, "tau": 7, "x": 3, "x_d": 3, "x_r": 3, "F_ext": 3, "F_true": 3,
-    "F_d": 3, "F_r": 3, "Ke_hat": 3, "De_hat": 3, "xe_hat": 3, "in_contact": 1,
-    "s": 6, "z": 6, "Md": 6, "Dd": 6, "Kd": 6, "Kf": 6,
-}
-#: Logged only to compute a signal of LOG_SIGNALS after the run (not written to run.npz):
-#: the reference velocity, from which and the logged state, x_r and z the controller's own
-#: kernel gives s (eq. 20) after the run; the arm's generalized contact forces, from which
-#: and the logged q the tool's contact force F_true (:func:`collect_log`). Each replaces a
-#: Python output evaluated at every step for the log alone.
+#: Logged only to compute a signal of LOG_SIGNALS after the run, not written to run.npz: the
+#: reference velocity (for s, eq. 20) and the arm's generalized contact forces (for F_true).
 DERIVED_FROM = ("xd_r", "tau_contact")
 
 
 def _contact_force_is_derived(station: Diagram, ports: dict, extra_logs) -> bool:
     """Whether ``F_true`` is computed after the run from the logged ``tau_contact`` and q
-    (:func:`mfi_drake.station.station.contact_force_series`) instead of logged from the
-    Python ``contact_truth``: the station exports both, one log row is one plant step, the
-    arm's only contact body is the tool (:func:`contact_force_is_derivable`) and ``F_true``
-    is not asked for by name (``extra_logs``)."""
+    (exact when one log row is one plant step and the tool is the arm's only contact body)
+    instead of logged from the Python ``contact_truth``, unless asked for by name."""
     if "F_true" not in ports or "F_true" in extra_logs \
             or not station.HasOutputPort("tau_contact") \
             or not station.HasSubsystemNamed("plant"):
@@ -89,10 +78,8 @@ def _contact_force_is_derived(station: Diagram, ports: dict, extra_logs) -> bool
 
 
 def _s_is_derived(ports: dict, systems: dict) -> bool:
-    """Whether ``s`` is computed after the run instead of logged: the controller exports the
-    reference velocity ``xd_r`` next to ``x_r``, ``z`` and ``s`` (the unified controllers,
-    :func:`mfi_drake.control.unified.AddUnifiedControllerSystems`) and its torque law can
-    evaluate s on logged inputs (``switching_variable_series``)."""
+    """Whether ``s`` is computed after the run (by the controller's own kernel, from logged
+    inputs) instead of logged: the unified controllers export ``xd_r`` for it."""
     if not all(name in ports for name in ("s", "x_r", "z", "xd_r")):
         return False
     return hasattr(systems.get("controller"), "switching_variable_series")
@@ -105,7 +92,6 @@ class RunHandles:
     diagram: Diagram
     station: Diagram
     trajectory: DesiredTrajectory
-    loggers: dict = field(default_factory=dict)   # log name -> its view of ``log``
     systems: dict = field(default_factory=dict)   # named controller subsystems
     visualizer: object = None                     # MeshcatVisualizer when recording
     controller: Diagram | None = None             # the controller Diagram (fixed interface)
@@ -115,20 +101,14 @@ class RunHandles:
 def build_run_diagram(config: RunConfig, meshcat=None, controller=None,
                       station: Diagram | None = None,
                       extra_logs: tuple[str, ...] = ()) -> RunHandles:
-    """The whole diagram of a run, named ``mfi_drake_run``, with one logger of every signal
-    (:mod:`mfi_drake.run.log_sink`: a C++ ``Multiplexer`` into one ``VectorLogSink`` at 1 ms).
+    """The whole diagram of a run, named ``mfi_drake_run``, with one log of every signal
+    (:mod:`mfi_drake.run.log_sink`, 1 ms).
 
-    The controller is the registry's for ``config.controller``
-    (:func:`mfi_drake.run.controllers.MakeController`), or ``controller(config, trajectory)
-    -> Diagram`` if given: any Diagram with the fixed port interface of
-    :mod:`mfi_drake.control.interface` (e.g. c1 with an estimator of your own).
-    ``station`` replaces the simulated station by another Diagram with its ports (the
-    hardware interface, :mod:`mfi_drake.hardware`); an output it lacks (``F_true``) is logged
-    as NaN. ``extra_logs`` names station outputs logged under their own names too.
-
-    ``F_true`` is computed after the run from the logged ``tau_contact`` where that is exact
-    (:func:`_contact_force_is_derived`), so the Python ``contact_truth`` is not evaluated at
-    every step; ``extra_logs=("F_true",)`` logs that output itself."""
+    ``controller(config, trajectory) -> Diagram`` replaces the registry's controller (any
+    Diagram with the port interface of :mod:`mfi_drake.control.interface`); ``station``
+    replaces the simulated station by another Diagram with its ports (the hardware interface;
+    an output it lacks is logged as NaN); ``extra_logs`` names station outputs logged under
+    their own names too."""
     config.validate()
     builder = DiagramBuilder()
     if station is None:
@@ -179,8 +159,7 @@ def build_run_diagram(config: RunConfig, meshcat=None, controller=None,
                if name in inside}
     if station.HasSubsystemNamed("ft_sensor"):
         systems["sensor"] = station.GetSubsystemByName("ft_sensor")  # fault counts in run.json
-    return RunHandles(diagram, station, trajectory, log.loggers, systems, visualizer, control,
-                      log)
+    return RunHandles(diagram, station, trajectory, systems, visualizer, control, log)
 
 
 def initialize_context(handles: RunHandles, config: RunConfig):
@@ -229,15 +208,13 @@ def _monitor(handles: RunHandles, stop, online: OnlineMonitor | None, verdict: d
     """A Simulator monitor: ends the run at a stop request (a signal) or, with ``online``, at
     the first safety violation; ``verdict`` receives the reason."""
     plant_state = handles.station.GetOutputPort("state")
-    ports = {name: handles.loggers[name] for name in ("tau", "F_true", "F_d", "x_d")
-             if name in handles.loggers}
+    log = handles.log
 
     def evaluate(name, root):
-        sink = ports.get(name)
-        if sink is None:  # F_true derived after the run (not logged): the station's own
+        if name not in log.index:  # F_true derived after the run (not logged): the station's
             station = handles.station
             return station.GetOutputPort(name).Eval(station.GetMyContextFromRoot(root))
-        return sink.get_input_port().Eval(sink.GetMyContextFromRoot(root))
+        return log.input_port(name).Eval(log.mux.GetMyContextFromRoot(root))
 
     def monitor(root):
         reason = stop() if stop is not None else None
@@ -256,32 +233,46 @@ def _monitor(handles: RunHandles, stop, online: OnlineMonitor | None, verdict: d
     return monitor
 
 
-def _advance(simulator: Simulator, duration: float, progress, verdict: dict) -> None:
-    simulator.Initialize()
-    chunk = 0.1
-    steps = int(math.ceil(duration / chunk - 1e-9))
-    for k in range(1, steps + 1):
-        simulator.AdvanceTo(min(k * chunk, duration))
-        if progress is not None:
-            progress(simulator.get_context().get_time(), duration)
-        if "status" in verdict:
-            return
+def _simulate(handles: RunHandles, context, duration: float, progress, stop,
+              online: OnlineMonitor | None) -> tuple[str, str | None, dict]:
+    """Advances the run to ``duration`` in 0.1 s chunks (``progress`` after each); returns
+    (status, error, verdict of the monitor). A second signal stops at once, a failure ends the
+    run: either way the partial log is kept."""
+    simulator = Simulator(handles.diagram, context)
+    verdict: dict = {}
+    if stop is not None or online is not None:
+        simulator.set_monitor(_monitor(handles, stop, online, verdict))
+    if handles.visualizer is not None:
+        handles.visualizer.StartRecording(set_transforms_while_recording=False)
+    try:
+        simulator.Initialize()
+        chunk = 0.1
+        for k in range(1, int(math.ceil(duration / chunk - 1e-9)) + 1):
+            simulator.AdvanceTo(min(k * chunk, duration))
+            if progress is not None:
+                progress(simulator.get_context().get_time(), duration)
+            if "status" in verdict:
+                break
+    except KeyboardInterrupt:
+        return "interrupted", "interrupted by a second signal", verdict
+    except Exception as exc:
+        return "failed", f"{type(exc).__name__}: {exc}", verdict
+    return "completed", None, verdict
 
 
 def run_simulation(config: RunConfig, out_dir: Path | RunFolder | None = None, progress=None,
                    meshcat=None, controller=None, *, stop=None, stop_on_unsafe: bool = False,
                    summary: bool = True) -> tuple[dict[str, np.ndarray], dict]:
-    """Builds and runs ``config``; writes run.npz, run.json and summary.png into ``out_dir``.
+    """Builds and runs ``config``; writes run.npz, run.json and summary.png into ``out_dir``
+    (a path, claimed exclusively, or a :class:`RunFolder` already claimed) and returns (log
+    arrays, run.json dict).
 
-    Everything that can be known before simulating is checked first (the config, the probe);
-    ``out_dir`` (a path, claimed exclusively, or a :class:`RunFolder` already claimed) then
-    holds run.json with status ``running`` until the run ends with ``completed``, ``failed``,
-    ``interrupted`` (``stop()`` returned a reason, e.g. a signal) or ``unsafe`` (the safety
-    monitor, :mod:`mfi_drake.run.safety`; ``stop_on_unsafe`` ends the run there). Returns
-    (log arrays, run.json dict). ``progress(t, duration)`` is called as it runs.
-    ``meshcat``: a ``pydrake.geometry.Meshcat`` to record the run into (replay.html);
-    ``controller``: a ``(config, trajectory) -> Diagram`` factory in place of the registry's
-    (:func:`build_run_diagram`).
+    The config and the probe are checked first; run.json then says ``running`` until the run
+    ends ``completed``, ``failed``, ``interrupted`` (``stop()`` returned a reason, e.g. a
+    signal) or ``unsafe`` (:mod:`mfi_drake.run.safety`; ``stop_on_unsafe`` ends the run at the
+    first violation). ``progress(t, duration)`` is called as it runs; ``meshcat`` records the
+    run (replay.html); ``controller``: a ``(config, trajectory) -> Diagram`` factory in place
+    of the registry's.
     """
     wall_start = time.perf_counter()
     config.validate()
@@ -292,8 +283,9 @@ def run_simulation(config: RunConfig, out_dir: Path | RunFolder | None = None, p
     try:
         if folder is not None:
             folder.write_json("run.json", json_safe(_header(config, "running")))
-        return _run(config, folder, probe, progress, meshcat, stop, stop_on_unsafe, summary,
-                    wall_start, controller)
+        return _run(config, folder, probe, wall_start, progress=progress, meshcat=meshcat,
+                    controller=controller, stop=stop, stop_on_unsafe=stop_on_unsafe,
+                    summary=summary)
     except BaseException as error:
         if folder is not None and not folder.finished:
             interrupted = isinstance(error, KeyboardInterrupt)
@@ -312,26 +304,43 @@ def _header(config: RunConfig, status: str) -> dict:
             "seed": config.seed, "status": status, "error": None, "pid": os.getpid()}
 
 
-def _run(config, folder, probe, progress, meshcat, stop, stop_on_unsafe, summary, wall_start,
-         controller=None):
+def _run_json(config: RunConfig, handles: RunHandles, context, log: dict, probe: dict, *,
+              status: str, error, safety: dict, wall_start: float) -> dict:
+    """run.json of a finished run (its truth series added to ``log``)."""
+    surface = config.scenario.station.surface
+    truth = run_truth(config)
+    log["Ke_true"], log["De_true"] = truth_series(log, truth)
+    run = {
+        **_header(config, status),
+        "error": error,
+        "simulated_time": float(context.get_time()),
+        "duration": config.scenario.duration,
+        "wall_time": time.perf_counter() - wall_start,
+        "safety": safety,
+        "environment": {
+            "surface_point": list(map(float, surface.point)),
+            "surface_normal": surface.unit_normal().tolist(),
+            "effective_stiffness": probe["stiffness"],
+            "penetration_at_operating_force": probe["penetration_at_operating_force"],
+            "operating_force": probe["operating_force"],
+            "truth": truth,
+        },
+        "metrics": run_metrics(log, surface, handles, context),
+        "config": config_as_dict(config),
+    }
+    run["metrics"]["estimator_error"] = estimator_errors(log, truth, log["Ke_true"],
+                                                         log["De_true"], config.estimator.mu1)
+    return run
+
+
+def _run(config, folder, probe, wall_start, *, progress, meshcat, controller, stop,
+         stop_on_unsafe, summary):
     handles = build_run_diagram(config, meshcat, controller)
     context = initialize_context(handles, config)
-    simulator = Simulator(handles.diagram, context)
     limits = Limits.from_config(config)
     online = OnlineMonitor(limits) if stop_on_unsafe else None
-    verdict: dict = {}
-    if stop is not None or online is not None:
-        simulator.set_monitor(_monitor(handles, stop, online, verdict))
-    status, error = "completed", None
-    duration = config.scenario.duration
-    if handles.visualizer is not None:
-        handles.visualizer.StartRecording(set_transforms_while_recording=False)
-    try:
-        _advance(simulator, duration, progress, verdict)
-    except KeyboardInterrupt:  # a second signal: stop at once, still write the partial log
-        status, error = "interrupted", "interrupted by a second signal"
-    except Exception as exc:
-        status, error = "failed", f"{type(exc).__name__}: {exc}"
+    status, error, verdict = _simulate(handles, context, config.scenario.duration, progress,
+                                       stop, online)
     log = collect_log(handles, context)
     replay_html = None
     if handles.visualizer is not None:
@@ -346,32 +355,8 @@ def _run(config, folder, probe, progress, meshcat, stop, stop_on_unsafe, summary
         status, error = "interrupted", verdict["reason"]
     elif status == "completed" and violations:
         status = "unsafe"
-    surface = config.scenario.station.surface
-    from mfi_drake.run.metrics import run_metrics  # late import: metrics uses numpy only
-
-    truth = run_truth(config)
-    log["Ke_true"], log["De_true"] = truth_series(log, truth)
-
-    run = {
-        **_header(config, status),
-        "error": error,
-        "simulated_time": float(context.get_time()),
-        "duration": duration,
-        "wall_time": time.perf_counter() - wall_start,
-        "safety": safety_report(violations, limits),
-        "environment": {
-            "surface_point": list(map(float, surface.point)),
-            "surface_normal": surface.unit_normal().tolist(),
-            "effective_stiffness": probe["stiffness"],
-            "penetration_at_operating_force": probe["penetration_at_operating_force"],
-            "operating_force": probe["operating_force"],
-            "truth": truth,
-        },
-        "metrics": run_metrics(log, surface, handles, context),
-        "config": config_as_dict(config),
-    }
-    run["metrics"]["estimator_error"] = estimator_errors(log, truth, log["Ke_true"],
-                                                         log["De_true"], config.estimator.mu1)
+    run = _run_json(config, handles, context, log, probe, status=status, error=error,
+                    safety=safety_report(violations, limits), wall_start=wall_start)
     if controller is not None:  # a controller of the caller's, not the registry's
         run["controller_factory"] = (f"{getattr(controller, '__module__', '?')}."
                                      f"{getattr(controller, '__qualname__', repr(controller))}")

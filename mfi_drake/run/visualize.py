@@ -1,16 +1,10 @@
 """Pictures of a run: the whole control diagram as SVG, and Meshcat (live or an HTML replay).
 
-:func:`AddMeshcatVisualizer` adds Drake's ``MeshcatVisualizer`` on a station's
-``query_object``: with ``pydrake.geometry.StartMeshcat()`` in a notebook it is a live view;
-``meshcat.StartRecording()`` ... ``PublishRecording()`` then ``meshcat.StaticHtml()`` is the
-self-contained replay ``mfi-drake simulate --meshcat-html`` writes.
-
-The replay's camera looks at the tool's path (:func:`frame_the_tool`) and the contact force on
-the tool is drawn as an arrow (Drake's ``ContactVisualizer``, :func:`add_contact_force_arrows`).
-
-The SVG comes from ``Diagram.GetGraphvizString`` rendered by a ``dot`` program: the
-``graphviz-pure`` package (a dependency, so it works after the README's install with no system
-step) or, failing that, a Graphviz ``dot`` on the PATH.
+:func:`AddMeshcatVisualizer` adds Drake's ``MeshcatVisualizer`` (with ``StartMeshcat()`` in a
+notebook, a live view; recorded, the replay ``simulate --meshcat-html`` writes, with the contact
+force drawn as an arrow and the camera on the tool's path). The SVG is
+``Diagram.GetGraphvizString`` rendered by the ``graphviz-pure`` package's ``dot`` (a
+dependency) or a Graphviz ``dot`` on the PATH.
 """
 
 import shutil

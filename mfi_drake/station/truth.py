@@ -1,33 +1,11 @@
 """The environment's ground truth on every run, and the estimator's error against it.
 
-Two kinds of truth (``run.json["environment"]["truth"]``, the data contract):
-
-- ``kelvin_voigt`` (:mod:`mfi_drake.station.kelvin_voigt`): ``K_e``, ``D_e`` and ``x_e`` as
-  configured, exact up to the contact in series and the plate's inertia (stated there).
-- ``hydroelastic`` (case1, case2, incline): the force grows like the square of the
-  penetration, so the local stiffness ``dF/d(delta)`` depends on the force. The probe
-  (:func:`mfi_drake.station.probe.force_penetration_curve`) records the elastic force-penetration
-  curve along the normal up to :data:`CURVE_FORCE_FACTOR` times the operating force; the local
-  stiffness at a force ``F`` is the slope of its least-squares line over ``F +- 20 %`` (the
-  probe's definition of the effective stiffness at the operating force). The damping is SAP's
-  linear dissipation: each contact quadrature point's force is ``k (delta + tau delta')``
-  with ``k`` its share of the stiffness and ``tau`` the contact's relaxation time, so the
-  damping along the normal is ``D = tau_eff dF/d(delta)``. ``tau_eff`` is measured by a
-  probe with dissipation on (:func:`mfi_drake.station.probe.contact_relaxation_time`): it scales
-  with
-  the sum of the two geometries' relaxation times (:func:`combined_relaxation_time`, 0.2 s by
-  default) times a factor below 1 that falls with the depth of the patch (0.68 on case1 at
-  10 N, 0.98 on case2 with their stated relaxation times; 0.66 and 0.92 at 0.2 s): each face
-  of the tessellated tip dissipates along its own normal, so the tilted faces of a deep patch
-  add stiffness along the surface normal with a cosine and damping with its cube
-  (``(1 + cos^2 theta_max) / 2`` for a spherical cap: 0.58 and 0.88).
-  The truth uses ``tau_eff`` at the operating force for every force.
-
-"Along world axes" (``K_e``, ``D_e``, ``Ke_true``, ``De_true``): a per-axis Kelvin-Voigt fit
-(eq. 8 per axis, what the estimator identifies) of a contact with normal ``n`` pushed along
-``n`` sees the normal stiffness on every axis with ``n_i != 0``; an axis orthogonal to the
-normal sees no force (no truth: NaN). The estimate along the normal is
-``sum_i n_i^2 K^_e,i`` (equal to the normal stiffness when every axis agrees).
+``run.json["environment"]["truth"]`` is ``kelvin_voigt`` (``K_e``, ``D_e``, ``x_e`` as
+configured) or ``hydroelastic`` (the local stiffness ``dF/d(delta)`` of the probe's
+force-penetration curve at each force, and ``D = tau_eff dF/d(delta)`` with the probe's
+measured relaxation time), given along world axes: the normal value on every axis with
+``n_i != 0``, NaN on the others. Contact is judged on ``F_true . n`` with hysteresis
+(:func:`contact_mask`). The model and its measured factors: docs/design/runs.md.
 """
 
 import math
@@ -97,9 +75,8 @@ def contact_intervals(t: np.ndarray, mask: np.ndarray) -> list[tuple[float, floa
 
 
 def combined_relaxation_time(surface, tool) -> float:
-    """The sum of the two geometries' ``relaxation_time`` (s), which SAP's dissipation
-    scales with (measured: 0.1 + 0 and 0.05 + 0.05 give the same damping, 0.1 + 0.1 twice
-    it; :func:`mfi_drake.station.probe.contact_relaxation_time`)."""
+    """The sum of the two geometries' ``relaxation_time`` (s), which SAP's dissipation scales
+    with."""
     return float(surface.relaxation_time + tool.relaxation_time)
 
 
@@ -129,12 +106,9 @@ def _along_axes(value: float, normal) -> list:
 
 def environment_truth(station, operating_force: float, curve,
                       relaxation: dict | None = None, drop: dict | None = None) -> dict:
-    """``run.json["environment"]["truth"]`` for a station config, the probe's curve
-    ``(delta, force)`` (or None) and, for a hydroelastic surface, the probe's measured
-    damping (:func:`mfi_drake.station.probe.contact_relaxation_time`; without it the configured sum
-    of relaxation times is used): the contract, plus ``relaxation_time`` (s,
-    ``D = relaxation_time dF/d(delta)``) for a hydroelastic surface, and ``drop`` (the drop
-    test's restitution, peak force, penetration and duration, or None) for either kind."""
+    """``run.json["environment"]["truth"]`` of a station config at ``operating_force`` (N): from
+    the probe's curve ``(delta, force)`` (or None), its measured damping ``relaxation`` (else
+    the configured sum of relaxation times) and the ``drop`` test (or None)."""
     surface, plate = station.surface, station.plate
     normal = surface.unit_normal()
     fp = None
@@ -200,14 +174,11 @@ def _relative(estimate: float, truth: float):
 
 def data_stiffness(log: dict, normal: np.ndarray, k: int, mu1: float,
                    estimating: np.ndarray) -> float:
-    """The stiffness the data determine at sample ``k``: the slope of the least-squares fit
-    ``F_n = K (x0 - x_n) + D (-x_n') + c`` of the measured normal force on the tool against
-    the tool's position and velocity along the normal, over the samples up to ``k`` where the
-    estimator is in contact, weighted ``mu1^(k - j)`` as the RLS memory (12) weights them, and
-    without the RLS prior. On a contact whose force is held constant the samples cluster at
-    one point of the force law and this slope is whatever the loading history gives (the
-    secant of the approach), not the local slope ``dF/d(delta)``; NaN where the fit is
-    singular."""
+    """The stiffness the data determine at sample ``k`` (N/m): the slope ``K`` of the
+    least-squares fit ``F_n = K (x0 - x_n) + D (-x_n') + c`` of the measured normal force over
+    the samples up to ``k`` where the estimator is in contact, weighted ``mu1^(k - j)`` as the
+    RLS memory (12) weights them, without the prior; NaN where the fit is singular. Under a
+    force held constant this is the approach's secant, not the local slope."""
     index = np.flatnonzero(estimating[:k + 1])
     if index.size < 10:
         return float("nan")
@@ -243,18 +214,12 @@ def _after_contact(log, normal, K_hat, K_true, mu1, estimating, delay=AFTER_CONT
 def estimator_errors(log: dict, truth: dict | None, Ke_true: np.ndarray,
                      De_true: np.ndarray, mu1: float = 0.9996) -> dict | None:
     """``K^_e``, ``D^_e`` along the normal relative to the truth (``estimate / truth - 1``):
-
-    - ``contact_phases``: at the end of each contact phase (the last sample of the phase
-      where the estimator is in contact and the truth is known);
-    - ``force_plateaus``: over the last ``PLATEAU_WINDOW`` s (at most half) of each plateau of
-      the desired normal force lasting ``PLATEAU_MIN`` s or more, in contact (means of the
-      estimate and of the truth over the window), with ``Ke_variation``, the estimate's
-      ``(max - min) / truth`` over the window;
-    - ``after_contact``: at :data:`AFTER_CONTACT` s after the first contact, the estimate
-      against the local truth and against the stiffness the data determine
-      (:func:`data_stiffness`, with the estimator's forgetting factor ``mu1``).
-
-    None without truth or without the estimator's signals."""
+    ``contact_phases`` (the last sample of each phase in contact with a known truth),
+    ``force_plateaus`` (means over the last ``PLATEAU_WINDOW`` s, at most half, of each plateau
+    of the desired normal force of ``PLATEAU_MIN`` s or more; ``Ke_variation`` is the
+    estimate's ``(max - min) / truth`` there) and ``after_contact`` (:data:`AFTER_CONTACT` s
+    after the first contact, also against :func:`data_stiffness`). None without truth or
+    without the estimator's signals."""
     if not truth or not np.any(np.isfinite(log["Ke_hat"])):
         return None
     normal = np.asarray(truth["normal"], dtype=float)

@@ -48,10 +48,8 @@ def test_s_from_logged_inputs_equals_the_s_output_at_every_step():
     assert "F_true" not in handles.log.columns and "tau_contact" in handles.log.columns
     np.testing.assert_allclose(log["F_true"], np.array(truth_steps), rtol=0, atol=1e-11)
     np.testing.assert_array_equal(log["F_true"] == 0.0, np.array(truth_steps) == 0.0)
-    # the per-signal views (handles.loggers) read the shared sink's columns and live values
-    view = handles.loggers["tau"]
-    np.testing.assert_array_equal(view.FindLog(context).data().T, log["tau"])
-    live = view.get_input_port().Eval(view.GetMyContextFromRoot(context))
+    # a signal's live value is its input of the shared log's Multiplexer
+    live = handles.log.input_port("tau").Eval(handles.log.mux.GetMyContextFromRoot(context))
     np.testing.assert_array_equal(live, handles.controller.GetOutputPort("tau").Eval(
         controller_context))
 
