@@ -51,22 +51,15 @@ HARDWARE_LOGS = ("torque_command", "stop_code")
 INTERFACE_SUBSCRIBERS = ("status_subscriber", "status_messages", "ft_messages")
 
 
-@dataclass
-class TickTimes:
-    """Wall time of each 1 ms tick (s), and the summary run.json reports."""
-
-    seconds: np.ndarray
-
-    def summary(self, period: float) -> dict:
-        """Median, p99 and worst tick (ms) and the ticks longer than ``period`` (s: the
-        control period in wall time, ``hardware.period / realtime_rate``)."""
-        if self.seconds.size == 0:
-            return {"ticks": 0}
-        ms = self.seconds * 1e3
-        return {"ticks": int(ms.size), "median_ms": float(np.median(ms)),
-                "p99_ms": float(np.percentile(ms, 99)), "worst_ms": float(ms.max()),
-                "over_period": int(np.count_nonzero(ms > period * 1e3)),
-                "period_ms": period * 1e3}
+def tick_summary(seconds: list, period: float) -> dict:
+    """Median, p99 and worst tick (ms) of the ticks' wall times (s), and the ticks longer than
+    ``period`` (s: the control period in wall time, ``hardware.period / realtime_rate``)."""
+    if not seconds:
+        return {"ticks": 0}
+    ms = np.asarray(seconds) * 1e3
+    return {"ticks": int(ms.size), "median_ms": float(np.median(ms)),
+            "p99_ms": float(np.percentile(ms, 99)), "worst_ms": float(ms.max()),
+            "over_period": int(np.count_nonzero(ms > period * 1e3)), "period_ms": period * 1e3}
 
 
 def build_hardware_run(config, hardware: HardwareConfig, lcm, clock=time.monotonic,
@@ -130,8 +123,7 @@ def _finish(config, hardware: HardwareConfig, handles: RunHandles, context, *, s
     metrics = run_metrics(dict(log, F_true=log["F_ext"]), surface)
     metrics["contact_force_source"] = "F_ext (measured; no F_true on hardware)"
     report = {"stop_reason": reason,
-              "tick_wall_time": TickTimes(np.asarray(ticks)).summary(
-                  hardware.period / hardware.realtime_rate),
+              "tick_wall_time": tick_summary(ticks, hardware.period / hardware.realtime_rate),
               "actual_realtime_rate": realtime, "lcm_url": hardware.lcm_url,
               "wall_time": time.perf_counter() - wall_start}
     run = {
@@ -428,5 +420,5 @@ def start_hub_if_tcpq(url: str, linger: float = 0.0):
     return hub
 
 
-__all__ = ["STOP_REASONS", "LockstepResult", "TickTimes", "build_hardware_run", "run_hardware",
+__all__ = ["STOP_REASONS", "LockstepResult", "tick_summary", "build_hardware_run", "run_hardware",
            "run_lockstep", "run_sim_driver", "start_hub_if_tcpq"]

@@ -161,7 +161,7 @@ def merge_yaml(target, data, path: str = "") -> None:
         if key not in hints:
             raise ConfigError(where, f"unknown config key; known keys: {sorted(hints)}")
         hint, current = hints[key], getattr(target, key)
-        (item,) = typing.get_args(hint) or (None,)
+        item = typing.get_args(hint)[0] if typing.get_origin(hint) is list else None
         if dataclasses.is_dataclass(current):
             merge_yaml(current, value, where)
         elif dataclasses.is_dataclass(item) and isinstance(value, list):

@@ -57,7 +57,7 @@ def settling_time(t: np.ndarray, error: np.ndarray, band: float, start_index: in
 
 def contact_metrics(t: np.ndarray, x: np.ndarray, x_d: np.ndarray, F_true: np.ndarray,
                     F_d: np.ndarray, normal: np.ndarray, x_r: np.ndarray | None = None) -> dict:
-    """The comparison table's metrics (issue: baselines and experiments).
+    """The comparison table's metrics.
 
     On the noise-free normal force ``F_n = F_true . n`` and the desired ``F_d . n``:
 

@@ -68,16 +68,6 @@ def svg_text(dot_text: str, timeout: float = 120.0) -> str:
     return result.stdout
 
 
-def render_svg(dot_text: str, out: Path, timeout: float = 120.0) -> Path:
-    """Renders DOT text to an SVG file (written atomically)."""
-    from mfi_drake.run.output import write_text_atomic
-
-    svg = svg_text(dot_text, timeout)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    return write_text_atomic(out, svg)
-
-
 #: Arrow length per newton of contact force in the replay (10 N: 10 cm).
 ARROW_METRES_PER_NEWTON = 0.01
 

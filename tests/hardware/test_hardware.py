@@ -1,4 +1,4 @@
-"""The hardware path over LCM (issue 19): interface structure, the wrench and gravity
+"""The hardware path over LCM: interface structure, the wrench and gravity
 conventions, command stamps, the stops, and the lock-step run against the simulated driver.
 
 Everything runs on in-process ``memq://`` buses (no network); tests/hardware/test_hardware_tcpq.py

@@ -1,6 +1,6 @@
-"""The run's single log sink and its derived signals (issue 20): what a run computes after the
-run instead of at every step equals what the step-by-step evaluation gives, and the
-per-signal views read the same values as the shared sink."""
+"""The run's single log sink and its derived signals: what a run computes after the run
+instead of at every step equals what the step-by-step evaluation gives, and a signal's live
+value is its input of the shared log."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""Issue 17: no input loses or clobbers a result, what cannot run is refused before simulating,
+"""No input loses or clobbers a result, what cannot run is refused before simulating,
 and a run outside what a Panda can do says so.
 
 The hostile inputs are one table (:data:`REFUSED`), each with the exit status and the message

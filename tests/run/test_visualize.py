@@ -79,12 +79,12 @@ def test_diagram_without_a_renderer_fails_clearly(tmp_path, monkeypatch, capsys)
     assert not out.exists()
 
 
-def test_renderer_is_installed_and_reports_bad_dot(tmp_path):
+def test_renderer_is_installed_and_reports_bad_dot():
     dot = visualize.find_dot()          # graphviz-pure comes with the package's dependencies
     assert dot
+    assert "<svg" in visualize.svg_text("digraph { a -> b }")
     with pytest.raises(visualize.RenderError):
-        visualize.render_svg("digraph { this is not dot", tmp_path / "bad.svg")
-    assert not (tmp_path / "bad.svg").exists()
+        visualize.svg_text("digraph { this is not dot")
 
 
 # -- Meshcat replay ----------------------------------------------------------------------------

@@ -1,6 +1,6 @@
-"""Fault-injection suite: what c1 survives (issue 8).
+"""Fault-injection suite: what c1 survives.
 
-- Bounded model error (DIGEST eq. 7): plant [G] with the [G] joint friction, controller [RL]
+- Bounded model error (eq. 7): plant [G] with the [G] joint friction, controller [RL]
   without friction compensation, on case1, case2 and incline (short runs into contact).
 - Sensor faults: noise 0.5 N, bias 1 N with a tare, 1 % NaN dropouts, 20 N spikes at 0.5 %:
   no non-finite torque, torque and torque-rate limits, the run completes, counts in run.json.
@@ -49,7 +49,7 @@ def normal_force(log, config):
 
 def assert_safe(log, report, allowed=()):
     """Completed, finite torques within the torque and torque-rate limits, |v| < V_MAX. The
-    safety monitor (issue 17) may report only the rules in ``allowed`` (then "unsafe")."""
+    safety monitor may report only the rules in ``allowed`` (then "unsafe")."""
     rules = {v["rule"] for v in report["safety"]["violations"]}
     assert rules <= set(allowed), report["safety"]["violations"]
     assert report["status"] == ("unsafe" if rules else "completed"), report["error"]
