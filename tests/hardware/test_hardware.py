@@ -86,6 +86,8 @@ def test_cli_overrides_reach_the_hardware_config_and_unknown_keys_are_named():
     assert config.status_timeout == 0.05 and config.realtime_rate == 0.5
     with pytest.raises(ConfigError, match="hardware.no_such_key"):
         load_hardware_config(["hardware.no_such_key=1"])
+    with pytest.raises(ConfigError, match=r"^hardware.status_timeout: must be a number"):
+        load_hardware_config(["hardware.status_timeout=x"])
 
 
 def test_gravity_model_follows_the_controller():

@@ -40,6 +40,25 @@ def test_dumped_config_loads_back_identically(tmp_path):
     assert dump_run_config(again) == dump_run_config(config)
 
 
+def test_a_config_file_and_set_are_one_loader(tmp_path):
+    """The same value through --config and through --set gives the same config, and the same
+    refusal (dotted field, value as given)."""
+    path = tmp_path / "c.yaml"
+    path.write_text("estimator: {mu1: 0.999}\nscenario: {force: {z: [{time: 0.5, value: 8}]}}\n")
+    by_file = load_run_config("case1", config_file=path)
+    by_set = load_run_config("case1", overrides=["estimator.mu1=0.999",
+                                                 "scenario.force.z=[{time: 0.5, value: 8}]"])
+    assert dump_run_config(by_file) == dump_run_config(by_set)
+    assert by_set.scenario.force.z[0].value == 8.0
+    path.write_text("estimator: {Gamma0: [1, x]}\n")
+    with pytest.raises(ConfigError) as from_file:
+        load_run_config("case1", config_file=path)
+    with pytest.raises(ConfigError) as from_set:
+        load_run_config("case1", overrides=["estimator.Gamma0=[1, x]"])
+    assert str(from_file.value) == str(from_set.value) == \
+        "estimator.Gamma0[1]: must be a number (got 'x')"
+
+
 @pytest.mark.parametrize("kwargs, field", [
     (dict(overrides=["estimator.mu1=1.5"]), "estimator.mu1"),
     (dict(overrides=["estimator.nonsense=1"]), "estimator.nonsense"),
