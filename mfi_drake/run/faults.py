@@ -15,9 +15,6 @@ from mfi_drake.robot import panda
 from mfi_drake.run.config import RunConfig, load_run_config
 from mfi_drake.scenarios.definitions import OVERSHOOT_BEYOND_SURFACE, tool_point_at
 
-#: case2's hydroelastic modulus (Pa), the reference of :func:`stiff_surface`.
-CASE2_MODULUS = 3.0e6
-
 #: Near the elbow-stretched singularity: upper arm vertical (q2 = 0), elbow at -0.3 rad from
 #: straight (q4 limit -0.07), wrist pitched so that the tool points straight down
 #: (q2 - q4 - q6 = 0). The smallest singular value of the tool Jacobian is 0.024 (m/rad,
@@ -76,7 +73,8 @@ def stiff_surface(factor: float = 10.0, *, controller: str = "c1",
     """case2 with a surface ``factor`` times as stiff in hydroelastic modulus."""
     check_interval(factor, "factor", 1.0, 1.0e3)
     config = _load("case2", duration, None, controller)
-    config.scenario.station.surface.hydroelastic_modulus = CASE2_MODULUS * float(factor)
+    surface = config.scenario.station.surface
+    surface.hydroelastic_modulus = surface.hydroelastic_modulus * float(factor)
     config.validate()
     return config
 
