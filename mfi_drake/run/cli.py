@@ -39,7 +39,9 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         help="override one field, e.g. --set estimator.mu1=0.999 (repeatable)")
 
 
-def _progress_bar(prefix: str):
+def progress_bar(prefix: str):
+    """``report(t, duration)``: a progress bar on stderr (redrawn on a terminal, else written
+    once at the end)."""
     interactive = sys.stderr.isatty()
 
     def report(t: float, duration: float) -> None:
@@ -63,16 +65,9 @@ def _cmd_config(args) -> int:
 def _cmd_simulate(args) -> int:
     from mfi_drake.run.config import load_run_config
     from mfi_drake.run.output import RunFolder, StopRequest, check_output_path
-    from mfi_drake.run.preflight import SEED_MAX, probe_environment
+    from mfi_drake.run.preflight import probe_environment
 
     out = check_output_path(args.out, "--out")
-    if args.duration is not None and args.duration <= 0:
-        raise ConfigError("--duration", f"must be > 0 (got {args.duration:g})")
-    if args.seed is not None and args.seed < 0:
-        raise ConfigError("--seed", f"must be >= 0 (got {args.seed})")
-    if args.seed is not None and args.seed > SEED_MAX:
-        raise ConfigError("--seed", f"must be <= {SEED_MAX}, the 32-bit seed of Drake's "
-                                    f"RandomGenerator (got {args.seed})")
     config = load_run_config(args.scenario, args.config, args.set, controller=args.controller,
                              seed=args.seed, duration=args.duration)
     probe_environment(config)  # a probe that cannot measure is refused before any folder
@@ -86,7 +81,7 @@ def _cmd_simulate(args) -> int:
         if args.meshcat_html:
             from pydrake.geometry import Meshcat
             meshcat = Meshcat()
-        progress = _progress_bar(f"{args.scenario}/{args.controller}")
+        progress = progress_bar(f"{args.scenario}/{args.controller}")
         _, run = run_simulation(config, folder, progress=progress, meshcat=meshcat, stop=stop,
                                 stop_on_unsafe=args.stop_on_unsafe)
     print(f"{run['status']}: {run['simulated_time']:.3f} s simulated in "

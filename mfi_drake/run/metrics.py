@@ -1,35 +1,24 @@
 """Metrics of a logged run: pure functions of the log arrays (numpy only).
 
-Contact is judged on the noise-free normal contact force ``F_n = F_true . n`` (n the surface's
-outward normal: positive when the tool presses), with hysteresis: contact is made when F_n
-exceeds ``CONTACT_ON`` (0.5 N) and lost when it falls below ``CONTACT_OFF`` (0.05 N). A
-*contact loss* (a bounce, the paper's "second contact") is a loss after the first contact.
+Contact is judged on the noise-free normal force ``F_n = F_true . n`` with hysteresis
+(:func:`mfi_drake.station.truth.contact_mask`); a *contact loss* (a bounce, the paper's
+"second contact") is a loss after the first contact.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-CONTACT_ON = 0.5     # N
-CONTACT_OFF = 0.05   # N
+from mfi_drake.station.truth import CONTACT_OFF, CONTACT_ON, contact_intervals, contact_mask
+
+__all__ = ["CONTACT_OFF", "CONTACT_ON", "contact_intervals", "contact_mask", "contact_metrics",
+           "count_contact_losses", "first_contact_index", "rms", "run_metrics",
+           "settling_time"]
+
 SETTLE_BAND_FRACTION = 0.05   # settling band: 5 % of |F_d| ...
 SETTLE_BAND_MIN = 0.5         # ... but at least 0.5 N
 SETTLE_HOLD = 0.2             # s, the final stay inside the band must last this long
 STEADY_WINDOW = 0.5           # s, the last part of the run used for steady-state error
-
-
-def contact_mask(force_normal: np.ndarray, on: float = CONTACT_ON,
-                 off: float = CONTACT_OFF) -> np.ndarray:
-    """Boolean contact state per sample with hysteresis."""
-    state = False
-    mask = np.zeros(force_normal.shape, dtype=bool)
-    for i, f in enumerate(force_normal):
-        if not state and f > on:
-            state = True
-        elif state and f < off:
-            state = False
-        mask[i] = state
-    return mask
 
 
 def first_contact_index(mask: np.ndarray) -> int | None:
@@ -66,25 +55,9 @@ def settling_time(t: np.ndarray, error: np.ndarray, band: float, start_index: in
     return float(t[last + 1] - t[start_index])
 
 
-def contact_intervals(t: np.ndarray, mask: np.ndarray) -> list[tuple[float, float]]:
-    """(start, end) times (s) of each contact interval of ``mask`` (end = last sample in
-    contact; an interval still open at the end of the log ends at ``t[-1]``)."""
-    mask = np.asarray(mask, dtype=bool)
-    if mask.size == 0:
-        return []
-    edges = np.diff(mask.astype(np.int8))
-    starts = list(np.flatnonzero(edges == 1) + 1)
-    ends = list(np.flatnonzero(edges == -1))
-    if mask[0]:
-        starts.insert(0, 0)
-    if mask[-1]:
-        ends.append(mask.size - 1)
-    return [(float(t[a]), float(t[b])) for a, b in zip(starts, ends, strict=True)]
-
-
 def contact_metrics(t: np.ndarray, x: np.ndarray, x_d: np.ndarray, F_true: np.ndarray,
                     F_d: np.ndarray, normal: np.ndarray, x_r: np.ndarray | None = None) -> dict:
-    """The comparison table's metrics (issue: baselines and experiments).
+    """The comparison table's metrics.
 
     On the noise-free normal force ``F_n = F_true . n`` and the desired ``F_d . n``:
 

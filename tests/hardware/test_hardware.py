@@ -1,4 +1,4 @@
-"""The hardware path over LCM (issue 19): interface structure, the wrench and gravity
+"""The hardware path over LCM: interface structure, the wrench and gravity
 conventions, command stamps, the stops, and the lock-step run against the simulated driver.
 
 Everything runs on in-process ``memq://`` buses (no network); tests/hardware/test_hardware_tcpq.py
@@ -32,7 +32,7 @@ from mfi_drake.hardware.interface import (
     wrench_from_joint_torque,
     wrench_to_sensor_message,
 )
-from mfi_drake.hardware.run import open_lcm_log, run_lockstep
+from mfi_drake.hardware.run import LcmLogWriter, run_lockstep
 from mfi_drake.robot import panda
 from mfi_drake.run.config import load_run_config
 from mfi_drake.run.simulation import run_simulation
@@ -86,6 +86,8 @@ def test_cli_overrides_reach_the_hardware_config_and_unknown_keys_are_named():
     assert config.status_timeout == 0.05 and config.realtime_rate == 0.5
     with pytest.raises(ConfigError, match="hardware.no_such_key"):
         load_hardware_config(["hardware.no_such_key=1"])
+    with pytest.raises(ConfigError, match=r"^hardware.status_timeout: must be a number"):
+        load_hardware_config(["hardware.status_timeout=x"])
 
 
 def test_gravity_model_follows_the_controller():
@@ -335,7 +337,7 @@ def test_lockstep_over_lcm_matches_the_wired_simulation_through_first_contact(tm
     config = _short_config(duration)
     lcm = DrakeLcm("memq://")
     log_path = tmp_path / "lcm.log"
-    lcm_log = open_lcm_log(lcm, log_path)
+    lcm_log = LcmLogWriter(lcm, log_path)
     result = run_lockstep(config, HardwareConfig(tare_duration=0.0, ft_cutoff_frequency=0.0),
                           duration, lcm=lcm,
                           driver_expire_sec=math.inf)

@@ -1,21 +1,8 @@
 """Fault injection: model error, sensor faults and contact faults as run-config edits.
 
 Each function returns a new, validated :class:`mfi_drake.run.config.RunConfig` built from a
-scenario's defaults, so tests and studies state a fault in one line:
-
-- :func:`model_error` (eq. 7, bounded model error): the simulated robot uses the
-  identified inertials [G] and the [G] joint friction model (PANDA_FACTS section 4); the
-  controller uses the alternative set [RL] (``controller_model``), optionally with a mass
-  scale on its model, and no friction compensation. ``exact=True`` gives the reference case
-  (controller model [G], plant without friction).
-- :func:`sensor_faults`: noise, bias with a tare at start, NaN dropouts and spikes
-  (:mod:`mfi_drake.station.sensor`).
-- :func:`stiff_surface`, :func:`stepping_surface`, :func:`near_singular_start`: contact
-  faults (a surface ``factor`` times the case2 modulus; a surface that steps away along its
-  normal and comes back; a start close to the elbow-stretched singularity).
-
-Limits checked by the fault suite (:func:`limit_violations`) are the Panda's: joint torques
-``|tau| <= TAU_MAX`` and a torque change of at most ``TAU_RATE_MAX * period`` per sample.
+scenario's defaults (what each fault is: docs/design/runs.md); :func:`limit_violations` checks
+a torque log against the Panda's torque and torque-rate limits.
 """
 
 
@@ -27,9 +14,6 @@ from mfi_drake.errors import check_interval, check_positive, require
 from mfi_drake.robot import panda
 from mfi_drake.run.config import RunConfig, load_run_config
 from mfi_drake.scenarios.definitions import OVERSHOOT_BEYOND_SURFACE, tool_point_at
-
-#: case2's hydroelastic modulus (Pa), the reference of :func:`stiff_surface`.
-CASE2_MODULUS = 3.0e6
 
 #: Near the elbow-stretched singularity: upper arm vertical (q2 = 0), elbow at -0.3 rad from
 #: straight (q4 limit -0.07), wrist pitched so that the tool points straight down
@@ -89,7 +73,8 @@ def stiff_surface(factor: float = 10.0, *, controller: str = "c1",
     """case2 with a surface ``factor`` times as stiff in hydroelastic modulus."""
     check_interval(factor, "factor", 1.0, 1.0e3)
     config = _load("case2", duration, None, controller)
-    config.scenario.station.surface.hydroelastic_modulus = CASE2_MODULUS * float(factor)
+    surface = config.scenario.station.surface
+    surface.hydroelastic_modulus = surface.hydroelastic_modulus * float(factor)
     config.validate()
     return config
 
