@@ -1,11 +1,12 @@
-"""The MPC replanner of eqs. 15-16: Fig. 1's "trajectory replanning" box.
+"""The MPC replanner of (15)-(16): Fig. 1's "trajectory replanning" box.
 
 - :mod:`.config`: :class:`ReplannerConfig` (weights, horizon, bounds; the paper's symbols).
-- :mod:`.equations`: the discretised program in numpy, named after the paper's symbols: the
-  file to change to try an idea.
-- :mod:`._kernels`: the compiled equals of the per-period coefficient update and plan
-  evaluation (tier-2 tests keep them equal to :mod:`.equations`).
-- :mod:`.system`: :class:`TrajectoryReplanner`, the LeafSystem (5 ms period).
+- :mod:`.equations`: the discretised program and the held plan, each equation once, compiled
+  (the file to change to try an idea).
+- :mod:`.system`: :class:`TrajectoryReplanner`, the LeafSystem (5 ms period), and its
+  :class:`ReplanProgram`.
+
+Design and measurements: ``docs/design/replanner.md``.
 """
 
 from mfi_drake.control.replanner.config import (
@@ -14,31 +15,34 @@ from mfi_drake.control.replanner.config import (
     ReplannerConfig,
 )
 from mfi_drake.control.replanner.equations import (
+    BOUNDS,
+    PROBLEM,
+    Coefficients,
     HeldPlan,
-    HorizonMatrices,
-    accelerations_from_velocities,
+    Horizon,
     anchor_velocity,
-    axis_qp,
+    environment_force,
     evaluate_plan,
-    event_inputs,
+    force_bound,
+    held_plan,
     horizon_matrices,
-    plan_from_accelerations,
+    integrate_plan,
+    pack_problem,
     position_weights,
     program_coefficients,
-    scaled_grams,
-    scaled_qp_coefficients,
-    unconstrained_solution,
-    unilateral_force,
-    unilateral_force_bounds,
     unilateral_push_sign,
+    warm_start,
 )
-from mfi_drake.control.replanner.system import SolveTimeStats, TrajectoryReplanner
+from mfi_drake.control.replanner.system import (
+    ReplanProgram,
+    SolveTimeStats,
+    TrajectoryReplanner,
+)
 
 __all__ = [
-    "ANCHOR_VELOCITY_CHOICES", "LENGTH_SCALE", "HeldPlan", "HorizonMatrices", "ReplannerConfig",
-    "SolveTimeStats", "TrajectoryReplanner", "accelerations_from_velocities", "anchor_velocity",
-    "axis_qp", "evaluate_plan", "event_inputs", "horizon_matrices", "plan_from_accelerations",
-    "position_weights", "program_coefficients", "scaled_grams", "scaled_qp_coefficients",
-    "unconstrained_solution", "unilateral_force", "unilateral_force_bounds",
-    "unilateral_push_sign",
+    "ANCHOR_VELOCITY_CHOICES", "BOUNDS", "LENGTH_SCALE", "PROBLEM", "Coefficients", "HeldPlan",
+    "Horizon", "ReplanProgram", "ReplannerConfig", "SolveTimeStats", "TrajectoryReplanner",
+    "anchor_velocity", "environment_force", "evaluate_plan", "force_bound", "held_plan",
+    "horizon_matrices", "integrate_plan", "pack_problem", "position_weights",
+    "program_coefficients", "unilateral_push_sign", "warm_start",
 ]

@@ -1,12 +1,10 @@
-"""Configuration of the MPC replanner (eqs. 15-16, Sec. IV's gains and bounds).
+"""Configuration of the MPC replanner ((15)-(16), Sec. IV's gains and bounds).
 
-The discretisation these fields parametrise is documented in
-:mod:`mfi_drake.control.replanner.equations`.
+The discretisation these fields parametrise and the reasons for the choices:
+``docs/design/replanner.md``.
 """
 
 from dataclasses import dataclass, field
-
-import numpy as np
 
 from mfi_drake.errors import (
     check_bounds,
@@ -16,12 +14,7 @@ from mfi_drake.errors import (
     require,
 )
 
-_AXES = ("x", "y", "z")
 LENGTH_SCALE = 1e-3  # m: solver variables are in mm (OSQP tolerances then read in mm)
-# 3-point Gauss-Legendre nodes and weights on [0, 1].
-_GAUSS_NODES = 0.5 + 0.5 * np.array([-np.sqrt(0.6), 0.0, np.sqrt(0.6)])
-_GAUSS_WEIGHTS = 0.5 * np.array([5.0, 8.0, 5.0]) / 9.0
-
 
 ANCHOR_VELOCITY_CHOICES = ("mismatch", "plan", "measured")
 #: ``ReplannerConfig.environment_axes``: the axes whose plan conforms to the estimate (16).
@@ -32,12 +25,10 @@ FORCE_REFERENCE_CHOICES = ("desired_on_pure_force_axes", "planned")
 
 @dataclass
 class ReplannerConfig:
-    """Configuration of the MPC replanner (eqs. 15-16 and Sec. IV's values)."""
+    """Configuration of the MPC replanner ((15)-(16) and Sec. IV's values)."""
 
     period: float = 0.005  # s, T_sr, also the knot spacing
-    # s, t_p, a positive multiple of the period. 0.05 s (10 knots) keeps the replan near
-    # 0.3 ms on this machine (analysis/bench_replanner.py); 0.1 s costs about twice as much.
-    horizon: float = 0.05
+    horizon: float = 0.05  # s, t_p, a positive multiple of the period (0.05 s: 10 knots)
     # Weights of (15), diagonal: Q >= 0 on position errors (per m^2), R > 0 on force errors
     # (per N^2); paper Q = I, R = I / 2000^2.
     Q: list[float] = field(default_factory=lambda: [1.0, 1.0, 1.0])
@@ -48,59 +39,35 @@ class ReplannerConfig:
     xdd_max: list[float] = field(default_factory=lambda: [3.0] * 3)  # m/s^2
     F_min: list[float] = field(default_factory=lambda: [-50.0] * 3)  # N, force on the tool
     F_max: list[float] = field(default_factory=lambda: [50.0] * 3)  # N, force on the tool
-    # OSQP settings (https://osqp.org/docs/interfaces/solver_settings.html).
-    # Tolerances on the normalised program (variables in mm): 1e-3 = 1 um; polishing then
-    # refines the solution on the detected active set.
+    # OSQP settings (https://osqp.org/docs/interfaces/solver_settings.html), on the
+    # normalised program (variables in mm: eps_abs 1e-3 = 1 um).
     eps_abs: float = 1e-3
     eps_rel: float = 1e-3
-    max_iter: int = 1000  # caps a replan at a few ms; reaching it takes the fallback
+    max_iter: int = 1000  # reaching it takes the relaxed solve, then the fallback
     polish: bool = True
     check_termination: int = 5  # iterations between convergence checks
-    adaptive_rho_interval: int = 25  # iterations between rho updates (multiple of the above)
-    scaling: int = 0  # Ruiz equilibration iterations (0 = off: the program is pre-normalised)
-    rho: float = 1.0  # ADMM step size (initial; adapted); 1 suits the normalised program
-    # Re-anchoring (16): x_r(t0) = x(t0) always (the paper). The velocity anchor is
-    # "measured" (x_r'(t0) = x'(t0)), "plan" (x_r'(t0) = the held plan's velocity at t0; the
-    # desired velocity before the first plan) or "mismatch" (measured where an axis's
-    # measured velocity differs from the plan's by more than anchor_velocity_mismatch, as at
-    # the moment of contact; plan otherwise). See the module docstring.
+    adaptive_rho_interval: int = 25  # iterations between rho updates
+    scaling: int = 0  # Ruiz equilibration iterations (0: the program is pre-normalised)
+    rho: float = 1.0  # ADMM step size (initial; adapted)
+    # The velocity anchor of (16): "measured" (x_r'(t0) = x'(t0)), "plan" (the held plan's
+    # velocity at t0) or "mismatch" (measured on an axis where the two differ by more than
+    # anchor_velocity_mismatch, m/s; plan otherwise).
     anchor_velocity: str = "mismatch"
     anchor_velocity_mismatch: float = 0.02  # m/s
-    # Unilateral contact (module docstring): F_r never pulls against the environment's push
-    # direction (push_sign input, else the sign of F_d); unilateral_reach (0..1] is the
-    # fraction of the acceleration bound the plan must use to regain that sign when the
-    # anchored state starts on the wrong side.
+    # Unilateral contact: F_r never pulls against the push direction (the push_sign input,
+    # else the sign of F_d); unilateral_reach in (0, 1] is the fraction of the acceleration
+    # bound the plan must use to regain that sign when anchored on the wrong side.
     unilateral: bool = True
     unilateral_reach: float = 0.5
-    # When the program with the force bounds fails (infeasible or at max_iter: a fast approach
-    # onto a surface stiffer than planned, where F_max cannot hold within the acceleration
-    # bound), solve it once more without the force bounds, the cost (15) alone then holding
-    # F_r near F_d; false keeps the previous plan instead (module docstring, "Fallback").
+    # A failed solve is retried once without the force bounds; false keeps the held plan.
     relax_force_bounds: bool = True
-    # N/m: with the optional Kd input (the target model's K_d), Q_i is scaled by
-    # K_d,i / (K_d,i + Q_stiffness): a pure force axis (K_d,i = 0) has no position cost
-    # (position_weights). 300 = the paper's free-space K_d: 1/2 in free space, 1/7 at the
-    # contact K_d,z = 50 of case1/case2.
+    # N/m: with the Kd input, Q_i is scaled by K_d,i / (K_d,i + Q_stiffness).
     Q_stiffness: float = 300.0
-    # The axes whose plan conforms to the estimated environment (16): "force_axes" (default)
-    # only those along which the target model regulates the force (K_f != 0 in its free-space
-    # or contact values; the others plan as in free space, K^_e = D^_e = 0: F_r = 0 and x_r
-    # follows x_d), "all" every axis (the paper). On a motion axis (K_f = 0) nothing tracks
-    # F_r, and at a stuck frictional contact the estimator reads the friction as a stiffness
-    # and a damping, and conforming x_r to that held it off x_d and pushed on the stuck
-    # contact (TrajectoryReplanner, "Environment axes"; docs/design/model_reaching.md).
+    # The axes whose plan conforms to the estimate (16): "force_axes" (where the target
+    # model regulates the force; the others plan as in free space) or "all" (the paper).
     environment_axes: str = "force_axes"
-    # The reference on the pure force axes: the translational axes where the target model's
-    # contact K_d is 0 and its contact K_f is not (the incline's y and z with Fig. 8's model).
-    # There (17) in contact is M_d e'' + D_d e' = -K_f (F_ext - F_r): it regulates the force to
-    # F_r and has no stiffness. "desired_on_pure_force_axes" (default): those axes take C2's
-    # reference, F_r = F_d and x_r = x_d (no re-anchoring, no conformance to the estimate) once
-    # the target model's K_d there has reached 0, so neither F_r nor x_r' depends on the
-    # measured position; "planned": the plan of (15)-(16) as on the other axes, whose F_r(t0) =
-    # K^_e (x^_e - x) + D^_e x' feeds the position back into the force reference: with K^_e over
-    # the true stiffness, a negative stiffness ~ |K_f| (k_true - K^_e) that the force loop
-    # cannot resist (TrajectoryReplanner, "Pure force axes"). Axes with a contact K_d > 0 are
-    # unaffected.
+    # On the pure force axes (contact K_d = 0, K_f != 0): "desired_on_pure_force_axes" gives
+    # them C2's reference x_r = x_d, F_r = F_d once K_d there is 0; "planned" plans them.
     force_reference: str = "desired_on_pure_force_axes"
 
     def validate(self, path: str) -> None:
