@@ -29,13 +29,7 @@ import time
 
 import numpy as np
 
-from mfi_drake.control.replanner import (
-    ReplannerConfig,
-    TrajectoryReplanner,
-    accelerations_from_velocities,
-    evaluate_plan,
-    plan_from_accelerations,
-)
+from mfi_drake.control.replanner import ReplannerConfig, TrajectoryReplanner
 from mfi_drake.control.trajectories import (
     DesiredTrajectory,
     ForceProfileConfig,
@@ -92,8 +86,7 @@ def run(replans: int, horizon: float, eps: float, polish: bool, stiffness: float
             record.append((t0, x.copy(), v.copy(), Ke.copy(), De.copy(), xe.copy()))
         ok, vel = replanner.solve(t0, x, v, Ke, De, xe, guess)
         if ok:
-            a = accelerations_from_velocities(h, v, vel)
-            plan = plan_from_accelerations(t0, h, x, v, a, Ke, De, xe)
+            plan = replanner.plan(t0, x, v, vel, Ke, De, xe)
         else:
             fallbacks += 1
         for s in range(steps_per_replan):
@@ -102,7 +95,7 @@ def run(replans: int, horizon: float, eps: float, polish: bool, stiffness: float
                 x_r, xd_r, xdd_r = trajectory.motion(t)
                 F_r = trajectory.force(t)
             else:
-                x_r, xd_r, xdd_r, F_r = evaluate_plan(plan, t)
+                x_r, xd_r, xdd_r, F_r = plan.sample(t)
             F_ext = np.zeros(3)
             if x[2] < 0.0:
                 F_ext[2] = max(-(K_true * x[2] + D_true * v[2]), 0.0)  # floor pushes up

@@ -1,4 +1,7 @@
-"""Tests of mfi_drake.control.replanner: the MPC replanner of DIGEST eqs. (15-16)."""
+"""Tests of mfi_drake.control.replanner, the MPC replanner of (15)-(16): structure, each
+equation in one step against a closed form written here (the double integration of the plan,
+the normal equations and the KKT conditions of (15) with (16) substituted, the force model
+(16)), and the system in short runs."""
 
 import dataclasses
 
@@ -9,20 +12,22 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
 from mfi_drake.control.replanner import (
+    ANCHOR_VELOCITY_CHOICES,
+    BOUNDS,
+    PROBLEM,
     ReplannerConfig,
     TrajectoryReplanner,
-    accelerations_from_velocities,
     anchor_velocity,
-    axis_qp,
-    evaluate_plan,
-    event_inputs,
+    force_bound,
+    held_plan,
     horizon_matrices,
-    plan_from_accelerations,
+    pack_problem,
+    position_weights,
     program_coefficients,
-    scaled_grams,
-    scaled_qp_coefficients,
-    unconstrained_solution,
+    unilateral_push_sign,
+    warm_start,
 )
+from mfi_drake.control.replanner.equations import empty_coefficients
 from mfi_drake.control.trajectories import (
     DesiredTrajectory,
     ForceProfileConfig,
@@ -37,6 +42,7 @@ FREE = dict(Ke=np.zeros(3), De=np.full(3, 0.001), xe=np.zeros(3))  # the paper's
 # z in contact with a floor at 0.275 m (5 mm deep), x and y free.
 CONTACT = dict(Ke=np.array([0.0, 0.0, 5000.0]), De=np.array([0.001, 0.001, 20.0]),
                xe=np.array([0.0, 0.0, 0.275]))
+R_PAPER = 1.0 / 2000.0**2
 
 
 @pytest.fixture(scope="module")
@@ -65,9 +71,6 @@ def _replan_once(system, t, x, v, env, context=None):
 def _reference(system, context, t):
     context.SetTime(t)
     return list(system.GetOutputPort("reference").Eval(context).copy().reshape(4, 3))
-
-
-# --- structure --------------------------------------------------------------------------------
 
 
 def test_structure(trajectory):
@@ -100,6 +103,251 @@ def _replanner_in_diagram(trajectory, config, measured):
     return system, simulator
 
 
+# --- closed forms written out here ------------------------------------------------------------
+
+
+def _double_integration(t, h, x0, v0, a):
+    """``(x, x', x'')`` at ``t`` (s from the plan's start) of one axis accelerating at ``a[k]``
+    on ``[k h, (k+1) h)`` from ``(x0, v0)``: the first interval extended before 0, zero
+    acceleration from ``N h`` on."""
+    n = len(a)
+    T = min(t, n * h)
+    k = min(max(int(np.floor(T / h)), 0), n - 1)
+    tau = T - k * h
+    x = (x0 + v0 * T + sum(a[j] * (h * h / 2 + h * (T - (j + 1) * h)) for j in range(k))
+         + 0.5 * a[k] * tau * tau)
+    v = v0 + h * sum(a[:k]) + a[k] * tau
+    if t >= n * h:
+        return x + v * (t - T), v, 0.0
+    return x, v, a[k]
+
+
+def _cost_residuals(h, x0, v0, v, x_d, F_d, K, D, x_e, Q, R):
+    """Residuals whose half squared norm is (15) on one axis with (16) substituted, ``F_r =
+    -(K (x_r - x_e) + D x_r')``, for knot velocities ``v`` (N): 8-point Gauss-Legendre on each
+    interval (exact for the quartic integrand). ``x_d(t)``, ``F_d(t)``: callables."""
+    nodes, weights = np.polynomial.legendre.leggauss(8)
+    a = np.diff(np.concatenate([[v0], v])) / h
+    rows = []
+    for k in range(len(v)):
+        for node, weight in zip(0.5 * (nodes + 1.0), 0.5 * weights * h, strict=True):
+            t = (k + node) * h
+            x, xd, _ = _double_integration(t, h, x0, v0, a)
+            F = -(K * (x - x_e) + D * xd)
+            rows += [np.sqrt(weight * Q) * (x - x_d(t)), np.sqrt(weight * R) * (F - F_d(t))]
+    return np.array(rows)
+
+
+def _least_squares(residuals, n):
+    """``(A, b)`` with ``residuals(v) = A v + b`` (affine in the N knot velocities)."""
+    b = residuals(np.zeros(n))
+    A = np.column_stack([residuals(e) - b for e in np.eye(n)])
+    return A, b
+
+
+def _axis_oracle(trajectory, t0, i, x0, v0, env, Q=1.0, R=R_PAPER, h=0.005):
+    """The residual function of axis ``i`` at ``t0`` (desired samples from ``trajectory``)."""
+    K, D, x_e = max(env["Ke"][i], 0.0), max(env["De"][i], 0.0), env["xe"][i]
+    return lambda v: _cost_residuals(
+        h, x0[i], v0[i], v, lambda t: trajectory.motion(t0 + t)[0][i],
+        lambda t: trajectory.force(t0 + t)[i], K, D, x_e, Q, R)
+
+
+def _problem(x0, v0, env, push=(0.0, 0.0, 0.0), Q=(1.0, 1.0, 1.0)):
+    """The :data:`PROBLEM` vector of a replan (the paper's R)."""
+    problem = np.empty(PROBLEM.size)
+    pack_problem(*(np.asarray(value, dtype=float) for value in (
+        x0, v0, env["Ke"], env["De"], env["xe"], push, Q, [R_PAPER] * 3)), problem)
+    return problem
+
+
+# --- one equation, one step -------------------------------------------------------------------
+
+
+def test_horizon_rows_are_the_kinematics_and_the_quadrature_is_exact():
+    """``Mx_knot`` gives the knot positions of the double integration, ``Dyn`` vanishes on
+    them and ``Acc`` gives ``h a``; the quadrature integrates a quartic exactly."""
+    h, n = 0.005, 6
+    m = horizon_matrices(h, n)
+    dv = np.random.default_rng(0).normal(scale=0.1, size=n)  # knot velocities less v0
+    a = np.diff(np.concatenate([[0.0], dv])) / h
+    dx = np.array([_double_integration((k + 1) * h, h, 0.0, 0.0, a)[0] for k in range(n)])
+    np.testing.assert_allclose(m.Mx_knot @ dv, dx, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(m.Dyn @ np.concatenate([dx, dv]), 0.0, atol=1e-15)
+    np.testing.assert_allclose(m.Acc @ np.concatenate([dx, dv]), h * a, atol=1e-15)
+    assert m.w_quad.sum() == pytest.approx(n * h)
+    assert np.sum(m.w_quad * m.t_quad**4) == pytest.approx((n * h)**5 / 5, rel=1e-12)
+
+
+def test_program_cost_and_rows_are_15_and_16(trajectory):
+    """On plans that satisfy the kinematics, the program's cost ``1/2 Y^T H Y + g^T Y`` is
+    (15) with (16) substituted, less its value on the constant-velocity motion, times the
+    axis' scale; the box and the force rows bound ``x_r'`` and ``F_r`` (16) at the knots."""
+    config = ReplannerConfig()
+    m = horizon_matrices(config.period, config.num_intervals)
+    n, h, col = config.num_intervals, config.period, m.col
+    t0, x0, v0 = 0.3, np.array([0.5, 0.001, 0.272]), np.array([0.0, 0.01, -0.05])
+    Q = np.array([0.5, 1.0, 2.0])
+    problem = _problem(x0, v0, CONTACT, Q=Q)
+    bounds = BOUNDS.pack(xd_min=config.xd_min, xd_max=config.xd_max, xdd_min=config.xdd_min,
+                         xdd_max=config.xdd_max, F_min=config.F_min, F_max=config.F_max,
+                         reach=config.unilateral_reach)
+    c = empty_coefficients(n)
+    program_coefficients(m, problem, bounds, trajectory.position_samples(t0 + m.t_quad),
+                         trajectory.force_samples(t0 + m.t_quad), True, c)
+    rng = np.random.default_rng(1)
+    for i in range(3):
+        residuals = _axis_oracle(trajectory, t0, i, x0, v0, CONTACT, Q=Q[i])
+        J_free = 0.5 * np.sum(residuals(np.full(n, v0[i]))**2)
+        for _ in range(3):
+            v = v0[i] + rng.normal(0.0, 0.02, n)
+            a = np.diff(np.concatenate([[v0[i]], v])) / h
+            x = np.array([_double_integration(t, h, x0[i], v0[i], a)[0] for t in m.t_knot])
+            Y = np.concatenate([x - x0[i] - v0[i] * m.t_knot, v - v0[i]]) / col
+            cost = 0.5 * Y @ c.hessians[i] @ Y + c.g[2 * n * i:2 * n * (i + 1)] @ Y
+            J = 0.5 * np.sum(residuals(v)**2)
+            assert cost == pytest.approx(c.scale[i] * (J - J_free), rel=1e-9, abs=1e-12)
+            rows = c.force_k[i] * Y[:n] + c.force_d[i] * Y[n:]
+            F = -(CONTACT["Ke"][i] * (x - CONTACT["xe"][i]) + CONTACT["De"][i] * v)
+            low, high = c.lb_F[n * i:n * (i + 1)], c.ub_F[n * i:n * (i + 1)]
+            np.testing.assert_allclose((rows - low) / (high - low),
+                                       (F - config.F_min[i]) / (config.F_max[i] - config.F_min[i]),
+                                       rtol=1e-9)
+            low, high = c.box_lb[n * i:n * (i + 1)], c.box_ub[n * i:n * (i + 1)]
+            np.testing.assert_allclose(
+                (Y[n:] - low) / (high - low),
+                (v - config.xd_min[i]) / (config.xd_max[i] - config.xd_min[i]), rtol=1e-9)
+
+
+@pytest.mark.parametrize("env", [FREE, CONTACT], ids=["free", "contact"])
+def test_unconstrained_optimum_solves_the_normal_equations(trajectory, env):
+    """With no bound active, OSQP's solution of the program is the minimiser of (15) with (16)
+    substituted: the normal equations ``A^T A v = -A^T b`` of the residuals written here."""
+    system = TrajectoryReplanner(ReplannerConfig(**WIDE), trajectory)
+    t0, x0, v0 = 0.3, np.array([0.5, 0.001, 0.27]), np.array([0.0, 0.01, -0.1])
+    ok, v = system.solve(t0, x0, v0, env["Ke"], env["De"], env["xe"])
+    assert ok
+    n = system.config.num_intervals
+    for i in range(3):
+        A, b = _least_squares(_axis_oracle(trajectory, t0, i, x0, v0, env), n)
+        expected = np.linalg.solve(A.T @ A, -A.T @ b)
+        np.testing.assert_allclose(v[:, i], expected, rtol=0, atol=1e-7, err_msg=f"axis {i}")
+
+
+def test_an_active_acceleration_bound_meets_the_kkt_conditions(trajectory):
+    """Half a millimetre below a still ``x_d`` over two intervals: unconstrained, the plan
+    would brake at -82 m/s^2 in the second interval. With ``x''_min = -40`` the solution is the
+    minimiser of (15) on ``a_1 = -40`` (its KKT system solved here), whose multiplier has the
+    sign that holds the bound active, the other bounds inactive."""
+    a_min, h = -40.0, 0.005
+    config = ReplannerConfig(**dict(WIDE, xdd_min=[a_min, -1e4, -1e4]), horizon=2 * h)
+    system = TrajectoryReplanner(config, trajectory)
+    t0 = 0.3
+    x_d0, xd_d0, _ = trajectory.motion(t0)
+    x0 = x_d0 - [0.0005, 0.0, 0.0]
+    ok, v = system.solve(t0, x0, xd_d0, **FREE)
+    assert ok
+    A, b = _least_squares(_axis_oracle(trajectory, t0, 0, x0, xd_d0, FREE), 2)
+    H, g = A.T @ A, A.T @ b
+    assert np.diff(np.linalg.solve(H, -g))[0] / h < 2.0 * a_min  # unconstrained: beyond
+    c = np.array([-1.0, 1.0])  # (v_2 - v_1) / h >= a_min, held at equality
+    kkt = np.block([[H, c[:, None]], [c[None, :], np.zeros((1, 1))]])
+    v_kkt, mu = np.split(np.linalg.solve(kkt, np.concatenate([-g, [a_min * h]])), [2])
+    assert -mu[0] > 0.0  # H v + g = lambda c with lambda >= 0: the bound is what binds
+    assert abs((v_kkt[0] - xd_d0[0]) / h) < 1e4 and np.all(np.abs(v_kkt) < 10.0)
+    np.testing.assert_allclose(v[:, 0], v_kkt, rtol=0, atol=1e-7)
+
+
+def test_held_plan_is_the_double_integration_and_F_r_the_force_model():
+    """``held_plan`` and its samples against the double integration of the accelerations
+    written out (within, before and after the horizon) and ``F_r`` against (16),
+    ``-(K^_e (x_r - x^_e) + D^_e x_r')``, clipped to 0 where it would pull against the push
+    sign (z here)."""
+    h, n, t0 = 0.005, 6, 0.3
+    rng = np.random.default_rng(3)
+    x0, v0, a = rng.normal(0.0, 0.1, 3), rng.normal(0.0, 0.1, 3), rng.normal(0.0, 2.0, (n, 3))
+    v0[2], a[:, 2] = 0.05, -20.0  # z leaves the surface x_e = x0 (a pull), then comes back
+    env = dict(Ke=np.array([-50.0, 3000.0, 5000.0]), De=np.array([2.0, -1.0, 20.0]),
+               xe=x0 + [0.0, 0.001, 0.0])
+    push = np.array([0.0, 0.0, 1.0])
+    plan = held_plan(t0, h, _problem(x0, v0, env, push=push), v0 + h * np.cumsum(a, axis=0))
+    K, D = np.maximum(env["Ke"], 0.0), np.maximum(env["De"], 0.0)
+    clipped = 0
+    for t in [t0 - 0.002, t0, t0 + 0.0013, t0 + 0.0171, t0 + 0.0299, t0 + 0.05]:
+        x_r, xd_r, xdd_r, F_r = plan.sample(t)
+        for i in range(3):
+            expected = _double_integration(t - t0, h, x0[i], v0[i], a[:, i])
+            np.testing.assert_allclose([x_r[i], xd_r[i], xdd_r[i]], expected, rtol=0,
+                                       atol=1e-13)
+        F = -(K * (x_r - env["xe"]) + D * xd_r)
+        pulls = push * F < 0.0
+        clipped += pulls.sum()
+        np.testing.assert_allclose(F_r, np.where(pulls, 0.0, F), rtol=1e-12, atol=1e-12)
+    assert 0 < clipped < 6
+
+
+def test_warm_start_is_the_held_plan_shifted():
+    """The guess from a held plan shifted by ``s`` intervals: knot velocities ``v_{s+1..}``
+    (the last repeated), relative to the new anchor, and knot positions that satisfy the
+    kinematics (the trapezoid rule on the velocity deviations)."""
+    h, n = 0.005, 5
+    m = horizon_matrices(h, n)
+    rng = np.random.default_rng(4)
+    x0, v0 = rng.normal(0.0, 0.1, 3), rng.normal(0.0, 0.1, 3)
+    plan = held_plan(0.0, h, _problem(x0, v0, FREE), v0 + rng.normal(0.0, 0.01, (n, 3)))
+    v0_new = rng.normal(0.0, 0.1, 3)
+    for shift in (0, 1, 3, n, n + 2):
+        Y = np.zeros(6 * n)
+        warm_start(m, plan.v, shift + 1, v0_new, Y)
+        for i in range(3):
+            Y_i = Y[2 * n * i:2 * n * (i + 1)]
+            dv = Y_i[n:] * m.col[n]
+            rows = np.minimum(np.arange(shift + 1, shift + 1 + n), n)
+            np.testing.assert_allclose(v0_new[i] + dv, plan.v[rows, i], rtol=0, atol=1e-15)
+            dx = np.cumsum(0.5 * h * (np.concatenate([[0.0], dv[:-1]]) + dv))
+            np.testing.assert_allclose(Y_i[:n] * m.col[0], dx, rtol=1e-12, atol=1e-15)
+
+
+def test_velocity_anchor():
+    """At rest against a surface while the plan still moves at 0.1 m/s (the moment of
+    contact): "mismatch" takes the measured z velocity, the plan's on x and y."""
+    planned, measured = np.array([0.0, 0.0, -0.1]), np.array([0.001, 0.0, -0.002])
+    expected = {"mismatch": [0.0, 0.0, -0.002], "plan": planned, "measured": measured}
+    for mode, value in expected.items():
+        out = np.empty(3)
+        anchor_velocity(planned, measured, ANCHOR_VELOCITY_CHOICES.index(mode), 0.02, out)
+        np.testing.assert_array_equal(out, value, err_msg=mode)
+
+
+def test_push_sign_and_position_weights():
+    """The push sign is the estimate's where non-zero, else the desired force's, and 0 in free
+    space; the position weight is ``Q K_d / (K_d + Q_stiffness)``, 0 on a pure force axis."""
+    out = np.empty(3)
+    unilateral_push_sign(np.array([0.0, -2.0, 3.0]), np.array([5.0, 5.0, -1.0]),
+                         np.array([100.0, 100.0, 0.0]), out)
+    np.testing.assert_array_equal(out, [1.0, -1.0, 0.0])
+    position_weights(np.array([1.0, 1.0, 2.0]), np.array([300.0, 50.0, -1.0, 1.0, 1.0, 1.0]),
+                     300.0, out)
+    np.testing.assert_allclose(out, [0.5, 50.0 / 350.0, 0.0])
+
+
+def test_unilateral_force_bound_forbids_a_pull_and_stays_reachable():
+    """A signed axis keeps ``s F_r >= 0`` where the constant-velocity motion already pushes
+    (the rest of ``[F_min, F_max]`` kept); 1 cm off the surface (a 50 N pull planned) it asks
+    for half the acceleration bound towards the surface, never for a pull beyond that."""
+    K, D, a_max, reach = 5000.0, 20.0, 3.0, 0.5
+    for t in 0.005 * np.arange(1, 11):
+        assert force_bound(0.0, 1.0, t, K, D, a_max, reach, -50.0, 50.0) == (-50.0, 50.0)
+        assert force_bound(1.0, 1.0, t, K, D, a_max, reach, -50.0, 50.0) == (0.0, 50.0)
+        assert force_bound(-1.0, -1.0, t, K, D, a_max, reach, -50.0, 50.0) == (-50.0, 0.0)
+        low, high = force_bound(1.0, -50.0, t, K, D, a_max, reach, -50.0, 50.0)
+        assert high == 50.0
+        assert low == pytest.approx(min(0.0, -50.0 + reach * (K * t * t / 2 + D * t) * a_max))
+
+
+# --- the system -------------------------------------------------------------------------------
+
+
 def test_plan_velocity_anchor_keeps_the_reference_velocity_continuous(trajectory):
     """With the "plan" anchor: x_r(t0) = x(t0) and x_r'(t0) = the held plan's velocity at t0,
     so the measured velocity is not fed back into the reference (no limit cycle)."""
@@ -112,28 +360,13 @@ def test_plan_velocity_anchor_keeps_the_reference_velocity_continuous(trajectory
     for k in range(1, 10):
         simulator.AdvanceTo(k * 0.005 + 0.002)
         plan = system.get_plan(context)
-        x_r, xd_r, _, _ = evaluate_plan(plan, plan.t0)
+        x_r, xd_r, _, _ = plan.sample(plan.t0)
         np.testing.assert_allclose(x_r, measured, atol=1e-12)
-        np.testing.assert_allclose(xd_r, evaluate_plan(previous, plan.t0, trajectory)[1],
+        np.testing.assert_allclose(xd_r, previous.sample(plan.t0, trajectory)[1],
                                    atol=1e-12)
         previous = plan
     # The measured velocity (0) is not the anchor: the plan moves toward x_d 1 mm below.
-    assert evaluate_plan(previous, previous.t0)[1][2] < -1e-4
-
-
-def test_mismatch_anchor_uses_the_measured_velocity_where_it_disagrees(trajectory):
-    """At rest against a surface while the desired motion still moves at 0.1 m/s (the moment
-    of contact): the z velocity is re-anchored to the measurement, x and y are not."""
-    del trajectory
-    v_measured = np.array([0.001, 0.0, -0.002])
-    planned = np.array([0.0, 0.0, -0.1])
-    np.testing.assert_allclose(anchor_velocity(ReplannerConfig(), planned, v_measured),
-                               [0.0, 0.0, -0.002])
-    np.testing.assert_allclose(
-        anchor_velocity(ReplannerConfig(anchor_velocity="plan"), planned, v_measured), planned)
-    np.testing.assert_allclose(
-        anchor_velocity(ReplannerConfig(anchor_velocity="measured"), planned, v_measured),
-        v_measured)
+    assert previous.sample(previous.t0)[1][2] < -1e-4
 
 
 def test_periodic_updates_every_5ms_in_a_diagram(trajectory):
@@ -159,12 +392,12 @@ def test_periodic_updates_every_5ms_in_a_diagram(trajectory):
         plan = system.get_plan(context)
         assert plan.t0 == pytest.approx(k * 0.005, abs=1e-12)
         # Re-anchored: at the replanning instant the reference equals the measurement...
-        x_r, xd_r, _, _ = evaluate_plan(plan, plan.t0)
+        x_r, xd_r, _, _ = plan.sample(plan.t0)
         np.testing.assert_allclose(x_r, measured, atol=1e-12)
         np.testing.assert_allclose(xd_r, 0.0, atol=1e-12)
         # ...and the output port (at the context time, 2 ms later) is the plan's value there.
         np.testing.assert_allclose(system.GetOutputPort("reference").Eval(context)[:3],
-                                   evaluate_plan(plan, root.get_time())[0], atol=1e-15)
+                                   plan.sample(root.get_time())[0], atol=1e-15)
     simulator.AdvanceTo(0.1)
     # Initialization + the periodic event at t = 0, then one per 5 ms up to 0.095 s.
     assert system.get_solve_count(context) == 21
@@ -173,223 +406,6 @@ def test_periodic_updates_every_5ms_in_a_diagram(trajectory):
     assert metrics["solve_count"] == 21 and metrics["solve_time"]["wall_s"]["count"] == 21
     # x_d(t) moves down: the plan moves the reference down from the measurement.
     assert system.GetOutputPort("reference").Eval(context)[5] < 0.0  # x_r'_z
-
-
-# --- pure math --------------------------------------------------------------------------------
-
-
-def test_horizon_matrices_are_consistent():
-    h, n = 0.005, 6
-    m = horizon_matrices(h, n)
-    rng = np.random.default_rng(0)
-    x0, v0, v = 0.1, -0.05, rng.normal(scale=0.1, size=n)
-    a = accelerations_from_velocities(h, np.array([v0]), v[:, None])
-    plan = plan_from_accelerations(0.0, h, [x0] * 3, [v0] * 3, np.repeat(a, 3, axis=1),
-                                   np.zeros(3), np.zeros(3), np.zeros(3))
-    x_knots = x0 + v0 * m.mx_knot + m.Mx_knot @ v
-    np.testing.assert_allclose(plan.x[1:, 0], x_knots, atol=1e-15)
-    X = np.concatenate([x_knots, v])
-    np.testing.assert_allclose(m.Dyn @ X + m.dx0 * x0 + m.dv0 * v0, 0.0, atol=1e-15)
-    positions = np.array([evaluate_plan(plan, t)[0][0] for t in m.t_quad])
-    velocities = np.array([evaluate_plan(plan, t)[1][0] for t in m.t_quad])
-    np.testing.assert_allclose(m.Ex @ X + m.ex0 * x0 + m.ev0 * v0, positions, atol=1e-15)
-    np.testing.assert_allclose(m.Vx @ X + m.vv0 * v0, velocities, atol=1e-15)
-    assert m.w_quad.sum() == pytest.approx(n * h)
-    # The quadrature integrates a quartic in time exactly (here t^4 over the horizon).
-    assert np.sum(m.w_quad * m.t_quad**4) == pytest.approx((n * h)**5 / 5, rel=1e-12)
-
-
-def test_vectorised_coefficients_match_axis_qp(trajectory):
-    m = horizon_matrices(0.005, 8)
-    grams = scaled_grams(m)
-    x0, v0 = np.array([0.5, 0.001, 0.27]), np.array([0.0, 0.01, -0.1])
-    x_d = trajectory.position_samples(0.3 + m.t_quad)
-    F_d = trajectory.force_samples(0.3 + m.t_quad)
-    Q, R = np.ones(3), np.full(3, 1 / 2000**2)
-    H, g = scaled_qp_coefficients(m, grams, x0, v0, x_d, F_d, CONTACT["Ke"], CONTACT["De"],
-                                  CONTACT["xe"], Q, R)
-    for i in range(3):
-        qp = axis_qp(m, x0[i], v0[i], x_d[:, i], F_d[:, i], CONTACT["Ke"][i], CONTACT["De"][i],
-                     CONTACT["xe"][i], Q[i], R[i], (-1, 1), (-1, 1), (-1, 1))
-        col = grams.col
-        X_free = np.concatenate([x0[i] + v0[i] * m.t_knot, np.full(m.num_intervals, v0[i])])
-        H_expected = col[:, None] * qp.H * col[None, :]
-        g_expected = col * (qp.g + qp.H @ X_free)
-        np.testing.assert_allclose(H[i], H_expected, rtol=1e-12,
-                                   atol=1e-12 * np.abs(H_expected).max())
-        np.testing.assert_allclose(g[i], g_expected, rtol=1e-9,
-                                   atol=1e-9 * max(np.abs(g_expected).max(), 1e-9))
-
-
-def _random_problem(rng):
-    """A seeded replanning problem (tier 2: fast path against the numpy reference)."""
-    contact = rng.random() < 0.7
-    Ke = np.where(rng.random(3) < 0.5, rng.uniform(-100.0, 20000.0, 3), 0.0) if contact \
-        else np.zeros(3)
-    De = rng.uniform(-1.0, 40.0, 3) if contact else np.full(3, 0.001)
-    return dict(t0=float(rng.uniform(0.0, 2.0)), x0=np.array([0.5, 0.0, 0.27]) + rng.normal(
-        0.0, 0.005, 3), v0=rng.normal(0.0, 0.05, 3), Ke=Ke, De=De,
-        xe=np.array([0.0, 0.0, 0.275]) + rng.normal(0.0, 0.002, 3),
-        push=rng.choice([-1.0, 0.0, 1.0], 3) if rng.random() < 0.7 else None,
-        Q=rng.uniform(0.0, 1.0, 3) if rng.random() < 0.5 else None)
-
-
-def test_compiled_coefficients_equal_the_numpy_reference(trajectory):
-    """_program_coefficients_kernel (the update path) against program_coefficients, the
-    numpy composition of cost_scale, scaled_hessians, scaled_gradients and
-    unilateral_force_bounds: arithmetic, so to round-off (1e-12 of each array's size)."""
-    from mfi_drake.control.replanner._kernels import _program_coefficients_kernel
-    system = TrajectoryReplanner(ReplannerConfig(), trajectory)
-    m, grams, config = system.horizon, scaled_grams(system.horizon), system.config
-    bounds = [np.array([getattr(config, low), getattr(config, high)], dtype=float)
-              for low, high in (("xd_min", "xd_max"), ("xdd_min", "xdd_max"),
-                                ("F_min", "F_max"))]
-    rng = np.random.default_rng(7)
-    n = m.num_intervals
-    for case in range(50):
-        p = _random_problem(rng)
-        Q = p["Q"] if p["Q"] is not None else np.asarray(config.Q, dtype=float)
-        R = np.asarray(config.R, dtype=float)
-        push = p["push"] if p["push"] is not None else np.zeros(3)
-        x_d = trajectory.position_samples(p["t0"] + m.t_quad)
-        F_d = trajectory.force_samples(p["t0"] + m.t_quad)
-        expected = program_coefficients(m, grams, p["x0"], p["v0"], x_d, F_d, p["Ke"], p["De"],
-                                        p["xe"], Q, R, *bounds, push, config.unilateral_reach)
-        got = {"scale": np.zeros(3), "hessians": np.zeros((3, 2 * n, 2 * n)),
-               "g": np.zeros(6 * n), "box_lb": np.zeros(3 * n), "box_ub": np.zeros(3 * n),
-               "force_k": np.zeros(3), "force_d": np.zeros(3), "lb_F": np.zeros(3 * n),
-               "ub_F": np.zeros(3 * n)}
-        _program_coefficients_kernel(
-            m.t_quad, m.t_knot, m.period, 1e-3, grams.ExTW, grams.VxTW, grams.stacked,
-            grams.diagonals, p["x0"], p["v0"], x_d, F_d, p["Ke"], p["De"], p["xe"], Q, R,
-            *bounds, push, float(config.unilateral_reach), True, *got.values())
-        for name, value in expected.items():
-            np.testing.assert_allclose(got[name], value, rtol=1e-12,
-                                       atol=1e-12 * max(np.abs(value).max(), 1e-300),
-                                       err_msg=f"case {case}: {name}")
-
-
-class _NumpyUpdateReplanner(TrajectoryReplanner):
-    """The replanner with its coefficients from the numpy :func:`program_coefficients` (the
-    readable reference) instead of the compiled kernel: test-only, so it lives here."""
-
-    def _compute_coefficients(self, t0, x0, v0, Ke, De, xe, Q, push, new_cost):
-        times = t0 + self._mats.t_quad
-        coefficients = program_coefficients(
-            self._mats, self._grams, x0, v0, self._trajectory.position_samples(times),
-            self._trajectory.force_samples(times), Ke, De, xe, Q, self._R, self._xd_bounds,
-            self._xdd_bounds, self._F_bounds, push, self.config.unilateral_reach)
-        for name, value in coefficients.items():
-            if new_cost or name not in ("scale", "hessians"):
-                self._buffers[name][...] = value
-
-
-def test_fast_update_solves_like_the_reference_update(trajectory):
-    """Seeded problems solved with the compiled update and with the numpy reference update
-    (the pre-kernel path, kept reachable): the same plans to round-off."""
-    fast = TrajectoryReplanner(ReplannerConfig(), trajectory)
-    slow = _NumpyUpdateReplanner(ReplannerConfig(), trajectory)
-    rng = np.random.default_rng(11)
-    solved = 0
-    for case in range(30):
-        p = _random_problem(rng)
-        args = (p["t0"], p["x0"], p["v0"], p["Ke"], p["De"], p["xe"], None, p["push"], p["Q"])
-        ok_fast, v_fast = fast.solve(*args)
-        ok_slow, v_slow = slow.solve(*args)
-        assert ok_fast == ok_slow, f"case {case}"
-        if ok_fast:
-            solved += 1
-            np.testing.assert_allclose(v_fast, v_slow, rtol=0.0, atol=1e-10,
-                                       err_msg=f"case {case}")
-    assert solved >= 10
-
-
-def test_compiled_plan_helpers_equal_their_numpy_references(trajectory):
-    """The event's compiled helpers against the numpy functions they replace (arithmetic, so
-    1e-12): desired samples (position_samples / force_samples), the warm start (_warm_start
-    then _to_solver), the plan integration (accelerations_from_velocities then
-    plan_from_accelerations) and the plan sample (evaluate_plan, within, before and after the
-    horizon, with and without the unilateral clip)."""
-    from mfi_drake.control.replanner import _kernels as rp
-    system = TrajectoryReplanner(ReplannerConfig(), trajectory)
-    m, n, h = system.horizon, system.horizon.num_intervals, system.horizon.period
-    rng = np.random.default_rng(3)
-    x_d, F_d = np.zeros((3 * n, 3)), np.zeros((3 * n, 3))
-    for t0 in [-0.1, 0.0, 0.3, 0.999, 1.0, 2.5, 10.0]:   # the horizon's quadrature times
-        times = t0 + m.t_quad
-        trajectory.samples_into(times, x_d, F_d)
-        np.testing.assert_allclose(x_d, trajectory.position_samples(times), rtol=0, atol=1e-15)
-        np.testing.assert_allclose(F_d, trajectory.force_samples(times), rtol=0, atol=1e-12)
-    for case in range(20):
-        t0 = float(rng.uniform(0.0, 1.0))
-        x0, v0 = rng.normal(0.0, 0.1, 3), rng.normal(0.0, 0.1, 3)
-        v = v0 + rng.normal(0.0, 0.01, (n, 3))
-        Ke, De = rng.uniform(0.0, 5000.0, 3), rng.uniform(0.0, 20.0, 3)
-        xe = rng.normal(0.0, 0.01, 3)
-        push = rng.choice([-1.0, 0.0, 1.0], 3) if case % 2 else None
-        plan = system._plan(t0, x0, v0, v, Ke, De, xe, push)
-        expected = plan_from_accelerations(t0, h, x0, v0,
-                                           accelerations_from_velocities(h, v0, v), Ke, De,
-                                           xe, push)
-        for name in ("x", "v", "a", "K_e", "D_e", "x_e"):
-            np.testing.assert_allclose(getattr(plan, name), getattr(expected, name), rtol=1e-12,
-                                       atol=1e-15, err_msg=name)
-        for t in [t0 - 0.002, t0, t0 + 0.0013, t0 + 0.0171, plan.t_end, plan.t_end + 0.02]:
-            got = system._evaluate_plan(plan, t).copy()
-            np.testing.assert_allclose(got, np.array(evaluate_plan(expected, t)), rtol=1e-12,
-                                       atol=1e-15, err_msg=f"t - t0 = {t - t0}")
-        now = t0 + h * int(rng.integers(0, n + 3))
-        guess = np.zeros(6 * n)
-        shift = max(int(round((now - plan.t0) / h)), 0)
-        col = scaled_grams(m).col
-        rp._guess_kernel(plan.v, shift + 1, v0, m.Mx_knot, col[0], col[n], guess)
-        dv = system._warm_start(plan, now) - v0
-        np.testing.assert_allclose(guess, system._to_solver(m.Mx_knot @ dv, dv), rtol=1e-12,
-                                   atol=1e-12)
-
-
-@pytest.mark.parametrize("mode", ["mismatch", "plan", "measured"])
-@pytest.mark.parametrize("unilateral", [True, False])
-def test_compiled_event_inputs_equal_the_numpy_reference(trajectory, mode, unilateral):
-    """The replan's anchor, push signs and position weights, compiled, against
-    anchor_velocity, unilateral_push_sign and position_weights (exact: comparisons and one
-    division)."""
-    system = TrajectoryReplanner(ReplannerConfig(anchor_velocity=mode, unilateral=unilateral),
-                                 trajectory)
-    rng = np.random.default_rng(5)
-    for case in range(40):
-        planned, measured = rng.normal(0.0, 0.03, 3), rng.normal(0.0, 0.03, 3)
-        estimated = rng.choice([-2.0, 0.0, 3.0], 3) if case % 3 else None
-        F_d = rng.choice([-5.0, 0.0, 10.0], 3)
-        Ke = rng.choice([-10.0, 0.0, 5000.0], 3)
-        Kd = rng.choice([-1.0, 0.0, 50.0, 300.0], 6) if case % 2 else None
-        got = system._event_inputs(planned, measured, estimated, F_d, Ke, Kd)
-        expected = event_inputs(system.config, system._Q, planned, measured, estimated, F_d,
-                                Ke, Kd)
-        for name, a, b in zip(("v0", "push", "Q"), got, expected, strict=True):
-            if b is None:
-                assert a is None, name
-            else:
-                np.testing.assert_array_equal(a, b, err_msg=f"case {case}: {name}")
-
-
-# --- one solve against closed forms -----------------------------------------------------------
-
-
-@pytest.mark.parametrize("env", [FREE, CONTACT], ids=["free", "contact"])
-def test_inactive_bounds_give_the_least_squares_solution(trajectory, env):
-    system = TrajectoryReplanner(ReplannerConfig(**WIDE), trajectory)
-    m = system.horizon
-    t0, x0, v0 = 0.3, np.array([0.5, 0.001, 0.27]), np.array([0.0, 0.01, -0.1])
-    ok, v = system.solve(t0, x0, v0, env["Ke"], env["De"], env["xe"])
-    assert ok
-    x_d = trajectory.position_samples(t0 + m.t_quad)
-    F_d = trajectory.force_samples(t0 + m.t_quad)
-    for i in range(3):
-        expected = unconstrained_solution(m, x0[i], v0[i], x_d[:, i], F_d[:, i], env["Ke"][i],
-                                          env["De"][i], env["xe"][i], 1.0, 1 / 2000**2)
-        scale = max(np.abs(expected).max(), 1e-3)
-        np.testing.assert_allclose(v[:, i], expected, atol=1e-6 * scale, err_msg=f"axis {i}")
 
 
 def test_bounds_hold_and_the_plan_is_anchored(trajectory):
@@ -589,7 +605,7 @@ def test_unreachable_force_bounds_are_relaxed_not_the_plan_kept(trajectory):
     _replan_once(system, 0.305, np.array([0.5, 0.0, 0.29]), np.array([0.0, 0.0, -0.1]), FREE,
                  context)
     assert system.get_relaxed_count(context) == 1 and system.get_solve_count(context) == 2
-    assert np.isfinite(system._force_rows.upper_bound()).all()
+    assert np.isfinite(system.program.force_rows.upper_bound()).all()
 
 
 def test_negative_estimates_are_clamped(trajectory):
@@ -602,6 +618,42 @@ def test_negative_estimates_are_clamped(trajectory):
     ok2, v2 = system.solve(0.3, x0, v0, **zero)
     assert ok1 and ok2
     np.testing.assert_allclose(v1, v2, atol=1e-9)
+
+
+def test_reused_program_matches_a_fresh_one(trajectory):
+    """The program is built once and only partly rewritten (H and force rows only when an
+    axis' K^_e, D^_e change): every solve must equal a solve on a freshly built program."""
+    reused = TrajectoryReplanner(ReplannerConfig(**WIDE), trajectory)
+    x0, v0 = np.array([0.5, 0.001, 0.272]), np.array([0.0, 0.01, -0.05])
+    sequence = [FREE, CONTACT, CONTACT, dict(CONTACT, Ke=np.array([0.0, 0.0, 8000.0])), FREE]
+    for k, env in enumerate(sequence):
+        t0 = 0.3 + 0.005 * k
+        ok, v = reused.solve(t0, x0, v0, env["Ke"], env["De"], env["xe"])
+        fresh = TrajectoryReplanner(ReplannerConfig(**WIDE), trajectory)
+        ok_fresh, v_fresh = fresh.solve(t0, x0, v0, env["Ke"], env["De"], env["xe"])
+        assert ok and ok_fresh
+        np.testing.assert_allclose(v, v_fresh, atol=1e-9, err_msg=f"step {k}")
+
+
+def test_a_plan_off_the_surface_never_pulls_and_heads_back(trajectory):
+    """Anchored 2 mm above a floor the tool was pushed up by (push_sign z = +1): the plan's
+    F_r is never a pull (clipped to 0 off the surface) and it accelerates towards the floor."""
+    system = TrajectoryReplanner(ReplannerConfig(anchor_velocity="measured"), trajectory)
+    context = system.CreateDefaultContext()
+    system.GetInputPort("push_sign").FixValue(context, np.array([0.0, 0.0, 1.0]))
+    t0, x0 = 0.3, np.array([0.5, 0.0, 0.277])
+    _replan_once(system, t0, x0, np.zeros(3), CONTACT, context)
+    assert system.get_fallback_count(context) == 0
+    for t in np.linspace(t0, t0 + system.config.horizon, 21):
+        assert _reference(system, context, t)[3][2] >= 0.0
+    x_end = _reference(system, context, t0 + system.config.horizon)[0]
+    assert x_end[2] < x0[2]
+    # Without the push sign (and F_d,z = 5 N > 0 gives the same sign) the bound is also there;
+    # with unilateral off the same plan pulls.
+    free = TrajectoryReplanner(ReplannerConfig(anchor_velocity="measured", unilateral=False),
+                               trajectory)
+    context = _replan_once(free, t0, x0, np.zeros(3), CONTACT)
+    assert _reference(free, context, t0 + 0.005)[3][2] < 0.0
 
 
 # --- configuration ----------------------------------------------------------------------------
@@ -650,73 +702,3 @@ polish: false
 """)
     assert config.num_intervals == 20 and config.F_max == [40.0] * 3 and not config.polish
     TrajectoryReplanner(config, trajectory)
-
-
-def test_reused_program_matches_a_fresh_one(trajectory):
-    """The program is built once and only partly rewritten (H and force rows only when an
-    axis' K^_e, D^_e change): every solve must equal a solve on a freshly built program."""
-    reused = TrajectoryReplanner(ReplannerConfig(**WIDE), trajectory)
-    x0, v0 = np.array([0.5, 0.001, 0.272]), np.array([0.0, 0.01, -0.05])
-    sequence = [FREE, CONTACT, CONTACT, dict(CONTACT, Ke=np.array([0.0, 0.0, 8000.0])), FREE]
-    for k, env in enumerate(sequence):
-        t0 = 0.3 + 0.005 * k
-        ok, v = reused.solve(t0, x0, v0, env["Ke"], env["De"], env["xe"])
-        fresh = TrajectoryReplanner(ReplannerConfig(**WIDE), trajectory)
-        ok_fresh, v_fresh = fresh.solve(t0, x0, v0, env["Ke"], env["De"], env["xe"])
-        assert ok and ok_fresh
-        np.testing.assert_allclose(v, v_fresh, atol=1e-9, err_msg=f"step {k}")
-
-
-# --- unilateral contact and scheduled position weights ----------------------------------------
-
-def test_position_weights_vanish_on_a_pure_force_axis():
-    from mfi_drake.control.replanner import position_weights
-
-    Q = position_weights([1.0, 1.0, 2.0], [300.0, 50.0, 0.0], 300.0)
-    np.testing.assert_allclose(Q, [0.5, 50.0 / 350.0, 0.0])
-    assert ReplannerConfig().Q_stiffness == 300.0
-
-
-def test_unilateral_bounds_forbid_a_pull_and_stay_reachable():
-    from mfi_drake.control.replanner import unilateral_force_bounds
-
-    t_knot = 0.005 * np.arange(1, 11)
-    F_bounds = np.array([[-50.0] * 3, [50.0] * 3])
-    xdd = np.array([[-3.0] * 3, [3.0] * 3])
-    K, D = np.array([5000.0] * 3), np.array([20.0] * 3)
-    # Pushing already (F_free > 0 on z, < 0 on y): the pull side becomes 0, the rest is kept.
-    F_free = np.tile([1.0, -1.0, 1.0], (10, 1))
-    low, high = unilateral_force_bounds(F_bounds, F_free, t_knot, K, D, xdd,
-                                        np.array([0.0, -1.0, 1.0]), 0.5)
-    np.testing.assert_allclose(low[:, 0], -50.0)
-    np.testing.assert_allclose(high[:, 1], 0.0)
-    np.testing.assert_allclose(low[:, 2], 0.0)
-    np.testing.assert_allclose(high[:, 2], 50.0)
-    # 1 cm off the surface (a 50 N pull planned): the bound asks for half the acceleration
-    # bound towards the surface, which the plan can give, and never for a pull beyond that.
-    F_free = np.tile([0.0, 0.0, -50.0], (10, 1))
-    low, _ = unilateral_force_bounds(F_bounds, F_free, t_knot, K, D, xdd,
-                                     np.array([0.0, 0.0, 1.0]), 0.5)
-    reach = 0.5 * (K[2] * 0.5 * t_knot**2 + D[2] * t_knot) * 3.0
-    np.testing.assert_allclose(low[:, 2], np.minimum(0.0, -50.0 + reach))
-
-
-def test_a_plan_off_the_surface_never_pulls_and_heads_back(trajectory):
-    """Anchored 2 mm above a floor the tool was pushed up by (push_sign z = +1): the plan's
-    F_r is never a pull (clipped to 0 off the surface) and it accelerates towards the floor."""
-    system = TrajectoryReplanner(ReplannerConfig(anchor_velocity="measured"), trajectory)
-    context = system.CreateDefaultContext()
-    system.GetInputPort("push_sign").FixValue(context, np.array([0.0, 0.0, 1.0]))
-    t0, x0 = 0.3, np.array([0.5, 0.0, 0.277])
-    _replan_once(system, t0, x0, np.zeros(3), CONTACT, context)
-    assert system.get_fallback_count(context) == 0
-    for t in np.linspace(t0, t0 + system.config.horizon, 21):
-        assert _reference(system, context, t)[3][2] >= 0.0
-    x_end = _reference(system, context, t0 + system.config.horizon)[0]
-    assert x_end[2] < x0[2]
-    # Without the push sign (and F_d,z = 5 N > 0 gives the same sign) the bound is also there;
-    # with unilateral off the same plan pulls.
-    free = TrajectoryReplanner(ReplannerConfig(anchor_velocity="measured", unilateral=False),
-                               trajectory)
-    context = _replan_once(free, t0, x0, np.zeros(3), CONTACT)
-    assert _reference(free, context, t0 + 0.005)[3][2] < 0.0

@@ -38,9 +38,7 @@ from mfi_drake.control.replanner.equations import (
 from mfi_drake.control.trajectories import DesiredTrajectory
 from mfi_drake.errors import ConfigError
 
-_KD = np.r_[PROBLEM.slice("K_e"), PROBLEM.slice("D_e")]  # K^_e, D^_e of the three axes
-_Q = PROBLEM.slice("Q")
-_V0 = PROBLEM.slice("v0")
+_K_E, _D_E, _Q, _V0 = (PROBLEM.slice(name) for name in ("K_e", "D_e", "Q", "v0"))
 
 
 class SolveTimeStats:
@@ -133,8 +131,8 @@ class ReplanProgram:
         ``x_d``, ``F_d`` (NQ, 3); a Hessian or the force rows only when their inputs changed
         (a coefficient update costs far more in the next Solve than a bound update)."""
         n, c = self._n, self.coefficients
-        KD = tuple(problem[_KD])
-        KDQ = KD + tuple(problem[_Q])
+        KD = problem[_K_E].tolist() + problem[_D_E].tolist()
+        KDQ = KD + problem[_Q].tolist()
         new_cost = KDQ != self._written_KDQ
         program_coefficients(self._horizon, problem, self._bounds, x_d, F_d, new_cost, c)
         self._box.set_bounds(c.box_lb, c.box_ub)
@@ -142,7 +140,8 @@ class ReplanProgram:
         if new_cost:
             old = self._written_KDQ
             for i in range(3):
-                if old is None or any(KDQ[j] != old[j] for j in (i, 3 + i, 6 + i)):
+                if old is None or KDQ[i] != old[i] or KDQ[3 + i] != old[3 + i] \
+                        or KDQ[6 + i] != old[6 + i]:
                     self._costs[i].UpdateCoefficients(np.asfortranarray(c.hessians[i]),
                                                       self._zeros, 0.0, is_convex=True)
             self._written_KDQ = KDQ
