@@ -17,7 +17,10 @@ from mfi_drake.control.replanner import (
     PROBLEM,
     ReplannerConfig,
     TrajectoryReplanner,
+)
+from mfi_drake.control.replanner.equations import (
     anchor_velocity,
+    empty_coefficients,
     force_bound,
     held_plan,
     horizon_matrices,
@@ -27,7 +30,6 @@ from mfi_drake.control.replanner import (
     unilateral_push_sign,
     warm_start,
 )
-from mfi_drake.control.replanner.equations import empty_coefficients
 from mfi_drake.control.trajectories import (
     DesiredTrajectory,
     ForceProfileConfig,
@@ -122,15 +124,19 @@ def _double_integration(t, h, x0, v0, a):
     return x, v, a[k]
 
 
-def _cost_residuals(h, x0, v0, v, x_d, F_d, K, D, x_e, Q, R):
+def _cost_residuals(h, x0, v0, v, desired, environment, weights):
     """Residuals whose half squared norm is (15) on one axis with (16) substituted, ``F_r =
     -(K (x_r - x_e) + D x_r')``, for knot velocities ``v`` (N): 8-point Gauss-Legendre on each
-    interval (exact for the quartic integrand). ``x_d(t)``, ``F_d(t)``: callables."""
-    nodes, weights = np.polynomial.legendre.leggauss(8)
+    interval (exact for the quartic integrand). ``desired``: callables ``(x_d(t), F_d(t))``;
+    ``environment``: ``(K, D, x_e)``; ``weights``: ``(Q, R)``."""
+    x_d, F_d = desired
+    K, D, x_e = environment
+    Q, R = weights
+    nodes, quadrature = np.polynomial.legendre.leggauss(8)
     a = np.diff(np.concatenate([[v0], v])) / h
     rows = []
     for k in range(len(v)):
-        for node, weight in zip(0.5 * (nodes + 1.0), 0.5 * weights * h, strict=True):
+        for node, weight in zip(0.5 * (nodes + 1.0), 0.5 * quadrature * h, strict=True):
             t = (k + node) * h
             x, xd, _ = _double_integration(t, h, x0, v0, a)
             F = -(K * (x - x_e) + D * xd)
@@ -147,10 +153,9 @@ def _least_squares(residuals, n):
 
 def _axis_oracle(trajectory, t0, i, x0, v0, env, Q=1.0, R=R_PAPER, h=0.005):
     """The residual function of axis ``i`` at ``t0`` (desired samples from ``trajectory``)."""
-    K, D, x_e = max(env["Ke"][i], 0.0), max(env["De"][i], 0.0), env["xe"][i]
-    return lambda v: _cost_residuals(
-        h, x0[i], v0[i], v, lambda t: trajectory.motion(t0 + t)[0][i],
-        lambda t: trajectory.force(t0 + t)[i], K, D, x_e, Q, R)
+    desired = (lambda t: trajectory.motion(t0 + t)[0][i], lambda t: trajectory.force(t0 + t)[i])
+    environment = (max(env["Ke"][i], 0.0), max(env["De"][i], 0.0), env["xe"][i])
+    return lambda v: _cost_residuals(h, x0[i], v0[i], v, desired, environment, (Q, R))
 
 
 def _problem(x0, v0, env, push=(0.0, 0.0, 0.0), Q=(1.0, 1.0, 1.0)):

@@ -14,25 +14,7 @@ from mfi_drake.control.replanner.config import (
     LENGTH_SCALE,
     ReplannerConfig,
 )
-from mfi_drake.control.replanner.equations import (
-    BOUNDS,
-    PROBLEM,
-    Coefficients,
-    HeldPlan,
-    Horizon,
-    anchor_velocity,
-    environment_force,
-    evaluate_plan,
-    force_bound,
-    held_plan,
-    horizon_matrices,
-    integrate_plan,
-    pack_problem,
-    position_weights,
-    program_coefficients,
-    unilateral_push_sign,
-    warm_start,
-)
+from mfi_drake.control.replanner.equations import BOUNDS, PROBLEM, HeldPlan, Horizon
 from mfi_drake.control.replanner.system import (
     ReplanProgram,
     SolveTimeStats,
@@ -40,9 +22,6 @@ from mfi_drake.control.replanner.system import (
 )
 
 __all__ = [
-    "ANCHOR_VELOCITY_CHOICES", "BOUNDS", "LENGTH_SCALE", "PROBLEM", "Coefficients", "HeldPlan",
-    "Horizon", "ReplanProgram", "ReplannerConfig", "SolveTimeStats", "TrajectoryReplanner",
-    "anchor_velocity", "environment_force", "evaluate_plan", "force_bound", "held_plan",
-    "horizon_matrices", "integrate_plan", "pack_problem", "position_weights",
-    "program_coefficients", "unilateral_push_sign", "warm_start",
+    "ANCHOR_VELOCITY_CHOICES", "BOUNDS", "LENGTH_SCALE", "PROBLEM", "HeldPlan", "Horizon",
+    "ReplanProgram", "ReplannerConfig", "SolveTimeStats", "TrajectoryReplanner",
 ]

@@ -17,9 +17,7 @@ from mfi_drake.errors import (
 LENGTH_SCALE = 1e-3  # m: solver variables are in mm (OSQP tolerances then read in mm)
 
 ANCHOR_VELOCITY_CHOICES = ("mismatch", "plan", "measured")
-#: ``ReplannerConfig.environment_axes``: the axes whose plan conforms to the estimate (16).
 ENVIRONMENT_AXES_CHOICES = ("force_axes", "all")
-#: ``ReplannerConfig.force_reference``: the reference on the target model's pure force axes.
 FORCE_REFERENCE_CHOICES = ("desired_on_pure_force_axes", "planned")
 
 

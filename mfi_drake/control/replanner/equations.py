@@ -1,18 +1,10 @@
 """The MPC replanner's equations (15)-(16), each written once and compiled.
 
-Per translational axis (the matrices of (15)-(16) are diagonal, so the axes decouple) and at
-each replanning instant ``t0``: the plan is a double integrator with piecewise-constant
-acceleration over ``N`` intervals of the period ``h``; the decision variables are the knot
-positions and velocities, in the solver variables ``Y`` (deviations from the constant-velocity
-motion, in mm and mm per period); ``F_r`` is substituted from (16); the integral (15) is taken
-by 3-point Gauss-Legendre quadrature on each interval. The discretisation and its choices are
-in ``docs/design/replanner.md``.
-
-Structures go in as a few named arrays: :class:`Horizon` (the constant maps of one horizon),
-the packed vectors :data:`PROBLEM` (one replan's anchor, environment and weights) and
-:data:`BOUNDS` (the configured bounds), :class:`Coefficients` (what the program receives).
+Per axis and replanning instant ``t0``: a double integrator with piecewise-constant
+acceleration over N intervals of the period, in the solver variables ``Y`` (knot positions and
+velocities less the constant-velocity motion, in mm and mm per period), ``F_r`` substituted
+from (16), (15) by 3-point Gauss-Legendre quadrature. Choices: ``docs/design/replanner.md``.
 """
-
 import collections
 from dataclasses import dataclass
 
@@ -46,17 +38,14 @@ _XD_MIN, _XD_MAX, _XDD_MIN, _XDD_MAX, _F_MIN, _F_MAX, _REACH = (BOUNDS.offset(na
 _ANCHOR_MISMATCH, _ANCHOR_PLAN, _ANCHOR_MEASURED = (
     ANCHOR_VELOCITY_CHOICES.index(name) for name in ("mismatch", "plan", "measured"))
 
-#: The constant maps of one horizon (N intervals of ``period`` s; NQ = 3N quadrature points).
-#: ``t_knot`` (N), ``t_quad``, ``w_quad`` (NQ): knot times, quadrature points and weights from
-#: ``t0`` (s). ``Dyn``, ``Acc`` (N, 2N) over ``X = [x_1..x_N, v_1..v_N]``: the kinematics
-#: ``x_k+1 - x_k - h (v_k + v_k+1) / 2`` and the increments ``v_k+1 - v_k`` (the deviations of
-#: row 0 from the anchor). ``Mx_knot`` (N, N): knot positions from knot velocities (both as
-#: deviations from the constant-velocity motion). ``col`` (2N): the solver's column scale
-#: (``X - X_free = col Y``). The grams of (15) in ``Y``, with ``W`` the quadrature weights and
-#: ``Ex``, ``Vx`` the maps from ``X`` to ``x_r``, ``x_r'`` at the quadrature points:
-#: ``ExTW = col Ex^T W``, ``VxTW = col Vx^T W`` (2N, NQ); ``stacked`` (3, 2N, 2N): ``col Ex^T W
-#: Ex col``, ``col (Ex^T W Vx + Vx^T W Ex) col``, ``col Vx^T W Vx col``; ``diagonals`` (3, 2N):
-#: their diagonals.
+#: The constant maps of one horizon (N intervals of ``period`` s, NQ = 3N quadrature points):
+#: ``t_knot`` (N), ``t_quad``, ``w_quad`` (NQ) from ``t0`` (s); over ``X = [x_1..x_N,
+#: v_1..v_N]`` the kinematics ``Dyn`` (``x_k+1 - x_k - h (v_k + v_k+1) / 2``) and ``Acc``
+#: (``v_k+1 - v_k``), (N, 2N); ``Mx_knot`` (N, N): knot positions from knot velocities (less
+#: the constant-velocity motion); ``col`` (2N): ``X - X_free = col Y``. With ``W`` the weights
+#: and ``Ex``, ``Vx`` the maps from ``X`` to ``x_r``, ``x_r'`` at the quadrature points: ``ExTW
+#: = col Ex^T W``, ``VxTW = col Vx^T W`` (2N, NQ); ``stacked`` (3, 2N, 2N): ``col Ex^T W Ex
+#: col``, ``col (Ex^T W Vx + Vx^T W Ex) col``, ``col Vx^T W Vx col``; ``diagonals``: theirs.
 Horizon = collections.namedtuple("Horizon", [
     "period", "t_knot", "t_quad", "w_quad", "Dyn", "Acc", "Mx_knot", "col", "ExTW", "VxTW",
     "stacked", "diagonals"])
@@ -162,16 +151,6 @@ def anchor_velocity(planned, measured, mode, threshold, out):
             out[i] = measured[i] if abs(measured[i] - planned[i]) > threshold else planned[i]
 
 
-@jitable
-def _sign(value):
-    """``np.sign`` of a float (NaN stays NaN)."""
-    if value > 0.0:
-        return 1.0
-    if value < 0.0:
-        return -1.0
-    return 0.0 if value == 0.0 else value
-
-
 @njit
 def unilateral_push_sign(estimated, F_d, K_e, out):
     """Per axis, the direction (-1, 0, +1) in which the environment may push the tool: the
@@ -179,8 +158,8 @@ def unilateral_push_sign(estimated, F_d, K_e, out):
     that of the desired force ``F_d(t0)``; 0 where ``K^_e <= 0`` (free space: no contact
     side)."""
     for i in range(3):
-        sign = _sign(F_d[i])
-        estimate = _sign(estimated[i])
+        sign = np.sign(F_d[i])
+        estimate = np.sign(estimated[i])
         if estimate != 0.0:
             sign = estimate
         out[i] = sign if K_e[i] > 0.0 else 0.0
@@ -277,11 +256,9 @@ def force_bound(sign, F_free, t, K, D, a_max, reach, low, high):
 
 @jitable
 def bound_rows(horizon, problem, bounds, out):
-    """The velocity box and the force rows (16) in ``Y``: ``out.box_lb``, ``out.box_ub``:
-    ``h (x'_min - v0) / L`` and ``h (x'_max - v0) / L``; the knot force ``F_r,k = F_free,k -
-    K^_e L Y_x,k - D^_e (L / h) Y_v,k``, each axis' row divided by its largest entry
-    (``out.force_k``, ``out.force_d``), bounded by :func:`force_bound` less ``F_free,k``
-    (``out.lb_F``, ``out.ub_F``)."""
+    """The velocity box ``h (x'_min - v0) / L <= Y_v <= h (x'_max - v0) / L`` and the force
+    rows (16), ``F_r,k - F_free,k = -K^_e L Y_x,k - D^_e (L / h) Y_v,k`` divided by their
+    largest entry (``out.force_k``, ``out.force_d``), within :func:`force_bound`."""
     h, t_knot = horizon.period, horizon.t_knot
     n = t_knot.shape[0]
     L = LENGTH_SCALE
@@ -312,11 +289,9 @@ def bound_rows(horizon, problem, bounds, out):
 
 @njit
 def program_coefficients(horizon, problem, bounds, x_d, F_d, with_hessians, out):
-    """Every coefficient of the program (15)-(16) at one replan, written into ``out``
-    (:class:`Coefficients`): :func:`cost_hessians` (only when ``with_hessians``: they depend
-    on ``K^_e``, ``D^_e``, ``Q``, ``R`` only; ``out.scale`` is read either way),
-    :func:`cost_gradient` and :func:`bound_rows`. ``problem``: :data:`PROBLEM`; ``bounds``:
-    :data:`BOUNDS`; ``x_d``, ``F_d`` (NQ, 3) at ``t0 + horizon.t_quad``."""
+    """The coefficients of (15)-(16) at one replan into ``out`` (:class:`Coefficients`):
+    :func:`cost_hessians` if ``with_hessians`` (else ``out.scale`` is read), :func:`cost_gradient`
+    and :func:`bound_rows`; ``x_d``, ``F_d`` (NQ, 3) at ``t0 + horizon.t_quad``."""
     if with_hessians:
         cost_hessians(horizon, problem, out.scale, out.hessians)
     cost_gradient(horizon, problem, x_d, F_d, out.scale, out.g)
@@ -325,10 +300,9 @@ def program_coefficients(horizon, problem, bounds, x_d, F_d, with_hessians, out)
 
 @njit
 def warm_start(horizon, velocities, first, v0, out):
-    """The initial guess in ``Y`` (6N) from knot velocities (m/s): row ``k`` of the guess is
-    ``velocities[min(first + k, M - 1)]`` (``velocities`` (M, 3)), relative to the anchor
-    ``v0``; the positions follow from the kinematics, ``dx = Mx_knot dv``. With a held plan's
-    ``v`` (N+1, 3) and ``first = shift + 1``: that plan shifted by ``shift`` intervals."""
+    """The initial guess in ``Y`` (6N): knot velocities ``velocities[min(first + k, M - 1)]``
+    (``velocities`` (M, 3), m/s) less the anchor ``v0``, positions ``dx = Mx_knot dv``. A held
+    plan's ``v`` with ``first = shift + 1``: that plan shifted by ``shift`` intervals."""
     Mx_knot = horizon.Mx_knot
     n = Mx_knot.shape[0]
     col_x, col_v = horizon.col[0], horizon.col[n]
@@ -352,10 +326,9 @@ def warm_start(horizon, velocities, first, v0, out):
 
 @njit
 def integrate_plan(h, problem, v, x_out, v_out, a_out):
-    """The plan of knot velocities ``v`` (N, 3; m/s) from the anchor ``x0``, ``v0`` of
-    ``problem``: interval accelerations ``a_k = (v_k+1 - v_k) / h`` (``a_out`` (N, 3)), then
-    the exact double integration of these constant accelerations: knot velocities ``v_out``
-    and positions ``x_out`` (N+1, 3, from the anchor)."""
+    """The plan of knot velocities ``v`` (N, 3; m/s) from the anchor of ``problem``: the
+    accelerations ``a_k = (v_k+1 - v_k) / h`` (``a_out`` (N, 3)) integrated exactly into the knot
+    velocities ``v_out`` and positions ``x_out`` (N+1, 3)."""
     n = v.shape[0]
     for i in range(3):
         x0, v0 = problem[_X0 + i], problem[_V0 + i]
@@ -388,9 +361,8 @@ def environment_force(x, xd, K, D, x_e, push_sign):
 @njit
 def evaluate_plan(t, t0, h, x, v, a, problem, out):
     """``out`` (4, 3) = ``x_r`` (m), ``x_r'`` (m/s), ``x_r''`` (m/s^2), ``F_r`` (N, (16)) at
-    time ``t`` of the plan ``x``, ``v`` (N+1, 3), ``a`` (N, 3) made at ``t0``: the exact
-    piecewise quadratic within the horizon, the first interval extrapolated before ``t0``,
-    zero acceleration from the end state after the horizon."""
+    ``t`` of the plan ``x``, ``v`` (N+1, 3), ``a`` (N, 3) made at ``t0``; before ``t0`` the first
+    interval extrapolated, after the horizon zero acceleration."""
     n = a.shape[0]
     s = (t - t0) / h
     k = min(max(int(np.floor(s)), 0), n - 1)
@@ -416,10 +388,9 @@ def evaluate_plan(t, t0, h, x, v, a, problem, out):
 class HeldPlan:
     """A plan held between replans (the replanner's abstract state), never mutated.
 
-    ``kind == "qp"``: made at ``t0`` with intervals of ``h`` s; knot positions ``x`` and
-    velocities ``v`` (N+1, 3), interval accelerations ``a`` (N, 3) and the :data:`PROBLEM` it
-    solved (``problem``: the anchor, the environment estimate of (16) and the weights).
-    ``kind == "desired"``: ``x_r = x_d`` and ``F_r = F_d`` (the paper's C2), before the first
+    ``kind == "qp"``: made at ``t0``, intervals of ``h`` s, knot positions ``x`` and velocities
+    ``v`` (N+1, 3), interval accelerations ``a`` (N, 3), and the :data:`PROBLEM` it solved.
+    ``kind == "desired"``: ``x_r = x_d``, ``F_r = F_d`` (the paper's C2), before the first
     solve and when a held plan has run out.
     """
 
@@ -430,9 +401,6 @@ class HeldPlan:
     v: np.ndarray | None = None
     a: np.ndarray | None = None
     problem: np.ndarray | None = None
-
-    def __copy__(self) -> "HeldPlan":
-        return self
 
     def __deepcopy__(self, memo) -> "HeldPlan":
         """The plan itself: it is never mutated and its arrays are read-only, so Drake's

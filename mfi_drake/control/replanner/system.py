@@ -42,9 +42,8 @@ _K_E, _D_E, _Q, _V0 = (PROBLEM.slice(name) for name in ("K_e", "D_e", "Q", "v0")
 
 
 class SolveTimeStats:
-    """Wall and OSQP times (s) and iterations of every solve: diagnostics, kept on the system
-    and not in the Context (nothing reads them back into an output; they are not restored
-    with a Context)."""
+    """Wall and OSQP times (s) and iterations of every solve: diagnostics on the system, not
+    in the Context (no output or update reads them)."""
 
     _FIELDS = ("wall", "cpu", "osqp_setup", "osqp_solve", "osqp_polish", "osqp_run",
                "iterations")
@@ -53,11 +52,10 @@ class SolveTimeStats:
         self.clear()
 
     def record(self, wall: float, details, cpu: float = float("nan")) -> None:
-        """Appends one solve: ``wall`` (perf_counter) and ``cpu`` (thread time) around the
-        coefficient update and Solve, and OSQP's own times from ``details``."""
-        for name, value in zip(self._FIELDS, (
-                wall, cpu, details.setup_time, details.solve_time, details.polish_time,
-                details.run_time, details.iter), strict=True):
+        """One solve: wall and thread CPU time around update and Solve, OSQP's ``details``."""
+        for name, value in zip(self._FIELDS, (wall, cpu, details.setup_time, details.solve_time,
+                                              details.polish_time, details.run_time,
+                                              details.iter), strict=True):
             getattr(self, name).append(value)
 
     def clear(self) -> None:
@@ -69,24 +67,20 @@ class SolveTimeStats:
         def stats(values):
             if not values:
                 return {"median": None, "p99": None, "count": 0}
-            arr = np.asarray(values, dtype=float)
-            return {"median": float(np.median(arr)), "p99": float(np.percentile(arr, 99)),
-                    "count": int(arr.size)}
+            return {"median": float(np.median(values)), "p99": float(np.percentile(values, 99)),
+                    "count": len(values)}
         return {(name if name == "iterations" else f"{name}_s"): stats(getattr(self, name))
                 for name in self._FIELDS}
 
 
 class ReplanProgram:
-    """The program of (15)-(16) for the three axes, built once; each replan writes its
-    coefficients. Variables ``Y`` (6N), axis after axis: the knot positions and velocities
-    as deviations from the constant-velocity motion, scaled by ``Horizon.col``. Per axis a
-    quadratic cost; one linear cost; one bounding box (the velocity bounds); one binding of
-    constant rows (the kinematics and the acceleration bounds); one binding of force rows (16).
+    """The program of (15)-(16) for the three axes over ``Y`` (6N, axis after axis), built
+    once: per axis a quadratic cost, one linear cost, the velocity box, the constant rows
+    (kinematics, acceleration bounds) and the force rows (16).
 
-    A solver resource, not simulation state. Its memo (the ``K^_e``, ``D^_e``, ``Q`` the
-    Hessians and the force rows were last written with, and the matching ``scale``) describes
-    what the program holds, so whichever Context a replan comes from, the update rewrites
-    what differs from its problem: every solve equals one on a fresh program.
+    A solver resource, not simulation state: its memo (the ``K^_e``, ``D^_e``, ``Q`` its
+    Hessians and force rows were written with, and their ``scale``) describes what the
+    program holds, so an update from any Context rewrites what differs from its problem.
     """
 
     def __init__(self, config: ReplannerConfig, horizon: Horizon):
@@ -127,9 +121,8 @@ class ReplanProgram:
         self._options = _osqp_options(config)
 
     def update(self, problem: np.ndarray, x_d: np.ndarray, F_d: np.ndarray) -> None:
-        """Writes the coefficients of ``problem`` (:data:`PROBLEM`) with the desired samples
-        ``x_d``, ``F_d`` (NQ, 3); a Hessian or the force rows only when their inputs changed
-        (a coefficient update costs far more in the next Solve than a bound update)."""
+        """Writes the coefficients of ``problem`` (:data:`PROBLEM`) and the desired samples
+        ``x_d``, ``F_d`` (NQ, 3); a Hessian or the force rows only when their inputs changed."""
         n, c = self._n, self.coefficients
         KD = problem[_K_E].tolist() + problem[_D_E].tolist()
         KDQ = KD + problem[_Q].tolist()
@@ -154,9 +147,8 @@ class ReplanProgram:
             self.force_rows.set_bounds(c.lb_F, c.ub_F)
 
     def solve(self, guess) -> tuple[MathematicalProgramResult, bool]:
-        """Solves from the initial guess ``guess`` (6N, or None); when that fails and
-        ``relax_force_bounds`` is set, once more without the force bounds (the next
-        :meth:`update` writes them back). Returns the result and whether it was relaxed."""
+        """``(result, relaxed)`` from the initial guess ``guess`` (6N, or None); a failed solve
+        is retried without the force bounds if configured (the next update restores them)."""
         result = self._result
         self._solver.Solve(self._prog, guess, self._options, result)
         relaxed = not result.is_success() and self._relax
@@ -167,9 +159,8 @@ class ReplanProgram:
 
 
 def _constant_rows(horizon: Horizon, acceleration_bounds: np.ndarray):
-    """``(A, lb, ub)`` of the rows that never change, in ``Y``: per axis the kinematics
-    (equalities, homogeneous in ``Y``) and ``h (dv_k+1 - dv_k)`` = ``h^2 a_k`` in mm within
-    ``acceleration_bounds`` (2, 3: h^2 x''_min / L, h^2 x''_max / L)."""
+    """``(A, lb, ub)`` of the constant rows in ``Y``: per axis the kinematics (= 0) and
+    ``h (dv_k+1 - dv_k) = h^2 a_k`` (mm) within ``acceleration_bounds`` (2, 3, mm)."""
     n, h, col = horizon.t_knot.shape[0], horizon.period, horizon.col
     A = np.zeros((6 * n, 6 * n))
     lb, ub = np.zeros(6 * n), np.zeros(6 * n)
@@ -223,26 +214,22 @@ class TrajectoryReplanner(LeafSystem):
         - reference
 
     Inputs (3 each, world): the measured tool position (m) and velocity (m/s); the RLS
-    estimate per axis, ``Ke_hat`` (N/m), ``De_hat`` (N s/m), ``xe_hat`` (m); the estimator's
-    ``push_sign`` (unilateral contact); the target model's ``Kd`` diagonal (6, N/m), which
-    schedules ``Q`` (:func:`position_weights`). Output ``reference`` (12): ``[x_r; x_r';
-    x_r''; F_r]`` (m, m/s, m/s^2, N on the tool) of the held plan at the context time; it
-    depends on time and state only.
+    estimate ``Ke_hat`` (N/m), ``De_hat`` (N s/m), ``xe_hat`` (m); the estimator's
+    ``push_sign``; the target model's ``Kd`` diagonal (6, N/m). Output ``reference`` (12):
+    ``[x_r; x_r'; x_r''; F_r]`` (m, m/s, m/s^2, N on the tool) of the held plan at the
+    context time (no direct feedthrough).
 
     State: abstract state 0 the :class:`HeldPlan`; discrete state 0 ``[fallback_count,
-    solve_count, relaxed_count]``; discrete state 1 the pure force axes active in the held
-    plan. A periodic unrestricted update (offset 0), an initialization event and a forced
-    event replan; one :class:`ReplanProgram` serves them. The warm start is the held plan,
-    shifted.
+    solve_count, relaxed_count]``, 1 the active pure force axes. A periodic unrestricted
+    update (offset 0), an initialization and a forced event replan with one
+    :class:`ReplanProgram`, warm-started with the held plan shifted.
 
-    ``force_axes`` (3 bools, None = all): the axes where the target model regulates the force;
-    with ``environment_axes = "force_axes"`` only those plan against the estimate (16), the
-    others as in free space. ``pure_force_axes`` (3 bools, None = none): the axes whose contact
-    target model has ``K_d = 0``, ``K_f != 0``; with ``force_reference =
-    "desired_on_pure_force_axes"`` they take ``x_r = x_d``, ``F_r = F_d`` once the ``Kd``
-    input there is 0. A failed solve is retried without the force bounds
-    (``relax_force_bounds``), then keeps the held plan while it covers the next period, else
-    the desired trajectory. The reasons for each: ``docs/design/replanner.md``.
+    ``force_axes`` (3 bools, None = all): the axes that plan against the estimate (16) with
+    ``environment_axes = "force_axes"``. ``pure_force_axes`` (3 bools, None = none): the axes
+    given ``x_r = x_d``, ``F_r = F_d`` once the ``Kd`` input there is 0, with
+    ``force_reference = "desired_on_pure_force_axes"``. A failed solve is retried without the
+    force bounds, then keeps the held plan while it covers the next period, else the desired
+    trajectory. Reasons: ``docs/design/replanner.md``.
     """
 
     def __init__(self, config: ReplannerConfig, trajectory: DesiredTrajectory,
@@ -296,10 +283,9 @@ class TrajectoryReplanner(LeafSystem):
 
     def solve(self, t0: float, x0, v0, Ke, De, xe, initial_guess=None, push_sign=None,
               Q=None):
-        """Updates and solves the program at ``t0`` (3-vectors as the input ports; ``Q`` None:
-        the configured weights); returns ``(success, v)``, the knot velocities v_1..v_N (N, 3)
-        (None on failure). ``initial_guess``: (N, 3) knot velocities. Records the times in
-        ``self.stats``; touches no Context."""
+        """``(success, v)``: the knot velocities v_1..v_N (N, 3; None on failure) solved at
+        ``t0`` (3-vectors as the input ports; ``Q`` None: the configured weights;
+        ``initial_guess``: (N, 3) knot velocities). Records ``self.stats``; no Context."""
         problem = self._problem(x0, v0, Ke, De, xe, push_sign, Q)
         guess = None
         if initial_guess is not None:  # read-only, as a held plan's (one compiled variant)
@@ -314,18 +300,15 @@ class TrajectoryReplanner(LeafSystem):
                          np.ascontiguousarray(v, dtype=float))
 
     def _problem(self, x0, v0, Ke, De, xe, push_sign, Q) -> np.ndarray:
+        vectors = (x0, v0, Ke, De, xe, self._zeros if push_sign is None else push_sign,
+                   self._Q if Q is None else Q)
         problem = np.empty(PROBLEM.size)
-        as_array = np.asarray
-        pack_problem(as_array(x0, dtype=float), as_array(v0, dtype=float),
-                     as_array(Ke, dtype=float), as_array(De, dtype=float),
-                     as_array(xe, dtype=float),
-                     self._zeros if push_sign is None else as_array(push_sign, dtype=float),
-                     self._Q if Q is None else as_array(Q, dtype=float), self._R, problem)
+        pack_problem(*[np.asarray(value, dtype=float) for value in vectors], self._R, problem)
         return problem
 
     def _solve(self, t0, problem, guess):
-        """:meth:`solve` of a packed ``problem`` with ``guess`` = None or ``(velocities,
-        first)`` of :func:`warm_start`; also returns whether it was relaxed."""
+        """:meth:`solve` of a packed ``problem``, ``guess`` = None or ``(velocities, first)``
+        (:func:`warm_start`), and whether it was relaxed."""
         start, start_cpu = time.perf_counter(), time.thread_time()
         self._trajectory.samples_into(t0 + self._horizon.t_quad, self._x_d, self._F_d)
         self._program.update(problem, self._x_d, self._F_d)
@@ -372,9 +355,8 @@ class TrajectoryReplanner(LeafSystem):
         state.get_mutable_discrete_state(self._counts_index).SetFromVector(counts)
 
     def _environment(self, context):
-        """``(K^_e, D^_e, Kd, active)`` of a replan: the estimate on the axes that plan against
-        it (not the free-space axes, not the active pure force axes), the ``Kd`` input (None
-        if unconnected) and the pure force axes active from now on (``K_d`` reached 0)."""
+        """``(K^_e, D^_e, Kd, active)``: the estimate where the plan conforms to it, the ``Kd``
+        input (None if unconnected), the pure force axes active from now on (``K_d`` is 0)."""
         mask = self._environment_mask
         Ke, De = mask * self._Ke_port.Eval(context), mask * self._De_port.Eval(context)
         Kd = self._Kd_port.Eval(context) if self._Kd_port.HasValue(context) else None
@@ -387,10 +369,9 @@ class TrajectoryReplanner(LeafSystem):
         return Ke, De, Kd, active
 
     def _event_inputs(self, context, previous, Ke, Kd, active):
-        """``(v0, push, Q)`` of a replan: :func:`anchor_velocity` from the held plan's
-        velocity, :func:`unilateral_push_sign` (None with ``unilateral`` off) and
-        :func:`position_weights` (None without the ``Kd`` input; the configured ``Q`` on the
-        active pure force axes, whose ``x_r`` is not used)."""
+        """``(v0, push, Q)``: :func:`anchor_velocity`, :func:`unilateral_push_sign` (None if
+        ``unilateral`` is off), :func:`position_weights` (None without ``Kd``; the configured
+        ``Q`` on the active pure force axes, whose ``x_r`` is not used)."""
         t0, config = context.get_time(), self._config
         previous_active = context.get_discrete_state(self._active_index).get_value() > 0.5
         v0 = np.empty(3)
@@ -413,9 +394,8 @@ class TrajectoryReplanner(LeafSystem):
         return v0, push, Q
 
     def _evaluate_plan(self, plan: HeldPlan, t: float, active=None) -> np.ndarray:
-        """``[x_r; x_r'; x_r''; F_r]`` (4, 3) of ``plan`` at ``t`` in this system's scratch
-        buffer (read or copy it before the next call); on the ``active`` pure force axes (3
-        bools or None) the desired trajectory's samples."""
+        """``[x_r; x_r'; x_r''; F_r]`` (4, 3) of ``plan`` at ``t`` in a scratch buffer (valid
+        until the next call); the desired samples on the ``active`` axes (3 bools or None)."""
         out = self._sample
         if plan.kind == "qp":
             evaluate_plan(t, plan.t0, plan.h, plan.x, plan.v, plan.a, plan.problem, out)
