@@ -303,7 +303,7 @@ def test_warm_start_is_the_held_plan_shifted():
     v0_new = rng.normal(0.0, 0.1, 3)
     for shift in (0, 1, 3, n, n + 2):
         Y = np.zeros(6 * n)
-        warm_start(m, plan.v, shift + 1, v0_new, Y)
+        warm_start(m.Mx_knot, m.col, plan.v, shift + 1, v0_new, Y)
         for i in range(3):
             Y_i = Y[2 * n * i:2 * n * (i + 1)]
             dv = Y_i[n:] * m.col[n]

@@ -299,13 +299,13 @@ def program_coefficients(horizon, problem, bounds, x_d, F_d, with_hessians, out)
 
 
 @njit
-def warm_start(horizon, velocities, first, v0, out):
+def warm_start(Mx_knot, col, velocities, first, v0, out):
     """The initial guess in ``Y`` (6N): knot velocities ``velocities[min(first + k, M - 1)]``
-    (``velocities`` (M, 3), m/s) less the anchor ``v0``, positions ``dx = Mx_knot dv``. A held
-    plan's ``v`` with ``first = shift + 1``: that plan shifted by ``shift`` intervals."""
-    Mx_knot = horizon.Mx_knot
+    (``velocities`` (M, 3), m/s) less the anchor ``v0``, positions ``dx = Mx_knot dv``; ``Mx_knot``
+    and ``col`` of the :class:`Horizon` (two arrays: a cheaper call than the namedtuple). A
+    held plan's ``v`` with ``first = shift + 1``: that plan shifted by ``shift`` intervals."""
     n = Mx_knot.shape[0]
-    col_x, col_v = horizon.col[0], horizon.col[n]
+    col_x, col_v = col[0], col[n]
     last = velocities.shape[0] - 1
     dv = np.empty(n)
     for i in range(3):

@@ -315,7 +315,8 @@ class TrajectoryReplanner(LeafSystem):
         Y0 = None
         if guess is not None:
             Y0 = self._guess
-            warm_start(self._horizon, guess[0], guess[1], problem[_V0], Y0)
+            horizon = self._horizon
+            warm_start(horizon.Mx_knot, horizon.col, guess[0], guess[1], problem[_V0], Y0)
         result, relaxed = self._program.solve(Y0)
         wall, cpu = time.perf_counter() - start, time.thread_time() - start_cpu
         self.stats.record(wall, result.get_solver_details(), cpu)
