@@ -1,4 +1,7 @@
-"""DynamicCompensator (eqs. 19-24): gains by hand, the target model on s = 0, one step."""
+"""DynamicCompensator (19)-(24): gains by hand, the target model on s = 0, the exact ZOH
+against its closed form, the hold in contact."""
+
+import math
 
 import numpy as np
 import pytest
@@ -7,8 +10,7 @@ from mfi_drake.control.compensator import (
     CompensatorConfig,
     DynamicCompensator,
     compensator_gains,
-    compensator_rate,
-    zoh_coefficients,
+    zoh_input_gain,
 )
 from mfi_drake.errors import ConfigError
 
@@ -43,7 +45,7 @@ def test_structure():
 
 
 def test_gains_by_hand():
-    K_pz, K_dz, K_fz = compensator_gains(MD, DD, KD, KF, [-0.1] * 6, [0.1] * 6, [10.0] * 6)
+    K_pz, K_dz, K_fz = compensator_gains(MD, DD, KD, KF, -0.1, 0.1, 10.0)
     # z axis by hand: K_pz = (50/1 + (-0.1)(0.1))/10, K_dz = (2 sqrt(50) - 0.1 - 0.1)/10,
     # K_fz = -0.5/10; a rotational axis: (0.5/0.01 - 0.01)/10, (2 sqrt(0.005)/0.01 - 0.2)/10.
     assert K_pz[2] == pytest.approx(4.999)
@@ -116,17 +118,23 @@ def test_error_on_the_manifold_follows_the_target_model():
     np.testing.assert_allclose(e, expected, atol=2e-3 * 0.05 + 1e-5)
 
 
-def test_one_step_by_hand():
+def _gains_by_hand(A, F1, F2):
+    """(23) written out for the diagonal target model MD, DD, KD, KF."""
+    return (KD / MD + A * F1) / F2, (DD / MD - F1 + A) / F2, KF / MD / F2
+
+
+def test_one_step_is_the_exact_zero_order_hold():
+    """z+ = exp(A h) z + (exp(A h) - 1) / A u, u = K_pz e + K_dz e' + K_fz e_f held over h."""
     compensator = DynamicCompensator()
     context = compensator.CreateDefaultContext()
     z0 = np.array([0.1, -0.2, 0.3, 0.0, 0.01, -0.02])
     context.SetDiscreteState(0, z0)
     e, de, ef = np.full(6, 0.01), np.full(6, -0.1), np.full(6, 2.0)
     _fix(compensator, context, e_pr=e, e_pr_dot=de, e_fr=ef, Md=MD, Dd=DD, Kd=KD, Kf=KF)
-    K_pz, K_dz, K_fz = compensator_gains(MD, DD, KD, KF, [-0.1] * 6, [0.1] * 6, [10.0] * 6)
+    K_pz, K_dz, K_fz = _gains_by_hand(-0.1, 0.1, 10.0)
     u = K_pz * e + K_dz * de + K_fz * ef
     h = 0.001
-    expected = np.exp(-0.1 * h) * z0 + (1.0 - np.exp(-0.1 * h)) / 0.1 * u
+    expected = math.exp(-0.1 * h) * z0 + (1.0 - math.exp(-0.1 * h)) / 0.1 * u
     updated = compensator.EvalUniquePeriodicDiscreteUpdate(context).get_vector(0).get_value()
     np.testing.assert_allclose(updated, expected, rtol=1e-13, atol=1e-15)
     np.testing.assert_allclose(compensator.GetOutputPort("z_dot").Eval(context),
@@ -134,10 +142,57 @@ def test_one_step_by_hand():
     np.testing.assert_array_equal(compensator.GetOutputPort("z").Eval(context), z0)
 
 
-def test_zoh_with_zero_A_is_euler():
-    a, b = zoh_coefficients([0.0, -0.1], 0.001)
-    np.testing.assert_allclose(a, [1.0, np.exp(-1e-4)])
-    np.testing.assert_allclose(b, [0.001, -np.expm1(-1e-4) / 0.1])
+def test_many_steps_follow_the_closed_form_solution():
+    """With a constant input, k exact-ZOH steps are z(kh) = exp(A kh) z0 + (exp(A kh) - 1)/A u
+    (z0 + kh u where A = 0), whatever h."""
+    A = np.array([-0.1, -2.0, 0.0, -0.05, -0.5, -10.0])
+    config = CompensatorConfig(A=A.tolist(), period=0.004)
+    compensator = DynamicCompensator(config)
+    context = compensator.CreateDefaultContext()
+    z0 = np.array([0.3, -0.1, 0.2, 0.05, -0.4, 0.1])
+    context.SetDiscreteState(0, z0)
+    e = np.array([0.01, -0.02, 0.005, 0.02, 0.01, -0.03])
+    _fix(compensator, context, e_pr=e, e_pr_dot=np.zeros(6), e_fr=np.zeros(6), Md=MD, Dd=DD,
+         Kd=KD, Kf=KF)
+    u = _gains_by_hand(A, 0.1, 10.0)[0] * e
+    steps = 500
+    for _ in range(steps):
+        z = compensator.EvalUniquePeriodicDiscreteUpdate(context).get_vector(0).get_value()
+        context.SetDiscreteState(0, z.copy())
+    t = steps * config.period
+    with np.errstate(invalid="ignore", divide="ignore"):
+        expected = np.where(A == 0.0, z0 + t * u, np.exp(A * t) * z0 + np.expm1(A * t) / A * u)
+    np.testing.assert_allclose(context.get_discrete_state(0).get_value(), expected,
+                               rtol=1e-11, atol=1e-14)
+
+
+def test_zoh_input_gain_closed_form():
+    assert zoh_input_gain(0.0, 0.001) == 0.001
+    assert zoh_input_gain(-0.1, 0.001) == pytest.approx((math.exp(-1e-4) - 1.0) / -0.1,
+                                                        rel=1e-12)
+
+
+@pytest.mark.parametrize("contact_hold, Kf_z, held", [
+    ("motion_axes", -0.25, 0.5),   # half way through the switch: x, y at half rate
+    ("motion_axes", -0.5, 1.0),    # switched: x, y held
+    ("motion_axes", 0.0, 0.0),     # free space: nothing held
+    ("none", -0.5, 0.0),           # the paper's (19)
+])
+def test_integration_is_held_on_the_motion_axes_in_step_with_the_switch(contact_hold, Kf_z,
+                                                                       held):
+    compensator = DynamicCompensator(CompensatorConfig(contact_hold=contact_hold),
+                                     Kf_force=[0, 0, -0.5, 0, 0, 0])
+    context = compensator.CreateDefaultContext()
+    z = np.array([0.1, -0.2, 0.3, 0.05, 0.01, -0.02])
+    context.SetDiscreteState(0, z)
+    e, de, ef = np.full(6, 0.01), np.full(6, -0.1), np.full(6, 2.0)
+    Kf = np.array([0.0, 0.0, Kf_z, 0.0, 0.0, 0.0])
+    _fix(compensator, context, e_pr=e, e_pr_dot=de, e_fr=ef, Md=MD, Dd=DD, Kd=KD, Kf=Kf)
+    K_pz, K_dz, _ = _gains_by_hand(-0.1, 0.1, 10.0)
+    free = -0.1 * z + K_pz * e + K_dz * de + Kf / MD / 10.0 * ef
+    scale = np.array([1.0 - held] * 2 + [1.0] * 4)
+    np.testing.assert_allclose(compensator.GetOutputPort("z_dot").Eval(context), scale * free,
+                               rtol=1e-13)
 
 
 def test_nonfinite_input_holds_z():
@@ -163,28 +218,3 @@ def test_bad_config(field, value, match):
     with pytest.raises(ConfigError, match=match) as info:
         DynamicCompensator(config)
     assert info.value.field == f"compensator.{field}"
-
-
-def test_compiled_rate_and_update_equal_the_pure_functions():
-    """Tier 2: the z_dot output and the update (compiled) against compensator_gains (23),
-    compensator_rate (19) and the ZOH step z + b z', on random inputs and target models."""
-    config = CompensatorConfig(A=[-0.1, -0.2, 0.0, -0.05, -0.1, -0.3],
-                               F1=[0.1, 0.2, 0.1, 0.3, 0.1, 0.1], F2=[10, 5, 10, 8, 10, -4])
-    compensator = DynamicCompensator(config)
-    context = compensator.CreateDefaultContext()
-    rng = np.random.default_rng(11)
-    _, b = zoh_coefficients(config.A, config.period)
-    for _ in range(5):
-        z, e, e_dot, e_f = rng.normal(size=(4, 6))
-        Md, Dd, Kd = rng.uniform(0.01, 2.0, size=(3, 6))
-        Kf = rng.normal(size=6)
-        context.SetDiscreteState(0, z)
-        _fix(compensator, context, e_pr=e, e_pr_dot=e_dot, e_fr=e_f, Md=Md, Dd=Dd, Kd=Kd,
-             Kf=Kf)
-        gains = compensator_gains(Md, Dd, Kd, Kf, config.A, config.F1, config.F2)
-        expected = compensator_rate(z, e, e_dot, e_f, *gains, np.asarray(config.A))
-        z_dot = compensator.GetOutputPort("z_dot").Eval(context)
-        np.testing.assert_allclose(z_dot, expected, rtol=1e-14, atol=1e-14)
-        updated = compensator.EvalUniquePeriodicDiscreteUpdate(context).get_vector(0)
-        np.testing.assert_allclose(updated.get_value(), z + b * expected, rtol=1e-14,
-                                   atol=1e-14)

@@ -1,4 +1,5 @@
-"""TargetModelScheduler (eq. 17, Remark 6): smooth switch, passivity margins, damping floor."""
+"""TargetModelScheduler (17), Remark 6: smooth switch, passivity margins, damping floor, each
+against its closed form."""
 
 import numpy as np
 import pytest
@@ -7,8 +8,8 @@ from mfi_drake.control.target_model import (
     TargetModelConfig,
     TargetModelScheduler,
     damping_from_rule,
-    passivity_margins,
     smoothstep,
+    smoothstep_slope,
 )
 from mfi_drake.errors import ConfigError
 
@@ -108,21 +109,14 @@ def test_stiffness_increase_is_rate_limited():
     assert out["Kd"][-1, 2] == pytest.approx(2000.0)
 
 
-def test_passivity_margins_by_hand():
-    damping, stiffness = passivity_margins([0.5, -1.0], [1.0, 0.1], [-2.0, 3.0])
-    np.testing.assert_allclose(damping, [1.5, 1.2])
-    np.testing.assert_allclose(stiffness, [2.0, -3.0])
-
-
 def test_damping_floor_on_force_axis():
     # Fig. 8 style: K_d,z -> 0 on a force-controlled axis; the rule alone would give D_d = 0.
     config = TargetModelConfig(Kd_contact=[300, 300, 0, 0.5, 0.5, 0.5])
     out = _run(TargetModelScheduler(config), lambda k: 20.0, lambda k: 1.0, 1010)
     assert out["Dd"][-1, 2] == pytest.approx(10.0)
     # The floor does not bind on the paper's contact values (2 sqrt(50) = 14.1 N s/m).
-    np.testing.assert_allclose(
-        damping_from_rule(np.ones(6), np.array([300, 300, 50, 0.5, 0.5, 0.5]), np.ones(6),
-                          np.array(TargetModelConfig().Dd_min))[2], 2 * np.sqrt(50))
+    assert damping_from_rule(1.0, 50.0, 1.0, 10.0) == pytest.approx(2 * np.sqrt(50))
+    assert damping_from_rule(1.0, 0.0, 1.0, 10.0) == 10.0
 
 
 def test_require_in_contact_and_release():
@@ -142,6 +136,21 @@ def test_nan_estimate_does_not_latch():
     assert np.all(out["blend"] == 0.0)
 
 
+def _closed_form(config, sigma, sigma_rate):
+    """(17)'s schedule written out: X = X_free + h dX, h = 3 s^2 - 2 s^3, X' = 6 s (1 - s)
+    sigma' dX, D_d = max(2 zeta sqrt(K_d M_d), D_d,min), margins [2 D_d - M_d'; -K_d']."""
+    s = min(max(sigma, 0.0), 1.0)
+    h, slope = 3 * s**2 - 2 * s**3, (6 * s * (1 - s) if 0.0 < sigma < 1.0 else 0.0)
+    free = {n: np.array(getattr(config, n), float) for n in ("Md", "Kd", "Kf")}
+    change = {n: np.array(getattr(config, f"{n}_contact"), float) - free[n] for n in free}
+    Md, Kd, Kf = (free[n] + h * change[n] for n in ("Md", "Kd", "Kf"))
+    Dd = np.maximum(2 * np.array(config.zeta) * np.sqrt(Kd * Md), config.Dd_min)
+    Md_dot, Kd_dot = (slope * sigma_rate * change[n] for n in ("Md", "Kd"))
+    margin = np.concatenate([2 * Dd - Md_dot, -Kd_dot])
+    return {"Md": Md, "Dd": Dd, "Kd": Kd, "Kf": Kf, "Md_dot": Md_dot, "Kd_dot": Kd_dot,
+            "passivity_margin": margin, "passive": [float(np.all(margin >= 0))], "blend": [h]}
+
+
 @pytest.mark.parametrize("config", [
     TargetModelConfig(require_in_contact=True, release_on_contact_loss=True),
     TargetModelConfig(Md_contact=[2, 1, 0.5, 0.01, 0.02, 0.01],
@@ -149,29 +158,35 @@ def test_nan_estimate_does_not_latch():
                       Kd_rate_max=[1e6] * 6, require_in_contact=True,
                       release_on_contact_loss=True),
 ])
-def test_compiled_schedule_equals_reference(config):
-    """The outputs the update computes (compiled, held as state) equal the numpy reference
-    ``outputs_at(sigma, latched)`` at every step of an engage and a release."""
+def test_every_output_follows_the_closed_form_through_engage_and_release(config):
+    """Engage for 1.2 s, then release: at every step each output equals (17)'s schedule at
+    sigma = the time since the latch over the (rate-limited) duration, clipped to [0, 1]."""
     scheduler = TargetModelScheduler(config)
     out = _run(scheduler, lambda k: 20.0, lambda k: 1.0 if k < 1200 else 0.0, 2600)
-    context = scheduler.CreateDefaultContext()
-    sigma, latched = 0.0, False
+    T_on, T_off = scheduler.engage_duration, scheduler.release_duration
+    sigma = 0.0
     for k in range(2601):
-        expected = scheduler.outputs_at(sigma, latched)
-        for name in OUTPUTS:
-            np.testing.assert_allclose(out[name][k], expected[name], rtol=1e-12, atol=1e-12,
-                                       err_msg=f"{name}, step {k}")
         latched = k < 1200
-        rate = (1.0 / scheduler.engage_duration if latched and sigma < 1.0 else
-                -1.0 / scheduler.release_duration if not latched and sigma > 0.0 else 0.0)
+        rate = (1 / T_on if latched and sigma < 1 else -1 / T_off if not latched and sigma > 0
+                else 0.0)
+        expected = _closed_form(config, sigma, rate)
+        for name in OUTPUTS:
+            np.testing.assert_allclose(out[name][k], expected[name], rtol=1e-12, atol=1e-9,
+                                       err_msg=f"{name}, step {k}")
         sigma = min(max(sigma + rate * 0.001, 0.0), 1.0)
     assert out["blend"][1150][0] == 1.0 and out["blend"][-1][0] == 0.0
-    assert context.num_discrete_state_groups() == 10  # [sigma, latched], then the outputs
+    assert scheduler.CreateDefaultContext().num_discrete_state_groups() == 10
 
 
-def test_smoothstep():
+def test_smoothstep_and_its_slope_by_hand_and_by_finite_differences():
     assert smoothstep(0.0) == 0.0 and smoothstep(1.0) == 1.0 and smoothstep(0.5) == 0.5
+    assert smoothstep(0.25) == pytest.approx(0.15625)
     assert smoothstep(-1.0) == 0.0 and smoothstep(2.0) == 1.0
+    assert smoothstep_slope(-0.1) == 0.0 and smoothstep_slope(1.0) == 0.0
+    assert smoothstep_slope(0.5) == 1.5  # the peak slope the rate limits use
+    for sigma in np.linspace(0.05, 0.95, 19):
+        fd = (smoothstep(sigma + 1e-6) - smoothstep(sigma - 1e-6)) / 2e-6
+        assert smoothstep_slope(sigma) == pytest.approx(fd, rel=1e-8)
 
 
 @pytest.mark.parametrize("field, value, match", [
