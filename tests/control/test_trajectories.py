@@ -22,8 +22,8 @@ FIG8 = dict(v_max=[0.05], a_max=[1.0])  # Fig. 8
 
 def _dense(trajectory, t_end, n=20001):
     times = np.linspace(0.0, t_end, n)
-    x, v, a = trajectory.motion_samples(times)
-    return times, x, v, a
+    out = trajectory.samples(times)
+    return times, out[:, 0], out[:, 1], out[:, 2]
 
 
 @pytest.mark.parametrize("limits", [PAPER, FIG8])
@@ -55,17 +55,30 @@ def test_motion_is_continuous_and_consistent():
     # Position and velocity continuous: no jumps larger than the limits allow over one step.
     assert np.abs(np.diff(x, axis=0)).max() <= 0.1 * dt * (1 + 1e-9)
     assert np.abs(np.diff(v, axis=0)).max() <= 2.0 * dt * (1 + 1e-9)
-    # Derivatives agree with finite differences (central, away from acceleration switches).
+    # Velocity and acceleration are the finite differences of position and velocity (central,
+    # away from the acceleration switches).
     v_fd = (x[2:] - x[:-2]) / (2 * dt)
     assert np.abs(v_fd - v[1:-1]).max() < 2.0 * dt
-    # Scalar and vectorised evaluations agree.
-    for t in [0.0, 0.01, 0.3, 1.049, 1.05, 1.06, 5.0]:
-        xs, vs, as_ = trajectory.motion_samples([t])
-        x1, v1, a1 = trajectory.motion(t)
-        np.testing.assert_allclose(x1, xs[0], atol=1e-15)
-        np.testing.assert_allclose(v1, vs[0], atol=1e-15)
-        np.testing.assert_allclose(a1, as_[0], atol=1e-15)
-        np.testing.assert_allclose(trajectory.position_samples([t])[0], xs[0], atol=1e-15)
+    a_fd = (v[2:] - v[:-2]) / (2 * dt)
+    steady = np.all(a[2:] == a[:-2], axis=1)  # both neighbours in the same phase
+    np.testing.assert_allclose(a_fd[steady], a[1:-1][steady], atol=1e-9)
+
+
+def test_one_segment_by_hand():
+    """0.1 m down at 0.1 m/s, 2 m/s^2: accelerate 0.05 s, cruise 0.95 s, decelerate 0.05 s (to 1.05 s);
+    x = x0 - 1/2 a t^2 in the first phase, x0 - 2.5 mm - v (t - 0.05) cruising."""
+    trajectory = DesiredTrajectory(PointToPointConfig(waypoints=[[0.5, 0, 0.3], [0.5, 0, 0.2]],
+                                                      **PAPER))
+    for t, z, vz, az in ((0.02, 0.3 - 0.5 * 2.0 * 0.02**2, -2.0 * 0.02, -2.0),
+                         (0.5, 0.3 - 0.0025 - 0.1 * 0.45, -0.1, 0.0),
+                         (1.03, 0.2 + 0.5 * 2.0 * 0.02**2, -2.0 * 0.02, 2.0),
+                         (2.0, 0.2, 0.0, 0.0)):
+        x, v, a = trajectory.motion(t)
+        np.testing.assert_allclose(x, [0.5, 0.0, z], atol=1e-15, err_msg=f"t={t}")
+        np.testing.assert_allclose(v, [0.0, 0.0, vz], atol=1e-15, err_msg=f"t={t}")
+        np.testing.assert_allclose(a, [0.0, 0.0, az], atol=1e-15, err_msg=f"t={t}")
+    assert trajectory.duration == pytest.approx(1.05)
+    np.testing.assert_array_equal(trajectory.motion(-1.0)[0], [0.5, 0.0, 0.3])  # held start
 
 
 def test_short_segment_is_triangular():
@@ -128,51 +141,45 @@ def test_source_system_ports_and_values():
     assert source.GetOutputPort("xd_d").Eval(context)[2] == pytest.approx(-0.1)
 
 
-def test_source_samples_once_per_time_and_equals_motion_and_force():
-    """The source evaluates the trajectory once per context time for its four outputs
-    (``sample_into``), with the numbers of ``motion`` and ``force``, on every kind of phase:
-    before t = 0, dwell, acceleration, cruise, at breakpoints, ramps and after the end."""
+def test_source_outputs_are_the_sample_of_each_context_time():
+    """Each context gets its own time's sample (a cache entry on the time, no memo on the
+    system), on every kind of phase: before t = 0, dwell, acceleration, cruise, ramps."""
     config = PointToPointConfig(waypoints=[[0.5, 0, 0.3], [0.5, 0.05, 0.2], [0.45, 0.05, 0.2]],
                                 dwell=[0.1, 0.2, 0.0], **PAPER)
     force = ForceProfileConfig(z=[ForceStep(0.5, 5.0, 0.25), ForceStep(1.5, 8.0)],
                                x=[ForceStep(0.3, -1.0, 1.0)])
     trajectory = DesiredTrajectory(config, force)
     source = DesiredTrajectorySource(trajectory)
-    context = source.CreateDefaultContext()
     ports = [source.GetOutputPort(name) for name in ("x_d", "xd_d", "xdd_d", "F_d")]
-    breakpoints = trajectory._t.tolist()
-    times = np.concatenate([[-0.5, 0.0], np.linspace(0.0, trajectory.duration + 0.5, 3001),
-                            breakpoints, [0.3, 0.5, 0.75, 1.3, 1.5]])
-    for t in times:
-        context.SetTime(float(t))
-        expected = (*trajectory.motion(float(t)), trajectory.force(float(t)))
-        for port, value in zip(ports, expected, strict=True):
-            np.testing.assert_allclose(port.Eval(context), value, rtol=1e-14, atol=1e-15,
-                                       err_msg=f"{port.get_name()} at t = {t}")
-    # Two contexts at different times share the system: each gets its own time's sample.
-    other = source.CreateDefaultContext()
-    other.SetTime(0.2)
-    context.SetTime(0.7)
-    np.testing.assert_allclose(ports[0].Eval(other), trajectory.motion(0.2)[0], atol=1e-15)
-    np.testing.assert_allclose(ports[0].Eval(context), trajectory.motion(0.7)[0], atol=1e-15)
+    contexts = [source.CreateDefaultContext() for _ in range(2)]
+    for t in np.concatenate([[-0.5], trajectory.breakpoints, [0.3, 0.5, 0.625, 1.3, 1.5]]):
+        contexts[0].SetTime(float(t))
+        contexts[1].SetTime(float(t) + 0.2)
+        for context in contexts:
+            expected = trajectory.samples([context.get_time()])[0]
+            for row, port in enumerate(ports):
+                np.testing.assert_array_equal(port.Eval(context), expected[row])
+    contexts[0].SetTime(0.625)  # half way through the 0.25 s ramp to 5 N; x at -0.325 N
+    np.testing.assert_allclose(ports[3].Eval(contexts[0]), [-0.325, 0.0, 2.5], atol=1e-12)
 
 
-def test_samples_into_equals_position_and_force_samples():
-    """The compiled horizon sampler (the replanner's) against ``position_samples`` /
-    ``force_samples``: increasing times across every phase and breakpoint, then a decreasing
-    stretch (the phase search restarts) and times before 0 and after the end."""
+def test_samples_do_not_depend_on_the_order_of_the_times():
+    """The phase search moves forward through increasing times and restarts where they
+    decrease: any order gives each time's own sample."""
     config = PointToPointConfig(waypoints=[[0.5, 0, 0.3], [0.5, 0.05, 0.2], [0.45, 0.05, 0.2]],
                                 dwell=[0.1, 0.2, 0.0], **PAPER)
     force = ForceProfileConfig(z=[ForceStep(0.5, 5.0, 0.25), ForceStep(1.5, 8.0)],
                                x=[ForceStep(0.3, -1.0, 1.0)])
     trajectory = DesiredTrajectory(config, force)
-    rising = np.sort(np.concatenate([np.linspace(-0.5, trajectory.duration + 0.5, 2001),
-                                     trajectory._t, [0.3, 0.5, 0.75, 1.3, 1.5]]))
-    for times in (rising, np.concatenate([rising, rising[::-7]])):
-        x_out, F_out = np.full((times.size, 3), np.nan), np.full((times.size, 3), np.nan)
-        trajectory.samples_into(times, x_out, F_out)
-        np.testing.assert_allclose(x_out, trajectory.position_samples(times), rtol=0, atol=1e-15)
-        np.testing.assert_allclose(F_out, trajectory.force_samples(times), rtol=0, atol=1e-12)
+    rising = np.sort(np.concatenate([np.linspace(-0.5, trajectory.duration + 0.5, 501),
+                                     trajectory.breakpoints, [0.3, 0.5, 0.75, 1.3, 1.5]]))
+    one_by_one = np.array([trajectory.samples([t])[0] for t in rising])
+    for times, index in ((rising, slice(None)), (rising[::-1], slice(None, None, -1))):
+        np.testing.assert_array_equal(trajectory.samples(times), one_by_one[index])
+    x_out, F_out = np.full((rising.size, 3), np.nan), np.full((rising.size, 3), np.nan)
+    trajectory.samples_into(rising, x_out, F_out)
+    np.testing.assert_array_equal(x_out, one_by_one[:, 0])
+    np.testing.assert_array_equal(F_out, one_by_one[:, 3])
 
 
 @pytest.mark.parametrize("config, field", [
