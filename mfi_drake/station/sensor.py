@@ -1,30 +1,10 @@
-"""Force/torque sensor model: the weld-joint reaction between the sensor and the tool.
+"""Force/torque sensor model: the weld reaction between the sensor and the tool, gravity
+compensated, with bias, seeded noise, faults (dropouts, spikes), a tare and a low-pass.
 
-The Panda carries a Nano25-sized sensor on its flange and the tool is welded to the sensor
-(``ft_sensor_tool``). The plant's reaction-force output gives, for that weld, the spatial force
-``F_CJc_Jc`` that the sensor exerts on the tool C at the joint's child frame Jc (the tool body
-frame), expressed in Jc. Newton-Euler on the tool at (near) rest,
-``0 = F_contact + m g + R``, gives the external force on the tool
-
-    F_ext = -R_f - m g                       (force, world frame)
-    M_ext,T = -R_m - p_OC x (m g) - p_OT x F_ext   (moment about the tool point T)
-
-with O the tool-frame origin, C the tool's centre of mass and T the tool point. This is the
-tool-gravity compensation a real sensor needs; like a real sensor it does not remove the
-tool's inertial forces (57 g at up to 2 m/s^2: under 0.12 N). On top come a constant bias,
-seeded noise (uniform within +-``noise_force`` by default: the paper's +-0.2 N) and an
-optional first-order low-pass filter, sampled at ``period``. Sensor faults, all set by config
-and all seeded (a second ``RandomSource``, uniform on [0, 1)): dropped
-samples (the whole wrench reads NaN, at ``dropout_rate`` per sample), spikes (a one-sample
-force of ``spike_force`` N in a random direction, at ``spike_rate`` per sample) and a tare at
-start (the mean of the samples of the first ``tare_duration`` seconds is subtracted from every
-sample, as practitioners zero a sensor at rest before a task; during the tare the running
-mean is subtracted). Counts of samples, dropouts, spikes and tare samples live in the Context
-and are reported by :meth:`ForceTorqueSensor.run_metrics`. The result is the measured
-external wrench on the tool, at the tool point, in the world frame, in the sign convention of
-CONTRIBUTING.md (force ON the tool).
+The result is the measured external wrench on the tool (world frame, moment about the tool
+point, force ON the tool). docs/design/station.md derives the compensation and describes the
+fault model.
 """
-
 
 from dataclasses import dataclass, field
 
@@ -35,7 +15,8 @@ from pydrake.multibody.math import SpatialForce
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.systems.framework import LeafSystem
 
-from mfi_drake._jit import njit
+from mfi_drake._jit import jitable, njit
+from mfi_drake._packed import PackedLayout
 from mfi_drake.errors import check_interval, check_positive, check_vector, require
 from mfi_drake.robot import panda
 
@@ -88,91 +69,35 @@ class SensorConfig:
                 else RandomDistribution.kGaussian)
 
 
-def noise_from_samples(samples: np.ndarray, config: SensorConfig) -> np.ndarray:
-    """Maps RandomSource samples (uniform on [0, 1) or standard normal) to a 6-D wrench noise."""
-    if config.noise_distribution == "uniform":
-        unit = 2.0 * np.asarray(samples) - 1.0
-    else:
-        unit = np.asarray(samples)
-    scale = np.array([config.noise_force] * 3 + [config.noise_torque] * 3)
-    return scale * unit
-
-
+#: The sensor's internal state, one discrete group: the filtered wrench [F; M], whether a
+#: sample was taken and whether the last was dropped, the counters, the tare sum [F; M].
+SENSOR_STATE = PackedLayout("sensor_state", [
+    ("filtered", 6), ("sampled", 1), ("dropped", 1), ("samples", 1), ("dropouts", 1),
+    ("spikes", 1), ("tare_samples", 1), ("tare_sum", 6)])
+STATE_SIZE = SENSOR_STATE.size
+#: The sensor's constants (:func:`sensor_parameters`): the tool weight m g (world; zeros
+#: without gravity compensation), its CoM and the tool point in the tool frame, the bias and
+#: the noise scale [F; M], the uniform-noise flag, the fault rates and the spike force, the
+#: filter coefficient alpha and the tare's end time (s).
+SENSOR_PARAMETERS = PackedLayout("sensor_parameters", [
+    ("weight", 3), ("com", 3), ("tip", 3), ("bias", 6), ("scale", 6), ("uniform", 1),
+    ("dropout_rate", 1), ("spike_rate", 1), ("spike_force", 1), ("alpha", 1),
+    ("tare_end", 1)])
+NUM_PARAMETERS = SENSOR_PARAMETERS.size
 #: Uniform samples per sensor period the fault model draws: dropout, spike, two direction.
 NUM_FAULT_SAMPLES = 4
+#: What :func:`fault_of_sample` finds in a sample.
+NO_FAULT, DROPPED, SPIKE = 0, 1, 2
 
-
-def spike_direction(u_z: float, u_phi: float) -> np.ndarray:
-    """Unit vector uniform on the sphere from two uniform [0, 1) samples (inverse CDF)."""
-    z = 2.0 * u_z - 1.0
-    r = np.sqrt(max(0.0, 1.0 - z * z))
-    phi = 2.0 * np.pi * u_phi
-    return np.array([r * np.cos(phi), r * np.sin(phi), z])
-
-
-def fault_events(samples: np.ndarray, config: SensorConfig) -> tuple[bool, np.ndarray | None]:
-    """(dropped, spike force or None) of one sample from its four uniform fault samples.
-
-    A dropped sample has no spike (nothing is read); otherwise a spike comes with probability
-    ``spike_rate`` as a force of ``spike_force`` N along a direction uniform on the sphere.
-    """
-    u = np.asarray(samples, dtype=float)
-    dropped = bool(u[0] < config.dropout_rate)
-    if dropped or not (u[1] < config.spike_rate) or config.spike_force == 0.0:
-        return dropped, None
-    return False, config.spike_force * spike_direction(u[2], u[3])
-
-
-def external_wrench_from_weld_reaction(R_WT: np.ndarray, reaction: SpatialForce,
-                                       tool_mass: float, p_OC_T: np.ndarray,
-                                       p_OT_T: np.ndarray, gravity_W: np.ndarray,
-                                       compensate_gravity: bool = True) -> np.ndarray:
-    """External wrench [F; M_T] (world) on the tool from the sensor-tool weld reaction.
-
-    Args:
-        R_WT: rotation of the tool frame in world (the wrench does not depend on its origin).
-        reaction: F_CJc_Jc from the plant, expressed in the tool frame.
-        p_OC_T, p_OT_T: tool CoM and tool point in the tool frame.
-    """
-    R = R_WT.tolist()  # plain floats: numpy's per-call cost dominates at 3-vectors
-    fx, fy, fz = _rotate(R, reaction.translational())
-    mx, my, mz = _rotate(R, reaction.rotational())
-    if compensate_gravity:
-        wx, wy, wz = (tool_mass * gravity_W).tolist()
-    else:
-        wx = wy = wz = 0.0
-    cx, cy, cz = _rotate(R, p_OC_T)
-    tx, ty, tz = _rotate(R, p_OT_T)
-    Fx, Fy, Fz = -fx - wx, -fy - wy, -fz - wz
-    return np.array([
-        Fx, Fy, Fz,
-        -mx - (cy * wz - cz * wy) - (ty * Fz - tz * Fy),
-        -my - (cz * wx - cx * wz) - (tz * Fx - tx * Fz),
-        -mz - (cx * wy - cy * wx) - (tx * Fy - ty * Fx)])
-
-
-def _rotate(R: list, v: np.ndarray) -> tuple[float, float, float]:
-    """``R v`` of a 3x3 rotation (nested lists) and a 3-vector, in plain floats."""
-    x, y, z = v.tolist()
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
-    return (r00 * x + r01 * y + r02 * z, r10 * x + r11 * y + r12 * z,
-            r20 * x + r21 * y + r22 * z)
-
-
-# -- one sample: the numpy reference and the compiled kernel ---------------------------------
-#: Layout of the sensor's internal discrete state (one group of 18): the filtered wrench
-#: [F; M] (6), sampled flag, dropped flag, the counters (samples, dropouts, spikes, tare
-#: samples) and the tare sum [F; M] (6).
-STATE_SIZE = 18
-_SAMPLED, _DROPPED, _COUNTERS, _TARE_SUM = 6, 7, 8, 12
-
-#: Layout of the kernel's constant parameters (:func:`sensor_parameters`): tool weight m g
-#: (3, world; zeros without gravity compensation), tool CoM and tool point in the tool frame
-#: (3 + 3), bias (6), noise scale (6), uniform-noise flag, dropout rate, spike rate, spike
-#: force, filter coefficient alpha, tare end time.
-_P_WEIGHT, _P_COM, _P_TIP, _P_BIAS, _P_SCALE = 0, 3, 6, 9, 15
-_P_UNIFORM, _P_DROPOUT, _P_SPIKE_RATE, _P_SPIKE_FORCE, _P_ALPHA, _P_TARE_END = range(21, 27)
-NUM_PARAMETERS = 27
+_FILTERED, _SAMPLED, _DROPPED = (SENSOR_STATE.offset(n) for n in ("filtered", "sampled",
+                                                                  "dropped"))
+_COUNT, _DROPOUTS, _SPIKES = (SENSOR_STATE.offset(n) for n in ("samples", "dropouts", "spikes"))
+_TARE_COUNT, _TARE_SUM = SENSOR_STATE.offset("tare_samples"), SENSOR_STATE.offset("tare_sum")
+_P = {name: SENSOR_PARAMETERS.offset(name) for name in SENSOR_PARAMETERS.names}
+_P_WEIGHT, _P_COM, _P_TIP, _P_BIAS, _P_SCALE = (_P[n] for n in ("weight", "com", "tip",
+                                                                "bias", "scale"))
+_P_UNIFORM, _P_DROPOUT, _P_SPIKE_RATE = _P["uniform"], _P["dropout_rate"], _P["spike_rate"]
+_P_SPIKE_FORCE, _P_ALPHA, _P_TARE_END = _P["spike_force"], _P["alpha"], _P["tare_end"]
 
 
 def filter_coefficient(config: SensorConfig) -> float:
@@ -183,152 +108,161 @@ def filter_coefficient(config: SensorConfig) -> float:
     return 1.0
 
 
-def tare_end_time(config: SensorConfig) -> float:
-    """Samples taken before this time (s) enter the tare (half a period before its end)."""
-    return config.tare_duration - 0.5 * config.period
-
-
 def sensor_parameters(config: SensorConfig, tool_mass: float, p_OC_T: np.ndarray,
                       p_OT_T: np.ndarray, gravity_W: np.ndarray) -> np.ndarray:
-    """The constant parameter vector of :func:`sensor_sample_kernel` (layout above)."""
-    params = np.zeros(NUM_PARAMETERS)
-    if config.gravity_compensation:
-        params[_P_WEIGHT:_P_WEIGHT + 3] = tool_mass * np.asarray(gravity_W, dtype=float)
-    params[_P_COM:_P_COM + 3] = p_OC_T
-    params[_P_TIP:_P_TIP + 3] = p_OT_T
-    params[_P_BIAS:_P_BIAS + 6] = np.concatenate([config.bias_force, config.bias_torque])
-    params[_P_SCALE:_P_SCALE + 6] = [config.noise_force] * 3 + [config.noise_torque] * 3
-    params[_P_UNIFORM] = 1.0 if config.noise_distribution == "uniform" else 0.0
-    params[_P_DROPOUT] = config.dropout_rate
-    params[_P_SPIKE_RATE] = config.spike_rate
-    params[_P_SPIKE_FORCE] = config.spike_force
-    params[_P_ALPHA] = filter_coefficient(config)
-    params[_P_TARE_END] = tare_end_time(config)
-    return params
+    """The :data:`SENSOR_PARAMETERS` vector of :func:`sensor_sample_kernel`. Samples taken
+    before ``tare_end`` (half a period before the tare's end) enter the tare."""
+    weight = tool_mass * np.asarray(gravity_W, float) if config.gravity_compensation else 0.0
+    return SENSOR_PARAMETERS.pack(
+        weight=weight, com=p_OC_T, tip=p_OT_T,
+        bias=np.concatenate([config.bias_force, config.bias_torque]),
+        scale=[config.noise_force] * 3 + [config.noise_torque] * 3,
+        uniform=1.0 if config.noise_distribution == "uniform" else 0.0,
+        dropout_rate=config.dropout_rate, spike_rate=config.spike_rate,
+        spike_force=config.spike_force, alpha=filter_coefficient(config),
+        tare_end=config.tare_duration - 0.5 * config.period)
 
 
-def sensor_sample_reference(true_wrench: np.ndarray, noise_samples: np.ndarray,
-                            fault_samples: np.ndarray, time: float, state: np.ndarray,
-                            config: SensorConfig) -> tuple[np.ndarray, np.ndarray]:
-    """One sensor sample (numpy reference): (next internal state (18), output wrench (6)).
-
-    ``true_wrench`` is :func:`external_wrench_from_weld_reaction`'s; the measured sample is
-    ``true + bias + noise`` (+ a spike), less the tare mean, then low-passed; a dropped sample
-    reads NaN and holds the filter. ``state`` is the internal state at the sample (layout of
-    ``STATE_SIZE``).
-    """
-    state = np.asarray(state, dtype=float)
-    previous = state[:_COUNTERS]
-    counters = state[_COUNTERS:].copy()
-    counters[0] += 1.0
-    dropped, spike = fault_events(fault_samples, config)
-    if dropped:
-        counters[1] += 1.0
-        held = previous.copy()
-        held[_DROPPED] = 1.0
-        return np.concatenate([held, counters]), np.full(6, np.nan)
-    bias = np.concatenate([config.bias_force, config.bias_torque])
-    measured = true_wrench + bias + noise_from_samples(noise_samples, config)
-    if spike is not None:
-        counters[2] += 1.0
-        measured[:3] += spike
-    if time < tare_end_time(config) and np.all(np.isfinite(measured)):
-        counters[3] += 1.0
-        counters[4:] += measured
-    if counters[3] > 0:
-        measured = measured - counters[4:] / counters[3]
-    if previous[_SAMPLED] > 0.5:
-        filtered = previous[:6] + filter_coefficient(config) * (measured - previous[:6])
-    else:
-        filtered = measured
-    return np.concatenate([filtered, [1.0, 0.0], counters]), filtered.copy()
+@jitable
+def _rotate(r, v, o):
+    """``R v`` of a row-major rotation ``r`` (9) and ``v[o:o + 3]``, as three floats."""
+    return (r[0] * v[o] + r[1] * v[o + 1] + r[2] * v[o + 2],
+            r[3] * v[o] + r[4] * v[o + 1] + r[5] * v[o + 2],
+            r[6] * v[o] + r[7] * v[o + 1] + r[8] * v[o + 2])
 
 
-@njit
-def sensor_sample_kernel(R_WT, reaction, samples, time, params, state, F_out, M_out):
-    """One sensor sample in place (the compiled :func:`sensor_sample_reference`).
-
-    ``R_WT`` (9) the tool frame's rotation, row-major; ``reaction`` the weld reaction's
-    coefficients [moment; force] in the tool frame (``SpatialForce.get_coeffs()``);
-    ``samples`` (10) the RandomSource samples, noise (6) then faults (4); ``params`` of
-    :func:`sensor_parameters`. Updates ``state`` (18) and writes the output wrench to
-    ``F_out``, ``M_out`` (3 each; they also hold the measured sample while it is formed).
-    Same operations in the same order as the reference (equal to round-off).
-    """
-    noise_samples, fault_samples = samples[:6], samples[6:]
-    state[_COUNTERS] += 1.0
-    if fault_samples[0] < params[_P_DROPOUT]:
-        state[_COUNTERS + 1] += 1.0
-        state[_DROPPED] = 1.0
-        for i in range(3):
-            F_out[i] = np.nan
-            M_out[i] = np.nan
-        return
-    # External wrench from the weld reaction, gravity compensated (see the reference).
-    r = R_WT
-    mx = r[0] * reaction[0] + r[1] * reaction[1] + r[2] * reaction[2]
-    my = r[3] * reaction[0] + r[4] * reaction[1] + r[5] * reaction[2]
-    mz = r[6] * reaction[0] + r[7] * reaction[1] + r[8] * reaction[2]
-    fx = r[0] * reaction[3] + r[1] * reaction[4] + r[2] * reaction[5]
-    fy = r[3] * reaction[3] + r[4] * reaction[4] + r[5] * reaction[5]
-    fz = r[6] * reaction[3] + r[7] * reaction[4] + r[8] * reaction[5]
-    c, t = _P_COM, _P_TIP
-    cx = r[0] * params[c] + r[1] * params[c + 1] + r[2] * params[c + 2]
-    cy = r[3] * params[c] + r[4] * params[c + 1] + r[5] * params[c + 2]
-    cz = r[6] * params[c] + r[7] * params[c + 1] + r[8] * params[c + 2]
-    tx = r[0] * params[t] + r[1] * params[t + 1] + r[2] * params[t + 2]
-    ty = r[3] * params[t] + r[4] * params[t + 1] + r[5] * params[t + 2]
-    tz = r[6] * params[t] + r[7] * params[t + 1] + r[8] * params[t + 2]
+@jitable
+def weld_wrench(R_WT, reaction, params, F_out, M_out):
+    """External wrench on the tool (world, moment about the tool point T) from the weld
+    reaction ``[moment; force]`` (tool frame) at rest: ``F = -R_f - m g``, ``M_T = -R_m -
+    p_OC x (m g) - p_OT x F``, into ``F_out``, ``M_out``."""
+    mx, my, mz = _rotate(R_WT, reaction, 0)
+    fx, fy, fz = _rotate(R_WT, reaction, 3)
+    cx, cy, cz = _rotate(R_WT, params, _P_COM)
+    tx, ty, tz = _rotate(R_WT, params, _P_TIP)
     wx, wy, wz = params[_P_WEIGHT], params[_P_WEIGHT + 1], params[_P_WEIGHT + 2]
     Fx, Fy, Fz = -fx - wx, -fy - wy, -fz - wz
     F_out[0], F_out[1], F_out[2] = Fx, Fy, Fz
     M_out[0] = -mx - (cy * wz - cz * wy) - (ty * Fz - tz * Fy)
     M_out[1] = -my - (cz * wx - cx * wz) - (tz * Fx - tx * Fz)
     M_out[2] = -mz - (cx * wy - cy * wx) - (tx * Fy - ty * Fx)
-    # + bias + noise: F_out, M_out now hold the measured sample.
+
+
+@jitable
+def spike_direction(u_z, u_phi):
+    """Unit vector (3 floats) uniform on the sphere from two uniform [0, 1) samples."""
+    z = 2.0 * u_z - 1.0
+    r = np.sqrt(max(0.0, 1.0 - z * z))
+    phi = 2.0 * np.pi * u_phi
+    return r * np.cos(phi), r * np.sin(phi), z
+
+
+@jitable
+def fault_of_sample(fault_samples, dropout_rate, spike_rate, spike_force):
+    """:data:`DROPPED` with probability ``dropout_rate``, else :data:`SPIKE` with
+    probability ``spike_rate`` (and a non-zero ``spike_force``), else :data:`NO_FAULT`."""
+    if fault_samples[0] < dropout_rate:
+        return DROPPED
+    if fault_samples[1] < spike_rate and spike_force != 0.0:
+        return SPIKE
+    return NO_FAULT
+
+
+def fault_events(samples, config: SensorConfig) -> tuple[bool, np.ndarray | None]:
+    """(dropped, spike force (N, 3) or None) of one sample from its four fault samples."""
+    u = np.asarray(samples, dtype=float)
+    fault = fault_of_sample(u, config.dropout_rate, config.spike_rate, config.spike_force)
+    if fault != SPIKE:
+        return fault == DROPPED, None
+    return False, config.spike_force * np.array(spike_direction(u[2], u[3]))
+
+
+def external_wrench_from_weld_reaction(R_WT: np.ndarray, reaction: SpatialForce,
+                                       tool_mass: float, p_OC_T: np.ndarray,
+                                       p_OT_T: np.ndarray, gravity_W: np.ndarray,
+                                       compensate_gravity: bool = True) -> np.ndarray:
+    """[F; M_T] (world) of :func:`weld_wrench` for a ``SpatialForce`` reaction (tool frame)."""
+    weight = tool_mass * np.asarray(gravity_W, float) if compensate_gravity else 0.0
+    params = SENSOR_PARAMETERS.pack(weight=weight, com=p_OC_T, tip=p_OT_T)
+    F, M = np.zeros(3), np.zeros(3)
+    weld_wrench(np.ravel(R_WT), reaction.get_coeffs(), params, F, M)
+    return np.concatenate([F, M])
+
+
+@jitable
+def _add_noise_and_spike(samples, params, state, F_out, M_out):
+    """Bias, noise (``2 s - 1`` of uniform samples, or standard normal ones) and a spike."""
     uniform = params[_P_UNIFORM] > 0.5
-    finite = True
     for i in range(6):
-        u = 2.0 * noise_samples[i] - 1.0 if uniform else noise_samples[i]
+        u = 2.0 * samples[i] - 1.0 if uniform else samples[i]
         out = F_out if i < 3 else M_out
         j = i if i < 3 else i - 3
         out[j] = out[j] + params[_P_BIAS + i] + params[_P_SCALE + i] * u
     spike_force = params[_P_SPIKE_FORCE]
-    if fault_samples[1] < params[_P_SPIKE_RATE] and spike_force != 0.0:
-        state[_COUNTERS + 2] += 1.0
-        z = 2.0 * fault_samples[2] - 1.0
-        r = np.sqrt(max(0.0, 1.0 - z * z))
-        phi = 2.0 * np.pi * fault_samples[3]
-        F_out[0] += spike_force * (r * np.cos(phi))
-        F_out[1] += spike_force * (r * np.sin(phi))
+    if fault_of_sample(samples[6:], params[_P_DROPOUT], params[_P_SPIKE_RATE],
+                       spike_force) == SPIKE:
+        state[_SPIKES] += 1.0
+        x, y, z = spike_direction(samples[8], samples[9])
+        F_out[0] += spike_force * x
+        F_out[1] += spike_force * y
         F_out[2] += spike_force * z
+
+
+@jitable
+def _tare_and_filter(time, params, state, F_out, M_out):
+    """Adds a finite sample taken before the tare's end to the tare sum, subtracts the tare
+    mean, then the first-order low-pass (from the first sample on) into the state."""
+    finite = True
     for i in range(3):
         finite = finite and np.isfinite(F_out[i]) and np.isfinite(M_out[i])
-    tare = _COUNTERS + 3
     if time < params[_P_TARE_END] and finite:
-        state[tare] += 1.0
+        state[_TARE_COUNT] += 1.0
         for i in range(3):
             state[_TARE_SUM + i] += F_out[i]
             state[_TARE_SUM + 3 + i] += M_out[i]
-    if state[tare] > 0:
+    count = state[_TARE_COUNT]
+    if count > 0:
         for i in range(3):
-            F_out[i] = F_out[i] - state[_TARE_SUM + i] / state[tare]
-            M_out[i] = M_out[i] - state[_TARE_SUM + 3 + i] / state[tare]
-    # Low-pass (from the first sample on), then the state and the outputs.
+            F_out[i] = F_out[i] - state[_TARE_SUM + i] / count
+            M_out[i] = M_out[i] - state[_TARE_SUM + 3 + i] / count
     alpha = params[_P_ALPHA]
     if state[_SAMPLED] > 0.5:
         for i in range(3):
-            F_out[i] = state[i] + alpha * (F_out[i] - state[i])
-            M_out[i] = state[3 + i] + alpha * (M_out[i] - state[3 + i])
+            F_out[i] = state[_FILTERED + i] + alpha * (F_out[i] - state[_FILTERED + i])
+            M_out[i] = state[_FILTERED + 3 + i] + alpha * (M_out[i] - state[_FILTERED + 3 + i])
     for i in range(3):
-        state[i] = F_out[i]
-        state[3 + i] = M_out[i]
+        state[_FILTERED + i] = F_out[i]
+        state[_FILTERED + 3 + i] = M_out[i]
+
+
+@njit
+def sensor_sample_kernel(R_WT, reaction, samples, time, params, state, F_out, M_out):
+    """One sensor sample in place: updates ``state`` (:data:`SENSOR_STATE`) and writes the
+    measured wrench (world, moment about the tool point) to ``F_out``, ``M_out``.
+
+    ``R_WT`` (9) the tool frame's rotation, row-major; ``reaction`` the weld reaction's
+    ``SpatialForce.get_coeffs()`` [moment; force], tool frame; ``samples`` (10) the noise (6)
+    then fault (4) samples; ``params`` of :func:`sensor_parameters`. The measurement is
+    :func:`weld_wrench` + bias + noise (+ a spike), less the tare mean, low-passed; a
+    dropped sample reads NaN and holds the filter.
+    """
+    state[_COUNT] += 1.0
+    if fault_of_sample(samples[6:], params[_P_DROPOUT], params[_P_SPIKE_RATE],
+                       params[_P_SPIKE_FORCE]) == DROPPED:
+        state[_DROPOUTS] += 1.0
+        state[_DROPPED] = 1.0
+        F_out[:] = np.nan
+        M_out[:] = np.nan
+        return
+    weld_wrench(R_WT, reaction, params, F_out, M_out)
+    _add_noise_and_spike(samples, params, state, F_out, M_out)
+    _tare_and_filter(time, params, state, F_out, M_out)
     state[_SAMPLED] = 1.0
     state[_DROPPED] = 0.0
 
 
 class ForceTorqueSensor(LeafSystem):
-    """Measured external wrench on the tool from the weld reaction, sampled at 1 kHz.
+    """Measured external wrench on the tool from the weld reaction, sampled every period.
 
     .. pydrake_system::
 
@@ -341,23 +275,12 @@ class ForceTorqueSensor(LeafSystem):
         - F_ext
         - M_ext
 
-    ``reaction_forces`` is the plant's; ``tool_rotation`` (9) the tool frame's rotation R_WT,
-    row-major, from the robot's kinematics (as a real sensor's gravity compensation gets it;
-    the station feeds the tool kinematics', :class:`mfi_drake.station.station.ToolPointKinematics`,
-    computed once per step for all its readers); ``random_samples`` (10) the two seeded
-    RandomSources' samples, noise (6) then faults (:data:`NUM_FAULT_SAMPLES`).
-
-    ``F_ext`` (3, N) and ``M_ext`` (3, Nm, about the tool point) are in the world frame and
-    are discrete state (the last sample, ``DeclareStateOutputPort``: no callback, no direct
-    feedthrough). Both read NaN for a dropped sample (the low-pass state holds through it).
-    Discrete state: the outputs F_ext (3) and M_ext (3), and the internal state (18: the
-    filtered wrench, sampled and dropped flags, the fault counters (samples, dropouts, spikes,
-    tare samples) and the tare sum).
-
-    One periodic update per sample: the three inputs are evaluated once, and the whole sample
-    is one compiled call (:func:`sensor_sample_kernel`, equal to :func:`sensor_sample_reference`)
-    writing in place into the discrete state the update receives (pre-initialised to the
-    current state).
+    ``reaction_forces`` is the plant's; ``tool_rotation`` (9) R_WT, row-major, from the
+    robot's kinematics (as a real sensor's gravity compensation gets it); ``random_samples``
+    (10) the seeded noise (6) and fault (4) samples. ``F_ext`` (3, N) and ``M_ext`` (3, N m,
+    about the tool point), world, are discrete state (the last sample; NaN for a dropped
+    one); a third group holds :data:`SENSOR_STATE`. One periodic update per sample:
+    :func:`sensor_sample_kernel` in place on the discrete state.
     """
 
     def __init__(self, plant: MultibodyPlant, config: SensorConfig):
@@ -392,20 +315,20 @@ class ForceTorqueSensor(LeafSystem):
                       discrete_state.get_mutable_value(force),
                       discrete_state.get_mutable_value(moment))
 
-    # -- fault counts ----------------------------------------------------------------------------
-    def _counters(self, context) -> np.ndarray:
-        return context.get_discrete_state(self._internal_state).get_value()[_COUNTERS:]
+    def _state(self, context):
+        return SENSOR_STATE.view(context.get_discrete_state(self._internal_state).get_value())
 
     def fault_counts(self, context) -> dict:
         """Samples taken, dropped (NaN) samples, spikes and tare samples so far."""
-        counters = self._counters(context)
-        return {"samples": int(counters[0]), "dropouts": int(counters[1]),
-                "spikes": int(counters[2]), "tare_samples": int(counters[3])}
+        state = self._state(context)
+        return {name: int(getattr(state, name))
+                for name in ("samples", "dropouts", "spikes", "tare_samples")}
 
     def tare_offset(self, context) -> np.ndarray:
         """The wrench [F; M] the tare subtracts (zeros before the first tare sample)."""
-        counters = self._counters(context)
-        return counters[4:] / counters[3] if counters[3] > 0 else np.zeros(6)
+        state = self._state(context)
+        count = state.tare_samples
+        return state.tare_sum / count if count > 0 else np.zeros(6)
 
     def run_metrics(self, context) -> dict:
         """Fault counts and the tare offset, for run.json."""
