@@ -1,42 +1,16 @@
 """The simulation station: a discrete Panda MultibodyPlant with hydroelastic contact, the
-unknown surface, the F/T sensor, and the tool-point kinematics, as one named Diagram.
+unknown surface, the F/T sensor and the tool-point kinematics, as one named Diagram.
 
-Exported ports (``MakeStation(config)``):
-
-- inputs: ``actuation`` (7, joint torques, Nm)
-- outputs: ``state`` (14, q and v of the robot: the robot's own state estimate),
-  ``tool_position`` (3, m), ``tool_velocity`` (3, m/s), ``tool_angular_velocity`` (3, rad/s)
-  of the tool point in world; ``F_ext`` (3, N) and ``M_ext`` (3, Nm) measured external wrench
-  on the tool at the tool point (noise, bias, filter: :mod:`mfi_drake.station.sensor`); ``F_true``
-  (3, N) the noise-free contact force on the tool from the plant's contact results (ground
-  truth for analysis only: no controller may read it); ``tau_contact`` (7, Nm) the generalized
-  contact forces on the arm (the plant's C++ output, from which the run's log derives
-  ``F_true`` after the run: :func:`contact_force_series`); ``contact_results`` and
-  ``query_object`` (abstract, for analysis and visualisation).
-
-Sensor faults (dropouts, spikes) draw from a second seeded ``RandomSource``
-(``ft_sensor_faults``; a C++ ``Multiplexer``, ``ft_sensor_samples``, joins it to the noise
-source ``ft_sensor_noise`` for the sensor's one samples input). The tool kinematics are one
-Python output split by a C++ ``Demultiplexer`` (``tool_kinematics_split``) into the three
-tool outputs and the tool rotation the sensor's gravity compensation reads.
-
-``plant.actuation_delay_steps = N`` (default 1, the real robot's) puts N more plant steps
-between the ``actuation`` input and the plant
-(:class:`mfi_drake.station.actuation_delay.ActuationDelay`). Without it there is no latency:
-the plant's step is an unrestricted update (its sampled output ports are abstract state),
-which Drake runs before the discrete updates of the same instant, so a controller's update at
-``t_k`` reads ``x_(k+1)`` and its torque drives the plant from ``t_(k+1)``. One step is the
-LCM path's latency (:mod:`mfi_drake.hardware`'s lock-step), more a command that misses the
-robot's next tick. The default is one step because a real Panda applies a torque at the 1 kHz
-tick after the one whose state it was computed from (libfranka's control loop reads the state,
-calls the controller and sends the torque for the next cycle); 0 stays selectable, for the
-undelayed loop of the paper's analysis.
-
-A surface with a prescribed motion (``surface.motion_times``) is a PD-driven slide fed by a
-``SurfaceMotionSource`` (``surface_motion``), and then the plant has one more degree of
-freedom than the arm: address the arm by its model instance ``panda``.
+``MakeStation(config)`` exports the input ``actuation`` (7, N m) and the outputs
+:data:`STATION_OUTPUT_PORTS`: ``state`` (14, q and v of the arm), ``tool_position`` (3, m),
+``tool_velocity`` (3, m/s), ``tool_angular_velocity`` (3, rad/s) of the tool point in world;
+``F_ext`` (3, N) and ``M_ext`` (3, N m), the measured wrench on the tool at the tool point
+(:mod:`mfi_drake.station.sensor`); ``F_true`` (3, N), the noise-free contact force on the tool
+(analysis only); ``tau_contact`` (7, N m), the arm's generalized contact forces, from which a
+run derives ``F_true`` after the run (:func:`contact_force_series`); ``contact_results`` and
+``query_object``. docs/design/station.md describes the wiring, the actuation delay and the
+moving surface.
 """
-
 
 import math
 from dataclasses import dataclass, field
@@ -134,62 +108,39 @@ class StationConfig:
 
 
 class ToolPointKinematics(LeafSystem):
-    """Position and velocity of the tool point T in world from the plant's state.
+    """Position and velocity of the tool point T in world from the plant's state, (2)-(3).
 
-    Input ``plant_state`` (the plant's full state, positions then velocities); one output
-    ``tool_kinematics`` (18) ``= [p_WT; v_WT; w_WT; R_WT]`` (tool point position, its
-    velocity, the tool's angular velocity, world, and the tool frame's rotation, row-major),
-    computed once per state by one callback (the station splits it with a C++
-    ``Demultiplexer`` into ``tool_position``, ``tool_velocity``, ``tool_angular_velocity`` and
-    the F/T sensor's ``tool_rotation``, so the forward kinematics runs once per step). The
-    output depends on the state input alone (not on time: the Simulator's time update between
-    the end-of-step publish and the next step's updates would otherwise recompute it).
-
-    When the arm is a serial chain of revolute joints (:class:`SerialChain`), the kinematics
-    are one compiled call (:func:`mfi_drake.robot.chain_dynamics.kinematics`, ``V = J v``);
-    otherwise
-    (``SerialChain.from_plant`` refuses the plant) they come from the plant's own kinematics
-    on one scratch context (:func:`tool_point_kinematics_reference`; a cache, not state). The
-    two agree to round-off (tested).
+    Input ``plant_state`` (the plant's positions then velocities); one output
+    ``tool_kinematics`` (18) ``= [p_WT; v_WT; w_WT; R_WT]`` (row-major rotation), from one
+    compiled call of :func:`mfi_drake.robot.chain_dynamics.kinematics` (``V = J v``) per
+    state (the output depends on the state input alone). The station splits it into its
+    three tool outputs and the F/T sensor's ``tool_rotation``. Raises ValueError when the
+    arm is not a :class:`SerialChain`.
     """
 
-    def __init__(self, plant: MultibodyPlant, use_chain: bool = True):
+    def __init__(self, plant: MultibodyPlant):
         super().__init__()
-        self._plant = plant
-        self._tool = plant.GetBodyByName(panda.TOOL_BODY)
-        self._scratch_context = plant.CreateDefaultContext()
-        self._chain = _serial_chain(plant) if use_chain else None
-        if self._chain is not None:
-            chain, nq = self._chain, plant.num_positions()
-            self._q = slice(chain.position_start, chain.position_start + chain.n)
-            self._v = slice(nq + chain.velocity_start, nq + chain.velocity_start + chain.n)
-            self._arrays = chain.arrays
-            # The kernel writes p_WT, V = [v_WT; w_WT] and R_WT straight into views of the
-            # output layout (C-contiguous: the kernel's float64 C arrays).
-            self._out = np.zeros(TOOL_KINEMATICS_SIZE)
-            self._p_WT, self._V = self._out[0:3], self._out[3:9]
-            self._R_WT = self._out[9:18].reshape(3, 3)
-            self._J, self._Jdot = np.zeros((6, chain.n)), np.zeros((6, chain.n))
+        chain = SerialChain.from_plant(plant, tool_frame=panda.TOOL_TIP_FRAME)
+        nq = plant.num_positions()
+        self._q = slice(chain.position_start, chain.position_start + chain.n)
+        self._v = slice(nq + chain.velocity_start, nq + chain.velocity_start + chain.n)
+        self._arrays = chain.arrays
+        # Scratch (rewritten whole by each call): the kernel writes p_WT, V = [v_WT; w_WT]
+        # and R_WT straight into views of the output layout.
+        self._out = np.zeros(TOOL_KINEMATICS_SIZE)
+        self._p_WT, self._V = self._out[0:3], self._out[3:9]
+        self._R_WT = self._out[9:18].reshape(3, 3)
+        self._J, self._Jdot = np.zeros((6, chain.n)), np.zeros((6, chain.n))
         self._state = self.DeclareVectorInputPort("plant_state", plant.num_multibody_states())
         self.DeclareVectorOutputPort(
             "tool_kinematics", TOOL_KINEMATICS_SIZE, self._calc,
             prerequisites_of_calc={self.input_port_ticket(self._state.get_index())})
 
-    @property
-    def uses_chain(self) -> bool:
-        """Whether the compiled serial-chain path is used (else the plant's kinematics)."""
-        return self._chain is not None
-
     def _calc(self, context, output: BasicVector) -> None:
         x = self._state.Eval(context)
-        if self._chain is not None:
-            kinematics(x[self._q], x[self._v], *self._arrays, self._R_WT, self._p_WT,
-                       self._J, self._Jdot, self._V)
-            output.SetFromVector(self._out)
-            return
-        self._plant.SetPositionsAndVelocities(self._scratch_context, x)
-        output.SetFromVector(np.concatenate(tool_point_kinematics_reference(
-            self._plant, self._scratch_context, self._tool)))
+        kinematics(x[self._q], x[self._v], *self._arrays, self._R_WT, self._p_WT,
+                   self._J, self._Jdot, self._V)
+        output.SetFromVector(self._out)
 
 
 def _serial_chain(plant: MultibodyPlant) -> SerialChain | None:
@@ -200,44 +151,14 @@ def _serial_chain(plant: MultibodyPlant) -> SerialChain | None:
         return None
 
 
-def tool_point_kinematics_reference(plant: MultibodyPlant, plant_context, tool_body
-                                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(p_WT, v_WT, w_WT, R_WT row-major (9)) of the tool point from the plant's own body
-    pose and velocity (the tool-point frame has the tool body's rotation)."""
-    X_WT = plant.EvalBodyPoseInWorld(plant_context, tool_body)
-    V_WT = plant.EvalBodySpatialVelocityInWorld(plant_context, tool_body)
-    R_WT = X_WT.rotation().matrix()
-    p_TtipW = R_WT @ panda.P_TOOL_TIP
-    w = V_WT.rotational()
-    return (X_WT.translation() + p_TtipW, V_WT.translational() + _cross(w, p_TtipW), w,
-            R_WT.ravel())
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a x b`` of two 3-vectors (np.cross's general machinery costs ~10 us a call)."""
-    a0, a1, a2 = a.tolist()
-    b0, b1, b2 = b.tolist()
-    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
-
-
 class ContactForceOnTool(LeafSystem):
-    """Noise-free total contact force on the tool (N, world) from the plant's contact results.
+    """Noise-free total contact force on the tool (N, world) from the plant's contact
+    results: hydroelastic and (fallback) point contacts on the tool, for analysis.
 
-    Ground truth for analysis. Sums hydroelastic and (fallback) point contacts on the tool.
-    One output callback per contact-results value, with the fewest pybind reads: pydrake
-    copies a ``HydroelasticContactInfo`` on access and its ``ContactSurface`` (the mesh) again
-    on ``contact_surface()``, so the sides of a contact are read from the surface only where
-    the plant's geometry does not already tell them. Drake orders a contact surface's
-    geometries so that ``id_M < id_N``; when every collision geometry that is not the tool's
-    is on one other body (geometries of one body never collide with each other), every
-    hydroelastic contact is the tool's, with the tool as M if its geometry ids are the smaller
-    ones and as N if they are the larger ones (:func:`tool_side_of_hydroelastic_contacts`).
-    Then only the forces are read; otherwise (:meth:`_hydroelastic_general`) each surface's
-    ids. The two agree exactly (tested).
-
-    A run's log does not evaluate it at every step where :func:`contact_force_series` gives
-    the same force from the C++ ``tau_contact``; it stays the station's ``F_true``
-    output, read by the online safety monitor and by scripts.
+    pydrake copies a contact's ``ContactSurface`` (the mesh) on access, so where the plant's
+    geometry fixes the tool's side of every hydroelastic contact
+    (:func:`tool_side_of_hydroelastic_contacts`) only the forces are read; otherwise
+    (:meth:`_hydroelastic_general`) each surface's geometry ids.
     """
 
     def __init__(self, plant: MultibodyPlant):
@@ -307,20 +228,13 @@ def contact_force_is_derivable(plant: MultibodyPlant) -> bool:
 def contact_force_series(plant: MultibodyPlant, q: np.ndarray, tau_contact: np.ndarray
                          ) -> np.ndarray:
     """``F_true`` (N, 3: the total contact force on the tool, world) of a log, from the arm's
-    generalized contact forces ``tau_contact`` (N, 7) and joint positions ``q`` (N, 7), one
-    row per plant step.
+    generalized contact forces ``tau_contact`` (N, 7) and joint positions ``q`` (N, 7).
 
-    The plant's outputs are sampled: row k's ``tau_contact`` is the step from ``x_(k-1)`` to
-    ``x_k``, ``J(q_(k-1))^T W_k`` with ``W_k = [F; M_T]`` the contact wrench on the tool (at the
-    tool point; the force does not depend on the point) and ``J = [J_v; J_w]`` the tool
-    Jacobian of :func:`mfi_drake.robot.chain_dynamics.kinematics` (6 x 7, full row rank away
-    from singularities), so ``W_k = pinv(J^T) tau_contact_k``. Equal to
-    :class:`ContactForceOnTool`'s output to round-off (2.3e-14 N on case1; tested) where
-    :func:`contact_force_is_derivable`; rows with no contact force are exact zeros, as there.
-    Row 0 (the initial state, before any step) uses ``q_0``. Near a singularity the error
-    grows with the condition number of ``J`` only (2e-14 N at Q_NEAR_SINGULAR, cond 83; 5e-15 N
-    at cond 490); at an exact singularity the wrench along the lost direction is not in
-    ``tau_contact`` at all, and ``pinv`` returns its least-norm part.
+    Row k's ``tau_contact`` is the plant step from ``x_(k-1)`` to ``x_k``: ``J(q_(k-1))^T W_k``
+    with ``W_k = [F; M_T]`` the contact wrench on the tool and ``J`` the tool Jacobian, so
+    ``W_k = pinv(J^T) tau_contact_k`` (row 0 uses ``q_0``); rows without contact force are
+    exact zeros. Exact where :func:`contact_force_is_derivable`; docs/design/station.md gives
+    the measured agreement with :class:`ContactForceOnTool`.
     """
     q = np.ascontiguousarray(q, dtype=float)
     tau_contact = np.asarray(tau_contact, dtype=float)
@@ -330,22 +244,21 @@ def contact_force_series(plant: MultibodyPlant, q: np.ndarray, tau_contact: np.n
         return F
     chain = _serial_chain(plant)
     J = np.empty((rows.size, 6, chain.n))
-    _tool_jacobians_kernel(np.ascontiguousarray(q[np.maximum(rows - 1, 0)]), *chain.arrays, J)
+    tool_jacobians(np.ascontiguousarray(q[np.maximum(rows - 1, 0)]), chain.arrays, J)
     W = np.linalg.pinv(J.transpose(0, 2, 1)) @ tau_contact[rows][:, :, None]
     F[rows] = W[:, :3, 0]
     return F
 
 
 @njit
-def _tool_jacobians_kernel(q, joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p,
-                           gravity, J):
-    """``J[i]`` (6 x n, ``[J_v; J_w]``) of the tool point at each row ``q[i]``."""
+def tool_jacobians(q, chain_arrays, J):
+    """``J[i]`` (6 x n, ``[J_v; J_w]``, world) of the tool point at each row ``q[i]``, (3);
+    ``chain_arrays`` is ``SerialChain.arrays``."""
     n = q.shape[1]
     R_WT, p_WT = np.empty((3, 3)), np.empty(3)
     Jdot, V, v = np.empty((6, n)), np.empty(6), np.zeros(n)
     for i in range(q.shape[0]):
-        kinematics(q[i], v, joint_R, joint_p, axis, mass, com, inertia, tool_R, tool_p, gravity,
-                   R_WT, p_WT, J[i], Jdot, V)
+        kinematics(q[i], v, *chain_arrays, R_WT, p_WT, J[i], Jdot, V)
 
 
 def tool_side_of_hydroelastic_contacts(plant: MultibodyPlant, tool) -> str | None:

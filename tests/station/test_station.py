@@ -1,4 +1,5 @@
-"""Station: structure, gravity hold, the F/T sensor, contact truth and the probe."""
+"""Station: structure, gravity hold, the F/T sensor, contact truth, the probe, and the tool
+kinematics and Jacobians against the plant's."""
 
 import numpy as np
 import pytest
@@ -162,34 +163,48 @@ def _random_states(plant, count, seed=0):
 
 
 @pytest.mark.parametrize("moving_surface", [False, True])
-def test_tool_kinematics_chain_equals_the_plant(moving_surface):
-    from mfi_drake.station.station import ToolPointKinematics, tool_point_kinematics_reference
-
+def test_tool_kinematics_equal_the_plants(moving_surface):
+    """The compiled tool kinematics against the plant's own frame pose and spatial velocity,
+    also when a moving surface adds a degree of freedom to the plant."""
     surface = (SurfaceConfig(point=[0.3, 0.0, 0.0], motion_times=[0.0, 1.0],
                              motion_offsets=[0.0, 0.01]) if moving_surface else FAR_SURFACE)
     station = MakeStation(StationConfig(surface=surface))
     plant = station_plant(station)
     kinematics = station.GetSubsystemByName("tool_kinematics")
-    assert kinematics.uses_chain
-    fallback = ToolPointKinematics(plant, use_chain=False)
-    assert not fallback.uses_chain
+    context = kinematics.CreateDefaultContext()
     scratch = plant.CreateDefaultContext()
-    tool = plant.GetBodyByName(panda.TOOL_BODY)
-    tip = plant.GetFrameByName(panda.TOOL_TIP_FRAME)
+    tip, world = plant.GetFrameByName(panda.TOOL_TIP_FRAME), plant.world_frame()
     for x in _random_states(plant, 20):
-        outputs = []
-        for system in (kinematics, fallback):
-            context = system.CreateDefaultContext()
-            system.get_input_port(0).FixValue(context, x)
-            outputs.append(system.get_output_port(0).Eval(context).copy())
+        kinematics.get_input_port(0).FixValue(context, x)
+        out = kinematics.get_output_port(0).Eval(context)
         plant.SetPositionsAndVelocities(scratch, x)
-        reference = np.concatenate(tool_point_kinematics_reference(plant, scratch, tool))
-        np.testing.assert_allclose(outputs[0], reference, rtol=0.0, atol=1e-10)
-        np.testing.assert_allclose(outputs[1], reference, rtol=0.0, atol=1e-10)
-        np.testing.assert_allclose(outputs[0][:3], tip.CalcPoseInWorld(scratch).translation(),
-                                   rtol=0.0, atol=1e-10)
-        R_WT = tip.CalcPoseInWorld(scratch).rotation().matrix()
-        np.testing.assert_allclose(outputs[0][9:].reshape(3, 3), R_WT, rtol=0.0, atol=1e-10)
+        X_WT = tip.CalcPoseInWorld(scratch)
+        V_WT = tip.CalcSpatialVelocity(scratch, world, world)
+        np.testing.assert_allclose(out[:3], X_WT.translation(), rtol=0.0, atol=1e-10)
+        np.testing.assert_allclose(out[3:6], V_WT.translational(), rtol=0.0, atol=1e-10)
+        np.testing.assert_allclose(out[6:9], V_WT.rotational(), rtol=0.0, atol=1e-10)
+        np.testing.assert_allclose(out[9:].reshape(3, 3), X_WT.rotation().matrix(), rtol=0.0,
+                                   atol=1e-10)
+
+
+def test_tool_jacobians_equal_drakes():
+    """tool_jacobians against MultibodyPlant.CalcJacobianSpatialVelocity ([w; v] rows)."""
+    from mfi_drake.robot.chain_dynamics import SerialChain
+    from mfi_drake.station.station import tool_jacobians
+
+    plant = panda.MakeControllerPlant("G")
+    chain = SerialChain.from_plant(plant)
+    context = plant.CreateDefaultContext()
+    tip, world = plant.GetFrameByName(panda.TOOL_TIP_FRAME), plant.world_frame()
+    q = panda.Q_HOME + np.random.default_rng(1).uniform(-1.0, 1.0, (8, 7))
+    J = np.empty((8, 6, 7))
+    tool_jacobians(q, chain.arrays, J)
+    for i in range(8):
+        plant.SetPositions(context, q[i])
+        J_drake = plant.CalcJacobianSpatialVelocity(context, JacobianWrtVariable.kV, tip,
+                                                    np.zeros(3), world, world)
+        np.testing.assert_allclose(J[i], np.vstack([J_drake[3:], J_drake[:3]]), rtol=0.0,
+                                   atol=1e-12)
 
 
 def test_station_tool_outputs_split_the_one_kinematics_output():
@@ -342,7 +357,7 @@ def test_contact_force_is_derived_only_when_the_tool_alone_can_touch(elbow_geome
     assert contact_force_is_derivable(plant) is (not elbow_geometry)
 
 
-def test_tool_kinematics_falls_back_to_the_plant_on_a_non_serial_chain():
+def test_tool_kinematics_refuses_a_plant_that_is_not_a_serial_chain():
     from pydrake.math import RigidTransform
     from pydrake.multibody.plant import MultibodyPlant
     from pydrake.multibody.tree import FixedOffsetFrame, PrismaticJoint, SpatialInertia
@@ -356,16 +371,8 @@ def test_tool_kinematics_falls_back_to_the_plant_on_a_non_serial_chain():
     plant.AddFrame(FixedOffsetFrame(panda.TOOL_TIP_FRAME, tool.body_frame(),
                                     RigidTransform(panda.P_TOOL_TIP)))
     plant.Finalize()
-    system = ToolPointKinematics(plant)
-    assert not system.uses_chain
-    context = system.CreateDefaultContext()
-    system.get_input_port(0).FixValue(context, [0.02, -0.5])
-    out = system.get_output_port(0).Eval(context)
-    axis = np.array([0.3, 0.0, 1.0]) / np.linalg.norm([0.3, 0.0, 1.0])
-    np.testing.assert_allclose(out[:3], 0.02 * axis + panda.P_TOOL_TIP, atol=1e-12)
-    np.testing.assert_allclose(out[3:6], -0.5 * axis, atol=1e-12)
-    np.testing.assert_allclose(out[6:9], 0.0, atol=1e-12)
-    np.testing.assert_allclose(out[9:], np.eye(3).ravel(), atol=1e-12)
+    with pytest.raises(ValueError, match="revolute"):
+        ToolPointKinematics(plant)
 
 
 def test_joint_friction_system_equals_the_friction_law_to_the_bit():
