@@ -1,67 +1,16 @@
-"""The paper's comparison baselines c3 and c4 (Sec. IV) and a classic Cartesian
-impedance controller as people run it on a Panda today.
+"""The paper's comparison baselines c3 and c4 (Sec. IV) and a classic Cartesian impedance
+controller as people run it on a Panda today.
 
-c3, impedance control. The robust model-reaching machinery of c2 (eqs. 19-30, no replanning:
-``x_r = x_d``, ``F_r`` = ``F_d`` from the detected contact, below) with a FIXED target model
-(9), the same in free space and in contact: ``K_d = diag(300, 300, 50, .5, .5, .5)``,
-``K_f = diag(0, 0, -0.5, 0, 0, 0)``, ``M_d`` as c1, ``D_d = max(2 zeta sqrt(K_d M_d),
-D_d,min)`` (the rule of section 9 with the damping floor of
-:mod:`mfi_drake.control.target_model`). Built as c2 with a :class:`TargetModelConfig` whose
-free-space values equal the contact ones (the scheduler then never changes anything).
+- c3, impedance control: c2's machinery (19)-(30) with a fixed target model (9), the same in
+  free space and in contact (``K_d = diag(300, 300, 50, .5, .5, .5)``, ``K_f = diag(0, 0,
+  -0.5, 0, 0, 0)``), ``x_r = x_d`` and ``F_r`` the desired force from the detected contact.
+- c4, admittance control: an outer admittance filter realises the same impedance (9) on a
+  compliant reference ``x_c``; the inner loop is the model-reaching controller tracking it
+  with the free-space target model of c1/c2.
+- impedance_classic: Franka's ``cartesian_impedance_example_controller``.
 
-c4, admittance control. An outer admittance filter (:class:`AdmittanceFilter`) realises the
-same impedance as c3 on a compliant reference ``x_c``:
-
-    M_d e'' + D_d e' + K_d e = -K_f (F_ext - F_d),   e = x_c - x_d        (target model (9))
-
-and the inner motion loop is the robust model-reaching controller tracking ``x_c, x_c', x_c''``
-with the free-space target model of c1/c2 (``config.target_model``'s ``Md, Kd, Kf``: K_d 300,
-K_f = 0, held in contact too) and no replanning. The inner loop is given ``F_r = F_d``; with
-``K_f = 0`` it does not use it (``K_fz = 0``, eq. 23).
-
-Reading of the paper. ``F_d`` (10 N in case1/case2) enters (9) from the detected
-first contact, ramped in: ``F_d(t) = h((t - t_c) / T) F_d`` with ``t_c`` the first sample the
-RLS estimator's ``in_contact`` latch is set (force norm above ``estimator.contact_force_on``
-for ``samples_on`` samples; used as an observer only, no estimate enters the law), ``h`` the
-C1 smoothstep of the target model's switch and ``T = impedance.force_ramp`` = 1 s, Fig. 3's
-``T_switch`` (:class:`ForceOnsetGate`). Before contact (9) is then homogeneous in ``e`` and
-C3/C4 approach along ``x_d``. Chosen from the paper's Figs. 4-7, which command every controller
-with the same 0.1 m/s approach and plot C3's and C4's free-space error on a 0-10 mm axis.
-Measured on case1/case2 with the plant's joint friction (``analysis/baseline_readings.py``,
-seed 0, 1.5 s):
-
-=====================  ==============  ===============  ==========================
-reading                first contact   impact speed     free-space RMS (max) |x - x_d|
-=====================  ==============  ===============  ==========================
-``start`` (as printed)   0.27 s          0.30 m/s         c3 30.6 (55.7), c4 30.7 (56.0) mm
-``contact`` (default)    0.83 s          0.10 m/s         c3 0.62 (1.03), c4 0.35 (0.54) mm
-=====================  ==============  ===============  ==========================
-
-With ``start`` the equilibrium of (9) in free space is ``e_z = -K_f,z F_d,z / K_d,z`` =
-0.5 * 10 / 50 = 0.1 m beyond ``x_d`` (:func:`free_space_equilibrium_offset`): C3 and C4's
-reference head for the surface at once, 3x faster than commanded, off the figures' scale.
-A third candidate, C3 as a classical torque-level impedance law (``J^T (-K_d e - D_d e')`` plus
-the controller model's gravity and Coriolis, no model reaching), was ruled out statically:
-the gravity error of the controller's [RL] model against the plant's [G] at ``q0`` is a tool
-wrench of (1.26, 0.34, -1.55) N, (0.66, 0.60, -0.04) N m, i.e. 31 mm of z error at
-``K_d,z = 50`` N/m and 1.3 rad of orientation error at 0.5 N m/rad, before any inertial
-lag: off the figures' scale by 3x. ``impedance.force_onset = "start"`` keeps the printed
-reading selectable (the report shows both).
-
-impedance_classic. Franka's ``cartesian_impedance_example_controller`` (franka_ros):
-
-    tau = J^T (-K e - D x') + (I - J^T J^T+) (k_n (q_n - q) - 2 sqrt(k_n) q') + C(q, q') q' + G(q)
-
-with ``e = [p - p_eq; log(R R_eq^T)]`` (the example's axis-angle error), ``J`` the tool-point
-geometric Jacobian and ``C q'``, ``G`` from the controller's own model (libfranka adds gravity on
-the real robot; here the controller adds its model's gravity). ``D = 2 sqrt(K)`` (damping ratio
-1 for unit mass, as the example). The equilibrium ``p_eq`` follows ``x_d`` through the example's
-first-order filter ``p_eq <- a x_d + (1 - a) p_eq`` per 1 ms step (``a`` = 0.005, a 0.2 s time
-constant) and ``R_eq`` is the scenario's tool orientation. The commanded torque change is
-clamped to 1 Nm per step (1000 Nm/s, the example's ``delta_tau_max``) and to the joint torque
-limits. Defaults are the example's (translational stiffness 200 N/m, rotational 10 Nm/rad,
-null-space stiffness 0.5 Nm/rad). It has no force loop: the contact force is what its spring
-gives, ``K (x_e - x_d)`` plus the model's gravity error.
+docs/design/baselines.md gives the reading of the paper behind ``force_onset`` and the
+measurements that chose it.
 """
 
 import dataclasses
@@ -69,13 +18,15 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydrake.multibody.tree import JacobianWrtVariable
 from pydrake.systems.framework import BasicVector, Diagram, LeafSystem
 
+from mfi_drake._jit import njit
+from mfi_drake._packed import PackedLayout
 from mfi_drake.control.estimator import RlsConfig
 from mfi_drake.control.interface import (
     AddEstimatorObserver,
     ControllerDiagramBuilder,
+    ToolPointModel,
     desired_rotation,
     initial_torque,
 )
@@ -95,48 +46,38 @@ __all__ = [
     "ImpedanceClassicConfig",
     "FORCE_ONSETS",
     "ForceOnsetGate",
+    "ADMITTANCE",
     "ImpedanceConfig",
     "MakeAdmittanceController",
     "MakeImpedanceClassicController",
     "MakeImpedanceController",
     "admittance_discretization",
+    "admittance_update",
     "fixed_target_model",
     "free_space_equilibrium_offset",
     "gated_force",
 ]
 
 
-# ---------------------------------------------------------------------------------------------
-# Configs
-
 FORCE_ONSETS = ("contact", "start")
 
 
 @dataclass
 class ImpedanceConfig:
-    """The fixed impedance (target model (9)) of c3 and c4; Sec. IV's C3 values.
+    """The fixed impedance (target model (9)) of c3 and c4; Sec. IV's C3 values (diagonals,
+    translation then rotation, world)."""
 
-    Diagonals are 6-vectors, translation (x, y, z) then rotation, world frame.
-    """
-
-    Md: list[float] = field(default_factory=lambda: [1.0, 1.0, 1.0, 0.01, 0.01, 0.01])
-    """Target inertia (kg; kg m^2), as c1."""
-    Kd: list[float] = field(default_factory=lambda: [300.0, 300.0, 50.0, 0.5, 0.5, 0.5])
-    """Target stiffness (N/m; N m/rad)."""
+    Md: list[float] = field(default_factory=lambda: [1.0, 1.0, 1.0, 0.01, 0.01, 0.01])  # kg
+    Kd: list[float] = field(default_factory=lambda: [300.0, 300.0, 50.0, 0.5, 0.5, 0.5])  # N/m
+    # Negative presses harder when F_ext < F_d.
     Kf: list[float] = field(default_factory=lambda: [0.0, 0.0, -0.5, 0.0, 0.0, 0.0])
-    """Force gain (dimensionless); negative presses harder when F_ext < F_d."""
-    zeta: list[float] = field(default_factory=lambda: [1.0] * 6)
-    """Damping ratio of the rule D_d = 2 zeta sqrt(K_d M_d)."""
+    zeta: list[float] = field(default_factory=lambda: [1.0] * 6)  # D_d = 2 zeta sqrt(K_d M_d)
+    # N s/m; N m s/rad: the damping floor, as target_model.Dd_min.
     Dd_min: list[float] = field(default_factory=lambda: [10.0, 10.0, 10.0, 0.02, 0.02, 0.02])
-    """Damping floor (N s/m; N m s/rad), as target_model.Dd_min."""
+    # When F_d enters (9): "contact", from the detected first contact, ramped in by a
+    # smoothstep over force_ramp (s, Fig. 3's T_switch); "start", from t = 0 as printed.
     force_onset: str = "contact"
-    """When ``F_d`` enters target model (9) (module docstring, "Reading of the paper"):
-    ``"contact"`` from the detected first contact (the RLS estimator's ``in_contact`` latch),
-    ramped in by a smoothstep over ``force_ramp``; ``"start"`` from t = 0 as printed (the
-    0.1 m free-space offset)."""
     force_ramp: float = 1.0
-    """Duration (s) of the smoothstep that brings ``F_d`` in after the detected contact, the
-    target model's ``T_switch`` (Fig. 3): c2 brings its ``K_f`` in over the same second."""
 
     def validate(self, path: str = "impedance") -> None:
         """Raises ConfigError naming the dotted field for any invalid value."""
@@ -153,21 +94,19 @@ class ImpedanceConfig:
                 f"must be > 0 on axes where Kd is 0 (axes {undamped}): the axis is undamped")
 
     def damping(self) -> np.ndarray:
-        """D_d of this impedance (6,), section 9's rule with the floor."""
-        return damping_from_rule(np.asarray(self.Md, float), np.asarray(self.Kd, float),
-                                 np.asarray(self.zeta, float), np.asarray(self.Dd_min, float))
+        """D_d of this impedance (6,), :func:`damping_from_rule` per axis."""
+        return np.array([damping_from_rule(*axis) for axis in zip(
+            np.asarray(self.Md, float), np.asarray(self.Kd, float),
+            np.asarray(self.zeta, float), np.asarray(self.Dd_min, float), strict=True)])
 
 
 @dataclass
 class AdmittanceConfig:
     """The admittance filter of c4 (its impedance is ``RunConfig.impedance``)."""
 
-    period: float = 0.001
-    """Update period (s), the control period."""
+    period: float = 0.001  # s, the control period
+    # m, bound on |x_c - x_d| per axis: a safety clamp of the compliant reference.
     deflection_max: float = 0.2
-    """Bound on |x_c - x_d| per axis (m): a safety clamp of the compliant reference (with
-    ``force_onset = "start"`` the free-space equilibrium of the paper's values is 0.1 m,
-    module docstring)."""
 
     def validate(self, path: str = "admittance") -> None:
         check_positive(self.period, f"{path}.period")
@@ -178,22 +117,14 @@ class AdmittanceConfig:
 class ImpedanceClassicConfig:
     """Franka's cartesian_impedance_example_controller; defaults are the example's."""
 
-    translational_stiffness: float = 200.0
-    """K on x, y, z (N/m)."""
-    rotational_stiffness: float = 10.0
-    """K on the rotation error (N m/rad)."""
-    nullspace_stiffness: float = 0.5
-    """Null-space posture stiffness k_n (N m/rad); damping 2 sqrt(k_n)."""
-    damping_ratio: float = 1.0
-    """D = 2 damping_ratio sqrt(K) (the example: 1, unit mass)."""
-    equilibrium_filter: float = 0.005
-    """Per-step weight a of the equilibrium filter p_eq <- a x_d + (1 - a) p_eq (1: none)."""
-    delta_tau_max: float = 1.0
-    """Largest torque change per step (N m), the example's value (1000 N m/s at 1 ms)."""
-    controller_model: str = "RL"
-    """Inertial set of the controller's model (its Coriolis and gravity)."""
-    period: float = 0.001
-    """Control period (s)."""
+    translational_stiffness: float = 200.0  # K on x, y, z (N/m)
+    rotational_stiffness: float = 10.0  # K on the rotation error (N m/rad)
+    nullspace_stiffness: float = 0.5  # k_n (N m/rad); damping 2 sqrt(k_n)
+    damping_ratio: float = 1.0  # D = 2 damping_ratio sqrt(K) (unit mass)
+    equilibrium_filter: float = 0.005  # a of p_eq <- a x_d + (1 - a) p_eq per step (1: none)
+    delta_tau_max: float = 1.0  # N m per step (1000 N m/s at 1 ms)
+    controller_model: str = "RL"  # inertial set of its Coriolis and gravity
+    period: float = 0.001  # s
 
     def validate(self, path: str = "impedance_classic") -> None:
         for name in ("translational_stiffness", "rotational_stiffness", "nullspace_stiffness",
@@ -208,10 +139,6 @@ class ImpedanceClassicConfig:
         require(self.controller_model in panda.INERTIAL_SETS, f"{path}.controller_model",
                 f"must be one of {list(panda.INERTIAL_SETS)} (got {self.controller_model!r})")
         check_positive(self.period, f"{path}.period")
-
-
-# ---------------------------------------------------------------------------------------------
-# Pure math
 
 
 def fixed_target_model(base: TargetModelConfig, Md, Kd, Kf, zeta=None,
@@ -260,8 +187,37 @@ def admittance_discretization(Md: float, Dd: float, Kd: float,
     return phi[:2, :2], phi[:2, 2]
 
 
-# ---------------------------------------------------------------------------------------------
-# Systems
+#: The admittance filter's constants, one packed vector: per translational axis the ZOH
+#: matrices of (9) (``Ad`` 2x2 row-major, ``Bd`` 2), its ``M_d, D_d, K_d, K_f`` and the clamp.
+ADMITTANCE = PackedLayout("admittance", [("Ad", 12), ("Bd", 6), ("Md", 3), ("Dd", 3),
+                                         ("Kd", 3), ("Kf", 3), ("limit", 1)])
+_AD, _BD = ADMITTANCE.offset("Ad"), ADMITTANCE.offset("Bd")
+_MD, _DD, _KD, _KF = (ADMITTANCE.offset(n) for n in ("Md", "Dd", "Kd", "Kf"))
+_LIMIT = ADMITTANCE.offset("limit")
+
+
+@njit
+def admittance_update(state, F_ext, F_d, constants):
+    """One period of (9) per translational axis, exact ZOH of ``M_d e'' + D_d e' + K_d e = u``
+    with ``u = -K_f (F_ext - F_d)`` held: ``state = [e; e'; e'']`` (9) in place, ``e``
+    clamped to ``limit`` (``e' = 0`` where clamped). A non-finite ``u`` leaves the state
+    (returns False)."""
+    c = constants
+    u = np.empty(3)
+    for i in range(3):
+        u[i] = -c[_KF + i] * (F_ext[i] - F_d[i])
+        if not math.isfinite(u[i]):
+            return False
+    for i in range(3):
+        e, ed = state[i], state[3 + i]
+        e_next = c[_AD + 4 * i] * e + c[_AD + 4 * i + 1] * ed + c[_BD + 2 * i] * u[i]
+        ed_next = c[_AD + 4 * i + 2] * e + c[_AD + 4 * i + 3] * ed + c[_BD + 2 * i + 1] * u[i]
+        if abs(e_next) > c[_LIMIT]:
+            e_next = min(max(e_next, -c[_LIMIT]), c[_LIMIT])
+            ed_next = 0.0
+        state[i], state[3 + i] = e_next, ed_next
+        state[6 + i] = (u[i] - c[_DD + i] * ed_next - c[_KD + i] * e_next) / c[_MD + i]
+    return True
 
 
 class AdmittanceFilter(LeafSystem):
@@ -282,14 +238,11 @@ class AdmittanceFilter(LeafSystem):
         - xdd_c
 
     Inputs (3 each, world): desired motion ``x_d`` (m), ``xd_d`` (m/s), ``xdd_d`` (m/s^2),
-    desired force ``F_d`` and measured force on the tool ``F_ext`` (N). Discrete state (one
-    group, 9): the deflection ``e = x_c - x_d``, its rate ``e'`` and ``e''``, updated every
-    ``period`` by the exact ZOH of ``M_d e'' + D_d e' + K_d e = -K_f (F_ext - F_d)`` per axis
-    (:func:`admittance_discretization`), ``e`` clamped to ``deflection_max``. Keeping the
-    deflection (not ``x_c`` itself) as state makes ``x_c = x_d`` exact when no force acts.
-    Outputs: ``x_c = x_d + e``, ``xd_c = xd_d + e'``, ``xdd_c = xdd_d + e''`` (feedthrough from
-    the desired inputs only; ``F_ext`` acts through the state, so no algebraic loop).
-    A non-finite input holds the state for that step.
+    desired force ``F_d`` and measured force on the tool ``F_ext`` (N). Discrete state (9):
+    the deflection ``e = x_c - x_d``, ``e'`` and ``e''``, updated every ``period`` by
+    :func:`admittance_update` (so ``x_c = x_d`` exactly when no force acts). Outputs ``x_c =
+    x_d + e``, ``xd_c = xd_d + e'``, ``xdd_c = xdd_d + e''``: feedthrough from the desired
+    inputs only (``F_ext`` acts through the state: no algebraic loop).
     """
 
     def __init__(self, impedance: ImpedanceConfig, config: AdmittanceConfig | None = None):
@@ -297,16 +250,12 @@ class AdmittanceFilter(LeafSystem):
         config = config if config is not None else AdmittanceConfig()
         impedance.validate("impedance")
         config.validate("admittance")
-        self._Md = np.asarray(impedance.Md[:3], float)
-        self._Kd = np.asarray(impedance.Kd[:3], float)
-        self._Kf = np.asarray(impedance.Kf[:3], float)
-        self._Dd = impedance.damping()[:3]
-        self._limit = config.deflection_max
-        pairs = [admittance_discretization(self._Md[i], self._Dd[i], self._Kd[i], config.period)
-                 for i in range(3)]
-        self._Ad = np.array([p[0] for p in pairs])  # (3, 2, 2)
-        self._Bd = np.array([p[1] for p in pairs])  # (3, 2)
-
+        Md, Kd, Dd = (np.asarray(impedance.Md[:3], float), np.asarray(impedance.Kd[:3], float),
+                      impedance.damping()[:3])
+        pairs = [admittance_discretization(Md[i], Dd[i], Kd[i], config.period) for i in range(3)]
+        self._constants = ADMITTANCE.pack(
+            Ad=[p[0] for p in pairs], Bd=[p[1] for p in pairs], Md=Md, Dd=Dd, Kd=Kd,
+            Kf=impedance.Kf[:3], limit=config.deflection_max)
         self._x_d = self.DeclareVectorInputPort("x_d", 3)
         self._xd_d = self.DeclareVectorInputPort("xd_d", 3)
         self._xdd_d = self.DeclareVectorInputPort("xdd_d", 3)
@@ -322,27 +271,9 @@ class AdmittanceFilter(LeafSystem):
                 name, 3, self._make_calc(port, offset),
                 prerequisites_of_calc=state | {self.input_port_ticket(port.get_index())})
 
-    def forcing(self, F_ext: np.ndarray, F_d: np.ndarray) -> np.ndarray:
-        """u = -K_f (F_ext - F_d) (N), the right-hand side of (9)."""
-        return -self._Kf * (np.asarray(F_ext, float) - np.asarray(F_d, float))
-
-    def step(self, state: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """One period of the filter: [e, e', e''] -> next, for the held forcing u (3,)."""
-        e, ed = state[0:3], state[3:6]
-        e_next = self._Ad[:, 0, 0] * e + self._Ad[:, 0, 1] * ed + self._Bd[:, 0] * u
-        ed_next = self._Ad[:, 1, 0] * e + self._Ad[:, 1, 1] * ed + self._Bd[:, 1] * u
-        clamped = np.abs(e_next) > self._limit
-        e_next = np.clip(e_next, -self._limit, self._limit)
-        ed_next = np.where(clamped, 0.0, ed_next)
-        edd_next = (u - self._Dd * ed_next - self._Kd * e_next) / self._Md
-        return np.concatenate([e_next, ed_next, edd_next])
-
     def _update(self, context, discrete_state):
-        u = self.forcing(self._F_ext.Eval(context), self._F_d.Eval(context))
-        if not np.all(np.isfinite(u)):
-            return
-        state = context.get_discrete_state(self._state_index).get_value()
-        discrete_state.get_mutable_vector(self._state_index).SetFromVector(self.step(state, u))
+        admittance_update(discrete_state.get_mutable_value(self._state_index),
+                          self._F_ext.Eval(context), self._F_d.Eval(context), self._constants)
 
     def _make_calc(self, port, offset: int):
         def calc(context, output: BasicVector):
@@ -427,10 +358,7 @@ class CartesianImpedanceClassic(LeafSystem):
         super().__init__()
         config.validate("impedance_classic")
         self._config = c = config
-        self._plant = panda.MakeControllerPlant(c.controller_model)
-        self._plant_context = self._plant.CreateDefaultContext()  # scratch only
-        self._tip = self._plant.GetFrameByName(panda.TOOL_TIP_FRAME)
-        self._world = self._plant.world_frame()
+        self._model = ToolPointModel(c.controller_model)
         self._R_WD = np.asarray(R_WD, float)
         self._q_null = np.asarray(q_null, float)
         self._K = np.array([c.translational_stiffness] * 3 + [c.rotational_stiffness] * 3)
@@ -448,12 +376,7 @@ class CartesianImpedanceClassic(LeafSystem):
 
     def compute_torque(self, q: np.ndarray, v: np.ndarray, x_eq: np.ndarray) -> np.ndarray:
         """The example's torque (before rate and torque limits)."""
-        plant, ctx = self._plant, self._plant_context
-        plant.SetPositions(ctx, q)
-        plant.SetVelocities(ctx, v)
-        X_WT = self._tip.CalcPoseInWorld(ctx)
-        J_wv = plant.CalcJacobianSpatialVelocity(ctx, JacobianWrtVariable.kV, self._tip,
-                                                 np.zeros(3), self._world, self._world)
+        X_WT, J_wv = self._model.pose_and_jacobian(q, v)
         J = np.vstack([J_wv[3:], J_wv[:3]])  # [J_v; J_w]
         error = np.concatenate([X_WT.translation() - x_eq,
                                 rotation_error(X_WT.rotation().matrix(), self._R_WD)])
@@ -461,6 +384,7 @@ class CartesianImpedanceClassic(LeafSystem):
         J_T_pinv = np.linalg.solve(J @ J.T + 1e-12 * np.eye(6), J)  # pinv(J^T), 6x7
         N = np.eye(7) - J.T @ J_T_pinv
         tau_null = N @ (self._k_n * (self._q_null - q) - self._d_n * v)
+        plant, ctx = self._model.plant, self._model.context
         coriolis = plant.CalcBiasTerm(ctx)
         gravity = -plant.CalcGravityGeneralizedForces(ctx)
         return tau_task + tau_null + coriolis + gravity
@@ -476,10 +400,6 @@ class CartesianImpedanceClassic(LeafSystem):
                 apply_torque_limits(tau, previous, panda.TAU_MAX, self._config.delta_tau_max))
         discrete_state.get_mutable_vector(self._x_eq_index).SetFromVector(
             a * self._x_d.Eval(context) + (1.0 - a) * x_eq)
-
-
-# ---------------------------------------------------------------------------------------------
-# Builders: controller Diagrams with the fixed interface of mfi_drake.control.interface
 
 
 def _desired_force(cb: ControllerDiagramBuilder, impedance: ImpedanceConfig, period: float):

@@ -1,28 +1,25 @@
-"""A simple baseline: gravity-compensated Cartesian PD on the tool point.
+"""A simple baseline (not one of the paper's): gravity-compensated Cartesian PD on the tool
+point, the smoke-test baseline and the "any controller that holds contact" of the estimator
+tests.
 
     tau = G^(q) + J_v^T (K_p (x_d - x) + D_p (x_d' - x')) + J_w^T (-K_r e_R - D_r w)
           + N^T (K_null (q_null - q) - D_null q')
 
-with ``e_R`` the axis-angle vector of ``R R_d^T`` (SO(3) error, Remark 1), J the
-tool-point Jacobian of the controller's own model and N = I - J^+ J the null-space projector
-(``J^+`` the damped pseudo-inverse of :mod:`mfi_drake.control.task_space`). The torque is
-computed in a 1 ms periodic update, held
-(zero-order hold), clamped to the joint torque limits and rate limited to 1000 Nm/s. It is
-not one of the paper's controllers: it is the foundation's smoke-test baseline and the
-"any controller that holds contact" of the estimator tests.
+with ``e_R`` the axis-angle vector of ``R R_d^T`` (Remark 1), J the tool-point Jacobian of the
+controller's own model and ``N = I - J^+ J`` (damped pseudo-inverse). Held between 1 ms
+updates, clamped to the joint torque limits and rate limited to 1000 N m/s.
 """
-
 
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydrake.multibody.tree import JacobianWrtVariable
 from pydrake.systems.framework import Diagram, LeafSystem
 
 from mfi_drake.control.estimator import RlsConfig
 from mfi_drake.control.interface import (
     AddEstimatorObserver,
     ControllerDiagramBuilder,
+    ToolPointModel,
     desired_rotation,
     initial_torque,
 )
@@ -79,10 +76,7 @@ class CartesianPdController(LeafSystem):
         super().__init__()
         config.validate("pd")
         self._config = config
-        self._plant = panda.MakeControllerPlant(config.controller_model)
-        self._plant_context = self._plant.CreateDefaultContext()  # scratch space only
-        self._tip = self._plant.GetFrameByName(panda.TOOL_TIP_FRAME)
-        self._world = self._plant.world_frame()
+        self._model = ToolPointModel(config.controller_model)
         self._R_WD = np.asarray(R_WD)
         self._q_null = check_vector(q_null, "pd.q_null", 7)
         self._K_p, self._D_p = np.diag(config.K_p), np.diag(config.D_p)
@@ -95,12 +89,7 @@ class CartesianPdController(LeafSystem):
         self.DeclareStateOutputPort("tau", self._tau_state)
 
     def compute_torque(self, q, v, x_d, xd_d) -> np.ndarray:
-        plant, ctx = self._plant, self._plant_context
-        plant.SetPositions(ctx, q)
-        plant.SetVelocities(ctx, v)
-        X_WT = self._tip.CalcPoseInWorld(ctx)
-        J = plant.CalcJacobianSpatialVelocity(ctx, JacobianWrtVariable.kV, self._tip,
-                                              np.zeros(3), self._world, self._world)
+        X_WT, J = self._model.pose_and_jacobian(q, v)
         J_w, J_v = J[:3], J[3:]
         twist = J @ v
         e_R = rotation_error(X_WT.rotation().matrix(), self._R_WD)
@@ -108,7 +97,8 @@ class CartesianPdController(LeafSystem):
         m = -self._K_r @ e_R - self._D_r @ twist[:3]
         N = np.eye(7) - damped_pseudo_inverse(J, 0.05, 0.05)[0] @ J
         tau_null = N.T @ (self._config.K_null * (self._q_null - q) - self._config.D_null * v)
-        return -plant.CalcGravityGeneralizedForces(ctx) + J_v.T @ f + J_w.T @ m + tau_null
+        gravity = -self._model.plant.CalcGravityGeneralizedForces(self._model.context)
+        return gravity + J_v.T @ f + J_w.T @ m + tau_null
 
     def _update(self, context, discrete_state) -> None:
         x = self._state.Eval(context)

@@ -1,35 +1,26 @@
 """The fixed port interface of every controller Diagram, and the helpers that build one.
 
-A controller of this package is a ``Diagram`` (``MakeUnifiedController``,
-``MakeImpedanceController``, ``MakeAdmittanceController``, ``MakePdController``,
-``MakeImpedanceClassicController``) with the SAME input ports, in this order, whether it reads
-them or not (:data:`CONTROLLER_INPUTS`, world frame, SI units):
+Every controller of this package (``MakeUnifiedController``, ``MakeImpedanceController``,
+``MakeAdmittanceController``, ``MakePdController``, ``MakeImpedanceClassicController``) is a
+``Diagram`` with the same input ports, in the order of :data:`CONTROLLER_INPUTS` (world frame,
+SI units), whether it reads them or not: ``state`` (14: q, v), ``tool_position``,
+``tool_velocity``, ``F_ext``, ``M_ext`` (3 each: the measured wrench on the tool at the tool
+point), ``x_d``, ``xd_d``, ``xdd_d``, ``F_d`` (3 each: the desired motion and force). These are
+the names of the station's and of the desired-trajectory source's outputs, so
+:func:`ConnectController` wires any controller by name. Outputs: ``tau`` (7, N m) first, then
+the logged signals it has (:data:`CONTROLLER_LOG_OUTPUTS`). Inputs a controller does not read
+go into one C++ ``Multiplexer`` named ``unused_inputs`` that is never evaluated.
 
-- ``state`` (14): q and v of the arm; ``tool_position``, ``tool_velocity`` (3 each): the tool
-  point T; ``F_ext``, ``M_ext`` (3 each): the measured wrench on the tool at T;
-- ``x_d``, ``xd_d``, ``xdd_d``, ``F_d`` (3 each): the desired motion and force.
-
-These are the names of the station's outputs (:func:`mfi_drake.station.station.MakeStation`)
-and of :class:`~mfi_drake.control.trajectories.DesiredTrajectorySource`'s, so
-:func:`ConnectController` wires any controller by name. The tool orientation is not an input:
-each controller computes it from ``state`` with its own model.
-
-Outputs: ``tau`` (7, N m, joint torques) first, then the internal signals worth logging that
-the controller has (:data:`CONTROLLER_LOG_OUTPUTS`; the run log's names, see
-:data:`mfi_drake.run.simulation.LOG_SIGNALS`). Inputs a controller does not read go into one
-C++ ``Multiplexer`` named ``unused_inputs`` whose output nothing reads (never evaluated).
-
-The estimator slot of the unified controller (:data:`ESTIMATOR_OUTPUTS`): any ``System``
-whose input ports are named after controller inputs (each is connected to it) and whose
-output ports include ``Ke_hat``, ``De_hat``, ``xe_hat`` (3 each), ``in_contact`` (1: 0.0 or
-1.0), and, when the replanner runs (c1), ``Ke_last``, ``De_last``, ``push_sign`` (3 each) can
-stand in for :class:`~mfi_drake.control.estimator.RlsEnvironmentEstimator`.
+The unified controller's estimator slot takes any ``System`` whose input ports are named after
+controller inputs and whose outputs include :data:`ESTIMATOR_OUTPUTS` (``Ke_last``,
+``De_last``, ``push_sign`` only when the replanner runs).
 """
 
 from __future__ import annotations
 
 import numpy as np
 from pydrake.math import RollPitchYaw, RotationMatrix
+from pydrake.multibody.tree import JacobianWrtVariable
 from pydrake.systems.framework import Diagram, DiagramBuilder, InputPort, OutputPort, System
 from pydrake.systems.primitives import Multiplexer, PassThrough
 
@@ -45,13 +36,12 @@ CONTROLLER_INPUTS: dict[str, int] = {
 #: The inputs that come from the station (the rest from the desired-trajectory source).
 STATION_SIGNALS = ("state", "tool_position", "tool_velocity", "F_ext", "M_ext")
 DESIRED_SIGNALS = ("x_d", "xd_d", "xdd_d", "F_d")
-#: The log outputs a controller may have besides ``tau``, in port order.
+#: The log outputs a controller may have besides ``tau``, in port order (``xd_r`` is logged,
+#: not written to run.npz: the run computes ``s`` from it).
 CONTROLLER_LOG_OUTPUTS = ("x_r", "F_r", "Ke_hat", "De_hat", "xe_hat", "in_contact", "s", "z",
                           "Md", "Dd", "Kd", "Kf", "xd_r")
-#: ``xd_r`` (3, the reference velocity) is logged, not written to run.npz: with it the run
-#: computes ``s`` after the run (:data:`mfi_drake.run.simulation.DERIVED_FROM`).
 #: name -> size of the estimator outputs the unified controller reads (target model (17):
-#: the first four; the replanner (15-16), c1 only: Ke_last, De_last, xe_hat, push_sign).
+#: the first four; the replanner (15)-(16), c1 only: Ke_last, De_last, xe_hat, push_sign).
 ESTIMATOR_OUTPUTS: dict[str, int] = {
     "Ke_hat": 3, "De_hat": 3, "xe_hat": 3, "in_contact": 1,
     "Ke_last": 3, "De_last": 3, "push_sign": 3,
@@ -163,6 +153,26 @@ def ConnectEstimator(cb: ControllerDiagramBuilder, estimator: System,
 def desired_rotation(rpy_d) -> np.ndarray:
     """R_WD of a desired tool orientation given as roll-pitch-yaw (rad)."""
     return RotationMatrix(RollPitchYaw(np.asarray(rpy_d, float))).matrix()
+
+
+class ToolPointModel:
+    """A controller's own model of the arm (inertial set ``inertials``) with one scratch
+    context (it carries nothing between calls: each call sets ``q`` and ``v`` first)."""
+
+    def __init__(self, inertials: str):
+        self.plant = panda.MakeControllerPlant(inertials)
+        self.context = self.plant.CreateDefaultContext()
+        self._tip = self.plant.GetFrameByName(panda.TOOL_TIP_FRAME)
+        self._world = self.plant.world_frame()
+
+    def pose_and_jacobian(self, q: np.ndarray, v: np.ndarray):
+        """``(X_WT, J)`` at ``(q, v)``: the tool point's pose and its spatial-velocity
+        Jacobian (6 x 7, rows ``[J_w; J_v]``, world)."""
+        self.plant.SetPositions(self.context, q)
+        self.plant.SetVelocities(self.context, v)
+        return self._tip.CalcPoseInWorld(self.context), self.plant.CalcJacobianSpatialVelocity(
+            self.context, JacobianWrtVariable.kV, self._tip, np.zeros(3), self._world,
+            self._world)
 
 
 def initial_torque(q0, inertials: str) -> np.ndarray:

@@ -1,20 +1,13 @@
 """The paper's unified controller, wired: c1 (with trajectory adaptation) and c2 (without).
 
-c1 (eqs. 10-30): RLS environment estimator (10-14) -> MPC replanner (15-16) ->
-time-varying target model (17) -> dynamic compensator z (19, 23) -> robust model-reaching
-torque law (20, 25-27, 30). c2 is the same without replanning: ``x_r = x_d``, ``F_r = F_d``
-(the estimator still drives the target-model switch, as in the paper).
-
-:func:`MakeUnifiedController` returns the controller as a Diagram with the fixed port
-interface of :mod:`mfi_drake.control.interface` (inputs ``state``, ``tool_position``,
-``tool_velocity``, ``F_ext``, ``M_ext``, ``x_d``, ``xd_d``, ``xdd_d``, ``F_d``; outputs ``tau``,
-``x_r``, ``F_r``, ``Ke_hat``, ``De_hat``, ``xe_hat``, ``in_contact``, ``s``, ``z``, ``Md``,
-``Dd``, ``Kd``, ``Kf``). Its subsystems are named ``estimator``, ``replanner`` (c1 only),
-``target_model``, ``compensator`` and ``controller``. The estimator may be any system with the
-estimator's ports (``estimator=``; :data:`~mfi_drake.control.interface.ESTIMATOR_OUTPUTS`).
+c1: RLS environment estimator (10)-(14) -> MPC replanner (15)-(16) -> time-varying target
+model (17) -> dynamic compensator (19), (23) -> robust model-reaching torque law (20),
+(25)-(27), (30). c2 is the same without replanning: ``x_r = x_d``, ``F_r = F_d`` (the estimator
+still drives the target model's switch). :func:`MakeUnifiedController` returns it as a Diagram
+with the fixed port interface of :mod:`mfi_drake.control.interface`; its subsystems are named
+``estimator``, ``replanner`` (c1 only), ``target_model``, ``compensator`` and ``controller``.
 c1's replanner previews the desired trajectory over its horizon, so it is given the
-:class:`~mfi_drake.control.trajectories.DesiredTrajectory` itself (the one the Diagram's
-``x_d``... inputs come from); c2 follows the ``x_d``, ``xd_d``, ``xdd_d``, ``F_d`` inputs.
+:class:`~mfi_drake.control.trajectories.DesiredTrajectory` the ``x_d``... inputs come from.
 """
 
 from dataclasses import dataclass, field
@@ -55,12 +48,9 @@ ERROR_PORTS = ("e_pr", "e_pr_dot", "e_fr")
 
 def ConnectCompensatorLoop(builder: DiagramBuilder, controller, compensator,
                            target_model) -> None:
-    """Wires the loop of eqs. 19-20: the controller's errors and the target model's matrices
-    into the compensator, its ``z`` and ``z_dot`` back into the controller.
-
-    The controller's ``errors`` output (18: ``[e_pr; e_pr'; e_fr]``) feeds the compensator's
-    three inputs through a C++ ``Demultiplexer`` named ``errors_split`` (one Python callback
-    per evaluation instead of three)."""
+    """Wires the loop of (19)-(20): the controller's ``errors`` (18, ``[e_pr; e_pr'; e_fr]``,
+    split by a C++ ``Demultiplexer`` named ``errors_split``) and the target model's matrices
+    into the compensator, its ``z`` and ``z_dot`` back into the controller."""
     demux = builder.AddNamedSystem("errors_split", Demultiplexer([6, 6, 6]))
     builder.Connect(controller.GetOutputPort("errors"), demux.get_input_port(0))
     for i, name in enumerate(ERROR_PORTS):
@@ -85,14 +75,11 @@ class UnifiedControllerConfig:
     target_model: TargetModelConfig = field(default_factory=TargetModelConfig)
     compensator: CompensatorConfig = field(default_factory=CompensatorConfig)
     model_reaching: ModelReachingConfig = field(default_factory=ModelReachingConfig)
-    # The plant that eq. (27)'s measured model-error bounds are computed against
-    # (model_reaching.bounds: measured): its inertial set ("G" or "RL") and whether it has
-    # the identified joint friction. A run takes them from its scenario's station; on a real
-    # robot, the best model of it that you have.
+    # The plant (27)'s measured model-error bounds are computed against: its inertial set
+    # ("G" or "RL") and whether it has joint friction (a run takes them from its station).
     plant_inertials: str = "G"
     plant_friction: bool = False
-    # Per-axis bound (N, N m) of the force sensor's error, in delta_F of (27) (the disturbance
-    # F~ of (7)); None: 0. A run takes it from its station's sensor (bounds.sensor_error_bound).
+    # N, N m per axis: the force sensor's error bound in delta_F of (27); None: 0.
     sensor_error: list[float] | None = None
 
     def validate(self, path: str = "") -> None:
@@ -111,17 +98,11 @@ def AddUnifiedControllerSystems(cb: ControllerDiagramBuilder, config: UnifiedCon
     """Adds c1 (``replan=True``) or c2 to the controller builder ``cb`` and exports its
     outputs (:func:`MakeUnifiedController` for the arguments).
 
-    ``force_axes`` (6 bools; default: the target model's,
-    :func:`~mfi_drake.control.target_model.force_controlled_axes`): the axes along which the
-    controller regulates the contact force, the only ones whose measured force the torque law
-    cancels and whose plan the replanner conforms to the estimate (``model_reaching.
-    external_force``, ``replanner.environment_axes``); a controller whose force loop is
-    outside the target model (c4's admittance filter) passes its own.
-
-    ``reference`` (only with ``replan=False``) maps ``x_r, xd_r, xdd_r, F_r`` to an output
-    port of ``cb`` or to the name of a controller input (default :data:`DESIRED_REFERENCE`),
-    e.g. the compliant reference of an admittance filter (baseline c4,
-    :mod:`mfi_drake.baselines.impedance`)."""
+    ``force_axes`` (6 bools; default the target model's ``force_controlled_axes``): the axes
+    whose measured force the torque law cancels and whose plan the replanner conforms to the
+    estimate; c4 passes its admittance filter's. ``reference`` (only with ``replan=False``)
+    maps ``x_r, xd_r, xdd_r, F_r`` to an output port of ``cb`` or to the name of a controller
+    input (default :data:`DESIRED_REFERENCE`)."""
     if replan and reference is not None:
         raise ConfigError("reference", "is the replanner's when replan=True")
     if replan and not isinstance(trajectory, DesiredTrajectory):
@@ -155,8 +136,6 @@ def AddUnifiedControllerSystems(cb: ControllerDiagramBuilder, config: UnifiedCon
                                                     force_axes, q0, rpy_d)
 
     cb.ExportOutput(controller.GetOutputPort("tau"), "tau")
-    # xd_r: logged (not written) so that the run computes s from the log after the run
-    # (mfi_drake.run.simulation.DERIVED_FROM)
     for name in ("x_r", "F_r", "xd_r"):
         source = reference[name]
         cb.ExportOutput(cb.InputAsOutput(source) if isinstance(source, str) else source, name)
@@ -179,9 +158,7 @@ def _AddReplanner(cb: ControllerDiagramBuilder, config: UnifiedControllerConfig,
                                              config.target_model)[:3]))
     for name in ("tool_position", "tool_velocity"):
         cb.ConnectInput(name, replanner.GetInputPort(name))
-    # The MPC (15-16) plans with the last contact's estimate, kept after a release, and
-    # with the unilateral bound from the push direction seen at contact onset (estimator
-    # equations' docstring, "Unilateral contact"); the target model (17) switches on Ke_hat.
+    # (15)-(16) plan with the last contact's estimate and the push direction at its onset.
     for source, name in (("Ke_last", "Ke_hat"), ("De_last", "De_hat"), ("xe_hat", "xe_hat"),
                          ("push_sign", "push_sign")):
         cb.builder.Connect(estimator.GetOutputPort(source), replanner.GetInputPort(name))
@@ -196,8 +173,6 @@ def _AddLawAndCompensator(cb: ControllerDiagramBuilder, config: UnifiedControlle
     other and to the target model; returns ``(controller, compensator)``."""
     tm = config.target_model
     Kf_force = force_gain_at_force_control(tm.Kf, tm.Kf_contact)
-    # With force_admission "target_model" the measured force is cancelled along the force
-    # axes in step with the target model's K_f (model_reaching.equations, "External force").
     admits = config.model_reaching.external_force == "force_axes" and \
         config.model_reaching.force_admission == "target_model"
     controller = AddRobustModelReachingController(
@@ -214,9 +189,8 @@ def _AddLawAndCompensator(cb: ControllerDiagramBuilder, config: UnifiedControlle
             cb.ConnectInput(source, controller.GetInputPort(name))
         else:
             cb.builder.Connect(source, controller.GetInputPort(name))
-    # (19) held on the pure motion axes in contact, in step with the same switch
-    # (compensator docstring, "Held integration"); a target model without a switch (c3's
-    # fixed impedance: K_f the same in free space and contact) has no contact phase to follow.
+    # (19) held on the pure motion axes in step with the switch (docs/design/compensator.md);
+    # a target model without a switch (c3) has no contact phase to follow.
     switches = any(a != b for a, b in zip(tm.Kf, tm.Kf_contact, strict=True))
     compensator = cb.AddNamedSystem("compensator", DynamicCompensator(
         config.compensator, Kf_force=Kf_force if switches else None))
@@ -231,11 +205,10 @@ def MakeUnifiedController(config: UnifiedControllerConfig | None = None, *,
     """The paper's controller as a Diagram: c1 (``replan=True``) or c2 (``replan=False``).
 
     ``config`` (the paper's values by default), ``trajectory`` (c1: the desired trajectory
-    the replanner previews), ``q0`` (7, rad: the expected initial configuration; the first
-    held torque is the model's gravity there), ``rpy_d`` (3, rad: the tool orientation
-    reference; default ``model_reaching.tool_down_yaw``'s), ``estimator`` (a System with the
-    estimator's ports, in place of the RLS), ``name`` (default ``c1`` / ``c2``). Ports: module
-    docstring."""
+    the replanner previews), ``q0`` (7, rad: the expected start; the first held torque is
+    the model's gravity there), ``rpy_d`` (3, rad: the tool orientation reference),
+    ``estimator`` (a System with the estimator's ports, in place of the RLS), ``name``
+    (default ``c1`` / ``c2``)."""
     config = config if config is not None else UnifiedControllerConfig()
     config.validate()
     cb = ControllerDiagramBuilder(name or ("c1" if replan else "c2"))

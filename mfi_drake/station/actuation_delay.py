@@ -1,12 +1,5 @@
-"""A delay of the actuation by whole plant steps: the latency of an LCM round trip in simulation.
-
-The wired station has none (a controller's update at ``t_k`` reads the state ``x_(k+1)`` the
-plant has just stepped to: :mod:`mfi_drake.station.station`). On the real robot the command the
-controller computes from status k reaches the joints one period or more later (the LCM hop to
-the driver and libfranka's next 1 kHz tick). ``station.plant.actuation_delay_steps = N`` puts
-``N`` steps between the controller's torque and the plant (:class:`ActuationDelay`): 1 is the
-lock-step LCM path's latency (tests/hardware/test_hardware.py), so a controller's gains can be
-checked against the latency before it runs over LCM.
+"""A delay of the actuation by whole plant steps (``station.plant.actuation_delay_steps``):
+the latency of the real robot's command path in simulation (docs/design/station.md).
 """
 
 import numpy as np
@@ -24,12 +17,9 @@ class ActuationDelay(LeafSystem):
         output_ports:
         - y
 
-    Discrete state: the ``num_steps`` last inputs, oldest first (``num_steps * size``); the
-    output is the oldest (a state output: no direct feedthrough). At initialization every slot
-    is filled with the input then: the controller's torque *before* its own initialization
-    event (Drake runs them simultaneously), so its default must be a sensible torque (the
-    model-reaching law's is its gravity hold at ``q0``); then the delay adds no start-up
-    transient. A periodic update at ``period`` shifts the register.
+    Discrete state: the ``num_steps`` last inputs, oldest first; the output is the oldest (no
+    direct feedthrough). Initialization fills every slot with the input then; a periodic
+    update at ``period`` shifts the register.
     """
 
     def __init__(self, size: int, num_steps: int, period: float):

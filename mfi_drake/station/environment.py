@@ -1,25 +1,10 @@
-"""Contact environments: a compliant hydroelastic surface and the rigid hydroelastic tool tip.
-
-The surface is a compliant layer of modulus E and thickness h under the plane through
-``point`` with outward normal ``normal`` (pressure = E * depth / h), represented by default
-as Drake's compliant half space (``geometry="half_space"``, the field analytic) or as a
-compliant box whose top face is the surface (``"box"``, the field on the box's tetrahedra;
-the same force law for depths below h, about twice the cost per step:
-``analysis/contact_resolution_study.py``).
-The tool tip is a rigid hydroelastic sphere whose tessellation is set by
-``tip_resolution_hint``. Against a sphere of radius r the normal force grows like
-``F = pi r E delta^2 / h`` (delta the penetration, h the slab thickness), so the effective
-stiffness around an operating force is measured by a quasi-static probe
-(:mod:`mfi_drake.station.probe`) rather than stated.
-
-A contact fault "contact lost and made again": with ``motion_times``/``motion_offsets`` set,
-the station mounts the surface box on a prismatic slide along its normal, driven by the
-plant's own implicit PD actuator (stiff, with gravity feed-forward) to a prescribed
-piecewise-linear offset ``o(t)`` along the outward normal (``o < 0``: the surface steps away
-from a tool above it). The robot then has one more degree of freedom in the plant (the
-slide), never seen by a controller. The probe measures the material on a welded surface.
+"""Contact environments: the compliant hydroelastic surface (a layer of modulus E and
+thickness h under a plane, pressure ``E depth / h``, as a half space or a box) and the rigid
+hydroelastic tool tip; optionally a surface moving along its normal. Against the tip sphere of
+radius r the force grows like ``F = pi r E delta^2 / h``, so the effective stiffness is
+measured by the probe (:mod:`mfi_drake.station.probe`). docs/design/contact_world.md and
+docs/design/station.md explain the choices.
 """
-
 
 import dataclasses
 import logging
@@ -61,10 +46,11 @@ TIP_RESOLUTION = (2.0e-3, 2.0 * panda.TOOL_TIP_RADIUS)
 MOVING_SURFACE_MASS = 2.0
 MOVING_SURFACE_KP = 1.0e6
 MOVING_SURFACE_KD = 2.0 * np.sqrt(MOVING_SURFACE_KP * MOVING_SURFACE_MASS)
+
+
 class _NoDeformableHalfSpaceWarning(logging.Filter):
-    """Drops Drake's warning that a half space takes no part in *deformable* (FEM) contact,
-    printed at every context of a plant holding one: no body here is deformable, and the
-    half space's hydroelastic contact with the tool is unaffected (the study's probe)."""
+    """Drops Drake's warning that a half space takes no part in deformable (FEM) contact:
+    no body here is deformable."""
 
     def filter(self, record: logging.LogRecord) -> bool:
         return "half spaces are not currently supported for deformable" not in record.getMessage()
@@ -73,14 +59,11 @@ class _NoDeformableHalfSpaceWarning(logging.Filter):
 logging.getLogger("drake").addFilter(_NoDeformableHalfSpaceWarning())
 
 
-#: How the surface's collision geometry is represented: a compliant half space bounded by the
-#: surface plane (pressure ``E * depth / slab_thickness``, evaluated analytically: the cheapest
-#: pair, see ``analysis/contact_resolution_study.py``) or a compliant box ``2 * slab_thickness``
-#: thick (the same field down to ``slab_thickness`` below the surface, on a tetrahedral mesh).
+#: The surface's collision geometry: a compliant half space (the field analytic, the cheapest)
+#: or a compliant box ``2 * slab_thickness`` thick (the same field down to ``slab_thickness``).
 SURFACE_GEOMETRIES = ("half_space", "box")
-#: Which side of the contact carries the compliance: the surface (``rigid`` tip, the physical
-#: reading) or the tip (``compliant``: the tip sphere with the modulus that gives the surface's
-#: force law, on a rigid surface; a study option, see :func:`equivalent_tip_modulus`).
+#: Which side carries the compliance: the surface (``rigid`` tip) or the tip (``compliant``,
+#: a study option: :func:`equivalent_tip_modulus` on a rigid surface).
 TIP_MODELS = ("rigid", "compliant")
 #: Largest offset (m) and speed (m/s) a prescribed surface motion may have.
 MOVING_SURFACE_MAX_OFFSET = 0.2
@@ -95,19 +78,11 @@ class SurfaceConfig:
     normal: list[float] = field(default_factory=lambda: [0.0, 0.0, 1.0])    # outward, W
     hydroelastic_modulus: float = 1.0e5   # Pa
     slab_thickness: float = 0.01          # m, compliant layer over the rigid core
-    # Contact dissipation, the compliant material's. The SAP solver (the default
-    # discrete_contact_approximation) uses a linear Kelvin-Voigt law, damping = tau x
-    # stiffness, with tau the sum of the two geometries' relaxation_time (s); the rigid tip
-    # adds none (ToolContactConfig). The default, 0.2 s, is what Drake gives a pair with none
-    # set (0.1 s on each geometry): no material (a restitution near 0.1 at 0.1 m/s). The
-    # scenarios state theirs from a coefficient of restitution (mfi_drake.station.restitution,
-    # mfi_drake.station.probe.drop_test). SAP ignores hunt_crossley_dissipation (s/m), which
-    # TAMSI, "similar" and "lagged" use (the compliant geometry's for a rigid-compliant pair).
+    # s, SAP's dissipation (damping = tau x stiffness, tau summed over the pair); the default
+    # is Drake's for a pair with none set. The scenarios state theirs from a restitution.
     relaxation_time: float = 0.2
-    hunt_crossley_dissipation: float = 5.0
-    # Coulomb coefficient (static = dynamic). Drake combines a pair's as
-    # 2 mu_A mu_B / (mu_A + mu_B): the scenarios give the tool the same value.
-    friction: float = 0.3
+    hunt_crossley_dissipation: float = 5.0  # s/m, TAMSI / similar / lagged only
+    friction: float = 0.3  # Coulomb, static = dynamic (Drake combines a pair's harmonically)
     geometry: str = "half_space"          # collision representation, SURFACE_GEOMETRIES
     visual_size: list[float] = field(default_factory=lambda: [0.4, 0.4, 0.02])  # m (x, y used)
     # Prescribed motion along the outward normal (contact fault): knot times (s) and offsets
@@ -207,11 +182,8 @@ class ToolContactConfig:
     # Pa, modulus of a compliant tip; 0 = equivalent_tip_modulus(surface). Unused when rigid.
     tip_modulus: float = 0.0
     friction: float = 0.3
-    # s, SAP's dissipation, added to the surface's (see SurfaceConfig): 0, a steel ball on a
-    # compliant material loses its energy in the material.
-    relaxation_time: float = 0.0
-    # s/m, TAMSI/similar/lagged: Drake takes the compliant geometry's value, so a rigid tip's
-    # is never used, and a compliant tip (standing in for the surface) takes the surface's.
+    relaxation_time: float = 0.0  # s, added to the surface's (a steel ball loses none)
+    # s/m: Drake takes the compliant geometry's, so a rigid tip's is never used.
     hunt_crossley_dissipation: float = 5.0
 
     def validate(self, path: str) -> None:
@@ -238,12 +210,9 @@ def AddDissipativeContactMaterial(props: ProximityProperties, config) -> None:
 
 
 def equivalent_tip_modulus(surface: SurfaceConfig) -> float:
-    """Modulus (Pa) of a compliant tip sphere on a rigid plane with the surface's force law.
-
-    A rigid sphere of radius r pressed by delta into a compliant layer (pressure
-    ``E depth / h``) carries ``F = pi r E delta^2 / h``; a compliant sphere (Drake's field
-    ``E_t (1 - rho / r)``, rho the distance from the centre) on a rigid plane carries
-    ``F = pi E_t delta^2`` to first order in delta / r: ``E_t = E r / h``.
+    """Modulus (Pa) of a compliant tip sphere on a rigid plane with the surface's force law:
+    a rigid sphere in the layer carries ``F = pi r E delta^2 / h``, a compliant sphere (field
+    ``E_t (1 - rho / r)``) on a plane ``F = pi E_t delta^2`` to first order: ``E_t = E r / h``.
     """
     return surface.hydroelastic_modulus * panda.TOOL_TIP_RADIUS / surface.slab_thickness
 
@@ -282,19 +251,12 @@ def AddSurface(plant: MultibodyPlant, config: SurfaceConfig,
                movable: bool = False, rigid: bool = False) -> ModelInstanceIndex | None:
     """Adds the compliant hydroelastic surface (collision and a box visual) to ``plant``.
 
-    The surface plane passes through ``point`` with outward normal ``normal``. As a
-    ``half_space`` (``config.geometry``) its pressure is ``E * depth / slab_thickness`` at any
-    depth below the plane (Drake's compliant half space); as a ``box`` the box is
-    ``2 * slab_thickness`` thick, so that Drake's box pressure field (zero on the boundary,
-    ``hydroelastic_modulus`` at the deepest interior point, linear in between) rises by the
-    same ``E / slab_thickness`` per metre of penetration down to ``slab_thickness``. Either
-    is a compliant slab of that thickness over a rigid core, for a tip that stays within the
-    layer. ``rigid``: the same geometry as rigid hydroelastic (for a compliant tip).
-
-    Welded to the world unless ``movable`` and the config prescribes a motion: then the box
-    is a body of model instance ``surface`` on the prismatic joint ``surface_slide`` along the
-    normal, with a PD-controlled actuator; returns that instance (the caller connects the
-    plant's desired-state input of it, e.g. to :class:`SurfaceMotionSource`), else None.
+    The plane passes through ``point`` with outward normal ``normal``; a ``box`` is ``2 *
+    slab_thickness`` thick, so that Drake's box field rises by the half space's ``E /
+    slab_thickness`` per metre down to ``slab_thickness``. ``rigid``: rigid hydroelastic
+    (for a compliant tip). Welded to the world unless ``movable`` and the config prescribes a
+    motion: then the box is a body of model instance ``surface`` on the PD-actuated prismatic
+    joint ``surface_slide`` along the normal, and that instance is returned (else None).
     """
     X_WS = config.pose()
     size = [config.visual_size[0], config.visual_size[1], 2.0 * config.slab_thickness]

@@ -1,26 +1,7 @@
-"""A Kelvin-Voigt environment with an exact truth: a light plate on a spring and a damper.
-
-The surface of scenario ``kelvin_voigt`` is a plate on a prismatic joint along the surface
-normal (``kv_slide``), held by a linear spring (Drake's ``PrismaticSpring``, stiffness ``K_e``)
-and the joint's own viscous damping (``D_e``); its top face rests at ``x_e`` (the station
-surface's ``point``: the spring's free length is offset by the plate's weight, so the plate's
-equilibrium under gravity is exactly there). The tool touches the plate through a compliant
-hydroelastic contact much stiffer than the spring, so the force on the tool is eq. (8),
-``F = K_e (x_e - x) + D_e (-x')`` along the normal, up to two small effects (stated, and
-bounded by :func:`truth_error_bounds`):
-
-- the contact in series with the spring: ``K = K_e k_c / (K_e + k_c)``, ``k_c`` the contact's
-  own local stiffness (sphere on a compliant layer, ``F = pi r E delta^2 / h``, so
-  ``k_c = 2 sqrt(pi r E F / h)``: 1.6e6 N/m at 10 N with the defaults, -0.2 % on ``K_e``.
-  The tessellated tip sphere is softer than that sphere: the probe
-  (:func:`mfi_drake.station.probe.simulate_probe` on the plate, spring and contact in series)
-  measures 2980 N/m at 10 N (-0.7 %), 2969 N/m at 5 N (-1.0 %), 2944 N/m at 2 N (-1.9 %),
-  which ``tests/station/test_kelvin_voigt.py`` checks (< 2 % from 2 N up);
-- the plate's inertia, ``m x''``: relative to the spring force ``m w^2 / K_e`` at a
-  frequency ``w`` of the motion (0.05 kg on 3 kN/m: 0.07 % at 1 Hz, 1.6 % at 5 Hz; the plate
-  on the spring alone rings at ``sqrt(K_e / m) / 2 pi`` = 39 Hz, damped by ``D_e``).
-
-The truth written to run.json is ``K_e``, ``D_e`` and ``x_e`` as configured.
+"""A Kelvin-Voigt environment with an exact truth (8): a light plate on a spring ``K_e`` and a
+damper ``D_e`` along the surface normal, touched through a much stiffer hydroelastic contact.
+The effects of the series contact and of the plate's inertia are bounded by
+:func:`truth_error_bounds`; docs/design/station.md gives their sizes.
 """
 
 import math

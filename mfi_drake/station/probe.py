@@ -1,19 +1,13 @@
-"""Quasi-static probe of a surface's effective stiffness along its normal.
+"""Quasi-static probe of a surface's effective stiffness along its normal, and the drop test.
 
-The tool's tip sphere, with the same hydroelastic properties as in the station, rides a
-prismatic joint along the surface normal (no gravity, joint damping for quasi-statics) and is
-pushed into the surface by a force that ramps slowly from 0 to twice the operating force. The
-effective linear stiffness is the slope ``dF/d(delta)`` of a least-squares line through the
-samples whose force lies within +-20 % of the operating force (delta = penetration of the
-sphere's lowest point below the undeformed surface). Results are cached on disk
-(``$XDG_CACHE_HOME/mfi-drake/probe.json``, else ``~/.cache``) keyed by a hash of the configs,
-so runs stay fast; a cache that cannot be read or written is ignored.
-
-The drop test (:func:`drop_test`) uses the same tip on the same slide, undamped and free: a
-body of the arm's reflected mass (:func:`reflected_mass`) meets the surface at the approach
-speed and leaves it; its restitution, peak force, penetration and contact duration are
-cached the same way. :func:`calibrate_dissipation` finds the dissipation that gives a stated
-restitution (:mod:`mfi_drake.station.restitution` for the closed form).
+The tool's tip sphere, with the station's hydroelastic properties, rides a prismatic joint
+along the surface normal (no gravity). The probe pushes it in by a force ramping from 0 to
+twice the operating force (joint damping keeps it quasi-static): the effective stiffness is
+the least-squares slope ``dF/d(delta)`` of the samples within +-20 % of the operating force.
+The drop test lets a body of the arm's reflected mass meet the surface at the approach speed:
+restitution, peak force, penetration, contact duration. Results are cached on disk
+(``$XDG_CACHE_HOME/mfi-drake/probe.json``, else ``~/.cache``) keyed by a hash of the inputs; a
+cache that cannot be read or written is ignored. docs/design/contact_world.md uses them.
 """
 
 from __future__ import annotations
@@ -120,15 +114,11 @@ def simulate_probe(surface: SurfaceConfig, tool: ToolContactConfig, operating_fo
                    ) -> tuple[np.ndarray, np.ndarray]:
     """Runs the probe; returns (penetration m, normal contact force N) samples.
 
-    The contact's dissipation (SAP's relaxation time, Hunt-Crossley) is switched off in the
-    probe so that the contact force is the elastic one at any ramp speed (with SAP's default
-    0.1 s relaxation time the damping force adds tau F / t, about 7 % at 10 N on this ramp);
-    the prismatic joint's own damping keeps the probe quasi-static. ``dissipation=True`` keeps
-    it (:func:`contact_relaxation_time` compares the two). The push ramps from 0 to
-    ``force_max`` (default twice the operating force) at ``2 operating_force / 3 s``. With an
-    enabled ``plate`` (:mod:`mfi_drake.station.kelvin_voigt`) the probe pushes on the plate (its
-    joint
-    undamped: the elastic force of spring and contact in series).
+    The push ramps from 0 to ``force_max`` (default twice the operating force) at ``2
+    operating_force / 3 s``. The contact's dissipation is off unless ``dissipation`` (so the
+    force is the elastic one at any ramp speed: SAP's default 0.1 s would add about 7 % at
+    10 N). With an enabled ``plate`` the probe pushes on it (its joint undamped: spring and
+    contact in series).
     """
     force_max = 2.0 * operating_force if force_max is None else float(force_max)
     ramp_time = PROBE_RAMP_TIME * force_max / (2.0 * operating_force)
@@ -164,28 +154,34 @@ def simulate_probe(surface: SurfaceConfig, tool: ToolContactConfig, operating_fo
 def effective_stiffness(surface: SurfaceConfig, tool: ToolContactConfig,
                         operating_force: float, time_step: float = 0.001,
                         use_cache: bool = True, plate: KelvinVoigtConfig | None = None) -> dict:
-    """Effective normal stiffness (N/m) of ``surface`` (or of an enabled Kelvin-Voigt
-    ``plate``) around ``operating_force`` (N).
-
-    Returns ``{"stiffness": N/m, "penetration_at_operating_force": m, "operating_force": N,
-    "cached": bool}``.
-    """
+    """Effective normal stiffness of ``surface`` (or of an enabled Kelvin-Voigt ``plate``)
+    around ``operating_force`` (N): ``{"stiffness": N/m, "penetration_at_operating_force": m,
+    "operating_force": N, "cached": bool}``."""
     plate = plate if plate is not None and plate.enabled else None
-    key = _key(surface, tool, operating_force, time_step)
-    if plate is not None:
-        key = _key(surface, tool, operating_force, time_step, extra=asdict(plate))
-    cached = _cache_get(key) if use_cache else None
-    if cached is not None:
-        return {**cached, "cached": True}
-    penetration, force = simulate_probe(surface, tool, operating_force, time_step, plate)
-    result = {
-        "stiffness": fit_effective_stiffness(penetration, force, operating_force),
-        "penetration_at_operating_force": float(np.interp(operating_force, force, penetration)),
-        "operating_force": float(operating_force),
-    }
+    key = _key(surface, tool, operating_force, time_step,
+               extra=asdict(plate) if plate is not None else None)
+
+    def probe() -> dict:
+        penetration, force = simulate_probe(surface, tool, operating_force, time_step, plate)
+        return {"stiffness": fit_effective_stiffness(penetration, force, operating_force),
+                "penetration_at_operating_force": float(np.interp(operating_force, force,
+                                                                  penetration)),
+                "operating_force": float(operating_force)}
+
+    result, cached = _cached(key, use_cache, probe)
+    return {**result, "cached": cached}
+
+
+def _cached(key: str, use_cache: bool, compute):
+    """``(value, cached)``: the value stored under ``key``, else ``compute()`` (JSON-able),
+    stored when ``use_cache``."""
+    value = _cache_get(key) if use_cache else None
+    if value is not None:
+        return value, True
+    value = compute()
     if use_cache:
-        _cache_put(key, result)
-    return {**result, "cached": False}
+        _cache_put(key, value)
+    return value, False
 
 
 def _cache_get(key: str):
@@ -234,37 +230,30 @@ def force_penetration_curve(surface: SurfaceConfig, tool: ToolContactConfig,
                             time_step: float = 0.001, plate: KelvinVoigtConfig | None = None,
                             use_cache: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """The elastic loading curve along the normal, ``(penetration m, force N)``, from 0 to
-    ``force_max`` (:func:`simulate_probe` without dissipation; at most 400 samples in
-    contact), cached on disk as :func:`effective_stiffness`."""
+    ``force_max`` (at most 400 samples in contact), cached on disk."""
     plate = plate if plate is not None and plate.enabled else None
     key = "curve2-" + _key(surface, tool, operating_force, time_step,
                           extra=[float(force_max), asdict(plate) if plate else None])
-    cached = _cache_get(key) if use_cache else None
-    if cached is not None:
-        return np.asarray(cached["delta"]), np.asarray(cached["force"])
-    penetration, force = _downsample_curve(*simulate_probe(
-        surface, tool, operating_force, time_step, plate, force_max=force_max))
-    if use_cache:
-        _cache_put(key, {"delta": penetration.tolist(), "force": force.tolist()})
-    return penetration, force
+
+    def curve() -> dict:
+        penetration, force = _downsample_curve(*simulate_probe(
+            surface, tool, operating_force, time_step, plate, force_max=force_max))
+        return {"delta": penetration.tolist(), "force": force.tolist()}
+
+    value, _ = _cached(key, use_cache, curve)
+    return np.asarray(value["delta"]), np.asarray(value["force"])
 
 
 def contact_relaxation_time(surface: SurfaceConfig, tool: ToolContactConfig,
                             operating_force: float, time_step: float = 0.001,
                             use_cache: bool = True) -> dict:
     """The contact's damping as SAP models it, measured: the probe with dissipation on and
-    off on the same ramp; at each penetration within +-20 % of the operating force the extra
-    force is ``D delta'``, and ``tau = D / (dF/d(delta))`` (s). Returns the median ``tau`` and
-    the sum of the two geometries' relaxation times it is compared with (cached on disk as
-    :func:`effective_stiffness`)."""
+    off; within +-20 % of the operating force the extra force is ``D delta'`` and ``tau = D /
+    (dF/d(delta))`` (s). Returns the median ``tau`` and the configured sum it is compared
+    with, cached on disk."""
     key = "tau-" + _key(surface, tool, operating_force, time_step)
-    cached = _cache_get(key) if use_cache else None
-    if cached is not None:
-        return cached
-    result = _measure_relaxation_time(surface, tool, operating_force, time_step)
-    if use_cache:
-        _cache_put(key, result)
-    return result
+    return _cached(key, use_cache, lambda: _measure_relaxation_time(
+        surface, tool, operating_force, time_step))[0]
 
 
 def _measure_relaxation_time(surface, tool, operating_force, time_step) -> dict:
@@ -300,11 +289,9 @@ DISSIPATION_FIELDS = {"sap": "relaxation_time", "tamsi": "hunt_crossley_dissipat
 
 
 def reflected_mass(q, normal, inertials: str = "G") -> float:
-    """The arm's passive reflected mass (kg) at the tool point along ``normal`` at
-    configuration ``q``: ``1 / (n^T J_v M^-1 J_v^T n)``, ``J_v`` the tool point's translational
-    Jacobian, the tool free to rotate (no controller, gravity balanced): the mass an impulse
-    along ``n`` at the tip meets. With the orientation held instead it is the translational
-    block of the operational-space inertia ``(J M^-1 J^T)^-1`` (larger)."""
+    """The arm's passive reflected mass (kg) at the tool point along ``normal`` at ``q``:
+    ``1 / (n^T J_v M^-1 J_v^T n)``, the tool free to rotate (the mass an impulse along ``n``
+    at the tip meets)."""
     plant = panda.MakeControllerPlant(inertials)
     context = plant.CreateDefaultContext()
     plant.SetPositions(context, np.asarray(q, dtype=float))
@@ -338,12 +325,10 @@ class DropResult:
 def simulate_drop(surface: SurfaceConfig, tool: ToolContactConfig, mass: float, speed: float,
                   time_step: float = 0.001, plate: KelvinVoigtConfig | None = None,
                   contact_approximation: str = "sap") -> dict[str, np.ndarray]:
-    """A body of ``mass`` (kg) carrying the tip sphere, on a prismatic joint along the normal
-    (no gravity, no joint damping, the station's contact properties), starts ``PROBE_GAP``
-    above the surface (or an enabled Kelvin-Voigt ``plate``, its damper on) at ``speed``
-    (m/s) towards it, until it has left the surface; returns the samples of every step:
-    ``t`` (s), ``penetration`` (m), ``velocity`` (m/s, along the outward normal) and
-    ``force`` (N, normal, on the body)."""
+    """A body of ``mass`` (kg) carrying the tip sphere on the slide (no gravity, no joint
+    damping) starts ``PROBE_GAP`` above the surface (or an enabled ``plate``) at ``speed``
+    (m/s) towards it, until it has left the surface; returns per step ``t`` (s),
+    ``penetration`` (m), ``velocity`` (m/s, outward) and ``force`` (N, normal, on the body)."""
     builder = DiagramBuilder()
     plant, joint, n = _tip_on_slide(builder, surface, tool, mass, time_step, plate,
                                     slide_damping=0.0, plate_damping=True,
@@ -403,37 +388,26 @@ def drop_test(surface: SurfaceConfig, tool: ToolContactConfig, mass: float, spee
               time_step: float = 0.001, plate: KelvinVoigtConfig | None = None,
               contact_approximation: str = "sap", use_cache: bool = True) -> DropResult:
     """The passive drop of a body of ``mass`` (kg) at ``speed`` (m/s) on the surface
-    (:func:`simulate_drop`, :func:`drop_result`), cached on disk as
-    :func:`effective_stiffness` (the key holds both configs, mass, speed, time step, the
-    contact approximation and the plate)."""
+    (:func:`simulate_drop`, :func:`drop_result`), cached on disk."""
     plate = plate if plate is not None and plate.enabled else None
     key = "drop1-" + _key(surface, tool, 0.0, time_step,
                           extra=[float(mass), float(speed), contact_approximation,
                                  asdict(plate) if plate else None])
-    cached = _cache_get(key) if use_cache else None
-    if cached is not None:
-        return DropResult(**{**cached, "cached": True})
-    result = drop_result(simulate_drop(surface, tool, mass, speed, time_step, plate,
-                                       contact_approximation), mass, contact_approximation)
-    if use_cache:
-        _cache_put(key, result.as_dict())
-    return result
+    value, cached = _cached(key, use_cache, lambda: drop_result(simulate_drop(
+        surface, tool, mass, speed, time_step, plate, contact_approximation), mass,
+        contact_approximation).as_dict())
+    return DropResult(**{**value, "cached": cached})
 
 
 def calibrate_dissipation(surface: SurfaceConfig, tool: ToolContactConfig, mass: float,
                           speed: float, restitution: float, time_step: float = 0.001,
                           contact_approximation: str = "sap", tolerance: float = 0.002,
                           max_iterations: int = 40) -> tuple[float, DropResult]:
-    """The surface's dissipation whose drop (:func:`drop_test`, tool as given) returns
-    ``restitution`` within ``tolerance``: ``relaxation_time`` (s) for SAP,
-    ``hunt_crossley_dissipation`` (s/m) for the others. Returns ``(value, drop)``.
-
-    The first guess is the closed form (:mod:`mfi_drake.station.restitution`): for SAP the
-    linear spring-damper with the reflected ``mass`` and ``w = pi / T``, ``T`` the contact
-    duration of the elastic drop (no dissipation), asked for ``restitution / e_0`` (``e_0``
-    the elastic drop's restitution: the 1 ms step's own loss) less the tool's relaxation time
-    (SAP sums the two); for Hunt-Crossley ``3 (1 - e^2) / (4 v0)``. Then a bracket from zero
-    and a bisection on the simulated restitution, which falls as the dissipation grows.
+    """The surface's dissipation whose drop returns ``restitution`` within ``tolerance``:
+    ``relaxation_time`` (s) for SAP, ``hunt_crossley_dissipation`` (s/m) for the others.
+    Returns ``(value, drop)``: the closed form of :mod:`mfi_drake.station.restitution` as the
+    first guess (SAP: ``w = pi / T`` of the elastic drop, target ``e / e_0``), then a bracket
+    and a bisection on the simulated drop (docs/design/contact_world.md).
     """
     name = DISSIPATION_FIELDS[contact_approximation]
 

@@ -1,31 +1,15 @@
 """Coefficient of restitution of a contact and the dissipation that gives it, in closed form.
 
-A body of mass ``m`` meets a linear spring-damper (stiffness ``k``, damping ``c``) at speed
-``v0``. SAP's linear contact model is that law with ``c = tau k`` (``tau`` the contact's
-relaxation time, the sum of the two geometries' ``relaxation_time``), and its contact force
-is never negative (no adhesion): contact ends when the force ``k x + c x'`` falls to zero,
-not when ``x`` returns to zero. With ``w = sqrt(k / m)``, ``zeta = c / (2 sqrt(k m)) = tau w
-/ 2`` and ``zeta = sin(phi)``, ``x(t) = v0 / w_d exp(-zeta w t) sin(w_d t)`` and
-``x'' = -v0 w / cos(phi) exp(-zeta w t) sin(w_d t + 2 phi)``: the force vanishes at
-``w_d t* = pi - 2 phi``, where the speed is ``v0 exp(-zeta w t*)``, so
+A body of mass ``m`` meets a linear spring-damper (``k``, ``c = tau k``: SAP's law, never
+pulling) at speed ``v0``; contact ends when the force vanishes. With ``w = sqrt(k / m)`` and
+``zeta = tau w / 2``,
 
-    e(zeta) = exp(-zeta (pi - 2 asin(zeta)) / sqrt(1 - zeta^2)),   0 <= zeta < 1,
+    e(zeta) = exp(-zeta (pi - 2 asin(zeta)) / sqrt(1 - zeta^2)),   0 <= zeta < 1
 
-the force-criterion restitution of the linear dashpot model (Schwager and Poeschel, Phys.
-Rev. E 2007), falling from 1 at ``zeta = 0`` to ``exp(-2)`` as ``zeta -> 1`` (the rule
-``x = 0`` would give ``exp(-pi zeta / sqrt(1 - zeta^2))`` instead). ``e`` does not depend on
-the impact speed for a linear law.
-
-The hydroelastic tip-on-layer force grows like the square of the penetration and each face
-of the tessellated tip dissipates along its own normal, so on the surfaces of this project
-the linear formula is the first guess of a bisection on the simulated drop
-(:func:`mfi_drake.station.probe.calibrate_dissipation`), with ``w = pi / T`` from the contact
-duration ``T`` of the elastic drop.
-
-Hunt-Crossley (TAMSI, "similar", "lagged"): ``F = F_el(delta) (1 + d delta')``. For a force
-law ``F_el = a delta^n`` with small dissipation the energy lost over the impact is
-``(2/3) d m v0^3`` whatever ``n``, so ``d = 3 (1 - e^2) / (4 v0)`` (Lankarani and Nikravesh,
-J. Mech. Des. 1990, whose derivation holds for any exponent).
+(Schwager and Poeschel, Phys. Rev. E 2007), independent of ``v0``. For Hunt-Crossley
+``F = a delta^n (1 + d delta')`` with small dissipation, ``d = 3 (1 - e^2) / (4 v0)``
+(Lankarani and Nikravesh 1990). docs/design/contact_world.md derives both and says why the
+simulated drop refines them.
 """
 
 import math
