@@ -483,7 +483,8 @@ def MakeImpedanceClassicController(config: ImpedanceClassicConfig | None = None,
     c = config if config is not None else ImpedanceClassicConfig()
     q0 = np.asarray(q0 if q0 is not None else panda.Q_HOME, float)
     rpy_d = rpy_d if rpy_d is not None else [math.pi, 0.0, -math.pi / 4]
-    x_eq0 = np.asarray(x_eq0, float) if x_eq0 is not None else tool_point(q0)
+    if x_eq0 is None:  # the tool point at q0 by the plant's kinematics
+        x_eq0 = ToolPointModel("G").pose_and_jacobian(q0, np.zeros(7))[0].translation()
     cb = ControllerDiagramBuilder(name)
     system = cb.AddNamedSystem("controller", CartesianImpedanceClassic(
         c, desired_rotation(rpy_d), q0, x_eq0, initial_torque(q0, c.controller_model)))
@@ -493,11 +494,3 @@ def MakeImpedanceClassicController(config: ImpedanceClassicConfig | None = None,
     cb.ExportOutput(system.GetOutputPort("x_eq"), "x_r")
     AddEstimatorObserver(cb, estimator_config if estimator_config is not None else RlsConfig())
     return cb.Build()
-
-
-def tool_point(q: np.ndarray, inertials: str = "G") -> np.ndarray:
-    """The tool point (m, world) at ``q`` by the model's kinematics."""
-    plant = panda.MakeControllerPlant(inertials)
-    context = plant.CreateDefaultContext()
-    plant.SetPositions(context, np.asarray(q, float))
-    return plant.GetFrameByName(panda.TOOL_TIP_FRAME).CalcPoseInWorld(context).translation()

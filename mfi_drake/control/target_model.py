@@ -252,10 +252,14 @@ class TargetModelScheduler(LeafSystem):
             dKd=np.subtract(config.Kd_contact, free["Kd"]),
             dKf=np.subtract(config.Kf_contact, free["Kf"]), zeta=config.zeta,
             Dd_min=config.Dd_min)
-        self._T_engage = transition_duration(config.Kd, config.Kd_contact, config.Md,
-                                             config.Md_contact, config)
-        self._T_release = transition_duration(config.Kd_contact, config.Kd,
-                                              config.Md_contact, config.Md, config)
+        #: Durations (s) of the free-space -> contact and contact -> free-space transitions
+        #: after rate limiting, and whether each keeps Remark 6's conditions.
+        self.engage_duration = self._T_engage = transition_duration(
+            config.Kd, config.Kd_contact, config.Md, config.Md_contact, config)
+        self.release_duration = self._T_release = transition_duration(
+            config.Kd_contact, config.Kd, config.Md_contact, config.Md, config)
+        self.engage_is_passive = self._direction_is_passive(1.0 / self._T_engage)
+        self.release_is_passive = self._direction_is_passive(-1.0 / self._T_release)
         self._Ke_port = self.DeclareVectorInputPort("Ke_hat", 3)
         self._contact_port = self.DeclareVectorInputPort("in_contact", 1)
         self._state_index = self.DeclareDiscreteState(2)  # [sigma, latched]
@@ -270,26 +274,6 @@ class TargetModelScheduler(LeafSystem):
         self._scratch = self.AllocateDiscreteVariables()
         self._scratch_groups = tuple(self._scratch.get_mutable_value(i)
                                      for i in range(self._scratch.num_groups()))
-
-    @property
-    def engage_duration(self) -> float:
-        """Duration (s) of the free-space -> contact transition after rate limiting."""
-        return self._T_engage
-
-    @property
-    def release_duration(self) -> float:
-        """Duration (s) of the contact -> free-space transition after rate limiting."""
-        return self._T_release
-
-    @property
-    def engage_is_passive(self) -> bool:
-        """Whether the free-space -> contact schedule keeps Remark 6's conditions."""
-        return self._direction_is_passive(1.0 / self._T_engage)
-
-    @property
-    def release_is_passive(self) -> bool:
-        """Whether the contact -> free-space schedule keeps Remark 6's conditions."""
-        return self._direction_is_passive(-1.0 / self._T_release)
 
     def _direction_is_passive(self, sigma_rate: float) -> bool:
         out = OUTPUTS.zeros()

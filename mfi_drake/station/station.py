@@ -24,7 +24,6 @@ from pydrake.multibody.plant import (
     MultibodyPlant,
     MultibodyPlantConfig,
 )
-from pydrake.multibody.tree import BodyIndex
 from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import (
     ConstantVectorSource,
@@ -153,22 +152,14 @@ def _serial_chain(plant: MultibodyPlant) -> SerialChain | None:
 
 class ContactForceOnTool(LeafSystem):
     """Noise-free total contact force on the tool (N, world) from the plant's contact
-    results: hydroelastic and (fallback) point contacts on the tool, for analysis.
-
-    pydrake copies a contact's ``ContactSurface`` (the mesh) on access, so where the plant's
-    geometry fixes the tool's side of every hydroelastic contact
-    (:func:`tool_side_of_hydroelastic_contacts`) only the forces are read; otherwise
-    (:meth:`_hydroelastic_general`) each surface's geometry ids.
-    """
+    results, hydroelastic and (fallback) point contacts: ground truth for analysis."""
 
     def __init__(self, plant: MultibodyPlant):
         super().__init__()
-        self._plant = plant
         tool = plant.GetBodyByName(panda.TOOL_BODY)
         self._tool_body_index = tool.index()
         self._tool_geometries = frozenset(
             g.get_value() for g in plant.GetCollisionGeometriesForBody(tool))
-        self._tool_side = tool_side_of_hydroelastic_contacts(plant, tool)
         self._results = self.DeclareAbstractInputPort(
             "contact_results", AbstractValue.Make(ContactResults()))
         self.DeclareVectorOutputPort(
@@ -177,17 +168,14 @@ class ContactForceOnTool(LeafSystem):
 
     def _calc(self, context, output: BasicVector) -> None:
         results = self._results.Eval(context)
-        if self._tool_side is None:
-            total = self._hydroelastic_general(results)
-        else:
-            total = np.zeros(3)
-            tool_is_M = self._tool_side == "M"
-            for i in range(results.num_hydroelastic_contacts()):
-                force = results.hydroelastic_contact_info(i).F_Ac_W().translational()
-                if tool_is_M:
-                    total += force  # on the body of geometry M
-                else:
-                    total -= force
+        total = np.zeros(3)
+        for i in range(results.num_hydroelastic_contacts()):
+            info = results.hydroelastic_contact_info(i)
+            surface = info.contact_surface()
+            if surface.id_M().get_value() in self._tool_geometries:
+                total += info.F_Ac_W().translational()  # on the body of geometry M
+            elif surface.id_N().get_value() in self._tool_geometries:
+                total -= info.F_Ac_W().translational()
         for i in range(results.num_point_pair_contacts()):
             info = results.point_pair_contact_info(i)
             force = info.contact_force()  # on body B
@@ -196,19 +184,6 @@ class ContactForceOnTool(LeafSystem):
             elif info.bodyA_index() == self._tool_body_index:
                 total -= force
         output.SetFromVector(total)
-
-    def _hydroelastic_general(self, results) -> np.ndarray:
-        """Hydroelastic force on the tool, each contact's sides read from its surface."""
-        total = np.zeros(3)
-        tool_geometries = self._tool_geometries
-        for i in range(results.num_hydroelastic_contacts()):
-            info = results.hydroelastic_contact_info(i)
-            surface = info.contact_surface()
-            if surface.id_M().get_value() in tool_geometries:
-                total += info.F_Ac_W().translational()  # on the body of geometry M
-            elif surface.id_N().get_value() in tool_geometries:
-                total -= info.F_Ac_W().translational()
-        return total
 
 
 def contact_force_is_derivable(plant: MultibodyPlant) -> bool:
@@ -259,32 +234,6 @@ def tool_jacobians(q, chain_arrays, J):
     Jdot, V, v = np.empty((6, n)), np.empty(6), np.zeros(n)
     for i in range(q.shape[0]):
         kinematics(q[i], v, *chain_arrays, R_WT, p_WT, J[i], Jdot, V)
-
-
-def tool_side_of_hydroelastic_contacts(plant: MultibodyPlant, tool) -> str | None:
-    """``"M"`` or ``"N"``: the tool's side in every hydroelastic contact of ``plant``, when
-    the plant's collision geometries fix it; None when they do not.
-
-    Every contact is the tool's when all collision geometries that are not the tool's are on
-    one body (a body's own geometries are never tested against each other); Drake's
-    ``ContactSurface`` puts the smaller geometry id as M. So the tool is M when all its ids
-    are below the other body's, N when all are above.
-    """
-    tool_ids = [g.get_value() for g in plant.GetCollisionGeometriesForBody(tool)]
-    others = {}
-    for index in range(plant.num_bodies()):
-        body = plant.get_body(BodyIndex(index))
-        ids = [g.get_value() for g in plant.GetCollisionGeometriesForBody(body)]
-        if ids and body.index() != tool.index():
-            others[index] = ids
-    if not tool_ids or len(others) > 1:
-        return None
-    other_ids = next(iter(others.values()), [])
-    if not other_ids or max(tool_ids) < min(other_ids):
-        return "M"
-    if min(tool_ids) > max(other_ids):
-        return "N"
-    return None
 
 
 def AddStationPlant(builder: DiagramBuilder, config: StationConfig):

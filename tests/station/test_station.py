@@ -222,43 +222,6 @@ def test_station_tool_outputs_split_the_one_kinematics_output():
                                V.rotational(), atol=1e-10)
 
 
-@pytest.mark.parametrize("moving_surface", [False, True])
-def test_contact_truth_fast_path_equals_reading_each_surface(moving_surface):
-    from mfi_drake.station.station import tool_side_of_hydroelastic_contacts
-
-    plant0 = station_plant(MakeStation(StationConfig(surface=FAR_SURFACE)))
-    context0 = plant0.CreateDefaultContext()
-    plant0.SetPositions(context0, panda.Q_HOME)
-    X_WT = plant0.GetBodyByName(panda.TOOL_BODY).EvalPoseInWorld(context0)
-    center = X_WT @ panda.P_TOOL_SPHERE
-    # The tip sphere 1.5 mm into the surface, pressed at an angle (normal tilted).
-    normal = np.array([0.2, -0.1, 1.0]) / np.linalg.norm([0.2, -0.1, 1.0])
-    point = center - normal * (panda.TOOL_TIP_RADIUS - 0.0015)
-    motion = {"motion_times": [0.0, 1.0], "motion_offsets": [0.0, 0.0]} if moving_surface else {}
-    station = MakeStation(StationConfig(surface=SurfaceConfig(
-        point=point.tolist(), normal=normal.tolist(), **motion)))
-    plant = station_plant(station)
-    truth = station.GetSubsystemByName("contact_truth")
-    side = tool_side_of_hydroelastic_contacts(plant, plant.GetBodyByName(panda.TOOL_BODY))
-    assert side in ("M", "N")
-    context = station.CreateDefaultContext()
-    plant_context = plant.GetMyMutableContextFromRoot(context)
-    plant.SetPositions(plant_context, plant.GetModelInstanceByName("panda"), panda.Q_HOME)
-    station.GetInputPort("actuation").FixValue(
-        context, -plant.CalcGravityGeneralizedForces(plant_context)[:7])
-    Simulator(station, context).AdvanceTo(0.003)  # the plant's sampled contact results
-    results = plant.get_contact_results_output_port().Eval(plant_context)
-    assert results.num_hydroelastic_contacts() == 1
-    surface = results.hydroelastic_contact_info(0).contact_surface()
-    tool_ids = {g.get_value() for g in plant.GetCollisionGeometriesForBody(
-        plant.GetBodyByName(panda.TOOL_BODY))}
-    assert (surface.id_M().get_value() in tool_ids) == (side == "M")
-    F_true = station.GetOutputPort("F_true").Eval(context)
-    general = truth._hydroelastic_general(results)
-    np.testing.assert_array_equal(F_true, general)
-    assert F_true @ normal > 0.1  # the surface pushes the tool out
-
-
 def _pressed_station(normal):
     """A station whose surface (tilted normal) holds the tip sphere 1.5 mm deep at Q_HOME,
     the arm held against gravity; returns (station, plant, context, plant_context)."""
