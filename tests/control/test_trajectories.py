@@ -65,8 +65,8 @@ def test_motion_is_continuous_and_consistent():
 
 
 def test_one_segment_by_hand():
-    """0.1 m down at 0.1 m/s, 2 m/s^2: accelerate 0.05 s, cruise 0.95 s, decelerate 0.05 s (to 1.05 s);
-    x = x0 - 1/2 a t^2 in the first phase, x0 - 2.5 mm - v (t - 0.05) cruising."""
+    """0.1 m down at 0.1 m/s, 2 m/s^2: accelerate 0.05 s, cruise 0.95 s, decelerate 0.05 s
+    (to 1.05 s); x = x0 - 1/2 a t^2 in the first phase, x0 - 2.5 mm - v (t - 0.05) cruising."""
     trajectory = DesiredTrajectory(PointToPointConfig(waypoints=[[0.5, 0, 0.3], [0.5, 0, 0.2]],
                                                       **PAPER))
     for t, z, vz, az in ((0.02, 0.3 - 0.5 * 2.0 * 0.02**2, -2.0 * 0.02, -2.0),
