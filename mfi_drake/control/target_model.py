@@ -193,12 +193,15 @@ def schedule_outputs(sigma, sigma_rate, schedule, out):
 
 
 @njit
-def _scatter(packed, groups):
-    """Copies ``packed`` into the consecutive arrays of ``groups``."""
+def _update_groups(sigma, latched, sigma_rate, schedule, out, groups):
+    """The scheduler's discrete state at ``(sigma, latched)`` into ``groups`` (10 arrays):
+    ``[sigma, latched]``, then the outputs of :func:`schedule_outputs` (via ``out``)."""
+    groups[0][0], groups[0][1] = sigma, 1.0 if latched else 0.0
+    schedule_outputs(sigma, sigma_rate, schedule, out)
     k = 0
-    for group in groups:
-        for i in range(group.shape[0]):
-            group[i] = packed[k]
+    for g in range(1, len(groups)):
+        for i in range(groups[g].shape[0]):
+            groups[g][i] = out[k]
             k += 1
 
 
@@ -326,9 +329,6 @@ class TargetModelScheduler(LeafSystem):
                             0.0), 1.0)
         if new_sigma == sigma and latched == was_latched:
             return
-        state = self._scratch_groups[0]
-        state[0], state[1] = new_sigma, 1.0 if latched else 0.0
-        schedule_outputs(new_sigma, self._sigma_rate(new_sigma, latched), self._schedule,
-                         self._out)
-        _scatter(self._out, self._scratch_groups[1:])
+        _update_groups(new_sigma, latched, self._sigma_rate(new_sigma, latched),
+                       self._schedule, self._out, self._scratch_groups)
         discrete_state.SetFrom(self._scratch)
