@@ -15,6 +15,7 @@ measurements that chose it.
 
 import dataclasses
 import math
+from collections import namedtuple
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -191,9 +192,8 @@ def admittance_discretization(Md: float, Dd: float, Kd: float,
 #: matrices of (9) (``Ad`` 2x2 row-major, ``Bd`` 2), its ``M_d, D_d, K_d, K_f`` and the clamp.
 ADMITTANCE = PackedLayout("admittance", [("Ad", 12), ("Bd", 6), ("Md", 3), ("Dd", 3),
                                          ("Kd", 3), ("Kf", 3), ("limit", 1)])
-_AD, _BD = ADMITTANCE.offset("Ad"), ADMITTANCE.offset("Bd")
-_MD, _DD, _KD, _KF = (ADMITTANCE.offset(n) for n in ("Md", "Dd", "Kd", "Kf"))
-_LIMIT = ADMITTANCE.offset("limit")
+_C = namedtuple("AdmittanceOffsets", ADMITTANCE.names)(*map(ADMITTANCE.offset,
+                                                             ADMITTANCE.names))
 
 
 @njit
@@ -205,18 +205,18 @@ def admittance_update(state, F_ext, F_d, constants):
     c = constants
     u = np.empty(3)
     for i in range(3):
-        u[i] = -c[_KF + i] * (F_ext[i] - F_d[i])
+        u[i] = -c[_C.Kf + i] * (F_ext[i] - F_d[i])
         if not math.isfinite(u[i]):
             return False
     for i in range(3):
         e, ed = state[i], state[3 + i]
-        e_next = c[_AD + 4 * i] * e + c[_AD + 4 * i + 1] * ed + c[_BD + 2 * i] * u[i]
-        ed_next = c[_AD + 4 * i + 2] * e + c[_AD + 4 * i + 3] * ed + c[_BD + 2 * i + 1] * u[i]
-        if abs(e_next) > c[_LIMIT]:
-            e_next = min(max(e_next, -c[_LIMIT]), c[_LIMIT])
+        e_next = c[_C.Ad + 4 * i] * e + c[_C.Ad + 4 * i + 1] * ed + c[_C.Bd + 2 * i] * u[i]
+        ed_next = c[_C.Ad + 4 * i + 2] * e + c[_C.Ad + 4 * i + 3] * ed + c[_C.Bd + 2 * i + 1] * u[i]
+        if abs(e_next) > c[_C.limit]:
+            e_next = min(max(e_next, -c[_C.limit]), c[_C.limit])
             ed_next = 0.0
         state[i], state[3 + i] = e_next, ed_next
-        state[6 + i] = (u[i] - c[_DD + i] * ed_next - c[_KD + i] * e_next) / c[_MD + i]
+        state[6 + i] = (u[i] - c[_C.Dd + i] * ed_next - c[_C.Kd + i] * e_next) / c[_C.Md + i]
     return True
 
 

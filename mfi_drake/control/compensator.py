@@ -11,6 +11,7 @@ contact. docs/design/compensator.md derives both and gives the measurements behi
 """
 
 import math
+from collections import namedtuple
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,9 +42,7 @@ __all__ = [
 #: ``K_f^force``; ``b``, the input gain of the exact ZOH (:func:`zoh_input_gain`).
 CONSTANTS = PackedLayout("compensator", [("A", 6), ("F1", 6), ("F2", 6), ("held", 6),
                                          ("Kf_force", 6), ("b", 6)])
-_A, _F1, _F2 = CONSTANTS.offset("A"), CONSTANTS.offset("F1"), CONSTANTS.offset("F2")
-_HELD, _B = CONSTANTS.offset("held"), CONSTANTS.offset("b")
-_KF_FORCE = CONSTANTS.offset("Kf_force")
+_C = namedtuple("ConstantOffsets", CONSTANTS.names)(*map(CONSTANTS.offset, CONSTANTS.names))
 
 #: The input ports: the errors (18) and the target model's diagonals (17), 6 each.
 ERROR_INPUTS = ("e_pr", "e_pr_dot", "e_fr")
@@ -111,14 +110,14 @@ def compensator_rate(z, errors, target, constants, z_dot):
     Md, Dd, Kd, Kf = target
     c = constants
     for i in range(6):
-        A = c[_A + i]
-        K_pz, K_dz, K_fz = compensator_gains(Md[i], Dd[i], Kd[i], Kf[i], A, c[_F1 + i],
-                                             c[_F2 + i])
+        A = c[_C.A + i]
+        K_pz, K_dz, K_fz = compensator_gains(Md[i], Dd[i], Kd[i], Kf[i], A, c[_C.F1 + i],
+                                             c[_C.F2 + i])
         z_dot[i] = A * z[i] + K_pz * e_pr[i] + K_dz * e_pr_dot[i] + K_fz * e_fr[i]
-    w = np.max(force_admission(Kf, c[_KF_FORCE:_KF_FORCE + 6]))
+    w = np.max(force_admission(Kf, c[_C.Kf_force:_C.Kf_force + 6]))
     if w > 0.0:
         for i in range(6):
-            if c[_HELD + i] > 0.5:
+            if c[_C.held + i] > 0.5:
                 z_dot[i] *= 1.0 - w
 
 
@@ -132,7 +131,7 @@ def compensator_update(z, z_dot, constants):
     if not math.isfinite(total):
         return False
     for i in range(6):
-        z[i] = z[i] + constants[_B + i] * z_dot[i]
+        z[i] = z[i] + constants[_C.b + i] * z_dot[i]
     return True
 
 

@@ -12,6 +12,7 @@ floor and the rate limits.
 """
 
 import math
+from collections import namedtuple
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -47,13 +48,9 @@ SCHEDULE = PackedLayout("target_model_schedule", [
 OUTPUTS = PackedLayout("target_model_outputs", [
     ("Md", 6), ("Dd", 6), ("Kd", 6), ("Kf", 6), ("Md_dot", 6), ("Kd_dot", 6),
     ("passivity_margin", 12), ("passive", 1), ("blend", 1)])
-_S = {name: SCHEDULE.offset(name) for name in SCHEDULE.names}
-_MD, _DMD, _KD, _DKD = _S["Md"], _S["dMd"], _S["Kd"], _S["dKd"]
-_KF, _DKF, _ZETA, _DD_MIN = _S["Kf"], _S["dKf"], _S["zeta"], _S["Dd_min"]
-_O = {name: OUTPUTS.offset(name) for name in OUTPUTS.names}
-_O_MD, _O_DD, _O_KD, _O_KF = _O["Md"], _O["Dd"], _O["Kd"], _O["Kf"]
-_O_MD_DOT, _O_KD_DOT, _O_MARGIN = _O["Md_dot"], _O["Kd_dot"], _O["passivity_margin"]
-_O_PASSIVE, _O_BLEND = _O["passive"], _O["blend"]
+#: The fields' offsets by name (a global tuple: compile-time constants for numba).
+_S = namedtuple("ScheduleOffsets", SCHEDULE.names)(*map(SCHEDULE.offset, SCHEDULE.names))
+_O = namedtuple("OutputOffsets", OUTPUTS.names)(*map(OUTPUTS.offset, OUTPUTS.names))
 
 
 @dataclass
@@ -177,19 +174,20 @@ def schedule_outputs(sigma, sigma_rate, schedule, out):
     rate = smoothstep_slope(sigma) * sigma_rate
     passive = True
     for i in range(6):
-        Md = schedule[_MD + i] + h * schedule[_DMD + i]
-        Kd = schedule[_KD + i] + h * schedule[_DKD + i]
-        Dd = damping_from_rule(Md, Kd, schedule[_ZETA + i], schedule[_DD_MIN + i])
-        Md_dot = rate * schedule[_DMD + i]
-        Kd_dot = rate * schedule[_DKD + i]
-        out[_O_MD + i], out[_O_DD + i], out[_O_KD + i] = Md, Dd, Kd
-        out[_O_KF + i] = schedule[_KF + i] + h * schedule[_DKF + i]
-        out[_O_MD_DOT + i], out[_O_KD_DOT + i] = Md_dot, Kd_dot
-        out[_O_MARGIN + i] = 2.0 * Dd - Md_dot
-        out[_O_MARGIN + 6 + i] = -Kd_dot
-        passive = passive and out[_O_MARGIN + i] >= 0.0 and out[_O_MARGIN + 6 + i] >= 0.0
-    out[_O_PASSIVE] = 1.0 if passive else 0.0
-    out[_O_BLEND] = h
+        Md = schedule[_S.Md + i] + h * schedule[_S.dMd + i]
+        Kd = schedule[_S.Kd + i] + h * schedule[_S.dKd + i]
+        Dd = damping_from_rule(Md, Kd, schedule[_S.zeta + i], schedule[_S.Dd_min + i])
+        Md_dot = rate * schedule[_S.dMd + i]
+        Kd_dot = rate * schedule[_S.dKd + i]
+        out[_O.Md + i], out[_O.Dd + i], out[_O.Kd + i] = Md, Dd, Kd
+        out[_O.Kf + i] = schedule[_S.Kf + i] + h * schedule[_S.dKf + i]
+        out[_O.Md_dot + i], out[_O.Kd_dot + i] = Md_dot, Kd_dot
+        damping_margin, stiffness_margin = 2.0 * Dd - Md_dot, -Kd_dot
+        out[_O.passivity_margin + i] = damping_margin
+        out[_O.passivity_margin + 6 + i] = stiffness_margin
+        passive = passive and damping_margin >= 0.0 and stiffness_margin >= 0.0
+    out[_O.passive] = 1.0 if passive else 0.0
+    out[_O.blend] = h
 
 
 @njit
@@ -282,7 +280,7 @@ class TargetModelScheduler(LeafSystem):
         out = OUTPUTS.zeros()
         for sigma in np.linspace(0.0, 1.0, 101)[1:-1]:
             schedule_outputs(sigma, sigma_rate, self._schedule, out)
-            if out[_O_PASSIVE] < 0.5:
+            if out[_O.passive] < 0.5:
                 return False
         return True
 

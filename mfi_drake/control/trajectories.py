@@ -13,6 +13,7 @@ replanner's horizon).
 """
 
 import math
+from collections import namedtuple
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -116,8 +117,9 @@ class ForceProfileConfig:
 MOTION_PHASE = PackedLayout("motion_phase", [("t", 1), ("x", 3), ("v", 3), ("a", 3)])
 #: One linear phase of a force axis: start time (s), force at the start (N), slope (N/s).
 FORCE_PHASE = PackedLayout("force_phase", [("t", 1), ("F", 1), ("slope", 1)])
-_T, _X, _V, _ACC = (MOTION_PHASE.offset(name) for name in ("t", "x", "v", "a"))
-_FT, _F, _SLOPE = (FORCE_PHASE.offset(name) for name in ("t", "F", "slope"))
+_M = namedtuple("MotionOffsets", MOTION_PHASE.names)(*map(MOTION_PHASE.offset,
+                                                          MOTION_PHASE.names))
+_F = namedtuple("ForceOffsets", FORCE_PHASE.names)(*map(FORCE_PHASE.offset, FORCE_PHASE.names))
 
 
 def trapezoid_phases(length: float, v_max: float, a_max: float) -> list[tuple[float, float]]:
@@ -183,7 +185,7 @@ def force_table(force: ForceProfileConfig) -> np.ndarray:
         axes.append(rows)
     size = max(len(rows) for rows in axes)
     table = np.zeros((3, size, FORCE_PHASE.size))
-    table[:, :, _FT] = math.inf
+    table[:, :, _F.t] = math.inf
     for i, rows in enumerate(axes):
         table[i, :len(rows)] = rows
     return table
@@ -195,19 +197,19 @@ def _sample_at(t, motion, force, k, j, out):
     from motion phase ``k`` and force phases ``j`` (3, updated in place); returns the motion
     phase. A time's phase is the last one starting at or before it (phase 0 before the
     first)."""
-    while k + 1 < motion.shape[0] and motion[k + 1, _T] <= t:
+    while k + 1 < motion.shape[0] and motion[k + 1, _M.t] <= t:
         k += 1
-    tau = max(t - motion[k, _T], 0.0)
+    tau = max(t - motion[k, _M.t], 0.0)
     for i in range(3):
-        x, v, a = motion[k, _X + i], motion[k, _V + i], motion[k, _ACC + i]
+        x, v, a = motion[k, _M.x + i], motion[k, _M.v + i], motion[k, _M.a + i]
         out[0, i] = x + v * tau + 0.5 * a * tau * tau
         out[1, i] = v + a * tau
         out[2, i] = a
-        while j[i] + 1 < force.shape[1] and force[i, j[i] + 1, _FT] <= t:
+        while j[i] + 1 < force.shape[1] and force[i, j[i] + 1, _F.t] <= t:
             j[i] += 1
         phase = force[i, j[i]]
-        slope = phase[_SLOPE]
-        out[3, i] = phase[_F] + (slope * (t - phase[_FT]) if slope != 0.0 else 0.0)
+        slope = phase[_F.slope]
+        out[3, i] = phase[_F.F] + (slope * (t - phase[_F.t]) if slope != 0.0 else 0.0)
     return k
 
 
@@ -247,7 +249,7 @@ class DesiredTrajectory:
         self._motion = motion_table(motion)
         self._force = force_table(force)
         force_end = max([0.0] + [s.time + s.ramp for axis in _AXES for s in getattr(force, axis)])
-        self._duration = max(float(self._motion[-1, _T]), force_end)
+        self._duration = max(float(self._motion[-1, _M.t]), force_end)
 
     @property
     def duration(self) -> float:
@@ -257,7 +259,7 @@ class DesiredTrajectory:
     @property
     def breakpoints(self) -> np.ndarray:
         """Start times (s) of the motion's phases."""
-        return self._motion[:, _T].copy()
+        return self._motion[:, _M.t].copy()
 
     def sample_into(self, t: float, out: np.ndarray) -> None:
         """Writes ``x_d, x_d', x_d'', F_d`` at time ``t`` into the rows of ``out`` (4, 3)."""

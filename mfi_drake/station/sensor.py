@@ -6,6 +6,7 @@ point, force ON the tool). docs/design/station.md derives the compensation and d
 fault model.
 """
 
+from collections import namedtuple
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -89,16 +90,11 @@ NUM_FAULT_SAMPLES = 4
 #: What :func:`fault_of_sample` finds in a sample.
 NO_FAULT, DROPPED, SPIKE = 0, 1, 2
 
-_FILTERED, _SAMPLED, _DROPPED = (SENSOR_STATE.offset(n) for n in ("filtered", "sampled",
-                                                                  "dropped"))
-_COUNT, _DROPOUTS, _SPIKES = (SENSOR_STATE.offset(n) for n in ("samples", "dropouts", "spikes"))
-_TARE_COUNT, _TARE_SUM = SENSOR_STATE.offset("tare_samples"), SENSOR_STATE.offset("tare_sum")
-_P = {name: SENSOR_PARAMETERS.offset(name) for name in SENSOR_PARAMETERS.names}
-_P_WEIGHT, _P_COM, _P_TIP, _P_BIAS, _P_SCALE = (_P[n] for n in ("weight", "com", "tip",
-                                                                "bias", "scale"))
-_P_UNIFORM, _P_DROPOUT, _P_SPIKE_RATE = _P["uniform"], _P["dropout_rate"], _P["spike_rate"]
-_P_SPIKE_FORCE, _P_ALPHA, _P_TARE_END = _P["spike_force"], _P["alpha"], _P["tare_end"]
-
+#: The fields' offsets by name (global tuples: compile-time constants for numba).
+_X = namedtuple("StateOffsets", SENSOR_STATE.names)(*map(SENSOR_STATE.offset,
+                                                        SENSOR_STATE.names))
+_P = namedtuple("ParameterOffsets", SENSOR_PARAMETERS.names)(*map(SENSOR_PARAMETERS.offset,
+                                                                 SENSOR_PARAMETERS.names))
 
 def filter_coefficient(config: SensorConfig) -> float:
     """alpha of the first-order low-pass ``y += alpha (u - y)`` (1 without a filter)."""
@@ -138,9 +134,9 @@ def weld_wrench(R_WT, reaction, params, F_out, M_out):
     p_OC x (m g) - p_OT x F``, into ``F_out``, ``M_out``."""
     mx, my, mz = _rotate(R_WT, reaction, 0)
     fx, fy, fz = _rotate(R_WT, reaction, 3)
-    cx, cy, cz = _rotate(R_WT, params, _P_COM)
-    tx, ty, tz = _rotate(R_WT, params, _P_TIP)
-    wx, wy, wz = params[_P_WEIGHT], params[_P_WEIGHT + 1], params[_P_WEIGHT + 2]
+    cx, cy, cz = _rotate(R_WT, params, _P.com)
+    tx, ty, tz = _rotate(R_WT, params, _P.tip)
+    wx, wy, wz = params[_P.weight], params[_P.weight + 1], params[_P.weight + 2]
     Fx, Fy, Fz = -fx - wx, -fy - wy, -fz - wz
     F_out[0], F_out[1], F_out[2] = Fx, Fy, Fz
     M_out[0] = -mx - (cy * wz - cz * wy) - (ty * Fz - tz * Fy)
@@ -192,16 +188,16 @@ def external_wrench_from_weld_reaction(R_WT: np.ndarray, reaction: SpatialForce,
 @jitable
 def _add_noise_and_spike(samples, params, state, F_out, M_out):
     """Bias, noise (``2 s - 1`` of uniform samples, or standard normal ones) and a spike."""
-    uniform = params[_P_UNIFORM] > 0.5
+    uniform = params[_P.uniform] > 0.5
     for i in range(6):
         u = 2.0 * samples[i] - 1.0 if uniform else samples[i]
         out = F_out if i < 3 else M_out
         j = i if i < 3 else i - 3
-        out[j] = out[j] + params[_P_BIAS + i] + params[_P_SCALE + i] * u
-    spike_force = params[_P_SPIKE_FORCE]
-    if fault_of_sample(samples[6:], params[_P_DROPOUT], params[_P_SPIKE_RATE],
+        out[j] = out[j] + params[_P.bias + i] + params[_P.scale + i] * u
+    spike_force = params[_P.spike_force]
+    if fault_of_sample(samples[6:], params[_P.dropout_rate], params[_P.spike_rate],
                        spike_force) == SPIKE:
-        state[_SPIKES] += 1.0
+        state[_X.spikes] += 1.0
         x, y, z = spike_direction(samples[8], samples[9])
         F_out[0] += spike_force * x
         F_out[1] += spike_force * y
@@ -215,24 +211,24 @@ def _tare_and_filter(time, params, state, F_out, M_out):
     finite = True
     for i in range(3):
         finite = finite and np.isfinite(F_out[i]) and np.isfinite(M_out[i])
-    if time < params[_P_TARE_END] and finite:
-        state[_TARE_COUNT] += 1.0
+    if time < params[_P.tare_end] and finite:
+        state[_X.tare_samples] += 1.0
         for i in range(3):
-            state[_TARE_SUM + i] += F_out[i]
-            state[_TARE_SUM + 3 + i] += M_out[i]
-    count = state[_TARE_COUNT]
+            state[_X.tare_sum + i] += F_out[i]
+            state[_X.tare_sum + 3 + i] += M_out[i]
+    count = state[_X.tare_samples]
     if count > 0:
         for i in range(3):
-            F_out[i] = F_out[i] - state[_TARE_SUM + i] / count
-            M_out[i] = M_out[i] - state[_TARE_SUM + 3 + i] / count
-    alpha = params[_P_ALPHA]
-    if state[_SAMPLED] > 0.5:
+            F_out[i] = F_out[i] - state[_X.tare_sum + i] / count
+            M_out[i] = M_out[i] - state[_X.tare_sum + 3 + i] / count
+    alpha = params[_P.alpha]
+    if state[_X.sampled] > 0.5:
         for i in range(3):
-            F_out[i] = state[_FILTERED + i] + alpha * (F_out[i] - state[_FILTERED + i])
-            M_out[i] = state[_FILTERED + 3 + i] + alpha * (M_out[i] - state[_FILTERED + 3 + i])
+            F_out[i] = state[_X.filtered + i] + alpha * (F_out[i] - state[_X.filtered + i])
+            M_out[i] = state[_X.filtered + 3 + i] + alpha * (M_out[i] - state[_X.filtered + 3 + i])
     for i in range(3):
-        state[_FILTERED + i] = F_out[i]
-        state[_FILTERED + 3 + i] = M_out[i]
+        state[_X.filtered + i] = F_out[i]
+        state[_X.filtered + 3 + i] = M_out[i]
 
 
 @njit
@@ -246,19 +242,19 @@ def sensor_sample_kernel(R_WT, reaction, samples, time, params, state, F_out, M_
     :func:`weld_wrench` + bias + noise (+ a spike), less the tare mean, low-passed; a
     dropped sample reads NaN and holds the filter.
     """
-    state[_COUNT] += 1.0
-    if fault_of_sample(samples[6:], params[_P_DROPOUT], params[_P_SPIKE_RATE],
-                       params[_P_SPIKE_FORCE]) == DROPPED:
-        state[_DROPOUTS] += 1.0
-        state[_DROPPED] = 1.0
+    state[_X.samples] += 1.0
+    if fault_of_sample(samples[6:], params[_P.dropout_rate], params[_P.spike_rate],
+                       params[_P.spike_force]) == DROPPED:
+        state[_X.dropouts] += 1.0
+        state[_X.dropped] = 1.0
         F_out[:] = np.nan
         M_out[:] = np.nan
         return
     weld_wrench(R_WT, reaction, params, F_out, M_out)
     _add_noise_and_spike(samples, params, state, F_out, M_out)
     _tare_and_filter(time, params, state, F_out, M_out)
-    state[_SAMPLED] = 1.0
-    state[_DROPPED] = 0.0
+    state[_X.sampled] = 1.0
+    state[_X.dropped] = 0.0
 
 
 class ForceTorqueSensor(LeafSystem):
