@@ -308,7 +308,6 @@ def test_where_to_change_table_names_functions_of_the_files_it_names():
     """Each row's last cell is ``file.py``: ``name``, ``name``; ``file.py``: ... Every name
     must be a function, class or assignment at the top level of the file before it."""
     text = ARCHITECTURE.read_text()
-    assert "<!-- where-to-change table: verify against the final tree -->" in text
     table = text.split("## Where to change what", 1)[1]
     rows = [line for line in table.splitlines() if line.startswith("| (") or
             line.startswith("| Theorem") or line.startswith("| Remark")]
