@@ -29,7 +29,7 @@ from pydrake.systems.framework import BasicVector
 from mfi_drake.robot import panda
 from mfi_drake.run.config import load_run_config
 from mfi_drake.run.simulation import build_run_diagram, initialize_context
-from mfi_drake.station.station import TOOL_KINEMATICS_SIZE, ToolPointKinematics, station_plant
+from mfi_drake.station.station import TOOL_KINEMATICS_SIZE, station_plant
 from mfi_drake.tools.bench.closed_loop import run_closed_loop
 from mfi_drake.tools.bench.timer import CallbackTimer, median_us_per_call
 
@@ -71,7 +71,6 @@ def parts(calls: int) -> None:
     rotation_port = sensor.GetInputPort("tool_rotation")
     samples_port = sensor.GetInputPort("random_samples")
     joint = int(plant.GetJointByName(panda.SENSOR_TOOL_JOINT).index())
-    x = kinematics.get_input_port(0).Eval(kinematics_context)
     results = truth.get_input_port(0).Eval(truth_context)
 
     discrete = sensor.AllocateDiscreteVariables()
@@ -81,9 +80,6 @@ def parts(calls: int) -> None:
         sensor._update(sensor_context, discrete)
 
     out18, out3 = BasicVector(TOOL_KINEMATICS_SIZE), BasicVector(3)
-    plant_path = ToolPointKinematics(plant, use_chain=False)
-    plant_path_context = plant_path.CreateDefaultContext()
-    plant_path.get_input_port(0).FixValue(plant_path_context, x)
 
     rows = [
         ("ft_sensor update (whole, direct call)", sensor_update),
@@ -100,8 +96,6 @@ def parts(calls: int) -> None:
         ("tool_kinematics calc, serial chain (whole, direct call)",
          lambda: kinematics._calc(kinematics_context, out18)),
         ("  plant_state Eval", lambda: kinematics.get_input_port(0).Eval(kinematics_context)),
-        ("tool_kinematics calc, plant kinematics (the fallback; before)",
-         lambda: plant_path._calc(plant_path_context, out18)),
         ("contact_truth calc (whole, direct call)", lambda: truth._calc(truth_context, out3)),
         ("  contact_results Eval", lambda: truth.get_input_port(0).Eval(truth_context)),
         ("  hydroelastic_contact_info(0)", lambda: results.hydroelastic_contact_info(0)),

@@ -12,16 +12,14 @@ the peak, the tool error ``x - x_d`` along z at the touch and at the peak, joint
 at the peak (its limit is 87 N m) and the share of the steps from the touch to the peak on
 which some joint's torque moved by the full 1 N m the 1000 N m/s rate limit allows.
 
-The variant ``first_order`` reads Fig. 3's "smooth change" as a first-order lag instead of the
-library's smoothstep: ``h(sigma) = (1 - exp(-sigma/beta)) / (1 - exp(-1/beta))``, ``beta = 0.2``
-(time constant ``0.2 T_switch`` = 0.2 s, franka_ros' impedance filter of 0.005 per 1 ms
-sample; it ends exactly at ``T_switch``). It is a subclass used here only, not a library
-option.
+The ``first_order`` row of docs/design/c2_case2.md (Fig. 3's "smooth change" read as a
+first-order lag, time constant 0.2 s) was measured with this script at commit 8dac790, where it
+subclassed the scheduler's internals; the scheduler is now one compiled schedule, and the
+variant is not kept here.
 """
 
 import argparse
 import json
-import math
 import tempfile
 from pathlib import Path
 
@@ -33,87 +31,36 @@ RT_TOOL = "scenario.station.tool_contact.relaxation_time"
 END_5MM = ("scenario.motion.waypoints=[[0.30689056659294117, 0.0, 0.4686820523028393], "
            "[0.30689056659294117, 0.0, 0.4037]]")
 
-#: name -> (scenario, controller, overrides, first-order transition)
+#: name -> (scenario, controller, overrides)
 VARIANTS = {
-    "default": ("case2", "c2", [DELAY], False),
-    "no_delay": ("case2", "c2", [], False),
-    "surface_rt_0": ("case2", "c2", [DELAY, f"{RT_SURFACE}=0.0"], False),
-    "surface_rt_0.005": ("case2", "c2", [DELAY, f"{RT_SURFACE}=0.005"], False),
-    "both_rt_0": ("case2", "c2", [DELAY, f"{RT_SURFACE}=0.0", f"{RT_TOOL}=0.0"], False),
-    "both_rt_0.005": ("case2", "c2", [DELAY, f"{RT_SURFACE}=0.005", f"{RT_TOOL}=0.005"], False),
-    "v_0.05": ("case2", "c2", [DELAY, "scenario.motion.v_max=[0.05]"], False),
-    "x_d_5mm": ("case2", "c2", [DELAY, END_5MM], False),
-    "detect_3": ("case2", "c2", [DELAY, "estimator.contact_samples_on=3"], False),
-    "T_switch_0.1": ("case2", "c2", [DELAY, "target_model.T_switch=0.1"], False),
-    "T_switch_0.01": ("case2", "c2", [DELAY, "target_model.T_switch=0.01"], False),
-    "first_order": ("case2", "c2", [DELAY], True),
+    "default": ("case2", "c2", [DELAY]),
+    "no_delay": ("case2", "c2", []),
+    "surface_rt_0": ("case2", "c2", [DELAY, f"{RT_SURFACE}=0.0"]),
+    "surface_rt_0.005": ("case2", "c2", [DELAY, f"{RT_SURFACE}=0.005"]),
+    "both_rt_0": ("case2", "c2", [DELAY, f"{RT_SURFACE}=0.0", f"{RT_TOOL}=0.0"]),
+    "both_rt_0.005": ("case2", "c2", [DELAY, f"{RT_SURFACE}=0.005", f"{RT_TOOL}=0.005"]),
+    "v_0.05": ("case2", "c2", [DELAY, "scenario.motion.v_max=[0.05]"]),
+    "x_d_5mm": ("case2", "c2", [DELAY, END_5MM]),
+    "detect_3": ("case2", "c2", [DELAY, "estimator.contact_samples_on=3"]),
+    "T_switch_0.1": ("case2", "c2", [DELAY, "target_model.T_switch=0.1"]),
+    "T_switch_0.01": ("case2", "c2", [DELAY, "target_model.T_switch=0.01"]),
     "step_detect_3": ("case2", "c2", [DELAY, "target_model.T_switch=0.01",
-                                      "estimator.contact_samples_on=3"], False),
+                                      "estimator.contact_samples_on=3"]),
     "step_detect_3_rt_0.005": ("case2", "c2", [DELAY, "target_model.T_switch=0.01",
                                                "estimator.contact_samples_on=3",
-                                               f"{RT_SURFACE}=0.005", f"{RT_TOOL}=0.005"], False),
+                                               f"{RT_SURFACE}=0.005", f"{RT_TOOL}=0.005"]),
     "joint4_60": ("case2", "c2", [DELAY, "model_reaching.tau_max=[87.0, 87.0, 87.0, 60.0, "
-                                         "12.0, 12.0, 12.0]"], False),
-    "softer_2e5": ("case2", "c2", [DELAY, "scenario.station.surface.hydroelastic_modulus=2e5"],
-                   False),
+                                         "12.0, 12.0, 12.0]"]),
+    "softer_2e5": ("case2", "c2", [DELAY, "scenario.station.surface.hydroelastic_modulus=2e5"]),
     "softer_2e5_rt_0": ("case2", "c2", [DELAY, "scenario.station.surface.hydroelastic_modulus=2e5",
-                                        f"{RT_SURFACE}=0.0", f"{RT_TOOL}=0.0"], False),
-    "case1": ("case1", "c2", [DELAY], False),
-    "case1_rt_0": ("case1", "c2", [DELAY, f"{RT_SURFACE}=0.0", f"{RT_TOOL}=0.0"], False),
-    "c1_case1": ("case1", "c1", [DELAY], False),
-    "c1_case2": ("case2", "c1", [DELAY], False),
+                                        f"{RT_SURFACE}=0.0", f"{RT_TOOL}=0.0"]),
+    "case1": ("case1", "c2", [DELAY]),
+    "case1_rt_0": ("case1", "c2", [DELAY, f"{RT_SURFACE}=0.0", f"{RT_TOOL}=0.0"]),
+    "c1_case1": ("case1", "c1", [DELAY]),
+    "c1_case2": ("case2", "c1", [DELAY]),
 }
 
 FIRST_ORDER_BETA = 0.2
-
-
-def _first_order_scheduler():
-    """TargetModelScheduler with the first-order blend (module docstring), engage only."""
-    from mfi_drake.control.target_model import TargetModelScheduler
-
-    beta = FIRST_ORDER_BETA
-    norm = 1.0 - math.exp(-1.0 / beta)
-
-    def h(sigma):
-        s = min(max(sigma, 0.0), 1.0)
-        return (1.0 - math.exp(-s / beta)) / norm
-
-    def slope(sigma):
-        return 0.0 if sigma < 0.0 or sigma >= 1.0 else math.exp(-sigma / beta) / (beta * norm)
-
-    class FirstOrderScheduler(TargetModelScheduler):
-        def matrices(self, sigma):
-            b = h(sigma)
-            Md, Kd, Kf = (self._Md0 + b * self._dMd, self._Kd0 + b * self._dKd,
-                          self._Kf0 + b * self._dKf)
-            Dd = np.maximum(2.0 * self._zeta * np.sqrt(np.maximum(Kd, 0.0) * Md), self._Dd_min)
-            return Md, Dd, Kd, Kf
-
-        def derivatives(self, sigma, latched):
-            rate = slope(sigma) * self._sigma_rate(sigma, latched)
-            return rate * self._dMd, rate * self._dKd
-
-        def outputs_at(self, sigma, latched):
-            out = super().outputs_at(sigma, latched)  # through matrices() and derivatives()
-            out["blend"] = np.array([h(sigma)])
-            return out
-
-        def _update(self, context, discrete_state):
-            sigma, latched_value = discrete_state.value(self._state_index).tolist()
-            latched = latched_value > 0.5
-            if not latched:
-                Ke = float(self._Ke_port.Eval(context)[self._axis])
-                latched = Ke >= self._config.Ke_switch
-            if not latched or sigma >= 1.0:
-                return  # free space, or the switch has completed (engage only)
-            new_sigma = min(sigma + self._period / self._T_engage, 1.0)
-            discrete_state.get_mutable_vector(self._state_index).SetFromVector(
-                [new_sigma, 1.0])
-            outputs = self.outputs_at(new_sigma, True)
-            for group, name in enumerate(self._outputs, start=1):  # after [sigma, latched]
-                discrete_state.get_mutable_vector(group).SetFromVector(outputs[name])
-
-    return FirstOrderScheduler
 
 
 def summarise(path: Path, Ke_switch: float = 10.0, Kd_contact: float = 50.0) -> dict:
@@ -141,20 +88,13 @@ def summarise(path: Path, Ke_switch: float = 10.0, Kd_contact: float = 50.0) -> 
 
 
 def run(name: str, duration: float, seed: int, root: Path) -> dict:
-    import mfi_drake.control.unified as unified
-    from mfi_drake.control.target_model import TargetModelScheduler
     from mfi_drake.run.config import load_run_config
     from mfi_drake.run.simulation import run_simulation
 
-    scenario, controller, overrides, first_order = VARIANTS[name]
+    scenario, controller, overrides = VARIANTS[name]
     config = load_run_config(scenario, overrides=overrides, controller=controller, seed=seed,
                              duration=duration)
-    unified.TargetModelScheduler = (_first_order_scheduler() if first_order
-                                    else TargetModelScheduler)
-    try:
-        run_simulation(config, root / name, summary=False)
-    finally:
-        unified.TargetModelScheduler = TargetModelScheduler
+    run_simulation(config, root / name, summary=False)
     return {"variant": name, **summarise(root / name, config.target_model.Ke_switch,
                                          config.target_model.Kd_contact[2])}
 
