@@ -33,7 +33,7 @@ VARIANTS = {
     "latch3_xdd10": ["estimator.contact_samples_on=3", "replanner.xdd_min=[-10.0, -10.0, -10.0]",
                      "replanner.xdd_max=[10.0, 10.0, 10.0]"],
 }
-PROBE_STIFFNESS = {"case1": 3230.0, "case2": 19700.0}   # N/m at 10 N (README, probe)
+PROBE_STIFFNESS = {"case1": 3230.0, "case2": 19700.0}   # N/m at 10 N (docs/scenarios.md, probe)
 
 
 def passive_peak(m: float, k10: float, tau_r: float, v0: float = 0.1, dt: float = 1e-6,

@@ -41,8 +41,8 @@ within ``--offset-tolerance`` (0.5 mm) of it, that holds the floor's force (with
 reference's floor) and reaches twice the operating force in the probe. Hints that give the same
 mesh (identical probe results on every scenario: Drake refines the sphere by whole levels)
 are one candidate, costed by their mean, and named by the largest such hint. The closed loop
-with the chosen pair is judged separately (``mfi-drake reproduce`` before and after, README
-"Scenarios and measured environment"). Costs vary by tens of percent on a shared VM: read
+with the chosen pair is judged separately (``mfi-drake reproduce`` before and after,
+docs/scenarios.md). Costs vary by tens of percent on a shared VM: read
 them as ratios of rows of one run.
 """
 

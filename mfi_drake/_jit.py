@@ -1,9 +1,13 @@
-"""The one way this package compiles its 1 kHz kernels: :func:`njit`.
+"""The one way this package compiles its equations: :func:`njit`.
+
+Each equation is written once, in the subset of Python numba compiles, and decorated once:
+the LeafSystems call the compiled function, and the tests call the same function (its
+``.py_func`` where the interpreter is wanted).
 
 ``numba.njit(cache=True)``: compiled on first call and cached next to the source (or in
 numba's user cache when the package directory is read-only), so a later process loads the
-machine code instead of compiling. ``fastmath`` stays off: the kernels must give the same
-numbers as the numpy reference implementations they replace (tests compare them).
+machine code instead of compiling. ``fastmath`` stays off: IEEE arithmetic in the written order,
+so a log is reproducible bit for bit and the compiled and interpreted forms agree.
 Kernels take and fill preallocated float64 arrays; they never allocate in the 1 kHz path
 where that can be avoided.
 
@@ -143,9 +147,9 @@ _USE_CACHE = not cache_in_use_elsewhere()
 
 
 def jitable(function):
-    """A plain Python function (the numpy reference of an equation) that compiled kernels may
-    call: called from Python it runs as written, called from an ``njit`` kernel it is compiled
-    into it (``numba.extending.register_jitable``)."""
+    """A plain Python function that compiled code may call: called from Python it runs as
+    written, called from an ``njit`` function it is compiled into it
+    (``numba.extending.register_jitable``)."""
     return register_jitable(function)
 
 

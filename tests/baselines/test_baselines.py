@@ -1,5 +1,5 @@
 """Baselines c3 (impedance), c4 (admittance) and impedance_classic (Franka's example law),
-and every controller on every case for a short closed loop (DIGEST section 9)."""
+and every controller on every case for a short closed loop (the paper's Sec. IV)."""
 
 import dataclasses
 import math
@@ -185,7 +185,7 @@ def test_classic_equilibrium_filter_and_rate_limit():
     assert np.max(np.abs(tau1 - tau0)) <= 1.0 + 1e-12             # 1 N m per 1 ms step
 
 
-# -- the desired force of c3/c4 from the detected contact (issue 14) ---------------------------
+# -- the desired force of c3/c4 from the detected contact --------------------------------------
 
 
 def test_gated_force_is_zero_before_contact_and_the_smoothstep_after():
@@ -283,7 +283,7 @@ def test_every_controller_runs_every_case_finite_and_within_limits(scenario, con
         config.scenario.station.plant.actuation_delay_steps = 0
     log, run = run_simulation(config)
     # Starting 3 mm from the surface some baselines saturate a wrist torque for 0.1 s (c2 on
-    # the incline): the safety monitor then says "unsafe" (issue 17); the run still ran whole.
+    # the incline): the safety monitor then says "unsafe"; the run still ran whole.
     assert run["status"] in ("completed", "unsafe"), run["error"]
     assert run["simulated_time"] == pytest.approx(0.2)
     for name in ("q", "v", "tau", "x", "F_true"):

@@ -1,4 +1,4 @@
-"""The paper's whole method in closed loop on the station (c1), and c2 (DIGEST sections 4-9)."""
+"""The paper's whole method in closed loop on the station (c1), and c2 ((10)-(30))."""
 
 import numpy as np
 import pytest

@@ -227,7 +227,7 @@ def test_commands_carry_wall_clock_stamps_within_1ms_of_publication():
     # The stamp is taken right before Publish: never after it returned, and typically about
     # 0.1 ms before. On this shared 2-core machine the OS deschedules the process between the
     # two now and then (at a load average of 16: 6 % of the commands, by 5-28 ms), so the
-    # 1 ms bound is asserted on the median; the tail is the machine's, reported in README.
+    # 1 ms bound is asserted on the median; the tail is the machine's, reported in docs/hardware.md.
     lag_us = np.array([now - message.utime for message, now in published])
     assert lag_us.min() >= 0
     assert np.median(lag_us) <= 1000, f"lags (us): median {np.median(lag_us):.0f}, " \

@@ -1,6 +1,6 @@
 """The station's actuation delay (station.plant.actuation_delay_steps): the latency of an LCM
 round trip in simulation (the wired station alone has none), and c1's stability with one step
-of it (issue 19)."""
+of it."""
 
 import numpy as np
 import pytest
@@ -120,11 +120,11 @@ def test_c1_stays_stable_with_one_step_of_actuation_delay(scenario, ft_cutoff):
     2 s, contact at 0.83 s: contact is made and kept, from 0.3 s after contact on the torque
     rides its rate limit on fewer than 1 % of the steps, the joint speeds stay below 1 rad/s
     and the normal force over the last 0.2 s is within 0.5 N of F_d = 10 N (with two steps
-    of delay c1 rides its rate limit on 46 % of the steps: README).
+    of delay c1 rides its rate limit on 46 % of the steps: docs/hardware.md).
 
     On case2 (the stiff surface) the contact's friction sticks the tip, and the law feeds the
-    measured wrench straight into the torque (eq. 30's ``J^T F_ext``): before issue 16's law
-    (weighted robust term, layer damping capped at 50 N s/m) that made a 333 Hz lateral
+    measured wrench straight into the torque (eq. 30's ``J^T F_ext``): before the weighted
+    robust law (weighted robust term, layer damping capped at 50 N s/m) that made a 333 Hz lateral
     oscillation ride the rate limit on 1.37 % of the settled steps; with it 0 %. The F/T
     sensor's first-order low-pass at 100 Hz (``station.sensor.cutoff_frequency``; on a robot
     ``hardware.ft_cutoff_frequency``, 100 Hz by default) is checked too

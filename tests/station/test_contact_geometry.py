@@ -1,4 +1,4 @@
-"""The surface's collision representation (issue 20): a compliant half space carries the same
+"""The surface's collision representation: a compliant half space carries the same
 force law as the compliant box it replaced; bad choices are rejected by name."""
 
 import dataclasses

@@ -303,7 +303,7 @@ def test_estimator_with_a_huge_rho_M_and_fast_forgetting_keeps_theorem1():
     no velocity): Theorem 1 still holds -- V_theta is bounded, which is all it promises -- and
     the estimate does not run away here, but the error bound it implies,
     sqrt(lambda_max(Gamma) B), grows from about 1e2 to about 1e7: the guarantee goes vacuous,
-    it is not violated. (README, Guarantees: this control does not fail.)"""
+    it is not violated. (docs/guarantees.md: this control does not fail.)"""
     n = 1500
     phi = np.column_stack([np.full(n, -2.0), np.zeros(n), np.ones(n)])
     truth = np.tile([3.0, 0.05, 0.5], (n, 1))
@@ -595,8 +595,8 @@ def test_negative_control_growing_estimator_error_keeps_theorem_1_on_a_run(tmp_p
     up to 5.8e4; the default estimator stays within 112 N/m after its first 10 ms), but
     V_theta = theta~^T Gamma^-1 theta~ stays within the proof's bound: Theorem 1 holds, and
     the error stays below the bound it implies, sqrt(lambda_max(Gamma) B) (155e3 N/m).
-    Theorem 1 bounds V_theta, not the error: it cannot fail on the implemented law (README,
-    Guarantees)."""
+    Theorem 1 bounds V_theta, not the error: it cannot fail on the implemented law
+    (docs/guarantees.md)."""
     out = tmp_path / "grow"
     assert main(["simulate", "--scenario", "kelvin_voigt", "--controller", "c1",
                  "--duration", "1.6", "--out", str(out),
