@@ -32,7 +32,7 @@ from mfi_drake.control.interface import (
     initial_torque,
 )
 from mfi_drake.control.target_model import TargetModelConfig, damping_from_rule, smoothstep
-from mfi_drake.control.task_space import apply_torque_limits, rotation_error
+from mfi_drake.control.task_space import apply_torque_limits, orientation_error
 from mfi_drake.control.unified import (
     AddUnifiedControllerSystems,
     UnifiedControllerConfig,
@@ -359,7 +359,7 @@ class CartesianImpedanceClassic(LeafSystem):
         config.validate("impedance_classic")
         self._config = c = config
         self._model = ToolPointModel(c.controller_model)
-        self._R_WD = np.asarray(R_WD, float)
+        self._R_WD = np.ascontiguousarray(R_WD, dtype=float)
         self._q_null = np.asarray(q_null, float)
         self._K = np.array([c.translational_stiffness] * 3 + [c.rotational_stiffness] * 3)
         self._D = 2.0 * c.damping_ratio * np.sqrt(self._K)
@@ -378,8 +378,9 @@ class CartesianImpedanceClassic(LeafSystem):
         """The example's torque (before rate and torque limits)."""
         X_WT, J_wv = self._model.pose_and_jacobian(q, v)
         J = np.vstack([J_wv[3:], J_wv[:3]])  # [J_v; J_w]
-        error = np.concatenate([X_WT.translation() - x_eq,
-                                rotation_error(X_WT.rotation().matrix(), self._R_WD)])
+        error = np.empty(6)
+        error[:3] = X_WT.translation() - x_eq
+        orientation_error(X_WT.rotation().matrix(), self._R_WD, error[3:])
         tau_task = J.T @ (-self._K * error - self._D * (J @ v))
         J_T_pinv = np.linalg.solve(J @ J.T + 1e-12 * np.eye(6), J)  # pinv(J^T), 6x7
         N = np.eye(7) - J.T @ J_T_pinv
@@ -396,8 +397,8 @@ class CartesianImpedanceClassic(LeafSystem):
         previous = context.get_discrete_state(self._tau_index).get_value()
         tau = self.compute_torque(x[:7], x[7:], x_eq)
         if np.all(np.isfinite(tau)):
-            discrete_state.get_mutable_vector(self._tau_index).SetFromVector(
-                apply_torque_limits(tau, previous, panda.TAU_MAX, self._config.delta_tau_max))
+            apply_torque_limits(tau, previous, panda.TAU_MAX, self._config.delta_tau_max,
+                                discrete_state.get_mutable_value(self._tau_index))
         discrete_state.get_mutable_vector(self._x_eq_index).SetFromVector(
             a * self._x_d.Eval(context) + (1.0 - a) * x_eq)
 

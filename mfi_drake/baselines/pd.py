@@ -26,7 +26,7 @@ from mfi_drake.control.interface import (
 from mfi_drake.control.task_space import (
     apply_torque_limits,
     damped_pseudo_inverse,
-    rotation_error,
+    orientation_error,
 )
 from mfi_drake.errors import check_diagonal, check_positive, check_vector, require
 from mfi_drake.robot import panda
@@ -77,7 +77,7 @@ class CartesianPdController(LeafSystem):
         config.validate("pd")
         self._config = config
         self._model = ToolPointModel(config.controller_model)
-        self._R_WD = np.asarray(R_WD)
+        self._R_WD = np.ascontiguousarray(R_WD, dtype=float)
         self._q_null = check_vector(q_null, "pd.q_null", 7)
         self._K_p, self._D_p = np.diag(config.K_p), np.diag(config.D_p)
         self._K_r, self._D_r = np.diag(config.K_r), np.diag(config.D_r)
@@ -92,10 +92,12 @@ class CartesianPdController(LeafSystem):
         X_WT, J = self._model.pose_and_jacobian(q, v)
         J_w, J_v = J[:3], J[3:]
         twist = J @ v
-        e_R = rotation_error(X_WT.rotation().matrix(), self._R_WD)
+        e_R, J_pinv = np.empty(3), np.empty((7, 6))
+        orientation_error(X_WT.rotation().matrix(), self._R_WD, e_R)
         f = self._K_p @ (x_d - X_WT.translation()) + self._D_p @ (xd_d - twist[3:])
         m = -self._K_r @ e_R - self._D_r @ twist[:3]
-        N = np.eye(7) - damped_pseudo_inverse(J, 0.05, 0.05)[0] @ J
+        damped_pseudo_inverse(J, 0.05, 0.05, J_pinv)
+        N = np.eye(7) - J_pinv @ J
         tau_null = N.T @ (self._config.K_null * (self._q_null - q) - self._config.D_null * v)
         gravity = -self._model.plant.CalcGravityGeneralizedForces(self._model.context)
         return gravity + J_v.T @ f + J_w.T @ m + tau_null
@@ -106,9 +108,8 @@ class CartesianPdController(LeafSystem):
         previous = context.get_discrete_state(self._tau_state).get_value()
         if not np.all(np.isfinite(tau)):
             tau = previous
-        discrete_state.get_mutable_vector(self._tau_state).SetFromVector(
-            apply_torque_limits(tau, previous, panda.TAU_MAX,
-                                panda.TAU_RATE_MAX * self._config.period))
+        apply_torque_limits(tau, previous, panda.TAU_MAX, panda.TAU_RATE_MAX * self._config.period,
+                            discrete_state.get_mutable_value(self._tau_state))
 
 
 def MakePdController(config: CartesianPdConfig | None = None,

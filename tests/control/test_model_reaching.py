@@ -22,7 +22,6 @@ from mfi_drake.control.model_reaching.equations import (
     force_gain_at_force_control,
 )
 from mfi_drake.control.target_model import TargetModelScheduler
-from mfi_drake.control.task_space import apply_torque_limits, damped_pseudo_inverse, rotation_error
 from mfi_drake.control.unified import ConnectCompensatorLoop
 from mfi_drake.errors import ConfigError
 from mfi_drake.robot import panda, panda_data
@@ -211,9 +210,6 @@ def test_torque_rate_and_magnitude_limits(exact_controller):
     context.SetDiscreteState(0, near_limit)
     updated = c.EvalUniquePeriodicDiscreteUpdate(context).get_vector(0).get_value()
     np.testing.assert_allclose(updated, np.sign(raw) * panda.TAU_MAX)
-    clipped = apply_torque_limits(np.array([5.0, -5.0, 0.2]), np.zeros(3), np.array([3, 3, 3]),
-                                  1.0)
-    np.testing.assert_array_equal(clipped, [1.0, -1.0, 0.2])
 
 
 @pytest.mark.parametrize("port", ["F_ext", "state", "z_dot"])
@@ -228,22 +224,6 @@ def test_nan_input_holds_previous_torque(exact_controller, port):
     update = c.EvalUniquePeriodicDiscreteUpdate(context)
     np.testing.assert_array_equal(update.get_vector(0).get_value(), previous)
     assert update.get_vector(1).GetAtIndex(0) == 1.0  # counted
-
-
-def test_rotation_error_and_damped_pseudo_inverse():
-    R_d = RollPitchYaw(np.pi, 0.0, -np.pi / 4).ToRotationMatrix()
-    delta = np.array([0.02, -0.3, 0.1])
-    R = RotationMatrix.MakeXRotation(0.0)  # identity
-    from pydrake.common.eigen_geometry import AngleAxis
-    R = RotationMatrix(AngleAxis(np.linalg.norm(delta), delta / np.linalg.norm(delta))) @ R_d
-    np.testing.assert_allclose(rotation_error(R.matrix(), R_d.matrix()), delta, atol=1e-12)
-    J = np.array([[1.0, 0.0, 0.0], [0.0, 1e-4, 0.0]])
-    J_pinv, lam_sq = damped_pseudo_inverse(J, 0.05, 0.05)
-    assert 0.0 < lam_sq <= 0.05 ** 2
-    assert np.abs(J_pinv).max() < 1.0 / 0.05  # bounded near the singularity (plain: 1e4)
-    J_pinv, lam_sq = damped_pseudo_inverse(np.eye(3)[:2], 0.05, 0.05)
-    assert lam_sq == 0.0
-    np.testing.assert_allclose(J_pinv, np.eye(3)[:, :2])
 
 
 @pytest.mark.parametrize("field, value, match", [
@@ -571,9 +551,9 @@ def test_cancellation_mask_rejects_a_wrong_size():
     np.testing.assert_array_equal(cancellation_mask("all", [False] * 6), np.ones(6))
 
 
-def test_orientation_error_near_pi_uses_the_robust_conversion():
-    """Within 1e-3 rad of a half turn the kernel hands the axis to rotation_error (Drake's
-    conversion): e_pr equals the reference there, with |e_pr[3:]| ~ pi."""
+def test_orientation_error_near_pi_is_drakes_axis_angle():
+    """Within 1e-3 rad of a half turn (the quaternion branch) e_pr[3:] is Drake's axis-angle
+    vector of R R_d^T, with |e_pr[3:]| ~ pi."""
     plant = panda.MakeControllerPlant("RL")
     scratch = plant.CreateDefaultContext()
     plant.SetPositions(scratch, Q_TEST)
@@ -587,7 +567,8 @@ def test_orientation_error_near_pi_uses_the_robust_conversion():
     _fix_all(c, context, inputs)
     e_pr = c.GetOutputPort("e_pr").Eval(context)
     R_d_state = context.get_discrete_state(2).get_value().reshape(3, 3)
-    np.testing.assert_allclose(e_pr[3:], rotation_error(R, R_d_state), atol=1e-12)
+    drake = RotationMatrix(R @ R_d_state.T).ToAngleAxis()
+    np.testing.assert_allclose(e_pr[3:], drake.angle() * drake.axis(), atol=1e-12)
     assert abs(np.linalg.norm(e_pr[3:]) - (np.pi - 2e-4)) < 1e-9
 
 

@@ -1,15 +1,12 @@
 """The law's equations one step each against closed forms, Drake or finite differences: (20),
 (26), (27), the boundary layer, the robust term in weighted task coordinates (W = S^2), (30)'s
-joint-space motion and model torque, the pseudo-inverse and the orientation error; the
-weighted bounds of (27) and the sensor's share of delta_F."""
+joint-space motion and model torque; the weighted bounds of (27) and the sensor's share of
+delta_F."""
 
 import numpy as np
 import pytest
-from pydrake.common.eigen_geometry import AngleAxis
-from pydrake.math import RotationMatrix
 
 from mfi_drake.control.model_reaching import ModelReachingConfig
-from mfi_drake.control.model_reaching._kernels import pseudo_inverse
 from mfi_drake.control.model_reaching.bounds import (
     measure_model_error_bounds,
     sensor_error_bound,
@@ -18,7 +15,6 @@ from mfi_drake.control.model_reaching.equations import (
     equivalent_task_motion,
     joint_equivalent_motion,
     layer_width,
-    orientation_error,
     reaching_force,
     rigid_body_torque,
     robust_gain,
@@ -107,32 +103,6 @@ def test_rigid_body_torque_is_drakes_model_terms():
                 - plant.CalcGravityGeneralizedForces(context))
     tau = rigid_body_torque(chain.arrays, q, v, qd_eq, qdd_eq)
     np.testing.assert_allclose(tau, expected, rtol=0, atol=1e-12 * np.abs(expected).max())
-
-
-def test_pseudo_inverse_fast_path():
-    """J^T (J J^T)^-1 by Cholesky equals the SVD pseudo-inverse; refused (False) where the
-    bound 1 / |(J J^T)^-1|_F misses the threshold or J J^T is singular."""
-    J = RNG.normal(size=(6, 7))
-    J_pinv = np.empty((7, 6))
-    assert pseudo_inverse(J, 0.05 ** 2, J_pinv)
-    np.testing.assert_allclose(J_pinv, np.linalg.pinv(J), atol=1e-12)
-    J_low = J.copy()
-    J_low[5] = J_low[4] + 1e-4 * J_low[5]          # sigma_min ~ 1e-4
-    assert not pseudo_inverse(J_low, 0.05 ** 2, J_pinv)
-    assert not pseudo_inverse.py_func(np.zeros((6, 7)), 0.05 ** 2, J_pinv)
-
-
-def test_orientation_error_is_drakes_axis_angle():
-    """The axis-angle vector of R R_d^T (Drake's AngleAxis); within 1e-3 rad of pi: False."""
-    R_d = RotationMatrix(AngleAxis(0.7, np.array([0.0, 0.6, 0.8])))
-    for delta in (np.array([0.02, -0.3, 0.1]), np.array([1e-8, 0.0, 0.0]),
-                  np.array([0.0, 3.0, 0.0])):
-        R = RotationMatrix(AngleAxis(np.linalg.norm(delta), delta / np.linalg.norm(delta))) @ R_d
-        e = np.empty(3)
-        assert orientation_error(R.matrix(), R_d.matrix().reshape(-1), e)
-        np.testing.assert_allclose(e, delta, atol=1e-12)
-    R = RotationMatrix.MakeZRotation(np.pi - 1e-4) @ R_d
-    assert not orientation_error.py_func(R.matrix(), R_d.matrix().reshape(-1), np.empty(3))
 
 
 def test_weighted_bounds_rescale_the_rotational_error():

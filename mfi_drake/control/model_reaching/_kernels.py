@@ -6,10 +6,8 @@ equations of :mod:`.equations`.
 :func:`torque_step_kernel` is (30) (:func:`.equations.torque_law`) and the torque limits.
 Structures go in as one-element structured arrays with named fields: the gains
 (:data:`GAINS`), the motion record (:data:`MOTION`) and the chain
-(:attr:`mfi_drake.robot.chain_dynamics.SerialChain.arrays`). Two rare cases go back to the
-numpy helpers of :mod:`mfi_drake.control.task_space` (status flags): an orientation error
-within 1e-3 rad of pi and a pseudo-inverse whose fast bound does not clear the threshold
-(the damped, eigen-decomposed one).
+(:attr:`mfi_drake.robot.chain_dynamics.SerialChain.arrays`). The orientation error, the damped
+pseudo-inverse and the torque limits are those of :mod:`mfi_drake.control.task_space`.
 """
 
 import math
@@ -19,15 +17,19 @@ import numpy as np
 from mfi_drake._jit import njit
 from mfi_drake.control.model_reaching.equations import (
     cancellation_mask,
-    orientation_error,
     sliding_variable,
     torque_law,
+)
+from mfi_drake.control.task_space import (
+    apply_torque_limits,
+    damped_pseudo_inverse,
+    orientation_error,
 )
 from mfi_drake.robot import panda
 from mfi_drake.robot.chain_dynamics import kinematics
 
-#: Status flags of the kernels.
-OK, ORIENTATION_NEEDS_REFERENCE, PSEUDO_INVERSE_NEEDS_REFERENCE, NONFINITE = 0, 1, 2, 4
+#: Status flags of the torque step.
+OK, NONFINITE = 0, 1
 
 #: The gains and limits record (:func:`pack_gains`).
 GAINS = np.dtype([
@@ -35,7 +37,8 @@ GAINS = np.dtype([
     ("K_null", "f8", 7), ("D_null", "f8", 7), ("q_null", "f8", 7), ("tau_max", "f8", 7),
     ("v_limit", "f8", 7), ("v_damping", "f8", 7), ("friction", "f8", (4, 7)),
     ("delta", "f8", 4), ("epsilon", "f8"), ("d_max", "f8"), ("boundary_layer", "f8"),
-    ("layer_gain_max", "f8"), ("sigma_threshold_sq", "f8"), ("max_step", "f8"),
+    ("layer_gain_max", "f8"), ("sigma_threshold", "f8"), ("lambda_damping", "f8"),
+    ("max_step", "f8"),
     ("jdot_correction", "f8"), ("friction_compensation", "f8"), ("speed_guard", "f8"),
 ], align=True)
 
@@ -57,14 +60,13 @@ def pack_gains(config, d_bounds, force_axes=None) -> np.ndarray:
     gains = np.zeros(1, dtype=GAINS)
     g = gains[0]
     for name in ("F1", "F2", "K_s", "K_null", "D_null", "q_null", "tau_max", "epsilon",
-                 "boundary_layer", "layer_gain_max"):
+                 "boundary_layer", "layer_gain_max", "sigma_threshold", "lambda_damping"):
         g[name] = getattr(c, name)
     g["W"] = c.robust_axis_scale
     g["cancel"] = cancellation_mask(c.external_force, force_axes)
     g["friction"] = panda.FRICTION
     g["delta"] = d_bounds
     g["d_max"] = math.inf if c.d_max == 0.0 else float(c.d_max)
-    g["sigma_threshold_sq"] = c.sigma_threshold ** 2
     g["max_step"] = c.tau_rate_max * c.period
     g["jdot_correction"] = float(c.jdot_correction)
     g["friction_compensation"] = float(c.friction_compensation)
@@ -86,8 +88,7 @@ def new_motion() -> np.ndarray:
 def motion_kernel(x, x_r, xd_r, z, R_d, gains, chain, motion):
     """The motion record at the state ``x`` (14): ``q, v`` and the kinematics (kept when ``x``
     equals ``key``), ``e_pr``, ``e_pr'`` and ``s`` (20), ``x_r'`` and ``z`` copied. ``R_d``
-    row-major (9,). Returns OK or ORIENTATION_NEEDS_REFERENCE (``e_pr[3:]`` and ``s`` left to
-    the caller)."""
+    row-major (9,)."""
     m, g = motion[0], gains[0]
     if not _same_state(x, m.key):
         for i in range(7):
@@ -102,10 +103,8 @@ def motion_kernel(x, x_r, xd_r, z, R_d, gains, chain, motion):
         m.xd_r[i] = xd_r[i]
     for i in range(6):
         m.z[i] = z[i]
-    if not orientation_error(m.R_WT, R_d, m.e_pr[3:]):
-        return ORIENTATION_NEEDS_REFERENCE
+    orientation_error(m.R_WT, R_d.reshape((3, 3)), m.e_pr[3:])
     sliding_variable(m.e_pr, m.e_pr_dot, m.z, g.F1, g.F2, m.s)
-    return OK
 
 
 @njit
@@ -128,91 +127,24 @@ def _finite_sum(x):
 
 
 @njit
-def pseudo_inverse(J, thr_sq, J_pinv):
-    """``J+ = J^T (J J^T)^-1`` into ``J_pinv`` (7, 6) by a Cholesky factorisation of
-    ``A = J J^T``, when ``1 / |A^-1|_F >= thr_sq`` (then the damped pseudo-inverse of
-    ``task_space.damped_pseudo_inverse`` has ``lambda = 0``). Returns False (``J_pinv``
-    unspecified) when ``A`` is not numerically positive definite or the bound does not
-    clear."""
-    A = np.empty((6, 6))
-    for i in range(6):
-        for j in range(i + 1):
-            acc = 0.0
-            for k in range(7):
-                acc += J[i, k] * J[j, k]
-            A[i, j] = acc
-            A[j, i] = acc
-    L = np.zeros((6, 6))                       # A = L L^T
-    for j in range(6):
-        acc = A[j, j]
-        for k in range(j):
-            acc -= L[j, k] * L[j, k]
-        if not acc > 0.0:                      # also catches NaN
-            return False
-        L[j, j] = math.sqrt(acc)
-        for i in range(j + 1, 6):
-            acc = A[i, j]
-            for k in range(j):
-                acc -= L[i, k] * L[j, k]
-            L[i, j] = acc / L[j, j]
-    A_inv, norm_sq = _inverse_from_cholesky(L)
-    if not (math.isfinite(norm_sq) and 1.0 / math.sqrt(norm_sq) >= thr_sq):
-        return False
-    for r in range(7):
-        for c in range(6):
-            acc = 0.0
-            for k in range(6):
-                acc += J[k, r] * A_inv[k, c]
-            J_pinv[r, c] = acc
-    return True
-
-
-@njit
-def _inverse_from_cholesky(L):
-    """``(A^-1, |A^-1|_F^2)`` of ``A = L L^T`` (L lower triangular, 6 x 6)."""
-    Li = np.zeros((6, 6))                      # L^-1 (lower triangular)
-    for j in range(6):
-        Li[j, j] = 1.0 / L[j, j]
-        for i in range(j + 1, 6):
-            acc = 0.0
-            for k in range(j, i):
-                acc -= L[i, k] * Li[k, j]
-            Li[i, j] = acc / L[i, i]
-    A_inv = np.empty((6, 6))                   # A^-1 = L^-T L^-1
-    norm_sq = 0.0
-    for i in range(6):
-        for j in range(i + 1):
-            acc = 0.0
-            for k in range(i, 6):
-                acc += Li[k, i] * Li[k, j]
-            A_inv[i, j] = acc
-            A_inv[j, i] = acc
-            norm_sq += acc * acc if i == j else 2.0 * acc * acc
-    return A_inv, norm_sq
-
-
-@njit
 def torque_step_kernel(motion, xdd_r, F_ext, M_ext, z_dot, gains, chain, tau_previous,
                        tau_raw, tau_out):
     """Eq. (30) (:func:`.equations.torque_law`) into ``tau_raw`` and, when it is finite, the
     torque-rate and torque limits from ``tau_previous`` into ``tau_out`` (which may be
-    ``tau_previous`` itself). Returns OK, NONFINITE (the state or ``tau_raw`` not finite:
-    ``tau_out`` untouched) or PSEUDO_INVERSE_NEEDS_REFERENCE (nothing done: the caller puts
-    the damped ``J+`` in the motion record, sets ``J_pinv_ready`` and calls again)."""
+    ``tau_previous`` itself). ``J+`` is the damped pseudo-inverse, computed on the first step
+    at a state. Returns OK or NONFINITE (the state or ``tau_raw`` not finite: ``tau_out``
+    untouched)."""
     m, g = motion[0], gains[0]
     if not (_finite_sum(m.q) and _finite_sum(m.v)):
         tau_raw[:] = math.nan
         return NONFINITE
     if m.J_pinv_ready == 0.0:
-        if not pseudo_inverse(m.J, g.sigma_threshold_sq, m.J_pinv):
-            return PSEUDO_INVERSE_NEEDS_REFERENCE
+        damped_pseudo_inverse(m.J, g.sigma_threshold, g.lambda_damping, m.J_pinv)
         m.J_pinv_ready = 1.0
     torque_law(chain, m, g, xdd_r, z_dot, F_ext, M_ext, tau_raw)
     if not _finite_sum(tau_raw):
         return NONFINITE
-    for i in range(7):   # task_space.apply_torque_limits
-        t = min(max(tau_raw[i], tau_previous[i] - g.max_step), tau_previous[i] + g.max_step)
-        tau_out[i] = min(max(t, -g.tau_max[i]), g.tau_max[i])
+    apply_torque_limits(tau_raw, tau_previous, g.tau_max, g.max_step, tau_out)
     return OK
 
 

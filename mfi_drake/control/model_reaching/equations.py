@@ -5,7 +5,8 @@ new idea.
 
 Task coordinates are 6-D, translation first: ``x = [p_WT; orientation]`` of the tool point T,
 ``x' = J q'`` with ``J = [J_v; J_w]`` in W; the orientation error is the axis-angle vector of
-``R_WT R_d^T`` (Remark 1) and its rate the angular velocity ``w_WT``. Per 1 ms step, in W:
+``R_WT R_d^T`` (Remark 1, :func:`mfi_drake.control.task_space.orientation_error`) and its rate
+the angular velocity ``w_WT``. Per 1 ms step, in W:
 
     e_pr  = [p - x_r; log(R R_d^T)],   e_pr' = [v - x_r'; w]
     s     = e_pr' + F1 e_pr + F2 z                                                  (20)
@@ -46,7 +47,6 @@ __all__ = [
     "joint_speed_guard",
     "layer_width",
     "null_space_torque",
-    "orientation_error",
     "reaching_force",
     "rigid_body_torque",
     "robust_gain",
@@ -78,35 +78,6 @@ def _transpose_times(A, x):
             acc += A[r, c] * x[r]
         out[c] = acc
     return out
-
-
-@njit
-def orientation_error(R_WT, R_d, e):
-    """The axis-angle vector of ``R_WT R_d^T`` into ``e`` (3, rad, W; Remark 1), ``R_d``
-    row-major (9,): ``(angle / (2 sin angle)) vee(R R_d^T - R_d R^T)``. Returns False, ``e``
-    untouched, within 1e-3 rad of a half turn, where the axis must come from a robust
-    conversion (``task_space.rotation_error``)."""
-    Re = np.empty((3, 3))
-    for r in range(3):
-        for c in range(3):
-            Re[r, c] = (R_WT[r, 0] * R_d[3 * c] + R_WT[r, 1] * R_d[3 * c + 1]
-                        + R_WT[r, 2] * R_d[3 * c + 2])
-    cos_angle = 0.5 * (Re[0, 0] + Re[1, 1] + Re[2, 2] - 1.0)
-    if cos_angle > 1.0:
-        cos_angle = 1.0
-    elif cos_angle < -1.0:   # NaN stays NaN
-        cos_angle = -1.0
-    angle = math.acos(cos_angle) if math.isfinite(cos_angle) else math.nan
-    if angle < 1e-6:
-        k = 0.5
-    elif angle > math.pi - 1e-3:
-        return False
-    else:
-        k = 0.5 * angle / math.sin(angle)
-    e[0] = k * (Re[2, 1] - Re[1, 2])
-    e[1] = k * (Re[0, 2] - Re[2, 0])
-    e[2] = k * (Re[1, 0] - Re[0, 1])
-    return True
 
 
 @njit

@@ -20,8 +20,6 @@ from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem, V
 from mfi_drake.control.model_reaching._kernels import (
     MOTION,
     OK,
-    ORIENTATION_NEEDS_REFERENCE,
-    PSEUDO_INVERSE_NEEDS_REFERENCE,
     error_vector_kernel,
     motion_kernel,
     new_motion,
@@ -30,8 +28,7 @@ from mfi_drake.control.model_reaching._kernels import (
 )
 from mfi_drake.control.model_reaching.bounds import BOUND_NAMES, measure_model_error_bounds
 from mfi_drake.control.model_reaching.config import ModelReachingConfig
-from mfi_drake.control.model_reaching.equations import force_admission, sliding_variable
-from mfi_drake.control.task_space import damped_pseudo_inverse, rotation_error
+from mfi_drake.control.model_reaching.equations import force_admission
 from mfi_drake.errors import check_vector, require
 from mfi_drake.robot import panda
 from mfi_drake.robot.chain_dynamics import SerialChain
@@ -264,11 +261,7 @@ class RobustModelReachingController(LeafSystem):
         return out
 
     def _fill_motion(self, x, x_r, xd_r, z, R_d, m: _Motion) -> None:
-        status = motion_kernel(x, x_r, xd_r, z, R_d, self._gains, self._chain.arrays, m.buf)
-        if status == ORIENTATION_NEEDS_REFERENCE:     # within 1e-3 rad of a half turn
-            g = self._gains[0]
-            m.e_pr[3:] = rotation_error(m.R_WT, R_d.reshape(3, 3))
-            sliding_variable(m.e_pr, m.e_pr_dot, m.z, g["F1"], g["F2"], m.s)
+        motion_kernel(x, x_r, xd_r, z, R_d, self._gains, self._chain.arrays, m.buf)
 
     def _calc_e_pr(self, context, output: BasicVector):
         output.SetFromVector(self._motion_entry.Eval(context).e_pr)
@@ -297,19 +290,9 @@ class RobustModelReachingController(LeafSystem):
             w = force_admission(self._Kf_port.Eval(context), self._Kf_force)
             F_ext, M_ext = F_ext * w[:3], M_ext * w[3:]
         m = self._motion_entry.Eval(context)
-        args = (m.buf, p["xdd_r"].Eval(context), F_ext, M_ext, p["z_dot"].Eval(context),
-                self._gains, self._chain.arrays, tau_previous, tau_raw, tau_out)
-        status = torque_step_kernel(*args)
-        if status == PSEUDO_INVERSE_NEEDS_REFERENCE:  # the damped pseudo-inverse
-            c = self._config
-            try:
-                m.J_pinv[:] = damped_pseudo_inverse(m.J, c.sigma_threshold,
-                                                    c.lambda_damping)[0]
-            except np.linalg.LinAlgError:
-                m.J_pinv[:] = np.nan
-            m.buf["J_pinv_ready"][0] = 1.0
-            status = torque_step_kernel(*args)
-        return status
+        return torque_step_kernel(m.buf, p["xdd_r"].Eval(context), F_ext, M_ext,
+                                  p["z_dot"].Eval(context), self._gains, self._chain.arrays,
+                                  tau_previous, tau_raw, tau_out)
 
     # -- events --------------------------------------------------------------------------------
     def _update(self, context, discrete_state):

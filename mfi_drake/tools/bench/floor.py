@@ -12,7 +12,7 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import Adder, ConstantVectorSource, TrajectorySource
 from pydrake.trajectories import PiecewisePolynomial
 
-from mfi_drake.control.task_space import rotation_error
+from mfi_drake.control.task_space import orientation_error
 from mfi_drake.robot import panda
 from mfi_drake.tools.bench.timer import loop_figures
 
@@ -36,8 +36,9 @@ def pressing_configuration(plant, target: np.ndarray, R_WT: np.ndarray, q_start:
     for _ in range(iterations):
         plant.SetPositions(context, q)
         X = frame_T.CalcPoseInWorld(context)
-        error = np.concatenate([target - X.translation(),
-                                -rotation_error(X.rotation().matrix(), R_WT)])
+        e_R = np.empty(3)
+        orientation_error(X.rotation().matrix(), R_WT, e_R)
+        error = np.concatenate([target - X.translation(), -e_R])
         if np.linalg.norm(error) < 1e-10:
             break
         J = plant.CalcJacobianSpatialVelocity(context, JacobianWrtVariable.kV, frame_T,
