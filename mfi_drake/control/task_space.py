@@ -2,7 +2,8 @@
 the orientation error of Remark 1, the damped pseudo-inverse and the torque limits.
 
 The law's kernels (:mod:`mfi_drake.control.model_reaching._kernels`) call them compiled; the
-baselines call the same functions from Python. Each writes into a preallocated output.
+baselines call the same functions from Python. Each writes into a preallocated output. The
+Jacobian is the arm's (6, 7): fixed loop bounds let the compiler unroll the 1 kHz loops.
 """
 
 import math
@@ -10,6 +11,7 @@ import math
 import numpy as np
 
 from mfi_drake._jit import jitable, njit
+from mfi_drake.robot.panda import NUM_JOINTS
 
 __all__ = ["apply_torque_limits", "damped_pseudo_inverse", "orientation_error"]
 
@@ -70,49 +72,58 @@ def _half_turn_axis_angle(Re, e):
 
 @njit
 def damped_pseudo_inverse(J, sigma_threshold, lambda_max, J_pinv):
-    """The damped pseudo-inverse ``J+ = J^T (J J^T + lambda^2 I)^-1`` of ``J`` (n, m), n <= m,
-    into ``J_pinv`` (m, n); returns ``lambda^2``.
+    """The damped pseudo-inverse ``J+ = J^T (J J^T + lambda^2 I)^-1`` of the Jacobian ``J``
+    (6, 7) into ``J_pinv`` (7, 6); returns ``lambda^2``.
 
     ``lambda^2 = (1 - (sigma_min / sigma_threshold)^2) lambda_max^2`` when the smallest
     singular value ``sigma_min`` of ``J`` is below ``sigma_threshold``, else 0 (the exact
     pseudo-inverse). Fast path: ``sigma_min^2 = lambda_min(J J^T) >= 1 / |(J J^T)^-1|_F``, so
     when that bound clears ``sigma_threshold^2`` the Cholesky inverse of ``J J^T`` is used as
-    it is; otherwise ``sigma_min^2`` comes from Jacobi rotations (:func:`_smallest_eigenvalue`)
-    and ``J J^T + lambda^2 I`` is inverted. ``J_pinv`` is NaN where ``J`` is not finite or
-    ``J J^T + lambda^2 I`` is singular (``lambda_max = 0`` at a singularity)."""
+    it is; otherwise ``lambda`` comes from :func:`_damping`. ``J_pinv`` is NaN where ``J`` is
+    not finite or ``J J^T + lambda^2 I`` is singular (``lambda_max = 0`` at a singularity)."""
     A = _gram(J)
     thr_sq = sigma_threshold * sigma_threshold
-    L = np.zeros(A.shape)
-    if _cholesky(A, L):
+    L = np.zeros((6, 6))
+    lam_sq = 0.0
+    if _cholesky(A, 0.0, L):
         A_inv, norm_sq = _inverse_from_cholesky(L)
         if math.isfinite(norm_sq) and 1.0 / math.sqrt(norm_sq) >= thr_sq:
             _transpose_times_matrix(J, A_inv, J_pinv)
-            return 0.0
-    if not math.isfinite(np.sum(A)):
+            return lam_sq
+    lam_sq = _damping(A, thr_sq, lambda_max, L)
+    if _cholesky(A, lam_sq, L):
+        _transpose_times_matrix(J, _inverse_from_cholesky(L)[0], J_pinv)
+    else:
         J_pinv[:] = math.nan
-        return math.nan
-    sigma_min_sq = max(_smallest_eigenvalue(A), 0.0)
-    lam_sq = 0.0
-    if sigma_min_sq < thr_sq:
-        lam_sq = (1.0 - sigma_min_sq / thr_sq) * lambda_max * lambda_max
-    for i in range(A.shape[0]):
-        A[i, i] += lam_sq
-    if not _cholesky(A, L):
-        J_pinv[:] = math.nan
-        return lam_sq
-    _transpose_times_matrix(J, _inverse_from_cholesky(L)[0], J_pinv)
     return lam_sq
 
 
 @jitable
+def _damping(A, thr_sq, lambda_max, L):
+    """``lambda^2`` of :func:`damped_pseudo_inverse` for ``A = J J^T``: 0 when
+    ``lambda_min(A) >= thr_sq``, else ``(1 - lambda_min(A) / thr_sq) lambda_max^2`` with
+    ``lambda_min(A)`` bisected on ``[0, thr_sq]`` to 2^-60 of it (``A - mu I`` has a Cholesky
+    factor iff ``mu < lambda_min(A)``). ``L``: scratch."""
+    if _cholesky(A, -thr_sq, L):
+        return 0.0
+    lo, hi = 0.0, thr_sq
+    for _ in range(60):
+        mu = 0.5 * (lo + hi)
+        if _cholesky(A, -mu, L):
+            lo = mu
+        else:
+            hi = mu
+    return (1.0 - lo / thr_sq) * lambda_max * lambda_max
+
+
+@jitable
 def _gram(J):
-    """``J J^T`` (n, n)."""
-    n = J.shape[0]
-    A = np.empty((n, n))
-    for i in range(n):
+    """``J J^T`` (6, 6)."""
+    A = np.empty((6, 6))
+    for i in range(6):
         for j in range(i + 1):
             acc = 0.0
-            for k in range(J.shape[1]):
+            for k in range(NUM_JOINTS):
                 acc += J[i, k] * J[j, k]
             A[i, j] = acc
             A[j, i] = acc
@@ -120,12 +131,12 @@ def _gram(J):
 
 
 @jitable
-def _cholesky(A, L):
-    """``A = L L^T`` into the lower triangle of ``L`` (zeros above); False where ``A`` is not
-    numerically positive definite (or not finite)."""
-    n = A.shape[0]
+def _cholesky(A, shift, L):
+    """``A + shift I = L L^T`` into the lower triangle of ``L`` (zeros above); False where
+    ``A + shift I`` is not numerically positive definite (or not finite). 6 x 6."""
+    n = 6
     for j in range(n):
-        acc = A[j, j]
+        acc = A[j, j] + shift
         for k in range(j):
             acc -= L[j, k] * L[j, k]
         if not acc > 0.0:                      # also catches NaN
@@ -141,8 +152,8 @@ def _cholesky(A, L):
 
 @jitable
 def _inverse_from_cholesky(L):
-    """``(A^-1, |A^-1|_F^2)`` of ``A = L L^T`` (``L`` lower triangular)."""
-    n = L.shape[0]
+    """``(A^-1, |A^-1|_F^2)`` of ``A = L L^T`` (``L`` lower triangular, 6 x 6)."""
+    n = 6
     Li = np.zeros((n, n))                      # L^-1 (lower triangular)
     for j in range(n):
         Li[j, j] = 1.0 / L[j, j]
@@ -166,56 +177,13 @@ def _inverse_from_cholesky(L):
 
 @jitable
 def _transpose_times_matrix(J, B, out):
-    """``out = J^T B`` (``J`` (n, m), ``B`` (n, n))."""
-    for r in range(J.shape[1]):
-        for c in range(B.shape[1]):
+    """``out = J^T B`` (``J`` (6, 7), ``B`` (6, 6))."""
+    for r in range(NUM_JOINTS):
+        for c in range(6):
             acc = 0.0
-            for k in range(J.shape[0]):
+            for k in range(6):
                 acc += J[k, r] * B[k, c]
             out[r, c] = acc
-
-
-@jitable
-def _smallest_eigenvalue(A):
-    """The smallest eigenvalue of the finite symmetric ``A`` by cyclic Jacobi rotations,
-    swept until the off-diagonal part is below ``1e-16 |A|_F``."""
-    n = A.shape[0]
-    B = A.copy()
-    scale = np.sum(B * B)
-    for _ in range(50):
-        off = 0.0
-        for p in range(n):
-            for q in range(p + 1, n):
-                off += B[p, q] * B[p, q]
-        if off <= 1e-32 * scale:
-            break
-        for p in range(n - 1):
-            for q in range(p + 1, n):
-                if B[p, q] != 0.0:
-                    _jacobi_rotation(B, p, q)
-    smallest = B[0, 0]
-    for i in range(1, n):
-        smallest = min(smallest, B[i, i])
-    return smallest
-
-
-@jitable
-def _jacobi_rotation(B, p, q):
-    """``B <- G^T B G`` with the plane rotation ``G`` (p, q) that zeroes ``B[p, q]``."""
-    theta = (B[q, q] - B[p, p]) / (2.0 * B[p, q])
-    t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
-    if theta < 0.0:
-        t = -t
-    c = 1.0 / math.sqrt(t * t + 1.0)
-    s = t * c
-    for k in range(B.shape[0]):
-        b_kp, b_kq = B[k, p], B[k, q]
-        B[k, p] = c * b_kp - s * b_kq
-        B[k, q] = s * b_kp + c * b_kq
-    for k in range(B.shape[0]):
-        b_pk, b_qk = B[p, k], B[q, k]
-        B[p, k] = c * b_pk - s * b_qk
-        B[q, k] = s * b_pk + c * b_qk
 
 
 @njit
