@@ -132,7 +132,7 @@ def _gram(J):
 
 @jitable
 def _cholesky(A, shift, L):
-    """``A + shift I = L L^T`` into the lower triangle of ``L`` (zeros above); False where
+    """``A + shift I = L L^T`` into the lower triangle of ``L`` (the rest untouched); False where
     ``A + shift I`` is not numerically positive definite (or not finite). 6 x 6."""
     n = 6
     for j in range(n):
