@@ -476,6 +476,10 @@ def test_nonfinite_samples_are_counted_per_signal(finished_run):
 
 
 def test_stop_request_turns_the_first_signal_into_a_request(tmp_path):
+    """The first SIGTERM or SIGINT becomes a request, the second interrupts, and on exit the
+    handlers the process had are back (SIG_IGN where the shell started it in the background,
+    as `nohup ... &` does, else Python's default_int_handler)."""
+    before = signal.getsignal(signal.SIGINT)
     with StopRequest() as stop:
         assert stop() is None
         os.kill(os.getpid(), signal.SIGTERM)
@@ -483,7 +487,7 @@ def test_stop_request_turns_the_first_signal_into_a_request(tmp_path):
         with pytest.raises(KeyboardInterrupt):
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(0.1)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before
 
 
 # -- the Meshcat replay frames the tool and draws the contact force ---------------------------
