@@ -5,6 +5,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from mfi_drake.control.model_reaching.equations import weighted_norm as _row_norm
 from mfi_drake.errors import ConfigError
 
 __all__ = ["CertifyTolerances", "EXIT_FAIL", "EXIT_NOT_APPLICABLE", "EXIT_OK", "EXIT_USAGE",
@@ -81,5 +82,7 @@ def config_value(tree: dict, dotted: str):
 
 
 def weighted_norm(y: np.ndarray, W: np.ndarray) -> np.ndarray:
-    """``|y|_W = sqrt(y^T diag(W) y)`` per row of ``y`` (N, n)."""
-    return np.sqrt(np.einsum("ni,i,ni->n", y, W, y))
+    """``|y|_W = sqrt(y^T diag(W) y)`` per row of ``y`` (N, n): the law's own norm
+    (:func:`mfi_drake.control.model_reaching.equations.weighted_norm`), row by row."""
+    y, W = np.ascontiguousarray(y, dtype=float), np.ascontiguousarray(W, dtype=float)
+    return np.array([_row_norm(row, W) for row in y], dtype=float).reshape(len(y))

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mfi_drake.control.model_reaching.bounds import BOUND_NAMES
+from mfi_drake.control.model_reaching.equations import layer_width, robust_gain
 from mfi_drake.run.evidence import finite_rows
 from mfi_drake.tools.certify.common import config_value, result, weighted_norm
 from mfi_drake.tools.certify.remark6 import reference_resets
@@ -336,12 +337,13 @@ def _layer_series(t, s, x_twist, W, bounds, mr) -> BoundaryLayer | None:
     xd_eq = x_twist - s
     dt = np.diff(t, append=2 * t[-1] - t[-2])
     xdd_eq = np.diff(xd_eq, axis=0, append=xd_eq[-1:]) / dt[:, None]
-    d = (delta[0] * weighted_norm(xdd_eq, W) + delta[1] * weighted_norm(xd_eq, W) + delta[2]
-         + delta[3] + float(mr["epsilon"]))
     d_max = float(mr.get("d_max", 0.0) or 0.0)
-    if d_max > 0.0:
-        d = np.minimum(d, d_max)
-    phi_k = np.maximum(phi, d / gain) if gain > 0.0 else np.full(len(d), phi)
+    cap, delta = (d_max if d_max > 0.0 else math.inf), np.asarray(delta, dtype=float)
+    norms = zip(weighted_norm(xdd_eq, W), weighted_norm(xd_eq, W), strict=True)
+    d = np.array([robust_gain(a, b, delta, float(mr["epsilon"]), cap) for a, b in norms],
+                 dtype=float)
+    phi_k = np.array([layer_width(value, phi, gain) if math.isfinite(value) else math.nan
+                      for value in d], dtype=float)
     return BoundaryLayer(weighted_norm(s, W), d, phi_k)
 
 
