@@ -58,25 +58,13 @@ __all__ = [
 
 @njit
 def _times(A, x):
-    """``A x`` (summed in column order)."""
+    """``A x`` (summed in column order; ``_times(A.T, x)`` is ``A^T x`` summed in row order)."""
     out = np.empty(A.shape[0])
     for r in range(A.shape[0]):
         acc = 0.0
         for c in range(A.shape[1]):
             acc += A[r, c] * x[c]
         out[r] = acc
-    return out
-
-
-@njit
-def _transpose_times(A, x):
-    """``A^T x`` (summed in row order)."""
-    out = np.empty(A.shape[1])
-    for c in range(A.shape[1]):
-        acc = 0.0
-        for r in range(A.shape[0]):
-            acc += A[r, c] * x[r]
-        out[c] = acc
     return out
 
 
@@ -213,8 +201,8 @@ def torque_law(chain, m, g, xdd_r, z_dot, F_ext, M_ext, tau):
         task[i] += g.cancel[i] * F_ext[i]
         task[3 + i] += g.cancel[3 + i] * M_ext[i]
     tau_0 = null_space_torque(m.q, m.v, g.K_null, g.D_null, g.q_null)
-    task += _transpose_times(m.J_pinv, tau_0)
-    tau += tau_0 - _transpose_times(m.J, task)       # tau_0 - J^T (task + J+^T tau_0)
+    task += _times(m.J_pinv.T, tau_0)
+    tau += tau_0 - _times(m.J.T, task)       # tau_0 - J^T (task + J+^T tau_0)
     if g.speed_guard != 0.0:
         joint_speed_guard(m.v, g.v_limit, g.v_damping, tau)
 
