@@ -173,7 +173,10 @@ def _AddLawAndCompensator(cb: ControllerDiagramBuilder, config: UnifiedControlle
     other and to the target model; returns ``(controller, compensator)``."""
     tm = config.target_model
     Kf_force = force_gain_at_force_control(tm.Kf, tm.Kf_contact)
-    admits = config.model_reaching.external_force == "force_axes" and \
+    # Only a target model that switches (K_f != K_f,contact somewhere) has a motion phase in
+    # contact: c3's fixed impedance and c4's inner free-space model keep the full cancellation.
+    switches = any(a != b for a, b in zip(tm.Kf, tm.Kf_contact, strict=True))
+    admits = config.model_reaching.external_force == "force_axes" and switches and \
         config.model_reaching.force_admission == "target_model"
     controller = AddRobustModelReachingController(
         cb.builder, config.model_reaching, q0=q0, rpy_d=rpy_d,
@@ -191,7 +194,6 @@ def _AddLawAndCompensator(cb: ControllerDiagramBuilder, config: UnifiedControlle
             cb.builder.Connect(source, controller.GetInputPort(name))
     # (19) held on the pure motion axes in step with the switch (docs/design/compensator.md);
     # a target model without a switch (c3) has no contact phase to follow.
-    switches = any(a != b for a, b in zip(tm.Kf, tm.Kf_contact, strict=True))
     compensator = cb.AddNamedSystem("compensator", DynamicCompensator(
         config.compensator, Kf_force=Kf_force if switches else None))
     ConnectCompensatorLoop(cb.builder, controller, compensator, target_model)

@@ -445,6 +445,57 @@ def test_energy_balance_skips_storage_resets():
     assert result["counts"]["not_applicable"]["storage_reset"] == 1
 
 
+def test_energy_balance_leaves_out_the_axis_steps_where_24_is_not_claimed():
+    """The balance is a sum over axes: a (step, axis) mask removes exactly those terms. The
+    push on z from 0.5 s fails the balance; masked on z from 0.5 s it passes, its reaching
+    energy reported under the mask's reason; the same push on x is still caught when z is
+    masked."""
+    def push_z(t):
+        return np.array([0.0, 0.0, 2.0]) * (t >= 0.5)
+
+    e, ed, Md, Kd, Kf, ef, R = _target_model_response(lambda t: 300.0, injected=push_z)
+    model = C.TargetModelLog(Md, Kd, Kf, 8.0 * np.ones_like(Md))
+    R_axes = ed * np.array([push_z(t) for t in T])          # the push's power per axis
+    mask = np.zeros((len(T) - 1, 3), bool)
+    mask[T[:-1] >= 0.5 - 1e-9, 2] = True
+    assert C.energy_balance_certificate(T, e, ed, ef, model, R_axes,
+                                        tolerance=1e-4)["status"] == "fail"
+    held = C.energy_balance_certificate(T, e, ed, ef, model, R_axes, tolerance=1e-4,
+                                        axes_not_applicable={"force_not_admitted": mask})
+    assert held["status"] == "pass" and abs(held["excess_final"]) < 1e-4
+    assert held["counts"]["not_applicable"]["force_not_admitted"] == np.count_nonzero(mask[:, 2])
+    assert held["reaching_energy_not_applicable"]["force_not_admitted"] == pytest.approx(
+        float(np.sum(R)) * DT, rel=0.05)
+    assert held["counts"]["axis_steps_tested_fraction"] == pytest.approx(1 - mask.mean())
+
+    def push_x(t):
+        return np.array([2.0, 0.0, 0.0]) * (t >= 0.5)
+
+    e, ed, Md, Kd, Kf, ef, R = _target_model_response(lambda t: 300.0, injected=push_x)
+    caught = C.energy_balance_certificate(T, e, ed, ef, model, R, tolerance=1e-4,
+                                          axes_not_applicable={"force_not_admitted": mask})
+    assert caught["status"] == "fail" and caught["worst_time"] >= 0.5
+
+
+def test_unadmitted_and_held_axis_steps_follow_the_switch():
+    """``force_not_admitted``: in contact, on the force axes, while ``w = K_f / K_f^force`` is
+    below 1 (either end of a step). ``integration_held``: the translational axes with
+    ``K_f^force = 0`` once ``w > 0``, in contact or not (the compensator holds on ``w``)."""
+    n = 8
+    Kf_force = np.array([0.0, 0.0, -0.5, 0.0, 0.0, 0.0])
+    Kf = np.zeros((n, 6))
+    Kf[:, 2] = [0.0, 0.0, 0.0, -0.1, -0.3, -0.5, -0.5, -0.5]
+    contact = np.array([0, 0, 1, 1, 1, 1, 1, 0], bool)
+    unadmitted = C.unadmitted_force_steps(Kf[:, :3], Kf_force[:3], contact)
+    assert unadmitted.shape == (n - 1, 3) and not unadmitted[:, :2].any()
+    # samples in contact with w < 1: 2, 3, 4; a step is masked when either end is
+    assert unadmitted[:, 2].tolist() == [False, True, True, True, True, False, False]
+    held = C.held_integration_steps(Kf, Kf_force)
+    # samples with w > 0: 3..7 on x and y, never on the force axis z
+    assert held[:, 0].tolist() == [False, False, True, True, True, True, True]
+    assert (held[:, 1] == held[:, 0]).all() and not held[:, 2].any()
+
+
 def test_reference_resets_and_piecewise_derivative():
     resets = C.reference_resets(T, 0.005)
     assert np.count_nonzero(resets) == 200 and resets[0] and resets[5] and not resets[4]
@@ -584,6 +635,30 @@ def test_theorem2_holds_on_the_default_run_and_fails_with_its_bounds_zeroed(runs
     assert zero["status"] == "fail" and not zero["bounds_cover_model_error"]
     assert zero["first_violation_time"] < 0.01
     assert zero["counts"]["steps_violating"] > 0.5 * zero["counts"]["steps_tested"]
+
+
+@pytest.mark.slow
+def test_case2_default_run_passes_and_the_full_cancellation_fails_the_energy_balance(tmp_path):
+    """c1 on case2, 3 s. The default law admits the measured force in step with the
+    switch: its energy balance leaves out the (step, axis) pairs where (24) is not claimed
+    and passes on the rest. The law that cancels the force in full from the first touch
+    claims (24) there, and its impact (the torque-rate limit binds while the force rises by
+    several N per ms) puts about 1 mJ into the target model's storage beyond its ports: the
+    balance fails. The check still sees what the default leaves out."""
+    common = ["simulate", "--scenario", "case2", "--controller", "c1", "--duration", "3.0"]
+    paths = {name: tmp_path / name for name in ("default", "full")}
+    assert main(common + ["--out", str(paths["default"])]) == 0
+    assert main(common + ["--out", str(paths["full"]),
+                          "--set", "model_reaching.force_admission=full"]) == 0
+    assert main(["certify", str(paths["default"])]) == 0
+    energy = _certificate(paths["default"])["certificates"]["energy_balance"]
+    assert energy["status"] == "pass"
+    skipped = energy["counts"]["not_applicable"]
+    assert skipped["force_not_admitted"] > 0 and skipped["integration_held"] > 0
+    assert main(["certify", str(paths["full"])]) == 1
+    full = _certificate(paths["full"])["certificates"]["energy_balance"]
+    assert full["status"] == "fail" and full["worst_time"] > 0.8
+    assert "force_not_admitted" not in full["counts"]["not_applicable"]
 
 
 @pytest.mark.slow

@@ -22,9 +22,11 @@ from mfi_drake.tools.certify.reaching import reaching_certificate
 from mfi_drake.tools.certify.remark6 import (
     TargetModelLog,
     energy_balance_certificate,
+    held_integration_steps,
     passivity_certificate,
     piecewise_derivative,
     reference_resets,
+    unadmitted_force_steps,
 )
 from mfi_drake.tools.certify.run import (
     CERTIFICATES,
@@ -56,9 +58,10 @@ __all__ = [
     "CERTIFICATES", "EXIT_FAIL", "EXIT_NOT_APPLICABLE", "EXIT_OK", "EXIT_USAGE", "NEEDS",
     "REQUIRED_ARRAYS", "BoundaryLayer", "CertifyTolerances", "TargetModelLog",
     "Theorem2Constants", "add_subcommand", "certify_arrays", "certify_run",
-    "energy_balance_certificate", "least_squares_on_run", "load_run", "lyapunov_v",
-    "operational_space_kinematics", "passivity_certificate", "piecewise_derivative",
-    "reaching_certificate", "reference_resets", "replay_estimator", "rls_residual_bound",
-    "rls_truth_bound", "theorem1_certificate", "theorem1_on_run", "theorem2_bound_rate",
-    "theorem2_certificate", "theorem2_layer_bound_rate",
+    "energy_balance_certificate", "held_integration_steps", "least_squares_on_run",
+    "load_run", "lyapunov_v", "operational_space_kinematics", "passivity_certificate",
+    "piecewise_derivative", "reaching_certificate", "reference_resets", "replay_estimator",
+    "rls_residual_bound", "rls_truth_bound", "theorem1_certificate", "theorem1_on_run",
+    "theorem2_bound_rate", "theorem2_certificate", "theorem2_layer_bound_rate",
+    "unadmitted_force_steps",
 ]

@@ -8,7 +8,8 @@ from mfi_drake.run.evidence import logged
 from mfi_drake.tools.certify.common import config_value, not_applicable, result
 
 __all__ = ["TargetModelLog", "energy_balance_certificate", "passivity_certificate",
-           "piecewise_derivative", "reference_resets", "remark6_on_run"]
+           "piecewise_derivative", "reference_resets", "remark6_on_run",
+           "unadmitted_force_steps"]
 
 
 @dataclass(frozen=True)
@@ -58,7 +59,9 @@ def energy_balance_certificate(t: np.ndarray, e: np.ndarray, e_dot: np.ndarray,
                                e_f: np.ndarray, model: TargetModelLog,
                                reaching_power: np.ndarray | None = None,
                                jumps: np.ndarray | None = None,
-                               tolerance: float = 1e-3) -> dict:
+                               tolerance: float = 1e-3,
+                               axes_not_applicable: dict[str, np.ndarray] | None = None,
+                               min_tested_fraction: float = 0.0) -> dict:
     """The closed loop's energy balance of the target model (17), Remark 6:
     ``V_e(t) - V_e(0) <= int_0^t (P + S) dt + tolerance``, margin ``tolerance - max_t E`` (J).
 
@@ -68,7 +71,14 @@ def energy_balance_certificate(t: np.ndarray, e: np.ndarray, e_dot: np.ndarray,
     the accumulated excess ``dV_e - (P + S) dt``. The integral of the reaching term of (24),
     ``reaching_power = e'^T M_d (s' - A s)`` (W), is reported beside it, not judged. Steps
     flagged in ``jumps`` (N-1, storage resets) are not tested (``storage_reset``), nor are
-    steps with a non-finite sample (``non_finite``)."""
+    steps with a non-finite sample (``non_finite``).
+
+    The matrices are diagonal, so the balance is a sum over axes. ``axes_not_applicable``
+    maps a reason to an (N-1, axes) mask of the (step, axis) pairs where (24) is not claimed
+    (the law does not cancel the measured force there, :func:`unadmitted_force_steps`);
+    those terms are left out of ``E`` and their reaching energy is reported per reason. When
+    fewer than ``min_tested_fraction`` of the (step, axis) pairs are tested the verdict is
+    not applicable (``insufficient_coverage``)."""
     t = np.asarray(t, float)
     e, e_dot, e_f = (np.asarray(a, float) for a in (e, e_dot, e_f))
     Md, Kd, Kf = (np.asarray(a, float) for a in (model.Md, model.Kd, model.Kf))
@@ -77,39 +87,78 @@ def energy_balance_certificate(t: np.ndarray, e: np.ndarray, e_dot: np.ndarray,
     if n < 2 or not (np.all(np.isfinite(Md)) and np.all(np.isfinite(Kd))
                      and np.all(np.isfinite(Kf)) and np.all(np.isfinite(Dd))):
         return not_applicable("energy_balance", "no (finite) target model in the log")
-    V_e = 0.5 * np.sum(Md * e_dot**2, 1) + 0.5 * np.sum(Kd * e**2, 1)
-    P = np.sum(e_dot * (-Kf * e_f), 1)
-    dt = np.diff(t)
-    Md_dot = np.diff(Md, axis=0) / dt[:, None]
-    Kd_dot = np.diff(Kd, axis=0) / dt[:, None]
+    V_e = 0.5 * Md * e_dot**2 + 0.5 * Kd * e**2
+    P = e_dot * (-Kf * e_f)
+    dt = np.diff(t)[:, None]
+    Md_dot = np.diff(Md, axis=0) / dt
+    Kd_dot = np.diff(Kd, axis=0) / dt
     Md_dot = np.vstack([Md_dot, Md_dot[-1:]])
     Kd_dot = np.vstack([Kd_dot, Kd_dot[-1:]])
-    S = 0.5 * np.sum((Md_dot - 2.0 * Dd) * e_dot**2, 1) + 0.5 * np.sum(Kd_dot * e**2, 1)
-    R = np.zeros(n) if reaching_power is None else np.asarray(reaching_power, float)
+    S = 0.5 * (Md_dot - 2.0 * Dd) * e_dot**2 + 0.5 * Kd_dot * e**2
+    R = np.zeros_like(e)
+    if reaching_power is not None:  # per axis (N, axes), or a total (N,) kept on axis 0
+        R_in = np.asarray(reaching_power, float)
+        if R_in.ndim == 1:
+            R[:, 0] = R_in
+        else:
+            R[:] = R_in
     port = 0.5 * (P[:-1] + P[1:]) * dt
     schedule = 0.5 * (S[:-1] + S[1:]) * dt
     reaching = 0.5 * (R[:-1] + R[1:]) * dt
-    dV = np.diff(V_e)
+    dV = np.diff(V_e, axis=0)
     resets = np.zeros(n - 1, bool) if jumps is None else np.asarray(jumps, bool)
-    non_finite = ~(np.isfinite(dV) & np.isfinite(port + schedule)) & ~resets
-    ok = ~(resets | non_finite)
-    counts = {"steps": n - 1, "steps_tested": int(np.count_nonzero(ok)),
+    step_finite = np.all(np.isfinite(dV) & np.isfinite(port + schedule), axis=1)
+    non_finite = ~step_finite & ~resets
+    ok_step = ~(resets | non_finite)
+    ok = np.repeat(ok_step[:, None], e.shape[1], axis=1)
+    counts = {"steps": n - 1, "steps_tested": int(np.count_nonzero(ok_step)),
               "not_applicable": {"storage_reset": int(np.count_nonzero(resets)),
                                  "non_finite": int(np.count_nonzero(non_finite))}}
+    masked_reaching = {}
+    for reason, mask in (axes_not_applicable or {}).items():
+        mask = np.asarray(mask, bool).reshape(n - 1, -1) & ok
+        counts["not_applicable"][reason] = int(np.count_nonzero(np.any(mask, axis=1)))
+        masked_reaching[reason] = float(np.sum(np.where(mask & np.isfinite(reaching),
+                                                        reaching, 0.0)))
+        ok &= ~mask
+    tested_fraction = float(np.count_nonzero(ok)) / ok.size
+    counts["axis_steps_tested_fraction"] = tested_fraction
     if not np.any(ok):
         return result("energy_balance", None, np.nan, np.nan, "J", counts,
                       reason="no step with finite samples to test")
-    E = np.concatenate([[0.0], np.cumsum(np.where(ok, dV - port - schedule, 0.0))])
+    E = np.concatenate([[0.0], np.cumsum(np.sum(np.where(ok, dV - port - schedule, 0.0), 1))])
     worst = int(np.argmax(E))
     margin = tolerance - float(E[worst])
     reaching_ok = ok & np.isfinite(reaching)
+    details = dict(excess_max=float(E[worst]), excess_final=float(E[-1]),
+                   port_energy=float(np.sum(port[ok])),
+                   schedule_energy=float(np.sum(schedule[ok])),
+                   reaching_energy=float(np.sum(reaching[reaching_ok])),
+                   reaching_energy_not_applicable=masked_reaching,
+                   storage_change=float(np.sum(dV[ok])), V_e_max=float(np.nanmax(V_e.sum(1))),
+                   tolerance=tolerance)
+    if tested_fraction < min_tested_fraction and margin >= 0.0:
+        return result("energy_balance", None, margin, float(t[worst]), "J", counts,
+                      insufficient_coverage=True,
+                      reason=(f"tested fraction {100 * tested_fraction:.0f} % below "
+                              f"{100 * min_tested_fraction:.0f} %"), **details)
     return result("energy_balance", margin >= 0.0, margin, float(t[worst]), "J", counts,
-                  excess_max=float(E[worst]), excess_final=float(E[-1]),
-                  port_energy=float(np.sum(port[ok])),
-                  schedule_energy=float(np.sum(schedule[ok])),
-                  reaching_energy=float(np.sum(reaching[reaching_ok])),
-                  storage_change=float(np.sum(dV[ok])), V_e_max=float(np.nanmax(V_e)),
-                  tolerance=tolerance)
+                  **details)
+
+
+def unadmitted_force_steps(Kf: np.ndarray, Kf_force: np.ndarray,
+                           contact: np.ndarray) -> np.ndarray:
+    """The (step, axis) pairs (N-1, axes) where a law with ``force_admission:
+    target_model`` leaves (24): in contact (``contact``, N) with the switch's progress
+    ``w_i = K_f,i / K_f,i^force`` below 1 at either end of the step, on the axes with
+    ``K_f^force != 0``. There the part ``(1 - w_i)`` of the measured force is not cancelled:
+    it is a disturbance of (7) that the reaching law resists (Theorem 2), not a port of (17)."""
+    Kf = np.asarray(Kf, float)
+    Kf_force = np.asarray(Kf_force, float).reshape(1, -1)
+    axes = Kf_force != 0.0
+    w = np.where(axes, np.clip(Kf / np.where(axes, Kf_force, 1.0), 0.0, 1.0), 1.0)
+    partial = (w < 1.0 - 1e-9) & np.asarray(contact, bool)[:, None]
+    return partial[:-1] | partial[1:]
 
 
 def reference_resets(t: np.ndarray, replan_period: float | None) -> np.ndarray:
@@ -141,7 +190,9 @@ def piecewise_derivative(t: np.ndarray, y: np.ndarray, resets: np.ndarray) -> np
 def remark6_on_run(t, log, cfg: dict, x_dot: np.ndarray, controller: str, tol) -> tuple:
     """``(passivity, energy_balance)`` certificates of a logged run: the errors to c1's
     reference ``x_r`` (its derivative one-sided, never across a re-anchoring step) and the
-    reaching term of (24) with the compensator's ``A``."""
+    reaching term of (24) with the compensator's ``A``. Where the run's law admits the
+    measured force in step with the switch (``force_admission: target_model``), the
+    (step, axis) pairs it does not cancel in full are not tested (``force_not_admitted``)."""
     Md, Dd, Kd, Kf = (np.asarray(log[k], float) for k in ("Md", "Dd", "Kd", "Kf"))
     passivity = passivity_certificate(t, Md, Dd, Kd, tol.passivity)
     if not (logged(log, "Md") and logged(log, "x_r")):
@@ -154,9 +205,63 @@ def remark6_on_run(t, log, cfg: dict, x_dot: np.ndarray, controller: str, tol) -
     e_f = np.asarray(log["F_ext"], float) - np.asarray(log["F_r"], float)
     A = np.asarray(config_value(cfg, "compensator.A"), float)[:3]
     s3 = np.asarray(log["s"], float)[:, :3]
-    reaching_power = np.sum(
-        e_dot * Md[:, :3] * (piecewise_derivative(t, s3, resets) - A * s3), 1)
+    reaching_power = e_dot * Md[:, :3] * (piecewise_derivative(t, s3, resets) - A * s3)
     model = TargetModelLog(Md[:, :3], Kd[:, :3], Kf[:, :3], Dd[:, :3])
+    masks = {}
+    Kf_force = _switching_force_gain(cfg, controller)
+    if Kf_force is not None and _config_choice(cfg, "model_reaching", "force_admission",
+                                               "full") == "target_model" \
+            and _config_choice(cfg, "model_reaching", "external_force",
+                               "force_axes") == "force_axes":
+        contact = _physical_contact(t, np.nan_to_num(np.asarray(log["in_contact"], float)) > 0.5,
+                                    cfg)
+        masks["force_not_admitted"] = unadmitted_force_steps(Kf[:, :3], Kf_force[:3], contact)
+    if Kf_force is not None and _config_choice(cfg, "compensator", "contact_hold",
+                                               "none") == "motion_axes":
+        masks["integration_held"] = held_integration_steps(Kf[:, :6], Kf_force)
     energy = energy_balance_certificate(t, e, e_dot, e_f, model, reaching_power, resets,
-                                        tol.energy)
+                                        tol.energy, axes_not_applicable=masks)
     return passivity, energy
+
+
+def held_integration_steps(Kf: np.ndarray, Kf_force: np.ndarray) -> np.ndarray:
+    """The (step, axis) pairs (N-1, 3) where the compensator's integration (19) is held
+    (``compensator.contact_hold: motion_axes``): the translational axes with ``K_f^force = 0``
+    while the switch is under way or done (``w = max_i K_f,i / K_f,i^force > 0``). There
+    ``z`` is frozen, so (24) does not hold by design (``docs/design/compensator.md``)."""
+    Kf = np.asarray(Kf, float)
+    Kf_force = np.asarray(Kf_force, float).reshape(1, -1)
+    axes = Kf_force != 0.0
+    w = np.max(np.where(axes, np.clip(Kf / np.where(axes, Kf_force, 1.0), 0.0, 1.0), 0.0),
+               axis=1)
+    held = (w > 0.0)[:, None] & ~axes[:, :3]
+    return held[:-1] | held[1:]
+
+
+def _config_choice(cfg: dict, section: str, key: str, default: str) -> str:
+    """A string choice of the run's config (``default`` for a run recorded before it)."""
+    part = cfg.get(section, {})
+    return part.get(key, default) if isinstance(part, dict) else default
+
+
+def _switching_force_gain(cfg: dict, controller: str) -> np.ndarray | None:
+    """``K_f^force`` (6) of a c1/c2 run whose target model switches (``K_f`` moves to
+    ``K_f,contact``), else None: c3-like fixed models have no motion phase in contact."""
+    tm = cfg.get("target_model", {})
+    if controller not in ("c1", "c2") or not isinstance(tm, dict):
+        return None
+    Kf, Kf_contact = np.asarray(tm["Kf"], float), np.asarray(tm["Kf_contact"], float)
+    if np.all(Kf == Kf_contact):
+        return None
+    return np.where(Kf_contact != 0.0, Kf_contact, Kf)
+
+
+def _physical_contact(t: np.ndarray, contact: np.ndarray, cfg: dict) -> np.ndarray:
+    """The logged contact flag extended back by the estimator's debounce at each onset (the
+    flag is raised ``contact_samples_on`` samples after the touch)."""
+    est = cfg.get("estimator", {}) if isinstance(cfg.get("estimator"), dict) else {}
+    lag = float(est.get("contact_samples_on", 0)) * float(est.get("period", 0.001))
+    out = contact.copy()
+    for k in np.flatnonzero(np.diff(contact.astype(int)) > 0) + 1:
+        out |= (t >= t[k] - lag - 1e-12) & (t < t[k])
+    return out
