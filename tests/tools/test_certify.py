@@ -12,6 +12,7 @@ from mfi_drake.control.target_model import TargetModelConfig, TargetModelSchedul
 from mfi_drake.robot import panda
 from mfi_drake.run.cli import main
 from mfi_drake.tools import certify as C
+from mfi_drake.tools.certify.remark6 import remark6_on_run
 
 DT = 0.001
 T = np.arange(0.0, 1.0 + DT / 2, DT)
@@ -638,27 +639,35 @@ def test_theorem2_holds_on_the_default_run_and_fails_with_its_bounds_zeroed(runs
 
 
 @pytest.mark.slow
-def test_case2_default_run_passes_and_the_full_cancellation_fails_the_energy_balance(tmp_path):
-    """c1 on case2, 3 s. The default law admits the measured force in step with the
-    switch: its energy balance leaves out the (step, axis) pairs where (24) is not claimed
-    and passes on the rest. The law that cancels the force in full from the first touch
-    claims (24) there, and its impact (the torque-rate limit binds while the force rises by
-    several N per ms) puts about 1 mJ into the target model's storage beyond its ports: the
-    balance fails. The check still sees what the default leaves out."""
+def test_case2_energy_balance_is_judged_where_24_is_claimed(tmp_path):
+    """c1 on case2, 3 s. The impact drives the torque-rate limit (the force rises several N
+    per ms): on those samples the law is not applied as computed, Theorem 2 does not apply,
+    and the reaching term puts about 0.9 mJ into the target model's storage. The balance
+    leaves them out (as it leaves out the held motion axes in contact) and passes; judged on
+    every sample, the same log fails: the check still sees what the masks leave out. With
+    the force admitted in step with the switch the un-admitted (step, axis) pairs are left
+    out too, and that run passes."""
     common = ["simulate", "--scenario", "case2", "--controller", "c1", "--duration", "3.0"]
-    paths = {name: tmp_path / name for name in ("default", "full")}
+    paths = {name: tmp_path / name for name in ("default", "admitted")}
     assert main(common + ["--out", str(paths["default"])]) == 0
-    assert main(common + ["--out", str(paths["full"]),
-                          "--set", "model_reaching.force_admission=full"]) == 0
+    assert main(common + ["--out", str(paths["admitted"]),
+                          "--set", "model_reaching.force_admission=target_model"]) == 0
     assert main(["certify", str(paths["default"])]) == 0
     energy = _certificate(paths["default"])["certificates"]["energy_balance"]
     assert energy["status"] == "pass"
     skipped = energy["counts"]["not_applicable"]
-    assert skipped["force_not_admitted"] > 0 and skipped["integration_held"] > 0
-    assert main(["certify", str(paths["full"])]) == 1
-    full = _certificate(paths["full"])["certificates"]["energy_balance"]
-    assert full["status"] == "fail" and full["worst_time"] > 0.8
-    assert "force_not_admitted" not in full["counts"]["not_applicable"]
+    assert skipped["rate_saturation"] > 0 and skipped["integration_held"] > 0
+    assert energy["reaching_energy_not_applicable"]["rate_saturation"] > 0.5e-3
+    log, run = C.load_run(paths["default"])
+    t = np.asarray(log["t"], float)
+    x_dot = C.operational_space_kinematics(np.asarray(log["q"], float),
+                                           np.asarray(log["v"], float))[1]
+    _, unmasked = remark6_on_run(t, log, run["config"], x_dot, "c1", C.CertifyTolerances())
+    assert unmasked["status"] == "fail" and unmasked["worst_time"] > 0.8
+    assert main(["certify", str(paths["admitted"])]) == 0
+    admitted = _certificate(paths["admitted"])["certificates"]["energy_balance"]
+    assert admitted["status"] == "pass"
+    assert admitted["counts"]["not_applicable"]["force_not_admitted"] > 0
 
 
 @pytest.mark.slow

@@ -73,13 +73,14 @@ class ModelReachingConfig:
     (``P``): ``"force_axes"`` only those along which the target model regulates the force
     (``K_f != 0``), ``"all"`` every axis (the paper's literal law). The design page says
     why the default is the first."""
-    force_admission: str = "target_model"
+    force_admission: str = "full"
     """How much of the measured force the law cancels along those axes while a switching
-    target model moves from motion to force control: ``"target_model"``, in step with its
-    ``K_f(t)`` (:func:`.equations.force_admission`: none in motion control, all once
-    switched), or ``"full"`` from the first touch (as (30) prints). A target model that does
-    not switch (c3, c4's inner loop) is cancelled in full either way. The design page says
-    why the default is the first and what it changes in certify's energy balance."""
+    target model moves from motion to force control: ``"full"`` from the first touch (as (30)
+    prints), or ``"target_model"``, in step with its ``K_f(t)``
+    (:func:`.equations.force_admission`: none in motion control, all once switched): lower
+    first-contact peaks on case2, but a 10.6 Hz tangential slip cycle there while the switch
+    is under way (the design page has the numbers). A target model that does not switch (c3,
+    c4's inner loop) is cancelled in full either way."""
     controller_model: str = "RL"
     """Inertial set of the controller's model: "RL" (estimated) or "G" (the exact one)."""
     mass_scale: float = 1.0

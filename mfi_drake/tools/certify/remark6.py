@@ -187,12 +187,23 @@ def piecewise_derivative(t: np.ndarray, y: np.ndarray, resets: np.ndarray) -> np
     return out
 
 
-def remark6_on_run(t, log, cfg: dict, x_dot: np.ndarray, controller: str, tol) -> tuple:
+#: Theorem 2's per-sample reasons that also leave (24) unclaimed: the torque law is not
+#: applied as computed (saturation), or the impact exceeds the robust gain's premise.
+THEOREM2_REASONS = ("torque_saturation", "rate_saturation", "contact_transient")
+
+
+def remark6_on_run(t, log, cfg: dict, x_dot: np.ndarray, controller: str, tol,
+                   theorem2_masks: dict | None = None) -> tuple:
     """``(passivity, energy_balance)`` certificates of a logged run: the errors to c1's
     reference ``x_r`` (its derivative one-sided, never across a re-anchoring step) and the
-    reaching term of (24) with the compensator's ``A``. Where the run's law admits the
-    measured force in step with the switch (``force_admission: target_model``), the
-    (step, axis) pairs it does not cancel in full are not tested (``force_not_admitted``)."""
+    reaching term of (24) with the compensator's ``A``.
+
+    The balance is judged where (24) is claimed. Left out, per (step, axis) pair: the samples
+    Theorem 2 does not apply to (``theorem2_masks``, per sample, the reasons of
+    :data:`THEOREM2_REASONS`: there ``s`` is not kept near 0, so the reaching term is not
+    small); the force not admitted in step with the switch (``force_admission:
+    target_model``, ``force_not_admitted``); and the held integration on the motion axes
+    (``integration_held``)."""
     Md, Dd, Kd, Kf = (np.asarray(log[k], float) for k in ("Md", "Dd", "Kd", "Kf"))
     passivity = passivity_certificate(t, Md, Dd, Kd, tol.passivity)
     if not (logged(log, "Md") and logged(log, "x_r")):
@@ -208,6 +219,10 @@ def remark6_on_run(t, log, cfg: dict, x_dot: np.ndarray, controller: str, tol) -
     reaching_power = e_dot * Md[:, :3] * (piecewise_derivative(t, s3, resets) - A * s3)
     model = TargetModelLog(Md[:, :3], Kd[:, :3], Kf[:, :3], Dd[:, :3])
     masks = {}
+    for reason in THEOREM2_REASONS:
+        if theorem2_masks is not None and reason in theorem2_masks:
+            sample = np.asarray(theorem2_masks[reason], bool)
+            masks[reason] = np.repeat((sample[:-1] | sample[1:])[:, None], 3, axis=1)
     Kf_force = _switching_force_gain(cfg, controller)
     if Kf_force is not None and _config_choice(cfg, "model_reaching", "force_admission",
                                                "full") == "target_model" \

@@ -137,8 +137,8 @@ def certify_arrays(log: dict, run: dict, tolerances: CertifyTolerances | None = 
     else:
         results["theorem2"] = not_applicable("theorem2", "no switching function s")
     results.update(estimator_on_run(log, run, x_dot, contact, tol.theorem1))
-    results["passivity"], results["energy_balance"] = remark6_on_run(t, log, cfg, x_dot,
-                                                                     controller, tol)
+    results["passivity"], results["energy_balance"] = remark6_on_run(
+        t, log, cfg, x_dot, controller, tol, series.get("theorem2", {}).get("reasons"))
     results["reaching"] = reaching_on_run(t, s, cfg, series.get("theorem2", {}).get("phi"),
                                           tol)
     for name in CERTIFICATES:
