@@ -32,6 +32,18 @@ def _parse_tolerances(items: list[str]) -> CertifyTolerances:
     return tol
 
 
+def _left_out_text(result: dict) -> str:
+    """The energy balance's (step, axis) pairs left out by reason, with the reaching energy
+    they carry (mJ), or ''."""
+    energy = result.get("reaching_energy_not_applicable")
+    if not energy:
+        return ""
+    counts = result["counts"]["not_applicable"]
+    parts = [f"{reason} {counts[reason]} steps {1e3 * value:.2f} mJ"
+             for reason, value in energy.items() if counts.get(reason)]
+    return f"; left out: {', '.join(parts)}" if parts else ""
+
+
 def _not_applicable_text(certificate: dict) -> str:
     why = []
     if not certificate["applicable"]:
@@ -56,7 +68,8 @@ def _cmd_certify(args) -> int:
         worst = result["worst_time"]
         worst_text = "" if worst is None else f", worst at t = {worst:.3f} s"
         reason = f" ({result['reason']})" if result.get("reason") else ""
-        print(f"{name:15s} {result['status']:15s} margin {margin_text}{worst_text}{reason}")
+        print(f"{name:15s} {result['status']:15s} margin {margin_text}{worst_text}{reason}"
+              f"{_left_out_text(result)}")
     out = args.out or str(Path(args.run_dir) / "certificate.json")
     verdict = certificate["verdict"]
     text = {"pass": "holds", "fail": "FAILS", "not_applicable": _not_applicable_text(certificate)}
