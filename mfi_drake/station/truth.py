@@ -217,7 +217,8 @@ def estimator_errors(log: dict, truth: dict | None, Ke_true: np.ndarray,
     ``contact_phases`` (the last sample of each phase in contact with a known truth),
     ``force_plateaus`` (means over the last ``PLATEAU_WINDOW`` s, at most half, of each plateau
     of the desired normal force of ``PLATEAU_MIN`` s or more; ``Ke_variation`` is the
-    estimate's ``(max - min) / truth`` there) and ``after_contact`` (:data:`AFTER_CONTACT` s
+    estimate's ``(max - min) / truth`` there; ``Ke_data`` is :func:`data_stiffness` at the
+    window's last sample, ``Ke_error_data`` the estimate there against it) and ``after_contact`` (:data:`AFTER_CONTACT` s
     after the first contact, also against :func:`data_stiffness`). None without truth or
     without the estimator's signals."""
     if not truth or not np.any(np.isfinite(log["Ke_hat"])):
@@ -256,10 +257,15 @@ def estimator_errors(log: dict, truth: dict | None, Ke_true: np.ndarray,
             continue
         K_t, K_e = float(np.mean(K_true[index])), float(np.mean(K_hat[index]))
         D_t, D_e = float(np.mean(D_true[index])), float(np.mean(D_hat[index]))
+        last = int(index[-1])
+        K_data = (data_stiffness(log, normal, last, mu1, np.asarray(log["in_contact"]) > 0.5)
+                  if "x" in log and "F_ext" in log else float("nan"))
         plateaus.append({"start": float(t[a]), "end": float(t[b - 1]),
                          "force": float(desired[a]), "window": float(window),
                          "Ke_true": K_t, "Ke_hat": K_e, "Ke_error": _relative(K_e, K_t),
                          "Ke_variation": float((K_hat[index].max() - K_hat[index].min()) / K_t),
+                         "Ke_data": K_data, "Ke_error_data": _relative(K_hat[last], K_data),
+                         "Ke_data_vs_true": _relative(K_data, K_true[last]),
                          "De_true": D_t, "De_hat": D_e, "De_error": _relative(D_e, D_t)})
     return {"contact_phases": phases, "force_plateaus": plateaus,
             "after_contact": _after_contact(log, normal, K_hat, K_true, mu1,

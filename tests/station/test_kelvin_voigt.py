@@ -99,7 +99,17 @@ def test_estimator_errors_at_phase_ends_and_plateaus():
     assert [p["force"] for p in errors["force_plateaus"]] == [10.0, 12.0]
     assert errors["force_plateaus"][1]["Ke_error"] == pytest.approx(0.1)
     assert errors["force_plateaus"][1]["Ke_variation"] == 0.0
+    assert np.isnan(errors["force_plateaus"][1]["Ke_data"])  # no x, F_ext in this log
     assert estimator_errors(log, None, Ke, De) is None
+    # With the measured force and position of a 3000 N/m spring stepping from 10 to 12 N,
+    # the fit of the samples in memory recovers the spring at the second plateau's end.
+    x = np.zeros((4000, 3))
+    x[:, 2] = 0.01 - F_true[:, 2] / 3000.0 - np.where(t < 2.0, 0.0, 2.0 / 3000.0)
+    F_true[t >= 2.0, 2] = 12.0
+    log.update(x=x, F_ext=F_true.copy(), F_true=F_true)
+    plateau = estimator_errors(log, truth, *truth_series(log, truth))["force_plateaus"][1]
+    assert plateau["Ke_data"] == pytest.approx(3000.0, rel=1e-3)
+    assert plateau["Ke_error_data"] == pytest.approx(0.1, rel=1e-3)
 
 
 @pytest.mark.slow
