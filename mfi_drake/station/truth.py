@@ -218,9 +218,9 @@ def estimator_errors(log: dict, truth: dict | None, Ke_true: np.ndarray,
     ``force_plateaus`` (means over the last ``PLATEAU_WINDOW`` s, at most half, of each plateau
     of the desired normal force of ``PLATEAU_MIN`` s or more; ``Ke_variation`` is the
     estimate's ``(max - min) / truth`` there; ``Ke_data`` is :func:`data_stiffness` at the
-    window's last sample, ``Ke_error_data`` the estimate there against it) and ``after_contact`` (:data:`AFTER_CONTACT` s
-    after the first contact, also against :func:`data_stiffness`). None without truth or
-    without the estimator's signals."""
+    window's last sample, ``Ke_error_data`` the estimate there against it) and
+    ``after_contact`` (:data:`AFTER_CONTACT` s after the first contact, also against
+    :func:`data_stiffness`). None without truth or without the estimator's signals."""
     if not truth or not np.any(np.isfinite(log["Ke_hat"])):
         return None
     normal = np.asarray(truth["normal"], dtype=float)

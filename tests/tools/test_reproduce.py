@@ -115,6 +115,29 @@ def test_reproduce_past_contact_on_two_seeds(tmp_path):
         assert findings[fid]["status"] == "not evaluated"
     report = (out / "REPORT.md").read_text()
     assert "seeds 0, 1" in report and "| F3 |" in report
+    # The impact note reads case2's drop test from the run (case1 is not in the subset).
+    drop = json.loads((out / "runs" / "seed0" / "case2_c1" / "run.json").read_text())[
+        "environment"]["truth"]["drop"]
+    assert f"case2 {drop['peak_force']:.1f} N (restitution {drop['restitution']:.2f}" in report
+    assert "case1 " not in report.split("The passive bound is the drop test")[1].split("\n")[0]
+    assert "## The estimator against the truth and the data" in report
+
+
+def test_report_estimator_rows_against_truth_and_data():
+    from mfi_drake.tools.reproduce.report import _estimator_lines
+
+    after = {"delay": 5.0, "Ke_hat": 2200.0, "Ke_error": 0.1, "Ke_data": 2000.0,
+             "Ke_error_data": 0.1}
+    plateaus = [{"force": 0.0, "end": 7.0, "Ke_hat": 0.0},
+                {"force": 5.6, "end": 15.0, "Ke_hat": 4000.0, "Ke_error": -0.5,
+                 "Ke_data": float("nan"), "Ke_error_data": None}]
+    by_seed = {3: {"case1_c1": {"metrics": {"estimator_error": {"after_contact": after}}},
+                   "incline_c1": {"metrics": {"estimator_error": {
+                       "after_contact": after, "force_plateaus": plateaus}}}}}
+    lines = _estimator_lines(by_seed, [3])
+    rows = [line for line in lines if line.startswith("| 3 |")]
+    assert rows == ["| 3 | case1_c1 | 5 s after contact | 2200 | +10 % | 2000 | +10 % |",
+                    "| 3 | incline_c1 | plateau 5.6 N, to 15.0 s | 4000 | -50 % | n/a | n/a |"]
 
 
 def test_reproduce_refuses_an_existing_non_empty_dir(tmp_path, capsys):

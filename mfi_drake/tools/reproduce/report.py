@@ -315,16 +315,70 @@ NOTES = [
     "reading (from t = 0) puts (9)'s free-space equilibrium 100 mm beyond x_d: C3 "
     "and C4 then hit the surface at 0.3 m/s at 0.27 s, off the 0-10 mm error axis "
     "of Figs. 5 and 7 and against the paper's common 0.1 m/s approach (table above).",
-    "- First-contact peaks are impacts: every controller meets the surface at "
-    "0.1 m/s with the arm's reflected inertia (about 4.1 kg along z at the contact "
-    "pose). On Case II the peak comes 5 ms after touching, before the estimator "
-    "latches contact; a passive 4.1 kg tool on this contact (hydroelastic F ~ "
-    "delta^2 at 19.7 kN/m at 10 N, SAP dissipation with 0.1 s relaxation time) "
-    "peaks at 49.6 N, and the 1000 N m/s torque rate limit lets any controller "
-    "change the z force by at most 5.4 N per ms (analysis/c1_contact_transient.py). "
-    "Findings that compare peak forces (F1, F5, F9) compare these impacts.",
     "- The simulated robot has the identified joint friction [G]; no controller "
     "models it (`model_reaching.friction_compensation: false`).", ""]
+
+
+def _impact_lines(first_dir: Path) -> list[str]:
+    """The note on first-contact peaks, with each case's drop test read from its c1 run
+    (``environment.truth.drop`` of ``run.json``)."""
+    drops = []
+    for case in ("case1", "case2"):
+        try:
+            run = json.loads((first_dir / f"{case}_c1" / "run.json").read_text())
+            drop = run["environment"]["truth"]["drop"]
+            drops.append(f"{case} {drop['peak_force']:.1f} N (restitution "
+                         f"{drop['restitution']:.2f}, {1e3 * drop['max_penetration']:.2f} mm)")
+        except (OSError, KeyError, TypeError, ValueError):
+            continue
+    if not drops:
+        return []
+    return ["- First-contact peaks: every controller meets the surface at about 0.1 m/s. "
+            "The passive bound is the drop test (the arm's reflected mass at the tool along "
+            "the normal, dropped on the stated material at that speed): "
+            + "; ".join(drops) + ". Above it, a peak is the controller's. Findings that "
+            "compare peak forces (F1, F5, F9) compare these contacts "
+            "(docs/design/contact_world.md, docs/design/c2_case2.md).", ""]
+
+
+def _percent(value) -> str:
+    return "n/a" if value is None or not math.isfinite(value) else f"{100 * value:+.0f} %"
+
+
+def _estimator_lines(by_seed: dict, seeds) -> list[str]:
+    """``K^_e`` along the normal against the local truth and against the stiffness the data
+    in the estimator's memory determine (``Ke_data``), per seed: c1's case runs 5 s after
+    the first contact and the incline's force plateaus."""
+    lines = ["## The estimator against the truth and the data", "",
+             "`K^_e` along the normal (c1), against the local slope of the contact law at the "
+             "force (truth) and against `Ke_data`, the weighted least-squares fit of the "
+             "samples in the RLS memory without the prior (mfi_drake/station/truth.py: "
+             "`data_stiffness`). Under a force held constant the data determine the secant of "
+             "the loading history, not the local slope.", "",
+             "| seed | run | when | K^_e (N/m) | vs truth | Ke_data (N/m) | K^_e vs Ke_data |",
+             "|---|---|---|---|---|---|---|"]
+    for seed in seeds:
+        for name in ("case1_c1", "case2_c1", "incline_c1"):
+            run = by_seed.get(seed, {}).get(name) or {}
+            errors = (run.get("metrics") or {}).get("estimator_error") or {}
+            rows = []
+            after = errors.get("after_contact")
+            if after and name != "incline_c1":
+                rows.append((f"{after['delay']:.0f} s after contact", after["Ke_hat"],
+                             after.get("Ke_error"), after.get("Ke_data"),
+                             after.get("Ke_error_data")))
+            if name == "incline_c1":
+                for plateau in errors.get("force_plateaus") or []:
+                    if plateau.get("force", 0.0) > 0.0:
+                        rows.append((f"plateau {plateau['force']:.1f} N, to "
+                                     f"{plateau['end']:.1f} s", plateau["Ke_hat"],
+                                     plateau.get("Ke_error"), plateau.get("Ke_data"),
+                                     plateau.get("Ke_error_data")))
+            for when, K_hat, error, K_data, error_data in rows:
+                data = "n/a" if K_data is None or not math.isfinite(K_data) else f"{K_data:.0f}"
+                lines.append(f"| {seed} | {name} | {when} | {K_hat:.0f} | {_percent(error)} "
+                             f"| {data} | {_percent(error_data)} |")
+    return lines + [""]
 
 
 def _figure_lines(figures: list[str], seed: int) -> list[str]:
@@ -337,13 +391,17 @@ def _figure_lines(figures: list[str], seed: int) -> list[str]:
 
 def write_report(out: Path, settings: dict, stats: dict, findings: list[dict],
                  inclines: dict, figures: list[str], printed: list[dict],
-                 failed: list[dict], unsafe: list[dict] = ()) -> None:
+                 failed: list[dict], unsafe: list[dict] = (), by_seed: dict | None = None
+                 ) -> None:
     """``out/REPORT.md``: the settings, the tables per case, the findings, the printed reading,
-    the incline, the notes and the figures."""
+    the incline, the estimator (``by_seed``: ``{seed: {base name: summary}}``), the notes
+    and the figures."""
     seeds = settings["seeds"]
     lines = (_header_lines(settings, failed, unsafe) + _case_lines(stats)
              + _findings_lines(findings, seeds) + _printed_lines(stats, printed, seeds[0])
-             + _incline_lines(inclines, seeds) + NOTES + _figure_lines(figures, seeds[0]))
+             + _incline_lines(inclines, seeds) + _estimator_lines(by_seed or {}, seeds)
+             + NOTES + _impact_lines(out / "runs" / f"seed{seeds[0]}")
+             + _figure_lines(figures, seeds[0]))
     (out / "REPORT.md").write_text("\n".join(lines))
 
 
@@ -398,7 +456,7 @@ def reproduce(out: Path, duration_scale: float = 1.0, jobs: int = 2, seeds=DEFAU
                           "figures": [p.name for p in figure_paths]})
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     write_report(out, settings, stats, findings, inclines, [p.name for p in figure_paths],
-                 printed, failed, unsafe)
+                 printed, failed, unsafe, by_seed)
     return metrics
 
 
