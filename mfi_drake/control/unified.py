@@ -129,8 +129,12 @@ def AddUnifiedControllerSystems(cb: ControllerDiagramBuilder, config: UnifiedCon
     cb.builder.Connect(estimator.GetOutputPort("Ke_hat"), target_model.GetInputPort("Ke_hat"))
     cb.builder.Connect(estimator.GetOutputPort("in_contact"),
                        target_model.GetInputPort("in_contact"))
-    if replanner is not None:  # (15)'s position weights follow the target model's K_d
+    if replanner is not None:  # (15)'s position weights follow the target model's K_d,
+        # the held motion axes its switch (K_f)
         cb.builder.Connect(target_model.GetOutputPort("Kd"), replanner.GetInputPort("Kd"))
+        cb.builder.Connect(target_model.GetOutputPort("Kf"), replanner.GetInputPort("Kf"))
+        cb.builder.Connect(estimator.GetOutputPort("in_contact"),
+                           replanner.GetInputPort("in_contact"))
 
     controller, compensator = _AddLawAndCompensator(cb, config, target_model, reference,
                                                     force_axes, q0, rpy_d)
@@ -151,11 +155,17 @@ def _AddReplanner(cb: ControllerDiagramBuilder, config: UnifiedControllerConfig,
                   estimator, force_axes) -> tuple[System, dict]:
     """c1's MPC replanner (15)-(16), fed by the estimator; returns it and the reference ports
     (``x_r, xd_r, xdd_r, F_r``) split from its output."""
+    tm = config.target_model
+    Kf_force = force_gain_at_force_control(tm.Kf, tm.Kf_contact)
+    # The held motion axes are the compensator's (docs/design/compensator.md): translational,
+    # K_f^force = 0, on a target model that switches.
+    switches = any(a != b for a, b in zip(tm.Kf, tm.Kf_contact, strict=True))
     replanner = cb.AddNamedSystem(
         "replanner", TrajectoryReplanner(config.replanner, trajectory,
                                          force_axes=force_axes[:3],
-                                         pure_force_axes=pure_force_axes(
-                                             config.target_model)[:3]))
+                                         pure_force_axes=pure_force_axes(tm)[:3],
+                                         held_axes=[k == 0.0 for k in Kf_force[:3]],
+                                         Kf_force=Kf_force if switches else None))
     for name in ("tool_position", "tool_velocity"):
         cb.ConnectInput(name, replanner.GetInputPort(name))
     # (15)-(16) plan with the last contact's estimate and the push direction at its onset.

@@ -81,13 +81,15 @@ def test_structure(trajectory):
     outputs = [system.get_output_port(i) for i in range(system.num_output_ports())]
     assert [p.get_name() for p in inputs] == [
         "tool_position", "tool_velocity", "Ke_hat", "De_hat", "xe_hat", "push_sign",
-        "Kd"]
+        "Kd", "Kf", "in_contact"]
     assert [p.get_name() for p in outputs] == ["reference"]  # [x_r; x_r'; x_r''; F_r]
     assert outputs[0].size() == 12
-    assert all(p.size() == (6 if p.get_name() == "Kd" else 3) for p in inputs)
+    sizes = {"Kd": 6, "Kf": 6, "in_contact": 1}
+    assert all(p.size() == sizes.get(p.get_name(), 3) for p in inputs)
     context = system.CreateDefaultContext()
     assert context.num_abstract_states() == 1
-    assert context.num_discrete_state_groups() == 2  # counts, pure force axes active
+    # counts, pure force axes active, held motion axes and their tip offsets
+    assert context.num_discrete_state_groups() == 3
     assert system.get_plan(context).kind == "desired"
     assert system.get_fallback_count(context) == 0
     assert not system.HasAnyDirectFeedthrough()  # outputs depend on time and the plan only
@@ -540,6 +542,46 @@ def test_pure_force_axes_take_the_desired_force(trajectory):
         assert x_r[2] == pytest.approx(x0[2], abs=1e-12)  # re-anchored (16)
         np.testing.assert_allclose(K * (x_r[2] - xe) + D * xd_r[2], -F_r[2], atol=1e-9)
         assert abs(F_r[2] - 5.0) > 1.0
+
+
+def test_held_motion_axes_follow_the_desired_motion_from_the_tip(trajectory):
+    """x, y held (K_f^force = 0 there), z a force axis: in contact, once the K_f input has
+    begun the switch, a replan with ``motion_in_contact = "from_tip"`` gives x and y the
+    desired motion from where the tip is, ``x_r(t) = x(t0) + x_d(t) - x_d(t0)``, ``x_r' =
+    x_d'``, ``x_r'' = x_d''``, ``F_r = F_d``, over the period; z is planned as before. Out of
+    contact, before the switch, or with ``"planned"`` the axes are planned (re-anchored at the
+    tip with the plan's velocity)."""
+    x0, v0, t0 = np.array([0.5004, -0.0003, 0.2745]), np.array([0.0, 0.0, -0.01]), 0.3
+    env = dict(Ke=np.array([0.0, 0.0, 23000.0]), De=np.array([0.0, 0.0, 20.0]),
+               xe=np.array([0.5, 0.0, 0.275]))
+    Kf_force = np.array([0.0, 0.0, -0.5, 0.0, 0.0, 0.0])
+
+    def replan(config, Kf_z, contact):
+        system = TrajectoryReplanner(config, trajectory, force_axes=[False, False, True],
+                                     held_axes=[True, True, False], Kf_force=Kf_force)
+        context = system.CreateDefaultContext()
+        system.GetInputPort("Kf").FixValue(context, [0.0, 0.0, Kf_z, 0.0, 0.0, 0.0])
+        system.GetInputPort("in_contact").FixValue(context, [float(contact)])
+        return system, _replan_once(system, t0, x0, v0, env, context)
+
+    system, context = replan(ReplannerConfig(motion_in_contact="from_tip"), -0.01, True)
+    x_d0 = trajectory.motion(t0)[0]
+    for t in np.linspace(t0, t0 + system.config.period, 6):
+        x_r, xd_r, xdd_r, F_r = _reference(system, context, t)
+        x_d, xd_d, xdd_d = trajectory.motion(t)
+        np.testing.assert_allclose(x_r[:2], x0[:2] + x_d[:2] - x_d0[:2], atol=1e-15)
+        np.testing.assert_array_equal(xd_r[:2], xd_d[:2])
+        np.testing.assert_array_equal(xdd_r[:2], xdd_d[:2])
+        np.testing.assert_array_equal(F_r[:2], trajectory.force(t)[:2])
+    planned = _reference(system, context, t0 + system.config.period)
+    for config, Kf_z, contact in ((ReplannerConfig(motion_in_contact="from_tip"), -0.01, False),
+                                  (ReplannerConfig(motion_in_contact="from_tip"), 0.0, True),
+                                  (ReplannerConfig(motion_in_contact="planned"), -0.01, True)):
+        other_system, other = replan(config, Kf_z, contact)
+        x_r, xd_r, _, _ = _reference(other_system, other, t0 + other_system.config.period)
+        # the plan moves the tip back toward x_d (0.4 mm away in x): not the held reference
+        assert abs(x_r[0] - planned[0][0]) > 1e-6
+        np.testing.assert_allclose(x_r[2], planned[0][2], atol=1e-12)  # z planned the same
 
 
 @pytest.mark.parametrize("case", ["velocity", "force"])

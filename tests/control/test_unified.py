@@ -151,3 +151,24 @@ def test_c1_first_contact_peak_on_case2_is_at_most_30_n(closed_loop):
     _, _, run = closed_loop("case2", "c1", 3.0)
     assert run["metrics"]["contact_losses"] == 0
     assert run["metrics"]["peak_contact_force"] <= 30.0
+
+
+@pytest.mark.slow
+def test_force_admitted_in_step_needs_the_motion_axes_held_on_the_tip(closed_loop):
+    """case2, c1, 2.2 s, with the force admitted in step with the switch: with the motion axes
+    planned as in free space, the replanner's bang-bang plan re-anchored on the stuck tip
+    slips it at the friction cone (a 10.6 Hz cycle, x moving by tenths of a mm, F_x swinging
+    by several N) until the switch is done; with the desired motion from the tip
+    (``replanner.motion_in_contact=from_tip``) the tip stays stuck. The first-contact peak is
+    then about 36 N (63.8 N with the force cancelled in full)."""
+    windows = {}
+    for motion in ("planned", "from_tip"):
+        _, log, run = closed_loop("case2", "c1", 2.2, overrides=(
+            "model_reaching.force_admission=target_model",
+            f"replanner.motion_in_contact={motion}"))
+        during = (log["t"] >= 1.0) & (log["t"] < 2.0)
+        windows[motion] = (np.std(log["x"][during, 0]), np.std(log["F_true"][during, 0]),
+                           run["metrics"]["peak_contact_force"])
+    assert windows["planned"][0] > 0.1e-3 and windows["planned"][1] > 1.0
+    assert windows["from_tip"][0] < 0.01e-3 and windows["from_tip"][1] < 0.5
+    assert windows["from_tip"][2] < 40.0

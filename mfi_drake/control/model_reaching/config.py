@@ -78,9 +78,9 @@ class ModelReachingConfig:
     target model moves from motion to force control: ``"full"`` from the first touch (as (30)
     prints), or ``"target_model"``, in step with its ``K_f(t)``
     (:func:`.equations.force_admission`: none in motion control, all once switched): lower
-    first-contact peaks on case2, but a 10.6 Hz tangential slip cycle there while the switch
-    is under way (the design page has the numbers). A target model that does not switch (c3,
-    c4's inner loop) is cancelled in full either way."""
+    first-contact peaks, but while the switch is under way the normal axis is only as stiff
+    as the reaching law (the design page has the numbers). A target model that does not
+    switch (c3, c4's inner loop) is cancelled in full either way."""
     controller_model: str = "RL"
     """Inertial set of the controller's model: "RL" (estimated) or "G" (the exact one)."""
     mass_scale: float = 1.0

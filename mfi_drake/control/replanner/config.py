@@ -19,6 +19,7 @@ LENGTH_SCALE = 1e-3  # m: solver variables are in mm (OSQP tolerances then read 
 ANCHOR_VELOCITY_CHOICES = ("mismatch", "plan", "measured")
 ENVIRONMENT_AXES_CHOICES = ("force_axes", "all")
 FORCE_REFERENCE_CHOICES = ("desired_on_pure_force_axes", "planned")
+MOTION_IN_CONTACT_CHOICES = ("from_tip", "planned")
 
 
 @dataclass
@@ -67,6 +68,11 @@ class ReplannerConfig:
     # On the pure force axes (contact K_d = 0, K_f != 0): "desired_on_pure_force_axes" gives
     # them C2's reference x_r = x_d, F_r = F_d once K_d there is 0; "planned" plans them.
     force_reference: str = "desired_on_pure_force_axes"
+    # On the held motion axes (translational, K_f^force = 0, where the target model switches)
+    # in contact once the switch has begun: "planned" plans them as in free space; "from_tip"
+    # gives x_r = x(t0) + x_d - x_d(t0), x_r' = x_d', x_r'' = x_d'', F_r = F_d (the desired
+    # motion from where the tip is, re-anchored every period).
+    motion_in_contact: str = "planned"
 
     def validate(self, path: str) -> None:
         period = check_positive(self.period, f"{path}.period")
@@ -97,6 +103,9 @@ class ReplannerConfig:
         require(self.force_reference in FORCE_REFERENCE_CHOICES, f"{path}.force_reference",
                 f"must be one of {list(FORCE_REFERENCE_CHOICES)} "
                 f"(got {self.force_reference!r})")
+        require(self.motion_in_contact in MOTION_IN_CONTACT_CHOICES, f"{path}.motion_in_contact",
+                f"must be one of {list(MOTION_IN_CONTACT_CHOICES)} "
+                f"(got {self.motion_in_contact!r})")
         reach = check_positive(self.unilateral_reach, f"{path}.unilateral_reach")
         require(reach <= 1.0, f"{path}.unilateral_reach", f"must be in (0, 1] (got {reach:g})")
         check_positive(self.eps_abs, f"{path}.eps_abs", allow_zero=True)

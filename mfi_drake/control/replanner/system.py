@@ -35,8 +35,9 @@ from mfi_drake.control.replanner.equations import (
     unilateral_push_sign,
     warm_start,
 )
+from mfi_drake.control.target_model import force_admission
 from mfi_drake.control.trajectories import DesiredTrajectory
-from mfi_drake.errors import ConfigError
+from mfi_drake.errors import ConfigError, check_vector
 
 _K_E, _D_E, _Q, _V0 = (PROBLEM.slice(name) for name in ("K_e", "D_e", "Q", "v0"))
 
@@ -210,30 +211,41 @@ class TrajectoryReplanner(LeafSystem):
         - xe_hat
         - push_sign (optional)
         - Kd (optional)
+        - Kf (optional)
+        - in_contact (optional)
         output_ports:
         - reference
 
     Inputs (3 each, world): the measured tool position (m) and velocity (m/s); the RLS
     estimate ``Ke_hat`` (N/m), ``De_hat`` (N s/m), ``xe_hat`` (m); the estimator's
-    ``push_sign``; the target model's ``Kd`` diagonal (6, N/m). Output ``reference`` (12):
+    ``push_sign``; the target model's ``Kd`` diagonal (6, N/m) and ``Kf`` (6); the
+    estimator's ``in_contact`` (1). Output
+    ``reference`` (12):
     ``[x_r; x_r'; x_r''; F_r]`` (m, m/s, m/s^2, N on the tool) of the held plan at the
     context time (no direct feedthrough).
 
     State: abstract state 0 the :class:`HeldPlan`; discrete state 0 ``[fallback_count,
-    solve_count, relaxed_count]``, 1 the active pure force axes. A periodic unrestricted
+    solve_count, relaxed_count]``, 1 the active pure force axes, 2 the held motion axes and
+    their tip offsets ``x(t0) - x_d(t0)`` (6). A periodic unrestricted
     update (offset 0), an initialization and a forced event replan with one
     :class:`ReplanProgram`, warm-started with the held plan shifted.
 
     ``force_axes`` (3 bools, None = all): the axes that plan against the estimate (16) with
     ``environment_axes = "force_axes"``. ``pure_force_axes`` (3 bools, None = none): the axes
     given ``x_r = x_d``, ``F_r = F_d`` once the ``Kd`` input there is 0, with
-    ``force_reference = "desired_on_pure_force_axes"``. A failed solve is retried without the
+    ``force_reference = "desired_on_pure_force_axes"``. ``held_axes`` (3 bools, None = none)
+    with ``Kf_force`` (6): the motion axes given the desired motion from the tip (``x_r =
+    x(t0) + x_d - x_d(t0)``) in contact (``in_contact``) once the ``Kf`` input has begun the
+    switch (``w > 0``, :func:`force_admission`), with ``motion_in_contact = "from_tip"``. A
+    failed solve is
+    retried without the
     force bounds, then keeps the held plan while it covers the next period, else the desired
     trajectory. Reasons: ``docs/design/replanner.md``.
     """
 
     def __init__(self, config: ReplannerConfig, trajectory: DesiredTrajectory,
-                 path: str = "replanner", force_axes=None, pure_force_axes=None):
+                 path: str = "replanner", force_axes=None, pure_force_axes=None,
+                 held_axes=None, Kf_force=None):
         super().__init__()
         config.validate(path)
         if not isinstance(trajectory, DesiredTrajectory):
@@ -245,6 +257,11 @@ class TrajectoryReplanner(LeafSystem):
         desired = config.force_reference == "desired_on_pure_force_axes"
         self._desired_mask = _axes_mask(pure_force_axes if desired else None, [False] * 3,
                                         f"{path}.pure_force_axes")
+        from_tip = config.motion_in_contact == "from_tip" and Kf_force is not None
+        self._held_mask = _axes_mask(held_axes if from_tip else None, [False] * 3,
+                                     f"{path}.held_axes")
+        self._Kf_force = (np.zeros(6) if Kf_force is None
+                          else check_vector(Kf_force, f"{path}.Kf_force", 6))
         self._n, self._period = config.num_intervals, float(config.period)
         self._horizon = horizon_matrices(self._period, self._n)
         self._program = ReplanProgram(config, self._horizon)
@@ -267,14 +284,18 @@ class TrajectoryReplanner(LeafSystem):
         self._xe_port = self.DeclareVectorInputPort("xe_hat", 3)
         self._push_port = self.DeclareVectorInputPort("push_sign", 3)  # optional
         self._Kd_port = self.DeclareVectorInputPort("Kd", 6)  # optional
+        self._Kf_port = self.DeclareVectorInputPort("Kf", 6)  # optional
+        self._contact_port = self.DeclareVectorInputPort("in_contact", 1)  # optional
         self._plan_index = self.DeclareAbstractState(AbstractValue.Make(HeldPlan("desired")))
         self._counts_index = self.DeclareDiscreteState(3)
         self._active_index = self.DeclareDiscreteState(3)  # 1: pure force axis given x_d, F_d
+        self._held_index = self.DeclareDiscreteState(6)  # held axes (1/0), tip offsets (m)
         self.DeclarePeriodicUnrestrictedUpdateEvent(self._period, 0.0, self._replan)
         self.DeclareInitializationUnrestrictedUpdateEvent(self._replan)
         self.DeclareForcedUnrestrictedUpdateEvent(self._replan)  # for one-step tests
         depends = {self.time_ticket(), self.abstract_state_ticket(self._plan_index),
-                   self.discrete_state_ticket(self._active_index)}
+                   self.discrete_state_ticket(self._active_index),
+                   self.discrete_state_ticket(self._held_index)}
         # One output for the one computation; the wiring splits it with a Demultiplexer.
         self.DeclareVectorOutputPort("reference", 12, self._calc_reference,
                                      prerequisites_of_calc=depends)
@@ -339,6 +360,8 @@ class TrajectoryReplanner(LeafSystem):
                                 self._xe_port.Eval(context), push, Q)
         state.get_mutable_discrete_state(self._active_index).SetFromVector(
             active.astype(float))
+        state.get_mutable_discrete_state(self._held_index).SetFromVector(
+            self._held_motion(context, t0))
         guess = None
         if previous.kind == "qp":  # the held plan, shifted by the elapsed intervals
             guess = (previous.v, max(int(round((t0 - previous.t0) / self._period)), 0) + 1)
@@ -354,6 +377,26 @@ class TrajectoryReplanner(LeafSystem):
             plan = previous if keep else HeldPlan("desired")
         state.get_mutable_abstract_state(self._plan_index).set_value(plan)
         state.get_mutable_discrete_state(self._counts_index).SetFromVector(counts)
+
+    def _held_motion(self, context, t0: float) -> np.ndarray:
+        """``[held (3, 1/0); x(t0) - x_d(t0) (3)]``: the held motion axes in contact once the
+        ``Kf`` input has begun the switch, and where the tip is against the desired motion.
+        Out of contact the tip is free and the axes are planned (their position feedback)."""
+        out = np.zeros(6)
+        if not self._held_mask.any() or not self._Kf_port.HasValue(context) or not (
+                self._contact_port.HasValue(context)
+                and self._contact_port.Eval(context)[0] > 0.5):
+            return out
+        w = force_admission(np.asarray(self._Kf_port.Eval(context), dtype=float),
+                            self._Kf_force)
+        if np.max(w) <= 0.0:
+            return out
+        desired = self._desired_sample
+        self._trajectory.sample_into(t0, desired)
+        out[:3] = self._held_mask
+        out[3:] = np.where(self._held_mask,
+                           np.asarray(self._position_port.Eval(context)) - desired[0], 0.0)
+        return out
 
     def _environment(self, context):
         """``(K^_e, D^_e, Kd, active)``: the estimate where the plan conforms to it, the ``Kd``
@@ -411,7 +454,17 @@ class TrajectoryReplanner(LeafSystem):
     def _calc_reference(self, context, output: BasicVector) -> None:
         plan = context.get_abstract_state(self._plan_index).get_value()
         active = context.get_discrete_state(self._active_index).get_value() > 0.5
-        output.SetFromVector(self._evaluate_plan(plan, context.get_time(), active).ravel())
+        t = context.get_time()
+        out = self._evaluate_plan(plan, t, active)
+        held = context.get_discrete_state(self._held_index).get_value()
+        if held[0] > 0.5 or held[1] > 0.5 or held[2] > 0.5:
+            desired = self._desired_sample
+            self._trajectory.sample_into(t, desired)
+            for i in range(3):
+                if held[i] > 0.5:
+                    out[:, i] = desired[:, i]
+                    out[0, i] += held[3 + i]
+        output.SetFromVector(out.ravel())
 
     # --- accessors ----------------------------------------------------------------------------
 
