@@ -219,16 +219,15 @@ class TrajectoryReplanner(LeafSystem):
     Inputs (3 each, world): the measured tool position (m) and velocity (m/s); the RLS
     estimate ``Ke_hat`` (N/m), ``De_hat`` (N s/m), ``xe_hat`` (m); the estimator's
     ``push_sign``; the target model's ``Kd`` diagonal (6, N/m) and ``Kf`` (6); the
-    estimator's ``in_contact`` (1). Output
-    ``reference`` (12):
-    ``[x_r; x_r'; x_r''; F_r]`` (m, m/s, m/s^2, N on the tool) of the held plan at the
-    context time (no direct feedthrough).
+    estimator's ``in_contact`` (1). Output ``reference`` (12): ``[x_r; x_r'; x_r''; F_r]``
+    (m, m/s, m/s^2, N on the tool) of the held plan at the context time (no direct
+    feedthrough).
 
     State: abstract state 0 the :class:`HeldPlan`; discrete state 0 ``[fallback_count,
     solve_count, relaxed_count]``, 1 the active pure force axes, 2 the held motion axes and
-    their tip offsets ``x(t0) - x_d(t0)`` (6). A periodic unrestricted
-    update (offset 0), an initialization and a forced event replan with one
-    :class:`ReplanProgram`, warm-started with the held plan shifted.
+    their tip offsets ``x(t0) - x_d(t0)`` (6). A periodic unrestricted update (offset 0), an
+    initialization and a forced event replan with one :class:`ReplanProgram`, warm-started
+    with the held plan shifted.
 
     ``force_axes`` (3 bools, None = all): the axes that plan against the estimate (16) with
     ``environment_axes = "force_axes"``. ``pure_force_axes`` (3 bools, None = none): the axes
@@ -237,10 +236,9 @@ class TrajectoryReplanner(LeafSystem):
     with ``Kf_force`` (6): the motion axes given the desired motion from the tip (``x_r =
     x(t0) + x_d - x_d(t0)``) in contact (``in_contact``) once the ``Kf`` input has begun the
     switch (``w > 0``, :func:`force_admission`), with ``motion_in_contact = "from_tip"``. A
-    failed solve is
-    retried without the
-    force bounds, then keeps the held plan while it covers the next period, else the desired
-    trajectory. Reasons: ``docs/design/replanner.md``.
+    failed solve is retried without the force bounds, then keeps the held plan while it
+    covers the next period, else the desired trajectory. Reasons:
+    ``docs/design/replanner.md``.
     """
 
     def __init__(self, config: ReplannerConfig, trajectory: DesiredTrajectory,
