@@ -35,7 +35,7 @@ def test_reproduce_writes_every_file(tiny_study):
     code, out = tiny_study
     assert code == 0
     tasks = planned_runs(0.05, classic=True, seeds=[0])
-    assert len(tasks) == 12 + 6   # the study, and the first seed's variants
+    assert len(tasks) == 12 + 10   # the study, and the first seed's variants
     for task in tasks:
         for name in ("run.npz", "run.json"):
             assert (out / "runs" / "seed0" / task["base"] / name).is_file(), (task["name"], name)
@@ -50,7 +50,7 @@ def test_reproduce_writes_every_file(tiny_study):
 def test_reproduce_metrics_and_report_cover_every_case_and_finding(tiny_study):
     _, out = tiny_study
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["settings"]["completed"] == metrics["settings"]["runs"] == 18
+    assert metrics["settings"]["completed"] == metrics["settings"]["runs"] == 22
     assert metrics["settings"]["seeds"] == [0]
     for case in CASES:
         for controller in CASE_CONTROLLERS:
@@ -121,6 +121,22 @@ def test_reproduce_past_contact_on_two_seeds(tmp_path):
     assert f"case2 {drop['peak_force']:.1f} N (restitution {drop['restitution']:.2f}" in report
     assert "case1 " not in report.split("The passive bound is the drop test")[1].split("\n")[0]
     assert "## The estimator against the truth and the data" in report
+
+
+def test_report_admitted_rows_sit_beside_the_defaults_of_the_same_seed():
+    from mfi_drake.tools.reproduce.report import _admitted_lines
+
+    def run(peak, error):
+        return {"metrics": {"peak_contact_force": peak, "contact_losses": 0,
+                            "steady_state_force_error": 0.25, "free_space_rms_error": 2e-5,
+                            "estimator_error": {"after_contact": {"Ke_error": error}}}}
+
+    assert _admitted_lines({0: {"case2_c1": run(63.6, 0.44)}}, 0) == []
+    by_seed = {0: {"case2_c1": run(63.6, 0.44), "case2_c1_admitted": run(36.1, -0.09)},
+               1: {"case2_c1": run(99.0, 0.0)}}
+    rows = [line for line in _admitted_lines(by_seed, 0) if line.startswith("| case2 c1")]
+    assert rows == ["| case2 c1, default | 63.6 | 0 | 0.25 | 0.02 | +44 % |",
+                    "| case2 c1, options | 36.1 | 0 | 0.25 | 0.02 | -9 % |"]
 
 
 def test_report_estimator_rows_against_truth_and_data():
@@ -431,8 +447,13 @@ def test_parse_seeds():
 
 def test_planned_runs_cover_every_seed_and_the_variants_once():
     tasks = planned_runs(1.0, seeds=[0, 1, 2, 3, 4])
-    assert len(tasks) == 5 * 10 + 6
+    assert len(tasks) == 5 * 10 + 10
     assert {t["seed"] for t in tasks} == {0, 1, 2, 3, 4}
-    variants = [t for t in tasks if t["base"].endswith(("_printed", "_anchor_measured"))]
-    assert {t["seed"] for t in variants} == {0}
+    variants = [t for t in tasks
+                if t["base"].endswith(("_printed", "_anchor_measured", "_admitted"))]
+    assert len(variants) == 10 and {t["seed"] for t in variants} == {0}
+    admitted = {t["base"]: t["overrides"] for t in variants if t["base"].endswith("_admitted")}
+    assert sorted(admitted) == ["case1_c1_admitted", "case1_c2_admitted", "case2_c1_admitted",
+                                "case2_c2_admitted"]
+    assert all("model_reaching.force_admission=target_model" in o for o in admitted.values())
     assert all(t["name"] == f"seed{t['seed']}/{t['base']}" for t in tasks)

@@ -44,11 +44,18 @@ INCLINE_TARGET_MODEL = (
     "target_model.Kf_contact=[0.0, -0.5, -0.5, 0.0, 0.0, 0.0]",
 )
 DEFAULT_SEEDS = (0, 1, 2, 3, 4)
+#: The contact options measured beside the defaults (docs/design/model_reaching.md): the force
+#: cancelled in step with the switch, the motion axes following the desired motion from the
+#: tip in contact.
+ADMITTED_OPTIONS = ("model_reaching.force_admission=target_model",
+                    "replanner.motion_in_contact=from_tip")
 #: Variant runs of the first seed: (suffix, scenario controller, overrides).
 VARIANTS = (
     ("printed", "c3", ("impedance.force_onset=start",)),
     ("printed", "c4", ("impedance.force_onset=start",)),
     ("anchor_measured", "c1", ("replanner.anchor_velocity=measured",)),
+    ("admitted", "c1", ADMITTED_OPTIONS),
+    ("admitted", "c2", ADMITTED_OPTIONS),
 )
 
 
@@ -287,6 +294,34 @@ def _printed_lines(stats: dict, printed: list[dict], seed: int) -> list[str]:
         + ".", ""]
 
 
+def _admitted_lines(by_seed: dict, seed: int) -> list[str]:
+    """C1/C2 with :data:`ADMITTED_OPTIONS` beside the defaults, on the first seed."""
+    runs = by_seed.get(seed, {})
+    if not any(runs.get(f"{case}_{c}_admitted") for case in CASES for c in ("c1", "c2")):
+        return []
+    lines = [f"## C1/C2 with the contact options, seed {seed}", "",
+             "`" + "`, `".join(f"--set {o}" for o in ADMITTED_OPTIONS) + "`: the measured "
+             "force cancelled in step with the target model's switch and the motion axes "
+             "following the desired motion from the tip in contact. Shown beside the "
+             "defaults, not judged in the summary above; why they are not the defaults: "
+             "docs/design/model_reaching.md.", "",
+             "| run | peak force (N) | contact losses | steady-state force error (N) | "
+             "free-space RMS (mm) | K^_e vs truth, 5 s after contact |",
+             "|---|---|---|---|---|---|"]
+    for case in CASES:
+        for c in ("c1", "c2"):
+            for suffix, label in (("", "default"), ("_admitted", "options")):
+                m = (runs.get(f"{case}_{c}{suffix}") or {}).get("metrics") or {}
+                after = (m.get("estimator_error") or {}).get("after_contact") or {}
+                lines.append(
+                    f"| {case} {c}, {label} | {fmt(m.get('peak_contact_force'))} | "
+                    f"{fmt(m.get('contact_losses'), 1, '{:d}')} | "
+                    f"{fmt(m.get('steady_state_force_error'), 1, '{:.2f}')} | "
+                    f"{fmt(m.get('free_space_rms_error'), 1e3, '{:.2f}')} | "
+                    f"{_percent(after.get('Ke_error'))} |")
+    return lines + [""]
+
+
 def _incline_lines(inclines: dict, seeds) -> list[str]:
     lines = ["## Continuous y/z tracking on the incline (Figs. 8, 9)", ""]
     for seed in seeds:
@@ -399,6 +434,7 @@ def write_report(out: Path, settings: dict, stats: dict, findings: list[dict],
     seeds = settings["seeds"]
     lines = (_header_lines(settings, failed, unsafe) + _case_lines(stats)
              + _findings_lines(findings, seeds) + _printed_lines(stats, printed, seeds[0])
+             + _admitted_lines(by_seed or {}, seeds[0])
              + _incline_lines(inclines, seeds) + _estimator_lines(by_seed or {}, seeds)
              + NOTES + _impact_lines(out / "runs" / f"seed{seeds[0]}")
              + _figure_lines(figures, seeds[0]))
@@ -514,5 +550,5 @@ def add_subcommand(subparsers) -> None:
                              "case1 and case2 and add it to the tables")
     parser.add_argument("--no-variants", action="store_true",
                         help="skip the first seed's variant runs (C3/C4 printed reading, C1 "
-                             "printed anchoring)")
+                             "printed anchoring, C1/C2 with the contact options)")
     parser.set_defaults(func=_cmd_reproduce)
