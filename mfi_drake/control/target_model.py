@@ -31,6 +31,7 @@ __all__ = [
     "force_admission",
     "force_controlled_axes",
     "force_gain_at_force_control",
+    "switching_force_gain",
     "pure_force_axes",
     "schedule_outputs",
     "smoothstep",
@@ -128,6 +129,15 @@ def force_gain_at_force_control(Kf_free, Kf_contact) -> np.ndarray:
     free-space one (0 on a pure motion axis)."""
     Kf_free, Kf_contact = np.asarray(Kf_free, float), np.asarray(Kf_contact, float)
     return np.where(Kf_contact != 0.0, Kf_contact, Kf_free)
+
+
+def switching_force_gain(Kf_free, Kf_contact) -> np.ndarray | None:
+    """:func:`force_gain_at_force_control` of a target model that switches (``K_f`` moves to
+    ``K_f,contact`` on some axis), else None: a fixed model (c3, c4's inner loop) has no
+    motion phase in contact, so nothing is admitted in step with it or held."""
+    if np.array_equal(np.asarray(Kf_free, float), np.asarray(Kf_contact, float)):
+        return None
+    return force_gain_at_force_control(Kf_free, Kf_contact)
 
 
 @jitable

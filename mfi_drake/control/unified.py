@@ -34,6 +34,7 @@ from mfi_drake.control.target_model import (
     TargetModelScheduler,
     force_controlled_axes,
     pure_force_axes,
+    switching_force_gain,
 )
 from mfi_drake.control.trajectories import DesiredTrajectory
 from mfi_drake.errors import ConfigError
@@ -156,16 +157,15 @@ def _AddReplanner(cb: ControllerDiagramBuilder, config: UnifiedControllerConfig,
     """c1's MPC replanner (15)-(16), fed by the estimator; returns it and the reference ports
     (``x_r, xd_r, xdd_r, F_r``) split from its output."""
     tm = config.target_model
-    Kf_force = force_gain_at_force_control(tm.Kf, tm.Kf_contact)
     # The held motion axes are the compensator's (docs/design/compensator.md): translational,
     # K_f^force = 0, on a target model that switches.
-    switches = any(a != b for a, b in zip(tm.Kf, tm.Kf_contact, strict=True))
+    Kf_force = switching_force_gain(tm.Kf, tm.Kf_contact)
     replanner = cb.AddNamedSystem(
-        "replanner", TrajectoryReplanner(config.replanner, trajectory,
-                                         force_axes=force_axes[:3],
-                                         pure_force_axes=pure_force_axes(tm)[:3],
-                                         held_axes=[k == 0.0 for k in Kf_force[:3]],
-                                         Kf_force=Kf_force if switches else None))
+        "replanner", TrajectoryReplanner(
+            config.replanner, trajectory, force_axes=force_axes[:3],
+            pure_force_axes=pure_force_axes(tm)[:3],
+            held_axes=None if Kf_force is None else [k == 0.0 for k in Kf_force[:3]],
+            Kf_force=Kf_force))
     for name in ("tool_position", "tool_velocity"):
         cb.ConnectInput(name, replanner.GetInputPort(name))
     # (15)-(16) plan with the last contact's estimate and the push direction at its onset.
@@ -185,9 +185,9 @@ def _AddLawAndCompensator(cb: ControllerDiagramBuilder, config: UnifiedControlle
     Kf_force = force_gain_at_force_control(tm.Kf, tm.Kf_contact)
     # Only a target model that switches (K_f != K_f,contact somewhere) has a motion phase in
     # contact: c3's fixed impedance and c4's inner free-space model keep the full cancellation.
-    switches = any(a != b for a, b in zip(tm.Kf, tm.Kf_contact, strict=True))
-    admits = config.model_reaching.external_force == "force_axes" and switches and \
-        config.model_reaching.force_admission == "target_model"
+    switching = switching_force_gain(tm.Kf, tm.Kf_contact)
+    admits = config.model_reaching.external_force == "force_axes" and \
+        switching is not None and config.model_reaching.force_admission == "target_model"
     controller = AddRobustModelReachingController(
         cb.builder, config.model_reaching, q0=q0, rpy_d=rpy_d,
         plant_inertials=config.plant_inertials, plant_friction=config.plant_friction,
@@ -205,7 +205,7 @@ def _AddLawAndCompensator(cb: ControllerDiagramBuilder, config: UnifiedControlle
     # (19) held on the pure motion axes in step with the switch (docs/design/compensator.md);
     # a target model without a switch (c3) has no contact phase to follow.
     compensator = cb.AddNamedSystem("compensator", DynamicCompensator(
-        config.compensator, Kf_force=Kf_force if switches else None))
+        config.compensator, Kf_force=switching))
     ConnectCompensatorLoop(cb.builder, controller, compensator, target_model)
     return controller, compensator
 

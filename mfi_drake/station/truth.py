@@ -231,7 +231,8 @@ def estimator_errors(log: dict, truth: dict | None, Ke_true: np.ndarray,
     D_true = np.nanmax(np.where(np.isfinite(De_true), De_true, -np.inf), axis=1)
     K_true[~np.isfinite(K_true)] = np.nan
     D_true[~np.isfinite(D_true)] = np.nan
-    estimating = (np.asarray(log["in_contact"]) > 0.5) & np.isfinite(K_true)
+    in_contact = np.asarray(log["in_contact"]) > 0.5
+    estimating = in_contact & np.isfinite(K_true)
     phases = []
     mask = contact_mask(np.asarray(log["F_true"]) @ normal)
     for start, end in contact_intervals(t, mask):
@@ -258,7 +259,7 @@ def estimator_errors(log: dict, truth: dict | None, Ke_true: np.ndarray,
         K_t, K_e = float(np.mean(K_true[index])), float(np.mean(K_hat[index]))
         D_t, D_e = float(np.mean(D_true[index])), float(np.mean(D_hat[index]))
         last = int(index[-1])
-        K_data = (data_stiffness(log, normal, last, mu1, np.asarray(log["in_contact"]) > 0.5)
+        K_data = (data_stiffness(log, normal, last, mu1, in_contact)
                   if "x" in log and "F_ext" in log else float("nan"))
         plateaus.append({"start": float(t[a]), "end": float(t[b - 1]),
                          "force": float(desired[a]), "window": float(window),
@@ -268,5 +269,4 @@ def estimator_errors(log: dict, truth: dict | None, Ke_true: np.ndarray,
                          "Ke_data_vs_true": _relative(K_data, K_true[last]),
                          "De_true": D_t, "De_hat": D_e, "De_error": _relative(D_e, D_t)})
     return {"contact_phases": phases, "force_plateaus": plateaus,
-            "after_contact": _after_contact(log, normal, K_hat, K_true, mu1,
-                                            np.asarray(log["in_contact"]) > 0.5)}
+            "after_contact": _after_contact(log, normal, K_hat, K_true, mu1, in_contact)}

@@ -454,7 +454,8 @@ class TrajectoryReplanner(LeafSystem):
         active = context.get_discrete_state(self._active_index).get_value() > 0.5
         t = context.get_time()
         out = self._evaluate_plan(plan, t, active)
-        held = context.get_discrete_state(self._held_index).get_value()
+        held = (context.get_discrete_state(self._held_index).get_value()
+                if self._held_mask.any() else self._zeros)
         if held[0] > 0.5 or held[1] > 0.5 or held[2] > 0.5:
             desired = self._desired_sample
             self._trajectory.sample_into(t, desired)

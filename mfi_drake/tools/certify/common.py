@@ -9,7 +9,7 @@ from mfi_drake.control.model_reaching.equations import weighted_norm as _row_nor
 from mfi_drake.errors import ConfigError
 
 __all__ = ["CertifyTolerances", "EXIT_FAIL", "EXIT_NOT_APPLICABLE", "EXIT_OK", "EXIT_USAGE",
-           "config_value", "not_applicable", "result", "weighted_norm"]
+           "config_value", "contact_debounce", "not_applicable", "result", "weighted_norm"]
 
 #: ``mfi-drake certify`` exit codes: every check that applies holds; one fails; bad input; none
 #: fails but a theorem was exercised on too few samples to say (``min_tested_fraction``).
@@ -86,3 +86,12 @@ def weighted_norm(y: np.ndarray, W: np.ndarray) -> np.ndarray:
     (:func:`mfi_drake.control.model_reaching.equations.weighted_norm`), row by row."""
     y, W = np.ascontiguousarray(y, dtype=float), np.ascontiguousarray(W, dtype=float)
     return np.array([_row_norm(row, W) for row in y], dtype=float).reshape(len(y))
+
+
+def contact_debounce(cfg: dict) -> tuple[float, float]:
+    """``(on, off)`` (s): how long after the physical contact change the estimator's logged
+    ``in_contact`` flag changes (``contact_samples_on``/``_off`` samples of its period)."""
+    est = cfg.get("estimator", {}) if isinstance(cfg.get("estimator"), dict) else {}
+    period = float(est.get("period", 0.001))
+    return (float(est.get("contact_samples_on", 0)) * period,
+            float(est.get("contact_samples_off", 0)) * period)

@@ -4,8 +4,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mfi_drake.control.target_model import switching_force_gain
 from mfi_drake.run.evidence import logged
-from mfi_drake.tools.certify.common import config_value, not_applicable, result
+from mfi_drake.tools.certify.common import (
+    config_value,
+    contact_debounce,
+    not_applicable,
+    result,
+)
 
 __all__ = ["TargetModelLog", "energy_balance_certificate", "passivity_certificate",
            "piecewise_derivative", "reference_resets", "remark6_on_run",
@@ -60,8 +66,7 @@ def energy_balance_certificate(t: np.ndarray, e: np.ndarray, e_dot: np.ndarray,
                                reaching_power: np.ndarray | None = None,
                                jumps: np.ndarray | None = None,
                                tolerance: float = 1e-3,
-                               axes_not_applicable: dict[str, np.ndarray] | None = None,
-                               min_tested_fraction: float = 0.0) -> dict:
+                               axes_not_applicable: dict[str, np.ndarray] | None = None) -> dict:
     """The closed loop's energy balance of the target model (17), Remark 6:
     ``V_e(t) - V_e(0) <= int_0^t (P + S) dt + tolerance``, margin ``tolerance - max_t E`` (J).
 
@@ -75,43 +80,21 @@ def energy_balance_certificate(t: np.ndarray, e: np.ndarray, e_dot: np.ndarray,
 
     The matrices are diagonal, so the balance is a sum over axes. ``axes_not_applicable``
     maps a reason to an (N-1, axes) mask of the (step, axis) pairs where (24) is not claimed
-    (the law does not cancel the measured force there, :func:`unadmitted_force_steps`);
-    those terms are left out of ``E`` and their reaching energy is reported per reason. When
-    fewer than ``min_tested_fraction`` of the (step, axis) pairs are tested the verdict is
-    not applicable (``insufficient_coverage``)."""
+    (:func:`remark6_on_run`); those terms are left out of ``E`` and their reaching energy is
+    reported per reason."""
     t = np.asarray(t, float)
-    e, e_dot, e_f = (np.asarray(a, float) for a in (e, e_dot, e_f))
     Md, Kd, Kf = (np.asarray(a, float) for a in (model.Md, model.Kd, model.Kf))
     Dd = np.zeros_like(Md) if model.Dd is None else np.asarray(model.Dd, float)
     n = len(t)
     if n < 2 or not (np.all(np.isfinite(Md)) and np.all(np.isfinite(Kd))
                      and np.all(np.isfinite(Kf)) and np.all(np.isfinite(Dd))):
         return not_applicable("energy_balance", "no (finite) target model in the log")
-    V_e = 0.5 * Md * e_dot**2 + 0.5 * Kd * e**2
-    P = e_dot * (-Kf * e_f)
-    dt = np.diff(t)[:, None]
-    Md_dot = np.diff(Md, axis=0) / dt
-    Kd_dot = np.diff(Kd, axis=0) / dt
-    Md_dot = np.vstack([Md_dot, Md_dot[-1:]])
-    Kd_dot = np.vstack([Kd_dot, Kd_dot[-1:]])
-    S = 0.5 * (Md_dot - 2.0 * Dd) * e_dot**2 + 0.5 * Kd_dot * e**2
-    R = np.zeros_like(e)
-    if reaching_power is not None:  # per axis (N, axes), or a total (N,) kept on axis 0
-        R_in = np.asarray(reaching_power, float)
-        if R_in.ndim == 1:
-            R[:, 0] = R_in
-        else:
-            R[:] = R_in
-    port = 0.5 * (P[:-1] + P[1:]) * dt
-    schedule = 0.5 * (S[:-1] + S[1:]) * dt
-    reaching = 0.5 * (R[:-1] + R[1:]) * dt
-    dV = np.diff(V_e, axis=0)
+    V_e, dV, port, schedule, reaching = _balance_terms(
+        t, *(np.asarray(a, float) for a in (e, e_dot, e_f)), Md, Kd, Kf, Dd, reaching_power)
     resets = np.zeros(n - 1, bool) if jumps is None else np.asarray(jumps, bool)
-    step_finite = np.all(np.isfinite(dV) & np.isfinite(port + schedule), axis=1)
-    non_finite = ~step_finite & ~resets
-    ok_step = ~(resets | non_finite)
-    ok = np.repeat(ok_step[:, None], e.shape[1], axis=1)
-    counts = {"steps": n - 1, "steps_tested": int(np.count_nonzero(ok_step)),
+    non_finite = ~np.all(np.isfinite(dV) & np.isfinite(port + schedule), axis=1) & ~resets
+    ok = np.repeat(~(resets | non_finite)[:, None], dV.shape[1], axis=1)
+    counts = {"steps": n - 1, "steps_tested": int(np.count_nonzero(ok[:, 0])),
               "not_applicable": {"storage_reset": int(np.count_nonzero(resets)),
                                  "non_finite": int(np.count_nonzero(non_finite))}}
     masked_reaching = {}
@@ -121,29 +104,57 @@ def energy_balance_certificate(t: np.ndarray, e: np.ndarray, e_dot: np.ndarray,
         masked_reaching[reason] = float(np.sum(np.where(mask & np.isfinite(reaching),
                                                         reaching, 0.0)))
         ok &= ~mask
-    tested_fraction = float(np.count_nonzero(ok)) / ok.size
-    counts["axis_steps_tested_fraction"] = tested_fraction
+    counts["axis_steps_tested_fraction"] = float(np.count_nonzero(ok)) / ok.size
     if not np.any(ok):
         return result("energy_balance", None, np.nan, np.nan, "J", counts,
                       reason="no step with finite samples to test")
     E = np.concatenate([[0.0], np.cumsum(np.sum(np.where(ok, dV - port - schedule, 0.0), 1))])
     worst = int(np.argmax(E))
     margin = tolerance - float(E[worst])
-    reaching_ok = ok & np.isfinite(reaching)
-    details = dict(excess_max=float(E[worst]), excess_final=float(E[-1]),
-                   port_energy=float(np.sum(port[ok])),
-                   schedule_energy=float(np.sum(schedule[ok])),
-                   reaching_energy=float(np.sum(reaching[reaching_ok])),
-                   reaching_energy_not_applicable=masked_reaching,
-                   storage_change=float(np.sum(dV[ok])), V_e_max=float(np.nanmax(V_e.sum(1))),
-                   tolerance=tolerance)
-    if tested_fraction < min_tested_fraction and margin >= 0.0:
-        return result("energy_balance", None, margin, float(t[worst]), "J", counts,
-                      insufficient_coverage=True,
-                      reason=(f"tested fraction {100 * tested_fraction:.0f} % below "
-                              f"{100 * min_tested_fraction:.0f} %"), **details)
     return result("energy_balance", margin >= 0.0, margin, float(t[worst]), "J", counts,
-                  **details)
+                  excess_max=float(E[worst]), excess_final=float(E[-1]),
+                  port_energy=float(np.sum(port[ok])),
+                  schedule_energy=float(np.sum(schedule[ok])),
+                  reaching_energy=float(np.sum(reaching[ok & np.isfinite(reaching)])),
+                  reaching_energy_not_applicable=masked_reaching,
+                  storage_change=float(np.sum(dV[ok])), V_e_max=float(np.nanmax(V_e.sum(1))),
+                  tolerance=tolerance)
+
+
+def _balance_terms(t, e, e_dot, e_f, Md, Kd, Kf, Dd, reaching_power):
+    """Per (sample, axis) ``V_e`` (N, axes) and per (step, axis) (N-1, axes) its change, the
+    port's and the schedule's energy and the reaching term's, by the trapezoidal rule.
+    ``reaching_power`` per axis (N, axes), or a total (N,) kept on axis 0, or None."""
+    V_e = 0.5 * Md * e_dot**2 + 0.5 * Kd * e**2
+    P = e_dot * (-Kf * e_f)
+    dt = np.diff(t)[:, None]
+    Md_dot = np.diff(Md, axis=0) / dt
+    Kd_dot = np.diff(Kd, axis=0) / dt
+    Md_dot = np.vstack([Md_dot, Md_dot[-1:]])
+    Kd_dot = np.vstack([Kd_dot, Kd_dot[-1:]])
+    S = 0.5 * (Md_dot - 2.0 * Dd) * e_dot**2 + 0.5 * Kd_dot * e**2
+    R = np.zeros_like(e)
+    if reaching_power is not None:
+        R_in = np.asarray(reaching_power, float)
+        if R_in.ndim == 1:
+            R[:, 0] = R_in
+        else:
+            R[:] = R_in
+
+    def trapezoid(y):
+        return 0.5 * (y[:-1] + y[1:]) * dt
+
+    return V_e, np.diff(V_e, axis=0), trapezoid(P), trapezoid(S), trapezoid(R)
+
+
+def _switch_progress(Kf: np.ndarray, Kf_force: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(w, axes)``: per sample and axis ``K_f / K_f^force`` clipped to [0, 1]
+    (:func:`mfi_drake.control.target_model.force_admission`, over a log), 0 where
+    ``K_f^force = 0``; and the axes (1, axes) with ``K_f^force != 0``."""
+    Kf = np.asarray(Kf, float)
+    Kf_force = np.asarray(Kf_force, float).reshape(1, -1)
+    axes = Kf_force != 0.0
+    return np.where(axes, np.clip(Kf / np.where(axes, Kf_force, 1.0), 0.0, 1.0), 0.0), axes
 
 
 def unadmitted_force_steps(Kf: np.ndarray, Kf_force: np.ndarray,
@@ -153,11 +164,8 @@ def unadmitted_force_steps(Kf: np.ndarray, Kf_force: np.ndarray,
     ``w_i = K_f,i / K_f,i^force`` below 1 at either end of the step, on the axes with
     ``K_f^force != 0``. There the part ``(1 - w_i)`` of the measured force is not cancelled:
     it is a disturbance of (7) that the reaching law resists (Theorem 2), not a port of (17)."""
-    Kf = np.asarray(Kf, float)
-    Kf_force = np.asarray(Kf_force, float).reshape(1, -1)
-    axes = Kf_force != 0.0
-    w = np.where(axes, np.clip(Kf / np.where(axes, Kf_force, 1.0), 0.0, 1.0), 1.0)
-    partial = (w < 1.0 - 1e-9) & np.asarray(contact, bool)[:, None]
+    w, axes = _switch_progress(Kf, Kf_force)
+    partial = axes & (w < 1.0 - 1e-9) & np.asarray(contact, bool)[:, None]
     return partial[:-1] | partial[1:]
 
 
@@ -244,12 +252,8 @@ def held_integration_steps(Kf: np.ndarray, Kf_force: np.ndarray) -> np.ndarray:
     (``compensator.contact_hold: motion_axes``): the translational axes with ``K_f^force = 0``
     while the switch is under way or done (``w = max_i K_f,i / K_f,i^force > 0``). There
     ``z`` is frozen, so (24) does not hold by design (``docs/design/compensator.md``)."""
-    Kf = np.asarray(Kf, float)
-    Kf_force = np.asarray(Kf_force, float).reshape(1, -1)
-    axes = Kf_force != 0.0
-    w = np.max(np.where(axes, np.clip(Kf / np.where(axes, Kf_force, 1.0), 0.0, 1.0), 0.0),
-               axis=1)
-    held = (w > 0.0)[:, None] & ~axes[:, :3]
+    w, axes = _switch_progress(Kf, Kf_force)
+    held = (np.max(w, axis=1) > 0.0)[:, None] & ~axes[:, :3]
     return held[:-1] | held[1:]
 
 
@@ -260,22 +264,18 @@ def _config_choice(cfg: dict, section: str, key: str, default: str) -> str:
 
 
 def _switching_force_gain(cfg: dict, controller: str) -> np.ndarray | None:
-    """``K_f^force`` (6) of a c1/c2 run whose target model switches (``K_f`` moves to
-    ``K_f,contact``), else None: c3-like fixed models have no motion phase in contact."""
+    """``K_f^force`` (6) of a c1/c2 run whose target model switches, else None
+    (:func:`mfi_drake.control.target_model.switching_force_gain`)."""
     tm = cfg.get("target_model", {})
     if controller not in ("c1", "c2") or not isinstance(tm, dict):
         return None
-    Kf, Kf_contact = np.asarray(tm["Kf"], float), np.asarray(tm["Kf_contact"], float)
-    if np.all(Kf == Kf_contact):
-        return None
-    return np.where(Kf_contact != 0.0, Kf_contact, Kf)
+    return switching_force_gain(tm["Kf"], tm["Kf_contact"])
 
 
 def _physical_contact(t: np.ndarray, contact: np.ndarray, cfg: dict) -> np.ndarray:
     """The logged contact flag extended back by the estimator's debounce at each onset (the
     flag is raised ``contact_samples_on`` samples after the touch)."""
-    est = cfg.get("estimator", {}) if isinstance(cfg.get("estimator"), dict) else {}
-    lag = float(est.get("contact_samples_on", 0)) * float(est.get("period", 0.001))
+    lag = contact_debounce(cfg)[0]
     out = contact.copy()
     for k in np.flatnonzero(np.diff(contact.astype(int)) > 0) + 1:
         out |= (t >= t[k] - lag - 1e-12) & (t < t[k])

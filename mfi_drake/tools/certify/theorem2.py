@@ -13,7 +13,7 @@ import numpy as np
 from mfi_drake.control.model_reaching.bounds import BOUND_NAMES
 from mfi_drake.control.model_reaching.equations import layer_width, robust_gain
 from mfi_drake.run.evidence import finite_rows
-from mfi_drake.tools.certify.common import config_value, result, weighted_norm
+from mfi_drake.tools.certify.common import config_value, contact_debounce, result, weighted_norm
 from mfi_drake.tools.certify.remark6 import reference_resets
 
 __all__ = ["BoundaryLayer", "Theorem2Constants", "lyapunov_v", "operational_space_kinematics",
@@ -273,10 +273,7 @@ def _exclusion_masks(t, log, cfg, controller, tol, layer_tested: bool):
 def _contact_transient(t, contact, cfg, tol) -> np.ndarray:
     """From the physical contact change (the logged flag is debounced by the estimator) to
     ``contact_transient`` s after the logged one."""
-    est = cfg.get("estimator", {}) if isinstance(cfg.get("estimator"), dict) else {}
-    period = float(est.get("period", 0.001))
-    lag_on = float(est.get("contact_samples_on", 0)) * period
-    lag_off = float(est.get("contact_samples_off", 0)) * period
+    lag_on, lag_off = contact_debounce(cfg)
     transient = np.zeros(len(t), bool)
     for k in np.flatnonzero(np.diff(contact.astype(int)) != 0) + 1:
         lag = lag_on if contact[k] else lag_off
