@@ -28,6 +28,7 @@ __all__ = [
     "TargetModelConfig",
     "TargetModelScheduler",
     "damping_from_rule",
+    "admitted_in_full_at",
     "force_admission",
     "force_controlled_axes",
     "force_gain_at_force_control",
@@ -141,14 +142,27 @@ def switching_force_gain(Kf_free, Kf_contact) -> np.ndarray | None:
 
 
 @jitable
-def force_admission(Kf, Kf_force):
-    """``w`` (6), the switch's progress per axis: ``K_f,i(t) / K_f,i^force`` clipped to [0, 1],
-    0 where ``K_f^force = 0``."""
+def force_admission(Kf, Kf_force, full=1.0):
+    """``w`` (6) per axis: the switch's progress ``K_f,i(t) / K_f,i^force`` over ``full``,
+    clipped to [0, 1], 0 where ``K_f^force = 0``. With ``full = 1`` (the default) ``w`` is the
+    progress itself; a smaller ``full`` (:func:`admitted_in_full_at`) reaches 1 early in the
+    switch."""
     w = np.zeros(len(Kf))
     for i in range(len(Kf)):
         if Kf_force[i] != 0.0:
-            w[i] = min(max(Kf[i] / Kf_force[i], 0.0), 1.0)
+            w[i] = min(max(Kf[i] / (Kf_force[i] * full), 0.0), 1.0)
     return w
+
+
+def admitted_in_full_at(admission_time: float, config: TargetModelConfig) -> float:
+    """The switch's progress ``h(sigma)`` (:func:`smoothstep`) at which a force admitted over
+    ``admission_time`` (s) from the switch's start is admitted in full: ``h(admission_time /
+    T)``, ``T`` the duration of the engaging transition (:func:`transition_duration`); 1 (in
+    step with the whole switch) for 0 or a time at or beyond ``T``."""
+    T = transition_duration(config.Kd, config.Kd_contact, config.Md, config.Md_contact, config)
+    if admission_time <= 0.0 or admission_time >= T:
+        return 1.0
+    return float(smoothstep(admission_time / T))
 
 
 @jitable

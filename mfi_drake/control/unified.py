@@ -32,6 +32,7 @@ from mfi_drake.control.replanner import ReplannerConfig, TrajectoryReplanner
 from mfi_drake.control.target_model import (
     TargetModelConfig,
     TargetModelScheduler,
+    admitted_in_full_at,
     force_controlled_axes,
     pure_force_axes,
     switching_force_gain,
@@ -192,7 +193,8 @@ def _AddLawAndCompensator(cb: ControllerDiagramBuilder, config: UnifiedControlle
         cb.builder, config.model_reaching, q0=q0, rpy_d=rpy_d,
         plant_inertials=config.plant_inertials, plant_friction=config.plant_friction,
         name="controller", sensor_error=config.sensor_error, force_axes=force_axes,
-        Kf_force=Kf_force if admits else None)
+        Kf_force=Kf_force if admits else None,
+        admitted_in_full=admitted_in_full_at(config.model_reaching.force_admission_time, tm))
     if admits:
         cb.builder.Connect(target_model.GetOutputPort("Kf"), controller.GetInputPort("Kf"))
     for name in ("state", "F_ext", "M_ext"):

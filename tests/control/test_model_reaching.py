@@ -21,7 +21,11 @@ from mfi_drake.control.model_reaching.equations import (
     force_admission,
     force_gain_at_force_control,
 )
-from mfi_drake.control.target_model import TargetModelScheduler
+from mfi_drake.control.target_model import (
+    TargetModelConfig,
+    TargetModelScheduler,
+    admitted_in_full_at,
+)
 from mfi_drake.control.unified import ConnectCompensatorLoop
 from mfi_drake.errors import ConfigError
 from mfi_drake.robot import panda, panda_data
@@ -236,6 +240,7 @@ def test_nan_input_holds_previous_torque(exact_controller, port):
     ("orientation_reference", "up", "tool_down"),
     ("external_force", "tangential", "one of"),
     ("tau_rate_max", 0.0, "> 0"),
+    ("force_admission_time", -0.01, ">= 0"),
 ])
 def test_bad_config(field, value, match):
     with pytest.raises(ConfigError, match=match) as info:
@@ -521,13 +526,38 @@ def test_force_admission_is_the_fraction_of_the_force_gain_reached():
                                    [0, 0, w, 0, 0, 0], rtol=0, atol=1e-15)
 
 
-@pytest.mark.parametrize("Kf_z", [0.0, -0.2, -0.5])
-def test_the_law_cancels_the_force_in_step_with_the_target_models_force_gain(Kf_z):
+def test_force_admitted_over_a_time_is_full_at_the_switchs_progress_then():
+    """Closed form: admitted over ``tau`` of a switch of duration T, the force is in full once
+    the smoothstep progress reaches ``h(tau / T) = 3 (tau/T)^2 - 2 (tau/T)^3``; below that
+    ``w = progress / h(tau / T)``. 0, or a time at or beyond T, is in step with the switch.
+    A K_d increase the rate limit stretches stretches T, and so the time."""
+    tm = TargetModelConfig()
+    full = admitted_in_full_at(0.04, tm)
+    assert full == pytest.approx(3 * 0.04 ** 2 - 2 * 0.04 ** 3, rel=1e-12)
+    assert admitted_in_full_at(0.0, tm) == admitted_in_full_at(1.0, tm) == 1.0
+    Kf_force = [0, 0, -0.5, 0, 0, 0]
+    for progress, w in ((0.0, 0.0), (0.5 * full, 0.5), (full, 1.0), (0.3, 1.0)):
+        np.testing.assert_allclose(force_admission([0, 0, -0.5 * progress, 0, 0, 0], Kf_force,
+                                                   full), [0, 0, w, 0, 0, 0], atol=1e-12)
+    slow = TargetModelConfig(Kd_contact=[300, 300, 600, 0.5, 0.5, 0.5],
+                             Kd_rate_max=[150.0] * 6)   # T = 1.5 * 300 / 150 = 3 s
+    assert admitted_in_full_at(0.04, slow) == pytest.approx(3 * (0.04 / 3) ** 2
+                                                            - 2 * (0.04 / 3) ** 3, rel=1e-12)
+    with pytest.raises(ConfigError, match=r"\(0, 1\]") as info:
+        RobustModelReachingController(ModelReachingConfig(), Kf_force=Kf_force,
+                                      admitted_in_full=0.0)
+    assert info.value.field == "model_reaching.admitted_in_full"
+
+
+@pytest.mark.parametrize("Kf_z, full", [(0.0, 1.0), (-0.2, 1.0), (-0.5, 1.0), (-0.001, 0.01),
+                                        (-0.2, 0.01)])
+def test_the_law_cancels_the_force_in_step_with_the_target_models_force_gain(Kf_z, full):
     """With the target model's K_f as input, (30)'s cancellation is w P [F_ext; M_ext]:
-    tau(F) - tau(0) = -J^T (w P F) exactly (J from Drake's plant), w = K_f,z / -0.5 on z."""
+    tau(F) - tau(0) = -J^T (w P F) exactly (J from Drake's plant), w = K_f,z / -0.5 on z,
+    over ``full`` and at most 1 when the force is admitted in full early in the switch."""
     axes = [False, False, True, False, False, False]
     c = RobustModelReachingController(ModelReachingConfig(), force_axes=axes,
-                                      Kf_force=[0, 0, -0.5, 0, 0, 0])
+                                      Kf_force=[0, 0, -0.5, 0, 0, 0], admitted_in_full=full)
     context = c.CreateDefaultContext()
     scratch = c.plant.CreateDefaultContext()
     c.plant.SetPositions(scratch, Q_TEST)
@@ -540,7 +570,7 @@ def test_the_law_cancels_the_force_in_step_with_the_target_models_force_gain(Kf_
         c.GetInputPort(name).FixValue(context, np.zeros(3))
     J = _jacobian(c.plant, scratch, frame)
     F6 = np.concatenate([inputs["F_ext"], inputs["M_ext"]])
-    w = Kf_z / -0.5
+    w = min(Kf_z / -0.5 / full, 1.0)
     np.testing.assert_allclose(tau - c.compute_torque(context),
                                -J.T @ (w * np.asarray(axes, float) * F6), rtol=0.0, atol=1e-9)
 

@@ -172,3 +172,29 @@ def test_force_admitted_in_step_needs_the_motion_axes_held_on_the_tip(closed_loo
     assert windows["planned"][0] > 0.1e-3 and windows["planned"][1] > 1.0
     assert windows["from_tip"][0] < 0.01e-3 and windows["from_tip"][1] < 0.5
     assert windows["from_tip"][2] < 40.0
+
+
+@pytest.mark.slow
+def test_force_admitted_over_the_impact_keeps_the_normal_axis_off_the_rate_limit(closed_loop):
+    """case2, c1, 2 s, the F/T sensor's 100 Hz low-pass (the hardware path's filter). With the
+    force admitted in step with the 1 s switch, the un-admitted part is resisted only by the
+    reaching law while the switch runs, and joint torques ride their rate limit on several
+    percent of the steps from 0.3 s after contact; admitted in full 40 ms into the switch
+    (``model_reaching.force_admission_time=0.04``) they ride it on fewer than 1 %, the
+    first-contact peak staying below 40 N (about 36 N; 63.8 N with the force cancelled in
+    full from the first touch) with no contact loss."""
+    riding, peaks = {}, {}
+    for time in (0.0, 0.04):
+        config, log, run = closed_loop("case2", "c1", 2.0, overrides=(
+            "scenario.station.sensor.cutoff_frequency=100.0",
+            "model_reaching.force_admission=target_model",
+            f"model_reaching.force_admission_time={time}"))
+        metrics = run["metrics"]
+        assert metrics["contact_losses"] == 0
+        rate_step = config.model_reaching.tau_rate_max * config.model_reaching.period
+        steps = np.abs(np.diff(log["tau"], axis=0)).max(axis=1)
+        settled = log["t"][1:] >= metrics["first_contact_time"] + 0.3
+        riding[time] = np.mean(steps[settled] > 0.99 * rate_step)
+        peaks[time] = metrics["peak_contact_force"]
+    assert riding[0.0] > 0.01 and riding[0.04] < 0.01, riding
+    assert peaks[0.04] < 40.0, peaks

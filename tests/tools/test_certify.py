@@ -491,6 +491,9 @@ def test_unadmitted_and_held_axis_steps_follow_the_switch():
     assert unadmitted.shape == (n - 1, 3) and not unadmitted[:, :2].any()
     # samples in contact with w < 1: 2, 3, 4; a step is masked when either end is
     assert unadmitted[:, 2].tolist() == [False, True, True, True, True, False, False]
+    # admitted in full at 20 % of the switch's progress: only sample 2 (w = 0) is partial
+    early = C.unadmitted_force_steps(Kf[:, :3], Kf_force[:3], contact, full=0.2)
+    assert early[:, 2].tolist() == [False, True, True, False, False, False, False]
     held = C.held_integration_steps(Kf, Kf_force)
     # samples with w > 0: 3..7 on x and y, never on the force axis z
     assert held[:, 0].tolist() == [False, False, True, True, True, True, True]

@@ -81,6 +81,12 @@ class ModelReachingConfig:
     first-contact peaks, but while the switch is under way the normal axis is only as stiff
     as the reaching law (the design page has the numbers). A target model that does not
     switch (c3, c4's inner loop) is cancelled in full either way."""
+    force_admission_time: float = 0.0
+    """With ``force_admission = "target_model"``: the time (s) from the switch's start by which
+    the force is admitted in full, ``w = min(1, h / h(force_admission_time / T))`` of the
+    switch's progress ``h``; 0 (or at least the switch's duration ``T``): in step with the
+    whole switch. 0.04 s, about the impact's half-period on the stiff case2 surface, admits
+    it over the impact (the design page's table)."""
     controller_model: str = "RL"
     """Inertial set of the controller's model: "RL" (estimated) or "G" (the exact one)."""
     mass_scale: float = 1.0
@@ -139,6 +145,8 @@ class ModelReachingConfig:
         require(self.force_admission in FORCE_ADMISSION_CHOICES, f"{path}.force_admission",
                 f"must be one of {list(FORCE_ADMISSION_CHOICES)} "
                 f"(got {self.force_admission!r})")
+        check_positive(self.force_admission_time, f"{path}.force_admission_time",
+                       allow_zero=True)
         require(self.controller_model in panda.INERTIAL_SETS, f"{path}.controller_model",
                 f"must be one of {list(panda.INERTIAL_SETS)} (got {self.controller_model!r})")
         require(0.1 <= check_positive(self.mass_scale, f"{path}.mass_scale") <= 10.0,

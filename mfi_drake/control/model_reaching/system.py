@@ -29,7 +29,7 @@ from mfi_drake.control.model_reaching._kernels import (
 from mfi_drake.control.model_reaching.bounds import BOUND_NAMES, measure_model_error_bounds
 from mfi_drake.control.model_reaching.config import ModelReachingConfig
 from mfi_drake.control.model_reaching.equations import force_admission
-from mfi_drake.errors import check_vector, require
+from mfi_drake.errors import check_interval, check_vector, require
 from mfi_drake.robot import panda
 from mfi_drake.robot.chain_dynamics import SerialChain
 
@@ -134,7 +134,7 @@ class RobustModelReachingController(LeafSystem):
     def __init__(self, config: ModelReachingConfig | None = None,
                  plant: MultibodyPlant | None = None, *, q0=None, rpy_d=None,
                  plant_inertials: str = "G", plant_friction: bool = False,
-                 sensor_error=None, force_axes=None, Kf_force=None):
+                 sensor_error=None, force_axes=None, Kf_force=None, admitted_in_full=1.0):
         """``config`` (validated here); ``plant``: the controller's model (default
         ``panda.MakeControllerPlant(config.controller_model, config.mass_scale)``); ``q0``
         (7, rad): the expected initial configuration (the default torque ``G^(q0)`` and, with
@@ -145,7 +145,8 @@ class RobustModelReachingController(LeafSystem):
         (:mod:`.bounds`); ``force_axes`` (6 bools): the axes whose measured force the law
         cancels (:func:`.equations.cancellation_mask`); ``Kf_force`` (6): the target model's
         force gains, given: a ``Kf`` input scales that cancellation by
-        :func:`.equations.force_admission`."""
+        :func:`.equations.force_admission`, in full once the switch's progress reaches
+        ``admitted_in_full`` (:func:`mfi_drake.control.target_model.admitted_in_full_at`)."""
         super().__init__()
         self._config = c = config if config is not None else ModelReachingConfig()
         c.validate("model_reaching")
@@ -160,6 +161,9 @@ class RobustModelReachingController(LeafSystem):
         self._tau_max = np.asarray(c.tau_max, float)
         self._zero7 = np.zeros(7)
         self._tau_raw = np.zeros(7)  # scratch of the update: written before it is read
+        self._admitted_in_full = check_interval(admitted_in_full,
+                                                "model_reaching.admitted_in_full", 0.0, 1.0,
+                                                low_open=True)
         self._Kf_force = (None if Kf_force is None
                           else check_vector(Kf_force, "model_reaching.Kf_force", 6))
         self._declare_inputs()
@@ -287,7 +291,8 @@ class RobustModelReachingController(LeafSystem):
         p = self._ports
         F_ext, M_ext = p["F_ext"].Eval(context), p["M_ext"].Eval(context)
         if self._Kf_port is not None:   # (30)'s cancellation in step with the target model
-            w = force_admission(self._Kf_port.Eval(context), self._Kf_force)
+            w = force_admission(self._Kf_port.Eval(context), self._Kf_force,
+                                self._admitted_in_full)
             F_ext, M_ext = F_ext * w[:3], M_ext * w[3:]
         m = self._motion_entry.Eval(context)
         return torque_step_kernel(m.buf, p["xdd_r"].Eval(context), F_ext, M_ext,
@@ -319,9 +324,10 @@ def AddRobustModelReachingController(builder: DiagramBuilder,
                                      rpy_d=None, plant_inertials: str = "G",
                                      plant_friction: bool = False, name: str = "controller",
                                      sensor_error=None, force_axes=None,
-                                     Kf_force=None) -> RobustModelReachingController:
+                                     Kf_force=None, admitted_in_full=1.0,
+                                     ) -> RobustModelReachingController:
     """Adds a :class:`RobustModelReachingController` named ``name`` to ``builder``."""
     return builder.AddNamedSystem(name, RobustModelReachingController(
         config, plant, q0=q0, rpy_d=rpy_d, plant_inertials=plant_inertials,
         plant_friction=plant_friction, sensor_error=sensor_error, force_axes=force_axes,
-        Kf_force=Kf_force))
+        Kf_force=Kf_force, admitted_in_full=admitted_in_full))

@@ -1,10 +1,15 @@
 """Remark 6: passivity of the varying target model (17) and the energy balance of ``V_e``."""
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
-from mfi_drake.control.target_model import switching_force_gain
+from mfi_drake.control.target_model import (
+    TargetModelConfig,
+    admitted_in_full_at,
+    switching_force_gain,
+)
 from mfi_drake.run.evidence import logged
 from mfi_drake.tools.certify.common import (
     config_value,
@@ -147,24 +152,28 @@ def _balance_terms(t, e, e_dot, e_f, Md, Kd, Kf, Dd, reaching_power):
     return V_e, np.diff(V_e, axis=0), trapezoid(P), trapezoid(S), trapezoid(R)
 
 
-def _switch_progress(Kf: np.ndarray, Kf_force: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(w, axes)``: per sample and axis ``K_f / K_f^force`` clipped to [0, 1]
+def _switch_progress(Kf: np.ndarray, Kf_force: np.ndarray,
+                     full: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """``(w, axes)``: per sample and axis ``K_f / (K_f^force full)`` clipped to [0, 1]
     (:func:`mfi_drake.control.target_model.force_admission`, over a log), 0 where
     ``K_f^force = 0``; and the axes (1, axes) with ``K_f^force != 0``."""
     Kf = np.asarray(Kf, float)
     Kf_force = np.asarray(Kf_force, float).reshape(1, -1)
     axes = Kf_force != 0.0
-    return np.where(axes, np.clip(Kf / np.where(axes, Kf_force, 1.0), 0.0, 1.0), 0.0), axes
+    return np.where(axes, np.clip(Kf / np.where(axes, Kf_force * full, 1.0), 0.0, 1.0),
+                    0.0), axes
 
 
 def unadmitted_force_steps(Kf: np.ndarray, Kf_force: np.ndarray,
-                           contact: np.ndarray) -> np.ndarray:
+                           contact: np.ndarray, full: float = 1.0) -> np.ndarray:
     """The (step, axis) pairs (N-1, axes) where a law with ``force_admission:
-    target_model`` leaves (24): in contact (``contact``, N) with the switch's progress
-    ``w_i = K_f,i / K_f,i^force`` below 1 at either end of the step, on the axes with
-    ``K_f^force != 0``. There the part ``(1 - w_i)`` of the measured force is not cancelled:
-    it is a disturbance of (7) that the reaching law resists (Theorem 2), not a port of (17)."""
-    w, axes = _switch_progress(Kf, Kf_force)
+    target_model`` leaves (24): in contact (``contact``, N) with the admitted fraction
+    ``w_i = K_f,i / (K_f,i^force full)`` below 1 at either end of the step, on the axes with
+    ``K_f^force != 0`` (``full``: the progress at which the force is admitted in full,
+    :func:`mfi_drake.control.target_model.admitted_in_full_at`). There the part
+    ``(1 - w_i)`` of the measured force is not cancelled: it is a disturbance of (7) that the
+    reaching law resists (Theorem 2), not a port of (17)."""
+    w, axes = _switch_progress(Kf, Kf_force, full)
     partial = axes & (w < 1.0 - 1e-9) & np.asarray(contact, bool)[:, None]
     return partial[:-1] | partial[1:]
 
@@ -238,7 +247,8 @@ def remark6_on_run(t, log, cfg: dict, x_dot: np.ndarray, controller: str, tol,
                                "force_axes") == "force_axes":
         contact = _physical_contact(t, np.nan_to_num(np.asarray(log["in_contact"], float)) > 0.5,
                                     cfg)
-        masks["force_not_admitted"] = unadmitted_force_steps(Kf[:, :3], Kf_force[:3], contact)
+        masks["force_not_admitted"] = unadmitted_force_steps(Kf[:, :3], Kf_force[:3], contact,
+                                                             _admitted_in_full(cfg))
     if Kf_force is not None and _config_choice(cfg, "compensator", "contact_hold",
                                                "none") == "motion_axes":
         masks["integration_held"] = held_integration_steps(Kf[:, :6], Kf_force)
@@ -261,6 +271,17 @@ def _config_choice(cfg: dict, section: str, key: str, default: str) -> str:
     """A string choice of the run's config (``default`` for a run recorded before it)."""
     part = cfg.get(section, {})
     return part.get(key, default) if isinstance(part, dict) else default
+
+
+def _admitted_in_full(cfg: dict) -> float:
+    """The switch's progress at which the run's law admitted the force in full
+    (:func:`mfi_drake.control.target_model.admitted_in_full_at`; 1 for a run recorded before
+    ``model_reaching.force_admission_time``)."""
+    time = cfg.get("model_reaching", {}).get("force_admission_time", 0.0)
+    fields = {f.name for f in dataclasses.fields(TargetModelConfig)}
+    tm = TargetModelConfig(**{k: v for k, v in cfg.get("target_model", {}).items()
+                              if k in fields})
+    return admitted_in_full_at(float(time), tm)
 
 
 def _switching_force_gain(cfg: dict, controller: str) -> np.ndarray | None:
