@@ -158,9 +158,11 @@ def admitted_in_full_at(admission_time: float, config: TargetModelConfig) -> flo
     """The switch's progress ``h(sigma)`` (:func:`smoothstep`) at which a force admitted over
     ``admission_time`` (s) from the switch's start is admitted in full: ``h(admission_time /
     T)``, ``T`` the duration of the engaging transition (:func:`transition_duration`); 1 (in
-    step with the whole switch) for 0 or a time at or beyond ``T``."""
+    step with the whole switch) for a time at or beyond ``T``."""
+    require(admission_time > 0.0, "model_reaching.force_admission_time",
+            f"must be > 0 (got {admission_time!r})")
     T = transition_duration(config.Kd, config.Kd_contact, config.Md, config.Md_contact, config)
-    if admission_time <= 0.0 or admission_time >= T:
+    if admission_time >= T:
         return 1.0
     return float(smoothstep(admission_time / T))
 

@@ -138,8 +138,8 @@ def AddUnifiedControllerSystems(cb: ControllerDiagramBuilder, config: UnifiedCon
         cb.builder.Connect(estimator.GetOutputPort("in_contact"),
                            replanner.GetInputPort("in_contact"))
 
-    controller, compensator = _AddLawAndCompensator(cb, config, target_model, reference,
-                                                    force_axes, q0, rpy_d)
+    controller, compensator = _AddLawAndCompensator(cb, config, target_model, estimator,
+                                                    reference, force_axes, q0, rpy_d)
 
     cb.ExportOutput(controller.GetOutputPort("tau"), "tau")
     for name in ("x_r", "F_r", "xd_r"):
@@ -179,9 +179,10 @@ def _AddReplanner(cb: ControllerDiagramBuilder, config: UnifiedControllerConfig,
 
 
 def _AddLawAndCompensator(cb: ControllerDiagramBuilder, config: UnifiedControllerConfig,
-                          target_model, reference: dict, force_axes, q0, rpy_d):
+                          target_model, estimator, reference: dict, force_axes, q0, rpy_d):
     """The torque law (25)-(30) on ``reference`` and the compensator (19)-(24), wired to each
-    other and to the target model; returns ``(controller, compensator)``."""
+    other, to the target model and to the estimator's contact flag; returns
+    ``(controller, compensator)``."""
     tm = config.target_model
     Kf_force = force_gain_at_force_control(tm.Kf, tm.Kf_contact)
     # Only a target model that switches (K_f != K_f,contact somewhere) has a motion phase in
@@ -197,6 +198,8 @@ def _AddLawAndCompensator(cb: ControllerDiagramBuilder, config: UnifiedControlle
         admitted_in_full=admitted_in_full_at(config.model_reaching.force_admission_time, tm))
     if admits:
         cb.builder.Connect(target_model.GetOutputPort("Kf"), controller.GetInputPort("Kf"))
+    cb.builder.Connect(estimator.GetOutputPort("in_contact"),
+                       controller.GetInputPort("in_contact"))
     for name in ("state", "F_ext", "M_ext"):
         cb.ConnectInput(name, controller.GetInputPort(name))
     for name, source in reference.items():

@@ -18,6 +18,7 @@ from mfi_drake.control.model_reaching import (
 )
 from mfi_drake.control.model_reaching.equations import (
     cancellation_mask,
+    contact_nulling_step,
     force_admission,
     force_gain_at_force_control,
 )
@@ -31,7 +32,7 @@ from mfi_drake.errors import ConfigError
 from mfi_drake.robot import panda, panda_data
 
 INPUTS = [("state", 14), ("x_r", 3), ("xd_r", 3), ("xdd_r", 3), ("F_r", 3), ("F_ext", 3),
-          ("M_ext", 3), ("z", 6), ("z_dot", 6)]
+          ("M_ext", 3), ("z", 6), ("z_dot", 6), ("in_contact", 1)]
 OUTPUTS = [("tau", 7), ("e_pr", 6), ("s", 6), ("errors", 18)]
 Q_TEST = panda.Q_HOME + np.array([0.05, -0.1, 0.08, 0.1, -0.05, 0.1, 0.2])
 V_TEST = np.array([0.1, -0.2, 0.15, 0.1, -0.3, 0.2, 0.25])
@@ -155,7 +156,7 @@ def test_structure(exact_controller):
             for i in range(c.num_output_ports())] == OUTPUTS
     context = c.CreateDefaultContext()
     assert [context.get_discrete_state(i).size()
-            for i in range(context.num_discrete_state_groups())] == [7, 1, 9]
+            for i in range(context.num_discrete_state_groups())] == [7, 1, 9, 3]
     assert c.GetUniquePeriodicDiscreteUpdateAttribute().period_sec() == 0.001
 
     def feeds(inp, out):
@@ -240,7 +241,9 @@ def test_nan_input_holds_previous_torque(exact_controller, port):
     ("orientation_reference", "up", "tool_down"),
     ("external_force", "tangential", "one of"),
     ("tau_rate_max", 0.0, "> 0"),
-    ("force_admission_time", -0.01, ">= 0"),
+    ("force_admission_time", 0.0, "> 0"),
+    ("contact_nulling_rate", -1.0, ">= 0"),
+    ("contact_nulling_rate", 1000.0, "below 1 / period"),
 ])
 def test_bad_config(field, value, match):
     with pytest.raises(ConfigError, match=match) as info:
@@ -529,12 +532,14 @@ def test_force_admission_is_the_fraction_of_the_force_gain_reached():
 def test_force_admitted_over_a_time_is_full_at_the_switchs_progress_then():
     """Closed form: admitted over ``tau`` of a switch of duration T, the force is in full once
     the smoothstep progress reaches ``h(tau / T) = 3 (tau/T)^2 - 2 (tau/T)^3``; below that
-    ``w = progress / h(tau / T)``. 0, or a time at or beyond T, is in step with the switch.
-    A K_d increase the rate limit stretches stretches T, and so the time."""
+    ``w = progress / h(tau / T)``. A time at or beyond T is in step with the switch. A K_d
+    increase the rate limit stretches stretches T, and so the time."""
     tm = TargetModelConfig()
     full = admitted_in_full_at(0.04, tm)
     assert full == pytest.approx(3 * 0.04 ** 2 - 2 * 0.04 ** 3, rel=1e-12)
-    assert admitted_in_full_at(0.0, tm) == admitted_in_full_at(1.0, tm) == 1.0
+    assert admitted_in_full_at(1.0, tm) == admitted_in_full_at(5.0, tm) == 1.0
+    with pytest.raises(ConfigError, match="> 0"):
+        admitted_in_full_at(0.0, tm)
     Kf_force = [0, 0, -0.5, 0, 0, 0]
     for progress, w in ((0.0, 0.0), (0.5 * full, 0.5), (full, 1.0), (0.3, 1.0)):
         np.testing.assert_allclose(force_admission([0, 0, -0.5 * progress, 0, 0, 0], Kf_force,
@@ -573,6 +578,54 @@ def test_the_law_cancels_the_force_in_step_with_the_target_models_force_gain(Kf_
     w = min(Kf_z / -0.5 / full, 1.0)
     np.testing.assert_allclose(tau - c.compute_torque(context),
                                -J.T @ (w * np.asarray(axes, float) * F6), rtol=0.0, atol=1e-9)
+
+
+def test_contact_nulling_step_integrates_the_uncancelled_force_in_contact_only():
+    """Closed form, one period T: on an uncancelled axis in contact F_null -= rate T F_ext;
+    out of contact F_null *= 1 - rate T; on a cancelled axis F_null = 0; a non-finite sample
+    (a dropout) changes nothing. Held against a constant force the sum is rate T k F."""
+    cancel = np.array([0.0, 0.0, 1.0])
+    F_null = np.array([0.5, -0.25, 0.3])
+    contact_nulling_step(F_null, np.array([2.0, -1.0, 7.0]), cancel, 2.0, 0.001, True)
+    np.testing.assert_allclose(F_null, [0.5 - 0.004, -0.25 + 0.002, 0.0], rtol=0, atol=1e-15)
+    before = F_null.copy()
+    contact_nulling_step(F_null, np.array([np.nan, 0.0, 0.0]), cancel, 2.0, 0.001, True)
+    np.testing.assert_array_equal(F_null, before)
+    contact_nulling_step(F_null, np.array([9.0, 9.0, 9.0]), cancel, 2.0, 0.001, False)
+    np.testing.assert_allclose(F_null, before * (1 - 0.002), rtol=0, atol=1e-15)
+    F_null[:] = 0.0
+    for _ in range(100):
+        contact_nulling_step(F_null, np.array([1.0, 0.0, 0.0]), cancel, 2.0, 0.001, True)
+    assert F_null[0] == pytest.approx(-0.2, rel=1e-12)
+
+
+def test_the_law_takes_the_nulled_push_back_on_the_uncancelled_axes():
+    """The nulled push enters (30) on the axes P leaves out: tau(F_null) - tau(0) =
+    -J^T ((I - P) [F_null; 0]) exactly (J from Drake's plant); on P's axes it enters nothing.
+    The state starts at 0 and the update moves it only with ``in_contact`` connected and
+    above 0.5."""
+    axes = [False, False, True, False, False, False]
+    c = RobustModelReachingController(ModelReachingConfig(), force_axes=axes)
+    context = c.CreateDefaultContext()
+    scratch = c.plant.CreateDefaultContext()
+    c.plant.SetPositions(scratch, Q_TEST)
+    frame = c.plant.GetFrameByName(panda.TOOL_TIP_FRAME)
+    inputs = _inputs(frame.CalcPoseInWorld(scratch).translation())
+    _fix_all(c, context, inputs)
+    np.testing.assert_array_equal(c.nulled_force(context), np.zeros(3))
+    tau0 = c.compute_torque(context)
+    F_null = np.array([0.7, -0.4, 5.0])
+    context.SetDiscreteState(3, F_null)
+    J = _jacobian(c.plant, scratch, frame)
+    expected = -J.T @ np.concatenate([F_null * [1.0, 1.0, 0.0], np.zeros(3)])
+    np.testing.assert_allclose(c.compute_torque(context) - tau0, expected, rtol=0, atol=1e-9)
+    context.SetDiscreteState(3, np.zeros(3))
+    updated = c.EvalUniquePeriodicDiscreteUpdate(context).get_vector(3).get_value()
+    np.testing.assert_array_equal(updated, np.zeros(3))
+    c.GetInputPort("in_contact").FixValue(context, [1.0])
+    updated = c.EvalUniquePeriodicDiscreteUpdate(context).get_vector(3).get_value()
+    F = np.asarray(inputs["F_ext"], float)
+    np.testing.assert_allclose(updated, -2.0 * 0.001 * F * [1.0, 1.0, 0.0], rtol=0, atol=1e-15)
 
 
 def test_cancellation_mask_rejects_a_wrong_size():

@@ -112,14 +112,7 @@ def test_c1_on_the_incline_keeps_contact_and_tracks_the_force_steps():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("scenario", [
-    pytest.param("case1", marks=pytest.mark.xfail(strict=True, reason=(
-        "measured 1.26 N RMS after 5 s: the compensator integrates the tip's 4-6 um stuck "
-        "error while the switch is under way (its hold is partial until K_f is reached) and "
-        "keeps it; with model_reaching.force_admission=target_model 0.35 N, but then a "
-        "10.6 Hz tangential slip cycle runs on case2 while the switch is under way "
-        "(docs/design/model_reaching.md); not tuned"))),
-    "case2"])
+@pytest.mark.parametrize("scenario", ["case1", "case2"])
 def test_c1_holds_a_constant_force_without_pushing_the_stuck_contact(closed_loop, scenario):
     """c1, 10 N held for 9 s with no tangential motion asked for: the stuck contact is not
     pushed towards the friction cone (mu F_n = 3 N): tangential force RMS after 5 s below
@@ -127,7 +120,10 @@ def test_c1_holds_a_constant_force_without_pushing_the_stuck_contact(closed_loop
     law (the measured force cancelled on x and y too) the tangential force walked up to
     2.7 N RMS and the tool sank 0.45 mm at constant normal force; on case2, with the force
     axes alone, a 10.6 Hz cycle held it at the cone (3.1 N) until the compensator's
-    integration was held on x and y in contact (docs/design/model_reaching.md)."""
+    integration was held on x and y in contact; with that hold case1 still carried
+    0.7-2.8 N (seeds 0-4), the push the held compensator kept from the approach, until the
+    law took it back in contact (``model_reaching.contact_nulling_rate``: about 0.15 N on
+    every seed; docs/design/model_reaching.md)."""
     _, log, _ = closed_loop(scenario, "c1", 10.0)
     t, F, x = log["t"], log["F_true"], log["x"]
     late = t >= 5.0
@@ -140,11 +136,10 @@ def test_c1_holds_a_constant_force_without_pushing_the_stuck_contact(closed_loop
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
-    "measured 63.8 N (seed 0): the law cancels the measured force along z from the first "
-    "touch, so the tool is rigid against the 20 kN/m surface until the replanner and the "
-    "switch react; 36.0 N with model_reaching.force_admission=target_model (which has its "
-    "own cost), the passive impact of the arm's 3.2 kg at 0.1 m/s alone being 21.8 N (the "
-    "drop test); not tuned"))
+    "measured 36.1 N (seed 0; 63.8 N with the force cancelled from the first touch): the "
+    "passive impact of the arm's 3.2 kg at 0.1 m/s alone is 21.8 N (the drop test), and "
+    "until the estimator's 10-sample debounce and the next 5 ms replanning know of the "
+    "contact the motion loop keeps driving towards x_d, 7 mm beyond the surface; not tuned"))
 def test_c1_first_contact_peak_on_case2_is_at_most_30_n(closed_loop):
     """The scale of the paper's Fig. 6 (a 0-30 N axis for every controller on Case II): c1's
     first-contact peak on case2 at most 30 N, with no contact loss."""
@@ -155,7 +150,8 @@ def test_c1_first_contact_peak_on_case2_is_at_most_30_n(closed_loop):
 
 @pytest.mark.slow
 def test_force_admitted_in_step_needs_the_motion_axes_held_on_the_tip(closed_loop):
-    """case2, c1, 2.2 s, with the force admitted in step with the switch: with the motion axes
+    """case2, c1, 2.2 s, with the force admitted in step with the whole 1 s switch
+    (``model_reaching.force_admission_time=1.0``): with the motion axes
     planned as in free space, the replanner's bang-bang plan re-anchored on the stuck tip
     slips it at the friction cone (a 10.6 Hz cycle, x moving by tenths of a mm, F_x swinging
     by several N) until the switch is done; with the desired motion from the tip
@@ -165,6 +161,7 @@ def test_force_admitted_in_step_needs_the_motion_axes_held_on_the_tip(closed_loo
     for motion in ("planned", "from_tip"):
         _, log, run = closed_loop("case2", "c1", 2.2, overrides=(
             "model_reaching.force_admission=target_model",
+            "model_reaching.force_admission_time=1.0",
             f"replanner.motion_in_contact={motion}"))
         during = (log["t"] >= 1.0) & (log["t"] < 2.0)
         windows[motion] = (np.std(log["x"][during, 0]), np.std(log["F_true"][during, 0]),
@@ -177,14 +174,14 @@ def test_force_admitted_in_step_needs_the_motion_axes_held_on_the_tip(closed_loo
 @pytest.mark.slow
 def test_force_admitted_over_the_impact_keeps_the_normal_axis_off_the_rate_limit(closed_loop):
     """case2, c1, 2 s, the F/T sensor's 100 Hz low-pass (the hardware path's filter). With the
-    force admitted in step with the 1 s switch, the un-admitted part is resisted only by the
-    reaching law while the switch runs, and joint torques ride their rate limit on several
-    percent of the steps from 0.3 s after contact; admitted in full 40 ms into the switch
-    (``model_reaching.force_admission_time=0.04``) they ride it on fewer than 1 %, the
-    first-contact peak staying below 40 N (about 36 N; 63.8 N with the force cancelled in
-    full from the first touch) with no contact loss."""
+    force admitted in step with the 1 s switch (``model_reaching.force_admission_time=1.0``),
+    the un-admitted part is resisted only by the reaching law while the switch runs, and
+    joint torques ride their rate limit on several percent of the steps from 0.3 s after
+    contact; admitted in full 20 ms into the switch (the default) they ride it on fewer than
+    1 %, the first-contact peak staying below 40 N (about 36 N; 63.8 N with the force
+    cancelled in full from the first touch) with no contact loss."""
     riding, peaks = {}, {}
-    for time in (0.0, 0.04):
+    for time in (1.0, 0.02):
         config, log, run = closed_loop("case2", "c1", 2.0, overrides=(
             "scenario.station.sensor.cutoff_frequency=100.0",
             "model_reaching.force_admission=target_model",
@@ -196,5 +193,18 @@ def test_force_admitted_over_the_impact_keeps_the_normal_axis_off_the_rate_limit
         settled = log["t"][1:] >= metrics["first_contact_time"] + 0.3
         riding[time] = np.mean(steps[settled] > 0.99 * rate_step)
         peaks[time] = metrics["peak_contact_force"]
-    assert riding[0.0] > 0.01 and riding[0.04] < 0.01, riding
-    assert peaks[0.04] < 40.0, peaks
+    assert riding[1.0] > 0.01 and riding[0.02] < 0.01, riding
+    assert peaks[0.02] < 40.0, peaks
+
+
+@pytest.mark.slow
+def test_without_the_contact_nulling_the_held_compensator_pushes_the_stuck_contact(closed_loop):
+    """The control of the hold above: case1, c1, 10 s, ``model_reaching.contact_nulling_rate=0``.
+    The compensator, held on the motion axes in contact, keeps the push it learnt on the
+    approach (joint friction and model error at 0.1 m/s), which the stuck contact carries
+    once the arm stops: the tangential force after 5 s is above the 0.5 N the nulled law
+    stays well below (measured 1.06 N, seed 0)."""
+    _, log, _ = closed_loop("case1", "c1", 10.0,
+                            overrides=("model_reaching.contact_nulling_rate=0",))
+    late = log["t"] >= 5.0
+    assert np.sqrt(np.mean(np.sum(log["F_true"][late, :2] ** 2, axis=1))) > 0.5

@@ -1,6 +1,8 @@
 """Behaviour kept across refactors: seed 0 of c1, c3 and c4 on case1, replayed against the
-logs recorded before the code was restructured (``case1_seed0.npz``, written by
-``record.py`` on the pre-refactor tree, every 10 ms of the 4 s run).
+logs recorded on the reference tree (``case1_seed0.npz``, written by ``record.py``, every
+10 ms of the 4 s run; re-recorded when the defaults changed on purpose: last when the law
+began to admit the measured force with the target model's switch and to take back its push
+on the motion axes in contact).
 
 Tolerances: tool position to 1e-9 m, measured force to 1e-6 N, joint torque to 1e-6 N m.
 A change of the order of floating-point operations in compiled math moves the last bits

@@ -643,34 +643,38 @@ def test_theorem2_holds_on_the_default_run_and_fails_with_its_bounds_zeroed(runs
 
 @pytest.mark.slow
 def test_case2_energy_balance_is_judged_where_24_is_claimed(tmp_path):
-    """c1 on case2, 3 s. The impact drives the torque-rate limit (the force rises several N
-    per ms): on those samples the law is not applied as computed, Theorem 2 does not apply,
-    and the reaching term puts about 0.9 mJ into the target model's storage. The balance
-    leaves them out (as it leaves out the held motion axes in contact) and passes; judged on
-    every sample, the same log fails: the check still sees what the masks leave out. With
-    the force admitted in step with the switch the un-admitted (step, axis) pairs are left
-    out too, and that run passes."""
+    """c1 on case2, 3 s. With the measured force cancelled from the first touch, as (30)
+    prints it (``force_admission=full``), the impact drives the torque-rate limit (the force
+    rises several N per ms): on those samples the law is not applied as computed, Theorem 2
+    does not apply, and the reaching term puts about 0.9 mJ into the target model's storage.
+    The balance leaves them out (as it leaves out the held motion axes in contact) and
+    passes; judged on every sample, the same log fails: the check still sees what the masks
+    leave out. The default run (the force admitted once the switch has begun) passes, and so
+    does a run with the force admitted in step with the whole switch, whose un-admitted
+    (step, axis) pairs are left out too."""
     common = ["simulate", "--scenario", "case2", "--controller", "c1", "--duration", "3.0"]
-    paths = {name: tmp_path / name for name in ("default", "admitted")}
+    paths = {name: tmp_path / name for name in ("default", "printed", "in_step")}
     assert main(common + ["--out", str(paths["default"])]) == 0
-    assert main(common + ["--out", str(paths["admitted"]),
-                          "--set", "model_reaching.force_admission=target_model"]) == 0
-    assert main(["certify", str(paths["default"])]) == 0
-    energy = _certificate(paths["default"])["certificates"]["energy_balance"]
-    assert energy["status"] == "pass"
+    assert main(common + ["--out", str(paths["printed"]),
+                          "--set", "model_reaching.force_admission=full"]) == 0
+    assert main(common + ["--out", str(paths["in_step"]),
+                          "--set", "model_reaching.force_admission_time=1.0",
+                          "--set", "replanner.motion_in_contact=from_tip"]) == 0
+    for name in paths:
+        assert main(["certify", str(paths[name])]) == 0, name
+        assert _certificate(paths[name])["certificates"]["energy_balance"]["status"] == "pass"
+    energy = _certificate(paths["printed"])["certificates"]["energy_balance"]
     skipped = energy["counts"]["not_applicable"]
     assert skipped["rate_saturation"] > 0 and skipped["integration_held"] > 0
     assert energy["reaching_energy_not_applicable"]["rate_saturation"] > 0.5e-3
-    log, run = C.load_run(paths["default"])
+    log, run = C.load_run(paths["printed"])
     t = np.asarray(log["t"], float)
     x_dot = C.operational_space_kinematics(np.asarray(log["q"], float),
                                            np.asarray(log["v"], float))[1]
     _, unmasked = remark6_on_run(t, log, run["config"], x_dot, "c1", C.CertifyTolerances())
     assert unmasked["status"] == "fail" and unmasked["worst_time"] > 0.8
-    assert main(["certify", str(paths["admitted"])]) == 0
-    admitted = _certificate(paths["admitted"])["certificates"]["energy_balance"]
-    assert admitted["status"] == "pass"
-    assert admitted["counts"]["not_applicable"]["force_not_admitted"] > 0
+    in_step = _certificate(paths["in_step"])["certificates"]["energy_balance"]
+    assert in_step["counts"]["not_applicable"]["force_not_admitted"] > 0
 
 
 @pytest.mark.slow
@@ -678,10 +682,10 @@ def test_negative_control_growing_estimator_error_keeps_theorem_1_on_a_run(tmp_p
     """Negative control 4 on a real run (kelvin_voigt: the truth is exact, x_e known):
     exponential forgetting with rho_M = 1e12 and mu1 = 0.9 on a contact at constant force.
     The error of K^_e grows after the onset in the directions Gamma winds up in (measured:
-    14 N/m 10 ms after it, 866 N/m at 0.1 s, 8972 N/m = 3.0 K_true at 0.65 s, lambda_max(Gamma)
-    up to 5.8e4; the default estimator stays within 112 N/m after its first 10 ms), but
-    V_theta = theta~^T Gamma^-1 theta~ stays within the proof's bound: Theorem 1 holds, and
-    the error stays below the bound it implies, sqrt(lambda_max(Gamma) B) (155e3 N/m).
+    167 N/m 10 ms after it, 906 N/m at 0.1 s, 5703 N/m = 1.9 K_true at 1.07 s; the default
+    estimator stays within 168 N/m after its first 10 ms), beyond the initial error K_true,
+    but V_theta = theta~^T Gamma^-1 theta~ stays within the proof's bound: Theorem 1 holds,
+    and the error stays below the bound it implies, sqrt(lambda_max(Gamma) B) (149e3 N/m).
     Theorem 1 bounds V_theta, not the error: it cannot fail on the implemented law
     (docs/guarantees.md)."""
     out = tmp_path / "grow"
@@ -695,7 +699,7 @@ def test_negative_control_growing_estimator_error_keeps_theorem_1_on_a_run(tmp_p
     main(["certify", str(out)])
     t1 = _certificate(out)["certificates"]["theorem1"]
     assert t1["status"] == "pass" and t1["counts"]["samples_above_bound"] == 0
-    assert t1["Ke_error_max"] > 2.0 * t1["K_true_final"]   # beyond the initial error (K_true)
+    assert t1["Ke_error_max"] > t1["K_true_final"]   # beyond the initial error (K_true)
     assert t1["Ke_error_max"] <= t1["Ke_error_bound_max"]
 
 

@@ -123,20 +123,22 @@ def test_reproduce_past_contact_on_two_seeds(tmp_path):
     assert "## The estimator against the truth and the data" in report
 
 
-def test_report_admitted_rows_sit_beside_the_defaults_of_the_same_seed():
-    from mfi_drake.tools.reproduce.report import _admitted_lines
+def test_report_printed_cancellation_rows_sit_beside_the_defaults_of_the_same_seed():
+    from mfi_drake.tools.reproduce.report import _printed_cancellation_lines
 
     def run(peak, error):
         return {"metrics": {"peak_contact_force": peak, "contact_losses": 0,
                             "steady_state_force_error": 0.25, "free_space_rms_error": 2e-5,
                             "estimator_error": {"after_contact": {"Ke_error": error}}}}
 
-    assert _admitted_lines({0: {"case2_c1": run(63.6, 0.44)}}, 0) == []
-    by_seed = {0: {"case2_c1": run(63.6, 0.44), "case2_c1_admitted": run(36.1, -0.09)},
+    assert _printed_cancellation_lines({0: {"case2_c1": run(36.1, 0.09)}}, 0) == []
+    by_seed = {0: {"case2_c1": run(36.1, -0.09),
+                   "case2_c1_printed_cancellation": run(63.6, 0.44)},
                1: {"case2_c1": run(99.0, 0.0)}}
-    rows = [line for line in _admitted_lines(by_seed, 0) if line.startswith("| case2 c1")]
-    assert rows == ["| case2 c1, default | 63.6 | 0 | 0.25 | 0.02 | +44 % |",
-                    "| case2 c1, options | 36.1 | 0 | 0.25 | 0.02 | -9 % |"]
+    rows = [line for line in _printed_cancellation_lines(by_seed, 0)
+            if line.startswith("| case2 c1")]
+    assert rows == ["| case2 c1, default | 36.1 | 0 | 0.25 | 0.02 | -9 % |",
+                    "| case2 c1, as printed | 63.6 | 0 | 0.25 | 0.02 | +44 % |"]
 
 
 def test_report_estimator_rows_against_truth_and_data():
@@ -450,10 +452,11 @@ def test_planned_runs_cover_every_seed_and_the_variants_once():
     assert len(tasks) == 5 * 10 + 10
     assert {t["seed"] for t in tasks} == {0, 1, 2, 3, 4}
     variants = [t for t in tasks
-                if t["base"].endswith(("_printed", "_anchor_measured", "_admitted"))]
+                if t["base"].endswith(("_printed", "_anchor_measured", "_printed_cancellation"))]
     assert len(variants) == 10 and {t["seed"] for t in variants} == {0}
-    admitted = {t["base"]: t["overrides"] for t in variants if t["base"].endswith("_admitted")}
-    assert sorted(admitted) == ["case1_c1_admitted", "case1_c2_admitted", "case2_c1_admitted",
-                                "case2_c2_admitted"]
-    assert all("model_reaching.force_admission=target_model" in o for o in admitted.values())
+    printed = {t["base"]: t["overrides"] for t in variants
+               if t["base"].endswith("_printed_cancellation")}
+    assert sorted(printed) == ["case1_c1_printed_cancellation", "case1_c2_printed_cancellation",
+                               "case2_c1_printed_cancellation", "case2_c2_printed_cancellation"]
+    assert all("model_reaching.force_admission=full" in o for o in printed.values())
     assert all(t["name"] == f"seed{t['seed']}/{t['base']}" for t in tasks)

@@ -127,8 +127,8 @@ def _finite_sum(x):
 
 
 @njit
-def torque_step_kernel(motion, xdd_r, F_ext, M_ext, z_dot, gains, chain, tau_previous,
-                       tau_raw, tau_out):
+def torque_step_kernel(motion, xdd_r, F_ext, M_ext, F_null, z_dot, gains, chain,
+                       tau_previous, tau_raw, tau_out):
     """Eq. (30) (:func:`.equations.torque_law`) into ``tau_raw`` and, when it is finite, the
     torque-rate and torque limits from ``tau_previous`` into ``tau_out`` (which may be
     ``tau_previous`` itself). ``J+`` is the damped pseudo-inverse, computed on the first step
@@ -141,7 +141,7 @@ def torque_step_kernel(motion, xdd_r, F_ext, M_ext, z_dot, gains, chain, tau_pre
     if m.J_pinv_ready == 0.0:
         damped_pseudo_inverse(m.J, g.sigma_threshold, g.lambda_damping, m.J_pinv)
         m.J_pinv_ready = 1.0
-    torque_law(chain, m, g, xdd_r, z_dot, F_ext, M_ext, tau_raw)
+    torque_law(chain, m, g, xdd_r, z_dot, F_ext, M_ext, F_null, tau_raw)
     if not _finite_sum(tau_raw):
         return NONFINITE
     apply_torque_limits(tau_raw, tau_previous, g.tau_max, g.max_step, tau_out)

@@ -73,20 +73,32 @@ class ModelReachingConfig:
     (``P``): ``"force_axes"`` only those along which the target model regulates the force
     (``K_f != 0``), ``"all"`` every axis (the paper's literal law). The design page says
     why the default is the first."""
-    force_admission: str = "full"
+    force_admission: str = "target_model"
     """How much of the measured force the law cancels along those axes while a switching
-    target model moves from motion to force control: ``"full"`` from the first touch (as (30)
-    prints), or ``"target_model"``, in step with its ``K_f(t)``
-    (:func:`.equations.force_admission`: none in motion control, all once switched): lower
-    first-contact peaks, but while the switch is under way the normal axis is only as stiff
-    as the reaching law (the design page has the numbers). A target model that does not
-    switch (c3, c4's inner loop) is cancelled in full either way."""
-    force_admission_time: float = 0.0
+    target model moves from motion to force control: ``"target_model"``, from the switch's
+    start (none in motion control: (17) has no port for a contact force there, so a force
+    measured before the contact is recognised is a disturbance the reaching law resists), in
+    full ``force_admission_time`` later (:func:`.equations.force_admission`); or ``"full"``
+    from the first touch, as (30) prints (the tool is then rigid against the surface until
+    the switch reacts). A target model that does not switch (c3, c4's inner loop) is
+    cancelled in full either way. The design page has the measurements."""
+    force_admission_time: float = 0.02
     """With ``force_admission = "target_model"``: the time (s) from the switch's start by which
     the force is admitted in full, ``w = min(1, h / h(force_admission_time / T))`` of the
-    switch's progress ``h``; 0 (or at least the switch's duration ``T``): in step with the
-    whole switch. 0.04 s, about the impact's half-period on the stiff case2 surface, admits
-    it over the impact (the design page's table)."""
+    switch's progress ``h`` (:func:`mfi_drake.control.target_model.admitted_in_full_at`); at
+    least the switch's duration ``T``: in step with the whole switch. 0.02 s: in full before
+    the impact's peak (about 24 ms after the touch on case2, the switch starting 13 ms after
+    it) and within a quarter period of the 10.6 Hz stuck-contact cycle a partly admitted
+    force lets grow (it does from 0.08 s on)."""
+    contact_nulling_rate: float = 2.0
+    """Rate (1/s) at which, in contact (the estimator's ``in_contact``), the law takes back
+    its push on the translational axes whose measured force it does not cancel (the motion
+    axes): it cancels ``F_null`` there, ``F_null' = -rate F_ext``
+    (:func:`.equations.contact_nulling_step`), so a contact held by friction is left with no
+    tangential force (time constant ``1 / rate``); out of contact ``F_null`` decays at the
+    same rate. 0: off (the force there is a disturbance only). 2/s: slow against the
+    motion loop and the stuck contact's modes (10 Hz and up), fast against a hold of
+    seconds (the design page has the measurements)."""
     controller_model: str = "RL"
     """Inertial set of the controller's model: "RL" (estimated) or "G" (the exact one)."""
     mass_scale: float = 1.0
@@ -145,8 +157,7 @@ class ModelReachingConfig:
         require(self.force_admission in FORCE_ADMISSION_CHOICES, f"{path}.force_admission",
                 f"must be one of {list(FORCE_ADMISSION_CHOICES)} "
                 f"(got {self.force_admission!r})")
-        check_positive(self.force_admission_time, f"{path}.force_admission_time",
-                       allow_zero=True)
+        check_positive(self.force_admission_time, f"{path}.force_admission_time")
         require(self.controller_model in panda.INERTIAL_SETS, f"{path}.controller_model",
                 f"must be one of {list(panda.INERTIAL_SETS)} (got {self.controller_model!r})")
         require(0.1 <= check_positive(self.mass_scale, f"{path}.mass_scale") <= 10.0,
@@ -171,3 +182,8 @@ class ModelReachingConfig:
         check_diagonal(self.joint_speed_damping, f"{path}.joint_speed_damping", 7,
                        sign="nonnegative")
         check_positive(self.period, f"{path}.period")
+        require(check_positive(self.contact_nulling_rate, f"{path}.contact_nulling_rate",
+                               allow_zero=True) * self.period < 1.0,
+                f"{path}.contact_nulling_rate",
+                f"must be below 1 / period = {1.0 / self.period:g} (got "
+                f"{self.contact_nulling_rate:g})")

@@ -40,6 +40,7 @@ from mfi_drake.robot.panda import joint_friction
 
 __all__ = [
     "cancellation_mask",
+    "contact_nulling_step",
     "equivalent_task_motion",
     "force_admission",
     "force_gain_at_force_control",
@@ -180,11 +181,14 @@ def joint_speed_guard(v, v_limit, damping, tau):
 
 
 @njit
-def torque_law(chain, m, g, xdd_r, z_dot, F_ext, M_ext, tau):
+def torque_law(chain, m, g, xdd_r, z_dot, F_ext, M_ext, F_null, tau):
     """Eq. (30) into ``tau`` (7, N m), before the torque limits: the model terms, friction
-    ``tau^_f(q')`` (``g.friction_compensation``), ``-J^T (P [F_ext; M_ext] + K_s s + d W
-    sat(s))`` with ``d`` of (27), the projected null-space torque and the speed guard. ``m``:
-    the motion record (state, ``J, J', J+``, ``e_pr, e_pr', s, z, x_r'``), ``g``: the gains."""
+    ``tau^_f(q')`` (``g.friction_compensation``), ``-J^T (P [F_ext; M_ext] + (I - P) [F_null;
+    0] + K_s s + d W sat(s))`` with ``d`` of (27), the projected null-space torque and the
+    speed guard. ``F_null`` (3, N): on the translational axes whose measured force is not
+    cancelled, the push the law takes back from a held contact (:func:`contact_nulling_step`).
+    ``m``: the motion record (state, ``J, J', J+``, ``e_pr, e_pr', s, z, x_r'``), ``g``: the
+    gains."""
     xd_eq, xdd_eq = equivalent_task_motion(m.e_pr, m.e_pr_dot, m.z, z_dot, m.xd_r, xdd_r,
                                            g.F1, g.F2)                                # (26)
     qd_eq, qdd_eq = joint_equivalent_motion(m.J_pinv, m.Jdot, m.v, xd_eq, xdd_eq,
@@ -198,13 +202,33 @@ def torque_law(chain, m, g, xdd_r, z_dot, F_ext, M_ext, tau):
     phi = layer_width(d, g.boundary_layer, g.layer_gain_max)
     task = reaching_force(m.s, d, phi, g.K_s, g.W)                                    # (25)
     for i in range(3):
-        task[i] += g.cancel[i] * F_ext[i]
+        task[i] += g.cancel[i] * F_ext[i] + (1.0 - g.cancel[i]) * F_null[i]
         task[3 + i] += g.cancel[3 + i] * M_ext[i]
     tau_0 = null_space_torque(m.q, m.v, g.K_null, g.D_null, g.q_null)
     task += _times(m.J_pinv.T, tau_0)
     tau += tau_0 - _times(m.J.T, task)       # tau_0 - J^T (task + J+^T tau_0)
     if g.speed_guard != 0.0:
         joint_speed_guard(m.v, g.v_limit, g.v_damping, tau)
+
+
+@njit
+def contact_nulling_step(F_null, F_ext, cancel, rate, period, in_contact):
+    """One period of the contact nulling on the translational axes the law does not cancel
+    (``cancel = 0``): in contact ``F_null <- F_null - rate T F_ext``, so that at a held
+    contact, where the environment force is minus the law's push plus the model error, the
+    measured force there decays as ``exp(-rate t)``; out of contact ``F_null`` decays at the
+    same rate, ``F_null <- (1 - rate T) F_null``. Elsewhere ``F_null`` stays 0. A
+    non-finite sample (a sensor dropout) leaves ``F_null`` as it is."""
+    for i in range(3):
+        if not math.isfinite(F_ext[i]):
+            return
+    for i in range(3):
+        if cancel[i] != 0.0:
+            F_null[i] = 0.0
+        elif in_contact:
+            F_null[i] -= rate * period * F_ext[i]
+        else:
+            F_null[i] *= 1.0 - rate * period
 
 
 def cancellation_mask(external_force: str, force_axes=None) -> np.ndarray:

@@ -28,7 +28,7 @@ from mfi_drake.control.model_reaching._kernels import (
 )
 from mfi_drake.control.model_reaching.bounds import BOUND_NAMES, measure_model_error_bounds
 from mfi_drake.control.model_reaching.config import ModelReachingConfig
-from mfi_drake.control.model_reaching.equations import force_admission
+from mfi_drake.control.model_reaching.equations import contact_nulling_step, force_admission
 from mfi_drake.errors import check_interval, check_vector, require
 from mfi_drake.robot import panda
 from mfi_drake.robot.chain_dynamics import SerialChain
@@ -114,6 +114,7 @@ class RobustModelReachingController(LeafSystem):
         - z
         - z_dot
         - Kf (optional)
+        - in_contact (optional)
         output_ports:
         - tau
         - e_pr
@@ -123,12 +124,14 @@ class RobustModelReachingController(LeafSystem):
     Inputs: ``state`` (14, q and v), ``x_r, xd_r, xdd_r`` (3 each, the replanner's reference,
     m, m/s, m/s^2), ``F_r`` (3, N), ``F_ext`` (3, N, force on the tool at T, W), ``M_ext``
     (3, N m, about T), ``z`` and ``z_dot`` (6 each, the compensator's), ``Kf`` (6, the
-    target model's current ``K_f``, when ``Kf_force`` is given). Outputs: ``tau`` (7, N m,
+    target model's current ``K_f``, when ``Kf_force`` is given), ``in_contact`` (1, the
+    estimator's flag; unconnected: no contact nulling). Outputs: ``tau`` (7, N m,
     discrete state), ``e_pr`` (6), ``s`` (6, (20)), ``errors`` (18, ``[e_pr; e_pr';
     F_ext - F_r; M_ext]``, the compensator's feed). ``e_pr`` and ``errors`` depend on neither
     ``z`` nor ``z_dot`` and ``s`` not on ``z_dot``: the loop through the compensator is not
     algebraic. Discrete state: ``tau`` (7), ``status`` (1: non-finite torques rejected),
-    ``R_d`` (9, the orientation reference, row-major).
+    ``R_d`` (9, the orientation reference, row-major), ``F_null`` (3, N, the contact
+    nulling's push taken back, :func:`.equations.contact_nulling_step`).
     """
 
     def __init__(self, config: ModelReachingConfig | None = None,
@@ -159,6 +162,8 @@ class RobustModelReachingController(LeafSystem):
                                            sensor_error)
         self._gains = pack_gains(c, [float(self._bounds[n]) for n in BOUND_NAMES], force_axes)
         self._tau_max = np.asarray(c.tau_max, float)
+        self._cancel = np.ascontiguousarray(self._gains[0]["cancel"][:3], dtype=float)
+        self._nulling = c.contact_nulling_rate > 0.0 and bool(np.any(self._cancel == 0.0))
         self._zero7 = np.zeros(7)
         self._tau_raw = np.zeros(7)  # scratch of the update: written before it is read
         self._admitted_in_full = check_interval(admitted_in_full,
@@ -190,11 +195,14 @@ class RobustModelReachingController(LeafSystem):
         self._state_port = self._ports["state"]
         self._Kf_port = (None if self._Kf_force is None
                          else self.DeclareVectorInputPort("Kf", 6))
+        # optional: without it the contact nulling stays off
+        self._contact_port = self.DeclareVectorInputPort("in_contact", 1)
 
     def _declare_state(self, tau0, R_d0) -> None:
         self._tau_index = self.DeclareDiscreteState(tau0)
         self._status_index = self.DeclareDiscreteState(1)
         self._R_d_index = self.DeclareDiscreteState(R_d0.reshape(-1))
+        self._null_index = self.DeclareDiscreteState(3)
         self.DeclarePeriodicDiscreteUpdateEvent(
             period_sec=self._config.period, offset_sec=0.0, update=self._update)
         self.DeclareInitializationDiscreteUpdateEvent(update=self._initialize)
@@ -296,8 +304,14 @@ class RobustModelReachingController(LeafSystem):
             F_ext, M_ext = F_ext * w[:3], M_ext * w[3:]
         m = self._motion_entry.Eval(context)
         return torque_step_kernel(m.buf, p["xdd_r"].Eval(context), F_ext, M_ext,
+                                  context.get_discrete_state(self._null_index).get_value(),
                                   p["z_dot"].Eval(context), self._gains, self._chain.arrays,
                                   tau_previous, tau_raw, tau_out)
+
+    def nulled_force(self, context) -> np.ndarray:
+        """``F_null`` (3, N): the push the law takes back on its uncancelled translational
+        axes (:func:`.equations.contact_nulling_step`)."""
+        return np.array(context.get_discrete_state(self._null_index).get_value())
 
     # -- events --------------------------------------------------------------------------------
     def _update(self, context, discrete_state):
@@ -307,6 +321,13 @@ class RobustModelReachingController(LeafSystem):
         if self._torque(context, tau, self._tau_raw, tau) != OK:
             count = context.get_discrete_state(self._status_index).GetAtIndex(0)
             discrete_state.get_mutable_vector(self._status_index).SetAtIndex(0, count + 1.0)
+        if self._nulling:
+            contact = self._contact_port.HasValue(context) and \
+                self._contact_port.Eval(context)[0] > 0.5
+            contact_nulling_step(discrete_state.get_mutable_value(self._null_index),
+                                 self._ports["F_ext"].Eval(context), self._cancel,
+                                 self._config.contact_nulling_rate, self._config.period,
+                                 contact)
 
     def _initialize(self, context, discrete_state):
         x = self._state_port.Eval(context)

@@ -1,6 +1,7 @@
 """Remark 6: passivity of the varying target model (17) and the energy balance of ``V_e``."""
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -275,9 +276,9 @@ def _config_choice(cfg: dict, section: str, key: str, default: str) -> str:
 
 def _admitted_in_full(cfg: dict) -> float:
     """The switch's progress at which the run's law admitted the force in full
-    (:func:`mfi_drake.control.target_model.admitted_in_full_at`; 1 for a run recorded before
-    ``model_reaching.force_admission_time``)."""
-    time = cfg.get("model_reaching", {}).get("force_admission_time", 0.0)
+    (:func:`mfi_drake.control.target_model.admitted_in_full_at`; in step with the switch
+    for a run recorded before ``model_reaching.force_admission_time``)."""
+    time = cfg.get("model_reaching", {}).get("force_admission_time", math.inf)
     fields = {f.name for f in dataclasses.fields(TargetModelConfig)}
     tm = TargetModelConfig(**{k: v for k, v in cfg.get("target_model", {}).items()
                               if k in fields})

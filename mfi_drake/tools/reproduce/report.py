@@ -44,18 +44,18 @@ INCLINE_TARGET_MODEL = (
     "target_model.Kf_contact=[0.0, -0.5, -0.5, 0.0, 0.0, 0.0]",
 )
 DEFAULT_SEEDS = (0, 1, 2, 3, 4)
-#: The contact options measured beside the defaults (docs/design/model_reaching.md): the force
-#: cancelled in step with the switch, the motion axes following the desired motion from the
-#: tip in contact.
-ADMITTED_OPTIONS = ("model_reaching.force_admission=target_model",
-                    "replanner.motion_in_contact=from_tip")
+#: The law as (30) prints it along the force axes, measured beside the defaults
+#: (docs/design/model_reaching.md): the measured force cancelled in full from the first
+#: touch, and no contact nulling on the motion axes.
+PRINTED_CANCELLATION = ("model_reaching.force_admission=full",
+                        "model_reaching.contact_nulling_rate=0")
 #: Variant runs of the first seed: (suffix, scenario controller, overrides).
 VARIANTS = (
     ("printed", "c3", ("impedance.force_onset=start",)),
     ("printed", "c4", ("impedance.force_onset=start",)),
     ("anchor_measured", "c1", ("replanner.anchor_velocity=measured",)),
-    ("admitted", "c1", ADMITTED_OPTIONS),
-    ("admitted", "c2", ADMITTED_OPTIONS),
+    ("printed_cancellation", "c1", PRINTED_CANCELLATION),
+    ("printed_cancellation", "c2", PRINTED_CANCELLATION),
 )
 
 
@@ -294,24 +294,25 @@ def _printed_lines(stats: dict, printed: list[dict], seed: int) -> list[str]:
         + ".", ""]
 
 
-def _admitted_lines(by_seed: dict, seed: int) -> list[str]:
-    """C1/C2 with :data:`ADMITTED_OPTIONS` beside the defaults, on the first seed."""
+def _printed_cancellation_lines(by_seed: dict, seed: int) -> list[str]:
+    """C1/C2 with :data:`PRINTED_CANCELLATION` beside the defaults, on the first seed."""
     runs = by_seed.get(seed, {})
-    if not any(runs.get(f"{case}_{c}_admitted") for case in CASES for c in ("c1", "c2")):
+    suffix = "_printed_cancellation"
+    if not any(runs.get(f"{case}_{c}{suffix}") for case in CASES for c in ("c1", "c2")):
         return []
-    lines = [f"## C1/C2 with the contact options, seed {seed}", "",
-             "`" + "`, `".join(f"--set {o}" for o in ADMITTED_OPTIONS) + "`: the measured "
-             "force cancelled in step with the target model's switch and the motion axes "
-             "following the desired motion from the tip in contact. Shown beside the "
-             "defaults, not judged in the summary above; why they are not the defaults: "
-             "docs/design/model_reaching.md.", "",
+    lines = [f"## C1/C2 with the cancellation as (30) prints it, seed {seed}", "",
+             "`" + "`, `".join(f"--set {o}" for o in PRINTED_CANCELLATION) + "`: the "
+             "measured force cancelled in full from the first touch and no contact nulling "
+             "on the motion axes (the defaults before this version). Shown beside the "
+             "defaults, not judged in the summary above; docs/design/model_reaching.md "
+             "says why the defaults differ.", "",
              "| run | peak force (N) | contact losses | steady-state force error (N) | "
              "free-space RMS (mm) | K^_e vs truth, 5 s after contact |",
              "|---|---|---|---|---|---|"]
     for case in CASES:
         for c in ("c1", "c2"):
-            for suffix, label in (("", "default"), ("_admitted", "options")):
-                m = (runs.get(f"{case}_{c}{suffix}") or {}).get("metrics") or {}
+            for end, label in (("", "default"), (suffix, "as printed")):
+                m = (runs.get(f"{case}_{c}{end}") or {}).get("metrics") or {}
                 after = (m.get("estimator_error") or {}).get("after_contact") or {}
                 lines.append(
                     f"| {case} {c}, {label} | {fmt(m.get('peak_contact_force'))} | "
@@ -434,7 +435,7 @@ def write_report(out: Path, settings: dict, stats: dict, findings: list[dict],
     seeds = settings["seeds"]
     lines = (_header_lines(settings, failed, unsafe) + _case_lines(stats)
              + _findings_lines(findings, seeds) + _printed_lines(stats, printed, seeds[0])
-             + _admitted_lines(by_seed or {}, seeds[0])
+             + _printed_cancellation_lines(by_seed or {}, seeds[0])
              + _incline_lines(inclines, seeds) + _estimator_lines(by_seed or {}, seeds)
              + NOTES + _impact_lines(out / "runs" / f"seed{seeds[0]}")
              + _figure_lines(figures, seeds[0]))
