@@ -575,10 +575,11 @@ def _certificate(path):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
-    "on the stated materials Theorem 2 fails on the exact-model run: margin -0.089 W at "
-    "0.936 s (the contact) with the default law and delay, -1.3e-4 W at 1.48 s even with the "
-    "literal law and no delay: d = 0.857 N (epsilon + the sensor's bound) does not cover what "
-    "the rebounding contact adds (the dead-plastic surfaces of 0.2 passed); not tuned"))
+    "on the stated materials Theorem 2 fails on the exact-model run: margin -0.029 W at "
+    "0.907 s (the contact) with the default law and delay, -1.1e-4 W at 0.833 s even with the "
+    "literal law (every axis cancelled from the first touch, no nulling) and no delay: "
+    "d = 0.857 N (epsilon + the sensor's bound) does not cover what the rebounding contact "
+    "adds (the dead-plastic surfaces of 0.2 passed); not tuned"))
 def test_certify_the_exact_model_run_is_tested_in_the_layer(runs, capsys):
     """With the exact model the model-error bounds are 0 and d = epsilon + the sensor's error
     bound (0.5 + 0.357 N, phi = 0.02): s stays inside the boundary layer, where Theorem 2 is
