@@ -64,6 +64,17 @@ def _fix_all(controller, context, values):
         controller.GetInputPort(name).FixValue(context, np.asarray(value, float))
 
 
+def _at_test_pose(c, q=Q_TEST):
+    """``(context, scratch, frame, inputs)``: a context of the law ``c``, its plant's context
+    at ``q``, the tool-tip frame and the test inputs with ``x_r`` at the tip there (not yet
+    fixed: the caller may change them before :func:`_fix_all`)."""
+    context = c.CreateDefaultContext()
+    scratch = c.plant.CreateDefaultContext()
+    c.plant.SetPositions(scratch, q)
+    frame = c.plant.GetFrameByName(panda.TOOL_TIP_FRAME)
+    return context, scratch, frame, _inputs(frame.CalcPoseInWorld(scratch).translation())
+
+
 def _friction(v):
     """[G] Table I friction, written out from the published coefficients."""
     phi1, phi2, phi3 = (np.asarray(c) for c in (panda_data.FRICTION_PHI1,
@@ -448,11 +459,7 @@ def test_torque_law_against_drake_by_hand(case):
     overrides, q, v = CASES[case]
     config = ModelReachingConfig(**overrides)
     c = RobustModelReachingController(config)
-    context = c.CreateDefaultContext()
-    scratch = c.plant.CreateDefaultContext()
-    c.plant.SetPositions(scratch, q)
-    frame = c.plant.GetFrameByName(panda.TOOL_TIP_FRAME)
-    inputs = _inputs(frame.CalcPoseInWorld(scratch).translation())
+    context, scratch, frame, inputs = _at_test_pose(c, q)
     inputs["state"] = np.concatenate([q, v])
     _fix_all(c, context, inputs)
     expected, e_pr, _, s = _expected_torque(config, inputs, c.model_error_bounds)
@@ -500,11 +507,7 @@ def test_the_law_cancels_the_measured_force_only_along_the_force_axes(case):
     mode, axes, P = CANCELLATION_CASES[case]
     c = RobustModelReachingController(ModelReachingConfig(external_force=mode), force_axes=axes)
     np.testing.assert_array_equal(c.cancelled_axes, P)
-    context = c.CreateDefaultContext()
-    scratch = c.plant.CreateDefaultContext()
-    c.plant.SetPositions(scratch, Q_TEST)
-    frame = c.plant.GetFrameByName(panda.TOOL_TIP_FRAME)
-    inputs = _inputs(frame.CalcPoseInWorld(scratch).translation())
+    context, scratch, frame, inputs = _at_test_pose(c)
     _fix_all(c, context, inputs)
     tau = c.compute_torque(context)
     expected = _expected_torque(c._config, inputs, c.model_error_bounds, np.asarray(P, float))[0]
@@ -563,11 +566,7 @@ def test_the_law_cancels_the_force_in_step_with_the_target_models_force_gain(Kf_
     axes = [False, False, True, False, False, False]
     c = RobustModelReachingController(ModelReachingConfig(), force_axes=axes,
                                       Kf_force=[0, 0, -0.5, 0, 0, 0], admitted_in_full=full)
-    context = c.CreateDefaultContext()
-    scratch = c.plant.CreateDefaultContext()
-    c.plant.SetPositions(scratch, Q_TEST)
-    frame = c.plant.GetFrameByName(panda.TOOL_TIP_FRAME)
-    inputs = _inputs(frame.CalcPoseInWorld(scratch).translation())
+    context, scratch, frame, inputs = _at_test_pose(c)
     inputs["Kf"] = [0.0, 0.0, Kf_z, 0.0, 0.0, 0.0]
     _fix_all(c, context, inputs)
     tau = c.compute_torque(context)
@@ -606,11 +605,7 @@ def test_the_law_takes_the_nulled_push_back_on_the_uncancelled_axes():
     above 0.5."""
     axes = [False, False, True, False, False, False]
     c = RobustModelReachingController(ModelReachingConfig(), force_axes=axes)
-    context = c.CreateDefaultContext()
-    scratch = c.plant.CreateDefaultContext()
-    c.plant.SetPositions(scratch, Q_TEST)
-    frame = c.plant.GetFrameByName(panda.TOOL_TIP_FRAME)
-    inputs = _inputs(frame.CalcPoseInWorld(scratch).translation())
+    context, scratch, frame, inputs = _at_test_pose(c)
     _fix_all(c, context, inputs)
     np.testing.assert_array_equal(c.nulled_force(context), np.zeros(3))
     tau0 = c.compute_torque(context)

@@ -134,8 +134,8 @@ def test_two_by_two_sweep_rows_match_the_run_folders(two_by_two):
         assert float(group["free_space_rms_error_max"]) == pytest.approx(max(values))
     # The seeds differ only in the sensor's noise, and in free space the measured force enters
     # nothing (the law admits it once the target model's switch has begun): the free-space
-    # error is the same on both seeds, to the last digit.
-    assert float(summary[0]["free_space_rms_error_std"]) == 0.0
+    # error is the same on both seeds (its std is 0 up to the rounding of their mean).
+    assert float(summary[0]["free_space_rms_error_std"]) == pytest.approx(0.0, abs=1e-15)
     for suffix in (".png", ".svg"):
         path = out / "plots" / f"free_space_rms_error_vs_{MODULUS}{suffix}"
         assert path.is_file() and path.stat().st_size > 1000

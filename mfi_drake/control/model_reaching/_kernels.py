@@ -17,6 +17,8 @@ import numpy as np
 from mfi_drake._jit import njit
 from mfi_drake.control.model_reaching.equations import (
     cancellation_mask,
+    contact_nulling_step,
+    force_admission,
     sliding_variable,
     torque_law,
 )
@@ -40,6 +42,8 @@ GAINS = np.dtype([
     ("layer_gain_max", "f8"), ("sigma_threshold", "f8"), ("lambda_damping", "f8"),
     ("max_step", "f8"),
     ("jdot_correction", "f8"), ("friction_compensation", "f8"), ("speed_guard", "f8"),
+    ("Kf_force", "f8", 6), ("admits", "f8"), ("admitted_in_full", "f8"), ("null_rate", "f8"),
+    ("period", "f8"),
 ], align=True)
 
 #: The motion record: the state, the kinematics at it (``key``: the state they were computed
@@ -53,9 +57,12 @@ MOTION = np.dtype([
 ], align=True)
 
 
-def pack_gains(config, d_bounds, force_axes=None) -> np.ndarray:
+def pack_gains(config, d_bounds, force_axes=None, Kf_force=None,
+               admitted_in_full=1.0) -> np.ndarray:
     """The gains record of a :class:`ModelReachingConfig`, the bounds ``(delta_MO, delta_CO,
-    delta_GO, delta_F)`` of (27) and ``force_axes`` (:func:`.equations.cancellation_mask`)."""
+    delta_GO, delta_F)`` of (27), ``force_axes`` (:func:`.equations.cancellation_mask`) and,
+    for a law that admits the force with the target model's switch, ``Kf_force`` (6) and
+    ``admitted_in_full`` (:func:`.equations.force_admission`)."""
     c = config
     gains = np.zeros(1, dtype=GAINS)
     g = gains[0]
@@ -74,6 +81,12 @@ def pack_gains(config, d_bounds, force_axes=None) -> np.ndarray:
     if c.joint_speed_limit > 0:
         g["v_limit"] = c.joint_speed_limit * panda.V_MAX
     g["v_damping"] = c.joint_speed_damping
+    if Kf_force is not None:
+        g["Kf_force"] = Kf_force
+        g["admits"] = 1.0
+    g["admitted_in_full"] = admitted_in_full
+    g["null_rate"] = c.contact_nulling_rate
+    g["period"] = c.period
     return gains
 
 
@@ -127,21 +140,43 @@ def _finite_sum(x):
 
 
 @njit
-def torque_step_kernel(motion, xdd_r, F_ext, M_ext, F_null, z_dot, gains, chain,
-                       tau_previous, tau_raw, tau_out):
+def torque_step_kernel(motion, xdd_r, F_ext, M_ext, Kf, z_dot, gains, chain, F_null,
+                       nulling, tau_previous, tau_raw, tau_out):
     """Eq. (30) (:func:`.equations.torque_law`) into ``tau_raw`` and, when it is finite, the
     torque-rate and torque limits from ``tau_previous`` into ``tau_out`` (which may be
     ``tau_previous`` itself). ``J+`` is the damped pseudo-inverse, computed on the first step
-    at a state. Returns OK or NONFINITE (the state or ``tau_raw`` not finite: ``tau_out``
-    untouched)."""
-    m, g = motion[0], gains[0]
+    at a state. The measured wrench enters as far as the target model's ``Kf`` (6) has
+    admitted it (:func:`.equations.force_admission`, where ``gains.admits``), the contact
+    nulling's ``F_null`` (3) as it is; then, with ``nulling`` 1 (in contact) or 2 (out of
+    contact), ``F_null`` takes its step in place (:func:`.equations.contact_nulling_step`;
+    0: read only). Returns OK or NONFINITE (the state or ``tau_raw`` not finite:
+    ``tau_out`` untouched)."""
+    g = gains[0]
+    status = _torque_step(motion, xdd_r, F_ext, M_ext, Kf, z_dot, g, chain, F_null,
+                          tau_previous, tau_raw, tau_out)
+    if nulling != 0:
+        contact_nulling_step(F_null, F_ext, g.cancel, g.null_rate, g.period, nulling == 1)
+    return status
+
+
+@njit
+def _torque_step(motion, xdd_r, F_ext, M_ext, Kf, z_dot, g, chain, F_null, tau_previous,
+                 tau_raw, tau_out):
+    m = motion[0]
     if not (_finite_sum(m.q) and _finite_sum(m.v)):
         tau_raw[:] = math.nan
         return NONFINITE
     if m.J_pinv_ready == 0.0:
         damped_pseudo_inverse(m.J, g.sigma_threshold, g.lambda_damping, m.J_pinv)
         m.J_pinv_ready = 1.0
-    torque_law(chain, m, g, xdd_r, z_dot, F_ext, M_ext, F_null, tau_raw)
+    F, M = F_ext, M_ext
+    if g.admits != 0.0:
+        w = force_admission(Kf, g.Kf_force, g.admitted_in_full)
+        F, M = np.empty(3), np.empty(3)
+        for i in range(3):
+            F[i] = w[i] * F_ext[i]
+            M[i] = w[3 + i] * M_ext[i]
+    torque_law(chain, m, g, xdd_r, z_dot, F, M, F_null, tau_raw)
     if not _finite_sum(tau_raw):
         return NONFINITE
     apply_torque_limits(tau_raw, tau_previous, g.tau_max, g.max_step, tau_out)

@@ -28,7 +28,6 @@ from mfi_drake.control.model_reaching._kernels import (
 )
 from mfi_drake.control.model_reaching.bounds import BOUND_NAMES, measure_model_error_bounds
 from mfi_drake.control.model_reaching.config import ModelReachingConfig
-from mfi_drake.control.model_reaching.equations import contact_nulling_step, force_admission
 from mfi_drake.errors import check_interval, check_vector, require
 from mfi_drake.robot import panda
 from mfi_drake.robot.chain_dynamics import SerialChain
@@ -160,17 +159,17 @@ class RobustModelReachingController(LeafSystem):
         self._chain = _serial_chain(self._plant)
         self._bounds = _model_error_bounds(c, q0, plant_inertials, plant_friction,
                                            sensor_error)
-        self._gains = pack_gains(c, [float(self._bounds[n]) for n in BOUND_NAMES], force_axes)
-        self._tau_max = np.asarray(c.tau_max, float)
-        self._cancel = np.ascontiguousarray(self._gains[0]["cancel"][:3], dtype=float)
-        self._nulling = c.contact_nulling_rate > 0.0 and bool(np.any(self._cancel == 0.0))
-        self._zero7 = np.zeros(7)
-        self._tau_raw = np.zeros(7)  # scratch of the update: written before it is read
-        self._admitted_in_full = check_interval(admitted_in_full,
-                                                "model_reaching.admitted_in_full", 0.0, 1.0,
-                                                low_open=True)
         self._Kf_force = (None if Kf_force is None
                           else check_vector(Kf_force, "model_reaching.Kf_force", 6))
+        admitted_in_full = check_interval(admitted_in_full, "model_reaching.admitted_in_full",
+                                          0.0, 1.0, low_open=True)
+        self._gains = pack_gains(c, [float(self._bounds[n]) for n in BOUND_NAMES], force_axes,
+                                 self._Kf_force, admitted_in_full)
+        self._tau_max = np.asarray(c.tau_max, float)
+        self._nulling = c.contact_nulling_rate > 0.0 and bool(
+            np.any(self._gains[0]["cancel"][:3] == 0.0))
+        self._zero6, self._zero7 = np.zeros(6), np.zeros(7)
+        self._tau_raw = np.zeros(7)  # scratch of the update: written before it is read
         self._declare_inputs()
         self._declare_state(*self._default_state(q0, rpy_d))
         self._declare_outputs()
@@ -291,21 +290,19 @@ class RobustModelReachingController(LeafSystem):
     def compute_torque(self, context) -> np.ndarray:
         """Eq. (30) at the current inputs, before the limits (may be non-finite)."""
         tau, limited = np.empty(7), np.empty(7)
-        self._torque(context, self._zero7, tau, limited)
+        self._torque(context, self._zero7, tau, limited, self.nulled_force(context), 0)
         return tau
 
-    def _torque(self, context, tau_previous, tau_raw, tau_out) -> int:
-        """The compiled torque law and limits (:func:`._kernels.torque_step_kernel`)."""
+    def _torque(self, context, tau_previous, tau_raw, tau_out, F_null, nulling) -> int:
+        """The compiled torque law and limits (:func:`._kernels.torque_step_kernel`), the
+        force admitted with the target model's ``Kf`` input where it has one, and the contact
+        nulling's step on ``F_null`` with ``nulling`` 1 (in contact) or 2 (not)."""
         p = self._ports
-        F_ext, M_ext = p["F_ext"].Eval(context), p["M_ext"].Eval(context)
-        if self._Kf_port is not None:   # (30)'s cancellation in step with the target model
-            w = force_admission(self._Kf_port.Eval(context), self._Kf_force,
-                                self._admitted_in_full)
-            F_ext, M_ext = F_ext * w[:3], M_ext * w[3:]
-        m = self._motion_entry.Eval(context)
-        return torque_step_kernel(m.buf, p["xdd_r"].Eval(context), F_ext, M_ext,
-                                  context.get_discrete_state(self._null_index).get_value(),
-                                  p["z_dot"].Eval(context), self._gains, self._chain.arrays,
+        Kf = self._zero6 if self._Kf_port is None else self._Kf_port.Eval(context)
+        return torque_step_kernel(self._motion_entry.Eval(context).buf,
+                                  p["xdd_r"].Eval(context), p["F_ext"].Eval(context),
+                                  p["M_ext"].Eval(context), Kf, p["z_dot"].Eval(context),
+                                  self._gains, self._chain.arrays, F_null, nulling,
                                   tau_previous, tau_raw, tau_out)
 
     def nulled_force(self, context) -> np.ndarray:
@@ -316,18 +313,17 @@ class RobustModelReachingController(LeafSystem):
     # -- events --------------------------------------------------------------------------------
     def _update(self, context, discrete_state):
         # discrete_state holds the previous torque on entry: the kernel reads it and, on OK,
-        # overwrites it with the limited new one; otherwise the previous one holds.
+        # overwrites it with the limited new one; otherwise the previous one holds. F_null
+        # takes its step in place after the torque that used it.
         tau = discrete_state.get_mutable_value(self._tau_index)
-        if self._torque(context, tau, self._tau_raw, tau) != OK:
+        nulling = 0
+        if self._nulling:
+            port = self._contact_port
+            nulling = 1 if port.HasValue(context) and port.Eval(context)[0] > 0.5 else 2
+        if self._torque(context, tau, self._tau_raw, tau,
+                        discrete_state.get_mutable_value(self._null_index), nulling) != OK:
             count = context.get_discrete_state(self._status_index).GetAtIndex(0)
             discrete_state.get_mutable_vector(self._status_index).SetAtIndex(0, count + 1.0)
-        if self._nulling:
-            contact = self._contact_port.HasValue(context) and \
-                self._contact_port.Eval(context)[0] > 0.5
-            contact_nulling_step(discrete_state.get_mutable_value(self._null_index),
-                                 self._ports["F_ext"].Eval(context), self._cancel,
-                                 self._config.contact_nulling_rate, self._config.period,
-                                 contact)
 
     def _initialize(self, context, discrete_state):
         x = self._state_port.Eval(context)
