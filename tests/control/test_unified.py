@@ -135,14 +135,13 @@ def test_c1_holds_a_constant_force_without_pushing_the_stuck_contact(closed_loop
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "measured 36.1 N (seed 0; 63.8 N with the force cancelled from the first touch): the "
-    "passive impact of the arm's 3.2 kg at 0.1 m/s alone is 21.8 N (the drop test), and "
-    "until the estimator's 10-sample debounce and the next 5 ms replanning know of the "
-    "contact the motion loop keeps driving towards x_d, 7 mm beyond the surface; not tuned"))
 def test_c1_first_contact_peak_on_case2_is_at_most_30_n(closed_loop):
     """The scale of the paper's Fig. 6 (a 0-30 N axis for every controller on Case II): c1's
-    first-contact peak on case2 at most 30 N, with no contact loss."""
+    first-contact peak on case2 at most 30 N, with no contact loss (measured 23.9 N on every
+    seed; the passive impact of the arm's 3.2 kg at 0.1 m/s alone is 21.8 N, the drop test).
+    With the measured force cancelled from the first touch, as (30) prints it, the tool is
+    rigid against the surface until the switch: 46.7 N (63.8 N with the 10-sample contact
+    debounce of 0.2; docs/design/model_reaching.md)."""
     _, _, run = closed_loop("case2", "c1", 3.0)
     assert run["metrics"]["contact_losses"] == 0
     assert run["metrics"]["peak_contact_force"] <= 30.0
@@ -151,7 +150,8 @@ def test_c1_first_contact_peak_on_case2_is_at_most_30_n(closed_loop):
 @pytest.mark.slow
 def test_force_admitted_in_step_needs_the_motion_axes_held_on_the_tip(closed_loop):
     """case2, c1, 2.2 s, with the force admitted in step with the whole 1 s switch
-    (``model_reaching.force_admission_time=1.0``): with the motion axes
+    (``model_reaching.force_admission_time=1.0``) and 0.2's 10-sample contact debounce (with
+    the default 3 samples the cycle does not start on this seed): with the motion axes
     planned as in free space, the replanner's bang-bang plan re-anchored on the stuck tip
     slips it at the friction cone (a 10.6 Hz cycle, x moving by tenths of a mm, F_x swinging
     by several N) until the switch is done; with the desired motion from the tip
@@ -162,6 +162,7 @@ def test_force_admitted_in_step_needs_the_motion_axes_held_on_the_tip(closed_loo
         _, log, run = closed_loop("case2", "c1", 2.2, overrides=(
             "model_reaching.force_admission=target_model",
             "model_reaching.force_admission_time=1.0",
+            "estimator.contact_samples_on=10",
             f"replanner.motion_in_contact={motion}"))
         during = (log["t"] >= 1.0) & (log["t"] < 2.0)
         windows[motion] = (np.std(log["x"][during, 0]), np.std(log["F_true"][during, 0]),
@@ -203,7 +204,7 @@ def test_without_the_contact_nulling_the_held_compensator_pushes_the_stuck_conta
     The compensator, held on the motion axes in contact, keeps the push it learnt on the
     approach (joint friction and model error at 0.1 m/s), which the stuck contact carries
     once the arm stops: the tangential force after 5 s is above the 0.5 N the nulled law
-    stays well below (measured 1.06 N, seed 0)."""
+    stays well below (measured 1.23 N, seed 0)."""
     _, log, _ = closed_loop("case1", "c1", 10.0,
                             overrides=("model_reaching.contact_nulling_rate=0",))
     late = log["t"] >= 5.0

@@ -260,9 +260,11 @@ def test_c1_on_a_surface_ten_times_stiffer_than_case2(tmp_path):
 def test_c1_when_the_surface_steps_away_and_comes_back():
     leave, back, ramp = 1.2, 1.6, 0.1
     # The returning surface (0.2 m/s) knocks the tool off (a bounce of ~30 mm); the arm
-    # comes back and re-contacts ~0.45 s later: give it until 2.6 s to settle.
+    # comes back and re-contacts ~0.7 s later (2.3 s; 2.1 s with the 10-sample contact
+    # debounce of 0.2), then its tip slips +-0.1 mm along x until about 2.8 s: give it until
+    # 3.2 s to settle.
     config = faults.stepping_surface(leave=leave, back=back, depth=0.02, ramp=ramp,
-                                     duration=2.6)
+                                     duration=3.2)
     log, report = run(config)
     assert_safe(log, report)
     mask = contact_mask(normal_force(log, config))

@@ -645,7 +645,8 @@ def test_theorem2_holds_on_the_default_run_and_fails_with_its_bounds_zeroed(runs
 @pytest.mark.slow
 def test_case2_energy_balance_is_judged_where_24_is_claimed(tmp_path):
     """c1 on case2, 3 s. With the measured force cancelled from the first touch, as (30)
-    prints it (``force_admission=full``), the impact drives the torque-rate limit (the force
+    prints it (``force_admission=full``), and 0.2's 10-sample contact debounce, the impact
+    drives the torque-rate limit (the force
     rises several N per ms): on those samples the law is not applied as computed, Theorem 2
     does not apply, and the reaching term puts about 0.9 mJ into the target model's storage.
     The balance leaves them out (as it leaves out the held motion axes in contact) and
@@ -657,7 +658,8 @@ def test_case2_energy_balance_is_judged_where_24_is_claimed(tmp_path):
     paths = {name: tmp_path / name for name in ("default", "printed", "in_step")}
     assert main(common + ["--out", str(paths["default"])]) == 0
     assert main(common + ["--out", str(paths["printed"]),
-                          "--set", "model_reaching.force_admission=full"]) == 0
+                          "--set", "model_reaching.force_admission=full",
+                          "--set", "estimator.contact_samples_on=10"]) == 0
     assert main(common + ["--out", str(paths["in_step"]),
                           "--set", "model_reaching.force_admission_time=1.0",
                           "--set", "replanner.motion_in_contact=from_tip"]) == 0

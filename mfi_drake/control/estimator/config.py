@@ -52,9 +52,12 @@ class RlsConfig:
     contact_force_off: float = 0.5
     """Force-norm threshold releasing contact (N); hysteresis, above the 0.35 N noise norm so a
     free tool is recognised deterministically."""
-    contact_samples_on: int = 10
-    """Consecutive samples above contact_force_on to declare contact (debounce, = latch window;
-    why 10: docs/design/estimator.md)."""
+    contact_samples_on: int = 3
+    """Consecutive samples above contact_force_on to declare contact (debounce, = latch window).
+    The noise (+-0.2 N per axis) never crosses 1 N, so the count rejects one-sample spikes: at
+    the fault model's 0.5 % spike rate, 3 in a row come once in 2.2 h at 1 kHz (2: once in
+    40 s). Each sample is 0.1 mm of travel at 0.1 m/s before the controller knows of the
+    contact (docs/design/estimator.md)."""
     contact_samples_off: int = 20
     """Consecutive samples below contact_force_off to release contact."""
     Ke_min: float = 0.0
