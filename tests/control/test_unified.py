@@ -179,8 +179,8 @@ def test_force_admitted_over_the_impact_keeps_the_normal_axis_off_the_rate_limit
     the un-admitted part is resisted only by the reaching law while the switch runs, and
     joint torques ride their rate limit on several percent of the steps from 0.3 s after
     contact; admitted in full 20 ms into the switch (the default) they ride it on fewer than
-    1 %, the first-contact peak staying below 40 N (about 36 N; 63.8 N with the force
-    cancelled in full from the first touch) with no contact loss."""
+    1 %, the first-contact peak staying below 40 N (about 31 N behind this filter, 23.9 N
+    without it) with no contact loss."""
     riding, peaks = {}, {}
     for time in (1.0, 0.02):
         config, log, run = closed_loop("case2", "c1", 2.0, overrides=(

@@ -575,8 +575,8 @@ def _certificate(path):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
-    "on the stated materials Theorem 2 fails on the exact-model run: margin -0.029 W at "
-    "0.907 s (the contact) with the default law and delay, -1.1e-4 W at 0.833 s even with the "
+    "on the stated materials Theorem 2 fails on the exact-model run: margin -0.035 W at "
+    "0.938 s (the contact) with the default law and delay, -0.043 W at 0.908 s with the "
     "literal law (every axis cancelled from the first touch, no nulling) and no delay: "
     "d = 0.857 N (epsilon + the sensor's bound) does not cover what the rebounding contact "
     "adds (the dead-plastic surfaces of 0.2 passed); not tuned"))
@@ -685,10 +685,10 @@ def test_negative_control_growing_estimator_error_keeps_theorem_1_on_a_run(tmp_p
     """Negative control 4 on a real run (kelvin_voigt: the truth is exact, x_e known):
     exponential forgetting with rho_M = 1e12 and mu1 = 0.9 on a contact at constant force.
     The error of K^_e grows after the onset in the directions Gamma winds up in (measured:
-    167 N/m 10 ms after it, 906 N/m at 0.1 s, 5703 N/m = 1.9 K_true at 1.07 s; the default
-    estimator stays within 168 N/m after its first 10 ms), beyond the initial error K_true,
+    302 N/m 10 ms after it, 3654 N/m = 1.2 K_true at 1.58 s and still growing; the default
+    estimator stays within 357 N/m after its first 10 ms), beyond the initial error K_true,
     but V_theta = theta~^T Gamma^-1 theta~ stays within the proof's bound: Theorem 1 holds,
-    and the error stays below the bound it implies, sqrt(lambda_max(Gamma) B) (149e3 N/m).
+    and the error stays below the bound it implies, sqrt(lambda_max(Gamma) B) (92e3 N/m).
     Theorem 1 bounds V_theta, not the error: it cannot fail on the implemented law
     (docs/guarantees.md)."""
     out = tmp_path / "grow"

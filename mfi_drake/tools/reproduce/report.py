@@ -303,9 +303,9 @@ def _printed_cancellation_lines(by_seed: dict, seed: int) -> list[str]:
     lines = [f"## C1/C2 with the cancellation as (30) prints it, seed {seed}", "",
              "`" + "`, `".join(f"--set {o}" for o in PRINTED_CANCELLATION) + "`: the "
              "measured force cancelled in full from the first touch and no contact nulling "
-             "on the motion axes (the defaults before this version). Shown beside the "
-             "defaults, not judged in the summary above; docs/design/model_reaching.md "
-             "says why the defaults differ.", "",
+             "on the motion axes, the rest as the defaults. Shown beside the defaults, not "
+             "judged in the summary above; docs/design/model_reaching.md says why the "
+             "defaults differ.", "",
              "| run | peak force (N) | contact losses | steady-state force error (N) | "
              "free-space RMS (mm) | K^_e vs truth, 5 s after contact |",
              "|---|---|---|---|---|---|"]
