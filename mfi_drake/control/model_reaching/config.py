@@ -86,10 +86,10 @@ class ModelReachingConfig:
     """With ``force_admission = "target_model"``: the time (s) from the switch's start by which
     the force is admitted in full, ``w = min(1, h / h(force_admission_time / T))`` of the
     switch's progress ``h`` (:func:`mfi_drake.control.target_model.admitted_in_full_at`); at
-    least the switch's duration ``T``: in step with the whole switch. 0.02 s: in full before
-    the impact's peak (about 24 ms after the touch on case2, the switch starting 13 ms after
-    it) and within a quarter period of the 10.6 Hz stuck-contact cycle a partly admitted
-    force lets grow (it does from 0.08 s on)."""
+    least the switch's duration ``T``: in step with the whole switch. 0.02 s: the rise time of
+    an impact, a quarter period of the arm's reflected 3.2 kg on the stiff case2 surface
+    (``(pi/2) sqrt(3.2 kg / 20 kN/m)``); shorter makes the arm rigid while the impact rises,
+    longer leaves the normal axis soft into the stuck phase (the design page's table)."""
     contact_nulling_rate: float = 2.0
     """Rate (1/s) at which, in contact (the estimator's ``in_contact``), the law takes back
     its push on the translational axes whose measured force it does not cancel (the motion
