@@ -26,7 +26,6 @@ from mfi_drake.control.interface import (
 from mfi_drake.control.model_reaching import (
     AddRobustModelReachingController,
     ModelReachingConfig,
-    force_gain_at_force_control,
 )
 from mfi_drake.control.replanner import ReplannerConfig, TrajectoryReplanner
 from mfi_drake.control.target_model import (
@@ -184,7 +183,6 @@ def _AddLawAndCompensator(cb: ControllerDiagramBuilder, config: UnifiedControlle
     other, to the target model and to the estimator's contact flag; returns
     ``(controller, compensator)``."""
     tm = config.target_model
-    Kf_force = force_gain_at_force_control(tm.Kf, tm.Kf_contact)
     # Only a target model that switches (K_f != K_f,contact somewhere) has a motion phase in
     # contact: c3's fixed impedance and c4's inner free-space model keep the full cancellation.
     switching = switching_force_gain(tm.Kf, tm.Kf_contact)
@@ -194,7 +192,7 @@ def _AddLawAndCompensator(cb: ControllerDiagramBuilder, config: UnifiedControlle
         cb.builder, config.model_reaching, q0=q0, rpy_d=rpy_d,
         plant_inertials=config.plant_inertials, plant_friction=config.plant_friction,
         name="controller", sensor_error=config.sensor_error, force_axes=force_axes,
-        Kf_force=Kf_force if admits else None,
+        Kf_force=switching if admits else None,
         admitted_in_full=admitted_in_full_at(config.model_reaching.force_admission_time, tm))
     if admits:
         cb.builder.Connect(target_model.GetOutputPort("Kf"), controller.GetInputPort("Kf"))
